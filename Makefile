@@ -34,7 +34,7 @@ wheel-check: $(STAMP)
 	$(BIN)/python -m build --wheel --outdir dist . >/dev/null
 	$(PYTHON) -m venv /tmp/mocapd-wheel-venv
 	/tmp/mocapd-wheel-venv/bin/python -m pip install --quiet dist/*.whl
-	cd /tmp && /tmp/mocapd-wheel-venv/bin/python -m mocapd.tools.wheel_smoke
+	cd /tmp && /tmp/mocapd-wheel-venv/bin/python -P $(CURDIR)/tools/wheel_smoke.py
 
 clean:
 	rm -rf $(VENV) dist build *.egg-info

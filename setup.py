@@ -1,10 +1,12 @@
 """Maps the project's four top-level folders into the ``mocapd`` namespace.
 
 Metadata lives in pyproject.toml; only the package list is computed here, because
-setuptools cannot express "every subpackage of a remapped folder" declaratively.
+setuptools cannot express "every subpackage of a remapped folder" declaratively. The
+data folders under ``mocapd/data`` are listed as (namespace) packages so that their
+files ship as package data of their own package.
 """
 
-from setuptools import find_packages, setup
+from setuptools import find_namespace_packages, find_packages, setup
 
 PACKAGE_ROOTS = {
     "mocapd": "mocapd",
@@ -17,5 +19,7 @@ packages = []
 for name, folder in PACKAGE_ROOTS.items():
     packages.append(name)
     packages += [f"{name}.{sub}" for sub in find_packages(folder)]
+packages += [f"mocapd.data.{sub}" for sub in find_namespace_packages("mocapd/data")
+             if "__pycache__" not in sub]
 
 setup(packages=packages, package_dir=PACKAGE_ROOTS)

@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mocapd.agent import Agent
-from mocapd.humanoid import build_humanoid
+from mocapd.animation.agent import Agent
+from mocapd.models.humanoid import build_humanoid
 
 RESULTS = Path(__file__).resolve().parent / "results" / "agent.json"
 DT = 1.0 / 120.0

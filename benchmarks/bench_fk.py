@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.humanoid import build_humanoid
-from mocapd.kinematics import KinematicState, forward_kinematics
+from mocapd.animation.kinematics import KinematicState, forward_kinematics
+from mocapd.models.humanoid import build_humanoid
 
 RESULTS = Path(__file__).parent / "results" / "fk.json"
 

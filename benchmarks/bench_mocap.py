@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.agent import Agent
+from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
-from mocapd.humanoid import build_humanoid
+from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import load_profile
-from mocapd.mocap.segment_poses import segment_poses
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import quat_to_matrix
 
 FRAMES = 3000

@@ -21,8 +21,8 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
 
 
 class DeviceError(Exception):

@@ -14,7 +14,6 @@ from collections.abc import Iterable, Mapping
 from typing import Any, ClassVar
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.polhemus_items import (
     CM_M,
@@ -24,6 +23,7 @@ from mocapd.drivers.polhemus_items import (
     StationFrameAssembler,
     parse_item_list,
 )
+from mocapd.faults import FaultCounter
 
 CTRL_Y = b"\x19"
 #: Serial link keys that may sit beside the driver's settings (a capture header's

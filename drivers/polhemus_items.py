@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
 
 INCH_M = 0.0254
 CM_M = 0.01

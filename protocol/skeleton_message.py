@@ -25,7 +25,7 @@ from mocapd.protocol.schema import (
     validate_name,
 )
 
-#: Node types as in the paper (mocapd.skeleton.NodeType values).
+#: Node types as in the paper (mocapd.animation.skeleton.NodeType values).
 NODE_TYPES = {0: "neutral", 1: "joint_1dof", 2: "joint_6dof", 3: "geometry"}
 
 
@@ -96,7 +96,8 @@ class SkeletonMessage:
 
     @classmethod
     def from_skeleton(cls, skeleton: Any, agent: str, seq: int = 0) -> SkeletonMessage:
-        """Build from a ``mocapd.skeleton.Skeleton`` (duck-typed, so this room imports no core)."""
+        """Build from a ``mocapd.animation.skeleton.Skeleton`` (duck-typed, so this room
+        imports no core)."""
         return cls(
             agent=agent,
             seq=seq,

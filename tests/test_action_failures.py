@@ -4,9 +4,9 @@ body parts it did not declare (conflicts are decided on the declared parts)."""
 import numpy as np
 import pytest
 
-from mocapd.action import ActionParameterError, ActionState, SpecialisedAction
-from mocapd.agent import Agent
-from mocapd.humanoid import build_humanoid
+from mocapd.animation.action import ActionParameterError, ActionState, SpecialisedAction
+from mocapd.animation.agent import Agent
+from mocapd.models.humanoid import build_humanoid
 
 DT = 1 / 120
 

@@ -7,18 +7,18 @@ import math
 import numpy as np
 import pytest
 
-from mocapd.action import (
+from mocapd.actions.breathing import BreathingAction
+from mocapd.actions.nod import NodAction
+from mocapd.actions.oscillate import OscillateAction
+from mocapd.actions.spin import SpinAction
+from mocapd.animation.action import (
     ActionParameterError,
     ActionState,
     ActionStateError,
     SpecialisedAction,
 )
-from mocapd.actions.breathing import BreathingAction
-from mocapd.actions.nod import NodAction
-from mocapd.actions.oscillate import OscillateAction
-from mocapd.actions.spin import SpinAction
-from mocapd.agent import Agent
-from mocapd.humanoid import build_humanoid
+from mocapd.animation.agent import Agent
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import axis_angle_to_matrix
 
 DT = 0.01

@@ -7,10 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from mocapd.action import ActionParameterError, ActionState, ActionStateError, SpecialisedAction
-from mocapd.agent import Agent, Correction
-from mocapd.humanoid import build_humanoid
-from mocapd.weights import cubic_step
+from mocapd.animation.action import (
+    ActionParameterError,
+    ActionState,
+    ActionStateError,
+    SpecialisedAction,
+)
+from mocapd.animation.agent import Agent, Correction
+from mocapd.animation.weights import cubic_step
+from mocapd.models.humanoid import build_humanoid
 
 DT = 0.01
 DOF = "l_shoulder_flexion"

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapd.bvh import clip_to_posture_frames, read_bvh
-from mocapd.humanoid import build_humanoid
+from mocapd.io.bvh import clip_to_posture_frames, read_bvh
+from mocapd.models.humanoid import build_humanoid
 
 RATE = 50
 

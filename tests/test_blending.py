@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mocapd.blending import blend_values, mix_weights
+from mocapd.animation.blending import blend_values, mix_weights
 
 
 def test_weights_below_one_are_kept_and_the_rest_is_free():

@@ -7,11 +7,11 @@ from importlib import resources
 import numpy as np
 import pytest
 
-from mocapd.agent import Agent
+from mocapd.animation.agent import Agent
 from mocapd.drivers.capture import open_can_capture, open_capture
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.registry import get_driver
-from mocapd.humanoid import build_humanoid
+from mocapd.models.humanoid import build_humanoid
 from mocapd.simulators.pty_server import PtySerialServer
 from mocapd.simulators.replay import SerialReplayDevice
 

@@ -3,7 +3,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapd.bvh import (
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.animation.skeleton import SkeletonBuilder
+from mocapd.io.bvh import (
     BvhError,
     JointMap,
     clip_to_posture_frames,
@@ -12,10 +14,8 @@ from mocapd.bvh import (
     read_bvh,
     write_bvh,
 )
-from mocapd.humanoid import build_humanoid
-from mocapd.kinematics import forward_kinematics
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import axis_angle_to_matrix, rigid_matrix, rotvec_to_matrix
-from mocapd.skeleton import SkeletonBuilder
 
 DATA = Path(__file__).parent / "data"
 CMU = DATA / "cmu_walk.bvh"

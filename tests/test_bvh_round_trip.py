@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from mocapd.animate import render
-from mocapd.bvh import read_bvh, write_bvh
-from mocapd.scenario import load_scenario, parse_scenario
+from mocapd.io.bvh import read_bvh, write_bvh
+from mocapd.scenario.animate import render
+from mocapd.scenario.script import load_scenario, parse_scenario
 from mocapd.tomlsource import TomlDocument
 
 RATE = 30.0

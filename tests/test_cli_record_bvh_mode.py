@@ -1,7 +1,7 @@
 """``mocapd record --bvh``: the issue's spelling of posture recording."""
 
-from mocapd.bvh import read_bvh
 from mocapd.cli.main import main
+from mocapd.io.bvh import read_bvh
 from tests.test_record_bvh import DaemonLikePublisher
 
 

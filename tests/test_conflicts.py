@@ -7,14 +7,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mocapd.action import (
+from mocapd.animation.action import (
     ActionConflictError,
     ActionParameterError,
     ActionState,
     ActionStateError,
 )
-from mocapd.agent import Agent
-from mocapd.humanoid import build_humanoid
+from mocapd.animation.agent import Agent
+from mocapd.models.humanoid import build_humanoid
 
 DT = 0.01
 _SKELETON = build_humanoid()

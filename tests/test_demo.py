@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from mocapd.demo import port_free
+from mocapd.apps.demo import port_free
 from mocapd.protocol import Subscriber
 
 SECONDS = 8.0
@@ -26,9 +26,9 @@ SECONDS = 8.0
 def _clip_arm_frames() -> tuple[np.ndarray, np.ndarray]:
     """The DOF the demo's clip drives on the arms: (indices, clip frames of them)."""
     from mocapd.actions.keyframe import resolve_clip
-    from mocapd.bvh import clip_to_posture_frames, read_bvh
-    from mocapd.demo import ARM_PARTS
-    from mocapd.humanoid import build_humanoid
+    from mocapd.apps.demo import ARM_PARTS
+    from mocapd.io.bvh import clip_to_posture_frames, read_bvh
+    from mocapd.models.humanoid import build_humanoid
 
     skeleton = build_humanoid()
     clip = read_bvh(resolve_clip("wave"))
@@ -166,7 +166,7 @@ def test_port_free():
 def test_placement_binds_each_sensor_to_the_rig_device_that_carries_it():
     from types import SimpleNamespace
 
-    from mocapd.demo import Demo
+    from mocapd.apps.demo import Demo
     from mocapd.mocap.placement import load_profile
 
     demo = Demo()
@@ -223,7 +223,7 @@ class _FakeControl:
 
 
 def test_schedule_calibrates_once_retries_at_the_next_still_start_and_cycles_the_clip():
-    from mocapd.demo import Demo, DemoOptions
+    from mocapd.apps.demo import Demo, DemoOptions
 
     demo = Demo(DemoOptions(still_seconds=3.0, motion_seconds=20.0, keyframe_at=10.0,
                             keyframe_for=8.0, keyframe_every=20.0))

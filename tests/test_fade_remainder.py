@@ -4,8 +4,8 @@ moving signal tells apart from normalising the fading weight back to 1."""
 import numpy as np
 import pytest
 
-from mocapd.agent import Agent
-from mocapd.humanoid import build_humanoid
+from mocapd.animation.agent import Agent
+from mocapd.models.humanoid import build_humanoid
 
 DT = 1 / 120
 

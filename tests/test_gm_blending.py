@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from mocapd.gm_blending import (
+from mocapd.animation.gm_blending import (
     LocationTrack,
     blend_gm,
     exp_rotations,

@@ -4,9 +4,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapd.humanoid import HUMANOID_PARTS, build_humanoid, foot_contact_points
-from mocapd.kinematics import forward_kinematics
-from mocapd.skeleton import NodeType
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.animation.skeleton import NodeType
+from mocapd.models.humanoid import HUMANOID_PARTS, build_humanoid, foot_contact_points
 
 REQUIRED_SEGMENTS = [
     "pelvis", "abdomen", "thorax", "neck", "head",

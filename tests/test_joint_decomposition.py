@@ -3,7 +3,7 @@ import itertools
 import numpy as np
 import pytest
 
-from mocapd.joint_decomposition import (
+from mocapd.animation.joint_decomposition import (
     clamp_to_limits,
     compose_angles,
     decompose,

@@ -5,11 +5,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapd.action import ActionParameterError, ActionState, PostureView
 from mocapd.actions.keyframe import KeyframeAction, shipped_clips
-from mocapd.agent import Agent
-from mocapd.bvh import read_bvh, write_bvh
-from mocapd.humanoid import build_humanoid
+from mocapd.animation.action import ActionParameterError, ActionState, PostureView
+from mocapd.animation.agent import Agent
+from mocapd.io.bvh import read_bvh, write_bvh
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import axis_angle_to_matrix, matrix_to_rotvec, rigid_matrix
 
 DATA = Path(__file__).parent / "data"

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from mocapd.humanoid import build_humanoid
-from mocapd.kinematics import KinematicState, forward_kinematics, local_transforms
+from mocapd.animation.kinematics import KinematicState, forward_kinematics, local_transforms
+from mocapd.animation.skeleton import SkeletonBuilder
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import axis_angle_to_matrix, rigid_matrix, rotvec_to_matrix
-from mocapd.skeleton import SkeletonBuilder
 
 
 @pytest.fixture(scope="module")

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from mocapd.action import ActionStateError
-from mocapd.agent import Agent
+from mocapd.animation.action import ActionStateError
+from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
-from mocapd.humanoid import build_humanoid
+from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.calibration import Calibration, CalibrationError
 from mocapd.mocap.placement import load_profile
-from mocapd.mocap.segment_poses import segment_poses
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import matrix_to_quat, quat_multiply, rotvec_to_quat
 from mocapd.simulators.performer import SensorMount, VirtualPerformer, z_down_transmitter
 from mocapd.simulators.source import TrackSource

@@ -7,10 +7,10 @@ import sys
 
 import pytest
 
-from mocapd.humanoid import build_humanoid
-from mocapd.mocap.evaluation import evaluate
-from mocapd.mocap.motions import warm_up
-from mocapd.mocap.rigs import default_placement
+from mocapd.evaluation.ground_truth import evaluate
+from mocapd.evaluation.motions import warm_up
+from mocapd.evaluation.rigs import default_placement
+from mocapd.models.humanoid import build_humanoid
 
 FAMILIES = ["flock", "fastrak", "liberty", "xsens-can", "hydra"]
 #: Families whose sensors of one frame are measured at different instants: their joint
@@ -85,7 +85,7 @@ def test_eval_mocap_command(tmp_path):
 
 
 def test_eval_mocap_plays_a_bvh_made_by_animate(tmp_path, skeleton):
-    from mocapd.bvh import write_bvh
+    from mocapd.io.bvh import write_bvh
 
     t, dof, gm = warm_up(skeleton, seconds=2.0, still=0.0)
     clip = tmp_path / "clip.bvh"

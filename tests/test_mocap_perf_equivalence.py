@@ -10,16 +10,16 @@ out plainly on the solver's construction-time tables.
 import numpy as np
 import pytest
 
-from mocapd.agent import Agent
+from mocapd.animation.agent import Agent
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.animation.weights import WeightTrajectory, cubic_step
 from mocapd.drivers.frame import SensorFrame
-from mocapd.humanoid import build_humanoid
-from mocapd.kinematics import forward_kinematics
+from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.alignment import TrackerAlignment
 from mocapd.mocap.availability import AvailabilityTrajectory
 from mocapd.mocap.calibration import Calibration, quat_matrices
 from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import load_profile
-from mocapd.mocap.segment_poses import segment_poses
 from mocapd.mocap.solver import (
     _XYZ_COEF,
     OrientationSolver,
@@ -28,6 +28,7 @@ from mocapd.mocap.solver import (
     _tait_bryan_xyz,
     _trig_products,
 )
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import (
     axis_angle_to_matrix,
     matrix_to_rotvec,
@@ -36,7 +37,6 @@ from mocapd.rotations import (
     quat_to_matrix,
     rotvec_to_matrix,
 )
-from mocapd.weights import WeightTrajectory, cubic_step
 
 SEGMENTS = load_profile("default-12").segments
 EYE = np.eye(3)

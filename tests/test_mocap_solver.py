@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from mocapd.humanoid import build_humanoid
-from mocapd.kinematics import forward_kinematics
+from mocapd.animation.kinematics import forward_kinematics
 from mocapd.mocap.alignment import TrackerAlignment, axes_matrix
 from mocapd.mocap.placement import PlacementProfile, SensorPlacement, load_profile
 from mocapd.mocap.solver import OrientationSolver, SolverError, _clamp
+from mocapd.models.humanoid import build_humanoid
 
 SEGMENTS = load_profile("default-12").segments
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from mocapd.kinematics import forward_kinematics
-from mocapd.objects import ObjectError, list_objects, load_object
-from mocapd.skeleton import NodeType
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.animation.skeleton import NodeType
+from mocapd.models.objects import ObjectError, list_objects, load_object
 
 GOOD = """
 name = "door"

@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocapd.agent import Agent
-from mocapd.blending import mix_weights, priority_levels
+from mocapd.animation.agent import Agent
+from mocapd.animation.blending import mix_weights, priority_levels
+from mocapd.animation.kinematics import KinematicState, forward_kinematics, local_transforms
 from mocapd.daemon.publisher import rotation_to_quat
-from mocapd.humanoid import build_humanoid
-from mocapd.kinematics import KinematicState, forward_kinematics, local_transforms
+from mocapd.models.humanoid import build_humanoid
 from mocapd.rotations import matrix_to_quat, quat_to_matrix
 
 RNG = np.random.default_rng(20261213)
@@ -202,8 +202,8 @@ def test_one_level_mix_on_concatenated_scopes_matches_the_dense_mix() -> None:
     to the last bit, for random scopes (some driving the location) and weights."""
     from types import SimpleNamespace
 
-    from mocapd.agent import _Layout
-    from mocapd.blending import blend_values
+    from mocapd.animation.agent import _Layout
+    from mocapd.animation.blending import blend_values
 
     n = 40
     for _ in range(200):

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapd import plugins
-from mocapd.action import SpecialisedAction
 from mocapd.actions.oscillate import OscillateAction
-from mocapd.agent import Agent
-from mocapd.humanoid import build_humanoid
+from mocapd.animation import plugins
+from mocapd.animation.action import SpecialisedAction
+from mocapd.animation.agent import Agent
+from mocapd.models.humanoid import build_humanoid
 
 FIXTURE = Path(__file__).parent / "data" / "plugin_pkg"
 

@@ -207,7 +207,7 @@ def test_skeleton_round_trip():
 
 
 def test_skeleton_from_a_skeleton_object():
-    # The attribute names of mocapd.skeleton.Skeleton; the protocol room imports no core.
+    # The attribute names of mocapd.animation.skeleton.Skeleton; the protocol room imports no core.
     fake = SimpleNamespace(
         name="arm", version=4, node_names=["gm", "shoulder"],
         parents=np.array([-1, 0], dtype=np.int32), node_types=np.array([2, 1], dtype=np.int8),
@@ -224,7 +224,7 @@ def test_skeleton_from_a_skeleton_object():
 
 
 def test_skeleton_message_of_the_humanoid():
-    humanoid = pytest.importorskip("mocapd.humanoid")
+    humanoid = pytest.importorskip("mocapd.models.humanoid")
     skeleton = humanoid.build_humanoid()
     frame = codec.encode(SkeletonMessage.from_skeleton(skeleton, agent="alice"))
     got = codec.decode(frame).message

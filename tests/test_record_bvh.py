@@ -1,5 +1,5 @@
-"""``mocapd record-bvh`` and ``mocapd.posture_recorder``: published postures to a BVH file
-that ``mocapd.bvh.read_bvh`` loads with the published DOF, gaps counted and filled, the
+"""``mocapd record-bvh`` and ``mocapd.io.posture_recording``: published postures to a BVH file
+that ``mocapd.io.bvh.read_bvh`` loads with the published DOF, gaps counted and filled, the
 file valid after each flush and after Ctrl-C."""
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import zmq
 
-from mocapd.bvh import clip_to_posture_frames, read_bvh
 from mocapd.cli.main import main
-from mocapd.humanoid import build_humanoid
-from mocapd.posture_recorder import BvhStreamWriter, PostureRecorder, skeleton_from_message
+from mocapd.io.bvh import clip_to_posture_frames, read_bvh
+from mocapd.io.posture_recording import BvhStreamWriter, PostureRecorder, skeleton_from_message
+from mocapd.models.humanoid import build_humanoid
 from mocapd.protocol import SkeletonMessage, decode, encode, topics
 from mocapd.protocol.schema import PostureMessage, Stamps
 
@@ -183,7 +183,7 @@ def test_stream_writer_file_is_valid_after_every_flush(tmp_path):
 
 
 def test_object_skeleton_round_trip():
-    from mocapd.objects import load_object
+    from mocapd.models.objects import load_object
 
     box = load_object("box")
     message = _wire(SkeletonMessage.from_skeleton(box, "box1"))

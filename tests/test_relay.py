@@ -1,4 +1,4 @@
-"""``mocapd relay`` / ``mocapd.relay.Relay``: two publishers fanned out to subscribers
+"""``mocapd relay`` / ``mocapd.apps.relay.Relay``: two publishers fanned out to subscribers
 through one XSUB/XPUB relay on loopback; subscriptions reach the publishers (late joiners
 get the skeleton), filters hold, shutdown is clean."""
 
@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import zmq
 
+from mocapd.apps.relay import Relay
 from mocapd.cli.main import main
-from mocapd.humanoid import build_humanoid
+from mocapd.models.humanoid import build_humanoid
 from mocapd.protocol import SkeletonMessage, Subscriber, encode, topics
 from mocapd.protocol.schema import PostureMessage
-from mocapd.relay import Relay
 
 SKELETON = build_humanoid()
 

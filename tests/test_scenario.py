@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mocapd.animate import render
-from mocapd.bvh import write_bvh
-from mocapd.humanoid import build_humanoid
-from mocapd.scenario import (
+from mocapd.io.bvh import write_bvh
+from mocapd.models.humanoid import build_humanoid
+from mocapd.scenario.animate import render
+from mocapd.scenario.script import (
     ScenarioError,
     check_timeline,
     load_scenario,

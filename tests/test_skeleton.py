@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from mocapd.humanoid import build_humanoid
-from mocapd.skeleton import NodeType, Posture, SkeletonBuilder, SkeletonError
+from mocapd.animation.skeleton import NodeType, Posture, SkeletonBuilder, SkeletonError
+from mocapd.models.humanoid import build_humanoid
 
 
 def _arm():

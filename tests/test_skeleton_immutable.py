@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mocapd.humanoid import build_humanoid
+from mocapd.models.humanoid import build_humanoid
 
 
 @pytest.mark.parametrize("attr", ["rest_dof", "local_offsets", "dof_limits", "dof_axes",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocapd.weights import WeightTrajectory, cubic_step
+from mocapd.animation.weights import WeightTrajectory, cubic_step
 
 
 def test_cubic_step_ends_midpoint_and_clipping():

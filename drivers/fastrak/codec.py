@@ -15,7 +15,6 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.polhemus_common import PolhemusStreamDecoder
 from mocapd.drivers.polhemus_items import (
@@ -23,6 +22,7 @@ from mocapd.drivers.polhemus_items import (
     BINARY_QUATERNION_TOLERANCE,
     FASTRAK_ITEMS,
 )
+from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
 

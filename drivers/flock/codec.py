@@ -36,7 +36,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.flock.commands import (
     FORMATS,
     INCH,
@@ -46,6 +45,7 @@ from mocapd.drivers.flock.commands import (
 )
 from mocapd.drivers.flock.words import PHASING_BIT, WORD_STEP, unpack_words
 from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
 from mocapd.rotations import matrix_to_quat, quat_conjugate, quat_normalize
 
 log = logging.getLogger(__name__)

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
 
 REPORT_SIZE = 52
 CONTROLLER_OFFSETS = (8, 30)

@@ -18,9 +18,9 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.hydra.codec import FRAMES, REPORT_SIZE, HydraDecoder, decoder_from_settings
+from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
 

@@ -22,13 +22,13 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.polhemus_common import PolhemusStreamDecoder
 from mocapd.drivers.polhemus_items import (
     BINARY_QUATERNION_TOLERANCE,
     LIBERTY_ITEMS,
 )
+from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import can
 
-from mocapd.drivers.transports import (
+from mocapd.drivers.transports.errors import (
     LinkClosed,
     LinkError,
     LinkLost,

@@ -14,7 +14,7 @@ import time
 from types import ModuleType
 from typing import Any
 
-from mocapd.drivers.transports import (
+from mocapd.drivers.transports.errors import (
     LinkClosed,
     LinkLost,
     LinkSettingsError,

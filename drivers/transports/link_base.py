@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 from typing import Any, ClassVar, Self
 
-from mocapd.drivers.transports import LinkClosed
+from mocapd.drivers.transports.errors import LinkClosed
 
 
 class LinkBase:

@@ -11,7 +11,7 @@ from typing import Any
 
 import serial
 
-from mocapd.drivers.transports import LinkClosed, LinkError, LinkLost, open_error
+from mocapd.drivers.transports.errors import LinkClosed, LinkError, LinkLost, open_error
 from mocapd.drivers.transports.link_base import LinkBase
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ class SerialLink(LinkBase):
         try:
             self._serial = serial_for_url(self.port, **options)
         except ValueError as exc:
-            from mocapd.drivers.transports import LinkSettingsError
+            from mocapd.drivers.transports.errors import LinkSettingsError
 
             raise LinkSettingsError(f"{self.port}: bad serial settings: {exc}") from exc
         except (serial.SerialException, OSError) as exc:

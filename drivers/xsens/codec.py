@@ -29,8 +29,8 @@ from typing import Any
 import cantools
 import numpy as np
 
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
 

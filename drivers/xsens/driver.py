@@ -18,7 +18,6 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
-from mocapd.drivers.faults import FaultCounter
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.xsens.codec import (
     ID_MAPS,
@@ -26,6 +25,7 @@ from mocapd.drivers.xsens.codec import (
     XsensCanDecoder,
     decoder_from_settings,
 )
+from mocapd.faults import FaultCounter
 
 #: Settings with their defaults (config keys; CLI options are the same with dashes).
 DEFAULTS: dict[str, Any] = {

@@ -7,8 +7,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.action import ADDED, ActionParameterError, Param, SpecialisedAction
 from mocapd.actions.oscillate import dof_selection, parts_of
+from mocapd.animation.action import ADDED, ActionParameterError, Param, SpecialisedAction
 
 BREATHING_PARTS = ("THORAX", "ABDOMEN")
 

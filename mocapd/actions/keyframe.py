@@ -1,6 +1,6 @@
 """Keyframe playback: a BVH clip as an action (paper 3.1 keyframing, 4.1 location modes).
 
-The clip is read once at creation (:mod:`mocapd.bvh`) and mapped onto the agent's
+The clip is read once at creation (:mod:`mocapd.io.bvh`) and mapped onto the agent's
 skeleton: a clip of this skeleton DOF by name, a foreign one only through a joint map.
 Each frame the action writes **absolute** DOF values, interpolated linearly between the
 two clip frames around the current clip time, and (optionally) a Global Motion
@@ -17,9 +17,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.action import BLENDED, ActionParameterError, ActionState, Param, SpecialisedAction
 from mocapd.actions.oscillate import parts_of
-from mocapd.bvh import BvhClip, BvhError, clip_to_posture_frames, load_joint_map, read_bvh
+from mocapd.animation.action import (
+    BLENDED,
+    ActionParameterError,
+    ActionState,
+    Param,
+    SpecialisedAction,
+)
+from mocapd.io.bvh import BvhClip, BvhError, clip_to_posture_frames, load_joint_map, read_bvh
 from mocapd.rotations import matrix_to_rotvec, rigid_inverse
 
 log = logging.getLogger(__name__)

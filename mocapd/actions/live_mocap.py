@@ -20,7 +20,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.action import BLENDED, ActionParameterError, ActionStateError, Param, SpecialisedAction
+from mocapd.animation.action import (
+    BLENDED,
+    ActionParameterError,
+    ActionStateError,
+    Param,
+    SpecialisedAction,
+)
 from mocapd.drivers.frame import SensorFrame
 from mocapd.mocap.alignment import TrackerAlignment
 from mocapd.mocap.availability import AvailabilityTrajectory

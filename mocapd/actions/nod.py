@@ -7,7 +7,13 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.action import ADDED, ActionParameterError, ActionState, Param, SpecialisedAction
+from mocapd.animation.action import (
+    ADDED,
+    ActionParameterError,
+    ActionState,
+    Param,
+    SpecialisedAction,
+)
 
 
 class NodAction(SpecialisedAction):

@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.action import ActionParameterError, Param, SpecialisedAction
+from mocapd.animation.action import ActionParameterError, Param, SpecialisedAction
 
 
 def dof_selection(skeleton: Any, dof_names: Iterable[str], parts: Iterable[str]) -> np.ndarray:

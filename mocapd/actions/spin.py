@@ -7,7 +7,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.action import BLENDED, ActionParameterError, Param, SpecialisedAction
+from mocapd.animation.action import BLENDED, ActionParameterError, Param, SpecialisedAction
 
 _IDENTITY = np.eye(3)
 

@@ -8,12 +8,12 @@ import os
 import sys
 from pathlib import Path
 
-from mocapd.agent import Agent
-from mocapd.animate import Rendering, render
-from mocapd.bvh import BvhError, write_bvh
+from mocapd.animation.agent import Agent
 from mocapd.cli._common import fail
-from mocapd.jsonl_output import PostureJsonlWriter
-from mocapd.scenario import (
+from mocapd.io.bvh import BvhError, write_bvh
+from mocapd.io.jsonl import PostureJsonlWriter
+from mocapd.scenario.animate import Rendering, render
+from mocapd.scenario.script import (
     Scenario,
     ScenarioError,
     check_timeline,

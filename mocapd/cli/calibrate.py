@@ -69,9 +69,9 @@ def _numbers(text: str, count: int, option: str) -> list[float]:
 def run(args: argparse.Namespace) -> int:
     import math
 
-    from mocapd.agent import Agent
+    from mocapd.animation.agent import Agent
     from mocapd.drivers.device import Device, DeviceState
-    from mocapd.humanoid import build_humanoid
+    from mocapd.models.humanoid import build_humanoid
 
     if args.out.exists() and not args.out.is_file():
         return fail(f"{args.out} is not a file", 2)
@@ -174,9 +174,9 @@ def _countdown(seconds: float) -> None:
 def _simulated(args: argparse.Namespace, skeleton: Any, action: Any) -> tuple[Any, ...]:
     """A rig of the device family whose performer stands in the reference posture."""
     from mocapd.drivers.registry import get_driver
-    from mocapd.mocap.evaluation import TRANSMITTER_AXES, TRANSMITTER_ORIGIN, rig_performer
-    from mocapd.mocap.rigs import start_rig
-    from mocapd.mocap.segment_poses import segment_poses
+    from mocapd.evaluation.ground_truth import TRANSMITTER_AXES, TRANSMITTER_ORIGIN, rig_performer
+    from mocapd.evaluation.rigs import start_rig
+    from mocapd.evaluation.segment_poses import segment_poses
     from mocapd.simulators.source import StaticSource
 
     if args.tracker_axes != ",".join(TRANSMITTER_AXES):

@@ -106,9 +106,9 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import zmq
 
+    from mocapd.apps.demo import DEMO_AGENT, Demo, DemoOptions, resolve_capture
     from mocapd.cli.watch import WatchStats
     from mocapd.daemon.service import ServiceError
-    from mocapd.demo import DEMO_AGENT, Demo, DemoOptions, resolve_capture
     from mocapd.protocol import Subscriber
 
     if args.seconds is not None and not args.seconds > 0:

@@ -19,7 +19,7 @@ Exit 0; with --max-joint-rms / --max-position-mm, exit 1 when a figure is above 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from mocapd.mocap.rigs import FAMILIES
+    from mocapd.evaluation.rigs import FAMILIES
 
     parser.add_argument("--motion", metavar="BVH",
                         help="a BVH of the mocapd humanoid (default: the built-in warm-up)")
@@ -45,11 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from mocapd.bvh import BvhError, clip_to_posture_frames, read_bvh
-    from mocapd.humanoid import build_humanoid
-    from mocapd.mocap.evaluation import evaluate, with_reference_start
-    from mocapd.mocap.motions import warm_up
-    from mocapd.mocap.rigs import default_placement
+    from mocapd.evaluation.ground_truth import evaluate, with_reference_start
+    from mocapd.evaluation.motions import warm_up
+    from mocapd.evaluation.rigs import default_placement
+    from mocapd.io.bvh import BvhError, clip_to_posture_frames, read_bvh
+    from mocapd.models.humanoid import build_humanoid
 
     skeleton = build_humanoid()
     if args.motion:

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     import zmq
 
     from mocapd.cli.watch import sigterm_as_ctrl_c
-    from mocapd.posture_recorder import PostureRecorder
+    from mocapd.io.posture_recording import PostureRecorder
     from mocapd.protocol import ControlClient, ProtocolError, Subscriber
     from mocapd.protocol.topics import is_valid_name
 

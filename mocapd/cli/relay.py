@@ -58,6 +58,7 @@ def upstream_endpoints(values: list[str]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     import zmq
 
+    from mocapd.apps.relay import Relay
     from mocapd.cli.watch import sigterm_as_ctrl_c
     from mocapd.protocol.security import (
         AUTHORIZED_DIR,
@@ -65,7 +66,6 @@ def run(args: argparse.Namespace) -> int:
         load_client_keys,
         load_server_keys,
     )
-    from mocapd.relay import Relay
 
     upstream = upstream_endpoints(args.xsub)
     if not upstream:

@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         print(f"{args.config}: OK ({len(config.devices)} devices, {len(config.agents)} agents)")
         return 0
-    from mocapd.action import ActionError
+    from mocapd.animation.action import ActionError
 
     try:
         service = Service.from_config(config)

@@ -269,17 +269,17 @@ def _performer(args: argparse.Namespace) -> _Performer:
     """The virtual performer ``--motion`` asks for (ValueError: bad motion or option)."""
     import numpy as np
 
-    from mocapd.bvh import BvhError, clip_to_posture_frames, read_bvh
-    from mocapd.humanoid import build_humanoid
-    from mocapd.mocap.evaluation import (
+    from mocapd.evaluation.ground_truth import (
         TRANSMITTER_AXES,
         TRANSMITTER_ORIGIN,
         rig_performer,
         with_reference_start,
     )
-    from mocapd.mocap.motions import warm_up
+    from mocapd.evaluation.motions import warm_up
+    from mocapd.evaluation.segment_poses import segment_poses
+    from mocapd.io.bvh import BvhError, clip_to_posture_frames, read_bvh
     from mocapd.mocap.placement import load_profile
-    from mocapd.mocap.segment_poses import segment_poses
+    from mocapd.models.humanoid import build_humanoid
     from mocapd.simulators.source import TrackSource
 
     if args.noise_mm < 0 or args.noise_deg < 0:

@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 
+from mocapd.animation.skeleton import Skeleton
 from mocapd.cli._common import fail
-from mocapd.skeleton import Skeleton
 
 COMMAND = "skeleton"
 HELP = "print the humanoid or an object model: body parts, joints, DOF, axes, limits"
@@ -92,14 +92,14 @@ def format_tables(skeleton: Skeleton) -> str:
 
 def run(args: argparse.Namespace) -> int:
     if args.object:
-        from mocapd.objects import ObjectError, load_object
+        from mocapd.models.objects import ObjectError, load_object
 
         try:
             skeleton = load_object(args.object)
         except ObjectError as exc:
             return fail(str(exc), 2)
     else:
-        from mocapd.humanoid import build_humanoid
+        from mocapd.models.humanoid import build_humanoid
 
         try:
             skeleton = build_humanoid(args.height)

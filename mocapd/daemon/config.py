@@ -86,12 +86,12 @@ class SkeletonConfig:
     object: str | None = None
 
     def build(self) -> Any:
-        """A fresh ``mocapd.skeleton.Skeleton``."""
+        """A fresh ``mocapd.animation.skeleton.Skeleton``."""
         if self.type == "humanoid":
-            from mocapd.humanoid import build_humanoid
+            from mocapd.models.humanoid import build_humanoid
 
             return build_humanoid(self.height)
-        from mocapd.objects import load_object
+        from mocapd.models.objects import load_object
 
         assert self.object is not None
         return load_object(self.object)
@@ -367,7 +367,7 @@ class _Loader:
             built_skeleton = skeleton.build()
         except (ValueError, OSError) as exc:
             raise s.error("skeleton", str(exc)) from None
-        from mocapd.agent import Agent
+        from mocapd.animation.agent import Agent
 
         trial = Agent(name, built_skeleton)
         device_names = [d.name for d in devices]
@@ -407,7 +407,7 @@ class _Loader:
 
     @staticmethod
     def _action(s: Section, devices: list[str]) -> ActionConfig:
-        from mocapd import plugins
+        from mocapd.animation import plugins
 
         kind = s.get("kind", str)
         if kind not in plugins.action_kinds():
@@ -455,7 +455,7 @@ class _Loader:
     @staticmethod
     def _try_action(s: Section, agent: Any, action: ActionConfig) -> None:
         """Build the action for the agent's skeleton: its own validation of params."""
-        from mocapd.action import ActionError
+        from mocapd.animation.action import ActionError
 
         params_s = s.section("params")
         try:
@@ -477,7 +477,7 @@ class _Loader:
     @staticmethod
     def _try_start(s: Section, agent: Any, action: ActionConfig) -> None:
         """A configured start that would be refused (body parts held) is a config error."""
-        from mocapd.action import ActionError, ActionStateError
+        from mocapd.animation.action import ActionError, ActionStateError
 
         try:
             agent.start(action.name, weight=action.weight, duration=action.duration,

@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import msgpack
 import zmq
@@ -37,7 +38,10 @@ from mocapd.protocol.control import (
 )
 
 if TYPE_CHECKING:
-    from mocapd.daemon.loop import AgentRuntime, DaemonLoop
+    from mocapd.daemon.config import DaemonSettings
+    from mocapd.daemon.publisher import Publisher
+    from mocapd.daemon.runtime import AgentRuntime
+    from mocapd.protocol.schema import ActionStatus, DeviceStatus, StatusMessage
 
 log = logging.getLogger(__name__)
 
@@ -48,10 +52,28 @@ MAX_MESSAGE_SIZE = 16 * MAX_REQUEST_SIZE
 RECORDING_CLOSE_DELAY = 0.25
 
 
+class LoopAccess(Protocol):
+    """What the control server needs of the loop that runs it (``DaemonLoop`` has it)."""
+
+    agents: dict[str, AgentRuntime]
+    devices: dict[str, Any]
+    settings: DaemonSettings
+    recordings: Any
+    publisher: Publisher | None
+
+    def action_status(self, action: Any, weight: float) -> ActionStatus: ...
+    def device_statuses(self) -> list[DeviceStatus]: ...
+    def mark_status_dirty(self) -> None: ...
+    def call_later(self, delay: float, fn: Callable[[], None]) -> None: ...
+    def publish_skeleton(self, name: str) -> dict[str, Any]: ...
+    def status_message(self) -> StatusMessage: ...
+    def status_extras(self) -> dict[str, Any]: ...
+
+
 class ControlServer:
     """The ROUTER socket and the op handlers, run by the loop thread."""
 
-    def __init__(self, socket: zmq.Socket, loop: DaemonLoop) -> None:
+    def __init__(self, socket: zmq.Socket, loop: LoopAccess) -> None:
         self.socket = socket
         self.loop = loop
         self.requests = 0
@@ -74,7 +96,7 @@ class ControlServer:
         }
 
     @classmethod
-    def bind(cls, context: zmq.Context, endpoint: str, loop: DaemonLoop,
+    def bind(cls, context: zmq.Context, endpoint: str, loop: LoopAccess,
              curve: Any = None) -> ControlServer:
         from mocapd.protocol.security import configure_server
 
@@ -175,8 +197,12 @@ class ControlServer:
 
     @staticmethod
     def _translate(exc: Exception) -> ControlError:
-        from mocapd.action import ActionConflictError, ActionParameterError, ActionStateError
-        from mocapd.plugins import UnknownActionKind
+        from mocapd.animation.action import (
+            ActionConflictError,
+            ActionParameterError,
+            ActionStateError,
+        )
+        from mocapd.animation.plugins import UnknownActionKind
 
         if isinstance(exc, UnknownActionKind):
             return ControlError(ErrorCode.BAD_ARGUMENT, f"kind: {exc}", field="kind")
@@ -209,7 +235,7 @@ class ControlServer:
         return out
 
     def list_actions(self, agent: str | None) -> dict[str, Any]:
-        from mocapd import plugins
+        from mocapd.animation import plugins
 
         actions: list[dict[str, Any]] = []
         if agent is not None:

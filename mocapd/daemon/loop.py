@@ -31,14 +31,15 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import zmq
 
-from mocapd.daemon.config import AgentConfig, Config
+from mocapd.daemon.config import Config
 from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.publisher import Publisher
+from mocapd.daemon.runtime import AgentRuntime
 from mocapd.protocol.schema import (
     ActionInfo,
     ActionStatus,
@@ -56,42 +57,6 @@ MAX_REQUESTS_PER_ITERATION = 64
 #: shortest gap between two on-change status messages (a calibration in progress
 #: changes something every frame)
 STATUS_MIN_GAP_S = 0.1
-
-
-@dataclass
-class PendingStart:
-    """A configured ``start = true`` waiting for its live-mocap action's calibration."""
-
-    weight: float
-    duration: float
-    priority: int
-    mode: str | None
-
-
-@dataclass
-class AgentRuntime:
-    """An agent and what the loop keeps about it."""
-
-    agent: Any
-    config: AgentConfig
-    #: the agent's live-mocap actions by name
-    live: dict[str, Any] = field(default_factory=dict)
-    #: device name -> live-mocap actions fed by it
-    listeners: dict[str, list[Any]] = field(default_factory=dict)
-    due: float = 0.0
-    pending_starts: dict[str, PendingStart] = field(default_factory=dict)
-    action_states: tuple = ()
-    calibrating: Any = None
-    last_calibration: dict[str, Any] = field(default_factory=dict)
-    #: skeleton version last published
-    skeleton_version: int = -1
-    #: smoothed interval between frame-driven evaluations (s), 0 before the second
-    frame_interval: float = 0.0
-    last_triggered: float | None = None
-
-    @property
-    def name(self) -> str:
-        return self.agent.name
 
 
 @dataclass
@@ -467,7 +432,7 @@ def _last_endpoint(sock: zmq.Socket, fallback: str) -> str:
     return text or fallback
 
 
-__all__ = ["AgentRuntime", "DaemonLoop", "LoopStats", "PendingStart", "SensorTrigger"]
+__all__ = ["DaemonLoop", "LoopStats", "SensorTrigger"]
 
 
 def _primary(action: Any, device: str) -> bool:

@@ -34,7 +34,8 @@ from mocapd.daemon.config import (
     endpoint_problem,
 )
 from mocapd.daemon.frames import FrameHandover
-from mocapd.daemon.loop import AgentRuntime, DaemonLoop, PendingStart
+from mocapd.daemon.loop import DaemonLoop
+from mocapd.daemon.runtime import AgentRuntime, PendingStart
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +175,7 @@ class Service:
         )
 
     def _build_agent(self, cfg: AgentConfig) -> AgentRuntime:
-        from mocapd.agent import Agent
+        from mocapd.animation.agent import Agent
 
         agent = Agent(cfg.name, cfg.skeleton.build())
         rt = AgentRuntime(agent=agent, config=cfg)
@@ -231,7 +232,7 @@ class Service:
     # -- access --------------------------------------------------------------------------
 
     def agent(self, name: str) -> Any:
-        """The ``mocapd.agent.Agent`` called ``name`` (use it on the loop thread only)."""
+        """The ``mocapd.animation.agent.Agent`` called ``name`` (use it on the loop thread only)."""
         return self.agents[name].agent
 
     def device(self, name: str) -> Any:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocapd.weights import WeightTrajectory, cubic_step
+from mocapd.animation.weights import WeightTrajectory, cubic_step
 
 
 class AvailabilityTrajectory(WeightTrajectory):

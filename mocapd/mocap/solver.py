@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from mocapd.skeleton import NodeType, Skeleton
+from mocapd.animation.skeleton import NodeType, Skeleton
 
 #: Joints that carry a rotation another joint of the same group can carry too; they stay
 #: at rest unless a share is configured (see docs/live-mocap.md).

@@ -7,7 +7,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.action import Param, SpecialisedAction
+from mocapd.animation.action import Param, SpecialisedAction
 
 
 class WaveAction(SpecialisedAction):

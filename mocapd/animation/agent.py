@@ -1,18 +1,18 @@
 """The agent: a skeleton, its actions and the meta-controller that mixes them (paper 3.2-3.4).
 
 Each frame, :meth:`Agent.update` executes the running actions (each writes its own
-scope), resolves their weights by priority (:func:`mocapd.blending.mix_weights`), blends
-the DOF with Equation 1 and the location with :func:`mocapd.gm_blending.blend_gm`, runs
+scope), resolves their weights by priority (:func:`mocapd.animation.blending.mix_weights`), blends
+the DOF with Equation 1 and the location with :func:`mocapd.animation.gm_blending.blend_gm`, runs
 the corrections (an ordered list of :class:`Correction`, empty by default), and updates
 the forward kinematics. Only the agent writes postures; actions read them through a
-read-only :class:`~mocapd.action.PostureView`.
+read-only :class:`~mocapd.animation.action.PostureView`.
 
 Commands (start, stop, modify) take effect at the next :meth:`Agent.update`: that frame
 is the first of the transition and, for a start, the action's time origin.
 
 Conflicts (3.3): on start, the action's body parts are intersected with those held by
 the other running actions (starting or active, blended mode). By default an
-intersection refuses the start (:class:`~mocapd.action.ActionConflictError`); with a
+intersection refuses the start (:class:`~mocapd.animation.action.ActionConflictError`); with a
 priority higher than every holder's the action takes the parts over with a transition,
 and the holders regain them when it ends. Stopping and added-mode actions hold nothing.
 """
@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from mocapd import plugins
-from mocapd.action import (
+from mocapd.animation import plugins
+from mocapd.animation.action import (
     ADDED,
     Action,
     ActionConflictError,
@@ -36,11 +36,11 @@ from mocapd.action import (
     ActionStateError,
     PostureView,
 )
-from mocapd.blending import blend_values, mix_weights, priority_levels
-from mocapd.drivers.faults import FaultCounter
-from mocapd.gm_blending import blend_gm
-from mocapd.kinematics import KinematicState
-from mocapd.skeleton import Posture, Skeleton
+from mocapd.animation.blending import blend_values, mix_weights, priority_levels
+from mocapd.animation.gm_blending import blend_gm
+from mocapd.animation.kinematics import KinematicState
+from mocapd.animation.skeleton import Posture, Skeleton
+from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +110,7 @@ class Agent:
     """An articulated (or rigid) object animated by its own actions.
 
     ``kinematics`` builds the forward-kinematics state from the skeleton (default
-    :class:`mocapd.kinematics.KinematicState`).
+    :class:`mocapd.animation.kinematics.KinematicState`).
     """
 
     def __init__(

@@ -11,7 +11,7 @@ import logging
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
-from mocapd.action import Action, ActionError
+from mocapd.animation.action import Action, ActionError
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.skeleton import Skeleton, SkeletonBuilder
+from mocapd.animation.skeleton import Skeleton, SkeletonBuilder
 
 __all__ = ["HUMANOID_PARTS", "HUMANOID_SEGMENTS", "build_humanoid", "foot_contact_points"]
 

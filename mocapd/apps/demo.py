@@ -3,10 +3,10 @@
 :class:`Demo` sets up, in one process:
 
 1. a virtual performer (:mod:`mocapd.simulators.performer`) doing the studio warm-up of
-   :func:`mocapd.mocap.motions.warm_up` in a loop, which starts with the performer
+   :func:`mocapd.evaluation.motions.warm_up` in a loop, which starts with the performer
    standing still in the reference posture; twelve sensors strapped on the segments of
    the ``default-12`` placement at arbitrary angles;
-2. the device family's simulator(s) reading it (:func:`mocapd.mocap.rigs.start_rig`): by
+2. the device family's simulator(s) reading it (:func:`mocapd.evaluation.rigs.start_rig`): by
    default a Flock of Birds with 12 birds on one pseudo-terminal; also three FASTRAKs
    of four stations, a 12-station LIBERTY, or 12 Xsens MTi on a CAN bus behind an
    SLCAN adapter (orientation only);
@@ -51,7 +51,7 @@ __all__ = ["ARM_PARTS", "DEMO_AGENT", "DEMO_FAMILIES", "Demo", "DemoEvent", "Dem
 log = logging.getLogger(__name__)
 
 DEMO_AGENT = "performer"
-#: Simulated device families with a 12-sensor rig (``mocapd.mocap.rigs``).
+#: Simulated device families with a 12-sensor rig (``mocapd.evaluation.rigs``).
 DEMO_FAMILIES = ("flock", "fastrak", "liberty", "xsens-can")
 PLACEMENT = "default-12"
 LIVE_ACTION = "live"
@@ -231,10 +231,10 @@ class Demo:
     # ------------------------------------------------------------------ set-up
 
     def _performer(self) -> Any:
-        from mocapd.humanoid import build_humanoid
-        from mocapd.mocap.motions import warm_up
+        from mocapd.evaluation.motions import warm_up
+        from mocapd.evaluation.segment_poses import segment_poses
         from mocapd.mocap.placement import load_profile
-        from mocapd.mocap.segment_poses import segment_poses
+        from mocapd.models.humanoid import build_humanoid
         from mocapd.rotations import rotvec_to_quat
         from mocapd.simulators.performer import SensorMount, VirtualPerformer, z_down_transmitter
         from mocapd.simulators.source import TrackSource
@@ -314,7 +314,7 @@ class Demo:
         performer. Raises RuntimeError (device never streamed) or ServiceError."""
         from mocapd.daemon.service import Service, ServiceError
         from mocapd.drivers.device import DeviceState
-        from mocapd.mocap.rigs import start_rig
+        from mocapd.evaluation.rigs import start_rig
         from mocapd.protocol import ControlClient
 
         o = self.options

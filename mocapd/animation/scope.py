@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocapd.weights import WeightTrajectory
+from mocapd.animation.weights import WeightTrajectory
 
 
 class Scope:

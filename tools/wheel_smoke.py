@@ -1,7 +1,8 @@
 """Checks an installed mocapd (a wheel in a fresh venv): every module imports, every
 plugin entry point loads, the package data is there and the CLI answers.
 
-Run as ``python -m mocapd.tools.wheel_smoke`` from outside the source tree.
+Run as ``python tools/wheel_smoke.py`` with the interpreter of the venv under test; it
+refuses a copy of mocapd that is not installed (the source tree must not be on the path).
 """
 
 from __future__ import annotations

@@ -24,13 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.agent import Agent
+from mocapd.animation.agent import Agent
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.registry import get_driver
+from mocapd.evaluation.rigs import Rig, start_rig
+from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import PlacementProfile, SensorPlacement, load_profile
-from mocapd.mocap.rigs import Rig, start_rig
-from mocapd.mocap.segment_poses import segment_poses
 from mocapd.mocap.solver import OrientationSolver
 from mocapd.rotations import (
     matrix_to_quat,
@@ -196,7 +196,7 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
     """Run ``dof``/``gm`` frames at ``times`` through ``family`` and compare (module doc).
 
     The motion must start with the performer still in the reference posture for at least
-    ``calibration_s`` plus a few frames (``mocapd.mocap.motions.warm_up`` does).
+    ``calibration_s`` plus a few frames (``mocapd.evaluation.motions.warm_up`` does).
     """
     profile = placement if isinstance(placement, PlacementProfile) else load_profile(placement)
     segments = profile.segments

@@ -3,7 +3,7 @@
 :class:`PostureRecorder` takes the messages of one agent from a keep-all
 :class:`~mocapd.protocol.Subscriber`: the first ``skeleton.<agent>`` message fixes the
 BVH hierarchy (:func:`skeleton_from_message` turns it back into a
-:class:`~mocapd.skeleton.Skeleton`), every ``posture.<agent>`` message of that skeleton
+:class:`~mocapd.animation.skeleton.Skeleton`), every ``posture.<agent>`` message of that skeleton
 version becomes one BVH frame. The frame time is ``--rate`` when given, else the rate
 observed from the postures' stamps over sequence numbers (so lost postures do not bend
 it).
@@ -16,7 +16,7 @@ back) and postures of another skeleton version are counted and not filled in.
 :class:`BvhStreamWriter` appends frames in chunks (every ``flush_interval_s``), with the
 header's ``Frames:`` and ``Frame Time:`` fields padded to a fixed width and rewritten in
 place after each chunk: the file on disk is a valid BVH after every flush, so a crash
-loses at most the last chunk. The rows are produced by :func:`mocapd.bvh.write_bvh`
+loses at most the last chunk. The rows are produced by :func:`mocapd.io.bvh.write_bvh`
 itself, so the recorder writes exactly what the offline writer would.
 """
 
@@ -33,10 +33,10 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.bvh import write_bvh
+from mocapd.animation.skeleton import Geometry, Joint, Skeleton
+from mocapd.io.bvh import write_bvh
 from mocapd.protocol.schema import PostureMessage
 from mocapd.protocol.skeleton_message import SkeletonMessage
-from mocapd.skeleton import Geometry, Joint, Skeleton
 
 __all__ = [
     "BvhStreamWriter",
@@ -55,10 +55,10 @@ _TIME_WIDTH = 24
 
 
 def skeleton_from_message(message: SkeletonMessage) -> Skeleton:
-    """The :class:`~mocapd.skeleton.Skeleton` a skeleton message describes.
+    """The :class:`~mocapd.animation.skeleton.Skeleton` a skeleton message describes.
 
     Wire arrays are float32: axes are renormalised in float64; offsets, limits and rest
-    values are taken as sent. Raises :class:`~mocapd.skeleton.SkeletonError` if the
+    values are taken as sent. Raises :class:`~mocapd.animation.skeleton.SkeletonError` if the
     description is not a valid skeleton.
     """
     axes = np.asarray(message.dof_axes, dtype=np.float64).reshape(-1, 3)
@@ -99,7 +99,7 @@ class BvhStreamWriter:
     """A BVH file written in chunks, valid on disk after every :meth:`flush`.
 
     ``frame_time`` may change until :meth:`close` (the header field is rewritten in
-    place). Raises :class:`~mocapd.bvh.BvhError` at the first flush if the skeleton
+    place). Raises :class:`~mocapd.io.bvh.BvhError` at the first flush if the skeleton
     cannot be written as BVH, ``OSError`` if the file cannot be written.
     """
 
@@ -266,7 +266,7 @@ class PostureRecorder:
     def feed_skeleton(self, message: SkeletonMessage) -> None:
         """A ``skeleton.<agent>`` message: the first one fixes the file's hierarchy.
 
-        Raises :class:`~mocapd.skeleton.SkeletonError` or :class:`~mocapd.bvh.BvhError`
+        Raises :class:`~mocapd.animation.skeleton.SkeletonError` or :class:`~mocapd.io.bvh.BvhError`
         (both ValueError) if the skeleton is invalid or cannot be written as BVH, OSError
         if the file cannot be written.
         """

@@ -21,7 +21,7 @@ class FaultCounter:
         self.device = device
         self._counts: Counter[str] = Counter()
         self._lock = threading.Lock()
-        self._log = logger or logging.getLogger("mocapd.drivers.faults")
+        self._log = logger or logging.getLogger("mocapd.faults")
         self._log_interval_s = log_interval_s
         self._last_log: dict[str, float] = {}
         self._suppressed: Counter[str] = Counter()

@@ -4,7 +4,7 @@
 error before the first frame), then plays one agent frame by frame through the real
 agent (actions, blending, corrections, forward kinematics), keeping every posture and
 handing each frame to an optional callback (the JSON-lines writer). The postures come
-back as arrays ready for :func:`mocapd.bvh.write_bvh`.
+back as arrays ready for :func:`mocapd.io.bvh.write_bvh`.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.agent import Agent
-from mocapd.scenario import Scenario, check_timeline, frame_count, play
-from mocapd.skeleton import Skeleton
+from mocapd.animation.agent import Agent
+from mocapd.animation.skeleton import Skeleton
+from mocapd.scenario.script import Scenario, check_timeline, frame_count, play
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +85,7 @@ def render(
     the postures are only handed to ``on_frame`` (a long render streamed to a file
     needs no memory for them): ``times``, ``dof`` and ``gm`` then hold the last frame
     only. Raises
-    :class:`~mocapd.scenario.ScenarioError` for a command refused at the render rate
+    :class:`~mocapd.scenario.script.ScenarioError` for a command refused at the render rate
     (before any frame is rendered) and ``KeyError`` for an unknown agent.
     """
     rate = scenario.rate if rate is None else float(rate)

@@ -1,4 +1,4 @@
-"""Forward kinematics of a :class:`~mocapd.skeleton.Skeleton`, vectorised.
+"""Forward kinematics of a :class:`~mocapd.animation.skeleton.Skeleton`, vectorised.
 
 ``local(node) = local_offsets[node] @ R(axis, dof)`` for a 1-DOF node,
 ``local_offsets[node] @ gm`` for the Global Motion node and ``local_offsets[node]`` for the
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocapd.animation.skeleton import Skeleton
 from mocapd.rotations import rigid_inverse
-from mocapd.skeleton import Skeleton
 
 __all__ = ["FkPlan", "KinematicState", "fk_plan", "forward_kinematics", "local_transforms"]
 

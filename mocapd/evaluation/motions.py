@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mocapd.animation.skeleton import Skeleton
 from mocapd.rotations import axis_angle_to_matrix
-from mocapd.skeleton import Skeleton
 
 _DEG = np.pi / 180.0
 

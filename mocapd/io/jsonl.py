@@ -20,7 +20,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from mocapd.agent import Agent
+from mocapd.animation.agent import Agent
 
 FORMAT = "mocapd-postures"
 VERSION = 1

@@ -1,6 +1,6 @@
 """Object agents (a box, a balloon, a horizontal bar...) from declarative TOML files.
 
-An object is a :class:`~mocapd.skeleton.Skeleton` built from the same node types as the
+An object is a :class:`~mocapd.animation.skeleton.Skeleton` built from the same node types as the
 humanoid. The format (documented in ``docs/skeleton.md``)::
 
     name = "box"                 # required
@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from mocapd.animation.skeleton import Skeleton, SkeletonBuilder, SkeletonError
 from mocapd.rotations import axis_angle_to_matrix
-from mocapd.skeleton import Skeleton, SkeletonBuilder, SkeletonError
 
 __all__ = ["ObjectError", "list_objects", "load_object", "object_from_dict"]
 

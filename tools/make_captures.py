@@ -1,13 +1,13 @@
 """Makes the bundled captures in ``mocapd/data/captures`` (run by hand, results committed).
 
-For each device family: the warm-up motion of ``mocapd.mocap.motions`` (standing still
+For each device family: the warm-up motion of ``mocapd.evaluation.motions`` (standing still
 in the reference posture first, for calibration) is played by the virtual performer
 through the family's simulated rig; the real driver connects, does its handshake and
 streams, and the recorder keeps both directions of the traffic with host time stamps.
 The header says how the performer was set up (placement, transmitter pose, motion), so
 a replay can be calibrated and compared like the live rig.
 
-    python -m mocapd.tools.make_captures [--seconds 20] [--out DIR] [FAMILY ...]
+    python tools/make_captures.py [--seconds 20] [--out DIR] [FAMILY ...]
 """
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ from pathlib import Path
 from mocapd.drivers.capture import CaptureHeader, Recorder
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.registry import get_driver
-from mocapd.humanoid import build_humanoid
-from mocapd.mocap.evaluation import TRANSMITTER_AXES, TRANSMITTER_ORIGIN, rig_performer
-from mocapd.mocap.motions import warm_up
+from mocapd.evaluation.ground_truth import TRANSMITTER_AXES, TRANSMITTER_ORIGIN, rig_performer
+from mocapd.evaluation.motions import warm_up
+from mocapd.evaluation.rigs import FAMILIES, default_placement, start_rig
+from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import load_profile
-from mocapd.mocap.rigs import FAMILIES, default_placement, start_rig
-from mocapd.mocap.segment_poses import segment_poses
+from mocapd.models.humanoid import build_humanoid
 from mocapd.simulators.source import TrackSource
 
 DEFAULT_OUT = Path(__file__).resolve().parent.parent / "data" / "captures"

@@ -11,7 +11,7 @@ made, only its life cycle (start, execute, stop), its weights and its scope::
 stop and fades back in from the current weight. A :class:`SpecialisedAction` binds one
 generator to that interface: it declares its body parts at creation, exposes the
 generator's tuning parameters (:class:`Param`) and writes only into its own
-:class:`~mocapd.scope.Scope`. It sees the agent's current posture through a read-only
+:class:`~mocapd.animation.scope.Scope`. It sees the agent's current posture through a read-only
 :class:`PostureView`; only the agent writes postures.
 """
 
@@ -27,8 +27,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from mocapd.gm_blending import LocationTrack
-from mocapd.scope import Scope
+from mocapd.animation.gm_blending import LocationTrack
+from mocapd.animation.scope import Scope
 
 log = logging.getLogger(__name__)
 

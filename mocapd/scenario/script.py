@@ -32,13 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from mocapd import plugins
-from mocapd.action import MODES, ActionError, SpecialisedAction
-from mocapd.agent import Agent
-from mocapd.drivers.faults import FaultCounter
-from mocapd.humanoid import build_humanoid
-from mocapd.objects import ObjectError, load_object
-from mocapd.skeleton import Skeleton
+from mocapd.animation import plugins
+from mocapd.animation.action import MODES, ActionError, SpecialisedAction
+from mocapd.animation.agent import Agent
+from mocapd.animation.skeleton import Skeleton
+from mocapd.faults import FaultCounter
+from mocapd.models.humanoid import build_humanoid
+from mocapd.models.objects import ObjectError, load_object
 from mocapd.tomlsource import Section, TomlDocument, TomlError
 
 log = logging.getLogger(__name__)
@@ -55,7 +55,7 @@ _COMMAND_KEYS = {
 }
 _EPS = 1e-9
 # Where a timeline check's throw-away agents log their faults: nowhere.
-_SILENT = logging.getLogger("mocapd.scenario.check")
+_SILENT = logging.getLogger("mocapd.scenario.script.check")
 _SILENT.addHandler(logging.NullHandler())
 _SILENT.propagate = False
 

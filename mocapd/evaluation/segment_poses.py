@@ -11,9 +11,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mocapd.kinematics import forward_kinematics
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.animation.skeleton import Skeleton
 from mocapd.rotations import matrix_to_quat
-from mocapd.skeleton import Skeleton
 
 
 def segment_poses(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray,

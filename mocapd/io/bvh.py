@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.joint_decomposition import clamp_to_limits, decompose
-from mocapd.kinematics import forward_kinematics
+from mocapd.animation.joint_decomposition import clamp_to_limits, decompose
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.animation.skeleton import NodeType, Skeleton
 from mocapd.rotations import axis_angle_to_matrix, rigid_inverse
-from mocapd.skeleton import NodeType, Skeleton
 
 __all__ = [
     "BvhClip",

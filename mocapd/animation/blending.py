@@ -1,7 +1,7 @@
 """Equation 1 of the paper over arrays: (actions x slots) weights and values.
 
 A *slot* is one DOF of the skeleton (the agent adds one more slot for the location,
-whose values are blended by :mod:`mocapd.gm_blending`). Every function here works on
+whose values are blended by :mod:`mocapd.animation.gm_blending`). Every function here works on
 all actions and all slots at once; the only Python loop is over priority levels.
 
 The formula, its reasons and worked cases are in ``docs/blending.md``. In short, for

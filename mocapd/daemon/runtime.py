@@ -1,0 +1,45 @@
+"""What the daemon keeps about each agent, shared by the loop, the service and the
+control server (a module of its own so that none of them imports another for it)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from mocapd.daemon.config import AgentConfig
+
+
+@dataclass
+class PendingStart:
+    """A configured ``start = true`` waiting for its live-mocap action's calibration."""
+
+    weight: float
+    duration: float
+    priority: int
+    mode: str | None
+
+
+@dataclass
+class AgentRuntime:
+    """An agent and what the loop keeps about it."""
+
+    agent: Any
+    config: AgentConfig
+    #: the agent's live-mocap actions by name
+    live: dict[str, Any] = field(default_factory=dict)
+    #: device name -> live-mocap actions fed by it
+    listeners: dict[str, list[Any]] = field(default_factory=dict)
+    due: float = 0.0
+    pending_starts: dict[str, PendingStart] = field(default_factory=dict)
+    action_states: tuple = ()
+    calibrating: Any = None
+    last_calibration: dict[str, Any] = field(default_factory=dict)
+    #: skeleton version last published
+    skeleton_version: int = -1
+    #: smoothed interval between frame-driven evaluations (s), 0 before the second
+    frame_interval: float = 0.0
+    last_triggered: float | None = None
+
+    @property
+    def name(self) -> str:
+        return self.agent.name

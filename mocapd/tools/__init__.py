@@ -1,1 +1,0 @@
-"""Small maintenance tools shipped with the package (not user commands)."""
