@@ -9,7 +9,10 @@ STAMP  := $(VENV)/.installed-stamp
 $(STAMP): pyproject.toml setup.py
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	# setuptools always announces an editable install made with a meta-path finder
+	# (needed here: drivers/, protocol/ and simulators/ map into mocapd.*); the notice
+	# is informational, not a fault, so the README's commands do not print it.
+	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
 ## make test: lint, then the whole test suite (well under 10 minutes on 2 cores)
