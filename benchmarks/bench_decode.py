@@ -169,7 +169,7 @@ def hid_stream(sim_module: Any) -> tuple[list[tuple[bytes, int]], float]:
 
 
 def bench_decoder(driver_cls: Any, plan: Plan, items: list[tuple[Any, int]],
-                  method: str, stream_s: float) -> dict[str, Any]:
+                  stream_s: float) -> dict[str, Any]:
     nbytes = sum(len(x.data) if hasattr(x, "arbitration_id") else len(x) for x, _ in items)
     wall = cpu = 0.0
     reps = 0
@@ -177,7 +177,7 @@ def bench_decoder(driver_cls: Any, plan: Plan, items: list[tuple[Any, int]],
     faults: dict[str, int] = {}
     while wall < MIN_BENCH_S or reps < 3:
         decoder = driver_cls.decoder_for(driver_cls.model, plan.settings)
-        feed = getattr(decoder, method)
+        feed = decoder.feed
         w0, c0 = time.perf_counter(), time.process_time()
         count = 0
         for item, received_ns in items:
@@ -215,14 +215,11 @@ def bench_model(model: str, driver_cls: Any) -> dict[str, Any]:
     kind = driver_cls.transport_kind
     if kind == "serial":
         items, stream_s = serial_stream(driver_cls, sim_cls, plan)
-        method = "feed"
     elif kind == "can":
         items, stream_s = can_stream(sim_cls, plan)
-        method = "feed_message"
     else:
         items, stream_s = hid_stream(import_module(sim_cls.__module__))
-        method = "feed_report"
-    return {"transport": kind, **bench_decoder(driver_cls, plan, items, method, stream_s)}
+    return {"transport": kind, **bench_decoder(driver_cls, plan, items, stream_s)}
 
 
 def main() -> int:

@@ -21,6 +21,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
+from mocapd.drivers.decoder import Decoder
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
 
@@ -80,11 +81,10 @@ class DeviceDriver(ABC):
         return {}
 
     @classmethod
-    def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> Any:
+    def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> Decoder:
         """A fresh stream decoder for offline decoding (``mocapd decode``).
 
-        Serial decoders have ``feed(data: bytes, received_ns: int) -> list[SensorFrame]``;
-        CAN decoders ``feed_message(msg, received_ns)``; HID decoders
-        ``feed_report(report: bytes, received_ns)``; all have ``faults``.
+        ``feed(chunk, received_ns)`` takes bytes (serial), one report (HID) or one
+        ``can.Message`` (CAN); see ``mocapd.drivers.decoder``.
         """
         raise NotImplementedError(f"{cls.__name__} has no offline decoder")

@@ -54,7 +54,7 @@ MAX_REJECTS = 3
 
 
 class HydraDecoder:
-    """Streaming decoder of Hydra input reports: ``feed_report(report, received_ns)``.
+    """Streaming decoder of Hydra input reports: ``feed(report, received_ns)``.
 
     A report of the wrong size is counted (``bad_report_size``), sets ``reconnect_needed``
     (VRPN reconnects: the Razer software may have changed the device's mode) and gives no
@@ -97,8 +97,8 @@ class HydraDecoder:
         self._last_ns[:] = -1
         self._rejects[:] = 0
 
-    def feed_report(self, report: bytes | bytearray | list[int],
-                    received_ns: int) -> list[SensorFrame]:
+    def feed(self, report: bytes | bytearray | list[int],
+             received_ns: int) -> list[SensorFrame]:
         """Decode one input report; returns one frame, or none for a bad report."""
         data = bytes(report)
         if len(data) != REPORT_SIZE:

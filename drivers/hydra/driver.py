@@ -121,7 +121,7 @@ class HydraDriver(DeviceDriver):
         report = link.read(READ_SIZE, max(1, int(timeout * 1000)))
         if not report:
             return []
-        frames = self.decoder.feed_report(report, link.received_ns or time.monotonic_ns())
+        frames = self.decoder.feed(report, link.received_ns or time.monotonic_ns())
         if self.decoder.reconnect_needed:
             raise DeviceError(f"{self.name}: input report of {len(report)} bytes, expected "
                               f"{REPORT_SIZE}: reconnecting")
@@ -183,6 +183,6 @@ class HydraDriver(DeviceDriver):
     @classmethod
     def decoder_for(cls, name: str, settings: Mapping[str, Any],
                     faults: FaultCounter | None = None) -> HydraDecoder:
-        """A decoder with ``feed_report(report, received_ns)``."""
+        """A decoder with ``feed(report, received_ns)``."""
         merged = {**DEFAULTS, **{k: v for k, v in settings.items() if v is not None}}
         return decoder_from_settings(name, merged, faults=faults)

@@ -201,7 +201,7 @@ class _Group:
 
 
 class XsensCanDecoder:
-    """Streaming decoder of a bus of Xsens MTi sensors: ``feed_message(msg, received_ns)``.
+    """Streaming decoder of a bus of Xsens MTi sensors: ``feed(msg, received_ns)``.
 
     ``msg`` is a ``can.Message`` (live bus or ``can.LogReader``). Returns the bus frames
     completed by this message. ``poll(now_ns)`` closes a group whose window has passed
@@ -269,7 +269,7 @@ class XsensCanDecoder:
 
     # -- messages -------------------------------------------------------------------------
 
-    def feed_message(self, msg: Any, received_ns: int) -> list[SensorFrame]:
+    def feed(self, msg: Any, received_ns: int) -> list[SensorFrame]:
         """Decode one CAN message; returns the bus frames it completed (maybe none)."""
         frames = self.poll(received_ns)
         if getattr(msg, "is_error_frame", False):

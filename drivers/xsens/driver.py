@@ -98,7 +98,7 @@ class XsensCanDriver(DeviceDriver):
             if msg is None:
                 frames = decoder.poll(time.monotonic_ns())
             else:
-                frames = decoder.feed_message(msg, link.received_ns or time.monotonic_ns())
+                frames = decoder.feed(msg, link.received_ns or time.monotonic_ns())
             for frame in frames:
                 present |= frame.valid | (frame.extras["sample_time_us"] >= 0)
         self.present = present
@@ -128,7 +128,7 @@ class XsensCanDriver(DeviceDriver):
             if msg is None:
                 frames += self.decoder.poll(time.monotonic_ns())
                 break
-            frames += self.decoder.feed_message(msg, link.received_ns or time.monotonic_ns())
+            frames += self.decoder.feed(msg, link.received_ns or time.monotonic_ns())
         return frames
 
     def shutdown(self, link: Any) -> None:
@@ -175,7 +175,7 @@ class XsensCanDriver(DeviceDriver):
     @classmethod
     def decoder_for(cls, name: str, settings: Mapping[str, Any],
                     faults: FaultCounter | None = None) -> XsensCanDecoder:
-        """A decoder with ``feed_message(msg, received_ns)`` (live bus or ``can.LogReader``)."""
+        """A decoder with ``feed(msg, received_ns)`` (live bus or ``can.LogReader``)."""
         merged = {**DEFAULTS, **{k: v for k, v in settings.items() if v is not None}}
         decoder = decoder_from_settings(name, merged)
         if faults is not None:

@@ -14,6 +14,7 @@ from typing import IO, Any
 
 from mocapd.cli._common import fail
 from mocapd.drivers import registry
+from mocapd.drivers.decoder import Decoder
 
 COMMAND = "decode"
 HELP = "decode a capture or raw byte file offline into JSON lines of sensor frames"
@@ -154,11 +155,10 @@ class _BadInput(Exception):
 class _Source:
     """What the input file holds, as the decoder must be fed."""
 
-    def __init__(self, kind: str, items: Iterator[tuple[Any, int]], feed: str,
+    def __init__(self, kind: str, items: Iterator[tuple[Any, int]],
                  header_settings: dict[str, Any] | None = None, reader: Any = None) -> None:
         self.kind = kind
         self.items = items
-        self.feed = feed
         self.header_settings = header_settings or {}
         self.records = 0
         self.bytes = 0
@@ -177,7 +177,7 @@ def _open_source(cls: Any, path: Path, *, force_raw: bool) -> _Source:
     if kind == "hid":
         raise _BadInput(f"{path}: not a mocapd capture; HID reports can only be decoded "
                         "from a capture (mocapd record)")
-    return _Source("raw bytes", _raw_chunks(path), "feed")
+    return _Source("raw bytes", _raw_chunks(path))
 
 
 def _looks_like_capture(path: Path) -> bool:
@@ -221,13 +221,13 @@ def _capture_source(cls: Any, path: Path) -> _Source:
                     host_records += 1
                 elif host_records >= stream_from:
                     yield rec.payload, start + rec.t_ns
-        return _Source("capture", serial_items(), "feed", header.settings, reader)
+        return _Source("capture", serial_items(), header.settings, reader)
 
     def hid_items() -> Iterator[tuple[bytes, int]]:
         for rec in reader:
             if rec.type is RecordType.HID and rec.kind is HidKind.INPUT:
                 yield rec.payload, start + rec.t_ns
-    return _Source("capture", hid_items(), "feed_report", header.settings, reader)
+    return _Source("capture", hid_items(), header.settings, reader)
 
 
 def _stream_start(path: Path) -> int:
@@ -278,7 +278,7 @@ def _can_source(cls: Any, path: Path) -> _Source:
         for rec in reader:
             if rec.direction is Direction.DEVICE_TO_HOST:
                 yield rec.message, start + round(rec.t * 1e9)
-    return _Source("CAN log", items(), "feed_message", settings, reader)
+    return _Source("CAN log", items(), settings, reader)
 
 
 def _raw_chunks(path: Path) -> Iterator[tuple[bytes, int]]:
@@ -287,14 +287,11 @@ def _raw_chunks(path: Path) -> Iterator[tuple[bytes, int]]:
             yield chunk, 0
 
 
-def _decode(decoder: Any, source: _Source) -> Iterator[Any]:
-    feed = getattr(decoder, source.feed, None)
-    if feed is None:
-        raise _BadInput(f"the decoder has no {source.feed}() for {source.kind} input")
+def _decode(decoder: Decoder, source: _Source) -> Iterator[Any]:
     for item, received_ns in source.items:
         source.records += 1
         source.bytes += len(item.data) if hasattr(item, "arbitration_id") else len(item)
-        yield from feed(item, received_ns)
+        yield from decoder.feed(item, received_ns)
 
 
 def _open_output(target: str) -> tuple[IO[str], bool]:

@@ -29,20 +29,19 @@ def _decode(name):
         frames = []
         for record in reader:
             if record.direction.name == "DEVICE_TO_HOST":
-                frames += decoder.feed_message(record.message, int(record.t * 1e9))
+                frames += decoder.feed(record.message, int(record.t * 1e9))
         frames += decoder.flush()
         return header, frames, decoder
     reader = open_capture(path)
     header = reader.header
     decoder = get_driver(header.device_model).decoder_for("x", header.settings)
-    feed = decoder.feed if header.transport == "serial" else decoder.feed_report
     frames = []
     for record in reader:
         if getattr(record, "direction", None) is None or record.direction.name != "DEVICE_TO_HOST":
             continue
         if header.transport == "hid" and record.kind.name != "INPUT":
             continue
-        frames += feed(record.payload, int(record.t * 1e9))
+        frames += decoder.feed(record.payload, int(record.t * 1e9))
     return header, frames, decoder
 
 

@@ -72,7 +72,7 @@ def test_report_faults(ops):
             report[bit // 8] ^= 0x80 >> (bit % 8)
         if k in resized:
             report = (bytes(report) * 2)[: resized[k]]
-        frames = dec.feed_report(bytes(report), k * DT_NS)
+        frames = dec.feed(bytes(report), k * DT_NS)
         if k in resized:
             assert frames == []
             continue

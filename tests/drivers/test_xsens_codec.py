@@ -31,7 +31,7 @@ def one_sensor(**kw) -> XsensCanDecoder:
 def feed_all(decoder, messages, t0=1_000_000):
     frames = []
     for i, m in enumerate(messages):
-        frames += decoder.feed_message(m, t0 + i * 1000)
+        frames += decoder.feed(m, t0 + i * 1000)
     return frames
 
 
@@ -161,7 +161,7 @@ def test_twelve_sensors_grouped_into_one_frame_per_sample():
             base = 0x100 + 0x20 * i
             us = (sample * 10000 + 777 * i).to_bytes(4, "big").hex()
             for m in (msg(base + 2, us), msg(base + 5, "00000003"), msg(base + 6, quats[i])):
-                frames += dec.feed_message(m, t)
+                frames += dec.feed(m, t)
                 t += 50_000
     assert len(frames) == 3
     assert all(f.valid.all() for f in frames)
@@ -183,7 +183,7 @@ def test_missing_sensor_invalid_and_counted_when_the_next_sample_starts():
             base = 0x100 + 0x20 * i
             for m in (msg(base + 2, (sample * 10000).to_bytes(4, "big").hex()),
                       msg(base + 6, q)):
-                out += dec.feed_message(m, t)
+                out += dec.feed(m, t)
                 t += 100_000
     assert len(out) == 1 and out[0].valid.tolist() == [True, False, True]
     assert dec.faults["missing_sensor"] == 1
@@ -198,8 +198,8 @@ def test_29_bit_ids_and_layout_validation():
     frames = []
     for i in range(2):
         base = 0x19FF0000 + 0x100 * i
-        frames += dec.feed_message(msg(base + 5, "00000000", True), 0)
-        frames += dec.feed_message(msg(base + 0x21, "76420000000030FC", True), 0)
+        frames += dec.feed(msg(base + 5, "00000000", True), 0)
+        frames += dec.feed(msg(base + 0x21, "76420000000030FC", True), 0)
     assert len(frames) == 1 and frames[0].valid.all()
     with pytest.raises(ValueError, match="stride"):
         XsensCanLayout(sensors=12, id_stride=0x08)
@@ -229,7 +229,7 @@ def test_simulated_node_frames_decode_to_the_source():
     frames = []
     for node in nodes:
         for f in node.sample_frames(0.0, index=0):
-            frames += dec.feed_message(can.Message(arbitration_id=f.arbitration_id,
+            frames += dec.feed(can.Message(arbitration_id=f.arbitration_id,
                                                    data=f.data, is_extended_id=False), 0)
     assert len(frames) == 1
     np.testing.assert_allclose(frames[0].orientation, quats, atol=2**-15)

@@ -122,7 +122,7 @@ def test_decoder_for_reads_a_python_can_log(tmp_path):
     decoder = XsensCanDriver.decoder_for("replay", {"sensors": 3})
     frames = []
     for m in can.LogReader(str(path)):
-        frames += decoder.feed_message(m, int(m.timestamp * 1e9))
+        frames += decoder.feed(m, int(m.timestamp * 1e9))
     assert len(frames) == 5
     for f in frames:
         assert f.valid.all()

@@ -140,7 +140,7 @@ def test_faults_never_give_a_wrong_sample_and_resync(ops):
     decoder = XsensCanDecoder("bus", LAYOUT)
     frames = []
     for m, t in zip(messages, times, strict=True):
-        frames += decoder.feed_message(m, t)
+        frames += decoder.feed(m, t)
     frames += decoder.flush()
     faults = decoder.faults.snapshot()
     assert faults.get("unknown_id", 0) == foreign
@@ -186,7 +186,7 @@ def test_dropped_messages_are_counted_as_lost_samples_exactly(drops):
         if n not in drops:
             msg = can.Message(arbitration_id=f.arbitration_id, data=f.data,
                               is_extended_id=False)
-            frames += decoder.feed_message(msg, stamp(n))
+            frames += decoder.feed(msg, stamp(n))
     frames += decoder.flush()
     delivered = {i: set() for i in range(SENSORS)}
     for frame in frames:

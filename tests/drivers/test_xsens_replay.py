@@ -63,7 +63,7 @@ def test_replayed_capture_gives_the_recorded_frames(tmp_path):
     offline = []
     for m in can.LogReader(str(capture)):
         if m.is_rx:
-            offline += decoder.feed_message(m, int(m.timestamp * 1e9))
+            offline += decoder.feed(m, int(m.timestamp * 1e9))
     offline += decoder.flush()
     recorded = readings(offline)
     live_readings = readings(live)
