@@ -36,6 +36,7 @@ from typing import Any
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.transports import (
+    Link,
     LinkError,
     LinkLost,
     LinkSettingsError,
@@ -107,7 +108,7 @@ class Device:
                  on_frame: FrameCallback, *, watchdog_s: float = 2.0,
                  backoff: Sequence[float] = (0.5, 1, 2, 5),
                  on_state: StateCallback | None = None,
-                 link_wrapper: Callable[[Any], Any] | None = None,
+                 link_wrapper: Callable[[Link], Link] | None = None,
                  read_timeout: float = 0.05) -> None:
         if watchdog_s <= 0:
             raise ValueError("watchdog_s must be positive")
@@ -126,7 +127,7 @@ class Device:
         self._changed = threading.Condition(self._lock)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._link: Any = None
+        self._link: Link | None = None
         self._state = DeviceState.CLOSED
         self._reason = ""
         self._last_error = ""
@@ -241,7 +242,7 @@ class Device:
         finally:
             self._set_state(DeviceState.STOPPED, self._reason_if_stopped())
 
-    def _open(self) -> Any:
+    def _open(self) -> Link:
         link = open_link(self.driver.transport_kind, self.link_settings)
         if self._link_wrapper is not None:
             try:
@@ -252,7 +253,7 @@ class Device:
         self._link = link
         return link
 
-    def _session(self, link: Any) -> bool:
+    def _session(self, link: Link) -> bool:
         """Initialise and stream until stop, a watchdog or an error; True if frames came."""
         delivered = False
         try:
@@ -287,7 +288,7 @@ class Device:
             self._close(link)
         return delivered
 
-    def _stream(self, link: Any) -> tuple[bool, str]:
+    def _stream(self, link: Link) -> tuple[bool, str]:
         """Read frames until stop (returns ``(delivered, "")``) or the watchdog fires
         (returns ``(delivered, reason)``)."""
         delivered = False
@@ -331,7 +332,7 @@ class Device:
         while recent and recent[0] <= horizon:
             recent.popleft()
 
-    def _shutdown(self, link: Any) -> None:
+    def _shutdown(self, link: Link) -> None:
         try:
             self.driver.shutdown(link)
         except (LinkError, DeviceError) as exc:
@@ -339,7 +340,7 @@ class Device:
         except Exception:
             log.exception("%s: driver shutdown failed", self.name)
 
-    def _close(self, link: Any) -> None:
+    def _close(self, link: Link) -> None:
         self._link = None
         try:
             link.close()

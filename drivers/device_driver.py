@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 from mocapd.drivers.decoder import Decoder
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.transports.protocols import Link
 from mocapd.faults import FaultCounter
 
 
@@ -51,15 +52,15 @@ class DeviceDriver(ABC):
         """How many sensors each frame carries."""
 
     @abstractmethod
-    def initialise(self, link: Any) -> None:
+    def initialise(self, link: Link) -> None:
         """The device's real handshake (reset, configure, verify); raise DeviceError."""
 
     @abstractmethod
-    def start_streaming(self, link: Any) -> None:
+    def start_streaming(self, link: Link) -> None:
         """Put the device in stream mode."""
 
     @abstractmethod
-    def read_frames(self, link: Any, timeout: float) -> list[SensorFrame]:
+    def read_frames(self, link: Link, timeout: float) -> list[SensorFrame]:
         """Read what the link has (waiting at most ``timeout`` s) and decode it.
 
         Returns the complete frames decoded from it (maybe none). Bad input is counted in
@@ -67,7 +68,7 @@ class DeviceDriver(ABC):
         """
 
     @abstractmethod
-    def shutdown(self, link: Any) -> None:
+    def shutdown(self, link: Link) -> None:
         """Stop streaming and put the device to rest the way its manual says."""
 
     @classmethod

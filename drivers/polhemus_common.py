@@ -23,6 +23,7 @@ from mocapd.drivers.polhemus_items import (
     StationFrameAssembler,
     parse_item_list,
 )
+from mocapd.drivers.transports.protocols import ByteLink
 from mocapd.faults import FaultCounter
 
 CTRL_Y = b"\x19"
@@ -35,7 +36,7 @@ _READ_CHUNK = 4096
 
 # -- waiting on a link -------------------------------------------------------------------
 
-def drain_for(link: Any, seconds: float) -> bytes:
+def drain_for(link: ByteLink, seconds: float) -> bytes:
     """Read (and return) whatever arrives during ``seconds``: a wait that keeps the port
     empty and ends early when the link is cancelled (``LinkClosed``)."""
     got = bytearray()
@@ -47,7 +48,7 @@ def drain_for(link: Any, seconds: float) -> bytes:
         got += link.read(_READ_CHUNK, left)
 
 
-def wait_for_quiet(link: Any, quiet: float, longest: float) -> bytes:
+def wait_for_quiet(link: ByteLink, quiet: float, longest: float) -> bytes:
     """Discard input until the line stayed silent for ``quiet`` s; returns what was
     discarded. Raises ``DeviceError`` if it never goes quiet within ``longest`` s (a
     device that cannot be stopped)."""
@@ -63,7 +64,7 @@ def wait_for_quiet(link: Any, quiet: float, longest: float) -> bytes:
                               f"the device keeps sending ({bytes(got[:24])!r})")
 
 
-def read_reply(link: Any, *, timeout: float, terminator: bytes | None = None,
+def read_reply(link: ByteLink, *, timeout: float, terminator: bytes | None = None,
                max_len: int = 4096, quiet: float | None = None) -> bytes:
     """Bytes of one reply: until ``terminator`` appears, ``max_len`` bytes came, the line
     stayed quiet for ``quiet`` s after the first byte, or ``timeout`` passed."""
@@ -197,7 +198,7 @@ class PolhemusDriver(DeviceDriver):
     def _log(self) -> logging.Logger:
         return logging.getLogger(type(self).__module__)
 
-    def send_reset(self, link: Any) -> None:
+    def send_reset(self, link: ByteLink) -> None:
         """Next reset attempt: its characters ``char_gap`` s apart (plus ``reset_wait``
         for ``^Y``), then flush and listen until the line has been quiet ``silence`` s."""
         cfg = self.config
@@ -217,7 +218,7 @@ class PolhemusDriver(DeviceDriver):
             self._log.info("%s: %d bytes after reset discarded: %r", self.name,
                            len(leftover), leftover[:32])
 
-    def send_filters(self, link: Any, letters: str) -> None:
+    def send_filters(self, link: ByteLink, letters: str) -> None:
         """The filter parameters with each of ``letters`` (``filter_gap`` s apart); nothing
         when ``filter`` is empty."""
         cfg = self.config
@@ -226,19 +227,19 @@ class PolhemusDriver(DeviceDriver):
                 link.write(f"{letter}{cfg.filter}\r".encode("ascii"))
                 drain_for(link, cfg.filter_gap)
 
-    def send_format(self, link: Any, command: bytes) -> None:
+    def send_format(self, link: ByteLink, command: bytes) -> None:
         """The output format command, ``command_gap`` s, then flush the input."""
         link.write(command)
         drain_for(link, self.config.command_gap)
         link.reset_input_buffer()
 
-    def start_streaming(self, link: Any) -> None:
+    def start_streaming(self, link: ByteLink) -> None:
         link.reset_input_buffer()
         self._decoder = self.new_decoder()
         for command in self.stream_commands:
             link.write(command)
 
-    def shutdown(self, link: Any) -> None:
+    def shutdown(self, link: ByteLink) -> None:
         link.write(self.stop_command)
         self._decoder = None
 
@@ -246,7 +247,7 @@ class PolhemusDriver(DeviceDriver):
     def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> Any:
         return cls(name, settings).new_decoder()
 
-    def read_frames(self, link: Any, timeout: float) -> list[SensorFrame]:
+    def read_frames(self, link: ByteLink, timeout: float) -> list[SensorFrame]:
         if self._decoder is None:
             raise DeviceError(f"{self.name}: read_frames before start_streaming")
         data = link.read(self.read_chunk, timeout)

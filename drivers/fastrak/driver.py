@@ -38,6 +38,7 @@ from mocapd.drivers.polhemus_common import (
     vector_setting,
 )
 from mocapd.drivers.polhemus_items import FASTRAK_ITEMS, parse_item_list
+from mocapd.drivers.transports.protocols import ByteLink
 
 STATUS_LENGTHS = (54, 55)  # 55 per the manual; VRPN accepts 54 (an IS-900 quirk)
 DEFAULT_RESET_STEPS = {"cr": 2, "ctrl_y": 3, "t": 5, "Y": 6}
@@ -142,7 +143,7 @@ class FastrakDriver(PolhemusDriver):
         chars.append(b"c")
         return chars
 
-    def initialise(self, link: Any) -> None:
+    def initialise(self, link: ByteLink) -> None:
         cfg = self.config
         self.send_reset(link)
         self.status = self._status(link)
@@ -164,7 +165,7 @@ class FastrakDriver(PolhemusDriver):
                               f"{cfg.format} output in {cfg.units}")
         self.attempt = 0
 
-    def _status(self, link: Any) -> bytes:
+    def _status(self, link: ByteLink) -> bytes:
         link.write(b"S")
         reply = read_reply(link, timeout=self.config.status_wait, terminator=b"\n",
                            max_len=max(STATUS_LENGTHS))

@@ -24,6 +24,7 @@ from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.flock import commands as c
 from mocapd.drivers.flock.codec import QUATERNION_NORM_TOLERANCE, FlockDecoder
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.transports.protocols import ByteLink
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +141,7 @@ class FlockDriver(DeviceDriver):
 
     # -- handshake ----------------------------------------------------------------------
 
-    def initialise(self, link: Any) -> None:
+    def initialise(self, link: ByteLink) -> None:
         cfg = self.config
         if cfg.rts_reset and cfg.master:
             self._rts_reset(link)
@@ -175,7 +176,7 @@ class FlockDriver(DeviceDriver):
     def _configured_addresses(self) -> list[int]:
         return self.config.addresses if self.config.group_mode else [0]
 
-    def _rts_reset(self, link: Any) -> None:
+    def _rts_reset(self, link: ByteLink) -> None:
         cfg = self.config
         if not link.set_rts(True):
             log.info("%s: no RTS line on this port; skipping the hardware reset", self.name)
@@ -184,7 +185,7 @@ class FlockDriver(DeviceDriver):
         link.set_rts(False)
         self._sleep(cfg.reset_low_s)
 
-    def _verify(self, link: Any) -> None:
+    def _verify(self, link: ByteLink) -> None:
         cfg = self.config
         if cfg.group_mode:
             status = self._examine(link, c.PARAM_FLOCK_STATUS)
@@ -206,7 +207,7 @@ class FlockDriver(DeviceDriver):
                 raise DeviceError(f"{self.name}: bird reports error {code}")
             self.unit_status = word.to_bytes(2, "little")
 
-    def _read_rate(self, link: Any) -> None:
+    def _read_rate(self, link: ByteLink) -> None:
         crystal = self._examine(link, c.PARAM_CRYSTAL_SPEED)[0]
         count = int.from_bytes(self._examine(link, c.PARAM_MEASUREMENT_RATE_COUNT), "little")
         if crystal == 0:
@@ -216,7 +217,7 @@ class FlockDriver(DeviceDriver):
         log.info("%s: %d MHz crystal, measurement rate %.1f Hz", self.name, crystal,
                  self.measurement_rate_hz)
 
-    def _examine(self, link: Any, param: int) -> bytes:
+    def _examine(self, link: ByteLink, param: int) -> bytes:
         self._send(link, bytes([c.EXAMINE_VALUE, param]))
         size = c.EXAMINE_REPLY_LENGTH[param]
         reply = _read_exact(link, size, self.config.reply_timeout_s)
@@ -225,27 +226,27 @@ class FlockDriver(DeviceDriver):
                               f"{size} bytes ({reply.hex(' ') or 'nothing'})")
         return reply
 
-    def _send(self, link: Any, data: bytes) -> None:
+    def _send(self, link: ByteLink, data: bytes) -> None:
         link.write(data)
         if self.config.command_wait_s:
             self._sleep(self.config.command_wait_s)
 
     # -- streaming ----------------------------------------------------------------------
 
-    def start_streaming(self, link: Any) -> None:
+    def start_streaming(self, link: ByteLink) -> None:
         if self.config.master:
             self._send(link, bytes([c.RUN]))
         self.decoder.reset()
         link.write(bytes([c.STREAM]))
 
-    def read_frames(self, link: Any, timeout: float) -> list[SensorFrame]:
+    def read_frames(self, link: ByteLink, timeout: float) -> list[SensorFrame]:
         data = link.read(4096, timeout)
         if not data:
             return []
         received_ns = getattr(link, "received_ns", 0) or time.monotonic_ns()
         return self.decoder.feed(data, received_ns)
 
-    def shutdown(self, link: Any) -> None:
+    def shutdown(self, link: ByteLink) -> None:
         link.write(bytes([c.POINT]))
         if self.config.master:
             link.write(bytes([c.SLEEP]))
@@ -298,7 +299,7 @@ class FlockDriver(DeviceDriver):
             quaternion_tolerance=cfg.quaternion_tolerance, **kwargs)
 
 
-def _read_exact(link: Any, size: int, timeout: float) -> bytes:
+def _read_exact(link: ByteLink, size: int, timeout: float) -> bytes:
     """Up to ``size`` bytes, waiting at most ``timeout`` s in all."""
     deadline = time.monotonic() + timeout
     out = b""

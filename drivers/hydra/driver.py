@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.hydra.codec import FRAMES, REPORT_SIZE, HydraDecoder, decoder_from_settings
+from mocapd.drivers.transports.protocols import ReportLink
 from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
@@ -98,7 +99,7 @@ class HydraDriver(DeviceDriver):
 
     # -- life cycle -----------------------------------------------------------------------
 
-    def initialise(self, link: Any) -> None:
+    def initialise(self, link: ReportLink) -> None:
         self.decoder.reset()
         self.switched_mode = False
         self._read_serial(link)
@@ -113,11 +114,11 @@ class HydraDriver(DeviceDriver):
                 f"{self.name}: no motion report {self.mode_switch_wait:g} s after the "
                 "mode-switch feature report (is this the data interface?)")
 
-    def start_streaming(self, link: Any) -> None:
+    def start_streaming(self, link: ReportLink) -> None:
         # Motion-controller mode streams by itself.
         return None
 
-    def read_frames(self, link: Any, timeout: float) -> list[SensorFrame]:
+    def read_frames(self, link: ReportLink, timeout: float) -> list[SensorFrame]:
         report = link.read(READ_SIZE, max(1, int(timeout * 1000)))
         if not report:
             return []
@@ -127,12 +128,12 @@ class HydraDriver(DeviceDriver):
                               f"{REPORT_SIZE}: reconnecting")
         return frames
 
-    def shutdown(self, link: Any) -> None:
+    def shutdown(self, link: ReportLink) -> None:
         if self.switched_mode and self.restore_gamepad:
             link.send_feature_report(mode_command(GAMEPAD_MODE))
             self.switched_mode = False
 
-    def _wait_for_report(self, link: Any, seconds: float) -> bool:
+    def _wait_for_report(self, link: ReportLink, seconds: float) -> bool:
         """Whether a 52-byte report arrives within ``seconds``; a wrong size is an error."""
         deadline = time.monotonic() + seconds
         while True:
@@ -147,7 +148,7 @@ class HydraDriver(DeviceDriver):
             self.faults.count("bad_report_size", f"{len(report)} bytes in the handshake")
             raise DeviceError(f"{self.name}: handshake got a {len(report)}-byte report")
 
-    def _read_serial(self, link: Any) -> None:
+    def _read_serial(self, link: ReportLink) -> None:
         """The serial number, 17 characters at offset 216 of feature report 0 (VRPN)."""
         try:
             feature = link.get_feature_report(0, 255)

@@ -45,6 +45,7 @@ from mocapd.drivers.polhemus_common import (
     vector_setting,
 )
 from mocapd.drivers.polhemus_items import LIBERTY_ITEMS, parse_item_list
+from mocapd.drivers.transports.protocols import ByteLink
 
 _READ_CHUNK = 8192
 _WHOAMI_MAX = 1024
@@ -129,7 +130,7 @@ class LibertyDriver(PolhemusDriver):
         chars.append(b"P")
         return chars
 
-    def initialise(self, link: Any) -> None:
+    def initialise(self, link: ByteLink) -> None:
         cfg = self.config
         self.send_reset(link)
         link.write(b"\x16\r")
@@ -150,7 +151,7 @@ class LibertyDriver(PolhemusDriver):
         self._check_single_frame(link)
         self.attempt = 0
 
-    def _check_single_frame(self, link: Any) -> None:
+    def _check_single_frame(self, link: ByteLink) -> None:
         cfg = self.config
         link.write(b"P")
         decoder = self.new_decoder(faults_of_own=True)

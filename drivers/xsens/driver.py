@@ -19,6 +19,7 @@ import numpy as np
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.transports.protocols import MessageLink
 from mocapd.drivers.xsens.codec import (
     ID_MAPS,
     QUAT_SCALES,
@@ -86,7 +87,7 @@ class XsensCanDriver(DeviceDriver):
 
     # -- life cycle -----------------------------------------------------------------------
 
-    def initialise(self, link: Any) -> None:
+    def initialise(self, link: MessageLink) -> None:
         decoder = self._fresh_decoder()
         present = np.zeros(decoder.sensor_count, dtype=bool)
         deadline = time.monotonic() + self.handshake_timeout
@@ -113,11 +114,11 @@ class XsensCanDriver(DeviceDriver):
             if self.require_all:
                 raise DeviceError(f"{self.name}: sensors {silent} did not answer")
 
-    def start_streaming(self, link: Any) -> None:
+    def start_streaming(self, link: MessageLink) -> None:
         # The MTi streams by itself; start from a clean assembly state.
         self.decoder = self._fresh_decoder()
 
-    def read_frames(self, link: Any, timeout: float) -> list[SensorFrame]:
+    def read_frames(self, link: MessageLink, timeout: float) -> list[SensorFrame]:
         deadline = time.monotonic() + timeout
         frames: list[SensorFrame] = []
         while not frames:
@@ -131,7 +132,7 @@ class XsensCanDriver(DeviceDriver):
             frames += self.decoder.feed(msg, link.received_ns or time.monotonic_ns())
         return frames
 
-    def shutdown(self, link: Any) -> None:
+    def shutdown(self, link: MessageLink) -> None:
         # Nothing to tell the sensors: they keep transmitting until powered off.
         return None
 

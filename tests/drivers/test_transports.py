@@ -7,18 +7,25 @@ import os
 import threading
 import time
 import tty
+from importlib.metadata import EntryPoint, entry_points
 from typing import ClassVar
 
 import can
 import pytest
 
 from mocapd.drivers.transports import (
+    ByteLink,
     LinkClosed,
     LinkLost,
     LinkSettingsError,
+    MessageLink,
     PortBusy,
     PortNotFound,
     PortPermissionDenied,
+    ReportLink,
+    kinds,
+    link_class,
+    link_kinds,
     open_link,
 )
 from mocapd.drivers.transports.hid_link import HidLink
@@ -152,9 +159,48 @@ def test_cancel_aborts_a_blocking_read(pty_pair):
         assert time.monotonic() - t0 < 1.0
 
 
-def test_open_link_rejects_unknown_kind_and_keys():
-    with pytest.raises(LinkSettingsError, match="unknown link kind"):
+def test_the_registry_lists_the_shipped_link_kinds():
+    assert {"serial", "can", "hid"} <= set(link_kinds())
+    assert link_class("serial") is SerialLink and link_class("hid") is HidLink
+
+
+def test_an_unknown_link_kind_is_one_line_naming_the_known_ones():
+    with pytest.raises(LinkSettingsError) as info:
         open_link("usb-bulk", {})
+    text = str(info.value)
+    assert "\n" not in text and "'usb-bulk'" in text
+    assert "known: can, hid, serial" in text
+
+
+def test_a_link_kind_is_a_plugin(monkeypatch):
+    """A package adds a kind by declaring an entry point; no edit of the transports."""
+    shipped = list(entry_points(group=kinds.LINK_GROUP))
+    plugin = EntryPoint(name="loopback", group=kinds.LINK_GROUP,
+                        value="mocapd.drivers.transports.serial_link:SerialLink")
+    monkeypatch.setattr(kinds, "entry_points", lambda group: [*shipped, plugin])
+    kinds.refresh()
+    try:
+        assert "loopback" in link_kinds()
+        with open_link("loopback", {"port": "loop://"}) as link:
+            link.write(b"x")
+            assert link.read(1, 1.0) == b"x"
+    finally:
+        monkeypatch.undo()
+        kinds.refresh()
+    assert "loopback" not in link_kinds()
+
+
+def test_each_link_has_the_methods_its_protocol_types(fake_hid):
+    with open_link("serial", {"port": "loop://"}) as serial_link:
+        assert isinstance(serial_link, ByteLink)
+    with open_link("can", {"interface": "virtual", "channel": "mocapd-proto"}) as can_link:
+        assert isinstance(can_link, MessageLink)
+    with open_link("hid", {"vendor_id": 0x1532, "product_id": 0x0300,
+                           "hid_module": fake_hid}) as hid_link:
+        assert isinstance(hid_link, ReportLink)
+
+
+def test_open_link_rejects_bad_keys():
     with pytest.raises(LinkSettingsError, match="bogus"):
         open_link("serial", {"port": "loop://", "bogus": 1})
     with pytest.raises(LinkSettingsError, match="port"):
