@@ -43,3 +43,8 @@ class SimulatedSerialDevice(ABC):
     def reset(self, now: float) -> None:
         """Power-on / hardware reset (RTS pulse where the device has one)."""
         return None
+
+    def power_on(self, now: float) -> None:
+        """Start the device's clock at ``now`` (by default it starts with the first call,
+        so devices that share a sensor source's time are powered together with this)."""
+        self.receive(b"", now)

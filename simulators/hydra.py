@@ -14,7 +14,7 @@ import argparse
 import struct
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -70,11 +70,17 @@ def encode_report(positions: np.ndarray, quaternions: np.ndarray,
 
 
 class HydraBase:
-    """The base station's state machine and clock, shared by its two interfaces."""
+    """The base station's state machine and clock, shared by its two interfaces.
+
+    ``clock`` gives the base station's time in seconds (the wall clock by default; a
+    ``simulators.stepping.StepClock``'s ``now`` to step it in-process: a read with a zero
+    timeout then returns the report due at that time, if any).
+    """
 
     def __init__(self, source: SensorSource | None = None, *, rate_hz: float = RATE_HZ,
                  mode_switch_s: float = 0.3, start_in_motion_mode: bool = False,
-                 serial: str = "SIMHYDRA000000001", path_prefix: bytes = b"sim-hydra") -> None:
+                 serial: str = "SIMHYDRA000000001", path_prefix: bytes = b"sim-hydra",
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if source is None:
             # Docked: left controller at x < 0, right at x > 0, 5 cm above the base.
             source = StaticSource(np.array([[-0.1, 0.05, -0.05], [0.1, 0.05, -0.05]]),
@@ -94,7 +100,8 @@ class HydraBase:
         self.feature = bytearray(256)
         self.feature[SERIAL_OFFSET:SERIAL_OFFSET + 17] = serial.encode()[:17].ljust(17, b"\0")
         self._cond = threading.Condition()
-        self._t0 = time.monotonic()
+        self._clock = clock
+        self._t0 = clock()
         self._motion_at: float | None = self._t0 if start_in_motion_mode else None
         self._next_index = 0
         self.interfaces = [HydraInterface(self, 0, path_prefix), HydraInterface(self, 1,
@@ -102,7 +109,7 @@ class HydraBase:
 
     @property
     def in_motion_mode(self) -> bool:
-        return self._motion_at is not None and time.monotonic() >= self._motion_at
+        return self._motion_at is not None and self._clock() >= self._motion_at
 
     def power_cycle(self) -> None:
         """Back to the power-up state (gamepad mode), as after a replug."""
@@ -124,7 +131,7 @@ class HydraBase:
             self.feature[:FEATURE_LEN] = data
             if data == command_bytes(MOTION_COMMAND):
                 if self._motion_at is None:
-                    self._motion_at = time.monotonic() + self.mode_switch_s
+                    self._motion_at = self._clock() + self.mode_switch_s
                     self._next_index = 0
             elif data == command_bytes(GAMEPAD_COMMAND):
                 self._motion_at = None
@@ -140,12 +147,12 @@ class HydraBase:
     # -- interface 0: input reports -------------------------------------------------------
 
     def read_report(self, timeout_s: float | None, gone: threading.Event) -> bytes | None:
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        deadline = None if timeout_s is None else self._clock() + timeout_s
         with self._cond:
             while True:
                 if gone.is_set():
                     return None
-                now = time.monotonic()
+                now = self._clock()
                 due = self._due_time()
                 if due is not None and due <= now:
                     return self._take(now)
@@ -222,10 +229,11 @@ class HydraSimulator:
 
     def __init__(self, source: SensorSource | None = None, *, rate_hz: float = RATE_HZ,
                  mode_switch_s: float = 0.3, start_in_motion_mode: bool = False,
-                 hid_module: HidDouble | None = None) -> None:
+                 hid_module: HidDouble | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.hid = hid_module or HidDouble()
         self.base = HydraBase(source, rate_hz=rate_hz, mode_switch_s=mode_switch_s,
-                              start_in_motion_mode=start_in_motion_mode)
+                              start_in_motion_mode=start_in_motion_mode, clock=clock)
         self._attached = False
 
     @property

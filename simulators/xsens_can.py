@@ -19,6 +19,7 @@ import numpy as np
 
 from mocapd.simulators.slcan import CanFrame, SlcanAdapter
 from mocapd.simulators.source import SensorSource, StaticSource
+from mocapd.simulators.stepping import CanBusStepper
 
 log = logging.getLogger(__name__)
 
@@ -218,12 +219,21 @@ class XsensCanSimulator:
     def start(self) -> XsensCanSimulator:
         import time
 
-        now = time.monotonic()
+        self._power_nodes(time.monotonic())
+        self.adapter.start()
+        return self
+
+    def in_process(self, now: float) -> CanBusStepper:
+        """The bus without its adapter, nodes powered at ``now``, to be stepped by the
+        caller (``simulators.stepping``): no pty, no thread."""
+        self._power_nodes(now)
+        return CanBusStepper(self.bus)
+
+    def _power_nodes(self, now: float) -> None:
         for node, phase in zip(self.nodes, self._phases, strict=True):
             node.start_time = now + float(phase)
             node.next_sample = node.start_time
-        self.adapter.start()
-        return self
+            node.counter = 0
 
     def stop(self) -> None:
         self.adapter.stop()

@@ -2,7 +2,8 @@
 
 :func:`evaluate` drives the simulators' virtual performer with a motion of the
 humanoid, streams it through a device family's simulator and the real driver stack
-(transport, codec, ``Device``), calibrates a live-mocap action on the still start of
+(handshake and codec; stepped in-process on a virtual clock, or on the real transports
+with ``Device``), calibrates a live-mocap action on the still start of
 the motion, runs it on every frame and compares the result with the motion itself:
 
 - per sensed joint (the joints a sensor pair determines alone: shoulders, elbows, hips,
@@ -28,7 +29,7 @@ from mocapd.animation.agent import Agent
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.registry import get_driver
-from mocapd.evaluation.rigs import Rig, start_rig
+from mocapd.evaluation.rigs import Rig, in_process_rig, start_rig
 from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import PlacementProfile, SensorPlacement, load_profile
 from mocapd.mocap.solver import OrientationSolver
@@ -191,12 +192,18 @@ class _SensorMatcher:
 def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, *,
              family: str = "flock", placement: str | PlacementProfile = "default-12",
              position_noise_mm: float = 0.0, orientation_noise_deg: float = 0.0,
-             seed: int = 1, calibration_s: float = 0.5,
+             seed: int = 1, calibration_s: float = 0.5, transport: bool = False,
              progress: Any = None) -> EvaluationReport:
     """Run ``dof``/``gm`` frames at ``times`` through ``family`` and compare (module doc).
 
     The motion must start with the performer still in the reference posture for at least
     ``calibration_s`` plus a few frames (``mocapd.evaluation.motions.warm_up`` does).
+
+    By default the simulators are stepped in-process on a virtual clock
+    (:func:`~mocapd.evaluation.rigs.in_process_rig`): the figures are the same on a
+    quiet and on a loaded machine. With ``transport`` they run on their real transports
+    in threads (:func:`~mocapd.evaluation.rigs.start_rig`) and ``Device`` reads them,
+    timing and all. ``progress(done_s, total_s)`` is called as the motion plays.
     """
     profile = placement if isinstance(placement, PlacementProfile) else load_profile(placement)
     segments = profile.segments
@@ -205,6 +212,59 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
     performer = rig_performer(track, len(segments), seed=seed,
                               position_noise_mm=position_noise_mm,
                               orientation_noise_deg=orientation_noise_deg)
+    if transport:
+        rig, received, drivers = _play_on_transports(family, performer, times, progress)
+    else:
+        rig, received, drivers = _play_in_process(family, performer, times, progress)
+    faults: dict[str, int] = {}
+    for driver in drivers:
+        for kind, n in driver.faults.snapshot().items():
+            faults[kind] = faults.get(kind, 0) + n
+    return _compare(skeleton, times, dof, gm, track, rig, profile, received, faults,
+                    {"position_mm": position_noise_mm, "orientation_deg": orientation_noise_deg},
+                    calibration_s)
+
+
+#: Virtual time between two reads of the in-process devices (a host polling its ports
+#: every 2 ms; the pty server batches bytes as finely).
+STEP_S = 0.002
+
+
+def _play_in_process(family: str, performer: VirtualPerformer, times: np.ndarray,
+                     progress: Any) -> tuple[Rig, list[SensorFrame], list[Any]]:
+    """The motion through the family's in-process rig on a virtual clock."""
+    rig = in_process_rig(family, performer)
+    clock = rig.step_clock
+    assert clock is not None
+    received: list[SensorFrame] = []
+    clock.go_virtual()
+    rig.clock.arm()
+    end = float(times[-1])
+    # Virtual time: a motion that does not play through in its length plus the devices'
+    # start-up is a simulator bug, not a slow machine.
+    limit = clock.now() + float(times[-1] - times[0]) + 30.0
+    steps = 0
+    while True:
+        clock.advance(STEP_S)
+        for d in rig.devices:
+            assert d.read is not None
+            received += d.read()
+        newest = max((len(d.log.times) and d.log.times[-1]) for d in rig.devices)
+        if newest >= end:
+            break
+        if clock.now() > limit:
+            raise RuntimeError(f"{family}: the motion did not play through "
+                               f"(simulated time {newest:.1f} of {end:.1f} s)")
+        steps += 1
+        if progress is not None and steps % 50 == 0:
+            progress(newest, end)
+    return rig, received, [d.driver for d in rig.devices]
+
+
+def _play_on_transports(family: str, performer: VirtualPerformer, times: np.ndarray,
+                        progress: Any) -> tuple[Rig, list[SensorFrame], list[Any]]:
+    """The motion through the family's simulators on their real transports, read by
+    ``Device`` threads on the wall clock."""
     rig = start_rig(family, performer)
     frames: queue.SimpleQueue[SensorFrame] = queue.SimpleQueue()
     devices = []
@@ -230,7 +290,7 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
                                    f"(simulated time {newest:.1f} of {times[-1]:.1f} s)")
             if progress is not None:
                 progress(newest, float(times[-1]))
-            time.sleep(0.1)
+            time.sleep(0.1)  # the devices play the motion at its own pace meanwhile
     finally:
         for device in devices:
             device.stop()
@@ -238,13 +298,7 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
     received: list[SensorFrame] = []
     while not frames.empty():
         received.append(frames.get())
-    faults: dict[str, int] = {}
-    for device in devices:
-        for kind, n in device.driver.faults.snapshot().items():
-            faults[kind] = faults.get(kind, 0) + n
-    return _compare(skeleton, times, dof, gm, track, rig, profile, received, faults,
-                    {"position_mm": position_noise_mm, "orientation_deg": orientation_noise_deg},
-                    calibration_s)
+    return rig, received, [device.driver for device in devices]
 
 
 def _device_profile(rig: Rig, profile: PlacementProfile) -> PlacementProfile:

@@ -1,11 +1,20 @@
 """Simulated capture rigs: a virtual performer through each device family's simulator,
-read back by the real driver stack over the real transport.
+read back by the real driver stack.
 
 A rig starts the simulator(s) of one family fed by a sensor source, and describes the
 devices a host connects: driver, link settings, and the placement of their sensors.
-Used by ``mocapd eval-mocap`` (the ground-truth comparison), by the capture maker and
-by tests. Every simulator reads the source through a :class:`SampleLog`, which keeps
-what each sensor truly read at each measurement so frames can be matched with truth.
+Every simulator reads the source through a :class:`SampleLog`, which keeps what each
+sensor truly read at each measurement so frames can be matched with truth.
+
+- :func:`start_rig`: the simulators on their real transports (pty, SLCAN on a pty, the
+  ``hid`` double), each in its own thread on the wall clock; hosts connect with
+  ``Device``. Used by ``mocapd calibrate --simulate``, ``mocapd demo``, the capture
+  maker and the transport tests.
+- :func:`in_process_rig`: the same simulators stepped in-process on a
+  :class:`~mocapd.simulators.stepping.StepClock` and read by the real drivers' decoders
+  (serial devices also get the real driver handshake, over a stepped link). Once the
+  clock is virtual nothing depends on thread timing or on the machine's load: the
+  ground-truth comparison (``mocapd eval-mocap``) runs this way.
 """
 
 from __future__ import annotations
@@ -18,7 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from mocapd.drivers.frame import SensorFrame
 from mocapd.simulators.source import SensorSample, SensorSource
+from mocapd.simulators.stepping import StepClock
 
 FAMILIES = ("flock", "fastrak", "liberty", "xsens-can", "hydra")
 
@@ -53,14 +64,17 @@ class SampleLog:
     """A sensor source that remembers every sample it gave (motion time, readings).
 
     ``subset`` restricts it to some sensors of the wrapped source (one Fastrak unit of
-    three). ``clock`` maps the simulator's time to the motion's. Thread-safe:
-    simulators sample from their own threads.
+    three). ``clock`` maps the simulator's time to the motion's; ``host_clock`` stamps
+    each sample with the host's time in ns (the wall clock, or an in-process rig's
+    step clock). Thread-safe: simulators sample from their own threads.
     """
 
     def __init__(self, source: SensorSource, subset: list[int] | None = None,
-                 clock: MotionClock | None = None) -> None:
+                 clock: MotionClock | None = None,
+                 host_clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.source = source
         self.clock = clock
+        self.host_clock = host_clock
         self.subset = None if subset is None else np.asarray(subset, dtype=np.intp)
         self.times: list[float] = []
         self.host_ns: list[int] = []
@@ -81,7 +95,7 @@ class SampleLog:
                              s.valid[self.subset])
         with self._lock:
             self.times.append(float(t))
-            self.host_ns.append(time.monotonic_ns())
+            self.host_ns.append(self.host_clock())
             self.orientations.append(np.array(s.orientation))
             self.positions.append(np.array(s.position))
         return s
@@ -104,6 +118,11 @@ class RigDevice:
     link: dict[str, Any]
     log: SampleLog
     sensors: list[int]           # indices into the performer's sensor list, in device order
+    #: in-process rigs: the frames decoded from what the device sent by the step clock's
+    #: time (None on a real transport, where a ``Device`` reads the link).
+    read: Callable[[], list[SensorFrame]] | None = None
+    #: in-process rigs: the driver whose decoder reads the device (its ``faults``).
+    driver: Any = None
 
 
 @dataclass
@@ -118,6 +137,8 @@ class Rig:
     notes: list[str] = field(default_factory=list)
     #: solver shares the rig's placement needs (None: the defaults).
     shares: dict[str, float] | None = None
+    #: in-process rigs: the clock the simulators are stepped on.
+    step_clock: StepClock | None = None
 
 
 def _flock(source: SensorSource, sensors: int, clock: MotionClock) -> Rig:
@@ -241,3 +262,174 @@ def start_rig(family: str, source: SensorSource, *, armed: bool = False) -> Rig:
 def default_placement(family: str) -> str:
     """The placement profile a family's rig carries by default."""
     return "hydra-2" if family == "hydra" else "default-12"
+
+
+# -- in-process rigs -------------------------------------------------------------------
+
+def _serial_in_process(model: str, units: list[tuple[str, dict[str, Any], Any]],
+                       clock: StepClock) -> list[tuple[Any, Callable[[], list[SensorFrame]]]]:
+    """Devices ``(name, settings, device state machine)`` powered together, then each
+    through the real driver's handshake and stream start over a stepped link; per unit
+    the driver and the read step of its frames."""
+    from mocapd.drivers.registry import get_driver
+    from mocapd.simulators.stepping import SerialStepper, SteppedSerialLink
+
+    now = clock.now()
+    links = [SteppedSerialLink(SerialStepper(device, now), clock, label=name)
+             for name, _, device in units]
+    out = []
+    for (name, settings, _), link in zip(units, links, strict=True):
+        driver = get_driver(model)(name, settings)
+        driver.initialise(link)
+        driver.start_streaming(link)
+        out.append((driver, lambda d=driver, lk=link: d.read_frames(lk, 0.0)))
+    return out
+
+
+def _flock_in_process(source: SensorSource, sensors: int, motion: MotionClock,
+                      clock: StepClock) -> Rig:
+    from mocapd.drivers.flock.driver import SHORT_WAITS
+    from mocapd.simulators.flock import FlockDevice
+
+    log = SampleLog(source, clock=motion, host_clock=clock.now_ns)
+    device = FlockDevice(log, birds=sensors, ert=True, autoconfig_s=0.05)
+    settings = {"birds": sensors, "ert": True, "format": "pos-quat", **SHORT_WAITS}
+    [(driver, read)] = _serial_in_process("flock", [("flock", settings, device)], clock)
+    dev = RigDevice("flock", "flock", settings, {}, log, list(range(sensors)), read, driver)
+    return Rig("flock", [dev], lambda: None, motion, step_clock=clock,
+               notes=[f"{sensors} birds + ERT on one 115200 baud line (group mode)"])
+
+
+def _fastrak_in_process(source: SensorSource, sensors: int, motion: MotionClock,
+                        clock: StepClock) -> Rig:
+    from mocapd.simulators.fastrak import FastrakDevice
+
+    units, logs, subsets = [], [], []
+    for unit, first in enumerate(range(0, sensors, 4)):
+        subset = list(range(first, min(first + 4, sensors)))
+        log = SampleLog(source, subset, clock=motion, host_clock=clock.now_ns)
+        device = FastrakDevice(log, stations=len(subset), reset_delay_s=0.2)
+        settings = {"stations": len(subset), "format": "binary", "status_wait": 0.2,
+                    **_POLHEMUS_SHORT}
+        units.append((f"fastrak-{unit}", settings, device))
+        logs.append(log)
+        subsets.append(subset)
+    devices = [RigDevice(name, "fastrak", settings, {}, log, subset, read, driver)
+               for (name, settings, _), log, subset, (driver, read)
+               in zip(units, logs, subsets, _serial_in_process("fastrak", units, clock),
+                      strict=True)]
+    return Rig("fastrak", devices, lambda: None, motion, step_clock=clock,
+               notes=[f"{len(devices)} FASTRAK units of up to 4 stations, binary, 115200 baud; "
+                      "each unit measures its stations in turn (120 Hz shared)"])
+
+
+def _liberty_in_process(source: SensorSource, sensors: int, motion: MotionClock,
+                        clock: StepClock) -> Rig:
+    from mocapd.simulators.liberty import LibertyDevice
+
+    log = SampleLog(source, clock=motion, host_clock=clock.now_ns)
+    device = LibertyDevice(log, stations=sensors, baudrate=921600, reset_delay_s=0.2)
+    settings = {"stations": sensors, "model": "liberty", "reply_wait": 0.2, **_POLHEMUS_SHORT}
+    [(driver, read)] = _serial_in_process("liberty", [("liberty", settings, device)], clock)
+    dev = RigDevice("liberty", "liberty", settings, {}, log, list(range(sensors)), read,
+                    driver)
+    return Rig("liberty", [dev], lambda: None, motion, step_clock=clock,
+               notes=[f"LIBERTY with {sensors} stations at 240 Hz on a 921600 baud line"])
+
+
+@dataclass(frozen=True)
+class _BusMessage:
+    """A received CAN frame with the attributes of ``can.Message`` the decoder reads."""
+
+    arbitration_id: int
+    data: bytes
+    dlc: int
+    is_extended_id: bool
+    is_remote_frame: bool
+    timestamp: float
+
+
+def _xsens_in_process(source: SensorSource, sensors: int, motion: MotionClock,
+                      clock: StepClock) -> Rig:
+    from mocapd.drivers.registry import get_driver
+    from mocapd.simulators.xsens_can import XsensCanSimulator
+
+    log = SampleLog(source, clock=motion, host_clock=clock.now_ns)
+    sim = XsensCanSimulator(sensors=sensors, rate_hz=XSENS_RATE_HZ, source=log,
+                            synchronised=True)
+    bus = sim.in_process(clock.now())
+    settings = {"sensors": sensors, "base_id": 0x100, "id_stride": 0x20, "rate": XSENS_RATE_HZ}
+    driver = get_driver("xsens-can")("xsens", settings)
+    driver.start_streaming(None)  # the MTi stream by themselves: a fresh decoder
+
+    def read() -> list[SensorFrame]:
+        frames: list[SensorFrame] = []
+        sent = bus.advance(clock.now())
+        for end, f in sent:
+            msg = _BusMessage(f.arbitration_id, f.data, f.length, f.extended, f.remote, end)
+            frames += driver.decoder.feed(msg, round(end * 1e9))
+        if not sent:  # a quiet bus closes a group whose window has passed
+            frames += driver.decoder.poll(clock.now_ns())
+        return frames
+
+    dev = RigDevice("xsens", "xsens-can", settings, {}, log, list(range(sensors)), read,
+                    driver)
+    return Rig("xsens-can", [dev], lambda: None, motion, has_position=False,
+               step_clock=clock,
+               notes=[f"{sensors} MTi nodes (orientation only) at {XSENS_RATE_HZ:g} Hz on a "
+                      "1 Mbit/s bus"])
+
+
+def _hydra_in_process(source: SensorSource, sensors: int, motion: MotionClock,
+                      clock: StepClock) -> Rig:
+    from mocapd.drivers.hydra.driver import MOTION_MODE, mode_command
+    from mocapd.drivers.registry import get_driver
+    from mocapd.simulators.hydra import HydraSimulator
+
+    if sensors != 2:
+        raise ValueError(f"a Razer Hydra has 2 controllers, the placement has {sensors}")
+    log = SampleLog(source, clock=motion, host_clock=clock.now_ns)
+    sim = HydraSimulator(log, mode_switch_s=0.05, clock=clock.now)
+    settings = {"initial_wait": 0.2, "mode_switch_wait": 2.0}
+    driver = get_driver("hydra")("hydra", settings)
+    data, control = sim.base.interfaces
+    if control.set_feature(mode_command(MOTION_MODE)) < 0:  # what the driver sends
+        raise RuntimeError("hydra: the simulated base refused the mode switch")
+    gone = threading.Event()
+
+    def read() -> list[SensorFrame]:
+        frames: list[SensorFrame] = []
+        while (report := data.read_report(0.0, gone)) is not None:
+            frames += driver.decoder.feed(report, clock.now_ns())
+        return frames
+
+    dev = RigDevice("hydra", "hydra", settings, {}, log, [0, 1], read, driver)
+    shares = {name: 0.0 for name in ("lumbar_lower", "lumbar_upper", "thoracic_lower",
+                                      "thoracic_upper")}
+    return Rig("hydra", [dev], lambda: None, motion, step_clock=clock, shares=shares,
+               notes=["Razer Hydra, 2 controllers strapped to the left upper arm and forearm; "
+                      "the trunk is not sensed"])
+
+
+_IN_PROCESS: dict[str, Callable[[SensorSource, int, MotionClock, StepClock], Rig]] = {
+    "flock": _flock_in_process, "fastrak": _fastrak_in_process,
+    "liberty": _liberty_in_process, "xsens-can": _xsens_in_process,
+    "hydra": _hydra_in_process,
+}
+
+
+def in_process_rig(family: str, source: SensorSource) -> Rig:
+    """The simulators of ``family`` reading ``source``, stepped in-process (module doc).
+
+    Serial devices have been through their driver's handshake when this returns (on the
+    wall clock: its waits are real). Every device's ``read()`` then gives the frames its
+    driver decoded from what the simulator sent by ``rig.step_clock``'s time; after
+    ``rig.step_clock.go_virtual()`` the caller moves time on with ``advance``. The motion
+    holds at its start until ``rig.clock.arm()``.
+    """
+    try:
+        builder = _IN_PROCESS[family]
+    except KeyError:
+        raise ValueError(f"unknown device family {family!r}; known: "
+                         f"{', '.join(_IN_PROCESS)}") from None
+    return builder(source, source.sensor_count, MotionClock(), StepClock())

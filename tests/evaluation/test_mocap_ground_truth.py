@@ -1,5 +1,10 @@
 """The acceptance of the live-mocap action: a known motion through each device family's
-simulator on its real transport, reconstructed within the issue's bounds."""
+simulator and real driver (handshake and decoder), reconstructed within the issue's
+bounds.
+
+The simulators are stepped in-process on a virtual clock, so the figures do not depend
+on the machine's load; each family's real transport has its own tests in
+``tests/drivers``."""
 
 import json
 import subprocess
