@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -27,6 +28,7 @@ from mocapd.animation.action import (
     Param,
     SpecialisedAction,
 )
+from mocapd.animation.frame_consumer import CalibrationProgress, FrameConsumer
 from mocapd.drivers.frame import SensorFrame
 from mocapd.mocap.alignment import TrackerAlignment
 from mocapd.mocap.availability import AvailabilityTrajectory
@@ -46,7 +48,7 @@ log = logging.getLogger(__name__)
 LOCATION_SEGMENT = "pelvis"
 
 
-class LiveMocapAction(SpecialisedAction):
+class LiveMocapAction(SpecialisedAction, FrameConsumer):
     """Drives the body parts its sensors cover from live tracker readings.
 
     Scope: the body parts on the paths between sensed segments (default-12: pelvis,
@@ -55,10 +57,12 @@ class LiveMocapAction(SpecialisedAction):
     """
 
     kind: ClassVar[str] = "live-mocap"
+    needs_calibration: ClassVar[bool] = True
     modes: ClassVar[tuple[str, ...]] = (BLENDED,)
     PARAMS: ClassVar[tuple[Param, ...]] = (
         Param("placement", "str", DEFAULT_PROFILE,
-              "placement profile: a shipped name or a TOML file", runtime=False),
+              "placement profile: a shipped name or a TOML file", runtime=False,
+              path="file_or_name"),
         Param("devices", "str_list", ("tracker",),
               "devices feeding this action; sensors without a device use the first",
               runtime=False),
@@ -68,7 +72,7 @@ class LiveMocapAction(SpecialisedAction):
         Param("tracker_origin", "vec3", (0.0, 0.0, 0.0),
               "the transmitter's position in the world", runtime=False, unit="m"),
         Param("calibration", "str", "", "calibration file to load at creation",
-              runtime=False),
+              runtime=False, path="file"),
         Param("heading", "float", 0.0, "the performer's facing direction at calibration, "
               "about world Y (0 = +Z)", -np.pi, np.pi, unit="rad"),
         Param("drive_location", "bool", True,
@@ -242,6 +246,28 @@ class LiveMocapAction(SpecialisedAction):
             frame.received_ns * 1e-9, pos, quat, self._valid)
         if status.state == "done" and self.calibrator.result is not None:
             self.set_calibration(self.calibrator.result)
+
+    @property
+    def calibrated(self) -> bool:
+        return self.calibration is not None
+
+    def calibration_progress(self) -> CalibrationProgress | None:
+        if self.calibrator is None:
+            return None
+        status = self.calibrator.status
+        return CalibrationProgress(status.state, float(status.progress), status.reason)
+
+    def load_calibration(self, path: str | Path) -> None:
+        self.set_calibration(Calibration.load(path))
+
+    def save_calibration(self, path: str | Path) -> None:
+        if self.calibration is None:
+            raise ActionStateError(f"action '{self.name}' is not calibrated: nothing to save")
+        self.calibration.save(path)
+
+    @property
+    def solved_ns(self) -> int | None:
+        return self.stamps.get("solved")
 
     def set_calibration(self, calibration: Calibration) -> None:
         """Use ``calibration`` (its segments must match the placement's)."""

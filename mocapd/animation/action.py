@@ -23,6 +23,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+from pathlib import PurePath
 from typing import Any, ClassVar
 
 import numpy as np
@@ -400,6 +401,7 @@ class Action(ABC):
 
 
 _PARAM_KINDS = ("float", "int", "bool", "str", "str_list", "vec3")
+_PATH_KINDS = ("", "file", "file_or_name")
 
 
 @dataclass(frozen=True)
@@ -408,7 +410,10 @@ class Param:
 
     ``kind`` is ``float``, ``int``, ``bool``, ``str``, ``str_list`` (a list of names, or
     one comma-separated string) or ``vec3`` (three finite numbers). ``runtime=False``
-    marks a parameter fixed at creation (it shapes the scope).
+    marks a parameter fixed at creation (it shapes the scope). ``path`` marks a ``str``
+    naming a file, taken relative to the file that configures the action: ``"file"``
+    always, ``"file_or_name"`` only when the value looks like a path (it has a suffix
+    or a directory part; otherwise it is a shipped name such as a placement profile).
     """
 
     name: str
@@ -420,10 +425,24 @@ class Param:
     choices: tuple[str, ...] | None = None
     runtime: bool = True
     unit: str = ""
+    path: str = ""
 
     def __post_init__(self) -> None:
         if self.kind not in _PARAM_KINDS:
             raise ValueError(f"parameter {self.name}: unknown kind {self.kind!r}")
+        if self.path not in _PATH_KINDS:
+            raise ValueError(f"parameter {self.name}: unknown path kind {self.path!r}")
+        if self.path and self.kind != "str":
+            raise ValueError(f"parameter {self.name}: only a str parameter can be a path")
+
+    def names_file(self, value: Any) -> bool:
+        """Whether ``value`` of this parameter is a file path (to resolve, to check)."""
+        if not self.path or not isinstance(value, str) or not value:
+            return False
+        if self.path == "file":
+            return True
+        p = PurePath(value)
+        return bool(p.suffix) or len(p.parts) > 1 or value.startswith("~")
 
     def validate(self, value: Any) -> Any:
         """The value converted to the parameter's type; raises ActionParameterError."""
@@ -489,6 +508,8 @@ class Param:
             out["max"] = self.maximum
         if self.choices is not None:
             out["choices"] = list(self.choices)
+        if self.path:
+            out["path"] = self.path
         return out
 
 

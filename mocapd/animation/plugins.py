@@ -2,11 +2,13 @@
 
 An action provider ships a package whose metadata names, in group ``mocapd.actions``,
 ``kind = "package.module:ActionClass"``; once installed (or on ``sys.path`` with its
-``.dist-info``), agents create it by kind without any change to mocapd.
+``.dist-info``), agents create it by kind without any change to mocapd. The entry points
+are read once per process; :func:`refresh` reads them again.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
@@ -22,15 +24,33 @@ class UnknownActionKind(ActionError, LookupError):
     """No action plugin of that kind is installed (or it cannot be loaded)."""
 
 
+_found: dict[str, EntryPoint] | None = None
+_loaded: dict[str, type[Action]] = {}
+
+
 def _entry_points() -> dict[str, EntryPoint]:
-    # Looked up on every call: plugins may appear on sys.path while the process runs.
-    found: dict[str, EntryPoint] = {}
-    for ep in entry_points(group=GROUP):
-        found.setdefault(ep.name, ep)
-    return found
+    """The group's entry points, read once per process (see :func:`refresh`)."""
+    global _found
+    if _found is None:
+        found: dict[str, EntryPoint] = {}
+        for ep in entry_points(group=GROUP):
+            found.setdefault(ep.name, ep)
+        _found = found
+    return _found
+
+
+def refresh() -> None:
+    """Read the entry points again: for a plugin installed while the process runs."""
+    global _found
+    importlib.invalidate_caches()
+    _found = None
+    _loaded.clear()
 
 
 def _load(ep: EntryPoint) -> type[Action]:
+    cls = _loaded.get(ep.name)
+    if cls is not None:
+        return cls
     try:
         cls = ep.load()
     except Exception as exc:
@@ -41,6 +61,7 @@ def _load(ep: EntryPoint) -> type[Action]:
         raise UnknownActionKind(
             f"action plugin '{ep.name}' ({ep.value}) is not an Action subclass"
         )
+    _loaded[ep.name] = cls
     return cls
 
 

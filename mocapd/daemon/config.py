@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mocapd.animation.frame_consumer import DEVICES_PARAM, is_frame_consumer
 from mocapd.protocol.schema import is_valid_name
 from mocapd.protocol.security import (
     AUTHORIZED_DIR,
@@ -32,7 +33,6 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CONTROL = "tcp://127.0.0.1:7700"
 DEFAULT_PUBLISH = "tcp://127.0.0.1:7701"
-LIVE_MOCAP = "live-mocap"
 SKELETON_TYPES = ("humanoid", "object")
 MODES = ("blended", "added")
 _SERIAL_KEYS = ("port", "baudrate", "bytesize", "parity", "stopbits", "xonxoff", "rtscts",
@@ -109,6 +109,8 @@ class ActionConfig:
     duration: float = 0.5
     priority: int = 0
     mode: str | None = None
+    #: the devices feeding the action, when it is a frame consumer (else empty)
+    devices: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -122,13 +124,9 @@ class AgentConfig:
     actions: list[ActionConfig] = field(default_factory=list)
 
     @property
-    def live_devices(self) -> set[str]:
-        """The devices the agent's live-mocap actions listen to."""
-        out: set[str] = set()
-        for a in self.actions:
-            if a.kind == LIVE_MOCAP:
-                out.update(a.params.get("devices", ()))
-        return out
+    def fed_by(self) -> set[str]:
+        """The devices whose frames the agent's actions read."""
+        return {d for a in self.actions for d in a.devices}
 
 
 @dataclass
@@ -371,21 +369,23 @@ class _Loader:
 
         trial = Agent(name, built_skeleton)
         device_names = [d.name for d in devices]
+        calibrating = []
         for a in action_sections:
             action = self._action(a, device_names)
             if action.name in trial.actions:
                 raise a.error("name", f"agent {name!r} has a second action {action.name!r}")
-            self._try_action(a, trial, action)
+            created = self._try_action(a, trial, action)
+            if getattr(created, "needs_calibration", False) and not created.calibrated:
+                calibrating.append(created)
             if action.start:
                 self._try_start(a, trial, action)
             agent.actions.append(action)
         if agent.calibration is not None and agent.calibration.exists():
-            from mocapd.mocap.calibration import Calibration, CalibrationError
-
-            try:
-                Calibration.load(agent.calibration)
-            except CalibrationError as exc:
-                raise s.error("calibration", str(exc)) from None
+            for created in calibrating:
+                try:
+                    created.load_calibration(agent.calibration)
+                except (ValueError, OSError) as exc:
+                    raise s.error("calibration", f"{created.name}: {exc}") from None
         return agent
 
     @staticmethod
@@ -427,33 +427,21 @@ class _Loader:
             mode=s.get("mode", str, None, choices=MODES),
         )
         s.reject_unknown()
-        if kind == LIVE_MOCAP:
-            listed = params.get("devices")
-            if listed is None:
-                if len(devices) != 1:
-                    raise params_s.error("devices", "missing: name the devices feeding this "
-                                                    f"action (configured: {', '.join(devices)})"
-                                         if devices else "missing: no [[devices]] configured")
-                params["devices"] = [devices[0]]
-            elif isinstance(listed, str):
-                params["devices"] = [v.strip() for v in listed.split(",") if v.strip()]
-            if not isinstance(params["devices"], list) or not all(
-                    isinstance(v, str) for v in params["devices"]):
-                raise params_s.error("devices", "must be an array of device names")
-            for dev in params["devices"]:
-                if dev not in devices:
-                    raise params_s.error("devices", f"no device called {dev!r} (configured: "
-                                                    f"{', '.join(devices) or 'none'})")
-            # Files named in the params are relative to the config file, like every path.
-            for key in ("placement", "calibration"):
-                value = params.get(key)
-                if isinstance(value, str) and value and (
-                        key == "calibration" or value.endswith(".toml")):
-                    params[key] = str(_resolve_path(params_s, key))
+        try:
+            cls = plugins.action_class(kind)
+        except plugins.UnknownActionKind as exc:
+            raise s.error("kind", str(exc)) from None
+        if is_frame_consumer(cls):
+            action.devices = _fed_devices(params_s, params, devices)
+        # Files named in the params are relative to the config file, like every path.
+        specs = getattr(cls, "param_specs", dict)()
+        for key, spec in specs.items():
+            if spec.names_file(params.get(key)):
+                params[key] = str(_resolve_path(params_s, key))
         return action
 
     @staticmethod
-    def _try_action(s: Section, agent: Any, action: ActionConfig) -> None:
+    def _try_action(s: Section, agent: Any, action: ActionConfig) -> Any:
         """Build the action for the agent's skeleton: its own validation of params."""
         from mocapd.animation.action import ActionError
 
@@ -473,6 +461,7 @@ class _Loader:
             created.check_start(action.weight, action.duration, action.priority, action.mode)
         except ActionError as exc:
             raise s.error("mode" if action.mode else "weight", str(exc)) from None
+        return created
 
     @staticmethod
     def _try_start(s: Section, agent: Any, action: ActionConfig) -> None:
@@ -483,9 +472,32 @@ class _Loader:
             agent.start(action.name, weight=action.weight, duration=action.duration,
                         priority=action.priority, mode=action.mode)
         except ActionStateError:
-            pass  # an uncalibrated live-mocap action: it starts once calibrated
+            pass  # a frame consumer not yet calibrated: it starts once calibrated
         except ActionError as exc:
             raise s.error("start", str(exc)) from None
+
+
+def _fed_devices(params_s: Section, params: dict[str, Any], devices: list[str]) -> list[str]:
+    """A frame consumer's ``devices`` parameter, checked against the configured devices
+    (default: the only device, when there is one); written back into ``params``."""
+    listed = params.get(DEVICES_PARAM)
+    if listed is None:
+        if len(devices) != 1:
+            raise params_s.error(DEVICES_PARAM, "missing: name the devices feeding this "
+                                                f"action (configured: {', '.join(devices)})"
+                                 if devices else "missing: no [[devices]] configured")
+        listed = [devices[0]]
+    elif isinstance(listed, str):
+        listed = [v.strip() for v in listed.split(",") if v.strip()]
+    if not isinstance(listed, list) or not listed or not all(
+            isinstance(v, str) for v in listed):
+        raise params_s.error(DEVICES_PARAM, "must be an array of device names")
+    for dev in listed:
+        if dev not in devices:
+            raise params_s.error(DEVICES_PARAM, f"no device called {dev!r} (configured: "
+                                                f"{', '.join(devices) or 'none'})")
+    params[DEVICES_PARAM] = listed
+    return list(listed)
 
 
 _PARAM_NAME = re.compile(r"parameter '([A-Za-z0-9_]+)'|parameter\(s\) ([A-Za-z0-9_]+)")

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 import msgpack
 import zmq
 
+from mocapd.animation import plugins
+from mocapd.animation.frame_consumer import is_frame_consumer
 from mocapd.daemon.config import param_named
 from mocapd.protocol.control import (
     MAX_REQUEST_SIZE,
@@ -235,7 +237,6 @@ class ControlServer:
         return out
 
     def list_actions(self, agent: str | None) -> dict[str, Any]:
-        from mocapd.animation import plugins
 
         actions: list[dict[str, Any]] = []
         if agent is not None:
@@ -273,10 +274,10 @@ class ControlServer:
                     raise ControlError(
                         ErrorCode.NOT_FOUND,
                         f"agent {agent!r} has no action {action!r}; give kind to create it")
-                if kind == "live-mocap":
+                if is_frame_consumer(plugins.action_class(kind)):
                     raise ControlError(ErrorCode.BAD_ARGUMENT,
-                                       "kind: live-mocap actions are configured in the "
-                                       "daemon's config (they need their devices)",
+                                       f"kind: {kind} actions read device frames; they are "
+                                       "configured in the daemon's config with their devices",
                                        field="kind")
                 created = rt.agent.create_action(kind, action, **params)
                 existing = created
@@ -346,10 +347,10 @@ class ControlServer:
 
     def calibrate(self, agent: str) -> dict[str, Any]:
         rt = self._agent(agent)
-        if not rt.live:
-            raise ControlError(ErrorCode.FAILED, f"agent {agent!r} has no live-mocap action "
-                                                 "to calibrate")
-        action = next(iter(rt.live.values()))
+        action = next((a for a in rt.consumers.values() if a.needs_calibration), None)
+        if action is None:
+            raise ControlError(ErrorCode.FAILED, f"agent {agent!r} has no action that takes "
+                                                 "a calibration (e.g. live-mocap)")
         try:
             action.calibrate(window_s=self.loop.settings.calibration_window)
         except Exception as exc:

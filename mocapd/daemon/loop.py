@@ -6,8 +6,9 @@ the next due agent, status message or timer: the loop sleeps in the poller and n
 spins. Each iteration:
 
 1. takes every frame handed over since the last one, publishes ``sensors.<device>``
-   for each (if enabled) and feeds them to the live-mocap actions that listen to their
-   device. An agent with a *running* live-mocap action fed by a new frame is evaluated in
+   for each (if enabled) and feeds them to the frame consumers (the actions reading
+   devices, :mod:`mocapd.animation.frame_consumer`) that listen to their device. An
+   agent with a *running* consumer fed by a new frame of its first device is evaluated in
    this iteration, once, however many frames arrived: frames of a device that queued
    while the loop was busy coalesce into that one evaluation (counted in ``coalesced``;
    frames the hand-over itself had to drop are counted in ``dropped``);
@@ -15,7 +16,7 @@ spins. Each iteration:
 3. republishes skeletons to new subscribers;
 4. evaluates the agents that are due: every agent not evaluated for one output period
    (``[daemon] rate``), so an agent whose device stops (unplugged) keeps publishing and
-   its live action fades out;
+   its consumers fade out;
 5. publishes ``status`` when something changed and every ``status_interval``.
 
 Agent time: an evaluation triggered by frames runs at the newest frame's sample time
@@ -241,7 +242,7 @@ class DaemonLoop:
                     except Exception as exc:
                         rt.agent.faults.count("feed_failed", f"{action.name}: {exc!r}")
             # An agent fed by several devices (three Fastraks, one port per bird) is
-            # evaluated on the frames of its live action's first device, the others
+            # evaluated on the frames of its consumer's first device, the others
             # being fed as they come: one posture per frame of that device, not one per
             # frame of each (the rate takes over if the first device falls silent).
             if any(a.running and _primary(a, device) for a in listeners):
@@ -284,8 +285,8 @@ class DaemonLoop:
             stamps.sample_ns = frame.received_ns or None
             stamps.receive_ns = frame.received_ns or None
             stamps.decode_ns = frame.decoded_ns or None
-            solved = [a.stamps.get("solved") for a in rt.live.values()
-                      if a.running and a.stamps.get("solved")]
+            solved = [a.solved_ns for a in rt.consumers.values()
+                      if a.running and a.solved_ns]
             stamps.solve_ns = max(solved) if solved else None
         joints = agent.kinematics.joint_positions() if self.settings.publish_joints else None
         weights = agent.effective_weights()
@@ -302,8 +303,9 @@ class DaemonLoop:
 
     def _calibration_progress(self, rt: AgentRuntime) -> None:
         action = rt.calibrating
-        calibrator = action.calibrator
-        status = calibrator.status if calibrator is not None else None
+        if action is None:
+            return
+        status = action.calibration_progress()
         if status is None:
             return
         info = {"action": action.name, "state": status.state,
@@ -311,13 +313,13 @@ class DaemonLoop:
         if info != rt.last_calibration:
             rt.last_calibration = info
             self._status_dirty = True
-        if status.state != "done" or action.calibration is None:
+        if status.state != "done" or not action.calibrated:
             return
         rt.calibrating = None
         path = rt.config.calibration
         if path is not None:
             try:
-                action.calibration.save(path)
+                action.save_calibration(path)
                 info["saved"] = str(path)
                 log.info("agent %s: calibration saved to %s", rt.name, path)
             except OSError as exc:

@@ -6,12 +6,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from mocapd.animation.frame_consumer import FrameConsumer
 from mocapd.daemon.config import AgentConfig
 
 
 @dataclass
 class PendingStart:
-    """A configured ``start = true`` waiting for its live-mocap action's calibration."""
+    """A configured ``start = true`` waiting for its action's calibration."""
 
     weight: float
     duration: float
@@ -25,14 +26,15 @@ class AgentRuntime:
 
     agent: Any
     config: AgentConfig
-    #: the agent's live-mocap actions by name
-    live: dict[str, Any] = field(default_factory=dict)
-    #: device name -> live-mocap actions fed by it
-    listeners: dict[str, list[Any]] = field(default_factory=dict)
+    #: the agent's frame consumers (actions fed by devices) by name
+    consumers: dict[str, FrameConsumer] = field(default_factory=dict)
+    #: device name -> frame consumers fed by it
+    listeners: dict[str, list[FrameConsumer]] = field(default_factory=dict)
     due: float = 0.0
     pending_starts: dict[str, PendingStart] = field(default_factory=dict)
     action_states: tuple = ()
-    calibrating: Any = None
+    #: the frame consumer being calibrated, if any
+    calibrating: FrameConsumer | None = None
     last_calibration: dict[str, Any] = field(default_factory=dict)
     #: skeleton version last published
     skeleton_version: int = -1

@@ -25,8 +25,8 @@ from typing import Any
 
 import zmq
 
+from mocapd.animation.frame_consumer import FrameConsumer
 from mocapd.daemon.config import (
-    LIVE_MOCAP,
     ActionConfig,
     AgentConfig,
     Config,
@@ -179,23 +179,20 @@ class Service:
 
         agent = Agent(cfg.name, cfg.skeleton.build())
         rt = AgentRuntime(agent=agent, config=cfg)
-        calibration = None
-        if cfg.calibration is not None and cfg.calibration.exists():
-            from mocapd.mocap.calibration import Calibration
-
-            calibration = Calibration.load(cfg.calibration)
+        calibration = cfg.calibration
         for a in cfg.actions:
             action = agent.create_action(a.kind, a.name, **a.params)
-            if a.kind == LIVE_MOCAP:
-                rt.live[a.name] = action
+            if isinstance(action, FrameConsumer):
+                rt.consumers[a.name] = action
                 for dev in action.devices:
                     rt.listeners.setdefault(dev, []).append(action)
-                if calibration is not None and action.calibration is None:
+                if action.needs_calibration and not action.calibrated \
+                        and calibration is not None and calibration.exists():
                     try:
-                        action.set_calibration(calibration)
-                    except ValueError as exc:
+                        action.load_calibration(calibration)
+                    except (ValueError, OSError) as exc:
                         log.error("agent %s: %s not applied to %s: %s", cfg.name,
-                                  cfg.calibration, a.name, exc)
+                                  calibration, a.name, exc)
             if a.start:
                 self._configured_start(rt, a, action)
         self.agents[cfg.name] = rt
@@ -203,7 +200,7 @@ class Service:
 
     @staticmethod
     def _configured_start(rt: AgentRuntime, a: ActionConfig, action: Any) -> None:
-        if a.kind == LIVE_MOCAP and action.calibration is None:
+        if isinstance(action, FrameConsumer) and not action.calibrated:
             rt.pending_starts[a.name] = PendingStart(a.weight, a.duration, a.priority, a.mode)
             log.warning("agent %s: %s starts once it is calibrated (control op calibrate, "
                         "or a calibration file)", rt.name, a.name)

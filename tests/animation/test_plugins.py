@@ -2,43 +2,31 @@
 
 from __future__ import annotations
 
-import importlib
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from support import DATA
+from support.plugin_install import PLUGIN_PROJECT, pip_install
 
 from mocapd.actions.oscillate import OscillateAction
 from mocapd.animation import plugins
 from mocapd.animation.action import SpecialisedAction
 from mocapd.animation.agent import Agent
 
-FIXTURE = DATA / "plugin_pkg"
-
-
-def pip_install(project: Path, target: Path) -> None:
-    """Install the out-of-tree plugin package with pip, as a user would (``--target`` so
-    the shared environment is left alone; no network: no deps, no build isolation)."""
-    subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
-         "--no-build-isolation", "--no-index", "--target", str(target), str(project)],
-        check=True, capture_output=True, timeout=120)
-
 
 @pytest.fixture
 def wave_plugin(tmp_path):
-    pip_install(FIXTURE, tmp_path)
-    sys.path.insert(0, str(tmp_path))
-    importlib.invalidate_caches()
+    target = tmp_path / "site"
+    pip_install(PLUGIN_PROJECT, target)
+    sys.path.insert(0, str(target))
+    plugins.refresh()
     try:
-        yield tmp_path
+        yield target
     finally:
-        sys.path.remove(str(tmp_path))
+        sys.path.remove(str(target))
         sys.modules.pop("mocapd_wave_plugin", None)
-        importlib.invalidate_caches()
+        plugins.refresh()
 
 
 def test_shipped_actions_are_registered():
@@ -89,9 +77,29 @@ def test_a_broken_plugin_is_reported_not_fatal(tmp_path, monkeypatch, caplog):
         "[mocapd.actions]\nghost = no_such_module_h2:Ghost\nplain = json:JSONDecoder\n"
     )
     monkeypatch.syspath_prepend(str(tmp_path))
-    importlib.invalidate_caches()
+    monkeypatch.setattr(plugins, "_found", None)  # read again now, and after the test
     classes = plugins.action_classes()
     assert "ghost" not in classes and "plain" not in classes and "nod" in classes
     assert "ghost" in caplog.text and "not an Action subclass" in caplog.text
     with pytest.raises(plugins.UnknownActionKind, match="cannot be loaded"):
         plugins.action_class("ghost")
+
+
+def test_entry_points_are_read_once_per_process(skeleton, monkeypatch):
+    reads = []
+    real = plugins.entry_points
+
+    def counting(**kwargs):
+        reads.append(kwargs)
+        return real(**kwargs)
+
+    monkeypatch.setattr(plugins, "entry_points", counting)
+    plugins.refresh()
+    agent = Agent("h", skeleton)
+    for k in range(5):
+        agent.create_action("oscillate", f"o{k}", parts=["HEAD"])
+    plugins.describe_actions()
+    assert len(reads) == 1
+    plugins.refresh()
+    agent.create_action("oscillate", "again", parts=["HEAD"])
+    assert len(reads) == 2

@@ -73,7 +73,7 @@ def test_minimal_config_takes_the_documented_defaults(tmp_path):
     action = agent.actions[0]
     assert (action.kind, action.name, action.start, action.weight) == ("live-mocap", "live",
                                                                        False, 1.0)
-    assert agent.live_devices == {"flock"}
+    assert agent.fed_by == {"flock"}
 
 
 def test_a_single_device_is_the_live_actions_default(tmp_path):

@@ -204,7 +204,7 @@ def test_calibrate_progress_in_status_then_the_live_action_starts(rig):
     restarted = Service(service.config)
     try:
         rt = restarted.agents["alice"]
-        assert rt.live["live"].calibration is not None and not rt.pending_starts
+        assert rt.consumers["live"].calibration is not None and not rt.pending_starts
         assert rt.agent.action("live").state.value == "starting"
     finally:
         restarted.stop()

@@ -186,7 +186,7 @@ def test_postures_match_the_offline_agent_at_the_device_rate(daemon):
     offline = Service(load_config(daemon["rig"]))
     try:
         rt = offline.agents["alice"]
-        agent, live = rt.agent, rt.live["live"]
+        agent, live = rt.agent, rt.consumers["live"]
         compared = 0
         fed: set[int] = set()
         for m in messages:

@@ -38,10 +38,10 @@ def test_example_loads_validates_and_builds(path):
     try:
         assert set(service.devices) == {d.name for d in config.devices}
         for rt in service.agents.values():
-            assert rt.live, "every example drives its agent from its devices"
-            placed = sum(len(a.profile.sensors) for a in rt.live.values())
+            assert rt.consumers, "every example drives its agent from its devices"
+            placed = sum(len(a.profile.sensors) for a in rt.consumers.values())
             assert placed == sensors
-            fed = set().union(*(set(a.devices) for a in rt.live.values()))
+            fed = set().union(*(set(a.devices) for a in rt.consumers.values()))
             assert fed <= set(service.devices)
     finally:
         service.stop()
