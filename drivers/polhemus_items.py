@@ -17,6 +17,7 @@ import numpy as np
 
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
+from mocapd.rotations import zyx_euler_to_quat
 
 INCH_M = 0.0254
 CM_M = 0.01
@@ -121,19 +122,7 @@ def euler_deg_to_quat(angles_deg: np.ndarray) -> np.ndarray:
     column of R, the receiver X axis in transmitter coordinates, is
     (cos az cos el, sin az cos el, -sin el), the manual's X direction cosines.
     """
-    half = np.radians(np.asarray(angles_deg, dtype=float)) * 0.5
-    cz, sz = np.cos(half[..., 0]), np.sin(half[..., 0])
-    cy, sy = np.cos(half[..., 1]), np.sin(half[..., 1])
-    cx, sx = np.cos(half[..., 2]), np.sin(half[..., 2])
-    return np.stack(
-        [
-            cz * cy * cx + sz * sy * sx,
-            cz * cy * sx - sz * sy * cx,
-            cz * sy * cx + sz * cy * sx,
-            sz * cy * cx - cz * sy * sx,
-        ],
-        axis=-1,
-    )
+    return zyx_euler_to_quat(np.radians(np.asarray(angles_deg, dtype=float)))
 
 
 class PlausibilityCheck:

@@ -1,10 +1,17 @@
 """Rotation algebra over numpy arrays: quaternions (w, x, y, z), 3x3 matrices, axis-angle.
 
-Every function accepts a single value or a stack (leading axes broadcast), so per-frame
-code can work on all sensors or all nodes at once.
+Every generic function accepts a single value or a stack (leading axes broadcast), so
+per-frame code can work on all sensors or all nodes at once. The per-frame fast paths
+live here too, each beside the generic function it equals (tests in
+``tests/mocap/test_mocap_perf_equivalence.py`` and
+``tests/animation/test_perf_equivalence_core.py``): :func:`quat_to_matrix_batch` (a
+stack in four numpy calls), :func:`matrix_to_quat_single` (one matrix on Python floats)
+and the quaternion product matrices.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -140,6 +147,27 @@ def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
     return np.concatenate([np.cos(half)[..., None], v * k[..., None]], axis=-1)
 
 
+def zyx_euler_to_quat(angles: np.ndarray) -> np.ndarray:
+    """(..., 3) angles (radians) about Z, then the new Y, then the new X -> quaternions.
+
+    The rotation ``Rz(a0) Ry(a1) Rx(a2)``: the azimuth, elevation, roll convention of
+    the magnetic trackers (``docs/devices/flock.md``, ``docs/devices/fastrak.md``).
+    """
+    half = 0.5 * np.asarray(angles, dtype=float)
+    c, s = np.cos(half), np.sin(half)
+    cz, cy, cx = c[..., 0], c[..., 1], c[..., 2]
+    sz, sy, sx = s[..., 0], s[..., 1], s[..., 2]
+    return np.stack(
+        [
+            cz * cy * cx + sz * sy * sx,
+            cz * cy * sx - sz * sy * cx,
+            cz * sy * cx + sz * cy * sx,
+            sz * cy * cx - cz * sy * sx,
+        ],
+        axis=-1,
+    )
+
+
 def translation_matrix(t: np.ndarray) -> np.ndarray:
     """(..., 3) translations to (..., 4, 4) homogeneous matrices."""
     t = np.asarray(t, dtype=float)
@@ -166,3 +194,71 @@ def rigid_inverse(m: np.ndarray) -> np.ndarray:
     r_t = np.swapaxes(m[..., :3, :3], -1, -2)
     t = -np.einsum("...ij,...j->...i", r_t, m[..., :3, 3])
     return rigid_matrix(r_t, t)
+
+
+# -- per-frame fast paths -----------------------------------------------------------
+
+def quat_left_product_matrix(a: np.ndarray) -> np.ndarray:
+    """(4, 4) ``L`` with ``L @ b = a * b`` (Hamilton product, w x y z)."""
+    w, x, y, z = a
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+def quat_right_product_matrices(b: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) ``R`` with ``R[i] @ a = a * b[i]`` (Hamilton product, w x y z)."""
+    w, x, y, z = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    return np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, z, -y], -1),
+                     np.stack([y, -z, w, x], -1), np.stack([z, y, -x, w], -1)], -2)
+
+
+# Rotation matrix entries (flattened) as a linear map of the products q_i q_j.
+_QUAT_PRODUCT_COEF = np.zeros((4, 4, 9))
+for _entry, _terms in enumerate((
+        ((2, 2, -2), (3, 3, -2)), ((1, 2, 2), (0, 3, -2)), ((1, 3, 2), (0, 2, 2)),
+        ((1, 2, 2), (0, 3, 2)), ((1, 1, -2), (3, 3, -2)), ((2, 3, 2), (0, 1, -2)),
+        ((1, 3, 2), (0, 2, -2)), ((2, 3, 2), (0, 1, 2)), ((1, 1, -2), (2, 2, -2)))):
+    for _i, _j, _c in _terms:
+        _QUAT_PRODUCT_COEF[_i, _j, _entry] = _c
+_QUAT_PRODUCT_COEF = _QUAT_PRODUCT_COEF.reshape(16, 9)
+_IDENTITY_FLAT = np.eye(3).reshape(9)
+
+
+def quat_to_matrix_batch(q: np.ndarray) -> np.ndarray:
+    """(N, 4) or (N, 4, 1) unit quaternions to (N, 3, 3) matrices in four numpy calls.
+
+    The same matrices as :func:`quat_to_matrix` (to rounding), for the
+    per-frame path where that generic helper's call count dominates.
+    """
+    column = q if q.ndim == 3 else q[:, :, None]
+    outer = column * column.transpose(0, 2, 1)
+    m = outer.reshape(len(q), 16) @ _QUAT_PRODUCT_COEF
+    m += _IDENTITY_FLAT
+    return m.reshape(len(q), 3, 3)
+
+
+def matrix_to_quat_single(r: np.ndarray) -> np.ndarray:
+    """The unit quaternion (4,) w,x,y,z (w >= 0) of one rotation matrix (3, 3).
+
+    The same candidate choice and normalisation as :func:`matrix_to_quat`
+    on Python floats: that function is vectorised for stacks and costs some 60 us for
+    one matrix, once per published posture. A non-finite or degenerate matrix goes
+    through ``matrix_to_quat`` itself.
+    """
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = r.tolist()
+    diag = (1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
+            1 - m00 - m11 + m22)
+    best = max(range(4), key=diag.__getitem__)  # the first of equal maxima, as argmax
+    if best == 0:
+        q = (diag[0], m21 - m12, m02 - m20, m10 - m01)
+    elif best == 1:
+        q = (m21 - m12, diag[1], m01 + m10, m02 + m20)
+    elif best == 2:
+        q = (m02 - m20, m01 + m10, diag[2], m12 + m21)
+    else:
+        q = (m10 - m01, m02 + m20, m12 + m21, diag[3])
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not (math.isfinite(norm) and norm > EPS):
+        return matrix_to_quat(r)
+    if q[0] < 0:
+        norm = -norm
+    return np.array([q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm])

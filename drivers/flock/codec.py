@@ -46,7 +46,7 @@ from mocapd.drivers.flock.commands import (
 from mocapd.drivers.flock.words import PHASING_BIT, WORD_STEP, unpack_words
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
-from mocapd.rotations import matrix_to_quat, quat_conjugate, quat_normalize
+from mocapd.rotations import matrix_to_quat, quat_conjugate, quat_normalize, zyx_euler_to_quat
 
 log = logging.getLogger(__name__)
 
@@ -364,12 +364,4 @@ def angles_to_quat(zyx: np.ndarray) -> np.ndarray:
     The sensor's orientation is Rz(azimuth) Ry(elevation) Rx(roll), the transpose of the
     manual's matrix M, so all record formats decode to the same rotation.
     """
-    half = 0.5 * np.asarray(zyx, dtype=float)
-    cz, cy, cx = np.cos(half).T
-    sz, sy, sx = np.sin(half).T
-    return np.stack([
-        cz * cy * cx + sz * sy * sx,
-        cz * cy * sx - sz * sy * cx,
-        cz * sy * cx + sz * cy * sx,
-        sz * cy * cx - cz * sy * sx,
-    ], axis=1)
+    return zyx_euler_to_quat(zyx)

@@ -37,11 +37,11 @@ from mocapd.mocap.calibration import (
     CalibrationError,
     CalibrationStatus,
     Calibrator,
-    quat_matrices,
 )
 from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profile
 from mocapd.mocap.solver import OrientationSolver, SolverError
+from mocapd.rotations import quat_to_matrix_batch
 
 log = logging.getLogger(__name__)
 
@@ -332,7 +332,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             pos = None  # only the location sensor's position is needed: see _place
             segment_quat = np.matmul(self._sensor_to_segment(cal),
                                      self._orientation[:, :, None])
-        rot = quat_matrices(segment_quat)
+        rot = quat_to_matrix_batch(segment_quat)
         if all_valid:
             self._held_rot[...] = rot
         else:

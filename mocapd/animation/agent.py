@@ -36,7 +36,12 @@ from mocapd.animation.action import (
     ActionStateError,
     PostureView,
 )
-from mocapd.animation.blending import blend_values, mix_weights, priority_levels
+from mocapd.animation.blending import (
+    blend_one_level,
+    blend_values,
+    mix_weights,
+    priority_levels,
+)
 from mocapd.animation.gm_blending import blend_gm
 from mocapd.animation.kinematics import KinematicState
 from mocapd.animation.skeleton import Posture, Skeleton
@@ -353,7 +358,9 @@ class Agent:
         own_flat = np.concatenate([a.scope.trajectory.current for a in blended]) if blended \
             else np.zeros(0)
         if blended and len(layout.levels) == 1:
-            flat, free, base = self._mix_one_level(layout, own_flat, blended_values)
+            flat, free, base = blend_one_level(own_flat, layout.own_cols, layout.value_cols,
+                                               layout.value_pos, blended_values,
+                                               self._base_dof)
             location_weights = flat[layout.location_pos]
         else:
             # Own weights and values, dense over (actions x slots), slot n the location:
@@ -380,24 +387,6 @@ class Agent:
             scope.effective[:] = flat[start:end]
             scope.gm_effective = float(flat[end]) if moves else 0.0
         return base, base_gm
-
-    def _mix_one_level(self, layout: _Layout, own_flat: np.ndarray, values: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:func:`mix_weights` and :func:`blend_values` for one priority level, on the
-        scopes' concatenated vectors instead of dense (actions x slots) matrices.
-
-        ``np.bincount`` adds each slot's terms in action order, as the dense column sums
-        do (the dense zeros add nothing), so the result is the same to the last bit
-        with half the array operations. Returns (effective weights in the concatenated
-        layout, free share per slot, the blended DOF).
-        """
-        n = self.skeleton.n_dof
-        total = np.bincount(layout.own_cols, weights=own_flat, minlength=n + 1)
-        flat = own_flat / np.maximum(total, 1.0)[layout.own_cols]
-        free = 1.0 - np.minimum(total, 1.0)
-        weighted = np.bincount(layout.value_cols, weights=flat[layout.value_pos] * values,
-                               minlength=n)
-        return flat, free, free[:n] * self._base_dof + weighted
 
     def _add(self, base: np.ndarray, added: list[Action]) -> np.ndarray:
         """Equation 1's added mode on top of ``base``, then the DOF limits."""

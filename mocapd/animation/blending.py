@@ -4,6 +4,12 @@ A *slot* is one DOF of the skeleton (the agent adds one more slot for the locati
 whose values are blended by :mod:`mocapd.animation.gm_blending`). Every function here works on
 all actions and all slots at once; the only Python loop is over priority levels.
 
+Two forms of the same formula live here: the reference on dense (actions x slots)
+matrices (:func:`mix_weights`, :func:`blend_values`: any number of priority levels), and
+the fast path the agent runs when every blended action has the same priority
+(:func:`blend_one_level`, on the scopes' concatenated vectors). Both give the same
+result to the last bit (``tests/animation/test_perf_equivalence_core.py``).
+
 The formula, its reasons and worked cases are in ``docs/blending.md``. In short, for
 slot ``d`` with blended actions ``i`` (own weight ``r_i``, priority ``p_i``) and added
 actions ``j`` (own weight ``a_j``):
@@ -78,3 +84,33 @@ def blend_values(
     """
     return free * previous + np.einsum("as,as->s", effective, values)
 
+
+
+def blend_one_level(
+    own_flat: np.ndarray,
+    own_cols: np.ndarray,
+    value_cols: np.ndarray,
+    value_pos: np.ndarray,
+    values: np.ndarray,
+    previous: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`mix_weights` then :func:`blend_values` for one priority level, on the
+    scopes' concatenated vectors instead of dense (actions x slots) matrices.
+
+    ``own_flat`` holds each scope's own weights one after the other (its DOF slots, then
+    its location slot if it drives the location), ``own_cols`` the slot of each entry
+    (slot ``n`` the location, ``n = len(previous)``); ``values`` the scopes' DOF values
+    concatenated, ``value_cols`` their slots and ``value_pos`` their entries in
+    ``own_flat``. Returns (effective weights in the ``own_flat`` layout, free share per
+    slot (n + 1,), the blended DOF (n,)).
+
+    ``np.bincount`` adds each slot's terms in action order, as the dense column sums do
+    (the dense zeros add nothing), so the result equals the reference to the last bit
+    with half the array operations.
+    """
+    n = previous.shape[0]
+    total = np.bincount(own_cols, weights=own_flat, minlength=n + 1)
+    flat = own_flat / np.maximum(total, 1.0)[own_cols]
+    free = 1.0 - np.minimum(total, 1.0)
+    weighted = np.bincount(value_cols, weights=flat[value_pos] * values, minlength=n)
+    return flat, free, free[:n] * previous + weighted

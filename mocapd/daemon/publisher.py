@@ -16,7 +16,6 @@ and the daemon's memory stays bounded (about ``send_hwm`` messages per subscribe
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections import Counter
 from pathlib import Path
@@ -38,38 +37,10 @@ from mocapd.protocol.schema import (
 )
 from mocapd.protocol.skeleton_message import SkeletonMessage
 from mocapd.protocol.topics import parse_subscription
-from mocapd.rotations import EPS, matrix_to_quat
+from mocapd.rotations import matrix_to_quat_single
 
 log = logging.getLogger(__name__)
 
-
-
-def rotation_to_quat(r: np.ndarray) -> np.ndarray:
-    """The unit quaternion (4,) w,x,y,z (w >= 0) of one rotation matrix (3, 3).
-
-    The same candidate choice and normalisation as :func:`mocapd.rotations.matrix_to_quat`
-    on Python floats: that function is vectorised for stacks and costs some 60 us for
-    one matrix, once per published posture. A non-finite or degenerate matrix goes
-    through ``matrix_to_quat`` itself.
-    """
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = r.tolist()
-    diag = (1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
-            1 - m00 - m11 + m22)
-    best = max(range(4), key=diag.__getitem__)  # the first of equal maxima, as argmax
-    if best == 0:
-        q = (diag[0], m21 - m12, m02 - m20, m10 - m01)
-    elif best == 1:
-        q = (m21 - m12, diag[1], m01 + m10, m02 + m20)
-    elif best == 2:
-        q = (m02 - m20, m01 + m10, diag[2], m12 + m21)
-    else:
-        q = (m10 - m01, m02 + m20, m12 + m21, diag[3])
-    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if not (math.isfinite(norm) and norm > EPS):
-        return matrix_to_quat(r)
-    if q[0] < 0:
-        norm = -norm
-    return np.array([q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm])
 
 
 POSTURE_RECORDING_FORMAT = "mocapd-postures"
@@ -179,7 +150,7 @@ class Publisher:
         stamps.publish_wall_ns = time.time_ns()
         message = PostureMessage(
             agent=agent, seq=self.next_seq(topic), skeleton_version=skeleton_version,
-            dof=dof, gm_position=gm[:3, 3], gm_quaternion=rotation_to_quat(gm[:3, :3]),
+            dof=dof, gm_position=gm[:3, 3], gm_quaternion=matrix_to_quat_single(gm[:3, :3]),
             joints=joints, actions=actions, stamps=stamps,
         )
         sent = self._send(topics.POSTURE, topic, message)

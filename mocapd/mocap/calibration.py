@@ -26,8 +26,10 @@ import numpy as np
 
 from mocapd.rotations import (
     quat_conjugate,
+    quat_left_product_matrix,
     quat_multiply,
     quat_normalize,
+    quat_right_product_matrices,
     quat_to_matrix,
     rotvec_to_quat,
 )
@@ -71,10 +73,10 @@ class Calibration:
         alignment; default none). One batched product per frame then turns raw sensor
         quaternions into segment orientations.
         """
-        right = _right_product_matrices(self.offsets)
+        right = quat_right_product_matrices(self.offsets)
         if pre is None:
             return right
-        return right @ _left_product_matrix(np.asarray(pre, dtype=float))
+        return right @ quat_left_product_matrix(np.asarray(pre, dtype=float))
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -138,44 +140,6 @@ class Calibration:
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: malformed calibration ({exc})") from None
-
-
-def _left_product_matrix(a: np.ndarray) -> np.ndarray:
-    """(4, 4) ``L`` with ``L @ b = a * b`` (Hamilton product, w x y z)."""
-    w, x, y, z = a
-    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
-
-
-def _right_product_matrices(b: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) ``R`` with ``R[i] @ a = a * b[i]`` (Hamilton product, w x y z)."""
-    w, x, y, z = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
-    return np.stack([np.stack([w, -x, -y, -z], -1), np.stack([x, w, z, -y], -1),
-                     np.stack([y, -z, w, x], -1), np.stack([z, y, -x, w], -1)], -2)
-
-
-# Rotation matrix entries (flattened) as a linear map of the products q_i q_j.
-_QUAT_PRODUCT_COEF = np.zeros((4, 4, 9))
-for _entry, _terms in enumerate((
-        ((2, 2, -2), (3, 3, -2)), ((1, 2, 2), (0, 3, -2)), ((1, 3, 2), (0, 2, 2)),
-        ((1, 2, 2), (0, 3, 2)), ((1, 1, -2), (3, 3, -2)), ((2, 3, 2), (0, 1, -2)),
-        ((1, 3, 2), (0, 2, -2)), ((2, 3, 2), (0, 1, 2)), ((1, 1, -2), (2, 2, -2)))):
-    for _i, _j, _c in _terms:
-        _QUAT_PRODUCT_COEF[_i, _j, _entry] = _c
-_QUAT_PRODUCT_COEF = _QUAT_PRODUCT_COEF.reshape(16, 9)
-_IDENTITY_FLAT = np.eye(3).reshape(9)
-
-
-def quat_matrices(q: np.ndarray) -> np.ndarray:
-    """(N, 4) or (N, 4, 1) unit quaternions to (N, 3, 3) matrices in four numpy calls.
-
-    The same matrices as :func:`mocapd.rotations.quat_to_matrix` (to rounding), for the
-    per-frame path where that generic helper's call count dominates.
-    """
-    column = q if q.ndim == 3 else q[:, :, None]
-    outer = column * column.transpose(0, 2, 1)
-    m = outer.reshape(len(q), 16) @ _QUAT_PRODUCT_COEF
-    m += _IDENTITY_FLAT
-    return m.reshape(len(q), 3, 3)
 
 
 @dataclass

@@ -12,9 +12,8 @@ import pytest
 from mocapd.animation.agent import Agent
 from mocapd.animation.blending import mix_weights, priority_levels
 from mocapd.animation.kinematics import KinematicState, forward_kinematics, local_transforms
-from mocapd.daemon.publisher import rotation_to_quat
 from mocapd.models.humanoid import build_humanoid
-from mocapd.rotations import matrix_to_quat, quat_to_matrix
+from mocapd.rotations import matrix_to_quat, matrix_to_quat_single, quat_to_matrix
 
 RNG = np.random.default_rng(20261213)
 
@@ -24,23 +23,23 @@ def _random_rotations(n: int) -> np.ndarray:
     return quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
 
 
-def test_rotation_to_quat_matches_matrix_to_quat() -> None:
+def test_matrix_to_quat_single_matches_matrix_to_quat() -> None:
     rotations = _random_rotations(2000)
     # and the awkward ones: half turns about each axis (three candidates tie), identity
     special = np.array([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]),
                         np.diag([-1.0, -1, 1])])
     for r in np.concatenate([rotations, special]):
         expected = matrix_to_quat(r)
-        got = rotation_to_quat(r)
+        got = matrix_to_quat_single(r)
         assert got.shape == (4,)
         np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
         assert got[0] >= 0
 
 
-def test_rotation_to_quat_of_a_bad_matrix_is_that_of_matrix_to_quat() -> None:
+def test_matrix_to_quat_single_of_a_bad_matrix_is_that_of_matrix_to_quat() -> None:
     with np.errstate(invalid="ignore"):
         for bad in (np.full((3, 3), np.nan), np.zeros((3, 3)), np.diag([np.inf, 1, 1])):
-            np.testing.assert_array_equal(rotation_to_quat(bad), matrix_to_quat(bad))
+            np.testing.assert_array_equal(matrix_to_quat_single(bad), matrix_to_quat(bad))
 
 
 def test_single_posture_fk_matches_the_batch_path() -> None:
@@ -198,12 +197,12 @@ def test_posture_fast_decode_leaves_every_defect_to_the_general_reader(change: d
 
 
 def test_one_level_mix_on_concatenated_scopes_matches_the_dense_mix() -> None:
-    """Agent._mix_one_level against mix_weights + blend_values on dense matrices,
-    to the last bit, for random scopes (some driving the location) and weights."""
+    """blend_one_level (the agent's fast path) against mix_weights + blend_values on
+    dense matrices, to the last bit, for random scopes (some driving the location)."""
     from types import SimpleNamespace
 
     from mocapd.animation.agent import _Layout
-    from mocapd.animation.blending import blend_values
+    from mocapd.animation.blending import blend_one_level, blend_values
 
     n = 40
     for _ in range(200):
@@ -217,16 +216,16 @@ def test_one_level_mix_on_concatenated_scopes_matches_the_dense_mix() -> None:
         own_flat = RNG.uniform(0, 1, len(layout.own_cols)) * (
             RNG.uniform(size=len(layout.own_cols)) < 0.8)
         values = RNG.normal(size=len(layout.value_cols))
-        agent = SimpleNamespace(skeleton=SimpleNamespace(n_dof=n),
-                                _base_dof=RNG.normal(size=n))
-        flat, free, base = Agent._mix_one_level(agent, layout, own_flat, values)
+        previous = RNG.normal(size=n)
+        flat, free, base = blend_one_level(own_flat, layout.own_cols, layout.value_cols,
+                                           layout.value_pos, values, previous)
 
         own = np.zeros((len(actions), n + 1))
         own[layout.own_rows, layout.own_cols] = own_flat
         dense_values = np.zeros((len(actions), n))
         dense_values[layout.value_rows, layout.value_cols] = values
         effective, dense_free = mix_weights(own, layout.priority)
-        dense_base = blend_values(agent._base_dof, dense_values, effective[:, :n],
+        dense_base = blend_values(previous, dense_values, effective[:, :n],
                                   dense_free[:n])
         np.testing.assert_array_equal(flat, effective[layout.own_rows, layout.own_cols])
         np.testing.assert_array_equal(flat[layout.location_pos],

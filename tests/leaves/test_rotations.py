@@ -43,3 +43,14 @@ def test_rigid_inverse(rng):
 
 def test_zero_quaternion_normalises_to_identity():
     np.testing.assert_array_equal(R.quat_normalize(np.zeros(4)), [1, 0, 0, 0])
+
+
+def test_zyx_euler_is_z_then_new_y_then_new_x():
+    rng = np.random.default_rng(5)
+    angles = rng.uniform(-np.pi, np.pi, size=(50, 3))
+    z, y, x = (np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), np.array([1.0, 0, 0]))
+    expected = (R.axis_angle_to_matrix(z, angles[:, 0]) @ R.axis_angle_to_matrix(y, angles[:, 1])
+                @ R.axis_angle_to_matrix(x, angles[:, 2]))
+    np.testing.assert_allclose(R.quat_to_matrix(R.zyx_euler_to_quat(angles)), expected,
+                               atol=1e-12)
+    assert R.zyx_euler_to_quat(angles[0]).shape == (4,)

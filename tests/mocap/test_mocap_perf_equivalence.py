@@ -17,7 +17,7 @@ from mocapd.drivers.frame import SensorFrame
 from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.alignment import TrackerAlignment
 from mocapd.mocap.availability import AvailabilityTrajectory
-from mocapd.mocap.calibration import Calibration, quat_matrices
+from mocapd.mocap.calibration import Calibration
 from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import load_profile
 from mocapd.mocap.solver import (
@@ -34,6 +34,7 @@ from mocapd.rotations import (
     quat_multiply,
     quat_normalize,
     quat_to_matrix,
+    quat_to_matrix_batch,
     rotvec_to_matrix,
 )
 
@@ -49,13 +50,13 @@ def _random_quats(rng, n, unit=True):
 # -- quaternion maps -----------------------------------------------------------------------
 
 
-def test_quat_matrices_equals_quat_to_matrix_for_any_quaternion():
+def test_quat_to_matrix_batch_equals_quat_to_matrix_for_any_quaternion():
     rng = np.random.default_rng(1)
     for unit in (True, False):     # the same polynomial, unit or not
         q = _random_quats(rng, 500, unit)
-        np.testing.assert_allclose(quat_matrices(q), quat_to_matrix(q), atol=1e-12 * (
+        np.testing.assert_allclose(quat_to_matrix_batch(q), quat_to_matrix(q), atol=1e-12 * (
             1 + np.abs(q).max() ** 2))
-        np.testing.assert_allclose(quat_matrices(q[:, :, None]), quat_to_matrix(q),
+        np.testing.assert_allclose(quat_to_matrix_batch(q[:, :, None]), quat_to_matrix(q),
                                    atol=1e-12 * (1 + np.abs(q).max() ** 2))
 
 
