@@ -119,6 +119,9 @@ class PtySerialServer:
         self.overrun_bytes = 0
         self._overrun_logged = -_OVERRUN_LOG_INTERVAL_S
         self.error: BaseException | None = None
+        #: times the thread went round its loop (woke from ``poll``): an idle device
+        #: costs none, a streaming one at most ``1 / tick_s`` a second
+        self.wakeups = 0
 
     # -- public API ---------------------------------------------------------------------
 
@@ -267,6 +270,7 @@ class PtySerialServer:
         registered: int | None = None
         try:
             while self._running:
+                self.wakeups += 1
                 self._run_commands()
                 now = time.monotonic()
                 received = self._read_host(now)

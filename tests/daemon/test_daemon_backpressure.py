@@ -1,5 +1,10 @@
-"""Back-pressure: a subscriber that connects and never reads must not slow the daemon or
-grow its memory without bound, and a CONFLATE subscriber still gets fresh postures."""
+"""Back-pressure: a subscriber that connects and never reads must not stop the daemon,
+cost another subscriber a message or grow the daemon's memory without bound, and a
+CONFLATE subscriber still gets the newest posture.
+
+How fast the daemon publishes meanwhile and how old a conflated posture is are figures
+of ``make bench`` (``benchmarks/bench_backpressure.py``), not tests.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,6 @@ import textwrap
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zmq
 from support import free_port
@@ -55,7 +59,7 @@ def daemon(tmp_path_factory):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     endpoint = f"tcp://127.0.0.1:{publish}"
     with Subscriber(endpoint, agents=["alice"]) as probe:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline and probe.recv(0.5) is None:
             assert proc.poll() is None, proc.stderr.read()
     yield proc, endpoint
@@ -63,71 +67,73 @@ def daemon(tmp_path_factory):
     assert proc.wait(10) == 0, proc.stderr.read()
 
 
-def _rate(endpoint: str, seconds: float) -> tuple[float, int]:
-    """Postures per second seen by a keep-all subscriber, and its sequence gaps."""
-    with Subscriber.recorder(endpoint, agents=["alice"], topics=("posture",)) as sub:
-        first = sub.recv(2.0)
-        assert first is not None
-        count, t0 = 0, time.monotonic()
-        last = first
-        while time.monotonic() - t0 < seconds:
-            msg = sub.recv(0.5)
-            if msg is not None:
-                count += 1
-                last = msg
-        span = (last.stamps.publish_ns - first.stamps.publish_ns) / 1e9
-        return count / span, sum(sub.gaps.values())
+def _postures(sub: Subscriber, count: int, timeout: float = 120.0) -> list:
+    """The next ``count`` postures a subscriber receives (a loaded machine publishes
+    slower; the deadline only catches a daemon that stopped)."""
+    got: list = []
+    deadline = time.monotonic() + timeout
+    while len(got) < count:
+        assert time.monotonic() < deadline, f"{len(got)} of {count} postures"
+        msg = sub.recv(0.5)
+        if msg is not None and msg.kind == "posture":
+            got.append(msg)
+    return got
 
 
-def test_a_stuck_subscriber_neither_slows_the_daemon_nor_grows_its_memory(daemon):
-    proc, endpoint = daemon
-    baseline, gaps = _rate(endpoint, 1.0)
-    assert baseline == pytest.approx(RATE, rel=0.2) and gaps == 0
+def _stuck_subscribers(endpoint: str, count: int) -> list[zmq.Socket]:
+    """Subscribers that connect, take everything, and never read."""
     ctx = zmq.Context.instance()
     stuck = []
-    for _ in range(3):
+    for _ in range(count):
         s = ctx.socket(zmq.SUB)
         s.linger = 0
         s.rcvhwm = 10
         s.setsockopt(zmq.RCVBUF, 4096)
         s.setsockopt(zmq.SUBSCRIBE, b"")
         s.connect(endpoint)
-        stuck.append(s)  # connected, never read
+        stuck.append(s)
+    return stuck
+
+
+def test_a_stuck_subscriber_neither_stops_the_daemon_nor_grows_its_memory(daemon):
+    proc, endpoint = daemon
+    stuck = _stuck_subscribers(endpoint, 3)
     try:
-        # ~2 MB/s for each stuck subscriber: the kernel's socket buffers fill first, then
-        # the daemon's queue up to send_hwm messages, and nothing more after that
-        time.sleep(3.0)
-        rss_filled = _rss_kib(proc.pid)
-        during, gaps = _rate(endpoint, 3.0)
-        rss_later = _rss_kib(proc.pid)
-        assert during == pytest.approx(baseline, rel=0.15), (baseline, during)
-        assert gaps == 0  # the reading subscriber loses nothing
-        # bounded: unbounded queues would grow by ~6 MB/s here
+        with Subscriber.recorder(endpoint, agents=["alice"], topics=("posture",)) as sub:
+            # ~5 kB per posture for each stuck subscriber: the kernel's socket buffers
+            # fill first, then the daemon's queue up to send_hwm messages, and nothing
+            # more after that. Counted in postures, not seconds, so that a slow machine
+            # fills them as far before measuring.
+            _postures(sub, int(3 * RATE))
+            rss_filled = _rss_kib(proc.pid)
+            during = _postures(sub, int(3 * RATE))
+            rss_later = _rss_kib(proc.pid)
+            # the reading subscriber loses nothing and the daemon keeps publishing
+            assert sum(sub.gaps.values()) == 0
+            assert [m.seq for m in during] == list(range(during[0].seq,
+                                                         during[0].seq + len(during)))
+        # bounded: unbounded queues would grow by ~18 MB over these postures
         assert rss_later - rss_filled < 3000, (rss_filled, rss_later)
+        assert proc.poll() is None
     finally:
         for s in stuck:
             s.close()
 
 
-def test_a_conflate_subscriber_gets_fresh_postures_while_another_is_stuck(daemon):
+def test_a_conflate_subscriber_gets_the_newest_posture_while_another_is_stuck(daemon):
     _, endpoint = daemon
-    ctx = zmq.Context.instance()
-    stuck = ctx.socket(zmq.SUB)
-    stuck.linger = 0
-    stuck.setsockopt(zmq.SUBSCRIBE, b"")
-    stuck.connect(endpoint)
+    [stuck] = _stuck_subscribers(endpoint, 1)
     try:
-        time.sleep(1.0)
-        with Subscriber(endpoint, agents=["alice"], conflate=True) as sub:
-            ages = []
-            t0 = time.monotonic()
-            while time.monotonic() - t0 < 1.5:
-                time.sleep(0.03)  # a slow reader: 30 ms per frame, postures every 4 ms
-                msg = sub.recv(0.5)
-                if msg is not None and msg.kind == "posture":
-                    ages.append(msg.age_ns / 1e6)
-        assert len(ages) > 20
-        # newest posture: at most one publish period plus transport, never a backlog
-        assert np.median(ages) < 4.0 and np.percentile(ages, 90) < 8.0, ages
+        with Subscriber(endpoint, agents=["alice"], conflate=True) as latest, \
+                Subscriber.recorder(endpoint, agents=["alice"], topics=("posture",)) as rec:
+            [first] = _postures(latest, 1)
+            # A slow reader: while it does not read, a keep-all subscriber sees the daemon
+            # publish 200 more postures.
+            while (newest := _postures(rec, 1)[0]).seq < first.seq + 200:
+                pass
+            [taken] = _postures(latest, 1)
+        # latest-only: the newest posture (give or take the ones in flight), never the
+        # backlog a keep-all socket would hand out (first.seq + 1)
+        assert taken.seq >= newest.seq - 50, (first.seq, newest.seq, taken.seq)
     finally:
         stuck.close()

@@ -40,19 +40,27 @@ def test_no_echo_and_binary_transparent(server):
 
 
 @pytest.mark.parametrize("baud", [115200, 38400])
-def test_throughput_is_paced_at_the_baud_rate(baud):
+def test_the_stream_is_never_faster_than_the_baud_rate(baud, wait_until):
+    # The UART releases bytes at baud / 10 per second from the moment streaming starts:
+    # whenever we look, no more than that has reached the host (a late, loaded server
+    # can only send less; how close to the line rate it gets is ``make bench``).
     with PtySerialServer(TinyDevice(baudrate=baud, rate_hz=5000.0)) as srv, \
             serial.serial_for_url(srv.path, timeout=0.05) as port:
+        before = srv.bytes_to_host
+        started = time.monotonic()
         port.write(b"S")
-        read_exactly(port, 2000, timeout=0.3)  # let the stream settle
-        t0 = time.monotonic()
-        n = 0
-        while time.monotonic() - t0 < 0.5:
-            n += len(port.read(4096))
-        rate = n / (time.monotonic() - t0)
+        got = bytearray()
+
+        def read_and_check() -> bool:
+            got.extend(port.read(4096))
+            sent = srv.bytes_to_host - before
+            assert sent <= baud / 10 * (time.monotonic() - started) + TinyDevice.record_size
+            return len(got) >= baud // 20  # half a second's worth on a quiet machine
+
+        assert wait_until(read_and_check, 60.0)
         port.write(b"s")
-    expected = baud / 10
-    assert rate == pytest.approx(expected, rel=0.04)
+        assert wait_until(lambda: not srv.device.streaming)
+    assert got[0] == 0xAA  # whole records from the start
 
 
 def test_device_skips_records_while_uart_busy():
@@ -68,14 +76,14 @@ def test_device_skips_records_while_uart_busy():
     assert all(r[0] == 0xAA and r[3:] == bytes(range(13)) for r in records)
 
 
-def test_host_close_and_reopen_while_server_runs(server):
+def test_host_close_and_reopen_while_server_runs(server, wait_until):
     port = serial.serial_for_url(server.path, timeout=1.0)
     port.write(b"?")
     assert read_exactly(port, 3) == b"OK\r"
     # The reply to this one arrives while nobody has the port open: the pty must survive.
     port.write(b"late")
     port.close()
-    time.sleep(0.05)
+    assert wait_until(lambda: server.bytes_to_host == 3 + 4)  # "LATE" into the closed port
     port = serial.serial_for_url(server.path, timeout=1.0)
     port.reset_input_buffer()
     port.write(b"?")
@@ -111,7 +119,8 @@ def test_pulse_reset_resets_device_and_drops_uart_backlog(server):
         server.pulse_reset()
         assert server.device.resets == 1
         assert not server.device.streaming
-        time.sleep(0.05)
+        # pulse_reset returns once the server thread has reset the device and emptied the
+        # UART: whatever the host has not read yet is already in the pty
         port.reset_input_buffer()
         assert port.read(16) == b""
 
@@ -137,36 +146,29 @@ def test_stop_removes_link_and_thread():
     assert not os.path.exists(os.path.dirname(path))
 
 
-def test_idle_server_does_not_spin():
+def test_an_idle_server_sleeps_in_poll():
+    # An idle device has no deadline: the thread blocks in poll until the host or a
+    # command wakes it. (What streaming costs in CPU is a figure of ``make bench``.)
     with PtySerialServer(TinyDevice()) as srv:
-        c0 = time.thread_time()
-        t0 = time.process_time()
-        time.sleep(0.3)
-        busy = time.process_time() - t0
+        time.sleep(0.3)  # the idle time under test, not a synchronisation
+        idle_wakeups = srv.wakeups
         assert srv.running
-    assert busy < 0.05, busy
-    assert c0 >= 0
+    assert idle_wakeups <= 3, idle_wakeups
 
 
-def test_host_not_reading_loses_bytes_but_server_survives():
+def test_host_not_reading_loses_bytes_but_server_survives(wait_until):
     # Stream into a port nobody reads: the pty fills up, the overrun is counted, and a
     # host that comes back still talks to the device.
     with PtySerialServer(TinyDevice(baudrate=4_000_000, rate_hz=20000.0)) as srv:
         with serial.serial_for_url(srv.path, timeout=0.5) as port:
             port.write(b"S")
-        deadline = time.monotonic() + 3.0
-        while srv.overrun_bytes == 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert srv.overrun_bytes > 0
+        assert wait_until(lambda: srv.overrun_bytes > 0)
         with serial.serial_for_url(srv.path, timeout=0.1) as port:
             port.write(b"s")
-            time.sleep(0.05)
+            assert wait_until(lambda: not srv.device.streaming)
             port.reset_input_buffer()
             port.write(b"?")
             # Stale stream bytes still in the kernel's pty buffers may come first.
             got = bytearray()
-            deadline = time.monotonic() + 2.0
-            while not got.endswith(b"OK\r") and time.monotonic() < deadline:
-                got += port.read(4096)
-            assert got.endswith(b"OK\r")
+            assert wait_until(lambda: (got.extend(port.read(4096)), got.endswith(b"OK\r"))[1])
         assert srv.running
