@@ -15,6 +15,7 @@ postures costs the same number of numpy calls as one.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +28,7 @@ __all__ = ["FkPlan", "KinematicState", "fk_plan", "forward_kinematics", "local_t
 
 @dataclass(frozen=True)
 class FkPlan:
-    """Per-skeleton constants of the FK evaluation (built once, cached on the skeleton)."""
+    """Per-skeleton constants of the FK evaluation (built once per skeleton, cached)."""
 
     n_nodes: int
     dof_nodes: np.ndarray        # (n_dof,) node of each DOF
@@ -45,9 +46,13 @@ class FkPlan:
     levels: tuple[tuple[np.ndarray, np.ndarray], ...]  # (nodes at depth d, their parents)
 
 
+#: the plan of each live skeleton (a skeleton is immutable, so its plan never changes)
+_PLANS: weakref.WeakKeyDictionary[Skeleton, FkPlan] = weakref.WeakKeyDictionary()
+
+
 def fk_plan(skeleton: Skeleton) -> FkPlan:
     """The (cached) :class:`FkPlan` of ``skeleton``."""
-    plan = getattr(skeleton, "_fk_plan", None)
+    plan = _PLANS.get(skeleton)
     if plan is not None:
         return plan
     n = skeleton.n_nodes
@@ -88,7 +93,7 @@ def fk_plan(skeleton: Skeleton) -> FkPlan:
         gm_offset_identity=gm_offset_identity,
         levels=levels,
     )
-    object.__setattr__(skeleton, "_fk_plan", plan)
+    _PLANS[skeleton] = plan
     return plan
 
 

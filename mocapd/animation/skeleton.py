@@ -14,9 +14,10 @@ Skeletons are built with :class:`SkeletonBuilder` and are immutable afterwards.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
+from types import MappingProxyType
 from typing import Any, ClassVar
 
 import numpy as np
@@ -139,30 +140,30 @@ class Skeleton:
         joints: Sequence[Joint],
         body_part_names: Sequence[str],
         part_of_dof: Sequence[int],
-        segments: dict[str, int],
+        segments: Mapping[str, int],
         geometries: Sequence[Geometry],
         rest_gm: np.ndarray | None = None,
-        extras: dict[str, Any] | None = None,
+        extras: Mapping[str, Any] | None = None,
     ) -> None:
         self.name = str(name)
         self.version = int(version)
-        self.node_names = list(node_names)
+        self.node_names = tuple(node_names)
         self.parents = np.asarray(parents, dtype=np.int32)
         self.node_types = np.asarray(node_types, dtype=np.int8)
         self.local_offsets = np.asarray(local_offsets, dtype=np.float64).reshape(-1, 4, 4)
         self.node_dof = np.asarray(node_dof, dtype=np.int32)
         self.gm_node = int(gm_node)
-        self.dof_names = list(dof_names)
+        self.dof_names = tuple(dof_names)
         self.dof_axes = np.asarray(dof_axes, dtype=np.float64).reshape(-1, 3)
         self.dof_limits = np.asarray(dof_limits, dtype=np.float64).reshape(-1, 2)
         self.rest_dof = np.asarray(rest_dof, dtype=np.float64).reshape(-1)
-        self.joints = list(joints)
-        self.body_part_names = list(body_part_names)
+        self.joints = tuple(_frozen_joint(j) for j in joints)
+        self.body_part_names = tuple(body_part_names)
         self.part_of_dof = np.asarray(part_of_dof, dtype=np.int32)
-        self.segments = dict(segments)
-        self.geometries = list(geometries)
+        self.segments = MappingProxyType({str(k): int(v) for k, v in segments.items()})
+        self.geometries = tuple(_frozen_geometry(g) for g in geometries)
         self.rest_gm = np.eye(4) if rest_gm is None else np.asarray(rest_gm, dtype=np.float64)
-        self.extras = dict(extras or {})
+        self.extras = _freeze(dict(extras or {}))
         dof_node = np.full(len(self.dof_names), -1, dtype=np.int32)
         is_dof = self.node_dof >= 0
         dof_node[self.node_dof[is_dof]] = np.nonzero(is_dof)[0]
@@ -181,7 +182,21 @@ class Skeleton:
         for attr in ("parents", "node_types", "local_offsets", "node_dof", "dof_node",
                      "dof_axes", "dof_limits", "rest_dof", "part_of_dof", "rest_gm"):
             setattr(self, attr, _frozen(getattr(self, attr)))
-        self.body_parts = {part: _frozen(dofs) for part, dofs in self.body_parts.items()}
+        self.body_parts = MappingProxyType(
+            {part: _frozen(dofs) for part, dofs in self.body_parts.items()})
+        self._node_index = MappingProxyType(self._node_index)
+        self._dof_index = MappingProxyType(self._dof_index)
+        self._joint_index = MappingProxyType(self._joint_index)
+        self._sealed = True
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if getattr(self, "_sealed", False):
+            raise AttributeError(f"{self.name}: a skeleton is immutable (cannot set {name!r}); "
+                                 "build a new one with SkeletonBuilder")
+        super().__setattr__(name, value)
+
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError(f"{self.name}: a skeleton is immutable (cannot delete {name!r})")
 
     # ------------------------------------------------------------------ checks
     def _validate(self) -> None:
@@ -356,7 +371,7 @@ class Skeleton:
                 for p in self.body_part_names
             ],
             "segments": {s: int(n) for s, n in self.segments.items()},
-            "extras": self.extras,
+            "extras": _thaw(self.extras),
             "geometries": [
                 {
                     "name": g.name,
@@ -380,6 +395,39 @@ def _frozen(array: np.ndarray) -> np.ndarray:
     """An immutable copy of ``array`` (its buffer is a ``bytes`` object)."""
     array = np.ascontiguousarray(array)
     return np.frombuffer(array.tobytes(), dtype=array.dtype).reshape(array.shape)
+
+
+def _frozen_joint(joint: Joint) -> Joint:
+    return Joint(joint.name, _frozen(np.asarray(joint.dofs, dtype=np.int64)), int(joint.node),
+                 joint.body_part)
+
+
+def _frozen_geometry(geo: Geometry) -> Geometry:
+    return Geometry(geo.name, geo.shape, int(geo.node),
+                    _frozen(np.asarray(geo.size, dtype=np.float64)),
+                    _frozen(np.asarray(geo.offset, dtype=np.float64)))
+
+
+def _freeze(value: Any) -> Any:
+    """``value`` with every mapping read-only, every list a tuple, every array frozen."""
+    if isinstance(value, Mapping):
+        return MappingProxyType({k: _freeze(v) for k, v in value.items()})
+    if isinstance(value, list | tuple):
+        return tuple(_freeze(v) for v in value)
+    if isinstance(value, np.ndarray):
+        return _frozen(value)
+    return value
+
+
+def _thaw(value: Any) -> Any:
+    """A frozen value as plain JSON-able Python (dicts, lists, floats)."""
+    if isinstance(value, Mapping):
+        return {k: _thaw(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_thaw(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
 
 
 def _as_offset(offset: np.ndarray | Sequence[float] | None) -> np.ndarray:

@@ -33,7 +33,7 @@ def test_builder_makes_consistent_arrays():
     j = s.joint("shoulder")
     assert list(j.dofs) == [0, 1] and j.node == 2 and j.body_part == "UPPER"
     assert s.segments == {"forearm": 3}
-    assert s.body_part_names == ["UPPER", "LOWER"] and list(s.part_of_dof) == [0, 0, 1]
+    assert s.body_part_names == ("UPPER", "LOWER") and list(s.part_of_dof) == [0, 0, 1]
     np.testing.assert_array_equal(s.body_part_mask(["LOWER"]), [False, False, True])
 
 
@@ -91,7 +91,7 @@ def test_posture_copy_is_independent():
 def test_description_round_trips_structure():
     s = _arm().build()
     d = s.to_description()
-    assert [n["name"] for n in d["nodes"]] == s.node_names
+    assert tuple(n["name"] for n in d["nodes"]) == s.node_names
     assert [n["parent"] for n in d["nodes"]] == [-1, 0, 1, 2, 3]
     assert d["nodes"][0]["type"] == "joint_6dof" and d["nodes"][4]["type"] == "neutral"
     assert d["joints"][1] == {"name": "elbow", "dofs": [2], "node": 3, "body_part": "LOWER"}

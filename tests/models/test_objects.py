@@ -39,7 +39,7 @@ leaf = "hinge"
 def test_shipped_objects_load_with_the_same_node_types():
     assert {"box", "balloon", "horizontal_bar"} <= set(list_objects())
     box = load_object("box")
-    assert box.n_dof == 1 and box.body_part_names == ["LID"]
+    assert box.n_dof == 1 and box.body_part_names == ("LID",)
     assert box.node_types[box.gm_node] == NodeType.JOINT_6DOF
     balloon = load_object("balloon")
     assert balloon.n_dof == 5 and set(balloon.segments) == {"grip", "string", "balloon"}
