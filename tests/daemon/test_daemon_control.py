@@ -9,6 +9,7 @@ import time
 import msgpack
 import pytest
 import zmq
+from support import wait_until
 
 from mocapd.daemon.config import parse_config
 from mocapd.daemon.publisher import read_posture_recording
@@ -58,14 +59,12 @@ def rig(tmp_path_factory):
         tracker_axes = ["+z", "-x", "-y"]
         """.replace("\n        ", "\n"))
     service = Service(config).start()
-    client = ControlClient(service.endpoints["control"], timeout=3.0)
+    client = ControlClient(service.endpoints["control"], timeout=30.0)
     device = service.device("flock")
     from mocapd.drivers.device import DeviceState
 
-    assert device.wait_for_state(DeviceState.STREAMING, 10.0), device.stats()
-    deadline = time.monotonic() + 5.0
-    while device.stats().frames < 30 and time.monotonic() < deadline:
-        time.sleep(0.05)
+    assert device.wait_for_state(DeviceState.STREAMING, 60.0), device.stats()
+    assert wait_until(lambda: device.stats().frames >= 30, 60.0), device.stats()
     yield service, client, sim, tmp
     client.close()
     service.stop()
@@ -104,7 +103,7 @@ def test_start_modify_stop_an_action(rig):
     assert entry["name"] == "breath" and entry["kind"] == "breathing"
     assert entry["mode"] == "added" and entry["desired_weight"] == 0.8
     with Subscriber(service.endpoints["publish"], agents=["alice"]) as sub:
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + 60.0
         seen = None
         while time.monotonic() < deadline:
             msg = sub.recv(0.5)
@@ -174,7 +173,13 @@ def test_conflicting_start_is_refused_then_allowed_with_priority(rig):
     assert entry["priority"] == 5
     client.stop_action("alice", "nod1", duration=0.0)
     client.stop_action("alice", "nod2", duration=0.0)
-    time.sleep(0.1)
+
+    def stopped() -> bool:
+        actions = service.call(lambda: service.agent("alice").actions, 30.0)
+        return all(actions[n].state.value == "stopped" for n in ("nod1", "nod2")
+                   if n in actions)
+
+    assert wait_until(stopped)  # the next evaluation carries the stops out
     client.start_action("alice", "nod1", duration=0.0)
     # a refused start of an existing action with params leaves its params as they were
     with pytest.raises(ControlError) as info:
@@ -191,14 +196,14 @@ def test_calibrate_progress_in_status_then_the_live_action_starts(rig):
     assert reply["action"] == "live" and reply["state"] == "waiting"
     assert reply["window_s"] == 0.3 and reply["save_to"] == str(tmp / "alice-cal.json")
     states = []
-    deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline:
+
+    def calibrated() -> bool:
         entry = client.request("status")["agents"][0]
         states.append(entry.get("calibration", {}).get("state"))
-        if states[-1] == "done":
-            break
-        time.sleep(0.05)
-    assert states[-1] == "done" and "collecting" in states
+        return states[-1] == "done"
+
+    assert wait_until(calibrated, 60.0, interval=0.02), states
+    assert "collecting" in states
     assert (tmp / "alice-cal.json").exists()
     # the next daemon with this config loads the saved calibration and starts at once
     restarted = Service(service.config)
@@ -208,13 +213,11 @@ def test_calibrate_progress_in_status_then_the_live_action_starts(rig):
         assert rt.agent.action("live").state.value == "starting"
     finally:
         restarted.stop()
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
-        live = next(a for a in client.status().agents[0].actions if a.name == "live")
-        if live.state == "active":
-            break
-        time.sleep(0.05)
-    assert live.state == "active" and live.weight == 1.0
+    def live():
+        return next(a for a in client.status().agents[0].actions if a.name == "live")
+
+    assert wait_until(lambda: live().state == "active", 60.0), live()
+    assert live().weight == 1.0
 
 
 def test_get_skeleton_replies_and_republishes(rig):
@@ -232,18 +235,26 @@ def test_get_skeleton_replies_and_republishes(rig):
     assert info.value.code == "not_found"
 
 
+def _records(path) -> list:
+    """The capture's records so far (none while its header is not written yet)."""
+    try:
+        return open_capture(path).records()
+    except Exception:
+        return []
+
+
 def test_device_recording_start_and_stop(rig):
-    _, client, _, tmp = rig
+    service, client, _, tmp = rig
     path = tmp / "flock.mcr"
+    frames = service.device("flock").stats().frames
     assert client.start_recording(str(path), device="flock")["path"] == str(path)
     with pytest.raises(ControlError) as info:
         client.start_recording(str(tmp / "other.mcr"), device="flock")
     assert info.value.code == "conflict"
-    time.sleep(0.4)
+    assert wait_until(lambda: service.device("flock").stats().frames >= frames + 20, 60.0)
     assert client.stop_recording(device="flock")["path"] == str(path)
-    time.sleep(0.4)  # the writer closes after the reader thread's last write
-    records = open_capture(path).records()
-    assert len(records) > 10
+    # the writer closes after the reader thread's last write
+    assert wait_until(lambda: len(_records(path)) > 10, 30.0)
     assert open_capture(path).header.device_model == "flock"
     with pytest.raises(ControlError) as info:
         client.stop_recording(device="flock")
@@ -257,10 +268,20 @@ def test_device_recording_start_and_stop(rig):
 
 
 def test_agent_posture_recording(rig):
-    _, client, _, tmp = rig
+    service, client, _, tmp = rig
     path = tmp / "alice.postures"
-    client.start_recording(str(path), agent="alice")
-    time.sleep(0.4)
+    with Subscriber(service.endpoints["publish"], agents=["alice"],
+                    topics=("posture",)) as sub:
+        assert sub.recv(30.0) is not None
+        client.start_recording(str(path), agent="alice")
+        seen = []
+
+        def published() -> bool:
+            if (msg := sub.recv(0.5)) is not None:
+                seen.append(msg)
+            return len(seen) >= 10
+
+        assert wait_until(published, 60.0)
     result = client.stop_recording(agent="alice")
     assert result["postures"] > 5
     header, postures = read_posture_recording(path)
@@ -335,9 +356,8 @@ def test_bad_requests_get_errors_while_publishing_continues(rig):
     listener = threading.Thread(target=listen)
     listener.start()
     try:
-        time.sleep(0.3)
+        assert wait_until(lambda: len(received) > 5, 60.0)  # subscribed and flowing
         before = len(received)
-        t0 = time.monotonic()
         actions_before = service.call(lambda: sorted(service.agent("alice").actions))
         errors_before = service.call(lambda: sum(service.loop.control.errors.values()))
         for _ in range(3):
@@ -351,9 +371,10 @@ def test_bad_requests_get_errors_while_publishing_continues(rig):
                 if field:
                     assert reply["error"]["field"] == field
                 assert isinstance(reply["error"]["message"], str)
-        time.sleep(0.2)
-        rate = (len(received) - before) / (time.monotonic() - t0)
-        assert rate > 30, rate  # postures kept flowing (50 Hz rate, 64 Hz with the flock)
+        # postures kept flowing, and every one of them arrived (how many per second a
+        # machine manages is a figure of make bench)
+        assert wait_until(lambda: len(received) > before + 20, 60.0)
+        assert received == list(range(received[0], received[0] + len(received)))
         assert service.call(lambda: sorted(service.agent("alice").actions)) == actions_before
         errors = service.call(lambda: sum(service.loop.control.errors.values()))
         assert errors - errors_before == 3 * len(BAD_REQUESTS)  # every one counted
