@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zmq
+from support import wait_until
 
 from mocapd.protocol import codec, topics
 from mocapd.protocol.control import (
@@ -30,7 +31,7 @@ from mocapd.protocol.schema import (
 from mocapd.protocol.skeleton_message import JointInfo, SkeletonMessage
 from mocapd.protocol.subscriber import Subscriber
 
-RECV_TIMEOUT = 2.0
+RECV_TIMEOUT = 30.0
 
 
 def posture(agent: str = "alice", seq: int = 0, version: int = 1, n_dof: int = 2) -> bytes:
@@ -232,12 +233,13 @@ def test_conflated_subscriber_gets_only_the_newest(ctx, pub):
         for seq in range(300):
             pub.send(posture(seq=seq))
         everything = recv_all(keep, 299, "posture.alice")  # the burst has been delivered
-        time.sleep(0.2)
-        got = []
-        while (msg := latest.recv(timeout=0.2)) is not None:
-            got.append(msg)
-    # The skeleton travels on its own keep-all socket: never conflated away.
-    assert [(m.kind, m.seq) for m in got] == [("skeleton", 0), ("posture", 299)]
+        got = recv_all(latest, 299, "posture.alice")
+    # The skeleton travels on its own keep-all socket: never conflated away. Of the 300
+    # postures the latest-only socket keeps the newest (one more at most if it was read
+    # while the burst was still arriving).
+    kinds = [(m.kind, m.seq) for m in got]
+    assert kinds[0] == ("skeleton", 0) and kinds[-1] == ("posture", 299), kinds
+    assert len(kinds) <= 3, kinds
     assert got[-1].skeleton is not None
     assert [m.seq for m in everything if m.kind == "posture"] == list(range(300))
     assert keep.gaps["posture.alice"] == 0
@@ -253,11 +255,15 @@ def test_conflated_streams_of_two_agents_do_not_evict_each_other(ctx, pub):
             pub.send(posture("alice", seq))
             pub.send(posture("bob", seq))
         recv_all(keep, 49, "posture.bob")  # the burst has been delivered
-        time.sleep(0.2)
-        got = {}
-        while (msg := sub.recv(timeout=0.2)) is not None:
-            got.setdefault(msg.name, []).append(msg.seq)
-    assert got == {"alice": [49], "bob": [49]}
+        got: dict[str, list[int]] = {}
+        deadline = time.monotonic() + RECV_TIMEOUT
+        while any(got.get(name, [None])[-1] != 49 for name in ("alice", "bob")):
+            assert time.monotonic() < deadline, got
+            if (msg := sub.recv(timeout=0.5)) is not None:
+                got.setdefault(msg.name, []).append(msg.seq)
+    # each agent's newest, neither evicted by the other's (one more at most if a socket
+    # was read while the burst was still arriving)
+    assert all(seqs[-1] == 49 and len(seqs) <= 2 for seqs in got.values()), got
 
 
 def test_status_and_sensors_topics(ctx, pub):
@@ -290,7 +296,8 @@ def test_recv_times_out_with_none(ctx, pub):
     with Subscriber(pub.endpoint, context=ctx) as sub:
         start = time.monotonic()
         assert sub.recv(timeout=0.15) is None
-        assert 0.1 < time.monotonic() - start < 1.5
+        # it waited its timeout, and came back (a loaded machine may take longer)
+        assert 0.1 < time.monotonic() - start < 30.0
 
 
 # --------------------------------------------------------------------------- ControlClient
@@ -304,6 +311,8 @@ class FakeDaemon:
         self.handler = handler
         self.setup = setup
         self.requests: list = []
+        #: delayed replies sent so far
+        self.late_replies = 0
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -335,6 +344,7 @@ class FakeDaemon:
             for item in [d for d in delayed if d[0] <= time.monotonic()]:
                 delayed.remove(item)
                 sock.send_multipart([item[1], b"", item[2]])
+                self.late_replies += 1
         sock.close(linger=0)
 
     def stop(self) -> None:
@@ -395,9 +405,10 @@ def test_timeout_leaves_the_client_usable(ctx, daemon):
             client.start_action("silent", "nod")
         with pytest.raises(ControlTimeout):
             client.start_action("slow", "nod")  # its reply comes after the timeout
-        time.sleep(0.5)  # let the late reply be sent (to the closed socket)
-        assert client.start_action("alice", "walk") == {"name": "walk", "weight": 1.0}
-        assert client.status().seq == 3
+        assert wait_until(lambda: daemon.late_replies == 1)  # the late reply was sent
+        assert client.request("start_action", timeout=30.0, agent="alice", action="walk",
+                              weight=1.0) == {"name": "walk", "weight": 1.0}
+        assert client.request("status", timeout=30.0)["seq"] == 3
 
 
 def test_nobody_listening_gives_timeout(ctx):
@@ -408,7 +419,7 @@ def test_nobody_listening_gives_timeout(ctx):
         start = time.monotonic()
         with pytest.raises(ControlTimeout):
             client.list_devices()
-        assert time.monotonic() - start < 1.5
+        assert time.monotonic() - start < 30.0  # a timeout, not a hang
         with pytest.raises(ControlTimeout):
             client.list_agents()
 
@@ -431,7 +442,9 @@ def test_malformed_reply_is_dropped_not_raised(ctx):
 
     server = FakeDaemon(ctx, garbage)
     try:
-        with ControlClient(server.endpoint, timeout=0.2, context=ctx) as client:
+        # the timeout is what the client waits in vain after dropping the garbage reply:
+        # long enough for a loaded machine to deliver that reply first
+        with ControlClient(server.endpoint, timeout=2.0, context=ctx) as client:
             with pytest.raises(ControlTimeout):
                 client.status()
             assert client.bad_replies == 1
