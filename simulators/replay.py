@@ -291,11 +291,15 @@ class HidReplayDevice:
     Input reports come at their recorded times, anchored to the host's output and
     feature reports; ``get_feature`` returns the recorded reply of the matching request.
     ``info`` is the enumeration dict (from ``settings`` ``vendor_id``/``product_id`` of
-    the header unless given).
+    the header unless given). ``clock`` gives the device's time in seconds (the wall
+    clock; a ``simulators.stepping.StepClock``'s ``now`` to step it in-process, where a
+    read with a zero timeout returns the report due at that time, if any).
     """
 
     def __init__(self, capture: CaptureReader | str | os.PathLike[str], *,
-                 speed: float = 1.0, info: dict[str, Any] | None = None) -> None:
+                 speed: float = 1.0, info: dict[str, Any] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
         reader = _load(capture, "hid")
         self.header = reader.header
         records = [r for r in reader if r.type is RecordType.HID]
@@ -342,10 +346,10 @@ class HidReplayDevice:
     # -- SimulatedHidDevice -------------------------------------------------------------
 
     def read_report(self, timeout_s: float | None, gone: threading.Event) -> bytes | None:
-        end = None if timeout_s is None else time.monotonic() + timeout_s
+        end = None if timeout_s is None else self._clock() + timeout_s
         with self._cond:
             while True:
-                now = time.monotonic()
+                now = self._clock()
                 self.schedule.start(now)
                 report = self.schedule.pop_due(now)
                 if report is not None:
@@ -378,7 +382,7 @@ class HidReplayDevice:
 
     def _host_op(self, kind: HidKind, payload: bytes) -> int | None:
         with self._cond:
-            now = time.monotonic()
+            now = self._clock()
             self.schedule.start(now)
             if self._next_host >= len(self._host_ops):
                 self.stats.host_extra += 1

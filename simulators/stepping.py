@@ -33,6 +33,9 @@ from mocapd.simulators.slcan import CanBusModel, CanFrame, frame_bits
 #: the most device deadlines one :meth:`SerialStepper.advance` runs (a device that does
 #: not move its deadline on must not hang the caller)
 _MAX_STEPS = 100_000
+#: the shortest wait of a stepped link for a device that is due but silent (as the pty
+#: server's poll timeout floor)
+_MIN_WAIT_S = 5e-4
 
 
 class StepClock:
@@ -209,7 +212,10 @@ class SteppedSerialLink:
             if self._buffer or now >= end:
                 break
             wake = self.stepper.next_event(now)
-            self.clock.sleep((end if wake is None else min(end, max(wake, now))) - now)
+            # A device whose deadline is due but that sends nothing yet (its UART is
+            # busy) moves on by the pty server's floor, so that nothing spins.
+            wake = end if wake is None else min(end, max(wake, now + _MIN_WAIT_S))
+            self.clock.sleep(wake - now)
         out = bytes(self._buffer[:size])
         del self._buffer[:size]
         if out:

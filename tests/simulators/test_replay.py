@@ -1,4 +1,10 @@
-"""Replay: a recorded session served back gives the host the same bytes at the same pace."""
+"""Replay: a recorded session served back gives the host the same bytes at the same pace.
+
+The pace is measured with the replays stepped in-process on a virtual clock
+(``simulators.stepping``), where it is exact whatever the machine's load; over the real
+transports (pty, SLCAN on a pty, the ``hid`` double) the tests check the bytes, and
+that nothing comes before its recorded time.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +15,7 @@ import time
 
 import can
 import pytest
+from support import wait_until
 from support.tiny_device import TinyDevice
 
 from mocapd.drivers.capture.can_log import CanCaptureWriter
@@ -35,7 +42,8 @@ from mocapd.simulators.replay import (
     replay_to_bus,
     slcan_replay,
 )
-from mocapd.simulators.slcan import SlcanAdapter
+from mocapd.simulators.slcan import CanFrame, SlcanAdapter
+from mocapd.simulators.stepping import CanBusStepper, SerialStepper, StepClock, SteppedSerialLink
 
 H2D, D2H = Direction.HOST_TO_DEVICE, Direction.DEVICE_TO_HOST
 STREAM_BYTES = 16 * 240  # ~0.33 s at 115200 baud
@@ -59,16 +67,28 @@ def host_session(path: str) -> tuple[bytes, float]:
         link.close()
 
 
-def _session(link) -> tuple[bytes, float]:
+def _session(link, now=time.monotonic) -> tuple[bytes, float]:
     link.write(b"?")
     got = read_n(link, 3)
     link.write(b"ab")
     got += read_n(link, 2)
-    t0 = time.monotonic()
+    t0 = now()
     link.write(b"S")
     got += read_n(link, STREAM_BYTES)
-    took = time.monotonic() - t0
+    took = now() - t0
     link.write(b"s")
+    return got, took
+
+
+def stepped_session(device) -> tuple[bytes, float]:
+    """The host session against ``device`` stepped in-process on a virtual clock; the
+    device then runs on until it has nothing left to send (the stream's tail)."""
+    clock = StepClock()
+    clock.go_virtual()
+    link = SteppedSerialLink(SerialStepper(device, clock.now()), clock)
+    got, took = _session(link, clock.now)
+    while link.read(4096, 1.0):
+        pass
     return got, took
 
 
@@ -95,14 +115,23 @@ def test_replay_serves_the_recorded_bytes_at_the_recorded_pace(capture):
     path, recorded, _ = capture
     device = SerialReplayDevice(path)
     assert device.baudrate == 115200 and device.device_bytes == len(recorded)
-    with PtySerialServer(device) as srv:
-        got, took = host_session(srv.path)
-        time.sleep(0.02)
+    got, took = stepped_session(device)
     assert got == recorded
     assert device.finished
     assert device.stats.host_mismatches == 0 and device.stats.host_items_matched == 4
-    expected = recorded_stream_time(path)
-    assert took == pytest.approx(expected, rel=0.05, abs=0.02)
+    assert took == pytest.approx(recorded_stream_time(path), rel=0.01, abs=0.002)
+
+
+def test_replay_over_a_pty_serves_the_recorded_bytes_never_early(capture, wait_until):
+    path, recorded, _ = capture
+    device = SerialReplayDevice(path)
+    with PtySerialServer(device) as srv:
+        got, took = host_session(srv.path)
+        assert wait_until(lambda: device.finished)  # the tail after the stop command
+    assert got == recorded
+    assert device.stats.host_mismatches == 0
+    # a loaded machine may serve late, never before the recorded time
+    assert took >= recorded_stream_time(path) * 0.95 - 0.005
 
 
 def test_replay_faster(capture):
@@ -110,31 +139,24 @@ def test_replay_faster(capture):
     expected = recorded_stream_time(path)
     device = SerialReplayDevice(path, speed=2.0)
     assert device.baudrate == 230400
-    with PtySerialServer(device) as srv:
-        got, took = host_session(srv.path)
+    got, took = stepped_session(device)
     assert got == recorded
-    assert took == pytest.approx(expected / 2, rel=0.05, abs=0.02)
-    device = SerialReplayDevice(path, speed=math.inf)
-    with PtySerialServer(device) as srv:
-        got, took = host_session(srv.path)
+    assert took == pytest.approx(expected / 2, rel=0.01, abs=0.002)
+    got, took = stepped_session(SerialReplayDevice(path, speed=math.inf))
     assert got == recorded
     assert took < expected / 4
 
 
 def test_replies_wait_for_the_host_command(capture):
     path, recorded, _ = capture
-    device = SerialReplayDevice(path)
-    with PtySerialServer(device) as srv:
-        link = SerialLink(srv.path, 115200)
-        try:
-            # Nothing comes before the host asks, however long it waits.
-            assert link.read(16, 0.2) == b""
-            time.sleep(0.1)
-            link.write(b"?")
-            assert read_n(link, 3) == recorded[:3]
-            assert link.read(16, 0.1) == b""
-        finally:
-            link.close()
+    clock = StepClock()
+    clock.go_virtual()
+    link = SteppedSerialLink(SerialStepper(SerialReplayDevice(path), clock.now()), clock)
+    # Nothing comes before the host asks, however long it waits.
+    assert link.read(16, 10.0) == b""
+    link.write(b"?")
+    assert read_n(link, 3) == recorded[:3]
+    assert link.read(16, 0.1) == b""
 
 
 def test_host_divergence_is_counted(capture, caplog):
@@ -178,6 +200,30 @@ def make_hid_capture(path) -> list[bytes]:
     return reports
 
 
+def test_hid_replay_serves_the_reports_at_their_recorded_times(tmp_path):
+    path = tmp_path / "hydra.mcr"
+    reports = make_hid_capture(path)
+    clock = StepClock()
+    clock.go_virtual()
+    device = HidReplayDevice(path, clock=clock.now)
+    gone = threading.Event()
+    clock.advance(1.0)
+    assert device.read_report(0.0, gone) is None  # nothing before the host's commands
+    assert device.get_feature(0, 91) == bytes([0, 42] + [0] * 89)
+    t0 = clock.now()
+    device.set_feature(bytes([0, 7]))
+    got, times = [], []
+    while len(got) < len(reports) and clock.now() - t0 < 2.0:
+        clock.advance(0.0005)
+        while (report := device.read_report(0.0, gone)) is not None:
+            got.append(report)
+            times.append(clock.now() - t0)
+    assert got == reports
+    assert times[0] == pytest.approx(0.050, abs=0.001)
+    assert times[-1] - times[0] == pytest.approx(19 * 0.004, abs=0.001)
+    assert device.finished and device.stats.host_mismatches == 0
+
+
 def test_hid_replay_through_the_hidapi_double(tmp_path):
     path = tmp_path / "hydra.mcr"
     reports = make_hid_capture(path)
@@ -191,7 +237,7 @@ def test_hid_replay_through_the_hidapi_double(tmp_path):
         t0 = time.monotonic()
         link.send_feature_report(bytes([0, 7]))
         got, times = [], []
-        while len(got) < len(reports) and time.monotonic() - t0 < 2.0:
+        while len(got) < len(reports) and time.monotonic() - t0 < 60.0:
             r = link.read(64, 200)
             if r:
                 got.append(r)
@@ -199,8 +245,7 @@ def test_hid_replay_through_the_hidapi_double(tmp_path):
     finally:
         link.close()
     assert got == reports
-    assert times[0] == pytest.approx(0.050, abs=0.015)
-    assert times[-1] - times[0] == pytest.approx(19 * 0.004, abs=0.015)
+    assert times[0] >= 0.050 - 0.002  # late on a loaded machine, never early
     assert device.finished and device.stats.host_mismatches == 0
 
 
@@ -217,11 +262,34 @@ def make_can_capture(path) -> list[can.Message]:
     return frames
 
 
-def test_can_replay_through_the_slcan_adapter(tmp_path):
+def test_can_replay_puts_the_frames_on_the_bus_at_their_recorded_times(tmp_path):
     path = tmp_path / "xsens.log"
     frames = make_can_capture(path)
     bus = CanReplayBus(path)
     assert bus.bitrate == 1_000_000
+    clock = StepClock()
+    clock.go_virtual()
+    stepper = CanBusStepper(bus)
+    clock.advance(1.0)
+    assert stepper.advance(clock.now()) == []  # the replay waits for the host's frame
+    t0 = clock.now()
+    stepper.send(CanFrame(0x7E0, b"\x01"), t0)
+    got, times = [], []
+    while len(got) < len(frames) and clock.now() - t0 < 2.0:
+        for end, frame in stepper.advance(clock.advance(0.0005)):
+            got.append(frame)
+            times.append(end - t0)
+    assert [(f.arbitration_id, f.data) for f in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in frames]
+    assert times[0] == pytest.approx(0.020, abs=0.001)
+    assert times[-1] - times[0] == pytest.approx(29 * 0.005, abs=0.001)
+    assert bus.finished and bus.stats.host_mismatches == 0
+
+
+def test_can_replay_through_the_slcan_adapter(tmp_path):
+    path = tmp_path / "xsens.log"
+    frames = make_can_capture(path)
+    bus = CanReplayBus(path)
     with SlcanAdapter(bus) as adapter:
         link = CanLink("slcan", adapter.path, 1_000_000, sleep_after_open=0)
         try:
@@ -229,7 +297,7 @@ def test_can_replay_through_the_slcan_adapter(tmp_path):
             t0 = time.monotonic()
             link.send(can.Message(arbitration_id=0x7E0, data=b"\x01", is_extended_id=False))
             got, times = [], []
-            while len(got) < len(frames) and time.monotonic() - t0 < 2.0:
+            while len(got) < len(frames) and time.monotonic() - t0 < 60.0:
                 msg = link.recv(0.2)
                 if msg is not None:
                     got.append(msg)
@@ -238,8 +306,7 @@ def test_can_replay_through_the_slcan_adapter(tmp_path):
             link.close()
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
         (m.arbitration_id, bytes(m.data)) for m in frames]
-    assert times[0] == pytest.approx(0.020, abs=0.015)
-    assert times[-1] - times[0] == pytest.approx(29 * 0.005, abs=0.02)
+    assert times[0] >= 0.020 - 0.002  # late on a loaded machine, never early
     assert bus.finished and bus.stats.host_mismatches == 0
 
 
@@ -260,7 +327,8 @@ def test_replay_to_a_virtual_bus(tmp_path):
         tx.shutdown()
     assert sent == len(frames)
     assert [bytes(m.data) for m in got] == [bytes(m.data) for m in frames]
-    assert took == pytest.approx((0.021 + 29 * 0.005) / 4, abs=0.02)
+    # paced at 4x the recorded pace: a loaded machine may be slower, never faster
+    assert took >= (0.021 + 29 * 0.005) / 4 - 0.002
 
 
 # -- the real Flock driver against a replay of its own recorded session -----------------
@@ -303,12 +371,9 @@ def run_flock(path: str, baudrate: int, seconds: float | None, link_wrapper=None
     try:
         assert device.wait_for_state(DeviceState.STREAMING, 5.0), device.stats()
         if seconds is not None:
-            time.sleep(seconds)
+            time.sleep(seconds)  # the length of the live session recorded
         else:
-            end = time.monotonic() + 5.0
-            while not until() and time.monotonic() < end:
-                time.sleep(0.02)
-            time.sleep(0.05)
+            assert wait_until(until, 60.0), device.stats()
     finally:
         assert device.stop(3.0)
     out = []
@@ -337,8 +402,8 @@ def test_flock_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
     with PtySerialServer(replay) as srv:
         replayed, device = run_flock(srv.path, 115200, None,
                                      until=lambda: replay.remaining_bytes == 0)
-        time.sleep(0.05)  # the driver's shutdown commands reach the replay
-    assert replay.finished, replay.stats
+        # the driver's shutdown commands reach the replay
+        assert wait_until(lambda: replay.finished, 30.0), replay.stats
     assert replay.stats.host_mismatches == 0
     assert device.stats().faults == live.stats().faults
     assert len(replayed) == len(recorded)
@@ -348,9 +413,10 @@ def test_flock_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
         np.testing.assert_array_equal(a.valid, b.valid)
     # The frames moved (a still source would make the comparison weak) and kept pace.
     assert np.ptp(np.stack([f.position for f in recorded]), axis=0).max() > 0.01
+    # the replay's pace on the wall clock: late on a loaded machine, never early
     dt_rec = (recorded[-1].received_ns - recorded[0].received_ns) / (len(recorded) - 1)
     dt_rep = (replayed[-1].received_ns - replayed[0].received_ns) / (len(replayed) - 1)
-    assert dt_rep == pytest.approx(dt_rec, rel=0.05)
+    assert dt_rep >= 0.95 * dt_rec
 
 
 def test_hydra_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path):
@@ -378,10 +444,8 @@ def test_hydra_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
                         frames.put, watchdog_s=5.0, backoff=(0.2,), link_wrapper=link_wrapper)
         device.start()
         try:
-            assert device.wait_for_state(DeviceState.STREAMING, 5.0), device.stats()
-            end = time.monotonic() + 5.0
-            while not until() and time.monotonic() < end:
-                time.sleep(0.02)
+            assert device.wait_for_state(DeviceState.STREAMING, 60.0), device.stats()
+            assert wait_until(until, 60.0), device.stats()
         finally:
             assert device.stop(3.0)
         out = []
@@ -437,11 +501,8 @@ def test_xsens_driver_decodes_exactly_the_recorded_frames_from_a_can_replay(tmp_
                         frames.put, watchdog_s=5.0, backoff=(0.2,), link_wrapper=link_wrapper)
         device.start()
         try:
-            assert device.wait_for_state(DeviceState.STREAMING, 5.0), device.stats()
-            end = time.monotonic() + 5.0
-            while not until() and time.monotonic() < end:
-                time.sleep(0.02)
-            time.sleep(0.05)
+            assert device.wait_for_state(DeviceState.STREAMING, 60.0), device.stats()
+            assert wait_until(until, 60.0), device.stats()
         finally:
             assert device.stop(3.0)
         out = []
@@ -461,8 +522,7 @@ def test_xsens_driver_decodes_exactly_the_recorded_frames_from_a_can_replay(tmp_
     assert len(recorded) > 15
     adapter = slcan_replay(path)
     bus = adapter.bus
-    with adapter:
-        time.sleep(0.2)  # the replay waits for the host to open the channel
+    with adapter:  # the replay waits for the host to open the channel
         replayed, device = run(adapter.path, lambda: bus.remaining_frames == 0)
     assert bus.stats.host_mismatches == 0, bus.stats
     # A capture starts wherever the bus was when the link opened, usually in the middle
@@ -477,19 +537,20 @@ def test_xsens_driver_decodes_exactly_the_recorded_frames_from_a_can_replay(tmp_
         np.testing.assert_array_equal(a.extras["sample_time_us"], b.extras["sample_time_us"])
 
 
-def test_capture_recorded_on_the_simulator_side_replays_the_same(tmp_path):
+def test_capture_recorded_on_the_simulator_side_replays_the_same(tmp_path, wait_until):
     path = tmp_path / "tap.mcr"
     header = CaptureHeader.new("tiny", "serial", {"baudrate": 115200})
     with CaptureWriter(path, header) as writer, \
             PtySerialServer(TinyDevice(rate_hz=1000.0), tap=writer.tap) as srv:
         live, live_took = host_session(srv.path)
-        time.sleep(0.05)  # the record in flight when streaming stopped
+        # the record in flight when streaming stopped
+        device = srv.device
+        assert wait_until(lambda: not device.streaming and srv.bytes_to_host
+                          == 5 + TinyDevice.record_size * device.counter)
     device = SerialReplayDevice(path)
-    with PtySerialServer(device) as srv:
-        got, took = host_session(srv.path)
-        time.sleep(0.05)
-        # The tap saw every byte on the wire, including the tail after the stop
-        # command that the host never read; the replay serves that too.
-        assert device.finished and device.remaining_bytes == 0
+    got, took = stepped_session(device)
+    # The tap saw every byte on the wire, including the tail after the stop command that
+    # the host never read; the replay serves that too, at the pace it was tapped.
+    assert device.finished and device.remaining_bytes == 0
     assert got == live
     assert took == pytest.approx(live_took, rel=0.05, abs=0.02)
