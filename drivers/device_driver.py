@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 
 from mocapd.drivers.decoder import Decoder
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.settings import DriverSettings
 from mocapd.drivers.transports.protocols import Link
 from mocapd.faults import FaultCounter
 
@@ -40,6 +41,12 @@ class DeviceDriver(ABC):
     transport_kind: ClassVar[str]
     #: whether frames carry positions (False for orientation-only sensors).
     has_position: ClassVar[bool] = True
+    #: the model's settings, declared once (``mocapd.drivers.settings``): the config's
+    #: validation and the CLI options come from it. None: the model has no settings or
+    #: (a plugin) writes ``add_arguments`` / ``settings_from_args`` itself.
+    settings_type: ClassVar[type[DriverSettings] | None] = None
+    #: the title of the model's CLI option group (default: the model name).
+    settings_title: ClassVar[str] = ""
 
     def __init__(self, name: str, settings: Mapping[str, Any]) -> None:
         self.name = name
@@ -73,13 +80,24 @@ class DeviceDriver(ABC):
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        """Add this model's settings as CLI options (``--birds 12 --ert``...)."""
-        return None
+        """Add this model's settings as CLI options (``--birds 12 --ert``...): one per
+        field of ``settings_type``."""
+        if cls.settings_type is not None:
+            cls.settings_type.add_arguments(parser, cls.settings_title or cls.model)
 
     @classmethod
     def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
         """The settings mapping (as in the config file) from parsed CLI options."""
-        return {}
+        if cls.settings_type is None:
+            return {}
+        return cls.settings_type.settings_from_args(args)
+
+    @classmethod
+    def check_settings(cls, settings: Mapping[str, Any]) -> None:
+        """Raise ``SettingError`` (naming the key) if ``settings`` cannot work; what the
+        config loader calls before anything opens."""
+        if cls.settings_type is not None:
+            cls.settings_type.from_mapping(settings)
 
     @classmethod
     def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> Decoder:

@@ -1,16 +1,17 @@
-"""What the FASTRAK and LIBERTY drivers share: serial waits, settings checks, the reset
-sequence's send-and-listen steps, and the stream decoders' resynchronisation.
+"""What the Polhemus drivers (FASTRAK, LIBERTY / PATRIOT / LATUS) share: serial waits,
+the settings both declare (``PolhemusSettings``), the reset sequence's send-and-listen
+steps, streaming reads, and the stream decoders' resynchronisation.
 
-The two trackers speak different command sets (protocols.md 2 and 3); only the parts
-whose logic is the same for both live here.
+The trackers speak different command sets (docs/devices/fastrak.md,
+docs/devices/liberty.md); only the parts whose logic is the same live here.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
@@ -23,12 +24,13 @@ from mocapd.drivers.polhemus_items import (
     StationFrameAssembler,
     parse_item_list,
 )
+from mocapd.drivers.settings import DriverSettings, setting
 from mocapd.drivers.transports.protocols import ByteLink
 from mocapd.faults import FaultCounter
 
 CTRL_Y = b"\x19"
 #: Serial link keys that may sit beside the driver's settings (a capture header's
-#: settings, a config table): ignored here, they belong to the link.
+#: settings): ignored by the settings, they belong to the link.
 LINK_KEYS = frozenset({"port", "baudrate", "bytesize", "parity", "stopbits", "xonxoff",
                        "rtscts", "exclusive", "write_timeout"})
 _READ_CHUNK = 4096
@@ -88,74 +90,65 @@ def read_reply(link: ByteLink, *, timeout: float, terminator: bytes | None = Non
 
 # -- settings ----------------------------------------------------------------------------
 
-def check_numbers(text: str, count: int, what: str) -> None:
-    """Raise ValueError unless ``text`` is ``count`` comma-separated numbers."""
-    parts = text.split(",")
-    try:
-        [float(p) for p in parts]
-    except ValueError as exc:
-        raise ValueError(f"{what} {text!r}: expected {count} comma-separated numbers") from exc
-    if len(parts) != count:
-        raise ValueError(f"{what} {text!r}: expected {count} comma-separated numbers")
+def number_list(count: int) -> Callable[[Any], str]:
+    """A converter: ``""`` or ``count`` numbers (text ``"1,0,0"`` or an array) -> text."""
+    def convert(value: Any) -> str:
+        if isinstance(value, list | tuple):
+            value = ",".join(str(v) for v in value)
+        if not isinstance(value, str):
+            raise ValueError(f"expected {count} comma-separated numbers, not {value!r}")
+        text = value.replace(" ", "")
+        if not text:
+            return ""
+        parts = text.split(",")
+        try:
+            [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"expected {count} comma-separated numbers; got {value!r}") from None
+        if len(parts) != count:
+            raise ValueError(f"expected {count} comma-separated numbers; got {value!r}")
+        return text
+    return convert
 
 
-def known_settings(model: str, fields: Iterable[str],
-                   settings: Mapping[str, Any]) -> dict[str, Any]:
-    """The driver's own keys of ``settings``; ``ValueError`` naming any key that is
-    neither the driver's (``fields``) nor a serial link's (``LINK_KEYS``)."""
-    known = set(fields)
-    unknown = sorted(set(settings) - known - LINK_KEYS)
-    if unknown:
-        raise ValueError(f"unknown {model} settings: {', '.join(unknown)}")
-    return {k: v for k, v in settings.items() if k in known}
+def item_list(table: dict[int, Item]) -> Callable[[Any], tuple[int, ...]]:
+    """A converter: an output list (``"2,11,0"`` or ``[2, 11, 0]``) checked against
+    ``table``."""
+    def convert(value: Any) -> tuple[int, ...]:
+        if not isinstance(value, str | list | tuple):
+            raise ValueError(f"expected an output list such as 2,11,0; got {value!r}")
+        return parse_item_list(value, table)
+    return convert
 
 
-def check_units(units: str) -> str:
-    """``"in"`` or ``"cm"``, else ``ValueError``."""
-    if units not in ("in", "cm"):
-        raise ValueError(f"units must be 'in' or 'cm', not {units!r}")
-    return units
+@dataclass(frozen=True)
+class PolhemusSettings(DriverSettings):
+    """The settings FASTRAK and LIBERTY share (config keys; CLI options use dashes).
 
+    A subclass declares ``stations`` and ``items`` (their ranges and tables differ) and
+    may redeclare a shared field to change its default or help.
+    """
 
-def vector_setting(s: Mapping[str, Any], key: str, default: str, count: int) -> str:
-    """Setting ``key`` as text: empty, or ``count`` comma-separated numbers."""
-    text = str(s.get(key, default))
-    if text:
-        check_numbers(text, count, key)
-    return text
+    ignored_keys: ClassVar[frozenset[str]] = LINK_KEYS
 
-
-def nonnegative_numbers(s: Mapping[str, Any], defaults: Any,
-                        keys: Iterable[str]) -> dict[str, float]:
-    """``keys`` of ``s`` (else ``defaults``' attribute) as floats >= 0; ``max_range``, when
-    among them, must be positive."""
-    numbers = {}
-    for key in keys:
-        value = float(s.get(key, getattr(defaults, key)))
-        if value < 0:
-            raise ValueError(f"{key} must be >= 0, not {value}")
-        numbers[key] = value
-    if numbers.get("max_range", 1.0) <= 0:
-        raise ValueError("max_range must be positive")
-    return numbers
-
-
-def add_reset_timing_arguments(group: argparse._ArgumentGroup, defaults: Any) -> None:
-    """``--char-gap`` and ``--reset-wait`` (settings ``char_gap``, ``reset_wait``)."""
-    group.add_argument("--char-gap", type=float, default=defaults.char_gap,
-                       help=f"seconds between reset characters (default {defaults.char_gap:g})")
-    group.add_argument("--reset-wait", type=float, default=defaults.reset_wait,
-                       help=f"seconds to wait after ^Y (default {defaults.reset_wait:g})")
-
-
-def add_plausibility_arguments(group: argparse._ArgumentGroup, defaults: Any) -> None:
-    """``--max-range``, ``--max-speed``, ``--max-turn-rate`` (settings ``max_*``)."""
-    group.add_argument("--max-range", type=float, default=defaults.max_range,
-                       help="reject positions beyond this many metres (default 5)")
-    group.add_argument("--max-speed", type=float, default=defaults.max_speed,
-                       help="reject jumps faster than this many m/s (0 = off)")
-    group.add_argument("--max-turn-rate", type=float, default=defaults.max_turn_rate,
-                       help="reject turns faster than this many rad/s (0 = off)")
+    units: str = setting("in", "device units: inches or centimetres", choices=("in", "cm"))
+    filter: str = setting("0.2,0.2,0.8,0.8", "filter parameters F,FLOW,FHIGH,FACTOR "
+                          "('' = leave as is)", convert=number_list(4))
+    hemisphere: str = setting("", "hemisphere vector x,y,z sent per station ('' = none)",
+                              convert=number_list(3))
+    max_range: float = setting(5.0, "reject positions beyond this distance", minimum=0.0,
+                               exclusive_minimum=True, unit="m")
+    max_speed: float = setting(0.0, "reject jumps faster than this (0 = off)", minimum=0.0,
+                               unit="m/s")
+    max_turn_rate: float = setting(0.0, "reject turns faster than this (0 = off)",
+                                   minimum=0.0, unit="rad/s")
+    accept_status_errors: bool = setting(False, "keep readings whose record reports an error")
+    char_gap: float = setting(2.0, "time between reset characters", minimum=0.0, unit="s")
+    reset_wait: float = setting(10.0, "time to wait after ^Y", minimum=0.0, unit="s")
+    silence: float = setting(2.0, "quiet line time that ends the reset", minimum=0.0, unit="s")
+    command_gap: float = setting(0.05, "time after each set-up command", minimum=0.0,
+                                 unit="s")
+    filter_gap: float = setting(1.0, "time after each filter command", minimum=0.0, unit="s")
 
 
 # -- the driver --------------------------------------------------------------------------
@@ -163,13 +156,13 @@ def add_plausibility_arguments(group: argparse._ArgumentGroup, defaults: Any) ->
 class PolhemusDriver(DeviceDriver):
     """Steps both Polhemus handshakes take, and streaming reads.
 
-    A subclass sets ``config`` (with ``char_gap``, ``reset_wait``, ``silence``,
-    ``command_gap``, ``filter_gap``, ``filter``, ``stations``), ``attempt`` and
-    ``_decoder``, names the commands that start and stop the stream
+    A subclass sets ``settings_type`` (a ``PolhemusSettings``; the validated settings
+    are ``config``), names the commands that start and stop the stream
     (``stream_commands``, each written on its own; ``stop_command``) and defines
     ``reset_characters(attempt)`` and ``new_decoder()``.
     """
 
+    settings_type: ClassVar[type[PolhemusSettings]]
     stream_commands: ClassVar[tuple[bytes, ...]]
     stop_command: ClassVar[bytes]
 
@@ -179,8 +172,13 @@ class PolhemusDriver(DeviceDriver):
     read_chunk: ClassVar[int] = _READ_CHUNK
 
     config: Any
-    attempt: int
-    _decoder: Any
+
+    def __init__(self, name: str, settings: Mapping[str, Any]) -> None:
+        super().__init__(name, settings)
+        self.config = self.settings_type.from_mapping(settings)
+        #: the reset attempt (counts up while handshakes fail, back to 0 after one works)
+        self.attempt = 0
+        self._decoder: Any = None
 
     def reset_characters(self, attempt: int) -> list[bytes]:
         """The characters attempt ``attempt`` sends, in order."""
@@ -276,7 +274,9 @@ class PolhemusStreamDecoder:
                      norm_tolerance: float, max_range_m: float, max_speed_m_s: float,
                      max_turn_rate_rad_s: float, min_dt_s: float) -> None:
         """Set the attributes both decoders have; ``table`` is the tracker's item table."""
-        self.units = check_units(units)
+        if units not in ("in", "cm"):
+            raise ValueError(f"units must be 'in' or 'cm', not {units!r}")
+        self.units = units
         self.device = device
         self.items = parse_item_list(items, table)
         self.scale = INCH_M if units == "in" else CM_M

@@ -18,7 +18,6 @@ succeeds):
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -28,91 +27,74 @@ from mocapd.drivers.fastrak.codec import DEFAULT_ITEMS, MAX_STATIONS, FastrakDec
 from mocapd.drivers.polhemus_common import (
     CTRL_Y,
     PolhemusDriver,
-    add_plausibility_arguments,
-    add_reset_timing_arguments,
-    check_units,
+    PolhemusSettings,
     drain_for,
-    known_settings,
-    nonnegative_numbers,
+    item_list,
+    number_list,
     read_reply,
-    vector_setting,
 )
-from mocapd.drivers.polhemus_items import FASTRAK_ITEMS, parse_item_list
+from mocapd.drivers.polhemus_items import FASTRAK_ITEMS
+from mocapd.drivers.settings import setting
 from mocapd.drivers.transports.protocols import ByteLink
 
 STATUS_LENGTHS = (54, 55)  # 55 per the manual; VRPN accepts 54 (an IS-900 quirk)
 DEFAULT_RESET_STEPS = {"cr": 2, "ctrl_y": 3, "t": 5, "Y": 6}
 
 
-def parse_reset_steps(text: str | Mapping[str, int]) -> dict[str, int]:
-    """``"cr:2,ctrl_y:3,t:5,Y:6"`` -> attempt from which each reset step is sent (0 never)."""
-    if isinstance(text, Mapping):
-        pairs = dict(text)
-    else:
+def parse_reset_steps(value: str | Mapping[str, int] | tuple[tuple[str, int], ...]
+                      ) -> tuple[tuple[str, int], ...]:
+    """``"cr:2,ctrl_y:3,t:5,Y:6"`` (or a table, or pairs) -> the attempt from which each
+    reset step is sent (0 never), every step present."""
+    if isinstance(value, Mapping | tuple | list):
+        pairs = dict(value)
+    elif isinstance(value, str):
         pairs = {}
-        for part in filter(None, (p.strip() for p in text.split(","))):
-            key, sep, value = part.partition(":")
+        for part in filter(None, (p.strip() for p in value.split(","))):
+            key, sep, number = part.partition(":")
             if not sep:
                 raise ValueError(f"reset step {part!r}: expected name:attempt")
-            pairs[key.strip()] = value
+            pairs[key.strip()] = number
+    else:
+        raise ValueError(f"expected steps such as cr:2,ctrl_y:3; got {value!r}")
     steps = dict(DEFAULT_RESET_STEPS)
-    for key, value in pairs.items():
+    for key, number in pairs.items():
         if key not in DEFAULT_RESET_STEPS:
             known = ", ".join(DEFAULT_RESET_STEPS)
             raise ValueError(f"unknown reset step {key!r} (known: {known})")
         try:
-            steps[key] = int(value)
+            steps[key] = int(number)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"reset step {key}: attempt must be an integer") from exc
         if steps[key] < 0:
             raise ValueError(f"reset step {key}: attempt must be >= 0")
-    return steps
+    return tuple(steps.items())
 
 
-@dataclass(frozen=True, slots=True)
-class FastrakSettings:
-    """Validated FASTRAK settings (config keys; CLI options use dashes)."""
+@dataclass(frozen=True)
+class FastrakSettings(PolhemusSettings):
+    """The FASTRAK's settings (config keys; CLI options use dashes)."""
 
-    stations: int = MAX_STATIONS
-    format: str = "binary"
-    units: str = "in"
-    items: tuple[int, ...] = DEFAULT_ITEMS
-    filter: str = "0.2,0.2,0.8,0.8"
-    hemisphere: str = ""
-    max_range: float = 5.0
-    max_speed: float = 0.0
-    max_turn_rate: float = 0.0
-    accept_status_errors: bool = False
-    reset_steps: tuple[tuple[str, int], ...] = tuple(DEFAULT_RESET_STEPS.items())
-    char_gap: float = 2.0
-    reset_wait: float = 10.0
-    silence: float = 2.0
-    status_wait: float = 1.0
-    command_gap: float = 0.05
-    filter_gap: float = 1.0
+    driver_model: ClassVar[str] = "fastrak"
 
-    @classmethod
-    def from_mapping(cls, settings: Mapping[str, Any]) -> FastrakSettings:
-        s = known_settings("fastrak", cls.__dataclass_fields__, settings)
-        defaults = cls()
-        stations = int(s.get("stations", MAX_STATIONS))
-        if not 1 <= stations <= MAX_STATIONS:
-            raise ValueError(f"stations must be 1..{MAX_STATIONS}, not {stations}")
-        fmt = str(s.get("format", "binary"))
-        if fmt not in ("binary", "ascii"):
-            raise ValueError(f"format must be 'binary' or 'ascii', not {fmt!r}")
-        units = check_units(str(s.get("units", "in")))
-        items = parse_item_list(s.get("items", DEFAULT_ITEMS), FASTRAK_ITEMS)
-        hemisphere = vector_setting(s, "hemisphere", "", 3)
-        filt = vector_setting(s, "filter", defaults.filter, 4)
-        steps = parse_reset_steps(s.get("reset_steps", DEFAULT_RESET_STEPS))
-        times = nonnegative_numbers(s, defaults, (
-            "char_gap", "reset_wait", "silence", "status_wait", "command_gap", "filter_gap",
-            "max_range", "max_speed", "max_turn_rate"))
-        return cls(stations=stations, format=fmt, units=units, items=items, filter=filt,
-                   hemisphere=hemisphere,
-                   accept_status_errors=bool(s.get("accept_status_errors", False)),
-                   reset_steps=tuple(steps.items()), **times)
+    stations: int = setting(MAX_STATIONS, "active receivers", minimum=1,
+                            maximum=MAX_STATIONS)
+    format: str = setting("binary", "record format: binary floats (f) or ASCII (F)",
+                          choices=("binary", "ascii"))
+    units: str = setting("in", "device units: inches (U) or centimetres (u)",
+                         choices=("in", "cm"))
+    items: tuple[int, ...] = setting(DEFAULT_ITEMS, "output list per station (position, "
+                                     "quaternion, space)", convert=item_list(FASTRAK_ITEMS))
+    filter: str = setting("0.2,0.2,0.8,0.8", "x/v filter parameters F,FLOW,FHIGH,FACTOR "
+                          "('' = leave as is)", convert=number_list(4))
+    hemisphere: str = setting("", "hemisphere vector x,y,z sent with H per station "
+                              "('' = none)", convert=number_list(3))
+    accept_status_errors: bool = setting(False, "keep readings whose status character "
+                                         "reports a BIT error")
+    reset_steps: tuple[tuple[str, int], ...] = setting(
+        tuple(DEFAULT_RESET_STEPS.items()),
+        "attempt from which each reset step is sent (0 = never)", convert=parse_reset_steps)
+    status_wait: float = setting(1.0, "longest wait for a status record", minimum=0.0,
+                                 unit="s")
 
 
 class FastrakDriver(PolhemusDriver):
@@ -124,12 +106,13 @@ class FastrakDriver(PolhemusDriver):
     stream_commands: ClassVar[tuple[bytes, ...]] = (b"C",)
     stop_command: ClassVar[bytes] = b"c"
 
+    settings_type: ClassVar[type[FastrakSettings]] = FastrakSettings
+    settings_title: ClassVar[str] = "Polhemus FASTRAK"
+    config: FastrakSettings
+
     def __init__(self, name: str, settings: Mapping[str, Any]) -> None:
         super().__init__(name, settings)
-        self.config = FastrakSettings.from_mapping(settings)
-        self.attempt = 0
         self.status: bytes = b""
-        self._decoder: FastrakDecoder | None = None
 
     # -- handshake --------------------------------------------------------------------
 
@@ -190,41 +173,3 @@ class FastrakDriver(PolhemusDriver):
                               max_speed_m_s=cfg.max_speed,
                               max_turn_rate_rad_s=cfg.max_turn_rate,
                               accept_status_errors=cfg.accept_status_errors)
-
-    # -- settings ---------------------------------------------------------------------
-
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        d = FastrakSettings()
-        g = parser.add_argument_group("Polhemus FASTRAK")
-        g.add_argument("--stations", type=int, default=d.stations,
-                       help="active receivers 1..4 (default 4)")
-        g.add_argument("--format", choices=("binary", "ascii"), default=d.format,
-                       help="record format: binary floats (f) or ASCII (F)")
-        g.add_argument("--units", choices=("in", "cm"), default=d.units,
-                       help="device units: inches (U) or centimetres (u)")
-        g.add_argument("--items", default=",".join(map(str, d.items)),
-                       help="output list per station (default 2,11,0: position, "
-                            "quaternion, space)")
-        g.add_argument("--filter", default=d.filter,
-                       help="x/v filter parameters F,FLOW,FHIGH,FACTOR ('' = leave as is)")
-        g.add_argument("--hemisphere", default=d.hemisphere,
-                       help="hemisphere vector x,y,z sent with H per station ('' = none)")
-        add_plausibility_arguments(g, d)
-        g.add_argument("--accept-status-errors", action="store_true",
-                       help="keep readings whose status character reports a BIT error")
-        g.add_argument("--reset-steps", default="cr:2,ctrl_y:3,t:5,Y:6",
-                       help="attempt from which each reset step is sent (0 = never)")
-        add_reset_timing_arguments(g, d)
-
-    @classmethod
-    def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
-        return {
-            "stations": args.stations, "format": args.format, "units": args.units,
-            "items": args.items, "filter": args.filter, "hemisphere": args.hemisphere,
-            "max_range": args.max_range, "max_speed": args.max_speed,
-            "max_turn_rate": args.max_turn_rate,
-            "accept_status_errors": args.accept_status_errors,
-            "reset_steps": args.reset_steps, "char_gap": args.char_gap,
-            "reset_wait": args.reset_wait,
-        }

@@ -24,6 +24,7 @@ from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.flock import commands as c
 from mocapd.drivers.flock.codec import QUATERNION_NORM_TOLERANCE, FlockDecoder
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.settings import DriverSettings, setting
 from mocapd.drivers.transports.protocols import ByteLink
 
 log = logging.getLogger(__name__)
@@ -35,33 +36,65 @@ SHORT_WAITS = {"reset_high_s": 0.05, "reset_low_s": 0.05, "point_wait_s": 0.05,
                "autoconfig_wait_s": 0.5, "status_wait_s": 0.05, "command_wait_s": 0.0}
 
 
-@dataclass(frozen=True, slots=True)
-class FlockSettings:
-    """Validated settings; the names are the config keys (CLI options with dashes)."""
+@dataclass(frozen=True)
+class FlockSettings(DriverSettings):
+    """The Flock's settings; the names are the config keys (CLI options with dashes)."""
 
-    birds: int = 1
-    ert: bool = False
-    format: str = "pos-quat"
-    group: bool | None = None  # None: on with several birds or an ERT
-    scale: int | None = None  # None: 144 with an ERT, else 36
-    hemisphere: str = "forward"
-    baudrate: int = 115200
-    buttons: bool = False
-    conjugate: bool = False
-    max_speed: float | None = None
-    rate: float | None = None  # Hz; None keeps the flock's own measurement rate
-    confirm_tail: bool | None = None  # None: hold a record ending a read only stand-alone
-    quaternion_tolerance: float = QUATERNION_NORM_TOLERANCE  # allowed | |q| - 1 |
-    master: bool = True
-    units: int | None = None  # auto-config count; None: birds + ERT
-    rts_reset: bool = True
-    reset_high_s: float = 1.0
-    reset_low_s: float = 2.0
-    point_wait_s: float = 5.0
-    autoconfig_wait_s: float = 10.0
-    command_wait_s: float = 0.05
-    status_wait_s: float = 0.5
-    reply_timeout_s: float = 2.0
+    driver_model: ClassVar[str] = "flock"
+
+    birds: int = setting(1, "receivers", minimum=1, maximum=c.MAX_UNITS)
+    ert: bool = setting(False, "an extended range transmitter at FBB address 1")
+    format: str = setting("pos-quat", "record format", choices=tuple(c.FORMATS))
+    group: bool | None = setting(None, "group mode on one port (default: on with several "
+                                 "birds or an ERT)")
+    scale: int | None = setting(None, "position full scale (default 36, 144 with an ERT)",
+                                choices=c.SCALES_IN, unit="in")
+    hemisphere: str = setting("forward", "hemisphere of the receivers",
+                              choices=tuple(c.HEMISPHERES))
+    baudrate: int = setting(115200, "the flock's line rate (its DIP switches)",
+                            choices=BAUDRATES)
+    buttons: bool = setting(False, "button mode byte on")
+    conjugate: bool = setting(False, "conjugate quaternion records (see "
+                              "docs/devices/flock.md)")
+    max_speed: float | None = setting(None, "reject positions moving faster than this",
+                                      minimum=0.0, exclusive_minimum=True, unit="m/s")
+    rate: float | None = setting(None, "set the measurement rate (param 7; default: the "
+                                 "flock's own)", minimum=20.0, maximum=144.0, unit="Hz")
+    confirm_tail: bool | None = setting(None, "hold a record that ends a read until the "
+                                        "next byte confirms it (default: stand-alone only)")
+    quaternion_tolerance: float = setting(QUATERNION_NORM_TOLERANCE, "allowed | |q| - 1 |",
+                                          minimum=0.0, exclusive_minimum=True, maximum=0.5)
+    master: bool = setting(True, "one port per bird: this port's bird is the master "
+                           "(auto-configures the flock, sends RUN/SLEEP)")
+    units: int | None = setting(None, "units in the auto-configuration (default: birds + "
+                                "ERT)", minimum=1, maximum=c.MAX_UNITS)
+    rts_reset: bool = setting(True, "reset the flock by RTS before the handshake")
+    reset_high_s: float = setting(1.0, "RTS high time of the reset", minimum=0.0, unit="s")
+    reset_low_s: float = setting(2.0, "wait after the RTS reset", minimum=0.0, unit="s")
+    point_wait_s: float = setting(5.0, "longest wait for a point record", minimum=0.0,
+                                  unit="s")
+    autoconfig_wait_s: float = setting(10.0, "wait after the auto-configuration",
+                                       minimum=0.0, unit="s")
+    command_wait_s: float = setting(0.05, "wait after each command", minimum=0.0, unit="s")
+    status_wait_s: float = setting(0.5, "longest wait for a status reply", minimum=0.0,
+                                   unit="s")
+    reply_timeout_s: float = setting(2.0, "longest wait for an EXAMINE reply", minimum=0.0,
+                                     unit="s")
+
+    def checked(self) -> FlockSettings:
+        most = c.MAX_UNITS - int(self.ert)
+        if self.birds > most:
+            raise self.error("birds", f"must be <= {most} with an ERT; got {self.birds}")
+        if self.ert and self.scale not in (None, 144):
+            raise self.error("scale", f"must be 144 with an ERT; got {self.scale}")
+        if not self.ert and self.scale == 144:
+            raise self.error("scale", "must be 36 or 72 without an ERT; got 144")
+        if not (self.group_mode or self.birds == 1):
+            raise self.error("group", "several birds on one port need group mode (one "
+                                      "port per bird: birds = 1)")
+        if not 1 <= self.fbb_units <= c.MAX_UNITS:
+            raise self.error("units", f"must be 1..{c.MAX_UNITS}; got {self.fbb_units}")
+        return self
 
     @property
     def group_mode(self) -> bool:
@@ -79,43 +112,6 @@ class FlockSettings:
     def addresses(self) -> list[int]:
         return c.receiver_addresses(self.birds, self.ert)
 
-    @classmethod
-    def from_mapping(cls, settings: Mapping[str, Any]) -> FlockSettings:
-        """Check types and ranges; raises ``ValueError`` naming the bad key."""
-        values = {str(k).replace("-", "_"): v for k, v in settings.items()}
-        unknown = set(values) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"flock: unknown setting(s) {', '.join(sorted(unknown))}")
-        s = cls(**values)
-        _check(isinstance(s.birds, int) and 1 <= s.birds <= c.MAX_UNITS - int(s.ert),
-               "birds", f"1..{c.MAX_UNITS - int(s.ert)} receivers", s.birds)
-        _check(s.format in c.FORMATS, "format", ", ".join(c.FORMATS), s.format)
-        _check(s.scale is None or s.scale in c.SCALES_IN, "scale", "36, 72 or 144", s.scale)
-        _check(not (s.ert and s.scale not in (None, 144)), "scale",
-               "144 with an ERT", s.scale)
-        _check(not (not s.ert and s.scale == 144), "scale", "36 or 72 without an ERT",
-               s.scale)
-        _check(s.hemisphere in c.HEMISPHERES, "hemisphere", ", ".join(c.HEMISPHERES),
-               s.hemisphere)
-        _check(s.baudrate in BAUDRATES, "baudrate", "a DIP-switch rate", s.baudrate)
-        _check(s.group_mode or s.birds == 1, "group",
-               "group mode for several birds on one port (one port per bird: birds = 1)",
-               s.group)
-        _check(s.max_speed is None or s.max_speed > 0, "max_speed", "> 0 m/s", s.max_speed)
-        _check(s.rate is None or 20.0 <= s.rate <= 144.0, "rate", "20..144 Hz", s.rate)
-        _check(0 < s.quaternion_tolerance < 0.5, "quaternion_tolerance", "0..0.5",
-               s.quaternion_tolerance)
-        _check(1 <= s.fbb_units <= c.MAX_UNITS, "units", f"1..{c.MAX_UNITS}", s.units)
-        for key in ("reset_high_s", "reset_low_s", "point_wait_s", "autoconfig_wait_s",
-                    "command_wait_s", "status_wait_s", "reply_timeout_s"):
-            _check(getattr(s, key) >= 0, key, ">= 0 s", getattr(s, key))
-        return s
-
-
-def _check(ok: bool, key: str, expected: str, value: Any) -> None:
-    if not ok:
-        raise ValueError(f"flock: setting {key} = {value!r}: expected {expected}")
-
 
 class FlockDriver(DeviceDriver):
     """Ascension Flock of Birds on RS-232 (protocols.md section 1, VRPN's sequence in 10)."""
@@ -123,6 +119,9 @@ class FlockDriver(DeviceDriver):
     model: ClassVar[str] = "flock"
     transport_kind: ClassVar[str] = "serial"
     has_position: ClassVar[bool] = True
+
+    settings_type: ClassVar[type[FlockSettings]] = FlockSettings
+    settings_title: ClassVar[str] = "Flock of Birds"
 
     def __init__(self, name: str, settings: Mapping[str, Any], *,
                  sleep: Callable[[float], None] = time.sleep) -> None:
@@ -255,35 +254,15 @@ class FlockDriver(DeviceDriver):
 
     @classmethod
     def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        g = parser.add_argument_group("Flock of Birds")
-        g.add_argument("--birds", type=int, default=1, help="receivers (default 1)")
-        g.add_argument("--ert", action="store_true",
-                       help="an extended range transmitter at FBB address 1")
-        g.add_argument("--format", choices=list(c.FORMATS), default="pos-quat",
-                       help="record format (default pos-quat)")
-        g.add_argument("--group", action=argparse.BooleanOptionalAction, default=None,
-                       help="group mode on one port (default: on with several birds)")
-        g.add_argument("--scale", type=int, choices=c.SCALES_IN, default=None,
-                       help="position full scale in inches (default 36, 144 with --ert)")
-        g.add_argument("--hemisphere", choices=list(c.HEMISPHERES), default="forward")
-        g.add_argument("--baudrate", type=int, choices=BAUDRATES, default=115200)
-        g.add_argument("--buttons", action="store_true", help="button mode byte on")
-        g.add_argument("--conjugate", action="store_true",
-                       help="conjugate quaternion records (see docs/devices/flock.md)")
-        g.add_argument("--max-speed", type=float, default=None, metavar="M/S",
-                       help="reject positions moving faster than this")
-        g.add_argument("--rate", type=float, default=None, metavar="HZ",
-                       help="set the measurement rate (param 7)")
-        g.add_argument("--short-waits", action="store_true",
-                       help="handshake waits of 0.05-0.5 s instead of the manual's "
-                            "seconds (for a simulated flock)")
+        super().add_arguments(parser)
+        # A preset over several settings, not a setting of its own.
+        parser.add_argument("--short-waits", action="store_true",
+                            help="handshake waits of 0.05-0.5 s instead of the manual's "
+                                 "seconds (for a simulated flock)")
 
     @classmethod
     def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
-        keys = ("birds", "ert", "format", "group", "scale", "hemisphere", "baudrate",
-                "buttons", "conjugate", "max_speed", "rate")
-        settings = {k: getattr(args, k) for k in keys
-                    if hasattr(args, k) and getattr(args, k) is not None}
+        settings = super().settings_from_args(args)
         if getattr(args, "short_waits", False):
             settings.update(SHORT_WAITS)
         return settings

@@ -10,8 +10,6 @@ either (their meaning is not published).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 
@@ -183,16 +181,3 @@ class HydraDecoder:
             self._mirror[flip] *= -1.0
             pos[flip] *= -1.0
         return pos, rejected
-
-
-def decoder_from_settings(name: str, settings: Mapping[str, Any],
-                          faults: FaultCounter | None = None) -> HydraDecoder:
-    """A ``HydraDecoder`` from a settings mapping (config keys = CLI options)."""
-    return HydraDecoder(
-        name,
-        frame=str(settings.get("frame", "device")),
-        hemisphere_tracking=bool(settings.get("hemisphere_tracking", True)),
-        max_speed=float(settings.get("max_speed", 20.0)),
-        rate_hz=float(settings.get("rate", 250.0)),
-        faults=faults,
-    )

@@ -11,15 +11,16 @@ that was switched by the driver is put back in gamepad mode.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
-from mocapd.drivers.hydra.codec import FRAMES, REPORT_SIZE, HydraDecoder, decoder_from_settings
+from mocapd.drivers.hydra.codec import FRAMES, REPORT_SIZE, HydraDecoder
+from mocapd.drivers.settings import DriverSettings, setting
 from mocapd.drivers.transports.protocols import ReportLink
 from mocapd.faults import FaultCounter
 
@@ -36,20 +37,6 @@ GAMEPAD_MODE = {6: 0x01, 8: 0x04, 9: 0x00, 89: 0x05}
 #: Read size: a report larger than 52 bytes must show up as such, not be truncated.
 READ_SIZE = 64
 
-DEFAULTS: dict[str, Any] = {
-    "path": None,
-    "vid": VENDOR_ID,
-    "pid": PRODUCT_ID,
-    "frame": "device",
-    "hemisphere_tracking": True,
-    "max_speed": 20.0,
-    "rate": 250.0,
-    "initial_wait": 1.0,
-    "mode_switch_wait": 5.0,
-    "restore_gamepad": True,
-}
-
-
 def mode_command(values: Mapping[int, int]) -> bytes:
     """The 91-byte feature report for a mode (report id 0 first)."""
     out = bytearray(FEATURE_REPORT_LEN)
@@ -62,6 +49,33 @@ def _int_auto(text: str) -> int:
     return int(text, 0)
 
 
+@dataclass(frozen=True)
+class HydraSettings(DriverSettings):
+    """The Hydra's settings (config keys; CLI options use dashes)."""
+
+    driver_model: ClassVar[str] = "hydra"
+
+    path: str | None = setting(None, "HID path of the data interface (interface 0)")
+    vid: int = setting(VENDOR_ID, "USB vendor id", cli_type=_int_auto, minimum=0,
+                       maximum=0xFFFF)
+    pid: int = setting(PRODUCT_ID, "USB product id", cli_type=_int_auto, minimum=0,
+                       maximum=0xFFFF)
+    frame: str = setting("device", "device: as reported; x-flip: y and z negated (VRPN "
+                         "style)", choices=FRAMES)
+    hemisphere_tracking: bool = setting(True, "resolve the field's point symmetry as VRPN "
+                                        "does")
+    max_speed: float = setting(20.0, "reject positions moving faster (0: off)", minimum=0.0,
+                               unit="m/s")
+    rate: float = setting(250.0, "the report rate (plausibility time step)", minimum=0.0,
+                          exclusive_minimum=True, unit="Hz")
+    initial_wait: float = setting(1.0, "listen this long for a report before switching "
+                                  "the mode", minimum=0.0, unit="s")
+    mode_switch_wait: float = setting(5.0, "longest wait for a report after the mode "
+                                      "switch", minimum=0.0, exclusive_minimum=True, unit="s")
+    restore_gamepad: bool = setting(True, "put a base the driver switched back in gamepad "
+                                    "mode on shutdown")
+
+
 class HydraDriver(DeviceDriver):
     """Both Hydra controllers: position (m), orientation, buttons/joystick/trigger extras."""
 
@@ -69,15 +83,16 @@ class HydraDriver(DeviceDriver):
     transport_kind: ClassVar[str] = "hid"
     has_position: ClassVar[bool] = True
 
+    settings_type: ClassVar[type[HydraSettings]] = HydraSettings
+    settings_title: ClassVar[str] = "Razer Hydra"
+
     def __init__(self, name: str, settings: Mapping[str, Any]) -> None:
-        merged = {**DEFAULTS, **{k: v for k, v in settings.items() if v is not None}}
-        super().__init__(name, merged)
-        self.initial_wait = float(merged["initial_wait"])
-        self.mode_switch_wait = float(merged["mode_switch_wait"])
-        if self.initial_wait < 0 or self.mode_switch_wait <= 0:
-            raise ValueError("initial_wait must be >= 0 and mode_switch_wait > 0")
-        self.restore_gamepad = bool(merged["restore_gamepad"])
-        self.decoder = self.decoder_for(name, merged, faults=self.faults)
+        self.config = HydraSettings.from_mapping(settings)
+        super().__init__(name, self.config.as_dict())
+        self.initial_wait = self.config.initial_wait
+        self.mode_switch_wait = self.config.mode_switch_wait
+        self.restore_gamepad = self.config.restore_gamepad
+        self.decoder = self._decoder_of(name, self.config, self.faults)
         #: whether this driver switched the base out of gamepad mode.
         self.switched_mode = False
         self.serial_number: str | None = None
@@ -92,10 +107,11 @@ class HydraDriver(DeviceDriver):
 
     @staticmethod
     def link_settings_from(settings: Mapping[str, Any]) -> dict[str, Any]:
-        merged = {**DEFAULTS, **{k: v for k, v in settings.items() if v is not None}}
-        if merged["path"]:
-            return {"path": merged["path"]}
-        return {"vendor_id": int(merged["vid"]), "product_id": int(merged["pid"])}
+        """The ``HidLink`` settings that driver settings name."""
+        cfg = HydraSettings.from_mapping(settings)
+        if cfg.path:
+            return {"path": cfg.path}
+        return {"vendor_id": cfg.vid, "product_id": cfg.pid}
 
     # -- life cycle -----------------------------------------------------------------------
 
@@ -162,28 +178,12 @@ class HydraDriver(DeviceDriver):
     # -- settings -------------------------------------------------------------------------
 
     @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        g = parser.add_argument_group("Razer Hydra")
-        g.add_argument("--path", default=None,
-                       help="HID path of the data interface (interface 0)")
-        g.add_argument("--vid", type=_int_auto, default=VENDOR_ID, help="USB vendor id")
-        g.add_argument("--pid", type=_int_auto, default=PRODUCT_ID, help="USB product id")
-        g.add_argument("--frame", choices=FRAMES, default="device",
-                       help="device: as reported; x-flip: y and z negated (VRPN style)")
-        g.add_argument("--hemisphere-tracking", action=argparse.BooleanOptionalAction,
-                       default=True, help="resolve the field's point symmetry as VRPN does")
-        g.add_argument("--max-speed", type=float, default=20.0,
-                       help="reject positions moving faster, m/s (0: off)")
-
-    @classmethod
-    def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
-        keys = ("path", "vid", "pid", "frame", "hemisphere_tracking", "max_speed")
-        return {k: getattr(args, k) for k in keys
-                if hasattr(args, k) and getattr(args, k) is not None}
-
-    @classmethod
-    def decoder_for(cls, name: str, settings: Mapping[str, Any],
-                    faults: FaultCounter | None = None) -> HydraDecoder:
+    def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> HydraDecoder:
         """A decoder with ``feed(report, received_ns)``."""
-        merged = {**DEFAULTS, **{k: v for k, v in settings.items() if v is not None}}
-        return decoder_from_settings(name, merged, faults=faults)
+        return cls._decoder_of(name, HydraSettings.from_mapping(settings), None)
+
+    @staticmethod
+    def _decoder_of(name: str, cfg: HydraSettings,
+                    faults: FaultCounter | None) -> HydraDecoder:
+        return HydraDecoder(name, frame=cfg.frame, hemisphere_tracking=cfg.hemisphere_tracking,
+                            max_speed=cfg.max_speed, rate_hz=cfg.rate, faults=faults)

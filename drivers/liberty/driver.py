@@ -19,7 +19,7 @@ succeeds); characters go one at a time, ``char_gap`` s apart, as VRPN sends them
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -35,73 +35,55 @@ from mocapd.drivers.liberty.codec import (
 from mocapd.drivers.polhemus_common import (
     CTRL_Y,
     PolhemusDriver,
-    add_plausibility_arguments,
-    add_reset_timing_arguments,
-    check_units,
+    PolhemusSettings,
     drain_for,
-    known_settings,
-    nonnegative_numbers,
+    item_list,
+    number_list,
     read_reply,
-    vector_setting,
 )
-from mocapd.drivers.polhemus_items import LIBERTY_ITEMS, parse_item_list
+from mocapd.drivers.polhemus_items import LIBERTY_ITEMS
+from mocapd.drivers.settings import setting
 from mocapd.drivers.transports.protocols import ByteLink
 
 _READ_CHUNK = 8192
 _WHOAMI_MAX = 1024
 
 
-@dataclass(frozen=True, slots=True)
-class LibertySettings:
-    """Validated LIBERTY settings (config keys; CLI options use dashes)."""
+@dataclass(frozen=True)
+class LibertySettings(PolhemusSettings):
+    """The LIBERTY / PATRIOT / LATUS settings (config keys; CLI options use dashes)."""
 
-    model: str = "liberty"
-    stations: int = 8
-    items: tuple[int, ...] = DEFAULT_ITEMS
-    units: str = "in"
-    rate: float = 240.0
-    filter: str = "0.2,0.2,0.8,0.8"
-    hemisphere: str = ""
-    max_range: float = 5.0
-    max_speed: float = 0.0
-    max_turn_rate: float = 0.0
-    accept_status_errors: bool = False
-    ctrl_y_from: int = 3
-    char_gap: float = 2.0
-    reset_wait: float = 20.0
-    silence: float = 2.0
-    reply_wait: float = 1.0
-    command_gap: float = 0.05
-    filter_gap: float = 1.0
+    driver_model: ClassVar[str] = "liberty"
 
-    @classmethod
-    def from_mapping(cls, settings: Mapping[str, Any]) -> LibertySettings:
-        s = known_settings("liberty", cls.__dataclass_fields__, settings)
-        d = cls()
-        model = str(s.get("model", d.model))
-        if model not in PREAMBLES:
-            raise ValueError(f"model must be one of {', '.join(sorted(PREAMBLES))}, not {model!r}")
-        given = s.get("stations")
-        stations = int(given) if given else DEFAULT_STATIONS[model]
-        if not 1 <= stations <= MAX_STATIONS[model]:
-            raise ValueError(f"a {model} has 1..{MAX_STATIONS[model]} stations, not {stations}")
-        units = check_units(str(s.get("units", d.units)))
-        rate = float(s.get("rate", d.rate))
-        if rate not in (120.0, 240.0):
-            raise ValueError(f"rate must be 240 or 120, not {rate:g}")
-        items = parse_item_list(s.get("items", DEFAULT_ITEMS), LIBERTY_ITEMS)
-        filt = vector_setting(s, "filter", d.filter, 4)
-        hemisphere = vector_setting(s, "hemisphere", d.hemisphere, 3)
-        ctrl_y_from = int(s.get("ctrl_y_from", d.ctrl_y_from))
-        if ctrl_y_from < 0:
-            raise ValueError("ctrl_y_from must be >= 0 (0 = never)")
-        numbers = nonnegative_numbers(s, d, (
-            "char_gap", "reset_wait", "silence", "reply_wait", "command_gap", "filter_gap",
-            "max_range", "max_speed", "max_turn_rate"))
-        return cls(model=model, stations=stations, items=items, units=units, rate=rate,
-                   filter=filt, hemisphere=hemisphere,
-                   accept_status_errors=bool(s.get("accept_status_errors", False)),
-                   ctrl_y_from=ctrl_y_from, **numbers)
+    model: str = setting("liberty", "tracker model (record preamble LY / PA / LU)",
+                         choices=tuple(sorted(PREAMBLES)))
+    stations: int | None = setting(None, "active sensors (Liberty 1..16, default 8; "
+                                   "Patriot 1..2, default 2; Latus 1..12, default 12)",
+                                   minimum=1)
+    items: tuple[int, ...] = setting(DEFAULT_ITEMS, "output list O* (position, quaternion, "
+                                     "timestamp, frame count, space)",
+                                     convert=item_list(LIBERTY_ITEMS))
+    units: str = setting("in", "device units: inches (U0) or centimetres (U1)",
+                         choices=("in", "cm"))
+    rate: float = setting(240.0, "the tracker's frame rate (plausibility time step)",
+                          choices=(120.0, 240.0), unit="Hz")
+    filter: str = setting("0.2,0.2,0.8,0.8", "X/Y filter parameters F,FLOW,FHIGH,FACTOR "
+                          "('' = leave as is)", convert=number_list(4))
+    hemisphere: str = setting("", "hemisphere vector x,y,z sent with H* ('' = none)",
+                              convert=number_list(3))
+    accept_status_errors: bool = setting(False, "keep readings whose error byte is set")
+    ctrl_y_from: int = setting(3, "reset attempt from which ^Y is sent (0 = never)",
+                               minimum=0)
+    reset_wait: float = setting(20.0, "time to wait after the reset sequence with ^Y",
+                                minimum=0.0, unit="s")
+    reply_wait: float = setting(1.0, "longest wait for a reply", minimum=0.0, unit="s")
+
+    def checked(self) -> LibertySettings:
+        stations = self.stations if self.stations is not None else DEFAULT_STATIONS[self.model]
+        if not 1 <= stations <= MAX_STATIONS[self.model]:
+            raise self.error("stations", f"a {self.model} has 1..{MAX_STATIONS[self.model]} "
+                                         f"stations; got {stations}")
+        return dataclasses.replace(self, stations=stations)
 
 
 class LibertyDriver(PolhemusDriver):
@@ -115,12 +97,13 @@ class LibertyDriver(PolhemusDriver):
     reset_wait_after_sequence: ClassVar[bool] = True
     read_chunk: ClassVar[int] = _READ_CHUNK
 
+    settings_type: ClassVar[type[LibertySettings]] = LibertySettings
+    settings_title: ClassVar[str] = "Polhemus LIBERTY / PATRIOT / LATUS"
+    config: LibertySettings
+
     def __init__(self, name: str, settings: Mapping[str, Any]) -> None:
         super().__init__(name, settings)
-        self.config = LibertySettings.from_mapping(settings)
-        self.attempt = 0
         self.whoami: bytes = b""
-        self._decoder: LibertyDecoder | None = None
 
     def reset_characters(self, attempt: int) -> list[bytes]:
         """What attempt ``attempt`` sends, one character at a time (VRPN's order)."""
@@ -173,44 +156,3 @@ class LibertyDriver(PolhemusDriver):
                               max_speed_m_s=cfg.max_speed,
                               max_turn_rate_rad_s=cfg.max_turn_rate,
                               accept_status_errors=cfg.accept_status_errors)
-
-    # -- settings ---------------------------------------------------------------------
-
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        d = LibertySettings()
-        g = parser.add_argument_group("Polhemus LIBERTY / PATRIOT / LATUS")
-        g.add_argument("--model", choices=sorted(PREAMBLES), default=d.model,
-                       help="tracker model (record preamble LY / PA / LU)")
-        g.add_argument("--stations", type=int, default=None,
-                       help="active sensors (Liberty 1..16, default 8; Patriot 1..2, "
-                            "default 2; Latus 1..12, default 12)")
-        g.add_argument("--items", default=",".join(map(str, d.items)),
-                       help="output list O* (default 2,7,8,9,0: position, quaternion, "
-                            "timestamp, frame count, space)")
-        g.add_argument("--units", choices=("in", "cm"), default=d.units,
-                       help="device units: inches (U0) or centimetres (U1)")
-        g.add_argument("--rate", type=float, choices=(120.0, 240.0), default=d.rate,
-                       help="the tracker's frame rate in Hz (plausibility time step)")
-        g.add_argument("--filter", default=d.filter,
-                       help="X/Y filter parameters F,FLOW,FHIGH,FACTOR ('' = leave as is)")
-        g.add_argument("--hemisphere", default=d.hemisphere,
-                       help="hemisphere vector x,y,z sent with H* ('' = none)")
-        add_plausibility_arguments(g, d)
-        g.add_argument("--accept-status-errors", action="store_true",
-                       help="keep readings whose error byte is set")
-        g.add_argument("--ctrl-y-from", type=int, default=d.ctrl_y_from,
-                       help="reset attempt from which ^Y is sent (0 = never; default 3)")
-        add_reset_timing_arguments(g, d)
-
-    @classmethod
-    def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
-        return {
-            "model": args.model, "stations": args.stations, "items": args.items,
-            "units": args.units, "rate": args.rate, "filter": args.filter,
-            "hemisphere": args.hemisphere, "max_range": args.max_range,
-            "max_speed": args.max_speed, "max_turn_rate": args.max_turn_rate,
-            "accept_status_errors": args.accept_status_errors,
-            "ctrl_y_from": args.ctrl_y_from, "char_gap": args.char_gap,
-            "reset_wait": args.reset_wait,
-        }

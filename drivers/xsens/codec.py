@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -506,23 +505,3 @@ class XsensCanDecoder:
         bad = known & (dt > 0) & (angle > self.max_angular_speed * np.maximum(dt, 1e-6))
         self._reject(bad, "jump", angle)
         return bad
-
-
-def decoder_from_settings(name: str, settings: Mapping[str, Any]) -> XsensCanDecoder:
-    """An ``XsensCanDecoder`` from a settings mapping (config keys = CLI options)."""
-    layout = XsensCanLayout(
-        sensors=int(settings.get("sensors", 12)),
-        base_id=int(settings.get("base_id", 0x100)),
-        id_stride=int(settings.get("id_stride", 0x20)),
-        id_map=str(settings.get("id_map", "compact")),
-        extended=settings.get("extended_ids"),
-    )
-    return XsensCanDecoder(
-        name,
-        layout,
-        quat_scale=str(settings.get("quat_scale", "dbc")),
-        rate_hz=float(settings.get("rate", 100.0)),
-        group_window_s=settings.get("group_window"),
-        require_filter_valid=bool(settings.get("require_filter_valid", True)),
-        max_angular_speed=float(settings.get("max_angular_speed", 0.0)),
-    )

@@ -10,46 +10,84 @@ closing the link closes the adapter's channel (``C`` on an SLCAN adapter).
 
 from __future__ import annotations
 
-import argparse
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.settings import DriverSettings, setting
 from mocapd.drivers.transports.protocols import MessageLink
 from mocapd.drivers.xsens.codec import (
     ID_MAPS,
     QUAT_SCALES,
     XsensCanDecoder,
-    decoder_from_settings,
+    XsensCanLayout,
 )
 from mocapd.faults import FaultCounter
-
-#: Settings with their defaults (config keys; CLI options are the same with dashes).
-DEFAULTS: dict[str, Any] = {
-    "sensors": 12,
-    "base_id": 0x100,
-    "id_stride": 0x20,
-    "id_map": "compact",
-    "extended_ids": None,
-    "quat_scale": "dbc",
-    "rate": 100.0,
-    "group_window": None,
-    "require_filter_valid": True,
-    "max_angular_speed": 0.0,
-    "handshake_timeout": 2.0,
-    "require_all_sensors": False,
-    "can_interface": "slcan",
-    "channel": None,
-    "bitrate": 1_000_000,
-}
 
 
 def _int_auto(text: str) -> int:
     return int(text, 0)
+
+
+def _channel(value: Any) -> str | int:
+    if isinstance(value, bool) or not isinstance(value, str | int):
+        raise ValueError(f"must be a channel name or number; got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class XsensCanSettings(DriverSettings):
+    """The settings of an Xsens MTi bus (config keys; CLI options use dashes)."""
+
+    driver_model: ClassVar[str] = "xsens-can"
+
+    sensors: int = setting(12, "MTi nodes on the bus", minimum=1, maximum=64)
+    base_id: int = setting(0x100, "CAN id block of sensor 0", minimum=0, cli_type=_int_auto)
+    id_stride: int = setting(0x20, "ids between two sensors' blocks", minimum=0,
+                             cli_type=_int_auto)
+    id_map: str = setting("compact", "message offsets in a block: compact (0..0x0C) or "
+                          "xsens (the factory data identifiers)", choices=tuple(sorted(ID_MAPS)))
+    extended_ids: bool | None = setting(None, "29-bit ids (default: when the ids do not fit "
+                                        "11 bits)")
+    quat_scale: str = setting("dbc", "quaternion divisor: dbc = 2^-15 or 32767",
+                              choices=tuple(sorted(QUAT_SCALES)))
+    rate: float = setting(100.0, "MTi output rate", minimum=1.0, maximum=400.0, unit="Hz")
+    group_window: float | None = setting(None, "time a bus frame waits for missing sensors "
+                                         "(default 1.5 / rate)", minimum=0.0,
+                                         exclusive_minimum=True, unit="s")
+    require_filter_valid: bool = setting(True, "invalidate orientations whose filter status "
+                                         "is not valid")
+    max_angular_speed: float = setting(0.0, "reject turns faster than this (0: off)",
+                                       minimum=0.0, unit="rad/s")
+    handshake_timeout: float = setting(2.0, "time every sensor has to deliver a sample in "
+                                       "the handshake", minimum=0.0, exclusive_minimum=True,
+                                       unit="s")
+    require_all_sensors: bool = setting(False, "fail the handshake when a sensor is silent")
+    can_interface: str = setting("slcan", "python-can interface")
+    channel: str | int | None = setting(None, "CAN channel (slcan: tty path)",
+                                        convert=_channel)
+    bitrate: int = setting(1_000_000, "CAN bit rate", minimum=1, unit="bit/s")
+
+    def checked(self) -> XsensCanSettings:
+        try:
+            self.layout()
+        except ValueError as exc:
+            text = str(exc)
+            key = ("id_stride" if "id_stride" in text else
+                   "extended_ids" if "11 bits" in text else "base_id")
+            raise self.error(key, text) from None
+        return self
+
+    def layout(self) -> XsensCanLayout:
+        """Which CAN id carries which message of which sensor."""
+        return XsensCanLayout(sensors=self.sensors, base_id=self.base_id,
+                              id_stride=self.id_stride, id_map=self.id_map,
+                              extended=self.extended_ids)
 
 
 class XsensCanDriver(DeviceDriver):
@@ -59,14 +97,15 @@ class XsensCanDriver(DeviceDriver):
     transport_kind: ClassVar[str] = "can"
     has_position: ClassVar[bool] = False
 
+    settings_type: ClassVar[type[XsensCanSettings]] = XsensCanSettings
+    settings_title: ClassVar[str] = "Xsens MTi on CAN"
+
     def __init__(self, name: str, settings: Mapping[str, Any]) -> None:
-        merged = {**DEFAULTS, **{k: v for k, v in settings.items() if v is not None}}
-        super().__init__(name, merged)
-        self.handshake_timeout = float(merged["handshake_timeout"])
-        if self.handshake_timeout <= 0:
-            raise ValueError("handshake_timeout must be > 0")
-        self.require_all = bool(merged["require_all_sensors"])
-        self.decoder = self.decoder_for(name, merged, faults=self.faults)
+        self.config = XsensCanSettings.from_mapping(settings)
+        super().__init__(name, self.config.as_dict())
+        self.handshake_timeout = self.config.handshake_timeout
+        self.require_all = self.config.require_all_sensors
+        self.decoder = self._fresh_decoder()
         #: sensors that delivered a sample during the last handshake.
         self.present = np.zeros(self.decoder.sensor_count, dtype=bool)
 
@@ -80,10 +119,10 @@ class XsensCanDriver(DeviceDriver):
 
     @staticmethod
     def link_settings_from(settings: Mapping[str, Any]) -> dict[str, Any]:
-        merged = {**DEFAULTS, **settings}
-        out: dict[str, Any] = {"interface": merged["can_interface"],
-                               "channel": merged["channel"], "bitrate": merged["bitrate"]}
-        return out
+        """The ``CanLink`` settings that driver settings name."""
+        cfg = XsensCanSettings.from_mapping(settings)
+        return {"interface": cfg.can_interface, "channel": cfg.channel,
+                "bitrate": cfg.bitrate}
 
     # -- life cycle -----------------------------------------------------------------------
 
@@ -137,48 +176,17 @@ class XsensCanDriver(DeviceDriver):
         return None
 
     def _fresh_decoder(self) -> XsensCanDecoder:
-        return self.decoder_for(self.name, self.settings, faults=self.faults)
-
-    # -- settings -------------------------------------------------------------------------
+        return self._decoder_of(self.name, self.config, self.faults)
 
     @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        g = parser.add_argument_group("Xsens MTi on CAN")
-        g.add_argument("--sensors", type=int, default=12, help="MTi nodes on the bus (12)")
-        g.add_argument("--base-id", type=_int_auto, default=0x100,
-                       help="CAN id block of sensor 0 (0x100)")
-        g.add_argument("--id-stride", type=_int_auto, default=0x20,
-                       help="ids between two sensors' blocks (0x20)")
-        g.add_argument("--id-map", choices=sorted(ID_MAPS), default="compact",
-                       help="message offsets in a block: compact (0..0x0C) or xsens "
-                            "(the factory data identifiers)")
-        g.add_argument("--extended-ids", action=argparse.BooleanOptionalAction, default=None,
-                       help="29-bit ids (default: when the ids do not fit 11 bits)")
-        g.add_argument("--quat-scale", choices=sorted(QUAT_SCALES), default="dbc",
-                       help="quaternion divisor: dbc = 2^-15 (default) or 32767")
-        g.add_argument("--rate", type=float, default=100.0, help="MTi output rate, Hz")
-        g.add_argument("--group-window", type=float, default=None,
-                       help="seconds a bus frame waits for missing sensors (1.5/rate)")
-        g.add_argument("--max-angular-speed", type=float, default=0.0,
-                       help="reject turns faster than this, rad/s (0: off)")
-        g.add_argument("--can-interface", default="slcan", help="python-can interface")
-        g.add_argument("--channel", default=None, help="CAN channel (slcan: tty path)")
-        g.add_argument("--bitrate", type=int, default=1_000_000, help="CAN bit rate")
-
-    @classmethod
-    def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
-        keys = ("sensors", "base_id", "id_stride", "id_map", "extended_ids", "quat_scale",
-                "rate", "group_window", "max_angular_speed", "can_interface", "channel",
-                "bitrate")
-        return {k: getattr(args, k) for k in keys
-                if hasattr(args, k) and getattr(args, k) is not None}
-
-    @classmethod
-    def decoder_for(cls, name: str, settings: Mapping[str, Any],
-                    faults: FaultCounter | None = None) -> XsensCanDecoder:
+    def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> XsensCanDecoder:
         """A decoder with ``feed(msg, received_ns)`` (live bus or ``can.LogReader``)."""
-        merged = {**DEFAULTS, **{k: v for k, v in settings.items() if v is not None}}
-        decoder = decoder_from_settings(name, merged)
-        if faults is not None:
-            decoder.faults = faults
-        return decoder
+        return cls._decoder_of(name, XsensCanSettings.from_mapping(settings), None)
+
+    @staticmethod
+    def _decoder_of(name: str, cfg: XsensCanSettings,
+                    faults: FaultCounter | None) -> XsensCanDecoder:
+        return XsensCanDecoder(name, cfg.layout(), quat_scale=cfg.quat_scale,
+                               rate_hz=cfg.rate, group_window_s=cfg.group_window,
+                               require_filter_valid=cfg.require_filter_valid,
+                               max_angular_speed=cfg.max_angular_speed, faults=faults)

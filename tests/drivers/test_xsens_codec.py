@@ -9,9 +9,9 @@ import pytest
 from mocapd.drivers.xsens.codec import (
     XsensCanDecoder,
     XsensCanLayout,
-    decoder_from_settings,
     quaternion_norm_bound,
 )
+from mocapd.drivers.xsens.driver import XsensCanDriver
 from mocapd.simulators.source import StaticSource
 from mocapd.simulators.xsens_can import MtiNode, encode_quaternion
 
@@ -225,12 +225,12 @@ def test_simulated_node_frames_decode_to_the_source():
     quats = np.array([[0.5, 0.5, 0.5, 0.5], [0.7071068, 0, 0.7071068, 0]])
     source = StaticSource(np.zeros((2, 3)), quats)
     nodes = [MtiNode(i, source, clock_offset_s=3.0 + i) for i in range(2)]
-    dec = decoder_from_settings("bus", {"sensors": 2})
+    dec = XsensCanDriver.decoder_for("bus", {"sensors": 2})
     frames = []
     for node in nodes:
         for f in node.sample_frames(0.0, index=0):
             frames += dec.feed(can.Message(arbitration_id=f.arbitration_id,
-                                                   data=f.data, is_extended_id=False), 0)
+                                           data=f.data, is_extended_id=False), 0)
     assert len(frames) == 1
     np.testing.assert_allclose(frames[0].orientation, quats, atol=2**-15)
     assert frames[0].extras["sample_time_us"].tolist() == [3_000_000, 4_000_000]

@@ -1,0 +1,266 @@
+"""Device settings declared once per driver.
+
+A driver's settings are a frozen dataclass derived from ``DriverSettings`` whose fields
+are made with ``setting(default, help, ...)``: name, type (the annotation), default,
+choices or range, unit and help. From that one declaration come
+
+- the settings object: ``Settings.from_mapping(mapping)`` checks every key and value and
+  returns the validated, typed object the driver reads (``cfg.stations``);
+- the configuration's validation: a bad value raises ``SettingError`` naming its key, so
+  the config loader can point at the file line (``devices[0].settings.hemisphere: must
+  be one of forward, aft, ...; got 'up'``);
+- the command-line options: ``add_arguments`` adds ``--<name-with-dashes>`` per field
+  with the same default, and ``settings_from_args`` reads them back into a mapping.
+
+Supported field types: ``int``, ``float``, ``str``, ``bool``, each optionally ``| None``
+(None: "not set", often "decided from the other settings"), and any other type through a
+``convert`` function (an item list given as ``"2,11,0"`` or ``[2, 11, 0]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import types
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar, Self
+
+_SPEC = "mocapd.setting"
+
+_TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
+
+
+class SettingError(ValueError):
+    """A device setting is wrong; ``key`` names it (None: the settings as a whole)."""
+
+    def __init__(self, model: str, key: str | None, message: str) -> None:
+        self.driver_model = model
+        self.key = key
+        self.message = message
+        super().__init__(f"{model}: {key}: {message}" if key else f"{model}: {message}")
+
+
+@dataclass(frozen=True, slots=True)
+class Spec:
+    """What ``setting`` records about a field besides its name, type and default."""
+
+    help: str
+    choices: tuple[Any, ...] | None = None
+    minimum: float | None = None
+    maximum: float | None = None
+    #: for a number: whether ``minimum`` itself is refused (``> 0`` rather than ``>= 0``)
+    exclusive_minimum: bool = False
+    unit: str = ""
+    #: turns a given value (text from the CLI, a TOML value) into the field's value;
+    #: raises ValueError or TypeError with a message naming what is wrong
+    convert: Callable[[Any], Any] | None = None
+    #: how the CLI reads the option's text (default: the field's type, or str with convert)
+    cli_type: Callable[[str], Any] | None = None
+    #: False: a setting of config files only (no CLI option)
+    cli: bool = True
+
+
+def setting(default: Any, help: str, *, choices: tuple[Any, ...] | None = None,
+            minimum: float | None = None, maximum: float | None = None,
+            exclusive_minimum: bool = False, unit: str = "",
+            convert: Callable[[Any], Any] | None = None,
+            cli_type: Callable[[str], Any] | None = None, cli: bool = True) -> Any:
+    """A settings field: ``stations: int = setting(4, "active receivers", minimum=1)``."""
+    spec = Spec(help=help, choices=choices, minimum=minimum, maximum=maximum,
+                exclusive_minimum=exclusive_minimum, unit=unit, convert=convert,
+                cli_type=cli_type, cli=cli)
+    return dataclasses.field(default=default, metadata={_SPEC: spec})
+
+
+@dataclass(frozen=True, slots=True)
+class Field:
+    """One declared setting, as the validation and the CLI see it."""
+
+    name: str
+    type: type
+    optional: bool
+    default: Any
+    spec: Spec
+
+    @property
+    def flag(self) -> str:
+        """The command-line option: ``--max-speed`` for ``max_speed``."""
+        return "--" + self.name.replace("_", "-")
+
+    def check(self, model: str, value: Any) -> Any:
+        """``value`` as the field holds it; ``SettingError`` naming the field if wrong."""
+        spec = self.spec
+        if value is None:
+            return self.default
+        if spec.convert is not None:
+            try:
+                value = spec.convert(value)
+            except (ValueError, TypeError) as exc:
+                raise SettingError(model, self.name, str(exc)) from None
+        else:
+            value = self._typed(model, value)
+        if spec.choices is not None and value not in spec.choices:
+            raise SettingError(model, self.name, f"must be one of "
+                               f"{', '.join(map(_choice, spec.choices))}; got {value!r}")
+        if spec.minimum is not None:
+            if spec.exclusive_minimum and not value > spec.minimum:
+                raise SettingError(model, self.name, f"must be > {spec.minimum:g}; got {value!r}")
+            elif value < spec.minimum:
+                raise SettingError(model, self.name, f"must be >= {spec.minimum:g}; got {value!r}")
+        if spec.maximum is not None and value > spec.maximum:
+            raise SettingError(model, self.name, f"must be <= {spec.maximum:g}; got {value!r}")
+        return value
+
+    def _typed(self, model: str, value: Any) -> Any:
+        kind = self.type
+        is_bool = isinstance(value, bool)
+        ok = isinstance(value, kind) and not (kind is int and is_bool)
+        if kind is float and isinstance(value, int) and not is_bool:
+            value, ok = float(value), True
+        if not ok:
+            raise SettingError(model, self.name, f"must be "
+                               f"{_TYPE_NAMES.get(kind, kind.__name__)}, not "
+                               f"{type(value).__name__} {value!r}")
+        return value
+
+    def describe_default(self) -> str:
+        """The default as help text shows it (``2,11,0`` for a tuple, ``''`` if empty)."""
+        if isinstance(self.default, float):
+            return f"{self.default:g}"
+        return show(self.default) or "''"
+
+
+def show(value: Any) -> str:
+    """A setting's value as typed on a command line."""
+    if isinstance(value, tuple):
+        return ",".join(":".join(map(str, v)) if isinstance(v, tuple) else str(v)
+                        for v in value)
+    return str(value)
+
+
+def _choice(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+class DriverSettings:
+    """Base of a driver's settings dataclass (``@dataclass(frozen=True)`` subclasses).
+
+    Subclasses declare their fields with ``setting`` and may override ``checked`` for
+    what involves several fields. ``ignored_keys`` are keys that may sit beside the
+    settings (a serial link's ``port`` in a capture header) and are dropped.
+    """
+
+    #: the driver's entry-point name, for error messages
+    driver_model: ClassVar[str] = ""
+    ignored_keys: ClassVar[frozenset[str]] = frozenset()
+
+    @classmethod
+    def fields(cls) -> tuple[Field, ...]:
+        """The declared settings, in declaration order."""
+        return _fields(cls)
+
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        """Every setting's default (``{"stations": 4, ...}``)."""
+        return {f.name: f.default for f in cls.fields()}
+
+    @classmethod
+    def from_mapping(cls, settings: Mapping[str, Any]) -> Self:
+        """The validated settings; ``SettingError`` names the first bad key.
+
+        Keys may be written with dashes (``max-speed``); a None value means "not set".
+        """
+        known = {f.name: f for f in cls.fields()}
+        values: dict[str, Any] = {}
+        for key, value in settings.items():
+            name = str(key).replace("-", "_")
+            if name in cls.ignored_keys:
+                continue
+            field = known.get(name)
+            if field is None:
+                raise SettingError(cls.driver_model, str(key), f"unknown setting (known: "
+                                   f"{', '.join(known)})")
+            try:
+                values[name] = field.check(cls.driver_model, value)
+            except SettingError as exc:
+                raise SettingError(cls.driver_model, str(key), exc.message) from None
+        return cls(**values).checked()
+
+    def checked(self) -> Self:
+        """Checks across fields and derived values; returns the settings to use.
+
+        Raise ``self.error(key, message)`` for a bad combination.
+        """
+        return self
+
+    def error(self, key: str | None, message: str) -> SettingError:
+        """A ``SettingError`` of this model."""
+        return SettingError(self.driver_model, key, message)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The settings as a mapping of config keys (what ``from_mapping`` reads back)."""
+        return {f.name: getattr(self, f.name) for f in self.fields()}
+
+    # -- the command line ---------------------------------------------------------------
+
+    @classmethod
+    def add_arguments(cls, parser: Any, title: str) -> None:
+        """One option per CLI setting, in a group called ``title``, defaults as declared."""
+        group = parser.add_argument_group(title)
+        for f in cls.fields():
+            if not f.spec.cli:
+                continue
+            help_text = f.spec.help
+            if f.spec.minimum is not None and f.spec.maximum is not None:
+                help_text += f", {f.spec.minimum:g}..{f.spec.maximum:g}"
+            if f.spec.unit:
+                help_text += f", {f.spec.unit}"
+            if f.default is not None:
+                help_text += f" (default {f.describe_default()})"
+            help_text = help_text.replace("%", "%%")
+            if f.type is bool and f.spec.convert is None:
+                group.add_argument(f.flag, action=argparse.BooleanOptionalAction,
+                                   default=f.default, help=help_text)
+                continue
+            kwargs: dict[str, Any] = {"default": f.default, "help": help_text}
+            if f.spec.convert is not None:
+                kwargs["type"] = f.spec.cli_type or str
+            else:
+                kwargs["type"] = f.spec.cli_type or f.type
+                if f.spec.choices is not None:
+                    kwargs["choices"] = f.spec.choices
+            if f.spec.unit and "choices" not in kwargs:
+                kwargs["metavar"] = f.spec.unit.upper().replace(" ", "")
+            group.add_argument(f.flag, **kwargs)
+
+    @classmethod
+    def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
+        """The settings mapping (config keys) from options parsed by ``add_arguments``;
+        a setting left unset (None: decided from the others) is left out."""
+        return {f.name: getattr(args, f.name) for f in cls.fields()
+                if f.spec.cli and getattr(args, f.name, None) is not None}
+
+
+@functools.cache
+def _fields(cls: type) -> tuple[Field, ...]:
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        spec = f.metadata.get(_SPEC)
+        if spec is None:
+            raise TypeError(f"{cls.__name__}.{f.name} is not declared with setting()")
+        kind, optional = _base_type(hints[f.name])
+        out.append(Field(f.name, kind, optional, f.default, spec))
+    return tuple(out)
+
+
+def _base_type(hint: Any) -> tuple[Any, bool]:
+    """(type, whether None is allowed) of ``int``, ``int | None``, ``tuple[int, ...]``..."""
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        base = args[0] if len(args) == 1 else object
+        return typing.get_origin(base) or base, True
+    return typing.get_origin(hint) or hint, False
