@@ -165,14 +165,16 @@ def test_postures_match_the_offline_agent_on_the_device_frames(daemon):
         and len([m for m in collector.since(start, "posture")
                  if m.stamps.receive_ns is not None]) > 60, 60.0)
     messages = collector.since(start)
-    sensors = [m for m in messages if m.kind == "sensors"]
     postures = [m for m in messages if m.kind == "posture"]
 
     # contiguous sequence numbers: nothing lost between daemon and a keep-all subscriber
-    for stream in (sensors, postures):
-        seqs = [m.seq for m in stream]
-        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
-    assert sum(collector.sub.gaps.values()) == 0
+    seqs = [m.seq for m in postures]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert collector.sub.gaps["posture.alice"] == 0
+    # every frame the daemon took is published; only frames its hand-over had to drop
+    # (an overloaded loop; counted in status) may be missing
+    dropped = daemon["control"].status().daemon.dropped
+    assert collector.sub.gaps["sensors.flock"] <= dropped
 
     # postures follow the device's frames: each one triggered by a frame carries that
     # frame's receive time, in order, and no frame triggers two postures (a loaded loop
