@@ -10,11 +10,14 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 from mocapd.cli._common import fail
 from mocapd.drivers import registry
 from mocapd.drivers.decoder import Decoder
+
+if TYPE_CHECKING:
+    from mocapd.drivers.capture import Capture
 
 COMMAND = "decode"
 HELP = "decode a capture or raw byte file offline into JSON lines of sensor frames"
@@ -32,8 +35,6 @@ exit codes: 0 frames decoded, 1 no frame decoded or the model is unavailable,
 2 bad usage or an unreadable input file."""
 
 log = logging.getLogger(__name__)
-
-_CHUNK = 4096
 
 
 def add_device_selection(parser: argparse.ArgumentParser, required: bool = True) -> None:
@@ -84,8 +85,6 @@ def run(args: argparse.Namespace) -> int:
         return resolved
     cls, settings = resolved
     path: Path = args.file
-    if not path.is_file():
-        return fail(f"{path}: {'not a regular file' if path.exists() else 'no such file'}", 2)
     try:
         source = _open_source(cls, path, force_raw=args.raw)
     except _BadInput as exc:
@@ -153,138 +152,45 @@ class _BadInput(Exception):
 
 
 class _Source:
-    """What the input file holds, as the decoder must be fed."""
+    """What the input file holds, as the decoder is fed, and what was fed."""
 
     def __init__(self, kind: str, items: Iterator[tuple[Any, int]],
-                 header_settings: dict[str, Any] | None = None, reader: Any = None) -> None:
+                 header_settings: dict[str, Any], capture: Capture) -> None:
         self.kind = kind
         self.items = items
-        self.header_settings = header_settings or {}
+        self.header_settings = header_settings
         self.records = 0
         self.bytes = 0
-        self._reader = reader
+        self._capture = capture
 
     def problem(self) -> str | None:
-        return getattr(self._reader, "problem", None)
+        return self._capture.problem
+
+
+#: what the summary calls each capture format
+_INPUT_KINDS = {"mcr": "capture", "mcr.gz": "capture", "candump": "CAN log", "asc": "CAN log",
+                "raw": "raw bytes"}
 
 
 def _open_source(cls: Any, path: Path, *, force_raw: bool) -> _Source:
-    kind = cls.transport_kind
-    if kind == "can":  # candump / ASC logs, gzipped or not (a gzip is not always a .mcr)
-        return _can_source(cls, path)
-    if not force_raw and _looks_like_capture(path):
-        return _capture_source(cls, path)
-    if kind == "hid":
-        raise _BadInput(f"{path}: not a mocapd capture; HID reports can only be decoded "
-                        "from a capture (mocapd record)")
-    return _Source("raw bytes", _raw_chunks(path))
-
-
-def _looks_like_capture(path: Path) -> bool:
-    """A capture's magic line, or gzip (a ``.mcr.gz``); ``--raw`` overrides."""
-    from mocapd.drivers.capture.format import MAGIC
-
-    with path.open("rb") as f:
-        start = f.read(len(MAGIC))
-    return start == MAGIC or start[:2] == b"\x1f\x8b"
-
-
-def _capture_source(cls: Any, path: Path) -> _Source:
-    from mocapd.drivers.capture.format import (
-        CaptureError,
-        Direction,
-        HidKind,
-        RecordType,
-        open_capture,
-    )
+    from mocapd.drivers.capture import CaptureError, read_capture
 
     try:
-        reader = open_capture(path)
-    except (CaptureError, OSError) as exc:
+        capture = read_capture(path, raw=force_raw)
+    except CaptureError as exc:
         raise _BadInput(str(exc)) from exc
-    header = reader.header
-    if header.device_model != cls.model:
+    kind = cls.transport_kind
+    if capture.format == "raw" and kind != "serial":
+        raise _BadInput(f"{path}: not a {kind} capture (raw bytes only decode for serial "
+                        "devices; record one with mocapd record)")
+    if capture.transport != kind:
+        raise _BadInput(f"{path}: a {capture.transport} capture; {cls.model} is a {kind} "
+                        "device")
+    header = capture.header
+    if header is not None and header.device_model != cls.model:
         raise _BadInput(f"{path}: capture of device {header.device_model!r}, not {cls.model!r}")
-    start = int(header.start_monotonic_ns)
-    if header.transport != cls.transport_kind:
-        raise _BadInput(f"{path}: a {header.transport} capture; {cls.model} is a "
-                        f"{cls.transport_kind} device")
-    if cls.transport_kind == "serial":
-        stream_from = _stream_start(path)
-
-        def serial_items() -> Iterator[tuple[bytes, int]]:
-            host_records = 0
-            for rec in reader:
-                if rec.type is not RecordType.SERIAL:
-                    continue
-                if rec.direction is Direction.HOST_TO_DEVICE:
-                    host_records += 1
-                elif host_records >= stream_from:
-                    yield rec.payload, start + rec.t_ns
-        return _Source("capture", serial_items(), header.settings, reader)
-
-    def hid_items() -> Iterator[tuple[bytes, int]]:
-        for rec in reader:
-            if rec.type is RecordType.HID and rec.kind is HidKind.INPUT:
-                yield rec.payload, start + rec.t_ns
-    return _Source("capture", hid_items(), header.settings, reader)
-
-
-def _stream_start(path: Path) -> int:
-    """How many host records precede the stream in a serial capture.
-
-    The replies to the handshake's commands (status, EXAMINE values...) are not records
-    of the stream: the live driver reads them itself, and fed to the decoder they would
-    count as framing faults. The stream is the longest run of device bytes between two
-    host commands; decoding starts there.
-    """
-    from mocapd.drivers.capture.format import Direction, RecordType, open_capture
-
-    best, best_bytes, hosts, run = 0, -1, 0, 0
-    for rec in open_capture(path):
-        if rec.type is not RecordType.SERIAL:
-            continue
-        if rec.direction is Direction.HOST_TO_DEVICE:
-            if run > best_bytes:
-                best, best_bytes = hosts, run
-            hosts += 1
-            run = 0
-        else:
-            run += len(rec.payload)
-    if run > best_bytes:
-        best = hosts
-    return best
-
-
-def _can_source(cls: Any, path: Path) -> _Source:
-    from mocapd.drivers.capture import open_can_capture
-    from mocapd.drivers.capture.format import Direction
-
-    try:
-        reader = open_can_capture(path)
-    except (ValueError, OSError) as exc:
-        raise _BadInput(f"{path}: cannot read CAN capture: {exc}") from exc
-    header = reader.header
-    start = 0
-    settings: dict[str, Any] = {}
-    if header is not None:
-        if header.device_model != cls.model:
-            raise _BadInput(f"{path}: capture of device {header.device_model!r}, "
-                            f"not {cls.model!r}")
-        start = int(header.start_monotonic_ns)
-        settings = header.settings
-
-    def items() -> Iterator[tuple[Any, int]]:
-        for rec in reader:
-            if rec.direction is Direction.DEVICE_TO_HOST:
-                yield rec.message, start + round(rec.t * 1e9)
-    return _Source("CAN log", items(), settings, reader)
-
-
-def _raw_chunks(path: Path) -> Iterator[tuple[bytes, int]]:
-    with path.open("rb") as f:
-        while chunk := f.read(_CHUNK):
-            yield chunk, 0
+    return _Source(_INPUT_KINDS[capture.format], capture.device_chunks(),
+                   header.settings if header is not None else {}, capture)
 
 
 def _decode(decoder: Decoder, source: _Source) -> Iterator[Any]:

@@ -13,10 +13,13 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mocapd.cli._common import fail
 from mocapd.drivers import registry
+
+if TYPE_CHECKING:
+    from mocapd.drivers.capture import Capture
 
 COMMAND = "sim"
 HELP = "run a simulated tracker (pty serial port, SLCAN adapter...) until Ctrl-C"
@@ -366,12 +369,12 @@ def _times(text: str, option: str, *, need_two: bool) -> tuple[float, float | No
 class _SerialReplay:
     """A serial capture served on a pty (``SerialReplayDevice`` + ``PtySerialServer``)."""
 
-    def __init__(self, path: Path, speed: float, faults: _WireFaults | None) -> None:
+    def __init__(self, capture: Capture, speed: float, faults: _WireFaults | None) -> None:
         from mocapd.simulators.pty_server import PtySerialServer
         from mocapd.simulators.replay import SerialReplayDevice
 
-        self.source = path
-        self.device = SerialReplayDevice(path, speed=speed)
+        self.source = capture.path
+        self.device = SerialReplayDevice(capture.reader, speed=speed)
         self.faults = faults
         self.server = PtySerialServer(self.device, faults=faults and faults.injector,
                                       link_name="ttyREPLAY")
@@ -391,12 +394,12 @@ class _SerialReplay:
 class _CanReplay:
     """A CAN capture served by a simulated SLCAN adapter on a pty."""
 
-    def __init__(self, path: Path, speed: float, faults: _WireFaults | None) -> None:
+    def __init__(self, capture: Capture, speed: float, faults: _WireFaults | None) -> None:
         from mocapd.simulators.replay import CanReplayBus
         from mocapd.simulators.slcan import SlcanAdapter
 
-        self.source = path
-        self.bus = CanReplayBus(path, speed=speed)
+        self.source = capture.path
+        self.bus = CanReplayBus(capture.reader, speed=speed)
         self.adapter = SlcanAdapter(self.bus, faults=faults and faults.injector,
                                     link_name="ttySLCANREPLAY")
 
@@ -413,33 +416,29 @@ class _CanReplay:
 
 
 def _replay(model: str, path: Path, speed: float, faults: _WireFaults | None) -> Any:
-    if not path.is_file():
-        raise _BadCapture(f"{path}: no such file")
+    from mocapd.drivers.capture import CaptureError, read_capture
+
     if not (speed > 0 or math.isinf(speed)):
         raise _BadCapture(f"--speed must be > 0, not {speed}")
-    name = path.name.lower()
     try:
-        if name.endswith((".log", ".asc", ".log.gz", ".asc.gz")):
-            sim: Any = _CanReplay(path, speed, faults)
-            header = sim.bus.header
-        else:
-            from mocapd.drivers.capture.format import CaptureError, open_capture
-
-            try:
-                transport = open_capture(path).header.transport
-            except CaptureError as exc:
-                raise _BadCapture(str(exc)) from exc
-            if transport != "serial":
-                raise _BadCapture(f"{path}: a {transport} capture; `mocapd sim --replay` "
-                                  "serves serial and CAN captures (HID replays run in-process "
-                                  "through the hid double)")
-            sim = _SerialReplay(path, speed, faults)
-            header = sim.device.header
+        capture = read_capture(path)
+    except CaptureError as exc:
+        raise _BadCapture(str(exc)) from exc
+    if capture.format == "raw":
+        raise _BadCapture(f"{path}: not a capture (`mocapd sim --replay` serves .mcr "
+                          "captures and CAN logs: .log, .asc)")
+    if capture.transport == "hid":
+        raise _BadCapture(f"{path}: a hid capture; `mocapd sim --replay` serves serial and "
+                          "CAN captures (HID replays run in-process through the hid double)")
+    if capture.header is not None and capture.header.device_model != model:
+        raise _BadCapture(f"{path}: a capture of {capture.header.device_model!r}, "
+                          f"not {model!r}")
+    try:
+        if capture.transport == "can":
+            return _CanReplay(capture, speed, faults)
+        return _SerialReplay(capture, speed, faults)
     except (ValueError, OSError) as exc:
         raise _BadCapture(f"{path}: cannot replay: {exc}") from exc
-    if header is not None and header.device_model != model:
-        raise _BadCapture(f"{path}: a capture of {header.device_model!r}, not {model!r}")
-    return sim
 
 
 def _on_sigterm(stop: threading.Event) -> Any:

@@ -229,6 +229,31 @@ def test_decode_capture_of_another_model_is_exit_2(tmp_path, capsys):
     assert "capture of device 'flock'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("model", "name", "content", "reason"), [
+    ("xsens-can", "notes.log", b"my notes\n", "not a candump log"),
+    ("hydra", "port.bin", b"\x00" * 64, "not a hid capture"),
+    ("flock", "bus.log", b"(1700000000.000100) can0 121#01\n", "a can capture; flock is a "
+                                                                  "serial device"),
+    ("flock", "empty.mcr", b"", "empty file"),
+])
+def test_decode_input_it_cannot_read_is_one_line_and_exit_2(tmp_path, capsys, model, name,
+                                                            content, reason):
+    if not _usable(model):
+        pytest.skip(f"needs the {model} driver")
+    path = tmp_path / name
+    path.write_bytes(content)
+    assert main(["decode", "--device", model, str(path), "--jsonl", "-"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and str(path) in err and reason in err
+
+
+def test_sim_replay_of_raw_bytes_is_refused(tmp_path, capsys):
+    raw = tmp_path / "port.bin"
+    raw.write_bytes(b"\x00" * 64)
+    assert main(["sim", "flock", "--replay", str(raw), "--duration", "0.1"]) == 2
+    assert "not a capture" in capsys.readouterr().err
+
+
 def test_decode_unknown_model_is_a_usage_error(tmp_path):
     with pytest.raises(SystemExit) as exit_:
         main(["decode", "--device", "no-such-tracker", "x", "--jsonl", "-"])
