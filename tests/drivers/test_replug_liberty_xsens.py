@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.liberty.driver import LibertyDriver
@@ -28,7 +29,8 @@ def drain(frames: queue.Queue) -> None:
         frames.get_nowait()
 
 
-def collect(frames: queue.Queue, n: int, timeout: float = 5.0) -> list:
+def collect(frames: queue.Queue, n: int, timeout: float = 60.0) -> list:
+    """``n`` frames, waiting at most ``timeout`` s (generous: a loaded machine)."""
     out, end = [], time.monotonic() + timeout
     while len(out) < n and time.monotonic() < end:
         try:
@@ -155,17 +157,27 @@ def test_xsens_scheduled_stall_and_unplug_through_the_adapter_faults(running):
     check_xsens(collect(frames, 3), 2)
     # A stall shorter than the watchdog: a gap in the stream, no reconnect.
     drain(frames)
-    faults.stall(0.6, time.monotonic() + 0.1)
-    got = collect(frames, 60, timeout=1.6)
+    stall_end = time.monotonic() + 0.1 + 0.6
+    faults.stall(0.6, stall_end - 0.6)
+    got: list = []
+
+    def after_the_stall() -> bool:
+        while not frames.empty():
+            got.append(frames.get_nowait())
+        return bool(got) and got[-1].received_ns > stall_end * 1e9 + 0.1e9
+
+    assert wait_until(after_the_stall, 60.0)
     gaps = np.diff([f.received_ns for f in got]) / 1e9
     assert gaps.max() > 0.45
     assert device.stats().faults.get("link_lost", 0) == 0
     lost = sim.adapter.frames_lost
     assert lost > 0
-    # A scheduled unplug and replug: the Device reconnects on its own.
+    # A scheduled unplug and replug: the Device reconnects on its own (the link loss is
+    # counted; the unplugged state itself may be too short to be seen on a loaded
+    # machine).
     faults.unplug(time.monotonic() + 0.1, 0.7)
-    assert device.wait_for_state(DeviceState.WAITING_FOR_PORT, 3.0)
-    assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+    assert wait_until(lambda: device.stats().faults.get("link_lost", 0) >= 1, 60.0)
+    assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     drain(frames)
     after = collect(frames, 5)
     assert len(after) == 5

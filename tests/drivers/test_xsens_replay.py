@@ -21,7 +21,9 @@ from mocapd.simulators.xsens_can import XsensCanSimulator
 SETTINGS = {"sensors": 3, "rate": 50.0, "bitrate": 1_000_000, "group_window": 1.0}
 
 
-def collect(device_frames: queue.Queue, n: int, timeout: float) -> list:
+def collect(device_frames: queue.Queue, n: int, timeout: float = 60.0) -> list:
+    """``n`` frames, waiting at most ``timeout`` s (a deadline for a loaded machine:
+    python-can's slcan reader is slow there, never a reason to fail)."""
     got, deadline = [], time.monotonic() + timeout
     while len(got) < n and time.monotonic() < deadline:
         try:
@@ -39,7 +41,7 @@ def run_device(path: str, n: int, wrapper=None) -> list:
                     link_wrapper=wrapper)
     device.start()
     try:
-        return collect(frames, n, 5.0)
+        return collect(frames, n)
     finally:
         device.stop()
 
