@@ -305,8 +305,15 @@ class _Loader:
 
     @staticmethod
     def _settings_error(section: Section, exc: BaseException, model: str) -> TomlError:
+        from mocapd.drivers.settings import SettingError
+
+        if isinstance(exc, SettingError):  # a declared setting: the error names its key
+            if exc.key is not None and exc.key in section.data:
+                return section.error(exc.key, exc.message)
+            where = f"{exc.key}: " if exc.key is not None else ""
+            return section.error(None, f"{model}: {where}{exc.message}")
         text = str(exc).strip("'\"")
-        # Point at the key the driver's message names, when it names one.
+        # A plugin without declared settings: point at the key its message names, if any.
         for key in section.data:
             if re.search(rf"\b{re.escape(str(key))}\b", text):
                 return section.error(str(key), f"{model}: {text}")
