@@ -3,12 +3,14 @@
 
 A plugin that fails to import (not written yet, a missing optional dependency, a bug) is
 reported in ``unavailable_drivers()`` / ``unavailable_simulators()`` with the reason and
-never breaks the others.
+never breaks the others. Entry points are read once per process; ``refresh()`` reads
+them again.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 from collections.abc import Mapping
 from importlib.metadata import EntryPoint, entry_points
@@ -28,16 +30,38 @@ class UnknownModelError(LookupError):
     """No usable plugin of that name; the message lists the known and unavailable ones."""
 
 
+_found: dict[str, dict[str, EntryPoint]] = {}
+_loaded: dict[tuple[str, str], tuple[Any, str | None]] = {}
+
+
 def _entry_points(group: str) -> dict[str, EntryPoint]:
-    found: dict[str, EntryPoint] = {}
-    for ep in entry_points(group=group):
-        # The first distribution wins, as for console scripts.
-        found.setdefault(ep.name, ep)
+    """The group's entry points, read once per process (see :func:`refresh`)."""
+    found = _found.get(group)
+    if found is None:
+        found = {}
+        for ep in entry_points(group=group):
+            # The first distribution wins, as for console scripts.
+            found.setdefault(ep.name, ep)
+        _found[group] = found
     return found
 
 
+def refresh() -> None:
+    """Read the entry points again: for a plugin installed while the process runs."""
+    importlib.invalidate_caches()
+    _found.clear()
+    _loaded.clear()
+
+
 def _load(ep: EntryPoint, group: str) -> tuple[Any, str | None]:
-    """(object, None) or (None, reason)."""
+    """(object, None) or (None, reason), remembered per entry point."""
+    key = (group, ep.name)
+    if key not in _loaded:
+        _loaded[key] = _load_now(ep, group)
+    return _loaded[key]
+
+
+def _load_now(ep: EntryPoint, group: str) -> tuple[Any, str | None]:
     try:
         obj = ep.load()
     except Exception as exc:  # any import-time failure of a plugin is reported, not raised

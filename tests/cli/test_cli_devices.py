@@ -56,6 +56,10 @@ def declared_simulators(monkeypatch):
         return found
 
     monkeypatch.setattr(registry, "entry_points", entry_points)
+    registry.refresh()
+    yield
+    monkeypatch.undo()
+    registry.refresh()
 
 
 # -- help -------------------------------------------------------------------------------
@@ -300,8 +304,13 @@ def test_sim_unavailable_model_is_exit_1(monkeypatch, capsys):
     eps = [EntryPoint("ghost", "mocapd.simulators.no_such_sim:Ghost", registry.SIMULATOR_GROUP)]
     monkeypatch.setattr(registry, "entry_points",
                         lambda group: eps if group == registry.SIMULATOR_GROUP else [])
-    assert main(["sim", "ghost"]) == 1
-    assert "unavailable" in capsys.readouterr().err
+    registry.refresh()
+    try:
+        assert main(["sim", "ghost"]) == 1
+        assert "unavailable" in capsys.readouterr().err
+    finally:
+        monkeypatch.undo()
+        registry.refresh()
 
 
 def test_sim_replays_a_capture(fastrak_capture, capsys, declared_simulators):

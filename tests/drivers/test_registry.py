@@ -76,7 +76,10 @@ def plugins(monkeypatch):
         ],
     }
     monkeypatch.setattr(registry, "entry_points", lambda group: eps.get(group, []))
-    return eps
+    registry.refresh()
+    yield eps
+    monkeypatch.undo()
+    registry.refresh()
 
 
 def test_usable_drivers_and_reported_failures(plugins):
@@ -233,3 +236,27 @@ def test_model_options_survive_a_broken_plugin():
     options = registry.ModelOptions(parser, {"broken": Broken, "fast": FastOptions})
     assert "add_arguments failed" in options.problems["broken"]
     assert options.settings("fast", parser.parse_args([]))["stations"] == 4
+
+
+def test_entry_points_are_read_once_per_process(monkeypatch):
+    reads = []
+    real = registry.entry_points
+
+    def counting(group):
+        reads.append(group)
+        return real(group=group)
+
+    monkeypatch.setattr(registry, "entry_points", counting)
+    registry.refresh()
+    try:
+        for _ in range(3):
+            registry.get_driver("flock")
+            registry.driver_classes()
+            registry.registered_models()
+        assert reads == [registry.DRIVER_GROUP]
+        registry.refresh()
+        registry.registered_models()
+        assert reads == [registry.DRIVER_GROUP] * 2
+    finally:
+        monkeypatch.undo()
+        registry.refresh()
