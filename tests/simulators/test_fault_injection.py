@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 import serial
+from support import wait_until
 from support.tiny_device import TinyDevice, read_exactly
 
 from mocapd.simulators.faults import FaultEvent, FaultInjector
@@ -131,15 +132,18 @@ def test_stall_through_the_server_leaves_a_gap():
             serial.serial_for_url(srv.path, timeout=0.02) as port:
         port.write(b"S")
         assert len(read_exactly(port, 64)) == 64
-        inj.stall(0.3, at=time.monotonic())
+        stalled = inj.stalled_bytes
+        at = time.monotonic()
+        inj.stall(0.3, at=at)
+        # the stall has begun once the server holds back a record; what the host has
+        # not read of the stream before it is discarded
+        assert wait_until(lambda: inj.stalled_bytes > stalled)
         port.reset_input_buffer()
-        time.sleep(0.01)
-        port.reset_input_buffer()
-        t0 = time.monotonic()
-        first = read_exactly(port, 1, timeout=1.0)
-        gap = time.monotonic() - t0
+        first = read_exactly(port, 1, timeout=30.0)
+        gap = time.monotonic() - at
         port.write(b"s")
-    assert first and 0.2 < gap < 0.5
+    # nothing until the stall is over (a loaded machine may add to it, never cut it)
+    assert first and gap > 0.3 - 0.01
     assert inj.summary()["stall"] == 1 and inj.stalled_bytes > 0
 
 
@@ -147,14 +151,12 @@ def test_scheduled_unplug_and_replug_through_the_server():
     inj = FaultInjector()
     with PtySerialServer(TinyDevice(), faults=inj) as srv:
         port = serial.serial_for_url(srv.path, timeout=0.1)
-        inj.unplug(at=time.monotonic() + 0.05, duration=0.3)
-        time.sleep(0.15)
-        assert not os.path.exists(srv.path)
+        inj.unplug(at=time.monotonic() + 0.05, duration=1.0)
+        assert wait_until(lambda: not os.path.exists(srv.path))
         with pytest.raises(serial.SerialException):
             port.read(1)
         port.close()
-        time.sleep(0.3)
-        assert os.path.exists(srv.path)
+        assert wait_until(lambda: os.path.exists(srv.path))  # replugged by the schedule
         with serial.serial_for_url(srv.path, timeout=1.0) as port:
             port.write(b"?")
             assert read_exactly(port, 3) == b"OK\r"

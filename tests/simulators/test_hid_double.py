@@ -8,6 +8,7 @@ import time
 
 import hid
 import pytest
+from support import wait_until
 
 from mocapd.simulators.hid_double import HidDouble, device_info
 
@@ -22,6 +23,8 @@ class EchoDevice:
         self.feature = b"\x00" + bytes(range(1, 20))
         self.written: list[bytes] = []
         self.cond = threading.Condition()
+        #: reads that found no report and waited for one
+        self.waiting_reads = 0
 
     def push(self, report: bytes) -> None:
         with self.cond:
@@ -31,6 +34,8 @@ class EchoDevice:
     def read_report(self, timeout_s, gone):
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         with self.cond:
+            if not self.reports and not gone.is_set():
+                self.waiting_reads += 1
             while not self.reports and not gone.is_set():
                 left = 0.05 if deadline is None else deadline - time.monotonic()
                 if left <= 0:
@@ -128,7 +133,7 @@ def test_blocking_read_wakes_on_report_and_unplug_replug():
     double.attach(echo)
     dev = double.device()
     dev.open_path(b"sim:0")
-    threading.Timer(0.05, echo.push, args=(b"\x07",)).start()
+    threading.Timer(0.05, echo.push, args=(b"\x07",)).start()  # a report that comes later
     assert dev.read(8) == [7]                          # timeout_ms=0 blocks until a report
     results = []
 
@@ -138,11 +143,12 @@ def test_blocking_read_wakes_on_report_and_unplug_replug():
         except OSError as exc:
             results.append(str(exc))
 
+    waited = echo.waiting_reads
     t = threading.Thread(target=reader)
     t.start()
-    time.sleep(0.05)
-    double.unplug(echo)
-    t.join(2.0)
+    assert wait_until(lambda: echo.waiting_reads > waited)  # the read blocks...
+    double.unplug(echo)  # ...until the cable is pulled
+    t.join(30.0)
     assert results == ["read error"]
     assert dev.write(b"\x00") == -1                    # hidapi returns -1, no exception
     assert dev.send_feature_report(b"\x00") == -1
