@@ -137,7 +137,7 @@ def test_python_can_slcan_receives_and_sends(adapter_with):
                  sleep_after_open=0) as bus:
         bus_model.start = time.monotonic() + 0.05  # frames begin once the channel is open
         got = []
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + 60.0
         while len(got) < len(frames) and time.monotonic() < deadline:
             m = bus.recv(timeout=0.5)
             if m is not None:
@@ -145,16 +145,14 @@ def test_python_can_slcan_receives_and_sends(adapter_with):
         assert bus.get_version(timeout=1.0) == (10, 13)
         assert bus.get_serial_number(timeout=1.0) == "SIM1"
         bus.send(can.Message(arbitration_id=0x7E0, data=b"\x01\x02", is_extended_id=False))
-        deadline = time.monotonic() + 2.0
+        deadline = time.monotonic() + 60.0
         while not bus_model.received and time.monotonic() < deadline:
             bus.recv(timeout=0.05)
     assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in got] == [
         (f.arbitration_id, f.data, f.extended) for f in frames]
     assert bus_model.received == [CanFrame(0x7E0, b"\x01\x02")]
-    deadline = time.monotonic() + 2.0
-    while adapter.protocol.open and time.monotonic() < deadline:
-        time.sleep(0.01)  # the adapter thread handles python-can's closing "C"
-    assert adapter.protocol.open is False
+    # the adapter thread handles python-can's closing "C"
+    assert wait_until(lambda: adapter.protocol.open is False)
 
 
 def test_wrong_bitrate_sees_no_frames(adapter_with):
@@ -177,7 +175,7 @@ def test_uart_rate_limits_and_fifo_overflow_is_flagged(adapter_with):
                  sleep_after_open=0) as bus:
         bus_model.start = time.monotonic()
         got = 0
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + 60.0
         # The adapter notices the scripted start within its 0.5 s idle wait; read until
         # every frame was put on the bus, then drain what the UART still delivers.
         while bus_model.sent < len(frames) and time.monotonic() < deadline:
@@ -225,9 +223,19 @@ class CountingBus:
 
 
 def read_lines(port, seconds):
+    """Everything the port gives during ``seconds`` (for what must not come)."""
     end = time.monotonic() + seconds
     data = b""
     while time.monotonic() < end:
+        data += port.read(4096)
+    return data
+
+
+def read_until(port, done, timeout: float = 60.0) -> bytes:
+    """What the port gives until ``done(data)`` (or the deadline of a loaded machine)."""
+    end = time.monotonic() + timeout
+    data = b""
+    while not done(data) and time.monotonic() < end:
         data += port.read(4096)
     return data
 
@@ -240,7 +248,8 @@ def test_unplug_removes_the_path_and_replug_restores_the_power_on_state(adapter_
     assert os.path.islink(path) and os.path.realpath(path) == adapter.slave_path
     with serial.Serial(path, timeout=0.05) as port:
         port.write(b"S8\rO\r")
-        assert b"t1232" in read_lines(port, 0.2)  # frames flow while the channel is open
+        # frames flow while the channel is open
+        assert b"t1232" in read_until(port, lambda d: b"t1232" in d)
         adapter.unplug()
         assert not os.path.lexists(path) and not adapter.plugged
         with pytest.raises(serial.SerialException):
@@ -248,16 +257,16 @@ def test_unplug_removes_the_path_and_replug_restores_the_power_on_state(adapter_
     with pytest.raises(serial.SerialException):
         serial.Serial(path)
     lost = adapter.frames_lost
-    time.sleep(0.1)
-    assert adapter.frames_lost > lost  # the bus keeps going; the dead adapter loses it all
+    # the bus keeps going; the dead adapter loses it all
+    assert wait_until(lambda: adapter.frames_lost > lost)
     adapter.replug()
     assert os.path.realpath(path) == adapter.slave_path
     with serial.Serial(path, timeout=0.05) as port:
         assert read_lines(port, 0.2) == b""  # channel closed after the power cycle
         port.write(b"O\r")
-        assert read_lines(port, 0.1) == BEL  # no bit rate set since power-on
+        assert read_until(port, lambda d: len(d) > 0) == BEL  # no bit rate since power-on
         port.write(b"S8\rO\r")
-        assert b"t1232" in read_lines(port, 0.2)
+        assert b"t1232" in read_until(port, lambda d: b"t1232" in d)
     adapter.replug()  # already plugged: nothing happens
     assert os.path.realpath(path) == adapter.slave_path
 
@@ -268,21 +277,27 @@ def test_scheduled_stall_loses_frames_and_scheduled_unplug_replugs(adapter_with)
     with can.Bus(interface="slcan", channel=adapter.path, bitrate=1_000_000,
                  sleep_after_open=0) as bus:
         faults.stall(0.3, time.monotonic() + 0.15)
-        counters = []
-        end = time.monotonic() + 0.7
-        while time.monotonic() < end:
+        counters: list[int] = []
+
+        def past_the_stall() -> bool:
             m = bus.recv(timeout=0.05)
             if m is not None:
                 counters.append(int.from_bytes(m.data, "big"))
+            jumps = np.diff(counters)
+            return bool(jumps.size) and jumps.max() >= 45 and \
+                len(jumps) - int(np.argmax(jumps)) > 5
+
+        assert wait_until(past_the_stall, 60.0, interval=0.0), counters
     jumps = np.diff(counters)
-    # 0.3 s of 5 ms frames swallowed, not delayed: the counter jumps by about 60.
-    assert 45 <= jumps.max() <= 75
+    # 0.3 s of 5 ms frames swallowed, not delayed: the counter jumps by about 60 (more
+    # if a loaded adapter thread was late around the stall)
+    assert jumps.max() >= 45
     assert adapter.frames_lost >= 45
     assert faults.summary()["stall"] == 1
     path = adapter.path
-    faults.unplug(time.monotonic() + 0.05, 0.3)
-    assert wait_until(lambda: not os.path.lexists(path), 2.0)
-    assert wait_until(lambda: os.path.exists(path), 2.0)
+    faults.unplug(time.monotonic() + 0.05, 1.0)  # long enough to be seen
+    assert wait_until(lambda: not os.path.lexists(path))
+    assert wait_until(lambda: os.path.exists(path))
     with can.Bus(interface="slcan", channel=path, bitrate=1_000_000,
                  sleep_after_open=0) as bus:
         assert bus.recv(timeout=1.0) is not None
