@@ -99,7 +99,9 @@ class RestLeadIn(Action):
     DOF hold that first frame. Then the inner action plays from its own start (its clock
     begins ``hold + lead`` after the activation).
     The inner action must be a fresh one that is not in any agent: this action runs its
-    generator. It takes the inner action's body parts, DOF and location.
+    generator (its own life cycle is not used, so an inner clip's ``at_end = "stop"``
+    does not stop the lead-in: stop it like any action). It takes the inner action's
+    body parts, DOF and location.
     """
 
     kind: ClassVar[str] = "rest-lead-in"
