@@ -171,6 +171,7 @@ class Action(ABC):
         self.weight = 0.0
         self.activated_at: float | None = None
         self._needs_activation = False
+        self._activation_time: float | None = None
         self._aborted = False
         self._last_good: np.ndarray | None = None
         rest = skeleton.rest_posture()
@@ -265,6 +266,7 @@ class Action(ABC):
                 self.scope.trajectory.reset(0.0)
             self.location_track.reset()
             self._needs_activation = True
+            self._activation_time = t
             self._aborted = False
         self.mode = mode
         self.priority = priority
@@ -362,8 +364,11 @@ class Action(ABC):
             return True  # fading out on the values of the last good frame
         if self._needs_activation:
             self._needs_activation = False
-            self.activated_at = t
-            self.on_activate(t)
+            # The generator's time origin is the start's own time when it was given (a
+            # scenario command between two frames), else this first frame.
+            at = self._activation_time
+            self.activated_at = t if at is None or at > t else at
+            self.on_activate(self.activated_at)
         self.generate(t)
         values = self.scope.values
         if np.isfinite(values).all():

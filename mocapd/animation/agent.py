@@ -89,6 +89,7 @@ class _Layout:
         self.own_rows, self.own_cols, self.own_starts = self._indices(own_cols)
         self.value_rows, self.value_cols, _ = self._indices([a.scope.dof for a in blended])
         self.own = np.zeros((len(blended), n + 1))
+        self.presence = np.zeros((len(blended), n + 1))
         self.values = np.zeros((len(blended), n))
         # Positions in the concatenated own vector of the DOF entries and of the movers'
         # location entries (the last of each mover's span).
@@ -136,10 +137,12 @@ class Agent:
         self._layout: _Layout | None = None
         rest = skeleton.rest_posture()
         self.posture = rest.copy()
-        # The blending state (Equation 1's theta_(k-1)): the blend before added-mode
-        # contributions and corrections, so that neither accumulates frame after frame.
-        self._base_dof = np.array(rest.dof, dtype=float)
-        self._base_gm = np.array(rest.gm, dtype=float)
+        # The blending state: per DOF (and the location), the blended value of the last
+        # frame at which actions drove it fully, before added-mode contributions and
+        # corrections. The share of a fade from or to nothing keeps it (Equation 1's
+        # remainder), so a fade takes the time asked for at any frame rate.
+        self._held_dof = np.array(rest.dof, dtype=float)
+        self._held_gm = np.array(rest.gm, dtype=float)
         # What actions see: the last published posture, read-only.
         self._view_dof = np.array(rest.dof, dtype=float)
         self._view_gm = np.array(rest.gm, dtype=float)
@@ -219,8 +222,13 @@ class Agent:
         duration: float = 0.5,
         priority: int = 0,
         mode: str | None = None,
+        t: float | None = None,
     ) -> None:
-        """Start action ``name``, checking body-part conflicts (see the module doc)."""
+        """Start action ``name``, checking body-part conflicts (see the module doc).
+
+        ``t``: when the start takes effect (the agent's clock, not before its last
+        frame); ``None``: at the next frame.
+        """
         action = self.action(name)
         _, _, priority, effective_mode = action.check_start(weight, duration, priority, mode)
         if effective_mode != ADDED:
@@ -233,16 +241,29 @@ class Agent:
             if held:
                 log.info("agent %s: action %s (priority %d) takes over %s", self.name, name,
                          priority, {h: sorted(p) for h, p in held.items()})
-        action.start(weight=weight, duration=duration, priority=priority, mode=mode)
+        action.start(weight=weight, duration=duration, priority=priority, mode=mode,
+                     t=self._command_time(t))
 
-    def stop(self, name: str, duration: float = 0.5) -> None:
-        """Stop action ``name`` with a fade-out of ``duration`` seconds."""
-        self.action(name).stop(duration=duration)
+    def stop(self, name: str, duration: float = 0.5, t: float | None = None) -> None:
+        """Stop action ``name`` with a fade-out of ``duration`` seconds (from ``t``)."""
+        self.action(name).stop(duration=duration, t=self._command_time(t))
 
     def modify(self, name: str, weight: float | None = None, duration: float | None = None,
-               **params: Any) -> None:
-        """Change the weight (with a transition) and/or parameters of action ``name``."""
-        self.action(name).modify(weight=weight, duration=duration, **params)
+               t: float | None = None, **params: Any) -> None:
+        """Change the weight (with a transition from ``t``) and/or parameters of action
+        ``name``."""
+        self.action(name).modify(weight=weight, duration=duration, t=self._command_time(t),
+                                 **params)
+
+    def _command_time(self, t: float | None) -> float | None:
+        """A command's time: not before the last frame (a transition cannot start in the
+        past of what was already published)."""
+        if t is None:
+            return None
+        t = float(t)
+        if not math.isfinite(t):
+            raise ActionParameterError(f"command time must be finite, got {t!r}")
+        return t if self.time is None or t >= self.time else self.time
 
     # -- the frame -----------------------------------------------------------------------
 
@@ -301,8 +322,6 @@ class Agent:
         blended, added, blended_values, gms = self._contributions(self._execute(t))
         base, base_gm = self._blend(blended, blended_values, gms)
         out = self._add(base, added)
-        self._base_dof = base
-        self._base_gm = base_gm
         posture = self._correct(Posture(out, base_gm.copy()))
         self.posture = posture
         self._view_dof[:] = posture.dof
@@ -355,34 +374,48 @@ class Agent:
         """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights."""
         n = self.skeleton.n_dof
         layout = self._layout_for(blended)
-        own_flat = np.concatenate([a.scope.trajectory.current for a in blended]) if blended \
-            else np.zeros(0)
+        if blended:
+            trajectories = [a.scope.trajectory for a in blended]
+            own_flat = np.concatenate([tr.current for tr in trajectories])
+            presence_flat = np.concatenate([tr.presence for tr in trajectories])
+        else:
+            own_flat = presence_flat = np.zeros(0)
         if blended and len(layout.levels) == 1:
-            flat, free, base = blend_one_level(own_flat, layout.own_cols, layout.value_cols,
-                                               layout.value_pos, blended_values,
-                                               self._base_dof)
+            flat, free, base = blend_one_level(own_flat, presence_flat, layout.own_cols,
+                                               layout.value_cols, layout.value_pos,
+                                               blended_values, self._held_dof)
             location_weights = flat[layout.location_pos]
         else:
             # Own weights and values, dense over (actions x slots), slot n the location:
             # one scatter of every scope into the layout's buffers.
             own = layout.own
+            presence = layout.presence
             values = layout.values
             if blended:
                 own[layout.own_rows, layout.own_cols] = own_flat
+                presence[layout.own_rows, layout.own_cols] = presence_flat
                 values[layout.value_rows, layout.value_cols] = blended_values
-            effective, free = mix_weights(own, layout.priority, layout.levels)
-            base = blend_values(self._base_dof, values, effective[:, :n], free[:n])
+            effective, free = mix_weights(own, presence, layout.priority, layout.levels)
+            base = blend_values(self._held_dof, values, effective[:, :n], free[:n])
             flat = effective[layout.own_rows, layout.own_cols]
             location_weights = effective[layout.mover_cols, n]
-        base_gm = self._base_gm
+        base_gm = self._held_gm
         if gms is not None:
             base_gm = blend_gm(
-                self._base_gm,
+                self._held_gm,
                 gms,
                 location_weights,
                 layout.tracks,
                 renormalise=self.frames % _RENORMALISE_EVERY == 0,
             )
+        # What the remainder keeps from now on: the value of each fully driven slot.
+        driven = free[:n] == 0.0
+        if driven.all():
+            self._held_dof = base
+        else:
+            np.copyto(self._held_dof, base, where=driven)
+        if free[n] == 0.0:
+            self._held_gm = base_gm
         for scope, start, end, moves in layout.spans:
             scope.effective[:] = flat[start:end]
             scope.gm_effective = float(flat[end]) if moves else 0.0

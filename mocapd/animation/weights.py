@@ -7,6 +7,13 @@ at both ends, symmetric), where ``s`` is the elapsed fraction of the transition.
 :class:`WeightTrajectory` holds that motion for all the DOF of one scope at once: one
 start time and one duration (a start, stop or modify retargets the whole scope), and
 per-DOF start and target weights.
+
+Beside the weight, each slot has a *presence* in [0, 1]: 1 while the action is in
+(starting towards, holding or modifying a non-zero weight), 0 when it is out, moving by
+the same cubic step as the weight when a transition starts or ends the action's
+presence on the slot. The weight says how much the action counts against the others
+sharing a DOF; the presence says how far it has faded in from (or out to) nothing
+(``docs/blending.md``).
 """
 
 from __future__ import annotations
@@ -33,12 +40,16 @@ class WeightTrajectory:
     action started before its agent's first frame). A zero duration jumps at once.
     """
 
-    __slots__ = ("_duration", "_from", "_out", "_pending", "_t0", "_to", "_transitioning")
+    __slots__ = ("_duration", "_from", "_out", "_p_from", "_p_out", "_p_to", "_pending", "_t0",
+                 "_to", "_transitioning")
 
     def __init__(self, n: int, initial: float = 0.0) -> None:
         self._from = np.full(n, float(initial))
         self._to = self._from.copy()
         self._out = self._from.copy()
+        self._p_from = (self._from > 0.0).astype(float)
+        self._p_to = self._p_from.copy()
+        self._p_out = self._p_from.copy()
         self._t0 = 0.0
         self._duration = 0.0
         self._transitioning = False
@@ -58,6 +69,13 @@ class WeightTrajectory:
         view.flags.writeable = False
         return view
 
+    @property
+    def presence(self) -> np.ndarray:
+        """The presence of the last :meth:`value` call (read-only view, see module doc)."""
+        view = self._p_out.view()
+        view.flags.writeable = False
+        return view
+
     def retarget(self, target: np.ndarray | float, duration: float, t: float | None) -> None:
         """Move from the weights at ``t`` to ``target`` over ``duration`` seconds."""
         if not (duration >= 0.0 and math.isfinite(duration)):
@@ -68,6 +86,8 @@ class WeightTrajectory:
             return
         self._pending = None
         self._from = self.value(t).copy()
+        self._p_from = self._p_out.copy()
+        self._p_to = (goal > 0.0).astype(float)
         self._to = goal
         self._t0 = float(t)
         self._duration = float(duration)
@@ -79,6 +99,9 @@ class WeightTrajectory:
         self._from = np.full_like(self._from, float(value))
         self._to = self._from.copy()
         self._out = self._from.copy()
+        self._p_from = (self._from > 0.0).astype(float)
+        self._p_to = self._p_from.copy()
+        self._p_out = self._p_from.copy()
         self._transitioning = False
         self._pending = None
 
@@ -92,11 +115,13 @@ class WeightTrajectory:
             return self._out
         if self._duration <= 0.0 or t >= self._t0 + self._duration:
             self._out = self._to.copy()
+            self._p_out = self._p_to.copy()
             self._transitioning = False
             return self._out
         s = (t - self._t0) / self._duration
         c = cubic_step(float(s))
         self._out = self._from + (self._to - self._from) * c
+        self._p_out = self._p_from + (self._p_to - self._p_from) * c
         return self._out
 
     def in_transition(self) -> bool:

@@ -20,7 +20,7 @@ class AvailabilityTrajectory(WeightTrajectory):
     """A :class:`WeightTrajectory` times a per-slot availability (see module doc)."""
 
     __slots__ = ("_avail_factor", "_avail_moving", "_avail_progress", "_avail_t",
-                 "_avail_target", "_product", "fade_s")
+                 "_avail_target", "_presence_product", "_product", "fade_s")
 
     def __init__(self, n: int, fade_s: float = 0.3) -> None:
         super().__init__(n)
@@ -29,6 +29,7 @@ class AvailabilityTrajectory(WeightTrajectory):
         self._avail_target = np.ones(n)
         self._avail_t: float | None = None
         self._product = np.zeros(n)
+        self._presence_product = np.zeros(n)
         self._avail_factor = np.ones(n)   # cubic_step(_avail_progress)
         self._avail_moving = False        # some slot's progress differs from its target
 
@@ -53,7 +54,15 @@ class AvailabilityTrajectory(WeightTrajectory):
             self._avail_moving = not np.array_equal(self._avail_progress, self._avail_target)
         self._avail_t = t
         self._product = own * self._avail_factor
+        # A lost sensor fades its slots out to nothing (or to the other actions there).
+        self._presence_product = self._p_out * self._avail_factor
         return self._product
+
+    @property
+    def presence(self) -> np.ndarray:
+        view = self._presence_product.view()
+        view.flags.writeable = False
+        return view
 
     @property
     def current(self) -> np.ndarray:

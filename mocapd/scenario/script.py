@@ -469,8 +469,10 @@ def play(
 ) -> Iterator[tuple[int, float, dict[str, Agent]]]:
     """Step the scenario's agents frame by frame: yields ``(frame, time, agents)``.
 
-    Frame ``k`` is at ``k / rate`` seconds; a command takes effect at the first frame at
-    or after its time (before that frame's update). ``agents`` selects which agents to
+    Frame ``k`` is at ``k / rate`` seconds; a command takes effect at its own time: one
+    between two frames is preceded by an evaluation of its agent at that time (not
+    yielded), so that its transition starts from the posture of that moment and the
+    rendered curves agree at any rate. ``agents`` selects which agents to
     run (default all). A command an agent refuses calls ``on_refused(command, t, exc)``
     or, without it, raises :class:`ScenarioError` located at the command. ``quiet``
     keeps the agents' fault counts out of the log (a check reports them itself).
@@ -492,8 +494,12 @@ def play(
         while next_command < len(commands) and frames[next_command] <= k:
             command = commands[next_command]
             next_command += 1
+            agent = built[command.agent]
+            at = min(command.time, t)
+            if at < t and (agent.time is None or agent.time < at):
+                agent.update(at)  # the moment the transition begins
             try:
-                _apply(built[command.agent], command)
+                _apply(agent, command, at)
             except ActionError as exc:
                 if on_refused is None:
                     raise ScenarioError([_refusal(scenario, command, t, exc)]) from None
@@ -503,17 +509,17 @@ def play(
         yield k, t, built
 
 
-def _apply(agent: Agent, command: Command) -> None:
+def _apply(agent: Agent, command: Command, t: float) -> None:
     if command.command == "start":
         agent.start(command.action, weight=command.weight,
                     duration=0.5 if command.duration is None else command.duration,
-                    priority=command.priority, mode=command.mode)
+                    priority=command.priority, mode=command.mode, t=t)
     elif command.command == "stop":
         agent.stop(command.action, duration=0.5 if command.duration is None
-                   else command.duration)
+                   else command.duration, t=t)
     else:
         agent.modify(command.action, weight=command.weight, duration=command.duration,
-                     **command.params)
+                     t=t, **command.params)
 
 
 def _refusal(scenario: Scenario, command: Command, t: float, exc: Exception) -> TomlError:

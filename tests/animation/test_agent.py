@@ -33,7 +33,7 @@ def test_table2_two_sinusoids_on_one_dof(skeleton):
                             phase=1.0, offset=0.2)
     d = skeleton.dof_index(DOF)
     ta, tb, da, db = 0.0, 2.0, 0.5, 1.0  # start times and fade-in durations
-    theta_prev = skeleton.rest_dof[d]
+    held = skeleton.rest_dof[d]  # what the remainder keeps while A fades in from nothing
     results, expected, sums = [], [], []
     for k in range(round(5.0 / DT) + 1):
         t = k * DT
@@ -49,8 +49,7 @@ def test_table2_two_sinusoids_on_one_dof(skeleton):
         w_a = (1.0 - w_b) * r_a
         theta_a = sinusoid(0.5, 0.5, 0.0, 0.6, t - ta)
         theta_b = sinusoid(0.3, 1.5, 1.0, 0.2, t - tb) if t >= tb else 0.0
-        theta = (1.0 - w_a - w_b) * theta_prev + w_a * theta_a + w_b * theta_b
-        theta_prev = theta
+        theta = (1.0 - w_a - w_b) * held + w_a * theta_a + w_b * theta_b
         results.append(posture.dof[d])
         expected.append(theta)
         assert a.scope.effective[0] == pytest.approx(w_a, abs=1e-12)
@@ -74,39 +73,39 @@ def test_table2_two_sinusoids_on_one_dof(skeleton):
     assert agent.effective_weights() == {"a": pytest.approx(0.0), "b": pytest.approx(1.0)}
 
 
-def test_fade_in_from_nothing_and_out_to_nothing_keep_the_current_value(skeleton):
+def test_fade_in_from_nothing_and_out_to_nothing_keep_the_held_value(skeleton):
     agent = Agent("h", skeleton)
     agent.create_action("oscillate", "a", dofs=[DOF], amplitude=0.0, offset=1.0)
     d = skeleton.dof_index(DOF)
     agent.start("a", weight=1.0, duration=1.0)
-    prev = skeleton.rest_dof[d]
+    held = skeleton.rest_dof[d]
     for k in range(101):
         w = cubic_step(k * DT / 1.0)
         out = agent.update(k * DT).dof[d]
-        assert out == pytest.approx((1 - w) * prev + w * 1.0, abs=1e-12)
-        prev = out
-    assert prev == pytest.approx(1.0)
+        # the remainder keeps the value the DOF had when the fade began
+        assert out == pytest.approx((1 - w) * held + w * 1.0, abs=1e-12)
+    assert out == pytest.approx(1.0)
     agent.stop("a", duration=0.5)
     t0 = 1.01
     for k in range(51):
-        w = 1.0 - cubic_step(k * DT / 0.5)
         out = agent.update(t0 + k * DT).dof[d]
-        # the remainder keeps the current value: theta = (1-w) theta + w * 1.0 = 1.0
-        assert out == pytest.approx((1 - w) * prev + w * 1.0, abs=1e-12)
-        prev = out
+        assert out == pytest.approx(1.0, abs=1e-12)  # held 1.0, action 1.0
     assert agent.actions["a"].state == ActionState.STOPPED
     # after the fade-out to nothing the DOF keeps its last value
     assert agent.update(2.0).dof[d] == pytest.approx(1.0)
     assert agent.active_actions() == []
 
 
-def test_partial_weight_alone_approaches_its_value_geometrically(skeleton):
+def test_a_lone_partial_weight_drives_its_dof_once_faded_in(skeleton):
+    """A desired weight counts against the other actions on the DOF; alone, an action
+    drives it fully (the weights on a DOF sum to 1), with no lag."""
     agent = Agent("h", skeleton)
-    agent.create_action("oscillate", "a", dofs=[DOF], amplitude=0.0, offset=1.0)
+    a = agent.create_action("oscillate", "a", dofs=[DOF], amplitude=0.0, offset=1.0)
     agent.start("a", weight=0.5, duration=0.0)
     d = skeleton.dof_index(DOF)
     values = [agent.update(k * DT).dof[d] for k in range(4)]
-    np.testing.assert_allclose(values, [0.5, 0.75, 0.875, 0.9375])
+    np.testing.assert_allclose(values, 1.0)
+    assert a.scope.effective[0] == pytest.approx(1.0)
 
 
 def test_added_mode_layers_on_top_without_accumulating(skeleton):

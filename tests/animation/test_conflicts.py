@@ -185,7 +185,8 @@ def test_any_command_sequence_keeps_weights_and_postures_sound(commands):
             for action in agent.actions.values():
                 if action.running and action.mode == "blended":
                     total[action.scope.dof] += action.scope.effective
-                    assert np.all(action.scope.effective <= action.scope.own + 1e-12)
+                    eff = action.scope.effective
+                    assert np.all((eff >= 0.0) & (eff <= 1.0 + 1e-12))
             assert total.max() <= 1.0 + 1e-12
     # whatever happened, everything can be stopped, and then the posture holds still
     for action in agent.actions.values():

@@ -1,5 +1,6 @@
-"""Fading out to nothing keeps the remainder on the previous value (Equation 1), which a
-moving signal tells apart from normalising the fading weight back to 1."""
+"""Fading out to nothing keeps the remainder on the value the DOF had when the fade
+began (Equation 1's remainder, held), which a moving signal tells apart from
+normalising the fading weight back to 1 and from feeding back the previous frame."""
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ def test_fade_out_of_a_moving_signal_follows_equation_1(skeleton):
         agent.update(t)
         t += DT
     agent.stop("osc", duration=1.0)
-    previous = agent.posture.dof[d]
+    held = None
     checked = 0
     action = agent.actions["osc"]
     while action.running:
@@ -30,12 +31,14 @@ def test_fade_out_of_a_moving_signal_follows_equation_1(skeleton):
             break
         w = float(action.scope.effective[0])
         theta = float(action.scope.values[0])
-        assert posture.dof[d] == pytest.approx((1 - w) * previous + w * theta, abs=1e-12)
-        if 0.05 < w < 0.95:
+        if held is None:  # the fade's first frame: still fully driven
+            assert w == 1.0
+            held = theta
+        assert posture.dof[d] == pytest.approx((1 - w) * held + w * theta, abs=1e-12)
+        if 0.05 < w < 0.95 and abs(theta - held) > 1e-3:
             checked += 1
             assert abs(posture.dof[d] - theta) > 1e-6   # not normalised back to theta
-        previous = posture.dof[d]
-    assert checked > 50
-    held = agent.update(t + 0.5).dof[d]
-    assert held == pytest.approx(previous)                # nothing left: the value holds
-    assert np.isfinite(held)
+    assert checked > 40
+    after = agent.update(t + 0.5).dof[d]
+    assert after == pytest.approx(held)                 # nothing left: the value holds
+    assert np.isfinite(after)

@@ -65,8 +65,8 @@ def test_single_posture_fk_matches_the_batch_path() -> None:
                                           local_batch[i])
 
 
-def _mix_weights_reference(own: np.ndarray, priority: np.ndarray):
-    """The level loop written out with boolean masks (the routine before the cache)."""
+def _mix_weights_reference(own: np.ndarray, presence: np.ndarray, priority: np.ndarray):
+    """The level loop written out with boolean masks, then the occupancy (docs/blending.md)."""
     effective = np.empty_like(own)
     free = np.ones(own.shape[1])
     for level in sorted(set(priority.tolist()))[::-1]:
@@ -75,7 +75,11 @@ def _mix_weights_reference(own: np.ndarray, priority: np.ndarray):
         total = layer.sum(axis=0)
         effective[rows] = layer * (free / np.maximum(total, 1.0))
         free = free * (1.0 - np.minimum(total, 1.0))
-    return effective, free
+    used = effective.sum(axis=0)
+    occupied = np.array([min(p, 1.0) if u > 1e-12 else 0.0
+                         for p, u in zip(presence.sum(axis=0), used, strict=True)])
+    scale = np.array([o / u if u > 1e-12 else 0.0 for o, u in zip(occupied, used, strict=True)])
+    return effective * scale, 1.0 - occupied
 
 
 @pytest.mark.parametrize("n_levels", [1, 2, 4])
@@ -84,9 +88,10 @@ def test_mix_weights_with_cached_levels_matches_the_reference(n_levels: int) -> 
         actions = int(RNG.integers(1, 7))
         own = RNG.uniform(0, 1, (actions, 30)) * (RNG.uniform(size=(actions, 30)) < 0.7)
         priority = RNG.integers(0, n_levels, actions)
-        ref_eff, ref_free = _mix_weights_reference(own, priority)
+        presence = np.where(own > 0, RNG.uniform(0, 1, own.shape) ** 0.3, 0.0)
+        ref_eff, ref_free = _mix_weights_reference(own, presence, priority)
         for levels in (None, priority_levels(priority)):
-            eff, free = mix_weights(own, priority, levels)
+            eff, free = mix_weights(own, presence, priority, levels)
             np.testing.assert_allclose(eff, ref_eff, rtol=0, atol=1e-15)
             np.testing.assert_allclose(free, ref_free, rtol=0, atol=1e-15)
 
@@ -215,16 +220,20 @@ def test_one_level_mix_on_concatenated_scopes_matches_the_dense_mix() -> None:
         layout = _Layout((), actions, n)
         own_flat = RNG.uniform(0, 1, len(layout.own_cols)) * (
             RNG.uniform(size=len(layout.own_cols)) < 0.8)
+        presence_flat = np.where(own_flat > 0, RNG.uniform(0, 1, len(own_flat)) ** 0.3, 0.0)
         values = RNG.normal(size=len(layout.value_cols))
         previous = RNG.normal(size=n)
-        flat, free, base = blend_one_level(own_flat, layout.own_cols, layout.value_cols,
-                                           layout.value_pos, values, previous)
+        flat, free, base = blend_one_level(own_flat, presence_flat, layout.own_cols,
+                                           layout.value_cols, layout.value_pos, values,
+                                           previous)
 
         own = np.zeros((len(actions), n + 1))
         own[layout.own_rows, layout.own_cols] = own_flat
+        presence = np.zeros((len(actions), n + 1))
+        presence[layout.own_rows, layout.own_cols] = presence_flat
         dense_values = np.zeros((len(actions), n))
         dense_values[layout.value_rows, layout.value_cols] = values
-        effective, dense_free = mix_weights(own, layout.priority)
+        effective, dense_free = mix_weights(own, presence, layout.priority)
         dense_base = blend_values(previous, dense_values, effective[:, :n],
                                   dense_free[:n])
         np.testing.assert_array_equal(flat, effective[layout.own_rows, layout.own_cols])

@@ -367,13 +367,13 @@ duration = 0.0
     assert "no clip file" in error.message
 
 
-def test_a_command_takes_effect_at_the_first_frame_at_or_after_its_time(tmp_path):
+def test_a_command_between_frames_takes_effect_at_its_own_time(tmp_path):
     text = GOOD.replace("time = 0.5", "time = 0.251")
     scenario = load_scenario(_write(tmp_path, text))
     for _, t, agents in play(scenario, rate=120, duration=0.3):
         if abs(t - 0.25) < 1e-9:
             assert agents["bob"].action("wave").activated_at is None
-    assert agents["bob"].action("wave").activated_at == pytest.approx(31 / 120)
+    assert agents["bob"].action("wave").activated_at == pytest.approx(0.251, abs=1e-12)
 
 
 def test_missing_file_and_empty_scenario(tmp_path):
