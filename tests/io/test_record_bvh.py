@@ -15,6 +15,7 @@ import time
 import numpy as np
 import pytest
 import zmq
+from support import wait_until
 
 from mocapd.cli.main import main
 from mocapd.io.bvh import clip_to_posture_frames, read_bvh
@@ -201,11 +202,9 @@ def test_ctrl_c_or_sigterm_finishes_the_file(publisher, tmp_path, stop_signal):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        deadline = time.monotonic() + 20.0
-        while time.monotonic() < deadline and (not out.exists() or read_bvh(out).n_frames < 50):
-            time.sleep(0.2)
+        assert wait_until(lambda: out.exists() and read_bvh(out).n_frames >= 50, 60.0)
         proc.send_signal(stop_signal)
-        _, err = proc.communicate(timeout=10.0)
+        _, err = proc.communicate(timeout=60.0)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -248,7 +247,9 @@ def test_against_the_real_daemon_service(tmp_path):
                        service.endpoints["publish"], "--seconds", "1.0",
                        "--summary-json", str(summary_path)])
         finally:
-            time.sleep(0.2)
+            if summary_path.exists():  # the collector has seen what record-bvh saw
+                last = json.loads(summary_path.read_text())["last_seq"]
+                wait_until(lambda: last in seen, 30.0)
             stop.set()
             thread.join()
     assert rc == 0
