@@ -167,12 +167,20 @@ def _run(args: argparse.Namespace) -> int:
             next_line = t0 + 1.0
             try:
                 ended = False
+                tail_frames = -1
                 while deadline is None or time.monotonic() < deadline:
                     if demo.finished and not ended:
-                        ended = True  # the last frames still travel: 0.5 s more
-                        deadline = time.monotonic() + 0.5
+                        ended = True
                         print("mocapd demo: the capture has been replayed to its end",
                               flush=True)
+                    if ended:
+                        # The last frames still travel (a loaded machine reads the port
+                        # late): go on until the devices had none for 0.5 s.
+                        frames = sum(demo.service.device(name).stats().frames
+                                     for name in demo.service.devices)
+                        if frames != tail_frames:
+                            tail_frames = frames
+                            deadline = time.monotonic() + 0.5
                     message = sub.recv(timeout=0.1)
                     if message is not None:
                         stats.add(message)
