@@ -75,7 +75,20 @@ def daemons():
         d.close()
 
 
-def _collect(sub: Subscriber, seconds: float) -> dict[str, list]:
+def _collect(sub: Subscriber, done, timeout: float = 60.0) -> dict[str, list]:
+    """Messages by topic until ``done(them)`` (the deadline is for a loaded machine)."""
+    out: dict[str, list] = {}
+    deadline = time.monotonic() + timeout
+    while not done(out):
+        assert time.monotonic() < deadline, {k: len(v) for k, v in out.items()}
+        message = sub.recv(timeout=0.1)
+        if message is not None:
+            out.setdefault(message.topic, []).append(message)
+    return out
+
+
+def _during(sub: Subscriber, seconds: float) -> dict[str, list]:
+    """Messages by topic received during ``seconds`` (for what must not come)."""
     out: dict[str, list] = {}
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
@@ -85,12 +98,19 @@ def _collect(sub: Subscriber, seconds: float) -> dict[str, list]:
     return out
 
 
+def _has(*topics: str, postures: int = 1):
+    """A ``done`` for :func:`_collect`: each topic seen (postures ``postures`` times)."""
+    return lambda out: all(len(out.get(t, ())) >= (postures if t.startswith("posture")
+                                                    else 1) for t in topics)
+
+
 def test_relay_forwards_two_publishers_to_subscribers(daemons):
     with Relay([d.endpoint for d in daemons], "tcp://127.0.0.1:0").start() as relay:
         with Subscriber(relay.endpoint) as everyone, \
                 Subscriber(relay.endpoint, agents=["bob"]) as only_bob:
-            got = _collect(everyone, 1.0)
-            bob = _collect(only_bob, 0.3)
+            got = _collect(everyone, _has("posture.alice", "posture.bob", "skeleton.alice",
+                                          "skeleton.bob", postures=21))
+            bob = _collect(only_bob, _has("posture.bob", "skeleton.bob"))
         assert len(got["posture.alice"]) > 20 and len(got["posture.bob"]) > 20
         # Each subscriber got each skeleton through the relay (its subscription went up).
         assert got["skeleton.alice"] and got["skeleton.bob"]
@@ -107,10 +127,10 @@ def test_relay_forwards_two_publishers_to_subscribers(daemons):
 def test_late_joiner_behind_the_relay_gets_the_skeleton(daemons):
     with Relay([daemons[0].endpoint], "tcp://127.0.0.1:0").start() as relay, \
             Subscriber(relay.endpoint, agents=["alice"]) as first:
-        assert _collect(first, 0.5).get("skeleton.alice")
+        assert _collect(first, _has("skeleton.alice"))
         # Same filter again: only XPUB_VERBOSE passes it up, so the daemon resends.
         with Subscriber(relay.endpoint, agents=["alice"]) as late:
-            assert _collect(late, 0.5).get("skeleton.alice")
+            assert _collect(late, _has("skeleton.alice"))
 
 
 def test_relay_refuses_off_loopback_without_keys_and_needs_upstream():
@@ -127,14 +147,13 @@ def test_relay_cli_runs_and_stops(daemons, capsys):
     result: dict[str, int] = {}
     thread = threading.Thread(target=lambda: result.setdefault("rc", main(
         ["relay", "--xsub", f"{daemons[0].endpoint},{daemons[1].endpoint}", "--xpub",
-         endpoint, "--seconds", "1.5"])))
+         endpoint, "--seconds", "8"])))
     thread.start()
     try:
-        time.sleep(0.3)
-        with Subscriber(endpoint) as sub:
-            got = _collect(sub, 0.6)
+        with Subscriber(endpoint) as sub:  # connects whenever the relay binds
+            got = _collect(sub, _has("posture.alice", "posture.bob"), timeout=8.0)
     finally:
-        thread.join(5.0)
+        thread.join(60.0)
     assert result["rc"] == 0
     assert got.get("posture.alice") and got.get("posture.bob")
     err = capsys.readouterr().err
@@ -166,8 +185,8 @@ def test_curve_relay_serves_only_authorised_clients(daemons, tmp_path):
                 Subscriber(relay.endpoint, agents=["alice"]) as plain, \
                 Subscriber(relay.endpoint, agents=["alice"], curve=load_client_keys(
                     stranger.directory, tmp_path / "keys" / "server.key")) as unknown:
-            assert _collect(ok, 0.8).get("posture.alice")
-            assert _collect(plain, 0.2) == {}
-            assert _collect(unknown, 0.2) == {}
+            assert _collect(ok, _has("posture.alice"))
+            assert _during(plain, 0.2) == {}
+            assert _during(unknown, 0.2) == {}
     finally:
         relay.stop()
