@@ -12,6 +12,12 @@ A joint with DOF axes ``a0, a1, ...`` (chain order, orthonormal) produces the ro
   vectors give the optimum in closed form.
 - k = 1: the twist about the axis (nearest rotation about it, closed form).
 
+A rotation has two sets of Tait-Bryan angles, ``(t0, t1, t2)`` and
+``(t0 + pi, pi - t1, t2 + pi)`` (sign-adjusted for the axes' handedness).
+:func:`decompose_within_limits` takes the one that the joint's limits allow, or that
+they clip least, so that a shoulder raised sideways is not read as a full flexion with a
+90 degree twist that its limits then cut.
+
 Everything is vectorised over leading axes.
 """
 
@@ -21,7 +27,8 @@ import numpy as np
 
 from mocapd.rotations import axis_angle_to_matrix, matrix_to_quat, matrix_to_rotvec
 
-__all__ = ["clamp_to_limits", "compose_angles", "decompose", "residual_angle", "wrap_angle"]
+__all__ = ["clamp_to_limits", "compose_angles", "decompose", "decompose_within_limits",
+           "residual_angle", "wrap_angle"]
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -127,3 +134,29 @@ def clamp_to_limits(angles: np.ndarray, limits: np.ndarray) -> np.ndarray:
         candidates - hi[..., None], 0.0)
     best = np.take_along_axis(candidates, np.argmin(distance, axis=-1)[..., None], axis=-1)
     return np.clip(best[..., 0], lo, hi)
+
+
+def _limit_excess(angles: np.ndarray, limits: np.ndarray) -> np.ndarray:
+    """(...,) how far (radians, summed over the DOF) angles lie outside their limits,
+    each taken at its 2 pi equivalent nearest to the interval."""
+    lo, hi = limits[..., 0], limits[..., 1]
+    candidates = angles[..., None] + np.array([0.0, -2.0 * np.pi, 2.0 * np.pi])
+    distance = np.maximum(lo[..., None] - candidates, 0.0) + np.maximum(
+        candidates - hi[..., None], 0.0)
+    return distance.min(axis=-1).sum(axis=-1)
+
+
+def decompose_within_limits(rotation: np.ndarray, axes: np.ndarray,
+                            limits: np.ndarray) -> np.ndarray:
+    """:func:`decompose` then :func:`clamp_to_limits`, choosing for three axes the set of
+    angles (of the two that give the same rotation) that the limits clip least."""
+    axes = _check_axes(axes)
+    limits = np.asarray(limits, dtype=np.float64)
+    first = decompose(rotation, axes)
+    if axes.shape[0] != 3:
+        return clamp_to_limits(first, limits)
+    handed = np.sign(np.linalg.det(axes.T))
+    second = wrap_angle(first * np.array([1.0, -1.0, 1.0]) + handed * np.pi)
+    use_second = _limit_excess(second, limits) < _limit_excess(first, limits) - 1e-12
+    best = np.where(use_second[..., None], second, first)
+    return clamp_to_limits(best, limits)

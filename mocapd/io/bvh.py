@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.animation.joint_decomposition import clamp_to_limits, decompose
+from mocapd.animation.joint_decomposition import decompose, decompose_within_limits
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import NodeType, Skeleton
 from mocapd.rotations import axis_angle_to_matrix, rigid_inverse
@@ -739,7 +739,7 @@ def _mapped_frames(clip: BvhClip, skeleton: Skeleton, jmap: JointMap, scale: flo
                 @ human_rest_rot[joint.node]
             # the DOF chain between the first node's parent side and the joint's last node
             local = np.swapaxes(base, -1, -2) @ target
-            angles = clamp_to_limits(decompose(local, axes), skeleton.dof_limits[joint.dofs])
+            angles = decompose_within_limits(local, axes, skeleton.dof_limits[joint.dofs])
             dof[:, joint.dofs] = angles
         acc = base
         for d in joint.dofs:

@@ -120,3 +120,20 @@ def test_clamp_to_limits_wraps_then_clips():
 def test_wrap_angle():
     np.testing.assert_allclose(wrap_angle([np.pi, -np.pi, 3 * np.pi, 0.5]),
                                [np.pi, np.pi, np.pi, 0.5])
+
+
+def test_within_limits_takes_the_equivalent_angles_the_limits_allow():
+    from mocapd.animation.joint_decomposition import decompose_within_limits
+
+    rng = np.random.default_rng(11)
+    axes = np.array([[-1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # a left-handed order
+    limits = np.radians([[-60.0, 180.0], [-45.0, 180.0], [-90.0, 90.0]])  # a shoulder
+    wanted = rng.uniform(limits[:, 0], limits[:, 1], size=(500, 3))
+    rotation = compose_angles(wanted, axes)
+    got = decompose_within_limits(rotation, axes, limits)
+    assert np.all((got >= limits[:, 0] - 1e-9) & (got <= limits[:, 1] + 1e-9))
+    # whichever of the two equivalent sets it took, it is the same rotation, unclipped
+    np.testing.assert_allclose(compose_angles(got, axes), rotation, atol=1e-9)
+    plain = decompose(rotation, axes)
+    outside = np.any((plain < limits[:, 0]) | (plain > limits[:, 1]), axis=1)
+    assert outside.sum() > 50  # the plain decomposition alone would have been clipped
