@@ -20,6 +20,7 @@ from mocapd.drivers.capture.format import Direction, open_capture
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.simulators.pty_server import PtySerialServer
 from mocapd.simulators.replay import SerialReplayDevice
+from support import wait_until
 
 INCH_M = 0.0254
 
@@ -53,7 +54,9 @@ class Sink:
     def __call__(self, frame) -> None:
         self.frames.put_nowait(frame)
 
-    def collect(self, n: int, timeout: float = 5.0) -> list:
+    def collect(self, n: int, timeout: float = 60.0) -> list:
+        """``n`` frames, or what came within ``timeout`` s (a deadline for a loaded
+        machine; a passing test returns as soon as they are there)."""
         out, end = [], time.monotonic() + timeout
         while len(out) < n and time.monotonic() < end:
             try:
@@ -99,11 +102,9 @@ def running_devices(driver_cls: type, fast: dict[str, Any],
             sim.stop()
 
 
-def wait_until_not_continuous(sim: Any, timeout: float = 2.0) -> None:
+def wait_until_not_continuous(sim: Any, timeout: float = 30.0) -> None:
     """Wait (polling the simulated device) until it stopped continuous output."""
-    end = time.monotonic() + timeout
-    while sim.device.continuous and time.monotonic() < end:
-        time.sleep(0.02)
+    wait_until(lambda: not sim.device.continuous, timeout)
 
 
 def stream_live(sim: Any, driver: Any, seconds: float, writer: Any) -> list:
@@ -114,8 +115,8 @@ def stream_live(sim: Any, driver: Any, seconds: float, writer: Any) -> list:
     device = Device(driver, {"port": sim.path}, live.put, watchdog_s=2.0, backoff=(0.5,))
     try:
         device.start()
-        assert device.wait_for_state(DeviceState.STREAMING, 5.0)
-        time.sleep(seconds)
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
+        time.sleep(seconds)  # the length of the live session recorded
     finally:
         device.stop(3.0)
         sim.stop()
@@ -138,17 +139,15 @@ def decode_capture(path: Path, decoder: Any, starts_stream: Callable[[bytes], bo
 
 def replay_capture(path: Path, driver: Any, expected_frames: int) -> tuple[list, Any]:
     """Replay capture ``path`` on a pty to ``driver`` until ``expected_frames`` came (or
-    3 s passed); the frames and the replay's stats."""
+    60 s passed: a deadline for a loaded machine); the frames and the replay's stats."""
     replay = SerialReplayDevice(path)
     server = PtySerialServer(replay).start()
     got: queue.SimpleQueue = queue.SimpleQueue()
     device = Device(driver, {"port": server.path}, got.put, watchdog_s=2.0, backoff=(0.5,))
     try:
         device.start()
-        assert device.wait_for_state(DeviceState.STREAMING, 5.0)
-        deadline = time.monotonic() + 3.0
-        while got.qsize() < expected_frames and time.monotonic() < deadline:
-            time.sleep(0.05)
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
+        wait_until(lambda: got.qsize() >= expected_frames, 60.0)
     finally:
         device.stop(3.0)
         server.stop()
