@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
+from support import wait_until
 from support.polhemus import (
     decode_capture,
     position_bits,
@@ -58,25 +57,27 @@ def test_eight_stations_match_the_source_with_device_time(running):
 
 
 def test_fast_link_gives_240_hz(running):
+    # Every 240 Hz measurement reaches the host: the frame counter of consecutive frames
+    # goes up by one (in the tracker's time, so a loaded host reads them later, not
+    # fewer; the wall-clock rate is a figure of make bench).
     sim = LibertySimulator(stations=4, baudrate=921600, reset_delay_s=0.1)
-    device, _driver, sink = running(sim, {"stations": 4})
-    assert len(sink.collect(10)) == 10
-    time.sleep(1.2)
-    assert 180 <= device.stats().rate_hz <= 250
+    _device, _driver, sink = running(sim, {"stations": 4})
+    frames = sink.collect(240)
+    assert len(frames) == 240
+    counts = np.array([f.extras["frame_count"][0] for f in frames], dtype=np.int64)
+    assert (np.diff(counts) == 1).mean() >= 0.9
     assert sim.device.frames_skipped <= sim.device.frames_sent // 10
 
 
 def test_twelve_sensors_on_115200_are_limited_by_the_link(running):
     sim = LibertySimulator(stations=12, baudrate=115200, reset_delay_s=0.1)
-    device, driver, sink = running(sim, {"stations": 12})
-    frames = sink.collect(12)
-    assert len(frames) == 12 and all(f.valid.all() for f in frames)
-    time.sleep(1.2)
-    rate = device.stats().rate_hz
-    link_limit = 11520 / (12 * 45)  # 21.3 frames/s
-    assert 0.7 * link_limit <= rate <= link_limit + 1
+    _device, driver, sink = running(sim, {"stations": 12})
+    frames = sink.collect(24)
+    assert len(frames) == 24 and all(f.valid.all() for f in frames)
+    # 12 records of 45 bytes take 47 ms at 115200 baud (21.3 frames/s): the tracker,
+    # measuring at 240 Hz regardless, skips the 10-11 measurements due meanwhile
     counts = np.array([f.extras["frame_count"][0] for f in frames], dtype=np.int64)
-    assert np.median(np.diff(counts)) >= 10  # the tracker measures at 240 Hz regardless
+    assert 10 <= np.median(np.diff(counts)) <= 13
     assert driver.faults.total() == 0
 
 
@@ -96,7 +97,7 @@ def test_patriot_in_centimetres(running):
 def test_missing_sensors_fail_the_handshake(running):
     sim = LibertySimulator(stations=2, reset_delay_s=0.1)
     device, driver, sink = running(sim, {"stations": 3})
-    time.sleep(1.0)
+    assert wait_until(lambda: driver.faults["device_error"] >= 1, 60.0)
     assert device.state != DeviceState.STREAMING
     assert driver.faults["device_error"] >= 1
     assert sink.frames.empty()
