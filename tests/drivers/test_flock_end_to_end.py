@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from support import wait_until
 
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.flock.driver import FlockDriver
@@ -22,17 +23,18 @@ FAST = {"point_wait_s": 0.05, "autoconfig_wait_s": 0.15, "status_wait_s": 0.05,
 IN = 0.0254
 
 
-def _run(sim: FlockSimulator, settings: dict, seconds: float
+def _run(sim: FlockSimulator, settings: dict, count: int
          ) -> tuple[list[SensorFrame], Device, float]:
+    """Stream until ``count`` frames came; the frames, the device and the seconds from
+    the stream's start (the driver's STREAM command) to the last frame."""
     frames: queue.SimpleQueue[SensorFrame] = queue.SimpleQueue()
     driver = FlockDriver("flock", {**FAST, **settings})
     device = Device(driver, {"port": sim.path, "baudrate": sim.device.baudrate},
                     frames.put, watchdog_s=1.0, backoff=(0.2,))
+    t0 = time.monotonic()
     device.start()
     try:
-        assert device.wait_for_state(DeviceState.STREAMING, 5.0), device.stats()
-        t0 = time.monotonic()
-        time.sleep(seconds)
+        assert wait_until(lambda: frames.qsize() >= count, 60.0), device.stats()
         elapsed = time.monotonic() - t0
     finally:
         assert device.stop(3.0)
@@ -63,8 +65,8 @@ def sim_factory():
 @pytest.mark.parametrize("fmt", ["pos-quat", "pos-angles", "pos-matrix"])
 def test_group_mode_with_ert_frames_equal_the_source(sim_factory, fmt):
     sim = sim_factory(birds=3, ert=True)
-    frames, device, _ = _run(sim, {"birds": 3, "ert": True, "format": fmt}, 0.4)
-    assert len(frames) > 10, device.stats()
+    frames, device, _ = _run(sim, {"birds": 3, "ert": True, "format": fmt}, 15)
+    assert len(frames) >= 15, device.stats()
     truth = sim.device.source.sample(0.0)
     step = 144 * IN * 4 / 32768
     for f in frames:
@@ -76,31 +78,30 @@ def test_group_mode_with_ert_frames_equal_the_source(sim_factory, fmt):
     assert device.stats().faults == {}
     # the driver read the measurement rate back and shut the flock down with B G
     assert device.driver.measurement_rate_hz == pytest.approx(103.3, abs=0.1)
-    time.sleep(0.05)
-    assert sim.device.sleeping and not sim.device.streaming
+    assert wait_until(lambda: sim.device.sleeping and not sim.device.streaming)
 
 
 def test_standalone_bird_pos_quat(sim_factory):
     sim = sim_factory(birds=1)
     frames, device, elapsed = _run(sim, {"birds": 1, "format": "pos-quat",
-                                         "scale": 72}, 0.5)
+                                         "scale": 72}, 50)
     truth = sim.device.source.sample(0.0)
-    assert len(frames) / elapsed == pytest.approx(103.3, rel=0.15)
+    # never faster than the bird measures (how close a machine gets: make bench)
+    assert len(frames) <= 103.3 * elapsed + 2
     for f in frames:
         np.testing.assert_allclose(f.position, truth.position, atol=72 * IN * 4 / 32768)
         assert _quat_close(f.orientation, truth.orientation, 2e-3)
     assert device.stats().faults == {}
 
 
-def test_twelve_birds_on_one_port_reach_64_frames_per_second_and_no_more(sim_factory):
+def test_twelve_birds_on_one_port_are_limited_by_the_line(sim_factory):
+    # 12 pos-quat records of group mode take 15.6 ms at 115200 baud: at most 64 frames
+    # a second reach the host, whenever it looks (a loaded host reads later, never
+    # more; the rate a machine reaches is a figure of make bench). The simulator's own
+    # tests count the 64 frames a second on a virtual clock.
     sim = sim_factory(birds=12)
-    frames, device, _ = _run(sim, {"birds": 12}, 1.5)
-    steady = [f for f in frames if f.received_ns >= frames[0].received_ns + 200_000_000]
-    # frames per second as the slope of a line fitted through (arrival time, index):
-    # a late read moves a few points, not the slope
-    t = np.array([f.received_ns for f in steady]) / 1e9
-    rate = float(np.polyfit(t - t[0], np.arange(len(t)), 1)[0])
-    assert 57.0 <= rate <= 64.5, rate  # loose below: the pty server shares 2 cores
+    frames, device, elapsed = _run(sim, {"birds": 12}, 128)
+    assert len(frames) <= 64.5 * elapsed + 2, (len(frames), elapsed)
     assert all(f.valid.all() for f in frames)
     assert device.stats().faults == {}
 
@@ -127,16 +128,16 @@ def test_unplug_and_replug_recover_the_stream(sim_factory):
     device = Device(driver, {"port": sim.path}, frames.put, watchdog_s=0.5, backoff=(0.2,))
     device.start()
     try:
-        assert device.wait_for_state(DeviceState.STREAMING, 5.0)
-        time.sleep(0.2)
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
+        assert wait_until(lambda: frames.qsize() > 5, 60.0)
         sim.server.unplug()
-        time.sleep(0.3)
+        # the reader sees the cable gone (the watchdog or the port's error)
+        assert wait_until(lambda: device.state != DeviceState.STREAMING, 60.0)
         sim.server.replug()
-        assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
         while not frames.empty():
             frames.get()
-        time.sleep(0.3)
-        assert frames.qsize() > 5
+        assert wait_until(lambda: frames.qsize() > 5, 60.0)
     finally:
         device.stop(3.0)
 
@@ -278,7 +279,7 @@ def test_cli_options_become_settings():
 
 def test_hemisphere_setting_reaches_the_device(sim_factory):
     sim = sim_factory(birds=2)
-    frames, _device, _ = _run(sim, {"birds": 2, "hemisphere": "aft"}, 0.3)
+    frames, _device, _ = _run(sim, {"birds": 2, "hemisphere": "aft"}, 10)
     truth = sim.device.source.sample(0.0)
     assert frames
     for f in frames:  # the sensors are at +X: in the aft hemisphere they read mirrored
@@ -297,7 +298,7 @@ def test_replayed_capture_decodes_to_the_recorded_frames(tmp_path):
     sim = FlockSimulator(birds=3, ert=True, autoconfig_s=0.05,
                          tap=lambda d, data, ns: writer.write_serial(d, data, ns)).start()
     try:
-        live, _, _ = _run(sim, settings, 0.5)
+        live, _, _ = _run(sim, settings, 30)
     finally:
         sim.stop()
         writer.close()
@@ -322,10 +323,8 @@ def test_replayed_capture_decodes_to_the_recorded_frames(tmp_path):
                     watchdog_s=2.0, backoff=(0.5,))
     try:
         device.start()
-        assert device.wait_for_state(DeviceState.STREAMING, 5.0)
-        deadline = time.monotonic() + 3.0
-        while got.qsize() < len(recorded) and time.monotonic() < deadline:
-            time.sleep(0.05)
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
+        wait_until(lambda: got.qsize() >= len(recorded), 60.0)
     finally:
         device.stop(3.0)
         server.stop()
@@ -359,12 +358,12 @@ def test_moving_sensors_arrive_in_order_on_their_tracks(sim_factory):
     position = np.stack([start, start + [0.5, 0.0, 0.0]])  # 5 cm/s along +X
     orientation = np.tile([1.0, 0.0, 0.0, 0.0], (2, 2, 1))
     sim = sim_factory(source=TrackSource(times, position, orientation, loop=False))
-    frames, _, _ = _run(sim, {"birds": 2}, 0.5)
+    frames, _, _ = _run(sim, {"birds": 2}, 50)
     step = 36 * IN * 4 / 32768
     x = np.array([f.position[:, 0] for f in frames])
     assert len(frames) > 20
     assert np.all(np.diff(x, axis=0) >= -step)  # never backwards
-    assert x[-1, 0] - x[0, 0] > 0.01  # it moved (0.5 s at 5 cm/s, minus start-up)
+    assert x[-1, 0] - x[0, 0] > 0.01  # it moved (50 frames: 0.5 s at 5 cm/s)
     for f in frames:
         np.testing.assert_allclose(f.position[:, 1:], start[:, 1:], atol=step)
         np.testing.assert_allclose(f.position[1, 0] - f.position[0, 0], 0.1, atol=2 * step)
