@@ -93,13 +93,6 @@ class DeviceDriver(ABC):
         return cls.settings_type.settings_from_args(args)
 
     @classmethod
-    def check_settings(cls, settings: Mapping[str, Any]) -> None:
-        """Raise ``SettingError`` (naming the key) if ``settings`` cannot work; what the
-        config loader calls before anything opens."""
-        if cls.settings_type is not None:
-            cls.settings_type.from_mapping(settings)
-
-    @classmethod
     def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> Decoder:
         """A fresh stream decoder for offline decoding (``mocapd decode``).
 

@@ -171,7 +171,7 @@ class PolhemusDriver(DeviceDriver):
     reset_wait_after_sequence: ClassVar[bool] = False
     read_chunk: ClassVar[int] = _READ_CHUNK
 
-    config: Any
+    config: PolhemusSettings
 
     def __init__(self, name: str, settings: Mapping[str, Any]) -> None:
         super().__init__(name, settings)

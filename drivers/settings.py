@@ -59,19 +59,17 @@ class Spec:
     convert: Callable[[Any], Any] | None = None
     #: how the CLI reads the option's text (default: the field's type, or str with convert)
     cli_type: Callable[[str], Any] | None = None
-    #: False: a setting of config files only (no CLI option)
-    cli: bool = True
 
 
 def setting(default: Any, help: str, *, choices: tuple[Any, ...] | None = None,
             minimum: float | None = None, maximum: float | None = None,
             exclusive_minimum: bool = False, unit: str = "",
             convert: Callable[[Any], Any] | None = None,
-            cli_type: Callable[[str], Any] | None = None, cli: bool = True) -> Any:
+            cli_type: Callable[[str], Any] | None = None) -> Any:
     """A settings field: ``stations: int = setting(4, "active receivers", minimum=1)``."""
     spec = Spec(help=help, choices=choices, minimum=minimum, maximum=maximum,
                 exclusive_minimum=exclusive_minimum, unit=unit, convert=convert,
-                cli_type=cli_type, cli=cli)
+                cli_type=cli_type)
     return dataclasses.field(default=default, metadata={_SPEC: spec})
 
 
@@ -80,8 +78,8 @@ class Field:
     """One declared setting, as the validation and the CLI see it."""
 
     name: str
+    #: the annotation's type (``int`` for ``int | None``; ``object`` for a union of types)
     type: type
-    optional: bool
     default: Any
     spec: Spec
 
@@ -163,11 +161,6 @@ class DriverSettings:
         return _fields(cls)
 
     @classmethod
-    def defaults(cls) -> dict[str, Any]:
-        """Every setting's default (``{"stations": 4, ...}``)."""
-        return {f.name: f.default for f in cls.fields()}
-
-    @classmethod
     def from_mapping(cls, settings: Mapping[str, Any]) -> Self:
         """The validated settings; ``SettingError`` names the first bad key.
 
@@ -208,11 +201,9 @@ class DriverSettings:
 
     @classmethod
     def add_arguments(cls, parser: Any, title: str) -> None:
-        """One option per CLI setting, in a group called ``title``, defaults as declared."""
+        """One option per setting, in a group called ``title``, defaults as declared."""
         group = parser.add_argument_group(title)
         for f in cls.fields():
-            if not f.spec.cli:
-                continue
             help_text = f.spec.help
             if f.spec.minimum is not None and f.spec.maximum is not None:
                 help_text += f", {f.spec.minimum:g}..{f.spec.maximum:g}"
@@ -229,7 +220,7 @@ class DriverSettings:
             if f.spec.convert is not None:
                 kwargs["type"] = f.spec.cli_type or str
             else:
-                kwargs["type"] = f.spec.cli_type or f.type
+                kwargs["type"] = f.spec.cli_type or (f.type if f.type in _TYPE_NAMES else str)
                 if f.spec.choices is not None:
                     kwargs["choices"] = f.spec.choices
             if f.spec.unit and "choices" not in kwargs:
@@ -241,7 +232,7 @@ class DriverSettings:
         """The settings mapping (config keys) from options parsed by ``add_arguments``;
         a setting left unset (None: decided from the others) is left out."""
         return {f.name: getattr(args, f.name) for f in cls.fields()
-                if f.spec.cli and getattr(args, f.name, None) is not None}
+                if getattr(args, f.name, None) is not None}
 
 
 @functools.cache
@@ -252,15 +243,14 @@ def _fields(cls: type) -> tuple[Field, ...]:
         spec = f.metadata.get(_SPEC)
         if spec is None:
             raise TypeError(f"{cls.__name__}.{f.name} is not declared with setting()")
-        kind, optional = _base_type(hints[f.name])
-        out.append(Field(f.name, kind, optional, f.default, spec))
+        out.append(Field(f.name, _base_type(hints[f.name]), f.default, spec))
     return tuple(out)
 
 
-def _base_type(hint: Any) -> tuple[Any, bool]:
-    """(type, whether None is allowed) of ``int``, ``int | None``, ``tuple[int, ...]``..."""
+def _base_type(hint: Any) -> Any:
+    """The type a value is checked against: ``int`` for ``int`` or ``int | None``, ``tuple``
+    for ``tuple[int, ...]``, ``object`` for ``str | int`` (which needs a ``convert``)."""
     if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
         args = [a for a in typing.get_args(hint) if a is not type(None)]
-        base = args[0] if len(args) == 1 else object
-        return typing.get_origin(base) or base, True
-    return typing.get_origin(hint) or hint, False
+        hint = args[0] if len(args) == 1 else object
+    return typing.get_origin(hint) or hint
