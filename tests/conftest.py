@@ -6,6 +6,7 @@ simulated serial device) live in ``tests/support``.
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Callable
 
 import pytest
@@ -14,6 +15,15 @@ from support import wait_until as _wait_until
 
 from mocapd.animation.skeleton import Skeleton
 from mocapd.models.humanoid import build_humanoid
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """A suite started in the background by a non-interactive shell (``cmd &``) inherits
+    SIGINT ignored, and so would every command it starts: the tests that stop one with
+    Ctrl-C would wait in vain. Python's own handler is reset to the default in a child,
+    so restoring it here gives the children a deliverable SIGINT."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")

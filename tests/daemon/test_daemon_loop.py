@@ -178,7 +178,11 @@ def test_agent_without_frames_publishes_on_its_own_never_above_the_rate(tmp_path
 
 
 def test_each_frame_evaluates_the_agent_at_once(tmp_path, service_factory):
-    service = service_factory(_config(tmp_path, rate=5.0))
+    config = _config(tmp_path, rate=5.0)
+    # frames come one posture apart, however long a loaded machine takes: none is stale,
+    # and the live action is at full weight from its first frame
+    config.agents[0].actions[0].params.update(stale=60.0, fade=0.0)
+    service = service_factory(config)
     with Subscriber(service.endpoints["publish"], agents=["alice"]) as sub:
         _postures_until(sub, lambda out: len(out) >= 1)  # connected
         triggered, sent = [], []
