@@ -2,9 +2,9 @@
 Polhemus codecs do with them: item sizes and meaning, the az/el/roll convention,
 plausibility checks, and grouping one record per station into a ``SensorFrame``.
 
-Item numbers and sizes come from protocols.md sections 2.3 (FASTRAK) and 3.2/3.3
-(LIBERTY, PATRIOT, LATUS). A record carries the items of its station's ``O`` list in
-list order, after the device's header.
+Item numbers and sizes come from docs/devices/fastrak.md#fastrak-output-items (FASTRAK)
+and docs/devices/liberty.md#liberty-output-items (LIBERTY, PATRIOT, LATUS). A record
+carries the items of its station's ``O`` list in list order, after the device's header.
 """
 
 from __future__ import annotations

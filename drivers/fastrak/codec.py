@@ -2,7 +2,8 @@
 
 A record is ``'0'``, the station ``'1'..'4'``, a status character (space, or a letter
 naming the last BIT error), then the items of the station's ``O`` list
-(protocols.md 2.3-2.4). The record length is not transmitted: it follows from the list,
+(docs/devices/fastrak.md#fastrak-output-items, docs/devices/fastrak.md#fastrak-record).
+The record length is not transmitted: it follows from the list,
 so decoder and device must agree on it (the driver sets the list during the handshake).
 One record comes per station; records of the active stations are grouped into frames.
 """
@@ -30,7 +31,7 @@ MAX_STATIONS = 4
 RECORD_START = 0x30  # '0'
 HEADER_SIZE = 3
 DEFAULT_ITEMS = (2, 11, 0)
-#: 120 Hz system cycle shared by the active stations (protocols.md 2.6).
+#: 120 Hz system cycle shared by the active stations (docs/devices/fastrak.md#fastrak-update-rate).
 SYSTEM_RATE_HZ = 120.0
 
 _STATUS_OK = frozenset(b" " + bytes(range(ord("A"), ord("Z") + 1))

@@ -1,4 +1,5 @@
-"""The Polhemus FASTRAK driver: VRPN's handshake (protocols.md 2.8 and 10), stream, stop.
+"""The Polhemus FASTRAK driver: VRPN's handshake (docs/devices/fastrak.md#fastrak-handshake),
+stream, stop.
 
 Handshake, attempt n (attempts count up while handshakes fail, back to 1 after one
 succeeds):

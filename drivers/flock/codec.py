@@ -1,6 +1,6 @@
 """Stream decoder of Flock of Birds records: bytes in, validated ``SensorFrame``s out.
 
-Framing (protocols.md 1.5, 1.10): every bird record starts with the only byte whose MSB
+Framing (docs/devices/flock.md#flock-framing): every bird record starts with the only byte whose MSB
 (the phasing bit) is set. A record is accepted only when
 
 - it is exactly ``2 * words + buttons + group`` bytes from its phasing byte to the next
@@ -75,7 +75,8 @@ class FlockDecoder:
         scale_in: position full scale in inches (36, 72 or 144 with an ERT).
         buttons: button mode on (one button byte after the data words).
         conjugate: conjugate quaternion records (for a site whose quaternions prove to be
-            the inverse of the manual's definition; protocols.md 1.12).
+            the inverse of the manual's definition;
+            docs/devices/flock.md#flock-orientation-sense).
         max_speed: reject positions that moved faster than this (m/s); None: off.
         measurement_period_s: the shortest time between two readings of one bird, used
             by the speed check when several records arrive in one read.

@@ -1,14 +1,15 @@
 """Flock of Birds command bytes, CHANGE/EXAMINE parameters, record formats and hemispheres.
 
-Plain data from protocols.md section 1 (1.3-1.6). The driver builds its commands from
-these tables; the codec reads record sizes and word meanings from :data:`FORMATS`.
+Plain data from docs/devices/flock.md (#flock-commands to #flock-hemisphere). The driver
+builds its commands from these tables; the codec reads record sizes and word meanings
+from :data:`FORMATS`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-# -- command bytes (protocols.md 1.3) ---------------------------------------------------
+# -- command bytes (docs/devices/flock.md#flock-commands) --------------------------------
 POINT = 0x42  # 'B': one record (one per bird in group mode); also stops STREAM
 STREAM = 0x40  # '@'
 STREAM_STOP = 0x3F  # '?' (cgkit/toon); VRPN and IGSTK stop with POINT instead
@@ -22,7 +23,7 @@ SLEEP = 0x47  # 'G'
 FBB_RESET = 0x2F  # '/'
 RS232_TO_FBB = 0xF0  # + address 1..15 (normal addressing)
 
-# -- CHANGE/EXAMINE parameter numbers (protocols.md 1.4) ---------------------------------
+# -- CHANGE/EXAMINE parameter numbers (docs/devices/flock.md#flock-parameters) ------------
 PARAM_BIRD_STATUS = 0
 PARAM_SOFTWARE_REVISION = 1
 PARAM_CRYSTAL_SPEED = 2
@@ -79,7 +80,7 @@ class RecordFormat:
         return 2 * self.words
 
 
-#: protocols.md 1.5 record table; word order: X, Y, Z first when present, then
+#: docs/devices/flock.md#flock-record-formats; word order: X, Y, Z first when present, then
 #: angles (Zang, Yang, Xang), matrix (column by column) or quaternion (q0 scalar first).
 FORMATS: dict[str, RecordFormat] = {
     f.name: f
@@ -94,7 +95,7 @@ FORMATS: dict[str, RecordFormat] = {
     )
 }
 
-#: HEMISPHERE axis and sign bytes (protocols.md 1.6)
+#: HEMISPHERE axis and sign bytes (docs/devices/flock.md#flock-hemisphere)
 HEMISPHERES: dict[str, tuple[int, int]] = {
     "forward": (0x00, 0x00),
     "aft": (0x00, 0x01),
@@ -127,7 +128,8 @@ def receiver_addresses(birds: int, ert: bool) -> list[int]:
 
 
 def measurement_rate_hz(crystal_mhz: float, count: int) -> float:
-    """Measurement rate from EXAMINE 2 and 6, the way VRPN computes it (protocols.md 1.4)."""
+    """Measurement rate from EXAMINE 2 and 6, the way VRPN computes it
+    (docs/devices/flock.md#flock-parameters)."""
     if crystal_mhz <= 0:
         raise ValueError("crystal speed must be positive")
     return 1000.0 / (4.0 * (count * (8.0 / crystal_mhz) / 1000.0) + 0.3)

@@ -114,7 +114,7 @@ class FlockSettings(DriverSettings):
 
 
 class FlockDriver(DeviceDriver):
-    """Ascension Flock of Birds on RS-232 (protocols.md section 1, VRPN's sequence in 10)."""
+    """Ascension Flock of Birds on RS-232 (docs/devices/flock.md#flock-driver-handshake)."""
 
     model: ClassVar[str] = "flock"
     transport_kind: ClassVar[str] = "serial"

@@ -1,6 +1,7 @@
 """The Flock's 7-bit word packing, over whole arrays of records.
 
-Each 16-bit two's-complement word travels as two bytes, LS byte first (protocols.md 1.5):
+Each 16-bit two's-complement word travels as two bytes, LS byte first
+(docs/devices/flock.md#flock-word-encoding):
 
     byte 0: phasing bit (1 on the record's first byte only, else 0), W8..W2
     byte 1: 0, W15..W9

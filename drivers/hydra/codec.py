@@ -1,4 +1,4 @@
-"""Razer Hydra input reports -> SensorFrame (protocols.md 4.3, ``docs/devices/hydra.md``).
+"""Razer Hydra input reports -> SensorFrame (``docs/devices/hydra.md#hydra-input-report``).
 
 A motion-controller-mode input report is exactly 52 bytes. Controller 0 starts at byte 8,
 controller 1 at byte 30; each block is little-endian: int16 x, y, z (mm), int16 quaternion
@@ -31,7 +31,7 @@ CONTROLLER = np.dtype([
 ])
 assert CONTROLLER.itemsize == CONTROLLER_OFFSETS[1] - CONTROLLER_OFFSETS[0]
 
-#: Button bits (protocols.md 4.3).
+#: Button bits (docs/devices/hydra.md#hydra-buttons).
 BUTTONS = {"bumper": 0x01, "3": 0x02, "1": 0x04, "2": 0x08, "4": 0x10, "start": 0x20,
            "joystick": 0x40}
 

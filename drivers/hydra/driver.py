@@ -1,9 +1,9 @@
 """Driver of the Razer Hydra over USB HID (entry point ``hydra``), as VRPN drives it.
 
-Handshake (protocols.md 4.3): listen up to ``initial_wait`` s for a 52-byte report (the
-base may already be in motion-controller mode); otherwise send the 91-byte feature report
-0 that selects motion-controller mode, read feature report 0 back, and wait up to
-``mode_switch_wait`` s for the first report. A report of any other size means the
+Handshake (docs/devices/hydra.md#hydra-mode-report): listen up to ``initial_wait`` s for
+a 52-byte report (the base may already be in motion-controller mode); otherwise send the
+91-byte feature report 0 that selects motion-controller mode, read feature report 0 back,
+and wait up to ``mode_switch_wait`` s for the first report. A report of any other size means the
 device's mode was changed behind the driver's back: the driver raises ``DeviceError`` and
 ``Device`` closes and reopens the link (VRPN reconnects the same way). On shutdown a base
 that was switched by the driver is put back in gamepad mode.

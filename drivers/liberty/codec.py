@@ -1,6 +1,7 @@
 """Stream decoder of Polhemus LIBERTY / PATRIOT / LATUS binary (``F1``) P&O records.
 
-Each record (protocols.md 3.3) is an 8-byte little-endian header
+Each record (docs/devices/liberty.md#liberty-record-header) is an 8-byte little-endian
+header
 
     preamble (2: ``LY`` Liberty, ``PA`` Patriot, ``LU`` Latus) · station (1, binary
     1..16) · initiating command (1: ``C`` continuous, ``P`` single) · error (1: 0, or a
@@ -9,10 +10,10 @@ Each record (protocols.md 3.3) is an 8-byte little-endian header
 then the items of the station's ``O`` list in list order (float32 / 32-bit integers,
 little-endian). One record per active station and frame, concatenated.
 
-Size field (UNCONFIRMED in protocols.md): decided to mean "bytes after the header"
-(40 for ``O*,8,9,11,3,7``, as the struct layouts of the PDI and ROS drivers imply).
-The decoder also accepts the other reading, "bytes of the whole record" (header
-included), and reports which one it met in ``size_semantics_seen``.
+Size field (UNCONFIRMED, docs/devices/liberty.md#liberty-unconfirmed): decided to mean
+"bytes after the header" (40 for ``O*,8,9,11,3,7``, as the struct layouts of the PDI
+and ROS drivers imply). The decoder also accepts the other reading, "bytes of the whole
+record" (header included), and reports which one it met in ``size_semantics_seen``.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
 """The Polhemus LIBERTY / PATRIOT / LATUS driver over a serial link (RS-232, or the USB
-serial device of the legacy Liberty): VRPN's handshake (protocols.md 3.2 and 3.6).
+serial device of the legacy Liberty): VRPN's handshake
+(docs/devices/liberty.md#liberty-commands, docs/devices/liberty.md#liberty-resync).
 
 Handshake, attempt n (attempts count up while handshakes fail, back to 1 after one
 succeeds); characters go one at a time, ``char_gap`` s apart, as VRPN sends them:

@@ -1,7 +1,7 @@
 """Xsens MTi CAN output -> SensorFrame: the shipped DBC decodes each message, frames of one
 sample are grouped per sensor, and the samples of all sensors of the bus become one frame.
 
-Wire format (protocols.md 5.2, ``docs/devices/xsens-can.md``): one value group per CAN
+Wire format (``docs/devices/xsens-can.md#xsens-messages``): one value group per CAN
 message, Motorola (big-endian) fields. Each sensor owns a block of ``id_stride`` CAN ids
 starting at ``base_id + index * id_stride``; inside the block a message sits at its slot
 (``COMPACT_SLOTS``, or the factory data identifier itself with ``id_map="xsens"``).
@@ -52,7 +52,8 @@ COMPACT_SLOTS: dict[str, int] = {
     "Temperature": 0x0C,
 }
 
-#: The factory data identifiers (``id_map="xsens"``), as in the DBC and protocols.md 5.2.
+#: The factory data identifiers (``id_map="xsens"``), as in the DBC and
+#: docs/devices/xsens-can.md#xsens-messages.
 XSENS_SLOTS: dict[str, int] = {
     "Error": 0x001,
     "Warning": 0x002,
@@ -71,7 +72,8 @@ XSENS_SLOTS: dict[str, int] = {
 
 ID_MAPS = {"compact": COMPACT_SLOTS, "xsens": XSENS_SLOTS}
 
-#: Quaternion divisors: the DBC's 2^-15 or the MT1604P notes' 1/32767 (protocols.md 5.2).
+#: Quaternion divisors: the DBC's 2^-15 or the MT1604P notes' 1/32767
+#: (docs/devices/xsens-can.md#xsens-quaternion-scale).
 QUAT_SCALES = {"dbc": 2.0**-15, "32767": 1.0 / 32767.0}
 
 #: The messages of one sample must arrive within this fraction of an output period (a

@@ -1,4 +1,5 @@
-"""FASTRAK decoder against the byte vectors of protocols.md 2.10 and edge values."""
+"""FASTRAK decoder against the worked examples of
+docs/devices/fastrak.md#fastrak-worked-examples and edge values."""
 
 from __future__ import annotations
 

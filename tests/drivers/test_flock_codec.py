@@ -1,4 +1,5 @@
-"""Flock of Birds decoder against protocols.md 1.11's byte vectors, edge values and faults."""
+"""Flock of Birds decoder against the worked examples of
+docs/devices/flock.md#flock-worked-examples, edge values and faults."""
 
 from __future__ import annotations
 

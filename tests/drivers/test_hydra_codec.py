@@ -1,5 +1,5 @@
 """Razer Hydra report decoder and the simulator's encoder, against literal reports built
-by hand from the layout of protocols.md 4.3."""
+by hand from the layout of docs/devices/hydra.md#hydra-input-report."""
 
 from __future__ import annotations
 

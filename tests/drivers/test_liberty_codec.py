@@ -1,4 +1,5 @@
-"""LIBERTY-family decoder against the byte vectors of protocols.md 3.7 and edge cases."""
+"""LIBERTY-family decoder against the worked examples of
+docs/devices/liberty.md#liberty-worked-examples and edge cases."""
 
 from __future__ import annotations
 

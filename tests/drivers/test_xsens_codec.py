@@ -1,4 +1,5 @@
-"""Xsens MTi CAN decoder: literal vectors of protocols.md 5.2, grouping, validity, faults."""
+"""Xsens MTi CAN decoder: the worked example of docs/devices/xsens-can.md#xsens-worked-example,
+grouping, validity, faults."""
 
 from __future__ import annotations
 
@@ -242,7 +243,8 @@ def test_shipped_dbc_matches_the_protocols_md_table():
     from mocapd.drivers.xsens.codec import DBC_PATH
 
     db = cantools.database.load_file(str(DBC_PATH))
-    table = {  # name: (id, DLC, scale of the first signal, signed) from protocols.md 5.2
+    # name: (id, DLC, scale of the first signal, signed), docs/devices/xsens-can.md#xsens-messages
+    table = {
         "Error": (0x001, 1, 1, False), "Warning": (0x002, 1, 1, False),
         "SampleTime": (0x005, 4, 1, False), "GroupCounter": (0x006, 2, 1, False),
         "UtcTime": (0x007, 8, 1, False), "StatusWord": (0x011, 4, 1, False),
