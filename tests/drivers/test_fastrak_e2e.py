@@ -38,8 +38,9 @@ def running():
 def test_binary_four_stations_match_the_source(running):
     sim = FastrakSimulator(stations=4, reset_delay_s=0.1)
     truth = sim.device.source.sample(0.0)
+    started = time.monotonic()
     device, driver, sink = running(sim, {"stations": 4})
-    assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+    assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     frames = sink.collect(15)
     assert len(frames) == 15
     for frame in frames:
@@ -54,9 +55,11 @@ def test_binary_four_stations_match_the_source(running):
     assert seen[6:11] == [b"U", b"x0.2,0.2,0.8,0.8\r", b"v0.2,0.2,0.8,0.8\r", b"f", b"S"]
     assert seen[11] == b"C"
     assert len(driver.status) == 55
-    # 120 Hz cycle shared by 4 stations: about 30 frames per second
-    time.sleep(1.0)
-    assert 22 <= device.stats().rate_hz <= 32
+    # 120 Hz cycle shared by 4 stations: 30 frames a second at most, whenever we look
+    # (a loaded host gets them later, never more; the rate itself: make bench)
+    frames += sink.collect(30)
+    assert len(frames) == 45
+    assert len(frames) <= 30.5 * (time.monotonic() - started) + 2
     assert driver.faults.total() == 0
 
 

@@ -6,6 +6,7 @@ import time
 
 import can
 import pytest
+from support import wait_until
 from support.tiny_device import TinyDevice
 
 from mocapd.drivers.capture.can_log import open_can_capture
@@ -33,12 +34,20 @@ def read_n(link, n, timeout=2.0) -> bytes:
     return bytes(out)
 
 
+def _drained(srv: PtySerialServer, passes: int) -> bool:
+    """Whether a TinyDevice has stopped and all it sent in ``passes`` sessions of one
+    ``?`` and a stream has left the server."""
+    device = srv.device
+    return not device.streaming and \
+        srv.bytes_to_host == 3 * passes + TinyDevice.record_size * device.counter
+
+
 def test_serial_both_directions_across_a_reopen(tmp_path):
     path = tmp_path / "tiny.mcr"
     header = CaptureHeader.new("tiny", "serial", {"baudrate": 115200})
     sent, got = bytearray(), bytearray()
     with PtySerialServer(TinyDevice()) as srv, recording_wrapper(path, header) as recorder:
-        for _ in range(2):  # the second pass is the reconnect of a Device
+        for passes in (1, 2):  # the second pass is the reconnect of a Device
             link = recorder(SerialLink(srv.path, 115200))
             link.reset_input_buffer()
             link.write(b"?")
@@ -51,7 +60,8 @@ def test_serial_both_directions_across_a_reopen(tmp_path):
             sent += b"s"
             assert link.set_rts(True) is False  # a pty has no modem lines
             link.close()
-            time.sleep(0.03)  # the record on the wire when streaming stopped
+            # the record on the wire when streaming stopped has left the server
+            assert wait_until(lambda n=passes: _drained(srv, n))
         assert recorder.links_opened == 2
     reader = open_capture(path)
     assert reader.header.device_model == "tiny"

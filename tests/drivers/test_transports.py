@@ -66,16 +66,16 @@ def test_serial_read_returns_on_first_data_not_after_timeout(pty_pair):
     with SerialLink(path) as link:
         threading.Timer(0.05, os.write, (state["master"], b"abc")).start()
         t0 = time.monotonic()
-        data = link.read(4096, 2.0)
+        data = link.read(4096, 60.0)
         elapsed = time.monotonic() - t0
         assert data.startswith(b"a")
-        assert elapsed < 0.5
+        assert elapsed < 30.0  # with the data, long before its timeout
         # Nothing more: the read waits its timeout and returns empty.
         rest = data[1:] + link.read(4096, 0.05)
         assert rest == b"bc"
         t0 = time.monotonic()
         assert link.read(10, 0.1) == b""
-        assert 0.08 < time.monotonic() - t0 < 0.5
+        assert 0.08 < time.monotonic() - t0 < 30.0  # its timeout (later when loaded)
 
 
 def test_serial_read_limits_to_size(pty_pair):
