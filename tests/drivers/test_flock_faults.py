@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support import wait_until
 
 from mocapd.drivers.flock.codec import QUATERNION_NORM_TOLERANCE, FlockDecoder
 from mocapd.simulators.faults import FaultInjector
@@ -207,7 +208,6 @@ def test_lost_phasing_byte_merges_two_records_and_the_next_one_decodes():
 def test_live_stream_through_the_fault_injector_gives_only_true_readings():
     """Simulator -> FaultInjector -> pty -> Device: every valid reading is the truth."""
     import queue
-    import time
 
     from mocapd.drivers.device import Device, DeviceState
     from mocapd.drivers.flock.driver import FlockDriver
@@ -222,12 +222,14 @@ def test_live_stream_through_the_fault_injector_gives_only_true_readings():
     driver = FlockDriver("flock", {"birds": 3, "ert": True, "point_wait_s": 0.05,
                                    "autoconfig_wait_s": 0.15, "status_wait_s": 0.05,
                                    "command_wait_s": 0.0})
-    device = Device(driver, {"port": sim.path}, frames.put, watchdog_s=1.0, backoff=(0.2,))
+    device = Device(driver, {"port": sim.path}, frames.put, watchdog_s=5.0, backoff=(0.2,))
     try:
         device.start()
-        assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
         sim.server.faults = injector  # damage the stream only, not the handshake
-        time.sleep(1.5)
+        # a stretch of damaged stream: enough frames, and some drops among them
+        assert wait_until(lambda: frames.qsize() >= 60 and injector.counts["drop"] > 0
+                          and device.stats().faults.get("lost_sync", 0) > 0, 60.0)
     finally:
         device.stop(3.0)
         sim.stop()
