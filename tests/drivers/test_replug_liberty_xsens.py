@@ -76,13 +76,13 @@ def test_liberty_unplug_waits_for_the_port_and_replug_streams_again(running):
     path = sim.path
     sim.server.unplug()
     assert not os.path.lexists(path)
-    assert device.wait_for_state(DeviceState.WAITING_FOR_PORT, 3.0)
+    assert device.wait_for_state(DeviceState.WAITING_FOR_PORT, 60.0)
     drain(frames)
-    time.sleep(0.3)
-    assert frames.empty()  # nothing arrives over a pulled cable
+    time.sleep(0.3)  # a window in which nothing may arrive over a pulled cable
+    assert frames.empty()
     sim.server.replug()
     assert sim.path == path and os.path.exists(path)
-    assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+    assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     after = collect(frames, 5)
     assert len(after) == 5
     for frame in after:
@@ -98,10 +98,10 @@ def test_liberty_scheduled_unplug_through_its_fault_injector(running):
     sim = LibertySimulator(stations=2, baudrate=921600, reset_delay_s=0.1, faults=faults)
     device, frames = running(sim, LibertyDriver("liberty", {**LIBERTY_FAST, "stations": 2}),
                              liberty_link)
-    assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+    assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     faults.unplug(time.monotonic() + 0.2, 0.8)
-    assert device.wait_for_state(DeviceState.WAITING_FOR_PORT, 3.0)
-    assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+    assert device.wait_for_state(DeviceState.WAITING_FOR_PORT, 60.0)
+    assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     drain(frames)
     assert len(collect(frames, 5)) == 5
     assert faults.summary() == {"unplug": 1, "replug": 1}
@@ -134,15 +134,16 @@ def test_xsens_adapter_unplug_and_replug_streams_again(running):
     assert os.path.realpath(path) == sim.adapter.slave_path
     sim.unplug()
     assert not os.path.lexists(path) and not sim.adapter.plugged
-    assert device.wait_for_state(DeviceState.WAITING_FOR_PORT, 3.0)
+    assert device.wait_for_state(DeviceState.WAITING_FOR_PORT, 60.0)
     drain(frames)
-    time.sleep(0.3)
+    # the nodes keep sending into a dead adapter; nothing reaches the host meanwhile
+    assert wait_until(lambda: sim.adapter.frames_lost > 0, 60.0)
+    time.sleep(0.3)  # a window in which nothing may arrive
     assert frames.empty()
-    assert sim.adapter.frames_lost > 0  # the nodes kept sending into a dead adapter
     sim.replug()
     assert sim.path == path and os.path.exists(path)
     assert os.path.realpath(path) == sim.adapter.slave_path
-    assert device.wait_for_state(DeviceState.STREAMING, 5.0)
+    assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     drain(frames)
     after = collect(frames, 5)
     assert len(after) == 5

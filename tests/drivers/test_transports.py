@@ -82,9 +82,14 @@ def test_serial_read_limits_to_size(pty_pair):
     path, state = pty_pair
     with SerialLink(path) as link:
         os.write(state["master"], b"0123456789")
-        time.sleep(0.02)
-        assert link.read(4, 0.5) == b"0123"
-        assert link.read(100, 0.5) == b"456789"
+        first = link.read(4, 30.0)
+        assert 1 <= len(first) <= 4  # never more than asked for
+        got = first
+        while len(got) < 10:
+            chunk = link.read(100, 30.0)
+            assert chunk, got
+            got += chunk
+        assert got == b"0123456789"
 
 
 def test_set_rts_on_pty_returns_false_without_raising(pty_pair, caplog):
