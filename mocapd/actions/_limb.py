@@ -27,7 +27,7 @@ import numpy as np
 from mocapd.animation.kinematics import forward_kinematics
 
 __all__ = ["JointAngles", "Rows", "TwoBoneLimb", "apply", "apply_t", "axis_matrix", "mul",
-           "mul_tn", "root_frame"]
+           "mul_tn", "root_frame", "turn_about"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -47,6 +47,17 @@ def axis_matrix(axis: np.ndarray | tuple[float, float, float], angle: float) -> 
         [t * x * y + s * z, t * y * y + c, t * y * z - s * x],
         [t * x * z - s * y, t * y * z + s * x, t * z * z + c],
     ]
+
+
+def turn_about(rot: Rows, axis: int, angle: float) -> None:
+    """``rot <- rot @ R(e_axis, angle)`` in place, for a coordinate axis (0, 1, 2)."""
+    if angle == 0.0:
+        return
+    c, s = math.cos(angle), math.sin(angle)
+    i, j = ((1, 2), (2, 0), (0, 1))[axis]
+    for row in rot:
+        a, b = row[i], row[j]
+        row[i], row[j] = c * a + s * b, c * b - s * a
 
 
 def mul(a: Rows, b: Rows) -> Rows:
@@ -114,20 +125,23 @@ def root_frame(skeleton: Any, joint: str) -> tuple[int, np.ndarray]:
 
 
 class JointAngles:
-    """Angles of a 3-DOF joint from its rotation, within its limits.
+    """Angles of a 3-DOF joint (or of three DOF in a row) from its rotation, in limits.
 
     ``R = R(a0, t0) R(a1, t1) R(a2, t2)`` for the joint's three orthonormal axes (chain
     order). Both angle triples giving ``R`` are tried, ``(t0, t1, t2)`` and
     ``(t0 + pi, pi - t1, t2 + pi)``; the one nearer to the limits is kept and clamped.
     """
 
-    def __init__(self, skeleton: Any, joint: str) -> None:
-        dofs = np.asarray(skeleton.joint(joint).dofs)
+    def __init__(self, skeleton: Any, joint: str | list[str]) -> None:
+        if isinstance(joint, str):
+            dofs = np.asarray(skeleton.joint(joint).dofs)
+        else:  # consecutive DOF of several joints, with no rotation between them
+            dofs = np.asarray([skeleton.dof_index(name) for name in joint])
         if dofs.size != 3:
-            raise ValueError(f"{joint}: a 3-DOF joint is needed, it has {dofs.size}")
+            raise ValueError(f"{joint}: three DOF are needed, there are {dofs.size}")
         axes = np.asarray(skeleton.dof_axes)[dofs]
         if not np.allclose(axes @ axes.T, np.eye(3), atol=1e-9):
-            raise ValueError(f"{joint}: the joint axes are not orthonormal")
+            raise ValueError(f"{joint}: the axes are not orthonormal")
         self.dofs = dofs
         self.axes = axes
         self.basis = axes.T.copy()
