@@ -116,7 +116,11 @@ def xsens_link(sim: XsensCanSimulator) -> dict:
 
 
 def xsens_driver(sensors: int) -> XsensCanDriver:
-    return XsensCanDriver("mti", {"sensors": sensors, "rate": 50.0, "handshake_timeout": 0.5})
+    # A sample's messages reach the host over python-can's slcan reader, one byte per
+    # call: on a loaded machine they may take longer than the default 1.5 periods to
+    # come in, so a generous group window keeps them in one frame.
+    return XsensCanDriver("mti", {"sensors": sensors, "rate": 50.0, "handshake_timeout": 0.5,
+                                  "group_window": 1.0})
 
 
 def check_xsens(frames: list, sensors: int) -> None:
