@@ -32,6 +32,8 @@ MAX_REPLY_SIZE = 16 * 1024 * 1024
 MAX_PATH_LENGTH = 4096
 
 MODES = ("blended", "added")
+#: location modes of an action that drives the location (docs/fine-tuning.md)
+LOCATION_MODES = ("default", "offset", "dynamic")
 
 
 class ErrorCode(StrEnum):
@@ -122,6 +124,12 @@ def arg_mode(name: str, value: Any) -> str:
     return value
 
 
+def arg_location(name: str, value: Any) -> str:
+    if value not in LOCATION_MODES:
+        raise _bad(name, f"expected one of {', '.join(LOCATION_MODES)}, got {value!r}")
+    return value
+
+
 def arg_params(name: str, value: Any) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise _bad(name, f"expected a map, got {_type_name(value)}")
@@ -184,6 +192,7 @@ OPS: dict[str, OpSpec] = {
             "priority": Arg(arg_priority, default=0),
             # Absent: the action's own default mode (breathing mixes in "added").
             "mode": Arg(arg_mode),
+            "location": Arg(arg_location),
         },
         summary="create (if kind is given) and start an action",
     ),

@@ -29,6 +29,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mocapd.animation.gm_blending import LocationTrack
+from mocapd.animation.location import DEFAULT as DEFAULT_LOCATION
+from mocapd.animation.location import LOCATION_MODES, LocationAdjust
 from mocapd.animation.scope import Scope
 
 log = logging.getLogger(__name__)
@@ -165,6 +167,7 @@ class Action(ABC):
         self.parts: frozenset[str] = parts
         self.scope = Scope(dof, drives_location=drives_location)
         self.location_track = LocationTrack()
+        self.location = LocationAdjust()
         self.state = ActionState.CREATED
         self.priority = 0
         self.mode = self.default_mode
@@ -217,6 +220,7 @@ class Action(ABC):
         duration: float = 0.5,
         priority: int = 0,
         mode: str | None = None,
+        location: str | None = None,
     ) -> tuple[float, float, int, str]:
         """Validate a start request without acting: ``(weight, duration, priority, mode)``.
 
@@ -224,6 +228,14 @@ class Action(ABC):
         """
         w = _check_weight(weight)
         d = _check_duration(duration)
+        if location is not None:
+            if location not in LOCATION_MODES:
+                raise ActionParameterError(f"unknown location mode {location!r}; modes are "
+                                           f"{', '.join(LOCATION_MODES)}")
+            if location != DEFAULT_LOCATION and not self.scope.drives_location:
+                raise ActionParameterError(
+                    f"action '{self.name}' ({self.kind}) does not drive the location: "
+                    f"location mode {location!r} has nothing to adjust")
         mode = self.default_mode if mode is None else mode
         if mode not in MODES:
             raise ActionParameterError(f"unknown mode {mode!r}; modes are {', '.join(MODES)}")
@@ -252,19 +264,22 @@ class Action(ABC):
         priority: int = 0,
         mode: str | None = None,
         t: float | None = None,
+        location: str | None = None,
     ) -> None:
         """Activate: fade the weight in to ``weight`` over ``duration`` seconds.
 
         ``t`` is the agent's clock; ``None`` starts the transition at the next frame.
+        ``location`` is the location mode (default ``"default"``; paper 4.1).
         Conflicts with other actions are the agent's business (``Agent.start``).
         """
-        w, d, priority, mode = self.check_start(weight, duration, priority, mode)
+        w, d, priority, mode = self.check_start(weight, duration, priority, mode, location)
         if self.state != ActionState.STOPPING or self._aborted:
             # A fresh activation; after a failure the generator starts over and the
             # weight fades in from nothing, not from where the release had got to.
             if self._aborted:
                 self.scope.trajectory.reset(0.0)
             self.location_track.reset()
+            self.location.reset(location or DEFAULT_LOCATION)
             self._needs_activation = True
             self._activation_time = t
             self._aborted = False

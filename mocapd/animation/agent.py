@@ -143,6 +143,8 @@ class Agent:
         # remainder), so a fade takes the time asked for at any frame rate.
         self._held_dof = np.array(rest.dof, dtype=float)
         self._held_gm = np.array(rest.gm, dtype=float)
+        #: last frame's blended location (what the location modes adjust against)
+        self._blend_gm = np.array(rest.gm, dtype=float)
         # What actions see: the last published posture, read-only.
         self._view_dof = np.array(rest.dof, dtype=float)
         self._view_gm = np.array(rest.gm, dtype=float)
@@ -223,14 +225,17 @@ class Agent:
         priority: int = 0,
         mode: str | None = None,
         t: float | None = None,
+        location: str | None = None,
     ) -> None:
         """Start action ``name``, checking body-part conflicts (see the module doc).
 
         ``t``: when the start takes effect (the agent's clock, not before its last
-        frame); ``None``: at the next frame.
+        frame); ``None``: at the next frame. ``location``: the location mode of an
+        action that drives the location (:mod:`mocapd.animation.location`).
         """
         action = self.action(name)
-        _, _, priority, effective_mode = action.check_start(weight, duration, priority, mode)
+        _, _, priority, effective_mode = action.check_start(weight, duration, priority, mode,
+                                                            location)
         if effective_mode != ADDED:
             held, allowed = self.conflicts(action, priority)
             if held and not allowed:
@@ -242,7 +247,7 @@ class Agent:
                 log.info("agent %s: action %s (priority %d) takes over %s", self.name, name,
                          priority, {h: sorted(p) for h, p in held.items()})
         action.start(weight=weight, duration=duration, priority=priority, mode=mode,
-                     t=self._command_time(t))
+                     t=self._command_time(t), location=location)
 
     def stop(self, name: str, duration: float = 0.5, t: float | None = None) -> None:
         """Stop action ``name`` with a fade-out of ``duration`` seconds (from ``t``)."""
@@ -257,13 +262,17 @@ class Agent:
 
     def _command_time(self, t: float | None) -> float | None:
         """A command's time: not before the last frame (a transition cannot start in the
-        past of what was already published)."""
+        past of what was already computed). The agent is first evaluated at that time
+        (a posture not published by anyone), so that the transition starts from the
+        posture of that moment, whatever the frame rate."""
         if t is None:
             return None
         t = float(t)
         if not math.isfinite(t):
             raise ActionParameterError(f"command time must be finite, got {t!r}")
-        return t if self.time is None or t >= self.time else self.time
+        if self.time is None or t > self.time:
+            self.update(t)
+        return max(t, self.time)
 
     # -- the frame -----------------------------------------------------------------------
 
@@ -354,7 +363,6 @@ class Agent:
         added = [a for a in contributing if a.mode == ADDED]
         for attempt in range(2):
             gm_list = [a.scope.gm for a in blended if a.scope.drives_location]
-            gms = np.array(gm_list) if gm_list else None
             # Blended values first (the blend's vector is a view of them), then the
             # locations and the added values: one concatenation, one test.
             pieces = [a.scope.values for a in blended]
@@ -366,6 +374,11 @@ class Agent:
                 break
             blended = self._drop_non_finite(blended)
             added = self._drop_non_finite(added)
+        # Each location through its action's location mode (paper 4.1), against where
+        # the agent was last frame.
+        movers = [a for a in blended if a.scope.drives_location]
+        gms = np.array([a.location.apply(a.scope.gm, self._blend_gm) for a in movers]) \
+            if movers else None
         return blended, added, values, gms
 
     def _blend(
@@ -416,6 +429,7 @@ class Agent:
             np.copyto(self._held_dof, base, where=driven)
         if free[n] == 0.0:
             self._held_gm = base_gm
+        self._blend_gm = base_gm
         for scope, start, end, moves in layout.spans:
             scope.effective[:] = flat[start:end]
             scope.gm_effective = float(flat[end]) if moves else 0.0

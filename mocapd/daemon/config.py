@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from mocapd.animation.frame_consumer import DEVICES_PARAM, is_frame_consumer
+from mocapd.animation.location import LOCATION_MODES
 from mocapd.protocol.schema import is_valid_name
 from mocapd.protocol.security import (
     AUTHORIZED_DIR,
@@ -109,6 +110,8 @@ class ActionConfig:
     duration: float = 0.5
     priority: int = 0
     mode: str | None = None
+    #: location mode of an action that drives the location (None: default)
+    location: str | None = None
     #: the devices feeding the action, when it is a frame consumer (else empty)
     devices: list[str] = field(default_factory=list)
 
@@ -432,6 +435,7 @@ class _Loader:
             duration=s.get("duration", float, 0.5, minimum=0.0, maximum=3600.0),
             priority=s.get("priority", int, 0, minimum=-(2**31), maximum=2**31 - 1),
             mode=s.get("mode", str, None, choices=MODES),
+            location=s.get("location", str, None, choices=LOCATION_MODES),
         )
         s.reject_unknown()
         try:
@@ -465,9 +469,12 @@ class _Loader:
         except (ValueError, TypeError, OSError) as exc:
             raise params_s.error(None, f"{action.kind}: {exc}") from None
         try:
-            created.check_start(action.weight, action.duration, action.priority, action.mode)
+            created.check_start(action.weight, action.duration, action.priority, action.mode,
+                                action.location)
         except ActionError as exc:
-            raise s.error("mode" if action.mode else "weight", str(exc)) from None
+            key = "location" if action.location and "location" in str(exc) else (
+                "mode" if action.mode else "weight")
+            raise s.error(key, str(exc)) from None
         return created
 
     @staticmethod
@@ -477,7 +484,7 @@ class _Loader:
 
         try:
             agent.start(action.name, weight=action.weight, duration=action.duration,
-                        priority=action.priority, mode=action.mode)
+                        priority=action.priority, mode=action.mode, location=action.location)
         except ActionStateError:
             pass  # a frame consumer not yet calibrated: it starts once calibrated
         except ActionError as exc:

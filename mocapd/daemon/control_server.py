@@ -260,7 +260,8 @@ class ControlServer:
         return {"actions": actions, "kinds": kinds}
 
     def start_action(self, agent: str, action: str, kind: str | None, params: dict[str, Any],
-                     weight: float, duration: float, priority: int, mode: str) -> dict[str, Any]:
+                     weight: float, duration: float, priority: int, mode: str,
+                     location: str | None = None) -> dict[str, Any]:
         rt = self._agent(agent)
         existing = rt.agent.actions.get(action)
         created = None
@@ -293,7 +294,7 @@ class ControlServer:
                     existing.set_params(**params)
                     restore = {k: before[k] for k in params if k in before}
             rt.agent.start(action, weight=weight, duration=duration, priority=priority,
-                           mode=explicit_mode)
+                           mode=explicit_mode, location=location)
         except Exception as exc:
             self._undo(rt, created, existing, restore)
             if isinstance(exc, ControlError):

@@ -330,7 +330,8 @@ class DaemonLoop:
         if pending is not None:
             try:
                 rt.agent.start(action.name, weight=pending.weight, duration=pending.duration,
-                               priority=pending.priority, mode=pending.mode)
+                               priority=pending.priority, mode=pending.mode,
+                               location=pending.location)
                 log.info("agent %s: %s started after its calibration", rt.name, action.name)
             except Exception as exc:
                 log.error("agent %s: %s could not start after calibration: %s", rt.name,

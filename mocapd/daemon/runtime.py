@@ -18,6 +18,7 @@ class PendingStart:
     duration: float
     priority: int
     mode: str | None
+    location: str | None = None
 
 
 @dataclass

@@ -201,12 +201,13 @@ class Service:
     @staticmethod
     def _configured_start(rt: AgentRuntime, a: ActionConfig, action: Any) -> None:
         if isinstance(action, FrameConsumer) and not action.calibrated:
-            rt.pending_starts[a.name] = PendingStart(a.weight, a.duration, a.priority, a.mode)
+            rt.pending_starts[a.name] = PendingStart(a.weight, a.duration, a.priority, a.mode,
+                                                     a.location)
             log.warning("agent %s: %s starts once it is calibrated (control op calibrate, "
                         "or a calibration file)", rt.name, a.name)
             return
         rt.agent.start(a.name, weight=a.weight, duration=a.duration, priority=a.priority,
-                       mode=a.mode)
+                       mode=a.mode, location=a.location)
 
     def add_device(self, cfg: DeviceConfig) -> None:
         """Add a device before :meth:`start` (e.g. a simulator the demo just started)."""

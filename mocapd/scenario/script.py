@@ -35,6 +35,7 @@ import numpy as np
 from mocapd.animation import plugins
 from mocapd.animation.action import MODES, ActionError, SpecialisedAction
 from mocapd.animation.agent import Agent
+from mocapd.animation.location import LOCATION_MODES
 from mocapd.animation.skeleton import Skeleton
 from mocapd.faults import FaultCounter
 from mocapd.models.humanoid import build_humanoid
@@ -49,7 +50,7 @@ COMMANDS = ("start", "stop", "modify")
 #: Seconds rendered after the last command's transition when the file gives no duration.
 TAIL = 1.0
 _COMMAND_KEYS = {
-    "start": {"weight", "duration", "priority", "mode"},
+    "start": {"weight", "duration", "priority", "mode", "location"},
     "stop": {"duration"},
     "modify": {"weight", "duration", "params"},
 }
@@ -108,6 +109,7 @@ class Command:
     priority: int = 0
     mode: str | None = None
     params: dict[str, Any] = field(default_factory=dict)
+    location: str | None = None
     path: tuple = ()
 
     def frame(self, rate: float) -> int:
@@ -390,6 +392,7 @@ class _Reader:
                 self.errors.append(s.error(key, "must be finite"))
         priority = self._try(lambda: s.get("priority", int, 0), default=0)
         mode = self._try(lambda: s.get("mode", str, None, choices=MODES))
+        location = self._try(lambda: s.get("location", str, None, choices=LOCATION_MODES))
         params: dict[str, Any] = {}
         if command == "modify" and s.has("params"):
             table = self._try(lambda: s.section("params"))
@@ -414,7 +417,7 @@ class _Reader:
         if command == "start" and weight is None:
             weight = 1.0
         return Command(time, agent.name, spec.name, command, weight, dur, priority, mode,
-                       params, s.path)
+                       params, location=location, path=s.path)
 
     def _command_agent(self, s: Section, agents: dict[str, AgentSpec]) -> AgentSpec | None:
         if not s.has("agent"):
@@ -469,10 +472,10 @@ def play(
 ) -> Iterator[tuple[int, float, dict[str, Agent]]]:
     """Step the scenario's agents frame by frame: yields ``(frame, time, agents)``.
 
-    Frame ``k`` is at ``k / rate`` seconds; a command takes effect at its own time: one
-    between two frames is preceded by an evaluation of its agent at that time (not
-    yielded), so that its transition starts from the posture of that moment and the
-    rendered curves agree at any rate. ``agents`` selects which agents to
+    Frame ``k`` is at ``k / rate`` seconds; a command takes effect at its own time (its
+    agent is evaluated at that time first, not yielded: ``Agent.start(t=...)``), so that
+    its transition starts from the posture of that moment and the rendered curves agree
+    at any rate. ``agents`` selects which agents to
     run (default all). A command an agent refuses calls ``on_refused(command, t, exc)``
     or, without it, raises :class:`ScenarioError` located at the command. ``quiet``
     keeps the agents' fault counts out of the log (a check reports them itself).
@@ -495,11 +498,8 @@ def play(
             command = commands[next_command]
             next_command += 1
             agent = built[command.agent]
-            at = min(command.time, t)
-            if at < t and (agent.time is None or agent.time < at):
-                agent.update(at)  # the moment the transition begins
             try:
-                _apply(agent, command, at)
+                _apply(agent, command, min(command.time, t))
             except ActionError as exc:
                 if on_refused is None:
                     raise ScenarioError([_refusal(scenario, command, t, exc)]) from None
@@ -513,7 +513,8 @@ def _apply(agent: Agent, command: Command, t: float) -> None:
     if command.command == "start":
         agent.start(command.action, weight=command.weight,
                     duration=0.5 if command.duration is None else command.duration,
-                    priority=command.priority, mode=command.mode, t=t)
+                    priority=command.priority, mode=command.mode, t=t,
+                    location=command.location)
     elif command.command == "stop":
         agent.stop(command.action, duration=0.5 if command.duration is None
                    else command.duration, t=t)

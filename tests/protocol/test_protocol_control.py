@@ -41,7 +41,8 @@ def test_valid_request_gets_defaults():
     assert req.op == "start_action" and req.id == 17
     assert req.args == {"agent": "alice", "action": "nod", "kind": "nod",
                         "params": {"amplitude": 0.3}, "weight": 1.0, "duration": 0.5,
-                        "priority": 0, "mode": None}  # None: the action's own mode
+                        "priority": 0, "mode": None,  # None: the action's own mode
+                        "location": None}
     assert parse_request(raw({"op": "status", "id": "abc"})).args == {}
 
 
@@ -216,3 +217,12 @@ def test_handle_request_answers_everything():
     assert garbage.id is None and garbage.error.code == "bad_request"
     big = parse_reply(handle_request(raw({"op": "status", "id": 4}), handler, max_size=4))
     assert big.error.code == "too_large"
+
+
+def test_a_start_names_a_location_mode_or_is_refused():
+    req = parse_request(raw({"op": "start_action", "id": 1, "agent": "a", "action": "walk",
+                             "location": "dynamic"}))
+    assert req.args["location"] == "dynamic"
+    with pytest.raises(ControlError, match="expected one of default, offset, dynamic"):
+        parse_request(raw({"op": "start_action", "id": 2, "agent": "a", "action": "walk",
+                           "location": "sideways"}))
