@@ -105,7 +105,8 @@ def apply_t(a: Rows, v: tuple[float, float, float]) -> tuple[float, float, float
 
 
 def _wrap(a: float) -> float:
-    return math.pi - math.fmod(math.pi - a, _TWO_PI) if abs(a) > math.pi else a
+    """``a`` wrapped to (-pi, pi]."""
+    return a - _TWO_PI * math.ceil((a - math.pi) / _TWO_PI) if abs(a) > math.pi else a
 
 
 def _nearest(angle: float, lo: float, hi: float) -> tuple[float, float]:
@@ -149,6 +150,7 @@ class JointAngles:
         self.handed = float(np.sign(np.linalg.det(self.basis)))
         self.limits = np.asarray(skeleton.dof_limits)[dofs].copy()
         self._lims = [(float(lo), float(hi)) for lo, hi in self.limits]
+        self._within_pi = all(-math.pi <= lo and hi <= math.pi for lo, hi in self._lims)
         # B^T R B picks and signs entries of R when the axes are coordinate axes.
         self._perm: list[tuple[int, float]] | None = None
         if np.all(np.isclose(np.abs(axes), 1.0) | np.isclose(axes, 0.0)):
@@ -178,11 +180,17 @@ class JointAngles:
         best: list[float] = []
         best_out = math.inf
         for cand in (first, second):
-            chosen, out = [], 0.0
-            for value, (lo, hi) in zip(cand, self._lims, strict=True):
-                v, o = _nearest(value, lo, hi)
-                chosen.append(v)
-                out += o
+            if self._within_pi:  # angles in (-pi, pi] are their own nearest equivalents
+                chosen = cand
+                out = (max(lo0 - cand[0], 0.0) + max(cand[0] - hi0, 0.0)
+                       + max(lo1 - cand[1], 0.0) + max(cand[1] - hi1, 0.0)
+                       + max(lo2 - cand[2], 0.0) + max(cand[2] - hi2, 0.0))
+            else:
+                chosen, out = [], 0.0
+                for value, (lo, hi) in zip(cand, self._lims, strict=True):
+                    v, o = _nearest(value, lo, hi)
+                    chosen.append(v)
+                    out += o
             if out < best_out - 1e-12:
                 best, best_out = chosen, out
         if best_out > 0.0:

@@ -246,3 +246,23 @@ def test_reach_beside_a_walk_without_arms_through_the_agent(skeleton):
     wrist = g[node(skeleton, "l_wrist")][:3, 3]
     # the reach solves on the posture it saw last frame; the standing walk barely moves
     assert math.dist(wrist, target) < 0.01
+
+
+def test_joint_angles_recover_in_limit_angles_and_clamp_the_others(skeleton):
+    from mocapd.actions._limb import JointAngles
+
+    shoulder = JointAngles(skeleton, "r_shoulder")
+    rng = np.random.default_rng(2)
+    lo, hi = shoulder.limits[:, 0], shoulder.limits[:, 1]
+    for _ in range(200):
+        # the middle angle (abduction) beyond 90 degrees needs the second triple
+        angles = rng.uniform(lo, hi)
+        rows = shoulder.matrix(list(angles))
+        found, clamped = shoulder.angles(rows)
+        np.testing.assert_allclose(np.asarray(shoulder.matrix(found)), np.asarray(rows),
+                                   atol=1e-12)
+        assert not clamped
+        assert np.all(np.asarray(found) >= lo - 1e-12) and np.all(np.asarray(found) <= hi + 1e-12)
+    knee_like = JointAngles(skeleton, "l_ankle")
+    out, clamped = knee_like.angles(knee_like.matrix([1.2, 0.0, 0.0]))  # beyond 25 degrees
+    assert clamped and out[0] == pytest.approx(knee_like.limits[0, 1])
