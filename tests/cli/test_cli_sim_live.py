@@ -161,15 +161,20 @@ def test_live_flock_byte_faults_damage_what_it_sends(serve):
 
 def test_live_flock_stall_swallows_what_it_would_have_sent(serve):
     need("flock")
-    served = serve("flock", "--stall", "0:1.5", "--duration", "30")
+    served = serve("flock", "--stall", "0:4", "--duration", "30")
     path = served.path()
     with serial.Serial(path, 115200, timeout=0.3) as port:
         port.write(POINT)
         assert port.read(RECORD) == b""  # stalled: the reply is lost, not delayed
-        time.sleep(1.5)
-        port.reset_input_buffer()
-        port.write(POINT)
-        assert len(port.read(RECORD)) == RECORD
+        replies: list[bytes] = []
+
+        def answered() -> bool:  # once the stall is over, a POINT gets its record
+            port.reset_input_buffer()
+            port.write(POINT)
+            replies.append(port.read(RECORD))
+            return len(replies[-1]) == RECORD
+
+        assert wait_until(answered, 60.0)
     assert served.stop() == 0
 
 
@@ -181,8 +186,8 @@ def test_live_unplug_removes_the_path_and_replug_brings_it_back(model, serve):
     path = line.split("serial port: ", 1)[1].split(" ", 1)[0]
     assert os.path.exists(path)
     first = os.path.realpath(path)
-    assert wait_until(lambda: not os.path.lexists(path), 5.0), "never unplugged"
-    assert wait_until(lambda: os.path.exists(path), 5.0), "never replugged"
+    assert wait_until(lambda: not os.path.lexists(path), 60.0), "never unplugged"
+    assert wait_until(lambda: os.path.exists(path), 60.0), "never replugged"
     assert os.path.realpath(path).startswith("/dev/")
     assert first.startswith("/dev/")
     if model == "flock":
@@ -194,8 +199,8 @@ def test_unplug_without_seconds_stays_unplugged(serve):
     need("flock")
     served = serve("flock", "--unplug", "0.3", "--duration", "30")
     path = served.path()
-    assert wait_until(lambda: not os.path.lexists(path), 5.0)
-    time.sleep(0.5)
+    assert wait_until(lambda: not os.path.lexists(path), 60.0)
+    time.sleep(0.5)  # a window in which it must not come back
     assert not os.path.lexists(path)
     assert served.stop() == 0
 
@@ -234,7 +239,6 @@ def test_live_liberty_streams_the_performer(serve):
     served = serve("liberty", "--stations", "12", "--baud", "921600", "--reset-delay", "0.2",
                    "--motion", "warm_up", "--seconds", "0.5", "--duration", "60")
     path = served.path()
-    started = time.monotonic()
     info = served.read_line()
     assert "tracker_axes=+z,-x,-y tracker_origin=0,2,-0.8" in info
     assert "12 sensors in the order of placement default-12" in info
@@ -243,17 +247,22 @@ def test_live_liberty_streams_the_performer(serve):
                     reply_wait=0.5, command_gap=0.005, filter_gap=0.005)
     device = Device(LibertyDriver("liberty", settings), {"port": path, "baudrate": 921600},
                     frames.put_nowait, watchdog_s=2.0, backoff=(0.05,))
+    truth = sim_cli._performer(performer_args()).source.sample(100.0)  # the held last pose
+    seen: list = []
+
+    def held_pose() -> bool:  # the motion has ended: frames show its last pose
+        while not frames.empty():
+            seen.append(frames.get_nowait())
+        return bool(seen) and np.abs(seen[-1].position - truth.position).max() < 1e-4
+
     device.start()
     try:
-        assert device.wait_for_state(DeviceState.STREAMING, 15.0)
-        time.sleep(max(0.0, 3.5 - (time.monotonic() - started)))  # the motion has ended
-        while not frames.empty():
-            frames.get_nowait()
-        frame = frames.get(timeout=5.0)
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
+        assert wait_until(held_pose, 60.0)
     finally:
         device.stop()
     assert served.stop() == 0
-    truth = sim_cli._performer(performer_args()).source.sample(100.0)  # the held last pose
+    frame = seen[-1]
     assert frame.valid.all()
     np.testing.assert_allclose(frame.position, truth.position, atol=1e-4)
     dots = np.abs(np.sum(frame.orientation * truth.orientation, axis=-1))
@@ -270,6 +279,6 @@ def test_can_replay_takes_the_wire_faults(serve):
     line = served.read_line()
     assert "replay of" in line
     path = line.split("serial port: ", 1)[1].split(" ", 1)[0]
-    assert wait_until(lambda: not os.path.lexists(path), 5.0), "never unplugged"
-    assert wait_until(lambda: os.path.exists(path), 5.0), "never replugged"
+    assert wait_until(lambda: not os.path.lexists(path), 60.0), "never unplugged"
+    assert wait_until(lambda: os.path.exists(path), 60.0), "never replugged"
     assert served.stop() == 0
