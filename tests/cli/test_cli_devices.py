@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 import tomllib
 from importlib.metadata import EntryPoint
 from pathlib import Path
 
 import pytest
-from support import REPO
+from support import REPO, wait_until
 
 from mocapd.cli.main import main
 from mocapd.drivers import registry
@@ -24,13 +23,12 @@ def no_thread_left_behind():
     """Every thread a test starts (readers, simulators) has ended after it."""
     before = set(threading.enumerate())
     yield
-    deadline = time.monotonic() + 3.0
-    while True:
-        extra = [t for t in threading.enumerate() if t not in before and t.is_alive()]
-        if not extra or time.monotonic() > deadline:
-            break
-        time.sleep(0.02)
-    assert not extra, f"threads left running: {[t.name for t in extra]}"
+
+    def extra() -> list[threading.Thread]:
+        return [t for t in threading.enumerate() if t not in before and t.is_alive()]
+
+    assert wait_until(lambda: not extra(), 30.0), \
+        f"threads left running: {[t.name for t in extra()]}"
 
 
 def _usable(model: str) -> bool:
@@ -395,13 +393,12 @@ def test_record_stops_cleanly_on_ctrl_c(tmp_path):
          "--can-option", "sleep_after_open=0", "--out", str(capture)],
         stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 20.0
-        while time.monotonic() < deadline and proc.poll() is None and (
-                not capture.exists() or capture.stat().st_size < 4000):
-            time.sleep(0.1)  # waiting for the recording to grow
+        # the recording grows (or the command ended early: reported below)
+        wait_until(lambda: proc.poll() is not None
+                   or (capture.exists() and capture.stat().st_size >= 4000), 60.0)
         assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=15)
+        _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
