@@ -1,6 +1,7 @@
 """A simulated Polhemus FASTRAK: its command set, record formats and timing, on a pty.
 
-The device answers the commands hosts send (protocols.md 2.2, 2.7, 2.8 and 10) and
+The device answers the commands hosts send (docs/devices/fastrak.md#fastrak-commands,
+docs/devices/fastrak.md#fastrak-handshake) and
 encodes records on its own (it never uses the driver's decoder):
 
 - one-character commands act at once: ``c`` / ``C`` stop / start continuous output,
@@ -11,7 +12,8 @@ encodes records on its own (it never uses the driver's decoder):
   hemisphere, ``x`` / ``v`` filters, ``l<st>,0|1`` station off / on; others are
   swallowed up to their CR (the real device has many more);
 - measurement: a 120 Hz system cycle shared round-robin by the active stations (1
-  station 120 Hz, 4 stations 30 Hz each). protocols.md 2.6 marks the division rule as
+  station 120 Hz, 4 stations 30 Hz each). docs/devices/fastrak.md#fastrak-update-rate
+  marks the division rule as
   an inference; this is the behaviour chosen. A cycle whose record would find the UART
   still busy is skipped, as the manual says the tracker discards solutions it cannot
   send.

@@ -5,7 +5,7 @@ The host's port is attached to the master unit (FBB address 1). The flock has
 the receivers at 2..N+1, otherwise the receivers are at 1..N (the master carries the
 transmitter). One bird without ERT is a stand-alone bird.
 
-Implemented as the manual and protocols.md section 1 describe: POINT ``B``, STREAM
+Implemented as the manual describes (docs/devices/flock.md#flock-commands): POINT ``B``, STREAM
 ``@``, ``?``, the seven record formats ``V W X Y Z \\ ]``, CHANGE ``P`` / EXAMINE ``O``
 of the parameters drivers use (exact reply lengths), HEMISPHERE ``L``, BUTTON MODE
 ``M`` / READ ``N``, RUN ``F`` / SLEEP ``G``, FBB RESET ``/``, REPORT RATE ``Q R S T``,

@@ -2,9 +2,10 @@
 
 The base station enumerates as two HID interfaces of 0x1532:0x0300: 0 (data) and 1
 (control). After power-up it is in gamepad mode and sends no motion reports; the 91-byte
-feature report 0 of protocols.md 4.3 switches it to motion-controller mode after
-``mode_switch_s``, from then on interface 0 delivers one 52-byte report every 1/250 s
-(the rate is UNCONFIRMED, see docs/devices/hydra.md). The gamepad command switches back.
+feature report 0 (docs/devices/hydra.md#hydra-mode-report) switches it to
+motion-controller mode after ``mode_switch_s``, from then on interface 0 delivers one
+52-byte report every 1/250 s (the rate is UNCONFIRMED, see
+docs/devices/hydra.md#hydra-rate). The gamepad command switches back.
 Reports are packed here with ``struct``, independently of the driver's decoder.
 """
 
@@ -30,7 +31,8 @@ RATE_HZ = 250.0
 QUEUE_DEPTH = 64
 SERIAL_OFFSET = 216
 
-#: Bytes that differ from zero in the two mode commands (index: value), protocols.md 4.3.
+#: Bytes that differ from zero in the two mode commands (index: value),
+#: docs/devices/hydra.md#hydra-mode-report.
 MOTION_COMMAND = {6: 0x01, 8: 0x04, 9: 0x03, 89: 0x06}
 GAMEPAD_COMMAND = {6: 0x01, 8: 0x04, 9: 0x00, 89: 0x05}
 

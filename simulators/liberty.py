@@ -1,6 +1,7 @@
 """A simulated Polhemus LIBERTY / PATRIOT / LATUS on a serial port (RS-232 model).
 
-Commands (protocols.md 3.2; letters case-insensitive, lines end with CR):
+Commands (docs/devices/liberty.md#liberty-commands; letters case-insensitive, lines end
+with CR):
 
 - ``P`` as the first character of a line acts at once (no CR needed): while
   continuous it stops the output (VRPN's "polled mode"), otherwise it sends one frame;

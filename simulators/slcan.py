@@ -4,7 +4,8 @@ The host opens the pty's slave path exactly as a real adapter's tty, e.g.
 ``can.Bus(interface="slcan", channel=adapter.path, bitrate=1000000, sleep_after_open=0)``.
 Three layers, each testable alone:
 
-- ``SlcanProtocol``: the adapter's line protocol (protocols.md 6): commands in, replies
+- ``SlcanProtocol``: the adapter's line protocol
+  (docs/devices/xsens-can.md#slcan-line-protocol): commands in, replies
   and received-frame lines out, no I/O and no clock.
 - ``CanBusModel``: whatever sits on the bus (``simulators.xsens_can`` provides 12 MTi
   nodes): frames due at a time, frames sent by the host.
@@ -50,7 +51,8 @@ CR = b"\r"
 BEL = b"\x07"
 
 #: ``Sn`` codes (LAWICEL; S9 is the common 83.3 k extension). S7 is 800 k in the LAWICEL
-#: manual, while python-can sends S7 for 750 k (protocols.md 6): the adapter accepts both
+#: manual, while python-can sends S7 for 750 k
+#: (docs/devices/xsens-can.md#slcan-line-protocol): the adapter accepts both
 #: by treating S7 as 800 k and matching a bus within 10 %.
 BITRATE_CODES = {
     0: 10_000, 1: 20_000, 2: 50_000, 3: 100_000, 4: 125_000,

@@ -3,7 +3,8 @@
 Each node is one MTi: it measures at its output rate (1-400 Hz) from its own clock (its
 SampleTime counts microseconds since its own power-up, so the nodes are not in phase)
 and sends, per sample, its enabled messages in ascending data-identifier order. Bytes are
-packed here with ``struct`` (big-endian int16/uint32, protocols.md 5.2), independently
+packed here with ``struct`` (big-endian int16/uint32,
+docs/devices/xsens-can.md#xsens-byte-order), independently
 of the driver's DBC, so a mistake in either shows up in the tests.
 """
 
@@ -40,7 +41,8 @@ STATUS_FILTER_INVALID = 0x00000001
 
 DEFAULT_OUTPUTS = ("SampleTime", "GroupCounter", "StatusWord", "Quaternion")
 
-#: Error code 0x01: output buffer overflow (protocols.md 5.2).
+#: Error code 0x01: output buffer overflow
+#: (docs/devices/xsens-can.md#xsens-messages).
 ERROR_BUFFER_OVERFLOW = 0x01
 
 

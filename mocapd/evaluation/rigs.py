@@ -185,8 +185,9 @@ def _fastrak(source: SensorSource, sensors: int, clock: MotionClock) -> Rig:
 def _liberty(source: SensorSource, sensors: int, clock: MotionClock) -> Rig:
     from mocapd.simulators.liberty import LibertySimulator
 
-    # A 12-sensor LIBERTY cannot reach 240 Hz on RS-232 (protocols.md 3.4); its USB port
-    # shows up as a fast serial line, simulated here at 921600 baud.
+    # A 12-sensor LIBERTY cannot reach 240 Hz on RS-232
+    # (docs/devices/liberty.md#liberty-rates-units); its USB port shows up as a fast
+    # serial line, simulated here at 921600 baud.
     log = SampleLog(source, clock=clock)
     sim = LibertySimulator(log, stations=sensors, baudrate=921600, reset_delay_s=0.2).start()
     settings = {"stations": sensors, "model": "liberty", "reply_wait": 0.2, **_POLHEMUS_SHORT}

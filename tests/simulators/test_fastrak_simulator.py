@@ -1,4 +1,5 @@
-"""The simulated FASTRAK: its own encoder against protocols.md 2.10, commands, timing.
+"""The simulated FASTRAK: its own encoder against the worked examples of
+docs/devices/fastrak.md#fastrak-worked-examples, commands, timing.
 
 These tests never use the driver's decoder: the simulator's bytes are compared with
 the literal vectors, and its state with what the manual says.

@@ -1,4 +1,5 @@
-"""The simulated flock: its own encoder against protocols.md vectors, its command state
+"""The simulated flock: its own encoder against the byte vectors of
+docs/devices/flock.md#flock-worked-examples, its command state
 machine against the manual and VRPN's byte sequence, its timing under UART pacing.
 
 Everything runs in-process on a virtual clock; no decoder of the driver is used.

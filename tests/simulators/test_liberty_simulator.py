@@ -1,7 +1,8 @@
-"""The simulated LIBERTY family: its own encoder against protocols.md 3.7, commands, timing.
+"""The simulated LIBERTY family: its own encoder against the worked examples of
+docs/devices/liberty.md#liberty-worked-examples, commands, timing.
 
 No driver decoder here: bytes are compared with the literal vectors and the unpacked
-header fields with the layout of protocols.md 3.3.
+header fields with the layout of docs/devices/liberty.md#liberty-record-header.
 """
 
 from __future__ import annotations

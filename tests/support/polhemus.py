@@ -1,4 +1,4 @@
-"""Helpers the FASTRAK and LIBERTY tests share: the worked byte vectors of protocols.md,
+"""Helpers the FASTRAK and LIBERTY tests share: the worked byte vectors of the device pages,
 a frame sink, a driver-on-simulator runner, capture record/replay runs, and the
 byte-fault strategies of the decoder tests."""
 
@@ -24,20 +24,22 @@ from support import wait_until
 
 INCH_M = 0.0254
 
-# -- protocols.md worked examples (decoder and simulator tests check against the same bytes)
+# -- worked examples of docs/devices (decoder and simulator tests check the same bytes)
 
-#: protocols.md 2.10, binary, O1,2,11,0, station 1: x=10.5 in, y=-3.25, z=7.0, q=(1,0,0,0)
+#: docs/devices/fastrak.md#fastrak-worked-examples, binary, O1,2,11,0, station 1:
+#: x=10.5 in, y=-3.25, z=7.0, q=(1,0,0,0)
 FASTRAK_BINARY_EXAMPLE = bytes.fromhex(
     "30 31 20 00 00 28 41 00 00 50 C0 00 00 E0 40 00 00 80 3F"
     " 00 00 00 00 00 00 00 00 00 00 00 00 20")
-#: protocols.md 2.10, ASCII default list 2,4,1: same position, az=90, el=0, roll=0
+#: docs/devices/fastrak.md#fastrak-worked-examples, ASCII default list 2,4,1: same
+#: position, az=90, el=0, roll=0
 FASTRAK_ASCII_EXAMPLE = (b"01 " + b"  10.50" + b"  -3.25" + b"   7.00" + b"  90.00"
                          + b"   0.00" + b"   0.00" + b"\r\n")
-#: protocols.md 3.7: O*,8,9,11,3,7, continuous, station 1
+#: docs/devices/liberty.md#liberty-worked-examples: O*,8,9,11,3,7, continuous, station 1
 LIBERTY_EXAMPLE_CONTINUOUS = bytes.fromhex(
     "4C 59 01 43 00 00 28 00 3E E2 01 00 BD 73 00 00 00 00 00 00 00 00 20 41 00 00 20 C0"
     " 00 00 A0 40 00 00 80 3F 00 00 00 00 00 00 00 00 00 00 00 00")
-#: protocols.md 3.7: default O*,2,4,1, single record
+#: docs/devices/liberty.md#liberty-worked-examples: default O*,2,4,1, single record
 LIBERTY_EXAMPLE_SINGLE = bytes.fromhex(
     "4C 59 01 50 00 00 1A 00 00 00 20 41 00 00 20 C0 00 00 A0 40 00 00 B4 42 00 00 00 00"
     " 00 00 00 00 0D 0A")
