@@ -27,7 +27,7 @@ import numpy as np
 from mocapd.animation.kinematics import forward_kinematics
 
 __all__ = ["JointAngles", "Rows", "TwoBoneLimb", "apply", "apply_t", "axis_matrix", "mul",
-           "mul_tn", "root_frame", "turn_about"]
+           "mul_tn", "root_frame", "rotate_by", "turn_about"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -47,6 +47,15 @@ def axis_matrix(axis: np.ndarray | tuple[float, float, float], angle: float) -> 
         [t * x * y + s * z, t * y * y + c, t * y * z - s * x],
         [t * x * z - s * y, t * y * z + s * x, t * z * z + c],
     ]
+
+
+def rotate_by(rot: Rows, axis: tuple[float, float, float], angle: float) -> Rows:
+    """``rot @ R(axis, angle)``: in place for a signed coordinate axis, else a product."""
+    for k in range(3):
+        if abs(axis[k]) == 1.0:
+            turn_about(rot, k, axis[k] * angle)
+            return rot
+    return mul(rot, axis_matrix(axis, angle))
 
 
 def turn_about(rot: Rows, axis: int, angle: float) -> None:

@@ -44,6 +44,7 @@ from mocapd.actions._limb import (
     mul,
     mul_tn,
     root_frame,
+    rotate_by,
     turn_about,
 )
 from mocapd.animation.action import (
@@ -393,7 +394,7 @@ class ReachAction(SpecialisedAction):
         hand_limited = False
         want = self._orientation
         if want is not None:
-            forearm = mul(mul(mul(rot, r_clav), r_sh), axis_matrix(self._elbow_axis, elbow))
+            forearm = rotate_by(mul(mul(rot, r_clav), r_sh), self._elbow_axis, elbow)
             hand, hand_limited = self.hand.angles(mul_tn(forearm, want))
             for slot, a in zip(self._slots["hand"], hand, strict=True):
                 out[slot] = a

@@ -50,6 +50,7 @@ from mocapd.actions._limb import (
     mul,
     mul_tn,
     root_frame,
+    rotate_by,
 )
 from mocapd.animation.action import BLENDED, ActionParameterError, Param, SpecialisedAction
 from mocapd.animation.kinematics import forward_kinematics
@@ -462,8 +463,8 @@ class WalkAction(SpecialisedAction):
         obliquity = scale * PELVIS_OBLIQUITY * math.cos(mid_left)
         rotation = -scale * PELVIS_ROTATION * math.cos(two_pi_phase)
         pa = self._pelvis_axes
-        r_pelvis = mul(mul(axis_matrix(pa[0], tilt), axis_matrix(pa[1], obliquity)),
-                       axis_matrix(pa[2], rotation))
+        r_pelvis = rotate_by(rotate_by(axis_matrix(pa[0], tilt), pa[1], obliquity), pa[2],
+                             rotation)
         self._pelvis_angles = (tilt, obliquity, rotation)
         return r_pelvis, scale * self.params["sway"] * math.cos(mid_left)
 
@@ -619,10 +620,10 @@ class WalkAction(SpecialisedAction):
             hp = self._hip_pos[k]
             out[hp[0]], out[hp[1]], out[hp[2]] = angles
             out[self._knee_pos[k]] = knee
-            shank = mul(mul(r_hips, rot), axis_matrix(leg.knee_axis, knee))
+            shank = rotate_by(mul(r_hips, rot), leg.knee_axis, knee)
             foot = _yaw_rows(yaw)
             if pitch:
-                foot = mul(foot, axis_matrix(_X, pitch))
+                foot = rotate_by(foot, _X, pitch)
             ankle_angles, _ = leg.ankle.angles(mul_tn(shank, foot))
             ap = self._ankle_pos[k]
             out[ap[0]], out[ap[1]], out[ap[2]] = ankle_angles

@@ -266,3 +266,20 @@ def test_joint_angles_recover_in_limit_angles_and_clamp_the_others(skeleton):
     knee_like = JointAngles(skeleton, "l_ankle")
     out, clamped = knee_like.angles(knee_like.matrix([1.2, 0.0, 0.0]))  # beyond 25 degrees
     assert clamped and out[0] == pytest.approx(knee_like.limits[0, 1])
+
+
+def test_joint_angles_agree_with_the_joint_decomposition(skeleton):
+    from mocapd.actions._limb import JointAngles
+    from mocapd.animation.joint_decomposition import compose_angles, decompose
+
+    for joint in ("l_shoulder", "r_hip", "l_ankle", "r_clavicle"):
+        split = JointAngles(skeleton, joint)
+        rng = np.random.default_rng(4)
+        angles = rng.uniform(-0.6, 0.6, size=(50, 3))
+        rotations = compose_angles(angles, split.axes)
+        reference = decompose(rotations, split.axes)
+        for r, ref in zip(rotations, reference, strict=True):
+            found, _ = split.angles(r)
+            within = np.all((ref >= split.limits[:, 0]) & (ref <= split.limits[:, 1]))
+            if within:
+                np.testing.assert_allclose(found, ref, atol=1e-12)
