@@ -193,6 +193,7 @@ OPS: dict[str, OpSpec] = {
             # Absent: the action's own default mode (breathing mixes in "added").
             "mode": Arg(arg_mode),
             "location": Arg(arg_location),
+            "root": Arg(arg_str),
         },
         summary="create (if kind is given) and start an action",
     ),

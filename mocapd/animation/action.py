@@ -168,6 +168,8 @@ class Action(ABC):
         self.scope = Scope(dof, drives_location=drives_location)
         self.location_track = LocationTrack()
         self.location = LocationAdjust()
+        #: the motion-flow root this activation asks for (None: the default flow)
+        self.flow_root: str | None = None
         self.state = ActionState.CREATED
         self.priority = 0
         self.mode = self.default_mode
@@ -221,6 +223,7 @@ class Action(ABC):
         priority: int = 0,
         mode: str | None = None,
         location: str | None = None,
+        root: str | None = None,
     ) -> tuple[float, float, int, str]:
         """Validate a start request without acting: ``(weight, duration, priority, mode)``.
 
@@ -236,6 +239,11 @@ class Action(ABC):
                 raise ActionParameterError(
                     f"action '{self.name}' ({self.kind}) does not drive the location: "
                     f"location mode {location!r} has nothing to adjust")
+        if root is not None:
+            try:
+                self.skeleton.resolve_node(root)
+            except ValueError as exc:
+                raise ActionParameterError(f"root: {exc}") from None
         mode = self.default_mode if mode is None else mode
         if mode not in MODES:
             raise ActionParameterError(f"unknown mode {mode!r}; modes are {', '.join(MODES)}")
@@ -265,14 +273,18 @@ class Action(ABC):
         mode: str | None = None,
         t: float | None = None,
         location: str | None = None,
+        root: str | None = None,
     ) -> None:
         """Activate: fade the weight in to ``weight`` over ``duration`` seconds.
 
         ``t`` is the agent's clock; ``None`` starts the transition at the next frame.
-        ``location`` is the location mode (default ``"default"``; paper 4.1).
+        ``location`` is the location mode (default ``"default"``; paper 4.1); ``root``
+        the node (joint, segment or node name) the motion flows from while this action
+        is the most recently activated one asking for a root (paper 4.2).
         Conflicts with other actions are the agent's business (``Agent.start``).
         """
-        w, d, priority, mode = self.check_start(weight, duration, priority, mode, location)
+        w, d, priority, mode = self.check_start(weight, duration, priority, mode, location,
+                                                root)
         if self.state != ActionState.STOPPING or self._aborted:
             # A fresh activation; after a failure the generator starts over and the
             # weight fades in from nothing, not from where the release had got to.
@@ -280,6 +292,7 @@ class Action(ABC):
                 self.scope.trajectory.reset(0.0)
             self.location_track.reset()
             self.location.reset(location or DEFAULT_LOCATION)
+            self.flow_root = root
             self._needs_activation = True
             self._activation_time = t
             self._aborted = False

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import math
-from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import Any
 
@@ -42,8 +41,10 @@ from mocapd.animation.blending import (
     mix_weights,
     priority_levels,
 )
+from mocapd.animation.correction import Correction
 from mocapd.animation.gm_blending import blend_gm
 from mocapd.animation.kinematics import KinematicState
+from mocapd.animation.motion_flow import MotionFlow
 from mocapd.animation.skeleton import Posture, Skeleton
 from mocapd.faults import FaultCounter
 
@@ -52,18 +53,6 @@ log = logging.getLogger(__name__)
 # The GM rotation is a product of rotations: round-off drift away from orthonormal
 # grows by ~1e-16 per frame, so one Newton step every so many frames is plenty.
 _RENORMALISE_EVERY = 64
-
-
-class Correction(ABC):
-    """A step applied to the blended posture before forward kinematics.
-
-    Floor contact, attachments and the motion-flow root plug in here (later issues).
-    Corrections run in list order; each returns the posture to hand to the next.
-    """
-
-    @abstractmethod
-    def apply(self, agent: Agent, posture: Posture) -> Posture:
-        """Return the corrected posture (a new object or ``posture`` itself)."""
 
 
 class _Layout:
@@ -226,16 +215,19 @@ class Agent:
         mode: str | None = None,
         t: float | None = None,
         location: str | None = None,
+        root: str | None = None,
     ) -> None:
         """Start action ``name``, checking body-part conflicts (see the module doc).
 
         ``t``: when the start takes effect (the agent's clock, not before its last
         frame); ``None``: at the next frame. ``location``: the location mode of an
-        action that drives the location (:mod:`mocapd.animation.location`).
+        action that drives the location (:mod:`mocapd.animation.location`). ``root``:
+        the motion-flow root the action asks for (:mod:`mocapd.animation.motion_flow`;
+        the agent adds that correction first in its list when it has none).
         """
         action = self.action(name)
         _, _, priority, effective_mode = action.check_start(weight, duration, priority, mode,
-                                                            location)
+                                                            location, root)
         if effective_mode != ADDED:
             held, allowed = self.conflicts(action, priority)
             if held and not allowed:
@@ -246,8 +238,10 @@ class Agent:
             if held:
                 log.info("agent %s: action %s (priority %d) takes over %s", self.name, name,
                          priority, {h: sorted(p) for h, p in held.items()})
+        if root is not None and not any(isinstance(c, MotionFlow) for c in self.corrections):
+            self.corrections.insert(0, MotionFlow(self.skeleton))
         action.start(weight=weight, duration=duration, priority=priority, mode=mode,
-                     t=self._command_time(t), location=location)
+                     t=self._command_time(t), location=location, root=root)
 
     def stop(self, name: str, duration: float = 0.5, t: float | None = None) -> None:
         """Stop action ``name`` with a fade-out of ``duration`` seconds (from ``t``)."""

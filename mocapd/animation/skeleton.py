@@ -291,6 +291,19 @@ class Skeleton:
         """Whether a joint called ``name`` exists."""
         return name in self._joint_index
 
+    def resolve_node(self, name: str) -> int:
+        """The node named by a joint (its last node), a segment or a node name; a
+        ValueError naming it when there is none."""
+        if not isinstance(name, str):
+            raise ValueError(f"{self.name}: a node is named by a string, got {name!r}")
+        if name in self._joint_index:
+            return int(self._joint_index[name].node)
+        if name in self.segments:
+            return int(self.segments[name])
+        if name in self._node_index:
+            return self._node_index[name]
+        raise ValueError(f"{self.name}: no joint, segment or node {name!r}")
+
     def segment_node(self, name: str) -> int:
         """The node whose frame is segment ``name`` (KeyError naming it if unknown)."""
         try:

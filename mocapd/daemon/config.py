@@ -112,6 +112,8 @@ class ActionConfig:
     mode: str | None = None
     #: location mode of an action that drives the location (None: default)
     location: str | None = None
+    #: motion-flow root the action asks for (None: the default flow)
+    root: str | None = None
     #: the devices feeding the action, when it is a frame consumer (else empty)
     devices: list[str] = field(default_factory=list)
 
@@ -436,6 +438,7 @@ class _Loader:
             priority=s.get("priority", int, 0, minimum=-(2**31), maximum=2**31 - 1),
             mode=s.get("mode", str, None, choices=MODES),
             location=s.get("location", str, None, choices=LOCATION_MODES),
+            root=s.get("root", str, None),
         )
         s.reject_unknown()
         try:
@@ -470,10 +473,12 @@ class _Loader:
             raise params_s.error(None, f"{action.kind}: {exc}") from None
         try:
             created.check_start(action.weight, action.duration, action.priority, action.mode,
-                                action.location)
+                                action.location, action.root)
         except ActionError as exc:
-            key = "location" if action.location and "location" in str(exc) else (
-                "mode" if action.mode else "weight")
+            text = str(exc)
+            key = ("root" if action.root and text.startswith("root:") else
+                   "location" if action.location and "location" in text else
+                   "mode" if action.mode else "weight")
             raise s.error(key, str(exc)) from None
         return created
 
@@ -484,7 +489,8 @@ class _Loader:
 
         try:
             agent.start(action.name, weight=action.weight, duration=action.duration,
-                        priority=action.priority, mode=action.mode, location=action.location)
+                        priority=action.priority, mode=action.mode, location=action.location,
+                        root=action.root)
         except ActionStateError:
             pass  # a frame consumer not yet calibrated: it starts once calibrated
         except ActionError as exc:

@@ -261,7 +261,8 @@ class ControlServer:
 
     def start_action(self, agent: str, action: str, kind: str | None, params: dict[str, Any],
                      weight: float, duration: float, priority: int, mode: str,
-                     location: str | None = None) -> dict[str, Any]:
+                     location: str | None = None, root: str | None = None
+                     ) -> dict[str, Any]:
         rt = self._agent(agent)
         existing = rt.agent.actions.get(action)
         created = None
@@ -294,7 +295,7 @@ class ControlServer:
                     existing.set_params(**params)
                     restore = {k: before[k] for k in params if k in before}
             rt.agent.start(action, weight=weight, duration=duration, priority=priority,
-                           mode=explicit_mode, location=location)
+                           mode=explicit_mode, location=location, root=root)
         except Exception as exc:
             self._undo(rt, created, existing, restore)
             if isinstance(exc, ControlError):

@@ -331,7 +331,7 @@ class DaemonLoop:
             try:
                 rt.agent.start(action.name, weight=pending.weight, duration=pending.duration,
                                priority=pending.priority, mode=pending.mode,
-                               location=pending.location)
+                               location=pending.location, root=pending.root)
                 log.info("agent %s: %s started after its calibration", rt.name, action.name)
             except Exception as exc:
                 log.error("agent %s: %s could not start after calibration: %s", rt.name,

@@ -19,6 +19,7 @@ class PendingStart:
     priority: int
     mode: str | None
     location: str | None = None
+    root: str | None = None
 
 
 @dataclass

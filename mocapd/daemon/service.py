@@ -202,12 +202,12 @@ class Service:
     def _configured_start(rt: AgentRuntime, a: ActionConfig, action: Any) -> None:
         if isinstance(action, FrameConsumer) and not action.calibrated:
             rt.pending_starts[a.name] = PendingStart(a.weight, a.duration, a.priority, a.mode,
-                                                     a.location)
+                                                     a.location, a.root)
             log.warning("agent %s: %s starts once it is calibrated (control op calibrate, "
                         "or a calibration file)", rt.name, a.name)
             return
         rt.agent.start(a.name, weight=a.weight, duration=a.duration, priority=a.priority,
-                       mode=a.mode, location=a.location)
+                       mode=a.mode, location=a.location, root=a.root)
 
     def add_device(self, cfg: DeviceConfig) -> None:
         """Add a device before :meth:`start` (e.g. a simulator the demo just started)."""

@@ -50,7 +50,7 @@ COMMANDS = ("start", "stop", "modify")
 #: Seconds rendered after the last command's transition when the file gives no duration.
 TAIL = 1.0
 _COMMAND_KEYS = {
-    "start": {"weight", "duration", "priority", "mode", "location"},
+    "start": {"weight", "duration", "priority", "mode", "location", "root"},
     "stop": {"duration"},
     "modify": {"weight", "duration", "params"},
 }
@@ -110,6 +110,7 @@ class Command:
     mode: str | None = None
     params: dict[str, Any] = field(default_factory=dict)
     location: str | None = None
+    root: str | None = None
     path: tuple = ()
 
     def frame(self, rate: float) -> int:
@@ -393,6 +394,12 @@ class _Reader:
         priority = self._try(lambda: s.get("priority", int, 0), default=0)
         mode = self._try(lambda: s.get("mode", str, None, choices=MODES))
         location = self._try(lambda: s.get("location", str, None, choices=LOCATION_MODES))
+        root = self._try(lambda: s.get("root", str, None))
+        if root is not None and agent is not None:
+            try:
+                agent.skeleton.resolve_node(root)
+            except ValueError as exc:
+                self.errors.append(s.error("root", str(exc)))
         params: dict[str, Any] = {}
         if command == "modify" and s.has("params"):
             table = self._try(lambda: s.section("params"))
@@ -417,7 +424,7 @@ class _Reader:
         if command == "start" and weight is None:
             weight = 1.0
         return Command(time, agent.name, spec.name, command, weight, dur, priority, mode,
-                       params, location=location, path=s.path)
+                       params, location=location, root=root, path=s.path)
 
     def _command_agent(self, s: Section, agents: dict[str, AgentSpec]) -> AgentSpec | None:
         if not s.has("agent"):
@@ -514,7 +521,7 @@ def _apply(agent: Agent, command: Command, t: float) -> None:
         agent.start(command.action, weight=command.weight,
                     duration=0.5 if command.duration is None else command.duration,
                     priority=command.priority, mode=command.mode, t=t,
-                    location=command.location)
+                    location=command.location, root=command.root)
     elif command.command == "stop":
         agent.stop(command.action, duration=0.5 if command.duration is None
                    else command.duration, t=t)

@@ -42,7 +42,7 @@ def test_valid_request_gets_defaults():
     assert req.args == {"agent": "alice", "action": "nod", "kind": "nod",
                         "params": {"amplitude": 0.3}, "weight": 1.0, "duration": 0.5,
                         "priority": 0, "mode": None,  # None: the action's own mode
-                        "location": None}
+                        "location": None, "root": None}
     assert parse_request(raw({"op": "status", "id": "abc"})).args == {}
 
 
