@@ -263,6 +263,8 @@ class _Leg:
         self.swing_pitch = 0.0  # foot pitch (heel up) at lift-off
         self.lift_time = 0.0    # when it lifted off
         self.lift_reach = 0.0   # the pelvis height its reach allowed then
+        self.land_key: tuple[float, ...] | None = None  # what land_reach was made for
+        self.land_reach = 0.0   # the pelvis height its next landing will allow
         self.next_event = 0.0   # gait phase (of this leg) of its next lift-off or landing
         self.in_swing = False
         self.rel = 0j           # last frame's ankle in the walking frame
@@ -400,7 +402,7 @@ class WalkAction(SpecialisedAction):
                 leg.swing_from, leg.swing_yaw, leg.swing_s0 = leg.rel, 0.0, 0.0
                 leg.swing_height = leg.swing_pitch = 0.0
                 leg.lift_time = t
-                r_pelvis, sway = self._pelvis(DUTY - 0.5, 0.0)
+                r_pelvis, sway, _ = self._pelvis(DUTY - 0.5, 0.0)
                 leg.lift_reach = self._reach_height(leg, r_pelvis, sway, leg.rel,
                                                     p["floor"] + leg.ankle_height)
         self._last_t = t
@@ -454,9 +456,10 @@ class WalkAction(SpecialisedAction):
             return leg.foot, height, pitch
         return leg.foot + cmath.exp(1j * leg.foot_yaw) * shift, height, pitch
 
-    def _pelvis(self, phase: float, scale: float) -> tuple[Rows, float]:
-        """The pelvis rotation (tilt, obliquity, rotation) and the lateral sway at a gait
-        phase, for a step ``scale`` times the nominal one."""
+    def _pelvis(self, phase: float, scale: float
+                ) -> tuple[Rows, float, tuple[float, float, float]]:
+        """The pelvis rotation, the lateral sway and the pelvis DOF (tilt, obliquity,
+        rotation) at a gait phase, for a step ``scale`` times the nominal one."""
         two_pi_phase = 2.0 * math.pi * phase  # the left leg lands at whole phases
         mid_left = two_pi_phase - math.pi * DUTY  # the middle of the left stance
         tilt = scale * PELVIS_TILT * math.sin(2.0 * two_pi_phase)
@@ -465,8 +468,8 @@ class WalkAction(SpecialisedAction):
         pa = self._pelvis_axes
         r_pelvis = rotate_by(rotate_by(axis_matrix(pa[0], tilt), pa[1], obliquity), pa[2],
                              rotation)
-        self._pelvis_angles = (tilt, obliquity, rotation)
-        return r_pelvis, scale * self.params["sway"] * math.cos(mid_left)
+        return (r_pelvis, scale * self.params["sway"] * math.cos(mid_left),
+                (tilt, obliquity, rotation))
 
     @staticmethod
     def _reach_height(leg: _Leg, r_pelvis: Rows, sway: float, ankle: complex,
@@ -512,7 +515,7 @@ class WalkAction(SpecialisedAction):
                 leg.swing_height = height - leg.ankle_height
                 leg.swing_pitch = pitch
                 leg.lift_time = profile.t0 + tau
-                r_pelvis, sway = self._pelvis(event - offset, scale)
+                r_pelvis, sway, _ = self._pelvis(event - offset, scale)
                 leg.lift_reach = self._reach_height(leg, r_pelvis, sway, leg.swing_from,
                                                     self.params["floor"] + height)
                 leg.swing_s0 = 0.0
@@ -536,8 +539,7 @@ class WalkAction(SpecialisedAction):
         floor = p["floor"]
 
         # Pelvis DOF and the lateral sway toward the stance foot.
-        r_pelvis, sway = self._pelvis(phase, scale)
-        tilt, obliquity, rotation = self._pelvis_angles
+        r_pelvis, sway, (tilt, obliquity, rotation) = self._pelvis(phase, scale)
         body = where + forward * 1j * sway
         r_gm = _yaw_rows(psi)
         r_hips = mul(r_gm, r_pelvis)
@@ -590,11 +592,15 @@ class WalkAction(SpecialisedAction):
                 heights.append(self._reach_height(leg, r_pelvis, sway, leg.rel, ay))
                 continue
             landing = leg.next_event - offset
-            r_land, sway_land = self._pelvis(landing, scale)
-            strike_shift, strike_height = self._rolled(leg, -scale * HEEL_STRIKE)
-            land = self._reach_height(leg, r_land, sway_land,
-                                      complex(DUTY * step + strike_shift, leg.lateral),
-                                      floor + strike_height)
+            key = (landing, scale, step, floor)
+            if leg.land_key != key:  # the same all through a steady step
+                r_land, sway_land, _ = self._pelvis(landing, scale)
+                strike_shift, strike_height = self._rolled(leg, -scale * HEEL_STRIKE)
+                leg.land_key = key
+                leg.land_reach = self._reach_height(
+                    leg, r_land, sway_land, complex(DUTY * step + strike_shift, leg.lateral),
+                    floor + strike_height)
+            land = leg.land_reach
             to_land = (landing - phase) / (0.5 * cadence)
             heights.append(min(leg.lift_reach + SWING_RATE * (t - leg.lift_time),
                                land + SWING_RATE * to_land))

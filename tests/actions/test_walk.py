@@ -62,7 +62,7 @@ class Walker:
 def test_stance_feet_stay_where_they_landed(skeleton):
     walker = Walker(skeleton)
     rate = 120
-    _times, _, _, feet, stance = walker.run(rate, 6.0)
+    times, _, _, feet, stance = walker.run(rate, 6.0)
     speed = 1.2
     planted = stance[1:] & stance[:-1]  # (frames, side)
     worst = {}
@@ -74,6 +74,13 @@ def test_stance_feet_stay_where_they_landed(skeleton):
         worst[point] = ground_speed[on_floor].max()
     # a heel or ball on the floor does not slide: well under 1 % of the walking speed
     assert worst["heel"] < 1e-3 * speed and worst["ball"] < 1e-3 * speed, worst
+    # over the whole stance, heel rise included (the heel rolls over the planted ball),
+    # the heel moves slowly compared with the body
+    heel = feet[:, :, 0, :]
+    heel_speed = np.linalg.norm(np.diff(heel[:, :, [0, 2]], axis=0), axis=-1) * rate
+    late = times[1:] > 2.0  # after the speed regulator's ramp
+    in_stance = heel_speed[planted & late[:, None]]
+    assert in_stance.mean() < 0.06 * speed and in_stance.max() < 0.25 * speed
     # every planted frame has the heel or the ball on the floor, and no point goes under
     heel_down = feet[:, :, 0, 1] < 1e-4
     ball_down = feet[:, :, 1, 1] < 1e-4
