@@ -272,11 +272,14 @@ class ReachAction(SpecialisedAction):
 
     def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
         s = self._s
-        needed = (f"{s}_clavicle", f"{s}_shoulder", f"{s}_elbow", f"{s}_wrist")
+        needed = (f"{s}_clavicle", f"{s}_shoulder", f"{s}_elbow", f"{s}_wrist",
+                  *(f"{s}_{f}_{j}" for f in FINGERS for j in ("cmc", "mcp", "pip", "dip")),
+                  f"{s}_thumb_cmc", f"{s}_thumb_mcp", f"{s}_thumb_ip")
         missing = [j for j in needed if not skeleton.has_joint(j)]
         if missing:
             raise ActionParameterError(
-                f"reach: {skeleton.name} has no arm (no joint {', '.join(missing)})")
+                f"reach: {skeleton.name} has no humanoid arm and hand (no joint "
+                f"{', '.join(missing[:4])}{'...' if len(missing) > 4 else ''})")
         side = s.upper()
         parts = {f"{side}_U_ARM", f"{side}_L_ARM", f"{side}_FIST", f"{side}_HAND"}
         dof = np.unique(np.concatenate([np.asarray(skeleton.body_parts[p]) for p in parts]))

@@ -226,7 +226,7 @@ def test_scope_modes_and_errors(skeleton):
         left.set_params(orientation=[0.0, 0.0, 0.0, 0.0])
     left.set_params(orientation=[2.0, 0.0, 0.0, 0.0])
     assert left.params["orientation"] == (1.0, 0.0, 0.0, 0.0)  # normalised
-    with pytest.raises(ActionParameterError, match="no arm"):
+    with pytest.raises(ActionParameterError, match="no humanoid arm"):
         ReachAction("r", load_object("box"))
     described = {p["name"]: p for p in ReachAction.describe()["params"]}
     assert described["orientation"]["type"] == "quat"
