@@ -133,8 +133,11 @@ def test_the_walk_is_a_function_of_time_not_of_the_frame_rate(skeleton):
     runs = {}
     for rate in (30, 60, 120):
         walker = Walker(skeleton, turning=0.3)
-        _times, values, gms, _, _ = walker.run(rate, 5.0)
-        runs[rate] = (values, gms)
+        _, values, gms, _, _ = walker.run(rate, 2.5)
+        # a change after the frame at 2.5 s (a frame of every rate) takes effect there
+        walker.walk.set_params(speed=1.6, turning=-0.2, step_length=0.7)
+        _, more_values, more_gms, _, _ = walker.run(rate, 5.0, start=2.5 + 1 / rate)
+        runs[rate] = (np.concatenate([values, more_values]), np.concatenate([gms, more_gms]))
     values30, gms30 = runs[30]
     for rate in (60, 120):
         values, gms = runs[rate]
