@@ -128,12 +128,16 @@ def stream_live(sim: Any, driver: Any, seconds: float, writer: Any) -> list:
 
 def decode_capture(path: Path, decoder: Any, starts_stream: Callable[[bytes], bool]) -> list:
     """The device's bytes of capture ``path`` after the host's first command for which
-    ``starts_stream`` is true, decoded by ``decoder``."""
+    ``starts_stream`` is true and up to the host's next command (the stop), decoded by
+    ``decoder``. What the device sent after the stop is not counted: a replay serves it
+    only once a host sends that stop, and how much was in flight depends on timing."""
     recorded: list = []
     streaming = False
     for record in open_capture(path):
         if record.direction is Direction.HOST_TO_DEVICE:
-            streaming = streaming or starts_stream(record.payload)
+            if streaming:
+                break
+            streaming = starts_stream(record.payload)
         elif streaming:
             recorded += decoder.feed(record.payload, 0)
     return recorded
