@@ -168,6 +168,12 @@ class JointAngles:
 
     def angles(self, rotation: Rows | np.ndarray) -> tuple[list[float], bool]:
         """``([t0, t1, t2], clamped)``: the joint's angles for ``rotation`` (3x3)."""
+        angles, outside = self.fit(rotation)
+        return angles, outside > 1e-9
+
+    def fit(self, rotation: Rows | np.ndarray) -> tuple[list[float], float]:
+        """``([t0, t1, t2], outside)``: the clamped angles and how far (rad, summed over
+        the DOF) the exact ones lay outside the limits."""
         if self._perm is not None:
             rows = rotation.tolist() if isinstance(rotation, np.ndarray) else rotation
             r = [[si * sj * rows[i][j] for j, sj in self._perm] for i, si in self._perm]
@@ -184,7 +190,7 @@ class JointAngles:
         first = [h * a, h * b, h * c]
         (lo0, hi0), (lo1, hi1), (lo2, hi2) = self._lims
         if (lo0 <= first[0] <= hi0 and lo1 <= first[1] <= hi1 and lo2 <= first[2] <= hi2):
-            return first, False
+            return first, 0.0
         second = [_wrap(h * a + math.pi), _wrap(math.pi - h * b), _wrap(h * c + math.pi)]
         best: list[float] = []
         best_out = math.inf
@@ -204,7 +210,7 @@ class JointAngles:
                 best, best_out = chosen, out
         if best_out > 0.0:
             best = [min(max(v, lo), hi) for v, (lo, hi) in zip(best, self._lims, strict=True)]
-        return best, best_out > 1e-9
+        return best, best_out
 
     def matrix(self, angles: list[float]) -> Rows:
         """``R(a0, t0) R(a1, t1) R(a2, t2)`` (rows)."""
@@ -278,12 +284,15 @@ class TwoBoneLimb:
         return min(max(t, lo), hi)
 
     def solve(self, target: np.ndarray | tuple[float, float, float],
-              pole: np.ndarray | tuple[float, float, float]) -> tuple[Rows, float, bool]:
+              pole: np.ndarray | tuple[float, float, float],
+              swivel: float = 0.0) -> tuple[Rows, float, bool]:
         """``(root rotation (rows), hinge angle, reached)`` putting the end at ``target``.
 
         ``pole``: the direction the middle joint should point to, away from the
-        root-target line. A target out of reach gets the limb at full stretch (or as
-        far as the hinge limits allow) pointing at it, and ``reached`` False.
+        root-target line; ``swivel`` turns that direction further about the line (rad,
+        right-handed about the root-to-target direction). A target out of reach gets
+        the limb at full stretch (or as far as the hinge limits allow) pointing at it,
+        and ``reached`` False.
         """
         tx, ty, tz = float(target[0]), float(target[1]), float(target[2])
         dist = math.sqrt(tx * tx + ty * ty + tz * tz)
@@ -314,6 +323,10 @@ class TwoBoneLimb:
         wx, wy, wz = wx / n, wy / n, wz / n
         # third axes: d x w and e x l
         mx, my, mz = dy * wz - dz * wy, dz * wx - dx * wz, dx * wy - dy * wx
+        if swivel:
+            cw, sw = math.cos(swivel), math.sin(swivel)
+            wx, wy, wz, mx, my, mz = (cw * wx + sw * mx, cw * wy + sw * my, cw * wz + sw * mz,
+                                      cw * mx - sw * wx, cw * my - sw * wy, cw * mz - sw * wz)
         nx, ny, nz = ey * lz - ez * ly, ez * lx - ex * lz, ex * ly - ey * lx
         rotation = [
             [dx * ex + wx * lx + mx * nx, dx * ey + wx * ly + mx * ny,

@@ -10,7 +10,8 @@ target position of the wrist in world coordinates:
    target once the target is 10 % beyond reach (a smooth step in between), within the
    clavicle's limits;
 3. the shoulder and elbow come from the two-bone IK of the arm (the law of cosines for
-   the elbow; the elbow points down, out and back), split onto the shoulder's flexion,
+   the elbow; the elbow points down, out and back, turned by ``swivel`` about the
+   shoulder-target line), split onto the shoulder's flexion,
    abduction and medial rotation axes and clamped to their limits; a target out of
    reach gets the arm at full stretch pointing at it;
 4. with an ``orientation`` (a world quaternion for the hand), the rest of the rotation
@@ -176,6 +177,9 @@ class ReachAction(SpecialisedAction):
               unit="m"),
         _QuatParam("orientation", "quat", None, "hand orientation in the world "
                    "[w, x, y, z], or none to keep the hand in line with the forearm"),
+        Param("swivel", "float", 0.0, "turn of the elbow about the shoulder-wrist line "
+              "from its default (down, out and back), right-handed about the line toward "
+              "the wrist", -math.pi, math.pi, unit="rad"),
         Param("clavicle_share", "float", 0.5, "how much of the clavicle's turn toward a "
               "target beyond reach it makes", 0.0, 1.0),
         Param("grasp", "float", 0.0, "closure of the hand, 0 open, 1 a fist (or around "
@@ -386,7 +390,7 @@ class ReachAction(SpecialisedAction):
         # 3. the arm from the shoulder's root frame
         sx, sy, sz = apply(r_clav, (ox, oy, oz))
         target_s = apply_t(r_clav, (target_c[0] - sx, target_c[1] - sy, target_c[2] - sz))
-        r_sh, elbow, reached = self.limb.solve(target_s, self._pole)
+        r_sh, elbow, reached = self.limb.solve(target_s, self._pole, p["swivel"])
         angles, limited = self.limb.root_angles.angles(r_sh)
         if limited:
             r_sh = self.limb.root_angles.matrix(angles)

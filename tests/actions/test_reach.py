@@ -283,3 +283,23 @@ def test_joint_angles_agree_with_the_joint_decomposition(skeleton):
             within = np.all((ref >= split.limits[:, 0]) & (ref <= split.limits[:, 1]))
             if within:
                 np.testing.assert_allclose(found, ref, atol=1e-12)
+
+
+def test_the_swivel_turns_the_elbow_about_the_shoulder_wrist_line(skeleton):
+    body = Body(skeleton)
+    rest_g = forward_kinematics(skeleton, body.dof, body.gm)
+    shoulder_node, elbow_node, wrist = (node(skeleton, "l_shoulder"), node(skeleton, "l_elbow"),
+                                        node(skeleton, "l_wrist"))
+    target = rest_g[shoulder_node][:3, 3] + np.array([0.15, -0.1, 0.35])
+    elbows = []
+    for swivel in (0.0, 0.4):
+        action = body.reach(target=target.tolist(), swivel=swivel)
+        g, _ = body.solved(action)
+        assert np.linalg.norm(g[wrist][:3, 3] - target) < 1e-9
+        elbows.append(g[elbow_node][:3, 3])
+    shoulder = rest_g[shoulder_node][:3, 3]
+    line = (target - shoulder) / np.linalg.norm(target - shoulder)
+    offsets = [(e - shoulder) - ((e - shoulder) @ line) * line for e in elbows]
+    assert np.linalg.norm(offsets[0]) == pytest.approx(np.linalg.norm(offsets[1]))
+    turn = math.atan2(np.cross(offsets[0], offsets[1]) @ line, offsets[0] @ offsets[1])
+    assert turn == pytest.approx(0.4, abs=1e-9)
