@@ -298,7 +298,7 @@ class WalkAction(SpecialisedAction):
         Param("sway", "float", 0.02, "lateral sway of the pelvis over the stance foot",
               0.0, 0.1, unit="m"),
         Param("floor", "float", 0.0, "height of the floor the feet walk on (world y)",
-              -1e3, 1e3, unit="m"),
+              -1e3, 1e3, unit="m", runtime=False),
         Param("arms", "bool", True, "swing the arms (the walk then holds the arm parts)",
               runtime=False),
     )
