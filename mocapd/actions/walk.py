@@ -19,17 +19,22 @@ formulas at the last frame's time, from the state reached there: no jump.
 Feet: each leg is in stance for ``DUTY`` of a gait cycle (the left leg lands at phase 0,
 the right at 0.5). A foot lands at the place its step leads to (``DUTY`` x step length
 ahead of the walking frame, beside it at hip width, facing the heading), computed at
-the exact landing time; it stays there, flat on the floor, until it lifts off (its
-ground speed in stance is zero by construction). In swing it moves in the walking
-frame from where it lifted off to where it lands, on a Hermite curve whose end
-velocities match the ground (no scuff), lifted by ``foot_lift``.
+the exact landing time, and stays there until it lifts off: it lands on its heel, rolls
+flat about the heel, then rolls over the ball of the foot (heel rise), the heel and the
+ball never leaving the places they touched. In swing the ankle moves in the walking
+frame from where it lifted off to where it lands, on a Hermite curve that leaves the
+floor at ground speed, lifted by ``foot_lift``. At activation both feet stand beside
+the walking frame at hip width (the humanoid's rest stance).
 
 Body: the Global Motion node follows W(t) with a lateral sway over the stance foot and
-a height chosen so that both ankles stay within reach (a smooth minimum over the legs:
-the pelvis bobs, lowest in double support); the pelvis rotates, tilts and drops to the
+a height chosen so that the planted ankles stay within reach (a smooth minimum over
+the legs; a swinging leg only bounds how fast the pelvis leaves its lift-off height
+and comes down to the height its landing needs): the pelvis bobs, lowest in double
+support; the pelvis rotates, tilts and drops to the
 swing side; each leg is solved by analytic two-bone IK (hip, knee; the knee points
-where its foot faces) and the ankle keeps the foot flat; the arms swing against the
-legs. Amplitudes shrink with the step length, so a standing walk (speed 0) stands.
+where its foot faces) and the ankle gives the foot its heading and pitch; the arms
+swing against the legs. Amplitudes shrink with the step length, so a standing walk
+(speed 0) stands.
 """
 
 from __future__ import annotations
