@@ -2,9 +2,9 @@
 
 :func:`evaluate` drives the simulators' virtual performer with a motion of the
 humanoid, streams it through a device family's simulator and the real driver stack
-(handshake and codec; stepped in-process on a virtual clock, or on the real transports
-with ``Device``), calibrates a live-mocap action on the still start of
-the motion, runs it on every frame and compares the result with the motion itself:
+(handshake and codec, stepped in-process on a virtual clock), calibrates a live-mocap
+action on the still start of the motion, runs it on every frame and compares the result
+with the motion itself:
 
 - per sensed joint (the joints a sensor pair determines alone: shoulders, elbows, hips,
   knees in the default placement), the RMS and largest angle error over its DOF;
@@ -12,24 +12,20 @@ the motion, runs it on every frame and compares the result with the motion itsel
 - the global position error of the pelvis node (devices with positions).
 
 Frames are matched with what the sensors truly read by content (nearest logged sample,
-moving forward only), so transport delays do not count as reconstruction error.
+moving forward only), so line and decoding delays do not count as reconstruction error.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from mocapd.animation.agent import Agent
-from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.frame import SensorFrame
-from mocapd.drivers.registry import get_driver
-from mocapd.evaluation.rigs import Rig, in_process_rig, start_rig
+from mocapd.evaluation.rigs import Rig, in_process_rig
 from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import PlacementProfile, SensorPlacement, load_profile
 from mocapd.mocap.solver import OrientationSolver
@@ -192,18 +188,17 @@ class _SensorMatcher:
 def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, *,
              family: str = "flock", placement: str | PlacementProfile = "default-12",
              position_noise_mm: float = 0.0, orientation_noise_deg: float = 0.0,
-             seed: int = 1, calibration_s: float = 0.5, transport: bool = False,
+             seed: int = 1, calibration_s: float = 0.5,
              progress: Any = None) -> EvaluationReport:
     """Run ``dof``/``gm`` frames at ``times`` through ``family`` and compare (module doc).
 
     The motion must start with the performer still in the reference posture for at least
     ``calibration_s`` plus a few frames (``mocapd.evaluation.motions.warm_up`` does).
 
-    By default the simulators are stepped in-process on a virtual clock
+    The simulators are stepped in-process on a virtual clock
     (:func:`~mocapd.evaluation.rigs.in_process_rig`): the figures are the same on a
-    quiet and on a loaded machine. With ``transport`` they run on their real transports
-    in threads (:func:`~mocapd.evaluation.rigs.start_rig`) and ``Device`` reads them,
-    timing and all. ``progress(done_s, total_s)`` is called as the motion plays.
+    quiet and on a loaded machine. ``progress(done_s, total_s)`` is called as the motion
+    plays.
     """
     profile = placement if isinstance(placement, PlacementProfile) else load_profile(placement)
     segments = profile.segments
@@ -212,10 +207,7 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
     performer = rig_performer(track, len(segments), seed=seed,
                               position_noise_mm=position_noise_mm,
                               orientation_noise_deg=orientation_noise_deg)
-    if transport:
-        rig, received, drivers = _play_on_transports(family, performer, times, progress)
-    else:
-        rig, received, drivers = _play_in_process(family, performer, times, progress)
+    rig, received, drivers = _play_in_process(family, performer, times, progress)
     faults: dict[str, int] = {}
     for driver in drivers:
         for kind, n in driver.faults.snapshot().items():
@@ -259,46 +251,6 @@ def _play_in_process(family: str, performer: VirtualPerformer, times: np.ndarray
         if progress is not None and steps % 50 == 0:
             progress(newest, end)
     return rig, received, [d.driver for d in rig.devices]
-
-
-def _play_on_transports(family: str, performer: VirtualPerformer, times: np.ndarray,
-                        progress: Any) -> tuple[Rig, list[SensorFrame], list[Any]]:
-    """The motion through the family's simulators on their real transports, read by
-    ``Device`` threads on the wall clock."""
-    rig = start_rig(family, performer)
-    frames: queue.SimpleQueue[SensorFrame] = queue.SimpleQueue()
-    devices = []
-    try:
-        for d in rig.devices:
-            driver = get_driver(d.model)(d.name, d.settings)
-            devices.append(Device(driver, d.link, frames.put, watchdog_s=3.0))
-        for device in devices:
-            device.start()
-        for device in devices:
-            if not device.wait_for_state(DeviceState.STREAMING, 60.0):
-                raise RuntimeError(f"{family}: device {device.name} did not start streaming "
-                                   f"({device.stats().state})")
-        rig.clock.arm()
-        duration = float(times[-1] - times[0])
-        started = time.monotonic()
-        while True:
-            newest = max((len(d.log.times) and d.log.times[-1]) for d in rig.devices)
-            if newest >= times[-1]:
-                break
-            if time.monotonic() - started > duration + 30.0:
-                raise RuntimeError(f"{family}: the motion did not play through in time "
-                                   f"(simulated time {newest:.1f} of {times[-1]:.1f} s)")
-            if progress is not None:
-                progress(newest, float(times[-1]))
-            time.sleep(0.1)  # the devices play the motion at its own pace meanwhile
-    finally:
-        for device in devices:
-            device.stop()
-        rig.stop()
-    received: list[SensorFrame] = []
-    while not frames.empty():
-        received.append(frames.get())
-    return rig, received, [device.driver for device in devices]
 
 
 def _device_profile(rig: Rig, profile: PlacementProfile) -> PlacementProfile:
