@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any, ClassVar
 
@@ -112,7 +113,7 @@ def test_the_most_recent_root_wins_and_the_switch_does_not_jump(skeleton):
     assert np.ptp(first, axis=0).max() < 1e-9 and np.ptp(second, axis=0).max() < 1e-9
     # abrupt switch of which node is still, but no node jumps at the switch
     steps = np.array([np.linalg.norm(b[:, :3, 3] - a[:, :3, 3], axis=1).max()
-                      for a, b in zip(frames, frames[1:], strict=False)])
+                      for a, b in itertools.pairwise(frames)])
     k = round(1.5 / DT)
     assert steps[k - 1] < 3 * np.median(steps)
 
@@ -136,7 +137,7 @@ def test_without_a_root_the_body_stays_where_the_last_root_left_it(skeleton):
 def test_a_root_must_name_a_node(skeleton):
     agent = Agent("h", skeleton)
     agent.create_action("oscillate", "arms", dofs=["r_shoulder_flexion"])
-    with pytest.raises(ActionParameterError, match="root: .*no joint, segment or node 'tail'"):
+    with pytest.raises(ActionParameterError, match=r"root: .*no joint, segment or node 'tail'"):
         agent.start("arms", root="tail")
     with pytest.raises(ValueError, match="unknown lock"):
         MotionFlow(skeleton, lock="glue")
