@@ -197,6 +197,18 @@ OPS: dict[str, OpSpec] = {
         },
         summary="create (if kind is given) and start an action",
     ),
+    "attach": OpSpec(
+        {
+            "agent": Arg(arg_name, required=True),
+            "to": Arg(arg_name, required=True),
+            "node": Arg(arg_str, required=True),
+        },
+        summary="carry agent by a node of agent 'to' (paper 4.3), from where it is now",
+    ),
+    "detach": OpSpec(
+        {"agent": Arg(arg_name, required=True)},
+        summary="let a carried agent go where it is",
+    ),
     "stop_action": OpSpec(
         {
             "agent": Arg(arg_name, required=True),

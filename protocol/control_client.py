@@ -172,6 +172,14 @@ class ControlClient:
             root=root,
         )
 
+    def attach(self, agent: str, to: str, node: str) -> dict[str, Any]:
+        """Carry ``agent`` by ``to``'s ``node`` (a joint, segment or node name)."""
+        return self.request("attach", agent=agent, to=to, node=node)
+
+    def detach(self, agent: str) -> dict[str, Any]:
+        """Let a carried ``agent`` go where it is."""
+        return self.request("detach", agent=agent)
+
     def stop_action(self, agent: str, action: str, duration: float | None = None) -> dict[str, Any]:
         """Fade an action out over ``duration`` seconds."""
         return self.request("stop_action", agent=agent, action=action, duration=duration)

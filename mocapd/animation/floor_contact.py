@@ -310,3 +310,27 @@ class FloorContact(Correction):
             "sensors": list(self.sensor_names),
             "last_shift": self.last_shift,
         }
+
+
+def read_floor_table(section: Any) -> dict[str, Any]:
+    """The keyword arguments of :class:`FloorContact` from a TOML table (``mode``,
+    ``point``, ``normal``, ``offset``; a :class:`mocapd.tomlsource.Section`), each bad
+    value a located error; unknown keys are refused."""
+    import math
+
+    def vec3(key: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
+        value = section.get(key, list, list(default))
+        if len(value) != 3 or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in value):
+            raise section.error(key, f"must be three finite numbers, got {value!r}")
+        return (float(value[0]), float(value[1]), float(value[2]))
+
+    options = {
+        "mode": section.get("mode", str, "touch", choices=FLOOR_MODES),
+        "point": vec3("point", (0.0, 0.0, 0.0)),
+        "normal": vec3("normal", (0.0, 1.0, 0.0)),
+        "offset": section.get("offset", float, 0.0, minimum=-1.0, maximum=1.0),
+    }
+    section.reject_unknown()
+    return options

@@ -119,6 +119,23 @@ class ActionConfig:
 
 
 @dataclass
+class FloorConfig:
+    """An ``[agents.floor]`` table: floor contact (paper 4.4) for the agent."""
+
+    mode: str = "touch"
+    point: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    normal: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    offset: float = 0.0
+
+    def build(self, skeleton: Any) -> Any:
+        """The agent's :class:`~mocapd.animation.floor_contact.FloorContact`."""
+        from mocapd.animation.floor_contact import FloorContact
+
+        return FloorContact(skeleton, point=self.point, normal=self.normal,
+                            offset=self.offset, mode=self.mode)
+
+
+@dataclass
 class AgentConfig:
     """One ``[[agents]]`` entry."""
 
@@ -127,6 +144,8 @@ class AgentConfig:
     #: calibration file: loaded at start when it exists, written by each calibration
     calibration: Path | None = None
     actions: list[ActionConfig] = field(default_factory=list)
+    #: floor contact, if the agent has an ``[agents.floor]`` table
+    floor: FloorConfig | None = None
 
     @property
     def fed_by(self) -> set[str]:
@@ -371,6 +390,7 @@ class _Loader:
         skeleton = self._skeleton(s.section("skeleton"))
         agent = AgentConfig(name=name, skeleton=skeleton,
                             calibration=_resolve_path(s, "calibration"))
+        floor_s = s.section("floor") if s.has("floor") else None
         action_sections = list(s.sections("actions"))
         s.reject_unknown()
         try:
@@ -379,6 +399,8 @@ class _Loader:
             raise s.error("skeleton", str(exc)) from None
         from mocapd.animation.agent import Agent
 
+        if floor_s is not None:
+            agent.floor = self._floor(floor_s, built_skeleton)
         trial = Agent(name, built_skeleton)
         device_names = [d.name for d in devices]
         calibrating = []
@@ -399,6 +421,17 @@ class _Loader:
                 except (ValueError, OSError) as exc:
                     raise s.error("calibration", f"{created.name}: {exc}") from None
         return agent
+
+    @staticmethod
+    def _floor(s: Section, skeleton: Any) -> FloorConfig:
+        from mocapd.animation.floor_contact import read_floor_table
+
+        cfg = FloorConfig(**read_floor_table(s))
+        try:
+            cfg.build(skeleton)
+        except ValueError as exc:
+            raise s.error(None, str(exc)) from None
+        return cfg
 
     @staticmethod
     def _skeleton(s: Section) -> SkeletonConfig:

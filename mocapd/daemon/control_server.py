@@ -27,6 +27,7 @@ import msgpack
 import zmq
 
 from mocapd.animation import plugins
+from mocapd.animation.attachment import AttachmentError
 from mocapd.animation.frame_consumer import is_frame_consumer
 from mocapd.daemon.config import param_named
 from mocapd.protocol.control import (
@@ -59,6 +60,7 @@ class LoopAccess(Protocol):
 
     agents: dict[str, AgentRuntime]
     devices: dict[str, Any]
+    scene: Any
     settings: DaemonSettings
     recordings: Any
     publisher: Publisher | None
@@ -88,6 +90,8 @@ class ControlServer:
             "list_agents": self.list_agents,
             "list_actions": self.list_actions,
             "start_action": self.start_action,
+            "attach": self.attach,
+            "detach": self.detach,
             "stop_action": self.stop_action,
             "modify_action": self.modify_action,
             "calibrate": self.calibrate,
@@ -346,6 +350,29 @@ class ControlServer:
             raise self._translate(exc) from None
         self.loop.mark_status_dirty()
         return self._action_entry(rt, act)
+
+    def attach(self, agent: str, to: str, node: str) -> dict[str, Any]:
+        self._agent(agent)
+        self._agent(to)
+        try:
+            self.loop.scene.attach(to, node, agent)
+        except AttachmentError as exc:
+            field = "node" if "no joint, segment or node" in str(exc) else "to"
+            raise ControlError(ErrorCode.CONFLICT if "cycle" in str(exc) or "already" in
+                               str(exc) else ErrorCode.BAD_ARGUMENT, str(exc),
+                               field=field) from None
+        self.loop.mark_status_dirty()
+        return {"agent": agent, "to": to, "node": node,
+                "chain": self.loop.scene.chain(agent)}
+
+    def detach(self, agent: str) -> dict[str, Any]:
+        self._agent(agent)
+        try:
+            self.loop.scene.detach(agent)
+        except AttachmentError as exc:
+            raise ControlError(ErrorCode.CONFLICT, str(exc), field="agent") from None
+        self.loop.mark_status_dirty()
+        return {"agent": agent}
 
     def calibrate(self, agent: str) -> dict[str, Any]:
         rt = self._agent(agent)

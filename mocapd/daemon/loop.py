@@ -37,6 +37,7 @@ from typing import Any
 
 import zmq
 
+from mocapd.animation.attachment import Scene
 from mocapd.daemon.config import Config
 from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.publisher import Publisher
@@ -85,6 +86,8 @@ class DaemonLoop:
         self.handover = handover
         self.server_keys = server_keys
         self.recordings = recordings
+        #: which agent carries which (paper 4.3): carriers are evaluated first
+        self.scene = Scene(rt.agent for rt in agents.values())
         self.period = 1.0 / self.settings.rate
         self.stats = LoopStats()
         self.started = time.monotonic()
@@ -192,16 +195,27 @@ class DaemonLoop:
             self.control.serve(MAX_REQUESTS_PER_ITERATION)
         if self.publisher.socket in events:
             self._subscriptions()
-        for name, trigger in triggered.items():
-            self._evaluate(self.agents[name], trigger.time_s, trigger)
+        runs: dict[str, tuple[float, SensorTrigger | None]] = {
+            name: (trigger.time_s, trigger) for name, trigger in triggered.items()}
         for rt in self.agents.values():
-            if rt.name not in triggered and now >= rt.due:
-                self._evaluate(rt, time.monotonic(), None)
+            if rt.name not in runs and now >= rt.due:
+                runs[rt.name] = (time.monotonic(), None)
                 # A fixed-rate schedule (not "period after the last one"), so the poll's
                 # millisecond timeout does not slow the rate; a missed slot is skipped.
                 rt.due += self.period
                 if rt.due <= now:
                     rt.due = now + self.period
+        if self.scene.links:
+            # A carried agent follows its carrier's node of the same evaluation.
+            for name in self.scene.order():
+                carrier = self.scene.links.get(name)
+                if carrier is not None and carrier[0] in runs and name not in runs:
+                    runs[name] = (runs[carrier[0]][0], None)
+            order = [name for name in self.scene.order() if name in runs]
+        else:
+            order = list(runs)
+        for name in order:
+            self._evaluate(self.agents[name], *runs[name])
         if self._timers:
             self._run_timers(time.monotonic())
         end = time.monotonic()

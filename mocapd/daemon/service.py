@@ -178,6 +178,8 @@ class Service:
         from mocapd.animation.agent import Agent
 
         agent = Agent(cfg.name, cfg.skeleton.build())
+        if cfg.floor is not None:
+            agent.corrections.append(cfg.floor.build(agent.skeleton))
         rt = AgentRuntime(agent=agent, config=cfg)
         calibration = cfg.calibration
         for a in cfg.actions:

@@ -35,6 +35,8 @@ import numpy as np
 from mocapd.animation import plugins
 from mocapd.animation.action import MODES, ActionError, SpecialisedAction
 from mocapd.animation.agent import Agent
+from mocapd.animation.attachment import AttachmentError, Scene
+from mocapd.animation.floor_contact import FloorContact, read_floor_table
 from mocapd.animation.location import LOCATION_MODES
 from mocapd.animation.skeleton import Skeleton
 from mocapd.faults import FaultCounter
@@ -46,13 +48,17 @@ log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 DEFAULT_RATE = 120.0
-COMMANDS = ("start", "stop", "modify")
+COMMANDS = ("start", "stop", "modify", "attach", "detach")
+#: commands about agents, not actions (paper 4.3)
+LINK_COMMANDS = ("attach", "detach")
 #: Seconds rendered after the last command's transition when the file gives no duration.
 TAIL = 1.0
 _COMMAND_KEYS = {
     "start": {"weight", "duration", "priority", "mode", "location", "root"},
     "stop": {"duration"},
     "modify": {"weight", "duration", "params"},
+    "attach": {"to", "node"},
+    "detach": set(),
 }
 _EPS = 1e-9
 # Where a timeline check's throw-away agents log their faults: nowhere.
@@ -87,10 +93,14 @@ class AgentSpec:
     skeleton: Skeleton
     actions: list[ActionSpec]
     path: tuple
+    #: floor contact options (``[agents.floor]``), None for none
+    floor: dict[str, Any] | None = None
 
     def build(self, kinematics: Any = None) -> Agent:
         """A fresh agent with every action created (parameters already checked)."""
         agent = Agent(self.name, self.skeleton, kinematics=kinematics)
+        if self.floor is not None:
+            agent.corrections.append(FloorContact(self.skeleton, **self.floor))
         for spec in self.actions:
             agent.create_action(spec.kind, spec.name, **spec.params)
         return agent
@@ -111,6 +121,9 @@ class Command:
     params: dict[str, Any] = field(default_factory=dict)
     location: str | None = None
     root: str | None = None
+    #: attach: the carrying agent and its node
+    to: str | None = None
+    node: str | None = None
     path: tuple = ()
 
     def frame(self, rate: float) -> int:
@@ -255,12 +268,29 @@ class _Reader:
                 name = None
             skeleton = self._skeleton(section)
             actions = self._actions(section, skeleton, name or "")
+            floor = self._floor(section, skeleton)
             self._try(lambda s=section: s.reject_unknown({"height"}))
             if name is not None and skeleton is not None:
-                agents[name] = AgentSpec(name, skeleton, actions, section.path)
+                agents[name] = AgentSpec(name, skeleton, actions, section.path, floor)
             elif name is not None:
                 self.broken_agents.add(name)
         return agents
+
+    def _floor(self, section: Section, skeleton: Skeleton | None) -> dict[str, Any] | None:
+        if not section.has("floor"):
+            return None
+        table = self._try(lambda: section.section("floor"))
+        if table is None:
+            return None
+        options = self._try(lambda: read_floor_table(table))
+        if options is None or skeleton is None:
+            return None
+        try:
+            FloorContact(skeleton, **options)
+        except ValueError as exc:
+            self.errors.append(table.error(None, str(exc)))
+            return None
+        return options
 
     def _skeleton(self, section: Section) -> Skeleton | None:
         kind = self._try(lambda: section.get("skeleton", str, "humanoid"))
@@ -375,8 +405,10 @@ class _Reader:
                 self.errors.append(s.error(
                     "time", f"{time:g} s is after the scenario's duration {duration:g} s"))
         agent = self._command_agent(s, agents)
-        action_name = self._try(lambda: s.get("action", str))
         command = self._try(lambda: s.get("command", str, choices=COMMANDS))
+        if command in LINK_COMMANDS:
+            return self._link_command(s, command, time, agent, agents, before)
+        action_name = self._try(lambda: s.get("action", str))
         spec = None
         if agent is not None and action_name is not None:
             spec = next((a for a in agent.actions if a.name == action_name), None)
@@ -425,6 +457,31 @@ class _Reader:
             weight = 1.0
         return Command(time, agent.name, spec.name, command, weight, dur, priority, mode,
                        params, location=location, root=root, path=s.path)
+
+    def _link_command(self, s: Section, command: str, time: float | None,
+                      agent: AgentSpec | None, agents: dict[str, AgentSpec],
+                      before: int) -> Command | None:
+        """An attach (``agent`` carried by ``to``'s ``node``) or a detach of ``agent``."""
+        to = node = None
+        if command == "attach":
+            to = self._try(lambda: s.get("to", str))
+            node = self._try(lambda: s.get("node", str))
+            carrier = agents.get(to) if to is not None else None
+            if to is not None and carrier is None:
+                self.errors.append(s.error("to", f"no agent {to!r} (agents: "
+                                                 f"{', '.join(agents)})"))
+            elif carrier is not None and node is not None:
+                try:
+                    carrier.skeleton.resolve_node(node)
+                except ValueError as exc:
+                    self.errors.append(s.error("node", str(exc)))
+        allowed = _COMMAND_KEYS[command] | {"time", "agent", "command"}
+        for key in sorted(set(s.data) - allowed):
+            self.errors.append(s.error(key, f"not a key of a {command} command (keys: "
+                                            f"{', '.join(sorted(allowed))})"))
+        if len(self.errors) > before or time is None or agent is None:
+            return None
+        return Command(time, agent.name, "", command, to=to, node=node, path=s.path)
 
     def _command_agent(self, s: Section, agents: dict[str, AgentSpec]) -> AgentSpec | None:
         if not s.has("agent"):
@@ -490,9 +547,12 @@ def play(
     if not (math.isfinite(rate) and rate > 0):
         raise ValueError(f"rate must be positive, got {rate!r}")
     duration = scenario.duration if duration is None else duration
-    wanted = [scenario.agent(name) for name in agents] if agents is not None \
+    linked = any(c.command in LINK_COMMANDS for c in scenario.timeline)
+    # An agent carried by another needs its carrier: with attachments every agent runs.
+    wanted = [scenario.agent(name) for name in agents] if agents is not None and not linked \
         else scenario.agents
     built = {spec.name: spec.build(kinematics) for spec in wanted}
+    scene = Scene(built.values())
     if quiet:
         for agent in built.values():
             agent.faults = FaultCounter(f"agent {agent.name}", logger=_SILENT)
@@ -504,16 +564,32 @@ def play(
         while next_command < len(commands) and frames[next_command] <= k:
             command = commands[next_command]
             next_command += 1
-            agent = built[command.agent]
+            at = min(command.time, t)
             try:
-                _apply(agent, command, min(command.time, t))
-            except ActionError as exc:
+                if command.command in LINK_COMMANDS:
+                    _link(scene, command, at)
+                else:
+                    _apply(built[command.agent], command, at)
+            except (ActionError, AttachmentError) as exc:
                 if on_refused is None:
                     raise ScenarioError([_refusal(scenario, command, t, exc)]) from None
                 on_refused(command, t, exc)
-        for agent in built.values():
-            agent.update(t)
+        scene.update(t)
         yield k, t, built
+
+
+def _link(scene: Scene, command: Command, t: float) -> None:
+    """An attach or a detach at ``t``: every agent is first brought to that time, so
+    that the relative placement frozen is the one of that moment."""
+    for name in scene.order():
+        agent = scene.agents[name]
+        if agent.time is None or agent.time < t:
+            agent.update(t)
+    if command.command == "attach":
+        assert command.to is not None and command.node is not None
+        scene.attach(command.to, command.node, command.agent)
+    else:
+        scene.detach(command.agent)
 
 
 def _apply(agent: Agent, command: Command, t: float) -> None:
@@ -531,8 +607,9 @@ def _apply(agent: Agent, command: Command, t: float) -> None:
 
 
 def _refusal(scenario: Scenario, command: Command, t: float, exc: Exception) -> TomlError:
+    what = command.action or command.agent
     return scenario.error(command.path, f"at t = {t:.4f} s ({command.command} "
-                                        f"{command.action!r}): refused: {exc}")
+                                        f"{what!r}): refused: {exc}")
 
 
 def check_timeline(scenario: Scenario, rate: float, duration: float | None = None) -> None:

@@ -1,0 +1,86 @@
+"""Section 4 through the daemon: floor contact from the config, attach and detach ops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from support import wait_until
+
+from mocapd.animation.attachment import Attached
+from mocapd.animation.floor_contact import FloorContact
+from mocapd.daemon.config import parse_config
+from mocapd.daemon.service import Service
+from mocapd.protocol import ControlClient, ControlError, Subscriber
+from mocapd.tomlsource import TomlError
+
+CONFIG = """
+[daemon]
+control = "tcp://127.0.0.1:*"
+publish = "tcp://127.0.0.1:*"
+rate = 60.0
+
+[[agents]]
+name = "alice"
+[agents.floor]
+mode = "touch"
+[[agents.actions]]
+kind = "oscillate"
+name = "reach"
+start = true
+duration = 0.0
+[agents.actions.params]
+dofs = ["r_shoulder_flexion", "r_elbow_flexion", "l_knee_flexion"]
+amplitude = 0.5
+offset = 0.8
+frequency = 1.0
+
+[[agents]]
+name = "box"
+[agents.skeleton]
+type = "object"
+object = "box"
+"""
+
+
+@pytest.fixture
+def service():
+    with Service(parse_config(CONFIG)) as svc:
+        yield svc
+
+
+def test_a_box_carried_by_a_hand_follows_it_and_stays_when_let_go(service):
+    ep = service.endpoints
+    with ControlClient(ep["control"]) as ctl, Subscriber(ep["publish"], agents=["box"]) as sub:
+        with pytest.raises(ControlError, match="no joint, segment or node 'claw'"):
+            ctl.attach("box", to="alice", node="claw")
+        reply = ctl.attach("box", to="alice", node="r_hand")
+        assert reply["chain"] == ["box", "alice"]
+        with pytest.raises(ControlError, match="cycle: alice -> box -> alice"):
+            ctl.attach("alice", to="box", node="global_motion")
+        positions: list[np.ndarray] = []
+
+        def box_moved() -> bool:
+            msg = sub.recv(timeout=0.2)
+            if msg is not None and msg.kind == "posture":
+                positions.append(np.array(msg.gm[:3, 3]))
+            return len(positions) > 30 and np.ptp(np.array(positions), axis=0).max() > 0.05
+
+        assert wait_until(box_moved, timeout=30), "the carried box did not move with the hand"
+        ctl.detach("box")
+        with pytest.raises(ControlError, match="not attached"):
+            ctl.detach("box")
+    service.stop()
+    box, alice = service.agent("box"), service.agent("alice")
+    hook = next(c for c in box.corrections if isinstance(c, Attached))
+    assert not hook.attached
+    # let go: the box keeps the last placement the hand gave it (it has no action of its
+    # own), not its rest placement
+    assert np.linalg.norm(box.posture.gm[:3, 3] - box.skeleton.rest_gm[:3, 3]) > 0.05
+    floor = next(c for c in alice.corrections if isinstance(c, FloorContact))
+    assert abs(float(np.min(floor.last_heights))) < 1e-4  # the feet on the floor
+
+
+def test_a_floor_for_an_object_without_feet_is_a_located_error():
+    text = CONFIG.replace('object = "box"', 'object = "box"\n[agents.floor]\nmode = "touch"')
+    with pytest.raises(TomlError, match=r"agents\[1\]\.floor.*foot"):
+        parse_config(text)
