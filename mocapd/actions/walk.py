@@ -80,6 +80,9 @@ HEEL_STRIKE_END = 0.2
 #: this fraction of the stance.
 HEEL_RISE = math.radians(35.0)
 HEEL_RISE_START = 0.45
+#: A planted foot turned further than this from the body's heading (a turn on the
+#: spot) pivots on the ball of the foot instead of twisting the hip past its limit.
+PIVOT = math.radians(35.0)
 #: A change of the step length reaches the feet over this time (s).
 STEP_CHANGE_S = 0.5
 #: Smoothness (m) of the minimum over the two legs' reachable heights.
@@ -446,9 +449,16 @@ class WalkAction(SpecialisedAction):
         lever = leg.ball if pitch > 0.0 else -leg.heel
         return lever * (1.0 - c) + leg.ankle_height * s, leg.ankle_height * c + lever * s
 
-    def _planted(self, leg: _Leg, frac: float, scale: float) -> tuple[complex, float, float]:
-        """A stance foot at gait fraction ``frac``: (ankle floor position, ankle height
-        above the floor, pitch): on its heel first, flat, then on the ball of the foot."""
+    def _planted(self, leg: _Leg, frac: float, scale: float, psi: float
+                 ) -> tuple[complex, float, float, float]:
+        """A stance foot at gait fraction ``frac`` under a body heading ``psi``: (ankle
+        floor position, ankle height above the floor, pitch, heading): on its heel
+        first, flat, then on the ball of the foot; turned further than PIVOT from the
+        body, it pivots on the ball of the foot."""
+        yaw = min(max(leg.foot_yaw, psi - PIVOT), psi + PIVOT)
+        ankle = leg.foot
+        if yaw != leg.foot_yaw:  # the ball stays where it is, the heel swings round
+            ankle = leg.foot + (cmath.exp(1j * leg.foot_yaw) - cmath.exp(1j * yaw)) * leg.ball
         sigma = frac / DUTY
         if sigma < HEEL_STRIKE_END:
             x = sigma / HEEL_STRIKE_END
@@ -458,8 +468,8 @@ class WalkAction(SpecialisedAction):
             pitch = scale * HEEL_RISE * x * x * (3.0 - 2.0 * x)
         shift, height = self._rolled(leg, pitch)
         if shift == 0.0:
-            return leg.foot, height, pitch
-        return leg.foot + cmath.exp(1j * leg.foot_yaw) * shift, height, pitch
+            return ankle, height, pitch, yaw
+        return ankle + cmath.exp(1j * yaw) * shift, height, pitch, yaw
 
     def _pelvis(self, phase: float, scale: float
                 ) -> tuple[Rows, float, tuple[float, float, float]]:
@@ -490,7 +500,8 @@ class WalkAction(SpecialisedAction):
     def _turn_ahead(profile: WalkProfile, tau: float) -> float:
         """How far ahead of the heading a foot lands when turning: half the turn its
         stance will see, so that it stays within reach of the turning hips."""
-        return profile.turning * DUTY / profile.cadence(tau)
+        ahead = profile.turning * DUTY / profile.cadence(tau)
+        return min(max(ahead, -PIVOT), PIVOT)
 
     def _events(self, profile: WalkProfile, phase: float) -> None:
         """Lift-offs and landings up to ``phase``, in time order, each at its exact time."""
@@ -514,9 +525,9 @@ class WalkAction(SpecialisedAction):
                 leg.next_event = event + DUTY
             else:  # a lift-off: the swing starts from the foot as the stance leaves it
                 scale = step / profile.nominal_step(tau)
-                ankle, height, pitch = self._planted(leg, DUTY, scale)
+                ankle, height, pitch, yaw = self._planted(leg, DUTY, scale, psi)
                 leg.swing_from = (ankle - where) / forward
-                leg.swing_yaw = leg.foot_yaw - psi
+                leg.swing_yaw = yaw - psi
                 leg.swing_height = height - leg.ankle_height
                 leg.swing_pitch = pitch
                 leg.lift_time = profile.t0 + tau
@@ -556,8 +567,7 @@ class WalkAction(SpecialisedAction):
         for leg, offset in zip(self._legs, _LEG_PHASE, strict=True):
             frac = (phase + offset) % 1.0
             if not leg.in_swing:
-                ankle, height, pitch = self._planted(leg, min(frac, DUTY), scale)
-                yaw = leg.foot_yaw
+                ankle, height, pitch, yaw = self._planted(leg, min(frac, DUTY), scale, psi)
                 leg.rel = (ankle - where) / forward
                 leg.rel_yaw = yaw - psi
             else:

@@ -220,3 +220,21 @@ def test_an_agent_walks_with_it(skeleton):
         posture = agent.update(t)
     assert posture.gm[2, 3] == pytest.approx(0.5 + 3.0, abs=0.05)  # forward, +Z
     assert agent.actions["walk"].describe_state()["velocity"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("turning", [1.0, -1.0])
+def test_turning_on_the_spot_pivots_on_the_balls_of_the_feet(skeleton, turning):
+    rate = 120
+    walker = Walker(skeleton, speed=0.0, turning=turning)
+    _, values, gms, feet, stance = walker.run(rate, 5.0)
+    np.testing.assert_allclose(gms[:, [0, 2], 3], 0.0, atol=1e-12)  # turns in place
+    yaw = np.unwrap(np.arctan2(gms[:, 0, 2], gms[:, 2, 2]))
+    assert yaw[-1] == pytest.approx(turning * 5.0)
+    ball = feet[:, :, 1, :]
+    planted = stance[1:] & stance[:-1] & (ball[1:, :, 1] < 1e-4) & (ball[:-1, :, 1] < 1e-4)
+    slip = np.linalg.norm(np.diff(ball[:, :, [0, 2]], axis=0), axis=-1)[planted] * rate
+    assert slip.max() < 1e-6
+    limits = skeleton.dof_limits[walker.walk.scope.dof]
+    hips = [list(walker.walk.scope.dof).index(skeleton.dof_index(f"{s}_hip_medial_rotation"))
+            for s in "lr"]
+    assert np.all(np.abs(values[:, hips]) < limits[hips, 1] - 1e-3)  # never at the limit
