@@ -342,10 +342,11 @@ class Sequencer:
         done = []
         while self.pending and self.pending[0].time <= t + 1e-9:
             c = self.pending.pop(0)
+            at = min(c.time, t)  # each at its own time (the agent is brought there first)
             if c.command == "start":
-                self.agent.start(c.action, weight=c.weight, duration=c.duration)
+                self.agent.start(c.action, weight=c.weight, duration=c.duration, t=at)
             else:
-                self.agent.stop(c.action, duration=c.duration)
+                self.agent.stop(c.action, duration=c.duration, t=at)
             done.append(c)
         return done
 

@@ -33,9 +33,10 @@ from typing import Any
 import numpy as np
 
 from mocapd.animation import plugins
-from mocapd.animation.action import MODES, ActionError, SpecialisedAction
+from mocapd.animation.action import MODES, ActionError, ActionStateError, SpecialisedAction
 from mocapd.animation.agent import Agent
 from mocapd.animation.attachment import AttachmentError, Scene
+from mocapd.animation.buffer import BUFFER_STRATEGIES, Sequencer, plan_buffer
 from mocapd.animation.floor_contact import FloorContact, read_floor_table
 from mocapd.animation.location import LOCATION_MODES
 from mocapd.animation.skeleton import Skeleton
@@ -54,7 +55,8 @@ LINK_COMMANDS = ("attach", "detach")
 #: Seconds rendered after the last command's transition when the file gives no duration.
 TAIL = 1.0
 _COMMAND_KEYS = {
-    "start": {"weight", "duration", "priority", "mode", "location", "root"},
+    "start": {"weight", "duration", "priority", "mode", "location", "root", "after",
+              "buffer"},
     "stop": {"duration"},
     "modify": {"weight", "duration", "params"},
     "attach": {"to", "node"},
@@ -124,6 +126,10 @@ class Command:
     #: attach: the carrying agent and its node
     to: str | None = None
     node: str | None = None
+    #: start: the action this one follows (stopped at the same time) and the buffer
+    #: strategy between them (paper 4.5)
+    after: str | None = None
+    buffer: str | None = None
     path: tuple = ()
 
     def frame(self, rate: float) -> int:
@@ -427,6 +433,15 @@ class _Reader:
         mode = self._try(lambda: s.get("mode", str, None, choices=MODES))
         location = self._try(lambda: s.get("location", str, None, choices=LOCATION_MODES))
         root = self._try(lambda: s.get("root", str, None))
+        after = self._try(lambda: s.get("after", str, None))
+        buffer = self._try(lambda: s.get("buffer", str, None, choices=BUFFER_STRATEGIES))
+        if after is not None and agent is not None and \
+                all(a.name != after for a in agent.actions):
+            self.errors.append(s.error("after", f"agent {agent.name!r} has no action "
+                                                f"{after!r}"))
+        if buffer is not None and after is None:
+            self.errors.append(s.error("buffer", "a buffer goes between two actions: name "
+                                                 "the one this start follows with 'after'"))
         if root is not None and agent is not None:
             try:
                 agent.skeleton.resolve_node(root)
@@ -456,7 +471,9 @@ class _Reader:
         if command == "start" and weight is None:
             weight = 1.0
         return Command(time, agent.name, spec.name, command, weight, dur, priority, mode,
-                       params, location=location, root=root, path=s.path)
+                       params, location=location, root=root, after=after,
+                       buffer=buffer if after is None or buffer is not None else "auto",
+                       path=s.path)
 
     def _link_command(self, s: Section, command: str, time: float | None,
                       agent: AgentSpec | None, agents: dict[str, AgentSpec],
@@ -553,6 +570,7 @@ def play(
         else scenario.agents
     built = {spec.name: spec.build(kinematics) for spec in wanted}
     scene = Scene(built.values())
+    sequencers = {name: Sequencer(agent) for name, agent in built.items()}
     if quiet:
         for agent in built.values():
             agent.faults = FaultCounter(f"agent {agent.name}", logger=_SILENT)
@@ -568,14 +586,37 @@ def play(
             try:
                 if command.command in LINK_COMMANDS:
                     _link(scene, command, at)
+                elif command.after is not None:
+                    _sequence(built[command.agent], sequencers[command.agent], command, at)
                 else:
                     _apply(built[command.agent], command, at)
             except (ActionError, AttachmentError) as exc:
                 if on_refused is None:
                     raise ScenarioError([_refusal(scenario, command, t, exc)]) from None
                 on_refused(command, t, exc)
+        for sequencer in sequencers.values():
+            if sequencer.pending:
+                sequencer.run_due(t)
         scene.update(t)
         yield k, t, built
+
+
+def _sequence(agent: Agent, sequencer: Sequencer, command: Command, t: float) -> None:
+    """A start that follows another action: A stops and B starts at ``t``, with a
+    buffer between them when their direct transition would collide (paper 4.5)."""
+    first = agent.action(command.after)
+    if not first.running or first.activated_at is None:
+        raise ActionStateError(f"action '{command.after}' is not running: there is nothing "
+                               f"for '{command.action}' to follow")
+    plan = plan_buffer(agent.skeleton, first, agent.action(command.action),
+                       switch=t - first.activated_at,
+                       transition=0.5 if command.duration is None else command.duration,
+                       strategy=command.buffer or "auto")
+    log.info("agent %s: %s after %s: %s", agent.name, command.action, command.after,
+             plan.describe())
+    plan.install(agent)
+    sequencer.add(plan.commands(t, 1.0 if command.weight is None else command.weight))
+    sequencer.run_due(t)
 
 
 def _link(scene: Scene, command: Command, t: float) -> None:
