@@ -34,6 +34,8 @@ MAX_PATH_LENGTH = 4096
 MODES = ("blended", "added")
 #: location modes of an action that drives the location (docs/fine-tuning.md)
 LOCATION_MODES = ("default", "offset", "dynamic")
+#: buffers between two actions started in sequence (docs/fine-tuning.md)
+BUFFER_STRATEGIES = ("auto", "action", "frame", "off")
 
 
 class ErrorCode(StrEnum):
@@ -130,6 +132,12 @@ def arg_location(name: str, value: Any) -> str:
     return value
 
 
+def arg_buffer(name: str, value: Any) -> str:
+    if value not in BUFFER_STRATEGIES:
+        raise _bad(name, f"expected one of {', '.join(BUFFER_STRATEGIES)}, got {value!r}")
+    return value
+
+
 def arg_params(name: str, value: Any) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise _bad(name, f"expected a map, got {_type_name(value)}")
@@ -194,6 +202,8 @@ OPS: dict[str, OpSpec] = {
             "mode": Arg(arg_mode),
             "location": Arg(arg_location),
             "root": Arg(arg_str),
+            "after": Arg(arg_name),
+            "buffer": Arg(arg_buffer),
         },
         summary="create (if kind is given) and start an action",
     ),

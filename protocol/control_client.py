@@ -159,17 +159,20 @@ class ControlClient:
         self, agent: str, action: str, kind: str | None = None,
         params: dict[str, Any] | None = None, weight: float | None = None,
         duration: float | None = None, priority: int | None = None, mode: str | None = None,
-        location: str | None = None, root: str | None = None,
+        location: str | None = None, root: str | None = None, after: str | None = None,
+        buffer: str | None = None,
     ) -> dict[str, Any]:
         """Create (when ``kind`` is given) and start an action; returns its status entry.
 
         ``location``: the location mode of an action that drives the location
         (``default``, ``offset``, ``dynamic``); ``root``: the motion-flow root it asks
-        for (a joint, segment or node name)."""
+        for (a joint, segment or node name); ``after``: an action to stop now, which this
+        one follows, with a ``buffer`` between them when their transition would collide
+        (``auto``, ``action``, ``frame``, ``off``)."""
         return self.request(
             "start_action", agent=agent, action=action, kind=kind, params=params,
             weight=weight, duration=duration, priority=priority, mode=mode, location=location,
-            root=root,
+            root=root, after=after, buffer=buffer,
         )
 
     def attach(self, agent: str, to: str, node: str) -> dict[str, Any]:

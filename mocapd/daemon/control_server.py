@@ -18,6 +18,7 @@ Frames: ``[identity, b"", request]`` from REQ and ``ControlClient`` (DEALER) ali
 from __future__ import annotations
 
 import logging
+import threading
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -69,6 +70,7 @@ class LoopAccess(Protocol):
     def device_statuses(self) -> list[DeviceStatus]: ...
     def mark_status_dirty(self) -> None: ...
     def call_later(self, delay: float, fn: Callable[[], None]) -> None: ...
+    def call_soon(self, fn: Callable[[], None]) -> None: ...
     def publish_skeleton(self, name: str) -> dict[str, Any]: ...
     def status_message(self) -> StatusMessage: ...
     def status_extras(self) -> dict[str, Any]: ...
@@ -265,9 +267,16 @@ class ControlServer:
 
     def start_action(self, agent: str, action: str, kind: str | None, params: dict[str, Any],
                      weight: float, duration: float, priority: int, mode: str,
-                     location: str | None = None, root: str | None = None
+                     location: str | None = None, root: str | None = None,
+                     after: str | None = None, buffer: str | None = None
                      ) -> dict[str, Any]:
         rt = self._agent(agent)
+        if after is not None:
+            return self._start_after(rt, action, after, weight, duration, buffer or "auto")
+        if buffer is not None:
+            raise ControlError(ErrorCode.BAD_ARGUMENT, "buffer: a buffer goes between two "
+                               "actions: name the one this start follows with 'after'",
+                               field="buffer")
         existing = rt.agent.actions.get(action)
         created = None
         restore: dict[str, Any] = {}
@@ -308,6 +317,49 @@ class ControlServer:
         rt.pending_starts.pop(action, None)
         self.loop.mark_status_dirty()
         return self._action_entry(rt, existing)
+
+    def _start_after(self, rt: AgentRuntime, action: str, after: str, weight: float,
+                     duration: float, strategy: str) -> dict[str, Any]:
+        """Stop ``after`` and start ``action`` in sequence with a buffer if needed. The
+        collision check takes a tenth of a second or so: it runs beside the loop, on
+        copies of the two actions, and the loop starts the sequence when it is ready."""
+        from mocapd.animation.buffer import Sequencer, clone_action, plan_buffer
+
+        first, second = self._action(rt, after), self._action(rt, action)
+        if not first.running or first.activated_at is None:
+            raise ControlError(ErrorCode.CONFLICT, f"action {after!r} is not running: there "
+                               f"is nothing for {action!r} to follow", field="after")
+        try:
+            copies = clone_action(first), clone_action(second)
+        except Exception as exc:
+            raise self._translate(exc) from None
+        switch = (rt.agent.time or 0.0) - first.activated_at
+        skeleton, loop = rt.agent.skeleton, self.loop
+
+        def plan() -> None:
+            try:
+                made = plan_buffer(skeleton, *copies, switch=max(switch, 0.0),
+                                   transition=duration, strategy=strategy)
+            except Exception as exc:
+                log.error("agent %s: no buffer planned for %s after %s: %s", rt.name, action,
+                          after, exc)
+                return
+
+            def begin() -> None:
+                made.install(rt.agent)
+                if rt.sequencer is None:
+                    rt.sequencer = Sequencer(rt.agent)
+                rt.sequencer.add(made.commands(rt.agent.time or 0.0, weight))
+                rt.last_buffer = made.describe()
+                loop.mark_status_dirty()
+                log.info("agent %s: %s after %s: %s", rt.name, action, after,
+                         rt.last_buffer)
+
+            loop.call_soon(begin)
+
+        threading.Thread(target=plan, name=f"mocapd-buffer-{rt.name}", daemon=True).start()
+        return {**self._action_entry(rt, second), "after": after, "buffer": strategy,
+                "planning": True}
 
     @staticmethod
     def _undo(rt: AgentRuntime, created: Any, existing: Any, restore: dict[str, Any]) -> None:

@@ -130,6 +130,10 @@ class DaemonLoop:
 
     # -- timers --------------------------------------------------------------------------
 
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on the loop thread at its next iteration (from any thread)."""
+        self.handover.call_soon(fn)
+
     def call_later(self, delay: float, fn: Callable[[], None]) -> None:
         """Run ``fn`` on the loop thread after ``delay`` seconds."""
         self._timer_seq += 1
@@ -272,6 +276,9 @@ class DaemonLoop:
         if agent.time is not None and t < agent.time:
             t = agent.time
         try:
+            if rt.sequencer is not None and rt.sequencer.pending:
+                rt.sequencer.run_due(t)
+                self._status_dirty = True
             posture = agent.update(t)
         except Exception as exc:  # a bug in an action or correction must not stop the loop
             self.stats.agent_errors += 1
@@ -415,6 +422,8 @@ class DaemonLoop:
             extra: dict[str, Any] = {}
             if rt.last_calibration:
                 extra["calibration"] = dict(rt.last_calibration)
+            if rt.last_buffer:
+                extra["buffer"] = dict(rt.last_buffer)
             if rt.pending_starts:
                 extra["waiting_for_calibration"] = sorted(rt.pending_starts)
             if extra:

@@ -38,6 +38,10 @@ class AgentRuntime:
     #: the frame consumer being calibrated, if any
     calibrating: FrameConsumer | None = None
     last_calibration: dict[str, Any] = field(default_factory=dict)
+    #: the last buffered sequence planned (what was done, the depths)
+    last_buffer: dict[str, Any] = field(default_factory=dict)
+    #: planned commands (a buffered sequence) run before each evaluation
+    sequencer: Any = None
     #: skeleton version last published
     skeleton_version: int = -1
     #: smoothed interval between frame-driven evaluations (s), 0 before the second
