@@ -2,9 +2,10 @@
 
 Each figure runs the real mocapd code on the setups of the tests of paper section 4
 (``tests/animation/test_location_modes.py``, ``test_motion_flow.py``,
-``test_attachment.py``, ``test_floor_contact.py``): the agents, actions and corrections
-are mocapd's, only the small test actions (a line mover, a swing, a drift, a bob) are
-restated here. The measurements printed with each figure are those the document quotes.
+``test_attachment.py``, ``test_floor_contact.py``, ``test_buffer.py``): the agents,
+actions, corrections and buffer planning are mocapd's; only the small test actions (a
+line mover, a swing, a drift, a bob) and the two test clips are restated here. The
+measurements printed with each figure are those the document quotes.
 The SVG is written by hand (polylines, axes, labels, legend), with coordinates rounded
 to 0.1 px, so a re-run writes identical files; ``tests/docs/test_fine_tuning_figures.py``
 checks that.
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,12 +26,16 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from mocapd.actions.keyframe import KeyframeAction
 from mocapd.animation.action import Param, SpecialisedAction
 from mocapd.animation.agent import Agent
 from mocapd.animation.attachment import Scene
+from mocapd.animation.buffer import PlannedCommand, Sequencer, plan_buffer
+from mocapd.animation.collision import SelfCollision
 from mocapd.animation.floor_contact import FloorContact
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import Posture, Skeleton
+from mocapd.io.bvh import write_bvh
 from mocapd.models.humanoid import build_humanoid, foot_contact_points
 from mocapd.models.objects import load_object
 
@@ -146,6 +152,16 @@ class Panel:
         paint = (f'fill="{colour}" fill-opacity="{_n(opacity)}"' if fill
                  else f'fill="none" stroke="{colour}" stroke-width="1.5"')
         self.figure.add(f'<circle cx="{_n(cx)}" cy="{_n(cy)}" r="{_n(r)}" {paint}/>')
+
+    def capsule(self, ends: np.ndarray, radius: float, colour: str,
+                opacity: float = 0.5) -> None:
+        """A capsule seen side-on: its two (2,) end points ``ends`` and its data radius
+        (a round-capped stroke as wide as the capsule)."""
+        width = 2 * radius * self.box[2] / (self.xlim[1] - self.xlim[0])
+        (a, b), (c, d) = self.px(*ends[0]), self.px(*ends[1])
+        self.figure.add(f'<line x1="{_n(a)}" y1="{_n(b)}" x2="{_n(c)}" y2="{_n(d)}" '
+                        f'stroke="{colour}" stroke-width="{_n(width)}" '
+                        f'stroke-linecap="round" stroke-opacity="{_n(opacity)}"/>')
 
     def text(self, x: float, y: float, text: str, colour: str = BLACK, dx: float = 6,
              dy: float = -6, anchor: str = "start", size: int = 12) -> None:
@@ -869,6 +885,168 @@ def attachments(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
 
 
 # ---------------------------------------------------------------------------------------
+# Buffer actions (paper 4.5, Figure 16): the setup of test_buffer.py
+# ---------------------------------------------------------------------------------------
+
+RATE = 60.0
+TRANSITION = 0.5
+ATTENTIVE = {"shoulder_flexion": -45, "shoulder_abduction": 10,
+             "shoulder_medial_rotation": 40, "elbow_flexion": 60}
+WATCH = {"l_shoulder_flexion": 40, "l_shoulder_medial_rotation": 50,
+         "l_elbow_flexion": 130, "l_elbow_pronation": 30,
+         **{f"r_{k}": v for k, v in ATTENTIVE.items()}}
+
+
+def _pose(skeleton: Skeleton, degrees: dict[str, float]) -> np.ndarray:
+    dof = np.array(skeleton.rest_dof)
+    for name, value in degrees.items():
+        dof[skeleton.dof_index(name)] = math.radians(value)
+    return dof
+
+
+def _write_clips(skeleton: Skeleton, folder: Path) -> tuple[str, str]:
+    """"Be attentive" (1 s from rest to the hands behind the back, 0.5 s held) and
+    "what's the time" (the left forearm in front of the chest, the wrist turning)."""
+    rest = np.array(skeleton.rest_dof)
+    attentive = _pose(skeleton, {f"{s}_{k}": v for s in "lr" for k, v in ATTENTIVE.items()})
+    w = np.linspace(0.0, 1.0, 31)[:, None]
+    frames_a = np.vstack([(1 - w) * rest + w * attentive, np.repeat(attentive[None], 15, 0)])
+    frames_b = np.repeat(_pose(skeleton, WATCH)[None], 46, 0)
+    wrist = skeleton.dof_index("l_wrist_flexion")
+    frames_b[:, wrist] += math.radians(10) * np.sin(2 * math.pi * np.arange(46) / 45)
+    a, b = folder / "be_attentive.bvh", folder / "whats_the_time.bvh"
+    write_bvh(a, skeleton, frames_a, skeleton.rest_gm, 1 / 30)
+    write_bvh(b, skeleton, frames_b, skeleton.rest_gm, 1 / 30)
+    return str(a), str(b)
+
+
+def _keyframes(skeleton: Skeleton, clips: tuple[str, str]) -> tuple[Any, Any]:
+    return (KeyframeAction("attentive", skeleton, clip=clips[0], location="off"),
+            KeyframeAction("whats_the_time", skeleton, clip=clips[1], location="off"))
+
+
+def _sequence(skeleton: Skeleton, clips: tuple[str, str], plan: Any = None
+              ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The sequence on a real agent: times, (F, N, 4, 4) world transforms, the switch."""
+    agent = Agent("h", skeleton)
+    a, b = _keyframes(skeleton, clips)
+    agent.add_action(a)
+    agent.add_action(b)
+    switch = a.duration
+    commands = [PlannedCommand(0.0, "start", a.name, 1.0, 0.0)]
+    if plan is None:
+        commands += [PlannedCommand(switch, "stop", a.name, duration=TRANSITION),
+                     PlannedCommand(switch, "start", b.name, 1.0, TRANSITION)]
+    else:
+        plan.install(agent)
+        commands += plan.commands(switch)
+    sequencer = Sequencer(agent, commands)
+    times = np.arange(round((switch + 2.5) * RATE) + 1) / RATE
+    dof, gm = [], []
+    for t in times:
+        sequencer.run_due(float(t))
+        posture = agent.update(float(t))
+        dof.append(posture.dof.copy())
+        gm.append(posture.gm.copy())
+    return times, forward_kinematics(skeleton, np.array(dof), np.array(gm)), switch
+
+
+def _body(panel: Panel, skeleton: Skeleton, capsules: Any, globals_: np.ndarray,
+          highlight: dict[str, str]) -> None:
+    """Every geometry of the humanoid as a capsule, side view; ``highlight`` paints some."""
+    left, top, width, height = panel.box
+    clip = f"clip{len(panel.figure.body)}"
+    panel.figure.add(f'<clipPath id="{clip}"><rect x="{_n(left)}" y="{_n(top)}" '
+                     f'width="{_n(width)}" height="{_n(height)}"/></clipPath>')
+    panel.figure.add(f'<g clip-path="url(#{clip})">')
+    order = [n for n in capsules.names if n not in highlight] + list(highlight)
+    for name in order:
+        i = capsules.names.index(name)
+        m = globals_[capsules.nodes[i]]
+        centre, axis = capsules.centre[i], capsules.axis[i] * capsules.half_length[i]
+        ends = np.array([centre - axis, centre + axis]) @ m[:3, :3].T + m[:3, 3]
+        panel.capsule(side_view(ends), float(capsules.radius[i]), highlight.get(name, GREY),
+                      0.8 if name in highlight else 0.3)
+    panel.figure.add("</g>")
+
+
+def buffer_actions(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
+    """Hand-trunk depth over the sequence: direct, with a rest-pose action, a rest frame."""
+    with tempfile.TemporaryDirectory() as folder:
+        clips = _write_clips(skeleton, Path(folder))
+        a, b = _keyframes(skeleton, clips)
+        plans = {"action": plan_buffer(skeleton, a, b, transition=TRANSITION, rate=RATE),
+                 "frame": plan_buffer(skeleton, a, b, transition=TRANSITION, rate=RATE,
+                                      strategy="frame")}
+        runs = {"direct": _sequence(skeleton, clips)}
+        runs.update({name: _sequence(skeleton, clips, plan) for name, plan in plans.items()})
+    query = SelfCollision(skeleton, only=(["l_hand", "r_hand"], ["thorax", "abdomen", "pelvis"]))
+    whole = SelfCollision(skeleton)
+    depth = {name: query.depths(g).max(axis=1) * 1e3 for name, (_, g, _) in runs.items()}
+    times, direct, switch = runs["direct"]
+    worst = int(np.argmax(depth["direct"]))
+    pair = query.pair_names[int(np.argmax(query.depths(direct[worst])))]
+    m = {
+        "auto_picks": plans["action"].buffer,
+        "direct_mm": f"{depth['direct'].max():+.1f}",
+        "action_mm": f"{depth['action'].max():+.1f}",
+        "frame_mm": f"{depth['frame'].max():+.1f}",
+        "action_whole_body_mm": f"{whole.depths(runs['action'][1]).max() * 1e3:+.1f}",
+        "worst_at_s": f"{times[worst]:.2f}",
+        "worst_pair": f"{pair[0]}-{pair[1]}",
+        "action_delay_s": f"{plans['action'].delay:.2f}",
+    }
+    fig = Figure(900, 520, "Buffer actions (paper 4.5, Figure 16)",
+                 "\"be attentive\" (hands behind the back) then \"what's the time?\" "
+                 "(the left hand in front): hands against the trunk")
+    lo = math.floor(min(d.min() for d in depth.values()) / 50) * 50
+    hi = math.ceil(max(d.max() for d in depth.values()) / 50 + 0.2) * 50
+    p = fig.panel((70, 75, 420, 330), (0.0, float(times[-1])), (lo, hi))
+    p.band((0.0, float(times[-1])), (0.0, hi), ORANGE, 0.08)
+    p.band((switch, switch + TRANSITION), (lo, hi), GREY, 0.15)
+    p.axes("time (s)", "largest hand-trunk depth (mm)", "penetration over the sequence")
+    p.text(0.05, hi, "above 0: a hand inside the trunk", ORANGE, dy=14, size=11)
+    p.text(switch, lo, "switch", GREY, dx=4, dy=-6, size=10)
+    style = {"direct": (ORANGE, ""), "action": (BLUE, ""), "frame": (GREEN, "6 4")}
+    for name, d in depth.items():
+        colour, dash = style[name]
+        p.line(np.column_stack([runs[name][0], d]), colour, 2.5, dash=dash, most=241)
+    capsules = query.capsules
+    xlim, ylim = (-0.45, 0.45), (0.6, 1.8)
+    for i, (name, title) in enumerate((("direct", "direct, at the worst frame"),
+                                       ("action", "with the rest-pose action"))):
+        g = runs[name][1][worst]
+        q = fig.panel((555 + i * 180, 75, 140, 330), xlim, ylim, equal=True)
+        q.axes("z (m)", "y (m)" if i == 0 else "", "")
+        fig.note(555 + i * 180, 68, title, size=11)
+        hot = {n: (ORANGE if d > 0 else SKY) for n, d in
+               zip(capsules.names, _geometry_depths(query, g), strict=True)}
+        _body(q, skeleton, capsules, g, {"pelvis": hot["pelvis"], "l_forearm": PURPLE,
+                                        "l_hand": PURPLE})
+    fig.legend(70, 455, [
+        (f"direct transition (largest {m['direct_mm']} mm)", ORANGE, ""),
+        (f"a rest-pose action between them ({m['action_mm']} mm; auto picks "
+         f"'{m['auto_picks']}')", BLUE, ""),
+        (f"rest frame merged into the second ({m['frame_mm']} mm)", GREEN, "6 4"),
+    ])
+    fig.note(555, 455, f"side views at {m['worst_at_s']} s (the collision model): the",
+             size=11)
+    fig.note(555, 470, "left forearm and hand (purple), the pelvis", size=11)
+    fig.note(555, 485, "(orange when the hand is in it)", size=11)
+    return fig, m
+
+
+def _geometry_depths(query: SelfCollision, globals_: np.ndarray) -> np.ndarray:
+    """Per geometry of the query, the largest depth of the pairs it is in (metres)."""
+    depths = query.depths(globals_)
+    out = np.full(len(query.capsules.names), -np.inf)
+    for (i, j), d in zip(query.pairs, depths, strict=True):
+        out[i] = max(out[i], d)
+        out[j] = max(out[j], d)
+    return out
+
+
+# ---------------------------------------------------------------------------------------
 
 FIGURES: dict[str, Callable[[Skeleton], tuple[Figure, dict[str, str]]]] = {
     "floor-contact": floor_contact,
@@ -876,6 +1054,7 @@ FIGURES: dict[str, Callable[[Skeleton], tuple[Figure, dict[str, str]]]] = {
     "location-drift": location_drift,
     "motion-flow": motion_flow,
     "attachments": attachments,
+    "buffer-actions": buffer_actions,
 }
 
 
