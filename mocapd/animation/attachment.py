@@ -8,7 +8,9 @@ lifts the human), attachments chain (a box held by a human holds a balloon), and
 cycle is refused with an error naming the chain. :meth:`Scene.update` evaluates the
 agents in chain order within one frame, actives before their passives, so a passive
 agent follows its node of the same frame (no one-frame lag). After ``detach`` the
-passive agent stays where it is: the last correction of its location is kept.
+passive agent stays where it is, and its own actions move it on from there: each
+frame's change of their location (translation in the world, turn in the world) is
+applied to the placement it was let go at.
 
 The attachment is a correction (:class:`Attached`) in the passive agent's list, run
 after the others, so that floor contact or a motion-flow root of the passive agent
@@ -38,8 +40,8 @@ class Attached(Correction):
         self.active: Any = None
         self.node = -1
         self.relative = np.eye(4)
-        #: while detached: the correction kept from the last attached frame
-        self.kept = np.eye(4)
+        self._carried: np.ndarray | None = None   # the last placement the node gave
+        self._raw: np.ndarray | None = None       # the agent's own location then
 
     @property
     def attached(self) -> bool:
@@ -47,13 +49,22 @@ class Attached(Correction):
         return self.active is not None
 
     def apply(self, agent: Any, posture: Posture) -> Posture:
-        if self.active is None:
-            if np.array_equal(self.kept, np.eye(4)):
-                return posture
-            return Posture(posture.dof, self.kept @ posture.gm)
-        carried = self.active.kinematics.global_[self.node] @ self.relative
-        self.kept = carried @ rigid_inverse(posture.gm)
-        return Posture(posture.dof, carried)
+        if self.active is not None:
+            carried = self.active.kinematics.global_[self.node] @ self.relative
+            self._carried, self._raw = carried, posture.gm.copy()
+            return Posture(posture.dof, carried)
+        if self._carried is None or self._raw is None:
+            return posture
+        # let go: its own location's change since then, in the world, from there
+        own = posture.gm
+        out = np.eye(4)
+        out[:3, :3] = own[:3, :3] @ self._raw[:3, :3].T @ self._carried[:3, :3]
+        out[:3, 3] = self._carried[:3, 3] + own[:3, 3] - self._raw[:3, 3]
+        return Posture(posture.dof, out)
+
+    def release(self) -> None:
+        """Detach: from now on the agent moves on from where it was carried to."""
+        self.active, self.node = None, -1
 
 
 class Scene:
@@ -108,6 +119,8 @@ class Scene:
         if carried.skeleton.gm_node < 0:
             raise AttachmentError(f"agent {passive!r} has no Global Motion node to carry")
         hook = self._hook(carried)
+        carried.corrections.remove(hook)  # last: nothing may take it off its node
+        carried.corrections.append(hook)
         node_pose = carrier.kinematics.global_[index]
         hook.relative = rigid_inverse(node_pose) @ carried.posture.gm
         hook.active, hook.node = carrier, index
@@ -119,8 +132,7 @@ class Scene:
         self._agent(passive)
         if passive not in self.links:
             raise AttachmentError(f"agent {passive!r} is not attached")
-        hook = self._hook(self.agents[passive])
-        hook.active, hook.node = None, -1
+        self._hook(self.agents[passive]).release()
         del self.links[passive]
 
     @staticmethod

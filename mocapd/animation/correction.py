@@ -1,10 +1,12 @@
 """The correction hook: a step applied to an agent's blended posture (paper section 4).
 
 Corrections run after blending, before forward kinematics, in the order of the agent's
-``corrections`` list: the motion-flow root (:mod:`mocapd.animation.motion_flow`),
-attachments (:mod:`mocapd.animation.attachment`), floor contact
-(:mod:`mocapd.animation.floor_contact`). A module of its own so that the agent and the
-corrections import it without importing each other.
+``corrections`` list: the motion-flow root (:mod:`mocapd.animation.motion_flow`, put
+first when an action asks for one), floor contact
+(:mod:`mocapd.animation.floor_contact`), then the attachment
+(:mod:`mocapd.animation.attachment`, kept last: a carried agent stays on its node).
+A module of its own so that the agent and the corrections import it without importing
+each other.
 """
 
 from __future__ import annotations

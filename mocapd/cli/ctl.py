@@ -87,6 +87,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="fade-in seconds")
     p.add_argument("--priority", type=int, default=None, help="priority (int32)")
     p.add_argument("--mode", choices=("blended", "added"), default=None)
+    p.add_argument("--location", choices=("default", "offset", "dynamic"), default=None,
+                   help="location mode of an action that drives the location")
+    p.add_argument("--root", default=None, metavar="NODE",
+                   help="motion-flow root the action asks for (joint, segment or node)")
+    p.add_argument("--after", default=None, metavar="ACTION",
+                   help="stop ACTION now; this one follows it (with a buffer if needed)")
+    p.add_argument("--buffer", choices=("auto", "action", "frame", "off"), default=None,
+                   help="buffer between --after and this action (default auto)")
+
+    p = add_op("attach", help="carry an agent by a node of another")
+    p.add_argument("agent", help="the agent carried")
+    p.add_argument("to", help="the agent carrying it")
+    p.add_argument("node", help="the carrier's joint, segment or node")
+
+    p = add_op("detach", help="let a carried agent go where it is")
+    p.add_argument("agent")
 
     p = add_op("stop", help="fade an action out")
     _agent_action(p)
@@ -167,7 +183,13 @@ def request_of(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
         return "start_action", {
             "agent": args.agent, "action": args.action, "kind": args.kind,
             "params": parse_params(args.param, args.params), "weight": args.weight,
-            "duration": args.duration, "priority": args.priority, "mode": args.mode}
+            "duration": args.duration, "priority": args.priority, "mode": args.mode,
+            "location": args.location, "root": args.root, "after": args.after,
+            "buffer": args.buffer}
+    if command == "attach":
+        return "attach", {"agent": args.agent, "to": args.to, "node": args.node}
+    if command == "detach":
+        return "detach", {"agent": args.agent}
     if command == "stop":
         return "stop_action", {"agent": args.agent, "action": args.action,
                                "duration": args.duration}

@@ -42,7 +42,7 @@ def test_valid_request_gets_defaults():
     assert req.args == {"agent": "alice", "action": "nod", "kind": "nod",
                         "params": {"amplitude": 0.3}, "weight": 1.0, "duration": 0.5,
                         "priority": 0, "mode": None,  # None: the action's own mode
-                        "location": None, "root": None}
+                        "location": None, "root": None, "after": None, "buffer": None}
     assert parse_request(raw({"op": "status", "id": "abc"})).args == {}
 
 
@@ -54,6 +54,7 @@ def test_every_op_has_a_working_minimal_request():
         "calibrate": {"agent": "a"}, "get_skeleton": {"agent": "a"},
         "start_recording": {"device": "flock", "path": "/tmp/x.mcr"},
         "stop_recording": {"agent": "a"},
+        "attach": {"agent": "box", "to": "a", "node": "r_hand"}, "detach": {"agent": "box"},
     }
     assert set(minimal) == set(OPS)
     for op, args in minimal.items():
