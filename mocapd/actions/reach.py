@@ -139,28 +139,6 @@ def _contact(x: float, y: float, phi: float, length: float, centre: tuple[float,
     return math.inf
 
 
-class _QuatParam(Param):
-    """A unit quaternion (w, x, y, z), normalised, or none (``None`` or ``[]``)."""
-
-    def __post_init__(self) -> None:  # the kind is "quat", beside the generic kinds
-        pass
-
-    def validate(self, value: Any) -> Any:
-        if value is None or (isinstance(value, list | tuple) and len(value) == 0):
-            return None
-        try:
-            q = np.asarray(value, dtype=float).reshape(4)
-        except (TypeError, ValueError):
-            raise ActionParameterError(
-                f"parameter '{self.name}' must be a quaternion [w, x, y, z] or none, "
-                f"got {value!r}") from None
-        n = float(np.linalg.norm(q))
-        if not np.all(np.isfinite(q)) or n < 1e-6:
-            raise ActionParameterError(
-                f"parameter '{self.name}' must be a non-zero finite quaternion, got {value!r}")
-        return tuple(float(v) for v in q / n)
-
-
 class ReachAction(SpecialisedAction):
     """Reaches one arm's wrist to a world ``target`` by analytic IK; grasps with its hand.
 
@@ -175,7 +153,7 @@ class ReachAction(SpecialisedAction):
         Param("side", "str", "left", "which arm", choices=SIDES, runtime=False),
         Param("target", "vec3", (0.25, 1.2, 0.35), "where the wrist goes (world)",
               unit="m"),
-        _QuatParam("orientation", "quat", None, "hand orientation in the world "
+        Param("orientation", "quat", None, "hand orientation in the world "
                    "[w, x, y, z], or none to keep the hand in line with the forearm"),
         Param("swivel", "float", 0.0, "turn of the elbow about the shoulder-wrist line "
               "from its default (down, out and back), right-handed about the line toward "

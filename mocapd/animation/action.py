@@ -433,7 +433,7 @@ class Action(ABC):
         }
 
 
-_PARAM_KINDS = ("float", "int", "bool", "str", "str_list", "vec3")
+_PARAM_KINDS = ("float", "int", "bool", "str", "str_list", "vec3", "quat")
 _PATH_KINDS = ("", "file", "file_or_name")
 
 
@@ -442,7 +442,8 @@ class Param:
     """One tuning parameter of a specialised action: type, range, default, doc.
 
     ``kind`` is ``float``, ``int``, ``bool``, ``str``, ``str_list`` (a list of names, or
-    one comma-separated string) or ``vec3`` (three finite numbers). ``runtime=False``
+    one comma-separated string), ``vec3`` (three finite numbers) or ``quat`` (a
+    quaternion w, x, y, z, normalised; or none: ``None`` or an empty list). ``runtime=False``
     marks a parameter fixed at creation (it shapes the scope). ``path`` marks a ``str``
     naming a file, taken relative to the file that configures the action: ``"file"``
     always, ``"file_or_name"`` only when the value looks like a path (it has a suffix
@@ -515,6 +516,8 @@ class Param:
             if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
                 raise bad(f"parameter '{self.name}' must be a list of names, got {value!r}")
             return tuple(value)
+        if self.kind == "quat":
+            return self._quaternion(value)
         # vec3
         try:
             vec = np.asarray(value, dtype=float).reshape(3)
@@ -523,6 +526,21 @@ class Param:
         if not np.all(np.isfinite(vec)):
             raise bad(f"parameter '{self.name}' must be finite, got {value!r}")
         return tuple(float(v) for v in vec)
+
+    def _quaternion(self, value: Any) -> tuple[float, ...] | None:
+        if value is None or (isinstance(value, list | tuple) and len(value) == 0):
+            return None
+        try:
+            q = np.asarray(value, dtype=float).reshape(4)
+        except (TypeError, ValueError):
+            raise ActionParameterError(
+                f"parameter '{self.name}' must be a quaternion [w, x, y, z] or none, "
+                f"got {value!r}") from None
+        n = float(np.linalg.norm(q))
+        if not np.all(np.isfinite(q)) or n < 1e-6:
+            raise ActionParameterError(
+                f"parameter '{self.name}' must be a non-zero finite quaternion, got {value!r}")
+        return tuple(float(v) for v in q / n)
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description (for the CLI and the control API)."""

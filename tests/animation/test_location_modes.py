@@ -162,3 +162,27 @@ def test_a_location_mode_needs_an_action_that_drives_the_location(skeleton):
         agent.start("arm", location="offset")
     with pytest.raises(ActionParameterError, match="unknown location mode 'sideways'"):
         agent.start("arm", location="sideways")
+
+
+@pytest.mark.parametrize(("kind", "params"), [
+    ("walk", {}),
+    ("spin", {"speed": 0.5}),
+    ("keyframe", {"clip": "sway"}),
+])
+def test_every_shipped_location_driver_takes_a_location_mode(skeleton, kind, params):
+    """Started over a walk that took the agent away from the origin, each one starts
+    from where the agent is in dynamic mode (no slide back to its own placement)."""
+    agent = Agent("h", skeleton)
+    agent.add_action(LineMover("away", skeleton, start=(4.0, 0.0, 4.0),
+                               velocity=(0.0, 0.0, 1.0)))
+    agent.create_action(kind, "it", **params)
+    agent.start("away", duration=0.0, t=0.0)
+    for k in range(61):
+        agent.update(k * DT)
+    here = agent.posture.gm[:3, 3].copy()
+    agent.stop("away", duration=0.3, t=61 * DT)
+    agent.start("it", duration=0.3, t=61 * DT, location="dynamic")
+    path = [agent.update(k * DT).gm[:3, 3].copy() for k in range(61, 181)]
+    steps = np.linalg.norm(np.diff(np.array(path), axis=0), axis=1) / DT
+    assert steps.max() < 3.0                      # no slide back to the origin
+    assert np.linalg.norm(path[0][[0, 2]] - here[[0, 2]]) < 0.1
