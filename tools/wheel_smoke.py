@@ -29,7 +29,7 @@ def main() -> int:
             importlib.import_module(info.name)
             imported += 1
     loaded = 0
-    for group in ("mocapd.actions", "mocapd.drivers", "mocapd.simulators"):
+    for group in ("mocapd.actions", "mocapd.drivers", "mocapd.links", "mocapd.simulators"):
         for entry in importlib.metadata.entry_points(group=group):
             entry.load()
             loaded += 1
