@@ -22,12 +22,11 @@ import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
 from mocapd.actions.keyframe import KeyframeAction
-from mocapd.animation.action import Param, SpecialisedAction
 from mocapd.animation.agent import Agent
 from mocapd.animation.attachment import Scene
 from mocapd.animation.buffer import PlannedCommand, Sequencer, plan_buffer
@@ -38,6 +37,22 @@ from mocapd.animation.skeleton import Posture, Skeleton
 from mocapd.io.bvh import write_bvh
 from mocapd.models.humanoid import build_humanoid, foot_contact_points
 from mocapd.models.objects import load_object
+
+# The section-4 set-ups the tests use (tests/support/section4.py): the figures show them.
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from support.section4 import (
+    INNER_START,
+    INNER_VELOCITY,
+    TO_B,
+    A,
+    Bob,
+    C,
+    Drift,
+    S,
+    hanging,
+    nested,
+    walk_then_keyframe,
+)
 
 DEFAULT_OUT = Path(__file__).resolve().parent.parent / "docs" / "figures"
 DT = 1 / 60
@@ -306,23 +321,6 @@ def top_view(points: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 
 
-class Bob(SpecialisedAction):
-    """The location bobbing up and down about the rest placement while it travels."""
-
-    kind: ClassVar[str] = "figure-bob"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("amplitude", "float", 0.06, "metres", 0.0, 1.0),
-        Param("frequency", "float", 0.45, "Hz", 0.0, 10.0),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        gm = np.array(self.skeleton.rest_gm)
-        gm[1, 3] += self.params["amplitude"] * math.sin(2 * math.pi * self.params["frequency"] * t)
-        gm[0, 3] += 0.2 * t
-        self.scope.gm[:] = gm
 
 
 def _legs_agent(skeleton: Skeleton, mode: str | None) -> Agent:
@@ -395,74 +393,12 @@ def floor_contact(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
 # ---------------------------------------------------------------------------------------
 
 
-class LineMover(SpecialisedAction):
-    """Places the agent at ``start + velocity * tau``, facing along the velocity."""
-
-    kind: ClassVar[str] = "figure-line-mover"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("start", "vec3", (0.0, 0.0, 0.0), "first placement"),
-        Param("velocity", "vec3", (0.0, 0.0, 1.0), "metres per second"),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        tau = t - (self.activated_at or 0.0)
-        start, velocity = np.array(self.params["start"]), np.array(self.params["velocity"])
-        gm = np.eye(4)
-        yaw = math.atan2(velocity[0], velocity[2])
-        gm[:3, :3] = [[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0],
-                      [-math.sin(yaw), 0, math.cos(yaw)]]
-        gm[:3, 3] = start + velocity * tau
-        gm[1, 3] = 1.0
-        self.scope.gm[:] = gm
 
 
-S, A = np.array([0.0, 0.0, 0.0]), np.array([5.0, 0.0, -3.0])
-TO_C, TO_B = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
-C = S + 2.0 * TO_C
-INNER_START, INNER_VELOCITY = np.array([4.0, 0.0, -2.0]), np.array([1.5, 0.0, 0.0])
 
 
-def _walk_then_keyframe(skeleton: Skeleton, mode: str,
-                        until: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
-    """Walk S -> C for 2 s, then a motion recorded at A heading for B, in ``mode``."""
-    agent = Agent("h", skeleton)
-    agent.add_action(LineMover("walk", skeleton, start=tuple(S), velocity=tuple(TO_C)))
-    agent.add_action(LineMover("keyframe", skeleton, start=tuple(A), velocity=tuple(TO_B)))
-    agent.start("walk", duration=0.0, t=0.0)
-    times, path = [], []
-    k = 0
-    while k * DT <= until + 1e-9:
-        t = k * DT
-        if k == round(2.0 / DT):
-            agent.stop("walk", duration=0.5, t=t)
-            agent.start("keyframe", duration=0.5, t=t, location=mode)
-        times.append(t)
-        path.append(agent.update(t).gm[:3, 3].copy())
-        k += 1
-    return np.array(times), np.array(path)
 
 
-def _nested(skeleton: Skeleton, outer_mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """The outer motion (recorded at A) in ``outer_mode``; an absolute inner one from
-    1 s to 3 s with a higher priority."""
-    agent = Agent("h", skeleton)
-    agent.add_action(LineMover("outer", skeleton, start=tuple(A), velocity=tuple(TO_B)))
-    agent.add_action(LineMover("inner", skeleton, start=tuple(INNER_START),
-                               velocity=tuple(INNER_VELOCITY)))
-    agent.start("outer", duration=0.0, t=0.0, location=outer_mode)
-    times, path = [], []
-    for k in range(round(6.0 / DT) + 1):
-        t = k * DT
-        if k == round(1.0 / DT):
-            agent.start("inner", duration=0.3, t=t, priority=1)
-        if k == round(3.0 / DT):
-            agent.stop("inner", duration=0.3, t=t)
-        times.append(t)
-        path.append(agent.update(t).gm[:3, 3].copy())
-    return np.array(times), np.array(path)
 
 
 def _speeds(path: np.ndarray) -> np.ndarray:
@@ -484,7 +420,7 @@ def _second_marks(panel: Panel, times: np.ndarray, xy: np.ndarray, colour: str,
 
 def location_modes(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
     """Figure 8: walk S -> C, then a motion recorded at A heading for B."""
-    paths = {mode: _walk_then_keyframe(skeleton, mode) for mode in
+    paths = {mode: walk_then_keyframe(skeleton, mode) for mode in
              ("default", "offset", "dynamic")}
     times = paths["default"][0]
     slide = (times > 2.0) & (times < 2.5)
@@ -539,8 +475,8 @@ def location_modes(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
 
 def location_drift(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
     """Figures 9-10: a nested absolute action inside an offset / a dynamic one."""
-    times, offset = _nested(skeleton, "offset")
-    _, dynamic = _nested(skeleton, "dynamic")
+    times, offset = nested(skeleton, "offset")
+    _, dynamic = nested(skeleton, "dynamic")
     after = (times > 3.0) & (times < 3.6)
     drift = np.linalg.norm(np.diff(offset[after], axis=0), axis=1).sum()
     carried = np.linalg.norm(np.diff(dynamic[after], axis=0), axis=1).sum()
@@ -598,40 +534,8 @@ def location_drift(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
 # ---------------------------------------------------------------------------------------
 
 
-class Swing(SpecialisedAction):
-    """The whole body swinging about a horizontal axis through the pelvis, drifting
-    forward (a giant swing recorded with the default root)."""
-
-    kind: ClassVar[str] = "figure-swing"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("amplitude", "float", 0.6, "swing amplitude", unit="rad"),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        tau = t - (self.activated_at or 0.0)
-        a = self.params["amplitude"] * math.sin(2 * math.pi * 0.5 * tau)
-        gm = np.eye(4)
-        gm[1:3, 1:3] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
-        gm[:3, 3] = [0.0, 1.0 + 0.05 * math.sin(2 * math.pi * tau), 0.1 * tau]
-        self.scope.gm[:] = gm
 
 
-def _hanging(skeleton: Skeleton, root: str | None) -> np.ndarray:
-    """(F, N, 4, 4) the gymnast's world transforms over 4 s with that root."""
-    agent = Agent("gymnast", skeleton)
-    agent.create_action("oscillate", "arms", dofs=["r_shoulder_flexion", "l_shoulder_flexion"],
-                        amplitude=0.3, offset=2.6, frequency=0.5)
-    agent.add_action(Swing("swing", skeleton))
-    agent.start("arms", duration=0.0, t=0.0)
-    agent.start("swing", duration=0.0, t=0.0, root=root)
-    frames = []
-    for k in range(round(4.0 / DT) + 1):
-        posture = agent.update(k * DT)
-        frames.append(forward_kinematics(skeleton, posture.dof, posture.gm))
-    return np.array(frames)
 
 
 def motion_flow(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
@@ -640,7 +544,7 @@ def motion_flow(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
     twist = skeleton.resolve_node("r_arm_twist")
     roots = (("default root (GM node)", None), ("root: r_hand", "r_hand"),
              ("root: r_arm_twist (Table 4d)", "r_arm_twist"))
-    runs = {root: _hanging(skeleton, root) for _, root in roots}
+    runs = {root: hanging(skeleton, root) for _, root in roots}
 
     def wander(frames: np.ndarray, node: int) -> float:
         path = frames[:, node, :3, 3]
@@ -709,26 +613,6 @@ def motion_flow(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
 # ---------------------------------------------------------------------------------------
 
 
-class Drift(SpecialisedAction):
-    """Moves the agent along ``velocity`` from where it started, turning slowly."""
-
-    kind: ClassVar[str] = "figure-drift"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("velocity", "vec3", (0.3, 0.0, 0.2), "metres per second"),
-        Param("start", "vec3", (0.0, 1.0, 0.0), "first position"),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        tau = t - (self.activated_at or 0.0)
-        yaw = 0.4 * tau
-        gm = np.eye(4)
-        gm[:3, :3] = [[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0],
-                      [-math.sin(yaw), 0, math.cos(yaw)]]
-        gm[:3, 3] = np.array(self.params["start"]) + np.array(self.params["velocity"]) * tau
-        self.scope.gm[:] = gm
 
 
 def _human(skeleton: Skeleton) -> Agent:

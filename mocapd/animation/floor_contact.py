@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from mocapd.animation.agent import Agent, Correction
-from mocapd.animation.kinematics import fk_plan
+from mocapd.animation.kinematics import coordinate_axis_layout, fk_plan
 from mocapd.animation.skeleton import Posture, Skeleton
 
 __all__ = ["FLOOR_MODES", "FloorContact", "FloorContactError", "foot_sensors"]
@@ -98,26 +98,6 @@ def _unit(vector: Sequence[float], what: str) -> np.ndarray:
     return v / norm
 
 
-def _coordinate_layout(axes: np.ndarray, slots: np.ndarray) -> np.ndarray | None:
-    """Flat indices of (cos, cos, sin, -sin) of each DOF's rotation in the stacked local
-    transforms, or None when an axis is not a signed coordinate axis."""
-    if not len(axes):
-        return None
-    rows = np.arange(len(axes))
-    letter = np.argmax(np.abs(axes), axis=1)
-    if not np.allclose(np.abs(axes[rows, letter]), 1.0, atol=0, rtol=0):
-        return None
-    negative = axes[rows, letter] < 0
-    # Rotation about axis a (b, c the next two, cyclic): R[b,b] = R[c,c] = cos,
-    # R[c,b] = sin, R[b,c] = -sin; about -a the two sine places swap.
-    b = (letter + 1) % 3
-    c = (letter + 2) % 3
-    base = slots * 16
-    plus, minus = base + 4 * c + b, base + 4 * b + c
-    plus, minus = np.where(negative, minus, plus), np.where(negative, plus, minus)
-    return np.concatenate([base + 5 * b, base + 5 * c, plus, minus]).astype(np.intp)
-
-
 class _ChainFk:
     """Forward kinematics of the chains from the root to a few nodes only.
 
@@ -149,7 +129,7 @@ class _ChainFk:
         self.skew2 = plan.skew2[self.dof_index]
         self.offset_rot = self.offsets[self.dof_slots, :3, :3].copy()
         self.rotating_offsets = not np.allclose(self.offset_rot, np.eye(3), atol=0, rtol=0)
-        self.coord_index = None if self.rotating_offsets else _coordinate_layout(
+        self.coord_index = None if self.rotating_offsets else coordinate_axis_layout(
             skeleton.dof_axes[self.dof_index], self.dof_slots)
         self.gm_slot = int(where[skeleton.gm_node]) if skeleton.gm_node >= 0 else -1
         local_parent = np.where(parents[nodes] < 0, m, where[parents[nodes]]).astype(np.intp)

@@ -70,7 +70,7 @@ def fk_plan(skeleton: Skeleton) -> FkPlan:
     while np.any(anc[:n] != n):
         rounds.append(anc.copy())
         anc = anc[anc]
-    coord_index = _coordinate_axis_layout(axes, dof_nodes) if identity else None
+    coord_index = coordinate_axis_layout(axes, dof_nodes) if identity else None
     gm_offset_identity = skeleton.gm_node < 0 or bool(
         np.array_equal(skeleton.local_offsets[skeleton.gm_node], np.eye(4)))
     depth = np.zeros(n, dtype=np.intp)
@@ -97,9 +97,13 @@ def fk_plan(skeleton: Skeleton) -> FkPlan:
     return plan
 
 
-def _coordinate_axis_layout(axes: np.ndarray, dof_nodes: np.ndarray) -> np.ndarray | None:
-    """Flat indices where (cos, cos, sin, -sin) of each DOF go, or None if an axis is not
-    a signed coordinate axis."""
+def coordinate_axis_layout(axes: np.ndarray, slots: np.ndarray) -> np.ndarray | None:
+    """Flat indices where (cos, cos, sin, -sin) of each DOF's rotation go in stacked
+    (4, 4) transforms (DOF ``i`` in transform ``slots[i]``), or None if an axis is not a
+    signed coordinate axis (or there is none)."""
+    if not len(axes):
+        return None
+    dof_nodes = np.asarray(slots)
     rows = np.arange(len(axes))
     letter = np.argmax(np.abs(axes), axis=1)
     if not np.allclose(np.abs(axes[rows, letter]), 1.0, atol=0, rtol=0):

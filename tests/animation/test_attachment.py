@@ -2,40 +2,13 @@
 
 from __future__ import annotations
 
-import math
-from typing import Any, ClassVar
-
 import numpy as np
 import pytest
+from support.section4 import DT, Drift
 
-from mocapd.animation.action import Param, SpecialisedAction
 from mocapd.animation.agent import Agent
 from mocapd.animation.attachment import AttachmentError, Scene
 from mocapd.models.objects import load_object
-
-DT = 1 / 60
-
-
-class Drift(SpecialisedAction):
-    """Moves the agent along ``velocity`` from where it started, turning slowly."""
-
-    kind: ClassVar[str] = "drift"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("velocity", "vec3", (0.3, 0.0, 0.2), "metres per second"),
-        Param("start", "vec3", (0.0, 1.0, 0.0), "first position"),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        tau = t - (self.activated_at or 0.0)
-        yaw = 0.4 * tau
-        gm = np.eye(4)
-        gm[:3, :3] = [[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0],
-                      [-math.sin(yaw), 0, math.cos(yaw)]]
-        gm[:3, 3] = np.array(self.params["start"]) + np.array(self.params["velocity"]) * tau
-        self.scope.gm[:] = gm
 
 
 def _human(skeleton) -> Agent:

@@ -7,6 +7,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+from support.section4 import Bob
 
 from mocapd.animation.action import Param, SpecialisedAction
 from mocapd.animation.agent import Agent
@@ -17,26 +18,6 @@ from mocapd.models.humanoid import foot_contact_points
 
 TOL = 1e-4  # 0.1 mm
 RATE = 60.0
-
-
-class Bob(SpecialisedAction):
-    """Moves the location up and down about the rest placement: a body that floats
-    above the floor and sinks below it as blended walk clips do (Figure 14)."""
-
-    kind: ClassVar[str] = "test-bob"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("amplitude", "float", 0.06, "metres", 0.0, 1.0),
-        Param("frequency", "float", 0.45, "Hz", 0.0, 10.0),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        gm = np.array(self.skeleton.rest_gm)
-        gm[1, 3] += self.params["amplitude"] * math.sin(2 * math.pi * self.params["frequency"] * t)
-        gm[0, 3] += 0.2 * t  # and it travels
-        self.scope.gm[:] = gm
 
 
 class Follower(SpecialisedAction):

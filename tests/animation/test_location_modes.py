@@ -8,70 +8,19 @@ The agent walks from S to C; then a motion recorded at A, heading for B, takes o
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+from support.section4 import DT, TO_B, A, C, LineMover, nested, walk_then_keyframe
 
-from mocapd.animation.action import ActionParameterError, Param, SpecialisedAction
+from mocapd.animation.action import ActionParameterError
 from mocapd.animation.agent import Agent
 from mocapd.animation.location import floor_motion, heading
-
-DT = 1 / 60
-
-
-class LineMover(SpecialisedAction):
-    """Places the agent at ``start + velocity * tau``, facing along the velocity."""
-
-    kind: ClassVar[str] = "line-mover"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("start", "vec3", (0.0, 0.0, 0.0), "first placement"),
-        Param("velocity", "vec3", (0.0, 0.0, 1.0), "metres per second"),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        tau = t - (self.activated_at or 0.0)
-        start, velocity = np.array(self.params["start"]), np.array(self.params["velocity"])
-        gm = np.eye(4)
-        yaw = math.atan2(velocity[0], velocity[2])
-        gm[:3, :3] = [[math.cos(yaw), 0, math.sin(yaw)], [0, 1, 0],
-                      [-math.sin(yaw), 0, math.cos(yaw)]]
-        gm[:3, 3] = start + velocity * tau
-        gm[1, 3] = 1.0  # a pelvis height
-        self.scope.gm[:] = gm
-
-
-S, A = np.array([0.0, 0.0, 0.0]), np.array([5.0, 0.0, -3.0])
-TO_C = np.array([0.0, 0.0, 1.0])        # S -> C in 2 s: C = (0, 0, 2)
-TO_B = np.array([1.0, 0.0, 0.0])        # A -> B: along +X
-C = S + 2.0 * TO_C
-
-
-def _walk_then_keyframe(skeleton, mode: str, until: float = 4.0) -> tuple[np.ndarray,
-                                                                          np.ndarray]:
-    agent = Agent("h", skeleton)
-    agent.add_action(LineMover("walk", skeleton, start=tuple(S), velocity=tuple(TO_C)))
-    agent.add_action(LineMover("keyframe", skeleton, start=tuple(A), velocity=tuple(TO_B)))
-    agent.start("walk", duration=0.0, t=0.0)
-    times, path = [], []
-    k = 0
-    while k * DT <= until + 1e-9:
-        t = k * DT
-        if k == round(2.0 / DT):
-            agent.stop("walk", duration=0.5, t=t)
-            agent.start("keyframe", duration=0.5, t=t, location=mode)
-        times.append(t)
-        path.append(agent.update(t).gm[:3, 3].copy())
-        k += 1
-    return np.array(times), np.array(path)
 
 
 def test_default_mode_slides_to_the_recorded_location(skeleton):
     """Figure 8: the agent leaves C for A (it slides) and then moves toward B."""
-    times, path = _walk_then_keyframe(skeleton, "default")
+    times, path = walk_then_keyframe(skeleton, "default")
     end = path[-1]
     np.testing.assert_allclose(end[[0, 2]], (A + TO_B * 2.0)[[0, 2]], atol=1e-9)
     # during the 0.5 s transition it covers the C -> A distance: a slide far faster
@@ -84,7 +33,7 @@ def test_default_mode_slides_to_the_recorded_location(skeleton):
 def test_offset_mode_starts_where_the_agent_is_and_heads_for_b_prime(skeleton):
     """Figure 8, Offset Adjust: from C toward B' = C + (B - A), turned to the agent's
     heading (the walk faced +Z, the recording +X)."""
-    _, path = _walk_then_keyframe(skeleton, "offset")
+    _, path = walk_then_keyframe(skeleton, "offset")
     turn = heading(np.eye(4)) - math.atan2(TO_B[0], TO_B[2])  # walk's heading - recording's
     direction = np.array([math.sin(turn + math.pi / 2), 0.0, math.cos(turn + math.pi / 2)])
     np.testing.assert_allclose(path[-1][[0, 2]], (C + 2.0 * direction)[[0, 2]], atol=1e-9)
@@ -93,40 +42,20 @@ def test_offset_mode_starts_where_the_agent_is_and_heads_for_b_prime(skeleton):
 
 
 def test_dynamic_mode_is_coherent_from_c(skeleton):
-    _, path = _walk_then_keyframe(skeleton, "dynamic")
+    _, path = walk_then_keyframe(skeleton, "dynamic")
     speeds = np.linalg.norm(np.diff(path, axis=0), axis=1) / DT
     assert speeds.max() < 1.0 + 1e-6
     # it ends where the offset mode does: from C, two metres along the agent's heading
-    _, offset_path = _walk_then_keyframe(skeleton, "offset")
+    _, offset_path = walk_then_keyframe(skeleton, "offset")
     np.testing.assert_allclose(path[-1], offset_path[-1], atol=1e-6)
-
-
-def _nested(skeleton, outer_mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """Figure 9: action i+2 (the outer, recorded at A) is active; action i+3 starts
-    inside it with a higher priority, moves the agent sideways and ends before it."""
-    agent = Agent("h", skeleton)
-    agent.add_action(LineMover("outer", skeleton, start=tuple(A), velocity=tuple(TO_B)))
-    agent.add_action(LineMover("inner", skeleton, start=(4.0, 0.0, -2.0),
-                               velocity=(1.5, 0.0, 0.0)))
-    agent.start("outer", duration=0.0, t=0.0, location=outer_mode)
-    times, path = [], []
-    for k in range(round(6.0 / DT) + 1):
-        t = k * DT
-        if k == round(1.0 / DT):
-            agent.start("inner", duration=0.3, t=t, priority=1)  # absolute (default)
-        if k == round(3.0 / DT):
-            agent.stop("inner", duration=0.3, t=t)
-        times.append(t)
-        path.append(agent.update(t).gm[:3, 3].copy())
-    return np.array(times), np.array(path)
 
 
 def test_offset_mode_drifts_back_after_a_nested_action_dynamic_does_not(skeleton):
     """Offset: once the inner action ends, the agent slides back onto the outer's
     offset path (the drift of Figure 9, here about 7 m in 0.3 s). Dynamic: it carries on
     from where the inner action left it."""
-    times, offset_path = _nested(skeleton, "offset")
-    _, dynamic_path = _nested(skeleton, "dynamic")
+    times, offset_path = nested(skeleton, "offset")
+    _, dynamic_path = nested(skeleton, "dynamic")
     after = (times > 3.0) & (times < 3.6)
     drift = np.linalg.norm(np.diff(offset_path[after], axis=0), axis=1).sum()
     carried = np.linalg.norm(np.diff(dynamic_path[after], axis=0), axis=1).sum()

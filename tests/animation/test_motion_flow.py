@@ -3,60 +3,21 @@
 from __future__ import annotations
 
 import itertools
-import math
-from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+from support.section4 import DT, Swing, hanging
 
-from mocapd.animation.action import ActionParameterError, Param, SpecialisedAction
+from mocapd.animation.action import ActionParameterError
 from mocapd.animation.agent import Agent
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.motion_flow import MotionFlow
 
-DT = 1 / 60
-
-
-class Swing(SpecialisedAction):
-    """The whole body swinging about a horizontal axis through the pelvis (a gymnast's
-    giant swing recorded with the default root), plus a forward drift."""
-
-    kind: ClassVar[str] = "swing"
-    PARAMS: ClassVar[tuple[Param, ...]] = (
-        Param("amplitude", "float", 0.6, "swing amplitude", unit="rad"),
-    )
-
-    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
-        return set(), np.zeros(0, dtype=np.intp), True
-
-    def generate(self, t: float) -> None:
-        tau = t - (self.activated_at or 0.0)
-        a = self.params["amplitude"] * math.sin(2 * math.pi * 0.5 * tau)
-        gm = np.eye(4)
-        gm[1:3, 1:3] = [[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]
-        gm[:3, 3] = [0.0, 1.0 + 0.05 * math.sin(2 * math.pi * tau), 0.1 * tau]
-        self.scope.gm[:] = gm
-
-
-def _hanging(skeleton, root: str | None) -> tuple[Agent, list[np.ndarray]]:
-    """Arms raised overhead and flexing (the hands on the bar), the body swinging."""
-    agent = Agent("gymnast", skeleton)
-    agent.create_action("oscillate", "arms", dofs=["r_shoulder_flexion", "l_shoulder_flexion"],
-                        amplitude=0.3, offset=2.6, frequency=0.5)
-    agent.add_action(Swing("swing", skeleton))
-    agent.start("arms", duration=0.0, t=0.0)
-    agent.start("swing", duration=0.0, t=0.0, root=root)
-    globals_ = []
-    for k in range(round(4.0 / DT) + 1):
-        posture = agent.update(k * DT)
-        globals_.append(forward_kinematics(skeleton, posture.dof, posture.gm))
-    return agent, globals_
-
 
 def test_a_hand_root_stays_on_the_bar_while_the_default_root_lets_it_wander(skeleton):
     hand = skeleton.resolve_node("r_hand")
-    _, free = _hanging(skeleton, None)
-    _, rooted = _hanging(skeleton, "r_hand")
+    free = hanging(skeleton, None)
+    rooted = hanging(skeleton, "r_hand")
     free_path = np.array([g[hand, :3, 3] for g in free])
     rooted_path = np.array([g[hand, :3, 3] for g in rooted])
     wander = np.linalg.norm(free_path - free_path[0], axis=1).max()
@@ -74,7 +35,7 @@ def test_an_internal_root_keeps_every_bone_and_moves_the_body(skeleton):
     """Table 4d: the right shoulder twist as root; the skeleton stays connected."""
     twist = skeleton.resolve_node("r_arm_twist")
     pelvis = skeleton.resolve_node("pelvis")
-    _, rooted = _hanging(skeleton, "r_arm_twist")
+    rooted = hanging(skeleton, "r_arm_twist")
     rest = forward_kinematics(skeleton, skeleton.rest_dof, skeleton.rest_gm)
     parents = np.asarray(skeleton.parents)
     child = np.nonzero(parents >= 0)[0]

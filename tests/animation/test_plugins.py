@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support.plugin_install import PLUGIN_PROJECT, pip_install
+from support.plugin_install import installed_plugins
 
 from mocapd.actions.oscillate import OscillateAction
 from mocapd.animation import plugins
@@ -17,16 +17,8 @@ from mocapd.animation.agent import Agent
 
 @pytest.fixture
 def wave_plugin(tmp_path):
-    target = tmp_path / "site"
-    pip_install(PLUGIN_PROJECT, target)
-    sys.path.insert(0, str(target))
-    plugins.refresh()
-    try:
+    with installed_plugins(tmp_path) as target:
         yield target
-    finally:
-        sys.path.remove(str(target))
-        sys.modules.pop("mocapd_wave_plugin", None)
-        plugins.refresh()
 
 
 def test_shipped_actions_are_registered():

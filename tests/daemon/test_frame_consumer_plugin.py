@@ -8,14 +8,11 @@ of mocapd: the posture it publishes carries that angle.
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 from support import wait_until
-from support.plugin_install import PLUGIN_PROJECT, pip_install
+from support.plugin_install import installed_plugins
 
-from mocapd.animation import plugins
 from mocapd.daemon.config import parse_config
 from mocapd.daemon.service import Service
 from mocapd.protocol import ControlClient, ControlError, Subscriber
@@ -29,16 +26,8 @@ ANGLE = 0.9  # rad, the turn of bird 1 about its y axis
 
 @pytest.fixture
 def consumer_plugin(tmp_path):
-    target = tmp_path / "site"
-    pip_install(PLUGIN_PROJECT, target)
-    sys.path.insert(0, str(target))
-    plugins.refresh()
-    try:
+    with installed_plugins(tmp_path) as target:
         yield target
-    finally:
-        sys.path.remove(str(target))
-        sys.modules.pop("mocapd_wave_plugin", None)
-        plugins.refresh()
 
 
 def _config(port: str, extra: str = "") -> str:

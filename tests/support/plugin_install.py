@@ -5,6 +5,8 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from support import DATA
@@ -22,3 +24,21 @@ def pip_install(project: Path, target: Path) -> None:
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps",
          "--no-build-isolation", "--no-index", "--target", str(target), str(copy)],
         check=True, capture_output=True, timeout=120)
+
+
+@contextmanager
+def installed_plugins(tmp_path: Path) -> Iterator[Path]:
+    """The fixture's plugins installed under ``tmp_path`` and on ``sys.path`` while the
+    block runs (the entry points read again on the way in and out)."""
+    from mocapd.animation import plugins
+
+    target = tmp_path / "site"
+    pip_install(PLUGIN_PROJECT, target)
+    sys.path.insert(0, str(target))
+    plugins.refresh()
+    try:
+        yield target
+    finally:
+        sys.path.remove(str(target))
+        sys.modules.pop("mocapd_wave_plugin", None)
+        plugins.refresh()
