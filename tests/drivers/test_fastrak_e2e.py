@@ -209,7 +209,8 @@ def test_replayed_capture_decodes_to_the_recorded_frames(tmp_path):
     live_frames = stream_live(sim, FastrakDriver("fastrak", settings), 0.6, writer)
 
     decoder = FastrakDriver.decoder_for("fastrak", settings)
-    recorded = decode_capture(path, decoder, lambda payload: payload == b"C")
+    recorded = decode_capture(path, decoder, lambda payload: payload == b"C",
+                              FastrakDriver.stop_command)
     assert len(recorded) >= len(live_frames) > 15
     for a, b in zip(live_frames, recorded, strict=False):
         np.testing.assert_array_equal(a.position, b.position)

@@ -178,7 +178,8 @@ def test_replayed_capture_decodes_to_the_recorded_frames(tmp_path):
 
     # What the capture holds after the host's C command, decoded offline.
     decoder = LibertyDriver.decoder_for("liberty", settings)
-    recorded = decode_capture(path, decoder, lambda payload: b"C\r" in payload)
+    recorded = decode_capture(path, decoder, lambda payload: b"C\r" in payload,
+                              LibertyDriver.stop_command)
     assert len(recorded) > 20
     assert len(recorded) >= len(live_frames) > 20
     for a, b in zip(live_frames, recorded, strict=False):

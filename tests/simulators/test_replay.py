@@ -357,7 +357,7 @@ def moving_performer():
 
 
 def run_flock(path: str, baudrate: int, seconds: float | None, link_wrapper=None,
-              until=None):
+              frames_wanted: int | None = None):
     import queue
 
     from mocapd.drivers.device import Device, DeviceState
@@ -373,7 +373,7 @@ def run_flock(path: str, baudrate: int, seconds: float | None, link_wrapper=None
         if seconds is not None:
             time.sleep(seconds)  # the length of the live session recorded
         else:
-            assert wait_until(until, 60.0), device.stats()
+            assert wait_until(lambda: frames.qsize() >= frames_wanted, 60.0), device.stats()
     finally:
         assert device.stop(3.0)
     out = []
@@ -400,8 +400,7 @@ def test_flock_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
     assert len(recorded) > 30
     replay = SerialReplayDevice(path)
     with PtySerialServer(replay) as srv:
-        replayed, device = run_flock(srv.path, 115200, None,
-                                     until=lambda: replay.remaining_bytes == 0)
+        replayed, device = run_flock(srv.path, 115200, None, frames_wanted=len(recorded))
         # the driver's shutdown commands reach the replay
         assert wait_until(lambda: replay.finished, 30.0), replay.stats
     assert replay.stats.host_mismatches == 0

@@ -126,18 +126,20 @@ def stream_live(sim: Any, driver: Any, seconds: float, writer: Any) -> list:
     return [live.get() for _ in range(live.qsize())]
 
 
-def decode_capture(path: Path, decoder: Any, starts_stream: Callable[[bytes], bool]) -> list:
+def decode_capture(path: Path, decoder: Any, starts_stream: Callable[[bytes], bool],
+                   stop_command: bytes | None = None) -> list:
     """The device's bytes of capture ``path`` after the host's first command for which
-    ``starts_stream`` is true and up to the host's next command (the stop), decoded by
-    ``decoder``. What the device sent after the stop is not counted: a replay serves it
-    only once a host sends that stop, and how much was in flight depends on timing."""
+    ``starts_stream`` is true, decoded by ``decoder``; with ``stop_command``, only up to
+    the host's record that carries it. What the device sent after the stop is what a
+    replay serves only once a host sends that stop, and how much of it was in flight
+    when the live session stopped depends on timing."""
     recorded: list = []
     streaming = False
     for record in open_capture(path):
         if record.direction is Direction.HOST_TO_DEVICE:
-            if streaming:
+            if streaming and stop_command is not None and stop_command in record.payload:
                 break
-            streaming = starts_stream(record.payload)
+            streaming = streaming or starts_stream(record.payload)
         elif streaming:
             recorded += decoder.feed(record.payload, 0)
     return recorded
