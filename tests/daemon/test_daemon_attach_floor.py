@@ -59,13 +59,19 @@ def test_a_box_carried_by_a_hand_follows_it_and_stays_when_let_go(service):
             ctl.attach("alice", to="box", node="global_motion")
         positions: list[np.ndarray] = []
 
-        def box_moved() -> bool:
+        def box_moved_far() -> bool:
             msg = sub.recv(timeout=0.2)
             if msg is not None and msg.kind == "posture":
                 positions.append(np.array(msg.gm[:3, 3]))
-            return len(positions) > 30 and np.ptp(np.array(positions), axis=0).max() > 0.05
+            if len(positions) <= 60:  # a whole cycle of the 1 Hz reach at 60 Hz
+                return False
+            away = np.linalg.norm(np.array(positions) - box.skeleton.rest_gm[:3, 3], axis=1)
+            # at the far end of the reach, where the hand is slow: let go there, so that
+            # however late the detach comes the box is left well away from its rest
+            return away.max() > 0.1 and away[-1] > 0.8 * away.max()
 
-        assert wait_until(box_moved, timeout=30), "the carried box did not move with the hand"
+        box = service.agent("box")
+        assert wait_until(box_moved_far, timeout=60), "the carried box did not move with the hand"
         ctl.detach("box")
         with pytest.raises(ControlError, match="not attached"):
             ctl.detach("box")
