@@ -197,3 +197,30 @@ def test_a_foreign_agent_is_refused(skeleton):
     agent.corrections.append(floor)
     agent.update(0.0)
     assert agent.faults.snapshot().get("correction_failed", 0) == 1
+
+
+def test_sequential_walks_neither_float_nor_sink(humanoid):
+    """Figure 14: two walks of different gait, the second taking over from the first,
+    blended without knowing about each other's phase; with floor contact the lowest foot
+    point stays on the floor on every frame."""
+    from mocapd.animation.agent import Agent
+
+    agent = Agent("h", humanoid)
+    floor = FloorContact(humanoid)
+    agent.corrections.append(floor)
+    agent.create_action("walk", "slow", speed=0.8, step_length=0.5)
+    agent.create_action("walk", "fast", speed=1.6, step_length=0.75)
+    agent.start("slow", duration=0.0, t=0.0)
+    lowest, shifts = [], []
+    for k in range(round(4.0 * 120) + 1):
+        t = k / 120
+        if k == 2 * 120:
+            agent.stop("slow", duration=0.6, t=t)
+            agent.start("fast", duration=0.6, t=t)
+        agent.update(t)
+        lowest.append(float(np.min(floor.last_heights)))
+        shifts.append(float(floor.last_shift))
+    lowest = np.array(lowest)
+    assert lowest.min() >= -1e-4 and lowest.max() <= 1e-4
+    # the blend alone floats or sinks: the correction had something to do
+    assert np.abs(shifts).max() > 1e-3
