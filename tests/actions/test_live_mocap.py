@@ -288,3 +288,41 @@ def test_one_euro_smooths_a_still_sensor_and_follows_a_moving_one():
     out = np.array([f(x, ti) for x, ti in zip(ramp, t, strict=True)])
     lag = ramp[200:, 0, 0] - out[200:, 0, 0]
     assert 0 < lag.mean() < 0.05                                  # follows within 5 cm
+
+
+def test_live_mocap_takes_a_location_mode(skeleton):
+    """Started in dynamic mode after another action took the agent 4 m away, the
+    performer's motion goes on from there instead of pulling the agent back onto the
+    tracker's absolute position."""
+    from support.section4 import DT, LineMover
+
+    segments = load_profile("default-12").segments
+    pos, quat = segment_poses(skeleton, skeleton.rest_dof[None], skeleton.rest_gm[None],
+                              segments)
+    valid = np.ones(len(segments), dtype=bool)
+    agent = Agent("h", skeleton)
+    live = agent.create_action("live-mocap", "live")
+    calibrator = live.calibrate(window_s=0.05)
+    k = 0
+    while calibrator.result is None:
+        live.feed(SensorFrame("tracker", k, pos[0], quat[0], valid, int(k * 1e7)))
+        k += 1
+    agent.add_action(LineMover("away", skeleton, start=(4.0, 0.0, 4.0),
+                               velocity=(0.0, 0.0, 0.5)))
+    agent.start("away", duration=0.0, t=0.0)
+    for i in range(31):
+        agent.update(i * DT)
+    here = agent.posture.gm[:3, 3].copy()
+    agent.stop("away", duration=0.3, t=31 * DT)
+    agent.start("live", duration=0.3, t=31 * DT, location="dynamic")
+    path = []
+    for i in range(31, 121):
+        # the performer steps 2 cm along +x each frame, in the tracker's frame
+        moved = pos[0] + np.array([0.02 * (i - 31), 0.0, 0.0])
+        live.feed(SensorFrame("tracker", k + i, moved, quat[0], valid,
+                              int((i * DT) * 1e9)))
+        path.append(agent.update(i * DT).gm[:3, 3].copy())
+    path = np.array(path)
+    assert np.linalg.norm(path[0][[0, 2]] - here[[0, 2]]) < 0.05  # no jump back
+    assert np.linalg.norm(path[-1][[0, 2]] - here[[0, 2]]) > 1.0  # it follows the steps
+    assert np.linalg.norm(path[:, [0, 2]], axis=1).min() > 3.0   # never near the origin
