@@ -205,7 +205,7 @@ class Service:
         if isinstance(action, FrameConsumer) and not action.calibrated:
             rt.pending_starts[a.name] = PendingStart(a.weight, a.duration, a.priority, a.mode,
                                                      a.location, a.root)
-            log.warning("agent %s: %s starts once it is calibrated (control op calibrate, "
+            log.info("agent %s: %s starts once it is calibrated (control op calibrate, "
                         "or a calibration file)", rt.name, a.name)
             return
         rt.agent.start(a.name, weight=a.weight, duration=a.duration, priority=a.priority,
