@@ -206,7 +206,7 @@ class Service:
             rt.pending_starts[a.name] = PendingStart(a.weight, a.duration, a.priority, a.mode,
                                                      a.location, a.root)
             log.info("agent %s: %s starts once it is calibrated (control op calibrate, "
-                        "or a calibration file)", rt.name, a.name)
+                     "or a calibration file)", rt.name, a.name)
             return
         rt.agent.start(a.name, weight=a.weight, duration=a.duration, priority=a.priority,
                        mode=a.mode, location=a.location, root=a.root)
