@@ -180,7 +180,9 @@ def test_recording_failure_never_breaks_the_link(tmp_path, caplog):
         link.write(b"?")
         assert read_n(link, 3) == b"OK\r"
         link.close()
-    assert link.record_errors == 2
+    # the write and every read that returned bytes (the reply may come in pieces on a
+    # loaded machine) failed to record, each counted
+    assert link.record_errors >= 2
     assert "traffic no longer recorded" in caplog.text
 
 
