@@ -25,8 +25,9 @@ from mocapd.animation.action import (
     Param,
     SpecialisedAction,
 )
+from mocapd.animation.location import floor_motion
 from mocapd.io.bvh import BvhClip, BvhError, clip_to_posture_frames, load_joint_map, read_bvh
-from mocapd.rotations import matrix_to_rotvec, rigid_inverse
+from mocapd.rotations import matrix_to_rotvec
 
 log = logging.getLogger(__name__)
 
@@ -60,20 +61,6 @@ def resolve_clip(clip: str) -> Path:
     raise ActionParameterError(f"keyframe: no clip file {clip!r} (shipped clips: {shipped})")
 
 
-def _heading(gm: np.ndarray) -> np.ndarray:
-    """The floor-plane part of a placement: rotation about world Y and x, z position."""
-    forward = gm[:3, 2]
-    if math.hypot(forward[0], forward[2]) > 1e-6:
-        yaw = math.atan2(forward[0], forward[2])
-    else:  # facing straight up or down: the right axis still has a heading
-        yaw = math.atan2(-gm[2, 0], gm[0, 0])
-    c, s = math.cos(yaw), math.sin(yaw)
-    out = np.eye(4)
-    out[0, 0], out[0, 2], out[2, 0], out[2, 2] = c, s, -s, c
-    out[0, 3], out[2, 3] = gm[0, 3], gm[2, 3]
-    return out
-
-
 def _skew(v: np.ndarray) -> np.ndarray:
     """(..., 3) vectors to (..., 3, 3) cross-product matrices."""
     out = np.zeros(v.shape[:-1] + (3, 3))
@@ -95,13 +82,13 @@ class KeyframeAction(SpecialisedAction):
 
     Scope: the DOF of the skeleton joints the clip drives (those of a clip made for this
     skeleton, or the joint map's targets present in the clip), restricted to
-    ``body_parts`` when given. Location (paper 4.1): ``absolute`` blends the clip's own
-    placement; ``offset`` moves the whole clip so that its first frame starts where the
-    agent stands and faces (floor position and heading; height and tilt stay the
-    clip's); ``dynamic`` applies the clip's frame-to-frame floor motion to wherever the
-    agent is; ``off`` contributes no location; ``auto`` is ``absolute`` for a full-body
-    clip and ``off`` when ``body_parts`` restricts it. Looping ``offset`` and
-    ``dynamic`` clips carry their floor displacement over from lap to lap.
+    ``body_parts`` when given. Location: ``off`` contributes none; otherwise the clip's
+    placement goes through the location mode of the start (paper 4.1,
+    :mod:`mocapd.animation.location`), ``absolute`` (the default mode), ``offset`` or
+    ``dynamic`` naming the mode a start without one uses; ``auto`` is ``absolute`` for
+    a full-body clip and ``off`` when ``body_parts`` restricts it. A looping clip
+    started in ``offset`` or ``dynamic`` mode carries its floor displacement over from
+    lap to lap (an ``absolute`` one goes back to its recorded start each lap).
     """
 
     kind: ClassVar[str] = "keyframe"
@@ -134,7 +121,6 @@ class KeyframeAction(SpecialisedAction):
         super().__init__(name, skeleton, **params)
         self._position = 0.0  # clip time, unwrapped (laps counted through it)
         self._last_t: float | None = None
-        self._correction = np.eye(4)
         self._ended = False
 
     # -- creation ------------------------------------------------------------------------
@@ -166,6 +152,8 @@ class KeyframeAction(SpecialisedAction):
         if location == "auto":
             location = "off" if p["body_parts"] else "absolute"
         self.location_mode = location
+        self.default_location = {"offset": "offset", "dynamic": "dynamic"}.get(
+            location, "default")
         if driven.size == 0 and location == "off":
             raise ActionParameterError(f"keyframe: {path}: the clip drives no DOF of "
                                        f"{skeleton.name} and the location is off")
@@ -219,8 +207,8 @@ class KeyframeAction(SpecialisedAction):
         self._arc_angle = angle
         self._arc_k = _skew(axis)
         self._arc_k2 = self._arc_k @ self._arc_k
-        # The floor displacement of one lap: last frame's heading from the first one's.
-        self._lap = _heading(gm[-1]) @ rigid_inverse(_heading(gm[0]))
+        # The floor displacement of one lap: last frame's floor placement from the first's.
+        self._lap = floor_motion(gm[-1], gm[0])
 
     # -- time ----------------------------------------------------------------------------
 
@@ -261,11 +249,6 @@ class KeyframeAction(SpecialisedAction):
         self._position = self.params["start_offset"]
         self._last_t = t
         self._ended = False
-        if self.location_mode in ("offset", "dynamic"):
-            lap, _ = self._lap_and_time(self._position)
-            first = np.linalg.matrix_power(self._lap, lap) @ self._clip_gm(self._position)
-            self._correction = _heading(np.asarray(self.posture.gm)) @ rigid_inverse(
-                _heading(first))
 
     def _clip_gm(self, position: float) -> np.ndarray:
         """The clip's placement at an unwrapped position (within its lap)."""
@@ -284,7 +267,6 @@ class KeyframeAction(SpecialisedAction):
         p = self.params
         dt = 0.0 if self._last_t is None else t - self._last_t
         self._last_t = t
-        previous = self._position
         self._position += p["speed"] * dt
         self._check_end()
         i, a = self._split(self._position)
@@ -295,7 +277,7 @@ class KeyframeAction(SpecialisedAction):
             np.multiply(self._values[i], 1.0 - a, out=values)
             values += a * self._values[i + 1]
         if self.scope.drives_location:
-            self.scope.gm[:] = self._location(previous)
+            self.scope.gm[:] = self._location()
 
     def _check_end(self) -> None:
         p = self.params
@@ -308,21 +290,14 @@ class KeyframeAction(SpecialisedAction):
                                                         ActionState.ACTIVE):
                 self.stop(p["release"], t=self._last_t)
 
-    def _location(self, previous: float) -> np.ndarray:
-        """This frame's location contribution in the action's location mode."""
-        lap, _ = self._lap_and_time(self._position)
+    def _location(self) -> np.ndarray:
+        """This frame's placement: the clip's, with its laps' floor displacement carried
+        over when the location mode adjusts it (offset, dynamic)."""
         clip_gm = self._clip_gm(self._position)
-        if self.location_mode == "absolute":
+        if self.location.mode == "default":
             return clip_gm
-        if self.location_mode == "dynamic":
-            # Last frame's clip placement, in this frame's lap, re-anchored on where
-            # the agent actually is now.
-            before_lap, _ = self._lap_and_time(previous)
-            before = np.linalg.matrix_power(self._lap, before_lap - lap) @ self._clip_gm(previous)
-            self._correction = _heading(np.asarray(self.posture.gm)) @ rigid_inverse(
-                _heading(before))
-            return self._correction @ clip_gm
-        return self._correction @ np.linalg.matrix_power(self._lap, lap) @ clip_gm
+        lap, _ = self._lap_and_time(self._position)
+        return np.linalg.matrix_power(self._lap, lap) @ clip_gm
 
     def describe_state(self) -> dict[str, Any]:
         out = super().describe_state()

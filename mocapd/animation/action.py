@@ -132,6 +132,8 @@ class Action(ABC):
     #: the mixing modes this action supports, and the one ``start`` uses by default.
     modes: ClassVar[tuple[str, ...]] = MODES
     default_mode: ClassVar[str] = BLENDED
+    #: the location mode a start without one uses (an action may set its own)
+    default_location: str = DEFAULT_LOCATION
 
     def __init__(
         self,
@@ -291,7 +293,7 @@ class Action(ABC):
             if self._aborted:
                 self.scope.trajectory.reset(0.0)
             self.location_track.reset()
-            self.location.reset(location or DEFAULT_LOCATION)
+            self.location.reset(location or self.default_location)
             self.flow_root = root
             self._needs_activation = True
             self._activation_time = t

@@ -1,13 +1,19 @@
 """The keyframe action: clip time (loop, speed, offset), interpolation, scope, location."""
 
 from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
 from support import DATA
 
 from mocapd.actions.keyframe import KeyframeAction, shipped_clips
-from mocapd.animation.action import ActionParameterError, ActionState, PostureView
+from mocapd.animation.action import (
+    ActionParameterError,
+    ActionState,
+    Param,
+    SpecialisedAction,
+)
 from mocapd.animation.agent import Agent
 from mocapd.io.bvh import read_bvh, write_bvh
 from mocapd.models.humanoid import build_humanoid
@@ -146,42 +152,68 @@ def _yaw(angle: float, position) -> np.ndarray:
     return rigid_matrix(axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), angle), position)
 
 
+class _Placer(SpecialisedAction):
+    """Holds the agent at a fixed placement (``where``: x, z and a heading)."""
+
+    kind: ClassVar[str] = "placer"
+    PARAMS: ClassVar[tuple[Param, ...]] = (
+        Param("where", "vec3", (0.0, 0.0, 0.0), "x, z (m) and heading (rad)"),
+    )
+
+    def build_scope(self, skeleton: Any) -> tuple[set[str], np.ndarray, bool]:
+        return set(), np.zeros(0, dtype=np.intp), True
+
+    def generate(self, t: float) -> None:
+        x, z, yaw = self.params["where"]
+        self.scope.gm[:] = _yaw(yaw, [x, 0.3, z])
+
+
+def _placed_agent(human, where) -> Agent:
+    agent = Agent("h", human)
+    agent.add_action(_Placer("place", human, where=where))
+    agent.start("place", duration=0.0, t=0.0)
+    agent.update(0.0)
+    return agent
+
+
 def test_offset_location_starts_where_the_agent_stands(human, tmp_path):
     clip = _ramp_clip(human, tmp_path / "walk.bvh", walk=0.8)
-    action = KeyframeAction("k", human, clip=str(clip), location="offset", loop=True)
+    agent = _placed_agent(human, (2.0, -1.0, 1.2))
+    agent.add_action(KeyframeAction("k", human, clip=str(clip), location="offset", loop=True))
+    assert agent.actions["k"].default_location == "offset"  # the clip's own choice
+    agent.stop("place", duration=0.0, t=0.5)
+    agent.start("k", duration=0.0, t=0.5)
     height = human.rest_gm[1, 3]
-    here = _yaw(1.2, [2.0, 0.3, -1.0])
-    action.bind(PostureView(human.rest_dof.copy(), here))
-    action.start(weight=1.0, duration=0.0)
-    action.execute(0.0)
     # floor position and heading from the agent, height (and tilt) from the clip
-    np.testing.assert_allclose(action.scope.gm, _yaw(1.2, [2.0, height, -1.0]), atol=1e-9)
-    # 1.5 s: one lap (0.8 m along Z, a 0.5 rad turn) carried over, then half a lap more:
-    # correction @ lap @ clip(0.5)
-    action.execute(1.5)
+    np.testing.assert_allclose(agent.update(0.5).gm, _yaw(1.2, [2.0, height, -1.0]),
+                               atol=1e-9)
+    # 1.5 s later: one lap (0.8 m along Z, a 0.5 rad turn) carried over, then half a lap
+    # more: correction @ lap @ clip(0.5)
     correction = _yaw(1.2, [2.0, 0.0, -1.0])
     lap = _yaw(0.5, [0.0, 0.0, 0.8])
     expected = correction @ lap @ _yaw(0.25, [0.0, height, 0.4])
-    np.testing.assert_allclose(action.scope.gm, expected, atol=1e-9)
+    np.testing.assert_allclose(agent.update(2.0).gm, expected, atol=1e-9)
 
 
 def test_dynamic_location_follows_the_agent(human, tmp_path):
+    """Another action moves the agent 5 m sideways for a while; when it lets go, the
+    clip's increments go on from there (no slide back to the clip's own path)."""
     clip = _ramp_clip(human, tmp_path / "walk.bvh", walk=0.8)
-    action = KeyframeAction("k", human, clip=str(clip), location="dynamic", loop=True)
-    dof = human.rest_dof.copy()
-    here = human.rest_gm.copy()
-    action.bind(PostureView(dof, here))
-    action.start(weight=1.0, duration=0.0)
-    action.execute(0.0)
-    np.testing.assert_allclose(action.scope.gm, human.rest_gm, atol=1e-9)
-    # the agent is moved 5 m sideways by someone else: the clip's increments apply there
-    moved = human.rest_gm.copy()
-    moved[0, 3] = 5.0
-    action.bind(PostureView(dof, moved))
-    action.execute(0.1)
-    expected = rigid_matrix(axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), 0.05),
-                            [5.0, human.rest_gm[1, 3], 0.08])
-    np.testing.assert_allclose(action.scope.gm, expected, atol=1e-9)
+    agent = Agent("h", human)
+    agent.add_action(KeyframeAction("k", human, clip=str(clip), location="dynamic", loop=True))
+    agent.add_action(_Placer("shove", human, where=(5.0, 0.0, 0.0)))
+    agent.start("k", duration=0.0, t=0.0)
+    np.testing.assert_allclose(agent.update(0.0).gm, human.rest_gm, atol=1e-9)
+    agent.start("shove", duration=0.0, t=0.1, priority=1)
+    agent.update(0.1)
+    agent.stop("shove", duration=0.0, t=0.2)
+    at = agent.update(0.2).gm
+    np.testing.assert_allclose(at[[0, 2], 3], [5.0, 0.0], atol=1e-9)
+    after = agent.update(0.3).gm
+    # one step of the clip from there, in the agent's frame as in the clip's own
+    height = human.rest_gm[1, 3]
+    clip_step = np.linalg.inv(_yaw(0.1, [0.0, height, 0.16])) @ _yaw(0.15, [0.0, height, 0.24])
+    np.testing.assert_allclose(np.linalg.inv(at) @ after, clip_step, atol=1e-9)
 
 
 def test_scope_is_what_the_clip_drives_or_the_chosen_parts(human, ramp):
