@@ -34,6 +34,8 @@ MAX_PATH_LENGTH = 4096
 MODES = ("blended", "added")
 #: location modes of an action that drives the location (docs/fine-tuning.md)
 LOCATION_MODES = ("default", "offset", "dynamic")
+#: floor contact modes of the set_floor op ("off" removes it)
+FLOOR_MODES = ("touch", "no_penetration", "off")
 #: buffers between two actions started in sequence (docs/fine-tuning.md)
 BUFFER_STRATEGIES = ("auto", "action", "frame", "off")
 
@@ -132,6 +134,25 @@ def arg_location(name: str, value: Any) -> str:
     return value
 
 
+def arg_floor_mode(name: str, value: Any) -> str:
+    if value not in FLOOR_MODES:
+        raise _bad(name, f"expected one of {', '.join(FLOOR_MODES)}, got {value!r}")
+    return value
+
+
+def arg_vec3(name: str, value: Any) -> list[float]:
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise _bad(name, f"expected three numbers, got {value!r}")
+    return [_number(name, v) for v in value]
+
+
+def arg_offset(name: str, value: Any) -> float:
+    value = _number(name, value)
+    if not -1.0 <= value <= 1.0:
+        raise _bad(name, f"{value} m is outside [-1, 1]")
+    return value
+
+
 def arg_buffer(name: str, value: Any) -> str:
     if value not in BUFFER_STRATEGIES:
         raise _bad(name, f"expected one of {', '.join(BUFFER_STRATEGIES)}, got {value!r}")
@@ -218,6 +239,16 @@ OPS: dict[str, OpSpec] = {
     "detach": OpSpec(
         {"agent": Arg(arg_name, required=True)},
         summary="let a carried agent go where it is",
+    ),
+    "set_floor": OpSpec(
+        {
+            "agent": Arg(arg_name, required=True),
+            "mode": Arg(arg_floor_mode, required=True),
+            "point": Arg(arg_vec3, default=[0.0, 0.0, 0.0]),
+            "normal": Arg(arg_vec3, default=[0.0, 1.0, 0.0]),
+            "offset": Arg(arg_offset, default=0.0),
+        },
+        summary="floor contact for an agent (paper 4.4), or off",
     ),
     "stop_action": OpSpec(
         {

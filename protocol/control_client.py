@@ -179,6 +179,13 @@ class ControlClient:
         """Carry ``agent`` by ``to``'s ``node`` (a joint, segment or node name)."""
         return self.request("attach", agent=agent, to=to, node=node)
 
+    def set_floor(self, agent: str, mode: str, point: list[float] | None = None,
+                  normal: list[float] | None = None,
+                  offset: float | None = None) -> dict[str, Any]:
+        """Floor contact for ``agent`` (``touch``, ``no_penetration``) or ``off``."""
+        return self.request("set_floor", agent=agent, mode=mode, point=point, normal=normal,
+                            offset=offset)
+
     def detach(self, agent: str) -> dict[str, Any]:
         """Let a carried ``agent`` go where it is."""
         return self.request("detach", agent=agent)

@@ -98,9 +98,11 @@ class Scene:
             out.append(self.links[out[-1]][0])
         return out
 
-    def attach(self, active: str, node: str, passive: str) -> None:
+    def attach(self, active: str, node: str, passive: str,
+               relative: np.ndarray | None = None) -> None:
         """Carry ``passive`` by ``active``'s ``node`` (joint, segment or node name),
-        keeping their relative placement as it is now."""
+        keeping their relative placement as it is now, or at ``relative`` (4, 4: the
+        passive's GM in the node's frame)."""
         carrier, carried = self._agent(active), self._agent(passive)
         if active == passive:
             raise AttachmentError(f"agent {active!r} cannot carry itself")
@@ -122,7 +124,8 @@ class Scene:
         carried.corrections.remove(hook)  # last: nothing may take it off its node
         carried.corrections.append(hook)
         node_pose = carrier.kinematics.global_[index]
-        hook.relative = rigid_inverse(node_pose) @ carried.posture.gm
+        hook.relative = rigid_inverse(node_pose) @ carried.posture.gm if relative is None \
+            else np.array(relative, dtype=float)
         hook.active, hook.node = carrier, index
         self.links[passive] = (active, index)
 

@@ -104,6 +104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = add_op("detach", help="let a carried agent go where it is")
     p.add_argument("agent")
 
+    p = add_op("floor", help="floor contact for an agent, or off")
+    p.add_argument("agent")
+    p.add_argument("mode", choices=("touch", "no_penetration", "off"))
+
     p = add_op("stop", help="fade an action out")
     _agent_action(p)
     p.add_argument("--duration", type=float, default=None, help="fade-out seconds")
@@ -190,6 +194,8 @@ def request_of(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
         return "attach", {"agent": args.agent, "to": args.to, "node": args.node}
     if command == "detach":
         return "detach", {"agent": args.agent}
+    if command == "floor":
+        return "set_floor", {"agent": args.agent, "mode": args.mode}
     if command == "stop":
         return "stop_action", {"agent": args.agent, "action": args.action,
                                "duration": args.duration}

@@ -146,6 +146,9 @@ class AgentConfig:
     actions: list[ActionConfig] = field(default_factory=list)
     #: floor contact, if the agent has an ``[agents.floor]`` table
     floor: FloorConfig | None = None
+    #: ``[agents.carried_by]``: (carrier agent, its node, offset in the node's frame or
+    #: None to keep the placements as configured)
+    carried_by: tuple[str, str, tuple[float, float, float] | None] | None = None
 
     @property
     def fed_by(self) -> set[str]:
@@ -240,6 +243,7 @@ class _Loader:
                 raise s.error("name", f"a second agent called {agent.name!r}")
             agent_names.add(agent.name)
             agents.append(agent)
+        self._check_carried(list(root.sections("agents")), agents)
         root.reject_unknown()
         if not devices and not agents:
             raise self.doc.error((), "no [[devices]] and no [[agents]]: nothing to run")
@@ -391,6 +395,7 @@ class _Loader:
         agent = AgentConfig(name=name, skeleton=skeleton,
                             calibration=_resolve_path(s, "calibration"))
         floor_s = s.section("floor") if s.has("floor") else None
+        carried_s = s.section("carried_by") if s.has("carried_by") else None
         action_sections = list(s.sections("actions"))
         s.reject_unknown()
         try:
@@ -401,6 +406,8 @@ class _Loader:
 
         if floor_s is not None:
             agent.floor = self._floor(floor_s, built_skeleton)
+        if carried_s is not None:
+            agent.carried_by = self._carried_by(carried_s)
         trial = Agent(name, built_skeleton)
         device_names = [d.name for d in devices]
         calibrating = []
@@ -421,6 +428,43 @@ class _Loader:
                 except (ValueError, OSError) as exc:
                     raise s.error("calibration", f"{created.name}: {exc}") from None
         return agent
+
+    @staticmethod
+    def _check_carried(sections: list[Section], agents: list[AgentConfig]) -> None:
+        """Every ``carried_by`` names an agent and a node of it, and makes no cycle."""
+        if not any(a.carried_by for a in agents):
+            return
+        from mocapd.animation.agent import Agent
+        from mocapd.animation.attachment import AttachmentError, Scene
+
+        trial = Scene(Agent(a.name, a.skeleton.build()) for a in agents)
+        for s, agent in zip(sections, agents, strict=True):
+            if agent.carried_by is None:
+                continue
+            carrier, node, _ = agent.carried_by
+            where = s.section("carried_by")
+            if carrier not in trial.agents:
+                raise where.error("agent", f"no agent {carrier!r} (agents: "
+                                           f"{', '.join(trial.agents)})")
+            try:
+                trial.attach(carrier, node, agent.name)
+            except AttachmentError as exc:
+                key = "node" if "no joint, segment or node" in str(exc) else "agent"
+                raise where.error(key, str(exc)) from None
+
+    @staticmethod
+    def _carried_by(s: Section) -> tuple[str, str, tuple[float, float, float] | None]:
+        carrier = _name(s, "agent")
+        node = s.get("node", str)
+        offset = None
+        if s.has("offset"):
+            value = s.get("offset", list)
+            if len(value) != 3 or not all(
+                    isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+                raise s.error("offset", f"must be three numbers, got {value!r}")
+            offset = (float(value[0]), float(value[1]), float(value[2]))
+        s.reject_unknown()
+        return carrier, node, offset
 
     @staticmethod
     def _floor(s: Section, skeleton: Any) -> FloorConfig:

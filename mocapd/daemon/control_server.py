@@ -94,6 +94,7 @@ class ControlServer:
             "start_action": self.start_action,
             "attach": self.attach,
             "detach": self.detach,
+            "set_floor": self.set_floor,
             "stop_action": self.stop_action,
             "modify_action": self.modify_action,
             "calibrate": self.calibrate,
@@ -416,6 +417,32 @@ class ControlServer:
         self.loop.mark_status_dirty()
         return {"agent": agent, "to": to, "node": node,
                 "chain": self.loop.scene.chain(agent)}
+
+    def set_floor(self, agent: str, mode: str, point: list[float], normal: list[float],
+                  offset: float) -> dict[str, Any]:
+        from mocapd.animation.floor_contact import FloorContact
+
+        rt = self._agent(agent)
+        corrections = rt.agent.corrections
+        at = next((i for i, c in enumerate(corrections) if isinstance(c, FloorContact)), None)
+        if at is not None:
+            del corrections[at]
+        if mode == "off":
+            self.loop.mark_status_dirty()
+            return {"agent": agent, "mode": "off"}
+        try:
+            floor = FloorContact(rt.agent.skeleton, point=point, normal=normal, offset=offset,
+                                 mode=mode)
+        except ValueError as exc:
+            raise ControlError(ErrorCode.BAD_ARGUMENT, str(exc), field="mode") from None
+        # before the attachment, which stays last (a carried agent stays on its node)
+        from mocapd.animation.attachment import Attached
+
+        hook = next((i for i, c in enumerate(corrections) if isinstance(c, Attached)),
+                    len(corrections))
+        corrections.insert(hook if at is None else min(at, hook), floor)
+        self.loop.mark_status_dirty()
+        return {"agent": agent, **floor.describe()}
 
     def detach(self, agent: str) -> dict[str, Any]:
         self._agent(agent)

@@ -35,6 +35,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zmq
 
 from mocapd.animation.attachment import Scene
@@ -88,6 +89,14 @@ class DaemonLoop:
         self.recordings = recordings
         #: which agent carries which (paper 4.3): carriers are evaluated first
         self.scene = Scene(rt.agent for rt in agents.values())
+        for rt in agents.values():
+            if rt.config.carried_by is not None:
+                carrier, node, offset = rt.config.carried_by
+                relative = None
+                if offset is not None:
+                    relative = np.eye(4)
+                    relative[:3, 3] = offset
+                self.scene.attach(carrier, node, rt.name, relative)
         self.period = 1.0 / self.settings.rate
         self.stats = LoopStats()
         self.started = time.monotonic()

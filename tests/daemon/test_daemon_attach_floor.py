@@ -90,3 +90,38 @@ def test_a_floor_for_an_object_without_feet_is_a_located_error():
     text = CONFIG.replace('object = "box"', 'object = "box"\n[agents.floor]\nmode = "touch"')
     with pytest.raises(TomlError, match=r"agents\[1\]\.floor.*foot"):
         parse_config(text)
+
+
+CARRIED = CONFIG + """[agents.carried_by]
+agent = "alice"
+node = "r_hand"
+offset = [0.0, -0.1, 0.0]
+"""
+
+
+def test_a_configured_carrier_holds_the_box_from_the_start_and_floor_is_a_control_op():
+    with Service(parse_config(CARRIED)) as service, \
+            ControlClient(service.endpoints["control"]) as ctl:
+        with pytest.raises(ControlError, match="already carried by 'alice'"):
+            ctl.attach("box", to="alice", node="r_hand")
+        reply = ctl.set_floor("alice", "no_penetration", point=[0.0, -0.5, 0.0])
+        assert reply["mode"] == "no_penetration" and reply["point"] == [0.0, -0.5, 0.0]
+        with pytest.raises(ControlError, match="foot"):
+            ctl.set_floor("box", "touch")
+        assert ctl.set_floor("alice", "off") == {"agent": "alice", "mode": "off"}
+    box, alice = service.agent("box"), service.agent("alice")
+    hand = alice.skeleton.resolve_node("r_hand")
+    expected = alice.kinematics.global_[hand].copy()
+    expected[:3, 3] += expected[:3, :3] @ np.array([0.0, -0.1, 0.0])
+    np.testing.assert_allclose(box.posture.gm, expected, atol=1e-9)
+    assert not any(isinstance(c, FloorContact) for c in alice.corrections)
+
+
+def test_a_carrier_cycle_in_the_config_is_a_located_error():
+    # the box carried by alice's hand, and alice by the box
+    text = CARRIED.replace("[agents.floor]", '[agents.carried_by]\nagent = "box"\n'
+                           'node = "global_motion"\n[agents.floor]', 1)
+    with pytest.raises(TomlError, match=r"agents\[1\]\.carried_by.*cycle"):
+        parse_config(text)
+    with pytest.raises(TomlError, match=r"carried_by\.node.*no joint, segment or node"):
+        parse_config(CARRIED.replace('node = "r_hand"', 'node = "r_claw"'))

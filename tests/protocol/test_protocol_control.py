@@ -55,6 +55,7 @@ def test_every_op_has_a_working_minimal_request():
         "start_recording": {"device": "flock", "path": "/tmp/x.mcr"},
         "stop_recording": {"agent": "a"},
         "attach": {"agent": "box", "to": "a", "node": "r_hand"}, "detach": {"agent": "box"},
+        "set_floor": {"agent": "a", "mode": "touch"},
     }
     assert set(minimal) == set(OPS)
     for op, args in minimal.items():
