@@ -139,6 +139,33 @@ def _contact(x: float, y: float, phi: float, length: float, centre: tuple[float,
     return math.inf
 
 
+def geometry_radius(name: str) -> float:
+    """The radius of an object model's cylinder, capsule or sphere ``MODEL.GEOMETRY``
+    (``horizontal_bar.bar``), for a grasp around it."""
+    from mocapd.models.objects import ObjectError, load_object
+
+    model, _, geometry = name.partition(".")
+    if not model or not geometry:
+        raise ActionParameterError(
+            f"parameter 'object_geometry' must be MODEL.GEOMETRY, got {name!r}")
+    try:
+        skeleton = load_object(model)
+    except (ObjectError, OSError, ValueError) as exc:
+        raise ActionParameterError(f"parameter 'object_geometry': {exc}") from None
+    found = [g for g in skeleton.geometries if g.name == geometry]
+    if not found or found[0].shape not in ("cylinder", "capsule", "sphere"):
+        round_ones = [g.name for g in skeleton.geometries
+                      if g.shape in ("cylinder", "capsule", "sphere")]
+        raise ActionParameterError(
+            f"parameter 'object_geometry': {model} has no round geometry {geometry!r} "
+            f"(round ones: {', '.join(round_ones) or 'none'})")
+    radius = float(found[0].size[0])
+    if not 0.0 < radius <= 0.1:
+        raise ActionParameterError(f"parameter 'object_geometry': {name} has a radius of "
+                                   f"{radius} m, a hand closes around 0..0.1 m")
+    return radius
+
+
 class ReachAction(SpecialisedAction):
     """Reaches one arm's wrist to a world ``target`` by analytic IK; grasps with its hand.
 
@@ -164,10 +191,14 @@ class ReachAction(SpecialisedAction):
               "the object)", 0.0, 1.0),
         Param("object", "float", 0.0, "radius of a cylinder held across the palm, 0 for "
               "none", 0.0, 0.1, unit="m"),
+        Param("object_geometry", "str", "", "an object agent's geometry to close the hand "
+              "around, as MODEL.GEOMETRY (e.g. horizontal_bar.bar): its radius sets 'object'"),
     )
 
     def __init__(self, name: str, skeleton: Any, **params: Any) -> None:
         super().__init__(name, skeleton, **params)
+        if self.params["object_geometry"]:
+            self.params["object"] = geometry_radius(self.params["object_geometry"])
         s = self._s
         pos = {int(d): k for k, d in enumerate(self.scope.dof)}
         # The torso chain: nodes from the root to the clavicle's parent, with their
@@ -268,7 +299,9 @@ class ReachAction(SpecialisedAction):
         return parts, dof.astype(np.intp), False
 
     def on_params_changed(self, names: tuple[str, ...]) -> None:
-        if {"grasp", "object"} & set(names):
+        if "object_geometry" in names and self.params["object_geometry"]:
+            self.params["object"] = geometry_radius(self.params["object_geometry"])
+        if {"grasp", "object", "object_geometry"} & set(names):
             self._update_hand()
         if "orientation" in names:
             self._set_orientation()

@@ -303,3 +303,23 @@ def test_the_swivel_turns_the_elbow_about_the_shoulder_wrist_line(skeleton):
     assert np.linalg.norm(offsets[0]) == pytest.approx(np.linalg.norm(offsets[1]))
     turn = math.atan2(np.cross(offsets[0], offsets[1]) @ line, offsets[0] @ offsets[1])
     assert turn == pytest.approx(0.4, abs=1e-9)
+
+
+def test_the_grasp_takes_its_radius_from_an_object_agents_geometry(skeleton):
+    bar = next(g for g in load_object("horizontal_bar").geometries if g.name == "bar")
+    body = Body(skeleton)
+    action = body.reach(side="right", grasp=1.0, object_geometry="horizontal_bar.bar")
+    assert action.params["object"] == pytest.approx(float(bar.size[0]))
+    g, _ = body.solved(action)
+    to_hand = np.linalg.inv(g[int(skeleton.joint("r_wrist").node)])
+    for k, finger in enumerate(FINGERS):  # no finger joint inside the bar
+        base = (to_hand @ g[node(skeleton, f"r_{finger}_cmc")])[:3, 3]
+        cx, cy = action.object_centre(k)
+        axis = np.array([cx, base[1] + cy])
+        for j in ("pip", "dip"):
+            p = (to_hand @ g[node(skeleton, f"r_{finger}_{j}")])[:2, 3]
+            assert np.linalg.norm(p - axis) >= bar.size[0] - 1e-6
+    with pytest.raises(ActionParameterError, match="no round geometry 'frame'"):
+        body.reach(object_geometry="box.frame")
+    with pytest.raises(ActionParameterError, match=r"MODEL\.GEOMETRY"):
+        body.reach(object_geometry="horizontal_bar")
