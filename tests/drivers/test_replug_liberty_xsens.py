@@ -130,6 +130,25 @@ def check_xsens(frames: list, sensors: int) -> None:
         np.testing.assert_allclose(frame.orientation, truth, atol=2 * LSB)
 
 
+def valid_xsens_frames(frames: queue.Queue, n: int, timeout: float = 60.0) -> list:
+    """The next ``n`` frames whose readings are all valid. A node whose sample was lost
+    while the bus was busy (a loaded host reads the adapter late) sends its next one
+    with Error 0x01, buffer overflow, and that reading is flagged invalid: such frames
+    are passed over, any other invalid reading fails."""
+    out, end = [], time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        batch = collect(frames, 1, max(0.0, end - time.monotonic()))
+        if not batch:
+            break
+        frame = batch[0]
+        if frame.valid.all():
+            out.append(frame)
+        else:
+            errors = np.asarray(frame.extras["error_code"])[~frame.valid]
+            assert np.all(errors == 1), f"invalid readings without an overflow: {frame}"
+    return out
+
+
 def test_xsens_adapter_unplug_and_replug_streams_again(running):
     sim = XsensCanSimulator(sensors=3, rate_hz=50.0)
     device, frames = running(sim, xsens_driver(3), xsens_link)
@@ -149,7 +168,7 @@ def test_xsens_adapter_unplug_and_replug_streams_again(running):
     assert os.path.realpath(path) == sim.adapter.slave_path
     assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     drain(frames)
-    after = collect(frames, 5)
+    after = valid_xsens_frames(frames, 5)
     assert len(after) == 5
     check_xsens(after, 3)
     assert device.stats().faults.get("link_lost", 0) >= 1
