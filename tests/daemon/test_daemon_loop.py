@@ -170,9 +170,11 @@ def test_agent_without_frames_publishes_on_its_own_never_above_the_rate(tmp_path
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     assert all(m.stamps.receive_ns is None and m.stamps.publish_ns for m in postures)
     # a fixed-rate schedule that skips missed slots: a late loop publishes less often,
-    # never more (how close to 50 Hz a machine gets is a figure of make bench)
+    # never more (how close to 50 Hz a machine gets is a figure of make bench). The first
+    # posture may come up to a period late (and its stamp an evaluation later still),
+    # so n postures span at least n - 3 periods.
     span = (postures[-1].stamps.publish_ns - postures[0].stamps.publish_ns) / 1e9
-    assert span >= (len(postures) - 2) / 50.0, span
+    assert span >= (len(postures) - 3) / 50.0, span
     assert postures[-1].actions[0].name == "breath"
     assert all(m.joints is None for m in postures)  # publish_joints = false
 

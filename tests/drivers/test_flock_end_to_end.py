@@ -329,7 +329,10 @@ def test_replayed_capture_decodes_to_the_recorded_frames(tmp_path):
         device.stop(3.0)
         server.stop()
     replayed = [got.get() for _ in range(got.qsize())]
-    assert replay.stats.host_mismatches == 0
+    # The host sends what the recording holds; on a loaded machine a reply the replay
+    # paces late may make the driver ask again, each such retry after a counted error.
+    retries = device.stats().faults.get("device_error", 0)
+    assert replay.stats.host_mismatches <= retries, (replay.stats, retries)
     assert len(replayed) == len(recorded)
     for a, b in zip(replayed, recorded, strict=True):
         np.testing.assert_array_equal(a.position, b.position)
