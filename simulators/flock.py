@@ -592,3 +592,23 @@ class FlockSimulator:
 
     def connection_info(self) -> str:
         return f"serial port: {self.path}"
+
+
+def stream_splice(data: bytes) -> int:
+    """How many of a recorded group-mode stream's bytes make whole frames (a looped
+    replay repeats just those): records begin with the phasing bit set (the only bytes
+    that have it) and end with the bird's address; a frame ends with the record of the
+    highest address the stream holds (``docs/devices/flock.md#flock-group-mode``).
+    0 when the bytes hold no whole frame."""
+    starts = [i for i, b in enumerate(data) if b & 0x80]
+    if len(starts) < 2:
+        return 0
+    ends = starts[1:] + [len(data)]
+    addresses = [data[end - 1] for end in ends]
+    last = max(addresses[:-1]) if len(addresses) > 1 else addresses[0]
+    cut = 0
+    for end, address in zip(ends[:-1], addresses[:-1], strict=True):
+        if address == last:
+            cut = end
+    return cut
+

@@ -179,6 +179,19 @@ def _load(capture: CaptureReader | str | os.PathLike[str], transport: str) -> Ca
     return reader
 
 
+def _spliced(segment: Sequence[tuple[float, bytes]],
+             splice: Callable[[bytes], int]) -> list[tuple[float, bytes]]:
+    """The segment's items cut after the bytes ``splice`` keeps (whole records)."""
+    left = splice(b"".join(p for _, p in segment))
+    cut: list[tuple[float, bytes]] = []
+    for delay, payload in segment:
+        if left <= 0:
+            break
+        cut.append((delay, payload[:left]))
+        left -= len(payload)
+    return cut
+
+
 class SerialReplayDevice(SimulatedSerialDevice):
     """Serves a serial capture's device->host bytes to a live host (see module doc).
 
@@ -189,12 +202,16 @@ class SerialReplayDevice(SimulatedSerialDevice):
         loop: when the stream (the longest segment, what followed the host's stream
             command) has been served and the host is still streaming, serve it again,
             until the host sends its next recorded command. A capture that ends where it
-            began (a performer back in the reference posture) loops without a jump; a
-            record cut at the seam is one framing fault for the host to resync on.
+            began (a performer back in the reference posture) loops without a jump.
+        splice: with ``loop``, how many of the stream's bytes make whole device records
+            (the device family's rule, e.g. ``simulators.flock.stream_splice``): the
+            repeats end there, so the seam cuts no record; without it a record cut at
+            the seam is a framing fault for the host to resync on.
     """
 
     def __init__(self, capture: CaptureReader | str | os.PathLike[str], *,
-                 speed: float = 1.0, baudrate: int | None = None, loop: bool = False) -> None:
+                 speed: float = 1.0, baudrate: int | None = None, loop: bool = False,
+                 splice: Callable[[bytes], int] | None = None) -> None:
         reader = _load(capture, "serial")
         self.header = reader.header
         records = [r for r in reader if r.type is RecordType.SERIAL]
@@ -225,6 +242,12 @@ class SerialReplayDevice(SimulatedSerialDevice):
         self.loops = 0
         sizes = [sum(len(p) for _, p in seg) for seg in segments]
         self._stream_segment = max(range(len(sizes)), key=sizes.__getitem__) if sizes else 0
+        if loop and splice is not None and self._stream_segment > 0:
+            # The stream ends on a whole record, the first time through and every repeat
+            # (the recording's cut-off record tail is never served).
+            cut = _spliced(segments[self._stream_segment], splice)
+            self.schedule.segments[self._stream_segment] = cut
+            self.device_bytes = sum(len(p) for s in self.schedule.segments for _, p in s)
 
     @property
     def finished(self) -> bool:

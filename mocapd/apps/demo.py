@@ -190,7 +190,10 @@ def _start_replay(path: Path, loop: bool = False) -> _ReplayRig:
     # A bundled capture loops (it ends where it begins, the performer back in the
     # reference posture), so the embedded demo runs until Ctrl-C or --seconds; a capture
     # given by the user is served exactly once.
-    replay = SerialReplayDevice(path, baudrate=baudrate, loop=loop)
+    splice = None
+    if header.device_model == "flock":
+        from mocapd.simulators.flock import stream_splice as splice
+    replay = SerialReplayDevice(path, baudrate=baudrate, loop=loop, splice=splice)
     server = PtySerialServer(replay, link_name="ttyREPLAY").start()
     count = int(header.sensor_count or 12)
     device = _ReplayDevice(header.device_model, header.device_model, dict(header.settings),
