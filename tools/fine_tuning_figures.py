@@ -26,20 +26,26 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.actions.keyframe import KeyframeAction
 from mocapd.animation.agent import Agent
 from mocapd.animation.attachment import Scene
-from mocapd.animation.buffer import PlannedCommand, Sequencer, plan_buffer
+from mocapd.animation.buffer import plan_buffer
 from mocapd.animation.collision import SelfCollision
 from mocapd.animation.floor_contact import FloorContact
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import Posture, Skeleton
-from mocapd.io.bvh import write_bvh
 from mocapd.models.humanoid import build_humanoid, foot_contact_points
 from mocapd.models.objects import load_object
 
 # The section-4 set-ups the tests use (tests/support/section4.py): the figures show them.
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from support.buffer_clips import (
+    RATE,
+    TRANSITION,
+    hand_trunk,
+    keyframes,
+    sequence,
+    write_clips,
+)
 from support.section4 import (
     INNER_START,
     INNER_VELOCITY,
@@ -772,69 +778,6 @@ def attachments(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
 # Buffer actions (paper 4.5, Figure 16): the setup of test_buffer.py
 # ---------------------------------------------------------------------------------------
 
-RATE = 60.0
-TRANSITION = 0.5
-ATTENTIVE = {"shoulder_flexion": -45, "shoulder_abduction": 10,
-             "shoulder_medial_rotation": 40, "elbow_flexion": 60}
-WATCH = {"l_shoulder_flexion": 40, "l_shoulder_medial_rotation": 50,
-         "l_elbow_flexion": 130, "l_elbow_pronation": 30,
-         **{f"r_{k}": v for k, v in ATTENTIVE.items()}}
-
-
-def _pose(skeleton: Skeleton, degrees: dict[str, float]) -> np.ndarray:
-    dof = np.array(skeleton.rest_dof)
-    for name, value in degrees.items():
-        dof[skeleton.dof_index(name)] = math.radians(value)
-    return dof
-
-
-def _write_clips(skeleton: Skeleton, folder: Path) -> tuple[str, str]:
-    """"Be attentive" (1 s from rest to the hands behind the back, 0.5 s held) and
-    "what's the time" (the left forearm in front of the chest, the wrist turning)."""
-    rest = np.array(skeleton.rest_dof)
-    attentive = _pose(skeleton, {f"{s}_{k}": v for s in "lr" for k, v in ATTENTIVE.items()})
-    w = np.linspace(0.0, 1.0, 31)[:, None]
-    frames_a = np.vstack([(1 - w) * rest + w * attentive, np.repeat(attentive[None], 15, 0)])
-    frames_b = np.repeat(_pose(skeleton, WATCH)[None], 46, 0)
-    wrist = skeleton.dof_index("l_wrist_flexion")
-    frames_b[:, wrist] += math.radians(10) * np.sin(2 * math.pi * np.arange(46) / 45)
-    a, b = folder / "be_attentive.bvh", folder / "whats_the_time.bvh"
-    write_bvh(a, skeleton, frames_a, skeleton.rest_gm, 1 / 30)
-    write_bvh(b, skeleton, frames_b, skeleton.rest_gm, 1 / 30)
-    return str(a), str(b)
-
-
-def _keyframes(skeleton: Skeleton, clips: tuple[str, str]) -> tuple[Any, Any]:
-    return (KeyframeAction("attentive", skeleton, clip=clips[0], location="off"),
-            KeyframeAction("whats_the_time", skeleton, clip=clips[1], location="off"))
-
-
-def _sequence(skeleton: Skeleton, clips: tuple[str, str], plan: Any = None
-              ) -> tuple[np.ndarray, np.ndarray, float]:
-    """The sequence on a real agent: times, (F, N, 4, 4) world transforms, the switch."""
-    agent = Agent("h", skeleton)
-    a, b = _keyframes(skeleton, clips)
-    agent.add_action(a)
-    agent.add_action(b)
-    switch = a.duration
-    commands = [PlannedCommand(0.0, "start", a.name, 1.0, 0.0)]
-    if plan is None:
-        commands += [PlannedCommand(switch, "stop", a.name, duration=TRANSITION),
-                     PlannedCommand(switch, "start", b.name, 1.0, TRANSITION)]
-    else:
-        plan.install(agent)
-        commands += plan.commands(switch)
-    sequencer = Sequencer(agent, commands)
-    times = np.arange(round((switch + 2.5) * RATE) + 1) / RATE
-    dof, gm = [], []
-    for t in times:
-        sequencer.run_due(float(t))
-        posture = agent.update(float(t))
-        dof.append(posture.dof.copy())
-        gm.append(posture.gm.copy())
-    return times, forward_kinematics(skeleton, np.array(dof), np.array(gm)), switch
-
-
 def _body(panel: Panel, skeleton: Skeleton, capsules: Any, globals_: np.ndarray,
           highlight: dict[str, str]) -> None:
     """Every geometry of the humanoid as a capsule, side view; ``highlight`` paints some."""
@@ -857,14 +800,14 @@ def _body(panel: Panel, skeleton: Skeleton, capsules: Any, globals_: np.ndarray,
 def buffer_actions(skeleton: Skeleton) -> tuple[Figure, dict[str, str]]:
     """Hand-trunk depth over the sequence: direct, with a rest-pose action, a rest frame."""
     with tempfile.TemporaryDirectory() as folder:
-        clips = _write_clips(skeleton, Path(folder))
-        a, b = _keyframes(skeleton, clips)
+        clips = write_clips(skeleton, Path(folder))
+        a, b = keyframes(skeleton, clips)
         plans = {"action": plan_buffer(skeleton, a, b, transition=TRANSITION, rate=RATE),
                  "frame": plan_buffer(skeleton, a, b, transition=TRANSITION, rate=RATE,
                                       strategy="frame")}
-        runs = {"direct": _sequence(skeleton, clips)}
-        runs.update({name: _sequence(skeleton, clips, plan) for name, plan in plans.items()})
-    query = SelfCollision(skeleton, only=(["l_hand", "r_hand"], ["thorax", "abdomen", "pelvis"]))
+        runs = {"direct": sequence(skeleton, clips)}
+        runs.update({name: sequence(skeleton, clips, plan) for name, plan in plans.items()})
+    query = hand_trunk(skeleton)
     whole = SelfCollision(skeleton)
     depth = {name: query.depths(g).max(axis=1) * 1e3 for name, (_, g, _) in runs.items()}
     times, direct, switch = runs["direct"]

@@ -6,58 +6,30 @@ import math
 
 import numpy as np
 import pytest
+from support.buffer_clips import (
+    ATTENTIVE,
+    RATE,
+    TRANSITION,
+    WATCH,
+    hand_trunk,
+    keyframes,
+    play,
+    pose,
+    sequence,
+    write_clips,
+)
 
 from mocapd.actions.keyframe import KeyframeAction
 from mocapd.animation.action import ActionParameterError, ActionState
 from mocapd.animation.agent import Agent
 from mocapd.animation.buffer import (
-    PlannedCommand,
     RestLeadIn,
     RestPoseAction,
-    Sequencer,
     concerned_parts,
     plan_buffer,
 )
 from mocapd.animation.collision import SelfCollision
-from mocapd.animation.kinematics import forward_kinematics
 from mocapd.io.bvh import write_bvh
-
-RATE = 60.0
-TRANSITION = 0.5
-TRUNK = ["thorax", "abdomen", "pelvis"]
-HANDS = ["l_hand", "r_hand"]
-
-# Figure 16b: hands to the back (shoulders extended, forearms behind the waist).
-ATTENTIVE = {"shoulder_flexion": -45, "shoulder_abduction": 10,
-             "shoulder_medial_rotation": 40, "elbow_flexion": 60}
-# Figure 16d: the left forearm raised in front of the chest, as if reading a watch;
-# the right hand stays behind the back.
-WATCH = {"l_shoulder_flexion": 40, "l_shoulder_medial_rotation": 50,
-         "l_elbow_flexion": 130, "l_elbow_pronation": 30,
-         **{f"r_{k}": v for k, v in ATTENTIVE.items()}}
-
-
-def pose(skeleton, degrees: dict[str, float]) -> np.ndarray:
-    dof = np.array(skeleton.rest_dof)
-    for name, value in degrees.items():
-        dof[skeleton.dof_index(name)] = math.radians(value)
-    return dof
-
-
-def write_clips(skeleton, folder) -> tuple[str, str]:
-    """The two keyframe clips: each flawless on its own."""
-    rest = np.array(skeleton.rest_dof)
-    attentive = pose(skeleton, {f"{s}_{k}": v for s in "lr" for k, v in ATTENTIVE.items()})
-    w = np.linspace(0.0, 1.0, 31)[:, None]  # 1 s from rest to the pose, 0.5 s held
-    frames_a = np.vstack([(1 - w) * rest + w * attentive, np.repeat(attentive[None], 15, 0)])
-    watch = pose(skeleton, WATCH)
-    frames_b = np.repeat(watch[None], 46, 0)  # looks at the watch, turning the wrist
-    wrist = skeleton.dof_index("l_wrist_flexion")
-    frames_b[:, wrist] += math.radians(10) * np.sin(2 * math.pi * np.arange(46) / 45)
-    a, b = folder / "be_attentive.bvh", folder / "whats_the_time.bvh"
-    write_bvh(a, skeleton, frames_a, skeleton.rest_gm, 1 / 30)
-    write_bvh(b, skeleton, frames_b, skeleton.rest_gm, 1 / 30)
-    return str(a), str(b)
 
 
 @pytest.fixture
@@ -65,44 +37,9 @@ def clips(humanoid, tmp_path):
     return write_clips(humanoid, tmp_path)
 
 
-def keyframes(skeleton, clips):
-    a = KeyframeAction("attentive", skeleton, clip=clips[0], location="off")
-    b = KeyframeAction("whats_the_time", skeleton, clip=clips[1], location="off")
-    return a, b
-
-
-def hand_trunk(skeleton) -> SelfCollision:
-    return SelfCollision(skeleton, only=(HANDS, TRUNK))
-
-
-def play(agent: Agent, commands, seconds: float) -> np.ndarray:
-    """Run the agent with the commands; the world transforms of every frame."""
-    sequencer = Sequencer(agent, commands)
-    dof, gm = [], []
-    for k in range(round(seconds * RATE) + 1):
-        t = k / RATE
-        sequencer.run_due(t)
-        posture = agent.update(t)
-        dof.append(posture.dof.copy())
-        gm.append(posture.gm.copy())
-    return forward_kinematics(agent.skeleton, np.array(dof), np.array(gm))
-
-
 def sequence_depth(skeleton, clips, plan=None, query=None) -> float:
     """The largest hand-trunk penetration over the whole sequence on a real agent."""
-    agent = Agent("h", skeleton)
-    a, b = keyframes(skeleton, clips)
-    agent.add_action(a)
-    agent.add_action(b)
-    switch = a.duration
-    commands = [PlannedCommand(0.0, "start", a.name, 1.0, 0.0)]
-    if plan is None:
-        commands += [PlannedCommand(switch, "stop", a.name, duration=TRANSITION),
-                     PlannedCommand(switch, "start", b.name, 1.0, TRANSITION)]
-    else:
-        plan.install(agent)
-        commands += plan.commands(switch)
-    g = play(agent, commands, switch + 2.5)
+    _, g, _ = sequence(skeleton, clips, plan)
     return float((query or hand_trunk(skeleton)).depths(g).max())
 
 
@@ -112,7 +49,7 @@ def test_each_clip_alone_is_flawless(humanoid, clips):
         agent = Agent("h", humanoid)
         agent.add_action(action)
         agent.start(action.name, duration=TRANSITION)
-        g = play(agent, [], action.duration + TRANSITION)
+        _, g = play(agent, [], action.duration + TRANSITION)
         assert query.depths(g).max() < 0.0, action.name
 
 

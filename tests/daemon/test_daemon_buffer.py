@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from animation.test_buffer import write_clips
 from support import wait_until
+from support.buffer_clips import write_clips
 
 from mocapd.daemon.config import parse_config
 from mocapd.daemon.service import Service

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from animation.test_buffer import hand_trunk, write_clips
+from support.buffer_clips import hand_trunk, write_clips
 
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.scenario.animate import render

@@ -419,11 +419,9 @@ def test_flock_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
 
 
 def test_hydra_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path):
-    import queue
 
     import numpy as np
 
-    from mocapd.drivers.device import Device, DeviceState
     from mocapd.drivers.hydra.driver import HydraDriver
     from mocapd.simulators.hydra import HydraSimulator
     from mocapd.simulators.source import TrackSource
@@ -437,20 +435,9 @@ def test_hydra_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
     fast = {"initial_wait": 0.1, "mode_switch_wait": 1.0}
 
     def run(hid_module, until, link_wrapper=None):
-        frames: queue.SimpleQueue = queue.SimpleQueue()
         driver = HydraDriver("hydra", fast)
-        device = Device(driver, {**driver.link_settings(), "hid_module": hid_module},
-                        frames.put, watchdog_s=5.0, backoff=(0.2,), link_wrapper=link_wrapper)
-        device.start()
-        try:
-            assert device.wait_for_state(DeviceState.STREAMING, 60.0), device.stats()
-            assert wait_until(until, 60.0), device.stats()
-        finally:
-            assert device.stop(3.0)
-        out = []
-        while not frames.empty():
-            out.append(frames.get())
-        return out, device
+        return _stream(driver, {**driver.link_settings(), "hid_module": hid_module}, until,
+                       link_wrapper)
 
     path = tmp_path / "hydra.mcr"
     header = CaptureHeader.new("hydra", "hid", {"vid": 0x1532, "pid": 0x0300,
@@ -477,11 +464,9 @@ def test_hydra_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
 
 
 def test_xsens_driver_decodes_exactly_the_recorded_frames_from_a_can_replay(tmp_path):
-    import queue
 
     import numpy as np
 
-    from mocapd.drivers.device import Device, DeviceState
     from mocapd.drivers.xsens.driver import XsensCanDriver
     from mocapd.simulators.source import TrackSource
     from mocapd.simulators.xsens_can import XsensCanSimulator
@@ -493,21 +478,10 @@ def test_xsens_driver_decodes_exactly_the_recorded_frames_from_a_can_replay(tmp_
     source = TrackSource(times, np.zeros((len(times), 2, 3)), q, loop=False)
 
     def run(channel, until, link_wrapper=None):
-        frames: queue.SimpleQueue = queue.SimpleQueue()
         driver = XsensCanDriver("mti", {"sensors": 2, "rate": 25.0})
-        device = Device(driver, {"interface": "slcan", "channel": channel,
-                                 "bitrate": 1_000_000, "sleep_after_open": 0},
-                        frames.put, watchdog_s=5.0, backoff=(0.2,), link_wrapper=link_wrapper)
-        device.start()
-        try:
-            assert device.wait_for_state(DeviceState.STREAMING, 60.0), device.stats()
-            assert wait_until(until, 60.0), device.stats()
-        finally:
-            assert device.stop(3.0)
-        out = []
-        while not frames.empty():
-            out.append(frames.get())
-        return out, device
+        return _stream(driver, {"interface": "slcan", "channel": channel,
+                                "bitrate": 1_000_000, "sleep_after_open": 0}, until,
+                       link_wrapper)
 
     path = tmp_path / "mti.log"
     header = CaptureHeader.new("xsens-can", "can", {"bitrate": 1_000_000, "sensors": 2},
@@ -553,3 +527,24 @@ def test_capture_recorded_on_the_simulator_side_replays_the_same(tmp_path, wait_
     assert device.finished and device.remaining_bytes == 0
     assert got == live
     assert took == pytest.approx(live_took, rel=0.05, abs=0.02)
+
+
+def _stream(driver, link: dict, until, link_wrapper=None) -> tuple[list, object]:
+    """Run ``driver`` on ``link`` until ``until()`` holds; its frames and the device."""
+    import queue
+
+    from mocapd.drivers.device import Device, DeviceState
+
+    frames: queue.SimpleQueue = queue.SimpleQueue()
+    device = Device(driver, link, frames.put, watchdog_s=5.0, backoff=(0.2,),
+                    link_wrapper=link_wrapper)
+    device.start()
+    try:
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0), device.stats()
+        assert wait_until(until, 60.0), device.stats()
+    finally:
+        assert device.stop(3.0)
+    out = []
+    while not frames.empty():
+        out.append(frames.get())
+    return out, device
