@@ -17,6 +17,7 @@ import sys
 import textwrap
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -179,11 +180,17 @@ def test_postures_match_the_offline_agent_on_the_device_frames(daemon):
     # postures follow the device's frames: each one triggered by a frame carries that
     # frame's receive time, in order, and no frame triggers two postures (a loaded loop
     # that finds several frames waiting solves the newest; how many postures per frame
-    # a machine manages is a figure of ``make bench``, not a test)
+    # a machine manages is a figure of ``make bench``, not a test). Frames decoded from
+    # one serial read share its receive time: a time triggers at most as many postures
+    # as frames carry it.
     triggered = [m for m in postures if m.stamps.receive_ns is not None]
-    frame_times = {m.stamps.receive_ns for m in messages if m.kind == "sensors"}
+    sensor_times = [m.stamps.receive_ns for m in messages if m.kind == "sensors"]
+    frame_times = set(sensor_times)
     trigger_times = [m.stamps.receive_ns for m in triggered]
-    assert trigger_times == sorted(set(trigger_times))
+    assert trigger_times == sorted(trigger_times)
+    per_frame_time = Counter(sensor_times)
+    for when, count in Counter(trigger_times[5:]).items():
+        assert count <= per_frame_time[when], (when, count)
     assert set(trigger_times[5:]) <= frame_times  # the first may predate the collection
     assert daemon["control"].status().devices[0].rate_hz > 0
 
