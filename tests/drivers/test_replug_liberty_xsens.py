@@ -152,7 +152,7 @@ def valid_xsens_frames(frames: queue.Queue, n: int, timeout: float = 60.0) -> li
 def test_xsens_adapter_unplug_and_replug_streams_again(running):
     sim = XsensCanSimulator(sensors=3, rate_hz=50.0)
     device, frames = running(sim, xsens_driver(3), xsens_link)
-    check_xsens(collect(frames, 5), 3)
+    check_xsens(valid_xsens_frames(frames, 5), 3)
     path = sim.path
     assert os.path.realpath(path) == sim.adapter.slave_path
     sim.unplug()
@@ -178,7 +178,7 @@ def test_xsens_scheduled_stall_and_unplug_through_the_adapter_faults(running):
     faults = FaultInjector()
     sim = XsensCanSimulator(sensors=2, rate_hz=50.0, faults=faults)
     device, frames = running(sim, xsens_driver(2), xsens_link, watchdog_s=2.0)
-    check_xsens(collect(frames, 3), 2)
+    check_xsens(valid_xsens_frames(frames, 3), 2)
     # A stall shorter than the watchdog: a gap in the stream, no reconnect.
     drain(frames)
     stall_end = time.monotonic() + 0.1 + 0.6
@@ -203,7 +203,7 @@ def test_xsens_scheduled_stall_and_unplug_through_the_adapter_faults(running):
     assert wait_until(lambda: device.stats().faults.get("link_lost", 0) >= 1, 60.0)
     assert device.wait_for_state(DeviceState.STREAMING, 60.0)
     drain(frames)
-    after = collect(frames, 5)
+    after = valid_xsens_frames(frames, 5)
     assert len(after) == 5
     check_xsens(after, 2)
     assert faults.summary() == {"stall": 1, "unplug": 1, "replug": 1}
