@@ -41,6 +41,7 @@ class Served:
 
     def __init__(self, *argv: str) -> None:
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        self.started = time.monotonic()  # the simulator's clocks start no earlier
         self.proc = subprocess.Popen([sys.executable, "-m", "mocapd", "sim", *argv],
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      bufsize=0, env=env)  # unbuffered: select sees lines
@@ -160,8 +161,10 @@ def test_live_flock_byte_faults_damage_what_it_sends(serve):
 
 
 def test_live_flock_stall_swallows_what_it_would_have_sent(serve):
+    # The stall runs from when the simulator serves (after this process started it) for
+    # 10 s: long enough that the first POINT falls inside it on a loaded machine.
     need("flock")
-    served = serve("flock", "--stall", "0:4", "--duration", "30")
+    served = serve("flock", "--stall", "0:10", "--duration", "40")
     path = served.path()
     with serial.Serial(path, 115200, timeout=0.3) as port:
         port.write(POINT)
@@ -175,6 +178,7 @@ def test_live_flock_stall_swallows_what_it_would_have_sent(serve):
             return len(replies[-1]) == RECORD
 
         assert wait_until(answered, 60.0)
+        assert time.monotonic() - served.started >= 10.0  # the stall lasted what was asked
     assert served.stop() == 0
 
 
