@@ -67,6 +67,17 @@ class JointError:
 
 
 @dataclass
+class ErrorSeries:
+    """The per-frame errors the report's figures sum up: ``times`` (F,) seconds of the
+    compared frames; per joint name its (F,) error in degrees against the motion
+    (``joints``) and against the solver on the true readings (``path``)."""
+
+    times: np.ndarray
+    joints: dict[str, np.ndarray]
+    path: dict[str, np.ndarray]
+
+
+@dataclass
 class EvaluationReport:
     family: str
     frames: int
@@ -79,6 +90,8 @@ class EvaluationReport:
     faults: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     skew_ms: float = 0.0
+    #: the per-frame errors behind ``joints`` (not in :meth:`to_dict`)
+    series: ErrorSeries | None = None
 
     def worst_sensed_rms_deg(self, path: bool = False) -> float:
         """The largest RMS error of a sensed joint (against the motion, or ``path``)."""
@@ -304,6 +317,7 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
     count = 0
     last_t = None
     skews: list[float] = []
+    frame_times: list[float] = []
     measures_location = rig.has_position and "pelvis" in profile.segments
     for frame in frames:
         t_sensor = matchers[frame.device].times_of(
@@ -328,6 +342,7 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
             continue
         last_t = t_now
         posture = agent.update(t_now)
+        frame_times.append(t_now)
         skews.append(float(sensor_time.max() - sensor_time.min()))
         truth = np.array([track.sample(float(t)).orientation[i]
                           for i, t in enumerate(sensor_time)])
@@ -368,7 +383,10 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
         segments={n: (_rms(v), float(np.max(v))) for n, v in seg_err.items() if v},
         position_rms_mm=_rms(pos_err) if pos_err else None,
         position_max_mm=float(np.max(pos_err)) if pos_err else None,
-        noise=noise, faults=faults, notes=notes, skew_ms=1000 * skew)
+        noise=noise, faults=faults, notes=notes, skew_ms=1000 * skew,
+        series=ErrorSeries(np.array(frame_times),
+                           {j.name: np.array(joint_err[j.name]) for j in joints},
+                           {j.name: np.array(path_err[j.name]) for j in joints}))
 
 
 def _rms(values: list[float]) -> float:
