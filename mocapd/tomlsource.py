@@ -4,10 +4,16 @@
 files must report "file, line, key" for a bad value before anything starts, so this
 module re-scans the text to map each dotted key path (``device[1].transport.port``)
 to its line, and offers typed getters that raise :class:`TomlError` with that place.
+
+It also holds the small vocabulary every range check uses, so that no check forgets
+that NaN compares false with everything: :func:`number_problem` /
+:func:`finite_number` (a finite number within bounds) and :func:`port_problem` (a TCP
+port, 1..65535).
 """
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from collections.abc import Iterator, Mapping
@@ -20,6 +26,101 @@ _BARE_OR_QUOTED = r"""(?:[A-Za-z0-9_-]+|"[^"]*"|'[^']*')"""
 _KEY = re.compile(rf"^\s*({_BARE_OR_QUOTED}(?:\s*\.\s*{_BARE_OR_QUOTED})*)\s*=")
 
 Path_ = tuple[str | int, ...]
+
+#: nesting of arrays and inline tables beyond which a file is refused (tomllib would
+#: otherwise fail with a RecursionError a few hundred levels down)
+MAX_NESTING = 64
+
+
+# --------------------------------------------------------------------------- values
+
+
+def number_problem(value: Any, minimum: float | None = None,
+                   maximum: float | None = None) -> str:
+    """Why ``value`` is not a finite number within ``[minimum, maximum]`` ('' if it is).
+
+    NaN and infinities are refused whatever the bounds (``nan < minimum`` is false, so a
+    plain comparison would let NaN through)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return f"must be a number, not {type(value).__name__} {value!r}"
+    if not math.isfinite(value):
+        return f"must be finite; got {value!r}"
+    if minimum is not None and value < minimum:
+        return f"must be >= {_bound(minimum)}; got {value!r}"
+    if maximum is not None and value > maximum:
+        return f"must be <= {_bound(maximum)}; got {value!r}"
+    return ""
+
+
+def _bound(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+def finite_number(value: Any, minimum: float | None = None,
+                  maximum: float | None = None) -> float:
+    """``value`` as a float if it is a finite number within bounds; else ValueError."""
+    problem = number_problem(value, minimum, maximum)
+    if problem:
+        raise ValueError(problem)
+    return float(value)
+
+
+def port_problem(port: Any) -> str:
+    """Why ``port`` (an int or its decimal text) is not a TCP port 1..65535 ('' if it is)."""
+    if isinstance(port, str):
+        if not port.isascii() or not port.isdigit():
+            return f"port {port!r} is not a number (1..65535, or * for a free one)"
+        port = int(port)
+    if isinstance(port, bool) or not isinstance(port, int):
+        return f"port {port!r} is not a number (1..65535)"
+    if not 1 <= port <= 65535:
+        return f"port {port} is out of range (1..65535, or * for a free one)"
+    return ""
+
+
+def nonfinite_paths(data: Any, path: Path_ = ()) -> Iterator[Path_]:
+    """Key paths of every NaN or infinite float in parsed TOML ``data``."""
+    stack: list[tuple[Path_, Any]] = [(path, data)]
+    while stack:
+        where, value = stack.pop()
+        if isinstance(value, float) and not math.isfinite(value):
+            yield where
+        elif isinstance(value, Mapping):
+            stack.extend(((*where, str(k)), v) for k, v in reversed(list(value.items())))
+        elif isinstance(value, list):
+            stack.extend(((*where, i), v) for i, v in reversed(list(enumerate(value))))
+
+
+def _too_deep(text: str, limit: int) -> int | None:
+    """The 1-based line where arrays / inline tables nest deeper than ``limit`` (or None).
+
+    A rough scan (strings and comments skipped) that only has to find the place of a
+    nesting tomllib could not parse."""
+    depth = 0
+    quote = ""
+    for number, line in enumerate(text.splitlines(), 1):
+        i = 0
+        while i < len(line):
+            ch = line[i]
+            if quote:
+                if ch == "\\" and quote == '"':
+                    i += 1
+                elif ch == quote:
+                    quote = ""
+            elif ch in "\"'":
+                quote = ch
+            elif ch == "#":
+                break
+            elif ch in "[{":
+                depth += 1
+                if depth > limit:
+                    return number
+            elif ch in "]}":
+                depth = max(0, depth - 1)
+            i += 1
+        if quote == "'":
+            quote = ""  # a literal string ends with its line
+    return None
 
 
 class TomlError(ValueError):
@@ -101,11 +202,18 @@ class TomlDocument:
 
     def __init__(self, text: str, file: str = "<string>") -> None:
         self.file = file
+        deep = _too_deep(text, MAX_NESTING)
+        if deep is not None:
+            raise TomlError(file, deep, "", f"arrays or inline tables nested more than "
+                                            f"{MAX_NESTING} deep")
         try:
             self.data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             m = re.search(r"line (\d+)", str(exc))
             raise TomlError(file, int(m.group(1)) if m else None, "", str(exc)) from None
+        except RecursionError:  # nesting the rough scan did not see (e.g. in a string trick)
+            raise TomlError(file, _too_deep(text, 0), "",
+                            "arrays or inline tables nested too deep") from None
         self._lines = _locate(text)
 
     @classmethod
@@ -134,6 +242,19 @@ class TomlDocument:
 
     def root(self) -> Section:
         return Section(self, (), self.data)
+
+    def refuse_nonfinite(self) -> None:
+        """Raise for the first NaN or infinite number anywhere in the file (a file that
+        never needs one refuses them all in one place, whoever reads the value later)."""
+        for path in nonfinite_paths(self.data):
+            value = self._value_at(path)
+            raise self.error(path, f"must be finite; got {value!r}")
+
+    def _value_at(self, path: Path_) -> Any:
+        value: Any = self.data
+        for part in path:
+            value = value[part]
+        return value
 
 
 _TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false",
@@ -176,11 +297,16 @@ class Section:
                                   f"not {type(value).__name__} {value!r}")
         if choices is not None and value not in choices:
             raise self.error(key, f"must be one of {', '.join(map(str, choices))}; got {value!r}")
-        if minimum is not None and value < minimum:
-            raise self.error(key, f"must be >= {minimum}; got {value!r}")
-        if maximum is not None and value > maximum:
-            raise self.error(key, f"must be <= {maximum}; got {value!r}")
+        if kind in (int, float):
+            problem = number_problem(value, minimum, maximum)
+            if problem:
+                raise self.error(key, problem)
         return value
+
+    def number(self, key: str, default: Any = ..., *, minimum: float | None = None,
+               maximum: float | None = None) -> float:
+        """A finite number (int accepted) within ``[minimum, maximum]``."""
+        return self.get(key, float, default, minimum=minimum, maximum=maximum)
 
     def section(self, key: str, *, required: bool = False) -> Section:
         self._seen.add(key)
@@ -198,7 +324,9 @@ class Section:
         self._seen.add(key)
         value = self.data.get(key, [])
         if isinstance(value, dict):
-            value = [value]
+            where = ".".join(p for p in (*self.path, key) if isinstance(p, str))
+            raise self.error(key, f"must be an array of tables: write [[{where}]] for each "
+                                  f"entry, not [{where}]")
         if not isinstance(value, list):
             raise self.error(key, "must be an array of tables")
         for i, item in enumerate(value):

@@ -122,6 +122,8 @@ class FlockDriver(DeviceDriver):
 
     settings_type: ClassVar[type[FlockSettings]] = FlockSettings
     settings_title: ClassVar[str] = "Flock of Birds"
+    #: the settings ``short_waits = true`` (config) / ``--short-waits`` (CLI) choose
+    short_wait_settings: ClassVar[Mapping[str, float]] = SHORT_WAITS
 
     def __init__(self, name: str, settings: Mapping[str, Any], *,
                  sleep: Callable[[float], None] = time.sleep) -> None:
@@ -264,7 +266,7 @@ class FlockDriver(DeviceDriver):
     def settings_from_args(cls, args: argparse.Namespace) -> dict[str, Any]:
         settings = super().settings_from_args(args)
         if getattr(args, "short_waits", False):
-            settings.update(SHORT_WAITS)
+            settings.update(cls.short_wait_settings)
         return settings
 
     @classmethod
