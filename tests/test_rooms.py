@@ -50,6 +50,9 @@ RULES: dict[str, tuple[frozenset[str] | None, tuple[str, ...]]] = {
     "mocapd.daemon": (frozenset({"numpy", "zmq", "msgpack"}), (*LEAVES, *FILES,
                                                                "mocapd.drivers",
                                                                "mocapd.protocol")),
+    # figures: pure functions of arrays and plain values (the commands hand them their
+    # runs), so they know nothing of agents, evaluations or devices
+    "mocapd.plots": (frozenset({"numpy", "matplotlib"}), LEAVES),
     "mocapd.apps": (ANY, (*LEAVES, *FILES, *HARDWARE, "mocapd.evaluation", "mocapd.daemon")),
     "mocapd.cli": (ANY, ("mocapd",)),
     "mocapd.__main__": (frozenset(), ("mocapd.cli",)),

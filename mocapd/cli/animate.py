@@ -1,4 +1,5 @@
-"""``mocapd animate``: render a scenario file to BVH and JSON lines (the offline demo)."""
+"""``mocapd animate``: render a scenario file to BVH, JSON lines and a picture (the offline
+demo)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from mocapd.animation.agent import Agent
+from mocapd.animation.kinematics import forward_kinematics
 from mocapd.cli._common import fail
 from mocapd.io.bvh import BvhError, write_bvh
 from mocapd.io.jsonl import PostureJsonlWriter
@@ -26,14 +30,20 @@ HELP = "render a scenario (agents, actions, timeline) to BVH and JSON lines"
 DESCRIPTION = (
     "Render a scenario file: its agents' actions blended along its timeline of "
     "commands. Writes the chosen agent as BVH (--bvh, centimetres) and JSON lines "
-    "(--jsonl: per frame the time, DOF vector, GM matrix and each action's weights). "
-    "SCENARIO is a file or the name of a shipped scenario ('demo'). The whole file and "
-    "the timeline at the render rate are checked first: a bad scenario exits with code "
-    "2 and file:line: key: message lines, before anything is written."
+    "(--jsonl: per frame the time, DOF vector, GM matrix and each action's weights) "
+    "and as a picture (--png: stick-figure frames above each action's weight curve; "
+    "needs matplotlib, pip install 'mocapd[plot]'). An existing output file is kept "
+    "unless --overwrite is given. SCENARIO is a file or the name of a shipped scenario "
+    "('demo'). The whole file and the timeline at the render rate are checked first: a "
+    "bad scenario exits with code 2 and file:line: key: message lines, before anything "
+    "is written."
 )
 
 #: Renders of more frames than this show progress on stderr.
 _PROGRESS_FROM = 2000
+
+#: Stick figures in a --png strip unless --png-frames says otherwise.
+PNG_FRAMES = 8
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the agent's motion as BVH")
     parser.add_argument("--jsonl", type=Path, default=None, metavar="FILE",
                         help="write one JSON line per frame (time, DOF, GM, weights)")
+    parser.add_argument("--png", type=Path, default=None, metavar="FILE",
+                        help="draw the agent as a strip of stick figures above each action's "
+                             "weight over time (.png, .svg or .pdf; needs matplotlib)")
+    parser.add_argument("--png-frames", type=int, default=PNG_FRAMES, metavar="N",
+                        help=f"stick figures in the --png strip (default {PNG_FRAMES})")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace existing --bvh, --jsonl and --png files")
     parser.add_argument("--check", action="store_true",
                         help="only check the scenario (file and timeline), render nothing")
     parser.add_argument("--quiet", action="store_true", help="no summary on stderr")
@@ -83,6 +100,51 @@ class _Progress:
             print("\r\033[K", end="", file=sys.stderr, flush=True)
 
 
+class StripRecorder:
+    """What ``--png`` draws, taken from the agent as the render plays: every frame's
+    effective weights (``Agent.effective_weights``) and the node positions of the
+    ``frames`` chosen for the stick figures."""
+
+    def __init__(self, frames: list[int]) -> None:
+        self.frames = set(frames)
+        self.times: list[float] = []
+        self.weights: list[dict[str, float]] = []
+        self.frame_times: list[float] = []
+        self.points: list[np.ndarray] = []
+        self.kinds: dict[str, str] = {}
+        self.parents: np.ndarray | None = None
+
+    def __call__(self, frame: int, t: float, agent: Agent) -> None:
+        self.times.append(t)
+        self.weights.append(agent.effective_weights())
+        if frame in self.frames:
+            posture = agent.posture
+            world = forward_kinematics(agent.skeleton, posture.dof, posture.gm)
+            self.frame_times.append(t)
+            self.points.append(np.array(world[:, :3, 3]))
+            self.parents = np.asarray(agent.skeleton.parents)
+            self.kinds = {name: action.kind for name, action in agent.actions.items()}
+
+    def curves(self) -> dict[str, np.ndarray]:
+        """Per action (in the agent's order), its effective weight at every frame."""
+        names = list(dict.fromkeys(n for row in self.weights for n in row))
+        return {n: np.array([row.get(n, 0.0) for row in self.weights]) for n in names}
+
+    def draw(self, path: Path, title: str) -> Path:
+        from mocapd.plots.strip import action_strip_figure
+
+        assert self.parents is not None, "no frame was recorded"
+        return action_strip_figure(path, frame_times=np.array(self.frame_times),
+                                   points=np.array(self.points), parents=self.parents,
+                                   times=np.array(self.times), weights=self.curves(),
+                                   kinds=self.kinds, title=title)
+
+
+def strip_frames(n_frames: int, count: int) -> list[int]:
+    """``count`` frame indices spread evenly from the first frame to the last."""
+    return sorted({round(float(i)) for i in np.linspace(0, n_frames - 1, min(count, n_frames))})
+
+
 def _summary(scenario: Scenario, result: Rendering, written: list[str]) -> str:
     lines = [f"animate: {scenario.path}: agent {result.agent!r} ({result.skeleton.name}), "
              f"{result.n_frames} frames at {result.rate:g} Hz, {result.duration:.3f} s of "
@@ -95,7 +157,8 @@ def _summary(scenario: Scenario, result: Rendering, written: list[str]) -> str:
                          f"peak weight {span.peak:.2f}")
     if result.faults:
         lines.append("  faults: " + ", ".join(f"{k} {v}" for k, v in sorted(result.faults.items())))
-    lines.append("  wrote " + (", ".join(written) if written else "nothing (no --bvh/--jsonl)"))
+    lines.append("  wrote " + (", ".join(written) if written
+                               else "nothing (no --bvh/--jsonl/--png)"))
     return "\n".join(lines)
 
 
@@ -120,9 +183,25 @@ def run(args: argparse.Namespace) -> int:
                       spec.skeleton.rest_gm, 1.0 / rate)
         except BvhError as exc:
             return fail(f"--bvh: agent {spec.name!r}: {exc}", 2)
-    for option, path in (("--bvh", args.bvh), ("--jsonl", args.jsonl)):
+    if args.png_frames < 1:
+        return fail(f"--png-frames must be >= 1, got {args.png_frames}", 2)
+    outputs = (("--bvh", args.bvh), ("--jsonl", args.jsonl), ("--png", args.png))
+    for option, path in outputs:
         if path is not None and not path.resolve().parent.is_dir():
             return fail(f"{option}: no directory {str(path.parent)!r} to write {path.name} in", 1)
+    for option, path in outputs:
+        if path is not None and path.exists() and not args.overwrite:
+            return fail(f"{option}: {path} exists (use --overwrite)", 2)
+    if args.png is not None:
+        from mocapd.plots.canvas import PlotUnavailable, check_path, require
+
+        try:
+            require()
+        except PlotUnavailable as exc:
+            return fail(f"--png: {exc}", 2)
+        problem = check_path(args.png)
+        if problem:
+            return fail(f"--png: {problem}", 2)
     if args.check:
         try:
             check_timeline(scenario, rate, duration)
@@ -139,15 +218,22 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet and frame_count(duration, rate) > _PROGRESS_FROM:
         progress = _Progress(f"animate {spec.name}")
 
+    strip = (StripRecorder(strip_frames(frame_count(duration, rate), args.png_frames))
+             if args.png is not None else None)
+
     def write_frame(frame: int, t: float, agent: Agent) -> None:
         nonlocal writer
+        if strip is not None:
+            strip(frame, t, agent)
+        if args.jsonl is None:
+            return
         if writer is None:  # opened at the first frame: nothing is written for a bad file
             writer = PostureJsonlWriter(args.jsonl, agent, rate, str(scenario.path))
         writer.write_frame(frame, t, agent)
 
     try:
         result = render(scenario, rate, duration, spec.name,
-                        on_frame=write_frame if args.jsonl is not None else None,
+                        on_frame=write_frame if args.jsonl or strip else None,
                         progress=progress, keep_frames=args.bvh is not None)
     except ScenarioError as exc:
         print(exc, file=sys.stderr)
@@ -168,6 +254,14 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             return fail(f"cannot write {args.bvh}: {exc.strerror or exc}", 1)
         written.append(f"{args.bvh} ({result.n_frames} frames)")
+    if strip is not None:
+        try:
+            strip.draw(args.png, f"{Path(scenario.path).name}: agent {result.agent!r}, "
+                                 f"{result.n_frames} frames at {rate:g} Hz")
+        except OSError as exc:
+            return fail(f"cannot write {args.png}: {exc.strerror or exc}", 1)
+        written.append(f"{args.png} ({len(strip.frame_times)} stick figures, "
+                       f"{len(strip.curves())} weight curves)")
     if not args.quiet:
         print(_summary(scenario, result, written), file=sys.stderr)
     return 0
