@@ -7,6 +7,13 @@ keeps pointing at the current slave: after :meth:`unplug` the symlink is gone (o
 fails, an open port reads EIO), after :meth:`replug` it points at a fresh pty, as a
 real USB-serial adapter usually comes back under the same name.
 
+The symlink lives in a fresh ``mocapd-sim-*`` temporary directory (unless the caller
+names one), removed by :meth:`PtySerialServer.stop`. A process killed without stopping
+(``kill -9``) leaves its directory behind: the directory holds its owner's pid and
+process start time (``owner``), and every server that starts removes the directories
+whose owner is gone (:func:`remove_stale_dirs`); a live owner's directory is never
+touched.
+
 One thread per server blocks in ``poll`` on host input, a wake-up pipe and a timeout
 computed from the device's ``next_deadline`` and the UART's pacing; it never spins.
 Bytes the device transmits go through an optional fault injector into a UART model
@@ -44,6 +51,90 @@ BITS_PER_BYTE = 10  # 8N1
 _READ_CHUNK = 4096
 _MAX_STEPS_PER_WAKE = 10_000
 _OVERRUN_LOG_INTERVAL_S = 5.0
+#: prefix of the servers' own temporary directories, and the owner file inside each
+DIR_PREFIX = "mocapd-sim-"
+OWNER_FILE = "owner"
+#: a directory without an owner file (left by an older version) older than this is stale
+_UNOWNED_STALE_S = 3600.0
+
+
+def _start_time(pid: int) -> str:
+    """The process's start time in clock ticks since boot ('' where /proc cannot say):
+    tells a pid that was reused from the process that wrote it."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            stat = f.read()
+    except OSError:
+        return ""
+    fields = stat.rpartition(")")[2].split()
+    return fields[19] if len(fields) > 19 else ""
+
+
+def _alive(pid: int, started: str) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's live process
+    return not started or not _start_time(pid) or _start_time(pid) == started
+
+
+def make_owned_dir() -> str:
+    """A fresh ``mocapd-sim-*`` temporary directory owned by this process (after
+    removing the stale ones)."""
+    remove_stale_dirs()
+    path = tempfile.mkdtemp(prefix=DIR_PREFIX)
+    pid = os.getpid()
+    with open(os.path.join(path, OWNER_FILE), "w", encoding="ascii") as f:
+        f.write(f"{pid} {_start_time(pid)}\n")
+    return path
+
+
+def remove_stale_dirs(root: str | None = None) -> list[str]:
+    """Remove this user's ``mocapd-sim-*`` directories in ``root`` (the temporary
+    directory) whose owning process is gone; returns the paths removed."""
+    root = root or tempfile.gettempdir()
+    removed = []
+    try:
+        entries = list(os.scandir(root))
+    except OSError:
+        return removed
+    for entry in entries:
+        if not entry.name.startswith(DIR_PREFIX):
+            continue
+        try:
+            if not entry.is_dir(follow_symlinks=False) or entry.stat().st_uid != os.getuid():
+                continue
+            if not _stale(entry.path, entry.stat().st_mtime):
+                continue
+        except OSError:
+            continue
+        shutil.rmtree(entry.path, ignore_errors=True)
+        if not os.path.exists(entry.path):
+            log.info("removed %s, left by a simulator whose process is gone", entry.path)
+            removed.append(entry.path)
+    return removed
+
+
+def _stale(path: str, mtime: float) -> bool:
+    try:
+        with open(os.path.join(path, OWNER_FILE), encoding="ascii") as f:
+            words = f.read().split()
+    except FileNotFoundError:
+        # No owner file: an older version's directory (only its symlink inside), or one
+        # being made this instant; old enough and holding nothing else, it is stale.
+        try:
+            names = os.listdir(path)
+        except OSError:
+            return False
+        only_links = all(os.path.islink(os.path.join(path, n)) for n in names)
+        return only_links and time.time() - mtime > _UNOWNED_STALE_S
+    except OSError:
+        return False
+    if not words or not words[0].isdigit():
+        return False
+    return not _alive(int(words[0]), words[1] if len(words) > 1 else "")
 
 
 class WireFaults(Protocol):
@@ -152,7 +243,7 @@ class PtySerialServer:
         if self._thread is not None:
             raise RuntimeError("server already started")
         if self._own_dir:
-            self._dir = tempfile.mkdtemp(prefix="mocapd-sim-")
+            self._dir = make_owned_dir()
         os.makedirs(self._dir, exist_ok=True)
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
