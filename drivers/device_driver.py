@@ -12,18 +12,26 @@ Links are the transports of ``mocapd.drivers.transports``:
 - CAN (``CanLink``): ``recv(timeout) -> can.Message | None``, ``send(msg)``, ``close()``.
 - HID (``HidLink``): ``read(size, timeout_ms) -> bytes``, ``write(data)``,
   ``send_feature_report(data)``, ``get_feature_report(report_id, size)``, ``close()``.
+
+Every driver's frames pass its plausibility stage (``mocapd.drivers.plausibility``,
+docs/plausibility.md) on their way out: ``read_frames`` of every subclass is wrapped
+once, when the class is made, so that what it returns is checked (rejected readings
+counted as ``implausible`` faults and marked invalid) whatever the driver does inside.
+``checked_decoder`` gives an offline decoder with the same stage.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 from mocapd.drivers.decoder import Decoder
 from mocapd.drivers.frame import SensorFrame
-from mocapd.drivers.settings import DriverSettings
+from mocapd.drivers.plausibility import CheckedDecoder, PlausibilityFilter, PlausibilityLimits
+from mocapd.drivers.settings import DriverSettings, SettingError
 from mocapd.drivers.transports.protocols import Link
 from mocapd.faults import FaultCounter
 
@@ -52,6 +60,34 @@ class DeviceDriver(ABC):
         self.name = name
         self.settings = dict(settings)
         self.faults = FaultCounter(name)
+        #: the plausibility stage of this driver's frames (module doc)
+        self.plausibility = PlausibilityFilter(self.plausibility_limits(settings),
+                                               self.faults, name)
+        self._checking = 0
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("read_frames")
+        if own is not None and not getattr(own, "_plausibility_checked", False):
+            cls.read_frames = _checked_read(own)  # type: ignore[method-assign]
+
+    @classmethod
+    def plausibility_limits(cls, settings: Mapping[str, Any]) -> PlausibilityLimits:
+        """The plausibility limits ``settings`` give (their ``plausib*`` keys, checked by
+        the declared settings: ``SettingError`` names a bad one)."""
+        keys = {f.name for f in DriverSettings.fields()}
+        given = {k: v for k, v in settings.items() if str(k).replace("-", "_") in keys}
+        checked: dict[str, Any] = {}
+        fields = {f.name: f for f in DriverSettings.fields()}
+        model = cls.settings_type.driver_model if cls.settings_type else \
+            getattr(cls, "model", cls.__name__)
+        for key, value in given.items():
+            name = str(key).replace("-", "_")
+            try:
+                checked[name] = fields[name].check(model, value)
+            except SettingError as exc:
+                raise SettingError(model, str(key), exc.message) from None
+        return PlausibilityLimits.from_settings(checked)
 
     @property
     @abstractmethod
@@ -93,6 +129,14 @@ class DeviceDriver(ABC):
         return cls.settings_type.settings_from_args(args)
 
     @classmethod
+    def checked_decoder(cls, name: str, settings: Mapping[str, Any]) -> Decoder:
+        """``decoder_for``, its frames through the plausibility stage of ``settings``
+        (what the live path publishes; its rejections count in the decoder's faults)."""
+        decoder = cls.decoder_for(name, settings)
+        stage = PlausibilityFilter(cls.plausibility_limits(settings), decoder.faults, name)
+        return CheckedDecoder(decoder, stage)  # type: ignore[return-value]
+
+    @classmethod
     def decoder_for(cls, name: str, settings: Mapping[str, Any]) -> Decoder:
         """A fresh stream decoder for offline decoding (``mocapd decode``).
 
@@ -100,3 +144,25 @@ class DeviceDriver(ABC):
         ``can.Message`` (CAN); see ``mocapd.drivers.decoder``.
         """
         raise NotImplementedError(f"{cls.__name__} has no offline decoder")
+
+
+def _checked_read(read: Callable[..., list[SensorFrame]]) -> Callable[..., list[SensorFrame]]:
+    """``read_frames`` whose frames pass the driver's plausibility stage once (an
+    override calling ``super().read_frames`` is checked at the outermost call only)."""
+
+    @functools.wraps(read)
+    def read_frames(self: DeviceDriver, link: Link, timeout: float) -> list[SensorFrame]:
+        depth = getattr(self, "_checking", 0)
+        self._checking = depth + 1
+        try:
+            frames = read(self, link, timeout)
+        finally:
+            self._checking = depth
+        stage = getattr(self, "plausibility", None)
+        if depth or stage is None or not frames:
+            return frames
+        stage.apply(frames)
+        return frames
+
+    read_frames._plausibility_checked = True  # type: ignore[attr-defined]
+    return read_frames

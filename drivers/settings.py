@@ -28,6 +28,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Self
 
+import numpy as np
+
+from mocapd.drivers import plausibility as _p
+
 _SPEC = "mocapd.setting"
 
 _TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
@@ -100,6 +104,8 @@ class Field:
                 raise SettingError(model, self.name, str(exc)) from None
         else:
             value = self._typed(model, value)
+        if isinstance(value, float) and value != value:
+            raise SettingError(model, self.name, "must be a number, not NaN")
         if spec.choices is not None and value not in spec.choices:
             raise SettingError(model, self.name, f"must be one of "
                                f"{', '.join(map(_choice, spec.choices))}; got {value!r}")
@@ -143,17 +149,43 @@ def _choice(value: Any) -> str:
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
+@dataclass(frozen=True)
 class DriverSettings:
     """Base of a driver's settings dataclass (``@dataclass(frozen=True)`` subclasses).
 
     Subclasses declare their fields with ``setting`` and may override ``checked`` for
     what involves several fields. ``ignored_keys`` are keys that may sit beside the
     settings (a serial link's ``port`` in a capture header) and are dropped.
+
+    Every driver inherits the fields of its plausibility stage
+    (``mocapd.drivers.plausibility``, docs/plausibility.md): what a reading of a
+    body-worn sensor may do between two frames.
     """
 
     #: the driver's entry-point name, for error messages
     driver_model: ClassVar[str] = ""
     ignored_keys: ClassVar[frozenset[str]] = frozenset()
+
+    plausibility: bool = setting(True, "reject readings no body-worn sensor can produce "
+                                 "(docs/plausibility.md)")
+    plausible_speed: float | tuple[float, ...] = setting(
+        _p.DEFAULT_SPEED, "fastest plausible sensor speed (one value, or one per sensor)",
+        unit="m/s", convert=_p.limit_value)
+    plausible_turn_rate: float | tuple[float, ...] = setting(
+        _p.DEFAULT_TURN_RATE, "fastest plausible sensor turn (one value, or one per sensor)",
+        unit="rad/s", convert=_p.limit_value)
+    plausible_position_slack: float = setting(
+        _p.DEFAULT_POSITION_SLACK, "noise allowance on a position jump", minimum=0.0,
+        maximum=1.0, unit="m")
+    plausible_turn_slack: float = setting(
+        float(round(np.degrees(_p.DEFAULT_TURN_SLACK), 6)), "noise allowance on a turn",
+        minimum=0.0, maximum=180.0, unit="deg")
+    plausible_confirm: int = setting(
+        _p.DEFAULT_CONFIRM, "readings in a row, plausible among themselves, that accept a "
+        "sensor's new pose", minimum=2, maximum=1000)
+    plausible_gap: float = setting(
+        _p.DEFAULT_GAP, "a sensor unseen this long takes its next reading as it is",
+        minimum=0.0, exclusive_minimum=True, maximum=3600.0, unit="s")
 
     @classmethod
     def fields(cls) -> tuple[Field, ...]:
@@ -244,7 +276,9 @@ def _fields(cls: type) -> tuple[Field, ...]:
         if spec is None:
             raise TypeError(f"{cls.__name__}.{f.name} is not declared with setting()")
         out.append(Field(f.name, _base_type(hints[f.name]), f.default, spec))
-    return tuple(out)
+    # The model's own settings first, the ones every driver inherits after them.
+    inherited = {f.name for f in dataclasses.fields(DriverSettings)}
+    return tuple(sorted(out, key=lambda f: f.name in inherited))
 
 
 def _base_type(hint: Any) -> Any:

@@ -1,0 +1,281 @@
+"""Plausibility of body-worn sensor readings: the stage every driver's frames pass.
+
+A wire fault that a decoder cannot see (a flipped bit inside a data word, two faults in
+one record whose lengths cancel) gives a reading that is well formed but wrong. On a
+performer such a reading is usually impossible: the sensor would have moved or turned
+faster than a human segment can. :class:`PlausibilityFilter` rejects those readings,
+per sensor, with numpy over all sensors of a frame (docs/plausibility.md):
+
+- a reading farther than ``speed * dt + position_slack`` from the sensor's last accepted
+  position, or turned more than ``turn_rate * dt + turn_slack`` from its last accepted
+  orientation, is rejected: counted as an ``implausible`` fault, and the sensor holds as
+  for a lost one (its reading is marked invalid in the frame);
+- warm-up: a sensor's first reading, and its first after ``gap`` seconds without any
+  reading, is accepted as it is;
+- a sustained new pose is not held forever: ``confirm`` rejected readings in a row that
+  are plausible among themselves (each against the one before) are a sensor that really
+  moved (or was moved while unseen); the last of them is accepted and becomes the new
+  reference.
+
+``dt`` is the time since the sensor's last accepted reading on the stream's own clock:
+each frame advances it by the time between the frames' receive stamps, but by at least
+the stream's measured frame period (frames decoded from one read share a receive time),
+so it is never much shorter than the true sampling interval.
+
+:class:`PlausibilitySettings` are the fields every driver's settings inherit
+(``mocapd.drivers.settings.DriverSettings``), configurable per device in the daemon
+config and on the command line.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
+
+#: Peak linear speed of a body segment, m/s: a fast hand (punch, throw) reaches about 10.
+HUMAN_PEAK_SPEED = 10.0
+#: Peak angular speed of a body segment, rad/s: a fast wrist reaches about 30.
+HUMAN_PEAK_TURN_RATE = 30.0
+#: Margin over the human peaks for the default limits (sports motion, timing jitter).
+MARGIN = 1.5
+
+DEFAULT_SPEED = HUMAN_PEAK_SPEED * MARGIN            # 15 m/s
+DEFAULT_TURN_RATE = HUMAN_PEAK_TURN_RATE * MARGIN    # 45 rad/s
+#: Noise and quantisation allowance on top of ``speed * dt``: every supported tracker's
+#: static noise and position step stays below a few millimetres; 2 cm leaves room.
+DEFAULT_POSITION_SLACK = 0.02
+#: The same for orientation: 2 degrees.
+DEFAULT_TURN_SLACK = float(np.radians(2.0))
+DEFAULT_CONFIRM = 3
+DEFAULT_GAP = 0.25
+#: The frame period assumed until a stream has shown its own (20 Hz: the slowest rate
+#: a supported device streams at; lenient for the faster ones during their first read).
+ASSUMED_PERIOD = 0.05
+#: Frames over which a stream's frame period is measured.
+PERIOD_WINDOW = 32
+
+
+def limit_value(value: Any) -> float | tuple[float, ...]:
+    """A limit: one number for every sensor, or one per sensor (``[15, 15, 5]``,
+    ``"15,15,5"``); each > 0."""
+    if isinstance(value, str):
+        parts = [p for p in value.replace(" ", "").split(",") if p]
+        try:
+            value = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"must be a number or a list of numbers; got {value!r}") from None
+        if len(value) == 1:
+            value = value[0]
+    if isinstance(value, bool):
+        raise TypeError(f"must be a number or a list of numbers, not bool {value!r}")
+    if isinstance(value, int | float):
+        out = float(value)
+        if not out > 0 or not np.isfinite(out):
+            raise ValueError(f"must be > 0 and finite; got {value!r}")
+        return out
+    if isinstance(value, list | tuple):
+        if not value:
+            raise ValueError("must not be an empty list")
+        items = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise TypeError(f"must hold numbers only; got {v!r}")
+            if not float(v) > 0 or not np.isfinite(float(v)):
+                raise ValueError(f"every value must be > 0 and finite; got {v!r}")
+            items.append(float(v))
+        return tuple(items)
+    raise TypeError(f"must be a number or a list of numbers, not {type(value).__name__}")
+
+
+@dataclass(frozen=True, slots=True)
+class PlausibilityLimits:
+    """The limits of one device's plausibility stage (module doc)."""
+
+    enabled: bool = True
+    speed: float | tuple[float, ...] = DEFAULT_SPEED
+    turn_rate: float | tuple[float, ...] = DEFAULT_TURN_RATE
+    position_slack: float = DEFAULT_POSITION_SLACK
+    turn_slack: float = DEFAULT_TURN_SLACK
+    confirm: int = DEFAULT_CONFIRM
+    gap: float = DEFAULT_GAP
+
+    @classmethod
+    def from_settings(cls, settings: Any) -> PlausibilityLimits:
+        """The limits a driver's settings object (or a mapping of them) gives."""
+        get = settings.get if isinstance(settings, Mapping) else (
+            lambda key, default: getattr(settings, key, default))
+        return cls(
+            enabled=bool(get("plausibility", True)),
+            speed=get("plausible_speed", DEFAULT_SPEED),
+            turn_rate=get("plausible_turn_rate", DEFAULT_TURN_RATE),
+            position_slack=float(get("plausible_position_slack", DEFAULT_POSITION_SLACK)),
+            turn_slack=float(np.radians(get("plausible_turn_slack",
+                                            np.degrees(DEFAULT_TURN_SLACK)))),
+            confirm=int(get("plausible_confirm", DEFAULT_CONFIRM)),
+            gap=float(get("plausible_gap", DEFAULT_GAP)),
+        )
+
+
+class PlausibilityFilter:
+    """Rejects, in place, readings of a frame that no body-worn sensor can produce.
+
+    Args:
+        limits: the limits (module doc).
+        faults: where rejected readings are counted (kind ``implausible``).
+        name: the device, for error messages.
+    """
+
+    def __init__(self, limits: PlausibilityLimits, faults: FaultCounter,
+                 name: str = "") -> None:
+        self.limits = limits
+        self.faults = faults
+        self.name = name
+        self.rejected = 0
+        self._n = -1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sensor and the stream's clock (a new session starts warm-up)."""
+        self._n = -1
+        self._t = 0.0
+        self._last_ns: int | None = None
+        self._recent: deque[int] = deque(maxlen=PERIOD_WINDOW)
+
+    def _size(self, n: int) -> None:
+        lim = self.limits
+        self._n = n
+        for key in ("speed", "turn_rate"):
+            value = getattr(lim, key)
+            if isinstance(value, tuple) and len(value) != n:
+                raise ValueError(f"{self.name}: plausible_{key}: {len(value)} values for "
+                                 f"{n} sensors")
+        self._speed = np.broadcast_to(np.asarray(lim.speed, dtype=float), (n,))
+        self._turn_rate = np.broadcast_to(np.asarray(lim.turn_rate, dtype=float), (n,))
+        self._have = np.zeros(n, dtype=bool)
+        self._ref_t = np.zeros(n)
+        self._ref_p = np.zeros((n, 3))
+        self._ref_q = np.zeros((n, 4))
+        self._seen_t = np.full(n, -np.inf)
+        self._cand_n = np.zeros(n, dtype=np.int64)
+        self._cand_t = np.zeros(n)
+        self._cand_p = np.zeros((n, 3))
+        self._cand_q = np.zeros((n, 4))
+
+    def _clock(self, received_ns: int) -> float:
+        """The stream time of a frame, s (module doc: never less than a frame period)."""
+        recent = self._recent
+        recent.append(int(received_ns))
+        span = recent[-1] - recent[0]
+        # The frames of the window's first read were sampled before it: the span covers
+        # the others.
+        first = recent[0]
+        later = len(recent) - sum(1 for r in recent if r == first)
+        period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
+        if self._last_ns is not None:
+            step = (int(received_ns) - self._last_ns) / 1e9
+            self._t += max(step, period)
+        self._last_ns = int(received_ns)
+        return self._t
+
+    def check(self, frame: SensorFrame) -> int:
+        """Mark ``frame``'s implausible readings invalid; returns how many were rejected."""
+        if not self.limits.enabled:
+            return 0
+        n = frame.sensor_count
+        if n != self._n:
+            self._size(n)
+        t = self._clock(frame.received_ns)
+        lim = self.limits
+        valid = np.asarray(frame.valid, dtype=bool)
+        pos = np.asarray(frame.position, dtype=float)
+        quat = np.asarray(frame.orientation, dtype=float)
+        use_pos = frame.has_position and pos.shape == (n, 3)
+        warm = ~self._have | (t - self._seen_t > lim.gap)
+        ok = self._near(pos if use_pos else None, quat, self._ref_p, self._ref_q,
+                        t - self._ref_t)
+        accept = valid & (warm | ok)
+        suspect = valid & ~accept
+        rejected = suspect
+        if suspect.any():
+            follows = (self._cand_n > 0) & self._near(
+                pos if use_pos else None, quat, self._cand_p, self._cand_q, t - self._cand_t)
+            run = np.where(follows, self._cand_n + 1, 1)
+            confirmed = suspect & (run >= lim.confirm)
+            accept |= confirmed
+            rejected = suspect & ~confirmed
+            self._cand_n = np.where(rejected, run, np.where(accept, 0, self._cand_n))
+            self._cand_t = np.where(rejected, t, self._cand_t)
+            self._cand_q[rejected] = quat[rejected]
+            if use_pos:
+                self._cand_p[rejected] = pos[rejected]
+        else:
+            self._cand_n[accept] = 0
+        self._have |= accept
+        self._ref_t[accept] = t
+        self._ref_q[accept] = quat[accept]
+        if use_pos:
+            self._ref_p[accept] = pos[accept]
+        self._seen_t[valid] = t
+        count = int(rejected.sum())
+        if count:
+            frame.valid = valid & ~rejected
+            self.rejected += count
+            self.faults.count("implausible", f"sensor(s) {np.flatnonzero(rejected).tolist()} "
+                              f"moved or turned faster than a body can", count)
+        return count
+
+    def _near(self, pos: np.ndarray | None, quat: np.ndarray, ref_p: np.ndarray,
+              ref_q: np.ndarray, dt: np.ndarray) -> np.ndarray:
+        """Per sensor: whether ``pos``/``quat`` is within the limits of ``ref`` after
+        ``dt`` s (NaN compares as not near)."""
+        lim = self.limits
+        dot = np.abs(np.einsum("ni,ni->n", quat, ref_q))
+        turn = 2.0 * np.arccos(np.minimum(dot, 1.0))
+        ok = turn <= self._turn_rate * dt + lim.turn_slack
+        if pos is not None:
+            jump = np.linalg.norm(pos - ref_p, axis=1)
+            ok &= jump <= self._speed * dt + lim.position_slack
+        return ok
+
+    def apply(self, frames: Sequence[SensorFrame]) -> Sequence[SensorFrame]:
+        """:meth:`check` every frame, in order; returns ``frames``."""
+        for frame in frames:
+            self.check(frame)
+        return frames
+
+
+class CheckedDecoder:
+    """A decoder whose every frame passes a :class:`PlausibilityFilter`.
+
+    ``feed`` (and ``flush`` / ``poll`` where the decoder has them) return the decoder's
+    frames after the filter; every other attribute is the decoder's own.
+    """
+
+    def __init__(self, decoder: Any, plausibility: PlausibilityFilter) -> None:
+        object.__setattr__(self, "decoder", decoder)
+        object.__setattr__(self, "plausibility", plausibility)
+
+    def feed(self, chunk: Any, received_ns: int) -> list[SensorFrame]:
+        return list(self.plausibility.apply(self.decoder.feed(chunk, received_ns)))
+
+    def flush(self, *args: Any, **kwargs: Any) -> list[SensorFrame]:
+        return list(self.plausibility.apply(self.decoder.flush(*args, **kwargs)))
+
+    def poll(self, *args: Any, **kwargs: Any) -> list[SensorFrame]:
+        return list(self.plausibility.apply(self.decoder.poll(*args, **kwargs)))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.decoder, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self.decoder, name, value)
+
+
+__all__ = ["CheckedDecoder", "PlausibilityFilter", "PlausibilityLimits", "limit_value"]

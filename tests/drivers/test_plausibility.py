@@ -1,0 +1,259 @@
+"""The plausibility stage every driver's frames pass (docs/plausibility.md)."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import parse_config
+from mocapd.drivers import registry
+from mocapd.drivers.device_driver import DeviceDriver
+from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.plausibility import (
+    DEFAULT_SPEED,
+    DEFAULT_TURN_RATE,
+    PlausibilityFilter,
+    PlausibilityLimits,
+)
+from mocapd.drivers.settings import SettingError
+from mocapd.faults import FaultCounter
+from mocapd.rotations import rotvec_to_quat
+from mocapd.tomlsource import TomlError
+
+PERIOD_NS = 10_000_000  # 100 Hz
+
+
+def frame(pos, quat=None, valid=None, t_ns=0, has_position=True) -> SensorFrame:
+    pos = np.atleast_2d(np.asarray(pos, dtype=float))
+    n = len(pos)
+    if quat is None:
+        quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    return SensorFrame("d", 0, pos, np.atleast_2d(np.asarray(quat, float)),
+                       np.ones(n, bool) if valid is None else np.asarray(valid, bool),
+                       t_ns, has_position=has_position)
+
+
+def stage(**limits) -> PlausibilityFilter:
+    return PlausibilityFilter(PlausibilityLimits(**limits), FaultCounter("d"), "d")
+
+
+def test_first_reading_is_accepted_a_lone_outlier_is_rejected_counted_and_held():
+    f = stage()
+    first = frame([[3.0, 2.0, 1.0]], t_ns=0)           # wherever it is: warm-up
+    assert f.check(first) == 0 and first.valid.all()
+    for k in range(1, 5):
+        assert f.check(frame([[3.0 + 0.01 * k, 2.0, 1.0]], t_ns=k * PERIOD_NS)) == 0
+    spike = frame([[3.5, 2.0, 1.0]], t_ns=5 * PERIOD_NS)  # 0.46 m in 10 ms
+    assert f.check(spike) == 1
+    assert not spike.valid[0]                           # the sensor holds, as if lost
+    assert f.faults["implausible"] == 1
+    back = frame([[3.05, 2.0, 1.0]], t_ns=6 * PERIOD_NS)
+    assert f.check(back) == 0 and back.valid[0]
+
+
+def test_a_turn_faster_than_a_wrist_is_rejected_and_only_for_that_sensor():
+    f = stage()
+    q0 = np.tile([1.0, 0, 0, 0], (3, 1))
+    f.check(frame(np.zeros((3, 3)), q0, t_ns=0))
+    q = q0.copy()
+    q[1] = rotvec_to_quat(np.array([0.0, 0.0, np.radians(90.0)]))  # 90 deg in 10 ms
+    q[2] = rotvec_to_quat(np.array([0.0, np.radians(15.0), 0.0]))  # 15 deg: 26 rad/s
+    fr = frame(np.zeros((3, 3)), q, t_ns=PERIOD_NS)
+    assert f.check(fr) == 1
+    assert fr.valid.tolist() == [True, False, True]
+
+
+def test_a_sustained_new_pose_is_accepted_after_confirm_readings():
+    f = stage(confirm=3)
+    f.check(frame([[0.0, 0.0, 0.0]], t_ns=0))
+    f.check(frame([[0.0, 0.0, 0.0]], t_ns=PERIOD_NS))
+    got = []
+    for k in range(2, 7):  # the sensor really sits 1 m away from now on
+        fr = frame([[1.0, 0.0, 0.0]], t_ns=k * PERIOD_NS)
+        f.check(fr)
+        got.append(bool(fr.valid[0]))
+    assert got == [False, False, True, True, True]
+    assert f.faults["implausible"] == 2
+
+
+def test_two_different_outliers_do_not_confirm_each_other():
+    f = stage(confirm=2)
+    f.check(frame([[0.0, 0.0, 0.0]], t_ns=0))
+    a = frame([[1.0, 0.0, 0.0]], t_ns=PERIOD_NS)
+    b = frame([[-1.0, 0.0, 0.0]], t_ns=2 * PERIOD_NS)
+    f.check(a)
+    f.check(b)
+    assert not a.valid[0] and not b.valid[0]
+
+
+def test_the_first_reading_after_a_gap_is_accepted():
+    f = stage(gap=0.25)
+    f.check(frame([[0.0, 0.0, 0.0]], t_ns=0))
+    lost = frame([[0.0, 0.0, 0.0]], valid=[False], t_ns=PERIOD_NS)
+    f.check(lost)
+    far = frame([[2.0, 0.0, 0.0]], t_ns=300_000_000)  # unseen 0.3 s, moved 2 m
+    assert f.check(far) == 0 and far.valid[0]
+
+
+def test_human_motion_at_its_peaks_passes_at_every_device_rate_and_delivery():
+    """A hand at 10 m/s turning at 30 rad/s: nothing rejected at 20-250 Hz, also when a
+    loaded host reads several frames at once (they share one receive time)."""
+    for rate in (20.0, 30.0, 64.0, 100.0, 120.0, 240.0, 250.0):
+        for burst in (1, 4):
+            f = stage()
+            period = 1.0 / rate
+            for k in range(int(rate * 2)):
+                t = k * period
+                # a hand sweeping a 0.4 m circle at 10 m/s (25 rad/s about its centre)
+                angle = 25.0 * t
+                pos = [[0.4 * np.cos(angle), 0.4 * np.sin(angle), 1.0]]
+                quat = rotvec_to_quat(np.array([[0.0, 0.0, 30.0 * t]]))
+                received = int((k // burst + 1) * burst * period * 1e9)  # read in bursts
+                fr = frame(pos, quat, t_ns=received)
+                assert f.check(fr) == 0, (rate, burst, k)
+
+
+def test_orientation_only_frames_are_checked_on_orientation_alone():
+    f = stage()
+    nan = np.full((2, 3), np.nan)
+    q = np.tile([1.0, 0, 0, 0], (2, 1))
+    f.check(frame(nan, q, t_ns=0, has_position=False))
+    q2 = q.copy()
+    q2[0] = rotvec_to_quat(np.array([np.pi * 0.9, 0, 0]))
+    fr = frame(nan, q2, t_ns=PERIOD_NS, has_position=False)
+    assert f.check(fr) == 1 and fr.valid.tolist() == [False, True]
+
+
+def test_per_sensor_limits_and_off():
+    f = stage(speed=(20.0, 1.0))
+    f.check(frame([[0, 0, 0], [0, 0, 0]], t_ns=0))
+    fr = frame([[0.1, 0, 0], [0.1, 0, 0]], t_ns=PERIOD_NS)  # 10 m/s for both
+    assert f.check(fr) == 1 and fr.valid.tolist() == [True, False]
+    off = stage(enabled=False)
+    off.check(frame([[0, 0, 0]], t_ns=0))
+    jump = frame([[9, 0, 0]], t_ns=PERIOD_NS)
+    assert off.check(jump) == 0 and jump.valid[0]
+    with pytest.raises(ValueError, match="2 values for 3 sensors"):
+        stage(speed=(1.0, 2.0)).check(frame(np.zeros((3, 3))))
+
+
+def test_defaults_derive_from_human_peaks_with_a_margin():
+    assert DEFAULT_SPEED == 15.0 and DEFAULT_TURN_RATE == 45.0
+
+
+# -- every driver, its settings, the config --------------------------------------------
+
+def test_every_registered_driver_reads_through_the_stage():
+    for model, cls in registry.driver_classes().items():
+        assert getattr(cls.read_frames, "_plausibility_checked", False), model
+        names = {f.name for f in cls.settings_type.fields()} if cls.settings_type else set()
+        assert {"plausibility", "plausible_speed", "plausible_turn_rate"} <= names, model
+
+
+class _Fake(DeviceDriver):
+    model = "fake"
+    transport_kind = "serial"
+
+    def __init__(self, name, settings, frames):
+        super().__init__(name, settings)
+        self.queue = list(frames)
+
+    @property
+    def sensor_count(self):
+        return 1
+
+    def initialise(self, link):
+        pass
+
+    def start_streaming(self, link):
+        pass
+
+    def read_frames(self, link, timeout):
+        return [self.queue.pop(0)] if self.queue else []
+
+    def shutdown(self, link):
+        pass
+
+
+class _Sub(_Fake):
+    def read_frames(self, link, timeout):  # checked once, not twice
+        return super().read_frames(link, timeout)
+
+
+@pytest.mark.parametrize("cls", [_Fake, _Sub])
+def test_a_driver_subclass_frames_are_checked_once_and_counted_in_its_faults(cls):
+    frames = [frame([[0.01 * k, 0, 0]], t_ns=k * PERIOD_NS) for k in range(5)]
+    frames.insert(3, frame([[0.8, 0, 0]], t_ns=int(2.5 * PERIOD_NS)))
+    driver = cls("fake", {}, frames)
+    got = []
+    while out := driver.read_frames(None, 0.0):
+        got += out
+    assert [bool(f.valid[0]) for f in got] == [True, True, True, False, True, True]
+    assert driver.faults.snapshot() == {"implausible": 1}
+
+
+def test_checked_decoder_filters_offline_and_counts_in_the_decoders_faults():
+    from mocapd.drivers.hydra.codec import HydraDecoder
+    from mocapd.drivers.hydra.driver import HydraDriver
+    from mocapd.simulators.hydra import encode_report
+
+    dec = HydraDriver.checked_decoder("h", {"max_speed": 0.0})
+    q = np.tile([1.0, 0, 0, 0], (2, 1))
+    out = []
+    for k, x in enumerate([0.0, 0.001, 0.5, 0.002]):
+        pos = np.array([[x, 0.1, -0.2], [0.2, 0.1, -0.2]])
+        out += dec.feed(encode_report(pos, q), k * 4_000_000)
+    assert [bool(f.valid[0]) for f in out] == [True, True, False, True]
+    assert dec.faults["implausible"] == 1
+    assert isinstance(dec.decoder, HydraDecoder) and dec.max_speed == 0.0
+
+
+CONFIG = """
+[[devices]]
+name = "c"
+model = "flock"
+[devices.link]
+port = "/dev/ttyS2"
+[devices.settings]
+birds = 2
+"""
+
+
+@pytest.mark.parametrize(("line", "message"), [
+    ("plausible_speed = -1", "must be > 0"),
+    ("plausible_speed = nan", "finite"),
+    ("plausible_speed = [15, true]", "numbers only"),
+    ("plausible_gap = nan", "finite"),
+    ("plausible_confirm = 1", "must be >= 2"),
+    ("plausibility = 1", "true or false"),
+])
+def test_a_bad_plausibility_setting_is_located_in_the_config(line, message):
+    text = textwrap.dedent(CONFIG) + line + "\n"
+    with pytest.raises(TomlError) as info:
+        parse_config(text, "rig.toml")
+    key = line.split(" = ")[0]
+    assert info.value.key == f"devices[0].settings.{key}"
+    assert message in info.value.message
+    assert info.value.line == text.splitlines().index(line) + 1
+
+
+def test_plausibility_settings_from_the_config_reach_the_driver():
+    text = textwrap.dedent(CONFIG) + ("plausible_speed = [20.0, 5.0]\nplausible_turn_rate = 30"
+                                      "\nplausible_turn_slack = 5\nplausible_confirm = 4\n")
+    config = parse_config(text, "rig.toml")
+    cls = registry.get_driver("flock")
+    limits = cls(config.devices[0].name, config.devices[0].settings).plausibility.limits
+    assert limits.speed == (20.0, 5.0) and limits.turn_rate == 30.0
+    assert limits.confirm == 4 and limits.turn_slack == pytest.approx(np.radians(5.0))
+    with pytest.raises(SettingError, match="plausible_gap"):
+        cls("f", {"plausible_gap": 0.0})
+
+
+def test_nan_is_refused_by_the_settings_whatever_the_source():
+    cls = registry.get_driver("fastrak").settings_type
+    with pytest.raises(SettingError, match="plausible_gap: must be a number, not NaN"):
+        cls.from_mapping({"plausible_gap": float("nan")})
+    with pytest.raises(SettingError, match="plausible_turn_rate: must be > 0"):
+        cls.from_mapping({"plausible_turn_rate": "nan"})
