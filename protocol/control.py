@@ -51,6 +51,8 @@ class ErrorCode(StrEnum):
     CONFLICT = "conflict"  # e.g. body parts held by another action
     FAILED = "failed"  # the operation was valid but did not succeed
     INTERNAL = "internal"  # a bug in the daemon
+    BUSY = "busy"  # the client has too many requests waiting: not executed, send it again
+    LIMIT = "limit"  # a configured cap (concurrent recordings, disk use) would be exceeded
 
 
 class ControlError(Exception):
@@ -175,6 +177,27 @@ def arg_path(name: str, value: Any) -> str:
     return value
 
 
+#: a recording name: a file name in the daemon's recordings directory, never a path
+RECORDING_NAME_MAX = 128
+_RECORDING_NAME_CHARS = frozenset(
+    "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
+
+
+def arg_recording_name(name: str, value: Any) -> str:
+    """A recording name: 1 to 128 of ``[A-Za-z0-9._-]``, not starting with ``.`` or ``-``.
+
+    No separator, no ``..``, no ``~``, nothing absolute: the daemon writes recordings in
+    its configured recordings directory only.
+    """
+    value = arg_str(name, value)
+    if len(value) > RECORDING_NAME_MAX or not set(value) <= _RECORDING_NAME_CHARS \
+            or value[0] in ".-":
+        raise _bad(name, f"expected a recording name (a file name of [A-Za-z0-9._-], 1 to "
+                         f"{RECORDING_NAME_MAX} chars, not starting with '.' or '-'; it goes "
+                         f"in the daemon's recordings directory), got {value[:80]!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class Arg:
     """One argument of an op: its checker, whether it is required, its default."""
@@ -278,12 +301,14 @@ OPS: dict[str, OpSpec] = {
         summary="the agent's skeleton message payload (also republished on skeleton.<agent>)",
     ),
     "start_recording": OpSpec(
-        {"device": Arg(arg_name), "agent": Arg(arg_name), "path": Arg(arg_path, required=True)},
+        {"device": Arg(arg_name), "agent": Arg(arg_name),
+         "path": Arg(arg_recording_name, required=True)},
         rule=_one_target,
-        summary="record a device's raw traffic or an agent's postures to path",
+        summary="record a device's raw traffic or an agent's postures in the recordings "
+                "directory, under the name path",
     ),
     "stop_recording": OpSpec(
-        {"device": Arg(arg_name), "agent": Arg(arg_name), "path": Arg(arg_path)},
+        {"device": Arg(arg_name), "agent": Arg(arg_name), "path": Arg(arg_recording_name)},
         rule=_one_target,
         summary="stop a recording (path selects one if several run)",
     ),
@@ -402,10 +427,44 @@ def _pack(obj: Any) -> bytes:
     return msgpack.packb(obj, use_bin_type=True, default=_default)
 
 
+class Prepacked(bytes):
+    """A value already packed as msgpack: a reply splices it in instead of packing it again
+    (the daemon keeps its large, rarely changing results, the skeleton and the action
+    kinds, packed once per change)."""
+
+
+def prepack(value: Any) -> Prepacked:
+    """``value`` packed once, to be spliced into replies (TypeError if msgpack cannot
+    carry it)."""
+    return Prepacked(_pack(value))
+
+
+def map_header(count: int) -> bytes:
+    """The msgpack header of a map of ``count`` entries."""
+    if count < 16:
+        return bytes([0x80 | count])
+    if count < 1 << 16:
+        return b"\xde" + count.to_bytes(2, "big")
+    return b"\xdf" + count.to_bytes(4, "big")
+
+
+def _pack_result(result: Any) -> bytes:
+    """``result`` packed, with :class:`Prepacked` values (the result itself or the values of
+    a result map) spliced in as they are."""
+    if isinstance(result, Prepacked):
+        return bytes(result)
+    if isinstance(result, dict) and any(isinstance(v, Prepacked) for v in result.values()):
+        return map_header(len(result)) + b"".join(
+            _pack(k) + (bytes(v) if isinstance(v, Prepacked) else _pack(v))
+            for k, v in result.items())
+    return _pack(result)
+
+
 def make_reply(request_id: Any, result: Any) -> bytes:
     """A success reply. A result msgpack cannot carry becomes an ``internal`` error reply."""
     try:
-        return _pack({"id": request_id, "ok": True, "result": result})
+        return (map_header(3) + _pack("id") + _pack(request_id) + _pack("ok") + _pack(True)
+                + _pack("result") + _pack_result(result))
     except (TypeError, ValueError, OverflowError) as exc:
         log.error("control reply for id %r could not be encoded: %s", request_id, exc)
         return make_error(request_id, ErrorCode.INTERNAL, f"result could not be encoded: {exc}")

@@ -21,6 +21,7 @@ from typing import Any
 
 from mocapd.animation.frame_consumer import DEVICES_PARAM, is_frame_consumer
 from mocapd.animation.location import LOCATION_MODES
+from mocapd.daemon.recording_store import default_recordings_dir
 from mocapd.protocol.schema import is_valid_name
 from mocapd.protocol.security import (
     AUTHORIZED_DIR,
@@ -61,6 +62,11 @@ class DaemonSettings:
     handover_depth: int = 8
     #: seconds of stillness a ``calibrate`` request collects
     calibration_window: float = 1.0
+    #: where ``start_recording`` writes (clients give names, not paths), how many
+    #: recordings may run at once, and how many MiB the directory may hold
+    recordings_dir: Path = field(default_factory=default_recordings_dir)
+    max_recordings: int = 4
+    recordings_max_mb: int = 10240
 
 
 @dataclass
@@ -264,6 +270,10 @@ class _Loader:
             handover_depth=s.get("handover_depth", int, 8, minimum=1, maximum=1024),
             calibration_window=s.get("calibration_window", float, 1.0, minimum=0.05,
                                      maximum=60.0),
+            recordings_dir=_resolve_path(s, "recordings_dir") or default_recordings_dir(),
+            max_recordings=s.get("max_recordings", int, 4, minimum=1, maximum=1000),
+            recordings_max_mb=s.get("recordings_max_mb", int, 10240, minimum=1,
+                                    maximum=100_000_000),
         )
         s.reject_unknown()
         for key in ("control", "publish"):

@@ -1,25 +1,35 @@
 """The control socket: a ROUTER that answers every op of ``mocapd.protocol.control``.
 
 Requests are read without blocking and answered in the loop thread, between two
-publications, so publishing continues while clients talk to the daemon (the loop answers
-at most a bounded number per iteration). Every request is parsed and validated against
-the shared op table (``parse_request``, the contract of ``handle_request``, with the
-failures counted by code in ``errors``): a malformed, unknown or oversized request gets a
-structured error reply and changes nothing. Errors of the animation layer map to error
-codes: a bad action parameter is ``bad_argument`` (field ``params``, or ``kind``), a
-start refused for body parts held by another action ``conflict``, a request that does
-not fit an action's life-cycle state ``conflict``, an unknown agent, action, device or
-recording ``not_found``, a file that cannot be written ``failed``.
+publications, so publishing continues while clients talk to the daemon. The loop gives
+the server a time budget per iteration (:meth:`ControlServer.serve`), not a count:
+requests are read into one queue per client (at most :data:`MAX_QUEUED_PER_CLIENT`; one
+more gets a ``busy`` error reply at once) and answered one client after the other, so
+neither a flood of cheap requests nor a few dear ones can starve publishing, and a
+flooding client does not make the others wait behind it. The large results that rarely
+change are packed once per change (the skeleton, by the publisher; the action kinds of
+``list_actions``, here). Every request is parsed and validated against the shared op
+table (``parse_request``, the contract of ``handle_request``, with the failures counted
+by code in ``errors``): a malformed, unknown or oversized request gets a structured
+error reply and changes nothing. Errors of the animation layer map to error codes: a bad
+action parameter is ``bad_argument`` (field ``params``, or ``kind``), a start refused for
+body parts held by another action ``conflict``, a request that does not fit an action's
+life-cycle state ``conflict``, an unknown agent, action, device or recording
+``not_found``, a file that cannot be written ``failed``, a recording beyond the caps of
+the recordings directory ``limit`` (:mod:`mocapd.daemon.recording_store`).
 
 Frames: ``[identity, b"", request]`` from REQ and ``ControlClient`` (DEALER) alike;
 ``[identity, request]`` (a DEALER without the empty delimiter) is answered the same way.
+Any other envelope is refused with ``bad_request`` (counted in ``bad_envelopes``).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
-from collections import Counter
+import time
+from collections import Counter, deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -31,14 +41,17 @@ from mocapd.animation import plugins
 from mocapd.animation.attachment import AttachmentError
 from mocapd.animation.frame_consumer import is_frame_consumer
 from mocapd.daemon.config import param_named
+from mocapd.daemon.recording_store import MIB, WATCH_INTERVAL_S, RecordingStore
 from mocapd.protocol.control import (
     MAX_REQUEST_SIZE,
     ControlError,
     ErrorCode,
+    Prepacked,
     error_reply,
     make_error,
     make_reply,
     parse_request,
+    prepack,
 )
 
 if TYPE_CHECKING:
@@ -54,6 +67,19 @@ log = logging.getLogger(__name__)
 MAX_MESSAGE_SIZE = 16 * MAX_REQUEST_SIZE
 #: seconds a stopped device recording stays open for the reader thread's last write
 RECORDING_CLOSE_DELAY = 0.25
+#: requests of one client read and waiting at most; one more gets a ``busy`` reply
+MAX_QUEUED_PER_CLIENT = 64
+
+
+def _request_id(raw: bytes) -> Any:
+    """The ``id`` of a request frame, or None when it cannot be read (for error replies)."""
+    if len(raw) > MAX_REQUEST_SIZE:
+        return None
+    try:
+        data = msgpack.unpackb(raw, raw=False, strict_map_key=False)
+    except (ValueError, TypeError, OverflowError):
+        return None
+    return data.get("id") if isinstance(data, dict) else None
 
 
 class LoopAccess(Protocol):
@@ -64,6 +90,7 @@ class LoopAccess(Protocol):
     scene: Any
     settings: DaemonSettings
     recordings: Any
+    recording_store: RecordingStore
     publisher: Publisher | None
 
     def action_status(self, action: Any, weight: float) -> ActionStatus: ...
@@ -71,19 +98,41 @@ class LoopAccess(Protocol):
     def mark_status_dirty(self) -> None: ...
     def call_later(self, delay: float, fn: Callable[[], None]) -> None: ...
     def call_soon(self, fn: Callable[[], None]) -> None: ...
-    def publish_skeleton(self, name: str) -> dict[str, Any]: ...
+    def publish_skeleton(self, name: str) -> Any: ...
     def status_message(self) -> StatusMessage: ...
     def status_extras(self) -> dict[str, Any]: ...
+    def daemon_extras(self) -> dict[str, Any]: ...
 
 
 class ControlServer:
     """The ROUTER socket and the op handlers, run by the loop thread."""
 
-    def __init__(self, socket: zmq.Socket, loop: LoopAccess) -> None:
+    def __init__(self, socket: zmq.Socket, loop: LoopAccess,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         self.socket = socket
         self.loop = loop
+        #: the clock the serving budget is measured on (a test may step it)
+        self.clock = clock
+        #: requests answered (busy and envelope refusals not included)
         self.requests = 0
+        #: messages read from the socket
+        self.received = 0
         self.unaddressable = 0
+        #: requests refused with ``busy`` (their client had MAX_QUEUED_PER_CLIENT waiting)
+        self.busy = 0
+        #: messages refused for a malformed envelope
+        self.bad_envelopes = 0
+        #: replies ZeroMQ could not take (client not reading, or gone)
+        self.replies_dropped = 0
+        #: most requests one client had waiting, and most answered in one serve()
+        self.queue_peak = 0
+        self.served_peak = 0
+        self._queues: dict[bytes, deque[tuple[list[bytes], bytes]]] = {}
+        self._busy_logged_at = -math.inf
+        self._kinds_cache: tuple[tuple, Prepacked] | None = None
+        self._watching = False
+        #: times the list_actions kinds were built and packed
+        self.kinds_encodes = 0
         #: failed requests by error code
         self.errors: Counter[str] = Counter()
         self._raw = b""
@@ -112,7 +161,8 @@ class ControlServer:
         sock = context.socket(zmq.ROUTER)
         sock.linger = 0
         sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_SIZE)
-        sock.setsockopt(zmq.ROUTER_MANDATORY, 0)
+        # A reply that cannot be queued raises (counted) instead of vanishing silently.
+        sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
         sock.sndhwm = 1000
         if curve is not None:
             configure_server(sock, curve)
@@ -128,29 +178,109 @@ class ControlServer:
 
     # -- serving -------------------------------------------------------------------------
 
-    def serve(self, limit: int) -> int:
-        """Answer up to ``limit`` waiting requests without blocking; returns how many."""
+    @property
+    def pending(self) -> int:
+        """Requests read and waiting in the per-client queues."""
+        return sum(len(q) for q in self._queues.values())
+
+    def serve(self, budget_s: float) -> int:
+        """Read waiting requests and answer them for about ``budget_s`` seconds (at least
+        one answered when any waits); returns how many were answered.
+
+        Half the budget at most goes to reading the socket into the per-client queues
+        (a request beyond a client's :data:`MAX_QUEUED_PER_CLIENT` gets ``busy`` at once,
+        a malformed envelope ``bad_request``); the rest answers the queues in turn, one
+        request of each client with requests waiting, so a flooding client does not make
+        another wait behind its flood.
+        """
+        start = self.clock()
+        self._intake(start + 0.5 * budget_s)
+        deadline = start + budget_s
         served = 0
-        while served < limit:
-            try:
-                parts = self.socket.recv_multipart(zmq.NOBLOCK, copy=True)
-            except zmq.Again:
-                break
-            served += 1
-            if len(parts) < 2:
-                self.unaddressable += 1  # no identity frame: nobody to answer
-                continue
-            envelope, raw = parts[:-1], parts[-1]
-            if len(envelope) == 1:
-                envelope = [envelope[0], b""]
+        queues = self._queues
+        while queues:
+            identity = next(iter(queues))
+            queue = queues.pop(identity)
+            envelope, raw = queue.popleft()
+            if queue:
+                queues[identity] = queue  # to the end of the round
             self._raw = raw
             reply = self._reply(raw)
             self.requests += 1
-            try:
-                self.socket.send_multipart([*envelope, reply], zmq.NOBLOCK)
-            except zmq.ZMQError as exc:
-                log.info("control reply not sent: %s", exc)
+            served += 1
+            self._send(envelope, reply)
+            if self.clock() >= deadline:
+                break
+        if served > self.served_peak:
+            self.served_peak = served
         return served
+
+    def _intake(self, deadline: float) -> None:
+        """Read requests into the per-client queues until none waits or ``deadline``."""
+        queues = self._queues
+        while True:
+            try:
+                parts = self.socket.recv_multipart(zmq.NOBLOCK, copy=True)
+            except zmq.Again:
+                return
+            self.received += 1
+            if len(parts) < 2:
+                self.unaddressable += 1  # no identity frame: nobody to answer
+            elif len(parts) == 2 or (len(parts) == 3 and parts[1] == b""):
+                identity, raw = parts[0], parts[-1]
+                queue = queues.get(identity)
+                if queue is None:
+                    queue = queues[identity] = deque()
+                if len(queue) >= MAX_QUEUED_PER_CLIENT:
+                    self._refuse_busy(identity, raw)
+                else:
+                    queue.append(([identity, b""], raw))
+                    if len(queue) > self.queue_peak:
+                        self.queue_peak = len(queue)
+            else:
+                self._refuse_envelope(parts)
+            if self.clock() >= deadline:
+                return
+
+    def _refuse_busy(self, identity: bytes, raw: bytes) -> None:
+        self.busy += 1
+        self.errors[ErrorCode.BUSY.value] += 1
+        now = self.clock()
+        if now - self._busy_logged_at >= 1.0:
+            self._busy_logged_at = now
+            log.warning("control client %s has %d requests waiting: refusing more with "
+                        "'busy' (%d so far)", identity.hex(), MAX_QUEUED_PER_CLIENT, self.busy)
+        self._send([identity, b""], make_error(
+            _request_id(raw), ErrorCode.BUSY,
+            f"{MAX_QUEUED_PER_CLIENT} requests of this client are waiting: not executed, "
+            "send it again once replies come back"))
+
+    def _refuse_envelope(self, parts: list[bytes]) -> None:
+        self.bad_envelopes += 1
+        self.errors[ErrorCode.BAD_REQUEST.value] += 1
+        shape = ", ".join("empty" if not p else f"{len(p)} B" for p in parts[1:])
+        log.info("refused control request with a malformed envelope: %d frames after the "
+                 "identity (%s)", len(parts) - 1, shape)
+        self._send([parts[0], b""], make_error(
+            None, ErrorCode.BAD_REQUEST,
+            f"malformed envelope: {len(parts) - 1} frames; a request is one frame "
+            "(REQ), or an empty delimiter then one frame (DEALER)"))
+
+    def _send(self, envelope: list[bytes], reply: bytes) -> None:
+        try:
+            self.socket.send_multipart([*envelope, reply], zmq.NOBLOCK)
+        except zmq.ZMQError as exc:
+            # EAGAIN: the client does not read its replies (its queue is full);
+            # EHOSTUNREACH: it is gone. Either way nobody would read this one.
+            self.replies_dropped += 1
+            log.debug("control reply not sent: %s", exc)
+
+    def counters(self) -> dict[str, Any]:
+        """The control socket's counters (``status.daemon.control``)."""
+        return {"requests": self.requests, "busy": self.busy,
+                "bad_envelopes": self.bad_envelopes, "unaddressable": self.unaddressable,
+                "replies_dropped": self.replies_dropped, "queue_peak": self.queue_peak,
+                "errors": dict(self.errors)}
 
     def _reply(self, raw: bytes) -> bytes:
         """The reply frame: ``handle_request``'s contract, with the failures counted."""
@@ -249,6 +379,14 @@ class ControlServer:
         if agent is not None:
             rt = self._agent(agent)
             actions = [self._action_entry(rt, a) for a in rt.agent.actions.values()]
+        return {"actions": actions, "kinds": self._kinds()}
+
+    def _kinds(self) -> Prepacked:
+        """The action kinds with their parameters, packed once per set of loaded plugins
+        (``plugins.refresh`` or a new install changes the classes: built again)."""
+        key = tuple((kind, id(cls)) for kind, cls in plugins.action_classes().items())
+        if self._kinds_cache is not None and self._kinds_cache[0] == key:
+            return self._kinds_cache[1]
         kinds = []
         for kind, info in sorted(plugins.describe_actions().items()):
             kinds.append({
@@ -264,7 +402,10 @@ class ControlServer:
                     for p in info.get("params", [])
                 ],
             })
-        return {"actions": actions, "kinds": kinds}
+        packed = prepack(kinds)
+        self._kinds_cache = (key, packed)
+        self.kinds_encodes += 1
+        return packed
 
     def start_action(self, agent: str, action: str, kind: str | None, params: dict[str, Any],
                      weight: float, duration: float, priority: int, mode: str,
@@ -471,19 +612,28 @@ class ControlServer:
                 "devices": list(action.devices),
                 "save_to": str(rt.config.calibration) if rt.config.calibration else None}
 
-    def get_skeleton(self, agent: str) -> dict[str, Any]:
+    def get_skeleton(self, agent: str) -> Prepacked:
         self._agent(agent)
         return self.loop.publish_skeleton(agent)
 
+    def _active_recordings(self) -> int:
+        devices = sum(1 for r in (self.loop.recordings or {}).values() if r.path is not None)
+        return devices + sum(len(recs) for recs in self.loop.publisher.recordings.values())
+
     def start_recording(self, device: str | None, agent: str | None, path: str
                         ) -> dict[str, Any]:
-        target = Path(path).expanduser()
+        store = self.loop.recording_store
+        store.path_for(path)
         if device is not None:
             recordings = self.loop.recordings
             if recordings is None or device not in recordings:
                 known = ", ".join(self.loop.devices) or "none"
                 raise ControlError(ErrorCode.NOT_FOUND,
                                    f"no device {device!r} (devices: {known})")
+            if recordings[device].path is not None:
+                raise ControlError(ErrorCode.CONFLICT, f"device {device} is already recording "
+                                                       f"to {recordings[device].path}")
+            target = store.prepare(path, self._active_recordings())
             try:
                 recordings[device].start(target)
             except FileExistsError:
@@ -493,27 +643,31 @@ class ControlServer:
             except (OSError, ValueError) as exc:
                 raise ControlError(ErrorCode.FAILED, f"cannot record to {target}: {exc}"
                                    ) from None
-            return {"path": str(target), "device": device}
+            self._watch_recordings_soon()
+            return {"path": str(target), "name": path, "device": device}
         assert agent is not None
         rt = self._agent(agent)
         from mocapd.daemon.publisher import PostureRecording
-        from mocapd.protocol.skeleton_message import SkeletonMessage
 
-        recs = self.loop.publisher.recordings.setdefault(agent, [])
-        if any(r.path == target for r in recs):
-            raise ControlError(ErrorCode.CONFLICT, f"{target} is already being recorded")
+        publisher = self.loop.publisher
+        recs = publisher.recordings.get(agent, [])
+        if any(r.path.name == path and r.path.parent == store.directory for r in recs):
+            raise ControlError(ErrorCode.CONFLICT, f"{path} is already being recorded")
+        target = store.prepare(path, self._active_recordings())
         try:
-            skeleton = SkeletonMessage.from_skeleton(rt.agent.skeleton, agent).to_payload()
-            recs.append(PostureRecording(target, agent, skeleton))
+            skeleton = publisher.skeleton_header(agent, rt.agent.skeleton)
+            rec = PostureRecording(target, agent, skeleton)
         except FileExistsError:
             raise ControlError(ErrorCode.FAILED, f"{target} exists") from None
         except OSError as exc:
             raise ControlError(ErrorCode.FAILED, f"cannot record to {target}: {exc}") from None
-        return {"path": str(target), "agent": agent}
+        publisher.recordings.setdefault(agent, []).append(rec)
+        self._watch_recordings_soon()
+        return {"path": str(target), "name": path, "agent": agent}
 
     def stop_recording(self, device: str | None, agent: str | None, path: str | None
                        ) -> dict[str, Any]:
-        wanted = Path(path).expanduser() if path else None
+        wanted = self.loop.recording_store.path_for(path) if path else None
         if device is not None:
             recordings = self.loop.recordings
             if recordings is None or device not in recordings:
@@ -521,26 +675,60 @@ class ControlServer:
             rec = recordings[device]
             if rec.path is None or (wanted is not None and rec.path != wanted):
                 raise ControlError(ErrorCode.NOT_FOUND, f"device {device!r} is not recording"
-                                   + (f" to {wanted}" if wanted else ""))
-            closed_path, writer = rec.stop()
-            # The reader thread may be inside a read that records: close a little later.
-            self.loop.call_later(RECORDING_CLOSE_DELAY, writer.close)
-            return {"path": str(closed_path), "device": device}
+                                   + (f" to {path}" if path else ""))
+            closed_path = self._stop_device_recording(rec)
+            return {"path": str(closed_path), "name": closed_path.name, "device": device}
         assert agent is not None
         self._agent(agent)
         recs = self.loop.publisher.recordings.get(agent, [])
         match = [r for r in recs if wanted is None or r.path == wanted]
         if not match:
             raise ControlError(ErrorCode.NOT_FOUND, f"agent {agent!r} is not recording"
-                               + (f" to {wanted}" if wanted else ""))
+                               + (f" to {path}" if path else ""))
         rec = match[-1]
         recs.remove(rec)
         rec.close()
-        return {"path": str(rec.path), "agent": agent, "postures": rec.written}
+        return {"path": str(rec.path), "name": rec.path.name, "agent": agent,
+                "postures": rec.written}
+
+    def _stop_device_recording(self, rec: Any) -> Path:
+        closed_path, writer = rec.stop()
+        # The reader thread may be inside a read that records: close a little later.
+        self.loop.call_later(RECORDING_CLOSE_DELAY, writer.close)
+        return closed_path
+
+    def _watch_recordings_soon(self) -> None:
+        if not self._watching:
+            self._watching = True
+            self.loop.call_later(WATCH_INTERVAL_S, self._watch_recordings)
+
+    def _watch_recordings(self) -> None:
+        """Stop the recordings of the recordings directory once it outgrows its cap."""
+        self._watching = False
+        store = self.loop.recording_store
+        inside = store.directory
+        devices = [r for r in (self.loop.recordings or {}).values()
+                   if r.path is not None and r.path.parent == inside]
+        postures = [(agent, r) for agent, recs in self.loop.publisher.recordings.items()
+                    for r in recs if r.path.parent == inside]
+        if not devices and not postures:
+            return
+        if store.over_cap():
+            log.error("recordings directory %s is over its cap of %d MiB: stopping %d "
+                      "recordings", inside, store.max_bytes // MIB, len(devices) + len(postures))
+            for rec in devices:
+                self._stop_device_recording(rec)
+            for agent, prec in postures:
+                self.loop.publisher.recordings[agent].remove(prec)
+                prec.close()
+            store.stopped_at_cap += len(devices) + len(postures)
+            self.loop.mark_status_dirty()
+            return
+        self._watch_recordings_soon()
 
     def status(self) -> dict[str, Any]:
         from mocapd.daemon.publisher import status_payload
 
         message = self.loop.status_message()
         message.seq = self.loop.publisher.next_seq("status")
-        return status_payload(message, self.loop.status_extras())
+        return status_payload(message, self.loop.status_extras(), self.loop.daemon_extras())

@@ -12,8 +12,11 @@ spins. Each iteration:
    this iteration, once, however many frames arrived: frames of a device that queued
    while the loop was busy coalesce into that one evaluation (counted in ``coalesced``;
    frames the hand-over itself had to drop are counted in ``dropped``);
-2. answers every waiting control request (``mocapd.daemon.control_server``);
-3. republishes skeletons to new subscribers;
+2. answers waiting control requests for at most ``control_budget_s``
+   (``mocapd.daemon.control_server``; requests left over are answered in the next
+   iterations, which then do not sleep);
+3. republishes skeletons to new subscribers and to ``get_skeleton`` (at most once per
+   :data:`SKELETON_REPUBLISH_INTERVAL_S` per agent; a changed skeleton at once);
 4. evaluates the agents that are due: every agent not evaluated for one output period
    (``[daemon] rate``), so an agent whose device stops (unplugged) keeps publishing and
    its consumers fade out;
@@ -42,6 +45,7 @@ from mocapd.animation.attachment import Scene
 from mocapd.daemon.config import Config
 from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.publisher import Publisher
+from mocapd.daemon.recording_store import RecordingStore
 from mocapd.daemon.runtime import AgentRuntime
 from mocapd.protocol.schema import (
     ActionInfo,
@@ -55,8 +59,14 @@ from mocapd.protocol.schema import (
 
 log = logging.getLogger(__name__)
 
-#: control requests answered per iteration at most, so a flood cannot starve publishing
-MAX_REQUESTS_PER_ITERATION = 64
+#: seconds of control work (reading and answering requests) per iteration at most, and
+#: at most this fraction of the output period: a flood of requests cannot starve
+#: publishing, it only delays a posture by about that much
+CONTROL_BUDGET_S = 0.002
+CONTROL_BUDGET_FRACTION = 0.2
+#: an agent's skeleton is republished (get_skeleton, a new subscriber) at most once per
+#: this many seconds; a changed skeleton is published at once
+SKELETON_REPUBLISH_INTERVAL_S = 0.25
 #: shortest gap between two on-change status messages (a calibration in progress
 #: changes something every frame)
 STATUS_MIN_GAP_S = 0.1
@@ -87,6 +97,10 @@ class DaemonLoop:
         self.handover = handover
         self.server_keys = server_keys
         self.recordings = recordings
+        #: where recordings asked for over control go, and their caps
+        self.recording_store = RecordingStore(self.settings.recordings_dir,
+                                              self.settings.max_recordings,
+                                              self.settings.recordings_max_mb)
         #: which agent carries which (paper 4.3): carriers are evaluated first
         self.scene = Scene(rt.agent for rt in agents.values())
         for rt in agents.values():
@@ -98,6 +112,7 @@ class DaemonLoop:
                     relative[:3, 3] = offset
                 self.scene.attach(carrier, node, rt.name, relative)
         self.period = 1.0 / self.settings.rate
+        self.control_budget_s = min(CONTROL_BUDGET_S, CONTROL_BUDGET_FRACTION * self.period)
         self.stats = LoopStats()
         self.started = time.monotonic()
         self.publisher: Publisher | None = None
@@ -170,7 +185,7 @@ class DaemonLoop:
         poller.register(self.handover.fd, zmq.POLLIN)
         now = time.monotonic()
         for rt in self.agents.values():
-            self._publish_skeleton(rt)
+            self._publish_skeleton(rt, now)
             rt.due = now
         while not self._stop:
             timeout_ms = self._timeout_ms(time.monotonic())
@@ -181,7 +196,12 @@ class DaemonLoop:
         self._publish_status(time.monotonic())
 
     def _timeout_ms(self, now: float) -> int:
+        if self.control is not None and self.control.pending:
+            return 0  # requests read and waiting: answer them in the next iteration
         due = min([rt.due for rt in self.agents.values()] + [self._status_due])
+        for rt in self.agents.values():
+            if rt.skeleton_pending:
+                due = min(due, rt.skeleton_sent_at + SKELETON_REPUBLISH_INTERVAL_S)
         if self._timers:
             due = min(due, self._timers[0][0])
         if self._status_dirty:
@@ -204,10 +224,13 @@ class DaemonLoop:
                 self._frames(device, frames, triggered)
             if batch.stop:
                 self._stop = True
-        if self.control.socket in events:
-            self.control.serve(MAX_REQUESTS_PER_ITERATION)
+        if self.control.socket in events or self.control.pending:
+            self.control.serve(self.control_budget_s)
         if self.publisher.socket in events:
             self._subscriptions()
+        for rt in self.agents.values():
+            if rt.skeleton_pending:
+                self._want_skeleton(rt, time.monotonic())
         runs: dict[str, tuple[float, SensorTrigger | None]] = {
             name: (trigger.time_s, trigger) for name, trigger in triggered.items()}
         for rt in self.agents.values():
@@ -308,7 +331,7 @@ class DaemonLoop:
             rt.last_triggered = now
             rt.due = now + max(self.period, 1.5 * min(rt.frame_interval, 1.0))
         if agent.skeleton.version != rt.skeleton_version:
-            self._publish_skeleton(rt)
+            self._publish_skeleton(rt, time.monotonic())
         stamps = Stamps(blend_ns=blend_ns)
         if trigger is not None:
             frame = trigger.frame
@@ -367,12 +390,26 @@ class DaemonLoop:
                 log.error("agent %s: %s could not start after calibration: %s", rt.name,
                           action.name, exc)
 
-    def _publish_skeleton(self, rt: AgentRuntime) -> dict[str, Any]:
+    def _publish_skeleton(self, rt: AgentRuntime, now: float) -> None:
         rt.skeleton_version = int(rt.agent.skeleton.version)
-        return self.publisher.skeleton(rt.name, rt.agent.skeleton)
+        rt.skeleton_sent_at = now
+        rt.skeleton_pending = False
+        self.publisher.skeleton(rt.name, rt.agent.skeleton)
 
-    def publish_skeleton(self, name: str) -> dict[str, Any]:
-        return self._publish_skeleton(self.agents[name])
+    def _want_skeleton(self, rt: AgentRuntime, now: float) -> None:
+        """Republish ``rt``'s skeleton now, or when its republish interval has passed."""
+        if (rt.agent.skeleton.version != rt.skeleton_version
+                or now >= rt.skeleton_sent_at + SKELETON_REPUBLISH_INTERVAL_S):
+            self._publish_skeleton(rt, now)
+        else:
+            rt.skeleton_pending = True
+
+    def publish_skeleton(self, name: str) -> Any:
+        """The ``get_skeleton`` result (packed, from the publisher's cache); the skeleton is
+        republished too, at most once per SKELETON_REPUBLISH_INTERVAL_S."""
+        rt = self.agents[name]
+        self._want_skeleton(rt, time.monotonic())
+        return self.publisher.skeleton_payload(name, rt.agent.skeleton)
 
     def _subscriptions(self) -> None:
         from mocapd.protocol import topics
@@ -381,8 +418,9 @@ class DaemonLoop:
         wanted: set[str] = set()
         for prefix in self.publisher.subscriptions():
             wanted.update(topics.matching_names(prefix, topics.SKELETON, names))
+        now = time.monotonic()
         for name in sorted(wanted):
-            self._publish_skeleton(self.agents[name])
+            self._want_skeleton(self.agents[name], now)
 
     # -- status --------------------------------------------------------------------------
 
@@ -439,11 +477,19 @@ class DaemonLoop:
                 out[rt.name] = extra
         return out
 
+    def daemon_extras(self) -> dict[str, Any]:
+        """Fields added to ``status.daemon``: the control socket's counters."""
+        if self.control is None:
+            return {}
+        return {"control": self.control.counters(),
+                "recordings": self.recording_store.counters()}
+
     def _publish_status(self, now: float) -> None:
         self._status_dirty = False
         self._last_status = now
         self._status_due = now + self.settings.status_interval
-        self.publisher.status(self.status_message(), self.status_extras())
+        self.publisher.status(self.status_message(), self.status_extras(),
+                              self.daemon_extras())
 
 
 @dataclass

@@ -27,6 +27,7 @@ import zmq
 
 from mocapd.protocol import topics
 from mocapd.protocol.codec import encode, pack
+from mocapd.protocol.control import Prepacked, map_header
 from mocapd.protocol.schema import (
     ActionInfo,
     PostureMessage,
@@ -41,6 +42,22 @@ from mocapd.rotations import matrix_to_quat_single
 
 log = logging.getLogger(__name__)
 
+
+class _PackedSkeleton:
+    """One agent's skeleton payload, built, validated and packed once per skeleton version:
+    publishing it or answering ``get_skeleton`` only packs the ``seq`` field anew."""
+
+    def __init__(self, skeleton: Any, agent: str) -> None:
+        self.key = (id(skeleton), int(skeleton.version))
+        #: the payload with ``seq`` 0 (what a recording's header holds)
+        self.payload = SkeletonMessage.from_skeleton(skeleton, agent).to_payload()
+        pairs = [(k, pack(k) + pack(v)) for k, v in self.payload.items()]
+        at = [k for k, _ in pairs].index("seq")
+        self._head = map_header(len(pairs)) + b"".join(b for _, b in pairs[:at]) + pack("seq")
+        self._tail = b"".join(b for _, b in pairs[at + 1:])
+
+    def packed(self, seq: int) -> bytes:
+        return self._head + pack(int(seq)) + self._tail
 
 
 POSTURE_RECORDING_FORMAT = "mocapd-postures"
@@ -93,6 +110,9 @@ class Publisher:
         self.dropped = 0
         self.encode_errors = 0
         self.recordings: dict[str, list[PostureRecording]] = {}
+        #: skeleton payloads built and encoded (once per agent and skeleton version)
+        self.skeleton_encodes = 0
+        self._skeletons: dict[str, _PackedSkeleton] = {}
 
     @classmethod
     def bind(cls, context: zmq.Context, endpoint: str, send_hwm: int,
@@ -171,21 +191,52 @@ class Publisher:
         message = SensorsMessage.from_sensor_frame(frame, stamps=stamps)
         return self._send(topics.SENSORS, topic, message)
 
-    def skeleton(self, agent: str, skeleton: Any) -> dict[str, Any]:
-        """Publish the skeleton; returns its payload (the ``get_skeleton`` result)."""
-        topic = topics.skeleton_topic(agent)
-        message = SkeletonMessage.from_skeleton(skeleton, agent, seq=self.next_seq(topic))
-        self._send(topics.SKELETON, topic, message)
-        return message.to_payload()
+    def _packed_skeleton(self, agent: str, skeleton: Any) -> _PackedSkeleton:
+        cached = self._skeletons.get(agent)
+        if cached is None or cached.key != (id(skeleton), int(skeleton.version)):
+            cached = self._skeletons[agent] = _PackedSkeleton(skeleton, agent)
+            self.skeleton_encodes += 1
+        return cached
 
-    def status(self, message: StatusMessage, extras: dict[str, Any] | None = None) -> bool:
-        """Publish a status message; ``extras`` are added per agent (minor-version fields)."""
+    def skeleton(self, agent: str, skeleton: Any) -> bool:
+        """Publish the skeleton (encoded once per skeleton version); True when sent."""
+        topic = topics.skeleton_topic(agent)
+        try:
+            cached = self._packed_skeleton(agent, skeleton)
+        except ProtocolError as exc:
+            self.encode_errors += 1
+            self.dropped += 1
+            log.error("not published on %s (invalid message): %s", topic, exc)
+            return False
+        frame = topic.encode("ascii") + topics.TERMINATOR + cached.packed(self.next_seq(topic))
+        try:
+            self.socket.send(frame, zmq.NOBLOCK, copy=len(frame) < 65536)
+        except zmq.Again:
+            self.dropped += 1
+            return False
+        self._seq[topic] = self._seq.get(topic, 0) + 1
+        self.published[topics.SKELETON] += 1
+        return True
+
+    def skeleton_payload(self, agent: str, skeleton: Any) -> Prepacked:
+        """The skeleton payload, packed (the ``get_skeleton`` result), from the cache."""
+        seq = max(0, self.next_seq(topics.skeleton_topic(agent)) - 1)
+        return Prepacked(self._packed_skeleton(agent, skeleton).packed(seq))
+
+    def skeleton_header(self, agent: str, skeleton: Any) -> dict[str, Any]:
+        """The skeleton payload as a map (a posture recording's header), from the cache."""
+        return self._packed_skeleton(agent, skeleton).payload
+
+    def status(self, message: StatusMessage, extras: dict[str, Any] | None = None,
+               daemon_extras: dict[str, Any] | None = None) -> bool:
+        """Publish a status message; ``extras`` are added per agent, ``daemon_extras`` to
+        ``daemon`` (minor-version fields)."""
         message.seq = self.next_seq(topics.STATUS)
         message.stamps = Stamps(publish_ns=time.monotonic_ns(), publish_wall_ns=time.time_ns())
-        if not extras:
+        if not extras and not daemon_extras:
             return self._send(topics.STATUS, topics.STATUS, message)
         try:
-            payload = status_payload(message, extras)
+            payload = status_payload(message, extras or {}, daemon_extras)
         except ProtocolError as exc:
             log.error("status not published: %s", exc)
             self.dropped += 1
@@ -215,11 +266,15 @@ class Publisher:
                 out.append(parsed[1])
 
 
-def status_payload(message: StatusMessage, extras: dict[str, Any]) -> dict[str, Any]:
-    """The status payload with per-agent extra fields (readers ignore unknown fields)."""
+def status_payload(message: StatusMessage, extras: dict[str, Any],
+                   daemon_extras: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The status payload with per-agent extra fields and extra ``daemon`` fields (readers
+    ignore unknown fields)."""
     payload = message.to_payload()
     for entry in payload["agents"]:
         entry.update(extras.get(entry["name"], {}))
+    if daemon_extras:
+        payload["daemon"].update(daemon_extras)
     return payload
 
 

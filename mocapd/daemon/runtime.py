@@ -3,6 +3,7 @@ control server (a module of its own so that none of them imports another for it)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,8 +43,11 @@ class AgentRuntime:
     last_buffer: dict[str, Any] = field(default_factory=dict)
     #: planned commands (a buffered sequence) run before each evaluation
     sequencer: Any = None
-    #: skeleton version last published
+    #: skeleton version last published, when (loop clock), and whether a republish waits
+    #: for its interval (``loop.SKELETON_REPUBLISH_INTERVAL_S``)
     skeleton_version: int = -1
+    skeleton_sent_at: float = -math.inf
+    skeleton_pending: bool = False
     #: smoothed interval between frame-driven evaluations (s), 0 before the second
     frame_interval: float = 0.0
     last_triggered: float | None = None

@@ -38,6 +38,7 @@ def rig(tmp_path_factory):
         rate = 50.0
         status_interval = 0.25
         calibration_window = 0.3
+        recordings_dir = "{tmp / 'recordings'}"
 
         [[devices]]
         name = "flock"
@@ -246,11 +247,11 @@ def _records(path) -> list:
 
 def test_device_recording_start_and_stop(rig):
     service, client, _, tmp = rig
-    path = tmp / "flock.mcr"
+    path = tmp / "recordings" / "flock.mcr"
     frames = service.device("flock").stats().frames
-    assert client.start_recording(str(path), device="flock")["path"] == str(path)
+    assert client.start_recording("flock.mcr", device="flock")["path"] == str(path)
     with pytest.raises(ControlError) as info:
-        client.start_recording(str(tmp / "other.mcr"), device="flock")
+        client.start_recording("other.mcr", device="flock")
     assert info.value.code == "conflict"
     assert wait_until(lambda: service.device("flock").stats().frames >= frames + 20, 60.0)
     assert client.stop_recording(device="flock")["path"] == str(path)
@@ -261,20 +262,20 @@ def test_device_recording_start_and_stop(rig):
         client.stop_recording(device="flock")
     assert info.value.code == "not_found"
     with pytest.raises(ControlError) as info:
-        client.start_recording(str(path), device="flock")  # exists: never overwritten
+        client.start_recording("flock.mcr", device="flock")  # exists: never overwritten
     assert info.value.code == "failed"
     with pytest.raises(ControlError) as info:
-        client.start_recording(str(tmp / "x.mcr"), device="nodev")
+        client.start_recording("x.mcr", device="nodev")
     assert info.value.code == "not_found"
 
 
 def test_agent_posture_recording(rig):
     service, client, _, tmp = rig
-    path = tmp / "alice.postures"
+    path = tmp / "recordings" / "alice.postures"
     with Subscriber(service.endpoints["publish"], agents=["alice"],
                     topics=("posture",)) as sub:
         assert sub.recv(30.0) is not None
-        client.start_recording(str(path), agent="alice")
+        assert client.start_recording("alice.postures", agent="alice")["path"] == str(path)
         seen = []
 
         def published() -> bool:
@@ -330,8 +331,10 @@ BAD_REQUESTS = [
     (msgpack.packb({"op": "status", "id": 1, "verbose": True}), "bad_argument", "verbose"),
     (msgpack.packb({"op": "calibrate", "id": 1, "agent": "no such"}), "bad_argument",
      "agent"),
-    (msgpack.packb({"op": "start_recording", "id": 1, "path": "/tmp/x"}), "bad_argument",
+    (msgpack.packb({"op": "start_recording", "id": 1, "path": "x"}), "bad_argument",
      "device"),
+    (msgpack.packb({"op": "start_recording", "id": 1, "path": "../x", "agent": "alice"}),
+     "bad_argument", "path"),
     (b"\x00" * (MAX_REQUEST_SIZE + 1), "too_large", None),
     (msgpack.packb({"op": "status", "id": 1, "pad": "x" * (2 * MAX_REQUEST_SIZE)}),
      "too_large", None),

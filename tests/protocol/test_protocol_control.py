@@ -52,7 +52,7 @@ def test_every_op_has_a_working_minimal_request():
         "start_action": {"agent": "a", "action": "b"}, "stop_action": {"agent": "a", "action": "b"},
         "modify_action": {"agent": "a", "action": "b", "weight": 0.5},
         "calibrate": {"agent": "a"}, "get_skeleton": {"agent": "a"},
-        "start_recording": {"device": "flock", "path": "/tmp/x.mcr"},
+        "start_recording": {"device": "flock", "path": "x.mcr"},
         "stop_recording": {"agent": "a"},
         "attach": {"agent": "box", "to": "a", "node": "r_hand"}, "detach": {"agent": "box"},
         "set_floor": {"agent": "a", "mode": "touch"},
@@ -109,15 +109,27 @@ def test_wrong_arguments_name_the_field(args, field):
 
 
 def test_cross_argument_rules():
-    err = code_of(raw({"op": "start_recording", "id": 1, "path": "/tmp/a"}))
+    err = code_of(raw({"op": "start_recording", "id": 1, "path": "a"}))
     assert err.code == ErrorCode.BAD_ARGUMENT and err.field == "device"
-    err = code_of(raw({"op": "start_recording", "id": 1, "path": "/tmp/a", "device": "d",
+    err = code_of(raw({"op": "start_recording", "id": 1, "path": "a", "device": "d",
                        "agent": "a"}))
     assert err.code == ErrorCode.BAD_ARGUMENT
     err = code_of(raw({"op": "modify_action", "id": 1, "agent": "a", "action": "b"}))
     assert err.code == ErrorCode.BAD_ARGUMENT and err.field == "params"
     err = code_of(raw({"op": "start_recording", "id": 1, "path": "a\0b", "device": "d"}))
     assert err.field == "path"
+
+
+@pytest.mark.parametrize("path", [
+    "../../etc/x", "~/x.mcr", "/tmp/x.mcr", "a/b", "a\\b", "..", ".", ".hidden", "-rf",
+    "x" * 129, "caf\u00e9", "a b", "C:x",
+])
+def test_a_recording_is_a_name_not_a_path(path):
+    for op in ("start_recording", "stop_recording"):
+        err = code_of(raw({"op": op, "id": 1, "path": path, "device": "d"}))
+        assert err.code == ErrorCode.BAD_ARGUMENT and err.field == "path", path
+    assert parse_request(raw({"op": "start_recording", "id": 1, "path": "take_2.v1-a.mcr",
+                              "device": "d"})).args["path"] == "take_2.v1-a.mcr"
 
 
 def test_huge_request_is_too_large_before_parsing():
