@@ -1,14 +1,209 @@
-"""Helpers shared by CLI subcommands (errors to stderr, progress lines)."""
+"""What every CLI subcommand shares: the parser class (one-line usage errors with a hint,
+"did you mean"), checked number types, errors to stderr, progress lines and the serial
+ports present."""
 
 from __future__ import annotations
 
+import argparse
+import difflib
+import math
+import re
 import sys
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
+
+#: The program name of the command being run (``mocapd decode``), for ``fail``.
+_prog = "mocapd"
+#: The command line being parsed (without the program name), for ``typed_value``.
+_argv: list[str] = []
+
+
+def set_prog(prog: str) -> None:
+    """Name the running command in the errors ``fail`` prints."""
+    global _prog
+    _prog = prog
+
+
+def set_command_line(argv: Sequence[str]) -> None:
+    """Remember the command line ``build_parser`` builds the parser for."""
+    global _argv
+    _argv = list(argv)
+
+
+def typed_value(flag: str) -> str | None:
+    """The value typed after ``flag`` (``--device flock`` or ``--device=flock``) on the
+    command line being parsed, else None: lets a command add only the options of the
+    model chosen (``mocapd decode --device flock --help``)."""
+    for i, token in enumerate(_argv):
+        if token == "--":
+            break
+        if token == flag and i + 1 < len(_argv):
+            return _argv[i + 1]
+        if token.startswith(flag + "="):
+            return token[len(flag) + 1:]
+    return None
+
+
+def help_asked() -> bool:
+    """Whether the command line being parsed asks for help."""
+    tokens = _argv[:_argv.index("--")] if "--" in _argv else _argv
+    return any(t in ("-h", "--help") for t in tokens)
+
+
+_ROLE = re.compile(r":[a-z]+:`~?([^`]+)`")
+_LITERAL = re.compile(r"``([^`]+)``")
+
+
+def plain_text(text: str) -> str:
+    """``text`` without reStructuredText markup (docstrings reused as help or errors):
+    ``x`` -> x, :class:`~a.b.C` -> C, :func:`f` -> f."""
+    def role(match: re.Match[str]) -> str:
+        target = match.group(1)
+        return target.rsplit(".", 1)[-1] if match.group(0).find("~") >= 0 else target
+
+    return _LITERAL.sub(r"\1", _ROLE.sub(role, text))
 
 
 def fail(message: str, code: int = 1) -> int:
-    """Print ``mocapd: error: message`` to stderr and return ``code``."""
-    print(f"mocapd: error: {message}", file=sys.stderr)
+    """Print ``mocapd COMMAND: error: message`` to stderr and return ``code``; a usage
+    error (code 2) ends with the hint to the command's help."""
+    hint = f" (see {_prog} --help)" if code == 2 else ""
+    print(f"{_prog}: error: {plain_text(message)}{hint}", file=sys.stderr)
     return code
+
+
+def did_you_mean(word: str, candidates: Sequence[str]) -> str:
+    """``"; did you mean X?"`` for the closest candidate, or ``""``."""
+    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
+    return f"; did you mean {close[0]}?" if close else ""
+
+
+class MocapdParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line and a hint
+    (``mocapd decode: error: ... (see mocapd decode --help)``), not the whole usage, and
+    which suggests the closest command, choice or option for a mistyped one.
+
+    ``unknown_option_hint`` (settable per parser): ``hint(flag) -> str | None``, a
+    sentence about an unrecognised flag (e.g. that it belongs to another device model).
+    """
+
+    unknown_option_hint: Callable[[str], str | None] | None = None
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {plain_text(message)} (see {self.prog} --help)\n")
+
+    def format_help(self) -> str:
+        return plain_text(super().format_help())
+
+    def format_usage(self) -> str:
+        return plain_text(super().format_usage())
+
+    def _check_value(self, action: argparse.Action, value: Any) -> None:
+        if action.choices is None or value in action.choices:
+            return
+        choices = [str(c) for c in action.choices]
+        hint = did_you_mean(str(value), choices)
+        if isinstance(action, argparse._SubParsersAction):
+            raise argparse.ArgumentError(
+                None, f"unknown command {value!r}{hint} (commands: {', '.join(choices)})")
+        raise argparse.ArgumentError(
+            action, f"invalid choice {value!r}{hint} (choose from {', '.join(choices)})")
+
+    def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
+                   namespace: argparse.Namespace | None = None) -> argparse.Namespace:
+        parsed, extras = self.parse_known_args(args, namespace)
+        if extras:
+            parser = self._chosen(parsed)
+            parser.error(parser._unrecognized(extras))
+        return parsed
+
+    def _chosen(self, parsed: argparse.Namespace) -> MocapdParser:
+        """The deepest subcommand parser the parsed command line went into."""
+        for action in self._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                name = getattr(parsed, action.dest or "", None)
+                sub = action.choices.get(name) if name is not None else None
+                if isinstance(sub, MocapdParser):
+                    return sub._chosen(parsed)
+        return self
+
+    def _unrecognized(self, extras: list[str]) -> str:
+        text = f"unrecognized arguments: {' '.join(extras)}"
+        flag = next((e.partition("=")[0] for e in extras if e.startswith("-")), None)
+        if flag is None:
+            return text
+        hint = self.unknown_option_hint(flag) if self.unknown_option_hint else None
+        if hint:
+            return f"{text}; {hint}"
+        return text + did_you_mean(flag, [f for f in self._option_string_actions
+                                          if f.startswith("--")])
+
+
+# -- checked numbers ---------------------------------------------------------------------
+
+
+def _number_type(kind: type, test: Callable[[float], bool], wanted: str,
+                 allow_inf: bool = False) -> Callable[[str], Any]:
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {wanted}") from None
+        if isinstance(value, float) and (math.isnan(value)
+                                         or (math.isinf(value) and not allow_inf)):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {wanted}")
+        if not test(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {wanted}")
+        return value
+
+    parse.__name__ = wanted
+    return parse
+
+
+#: A finite number (angles, coordinates).
+finite_float = _number_type(float, lambda v: True, "a finite number")
+#: A finite number > 0 (durations, rates, heights, tolerances).
+positive_float = _number_type(float, lambda v: v > 0, "a finite number > 0")
+#: A finite number >= 0 (noise, countdowns, optional waits).
+non_negative_float = _number_type(float, lambda v: v >= 0, "a finite number >= 0")
+#: A number > 0, or inf (a pace: as fast as possible).
+positive_or_inf = _number_type(float, lambda v: v > 0, "a number > 0 or inf", allow_inf=True)
+#: A probability in [0, 1].
+probability = _number_type(float, lambda v: 0 <= v <= 1, "a probability in [0, 1]")
+#: An integer > 0 (baud rates, bit rates, counts).
+positive_int = _number_type(int, lambda v: v > 0, "an integer > 0")
+#: An integer >= 0 (seeds, queue sizes).
+non_negative_int = _number_type(int, lambda v: v >= 0, "an integer >= 0")
+#: An action weight in [0, 1].
+weight = _number_type(float, lambda v: 0 <= v <= 1, "a weight in [0, 1]")
+#: Seconds, > 0 and finite (``--seconds``, ``--duration``, timeouts).
+positive_seconds = _number_type(float, lambda v: v > 0, "a duration in seconds > 0")
+
+
+_TRANSPORTS = ("tcp", "ipc", "inproc", "pgm", "epgm", "vmci", "ws", "wss")
+
+
+def endpoint(text: str) -> str:
+    """A ZeroMQ endpoint (``tcp://host:port``, ``ipc://path``...); a bare ``host:port``
+    or port is refused with the ``tcp://`` form suggested."""
+    transport, sep, address = text.partition("://")
+    if sep and transport in _TRANSPORTS and address:
+        return text
+    if not sep:
+        host, colon, port = text.rpartition(":")
+        if port.isdigit():
+            suggestion = f"tcp://{host or '127.0.0.1'}:{port}" if colon else \
+                f"tcp://127.0.0.1:{port}"
+            raise argparse.ArgumentTypeError(
+                f"{text!r} is not a ZeroMQ endpoint; did you mean {suggestion}?")
+    raise argparse.ArgumentTypeError(
+        f"{text!r} is not a ZeroMQ endpoint (TRANSPORT://ADDRESS, e.g. tcp://127.0.0.1:7701)")
+
+
+endpoint.__name__ = "endpoint"
+
+
+# -- progress ----------------------------------------------------------------------------
 
 
 class Progress:
@@ -37,3 +232,31 @@ class Progress:
             print("\r\033[K", end="", file=sys.stderr)
         if summary:
             print(f"{self.label}: {summary}", file=sys.stderr)
+
+
+# -- serial ports ------------------------------------------------------------------------
+
+
+def serial_ports_present() -> str:
+    """The serial ports this host has (pyserial's ``list_ports``), as one phrase."""
+    try:
+        from serial.tools import list_ports
+
+        ports = sorted(list_ports.comports(), key=lambda p: p.device)
+    except Exception as exc:  # an odd platform must not hide the real error
+        return f"serial ports could not be listed ({exc})"
+    if not ports:
+        return "no serial port present"
+    listed = [p.device + (f" ({p.description})" if p.description and p.description != "n/a"
+                          else "") for p in ports]
+    return "serial ports present: " + ", ".join(listed)
+
+
+def missing_serial_port(port: str) -> str | None:
+    """The one-line error for a serial ``port`` path that does not exist (with the ports
+    present), or None for an existing path or a pyserial URL (``socket://``...)."""
+    import os
+
+    if "://" in port or os.path.exists(port):
+        return None
+    return f"{port}: no such port; {serial_ports_present()}"

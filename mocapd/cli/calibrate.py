@@ -9,7 +9,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import (
+    fail,
+    finite_float,
+    non_negative_float,
+    positive_float,
+    positive_seconds,
+)
 from mocapd.cli.decode import add_device_selection, add_model_options
 from mocapd.cli.record import add_link_options, resolve_device
 
@@ -41,17 +47,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the tracker's x,y,z axes in world terms, e.g. +z,-x,-y")
     parser.add_argument("--tracker-origin", default="0,0,0", metavar="X,Y,Z",
                         help="the transmitter's position in the world, metres")
-    parser.add_argument("--heading", type=float, default=0.0,
+    parser.add_argument("--heading", type=finite_float, default=0.0,
                         help="the performer's facing direction in degrees about Y (0 = +Z)")
-    parser.add_argument("--countdown", type=float, default=5.0,
+    parser.add_argument("--countdown", type=non_negative_float, default=5.0,
                         help="seconds to take the posture before collecting (default 5)")
-    parser.add_argument("--window", type=float, default=1.0,
+    parser.add_argument("--window", type=positive_float, default=1.0,
                         help="seconds everything must be still (default 1)")
-    parser.add_argument("--still-deg", type=float, default=2.0,
+    parser.add_argument("--still-deg", type=positive_float, default=2.0,
                         help="largest orientation spread over the window, degrees")
-    parser.add_argument("--still-mm", type=float, default=10.0,
+    parser.add_argument("--still-mm", type=positive_float, default=10.0,
                         help="largest position spread over the window, millimetres")
-    parser.add_argument("--timeout", type=float, default=60.0,
+    parser.add_argument("--timeout", type=positive_seconds, default=60.0,
                         help="give up after this many seconds of collecting (default 60)")
     add_model_options(parser)
 

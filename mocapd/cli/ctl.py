@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from mocapd.cli._common import MocapdParser, endpoint, non_negative_float, positive_float, weight
+
 COMMAND = "ctl"
 HELP = "send control requests to a running daemon (start/stop/modify actions, status...)"
 DESCRIPTION = """\
@@ -50,9 +52,10 @@ def _connection_options(parser: argparse.ArgumentParser, defaults: bool) -> None
     def d(value: Any) -> Any:
         return value if defaults else argparse.SUPPRESS
 
-    parser.add_argument("--endpoint", default=d("tcp://127.0.0.1:7700"), metavar="EP",
+    parser.add_argument("--endpoint", type=endpoint, default=d("tcp://127.0.0.1:7700"),
+                        metavar="EP",
                         help="the daemon's control endpoint (default tcp://127.0.0.1:7700)")
-    parser.add_argument("--timeout", type=float, default=d(2.0),
+    parser.add_argument("--timeout", type=positive_float, default=d(2.0),
                         help="seconds to wait for the reply (default 2)")
     parser.add_argument("--curve", default=d(None), metavar="DIR",
                         help="CURVE key folder (mocapd keys) for a daemon off loopback")
@@ -66,7 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     common = argparse.ArgumentParser(add_help=False)
     _connection_options(common, defaults=False)
     ops = parser.add_subparsers(dest="ctl_command", metavar="REQUEST",
-                                parser_class=argparse.ArgumentParser)
+                                parser_class=MocapdParser)
     ops.required = True
     add = ops.add_parser
 
@@ -83,8 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _agent_action(p)
     p.add_argument("--kind", default=None, help="action kind, to create the action")
     _params(p)
-    p.add_argument("--weight", type=float, default=None, help="desired weight in [0, 1]")
-    p.add_argument("--duration", type=float, default=None, help="fade-in seconds")
+    p.add_argument("--weight", type=weight, default=None, help="desired weight in [0, 1]")
+    p.add_argument("--duration", type=non_negative_float, default=None, help="fade-in seconds")
     p.add_argument("--priority", type=int, default=None, help="priority (int32)")
     p.add_argument("--mode", choices=("blended", "added"), default=None)
     p.add_argument("--location", choices=("default", "offset", "dynamic"), default=None,
@@ -110,13 +113,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     p = add_op("stop", help="fade an action out")
     _agent_action(p)
-    p.add_argument("--duration", type=float, default=None, help="fade-out seconds")
+    p.add_argument("--duration", type=non_negative_float, default=None, help="fade-out seconds")
 
     p = add_op("modify", help="change an action's parameters and/or weight")
     _agent_action(p)
     _params(p)
-    p.add_argument("--weight", type=float, default=None, help="new desired weight in [0, 1]")
-    p.add_argument("--duration", type=float, default=None, help="transition seconds")
+    p.add_argument("--weight", type=weight, default=None, help="new desired weight in [0, 1]")
+    p.add_argument("--duration", type=non_negative_float, default=None, help="transition seconds")
 
     p = add_op("calibrate", help="take the current readings as the rest posture")
     p.add_argument("agent")

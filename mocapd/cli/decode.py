@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import MocapdParser, fail, help_asked, typed_value
 from mocapd.drivers import registry
 from mocapd.drivers.decoder import Decoder
 
@@ -41,16 +41,52 @@ def add_device_selection(parser: argparse.ArgumentParser, required: bool = True)
     """``--device`` with every registered model and ``--name``."""
     models = registry.registered_models()
     parser.add_argument("--device", required=required, choices=models, metavar="MODEL",
-                        help=f"device model: {', '.join(models) or 'none registered'}")
+                        help=f"device model: {', '.join(models) or 'none registered'}; "
+                             "--device MODEL --help lists the model's options")
     parser.add_argument("--name", default=None,
                         help="device name stamped in frames (default: the model)")
 
 
 def add_model_options(parser: argparse.ArgumentParser) -> registry.ModelOptions:
-    """Each usable model's own options (``DriverClass.add_arguments``), one group each."""
-    options = registry.ModelOptions(parser, registry.driver_classes())
+    """The chosen model's own options (``DriverClass.add_arguments``), as one group.
+
+    Only the model typed after ``--device`` gets its options added (so its help lists
+    them alone); without one, help lists none and says how to see them, and a command
+    line gets every model's (an abbreviated ``--dev``). A flag of another model is
+    refused naming the model it belongs to."""
+    classes = registry.driver_classes()
+    chosen = typed_value("--device")
+    if chosen in classes:
+        shown = {chosen: classes[chosen]}
+    elif help_asked():
+        shown = {}
+        parser.epilog = ("Each device model has its own options: "
+                         f"{parser.prog} --device MODEL --help lists them.")
+    else:
+        shown = dict(classes)
+    options = registry.ModelOptions(parser, shown)
     parser.set_defaults(_model_options=options)
+    if isinstance(parser, MocapdParser):
+        parser.unknown_option_hint = _other_model_hint(chosen, classes)
     return options
+
+
+def _other_model_hint(chosen: str | None, classes: dict[str, Any]) -> Any:
+    """``hint(flag)``: which models have ``flag``, when the chosen one has not."""
+    def hint(flag: str) -> str | None:
+        owners = []
+        for model, cls in sorted(classes.items()):
+            probe = argparse.ArgumentParser(add_help=False)
+            try:
+                cls.add_arguments(probe)
+            except Exception:  # a plugin bug is reported where its options are added
+                continue
+            if flag in probe._option_string_actions:
+                owners.append(model)
+        if not owners or chosen is None:
+            return None
+        return f"{flag} is an option of --device {', '.join(owners)}, not of --device {chosen}"
+    return hint
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

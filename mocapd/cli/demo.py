@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import fail, positive_seconds
 
 COMMAND = "demo"
 HELP = "live mocap end to end on a simulated 12-sensor tracker (no hardware needed)"
@@ -40,7 +40,7 @@ posture arrived, 2 bad usage (also: no such capture or clip, --save-capture file
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=positive_seconds, default=None,
                         help="stop after this many seconds of live mocap (default: Ctrl-C); "
                              "the keyframe then starts at the middle")
     parser.add_argument("--device", default="flock",

@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+from typing import Any
 
-from mocapd.cli._common import Progress, fail
+from mocapd.cli._common import fail, non_negative_float, positive_seconds
 
 COMMAND = "eval-mocap"
 HELP = "compare live mocap with a known motion played through a simulated device"
@@ -15,6 +17,9 @@ Drives the simulators' virtual performer with a motion of the humanoid (a BVH ma
 `mocapd animate`, or the built-in warm-up), streams it through a device family's
 simulator and the real driver stack, calibrates the live-mocap action on the still start,
 and prints per joint and per segment how far the reconstruction is from the motion.
+With --plot, also draws each joint's error over time beside the RMS per joint (needs
+matplotlib: pip install 'mocapd[plot]'). Progress goes to stderr on a terminal (or with
+--progress); stdout holds the table only.
 Exit 0; with --max-joint-rms / --max-position-mm, exit 1 when a figure is above it."""
 
 
@@ -25,21 +30,69 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a BVH of the mocapd humanoid (default: the built-in warm-up)")
     parser.add_argument("--device", default="flock", choices=FAMILIES,
                         help="the device family to play it through (default flock)")
-    parser.add_argument("--seconds", type=float, default=10.0,
+    parser.add_argument("--seconds", type=positive_seconds, default=10.0,
                         help="length of the built-in motion (default 10)")
     parser.add_argument("--placement", default=None,
                         help="placement profile (default: the family's own, default-12 for "
                              "12-sensor families)")
-    parser.add_argument("--noise-mm", type=float, default=0.0,
+    parser.add_argument("--noise-mm", type=non_negative_float, default=0.0,
                         help="position noise, standard deviation in mm")
-    parser.add_argument("--noise-deg", type=float, default=0.0,
+    parser.add_argument("--noise-deg", type=non_negative_float, default=0.0,
                         help="orientation noise, standard deviation in degrees")
     parser.add_argument("--seed", type=int, default=1, help="noise and mounting seed")
     parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
-    parser.add_argument("--max-joint-rms", type=float, metavar="DEG",
+    parser.add_argument("--plot", type=Path, metavar="FILE",
+                        help="also draw the per-joint error over time and the RMS per joint "
+                             "(.png, .svg or .pdf; needs matplotlib)")
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                        help="show progress on stderr (default: only when stderr is a "
+                             "terminal)")
+    parser.add_argument("--max-joint-rms", type=non_negative_float, metavar="DEG",
                         help="fail (exit 1) if a sensed joint's RMS error is above this")
-    parser.add_argument("--max-position-mm", type=float, metavar="MM",
+    parser.add_argument("--max-position-mm", type=non_negative_float, metavar="MM",
                         help="fail (exit 1) if the global position RMS error is above this")
+
+
+class _MotionProgress:
+    """Seconds of motion played, on stderr: redrawn in place on a terminal, else (when
+    asked with --progress) a line per tenth."""
+
+    def __init__(self, label: str, enabled: bool | None) -> None:
+        self.label = label
+        self.tty = sys.stderr.isatty()
+        self.enabled = self.tty if enabled is None else enabled
+        self.shown = -1
+
+    def __call__(self, done_s: float, total_s: float) -> None:
+        if not self.enabled or total_s <= 0:
+            return
+        pct = min(100, int(100 * done_s / total_s))
+        text = f"{self.label}: {done_s:.1f}/{total_s:.1f} s of motion ({pct}%)"
+        if self.tty:
+            if pct != self.shown:
+                print("\r" + text, end="", file=sys.stderr, flush=True)
+        elif pct // 10 > self.shown // 10:
+            print(text, file=sys.stderr, flush=True)
+        self.shown = pct
+
+    def finish(self) -> None:
+        if self.enabled and self.tty:
+            print("\r\033[K", end="", file=sys.stderr, flush=True)
+
+
+def write_plot(report: Any, path: Path) -> Path:
+    """The figure of ``report`` (an ``EvaluationReport``): its per-frame errors
+    (``report.series``) and its table's RMS and largest error per joint."""
+    from mocapd.plots.errors import JointRow, joint_error_figure
+
+    series = report.series
+    rows = [JointRow(j.name, j.rms_deg, j.max_deg,
+                     "sensed" if j.sensed else "shared (multijoint)") for j in report.joints]
+    return joint_error_figure(
+        path, series.times, {r.name: series.joints[r.name] for r in rows
+                             if r.name in series.joints}, rows,
+        title=f"eval-mocap {report.family}: {report.frames} frames at "
+              f"{report.rate_hz:.1f} Hz")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,6 +104,16 @@ def run(args: argparse.Namespace) -> int:
     from mocapd.io.bvh import BvhError, clip_to_posture_frames, read_bvh
     from mocapd.models.humanoid import build_humanoid
 
+    if args.plot is not None:
+        from mocapd.plots.canvas import PlotUnavailable, check_path, require
+
+        try:
+            require()
+        except PlotUnavailable as exc:
+            return fail(f"--plot: {exc}", 2)
+        problem = check_path(args.plot)
+        if problem:
+            return fail(f"--plot: {problem}", 2)
     skeleton = build_humanoid()
     if args.motion:
         try:
@@ -67,20 +130,25 @@ def run(args: argparse.Namespace) -> int:
         times, dof, gm = warm_up(skeleton, seconds=args.seconds, still=2.0,
                                  still_trunk=args.device == "hydra")
     placement = args.placement or default_placement(args.device)
-    progress = Progress(f"eval-mocap {args.device}")
+    progress = _MotionProgress(f"eval-mocap {args.device}", args.progress)
     try:
         report = evaluate(skeleton, times, dof, gm, family=args.device, placement=placement,
                           position_noise_mm=args.noise_mm,
                           orientation_noise_deg=args.noise_deg, seed=args.seed,
-                          progress=lambda done, total: progress.update(int(100 * done / total)))
+                          progress=progress)
     except (RuntimeError, ValueError) as exc:
-        progress.done()
+        progress.finish()
         return fail(str(exc), 1)
-    progress.done()
+    progress.finish()
     print(report.table())
     if args.json:
         with open(args.json, "w", encoding="utf-8") as out:
             json.dump(report.to_dict(), out, indent=2)
+    if args.plot is not None:
+        try:
+            write_plot(report, args.plot)
+        except OSError as exc:
+            return fail(f"cannot write {args.plot}: {exc.strerror or exc}", 1)
     failed = []
     if args.max_joint_rms is not None and report.worst_sensed_rms_deg() > args.max_joint_rms:
         failed.append(f"sensed joint RMS {report.worst_sensed_rms_deg():.3f} deg > "

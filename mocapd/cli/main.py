@@ -1,4 +1,4 @@
-"""The ``mocapd`` command: finds every subcommand module in this package.
+"""The mocapd command: finds every subcommand module in this package.
 
 A subcommand is a module of ``mocapd.cli`` that defines
 
@@ -7,7 +7,9 @@ A subcommand is a module of ``mocapd.cli`` that defines
 - ``add_arguments(parser: argparse.ArgumentParser) -> None``,
 - ``run(args: argparse.Namespace) -> int``: the exit code.
 
-Adding a command means adding a module; this file never changes.
+Adding a command means adding a module; this file never changes. Every parser is a
+``MocapdParser`` (``_common``): usage errors are one line and a hint, mistyped commands,
+choices and options get a "did you mean".
 
 Exit codes scripts can rely on: 0 success, 1 the job failed (device, data),
 2 bad usage or bad input file (argparse's own code for usage errors),
@@ -24,6 +26,7 @@ import sys
 from types import ModuleType
 
 import mocapd
+from mocapd.cli._common import MocapdParser, set_command_line, set_prog
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
@@ -44,9 +47,12 @@ def _command_modules() -> list[ModuleType]:
     return modules
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser with every subcommand registered."""
-    parser = argparse.ArgumentParser(
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The full argument parser with every subcommand registered; ``argv`` (the command
+    line it will parse) lets a command list only what applies (the options of the
+    ``--device`` typed)."""
+    set_command_line(argv or [])
+    parser = MocapdParser(
         prog="mocapd",
         description="Live motion-capture server: trackers in, blended postures out.",
     )
@@ -65,13 +71,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mocapd`` console script."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_USAGE
+    set_prog(f"mocapd {args.command}")
     try:
         return int(args._run(args))
     except KeyboardInterrupt:

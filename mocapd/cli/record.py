@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import endpoint, fail, positive_float, positive_int, positive_seconds
 from mocapd.cli.decode import add_device_selection, add_model_options, resolve_driver
 from mocapd.drivers.device import Device, DeviceState
 
@@ -24,7 +24,8 @@ daemon), stream, and record every byte, HID report or CAN frame in both directio
 --out with host time stamps: a .mcr or .mcr.gz capture for serial and HID devices, a
 candump .log or Vector .asc (optionally .gz) with a .json sidecar for CAN devices.
 A progress line shows frames, rate, faults and state. Stops after --seconds, or on
-Ctrl-C, always with the device put to rest (driver shutdown) and the file closed.
+Ctrl-C or SIGTERM, always with the device put to rest (driver shutdown) and the file
+closed.
 
 With --bvh OUT.bvh --agent A it records instead the postures a running daemon publishes
 for agent A (the same as `mocapd record-bvh`; see there for the options' details).
@@ -46,18 +47,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     postures.add_argument("--bvh", type=Path, metavar="OUT.bvh",
                           help="record the published postures of --agent to this BVH file")
     postures.add_argument("--agent", help="the agent whose postures --bvh records")
-    postures.add_argument("--endpoint", default="tcp://127.0.0.1:7701", metavar="EP",
+    postures.add_argument("--endpoint", type=endpoint, default="tcp://127.0.0.1:7701", metavar="EP",
                           help="the daemon's data endpoint (default tcp://127.0.0.1:7701)")
-    postures.add_argument("--control", default=None, metavar="EP",
+    postures.add_argument("--control", type=endpoint, default=None, metavar="EP",
                           help="the daemon's control endpoint, to fetch a missing skeleton")
-    postures.add_argument("--rate", type=float, default=None,
+    postures.add_argument("--rate", type=positive_float, default=None,
                           help="frame rate of the BVH (default: the observed posture rate)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=positive_seconds, default=None,
                         help="stop after this many seconds of recording (default: Ctrl-C)")
-    parser.add_argument("--watchdog", type=float, default=2.0,
+    parser.add_argument("--watchdog", type=positive_float, default=2.0,
                         help="seconds without a frame before the device is reset (default 2)")
-    parser.add_argument("--start-timeout", type=float, default=None,
+    parser.add_argument("--start-timeout", type=positive_seconds, default=None,
                         help="give up if the device is not streaming after this many seconds")
     add_model_options(parser)
 
@@ -68,12 +69,12 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
     link = parser.add_argument_group("link (one of, as the device's transport needs)")
     link.add_argument("--port", default=_S, metavar="URL",
                       help="serial port or pyserial URL (/dev/ttyUSB0, a pty, socket://...)")
-    link.add_argument("--baudrate", type=int, default=_S,
+    link.add_argument("--baudrate", type=positive_int, default=_S,
                       help="serial line rate (default: the device setting, else 115200)")
     link.add_argument("--can-interface", default=_S, metavar="NAME",
                       help="python-can interface (socketcan, slcan, pcan, kvaser, virtual...)")
     link.add_argument("--channel", default=_S, help="CAN channel (slcan: the tty path)")
-    link.add_argument("--bitrate", type=int, default=_S, help="CAN bit rate")
+    link.add_argument("--bitrate", type=positive_int, default=_S, help="CAN bit rate")
     link.add_argument("--can-option", action="append", default=[], metavar="KEY=VALUE",
                       help="extra can.Bus argument, repeatable (sleep_after_open=0)")
     link.add_argument("--hid-path", default=_S, metavar="PATH",
@@ -200,9 +201,12 @@ def run(args: argparse.Namespace) -> int:
     device = Device(driver, link, frames, watchdog_s=args.watchdog, link_wrapper=recorder)
     progress = _ProgressLine(f"recording {name}")
     interrupted = False
+    from mocapd.cli.watch import sigterm_as_ctrl_c
+
     device.start()
     try:
-        interrupted = _wait(device, frames, args, progress)
+        with sigterm_as_ctrl_c():  # a service manager's stop ends the capture cleanly
+            interrupted = _wait(device, frames, args, progress)
     finally:
         device.stop(timeout=5.0)
         recorder.close()

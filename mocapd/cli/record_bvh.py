@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import endpoint, fail, non_negative_int, positive_float, positive_seconds
 
 COMMAND = "record-bvh"
 HELP = "record an agent's published postures to BVH (skeleton from the skeleton message)"
@@ -32,20 +32,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("out", type=Path, metavar="OUT.bvh", help="BVH file to write")
     parser.add_argument("--agent", required=True, help="the agent whose postures to record")
-    parser.add_argument("--endpoint", default="tcp://127.0.0.1:7701", metavar="EP",
+    parser.add_argument("--endpoint", type=endpoint, default="tcp://127.0.0.1:7701", metavar="EP",
                         help="the daemon's data endpoint (default %(default)s)")
-    parser.add_argument("--control", default=None, metavar="EP",
+    parser.add_argument("--control", type=endpoint, default=None, metavar="EP",
                         help="also ask this control endpoint for the skeleton "
                              "(default: wait for the skeleton message)")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=positive_seconds, default=None,
                         help="stop after this many seconds from the first posture "
                              "(default: until Ctrl-C)")
-    parser.add_argument("--rate", type=float, default=None,
+    parser.add_argument("--rate", type=positive_float, default=None,
                         help="frames per second of the file (default: observed)")
-    parser.add_argument("--max-fill", type=int, default=240,
+    parser.add_argument("--max-fill", type=non_negative_int, default=240,
                         help="longest gap in frames filled by holding the last posture")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
-    parser.add_argument("--wait", type=float, default=10.0,
+    parser.add_argument("--wait", type=positive_float, default=10.0,
                         help="give up if no skeleton arrived after this many seconds "
                              "(default 10)")
     parser.add_argument("--summary-json", type=Path, default=None, metavar="PATH",

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import endpoint, fail, non_negative_int, positive_seconds
 
 COMMAND = "relay"
 HELP = "relay the data of several daemons to many subscribers (ZeroMQ XSUB/XPUB proxy)"
@@ -29,9 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("--xsub", required=True, action="append", metavar="EP[,EP...]",
                         help="daemon data endpoints to connect to (comma-separated, repeatable)")
-    parser.add_argument("--xpub", required=True, metavar="EP",
+    parser.add_argument("--xpub", required=True, type=endpoint, metavar="EP",
                         help="endpoint to bind for subscribers (e.g. tcp://127.0.0.1:7801)")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=positive_seconds, default=None,
                         help="stop after this many seconds (default: until Ctrl-C)")
     parser.add_argument("--curve", default=None, metavar="DIR",
                         help="CURVE server keys for --xpub (DIR/server.key_secret, "
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--upstream-curve", default=None, metavar="DIR",
                         help="CURVE client keys for daemons that require them "
                              "(DIR/client.key_secret, DIR/server.key)")
-    parser.add_argument("--sndhwm", type=int, default=10_000,
+    parser.add_argument("--sndhwm", type=non_negative_int, default=10_000,
                         help="messages queued per subscriber before ZeroMQ drops (default "
                              "%(default)s)")
 
@@ -48,10 +48,10 @@ def upstream_endpoints(values: list[str]) -> list[str]:
     """The endpoints of the repeatable, comma-separated ``--xsub`` values (in order, once)."""
     out: list[str] = []
     for value in values:
-        for endpoint in value.split(","):
-            endpoint = endpoint.strip()
-            if endpoint and endpoint not in out:
-                out.append(endpoint)
+        for item in value.split(","):
+            ep = item.strip()
+            if ep and ep not in out:
+                out.append(ep)
     return out
 
 
@@ -70,6 +70,11 @@ def run(args: argparse.Namespace) -> int:
     upstream = upstream_endpoints(args.xsub)
     if not upstream:
         return fail("--xsub names no endpoint", 2)
+    for ep in upstream:
+        try:
+            endpoint(ep)
+        except argparse.ArgumentTypeError as exc:
+            return fail(f"--xsub: {exc}", 2)
     try:
         server_keys = None if args.curve is None else load_server_keys(args.curve)
         upstream_keys = (None if args.upstream_curve is None

@@ -15,7 +15,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import (
+    fail,
+    non_negative_float,
+    non_negative_int,
+    plain_text,
+    positive_or_inf,
+    positive_seconds,
+    probability,
+)
 from mocapd.drivers import registry
 
 if TYPE_CHECKING:
@@ -50,6 +58,14 @@ _WIRE_DESTS = ("replay", "speed", "drop_rate", "insert_rate", "flip_rate", "faul
 _WIRE_DEFAULTS: dict[str, Any] = {"replay": None, "speed": 1.0, "drop_rate": 0.0,
                                   "insert_rate": 0.0, "flip_rate": 0.0, "fault_seed": 0,
                                   "stall": [], "unplug": []}
+#: What ``mocapd sim --help`` says of each shipped simulator (a plugin's: its docstring).
+_SUMMARIES = {
+    "fastrak": "Polhemus FASTRAK on a pseudo-terminal",
+    "flock": "Ascension Flock of Birds (birds, optional ERT) on a pseudo-terminal",
+    "hydra": "Razer Hydra as an in-process HID double (no wire)",
+    "liberty": "Polhemus LIBERTY on a pseudo-terminal",
+    "xsens-can": "Xsens MTi sensors on CAN behind a simulated SLCAN adapter (a pty)",
+}
 #: Mounting seed of the performer's sensors (eval-mocap's default).
 _MOUNT_SEED = 1
 
@@ -61,7 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     unavailable = registry.unavailable_simulators()
     for model in sorted(set(usable) | set(unavailable)):
         cls = usable.get(model)
-        text = (cls.__doc__ or "").strip().splitlines()[0] if cls and cls.__doc__ else ""
+        text = _SUMMARIES.get(model) or (
+            plain_text((cls.__doc__ or "").strip().splitlines()[0]) if cls and cls.__doc__
+            else "")
         if cls is None:
             text = f"unavailable: {unavailable[model]}"
         sub = models.add_parser(model, help=text or f"simulated {model}", description=text)
@@ -100,13 +118,13 @@ def _add_common(sub: argparse.ArgumentParser, *, has_wire: bool) -> set[str]:
         ("placement", ("--placement",), dict(default="default-12", metavar="NAME",
                                              help="placement profile of the performer's "
                                                   "sensors (default default-12)")),
-        ("seconds", ("--seconds",), dict(type=float, default=20.0, metavar="S",
+        ("seconds", ("--seconds",), dict(type=positive_seconds, default=20.0, metavar="S",
                                          help="length of the warm-up motion after its 2 s "
                                               "still start (default 20)")),
-        ("noise_mm", ("--noise-mm",), dict(type=float, default=0.0, metavar="MM",
+        ("noise_mm", ("--noise-mm",), dict(type=non_negative_float, default=0.0, metavar="MM",
                                            help="position noise of the performer's "
                                                 "readings, standard deviation")),
-        ("noise_deg", ("--noise-deg",), dict(type=float, default=0.0, metavar="DEG",
+        ("noise_deg", ("--noise-deg",), dict(type=non_negative_float, default=0.0, metavar="DEG",
                                              help="orientation noise, standard deviation")),
         ("loop", ("--loop",), dict(action="store_true",
                                    help="repeat the motion (default: hold its last pose)")),
@@ -115,20 +133,20 @@ def _add_common(sub: argparse.ArgumentParser, *, has_wire: bool) -> set[str]:
         ("replay", ("--replay",), dict(type=Path, default=None, metavar="FILE",
                                        help="serve this capture of the model instead of "
                                             "the simulated device")),
-        ("speed", ("--speed",), dict(type=float, default=1.0,
+        ("speed", ("--speed",), dict(type=positive_or_inf, default=1.0,
                                      help="replay pace multiplier; inf: as fast as the "
                                           "host reads (default 1)")),
-        ("drop_rate", ("--drop-rate",), dict(type=float, default=0.0, metavar="P",
+        ("drop_rate", ("--drop-rate",), dict(type=probability, default=0.0, metavar="P",
                                              help="wire fault: drop each byte with this "
                                                   "probability")),
-        ("insert_rate", ("--insert-rate",), dict(type=float, default=0.0, metavar="P",
+        ("insert_rate", ("--insert-rate",), dict(type=probability, default=0.0, metavar="P",
                                                  help="wire fault: insert a random byte "
                                                       "before each byte with this "
                                                       "probability")),
-        ("flip_rate", ("--flip-rate",), dict(type=float, default=0.0, metavar="P",
+        ("flip_rate", ("--flip-rate",), dict(type=probability, default=0.0, metavar="P",
                                              help="wire fault: flip a bit of each byte "
                                                   "with this probability")),
-        ("fault_seed", ("--fault-seed",), dict(type=int, default=0,
+        ("fault_seed", ("--fault-seed",), dict(type=non_negative_int, default=0,
                                                help="seed of the wire faults (default 0)")),
         ("stall", ("--stall",), dict(action="append", default=[], metavar="AT:SECONDS",
                                      help="wire fault: the device goes silent at AT s "
@@ -139,7 +157,7 @@ def _add_common(sub: argparse.ArgumentParser, *, has_wire: bool) -> set[str]:
                                             "it back after SECONDS (repeatable)")),
     ]
     _add_specs(sub, [("duration", ("--duration",),
-                      dict(type=float, default=None, metavar="SECONDS",
+                      dict(type=positive_seconds, default=None, metavar="SECONDS",
                            help="stop after this many seconds (default: serve until "
                                 "Ctrl-C)"))], own, sub)
     _add_specs(sub, motion_specs, own, sub.add_argument_group("virtual performer (mocapd sim)"))

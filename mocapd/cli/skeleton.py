@@ -9,7 +9,7 @@ import sys
 import numpy as np
 
 from mocapd.animation.skeleton import Skeleton
-from mocapd.cli._common import fail
+from mocapd.cli._common import fail, positive_float
 
 COMMAND = "skeleton"
 HELP = "print the humanoid or an object model: body parts, joints, DOF, axes, limits"
@@ -23,7 +23,7 @@ DESCRIPTION = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true",
                         help="print the full machine-readable description instead of tables")
-    parser.add_argument("--height", type=float, default=1.75,
+    parser.add_argument("--height", type=positive_float, default=1.75,
                         help="humanoid body height in metres (default 1.75)")
     parser.add_argument("--object", metavar="NAME|FILE",
                         help="an object agent instead of the humanoid: a shipped name "

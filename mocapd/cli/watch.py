@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.cli._common import fail
+from mocapd.cli._common import endpoint, fail, positive_float, positive_seconds
 from mocapd.protocol.schema import PostureMessage, StatusMessage
 
 COMMAND = "watch"
@@ -71,15 +71,15 @@ def sigterm_as_ctrl_c() -> Iterator[None]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.add_argument("--endpoint", default="tcp://127.0.0.1:7701", metavar="EP",
+    parser.add_argument("--endpoint", type=endpoint, default="tcp://127.0.0.1:7701", metavar="EP",
                         help="the daemon's data (publish) endpoint (default %(default)s)")
     parser.add_argument("--agent", action="append", default=None, metavar="A",
                         help="watch only this agent (repeatable; default: every agent)")
     parser.add_argument("--json", action="store_true",
                         help="one JSON object per second on stdout instead of the text view")
-    parser.add_argument("--seconds", type=float, default=None,
+    parser.add_argument("--seconds", type=positive_seconds, default=None,
                         help="stop after this many seconds (default: until Ctrl-C)")
-    parser.add_argument("--interval", type=float, default=1.0,
+    parser.add_argument("--interval", type=positive_float, default=1.0,
                         help="seconds between two reports (default 1)")
     parser.add_argument("--curve", default=None, metavar="DIR",
                         help="CURVE key folder (mocapd keys) for a daemon off loopback")

@@ -172,9 +172,14 @@ def test_daemon_errors_exit_1_with_their_code(daemon, capsys, agent, code):
     ["list", "devices", "--agent", "alice"],              # --agent only for actions
 ])
 def test_bad_arguments_exit_2_and_send_nothing(daemon, capsys, argv):
-    assert ctl(daemon, *argv) == 2
+    try:
+        code = ctl(daemon, *argv)
+    except SystemExit as exc:  # refused by argparse (a checked number type)
+        code = exc.code
+    assert code == 2
     assert daemon.requests == []
-    assert "mocapd ctl: error" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert err.startswith("mocapd ctl") and ": error" in err and len(err.splitlines()) == 1
 
 
 def test_argparse_usage_errors_exit_2(daemon, capsys):

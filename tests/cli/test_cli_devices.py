@@ -77,8 +77,25 @@ def test_help_is_complete(command, expected, capsys, declared_simulators):
     for word in expected:
         assert word in text
     for model in registry.driver_classes():
-        if command != "sim":
-            assert f"{model} options (--device {model})" in text
+        # Without --device no model's options are listed, only how to see them.
+        assert f"{model} options (--device {model})" not in text
+    if command != "sim":
+        assert f"mocapd {command} --device MODEL --help lists them" in text
+
+
+@pytest.mark.parametrize("command", ["decode", "record", "calibrate"])
+def test_help_with_a_device_lists_that_models_options_only(command, capsys):
+    models = sorted(registry.driver_classes())
+    if len(models) < 2:
+        pytest.skip("needs two drivers")
+    for model in models:
+        with pytest.raises(SystemExit) as exit_:
+            main([command, "--device", model, "--help"])
+        assert exit_.value.code == 0
+        text = capsys.readouterr().out
+        assert f"{model} options (--device {model})" in text
+        others = [m for m in models if f"{m} options (--device {m})" in text and m != model]
+        assert not others, f"{command} --device {model} --help lists {others}"
 
 
 def test_sim_model_help_lists_its_options(capsys, declared_simulators):
@@ -204,9 +221,12 @@ def test_decode_option_of_another_model_is_exit_2(tmp_path, capsys):
         pytest.skip("needs flock and fastrak drivers")
     raw = tmp_path / "x.bin"
     raw.write_bytes(b"0")
-    rc = main(["decode", "--device", "fastrak", "--birds", "3", str(raw), "--jsonl", "-"])
-    assert rc == 2
-    assert "--birds does not apply to --device fastrak" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["decode", "--device", "fastrak", "--birds", "3", str(raw), "--jsonl", "-"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "--birds is an option of --device flock, not of --device fastrak" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_decode_damaged_capture_header_is_exit_2(tmp_path, capsys):

@@ -121,7 +121,7 @@ def test_hydra_help_hides_the_wire_options_and_the_command_refuses_them(capsys, 
         assert option not in text, option
     for option in MOTION_OPTIONS:
         assert option in text, option
-    assert main(["sim", "hydra", "--drop-rate", "0.1", "--duration", "0"]) == 2
+    assert main(["sim", "hydra", "--drop-rate", "0.1", "--duration", "0.1"]) == 2
     assert "--drop-rate: the hydra simulator serves no wire" in capsys.readouterr().err
     capture = tmp_path / "h.mcr"
     capture.write_bytes(b"")
@@ -133,8 +133,10 @@ def test_bad_motion_options_are_usage_errors(tmp_path, capsys):
     need("flock")
     assert main(["sim", "flock", "--motion", str(tmp_path / "none.bvh")]) == 2
     assert "none.bvh" in capsys.readouterr().err
-    assert main(["sim", "flock", "--motion", "warm_up", "--seconds", "0"]) == 2
-    assert "--seconds must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["sim", "flock", "--motion", "warm_up", "--seconds", "0"])
+    assert exit_.value.code == 2
+    assert "argument --seconds: '0' is not a duration" in capsys.readouterr().err
     assert main(["sim", "flock", "--motion", "warm_up", "--placement", "no-such"]) == 2
     assert "no placement profile" in capsys.readouterr().err
     capture = tmp_path / "x.mcr"

@@ -139,9 +139,19 @@ def test_agent_filter_and_nothing_received(publisher, capsys):
 
 
 def test_bad_usage_exits_2(capsys):
-    assert main(["watch", "--endpoint", "nonsense", "--seconds", "0.1"]) == 2
+    for argv in (["--endpoint", "nonsense"], ["--interval", "0"]):
+        with pytest.raises(SystemExit) as exit_:
+            main(["watch", *argv, "--seconds", "0.1"])
+        assert exit_.value.code == 2
     assert main(["watch", "--agent", "no.dots", "--seconds", "0.1"]) == 2
-    assert main(["watch", "--interval", "0", "--seconds", "0.1"]) == 2
+
+
+def test_a_bare_host_and_port_suggests_tcp(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["watch", "--endpoint", "localhost:7701", "--seconds", "0.1"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert "did you mean tcp://localhost:7701?" in err and len(err.strip().splitlines()) == 1
 
 
 def test_stats_count_restarts_and_keep_the_window_separate():
