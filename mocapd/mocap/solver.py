@@ -18,6 +18,14 @@ joints:
 
 All fitted joints of all groups are decomposed in one batch: no Python loop over joints
 or sensors on the per-frame path.
+
+Rotation limit (docs/live-mocap.md#rotation-limit): a joint whose DOF would turn by more
+than ``max_step`` (radians) from one solved frame to the next is refused: it holds its
+last published values and the refusal is counted (``refused``, ``refused_now``). The
+same new values ``step_confirm`` distinct frames in a row, each within ``max_step`` of
+the one before, are a real fast move (or a branch change of the decomposition) and are
+published, so a joint is never held forever. A solve of the same input again (the loop
+runs faster than the devices) neither counts nor confirms.
 """
 
 from __future__ import annotations
@@ -31,6 +39,12 @@ from mocapd.animation.skeleton import NodeType, Skeleton
 #: Joints that carry a rotation another joint of the same group can carry too; they stay
 #: at rest unless a share is configured (see docs/live-mocap.md).
 DEFAULT_ZERO_SHARE = ("pelvis", "clavicle", "arm_twist", "hip_girdle", "thigh_twist")
+
+#: Largest DOF change of a joint between two solved frames, degrees: a fast joint turns
+#: at about 30 rad/s (1700 deg/s), 29 degrees per frame at a 60 Hz posture rate; x 1.5.
+DEFAULT_MAX_STEP_DEG = 45.0
+#: Distinct frames in a row that confirm a joint's new values beyond the limit.
+DEFAULT_STEP_CONFIRM = 3
 
 _EYE = np.eye(3)
 
@@ -84,8 +98,17 @@ class OrientationSolver:
 
     def __init__(self, skeleton: Skeleton, segments: Sequence[str],
                  shares: Mapping[str, float] | None = None,
-                 location_segment: str | None = "pelvis") -> None:
+                 location_segment: str | None = "pelvis", *,
+                 max_step: float | None = None,
+                 step_confirm: int = DEFAULT_STEP_CONFIRM) -> None:
         self.skeleton = skeleton
+        #: the rotation limit, radians per solved frame (None or 0: off; module doc)
+        self.max_step = max_step
+        if step_confirm < 2:
+            raise SolverError(f"step_confirm must be >= 2; got {step_confirm}")
+        self.step_confirm = int(step_confirm)
+        #: joint refusals so far (one per joint and frame held)
+        self.refused = 0
         self.segments = list(segments)
         if len(set(self.segments)) != len(self.segments):
             raise SolverError(f"two sensors on one segment: {self.segments}")
@@ -149,6 +172,15 @@ class OrientationSolver:
         self.rest_values = np.asarray(sk.rest_dof, dtype=float)[self.scope_dof].copy()
 
         self._build_fit(groups, shares, slot_of)
+        # Per output slot, the fitted joint it belongs to (-1: a joint left at rest).
+        fitted = sorted({int(j) for chain in groups for j in chain})
+        self.step_joints = [sk.joints[j].name for j in fitted]
+        compact = {j: k for k, j in enumerate(fitted)}
+        self._slot_joint = np.full(len(self.scope_dof), len(fitted), dtype=np.intp)
+        for j in fitted:
+            for d in sk.joints[j].dofs:
+                self._slot_joint[slot_of[int(d)]] = compact[j]
+        self._reset_steps()
         # Which output slots each sensor's reading influences (its group and the groups
         # of the segments sensed just below it): held when that sensor is invalid.
         self.touch = np.zeros((len(self.nodes), len(self.scope_dof)), dtype=bool)
@@ -172,8 +204,56 @@ class OrientationSolver:
         return np.swapaxes(parents, -1, -2) @ segment_rot
 
     def reset(self) -> None:
-        """Forget the previous frame (branch continuity starts afresh)."""
+        """Forget the previous frame (branch continuity and the rotation limit start
+        afresh)."""
         self._previous = None
+        self._reset_steps()
+
+    def _reset_steps(self) -> None:
+        joints = len(self.step_joints)
+        self._published: np.ndarray | None = None
+        self._raw: np.ndarray | None = None
+        self._run = np.zeros(joints + 1, dtype=np.int64)   # the last: joints at rest
+        #: (joints,) bool: the joints the last solve refused (names: ``step_joints``)
+        self.refused_now = np.zeros(joints, dtype=bool)
+
+    def _limit_steps(self, out: np.ndarray) -> np.ndarray:
+        """``out`` with the joints that turned beyond ``max_step`` held (module doc)."""
+        published, raw = self._published, self._raw
+        self._raw = out.copy()
+        if published is None or not self.max_step:
+            self.refused_now[:] = False
+            self._published = self._raw
+            return out
+        if raw is not None and np.array_equal(out, raw):
+            # The same input again: the same decision as last time, not counted again.
+            return self._published.copy()
+        joints = len(self._run)
+        step = out - published
+        _wrap_inplace(step)
+        over = np.abs(step) > self.max_step
+        if not over.any():
+            self._run[:] = 0
+            self.refused_now[:] = False
+            self._published = self._raw
+            return out
+        beyond = np.bincount(self._slot_joint[over], minlength=joints) > 0
+        follows = np.zeros(joints, dtype=bool)
+        if raw is not None:
+            near = out - raw
+            _wrap_inplace(near)
+            jumpy = np.bincount(self._slot_joint, weights=np.abs(near) > self.max_step,
+                                minlength=joints) > 0
+            follows = ~jumpy
+        run = np.where(beyond, np.where(follows & (self._run > 0), self._run + 1, 1), 0)
+        hold = beyond & (run < self.step_confirm)
+        self._run = np.where(hold, run, 0)
+        hold[-1] = False
+        self.refused_now = hold[:-1].copy()
+        self.refused += int(hold.sum())
+        result = np.where(hold[self._slot_joint], published, out)
+        self._published = result
+        return result.copy()
 
     def solve(self, segment_rot: np.ndarray, gm_rot: np.ndarray | None = None) -> np.ndarray:
         """DOF values for ``scope_dof`` from the sensed segments' world orientations.
@@ -200,7 +280,7 @@ class OrientationSolver:
         local = np.matmul(np.matmul(self._basis_t, target), self._basis)
         chosen = self._angles(local)
         out[self._out_slots] = chosen[self._mask]
-        return out
+        return self._limit_steps(out)
 
     def _split_multijoint(self, target: np.ndarray) -> None:
         """Replace the multijoint items' targets (their group's rotation) by their pieces.
