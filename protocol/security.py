@@ -2,10 +2,11 @@
 
 Key files use ZeroMQ's certificate format (ZPL text with a ``curve`` section holding
 Z85 ``public-key`` / ``secret-key``), czmq's naming: ``NAME.key`` is the public
-certificate, ``NAME.key_secret`` the secret one (mode 0600). ``make_keys(dir)`` writes a
-server pair and a client pair, and copies the client's public certificate into
-``dir/authorized_clients/``: a server that runs :func:`start_authenticator` on that folder
-accepts only those clients.
+certificate, ``NAME.key_secret`` the secret one (mode 0600; the authorised client keys
+too, in a 0700 folder, whatever the umask; a key folder anyone may write in is refused).
+``make_keys(dir)`` writes a server pair and a client pair, and copies the client's public
+certificate into ``dir/authorized_clients/``: a server that runs
+:func:`start_authenticator` on that folder accepts only those clients.
 
 Control listens on loopback by default; :func:`check_bind` refuses any other bind address
 unless CURVE server keys are given.
@@ -17,7 +18,6 @@ import datetime
 import ipaddress
 import logging
 import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,10 +99,39 @@ def _write(path: Path, text: str, mode: int, force: bool) -> None:
         os.close(fd)
 
 
+def check_key_dir(directory: str | os.PathLike[str]) -> None:
+    """Refuse (KeyFileError) a key folder anyone may write in: whoever can write there can
+    replace the keys or, in ``authorized_clients/``, authorise themselves. A folder
+    writable by its group only is accepted with a warning."""
+    path = Path(directory)
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError as exc:
+        raise KeyFileError(f"{path}: {exc.strerror or exc}") from None
+    if mode & 0o002:
+        raise KeyFileError(f"{path} is writable by everyone (mode {mode:03o}): anyone could "
+                           f"replace its keys; make it private (chmod 700 {path})")
+    if mode & 0o020:
+        log.warning("%s is writable by its group (mode %03o)", path, mode)
+
+
+def _private_dir(path: Path) -> None:
+    """``path`` made with mode 0700 whatever the umask, or an existing one checked."""
+    try:
+        path.mkdir(mode=0o700)
+    except FileExistsError:
+        check_key_dir(path)
+        return
+    os.chmod(path, 0o700)
+
+
 def make_keys(directory: str | os.PathLike[str], force: bool = False) -> KeyPaths:
     """Make a server and a client CURVE key pair in ``directory``.
 
     Existing key files are never overwritten unless ``force``: FileExistsError names them.
+    The folder and ``authorized_clients/`` are made with mode 0700, secret keys and the
+    authorised client keys written 0600, whatever the umask; an existing folder writable
+    by everyone is refused (KeyFileError, nothing written).
     """
     directory = Path(directory)
     paths = KeyPaths(
@@ -118,8 +147,9 @@ def make_keys(directory: str | os.PathLike[str], force: bool = False) -> KeyPath
                                 paths.client_secret) if p.exists()]
         if existing:
             raise FileExistsError(f"key files already exist: {', '.join(map(str, existing))}")
-    directory.mkdir(parents=True, exist_ok=True, mode=0o700)
-    paths.authorized_dir.mkdir(exist_ok=True, mode=0o700)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    _private_dir(directory)
+    _private_dir(paths.authorized_dir)
     for kind, public_path, secret_path in (
         (SERVER, paths.server_public, paths.server_secret),
         (CLIENT, paths.client_public, paths.client_secret),
@@ -127,7 +157,9 @@ def make_keys(directory: str | os.PathLike[str], force: bool = False) -> KeyPath
         public, secret = zmq.curve_keypair()
         _write(public_path, _certificate_text(kind, public, None), 0o644, force)
         _write(secret_path, _certificate_text(kind, public, secret), 0o600, force)
-    shutil.copyfile(paths.client_public, paths.authorized_dir / f"{CLIENT}.key")
+    # An authorised key decides who gets in: as private as a secret one.
+    _write(paths.authorized_dir / f"{CLIENT}.key", paths.client_public.read_text("ascii"),
+           0o600, True)
     log.info("CURVE keys written to %s", directory)
     return paths
 
@@ -204,6 +236,11 @@ def start_authenticator(context: zmq.Context, authorized_dir: str | os.PathLike[
     """
     if not Path(authorized_dir).is_dir():
         raise KeyFileError(f"{authorized_dir}: no such folder of authorized client keys")
+    check_key_dir(authorized_dir)
+    for key in Path(authorized_dir).glob("*.key"):
+        if key.stat().st_mode & 0o002:
+            raise KeyFileError(f"{key} is writable by everyone: anyone could replace this "
+                               f"authorised key; chmod 600 {key}")
     auth = ThreadAuthenticator(context)
     auth.start()
     auth.configure_curve(domain="*", location=str(authorized_dir))
