@@ -5,7 +5,7 @@ blending, GM blending, forward kinematics of the whole humanoid) for one agent, 
 same without forward kinematics (to separate the meta-controller's share), and one
 frame of 100 agents. The machine is shared: the best median of ten blocks of frames is
 reported too, as the figure least moved by other processes. Writes
-``benchmarks/results/agent.json`` and prints it.
+``benchmarks/results/latest/agent.json`` and prints it.
 """
 
 from __future__ import annotations
@@ -14,13 +14,14 @@ import json
 import os
 import statistics
 import time
-from pathlib import Path
 from typing import Any
+
+from _results import result_path
 
 from mocapd.animation.agent import Agent
 from mocapd.models.humanoid import build_humanoid
 
-RESULTS = Path(__file__).resolve().parent / "results" / "agent.json"
+RESULTS = result_path("agent")
 DT = 1.0 / 120.0
 
 

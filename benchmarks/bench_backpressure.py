@@ -6,7 +6,7 @@ nothing lost for a reading subscriber, bounded memory, a conflated posture that 
 newest. The wall-clock figures are measured here.
 
 Run: ``.venv/bin/python benchmarks/bench_backpressure.py [--out FILE] [--seconds S]``.
-Prints a JSON object; with ``--out`` (default ``benchmarks/results/backpressure.json``)
+Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/backpressure.json``)
 also writes it there.
 """
 
@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import zmq
+from _results import result_path
 
 from mocapd.protocol import Subscriber
 
@@ -166,7 +167,7 @@ def measure(seconds: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=str(HERE / "results" / "backpressure.json"))
+    parser.add_argument("--out", default=str(result_path("backpressure")))
     parser.add_argument("--seconds", type=float, default=3.0)
     args = parser.parse_args(argv)
     result = measure(args.seconds)

@@ -14,7 +14,7 @@ power-up and are run on a virtual clock directly.
 
 Figures per model: frames/s and sensor records/s decoded, bytes/s, the device's own
 frame rate in that configuration, and the share of one core the decoding takes at that
-rate (CPU time per second of stream). JSON to ``benchmarks/results/decode.json``.
+rate (CPU time per second of stream). JSON to ``benchmarks/results/latest/decode.json``.
 """
 
 from __future__ import annotations
@@ -30,9 +30,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _results import results_dir
 
 HERE = Path(__file__).resolve().parent
-RESULTS = HERE / "results"
+RESULTS = results_dir()
 SECONDS = 20.0  # virtual seconds of stream per model
 MIN_BENCH_S = 1.0  # decode repeatedly for at least this long
 

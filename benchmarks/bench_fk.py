@@ -1,6 +1,6 @@
 """Forward kinematics of the whole 128-DOF humanoid: one posture, and 100 batched.
 
-Prints and writes ``benchmarks/results/fk.json``: median and minimum microseconds, and
+Prints and writes ``benchmarks/results/latest/fk.json``: median and minimum microseconds, and
 the load average (the machine may be shared).
 Run: ``.venv/bin/python benchmarks/bench_fk.py [--repeats N]``.
 """
@@ -13,14 +13,14 @@ import os
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
+from _results import result_path
 
 from mocapd.animation.kinematics import KinematicState, forward_kinematics
 from mocapd.models.humanoid import build_humanoid
 
-RESULTS = Path(__file__).parent / "results" / "fk.json"
+RESULTS = result_path("fk")
 
 
 def _timings_us(call, inner: int, repeats: int) -> tuple[float, float]:

@@ -14,7 +14,7 @@ client: not sharing a Python interpreter with the simulator). Measured per postu
 - the daemon's CPU share at the device's full rate, from ``/proc/<pid>/stat``.
 
 Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--out FILE]``.
-Writes ``benchmarks/results/latency.json``. Figures depend on the machine's load.
+Writes ``benchmarks/results/latest/latency.json``. Figures depend on the machine's load.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _results import result_path
 
 from mocapd.mocap.calibration import Calibration
 from mocapd.mocap.placement import load_profile
@@ -235,7 +236,7 @@ def measure(seconds: float) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--out", type=Path, default=HERE / "results" / "latency.json")
+    parser.add_argument("--out", type=Path, default=result_path("latency"))
     parser.add_argument("--subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.subscriber:

@@ -9,9 +9,10 @@ Measures, on the default-12 placement:
 - ``action_frame_smoothing``: the same with the One Euro filter on.
 
 Median and p99 in microseconds over many frames of a moving performer, with the load
-average before and after. Writes ``benchmarks/results/mocap.json``. ``--baseline``
+average before and after. Writes ``benchmarks/results/latest/mocap.json``. ``--baseline``
 stores the run as the file's ``baseline`` entry (run it on an older commit to keep the
-figures to compare with); a normal run keeps the stored baseline.
+figures to compare with); a normal run keeps the stored baseline (that of the last run,
+else the committed reference's).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _results import reference_path, result_path
 
 from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
@@ -37,7 +39,7 @@ from mocapd.rotations import quat_to_matrix
 FRAMES = 3000
 REPEAT = 5
 LOST_SEGMENT = "l_forearm"
-OUT = Path(__file__).resolve().parent / "results" / "mocap.json"
+OUT = result_path("mocap")
 
 
 def _motion(skeleton, n):
@@ -138,10 +140,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--baseline", action="store_true",
                         help="store this run as the baseline to compare with")
     args = parser.parse_args(argv)
-    try:
-        stored = json.loads(OUT.read_text())
-    except (OSError, json.JSONDecodeError):
-        stored = {}
+    stored = {}
+    for path in (OUT, reference_path("mocap")):
+        try:
+            stored = json.loads(path.read_text())
+            break
+        except (OSError, json.JSONDecodeError):
+            continue
     run = measure()
     if args.baseline:
         result = dict(stored) | {"baseline": run}

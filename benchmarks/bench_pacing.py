@@ -7,7 +7,7 @@ asleep in ``poll``, the in-process UART model exact); these wall-clock figures d
 on the machine and its load, so they are measured here.
 
 Run: ``.venv/bin/python benchmarks/bench_pacing.py [--out FILE] [--seconds S]``.
-Prints a JSON object; with ``--out`` (default ``benchmarks/results/pacing.json``) also
+Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/pacing.json``) also
 writes it there.
 """
 
@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import serial
+from _results import result_path
 
 from mocapd.drivers.device import Device, DeviceState
 from mocapd.drivers.flock.driver import SHORT_WAITS, FlockDriver
@@ -115,7 +116,7 @@ def flock_rate(birds: int, seconds: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=str(HERE / "results" / "pacing.json"))
+    parser.add_argument("--out", default=str(result_path("pacing")))
     parser.add_argument("--seconds", type=float, default=2.0)
     args = parser.parse_args(argv)
     result = {

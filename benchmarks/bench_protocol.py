@@ -1,7 +1,7 @@
 """Benchmark of the wire format: encode+decode of a 128-DOF posture, PUB/SUB throughput.
 
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--out FILE] [--messages N]``.
-Prints a JSON object; with ``--out`` (default ``benchmarks/results/protocol.json``)
+Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/protocol.json``)
 also writes it there.
 """
 
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import zmq
+from _results import result_path
 
 from mocapd.protocol import codec
 from mocapd.protocol.schema import ActionInfo, PostureMessage, Stamps
@@ -112,8 +113,7 @@ def bench_pubsub(messages: int, joints: bool) -> dict[str, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--messages", type=int, default=20000)
-    parser.add_argument("--out", type=Path,
-                        default=Path(__file__).resolve().parent / "results" / "protocol.json")
+    parser.add_argument("--out", type=Path, default=result_path("protocol"))
     args = parser.parse_args()
     report = {
         "benchmark": "protocol",

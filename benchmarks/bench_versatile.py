@@ -9,7 +9,7 @@ frame). Measured: the median and p99 wall time of one frame of the humanoid (act
 blending, corrections, forward kinematics), of the box that follows it, and of both
 (the scene). Also each correction's share, timed by leaving it out. The machine is
 shared: the best median of ten blocks is reported too. Writes
-``benchmarks/results/versatile.json``.
+``benchmarks/results/latest/versatile.json``.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ import json
 import os
 import statistics
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _results import result_path
 
 from mocapd.animation.agent import Agent
 from mocapd.animation.attachment import Scene
@@ -32,7 +32,7 @@ from mocapd.mocap.placement import load_profile
 from mocapd.models.humanoid import build_humanoid
 from mocapd.models.objects import load_object
 
-RESULTS = Path(__file__).resolve().parent / "results" / "versatile.json"
+RESULTS = result_path("versatile")
 DT = 1.0 / 120.0
 FRAMES = 3000
 
