@@ -30,8 +30,8 @@ default, the reply's result as JSON with --json.
   mocapd ctl stop AGENT ACTION [--duration S]
   mocapd ctl modify AGENT ACTION [--param NAME=VALUE ...] [--weight W] [--duration S]
   mocapd ctl calibrate AGENT
-  mocapd ctl record start (--device D | --agent A) PATH
-  mocapd ctl record stop (--device D | --agent A) [PATH]
+  mocapd ctl record start (--device D | --agent A) NAME
+  mocapd ctl record stop (--device D | --agent A) [NAME]
   mocapd ctl skeleton AGENT
 
 A --param value is read as JSON when it parses (1.5, true, [1, 2], "text"), else as a
@@ -127,14 +127,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = add_op("record", help="start or stop a recording in the daemon")
     steps = p.add_subparsers(dest="action", metavar="start|stop")
     steps.required = True
-    for step, path_help in (("start", "file to write"),
+    for step, path_help in (("start", "recording name: the file the daemon writes in its "
+                                      "recordings_dir (a name, not a path)"),
                             ("stop", "which recording, if several run (optional)")):
         q = steps.add_parser(step, parents=[common], help=f"{step} a recording")
         target = q.add_mutually_exclusive_group(required=True)
         target.add_argument("--device", default=None, help="record this device's raw traffic")
         target.add_argument("--agent", default=None, help="record this agent's postures")
         q.add_argument("path", nargs=None if step == "start" else "?", default=None,
-                       help=path_help)
+                       metavar="NAME", help=path_help)
 
     p = add_op("skeleton", help="an agent's skeleton (summary, or --json)")
     p.add_argument("agent")

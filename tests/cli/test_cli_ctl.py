@@ -144,8 +144,8 @@ def test_start_sends_typed_params_and_defaults_left_to_the_daemon(daemon, capsys
     (["calibrate", "alice"], "calibrate", {"agent": "alice"}),
     (["list", "actions", "--agent", "alice"], "list_actions", {"agent": "alice"}),
     (["list", "agents"], "list_agents", {}),
-    (["record", "start", "--agent", "alice", "/tmp/take.mcp"], "start_recording",
-     {"agent": "alice", "path": "/tmp/take.mcp"}),
+    (["record", "start", "--agent", "alice", "take.mcp"], "start_recording",
+     {"agent": "alice", "path": "take.mcp"}),
     (["record", "stop", "--device", "flock"], "stop_recording", {"device": "flock"}),
 ])
 def test_each_request_maps_to_its_op(daemon, capsys, argv, op, expected):
@@ -170,6 +170,8 @@ def test_daemon_errors_exit_1_with_their_code(daemon, capsys, agent, code):
     ["start", "alice", "w", "--param", "novalue"],         # not NAME=VALUE
     ["start", "alice", "w", "--params", "[1, 2]"],         # not an object
     ["list", "devices", "--agent", "alice"],              # --agent only for actions
+    ["record", "start", "--agent", "alice", "../x.mcp"],   # a path, not a name
+    ["record", "start", "--agent", "alice", "/tmp/x.mcp"],
 ])
 def test_bad_arguments_exit_2_and_send_nothing(daemon, capsys, argv):
     try:
