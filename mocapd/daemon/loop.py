@@ -14,7 +14,7 @@ spins. Each iteration:
    frames the hand-over itself had to drop are counted in ``dropped``);
 2. answers waiting control requests for at most ``control_budget_s``
    (``mocapd.daemon.control_server``; requests left over are answered in the next
-   iterations, which then do not sleep);
+   iterations), and over time for at most :data:`CONTROL_SHARE` of the loop's time;
 3. republishes skeletons to new subscribers and to ``get_skeleton`` (at most once per
    :data:`SKELETON_REPUBLISH_INTERVAL_S` per agent; a changed skeleton at once);
 4. evaluates the agents that are due: every agent not evaluated for one output period
@@ -47,6 +47,8 @@ from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.publisher import Publisher
 from mocapd.daemon.recording_store import RecordingStore
 from mocapd.daemon.runtime import AgentRuntime
+from mocapd.io.retarget_bones import BoneStream
+from mocapd.outputs.hub import OutputHub
 from mocapd.protocol.schema import (
     ActionInfo,
     ActionStatus,
@@ -64,6 +66,11 @@ log = logging.getLogger(__name__)
 #: publishing, it only delays a posture by about that much
 CONTROL_BUDGET_S = 0.002
 CONTROL_BUDGET_FRACTION = 0.2
+#: and over time at most this share of the loop thread's time: under a flood the loop
+#: still sleeps in its poller half the time, so the devices' reader threads get the
+#: interpreter when their bytes arrive (a loop serving back to back would make each of
+#: their reads wait for the interpreter's switch interval)
+CONTROL_SHARE = 0.5
 #: an agent's skeleton is republished (get_skeleton, a new subscriber) at most once per
 #: this many seconds; a changed skeleton is published at once
 SKELETON_REPUBLISH_INTERVAL_S = 0.25
@@ -113,6 +120,10 @@ class DaemonLoop:
                 self.scene.attach(carrier, node, rt.name, relative)
         self.period = 1.0 / self.settings.rate
         self.control_budget_s = min(CONTROL_BUDGET_S, CONTROL_BUDGET_FRACTION * self.period)
+        #: seconds of control work the loop may do now (a token bucket refilled at
+        #: CONTROL_SHARE, holding at most one budget), and when it was last refilled
+        self._control_credit = self.control_budget_s
+        self._credit_at = time.monotonic()
         self.stats = LoopStats()
         self.started = time.monotonic()
         self.publisher: Publisher | None = None
@@ -127,6 +138,25 @@ class DaemonLoop:
         self.context: zmq.Context | None = None
         self.control_endpoint = self.settings.control
         self.publish_endpoint = self.settings.publish
+        #: the agents whose postures carry bones (docs/protocol.md 4.1), by name
+        self.bones: dict[str, BoneStream] = {}
+        for rt in agents.values():
+            wanted = getattr(rt.config, "bones", None)
+            wanted = self.settings.publish_bones if wanted is None else wanted
+            if wanted:
+                self.set_bones(rt.name, True, None if wanted is True else wanted)
+        self.outputs = OutputHub([(o.kind, o.agent, o.settings) for o in config.outputs],
+                                 {name: rt.agent.skeleton for name, rt in agents.items()})
+
+    def set_bones(self, name: str, enabled: bool, joints: list[str] | None = None) -> list[str]:
+        """Switch agent ``name``'s bones field on (every bone, or ``joints`` and their
+        ancestors) or off; the names of the bones sent. KeyError/BvhError if impossible."""
+        if not enabled:
+            self.bones.pop(name, None)
+            return []
+        stream = BoneStream(self.agents[name].agent.skeleton, joints)
+        self.bones[name] = stream
+        return stream.names
 
     # -- sockets -------------------------------------------------------------------------
 
@@ -145,8 +175,10 @@ class DaemonLoop:
             raise
         self.publish_endpoint = _last_endpoint(self.publisher.socket, self.publish_endpoint)
         self.control_endpoint = _last_endpoint(self.control.socket, self.control_endpoint)
+        self.outputs.open()
 
     def close(self) -> None:
+        self.outputs.close()
         if self.control is not None:
             self.control.close()
         if self.publisher is not None:
@@ -181,6 +213,7 @@ class DaemonLoop:
         assert self.publisher is not None and self.control is not None
         poller = zmq.Poller()
         poller.register(self.control.socket, zmq.POLLIN)
+        control_polled = True
         poller.register(self.publisher.socket, zmq.POLLIN)
         poller.register(self.handover.fd, zmq.POLLIN)
         now = time.monotonic()
@@ -188,17 +221,33 @@ class DaemonLoop:
             self._publish_skeleton(rt, now)
             rt.due = now
         while not self._stop:
-            timeout_ms = self._timeout_ms(time.monotonic())
+            now = time.monotonic()
+            may_serve = self._control_wait(now) == 0.0
+            if may_serve != control_polled:  # out of credit: do not wake for requests
+                poller.modify(self.control.socket, zmq.POLLIN if may_serve else 0)
+                control_polled = may_serve
+            timeout_ms = self._timeout_ms(now)
             events = dict(poller.poll(timeout_ms))
             began = time.monotonic()
             self.iterate(began, events)
             self._count_iteration(began)
         self._publish_status(time.monotonic())
 
+    def _control_wait(self, now: float) -> float:
+        """Seconds until the loop may do control work again (0: now)."""
+        credit = min(self.control_budget_s,
+                     self._control_credit + (now - self._credit_at) * CONTROL_SHARE)
+        self._control_credit, self._credit_at = credit, now
+        return 0.0 if credit > 0.0 else -credit / CONTROL_SHARE
+
     def _timeout_ms(self, now: float) -> int:
-        if self.control is not None and self.control.pending:
-            return 0  # requests read and waiting: answer them in the next iteration
         due = min([rt.due for rt in self.agents.values()] + [self._status_due])
+        if self.control is not None:
+            wait = self._control_wait(now)
+            if wait > 0.0:
+                due = min(due, now + wait)  # then the socket is polled again
+            elif self.control.pending:
+                return 0  # requests read and waiting: answer them in the next iteration
         for rt in self.agents.values():
             if rt.skeleton_pending:
                 due = min(due, rt.skeleton_sent_at + SKELETON_REPUBLISH_INTERVAL_S)
@@ -224,8 +273,11 @@ class DaemonLoop:
                 self._frames(device, frames, triggered)
             if batch.stop:
                 self._stop = True
-        if self.control.socket in events or self.control.pending:
-            self.control.serve(self.control_budget_s)
+        if (self.control.socket in events or self.control.pending) \
+                and self._control_wait(now) == 0.0:
+            began = time.monotonic()
+            self.control.serve(min(self.control_budget_s, self._control_credit))
+            self._control_credit -= time.monotonic() - began
         if self.publisher.socket in events:
             self._subscriptions()
         for rt in self.agents.values():
@@ -345,8 +397,15 @@ class DaemonLoop:
         weights = agent.effective_weights()
         actions = [ActionInfo(a.name, a.kind, a.state.value, min(1.0, max(0.0, weights[a.name])))
                    for a in agent.actions.values() if a.state.value != "stopped"]
+        stream = self.bones.get(agent.name)
+        if stream is not None and stream.version != agent.skeleton.version:
+            stream = self.bones[agent.name] = BoneStream(agent.skeleton, stream.subset)
+        bones = None if stream is None else (*stream.compute(posture.dof, posture.gm),
+                                             stream.indices)
         self.publisher.posture(agent.name, int(agent.skeleton.version), posture.dof,
-                               posture.gm, joints, actions, stamps)
+                               posture.gm, joints, actions, stamps, bones)
+        if self.outputs.wants(agent.name):
+            self.outputs.posture(agent.name, agent.kinematics.global_, t)
         states = tuple((a.name, a.state.value) for a in agent.actions.values())
         if states != rt.action_states:
             rt.action_states = states

@@ -17,7 +17,7 @@ from support import wait_until
 
 from mocapd.daemon.config import parse_config
 from mocapd.daemon.control_server import MAX_QUEUED_PER_CLIENT
-from mocapd.daemon.loop import SKELETON_REPUBLISH_INTERVAL_S, DaemonLoop
+from mocapd.daemon.loop import CONTROL_SHARE, SKELETON_REPUBLISH_INTERVAL_S, DaemonLoop
 from mocapd.daemon.service import Service
 from mocapd.protocol import Subscriber
 from mocapd.protocol.control import OPS
@@ -81,7 +81,8 @@ def _dealer(endpoint: str) -> zmq.Socket:
 
 
 def _request(op: str, request_id: int) -> list[bytes]:
-    return [b"", msgpack.packb({"op": op, "id": request_id, **REQUESTS[op]})]
+    # an op added later floods with no arguments: its error replies are replies too
+    return [b"", msgpack.packb({"op": op, "id": request_id, **REQUESTS.get(op, {})})]
 
 
 def _reply(sock: zmq.Socket) -> dict:
@@ -334,3 +335,27 @@ def test_malformed_envelopes_are_refused_counted_and_nothing_runs(daemon, frames
     assert after["requests"] == before["requests"]  # nothing executed
     state = service.call(lambda: service.agent("alice").actions["breath"].state.value)
     assert state != "stopping"
+
+
+def test_control_work_keeps_to_its_share_of_the_loop(stepped):
+    """Out of credit (control took its share), the loop answers nothing and sleeps until
+    the credit is back instead of spinning on the waiting requests."""
+    loop = stepped
+    dealer = _dealer(loop.control_endpoint)
+    try:
+        for i in range(10):
+            dealer.send_multipart(_request("status", i))
+        assert wait_until(lambda: (loop.control._intake(float("inf")),
+                                   loop.control.received)[1] >= 10, 30.0)
+        now = time.monotonic()
+        loop._control_credit, loop._credit_at = -0.004, now  # 4 ms over: 8 ms to wait
+        loop.iterate(now, {loop.control.socket: zmq.POLLIN})
+        assert loop.control.requests == 0 and loop.control.pending == 10
+        assert loop._timeout_ms(now) >= 1  # asleep, not spinning on the pending ones
+        later = now + 0.004 / CONTROL_SHARE + 0.001
+        loop._credit_at = now
+        assert loop._control_wait(later) == 0.0
+        loop.iterate(later, {})
+        assert loop.control.requests >= 1  # its turn again
+    finally:
+        dealer.close()
