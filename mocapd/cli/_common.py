@@ -252,11 +252,34 @@ def serial_ports_present() -> str:
     return "serial ports present: " + ", ".join(listed)
 
 
-def missing_serial_port(port: str) -> str | None:
-    """The one-line error for a serial ``port`` path that does not exist (with the ports
-    present), or None for an existing path or a pyserial URL (``socket://``...)."""
+def open_failure(device: Any) -> str | None:
+    """Why a one-shot command's device could not be opened, when it never streamed and
+    its first open failed (a missing or busy port), with the serial ports present; else
+    None. The daemon keeps retrying such a device; a one-shot command stops."""
+    stats = device.stats()
+    if stats.frames or not stats.faults.get("open_failed"):
+        return None
+    return f"{stats.last_error}; {serial_ports_present()}"
+
+
+def serial_port_problem(port: str, baudrate: int = 115200) -> str | None:
+    """The one-line error for a serial ``port`` that is missing or busy (with the ports
+    present), found by opening it as the driver will (exclusively) and closing it again;
+    None for a port that opens or a pyserial URL (``socket://``...)."""
     import os
 
-    if "://" in port or os.path.exists(port):
+    if "://" in port:
         return None
-    return f"{port}: no such port; {serial_ports_present()}"
+    if not os.path.exists(port):
+        return f"{port}: no such port; {serial_ports_present()}"
+    from mocapd.drivers.transports.errors import LinkError, LinkOpenError
+    from mocapd.drivers.transports.serial_link import SerialLink
+
+    try:
+        link = SerialLink(port, baudrate)
+    except LinkOpenError as exc:
+        return f"{exc}; {serial_ports_present()}"
+    except LinkError:
+        return None  # bad settings: the driver's own open reports them
+    link.close()
+    return None

@@ -13,11 +13,12 @@ from mocapd.cli._common import (
     fail,
     finite_float,
     non_negative_float,
+    open_failure,
     positive_float,
     positive_seconds,
 )
 from mocapd.cli.decode import add_device_selection, add_model_options
-from mocapd.cli.record import add_link_options, resolve_device
+from mocapd.cli.record import add_link_options, port_problem, resolve_device
 
 COMMAND = "calibrate"
 HELP = "take a live-mocap calibration (performer still in the reference posture) and save it"
@@ -106,13 +107,21 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(resolved, int):
             return resolved
         cls, settings, link = resolved
+        problem = port_problem(cls.transport_kind, link)
+        if problem:
+            return fail(problem, 1)
     frames: queue.SimpleQueue[Any] = queue.SimpleQueue()
     device = Device(cls(name, settings), link, frames.put)
     device.start()
     try:
         print(f"connecting to {args.device} ...", file=sys.stderr)
-        if not device.wait_for_state(DeviceState.STREAMING, 60.0):
-            return fail(f"{args.device} did not start streaming ({device.stats().state})")
+        deadline = time.monotonic() + 60.0
+        while not device.wait_for_state(DeviceState.STREAMING, 0.25):
+            failure = open_failure(device)
+            if failure:
+                return fail(failure, 1)
+            if time.monotonic() > deadline:
+                return fail(f"{args.device} did not start streaming ({device.stats().state})")
         if rig is not None:
             rig.clock.arm()
         _countdown(args.countdown)

@@ -12,7 +12,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from mocapd.cli._common import MocapdParser, fail, help_asked, typed_value
+from mocapd.cli._common import (
+    MocapdParser,
+    fail,
+    help_asked,
+    serial_ports_present,
+    typed_value,
+)
 from mocapd.drivers import registry
 from mocapd.drivers.decoder import Decoder
 
@@ -121,6 +127,12 @@ def run(args: argparse.Namespace) -> int:
         return resolved
     cls, settings = resolved
     path: Path = args.file
+    if path.is_char_device():
+        return fail(f"{path} is a device, not a file: decode reads recordings (record the "
+                    f"port first: mocapd record --device {args.device} --port {path} "
+                    "--out take.mcr)", 2)
+    if not path.exists() and str(path).startswith("/dev/"):
+        return fail(f"{path}: no such file; {serial_ports_present()}", 2)
     try:
         source = _open_source(cls, path, force_raw=args.raw)
     except _BadInput as exc:
@@ -166,12 +178,42 @@ def run(args: argparse.Namespace) -> int:
     fault_text = ", ".join(f"{k}={v}" for k, v in sorted(faults.items())) or "none"
     print(f"mocapd decode: {frames} frames from {path} ({source.kind}, {source.bytes} bytes); "
           f"faults: {fault_text}", file=sys.stderr)
+    if not frames and source.bytes:
+        print(f"mocapd decode: {_why_no_frame(cls, source)}", file=sys.stderr)
     if summary["capture_problem"]:
         print(f"mocapd decode: capture ends early: {summary['capture_problem']}",
               file=sys.stderr)
     if args.summary_json:
         args.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
     return 0 if frames else 1
+
+
+#: Model options that shape the byte stream: wrong ones decode nothing.
+_SHAPE_OPTIONS = ("--birds", "--ert", "--group", "--format", "--stations", "--items",
+                  "--model", "--units", "--sensors", "--base-id", "--id-map", "--id-stride",
+                  "--extended-ids", "--quat-scale")
+
+
+def _model_flags(cls: Any) -> set[str]:
+    probe = argparse.ArgumentParser(add_help=False)
+    try:
+        cls.add_arguments(probe)
+    except Exception:  # a plugin bug is reported where its options are added
+        return set()
+    return set(probe._option_string_actions)
+
+
+def _why_no_frame(cls: Any, source: _Source) -> str:
+    """What may explain no frame from a non-empty input."""
+    flags = _model_flags(cls)
+    shape = [f for f in _SHAPE_OPTIONS if f in flags]
+    settings = ("the capture header's settings were used; options typed override them"
+                if source.header_settings else "no capture header: the model's defaults "
+                "were used unless typed")
+    check = f" (check {', '.join(shape)})" if shape else ""
+    return (f"no frame in {source.bytes} bytes: the device options may not match how "
+            f"the {cls.model} was set up when this was recorded{check}; {settings}. "
+            f"Or the file is not a {cls.model} stream.")
 
 
 def _with_header(args: argparse.Namespace, typed: dict[str, Any],

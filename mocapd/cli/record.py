@@ -11,7 +11,15 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mocapd.cli._common import endpoint, fail, positive_float, positive_int, positive_seconds
+from mocapd.cli._common import (
+    endpoint,
+    fail,
+    open_failure,
+    positive_float,
+    positive_int,
+    positive_seconds,
+    serial_port_problem,
+)
 from mocapd.cli.decode import add_device_selection, add_model_options, resolve_driver
 from mocapd.drivers.device import Device, DeviceState
 
@@ -179,6 +187,9 @@ def run(args: argparse.Namespace) -> int:
     if isinstance(resolved, int):
         return resolved
     cls, settings, link = resolved
+    problem = port_problem(cls.transport_kind, link)
+    if problem:
+        return fail(problem, 1)
     name = args.name or args.device
     try:
         driver = cls(name, settings)
@@ -200,18 +211,20 @@ def run(args: argparse.Namespace) -> int:
     frames = _Counter()
     device = Device(driver, link, frames, watchdog_s=args.watchdog, link_wrapper=recorder)
     progress = _ProgressLine(f"recording {name}")
-    interrupted = False
     from mocapd.cli.watch import sigterm_as_ctrl_c
 
     device.start()
     try:
         with sigterm_as_ctrl_c():  # a service manager's stop ends the capture cleanly
-            interrupted = _wait(device, frames, args, progress)
+            outcome = _wait(device, frames, args, progress)
     finally:
         device.stop(timeout=5.0)
         recorder.close()
     stats = device.stats()
     progress.done()
+    if outcome == "open_failed":
+        return fail(open_failure(device) or stats.last_error, 1)
+    interrupted = outcome == "interrupted"
     fault_text = ", ".join(f"{k}={v}" for k, v in sorted(stats.faults.items())) or "none"
     print(f"mocapd record: {stats.frames} frames to {args.out} ({stats.resets} resets; "
           f"faults: {fault_text}){' - interrupted' if interrupted else ''}",
@@ -224,30 +237,44 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _wait(device: Device, frames: _Counter, args: argparse.Namespace,
-          progress: _ProgressLine) -> bool:
-    """Block until --seconds of streaming, the start timeout, the device stopping by
-    itself, or Ctrl-C (returns True)."""
+          progress: _ProgressLine) -> str:
+    """Block until --seconds of streaming, the start timeout or the device stopping by
+    itself (returns "done"), a first open that failed ("open_failed": a one-shot command
+    does not wait for a missing or busy port), or Ctrl-C ("interrupted")."""
     started: float | None = None
     t0 = time.monotonic()
     try:
         while True:
             if device.state == DeviceState.STOPPED:
-                return False
+                return "done"
             now = time.monotonic()
             if started is None and frames.value:
                 started = now
+                progress.note("streaming")
+            if started is None and open_failure(device):
+                return "open_failed"
             if args.seconds is not None and started is not None \
                     and now - started >= args.seconds:
-                return False
+                return "done"
             if started is None and args.start_timeout is not None \
                     and now - t0 > args.start_timeout:
-                return False
+                return "done"
             stats = device.stats()
             progress.show(f"{stats.frames} frames, {stats.rate_hz:.0f} Hz, "
                           f"{sum(stats.faults.values())} faults, {stats.state}")
             frames.wait(0.25)
     except KeyboardInterrupt:
-        return True
+        return "interrupted"
+
+
+def port_problem(kind: str, link: dict[str, Any]) -> str | None:
+    """The error for a missing or busy serial port (or slcan adapter tty), before the
+    device is started: a one-shot command does not wait for one to appear."""
+    if kind == "serial":
+        return serial_port_problem(str(link["port"]), int(link.get("baudrate", 115200)))
+    if kind == "can" and link.get("interface") == "slcan" and link.get("channel"):
+        return serial_port_problem(str(link["channel"]).split("@")[0])
+    return None
 
 
 class _Counter:
@@ -285,6 +312,11 @@ class _ProgressLine:
             self._shown = True
         elif time.monotonic() - self._last >= self.interval_s:
             self._last = time.monotonic()
+            print(f"{self.label}: {text}", file=sys.stderr, flush=True)
+
+    def note(self, text: str) -> None:
+        """A line kept in a log (stderr not a terminal): the moment something began."""
+        if not self._tty:
             print(f"{self.label}: {text}", file=sys.stderr, flush=True)
 
     def done(self) -> None:

@@ -295,7 +295,7 @@ def test_record_usage_errors(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
 
 
-def test_record_missing_port_fails_after_start_timeout(tmp_path, capsys):
+def test_record_missing_port_fails_without_waiting(tmp_path, capsys):
     model = next((m for m, c in registry.driver_classes().items()
                   if c.transport_kind == "serial"), None)
     if model is None:
@@ -304,7 +304,7 @@ def test_record_missing_port_fails_after_start_timeout(tmp_path, capsys):
                "--out", str(tmp_path / "x.mcr"), "--start-timeout", "0.3"])
     assert rc == 1
     err = capsys.readouterr().err
-    assert "never streamed" in err and "no such port" in err
+    assert "no such port" in err and "never streamed" not in err
 
 
 # -- sim ----------------------------------------------------------------------------------
