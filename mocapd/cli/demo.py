@@ -29,6 +29,8 @@ performer, until its end; --save-capture FILE records a performer run for that.
 Postures are published on the default endpoints (tcp://127.0.0.1:7701, control on
 tcp://127.0.0.1:7700), or on free loopback ports if those are taken (the first lines say
 which): 'mocapd watch --endpoint EP' or any Subscriber can look at them meanwhile.
+With --view the demo also serves the 3D web viewer ('mocapd view') and prints its URL:
+open it in a browser to see the performer move.
 
 A live line each second: device frames/s and state, postures/s, the age of the postures
 as a subscriber sees them (median/p99), sequence gaps, faults, action weights.
@@ -68,6 +70,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--control", default="tcp://127.0.0.1:7700", metavar="EP",
                         help="control endpoint to bind (default %(default)s; a free port if "
                              "taken)")
+    parser.add_argument("--view", nargs="?", const="127.0.0.1:8080", default=None,
+                        metavar="HOST:PORT",
+                        help="also serve the 3D web viewer (mocapd view) of the stream, by "
+                             "default on 127.0.0.1:8080 (a free port if taken); the URL is "
+                             "printed before the status lines")
 
 
 def _weights(actions: list[dict[str, Any]]) -> str:
@@ -137,6 +144,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.seconds is not None:  # one takeover, at the middle, until the end
         options.keyframe_at = args.seconds / 2.0
         options.keyframe_for = None
+    view_address = None
+    if args.view is not None:
+        from mocapd.viewer.server import parse_http
+
+        try:
+            view_address = parse_http(args.view)
+        except ValueError as exc:
+            return fail(str(exc).replace("--http", "--view"), 2)
     print("mocapd demo: starting the simulated tracker and the daemon...", flush=True)
     demo = Demo(options)
     try:
@@ -145,6 +160,13 @@ def _run(args: argparse.Namespace) -> int:
         return fail(f"the demo could not start: {exc}", 1)
     except KeyboardInterrupt:
         return 130
+    viewer = None
+    if view_address is not None:
+        try:
+            viewer = _start_viewer(demo.endpoints["publish"], *view_address)
+        except OSError as exc:
+            demo.stop()
+            return fail(f"the viewer could not start on {args.view}: {exc.strerror or exc}", 1)
     ages: list[float] = []
     stats = WatchStats()
     device_stats: list[Any] = []
@@ -157,6 +179,11 @@ def _run(args: argparse.Namespace) -> int:
               f"{endpoints['control']}{ports}", flush=True)
         print(f"mocapd demo: agent {DEMO_AGENT}; try: mocapd watch --endpoint "
               f"{endpoints['publish']}", flush=True)
+        if viewer is not None:
+            taken = "" if viewer.port == view_address[1] or not view_address[1] else \
+                f" (port {view_address[1]} taken: a free one)"
+            print(f"mocapd demo: 3D viewer on {viewer.url}{taken}: open it in a browser",
+                  flush=True)
         for event in demo.events:
             print(f"mocapd demo: [{event.t:6.1f} s] {event.what}", flush=True)
         with Subscriber(endpoints["publish"], agents=[DEMO_AGENT],
@@ -197,6 +224,8 @@ def _run(args: argparse.Namespace) -> int:
                 pass
             device_stats = [demo.service.device(name).stats() for name in demo.service.devices]
     finally:
+        if viewer is not None:
+            viewer.stop()
         demo.stop()
     received = stats.totals[DEMO_AGENT]
     elapsed = time.monotonic() - stats.started
@@ -219,3 +248,17 @@ def _run(args: argparse.Namespace) -> int:
         # Long enough for a calibration: postures without live mocap are not the demo.
         return fail("live mocap never ran: the calibration did not complete", 1)
     return 0
+
+
+def _start_viewer(endpoint: str, host: str, port: int) -> Any:
+    """The viewer's server on ``host:port`` (a free port when that one is taken), started."""
+    import errno
+
+    from mocapd.viewer.server import ViewerServer
+
+    try:
+        return ViewerServer(endpoint, host, port).start()
+    except OSError as exc:
+        if exc.errno != errno.EADDRINUSE or port == 0:
+            raise
+    return ViewerServer(endpoint, host, 0).start()
