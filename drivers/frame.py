@@ -24,6 +24,12 @@ class SensorFrame:
         device_time: the device's own time stamp in seconds, if the device has one.
         has_position: whether the device measures position at all.
         extras: per-device additions (buttons, analog values, error codes...).
+        sample_ns: (N,) int64 host ``time.monotonic_ns()`` at which each sensor was
+            measured, as the driver estimates it from what the device tells (its clock
+            or sample counter, or the order its protocol samples the sensors in: see
+            ``mocapd.drivers.sample_clock``); None: not known, take ``received_ns``.
+            Sensors of one frame may have been measured at different instants (a
+            FASTRAK samples its stations in turn).
     """
 
     device: str
@@ -36,10 +42,17 @@ class SensorFrame:
     device_time: float | None = None
     has_position: bool = True
     extras: dict[str, Any] = field(default_factory=dict)
+    sample_ns: np.ndarray | None = None
 
     @property
     def sensor_count(self) -> int:
         return int(self.valid.shape[0])
+
+    def sample_times_ns(self) -> np.ndarray:
+        """(N,) int64 sample time of each sensor: ``sample_ns``, else ``received_ns``."""
+        if self.sample_ns is not None:
+            return np.asarray(self.sample_ns, dtype=np.int64)
+        return np.full(self.sensor_count, self.received_ns, dtype=np.int64)
 
     @classmethod
     def empty(cls, device: str, sensors: int, *, has_position: bool = True) -> SensorFrame:
@@ -67,6 +80,7 @@ class SensorFrame:
             "device_time": self.device_time,
             "received_ns": self.received_ns,
             "decoded_ns": self.decoded_ns,
+            "sample_ns": None if self.sample_ns is None else np.asarray(self.sample_ns).tolist(),
             "extras": {k: _plain(v) for k, v in self.extras.items()},
         }
 

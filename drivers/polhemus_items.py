@@ -247,6 +247,8 @@ class StationFrameAssembler:
         self._frame_id: int | None = None
         self._device_time: float | None = None
         self._received_ns = 0
+        self._sample_ns = np.zeros(n, dtype=np.int64)
+        self._has_sample_ns = False
 
     @property
     def pending(self) -> bool:
@@ -255,11 +257,13 @@ class StationFrameAssembler:
     def add(self, station: int, position_m: np.ndarray, quaternion: np.ndarray | None,
             euler_deg: np.ndarray | None, received_ns: int, *, frame_id: int | None = None,
             device_time: float | None = None, extras: dict[str, Any] | None = None,
-            usable: bool = True) -> list[SensorFrame]:
+            usable: bool = True, sample_ns: int | None = None) -> list[SensorFrame]:
         """Add one decoded record; returns the frames this closes (zero, one or two).
 
         ``usable`` False: the record is well framed (it counts for grouping, its extras
         are kept) but its reading must not be used (the device flagged an error).
+        ``sample_ns``: the host time the record's station was measured at (the frame's
+        ``sample_ns``; stations without one take ``received_ns``).
         """
         out: list[SensorFrame] = []
         i = self._index[station]
@@ -276,6 +280,9 @@ class StationFrameAssembler:
         self._seen[i] = True
         self._last_index = i
         self._received_ns = received_ns
+        if sample_ns is not None:
+            self._sample_ns[i] = sample_ns
+            self._has_sample_ns = True
         if frame_id is not None:
             self._frame_id = frame_id
         if device_time is not None and self._device_time is None:
@@ -319,8 +326,11 @@ class StationFrameAssembler:
             decoded_ns=time.monotonic_ns(),
             device_time=self._device_time,
             extras=extras,
+            sample_ns=(np.where(self._seen, self._sample_ns, self._received_ns)
+                       if self._has_sample_ns else None),
         )
         self.sequence += 1
+        self._has_sample_ns = False
         self._pos[:] = np.nan
         self._quat[:] = 0.0
         self._euler[:] = 0.0

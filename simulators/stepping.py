@@ -202,6 +202,11 @@ class SteppedSerialLink:
         self._buffer = bytearray()
         self._closed = False
 
+    @property
+    def baudrate(self) -> int:
+        """The device's line rate (as a serial port's)."""
+        return int(self.stepper.device.baudrate)
+
     def read(self, size: int, timeout: float) -> bytes:
         """Up to ``size`` bytes, waiting at most ``timeout`` seconds for the first."""
         self._check_open()

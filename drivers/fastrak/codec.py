@@ -6,6 +6,14 @@ naming the last BIT error), then the items of the station's ``O`` list
 The record length is not transmitted: it follows from the list,
 so decoder and device must agree on it (the driver sets the list during the handshake).
 One record comes per station; records of the active stations are grouped into frames.
+
+Sample times: the tracker measures one station per 120 Hz system cycle, the active
+stations in turn, and sends each record as soon as it is measured
+(docs/devices/fastrak.md#fastrak-update-rate). The station order tells how many cycles
+passed between two records (the least number consistent with it and with the record's
+time on the wire); cycles times their period is the device's clock, mapped to the host
+by :class:`~mocapd.drivers.sample_clock.SampleClock`. Each frame's ``sample_ns`` holds
+its stations' own times, up to a cycle apart per station.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from mocapd.drivers.polhemus_items import (
     BINARY_QUATERNION_TOLERANCE,
     FASTRAK_ITEMS,
 )
+from mocapd.drivers.sample_clock import SampleClock, byte_ns
 from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
@@ -62,6 +71,8 @@ class FastrakDecoder(PolhemusStreamDecoder):
         units: ``"in"`` (``U``, default) or ``"cm"`` (``u``).
         max_range_m, max_speed_m_s, max_turn_rate_rad_s: plausibility limits (see
             ``PlausibilityCheck``).
+        baudrate: the line rate (how long a record takes on the wire: sample times).
+        cycle_hz: the system measurement cycle.
 
     Fault kinds (``faults``): ``lost_sync`` (bytes discarded to find the next record
     after being in sync; once per episode), ``bad_header`` (expected record start with a
@@ -79,7 +90,8 @@ class FastrakDecoder(PolhemusStreamDecoder):
                  units: str = "in", faults: FaultCounter | None = None,
                  max_range_m: float = 5.0, max_speed_m_s: float = 0.0,
                  max_turn_rate_rad_s: float = 0.0, norm_tolerance: float | None = None,
-                 accept_status_errors: bool = False) -> None:
+                 accept_status_errors: bool = False, baudrate: float = 115200.0,
+                 cycle_hz: float = SYSTEM_RATE_HZ) -> None:
         if not 1 <= int(stations) <= MAX_STATIONS:
             raise ValueError(f"stations must be 1..{MAX_STATIONS}, not {stations}")
         self.binary = bool(binary)
@@ -97,6 +109,31 @@ class FastrakDecoder(PolhemusStreamDecoder):
         self._station_bytes = frozenset(ord(str(s)) for s in self.stations)
         self._dtype = self._binary_dtype() if self.binary else None
         self._ascii_re = self._ascii_regex() if not self.binary else None
+        self.set_line_rate(baudrate)
+        self.cycle_ns = 1e9 / float(cycle_hz)
+        self.sample_clock = SampleClock(ambiguity_ns=round(len(self.stations) * self.cycle_ns))
+        self._cycles = 0
+        self._last_station_index: int | None = None
+
+    def set_line_rate(self, baudrate: float) -> None:
+        """The serial line's rate (the driver passes its link's)."""
+        self.byte_ns = byte_ns(baudrate)
+
+    def _sample_ns(self, station: int, upper_ns: int) -> int:
+        """The host time the record of ``station`` was measured at (module doc)."""
+        n = len(self.stations)
+        i = station - 1
+        last = self._last_station_index
+        self._last_station_index = i
+        if last is None:
+            step = 1
+        else:
+            # At least the cycles the previous record took on the wire (a slow line makes
+            # the tracker skip cycles), then the next cycle that measures this station.
+            least = max(1, int(np.ceil(self.length * self.byte_ns / self.cycle_ns - 1e-9)))
+            step = least + (i - last - least) % n
+        self._cycles += step
+        return self.sample_clock.stamp(round(self._cycles * self.cycle_ns), upper_ns)
 
     # -- layout ---------------------------------------------------------------------------
 
@@ -140,7 +177,8 @@ class FastrakDecoder(PolhemusStreamDecoder):
                 self._reject(reason, buf, pos)
                 pos += 1
                 continue
-            decoded = self._decode(buf, pos, received_ns)
+            upper_ns = received_ns - round((len(buf) - pos) * self.byte_ns)
+            decoded = self._decode(buf, pos, received_ns, upper_ns)
             if decoded is None:
                 self._reject("bad_value", buf, pos)
                 pos += 1
@@ -167,7 +205,8 @@ class FastrakDecoder(PolhemusStreamDecoder):
             return "bad_trailer"
         return None
 
-    def _decode(self, buf: bytes, pos: int, received_ns: int) -> list[SensorFrame] | None:
+    def _decode(self, buf: bytes, pos: int, received_ns: int,
+                upper_ns: int) -> list[SensorFrame] | None:
         station = buf[pos + 1] - 0x30
         status = buf[pos + 2]
         position = quaternion = euler = None
@@ -202,4 +241,5 @@ class FastrakDecoder(PolhemusStreamDecoder):
         return self._frames.add(station, position * self.scale, quaternion,
                                 euler if self._has_euler else None, received_ns,
                                 extras={"status": np.uint8(status)},
-                                usable=status == 0x20 or self.accept_status_errors)
+                                usable=status == 0x20 or self.accept_status_errors,
+                                sample_ns=self._sample_ns(station, upper_ns))

@@ -166,6 +166,12 @@ class FastrakDriver(PolhemusDriver):
 
     # -- streaming --------------------------------------------------------------------
 
+    def start_streaming(self, link: ByteLink) -> None:
+        super().start_streaming(link)
+        rate = getattr(link, "baudrate", None)  # the records' time on the wire
+        if isinstance(rate, int | float) and rate > 0:
+            self._decoder.set_line_rate(rate)
+
     def new_decoder(self) -> FastrakDecoder:
         cfg = self.config
         return FastrakDecoder(self.name, stations=cfg.stations, items=cfg.items,

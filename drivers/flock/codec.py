@@ -84,6 +84,12 @@ class FlockDecoder:
         confirm_tail: hold a record that ends the received data until the next byte
             shows it is whole; default True stand-alone, False in group mode.
         faults: counter to use (a new one when None).
+        baudrate: the line rate (how long a record takes on the wire).
+
+    Sample times: in group mode the flock measures every bird at once and sends the
+    frame when its UART is free, with no time stamp; a frame's ``sample_ns`` (the same
+    for every bird) is the latest time it can have been measured: its first record's
+    receive time less that record's time on the wire.
     """
 
     def __init__(self, name: str = "flock", *, record_format: str = "pos-quat",
@@ -91,7 +97,8 @@ class FlockDecoder:
                  buttons: bool = False, conjugate: bool = False,
                  max_speed: float | None = None, measurement_period_s: float = 1 / 103.3,
                  quaternion_tolerance: float = QUATERNION_NORM_TOLERANCE,
-                 confirm_tail: bool | None = None, faults: FaultCounter | None = None) -> None:
+                 confirm_tail: bool | None = None, faults: FaultCounter | None = None,
+                 baudrate: float = 115200.0) -> None:
         if record_format not in FORMATS:
             raise ValueError(f"unknown record format {record_format!r}; "
                              f"one of {', '.join(FORMATS)}")
@@ -115,6 +122,7 @@ class FlockDecoder:
         self.quaternion_tolerance = float(quaternion_tolerance)
         self.confirm_tail = (not self.group) if confirm_tail is None else bool(confirm_tail)
         self.faults = faults or FaultCounter(name)
+        self.record_wire_ns = round(self.record_length * 10 * 1e9 / float(baudrate))
         self._index_of = np.full(256, -1, dtype=np.int64)
         for i, a in enumerate(self.addresses):
             self._index_of[a] = i
@@ -295,6 +303,7 @@ class FlockDecoder:
         self._button = np.zeros(n, dtype=np.int64)
         self._last_index = -1
         self._frame_ns = 0
+        self._first_ns = 0
 
     def _assemble(self, index: np.ndarray, keep: np.ndarray, plausible: np.ndarray,
                   position: np.ndarray, orientation: np.ndarray, button: np.ndarray | None,
@@ -317,6 +326,8 @@ class FlockDecoder:
             if button is not None:
                 self._button[i] = button[r]
             self._last_index = i
+            if not self._frame_ns:
+                self._first_ns = received_ns
             self._frame_ns = received_ns
             if i == last_bird:
                 frames.append(self._emit())
@@ -353,6 +364,8 @@ class FlockDecoder:
             decoded_ns=time.monotonic_ns(),
             has_position=self.format.position,
             extras=extras,
+            sample_ns=np.full(self.sensors, self._first_ns - self.record_wire_ns,
+                              dtype=np.int64),
         )
         self._sequence += 1
         self._new_frame()

@@ -29,6 +29,7 @@ from mocapd.drivers.polhemus_items import (
     BINARY_QUATERNION_TOLERANCE,
     LIBERTY_ITEMS,
 )
+from mocapd.drivers.sample_clock import SampleClock, byte_ns
 from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
@@ -64,6 +65,13 @@ class LibertyDecoder(PolhemusStreamDecoder):
 
     ``device_time`` is the timestamp item (ms -> s) of the frame's first record when the
     list has item 8. Grouping into frames uses the frame count (item 9) when present.
+
+    Sample times: the tracker measures every station of a frame at once. A frame's
+    ``sample_ns`` is its frame count (item 9) times the frame period, else its time stamp
+    (item 8, ms), on the device's clock mapped to the host by
+    :class:`~mocapd.drivers.sample_clock.SampleClock` from each record's time on the
+    wire (``baudrate``); without either item, the first record's latest possible
+    measurement time.
     Fault kinds: ``lost_sync``, ``bad_header`` (station outside the active set or
     initiating command not C/P), ``bad_size``, ``bad_trailer`` (end item wrong, or the
     record is followed by something other than a preamble), ``tracker_error`` (error
@@ -77,7 +85,7 @@ class LibertyDecoder(PolhemusStreamDecoder):
                  frame_rate_hz: float = 240.0, max_range_m: float = 5.0,
                  max_speed_m_s: float = 0.0, max_turn_rate_rad_s: float = 0.0,
                  norm_tolerance: float = BINARY_QUATERNION_TOLERANCE,
-                 accept_status_errors: bool = False) -> None:
+                 accept_status_errors: bool = False, baudrate: float = 115200.0) -> None:
         if model not in PREAMBLES:
             raise ValueError(f"model must be one of {sorted(PREAMBLES)}, not {model!r}")
         if not 1 <= int(stations) <= MAX_STATIONS[model]:
@@ -97,6 +105,31 @@ class LibertyDecoder(PolhemusStreamDecoder):
         self.size_semantics_seen: set[str] = set()
         self._station_set = frozenset(self.stations)
         self._dtype = self._record_dtype()
+        self.frame_ns = 1e9 / float(frame_rate_hz)
+        self._last_station = 1 << 16
+        self.set_line_rate(baudrate)
+        self.sample_clock = SampleClock()
+        self._device_count: int | None = None   # the last frame count or time stamp
+        self._device_ns = 0                     # unwrapped device time, ns
+        self._frame_sample_ns: int | None = None
+
+    def set_line_rate(self, baudrate: float) -> None:
+        """The serial line's rate (the driver passes its link's)."""
+        self.byte_ns = byte_ns(baudrate)
+
+    def _sample_ns(self, frame_id: int | None, stamp_ms: int | None, new_frame: bool,
+                   upper_ns: int) -> int:
+        """The host time the record's frame was measured at (class doc)."""
+        count, unit = ((frame_id, self.frame_ns) if frame_id is not None else
+                       (stamp_ms, 1e6) if stamp_ms is not None else (None, 0.0))
+        if count is None:
+            if new_frame or self._frame_sample_ns is None:
+                self._frame_sample_ns = upper_ns
+            return min(self._frame_sample_ns, upper_ns)
+        if self._device_count is not None:
+            self._device_ns += round(((count - self._device_count) % (1 << 32)) * unit)
+        self._device_count = count
+        return self.sample_clock.stamp(self._device_ns, upper_ns)
 
     def _record_dtype(self) -> np.dtype:
         fields: list[tuple] = [("preamble", "S2"), ("station", "u1"), ("command", "u1"),
@@ -139,7 +172,8 @@ class LibertyDecoder(PolhemusStreamDecoder):
                 continue
             if available < self.length:
                 break
-            out.extend(self._decode(buf, pos, received_ns))
+            upper_ns = received_ns - round((len(buf) - pos) * self.byte_ns)
+            out.extend(self._decode(buf, pos, received_ns, upper_ns))
             self.records += 1
             self._in_sync = True
             pos += self.length
@@ -170,7 +204,8 @@ class LibertyDecoder(PolhemusStreamDecoder):
             return "bad_trailer"
         return None
 
-    def _decode(self, buf: bytes, pos: int, received_ns: int) -> list[SensorFrame]:
+    def _decode(self, buf: bytes, pos: int, received_ns: int,
+                upper_ns: int) -> list[SensorFrame]:
         rec = np.frombuffer(buf, dtype=self._dtype, count=1, offset=pos)[0]
         names = rec.dtype.names
         station = int(rec["station"])
@@ -187,6 +222,11 @@ class LibertyDecoder(PolhemusStreamDecoder):
             self.faults.count("tracker_error", f"station {station} error code {error}")
         device_time = float(rec["timestamp"]) / 1000.0 if "timestamp" in names else None
         frame_id = int(rec["frame_count"]) if "frame_count" in names else None
+        stamp_ms = int(rec["timestamp"]) if "timestamp" in names else None
+        new_frame = station <= self._last_station
+        self._last_station = station
+        sample_ns = self._sample_ns(frame_id, stamp_ms, new_frame, upper_ns)
         return self._frames.add(station, position, quaternion, euler, received_ns,
                                 frame_id=frame_id, device_time=device_time, extras=extras,
-                                usable=error in _NO_ERROR or self.accept_status_errors)
+                                usable=error in _NO_ERROR or self.accept_status_errors,
+                                sample_ns=sample_ns)

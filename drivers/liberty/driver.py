@@ -148,6 +148,12 @@ class LibertyDriver(PolhemusDriver):
                               f"{decoder.length} bytes), {decoder.records} usable; expected "
                               f"{cfg.stations} records ({cfg.stations} stations set)")
 
+    def start_streaming(self, link: ByteLink) -> None:
+        super().start_streaming(link)
+        rate = getattr(link, "baudrate", None)  # the records' time on the wire
+        if isinstance(rate, int | float) and rate > 0:
+            self._decoder.set_line_rate(rate)
+
     def new_decoder(self, *, faults_of_own: bool = False) -> LibertyDecoder:
         cfg = self.config
         return LibertyDecoder(self.name, stations=cfg.stations, items=cfg.items,

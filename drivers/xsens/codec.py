@@ -15,6 +15,15 @@ half an output period after the open sample's first one, starts the next sample 
 open one lost its Quaternion). Complete samples of the sensors are grouped into one bus
 frame; the group closes when every sensor contributed, when a sensor contributes a second
 sample, or when ``group_window_s`` has passed since the group's first sample.
+
+Sample times: each MTi stamps its samples from its own sampling clock (SampleTimeFine).
+Per sensor that clock is mapped to the host by
+:class:`~mocapd.drivers.sample_clock.SampleClock` from the receive time of the sample's
+first message; sensors whose samples carry the same time in one frame share a time base
+(units on one sync line) and take the earliest estimate among them, since the bus
+delays the others behind it. A frame's ``sample_ns`` holds each sensor's own time, so a
+frame whose sensors a busy host read out of step still says when each was measured.
+Sensors without SampleTime take their sample's first receive time.
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ import cantools
 import numpy as np
 
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.sample_clock import SampleClock
 from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
@@ -193,6 +203,7 @@ class _Group:
         self.group_counter = np.full(sensors, -1, dtype=np.int64)
         self.status = np.full(sensors, -1, dtype=np.int64)
         self.error = np.zeros(sensors, dtype=np.int64)
+        self.sample_ns = np.zeros(sensors, dtype=np.int64)
         self.first_ns = 0
         self.last_ns = 0
 
@@ -263,6 +274,9 @@ class XsensCanDecoder:
         self._time_rejects = np.zeros(n, dtype=np.int64)
         self._last_quat = np.zeros((n, 4))
         self._last_quat_time = np.full(n, -1, dtype=np.int64)
+        self._clocks = [SampleClock() for _ in range(n)]
+        self._clock_raw = np.full(n, -1, dtype=np.int64)   # last SampleTime seen, us
+        self._clock_ns = np.zeros(n, dtype=np.int64)       # unwrapped device time, ns
 
     @property
     def sensor_count(self) -> int:
@@ -384,9 +398,34 @@ class XsensCanDecoder:
         group.group_counter[sensor] = -1 if sample.group_counter is None else sample.group_counter
         group.status[sensor] = -1 if sample.status is None else sample.status
         group.error[sensor] = 0 if sample.error is None else sample.error
+        group.sample_ns[sensor] = self._sample_ns(sensor, sample)
         if group.present.all():
             frames.append(self._emit())
         return frames
+
+    def _sample_ns(self, sensor: int, sample: _OpenSample) -> int:
+        """The host time the sensor measured ``sample`` at (module doc)."""
+        if sample.sample_time is None:
+            return sample.first_ns
+        raw = sample.sample_time
+        last = int(self._clock_raw[sensor])
+        if last >= 0:
+            self._clock_ns[sensor] += ((raw - last) % (1 << 32)) * 1000
+        self._clock_raw[sensor] = raw
+        return self._clocks[sensor].stamp(int(self._clock_ns[sensor]), sample.first_ns)
+
+    @staticmethod
+    def _shared_time_base(present: np.ndarray, times: np.ndarray,
+                          sample_ns: np.ndarray) -> np.ndarray:
+        """``sample_ns`` with sensors of equal SampleTime given the earliest among them."""
+        out = sample_ns.copy()
+        stamped = np.flatnonzero(present & (times >= 0))
+        if stamped.size > 1:
+            _, group = np.unique(times[stamped], return_inverse=True)
+            earliest = np.full(int(group.max()) + 1, np.iinfo(np.int64).max)
+            np.minimum.at(earliest, group, sample_ns[stamped])
+            out[stamped] = earliest[group]
+        return out
 
     def _emit(self) -> SensorFrame:
         group = self._group
@@ -445,6 +484,8 @@ class XsensCanDecoder:
                 "status_word": group.status,
                 "error_code": group.error,
             },
+            sample_ns=np.where(present, self._shared_time_base(present, times, group.sample_ns),
+                               group.last_ns),
         )
         self._sequence += 1
         return frame

@@ -2,13 +2,17 @@
 
 Frames from one or more devices are handed to :meth:`LiveMocapAction.feed` as they
 arrive (the daemon's loop does it before updating the agent). Each frame, the action
-takes the newest reading of every placed sensor, maps it to the world
+brings every placed sensor's readings to one sample time
+(:class:`~mocapd.mocap.time_alignment.TimeAligner`: interpolation between each sensor's
+readings, by their ``sample_ns``), maps them to the world
 (:class:`~mocapd.mocap.alignment.TrackerAlignment`), optionally smooths it (One Euro),
 turns it into segment orientations with the calibration offsets, and solves the joint
 DOF (:class:`~mocapd.mocap.solver.OrientationSolver`). The pelvis sensor places the
 Global Motion node. A sensor that is invalid or stale holds its segment's last
 orientation and its body parts fade out through the ordinary blending (and back in when
-it returns). The action cannot start before it is calibrated.
+it returns); so does a sensor whose newest reading is older than the newest of all by
+more than ``align_bound`` (it is never combined with fresh ones). The action cannot
+start before it is calibrated.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from mocapd.mocap.calibration import (
 from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profile
 from mocapd.mocap.solver import OrientationSolver, SolverError
+from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, AlignedReadings, TimeAligner
 from mocapd.rotations import quat_to_matrix_batch
 
 log = logging.getLogger(__name__)
@@ -85,6 +90,12 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         Param("min_cutoff", "float", 1.5, "One Euro minimum cutoff (delay at rest is "
               "1/(2 pi min_cutoff))", 0.01, 100.0, unit="Hz"),
         Param("beta", "float", 0.5, "One Euro speed coefficient", 0.0, 100.0),
+        Param("align", "str", "interpolate", "bring the sensors to one sample time "
+              "before solving: interpolate (between each sensor's readings), predict "
+              "(extrapolate to the newest reading) or off", choices=MODES),
+        Param("align_bound", "float", DEFAULT_BOUND_S, "a sensor whose newest reading is "
+              "older than the newest of all by more than this is held and faded",
+              0.001, 10.0, unit="s"),
     )
 
     def __init__(self, name: str, skeleton: Any, *, profile: PlacementProfile | None = None,
@@ -141,6 +152,12 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._offsets_map_of: np.ndarray | None = None
         self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
         self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
+        self.aligner = TimeAligner(s_count, mode=p["align"], bound_s=p["align_bound"])
+        self._aligned = self.aligner.align(self._valid)
+        self._aligned_for: bytes | None = None
+        #: the sample time (frames' clock, ns) the last solved posture stands for: the
+        #: aligned time, or the newest reading's with ``align = "off"``
+        self.sample_time_ns: int | None = None
         self.calibration: Calibration | None = None
         self.calibrator: Calibrator | None = None
         self.flags: dict[str, Any] = {}
@@ -206,14 +223,22 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._valid[r] = frame.valid[i]
         self._valid[rows[~inside]] = False
         self._has_position[r] = frame.has_position
+        ok = frame.valid[i]
+        if ok.any():
+            self.aligner.add(r[ok], frame.sample_times_ns()[i[ok]] * 1e-9,
+                             self._position[r[ok]], self._orientation[r[ok]])
+            self._aligned_for = None
         self._frames[frame.device] = frame
         self._new_frame.add(frame.device)
         if self.calibrator is not None and self.calibrator.result is None:
             self._calibration_sample(frame)
 
-    def _world(self) -> tuple[np.ndarray, np.ndarray]:
-        pos = np.where(np.isnan(self._position), 0.0, self._position)
-        return self.alignment.apply(pos, self._orientation)
+    def _world(self, position: np.ndarray | None = None,
+               orientation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        position = self._position if position is None else position
+        orientation = self._orientation if orientation is None else orientation
+        pos = np.where(np.isnan(position), 0.0, position)
+        return self.alignment.apply(pos, orientation)
 
     # -- calibration ---------------------------------------------------------------------
 
@@ -297,6 +322,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if {"min_cutoff", "beta"} & set(names):
             self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
             self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
+        if {"align", "align_bound"} & set(names):
+            self.aligner.mode = p["align"]
+            self.aligner.bound_s = p["align_bound"]
+            self._aligned_for = None
 
     @property
     def smoothing_delay_s(self) -> float:
@@ -319,19 +348,22 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             seen = self._frame_seen_at.get(device)
             if seen is None or not t - seen <= stale_after:
                 valid[rows] = False
+        aligned = self._align(valid)
+        if aligned.stale.any():
+            valid &= ~aligned.stale
         pattern = valid.tobytes()
         if pattern != self._valid_pattern:
             self._new_valid_pattern(valid, pattern)
         all_valid = not self._lost
         if self.params["smoothing"]:
-            pos, quat = self._world()
+            pos, quat = self._world(aligned.position, aligned.orientation)
             pos = self._pos_filter(pos, t, valid)
             quat = self._rot_filter(quat, t, valid)
             segment_quat = np.matmul(self._offsets_map(cal), quat[:, :, None])
         else:
             pos = None  # only the location sensor's position is needed: see _place
             segment_quat = np.matmul(self._sensor_to_segment(cal),
-                                     self._orientation[:, :, None])
+                                     aligned.orientation[:, :, None])
         rot = quat_to_matrix_batch(segment_quat)
         if all_valid:
             self._held_rot[...] = rot
@@ -345,9 +377,23 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         else:
             self.scope.values[self._write_slots] = values[self._write_values]
         if self.scope.drives_location:
-            self._place(pos, valid)
+            self._place(pos, valid, aligned.position)
         self.flags = {"lost_sensors": list(self._lost)} if self._lost else {}
+        if aligned.stale.any():
+            self.flags["stale_sensors"] = [self.profile.segments[i]
+                                           for i in np.flatnonzero(aligned.stale)]
+        if aligned.target_s is not None:
+            self.sample_time_ns = round(aligned.target_s * 1e9)
         self._stamp()
+
+    def _align(self, valid: np.ndarray) -> AlignedReadings:
+        """The sensors' readings at one time (again only when readings or validity
+        changed: between frames the loop may run several times)."""
+        key = valid.tobytes()
+        if self._aligned_for != key:
+            self._aligned = self.aligner.align(valid)
+            self._aligned_for = key
+        return self._aligned
 
     def _new_valid_pattern(self, valid: np.ndarray, pattern: bytes) -> None:
         """Availability, held slots and lost names for a new set of valid sensors."""
@@ -379,8 +425,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self._offsets_map_of = cal.offsets
         return self._offsets_map_cache
 
-    def _place(self, pos: np.ndarray | None, valid: np.ndarray) -> None:
-        """The Global Motion matrix from the pelvis sensor."""
+    def _place(self, pos: np.ndarray | None, valid: np.ndarray,
+               sensor_pos: np.ndarray) -> None:
+        """The Global Motion matrix from the pelvis sensor (``pos``: smoothed world
+        positions, else None; ``sensor_pos``: the aligned tracker-frame positions)."""
         cal = self.calibration
         i = self.solver.location_index
         gm = self.scope.gm
@@ -388,7 +436,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if valid[i] and self._has_position[i] and cal is not None \
                 and cal.location_offset is not None:
             if pos is None:
-                p = self._position[i]
+                p = sensor_pos[i]
                 if np.isnan(p).any():
                     p = np.where(np.isnan(p), 0.0, p)
                 p = self.alignment.apply_position(p)
@@ -409,7 +457,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         else:
             return
         self.stamps = {
-            "sample": newest.received_ns,
+            "sample": self.sample_time_ns or newest.received_ns,
             "received": newest.received_ns,
             "decoded": newest.decoded_ns or None,
             "solved": time.monotonic_ns(),

@@ -6,13 +6,23 @@ humanoid, streams it through a device family's simulator and the real driver sta
 action on the still start of the motion, runs it on every frame and compares the result
 with the motion itself:
 
-- per sensed joint (the joints a sensor pair determines alone: shoulders, elbows, hips,
-  knees in the default placement), the RMS and largest angle error over its DOF;
+- per joint of the skeleton, with its status (:data:`STATUSES`: sensed, shared,
+  unobservable, uncovered), the RMS and largest angle error over its DOF, and how far
+  the motion moves it; a warning for every DOF the motion moves that the placement
+  cannot observe;
 - per sensed segment, the world orientation error (covers the multijoint spine/neck);
-- the global position error of the pelvis node (devices with positions).
+- the global position error of the pelvis node (devices with positions);
+- the per-frame errors (:class:`ErrorSeries`, for plots).
 
-Frames are matched with what the sensors truly read by content (nearest logged sample,
-moving forward only), so line and decoding delays do not count as reconstruction error.
+Each posture is compared with the motion at the time it stands for: the action's
+``sample_time_ns`` (the time its sensors were aligned to, from the drivers' sample
+stamps) less the median over the sensors of how late their stamps are (each stamp
+against the sensor's true sample time, matched by content with what the simulators
+logged). A delay common to every sensor (the line, a device that stamps nothing) is
+latency, not reconstruction error, and is reported apart (``stamp_late_ms``); readings
+of different times mixed in one posture, or stamps wrong relative to each other, are
+errors. Past its last frame the motion holds that frame, as the simulated performer
+does. The true sample times also give the skew between the sensors of a frame.
 """
 
 from __future__ import annotations
@@ -49,32 +59,66 @@ TRANSMITTER_ORIGIN = (0.0, 2.0, -0.8)
 TRANSMITTER_AXES = ("+z", "-x", "-y")
 
 
+#: Statuses of a joint in a report: what the placement can tell of it.
+#: ``sensed``: the only fitted joint of a sensor pair's group (determined exactly);
+#: ``shared``: one of several fitted joints of a group (the multijoint split: only the
+#: group's segment is a fair measure); ``unobservable``: in a sensed group but held at
+#: rest (its rotation is carried by another joint of the group about the same axes:
+#: clavicle, twists, hip girdle, the pelvis joint beside the Global Motion node);
+#: ``uncovered``: on no path between sensed segments (left to other actions).
+STATUSES = ("sensed", "shared", "unobservable", "uncovered")
+#: A DOF the source motion moves by more than this (degrees from rest) counts as moved.
+MOVED_DEG = 0.5
+
+
 @dataclass
 class JointError:
     """Angle errors of one joint (largest over its DOF per frame), in degrees.
 
-    ``rms_deg`` / ``max_deg`` against the source motion; ``path_rms_deg`` /
-    ``path_max_deg`` against the same solver fed with the true readings at each sensor's
-    sample time (equal for devices that sample all sensors at once).
+    ``rms_deg`` / ``max_deg`` against the source motion at the posture's sample time;
+    ``path_rms_deg`` / ``path_max_deg`` against the same solver fed with the true segment
+    orientations at that time (what a perfect device path would give: it differs from
+    the motion only where the solver splits a group otherwise than the motion).
+    ``moved_deg``: how far the source motion moves the joint's DOF from rest.
     """
 
     name: str
     rms_deg: float
     max_deg: float
-    sensed: bool            # determined by one sensor pair (the acceptance applies)
+    status: str
     path_rms_deg: float = 0.0
     path_max_deg: float = 0.0
+    moved_deg: float = 0.0
+
+    @property
+    def sensed(self) -> bool:
+        """Determined by one sensor pair (the acceptance bounds apply)."""
+        return self.status == "sensed"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "status": self.status, "sensed": self.sensed,
+                "rms_deg": self.rms_deg, "max_deg": self.max_deg,
+                "path_rms_deg": self.path_rms_deg, "path_max_deg": self.path_max_deg,
+                "moved_deg": self.moved_deg}
 
 
 @dataclass
 class ErrorSeries:
-    """The per-frame errors the report's figures sum up: ``times`` (F,) seconds of the
-    compared frames; per joint name its (F,) error in degrees against the motion
-    (``joints``) and against the solver on the true readings (``path``)."""
+    """Per-frame errors of a report (for plots): ``times`` (F,) the motion time each
+    posture stands for, seconds; ``joints`` name -> (F,) degrees (every joint);
+    ``segments`` name -> (F,) degrees; ``position_mm`` (F,) or None."""
 
     times: np.ndarray
     joints: dict[str, np.ndarray]
-    path: dict[str, np.ndarray]
+    segments: dict[str, np.ndarray]
+    position_mm: np.ndarray | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"times": np.round(self.times, 6).tolist(),
+                "joints": {k: np.round(v, 4).tolist() for k, v in self.joints.items()},
+                "segments": {k: np.round(v, 4).tolist() for k, v in self.segments.items()},
+                "position_mm": (None if self.position_mm is None
+                                else np.round(self.position_mm, 4).tolist())}
 
 
 @dataclass
@@ -82,7 +126,7 @@ class EvaluationReport:
     family: str
     frames: int
     rate_hz: float
-    joints: list[JointError]
+    joints: list[JointError]                         # every joint of the skeleton
     segments: dict[str, tuple[float, float]]        # name -> (rms_deg, max_deg)
     position_rms_mm: float | None
     position_max_mm: float | None
@@ -90,35 +134,56 @@ class EvaluationReport:
     faults: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     skew_ms: float = 0.0
-    #: the per-frame errors behind ``joints`` (not in :meth:`to_dict`)
+    #: how late the drivers' sample stamps are against the true sample times, ms
+    #: (median over sensors and frames), and how far apart the lateness of the sensors
+    #: of one device frame is (95th percentile: what would misalign them)
+    stamp_late_ms: float = 0.0
+    stamp_spread_ms: float = 0.0
+    align: str = "interpolate"
+    warnings: list[str] = field(default_factory=list)
     series: ErrorSeries | None = None
+
+    def joint(self, name: str) -> JointError:
+        """The row of joint ``name``."""
+        for j in self.joints:
+            if j.name == name:
+                return j
+        raise KeyError(name)
 
     def worst_sensed_rms_deg(self, path: bool = False) -> float:
         """The largest RMS error of a sensed joint (against the motion, or ``path``)."""
         return max((j.path_rms_deg if path else j.rms_deg for j in self.joints if j.sensed),
                    default=0.0)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
+    def to_dict(self, series: bool = False) -> dict[str, Any]:
+        """Plain form for JSON (with ``series``: the per-frame errors too)."""
+        out = {
             "family": self.family, "frames": self.frames, "rate_hz": self.rate_hz,
-            "joints": [j.__dict__ for j in self.joints],
+            "align": self.align,
+            "joints": [j.to_dict() for j in self.joints],
             "segments": {k: {"rms_deg": v[0], "max_deg": v[1]}
                          for k, v in self.segments.items()},
             "position_rms_mm": self.position_rms_mm, "position_max_mm": self.position_max_mm,
             "noise": self.noise, "faults": self.faults, "notes": self.notes,
-            "skew_ms": self.skew_ms,
+            "warnings": self.warnings, "skew_ms": self.skew_ms,
+            "stamp_late_ms": self.stamp_late_ms, "stamp_spread_ms": self.stamp_spread_ms,
         }
+        if series and self.series is not None:
+            out["series"] = self.series.to_dict()
+        return out
 
     def table(self) -> str:
-        """The per-joint table ``mocapd eval-mocap`` prints."""
+        """The per-joint table ``mocapd eval-mocap`` prints: every joint with its status
+        (joints the placement leaves out are listed, never dropped)."""
         lines = [f"{self.family}: {self.frames} frames at {self.rate_hz:.1f} Hz"
-                 + (f", noise {self.noise}" if any(self.noise.values()) else ", no noise"),
+                 + (f", noise {self.noise}" if any(self.noise.values()) else ", no noise")
+                 + f", sensors aligned: {self.align}",
                  f"{'joint':<20} {'rms deg':>9} {'max deg':>9} {'path rms':>9} "
-                 f"{'path max':>9}  kind"]
+                 f"{'path max':>9} {'moved':>7}  status"]
         for j in self.joints:
-            kind = "sensed" if j.sensed else "shared (multijoint)"
             lines.append(f"{j.name:<20} {j.rms_deg:9.3f} {j.max_deg:9.3f} "
-                         f"{j.path_rms_deg:9.3f} {j.path_max_deg:9.3f}  {kind}")
+                         f"{j.path_rms_deg:9.3f} {j.path_max_deg:9.3f} {j.moved_deg:7.1f}  "
+                         f"{j.status}")
         lines.append(f"{'segment':<20} {'rms deg':>9} {'max deg':>9}")
         for name, (rms, mx) in self.segments.items():
             lines.append(f"{name:<20} {rms:9.3f} {mx:9.3f}")
@@ -131,6 +196,7 @@ class EvaluationReport:
         if self.faults:
             lines.append("faults: " + ", ".join(f"{k} {v}" for k, v in self.faults.items()))
         lines.extend(self.notes)
+        lines.extend(f"warning: {w}" for w in self.warnings)
         return "\n".join(lines)
 
 
@@ -176,14 +242,17 @@ class _SensorMatcher:
         self.latency_ns = int(latency_s * 1e9)
 
     def times_of(self, received_ns: int, frame_pos: np.ndarray | None,
-                 frame_quat: np.ndarray) -> np.ndarray | None:
-        """The true sample time of each sensor of the frame (None: no candidate)."""
+                 frame_quat: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The true sample time of each sensor of the frame, and whether it is sure (one
+        candidate only agrees with the reading: a still sensor's is not); None: no
+        candidate."""
         start = int(np.searchsorted(self.host_ns, received_ns - self.latency_ns))
         stop = int(np.searchsorted(self.host_ns, received_ns, side="right"))
         if stop <= start:
             return None
         dots = np.abs(np.einsum("kni,ni->kn", self.quat[start:stop], frame_quat))
         score = 2.0 * np.arccos(np.minimum(dots, 1.0))          # radians
+        tied = score <= score.min(axis=0) + ORIENTATION_QUANTUM_RAD
         if frame_pos is not None and np.isfinite(frame_pos).all():
             # Among the samples whose orientation agrees as well as the best one up to
             # the devices' orientation quantisation (~0.03 degree), the nearest in
@@ -195,18 +264,25 @@ class _SensorMatcher:
         # Ties (a still sensor) go to the newest candidate, the usual case of a device
         # that sends what it just measured.
         newest_first = np.argmin(score[::-1], axis=0)
-        return self.times[stop - 1 - newest_first]
+        chosen = self.times[stop - 1 - newest_first]
+        # Sure: no sample of another time agrees as well (a simulator that logs every
+        # sensor apart logs one time many times).
+        sure = ~np.any(tied & (self.times[start:stop, None] != chosen), axis=0)
+        return chosen, sure
 
 
 def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, *,
              family: str = "flock", placement: str | PlacementProfile = "default-12",
              position_noise_mm: float = 0.0, orientation_noise_deg: float = 0.0,
-             seed: int = 1, calibration_s: float = 0.5,
-             progress: Any = None) -> EvaluationReport:
+             seed: int = 1, calibration_s: float = 0.5, align: str = "interpolate",
+             hold_s: float = 0.0, progress: Any = None) -> EvaluationReport:
     """Run ``dof``/``gm`` frames at ``times`` through ``family`` and compare (module doc).
 
     The motion must start with the performer still in the reference posture for at least
     ``calibration_s`` plus a few frames (``mocapd.evaluation.motions.warm_up`` does).
+    ``align`` is the live-mocap action's alignment mode (``interpolate``, ``predict``,
+    ``off``). ``hold_s``: how long to go on after the motion's last frame (the performer
+    holds it, as the simulators do).
 
     The simulators are stepped in-process on a virtual clock
     (:func:`~mocapd.evaluation.rigs.in_process_rig`): the figures are the same on a
@@ -220,14 +296,15 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
     performer = rig_performer(track, len(segments), seed=seed,
                               position_noise_mm=position_noise_mm,
                               orientation_noise_deg=orientation_noise_deg)
-    rig, received, drivers = _play_in_process(family, performer, times, progress)
+    rig, received, drivers = _play_in_process(family, performer, times, progress,
+                                              max(0.0, float(hold_s)))
     faults: dict[str, int] = {}
     for driver in drivers:
         for kind, n in driver.faults.snapshot().items():
             faults[kind] = faults.get(kind, 0) + n
     return _compare(skeleton, times, dof, gm, track, rig, profile, received, faults,
                     {"position_mm": position_noise_mm, "orientation_deg": orientation_noise_deg},
-                    calibration_s)
+                    calibration_s, align)
 
 
 #: Virtual time between two reads of the in-process devices (a host polling its ports
@@ -236,18 +313,20 @@ STEP_S = 0.002
 
 
 def _play_in_process(family: str, performer: VirtualPerformer, times: np.ndarray,
-                     progress: Any) -> tuple[Rig, list[SensorFrame], list[Any]]:
-    """The motion through the family's in-process rig on a virtual clock."""
+                     progress: Any, hold_s: float = 0.0
+                     ) -> tuple[Rig, list[SensorFrame], list[Any]]:
+    """The motion (and ``hold_s`` of its last pose) through the family's in-process rig
+    on a virtual clock."""
     rig = in_process_rig(family, performer)
     clock = rig.step_clock
     assert clock is not None
     received: list[SensorFrame] = []
     clock.go_virtual()
     rig.clock.arm()
-    end = float(times[-1])
+    end = float(times[-1]) + hold_s
     # Virtual time: a motion that does not play through in its length plus the devices'
     # start-up is a simulator bug, not a slow machine.
-    limit = clock.now() + float(times[-1] - times[0]) + 30.0
+    limit = clock.now() + float(times[-1] - times[0]) + hold_s + 30.0
     steps = 0
     while True:
         clock.advance(STEP_S)
@@ -277,18 +356,38 @@ def _device_profile(rig: Rig, profile: PlacementProfile) -> PlacementProfile:
     return PlacementProfile(profile.name, tuple(placed), profile.description)
 
 
+def _motion_offset_ns(rig: Rig) -> int:
+    """Host (step clock) ns at the motion's time 0: the devices' sample logs hold both
+    clocks for every sample measured since the motion started."""
+    times, host_ns, _, _ = rig.devices[0].log.snapshot()
+    playing = np.flatnonzero(times > 0)
+    if not len(playing):
+        raise RuntimeError(f"{rig.family}: no sample was measured while the motion played")
+    k = int(playing[-1])
+    return int(host_ns[k]) - round(float(times[k]) * 1e9)
+
+
+def _to_motion_clock(frame: SensorFrame, offset_ns: int) -> None:
+    """A frame's host stamps moved to the motion's clock (calibration windows, fades,
+    staleness and the posture's sample time then follow the motion)."""
+    frame.received_ns -= offset_ns
+    if frame.sample_ns is not None:
+        frame.sample_ns = np.asarray(frame.sample_ns, dtype=np.int64) - offset_ns
+
+
 def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
              track: TrackSource, rig: Rig, profile: PlacementProfile,
              frames: list[SensorFrame], faults: dict[str, int],
-             noise: dict[str, float], calibration_s: float) -> EvaluationReport:
+             noise: dict[str, float], calibration_s: float,
+             align: str = "interpolate") -> EvaluationReport:
     agent = Agent("performer", skeleton)
     action = agent.create_action(
         "live-mocap", "live", profile=_device_profile(rig, profile),
         devices=[d.name for d in rig.devices], tracker_axes=TRANSMITTER_AXES,
         tracker_origin=TRANSMITTER_ORIGIN, drive_location=True, stale=10.0,
-        shares=rig.shares)
-    # The same solver on the true segment orientations (each at its sensor's own sample
-    # time): what a perfect device path would give, skew between sensors included.
+        shares=rig.shares, align=align)
+    # The same solver on the true segment orientations at the posture's time: what a
+    # perfect device path would give.
     reference = OrientationSolver(skeleton, profile.segments, rig.shares, "pelvis")
     # The motion starts in the reference posture: that is where the pelvis node is.
     rest_location = np.asarray(gm[0, :3, 3], dtype=float) if rig.has_position else None
@@ -301,34 +400,43 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
     for d in rig.devices:
         matchers[d.name] = _SensorMatcher(*d.log.snapshot())
         rows[d.name] = np.array(d.sensors, dtype=np.intp)
+    offset_ns = _motion_offset_ns(rig)
     sensor_time = np.zeros(len(profile.segments))
-    sensed = _sensed_joints(action)
-    compared = sensed + _shared_joints(action)
-    names = [skeleton.joints[j].name for j in compared]
-    joint_dofs = [skeleton.joints[j].dofs for j in compared]
-    child_sensor = _child_sensor_of(action, compared)
-    joint_err: dict[str, list[float]] = {n: [] for n in names}
-    path_err: dict[str, list[float]] = {n: [] for n in names}
-    seg_err: dict[str, list[float]] = {s: [] for s in profile.segments}
+    sensor_late = np.full(len(profile.segments), np.nan)  # stamp - true sample time, s
+    lates: list[float] = []
+    spreads: list[float] = []
+    statuses = joint_statuses(action)
+    names = [j.name for j in skeleton.joints]
+    dof_index = _joint_dof_index(skeleton)
+    moved = _moved_deg(skeleton, dof, dof_index)
+    rest_dof = np.asarray(skeleton.rest_dof, dtype=float)
+    err_rows: list[np.ndarray] = []
+    path_rows: list[np.ndarray] = []
+    seg_rows: list[np.ndarray] = []
+    pose_times: list[float] = []
     pos_err: list[float] = []
     nodes = np.array([skeleton.segment_node(s) for s in profile.segments])
     started = False
     first = rig.devices[0].name
-    count = 0
     last_t = None
     skews: list[float] = []
-    frame_times: list[float] = []
     measures_location = rig.has_position and "pelvis" in profile.segments
     for frame in frames:
-        t_sensor = matchers[frame.device].times_of(
+        matched = matchers[frame.device].times_of(
             frame.received_ns, frame.position if frame.has_position else None,
             frame.orientation)
-        if t_sensor is None:
+        if matched is None:
             continue
+        t_sensor, sure = matched
         sensor_time[rows[frame.device]] = t_sensor
-        # Frames carry host times; give the action the motion's clock instead so that
-        # calibration windows and fades follow the motion.
-        frame.received_ns = int(float(t_sensor.max()) * 1e9)
+        _to_motion_clock(frame, offset_ns)
+        # A still sensor's true time is not known (any still sample matches): its last
+        # sure lateness stands.
+        r = rows[frame.device][sure]
+        frame_late = (frame.sample_times_ns() * 1e-9 - t_sensor)[sure]
+        sensor_late[r] = frame_late
+        if frame_late.size > 1 and float(t_sensor.max()) > float(times[0]) + calibration_s:
+            spreads.append(float(frame_late.max() - frame_late.min()))
         action.feed(frame)
         if frame.device != first:
             continue
@@ -337,102 +445,154 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
                 continue
             agent.start("live", duration=0.0)
             started = True
-        t_now = float(sensor_time.max())
+        t_now = frame.received_ns * 1e-9
         if last_t is not None and t_now <= last_t:
             continue
         last_t = t_now
         posture = agent.update(t_now)
-        frame_times.append(t_now)
+        if action.sample_time_ns is None:
+            continue
+        known = sensor_late[np.isfinite(sensor_late)]
+        late = float(np.median(known)) if known.size else 0.0
+        t_pose = action.sample_time_ns * 1e-9 - late
         skews.append(float(sensor_time.max() - sensor_time.min()))
-        truth = np.array([track.sample(float(t)).orientation[i]
-                          for i, t in enumerate(sensor_time)])
-        truth_rot = quat_to_matrix(truth)
-        ideal = np.asarray(skeleton.rest_dof, dtype=float).copy()
-        ideal[reference.scope_dof] = reference.solve(truth_rot)
-        for n, d, c in zip(names, joint_dofs, child_sensor, strict=True):
-            true_dof = _interp(times, dof, float(sensor_time[c]))
-            joint_err[n].append(float(np.degrees(np.abs(posture.dof[d] - true_dof[d]).max())))
-            path_err[n].append(float(np.degrees(np.abs(posture.dof[d] - ideal[d]).max())))
+        if t_pose > float(times[0]) + calibration_s:  # the still start cannot be matched
+            lates.append(late)
+        truth = track.sample(t_pose).orientation
+        ideal = rest_dof.copy()
+        ideal[reference.scope_dof] = reference.solve(quat_to_matrix(truth))
+        err_rows.append(_joint_errors(posture.dof, _at(times, dof, t_pose), dof_index))
+        path_rows.append(_joint_errors(posture.dof, ideal, dof_index))
         got = matrix_to_quat(agent.kinematics.global_[nodes, :3, :3])
         rel = quat_multiply(quat_conjugate(truth), got)
-        ang = np.degrees(2 * np.arccos(np.clip(np.abs(rel[:, 0]), 0, 1)))
-        for name, e in zip(profile.segments, ang, strict=True):
-            seg_err[name].append(float(e))
+        seg_rows.append(np.degrees(2 * np.arccos(np.clip(np.abs(rel[:, 0]), 0, 1))))
         if measures_location:
-            t_pelvis = float(sensor_time[profile.segments.index("pelvis")])
-            true_pos = _interp(times, gm[:, :3, 3], t_pelvis)
+            true_pos = _at(times, gm[:, :3, 3], t_pose)
             pos_err.append(float(1000 * np.linalg.norm(posture.gm[:3, 3] - true_pos)))
-        count += 1
+        pose_times.append(t_pose)
     if not started:
         raise RuntimeError(f"{rig.family}: calibration never completed "
                            f"({calibrator.status.reason or calibrator.status.state})")
+    count = len(pose_times)
+    if not count:
+        raise RuntimeError(f"{rig.family}: no posture was solved after the calibration")
     span = (last_t or 0.0) - float(times[0])
-    sensed_names = {skeleton.joints[j].name for j in sensed}
-    joints = [JointError(n, _rms(joint_err[n]), float(np.max(joint_err[n])), n in sensed_names,
-                         _rms(path_err[n]), float(np.max(path_err[n])))
-              for n in names if joint_err[n]]
+    err = np.array(err_rows)
+    path = np.array(path_rows)
+    seg = np.array(seg_rows)
+    joints = [JointError(n, _rms(err[:, k]), float(err[:, k].max()), statuses[k],
+                         _rms(path[:, k]), float(path[:, k].max()), float(moved[k]))
+              for k, n in enumerate(names)]
     notes = list(rig.notes)
     skew = float(np.median(skews)) if skews else 0.0
     if skew > 1e-4:
+        how = ("brought to one time before solving (interpolated between each sensor's "
+               "readings)" if align == "interpolate" else
+               "brought to the newest one's time (extrapolated)" if align == "predict" else
+               "combined as they are (alignment off)")
         notes.append(f"sensors of one frame are sampled {1000 * skew:.1f} ms apart (median): "
-                     "the 'path' columns compare with the same solver on the true readings "
-                     "at each sensor's own time, the others with the motion")
+                     f"{how}")
+    if lates:
+        notes.append(f"sample stamps: {1000 * float(np.median(lates)):.2f} ms after the true "
+                     f"sample time (median, latency: not counted as error), "
+                     f"{1000 * float(np.percentile(spreads, 95)) if spreads else 0.0:.2f} ms "
+                     "apart between the sensors of a device frame (95th percentile)")
+    series = ErrorSeries(
+        np.array(pose_times), {n: err[:, k] for k, n in enumerate(names)},
+        {n: seg[:, k] for k, n in enumerate(profile.segments)},
+        np.array(pos_err) if pos_err else None)
     return EvaluationReport(
         family=rig.family, frames=count, rate_hz=count / span if span > 0 else 0.0,
         joints=joints,
-        segments={n: (_rms(v), float(np.max(v))) for n, v in seg_err.items() if v},
+        segments={n: (_rms(seg[:, k]), float(seg[:, k].max()))
+                  for k, n in enumerate(profile.segments)},
         position_rms_mm=_rms(pos_err) if pos_err else None,
         position_max_mm=float(np.max(pos_err)) if pos_err else None,
-        noise=noise, faults=faults, notes=notes, skew_ms=1000 * skew,
-        series=ErrorSeries(np.array(frame_times),
-                           {j.name: np.array(joint_err[j.name]) for j in joints},
-                           {j.name: np.array(path_err[j.name]) for j in joints}))
+        noise=noise, faults=faults, notes=notes, skew_ms=1000 * skew, align=align,
+        stamp_late_ms=1000 * float(np.median(lates)) if lates else 0.0,
+        stamp_spread_ms=1000 * float(np.percentile(spreads, 95)) if spreads else 0.0,
+        warnings=_unobservable_warnings(action, joints, profile.name), series=series)
 
 
-def _rms(values: list[float]) -> float:
+def _rms(values: Any) -> float:
     return float(np.sqrt(np.mean(np.square(values))))
 
 
-def _interp(times: np.ndarray, values: np.ndarray, t: float) -> np.ndarray:
-    """``values`` (F, ...) linearly interpolated at time ``t``."""
+def _at(times: np.ndarray, values: np.ndarray, t: float) -> np.ndarray:
+    """``values`` (F, ...) linearly interpolated at time ``t``; before the first and
+    after the last frame the motion holds that frame (as the simulators' performer does:
+    ``TrackSource`` without ``loop``)."""
+    t = min(max(t, float(times[0])), float(times[-1]))
     i = int(np.clip(np.searchsorted(times, t), 1, len(times) - 1))
     a = (t - times[i - 1]) / (times[i] - times[i - 1])
     return (1 - a) * values[i - 1] + a * values[i]
 
 
-def _child_sensor_of(action: Any, joints: list[int]) -> list[int]:
-    """For each joint, the sensor whose group it belongs to (the child sensor)."""
-    out = []
-    for j in joints:
-        for g, chain in enumerate(action.solver.group_joints):
-            if j in chain:
-                out.append(g)
-                break
+def _joint_dof_index(skeleton: Any) -> np.ndarray:
+    """(J, D) each joint's DOF indices, padded with ``n_dof`` (a slot that is always 0)."""
+    n_dof = len(skeleton.rest_dof)
+    width = max((len(j.dofs) for j in skeleton.joints), default=1) or 1
+    index = np.full((len(skeleton.joints), width), n_dof, dtype=np.intp)
+    for k, j in enumerate(skeleton.joints):
+        index[k, :len(j.dofs)] = j.dofs
+    return index
+
+
+def _joint_errors(got: np.ndarray, want: np.ndarray, dof_index: np.ndarray) -> np.ndarray:
+    """(J,) per joint the largest DOF difference, degrees (angles wrapped)."""
+    diff = np.abs((np.asarray(got) - want + np.pi) % (2 * np.pi) - np.pi)
+    return np.degrees(np.append(diff, 0.0)[dof_index].max(axis=1))
+
+
+def _moved_deg(skeleton: Any, dof: np.ndarray, dof_index: np.ndarray) -> np.ndarray:
+    """(J,) how far the motion takes each joint's DOF from rest, degrees."""
+    rest = np.asarray(skeleton.rest_dof, dtype=float)
+    diff = np.abs((np.asarray(dof) - rest + np.pi) % (2 * np.pi) - np.pi).max(axis=0)
+    return np.degrees(np.append(diff, 0.0)[dof_index].max(axis=1))
+
+
+def joint_statuses(action: Any) -> list[str]:
+    """Per joint of the skeleton its status for a live-mocap action (:data:`STATUSES`)."""
+    solver = action.solver
+    sk = action.skeleton
+    out = ["uncovered"] * len(sk.joints)
+    for g, chain in enumerate(solver.group_joints):
+        fitted = [j for j in chain if solver.share_of(sk.joints[j].name) > 0]
+        for j in chain:
+            if j not in fitted:
+                out[j] = "unobservable"
+            elif len(fitted) == 1 and g != solver.location_index:
+                out[j] = "sensed"
+            else:
+                out[j] = "shared"
     return out
 
 
-def _sensed_joints(action: Any) -> list[int]:
-    """Joints that are the only fitted joint of their group (exactly determined)."""
+def _unobservable_warnings(action: Any, joints: list[JointError], placement: str) -> list[str]:
+    """What the motion moves that the placement cannot see, and what it does to the
+    figures."""
     solver = action.solver
+    sk = action.skeleton
+    by_name = {j.name: j for j in joints}
     out = []
     for g, chain in enumerate(solver.group_joints):
-        if g == solver.location_index:
+        held = [sk.joints[j].name for j in chain
+                if by_name[sk.joints[j].name].status == "unobservable"
+                and by_name[sk.joints[j].name].moved_deg > MOVED_DEG]
+        if not held:
             continue
-        fitted = [j for j in chain
-                  if solver.share_of(action.skeleton.joints[j].name) > 0]
-        if len(fitted) == 1:
-            out.append(fitted[0])
-    return out
-
-
-def _shared_joints(action: Any) -> list[int]:
-    solver = action.solver
-    out = []
-    for chain in solver.group_joints:
-        fitted = [j for j in chain
-                  if solver.share_of(action.skeleton.joints[j].name) > 0]
-        if len(fitted) > 1:
-            out.extend(fitted)
+        takers = [sk.joints[j].name for j in chain
+                  if by_name[sk.joints[j].name].status in ("sensed", "shared")]
+        if g == solver.location_index:
+            takers.append("the Global Motion node")
+        moved = ", ".join(f"{n} ({by_name[n].moved_deg:.1f} deg)" for n in held)
+        out.append(f"the motion moves {moved}, which placement {placement!r} cannot observe: "
+                   f"held at rest, their rotation goes to {', '.join(takers) or 'nothing'}, "
+                   "whose errors include it")
+    uncovered = [j.name for j in joints if j.status == "uncovered" and j.moved_deg > MOVED_DEG]
+    if uncovered:
+        out.append(f"the motion moves {len(uncovered)} joint(s) no sensor of placement "
+                   f"{placement!r} covers (not reconstructed): {', '.join(uncovered)}")
     return out
 
 

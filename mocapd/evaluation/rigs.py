@@ -67,6 +67,11 @@ class SampleLog:
     three). ``clock`` maps the simulator's time to the motion's; ``host_clock`` stamps
     each sample with the host's time in ns (the wall clock, or an in-process rig's
     step clock). Thread-safe: simulators sample from their own threads.
+
+    ``zero_s``: where the simulator's own time (what it passes to :meth:`sample`, from
+    its power-on) starts on the host clock, when known (in-process rigs). Samples are
+    then stamped with the host time they were measured at exactly, rather than with the
+    time the simulator was run up to it.
     """
 
     def __init__(self, source: SensorSource, subset: list[int] | None = None,
@@ -76,6 +81,7 @@ class SampleLog:
         self.clock = clock
         self.host_clock = host_clock
         self.subset = None if subset is None else np.asarray(subset, dtype=np.intp)
+        self.zero_s: float | None = None
         self.times: list[float] = []
         self.host_ns: list[int] = []
         self.orientations: list[np.ndarray] = []
@@ -87,6 +93,8 @@ class SampleLog:
         return self.source.sensor_count if self.subset is None else len(self.subset)
 
     def sample(self, t: float) -> SensorSample:
+        zero = self.zero_s
+        host_ns = self.host_clock() if zero is None else round((t + zero) * 1e9)
         if self.clock is not None:
             t = self.clock.motion_time(t)
         s = self.source.sample(t)
@@ -95,7 +103,7 @@ class SampleLog:
                              s.valid[self.subset])
         with self._lock:
             self.times.append(float(t))
-            self.host_ns.append(self.host_clock())
+            self.host_ns.append(host_ns)
             self.orientations.append(np.array(s.orientation))
             self.positions.append(np.array(s.position))
         return s
@@ -278,6 +286,8 @@ def _serial_in_process(model: str, units: list[tuple[str, dict[str, Any], Any]],
     now = clock.now()
     links = [SteppedSerialLink(SerialStepper(device, now), clock, label=name)
              for name, _, device in units]
+    for _, _, device in units:  # each device's time starts at its power-on
+        device.source.zero_s = now
     out = []
     for (name, settings, _), link in zip(units, links, strict=True):
         driver = get_driver(model)(name, settings)
@@ -358,7 +368,8 @@ def _xsens_in_process(source: SensorSource, sensors: int, motion: MotionClock,
     log = SampleLog(source, clock=motion, host_clock=clock.now_ns)
     sim = XsensCanSimulator(sensors=sensors, rate_hz=XSENS_RATE_HZ, source=log,
                             synchronised=True)
-    bus = sim.in_process(clock.now())
+    log.zero_s = clock.now()
+    bus = sim.in_process(log.zero_s)  # synchronised: every node's time starts there
     settings = {"sensors": sensors, "base_id": 0x100, "id_stride": 0x20, "rate": XSENS_RATE_HZ}
     driver = get_driver("xsens-can")("xsens", settings)
     driver.start_streaming(None)  # the MTi stream by themselves: a fresh decoder
@@ -391,6 +402,7 @@ def _hydra_in_process(source: SensorSource, sensors: int, motion: MotionClock,
         raise ValueError(f"a Razer Hydra has 2 controllers, the placement has {sensors}")
     log = SampleLog(source, clock=motion, host_clock=clock.now_ns)
     sim = HydraSimulator(log, mode_switch_s=0.05, clock=clock.now)
+    log.zero_s = sim.base._t0  # the base station's time starts where it was made
     settings = {"initial_wait": 0.2, "mode_switch_wait": 2.0}
     driver = get_driver("hydra")("hydra", settings)
     data, control = sim.base.interfaces

@@ -17,9 +17,8 @@ from mocapd.evaluation.motions import warm_up
 from mocapd.evaluation.rigs import default_placement
 
 FAMILIES = ["flock", "fastrak", "liberty", "xsens-can", "hydra"]
-#: Families whose sensors of one frame are measured at different instants: their joint
-#: angles are held to the bound against the same solver on the true readings (the
-#: device path), and the skew's own effect is reported.
+#: Families whose sensors of one frame are measured at different instants (the live-mocap
+#: action brings them to one time before solving).
 SKEWED = {"fastrak"}
 
 
@@ -37,18 +36,13 @@ def test_noise_free_reconstruction_meets_the_bounds(skeleton, family):
         "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_hip", "r_hip", "l_knee", "r_knee"}
     assert {j.name for j in sensed} == expected
     for joint in sensed:
-        rms = joint.path_rms_deg if family in SKEWED else joint.rms_deg
-        assert rms < 0.5, report.table()
-    # With skew, a 2-DOF joint (elbow, knee) cannot take the out-of-axis part of a
-    # relative rotation between readings taken at different instants: the forearm and
-    # shank lag their sensors by that much. Synchronous devices have no such excuse.
-    bound = 2.0 if family in SKEWED else 0.5
+        assert joint.rms_deg < 0.5, report.table()
     for name, (rms, _) in report.segments.items():
-        assert rms < bound, f"{name}\n{report.table()}"
+        assert rms < 0.5, f"{name}\n{report.table()}"
     assert (report.skew_ms > 5.0) == (family in SKEWED), report.table()
     if family in ("flock", "fastrak", "liberty"):
-        # RMS like the joint angles (the largest error is in the table: a frame whose
-        # truth time is matched one sample off can show a few millimetres).
+        # RMS like the joint angles (the largest error is in the table: a frame at a
+        # corner of the motion, between two samples, can show a few millimetres).
         assert report.position_rms_mm < 2.0, report.table()
     else:  # orientation only, or no pelvis sensor
         assert report.position_rms_mm is None
