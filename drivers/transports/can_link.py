@@ -48,6 +48,8 @@ class CanLink(LinkBase):
         kwargs = dict(extra)
         if bitrate is not None:
             kwargs["bitrate"] = bitrate
+        if interface == "slcan" and bus_factory is can.Bus:
+            bus_factory = _fast_slcan
         try:
             self._bus = bus_factory(interface=interface, channel=channel, **kwargs)
         except can.CanInterfaceNotImplementedError as exc:
@@ -94,6 +96,13 @@ class CanLink(LinkBase):
 
     def _close_handle(self) -> None:
         self._bus.shutdown()
+
+
+def _fast_slcan(*, interface: str, channel: Any, **kwargs: Any) -> can.BusABC:
+    """python-can's slcan bus reading its port in blocks (``slcan_fast``): same wire."""
+    from mocapd.drivers.transports.slcan_fast import FastSlcanBus
+
+    return FastSlcanBus(channel=channel, **kwargs)
 
 
 def _errno_of(exc: BaseException) -> int | None:
