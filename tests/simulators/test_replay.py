@@ -442,17 +442,17 @@ def test_hydra_driver_decodes_exactly_the_recorded_frames_from_a_replay(tmp_path
     path = tmp_path / "hydra.mcr"
     header = CaptureHeader.new("hydra", "hid", {"vid": 0x1532, "pid": 0x0300,
                                                 "vendor_id": 0x1532, "product_id": 0x0300})
-    t_end = time.monotonic() + 0.5
-    try:
+    try:  # recorded until 60 frames came, however slow the machine
         with recording_wrapper(path, header) as recorder:
-            recorded, live = run(sim.hid, lambda: time.monotonic() > t_end, recorder)
+            recorded, live = run(sim.hid, lambda device: device.stats().frames >= 60,
+                                 recorder)
     finally:
         sim.stop()
     assert len(recorded) > 50
     double = HidDouble()
     replay = HidReplayDevice(path)
     double.attach(replay)
-    replayed, device = run(double, lambda: replay.remaining_reports == 0)
+    replayed, device = run(double, lambda _device: replay.remaining_reports == 0)
     assert replay.stats.host_mismatches == 0, replay.stats
     assert replay.finished
     assert device.stats().faults == live.stats().faults
@@ -490,13 +490,12 @@ def test_xsens_driver_decodes_exactly_the_recorded_frames_from_a_can_replay(tmp_
     # (20 ms here), so scheduling hiccups of a loaded machine do not split samples.
     with XsensCanSimulator(sensors=2, rate_hz=25.0, source=source) as sim, \
             recording_wrapper(path, header) as recorder:
-        t_end = time.monotonic() + 1.0
-        recorded, live = run(sim.path, lambda: time.monotonic() > t_end, recorder)
-    assert len(recorded) > 15
+        recorded, live = run(sim.path, lambda device: device.stats().frames >= 20, recorder)
+    assert len(recorded) >= 20
     adapter = slcan_replay(path)
     bus = adapter.bus
     with adapter:  # the replay waits for the host to open the channel
-        replayed, device = run(adapter.path, lambda: bus.remaining_frames == 0)
+        replayed, device = run(adapter.path, lambda _device: bus.remaining_frames == 0)
     assert bus.stats.host_mismatches == 0, bus.stats
     # A capture starts wherever the bus was when the link opened, usually in the middle
     # of a sample; which of those first frames the driver's listening handshake consumes
@@ -530,7 +529,7 @@ def test_capture_recorded_on_the_simulator_side_replays_the_same(tmp_path, wait_
 
 
 def _stream(driver, link: dict, until, link_wrapper=None) -> tuple[list, object]:
-    """Run ``driver`` on ``link`` until ``until()`` holds; its frames and the device."""
+    """Run ``driver`` on ``link`` until ``until(device)`` holds; its frames and the device."""
     import queue
 
     from mocapd.drivers.device import Device, DeviceState
@@ -541,7 +540,7 @@ def _stream(driver, link: dict, until, link_wrapper=None) -> tuple[list, object]
     device.start()
     try:
         assert device.wait_for_state(DeviceState.STREAMING, 60.0), device.stats()
-        assert wait_until(until, 60.0), device.stats()
+        assert wait_until(lambda: until(device), 60.0), device.stats()
     finally:
         assert device.stop(3.0)
     out = []
