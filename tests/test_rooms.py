@@ -47,13 +47,17 @@ RULES: dict[str, tuple[frozenset[str] | None, tuple[str, ...]]] = {
                        (*LEAVES, *LIVE, "mocapd.io", "mocapd.drivers.frame")),
     "mocapd.scenario": (frozenset({"numpy"}), (*LEAVES, *CORE, "mocapd.io")),
     "mocapd.evaluation": (frozenset({"numpy"}), (*LEAVES, *FILES, *HARDWARE)),
+    # outputs: postures sent on in other tools' protocols (VMC over OSC: python-osc)
+    "mocapd.outputs": (frozenset({"numpy", "pythonosc"}), (*LEAVES, *FILES)),
     "mocapd.daemon": (frozenset({"numpy", "zmq", "msgpack"}), (*LEAVES, *FILES,
                                                                "mocapd.drivers",
-                                                               "mocapd.protocol")),
+                                                               "mocapd.protocol",
+                                                               "mocapd.outputs")),
     # figures: pure functions of arrays and plain values (the commands hand them their
     # runs), so they know nothing of agents, evaluations or devices
     "mocapd.plots": (frozenset({"numpy", "matplotlib"}), LEAVES),
-    "mocapd.apps": (ANY, (*LEAVES, *FILES, *HARDWARE, "mocapd.evaluation", "mocapd.daemon")),
+    "mocapd.apps": (ANY, (*LEAVES, *FILES, *HARDWARE, "mocapd.evaluation", "mocapd.daemon",
+                          "mocapd.outputs")),
     "mocapd.cli": (ANY, ("mocapd",)),
     "mocapd.__main__": (frozenset(), ("mocapd.cli",)),
     "mocapd": (frozenset(), ()),  # the package's face: its version and its docstring

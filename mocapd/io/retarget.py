@@ -182,18 +182,16 @@ def _min_rotations(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     axis = np.cross(u, v)
     s = np.linalg.norm(axis, axis=-1)
     c = np.where(degenerate, 1.0, np.einsum("fi,fi->f", u, v))
-    out = np.empty((u.shape[0], 3, 3))
+    out = np.broadcast_to(np.eye(3), (u.shape[0], 3, 3)).copy()
     ok = (s > 1e-9) & ~degenerate
     if ok.any():
         out[ok] = axis_angle_to_matrix(axis[ok] / s[ok, None], np.arctan2(s[ok], c[ok]))
-    for f in np.nonzero(~ok)[0]:
-        if c[f] > 0:
-            out[f] = np.eye(3)
-        else:  # opposite: half a turn about any perpendicular
-            perp = np.cross(u[f], [1.0, 0.0, 0.0])
-            if np.linalg.norm(perp) < 1e-6:
-                perp = np.cross(u[f], [0.0, 1.0, 0.0])
-            out[f] = axis_angle_to_matrix(perp / np.linalg.norm(perp), np.pi)
+    for f in np.nonzero(~ok & ~degenerate & (c < 0))[0]:
+        # opposite directions: half a turn about any perpendicular
+        perp = np.cross(u[f], [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(u[f], [0.0, 1.0, 0.0])
+        out[f] = axis_angle_to_matrix(perp / np.linalg.norm(perp), np.pi)
     return out
 
 
@@ -226,6 +224,10 @@ class Retargeter:
         children = [np.nonzero(self.parents == t)[0] for t in range(len(names))]
         self.first_child = np.array([c[0] if c.size else -1 for c in children])
         self._rest(rig)
+        self._has_child = self.first_child >= 0
+        #: rest vector of each bone with a child, from it to its first child
+        self._rest_bones = (self.rest_positions[self.first_child[self._has_child]]
+                            - self.rest_positions[self._has_child])
 
     def _rest(self, rig: RigMap) -> None:
         lay = self.layout
@@ -270,12 +272,13 @@ class Retargeter:
         src_rot = chosen[..., :3, :3]
         src_pos = chosen[..., :3, 3]
         out = src_rot @ np.swapaxes(self.rest_rotations, -1, -2)
-        for t, c in enumerate(self.first_child):
-            if c < 0:
-                continue
-            predicted = out[:, t] @ (self.rest_positions[c] - self.rest_positions[t])
-            actual = src_pos[:, c] - src_pos[:, t]
-            out[:, t] = _min_rotations(predicted, actual) @ out[:, t]
+        has, kids = self._has_child, self.first_child[self._has_child]
+        aimed = out[:, has]
+        predicted = np.einsum("fkij,kj->fki", aimed, self._rest_bones)
+        actual = src_pos[:, kids] - src_pos[:, has]
+        n_frames, k = predicted.shape[:2]
+        turn = _min_rotations(predicted.reshape(-1, 3), actual.reshape(-1, 3))
+        out[:, has] = turn.reshape(n_frames, k, 3, 3) @ aimed
         return out, src_pos
 
     def locals(self, rotations: np.ndarray) -> np.ndarray:

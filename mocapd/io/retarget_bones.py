@@ -114,7 +114,10 @@ class BoneStream:
 
     def __init__(self, skeleton: Skeleton, subset: Iterable[str] | None = None) -> None:
         self.layout = bone_layout(skeleton)
-        self.indices = None if subset is None else self.layout.closed_subset(subset)
+        self.subset = None if subset is None else list(subset)
+        self.indices = None if subset is None else self.layout.closed_subset(self.subset)
+        #: the skeleton version this stream belongs to (a changed skeleton needs a new one)
+        self.version = int(getattr(skeleton, "version", 0))
         dofs = self.layout.dofs[1:]
         self._valid = dofs >= 0
         self._dofs = np.where(self._valid, dofs, 0)
