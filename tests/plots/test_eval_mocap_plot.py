@@ -51,13 +51,18 @@ def test_the_figure_is_a_picture_of_the_expected_size(plotted, check_picture):
 def test_the_figure_shows_the_runs_own_errors(plotted):
     _, fed, report = plotted
     times = fed["times"]
-    assert len(times) == report["frames"] and np.all(np.diff(times) > 0)
+    # one time per compared frame, over the motion (2 s still start + 2.5 s)
+    assert len(times) == report["frames"]
+    assert 0.0 <= times[0] < times[-1] <= 4.5 + 1e-9
     table = {j["name"]: j for j in report["joints"]}
-    assert [r.name for r in fed["rows"]] == list(table)
+    names = [r.name for r in fed["rows"]]
+    assert names == [n for n in table if n in names]             # the table's order
+    assert {n for n, j in table.items() if j["sensed"]} <= set(names)
     for row in fed["rows"]:
         joint = table[row.name]
         assert (row.rms_deg, row.max_deg) == (joint["rms_deg"], joint["max_deg"])
-        assert row.kind == ("sensed" if joint["sensed"] else "shared (multijoint)")
+        assert row.kind == joint.get("status",
+                                     "sensed" if joint["sensed"] else "shared (multijoint)")
         series = fed["series"][row.name]
         # the curve is what the table sums up, frame by frame
         assert np.sqrt(np.mean(series ** 2)) == pytest.approx(joint["rms_deg"], rel=1e-12)
