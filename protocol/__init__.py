@@ -7,6 +7,7 @@ application needs nothing else. ``docs/protocol.md`` is the normative descriptio
 from mocapd.protocol.codec import Decoded, decode, encode
 from mocapd.protocol.control import ControlError, ErrorCode
 from mocapd.protocol.control_client import ControlClient, ControlTimeout
+from mocapd.protocol.kinematics import bone_transforms, forward_kinematics
 from mocapd.protocol.schema import (
     SCHEMA_VERSION,
     ActionInfo,
@@ -20,7 +21,7 @@ from mocapd.protocol.schema import (
     Stamps,
     StatusMessage,
 )
-from mocapd.protocol.skeleton_message import SkeletonMessage
+from mocapd.protocol.skeleton_message import BoneInfo, SkeletonMessage
 from mocapd.protocol.subscriber import Message, Subscriber
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "ActionInfo",
     "ActionStatus",
     "AgentStatus",
+    "BoneInfo",
     "ControlClient",
     "ControlError",
     "ControlTimeout",
@@ -43,6 +45,8 @@ __all__ = [
     "Stamps",
     "StatusMessage",
     "Subscriber",
+    "bone_transforms",
     "decode",
     "encode",
+    "forward_kinematics",
 ]

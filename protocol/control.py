@@ -148,6 +148,19 @@ def arg_vec3(name: str, value: Any) -> list[float]:
     return [_number(name, v) for v in value]
 
 
+def arg_bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise _bad(name, f"expected true or false, got {_type_name(value)}")
+    return value
+
+
+def arg_str_list(name: str, value: Any) -> list[str]:
+    if not isinstance(value, list | tuple) or not value or not all(
+            isinstance(v, str) and v for v in value):
+        raise _bad(name, f"expected a non-empty array of non-empty str, got {value!r}")
+    return list(value)
+
+
 def arg_offset(name: str, value: Any) -> float:
     value = _number(name, value)
     if not -1.0 <= value <= 1.0:
@@ -295,6 +308,11 @@ OPS: dict[str, OpSpec] = {
     "calibrate": OpSpec(
         {"agent": Arg(arg_name, required=True)},
         summary="take the current sensor readings as the calibration posture",
+    ),
+    "set_bones": OpSpec(
+        {"agent": Arg(arg_name, required=True), "enabled": Arg(arg_bool, required=True),
+         "bones": Arg(arg_str_list)},
+        summary="switch the bones field of an agent's postures on (all or some bones) or off",
     ),
     "get_skeleton": OpSpec(
         {"agent": Arg(arg_name, required=True)},

@@ -9,6 +9,7 @@ major version is refused. Float arrays are little-endian float32 ``bin`` fields
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from collections.abc import Iterator, Mapping
@@ -20,7 +21,7 @@ import numpy as np
 from mocapd.rotations import quat_to_matrix, rigid_matrix
 
 SCHEMA_MAJOR = 1
-SCHEMA_MINOR = 0
+SCHEMA_MINOR = 1
 SCHEMA_VERSION = (SCHEMA_MAJOR, SCHEMA_MINOR)
 
 #: Wire dtype of every float array.
@@ -420,6 +421,12 @@ class PostureMessage:
     joints: np.ndarray | None = None
     actions: list[ActionInfo] = field(default_factory=list)
     stamps: Stamps = field(default_factory=Stamps)
+    #: (n_bones, 4) w,x,y,z local rotation of each bone sent (schema 1.1, 4.1), or None
+    bones: np.ndarray | None = None
+    #: (3,) metres: world position of the root bone, with ``bones``
+    bones_root: np.ndarray | None = None
+    #: which bones of the skeleton's bone list ``bones`` holds (None: all of them)
+    bone_indices: np.ndarray | None = None
 
     KIND = "posture"
 
@@ -446,12 +453,16 @@ class PostureMessage:
                                  self.joints)
         payload["actions"] = [a.to_payload(f"actions[{i}]") for i, a in enumerate(self.actions)]
         payload["stamps"] = self.stamps.to_payload()
+        if self.bones is not None:
+            _pack_bones(payload, self.bones, self.bones_root, self.bone_indices)
         return payload
 
     @classmethod
     def from_payload(cls, data: Any) -> PostureMessage:
         fast = _posture_fast_path(data)
         if fast is not None:
+            if isinstance(data, Mapping) and data.get("bones") is not None:
+                fast.bones, fast.bones_root, fast.bone_indices = _read_bones(Fields(data))
             return fast
         f = Fields(data)
         check_version(f)
@@ -472,7 +483,51 @@ class PostureMessage:
             joints=joints,
             actions=[ActionInfo.from_fields(a) for a in f.maps("actions", optional=True)],
             stamps=Stamps.from_fields(f.map("stamps", optional=True)),
+            **dict(zip(("bones", "bones_root", "bone_indices"), _read_bones(f), strict=True)),
         )
+
+
+def _pack_bones(payload: dict[str, Any], bones: Any, root: Any, indices: Any) -> None:
+    """The bones fields (schema 1.1): rotations, root position, the subset if one."""
+    bones = np.asarray(bones)
+    if bones.ndim != 2 or bones.shape[1] != 4:
+        raise ProtocolError("bones", f"expected shape (n_bones, 4), got {bones.shape}")
+    n = int(bones.shape[0])
+    if root is None:
+        raise ProtocolError("bones_root", "missing (required with bones)")
+    packed = pack_f32(bones, (n, 4), "bones")
+    _require_unit(np.frombuffer(packed, WIRE_FLOAT).reshape(n, 4), "bones")
+    payload["n_bones"] = n
+    payload["bones"] = packed
+    payload["bones_root"] = pack_f32(root, (3,), "bones_root")
+    if indices is not None:
+        payload["bone_indices"] = _index_list(indices, n, "bone_indices")
+
+
+def _index_list(values: Any, length: int, field: str) -> list[int]:
+    a = np.asarray(values)
+    if a.shape != (length,) or (a.size and not np.issubdtype(a.dtype, np.integer)):
+        raise ProtocolError(field, f"expected {length} ints, got {a.dtype} {a.shape}")
+    out = [int(x) for x in a]
+    if any(x < 0 for x in out) or any(b <= a for a, b in itertools.pairwise(out)):
+        raise ProtocolError(field, "expected increasing non-negative bone indices")
+    return out
+
+
+def _read_bones(f: Fields) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """``(bones, bones_root, bone_indices)`` of a posture payload; Nones without bones."""
+    if not f.has("bones"):
+        return None, None, None
+    n = f.int("n_bones", maximum=MAX_COUNT)
+    bones = f.f32("bones", (n, 4))
+    _require_unit(bones, "bones")
+    root = f.f32("bones_root", (3,))
+    indices = None
+    if f.has("bone_indices"):
+        indices = f.int_array("bone_indices", n, minimum=0, maximum=MAX_COUNT)
+        if n > 1 and not (np.diff(indices) > 0).all():
+            raise ProtocolError("bone_indices", "expected increasing bone indices")
+    return bones, root, indices
 
 
 def _pack_posture_arrays(payload: dict[str, Any], dof: np.ndarray, position: Any,

@@ -51,6 +51,25 @@ class GeometryInfo:
 
 
 @dataclass(slots=True)
+class BoneInfo:
+    """The skeleton's bone tree (schema 1.1): what a posture's ``bones`` field rotates.
+
+    ``names`` (B,), ``parents`` (B,) parent bone or -1 (parents first, bone 0 the root),
+    ``offsets`` (B, 3) metres from the parent bone's frame (the root's: its rest
+    position), ``nodes`` (B,) the node each bone's frame is (``docs/protocol.md`` 4.2).
+    """
+
+    names: list[str]
+    parents: np.ndarray
+    offsets: np.ndarray
+    nodes: np.ndarray
+
+    @property
+    def n_bones(self) -> int:
+        return len(self.names)
+
+
+@dataclass(slots=True)
 class SkeletonMessage:
     """The description of an agent's skeleton at one version.
 
@@ -79,6 +98,7 @@ class SkeletonMessage:
     body_parts: dict[str, np.ndarray] = field(default_factory=dict)
     segments: dict[str, int] = field(default_factory=dict)
     geometries: list[GeometryInfo] = field(default_factory=list)
+    bones: BoneInfo | None = None
 
     KIND = "skeleton"
 
@@ -95,10 +115,15 @@ class SkeletonMessage:
         return len(self.dof_names)
 
     @classmethod
-    def from_skeleton(cls, skeleton: Any, agent: str, seq: int = 0) -> SkeletonMessage:
+    def from_skeleton(cls, skeleton: Any, agent: str, seq: int = 0,
+                      bones: Any = None) -> SkeletonMessage:
         """Build from a ``mocapd.animation.skeleton.Skeleton`` (duck-typed, so this room
-        imports no core)."""
+        imports no core); ``bones`` is its bone layout (``names``, ``parents``,
+        ``offsets``, ``nodes``: ``mocapd.io.retarget_bones.BoneLayout``), if it has one."""
         return cls(
+            bones=None if bones is None else BoneInfo(
+                list(bones.names), np.asarray(bones.parents), np.asarray(bones.offsets),
+                np.asarray(bones.nodes)),
             agent=agent,
             seq=seq,
             skeleton_version=int(skeleton.version),
@@ -167,6 +192,15 @@ class SkeletonMessage:
             geometries=[_geometry_payload(g, f"geometries[{i}]")
                         for i, g in enumerate(self.geometries)],
         )
+        if self.bones is not None:
+            b = self.bones
+            payload.update(
+                n_bones=b.n_bones,
+                bone_names=[_check_str(s, f"bone_names[{i}]") for i, s in enumerate(b.names)],
+                bone_parents=_int_list(b.parents, b.n_bones, "bone_parents"),
+                bone_offsets=pack_f32(b.offsets, (b.n_bones, 3), "bone_offsets"),
+                bone_nodes=_int_list(b.nodes, b.n_bones, "bone_nodes"),
+            )
         # Decoding what we are about to send enforces the index rules on both sides.
         SkeletonMessage.from_payload(payload)
         return payload
@@ -221,7 +255,18 @@ class SkeletonMessage:
                 name=g.str("name"), shape=g.str("shape"), node=g.int("node", maximum=n - 1),
                 size=g.f32("size", (len(size) // 4,)), offset=g.f32("offset", (4, 4)),
             ))
+        bones = None
+        if f.has("bone_names"):
+            nb = f.int("n_bones", maximum=MAX_COUNT)
+            bone_parents = f.int_array("bone_parents", nb, minimum=-1, maximum=nb - 1)
+            if (bone_parents >= np.arange(nb)).any() or (nb and bone_parents[0] != -1) or (
+                    (bone_parents[1:] < 0).any()):
+                raise ProtocolError("bone_parents", "expected parents first, bone 0 the only root")
+            bones = BoneInfo(f.str_list("bone_names", nb), bone_parents,
+                             f.f32("bone_offsets", (nb, 3)),
+                             f.int_array("bone_nodes", nb, minimum=0, maximum=n - 1))
         return cls(
+            bones=bones,
             agent=validate_name(f.str("agent"), "agent"),
             seq=f.int("seq"),
             skeleton_version=f.int("skeleton_version"),

@@ -99,6 +99,7 @@ class LoopAccess(Protocol):
     def call_later(self, delay: float, fn: Callable[[], None]) -> None: ...
     def call_soon(self, fn: Callable[[], None]) -> None: ...
     def publish_skeleton(self, name: str) -> Any: ...
+    def set_bones(self, name: str, enabled: bool, joints: list[str] | None) -> list[str]: ...
     def status_message(self) -> StatusMessage: ...
     def status_extras(self) -> dict[str, Any]: ...
     def daemon_extras(self) -> dict[str, Any]: ...
@@ -144,6 +145,7 @@ class ControlServer:
             "attach": self.attach,
             "detach": self.detach,
             "set_floor": self.set_floor,
+            "set_bones": self.set_bones,
             "stop_action": self.stop_action,
             "modify_action": self.modify_action,
             "calibrate": self.calibrate,
@@ -584,6 +586,23 @@ class ControlServer:
         corrections.insert(hook if at is None else min(at, hook), floor)
         self.loop.mark_status_dirty()
         return {"agent": agent, **floor.describe()}
+
+    def set_bones(self, agent: str, enabled: bool, bones: list[str] | None) -> dict[str, Any]:
+        from mocapd.io.bvh import BvhError
+
+        self._agent(agent)
+        if not enabled and bones is not None:
+            raise ControlError(ErrorCode.BAD_ARGUMENT, "bones: only with enabled = true",
+                               field="bones")
+        try:
+            names = self.loop.set_bones(agent, enabled, bones)
+        except BvhError as exc:
+            raise ControlError(ErrorCode.BAD_ARGUMENT, f"agent {agent!r} has no bones: {exc}",
+                               field="agent") from None
+        except KeyError as exc:
+            raise ControlError(ErrorCode.BAD_ARGUMENT, f"bones: {exc.args[0]}",
+                               field="bones") from None
+        return {"agent": agent, "enabled": enabled, "bones": names}
 
     def detach(self, agent: str) -> dict[str, Any]:
         self._agent(agent)

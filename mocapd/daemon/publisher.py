@@ -50,7 +50,8 @@ class _PackedSkeleton:
     def __init__(self, skeleton: Any, agent: str) -> None:
         self.key = (id(skeleton), int(skeleton.version))
         #: the payload with ``seq`` 0 (what a recording's header holds)
-        self.payload = SkeletonMessage.from_skeleton(skeleton, agent).to_payload()
+        self.payload = SkeletonMessage.from_skeleton(skeleton, agent,
+                                                     bones=_bone_layout(skeleton)).to_payload()
         pairs = [(k, pack(k) + pack(v)) for k, v in self.payload.items()]
         at = [k for k, _ in pairs].index("seq")
         self._head = map_header(len(pairs)) + b"".join(b for _, b in pairs[:at]) + pack("seq")
@@ -58,6 +59,17 @@ class _PackedSkeleton:
 
     def packed(self, seq: int) -> bytes:
         return self._head + pack(int(seq)) + self._tail
+
+
+def _bone_layout(skeleton: Any) -> Any:
+    """The skeleton's bone tree (listed in its skeleton message), or None if it has none."""
+    from mocapd.io.bvh import BvhError
+    from mocapd.io.retarget_bones import bone_layout
+
+    try:
+        return bone_layout(skeleton)
+    except (BvhError, AttributeError):
+        return None
 
 
 POSTURE_RECORDING_FORMAT = "mocapd-postures"
@@ -163,8 +175,10 @@ class Publisher:
     # -- messages ------------------------------------------------------------------------
 
     def posture(self, agent: str, skeleton_version: int, dof: np.ndarray, gm: np.ndarray,
-                joints: np.ndarray | None, actions: list[ActionInfo], stamps: Stamps) -> bool:
-        """Publish one posture; ``stamps.publish_ns`` is taken here, just before encoding."""
+                joints: np.ndarray | None, actions: list[ActionInfo], stamps: Stamps,
+                bones: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None) -> bool:
+        """Publish one posture; ``stamps.publish_ns`` is taken here, just before encoding.
+        ``bones``: (root position, local quaternions, bone indices or None), if sent."""
         topic = topics.posture_topic(agent)
         stamps.publish_ns = time.monotonic_ns()
         stamps.publish_wall_ns = time.time_ns()
@@ -173,6 +187,8 @@ class Publisher:
             dof=dof, gm_position=gm[:3, 3], gm_quaternion=matrix_to_quat_single(gm[:3, :3]),
             joints=joints, actions=actions, stamps=stamps,
         )
+        if bones is not None:
+            message.bones_root, message.bones, message.bone_indices = bones
         sent = self._send(topics.POSTURE, topic, message)
         for rec in self.recordings.get(agent, ()):
             try:

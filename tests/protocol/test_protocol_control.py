@@ -56,6 +56,7 @@ def test_every_op_has_a_working_minimal_request():
         "stop_recording": {"agent": "a"},
         "attach": {"agent": "box", "to": "a", "node": "r_hand"}, "detach": {"agent": "box"},
         "set_floor": {"agent": "a", "mode": "touch"},
+        "set_bones": {"agent": "a", "enabled": True},
     }
     assert set(minimal) == set(OPS)
     for op, args in minimal.items():

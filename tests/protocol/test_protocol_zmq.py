@@ -11,7 +11,7 @@ import pytest
 import zmq
 from support import wait_until
 
-from mocapd.protocol import codec, topics
+from mocapd.protocol import codec, schema, topics
 from mocapd.protocol.control import (
     ControlError,
     ErrorCode,
@@ -176,7 +176,8 @@ def test_bad_frames_are_counted_and_skipped(ctx, pub):
         wait_subscriptions(pub, 2)
         pub.send(b"posture.alice\0\xc1 not msgpack")
         good = posture(seq=3)
-        pub.send(good.replace(b"\xa1v\x92\x01\x00", b"\xa1v\x92\x09\x00"))  # major version 9
+        version = b"\xa1v\x92\x01" + bytes([schema.SCHEMA_MINOR])
+        pub.send(good.replace(version, b"\xa1v\x92\x09\x00"))  # major version 9
         pub.send(good)
         msg = sub.recv(RECV_TIMEOUT)
     assert msg.seq == 3
