@@ -95,7 +95,8 @@ class FakeDaemon:
     ``record``: keep every frame sent in ``sent`` by (topic, seq)."""
 
     def __init__(self, period: float = 0.01, max_seconds: float = 60.0,
-                 with_joints: bool = False, record: bool = True) -> None:
+                 with_joints: bool = False, record: bool = True,
+                 bind: str = "tcp://127.0.0.1:0") -> None:
         self.record = record
         self.skeleton = SkeletonMessage.from_skeleton(build_humanoid(), "alice")
         self.skeleton_version = self.skeleton.skeleton_version
@@ -114,7 +115,7 @@ class FakeDaemon:
         self.socket.setsockopt(zmq.XPUB_VERBOSE, 1)
         self.socket.sndhwm = 100_000
         self.socket.linger = 0
-        self.socket.bind("tcp://127.0.0.1:0")
+        self.socket.bind(bind)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)

@@ -30,7 +30,7 @@ export function renderConnection(el, viewer) {
     + ` <span class="muted">daemon ${esc(b.endpoint || viewer.hello?.endpoint || "?")}</span></div>`
     + `<div class="muted">frames ${viewer.frames}, bad ${viewer.stream.errors
       + (b.errors ? Object.values(b.errors).reduce((a, c) => a + c, 0) : 0)}`
-    + `, skipped for a slow page ${b.superseded ?? 0}</div>`;
+    + `, dropped while this page was busy ${b.superseded ?? 0}</div>`;
 }
 
 export function renderDevices(el, status) {

@@ -51,7 +51,7 @@ function initScene() {
   scene.add(sun);
   const grid = new THREE.GridHelper(10, 20, 0x5a6270, 0x3a414c);
   scene.add(grid);
-  const axes = new THREE.AxesHelper(0.5);  // world X red, Y (up) green, Z blue
+  const axes = new THREE.AxesHelper(1.0);  // world X red, Y (up) green, Z blue
   axes.position.y = 0.001;
   scene.add(axes);
   camera = new THREE.PerspectiveCamera(45, 1, 0.05, 200);

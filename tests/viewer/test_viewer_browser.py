@@ -1,0 +1,237 @@
+"""The viewer in a real browser: headless Chromium, driven over the DevTools protocol,
+opens the page of ``mocapd demo --view`` and of a bridge to a stand-in daemon.
+
+It checks that the canvas is not blank, that a joint drawn by the page is where the
+daemon's own forward kinematics puts it for the same posture (to 1e-3 m), that the panel
+shows the agent's actions and devices, that the page says "no data" when the daemon goes
+silent and comes back by itself after the daemon or the bridge restarted.
+
+``MOCAPD_UPDATE_SCREENSHOT=1`` writes the screenshot to ``docs/figures/viewer.png``
+(``docs/viewer.md`` shows it); a normal run writes no tracked file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from chromium_cdp import Chromium
+from support import REPO, free_port, wait_until
+from viewer_harness import FakeDaemon, read_png
+
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.models.humanoid import build_humanoid
+from mocapd.protocol import Subscriber
+from mocapd.viewer.server import ViewerServer
+
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
+    Chromium.find() is None,
+    reason="chromium is not installed (Debian: apt-get install chromium; .ci/run installs "
+           "it): the viewer's browser tests need a real browser")]
+
+WIDTH, HEIGHT, PANEL = 1280, 760, 320
+BACKGROUND = np.array([0x1D, 0x21, 0x27])
+FIGURE = REPO / "docs" / "figures" / "viewer.png"
+HOOK = "window.mocapdViewer"
+
+
+class DemoProcess:
+    """``mocapd demo --view`` in a subprocess; its output lines as they come."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "mocapd", "demo", "--view", "127.0.0.1:0",
+             "--publish", f"tcp://127.0.0.1:{free_port()}",
+             "--control", f"tcp://127.0.0.1:{free_port()}"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True, cwd=REPO)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.process.stdout is not None
+        for line in self.process.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def line(self, text: str) -> str | None:
+        return next((line for line in self.lines if text in line), None)
+
+    def stop(self) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)  # ends like Ctrl-C
+            try:
+                self.process.wait(60.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(10.0)
+        self._reader.join(10.0)
+        return self.process.returncode
+
+
+@pytest.fixture(scope="module")
+def demo():
+    demo = DemoProcess()
+    try:
+        assert wait_until(lambda: demo.line("3D viewer on") or demo.process.poll() is not None,
+                          120.0), demo.lines
+        viewer_line, publish_line = demo.line("3D viewer on"), demo.line("publishing on")
+        assert viewer_line and publish_line, demo.lines
+        # The URL comes before the first status line (the README's first command).
+        status = next((i for i, line in enumerate(demo.lines) if "frames/s" in line), None)
+        assert status is None or demo.lines.index(viewer_line) < status
+        url = viewer_line.split("3D viewer on ", 1)[1].split(":", 2)
+        url = ":".join(url[:2]) + ":" + url[2].split("/", 1)[0] + "/"
+        publish = publish_line.split("publishing on ", 1)[1].split(",", 1)[0]
+        yield demo, url, publish
+    finally:
+        code = demo.stop()
+        print("\n".join(demo.lines[-5:]))
+    assert code == 0, demo.lines[-10:]
+
+
+@pytest.fixture
+def browser():
+    started: list[Chromium] = []
+
+    def open_page(url: str) -> Chromium:
+        chromium = Chromium(url, WIDTH, HEIGHT).start()
+        started.append(chromium)
+        return chromium
+
+    yield open_page
+    for chromium in started:
+        exceptions = list(chromium.exceptions)
+        chromium.close()
+        assert not exceptions, exceptions  # the page threw nothing
+
+
+def _hook(page: Chromium, expression: str):
+    return page.evaluate(f"{HOOK} ? ({expression}) : null")
+
+
+def _blank_fraction(png: bytes) -> tuple[float, float]:
+    """(share of the 3D view's pixels that are not background, their std)."""
+    pixels = read_png(png)[..., :3].astype(np.int16)
+    view = pixels[:, : pixels.shape[1] - PANEL]
+    drawn = np.abs(view - BACKGROUND).max(axis=-1) > 24
+    return float(drawn.mean()), float(view.std())
+
+
+def test_the_page_draws_the_demo_performer_where_the_daemons_kinematics_put_it(demo, browser):
+    _, url, publish = demo
+    skeleton = build_humanoid()
+    wrist = skeleton.joint("l_wrist").node
+    postures: dict[int, object] = {}
+    with Subscriber.recorder(publish, agents=["performer"], topics=("posture",)) as sub:
+        def drain() -> None:
+            while (message := sub.recv(timeout=0)) is not None:
+                postures[message.seq] = message
+
+        page = browser(url)
+        assert wait_until(lambda: (_hook(page, f"{HOOK}.rendered") or 0) > 2
+                          and _hook(page, f"{HOOK}.postureSeq('performer')") is not None,
+                          120.0), (page.exceptions, page.console, page.stderr()[-2000:])
+        # The drawn wrist follows the stream: three postures, each compared with the
+        # daemon's FK of the very posture the page drew (by sequence number).
+        seen: list[int] = []
+        sample: dict = {}
+
+        def drawn_new_posture() -> bool:
+            drain()
+            got = _hook(page, f"({{seq: {HOOK}.postureSeq('performer'), "
+                              f"p: {HOOK}.jointWorldPosition('performer', 'l_wrist')}})")
+            if not got or got["seq"] in seen or got["seq"] not in postures:
+                return False
+            sample.update(got)
+            return True
+
+        for _ in range(3):
+            sample.clear()
+            assert wait_until(drawn_new_posture, 60.0), (seen, len(postures))
+            seen.append(sample["seq"])
+            message = postures[sample["seq"]]
+            assert message.dof.shape == (skeleton.n_dof,)
+            expected = forward_kinematics(skeleton, message.dof, message.gm)[wrist, :3, 3]
+            assert np.abs(np.asarray(sample["p"]) - expected).max() < 1e-3, (sample, expected)
+            if message.joints is not None:  # and the joints the daemon published
+                assert _hook(page, f"{HOOK}.jointDeviation('performer')") < 1e-3
+
+        # The panel: the agent's actions as the daemon publishes them, and the device.
+        def panel_shows_the_actions() -> bool:
+            drain()
+            latest = postures[max(postures)]
+            shown = _hook(page, "[...document.querySelectorAll("
+                                "'#agents [data-agent=\"performer\"] [data-action]')]"
+                                ".map((e) => e.dataset.action)")
+            return bool(latest.actions) and sorted(shown or []) == sorted(
+                a.name for a in latest.actions)
+
+        assert wait_until(panel_shows_the_actions, 30.0), _hook(page, f"{HOOK}.panelText()")
+        panel = _hook(page, f"{HOOK}.panelText()")
+        assert "live" in panel and "breath" in panel
+        assert wait_until(lambda: "flock" in _hook(page, f"{HOOK}.panelText()")
+                          and "streaming" in _hook(page, f"{HOOK}.panelText()"), 30.0)
+        assert "receive → publish" in panel  # the per-stage latency
+        if os.environ.get("MOCAPD_UPDATE_SCREENSHOT") == "1":
+            # The picture of docs/viewer.md: the keyframe clip waving the arms, taken as
+            # soon as it has fully taken over (a whole cycle of the demo at most).
+            def arms(state: str) -> bool:
+                return any(a["name"] == "arms" and a["state"] == state for a in
+                           _hook(page, f"{HOOK}.actions('performer')") or [])
+
+            wait_until(lambda: arms("starting"), 90.0)
+            wait_until(lambda: arms("active"), 30.0, interval=0.001)
+        png = page.screenshot()
+    drawn, spread = _blank_fraction(png)
+    assert drawn > 0.02 and spread > 5.0, (drawn, spread)
+    if os.environ.get("MOCAPD_UPDATE_SCREENSHOT") == "1":
+        FIGURE.parent.mkdir(parents=True, exist_ok=True)
+        FIGURE.write_bytes(png)
+
+
+def test_the_page_says_no_data_and_comes_back_after_daemon_and_bridge_restarts(browser):
+    port = free_port()
+    endpoint = f"tcp://127.0.0.1:{port}"
+    daemon = FakeDaemon(period=0.02, bind=endpoint)
+    server = ViewerServer(endpoint, port=0).start()
+    try:
+        page = browser(server.url)
+
+        def live() -> bool:
+            return _hook(page, f"{HOOK}.postureSeq('alice') !== null && !{HOOK}.noData") \
+                is True
+
+        assert wait_until(live, 120.0), (page.console, page.stderr()[-2000:])
+        daemon.close()  # the daemon goes silent: the page says so instead of freezing
+        assert wait_until(lambda: _hook(page, f"{HOOK}.bannerText()") == "no data", 30.0)
+        daemon = FakeDaemon(period=0.02, bind=endpoint)  # it restarts: the page comes back
+        assert wait_until(live, 60.0)
+        http_port = server.port
+        server.stop()  # the bridge goes away ...
+        assert wait_until(lambda: _hook(page, f"{HOOK}.state") != "connected", 30.0)
+        assert "reconnecting" in (_hook(page, f"{HOOK}.bannerText()") or "")
+        server = ViewerServer(endpoint, port=http_port).start()  # ... and comes back
+        assert wait_until(lambda: _hook(page, f"{HOOK}.connects") >= 2 and live(), 60.0)
+        status = json.loads(json.dumps(_hook(page, f"{HOOK}.agents()")))
+        assert status == ["alice"]
+    finally:
+        server.stop()
+        daemon.close()
+
+
+def test_the_figure_is_a_picture_of_the_viewer():
+    """docs/viewer.md shows a screenshot this test module made (a PNG of the window's
+    size with a drawn 3D view)."""
+    data = Path(FIGURE).read_bytes()
+    pixels = read_png(data)
+    assert pixels.shape[:2] == (HEIGHT, WIDTH)
+    drawn, _ = _blank_fraction(data)
+    assert drawn > 0.02
