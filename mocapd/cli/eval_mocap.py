@@ -17,6 +17,8 @@ Drives the simulators' virtual performer with a motion of the humanoid (a BVH ma
 `mocapd animate`, or the built-in warm-up), streams it through a device family's
 simulator and the real driver stack, calibrates the live-mocap action on the still start,
 and prints per joint and per segment how far the reconstruction is from the motion.
+Every joint is listed with its status (sensed, shared, unobservable, uncovered); a
+motion that moves what the placement cannot observe gets a warning (also on stderr).
 With --plot, also draws each joint's error over time beside the RMS per joint (needs
 matplotlib: pip install 'mocapd[plot]'). Progress goes to stderr on a terminal (or with
 --progress); stdout holds the table only.
@@ -86,8 +88,9 @@ def write_plot(report: Any, path: Path) -> Path:
     from mocapd.plots.errors import JointRow, joint_error_figure
 
     series = report.series
-    rows = [JointRow(j.name, j.rms_deg, j.max_deg,
-                     "sensed" if j.sensed else "shared (multijoint)") for j in report.joints]
+    # Every joint the placement drives, and any other the motion moves or that is off.
+    rows = [JointRow(j.name, j.rms_deg, j.max_deg, j.status) for j in report.joints
+            if j.status in ("sensed", "shared") or j.moved_deg > 0 or j.max_deg > 0]
     return joint_error_figure(
         path, series.times, {r.name: series.joints[r.name] for r in rows
                              if r.name in series.joints}, rows,
@@ -141,6 +144,8 @@ def run(args: argparse.Namespace) -> int:
         return fail(str(exc), 1)
     progress.finish()
     print(report.table())
+    for warning in report.warnings:  # also in the table: stderr for scripts and logs
+        print(f"eval-mocap: warning: {warning}", file=sys.stderr)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as out:
             json.dump(report.to_dict(), out, indent=2)

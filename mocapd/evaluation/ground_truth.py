@@ -430,8 +430,10 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
         t_sensor, sure = matched
         sensor_time[rows[frame.device]] = t_sensor
         _to_motion_clock(frame, offset_ns)
-        # A still sensor's true time is not known (any still sample matches): its last
-        # sure lateness stands.
+        # A still sensor's true time is not known (any still sample matches), nor is
+        # that of a sample measured before the motion started (all at its time 0): the
+        # sensor's last sure lateness stands.
+        sure &= t_sensor > 0
         r = rows[frame.device][sure]
         frame_late = (frame.sample_times_ns() * 1e-9 - t_sensor)[sure]
         sensor_late[r] = frame_late
@@ -456,7 +458,7 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
         late = float(np.median(known)) if known.size else 0.0
         t_pose = action.sample_time_ns * 1e-9 - late
         skews.append(float(sensor_time.max() - sensor_time.min()))
-        if t_pose > float(times[0]) + calibration_s:  # the still start cannot be matched
+        if known.size:
             lates.append(late)
         truth = track.sample(t_pose).orientation
         ideal = rest_dof.copy()
