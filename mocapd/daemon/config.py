@@ -29,7 +29,7 @@ from mocapd.protocol.security import (
     is_loopback_endpoint,
     load_server_keys,
 )
-from mocapd.tomlsource import Section, TomlDocument, TomlError
+from mocapd.tomlsource import Section, TomlDocument, TomlError, number_problem, port_problem
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,11 @@ MODES = ("blended", "added")
 _SERIAL_KEYS = ("port", "baudrate", "bytesize", "parity", "stopbits", "xonxoff", "rtscts",
                 "exclusive", "write_timeout")
 _HID_KEYS = ("path", "vendor_id", "product_id", "serial_number", "nonblocking")
+#: serial line rates accepted (pyserial takes any rate the adapter can make; beyond these
+#: bounds a value is a typo, not a rate)
+BAUDRATE_RANGE = (50, 4_000_000)
+#: CAN bit rates accepted (classic CAN: 10 kbit/s .. 1 Mbit/s)
+BITRATE_RANGE = (5_000, 1_000_000)
 
 
 @dataclass
@@ -54,6 +59,8 @@ class DaemonSettings:
     status_interval: float = 1.0
     publish_joints: bool = True
     publish_sensors: bool = True
+    #: every agent's postures carry bones (docs/protocol.md 4.1) unless its ``bones`` says
+    publish_bones: bool = False
     #: CURVE key folder made by ``mocapd keys`` (None: plain ZeroMQ, loopback only)
     curve_keys: Path | None = None
     #: ZeroMQ send high-water mark of the data socket, messages per subscriber
@@ -81,6 +88,9 @@ class DeviceConfig:
     backoff: tuple[float, ...] = (0.5, 1.0, 2.0, 5.0)
     #: raw-traffic capture written from the start (None: no recording)
     record: Path | None = None
+    #: the driver's short handshake waits (a simulated device answers at once); already
+    #: merged into ``settings`` by the loader
+    short_waits: bool = False
 
 
 @dataclass
@@ -155,11 +165,23 @@ class AgentConfig:
     #: ``[agents.carried_by]``: (carrier agent, its node, offset in the node's frame or
     #: None to keep the placements as configured)
     carried_by: tuple[str, str, tuple[float, float, float] | None] | None = None
+    #: ``bones``: True/False, or the bone names to send (their ancestors come too);
+    #: None follows ``[daemon] publish_bones``
+    bones: bool | list[str] | None = None
 
     @property
     def fed_by(self) -> set[str]:
         """The devices whose frames the agent's actions read."""
         return {d for a in self.actions for d in a.devices}
+
+
+@dataclass
+class OutputConfig:
+    """One ``[[outputs]]`` entry: its plugin kind, agent and settings (checked by the plugin)."""
+
+    kind: str
+    agent: str
+    settings: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -169,6 +191,7 @@ class Config:
     daemon: DaemonSettings = field(default_factory=DaemonSettings)
     devices: list[DeviceConfig] = field(default_factory=list)
     agents: list[AgentConfig] = field(default_factory=list)
+    outputs: list[OutputConfig] = field(default_factory=list)
     source: str = "<config>"
 
     def device(self, name: str) -> DeviceConfig:
@@ -233,14 +256,24 @@ class _Loader:
         self.doc = doc
 
     def load(self) -> Config:
+        self.doc.refuse_nonfinite()
         root = self.doc.root()
         daemon = self._daemon(root.section("daemon"))
         devices = [self._device(s) for s in root.sections("devices")]
         seen: dict[str, Section] = {}
+        ports: dict[str, DeviceConfig] = {}
         for s, d in zip(root.sections("devices"), devices, strict=True):
             if d.name in seen:
                 raise s.error("name", f"a second device called {d.name!r}")
             seen[d.name] = s
+            port = _serial_port_key(d)
+            if port is not None:
+                if port in ports:
+                    other = ports[port]
+                    raise s.section("link").error(
+                        "port", f"{d.link['port']} is already the port of device "
+                                f"{other.name!r}: one serial port serves one device")
+                ports[port] = d
         agents = []
         agent_names: set[str] = set()
         for s in root.sections("agents"):
@@ -250,10 +283,12 @@ class _Loader:
             agent_names.add(agent.name)
             agents.append(agent)
         self._check_carried(list(root.sections("agents")), agents)
+        outputs = [self._output(o, agents) for o in root.sections("outputs")]
         root.reject_unknown()
         if not devices and not agents:
             raise self.doc.error((), "no [[devices]] and no [[agents]]: nothing to run")
-        return Config(daemon=daemon, devices=devices, agents=agents, source=self.doc.file)
+        return Config(daemon=daemon, devices=devices, agents=agents, outputs=outputs,
+                      source=self.doc.file)
 
     # -- [daemon] ------------------------------------------------------------------------
 
@@ -265,6 +300,7 @@ class _Loader:
             status_interval=s.get("status_interval", float, 1.0, minimum=0.05, maximum=3600.0),
             publish_joints=s.get("publish_joints", bool, True),
             publish_sensors=s.get("publish_sensors", bool, True),
+            publish_bones=s.get("publish_bones", bool, False),
             curve_keys=_resolve_path(s, "curve_keys"),
             send_hwm=s.get("send_hwm", int, 1000, minimum=1, maximum=10_000_000),
             handover_depth=s.get("handover_depth", int, 8, minimum=1, maximum=1024),
@@ -309,17 +345,24 @@ class _Loader:
         link_s = s.section("link")
         link = _plain(link_s.data)
         backoff = s.get("backoff", list, [0.5, 1.0, 2.0, 5.0])
-        if not backoff or not all(
-                isinstance(b, int | float) and not isinstance(b, bool) and b >= 0
-                for b in backoff):
-            raise s.error("backoff", "must be a non-empty array of delays >= 0 s")
+        if not backoff or any(number_problem(b, 0.0, 3600.0) for b in backoff):
+            raise s.error("backoff", "must be a non-empty array of delays of 0..3600 s; got "
+                                     f"{backoff!r}")
         device = DeviceConfig(
             name=name, model=model, link=link, settings=settings,
-            watchdog=s.get("watchdog", float, 2.0, minimum=0.05, maximum=600.0),
+            watchdog=s.number("watchdog", 2.0, minimum=0.05, maximum=600.0),
             backoff=tuple(float(b) for b in backoff),
             record=_resolve_path(s, "record"),
+            short_waits=s.get("short_waits", bool, False),
         )
         s.reject_unknown()
+        if device.short_waits:
+            preset = getattr(cls, "short_wait_settings", None)
+            if not preset:
+                raise s.error("short_waits", f"the {model} driver has no short handshake "
+                                             "waits to choose")
+            # Settings written in the file win over the preset.
+            device.settings = settings = {**dict(preset), **settings}
         try:
             driver = cls(name, settings)
         except (ValueError, TypeError, KeyError) as exc:
@@ -389,6 +432,15 @@ class _Loader:
                 value = link[key]
                 if not isinstance(value, kind_) or (kind_ is int and isinstance(value, bool)):
                     raise section.error(key, f"must be {kind_.__name__}, got {value!r}")
+        ranges = {"baudrate": BAUDRATE_RANGE, "bitrate": BITRATE_RANGE,
+                  "vendor_id": (0, 0xFFFF), "product_id": (0, 0xFFFF),
+                  "write_timeout": (0.0, 600.0), "stopbits": (1, 2), "bytesize": (5, 8)}
+        for key, (low, high) in ranges.items():
+            if key in link:
+                problem = number_problem(link[key], low, high)
+                if problem:
+                    unit = {"baudrate": " baud", "bitrate": " bit/s"}.get(key, "")
+                    raise section.error(key, f"{problem} (accepted: {low}..{high}{unit})")
         if kind == "serial":
             from mocapd.drivers.transports.serial_link import SerialLink
 
@@ -406,12 +458,15 @@ class _Loader:
                             calibration=_resolve_path(s, "calibration"))
         floor_s = s.section("floor") if s.has("floor") else None
         carried_s = s.section("carried_by") if s.has("carried_by") else None
+        bones = s.get("bones", object, None)
         action_sections = list(s.sections("actions"))
         s.reject_unknown()
         try:
             built_skeleton = skeleton.build()
         except (ValueError, OSError) as exc:
             raise s.error("skeleton", str(exc)) from None
+        if bones is not None:
+            agent.bones = self._bones(s, bones, built_skeleton)
         from mocapd.animation.agent import Agent
 
         if floor_s is not None:
@@ -438,6 +493,46 @@ class _Loader:
                 except (ValueError, OSError) as exc:
                     raise s.error("calibration", f"{created.name}: {exc}") from None
         return agent
+
+    @staticmethod
+    def _bones(s: Section, value: Any, skeleton: Any) -> bool | list[str]:
+        """``bones = true | false | ["bone", ...]`` checked against the skeleton's bones."""
+        from mocapd.io.bvh import BvhError
+        from mocapd.io.retarget_bones import bone_layout
+
+        if isinstance(value, bool) and not value:
+            return False
+        if not (isinstance(value, bool) or (isinstance(value, list) and value and all(
+                isinstance(v, str) for v in value))):
+            raise s.error("bones", "must be true, false or a list of bone names")
+        try:
+            layout = bone_layout(skeleton)
+        except BvhError as exc:
+            raise s.error("bones", f"this skeleton has no bones: {exc}") from None
+        if value is True:
+            return True
+        unknown = [v for v in value if v not in layout.names]
+        if unknown:
+            raise s.error("bones", f"no bone {unknown[0]!r} in {skeleton.name} (bones are "
+                                   f"its joints and {layout.names[0]})")
+        return list(value)
+
+    def _output(self, s: Section, agents: list[AgentConfig]) -> OutputConfig:
+        """One ``[[outputs]]`` table; its plugin checks its own keys."""
+        from mocapd.outputs.base import OutputError, output_class
+
+        kind = s.get("kind", str)
+        agent = _name(s, "agent")
+        config = next((a for a in agents if a.name == agent), None)
+        if config is None:
+            raise s.error("agent", f"no agent {agent!r} (agents: "
+                                   f"{', '.join(a.name for a in agents) or 'none'})")
+        try:
+            settings = output_class(kind).check_settings(_plain(s.data), config.skeleton.build())
+        except OutputError as exc:
+            raise s.error(exc.key, exc.message) from None
+        s.reject_unknown(set(s.data))
+        return OutputConfig(kind, agent, settings)
 
     @staticmethod
     def _check_carried(sections: list[Section], agents: list[AgentConfig]) -> None:
@@ -616,15 +711,38 @@ def param_named(text: str) -> str | None:
     return (m.group(1) or m.group(2)) if m else None
 
 
+def _serial_port_key(device: DeviceConfig) -> str | None:
+    """What identifies a serial device's port (a device node's real path, or the URL)."""
+    from mocapd.drivers import registry
+
+    if registry.get_driver(device.model).transport_kind != "serial":
+        return None
+    port = device.link.get("port")
+    if not isinstance(port, str) or not port:
+        return None
+    if "://" in port:
+        return port
+    return str(Path(port).expanduser().resolve())
+
+
 def endpoint_problem(endpoint: str, curve_keys: Path | None) -> str:
-    """Why ``endpoint`` cannot be bound ('' if it can): syntax, or off loopback without keys."""
+    """Why ``endpoint`` cannot be bound ('' if it can): syntax, a port outside 1..65535,
+    an IPv6 host without brackets, or off loopback without keys."""
     transport, sep, address = endpoint.partition("://")
     if not sep or transport not in ("tcp", "ipc", "inproc") or not address:
         return f"{endpoint!r} is not a ZeroMQ bind endpoint (tcp://HOST:PORT, ipc://PATH)"
     if transport == "tcp":
         host, colon, port = address.rpartition(":")
-        if not colon or not host or not (port == "*" or port.isdigit()):
+        if not colon or not host:
             return f"{endpoint!r}: expected tcp://HOST:PORT"
+        if host.startswith("[") != host.endswith("]") or (":" in host
+                                                          and not host.startswith("[")):
+            return (f"{endpoint!r}: an IPv6 address goes in brackets "
+                    "(tcp://[::1]:PORT)")
+        if port != "*":
+            problem = port_problem(port)
+            if problem:
+                return f"{endpoint!r}: {problem}"
     if not is_loopback_endpoint(endpoint) and curve_keys is None:
         return (f"binding {endpoint} (off loopback) needs CURVE keys: make them with "
                 "'mocapd keys' and set [daemon] curve_keys")
