@@ -44,10 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="calibration file to write (JSON)")
     parser.add_argument("--placement", default="default-12",
                         help="placement profile: shipped name or TOML file (default-12)")
-    parser.add_argument("--tracker-axes", default="+x,+y,+z", metavar="AXES",
-                        help="the tracker's x,y,z axes in world terms, e.g. +z,-x,-y")
-    parser.add_argument("--tracker-origin", default="0,0,0", metavar="X,Y,Z",
-                        help="the transmitter's position in the world, metres")
+    parser.add_argument("--tracker-axes", default=None, metavar="AXES",
+                        help="the tracker's x,y,z axes in world terms, e.g. +z,-x,-y "
+                             "(default +x,+y,+z; with --simulate the simulated "
+                             "transmitter's)")
+    parser.add_argument("--tracker-origin", default=None, metavar="X,Y,Z",
+                        help="the transmitter's position in the world, metres (default "
+                             "0,0,0; with --simulate the simulated transmitter's)")
     parser.add_argument("--heading", type=finite_float, default=0.0,
                         help="the performer's facing direction in degrees about Y (0 = +Z)")
     parser.add_argument("--countdown", type=non_negative_float, default=5.0,
@@ -82,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.out.exists() and not args.out.is_file():
         return fail(f"{args.out} is not a file", 2)
+    _default_transmitter(args)
     try:
         origin = _numbers(args.tracker_origin, 3, "--tracker-origin")
     except ValueError as exc:
@@ -171,6 +175,22 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _default_transmitter(args: argparse.Namespace) -> None:
+    """Fill in the tracker axes and origin not typed: the simulated transmitter's with
+    --simulate (the rig's pose is known), else the identity at the world's origin."""
+    if args.simulate:
+        from mocapd.evaluation.ground_truth import TRANSMITTER_AXES, TRANSMITTER_ORIGIN
+
+        axes, origin = ",".join(TRANSMITTER_AXES), ",".join(f"{v:g}" for v in
+                                                            TRANSMITTER_ORIGIN)
+    else:
+        axes, origin = "+x,+y,+z", "0,0,0"
+    if args.tracker_axes is None:
+        args.tracker_axes = axes
+    if args.tracker_origin is None:
+        args.tracker_origin = origin
+
+
 def _countdown(seconds: float) -> None:
     tty = sys.stderr.isatty()
     remaining = float(seconds)
@@ -196,7 +216,9 @@ def _simulated(args: argparse.Namespace, skeleton: Any, action: Any) -> tuple[An
 
     if args.tracker_axes != ",".join(TRANSMITTER_AXES):
         print(f"--simulate: the simulated transmitter has axes {','.join(TRANSMITTER_AXES)} "
-              f"at {TRANSMITTER_ORIGIN}; pass them for a meaningful result", file=sys.stderr)
+              f"at {TRANSMITTER_ORIGIN}; --tracker-axes {args.tracker_axes} gives a "
+              "calibration of another set-up (leave it out to use the simulated one)",
+              file=sys.stderr)
     pos, quat = segment_poses(skeleton, skeleton.rest_dof[None], skeleton.rest_gm[None],
                               action.profile.segments)
     performer = rig_performer(StaticSource(pos[0], quat[0]), len(action.profile.segments),

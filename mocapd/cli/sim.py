@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import inspect
+import json
 import logging
 import math
 import signal
@@ -49,9 +50,9 @@ exit codes: 0 served and stopped cleanly, 1 the simulator failed or is unavailab
 log = logging.getLogger(__name__)
 
 #: Options this command adds to every model (skipped where the simulator has its own).
-_COMMON_DESTS = ("duration", "motion", "placement", "seconds", "noise_mm", "noise_deg",
-                 "loop", "replay", "speed", "drop_rate", "insert_rate", "flip_rate",
-                 "fault_seed", "stall", "unplug")
+_COMMON_DESTS = ("duration", "print_config", "link", "motion", "placement", "seconds",
+                 "noise_mm", "noise_deg", "loop", "replay", "speed", "drop_rate",
+                 "insert_rate", "flip_rate", "fault_seed", "stall", "unplug")
 #: Options that need a wire (a pty serial port or SLCAN adapter) to act on.
 _WIRE_DESTS = ("replay", "speed", "drop_rate", "insert_rate", "flip_rate", "fault_seed",
                "stall", "unplug")
@@ -156,6 +157,18 @@ def _add_common(sub: argparse.ArgumentParser, *, has_wire: bool) -> set[str]:
                                        help="wire fault: unplug the cable at AT s, plug "
                                             "it back after SECONDS (repeatable)")),
     ]
+    config_specs: list[tuple[str, tuple[str, ...], dict[str, Any]]] = [
+        ("print_config", ("--print-config",), dict(action="store_true",
+                                                   help="print a mocapd run config for what "
+                                                        "is served (the device, and with "
+                                                        "--motion the live-mocap agent) "
+                                                        "instead of where to connect")),
+        ("link", ("--link",), dict(type=Path, default=None, metavar="PATH",
+                                   help="also make PATH a symlink to the served port, a "
+                                        "path a config can name beforehand (removed at "
+                                        "exit)")),
+    ]
+    _add_specs(sub, config_specs, own, sub.add_argument_group("daemon config (mocapd sim)"))
     _add_specs(sub, [("duration", ("--duration",),
                       dict(type=positive_seconds, default=None, metavar="SECONDS",
                            help="stop after this many seconds (default: serve until "
@@ -179,6 +192,108 @@ def _add_specs(sub: argparse.ArgumentParser,
             continue
         with contextlib.suppress(argparse.ArgumentError):  # a flag of the simulator's own
             group.add_argument(*flags, dest=dest, **kwargs)
+
+
+# -- a daemon config for what is served (--print-config, --link) -----------------------
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return json.dumps(str(value))  # a TOML basic string
+
+
+def _number_or_text(value: Any) -> Any:
+    text = str(value)
+    return int(text) if text.isdigit() else text
+
+
+def _table(name: str, values: dict[str, Any]) -> list[str]:
+    return [name] + [f"{k} = {_toml(v)}" for k, v in values.items()]
+
+
+def _serial_settings(model: str, sim: Any, args: argparse.Namespace,
+                     port: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(link, settings) of a daemon device for a serial simulator."""
+    device = sim.device
+    if model == "flock":
+        settings: dict[str, Any] = {"birds": int(device.birds), "ert": bool(device.ert)}
+        return {"port": port, "baudrate": int(args.baudrate)}, settings
+    # Polhemus: the driver's reset waits fitted to the simulator's reset delay.
+    settings = {"stations": int(device.plugged), "char_gap": 0.05,
+                "reset_wait": round(float(device.reset_delay_s) + 0.5, 3), "silence": 0.1}
+    if model == "liberty":
+        settings = {"model": device.model, **settings}
+    return {"port": port, "baudrate": int(device.baudrate)}, settings
+
+
+def device_section(model: str, sim: Any, args: argparse.Namespace,
+                   port: str | None = None) -> list[str]:
+    """The ``[[devices]]`` section of a daemon config for the simulator ``sim`` serves
+    (``port``: the path to name, default its own); ValueError for one a daemon in
+    another process cannot open (the Hydra's in-process HID double)."""
+    if model == "xsens-can":
+        link: dict[str, Any] = {"interface": "slcan", "channel": port or sim.path,
+                                "bitrate": int(sim.bus.bitrate), "sleep_after_open": 0}
+        settings: dict[str, Any] = {"sensors": len(sim.nodes), "base_id": int(args.base_id),
+                                    "id_stride": int(args.id_stride), "id_map": args.id_map,
+                                    "quat_scale": _number_or_text(args.quat_scale)}
+    elif model in ("flock", "fastrak", "liberty"):
+        link, settings = _serial_settings(model, sim, args, port or sim.path)
+    else:
+        raise ValueError(f"the {model} simulator serves no wire a daemon in another process "
+                         "can open (an in-process double): no device section to print")
+    head: dict[str, Any] = {"name": model, "model": model}
+    if model == "flock":
+        head["short_waits"] = True  # the flock's preset for a device that answers at once
+    return [*_table("[[devices]]", head),
+            *_table("[devices.link]", link), *_table("[devices.settings]", settings)]
+
+
+def print_config(model: str, sim: Any, args: argparse.Namespace, performer: Any,
+                 port: str | None) -> None:
+    """A whole ``mocapd run`` config on stdout for what is served: the device and, with
+    --motion, an agent whose live-mocap action tracks the performer (tracker axes and
+    origin of the simulated transmitter); where to connect as comments."""
+    lines = [f"# mocapd sim {model}: {sim.connection_info()}",
+             "# mocapd run --config THIS_FILE; then mocapd ctl calibrate performer while the",
+             "# performer stands still in the reference posture (see docs/cli.md)", "",
+             *device_section(model, sim, args, port), ""]
+    if performer is not None:
+        lines += [f"# {performer.describe()}",
+                  *_table("[[agents]]", {"name": "performer"}),
+                  *_table("[agents.skeleton]", {"type": "humanoid"}), "",
+                  *_table("[[agents.actions]]", {"kind": "live-mocap", "name": "live",
+                                                 "start": True}),
+                  *_table("[agents.actions.params]", {
+                      "devices": [model], "placement": performer.placement_ref,
+                      "tracker_axes": list(performer.tracker_axes),
+                      "tracker_origin": [float(v) for v in performer.tracker_origin]}), ""]
+    print("\n".join(lines), flush=True)
+
+
+class _StableLink:
+    """``--link PATH``: a symlink at a path of the user's choosing to the served port, so
+    a config can name it before the simulator starts."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def make(self, target: str) -> None:
+        if self.path.is_symlink():
+            self.path.unlink()  # a previous run's
+        elif self.path.exists():
+            raise OSError(f"--link {self.path}: exists and is not a symlink")
+        self.path.symlink_to(target)
+
+    def remove(self) -> None:
+        with contextlib.suppress(OSError):
+            if self.path.is_symlink():
+                self.path.unlink()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -214,25 +329,63 @@ def run(args: argparse.Namespace) -> int:
         return fail(str(exc), 2)
     except (ValueError, TypeError, OSError) as exc:
         return fail(f"cannot set up the {args.model} simulator: {exc}", 2)
+    link = _StableLink(args.link) if getattr(args, "link", None) else None
+    if (args.print_config or link) and not serves_a_wire(cls):
+        return fail(f"--print-config, --link: the {args.model} simulator serves no wire a "
+                    "daemon in another process can open (an in-process double)", 2)
+    if args.print_config and replay is not None:
+        return fail("--print-config describes a simulator; a replay's settings are in its "
+                    "capture header", 2)
     try:
         sim.start()
     except OSError as exc:
         return fail(f"the {args.model} simulator could not start: {exc}", 1)
-    if faults is not None:
-        faults.schedule()
     stop = threading.Event()
     previous = _on_sigterm(stop)
     try:
-        print(f"{args.model}: {sim.connection_info()}", flush=True)
+        if link is not None:
+            try:
+                link.make(_served_path(sim))
+            except OSError as exc:
+                return fail(f"--link {args.link}: {exc.strerror or exc}", 1)
+        if faults is not None:
+            faults.schedule()
+        if args.print_config:
+            print_config(args.model, sim, args, performer,
+                         str(link.path) if link is not None else None)
+        else:
+            print(f"{args.model}: {sim.connection_info()}", flush=True)
+            if link is not None:
+                print(f"{args.model}: stable path {link.path} -> {_served_path(sim)}",
+                      flush=True)
+            if performer is not None:
+                print(f"{args.model}: {performer.describe()}", flush=True)
         if performer is not None:
-            print(f"{args.model}: {performer.describe()}", flush=True)
+            for warning in (clip_warning(args.model, args, performer),
+                            coverage_warning(args.model, sim, performer)):
+                if warning:
+                    print(f"mocapd sim {args.model}: {warning}", file=sys.stderr, flush=True)
         print("serving; Ctrl-C to stop", file=sys.stderr, flush=True)
         with contextlib.suppress(KeyboardInterrupt):
             stop.wait(getattr(args, "duration", None))
     finally:
         _restore_sigterm(previous)
+        if link is not None:
+            link.remove()
         sim.stop()
     return 0
+
+
+def _served_path(sim: Any) -> str | None:
+    """The tty path a host opens (a serial port, an slcan adapter), None for none."""
+    for owner in (sim, getattr(sim, "server", None), getattr(sim, "adapter", None)):
+        try:
+            path = getattr(owner, "path", None) if owner is not None else None
+        except RuntimeError:  # not started yet: it has one once started
+            return "(not started)"
+        if isinstance(path, str | Path):
+            return str(path)
+    return None
 
 
 def _wire_options_given(args: argparse.Namespace) -> list[str]:
@@ -276,6 +429,10 @@ class _Performer:
     placement: str
     tracker_axes: tuple[str, str, str]
     tracker_origin: tuple[float, float, float]
+    #: the largest distance from the transmitter along one of its axes, metres
+    reach_m: float = 0.0
+    #: how a config names the placement: its name, or the absolute path of its file
+    placement_ref: str = ""
 
     def describe(self) -> str:
         axes = ",".join(self.tracker_axes)
@@ -326,8 +483,51 @@ def _performer(args: argparse.Namespace) -> _Performer:
     source = rig_performer(track, len(profile.segments), seed=_MOUNT_SEED,
                            position_noise_mm=args.noise_mm,
                            orientation_noise_deg=args.noise_deg)
+    # The transmitter's axes are the world's permuted, so its per-axis distances are
+    # the world offsets' components.
+    reach = float(np.abs(seg_pos - np.asarray(TRANSMITTER_ORIGIN)).max())
+    as_file = Path(args.placement)
+    ref = str(as_file.resolve()) if as_file.is_file() else profile.name
     return _Performer(source, args.motion, float(times[-1] - times[0]), profile.name,
-                      tuple(TRANSMITTER_AXES), tuple(TRANSMITTER_ORIGIN))
+                      tuple(TRANSMITTER_AXES), tuple(TRANSMITTER_ORIGIN), reach, ref)
+
+
+def _served_sensors(model: str, sim: Any) -> int | None:
+    """How many sensors a simulator serves (a Polhemus its stations, an Xsens bus its
+    nodes, a flock its birds)."""
+    device = getattr(sim, "device", None)
+    for value in (getattr(device, "plugged", None), getattr(device, "birds", None),
+                  len(getattr(sim, "nodes", ())) or None):
+        if value is not None:
+            return int(value)
+    return None
+
+
+def coverage_warning(model: str, sim: Any, performer: _Performer) -> str | None:
+    """The warning for a simulator serving fewer sensors than the placement has: a
+    live-mocap action on that placement never calibrates."""
+    served = _served_sensors(model, sim)
+    wanted = int(performer.source.sensor_count)
+    if served is None or served >= wanted:
+        return None
+    return (f"warning: {served} of placement {performer.placement}'s {wanted} sensors are "
+            f"served; a live-mocap action on it waits for all of them to calibrate: give "
+            f"a placement of {served} (--placement FILE, e.g. "
+            "examples/sim/fastrak-trunk-placement.toml)")
+
+
+#: A flock without an ERT measures positions up to 36 inches along each axis.
+_FLOCK_SCALE_M = 36 * 0.0254
+
+
+def clip_warning(model: str, args: argparse.Namespace, performer: _Performer) -> str | None:
+    """The warning for a flock performer whose positions go beyond the 36-inch scale."""
+    if model != "flock" or getattr(args, "ert", False) or performer.reach_m <= _FLOCK_SCALE_M:
+        return None
+    return (f"warning: the performer's positions reach {performer.reach_m:.2f} m from the "
+            f"transmitter along an axis, beyond the 36-inch ({_FLOCK_SCALE_M:.2f} m) full "
+            "scale of a flock without an extended range transmitter: they will clip; "
+            "add --ert (144-inch scale)")
 
 
 # -- replay and wire faults --------------------------------------------------------------
