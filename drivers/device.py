@@ -11,6 +11,20 @@ device is not read. The caller decides how frames cross threads (a ``queue.Queue
 ``put_nowait``, a ZeroMQ inproc PUSH with ``NOBLOCK``...). An exception from
 ``on_frame`` is logged and counted (``consumer_error``), the stream goes on.
 
+A stop is noticed at once in every state: the driver talks to the link through a
+wrapper whose reads wait in slices of at most 50 ms and raise :class:`DeviceStopped`
+once ``stop`` was asked, so a handshake wait of many seconds (a device that never
+answers) ends within one slice; back-off pauses wait on the stop event itself. The
+driver's ``shutdown`` then runs on the link itself, uninterrupted.
+
+After a watchdog (no valid reading for ``watchdog_s`` while the port stays open) a
+driver that has ``resume(link, within)`` gets the chance to bring the stream back with a
+short handshake over the open port (the Flock: a POINT probe, then the stream command)
+before the device falls back to the full reset: close, back-off, reopen, initialise.
+
+The log says once that a device failed (warning) and once that it streams again (info),
+with how long it was without data; each reconnect attempt in between is at debug level.
+
 States::
 
     closed --start--> opening --> initialising --> streaming
@@ -44,6 +58,49 @@ from mocapd.drivers.transports import (
 )
 
 log = logging.getLogger(__name__)
+
+#: the longest single wait on the link while the reader thread runs: how late a stop is
+#: noticed, whatever the driver waits for
+STOP_SLICE_S = 0.05
+
+
+class DeviceStopped(Exception):
+    """Raised by the reader thread's link calls once the device was asked to stop: it
+    ends whatever the driver was waiting for (a handshake reply, a settle time)."""
+
+
+class _StoppableLink:
+    """The link as the driver sees it while the device runs: reads and receives wait in
+    slices of at most :data:`STOP_SLICE_S` and raise :class:`DeviceStopped` once ``stop``
+    is set; everything else goes to the link unchanged."""
+
+    def __init__(self, link: Link, stop: threading.Event, kind: str) -> None:
+        self._link = link
+        self._stop = stop
+        self._kind = kind
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._link, name)
+
+    def read(self, size: int, timeout: float) -> bytes:
+        read = self._link.read  # type: ignore[attr-defined]
+        if self._kind == "hid":  # HidLink.read takes milliseconds
+            return self._sliced(lambda s: read(size, max(1, round(s * 1000))), timeout / 1000)
+        return self._sliced(lambda s: read(size, s), timeout)
+
+    def recv(self, timeout: float) -> Any:
+        recv = self._link.recv  # type: ignore[attr-defined]
+        return self._sliced(recv, timeout)
+
+    def _sliced(self, call: Callable[[float], Any], timeout: float) -> Any:
+        end = time.monotonic() + max(0.0, timeout)
+        while True:
+            if self._stop.is_set():
+                raise DeviceStopped("device stopping")
+            left = end - time.monotonic()
+            got = call(min(max(left, 0.0), STOP_SLICE_S))
+            if got or left <= STOP_SLICE_S:
+                return got
 
 
 class DeviceState(enum.StrEnum):
@@ -135,6 +192,12 @@ class Device:
         self._resets = 0
         self._last_frame_ns: int | None = None
         self._recent: deque[int] = deque()
+        #: monotonic time the current outage began (None: none), attempts since then
+        self._outage_since: float | None = None
+        self._outage_attempts = 0
+        self._streamed_before = False
+        #: watchdog stalls that the driver's short resume handshake brought back
+        self.resumes = 0
 
     # -- public API ---------------------------------------------------------------------
 
@@ -155,9 +218,10 @@ class Device:
     def stop(self, timeout: float = 5.0) -> bool:
         """Stop streaming, run ``driver.shutdown``, close the link and join the thread.
 
-        Returns False if the thread did not end within ``timeout`` (a driver stuck in a
-        long handshake wait); the link is then cancelled so the thread ends at its next
-        link operation.
+        Every wait of the reader thread ends within :data:`STOP_SLICE_S` of the stop, so
+        this returns at once unless a driver blocks outside its link (a plugin's own
+        sleep); False if the thread did not end within ``timeout``: the link is then
+        cancelled so the thread ends at its next link operation.
         """
         self._stop.set()
         thread = self._thread
@@ -253,9 +317,10 @@ class Device:
         self._link = link
         return link
 
-    def _session(self, link: Link) -> bool:
+    def _session(self, raw: Link) -> bool:
         """Initialise and stream until stop, a watchdog or an error; True if frames came."""
         delivered = False
+        link = _StoppableLink(raw, self._stop, self.driver.transport_kind)
         try:
             self._set_state(DeviceState.INITIALISING, "handshake")
             self.driver.initialise(link)
@@ -263,10 +328,17 @@ class Device:
                 return delivered
             self.driver.start_streaming(link)
             self._set_state(DeviceState.STREAMING, "streaming")
-            delivered, stalled = self._stream(link)
-            if stalled:
+            while True:
+                got, stalled = self._stream(link)
+                delivered = delivered or got
+                if not stalled:
+                    break
                 self.driver.faults.count("watchdog", stalled)
-                self._set_state(DeviceState.RESETTING, f"watchdog: {stalled}")
+                if not self._resume(link, stalled):
+                    self._set_state(DeviceState.RESETTING, f"watchdog: {stalled}")
+                    break
+        except DeviceStopped:
+            pass
         except LinkLost as exc:
             if not self._stop.is_set():
                 self.driver.faults.count("link_lost", str(exc))
@@ -284,9 +356,25 @@ class Device:
             self._set_state(DeviceState.RESETTING, f"driver error: {exc!r}")
         finally:
             if self._stop.is_set():
-                self._shutdown(link)
-            self._close(link)
+                self._shutdown(raw)
+            self._close(raw)
         return delivered
+
+    def _resume(self, link: Link, stalled: str) -> bool:
+        """After a watchdog on an open port: the driver's short resume handshake, if it
+        has one (``resume(link, within) -> bool``); whether streaming resumed."""
+        resume = getattr(self.driver, "resume", None)
+        if resume is None:
+            return False
+        self._set_state(DeviceState.RESETTING, f"watchdog: {stalled}; probing the device "
+                                               "on the open port")
+        within = max(self.backoff[-1], self.watchdog_s)
+        if not resume(link, within):
+            return False
+        with self._lock:
+            self.resumes += 1
+        self._set_state(DeviceState.STREAMING, "resumed by the short handshake")
+        return True
 
     def _stream(self, link: Link) -> tuple[bool, str]:
         """Read frames until stop (returns ``(delivered, "")``) or the watchdog fires
@@ -367,7 +455,7 @@ class Device:
                 return
             self._state = new
             self._changed.notify_all()
-        log.info("%s: %s -> %s (%s)", self.name, old, new, reason)
+        self._log_change(old, new, reason)
         if self._on_state is not None:
             try:
                 self._on_state(self, old, new, reason)
@@ -375,4 +463,28 @@ class Device:
                 log.exception("%s: on_state callback failed", self.name)
 
 
-__all__ = ["Device", "DeviceState", "DeviceStats"]
+    def _log_change(self, old: DeviceState, new: DeviceState, reason: str) -> None:
+        """Once per outage: a warning when it begins, an info line when the device
+        streams again; every state change in between at debug level."""
+        log.debug("%s: %s -> %s (%s)", self.name, old, new, reason)
+        if new in _FAILURE_STATES:
+            if self._outage_since is None:
+                self._outage_since = time.monotonic()
+                self._outage_attempts = 0
+                log.warning("%s: %s; retrying", self.name, reason)
+        elif new == DeviceState.OPENING and self._outage_since is not None:
+            self._outage_attempts += 1
+        elif new == DeviceState.STREAMING:
+            if self._outage_since is not None:
+                log.info("%s: streaming again after %.1f s (%s; %d reconnect attempts)",
+                         self.name, time.monotonic() - self._outage_since, reason,
+                         self._outage_attempts)
+                self._outage_since = None
+            elif not self._streamed_before:
+                log.info("%s: streaming", self.name)
+            self._streamed_before = True
+        elif new == DeviceState.STOPPED:
+            log.info("%s: stopped (%s)", self.name, reason)
+
+
+__all__ = ["Device", "DeviceState", "DeviceStats", "DeviceStopped"]

@@ -168,6 +168,8 @@ class Subscriber:
         sock = self._context.socket(zmq.SUB)
         sock.linger = 0
         sock.setsockopt(zmq.MAXMSGSIZE, self.max_frame_size)
+        if "://[" in self.endpoint:
+            sock.ipv6 = True  # tcp://[::1]:PORT: ZeroMQ connects to IPv6 only when asked
         if conflate:
             sock.setsockopt(zmq.CONFLATE, 1)
         if self._rcvhwm is not None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -30,6 +31,10 @@ from mocapd.drivers.transports.protocols import ByteLink
 log = logging.getLogger(__name__)
 
 BAUDRATES = (2400, 4800, 9600, 19200, 38400, 57600, 115200)
+#: the short resume handshake: longest wait for the answer to one POINT probe, and the
+#: silence that ends the answer
+RESUME_PROBE_S = 0.25
+RESUME_QUIET_S = 0.1
 
 #: Handshake waits for a simulated flock, which answers at once (``--short-waits``).
 SHORT_WAITS = {"reset_high_s": 0.05, "reset_low_s": 0.05, "point_wait_s": 0.05,
@@ -126,7 +131,11 @@ class FlockDriver(DeviceDriver):
     short_wait_settings: ClassVar[Mapping[str, float]] = SHORT_WAITS
 
     def __init__(self, name: str, settings: Mapping[str, Any], *,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+                 sleep: Callable[[float], None] | None = None) -> None:
+        """``sleep``: a clock's sleep for every handshake wait (a test on a virtual
+        clock); by default the long waits listen on the link for their time instead
+        (what arrives is discarded, as the reset of the input after each would), so
+        that a stop of the device ends them at once."""
         super().__init__(name, settings)
         self.config = FlockSettings.from_mapping(settings)
         self._sleep = sleep
@@ -147,11 +156,11 @@ class FlockDriver(DeviceDriver):
         if cfg.rts_reset and cfg.master:
             self._rts_reset(link)
         self._send(link, bytes([c.POINT]))  # stops a stream left running
-        self._sleep(cfg.point_wait_s)
+        self._wait(link, cfg.point_wait_s)
         link.reset_input_buffer()
         if cfg.master and (cfg.group_mode or cfg.fbb_units > 1):
             self._send(link, bytes([c.CHANGE_VALUE, c.PARAM_AUTO_CONFIG, cfg.fbb_units]))
-            self._sleep(cfg.autoconfig_wait_s)
+            self._wait(link, cfg.autoconfig_wait_s)
             self._send(link, bytes([c.CHANGE_VALUE, c.PARAM_GROUP_MODE, int(cfg.group_mode)]))
         fmt = c.FORMATS[cfg.format]
         axis, sign = c.HEMISPHERES[cfg.hemisphere]
@@ -168,7 +177,7 @@ class FlockDriver(DeviceDriver):
             value = round(cfg.rate * 256)
             self._send(link, bytes([c.CHANGE_VALUE, c.PARAM_MEASUREMENT_RATE,
                                     value & 0xFF, value >> 8]))
-        self._sleep(cfg.status_wait_s)
+        self._wait(link, cfg.status_wait_s)
         link.reset_input_buffer()
         self._verify(link)
         self._read_rate(link)
@@ -182,9 +191,20 @@ class FlockDriver(DeviceDriver):
         if not link.set_rts(True):
             log.info("%s: no RTS line on this port; skipping the hardware reset", self.name)
             return
-        self._sleep(cfg.reset_high_s)
+        self._wait(link, cfg.reset_high_s)
         link.set_rts(False)
-        self._sleep(cfg.reset_low_s)
+        self._wait(link, cfg.reset_low_s)
+
+    def _wait(self, link: ByteLink, seconds: float) -> None:
+        """A handshake wait of ``seconds``: the injected clock's sleep, else listening
+        on the link for that long (the bytes are discarded: each wait is followed by a
+        reset of the input or precedes one), which a stop of the device interrupts."""
+        if self._sleep is not None:
+            self._sleep(seconds)
+            return
+        end = time.monotonic() + max(0.0, seconds)
+        while (left := end - time.monotonic()) > 0:
+            link.read(4096, left)
 
     def _verify(self, link: ByteLink) -> None:
         cfg = self.config
@@ -230,7 +250,8 @@ class FlockDriver(DeviceDriver):
     def _send(self, link: ByteLink, data: bytes) -> None:
         link.write(data)
         if self.config.command_wait_s:
-            self._sleep(self.config.command_wait_s)
+            # A pure pause (50 ms by default): the reply to the command must stay unread.
+            (self._sleep or time.sleep)(self.config.command_wait_s)
 
     # -- streaming ----------------------------------------------------------------------
 
@@ -239,6 +260,52 @@ class FlockDriver(DeviceDriver):
             self._send(link, bytes([c.RUN]))
         self.decoder.reset()
         link.write(bytes([c.STREAM]))
+
+    def resume(self, link: ByteLink, within: float) -> bool:
+        """The short handshake after a stall on a port that stayed open: POINT probes,
+        one every :data:`RESUME_PROBE_S` at most, until the flock answers with records
+        in the configured format (it was not reset: it keeps its settings), then the
+        stream command again. False when no probe was answered in about ``within`` s
+        (the device then gets the full power-on handshake).
+
+        Time is counted by the link's own waits, not by a clock of the driver's, so that
+        a link on a virtual clock measures it."""
+        probes = max(1, math.ceil(within / RESUME_PROBE_S))
+        for _ in range(probes):
+            link.reset_input_buffer()
+            link.write(bytes([c.POINT]))
+            reply = self._answer(link)
+            if self._ends_with_records(reply):
+                self.decoder.reset()
+                link.write(bytes([c.STREAM]))
+                log.info("%s: the flock answered a POINT probe: stream resumed without "
+                         "a reset", self.name)
+                return True
+        return False
+
+    def _answer(self, link: ByteLink) -> bytes:
+        """What the flock sends after a probe: up to :data:`RESUME_PROBE_S` for the first
+        byte, then until the line is quiet (stream records still in flight come first)."""
+        limit = 64 * self.decoder.record_length * self.sensor_count
+        out = bytearray(link.read(limit, RESUME_PROBE_S))
+        while out and len(out) < limit:
+            more = link.read(limit - len(out), RESUME_QUIET_S)
+            if not more:
+                break
+            out += more
+        return bytes(out)
+
+    def _ends_with_records(self, data: bytes) -> bool:
+        """Whether ``data`` ends with at least one whole record of the configured format:
+        phasing bit on its first byte only, and a configured address as its last byte in
+        group mode."""
+        size = self.decoder.record_length
+        if len(data) < size:
+            return False
+        record = data[-size:]
+        if not record[0] & 0x80 or any(b & 0x80 for b in record[1:]):
+            return False
+        return not self.config.group_mode or record[-1] in self.config.addresses
 
     def read_frames(self, link: ByteLink, timeout: float) -> list[SensorFrame]:
         data = link.read(4096, timeout)

@@ -39,6 +39,9 @@ from mocapd.daemon.runtime import AgentRuntime, PendingStart
 
 log = logging.getLogger(__name__)
 
+#: how often ``run`` looks for a SIGINT / SIGTERM (the longest a stop waits to begin)
+_SIGNAL_POLL_S = 0.05
+
 
 class ServiceError(RuntimeError):
     """The service could not start (a socket would not bind, a recording would not open)."""
@@ -309,6 +312,10 @@ class Service:
         if self.handover.closed:
             raise RuntimeError("a stopped service cannot start again: make a new one")
         self._context = zmq.Context()
+        if any("://[" in ep for ep in (self.config.daemon.control, self.config.daemon.publish)):
+            # tcp://[::1]:PORT: ZeroMQ binds IPv6 only when its sockets are told so (a
+            # context default, for the sockets the loop makes).
+            self._context.setsockopt(zmq.IPV6, 1)
         try:
             self._security()
             self._start_configured_recordings()
@@ -433,8 +440,10 @@ class Service:
             self.start()
             if on_ready is not None:
                 on_ready(self)
+            # Short waits: a signal's handler runs only when the main thread runs Python
+            # again, and a lock wait is not woken by the signal itself.
             while not stop.is_set() and not self._stopped.is_set():
-                stop.wait(0.5)
+                stop.wait(_SIGNAL_POLL_S)
         finally:
             self.stop()
             for sig, handler in previous.items():

@@ -1,0 +1,145 @@
+"""Benchmark: how long ``mocapd run`` takes to exit after SIGINT / SIGTERM, per device
+state (the target is 0.5 s in every one).
+
+The states, each on a simulated Flock on a pty:
+
+- ``handshaking``: the flock's answers are all lost and the settle wait is 30 s;
+- ``streaming``: a healthy flock;
+- ``backoff``: the flock went silent while streaming, the watchdog fired, the device is
+  probing it / waiting out a 30 s back-off;
+- ``unplugged``: the port does not exist, the device waits 30 s between attempts.
+
+The time is from the signal to the process's exit (``wait``), as a user's shell sees
+it. The tests (``tests/daemon/test_daemon_signals.py``, ``tests/drivers/test_device_stop.py``)
+check that the stop is event-driven; this script reports the figures.
+
+Run: ``.venv/bin/python benchmarks/bench_shutdown.py [--out FILE] [--repeat N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from mocapd.protocol import ControlClient
+from mocapd.simulators.faults import FaultInjector
+from mocapd.simulators.flock import FlockSimulator
+
+HERE = Path(__file__).resolve().parent
+STATES = ("handshaking", "streaming", "backoff", "unplugged")
+#: the device state each case waits for before the signal
+WAIT_FOR = {"handshaking": "initialising", "streaming": "streaming", "backoff": "resetting",
+            "unplugged": "waiting_for_port"}
+
+
+def _rig(tmp: Path, port: str, device: str, settings: str) -> Path:
+    rig = tmp / "rig.toml"
+    rig.write_text(f"""
+[daemon]
+control = "ipc://{tmp}/control"
+publish = "ipc://{tmp}/publish"
+[[devices]]
+name = "flock"
+model = "flock"
+short_waits = true
+{device}
+[devices.link]
+port = "{port}"
+[devices.settings]
+{settings}
+[[agents]]
+name = "alice"
+[[agents.actions]]
+kind = "breathing"
+name = "breath"
+start = true
+""", encoding="utf-8")
+    return rig
+
+
+def _state(client: ControlClient) -> str:
+    try:
+        return client.status().devices[0].state
+    except Exception:
+        return ""
+
+
+def _wait(predicate, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return bool(predicate())
+
+
+def measure(state: str, signum: int) -> float:
+    """Seconds from the signal to the exit of ``mocapd run`` with its device in ``state``."""
+    faults = FaultInjector()
+    if state == "handshaking":
+        faults.stall(3600.0, at=time.monotonic())
+    sim = FlockSimulator(birds=1, autoconfig_s=0.05, faults=faults).start()
+    with tempfile.TemporaryDirectory(prefix="mocapd-bench-") as name:
+        tmp = Path(name)
+        port = str(tmp / "no-such-port") if state == "unplugged" else sim.path
+        device = {"handshaking": "", "streaming": "", "backoff": "watchdog = 0.2\nbackoff = [30]",
+                  "unplugged": "backoff = [30]"}[state]
+        settings = "point_wait_s = 30" if state == "handshaking" else ""
+        rig = _rig(tmp, port, device, settings)
+        proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config", str(rig)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        client = ControlClient(f"ipc://{tmp}/control", timeout=1.0)
+        try:
+            if state == "backoff":
+                if not _wait(lambda: _state(client) == "streaming", 60.0):
+                    raise RuntimeError("the device never streamed")
+                faults.stall(3600.0, at=time.monotonic())
+            if not _wait(lambda: _state(client) == WAIT_FOR[state], 60.0):
+                raise RuntimeError(f"the device never reached {WAIT_FOR[state]}")
+            sent = time.monotonic()
+            proc.send_signal(signum)
+            proc.wait(60.0)
+            elapsed = time.monotonic() - sent
+            if proc.returncode != 0:
+                raise RuntimeError(f"exit {proc.returncode}: {proc.stderr.read()}")
+            return elapsed
+        finally:
+            client.close()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+            sim.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=HERE / "results" / "shutdown.json")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args(argv)
+    results: dict[str, dict[str, float]] = {}
+    for state in STATES:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            times = [measure(state, signum) for _ in range(args.repeat)]
+            key = f"{state}/{signal.Signals(signum).name}"
+            results[key] = {"median_s": round(statistics.median(times), 4),
+                            "max_s": round(max(times), 4)}
+            print(f"{key:24s} median {results[key]['median_s'] * 1000:7.1f} ms   "
+                  f"max {results[key]['max_s'] * 1000:7.1f} ms", flush=True)
+    worst = max(r["max_s"] for r in results.values())
+    report = {"target_s": 0.5, "worst_s": worst, "cases": results}
+    print(json.dumps(report, indent=2))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
