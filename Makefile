@@ -20,9 +20,10 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-## make demo: the main job on the embedded default, no hardware needed
+## make demo: the main job on the embedded default, no hardware needed; the 3D viewer's
+## URL is printed first (open it in a browser)
 demo: $(STAMP)
-	$(BIN)/mocapd demo
+	$(BIN)/mocapd demo --view
 
 ## make bench: benchmarks and soaks; figures land in benchmarks/results/
 bench: $(STAMP)

@@ -2,8 +2,8 @@
 
 Metadata lives in pyproject.toml; only the package list is computed here, because
 setuptools cannot express "every subpackage of a remapped folder" declaratively. The
-data folders under ``mocapd/data`` are listed as (namespace) packages so that their
-files ship as package data of their own package.
+data folders under ``mocapd/data`` and ``mocapd/viewer/static`` are listed as (namespace)
+packages so that their files ship as package data of their own package.
 """
 
 from setuptools import find_namespace_packages, find_packages, setup
@@ -21,5 +21,9 @@ for name, folder in PACKAGE_ROOTS.items():
     packages += [f"{name}.{sub}" for sub in find_packages(folder)]
 packages += [f"mocapd.data.{sub}" for sub in find_namespace_packages("mocapd/data")
              if "__pycache__" not in sub]
+# the viewer's page and vendored scripts: folders of files, shipped the same way
+packages += ["mocapd.viewer.static"] + [
+    f"mocapd.viewer.static.{sub}" for sub in find_namespace_packages("mocapd/viewer/static")
+    if "__pycache__" not in sub]
 
 setup(packages=packages, package_dir=PACKAGE_ROOTS)

@@ -58,6 +58,8 @@ RULES: dict[str, tuple[frozenset[str] | None, tuple[str, ...]]] = {
     "mocapd.plots": (frozenset({"numpy", "matplotlib"}), LEAVES),
     "mocapd.apps": (ANY, (*LEAVES, *FILES, *HARDWARE, "mocapd.evaluation", "mocapd.daemon",
                           "mocapd.outputs")),
+    # the web viewer: a client of the data socket like any application (aiohttp serves it)
+    "mocapd.viewer": (frozenset({"aiohttp", "zmq"}), (*LEAVES, "mocapd.protocol")),
     "mocapd.cli": (ANY, ("mocapd",)),
     "mocapd.__main__": (frozenset(), ("mocapd.cli",)),
     "mocapd": (frozenset(), ()),  # the package's face: its version and its docstring

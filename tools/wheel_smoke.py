@@ -43,6 +43,11 @@ def main() -> int:
                for folder in ("placements", "objects", "joint_maps", "clips", "scenarios",
                               "captures")}
     missing = [folder for folder, names in shipped.items() if not names]
+    viewer = resources.files("mocapd.viewer") / "static"
+    page = ["index.html", "viewer.js", "vendor/VENDORED.md", "vendor/three/three.module.js",
+            "vendor/three/three.core.js", "vendor/three/addons/controls/OrbitControls.js",
+            "vendor/msgpack/index.mjs"]
+    missing += [f"viewer/static/{name}" for name in page if not (viewer / name).is_file()]
     if missing:
         print(f"package data missing from the wheel: {', '.join(missing)}", file=sys.stderr)
         return 1

@@ -30,7 +30,7 @@ from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
 
-import mocapd
+from mocapd import __version__
 from mocapd.protocol.security import ClientKeys
 from mocapd.viewer.bridge import DEFAULT_ENDPOINT, Bridge
 from mocapd.viewer.outbox import Outbox
@@ -138,7 +138,7 @@ class ViewerServer:
         if transport is not None:
             self._transports.add(transport)
         box = self.bridge.attach()
-        hello = {"type": "hello", "endpoint": self.endpoint, "version": mocapd.__version__}
+        hello = {"type": "hello", "endpoint": self.endpoint, "version": __version__}
         sender = asyncio.create_task(self._send(ws, box, json.dumps(hello)))
         self._senders.add(sender)
         try:
