@@ -67,10 +67,11 @@ log = logging.getLogger(__name__)
 CONTROL_BUDGET_S = 0.002
 CONTROL_BUDGET_FRACTION = 0.2
 #: and over time at most this share of the loop thread's time: under a flood the loop
-#: still sleeps in its poller half the time, so the devices' reader threads get the
+#: still sleeps in its poller most of the time, so the devices' reader threads get the
 #: interpreter when their bytes arrive (a loop serving back to back would make each of
-#: their reads wait for the interpreter's switch interval)
-CONTROL_SHARE = 0.5
+#: their reads wait for the interpreter's switch interval); a quarter of a second per
+#: second still answers thousands of requests
+CONTROL_SHARE = 0.25
 #: an agent's skeleton is republished (get_skeleton, a new subscriber) at most once per
 #: this many seconds; a changed skeleton is published at once
 SKELETON_REPUBLISH_INTERVAL_S = 0.25
