@@ -22,6 +22,10 @@ Lost postures (sequence gaps) are counted and filled by holding the last posture
 after every flush (once a second); Ctrl-C, SIGTERM or --seconds finish it cleanly.
 
   mocapd record-bvh --agent alice --seconds 10 take1.bvh
+  mocapd record-bvh --agent alice --target mixamo take1-mixamo.bvh
+
+--target writes the hierarchy of another rig (a shipped rig map: mixamo, unity, unreal,
+cmu; or a rig map .toml file; docs/outputs.md) with the motion retargeted onto it.
 
 exit codes: 0 frames were written, 1 no skeleton arrived within --wait (no file), no
 posture arrived (a file with the hierarchy and no frame) or the skeleton cannot be
@@ -50,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default 10)")
     parser.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
                         help="also write the summary as a JSON object")
+    parser.add_argument("--target", default=None, metavar="RIG",
+                        help="write the motion on this rig (mixamo, unity, unreal, cmu or a "
+                             "rig map .toml; default: the skeleton's own hierarchy)")
     parser.add_argument("--curve", default=None, metavar="DIR",
                         help="CURVE key folder (mocapd keys) for a daemon off loopback")
 
@@ -58,7 +65,9 @@ def run(args: argparse.Namespace) -> int:
     import zmq
 
     from mocapd.cli.watch import sigterm_as_ctrl_c
+    from mocapd.io.bvh import BvhError
     from mocapd.io.posture_recording import PostureRecorder
+    from mocapd.io.retarget import load_rig_map
     from mocapd.protocol import ControlClient, ProtocolError, Subscriber
     from mocapd.protocol.topics import is_valid_name
 
@@ -70,7 +79,14 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"{args.out.parent} is not a folder", 2)
     if args.rate is not None and not args.rate > 0:
         return fail("--rate must be positive", 2)
-    recorder = PostureRecorder(args.out, args.agent, rate=args.rate, max_fill=args.max_fill)
+    target = None
+    if args.target is not None:
+        try:
+            target = load_rig_map(args.target)
+        except BvhError as exc:
+            return fail(f"--target: {exc}", 2)
+    recorder = PostureRecorder(args.out, args.agent, rate=args.rate, max_fill=args.max_fill,
+                               target=target)
     control = None
     try:
         if args.control:

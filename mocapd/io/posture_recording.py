@@ -35,6 +35,7 @@ import numpy as np
 
 from mocapd.animation.skeleton import Geometry, Joint, Skeleton
 from mocapd.io.bvh import write_bvh
+from mocapd.io.retarget import write_bvh_target
 from mocapd.protocol.schema import PostureMessage
 from mocapd.protocol.skeleton_message import SkeletonMessage
 
@@ -104,8 +105,10 @@ class BvhStreamWriter:
     """
 
     def __init__(self, path: str | Path, skeleton: Skeleton, frame_time: float, *,
-                 unit_scale: float = 100.0, precision: int = 8) -> None:
+                 unit_scale: float = 100.0, precision: int = 8, target: Any = None) -> None:
         self.path = Path(path)
+        #: a rig map (``mocapd.io.retarget``): the file is of that rig, not the skeleton's
+        self.target = target
         self.skeleton = skeleton
         self.frame_time = float(frame_time)
         self.unit_scale = unit_scale
@@ -132,8 +135,12 @@ class BvhStreamWriter:
         fd, tmp = tempfile.mkstemp(suffix=".bvh", prefix=".chunk-", dir=self.path.parent)
         os.close(fd)
         try:
-            write_bvh(tmp, self.skeleton, dof, gm, self.frame_time,
-                      unit_scale=self.unit_scale, precision=self.precision)
+            if self.target is not None:
+                write_bvh_target(tmp, self.skeleton, dof, gm, self.frame_time, self.target,
+                                 unit_scale=self.unit_scale, precision=self.precision)
+            else:
+                write_bvh(tmp, self.skeleton, dof, gm, self.frame_time,
+                          unit_scale=self.unit_scale, precision=self.precision)
             lines = Path(tmp).read_text(encoding="utf-8").splitlines()
         finally:
             os.unlink(tmp)
@@ -227,7 +234,8 @@ class PostureRecorder:
 
     def __init__(self, path: str | Path, agent: str, *, rate: float | None = None,
                  max_fill: int = 240, flush_interval_s: float = 1.0,
-                 unit_scale: float = 100.0, min_rate_frames: int = 10) -> None:
+                 unit_scale: float = 100.0, min_rate_frames: int = 10,
+                 target: Any = None) -> None:
         if rate is not None and not (math.isfinite(rate) and rate > 0):
             raise ValueError(f"rate must be positive, got {rate}")
         self.path = Path(path)
@@ -237,6 +245,7 @@ class PostureRecorder:
         self.flush_interval_s = flush_interval_s
         self.unit_scale = unit_scale
         self.min_rate_frames = min_rate_frames
+        self.target = target  # a rig map, or None for the skeleton's own hierarchy
         self.skeleton_message: SkeletonMessage | None = None
         self.writer: BvhStreamWriter | None = None
         self.received = 0
@@ -275,7 +284,7 @@ class PostureRecorder:
         if self.skeleton_message is None:
             skeleton = skeleton_from_message(message)
             writer = BvhStreamWriter(self.path, skeleton, 1.0 / (self.rate or 100.0),
-                                     unit_scale=self.unit_scale)
+                                     unit_scale=self.unit_scale, target=self.target)
             writer.flush()  # the hierarchy now: a skeleton BVH cannot express fails here
             self.writer = writer
             self.skeleton_message = message

@@ -207,3 +207,40 @@ def test_a_map_naming_an_unknown_humanoid_bone_is_refused(tmp_path, humanoid):
         Retargeter(humanoid, load_rig_map(path))
     with pytest.raises(BvhError, match=r"no rig map 'nope'.*shipped: .*mixamo"):
         load_rig_map("nope")
+
+
+def test_record_bvh_target_writes_the_rig_and_its_directions(humanoid, motion, tmp_path):
+    """``mocapd record-bvh --target mixamo``: the recorder streams the rig's BVH."""
+    from mocapd.io.posture_recording import PostureRecorder
+    from mocapd.protocol import PostureMessage, SkeletonMessage
+    from mocapd.protocol.schema import Stamps
+    from mocapd.rotations import matrix_to_quat
+
+    dof, gm = motion
+    out = tmp_path / "take.bvh"
+    recorder = PostureRecorder(out, "alice", rate=30.0, target=load_rig_map("mixamo"))
+    recorder.feed_skeleton(SkeletonMessage.from_skeleton(humanoid, "alice"))
+    for i in range(FRAMES):
+        recorder.feed_posture(PostureMessage(
+            "alice", i, int(humanoid.version), dof[i].astype(np.float32), gm[i, :3, 3],
+            matrix_to_quat(gm[i, :3, :3]), stamps=Stamps(sample_ns=i * 33_333_333)))
+    assert recorder.close().frames == FRAMES
+    clip = read_bvh(out)
+    rt = Retargeter(humanoid, load_rig_map("mixamo"))
+    assert clip.joint_names == rt.names
+    # the postures went through float32 on the wire: compare with what was sent
+    sent_dof = dof.astype(np.float32).astype(np.float64)
+    source = _source_directions(rt, forward_kinematics(humanoid, sent_dof, gm))
+    target = _bvh_directions(clip, rt)
+    for name in ("mixamorig:LeftForeArm", "mixamorig:RightUpLeg", "mixamorig:Spine1",
+                 "mixamorig:LeftHandIndex2"):
+        assert _angles_deg(source[name], target[name]).max() < 1.0
+
+
+def test_record_bvh_refuses_an_unknown_target_in_one_line(tmp_path, capsys):
+    from mocapd.cli.main import main
+
+    assert main(["record-bvh", str(tmp_path / "x.bvh"), "--agent", "alice",
+                 "--target", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) <= 2 and "--target: no rig map 'nope'" in err[0]
