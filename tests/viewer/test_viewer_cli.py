@@ -1,0 +1,126 @@
+"""``mocapd view`` on the command line, and the page's files: served with JavaScript
+types, every module import resolving to a file shipped in the package (no CDN)."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import urllib.request
+from pathlib import Path
+
+from support import REPO, free_port, wait_until
+
+from mocapd.viewer.server import STATIC
+
+IMPORT = re.compile(r"""(?:^|[\s;}])(?:import|export)\s[^'"]*?from\s*["']([^"']+)["']"""
+                    r"""|(?:^|[\s;])import\s*["']([^"']+)["']""", re.MULTILINE)
+
+
+def _import_map() -> dict[str, str]:
+    html = (STATIC / "index.html").read_text(encoding="utf-8")
+    block = re.search(r'<script type="importmap">(.*?)</script>', html, re.DOTALL)
+    assert block, "the page has no import map"
+    return json.loads(block.group(1))["imports"]
+
+
+def _resolve(specifier: str, importer: Path, imports: dict[str, str]) -> Path:
+    if specifier.startswith(("./", "../")):
+        return (importer.parent / specifier).resolve()
+    for key in sorted(imports, key=len, reverse=True):
+        if specifier == key or (key.endswith("/") and specifier.startswith(key)):
+            target = imports[key] + specifier[len(key):]
+            return (STATIC.parent / target).resolve()
+    raise AssertionError(f"{importer.name}: bare import {specifier!r} not in the import map")
+
+
+def test_every_module_the_page_loads_is_a_shipped_file():
+    imports = _import_map()
+    assert all(not v.startswith(("http:", "https:", "//")) for v in imports.values())
+    html = (STATIC / "index.html").read_text(encoding="utf-8")
+    assert not re.search(r"""(src|href)=["'](https?:)?//""", html), "the page loads remote files"
+    todo = [STATIC / "viewer.js"]
+    seen: set[Path] = set()
+    while todo:
+        module = todo.pop()
+        if module in seen:
+            continue
+        seen.add(module)
+        assert module.is_file(), module
+        text = module.read_text(encoding="utf-8")
+        for match in IMPORT.finditer(text):
+            specifier = match.group(1) or match.group(2)
+            assert not specifier.startswith(("http:", "https:", "//")), (module, specifier)
+            todo.append(_resolve(specifier, module, imports))
+    names = {p.relative_to(STATIC).as_posix() for p in seen}
+    assert {"viewer.js", "vendor/three/three.module.js", "vendor/three/three.core.js",
+            "vendor/three/addons/controls/OrbitControls.js", "vendor/msgpack/index.mjs"} <= names
+    vendored = (STATIC / "vendor" / "VENDORED.md").read_text(encoding="utf-8")
+    assert "| `three` | 0.187.0 |" in vendored and "| `@msgpack/msgpack` | 3.1.3 |" in vendored
+    assert (STATIC / "vendor" / "three" / "LICENSE").is_file()
+    assert (STATIC / "vendor" / "msgpack" / "LICENSE").is_file()
+
+
+class ViewProcess:
+    def __init__(self, *args: str) -> None:
+        self.lines: list[str] = []
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "mocapd", "view", *args], stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.process.stdout is not None
+        for line in self.process.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def finish(self, timeout: float = 60.0) -> int:
+        code = self.process.wait(timeout)
+        self._reader.join(10.0)
+        return code
+
+
+def test_view_serves_the_page_until_sigterm():
+    view = ViewProcess("--http", "127.0.0.1:0", "--endpoint", f"tcp://127.0.0.1:{free_port()}")
+    try:
+        assert wait_until(lambda: any("mocapd view: http://" in line for line in view.lines)
+                          or view.process.poll() is not None, 60.0), view.lines
+        line = next(line for line in view.lines if "mocapd view: http://" in line)
+        url = line.split("mocapd view: ", 1)[1].split(" ", 1)[0]
+        with urllib.request.urlopen(url, timeout=30) as reply:
+            assert reply.status == 200 and b'type="importmap"' in reply.read()
+        with urllib.request.urlopen(url + "static/vendor/three/three.module.js",
+                                    timeout=30) as reply:
+            assert reply.headers.get_content_type() in ("text/javascript",
+                                                        "application/javascript")
+        with urllib.request.urlopen(url + "static/vendor/msgpack/index.mjs", timeout=30) as reply:
+            assert "javascript" in reply.headers.get_content_type()
+    finally:
+        view.process.send_signal(signal.SIGTERM)
+    assert view.finish() == 0, view.lines
+    assert "mocapd view: stopped" in view.lines
+
+
+def test_usage_errors_are_one_line_with_a_hint():
+    for args, hint in ((["--http", "localhost:http"], "HOST:PORT"),
+                       (["--endpoint", "127.0.0.1:7701"], "did you mean tcp://127.0.0.1:7701")):
+        done = subprocess.run([sys.executable, "-m", "mocapd", "view", *args],
+                              capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert done.returncode == 2, done
+        assert done.stderr.count("\n") == 1 and hint in done.stderr, done.stderr
+
+
+def test_a_taken_http_port_fails_clearly():
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run([sys.executable, "-m", "mocapd", "view", "--http", str(port)],
+                              capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 1, done
+    assert f"cannot serve on {port}" in done.stderr, done.stderr
