@@ -18,7 +18,7 @@ source tree (e.g. ``git archive`` of an older commit, laid out as installed) to
 measure before/after on the same machine.
 
 Run: ``.venv/bin/python benchmarks/bench_control_flood.py [--out FILE] [--seconds S]``.
-Prints a JSON object; with ``--out`` (default ``benchmarks/results/control_flood.json``)
+Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/control_flood.json``)
 also writes it there.
 """
 
@@ -40,6 +40,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _results import result_path
 
 from mocapd.protocol import ControlClient, Subscriber
 
@@ -309,7 +310,7 @@ def measure(seconds: float, source: Path | None, floods: list[tuple] = FLOODS) -
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=str(HERE / "results" / "control_flood.json"))
+    parser.add_argument("--out", default=str(result_path("control_flood")))
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--only", default=None, metavar="NAME,...",
                         help="these floods only (" + ", ".join(f[0] for f in FLOODS) + ")")

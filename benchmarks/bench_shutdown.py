@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _results import result_path
+
 from mocapd.protocol import ControlClient
 from mocapd.simulators.faults import FaultInjector
 from mocapd.simulators.flock import FlockSimulator
@@ -120,7 +122,7 @@ def measure(state: str, signum: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=HERE / "results" / "shutdown.json")
+    parser.add_argument("--out", type=Path, default=result_path("shutdown"))
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args(argv)
     results: dict[str, dict[str, float]] = {}

@@ -15,10 +15,11 @@ from typing import Any
 
 from mocapd.plots.canvas import new_figure, save
 
-#: key suffix -> the unit it names, in the order the panels are drawn
+#: key suffix -> the unit it names, in the order the panels are drawn (a key takes the
+#: first that matches: ``_per_s`` before ``_s``)
 UNITS = {"_us": "microseconds", "_ms": "milliseconds", "_per_s": "per second",
          "_msg_s": "messages per second", "_hz": "Hz", "_bytes": "bytes", "_mm": "mm",
-         "_deg": "degrees"}
+         "_deg": "degrees", "_s": "seconds"}
 
 #: Figure width in pixels; the height grows with the bars.
 WIDTH_PX = 1200

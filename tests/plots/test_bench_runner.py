@@ -122,6 +122,22 @@ def test_the_reference_is_updated_only_when_asked(tiny, tmp_path):
     assert "reference updated" in done.stdout
 
 
+def test_every_benchmark_writes_to_the_run_folder():
+    # a benchmark that builds its own path into benchmarks/results/ would rewrite the
+    # committed reference on every run
+    for script in sorted((REPO / "benchmarks").glob("bench_*.py")):
+        source = script.read_text()
+        assert "from _results import" in source, f"{script.name} does not use _results"
+        assert '"results"' not in source, f"{script.name} builds its own results path"
+
+
+def test_a_unit_is_the_nearest_key_that_names_one():
+    assert bench.figures({"stages_us": {"read": 2.0}, "frames_per_s": 9.0, "wait_s": 0.5,
+                          "count": 4, "ok": True, "name": "x"}) == {
+        "_us": {"stages_us.read": 2.0}, "_per_s": {"frames_per_s": 9.0},
+        "_s": {"wait_s": 0.5}}
+
+
 def test_an_unknown_benchmark_is_one_line_with_a_suggestion(tiny):
     done = _run("--benchmarks", str(tiny), "tiny_ax")
     assert done.returncode == 2
