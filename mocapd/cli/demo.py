@@ -132,6 +132,15 @@ def _run(args: argparse.Namespace) -> int:
             resolve_clip(args.clip)
         except ValueError as exc:
             return fail(str(exc), 2)
+    from mocapd.daemon.config import endpoint_problem
+
+    for option, endpoint in (("--control", args.control), ("--publish", args.publish)):
+        problem = endpoint_problem(endpoint, None)
+        if problem and "CURVE" in problem:  # the demo binds plain sockets
+            problem = f"the demo binds loopback endpoints only (tcp://127.0.0.1:PORT); got " \
+                      f"{endpoint}"
+        if problem:
+            return fail(f"{option}: {problem}", 2)
     if args.save_capture is not None:
         if args.capture:
             return fail("--save-capture records the performer; it excludes --capture", 2)

@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         if problem:
             return fail(f"--{option}: {problem}", 2)
     config.daemon = replace(daemon, **overrides)
-    if config.daemon.control == config.daemon.publish and not config.daemon.control.endswith(":*"):
+    control, publish = config.daemon.control, config.daemon.publish
+    if control == publish and not control.endswith((":*", ":0")):
         return fail("the control and publish endpoints must differ", 2)
     if args.check:
         print(f"{args.config}: OK ({len(config.devices)} devices, {len(config.agents)} agents)")

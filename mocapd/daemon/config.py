@@ -317,7 +317,7 @@ class _Loader:
             problem = endpoint_problem(endpoint, d.curve_keys)
             if problem:
                 raise s.error(key, problem)
-        if d.control == d.publish and not d.control.endswith(":*"):
+        if d.control == d.publish and not d.control.endswith((":*", ":0")):
             raise s.error("publish", "the publish and control endpoints must differ")
         if d.curve_keys is not None:
             try:
@@ -739,7 +739,7 @@ def endpoint_problem(endpoint: str, curve_keys: Path | None) -> str:
                                                           and not host.startswith("[")):
             return (f"{endpoint!r}: an IPv6 address goes in brackets "
                     "(tcp://[::1]:PORT)")
-        if port != "*":
+        if port not in ("*", "0"):  # both: any free port (0 as the OS spells it)
             problem = port_problem(port)
             if problem:
                 return f"{endpoint!r}: {problem}"

@@ -119,7 +119,7 @@ def test_numbers_out_of_range_name_their_key(tmp_path, capsys, line, key, needle
 
 @pytest.mark.parametrize(("endpoint", "needle"), [
     ("tcp://127.0.0.1:70000", "port 70000 is out of range (1..65535"),
-    ("tcp://127.0.0.1:0", "port 0 is out of range"),
+    ("tcp://127.0.0.1:65536", "port 65536 is out of range"),
     ("tcp://127.0.0.1:-5", "is not a number"),
     ("tcp://127.0.0.1:77x", "is not a number"),
     ("tcp://::1:7700", "IPv6 address goes in brackets"),
@@ -261,3 +261,21 @@ def test_every_load_error_is_a_toml_error(tmp_path):
     path.write_text("x = " + "{a = " * 200 + "1" + "}" * 200 + "\n", encoding="utf-8")
     with pytest.raises(TomlError, match=r"rig.toml:1: .*nested"):
         load_config(path)
+
+
+@pytest.mark.parametrize(("option", "endpoint", "needle"), [
+    ("--control", "tcp://0.0.0.0:7799", "loopback endpoints only (tcp://127.0.0.1:PORT); "
+                                        "got tcp://0.0.0.0:7799"),
+    ("--publish", "tcp://127.0.0.1:99999", "port 99999 is out of range"),
+])
+def test_demo_refuses_a_bad_endpoint_up_front_with_its_port(capsys, option, endpoint, needle):
+    assert main(["demo", option, endpoint, "--seconds", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{option}: " in err and needle in err and "\n" not in err
+
+
+def test_port_0_and_star_both_mean_a_free_port():
+    from mocapd.daemon.config import endpoint_problem
+
+    for port in ("0", "*"):
+        assert endpoint_problem(f"tcp://127.0.0.1:{port}", None) == ""
