@@ -135,3 +135,35 @@ def test_stop_while_the_port_is_gone_after_an_unplug():
         _stop_ends_it(device)
     finally:
         sim.stop()
+
+
+def test_an_outage_is_logged_once_when_it_begins_and_once_when_it_ends(caplog):
+    """Many reconnect attempts while the port is gone: one warning, one info line when
+    the device streams again, the attempts themselves at debug level only."""
+    sim = FlockSimulator(birds=1, autoconfig_s=0.05).start()
+    frames: list[object] = []
+    try:
+        driver = FlockDriver("flock", dict(SHORT_WAITS))
+        device = Device(driver, {"port": sim.path}, frames.append, backoff=[0.02])
+        device.start()
+        assert wait_until(lambda: len(frames) >= 5, 60.0), device.stats()
+        caplog.clear()
+        caplog.set_level("DEBUG", logger="mocapd.drivers.device")
+        sim.server.unplug()
+        assert wait_until(lambda: device.stats().faults.get("open_failed", 0) >= 5, 60.0)
+        count = len(frames)
+        sim.server.replug()
+        assert wait_until(lambda: len(frames) > count + 5, 60.0), device.stats()
+        device.stop()
+        ours = [r for r in caplog.records if r.name == "mocapd.drivers.device"]
+        warnings = [r for r in ours if r.levelname == "WARNING"]
+        infos = [r.getMessage() for r in ours if r.levelname == "INFO"]
+        assert len(warnings) == 1, [r.getMessage() for r in warnings]
+        again = [m for m in infos if "streaming again" in m]
+        assert len(again) == 1 and "reconnect attempts" in again[0], infos
+        attempts = int(again[0].split("; ")[-1].split()[0])
+        assert attempts >= 5
+        assert all("->" not in m for m in infos)  # state changes: debug only
+        assert sum("->" in r.getMessage() for r in ours if r.levelname == "DEBUG") >= 10
+    finally:
+        sim.stop()
