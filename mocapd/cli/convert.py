@@ -1,0 +1,76 @@
+"""``mocapd convert``: a daemon's posture recording -> a BVH file."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mocapd.cli._common import fail, positive_float
+
+COMMAND = "convert"
+HELP = "convert a daemon's posture recording (ctl record start --agent) to BVH"
+DESCRIPTION = """\
+Read a posture recording the daemon wrote (mocapd ctl record start --agent A NAME: the
+file in its recordings directory) and write it as a BVH file of the agent's skeleton,
+as mocapd record-bvh would have written it live: postures lost on the way repeated to
+keep the time line (a restart of the publisher is counted, not filled), the frame rate
+from the postures' stamps unless --rate. The BVH appears whole or not at all; an
+existing one is replaced only with --overwrite. A summary goes to stderr.
+
+exit codes: 0 converted, 1 the recording holds no posture, 2 bad usage or a file that is
+not a posture recording."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.add_argument("recording", type=Path, metavar="REC",
+                        help="posture recording written by the daemon")
+    parser.add_argument("--bvh", type=Path, required=True, metavar="OUT.bvh",
+                        help="BVH file to write")
+    parser.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
+                        help="frame rate of the BVH (default: the recorded posture rate)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --bvh")
+    parser.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
+                        help="also write the summary as a JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mocapd.apps.replay import PostureRecordingFile, RecordingError, recording_to_bvh
+
+    if args.bvh.exists() and not args.overwrite:
+        return fail(f"{args.bvh} exists (use --overwrite)", 2)
+    if not args.bvh.parent.is_dir():
+        return fail(f"{args.bvh.parent} is not a folder", 2)
+    try:
+        recording = PostureRecordingFile.open(args.recording)
+    except RecordingError as exc:
+        return fail(str(exc), 2)
+    try:
+        summary = recording_to_bvh(recording, args.bvh, rate=args.rate,
+                                   overwrite=args.overwrite)
+    except FileExistsError:
+        return fail(f"{args.bvh} exists (use --overwrite)", 2)
+    except RecordingError as exc:
+        return fail(str(exc), 1)
+    except ValueError as exc:
+        return fail(f"cannot write {recording.agent} as BVH: {exc}", 1)
+    except OSError as exc:
+        return fail(f"cannot write {args.bvh}: {exc.strerror or exc}", 2)
+    rate = f"{1.0 / summary.frame_time:.2f} Hz" if summary.frame_time else "unknown rate"
+    notes = [f"{summary.gaps} lost ({summary.filled} filled)"] if summary.gaps else []
+    if summary.restarts:
+        notes.append(f"{summary.restarts} publisher restarts")
+    if recording.damaged:
+        notes.append(f"{recording.damaged} damaged postures passed over")
+    if recording.cut:
+        notes.append("the recording ends cut short")
+    print(f"mocapd convert: {summary.frames} frames of {recording.agent} to {args.bvh} "
+          f"({rate}, from {summary.rate_source}){'; ' + ', '.join(notes) if notes else ''}",
+          file=sys.stderr)
+    if args.summary_json:
+        facts = {**summary.to_dict(), "damaged": recording.damaged, "cut": recording.cut,
+                 "recording": str(args.recording)}
+        args.summary_json.write_text(json.dumps(facts, indent=2) + "\n")
+    return 0
