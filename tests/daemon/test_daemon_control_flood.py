@@ -359,3 +359,32 @@ def test_control_work_keeps_to_its_share_of_the_loop(stepped):
         assert loop.control.requests >= 1  # its turn again
     finally:
         dealer.close()
+
+
+def _arm(version: int):
+    from mocapd.animation.skeleton import SkeletonBuilder
+
+    b = SkeletonBuilder("arm", version=version)
+    root = b.add_gm("global_motion")
+    b.add_joint("elbow", root, [0.3, 0, 0], [("elbow_flexion", "+z", (0.0, 2.5))], "ARM")
+    return b.build()
+
+
+def test_the_skeleton_is_encoded_once_per_change(stepped):
+    """However often it is published or asked for, a skeleton is built and packed once per
+    version; a new version is packed once more, and what goes out is that version."""
+    publisher = stepped.publisher
+    skeleton = _arm(1)
+    before = publisher.skeleton_encodes
+    for _ in range(50):
+        publisher.skeleton("arm", skeleton)
+        payload = msgpack.unpackb(publisher.skeleton_payload("arm", skeleton), raw=False)
+    assert publisher.skeleton_encodes == before + 1
+    assert payload["skeleton_version"] == 1 and payload["agent"] == "arm"
+    assert payload["seq"] == publisher.next_seq("skeleton.arm") - 1 == 49  # the last sent
+    changed = _arm(2)  # the model changed
+    for _ in range(20):
+        payload = msgpack.unpackb(publisher.skeleton_payload("arm", changed), raw=False)
+        publisher.skeleton("arm", changed)
+    assert publisher.skeleton_encodes == before + 2
+    assert payload["skeleton_version"] == 2 and payload["n_dof"] == 1
