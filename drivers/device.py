@@ -328,15 +328,19 @@ class Device:
                 return delivered
             self.driver.start_streaming(link)
             self._set_state(DeviceState.STREAMING, "streaming")
+            resumed = False
             while True:
-                got, stalled = self._stream(link)
+                got, valid, stalled = self._stream(link)
                 delivered = delivered or got
                 if not stalled:
                     break
                 self.driver.faults.count("watchdog", stalled)
-                if not self._resume(link, stalled):
+                # A resume that brought no valid reading (a device that answers but lost
+                # its settings) is not tried twice: the full handshake follows.
+                if (resumed and not valid) or not self._resume(link, stalled):
                     self._set_state(DeviceState.RESETTING, f"watchdog: {stalled}")
                     break
+                resumed = True
         except DeviceStopped:
             pass
         except LinkLost as exc:
@@ -376,10 +380,10 @@ class Device:
         self._set_state(DeviceState.STREAMING, "resumed by the short handshake")
         return True
 
-    def _stream(self, link: Link) -> tuple[bool, str]:
-        """Read frames until stop (returns ``(delivered, "")``) or the watchdog fires
-        (returns ``(delivered, reason)``)."""
-        delivered = False
+    def _stream(self, link: Link) -> tuple[bool, bool, str]:
+        """Read frames until stop (returns ``(delivered, valid, "")``) or the watchdog
+        fires (returns ``(delivered, valid, reason)``); ``valid``: a valid reading came."""
+        delivered = valid = False
         watchdog_ns = int(self.watchdog_s * 1e9)
         last = time.monotonic_ns()
         while not self._stop.is_set():
@@ -390,11 +394,12 @@ class Device:
                 # are lost), but only a valid reading feeds the watchdog.
                 if any(frame.valid.any() for frame in frames):
                     last = now
+                    valid = True
                 delivered = True
                 self._deliver(frames, now)
             if now - last > watchdog_ns:
-                return delivered, f"no valid reading for {self.watchdog_s:g} s"
-        return delivered, ""
+                return delivered, valid, f"no valid reading for {self.watchdog_s:g} s"
+        return delivered, valid, ""
 
     def _deliver(self, frames: list[SensorFrame], now: int) -> None:
         with self._lock:

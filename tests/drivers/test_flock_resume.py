@@ -151,3 +151,33 @@ def test_device_resumes_a_stalled_flock_on_a_pty_without_a_new_handshake():
         assert set(bytes(sent[handshake:])) <= {0x42, 0x40}
     finally:
         sim.stop()
+
+
+def test_a_resume_that_brings_no_valid_reading_is_not_tried_twice():
+    """A device that answers the probe but then sends nothing valid (it lost its
+    settings) gets the full handshake at the next watchdog, not resume after resume."""
+
+    class Optimist(FlockDriver):
+        calls = 0
+
+        def resume(self, link, within):  # "answered": but the flock stays silent
+            Optimist.calls += 1
+            return True
+
+    faults = FaultInjector()
+    sim = FlockSimulator(birds=1, autoconfig_s=0.05, faults=faults).start()
+    states: list[str] = []
+    frames: list[object] = []
+    try:
+        device = Device(Optimist("flock", dict(SHORT_WAITS)), {"port": sim.path},
+                        frames.append, watchdog_s=0.3, backoff=[0.05],
+                        on_state=lambda d, old, new, reason: states.append(str(new)))
+        device.start()
+        assert wait_until(lambda: len(frames) >= 5, 60.0), device.stats()
+        faults.stall(1.5, at=time.monotonic())
+        assert wait_until(lambda: states.count("initialising") >= 2, 60.0), states
+        assert Optimist.calls == 1 and device.resumes == 1
+        assert device.stats().faults["watchdog"] >= 2
+        device.stop()
+    finally:
+        sim.stop()
