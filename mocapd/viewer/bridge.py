@@ -105,6 +105,12 @@ class Bridge:
 
     # ------------------------------------------------------------------ stream
 
+    def open(self) -> None:
+        """Create and connect the socket now (zmq.ZMQError for a malformed endpoint);
+        ``run()`` opens it itself when this was not called."""
+        if self._socket is None:
+            self._socket = self._open()
+
     def _open(self) -> zmq.asyncio.Socket:
         self._context = zmq.asyncio.Context()
         sock = self._context.socket(zmq.SUB)
@@ -115,7 +121,13 @@ class Bridge:
             configure_client(sock, self._keys)
         for prefix in SUBSCRIPTIONS:
             sock.setsockopt(zmq.SUBSCRIBE, prefix)
-        sock.connect(self.endpoint)
+        try:
+            sock.connect(self.endpoint)
+        except zmq.ZMQError:
+            sock.close(linger=0)
+            self._context.term()
+            self._context = None
+            raise
         return sock
 
     async def run(self) -> None:
@@ -124,7 +136,9 @@ class Bridge:
         ZeroMQ connects in the background and reconnects by itself when the daemon
         restarts, so this never fails for a daemon that is not (yet) there.
         """
-        self._socket = sock = self._open()
+        self.open()
+        sock = self._socket
+        assert sock is not None
         self.running.set()
         try:
             while True:
@@ -134,11 +148,16 @@ class Bridge:
                 await asyncio.sleep(0)
         finally:
             self.running.clear()
-            sock.close(linger=0)
+            self.close()
+
+    def close(self) -> None:
+        """Close the socket (idempotent)."""
+        if self._socket is not None:
+            self._socket.close(linger=0)
             self._socket = None
-            if self._context is not None:
-                self._context.term()
-                self._context = None
+        if self._context is not None:
+            self._context.term()
+            self._context = None
 
     def handle(self, frame: bytes) -> None:
         """Check one frame and hand it to every outbox (dropped and counted if bad)."""

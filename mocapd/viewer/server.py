@@ -180,7 +180,9 @@ class ViewerServer:
     # ------------------------------------------------------------------ life cycle
 
     async def start_async(self) -> str:
-        """Bind and start; the page's URL. OSError when the address is taken."""
+        """Bind and start; the page's URL. OSError when the address is taken,
+        zmq.ZMQError for an endpoint ZeroMQ cannot connect to."""
+        self.bridge.open()
         runner = web.AppRunner(self.app(), handle_signals=False, access_log=None,
                                shutdown_timeout=2.0)
         await runner.setup()
@@ -189,6 +191,7 @@ class ViewerServer:
             await site.start()
         except BaseException:
             await runner.cleanup()
+            self.bridge.close()
             raise
         self._runner = runner
         address = runner.addresses[0]

@@ -108,7 +108,9 @@ def test_view_serves_the_page_until_sigterm():
 
 def test_usage_errors_are_one_line_with_a_hint():
     for args, hint in ((["--http", "localhost:http"], "HOST:PORT"),
-                       (["--endpoint", "127.0.0.1:7701"], "did you mean tcp://127.0.0.1:7701")):
+                       (["--endpoint", "127.0.0.1:7701"], "did you mean tcp://127.0.0.1:7701"),
+                       (["--endpoint", "tcp://127.0.0.1:port", "--http", "0"],
+                        "cannot subscribe to tcp://127.0.0.1:port")):
         done = subprocess.run([sys.executable, "-m", "mocapd", "view", *args],
                               capture_output=True, text=True, timeout=60, cwd=REPO)
         assert done.returncode == 2, done
