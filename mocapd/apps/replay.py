@@ -199,6 +199,7 @@ class RecordingReplay:
         self._posture_seq = 0
         self._status_seq = 0
         self._started = time.monotonic()
+        self._last_status = (self._started, 0)
         self.summary = ReplaySummary()
 
     def start(self) -> RecordingReplay:
@@ -213,6 +214,7 @@ class RecordingReplay:
             raise
         self._socket = sock
         self._started = time.monotonic()
+        self._last_status = (self._started, 0)
         return self
 
     def close(self) -> None:
@@ -327,9 +329,14 @@ class RecordingReplay:
             self.summary.postures += 1
 
     def _send_status(self, now: float) -> None:
+        # The "loop" of a replay is its posture rate since the previous status.
+        last_now, last_count = self._last_status
+        rate = (self.summary.postures - last_count) / (now - last_now) if now > last_now \
+            else 0.0
+        self._last_status = (now, self.summary.postures)
         message = StatusMessage(
             seq=self._status_seq, devices=[], agents=[AgentStatus(self.agent)],
-            daemon=DaemonStatus(uptime_s=now - self._started, loop_rate_hz=0.0,
+            daemon=DaemonStatus(uptime_s=now - self._started, loop_rate_hz=rate,
                                 published={"posture": self.summary.postures,
                                            "skeleton": self.summary.skeletons},
                                 dropped=self.summary.dropped),
