@@ -35,6 +35,11 @@ def bone_transforms(skeleton_message: Any, posture: Any) -> np.ndarray:
         raise ProtocolError("bone_names", "the skeleton message lists no bones")
     if getattr(posture, "bones", None) is None:
         raise ProtocolError("bones", "the posture carries no bones (set_bones, docs/protocol.md)")
+    rig = getattr(posture, "bones_rig", None)
+    if rig != info.rig:
+        raise ProtocolError("bones_rig", f"the posture's bones are of {rig or 'the skeleton'}, "
+                                         f"the skeleton message lists those of "
+                                         f"{info.rig or 'the skeleton'} (a newer one is due)")
     q = np.asarray(posture.bones, dtype=np.float64)
     indices = posture.bone_indices
     indices = np.arange(info.n_bones) if indices is None else np.asarray(indices)

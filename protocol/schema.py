@@ -427,6 +427,8 @@ class PostureMessage:
     bones_root: np.ndarray | None = None
     #: which bones of the skeleton's bone list ``bones`` holds (None: all of them)
     bone_indices: np.ndarray | None = None
+    #: the rig map the bones are of (None: the skeleton's own bones)
+    bones_rig: str | None = None
 
     KIND = "posture"
 
@@ -454,7 +456,8 @@ class PostureMessage:
         payload["actions"] = [a.to_payload(f"actions[{i}]") for i, a in enumerate(self.actions)]
         payload["stamps"] = self.stamps.to_payload()
         if self.bones is not None:
-            _pack_bones(payload, self.bones, self.bones_root, self.bone_indices)
+            _pack_bones(payload, self.bones, self.bones_root, self.bone_indices,
+                        self.bones_rig)
         return payload
 
     @classmethod
@@ -462,7 +465,8 @@ class PostureMessage:
         fast = _posture_fast_path(data)
         if fast is not None:
             if isinstance(data, Mapping) and data.get("bones") is not None:
-                fast.bones, fast.bones_root, fast.bone_indices = _read_bones(Fields(data))
+                (fast.bones, fast.bones_root, fast.bone_indices,
+                 fast.bones_rig) = _read_bones(Fields(data))
             return fast
         f = Fields(data)
         check_version(f)
@@ -483,11 +487,13 @@ class PostureMessage:
             joints=joints,
             actions=[ActionInfo.from_fields(a) for a in f.maps("actions", optional=True)],
             stamps=Stamps.from_fields(f.map("stamps", optional=True)),
-            **dict(zip(("bones", "bones_root", "bone_indices"), _read_bones(f), strict=True)),
+            **dict(zip(("bones", "bones_root", "bone_indices", "bones_rig"), _read_bones(f),
+                       strict=True)),
         )
 
 
-def _pack_bones(payload: dict[str, Any], bones: Any, root: Any, indices: Any) -> None:
+def _pack_bones(payload: dict[str, Any], bones: Any, root: Any, indices: Any,
+                rig: str | None = None) -> None:
     """The bones fields (schema 1.1): rotations, root position, the subset if one."""
     bones = np.asarray(bones)
     if bones.ndim != 2 or bones.shape[1] != 4:
@@ -502,6 +508,8 @@ def _pack_bones(payload: dict[str, Any], bones: Any, root: Any, indices: Any) ->
     payload["bones_root"] = pack_f32(root, (3,), "bones_root")
     if indices is not None:
         payload["bone_indices"] = _index_list(indices, n, "bone_indices")
+    if rig is not None:
+        payload["bones_rig"] = _check_str(rig, "bones_rig")
 
 
 def _index_list(values: Any, length: int, field: str) -> list[int]:
@@ -514,10 +522,11 @@ def _index_list(values: Any, length: int, field: str) -> list[int]:
     return out
 
 
-def _read_bones(f: Fields) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-    """``(bones, bones_root, bone_indices)`` of a posture payload; Nones without bones."""
+def _read_bones(f: Fields) -> tuple[Any, Any, Any, Any]:
+    """``(bones, bones_root, bone_indices, bones_rig)`` of a posture payload; Nones
+    without bones."""
     if not f.has("bones"):
-        return None, None, None
+        return None, None, None, None
     n = f.int("n_bones", maximum=MAX_COUNT)
     bones = f.f32("bones", (n, 4))
     _require_unit(bones, "bones")
@@ -527,7 +536,7 @@ def _read_bones(f: Fields) -> tuple[np.ndarray | None, np.ndarray | None, np.nda
         indices = f.int_array("bone_indices", n, minimum=0, maximum=MAX_COUNT)
         if n > 1 and not (np.diff(indices) > 0).all():
             raise ProtocolError("bone_indices", "expected increasing bone indices")
-    return bones, root, indices
+    return bones, root, indices, f.str("bones_rig", optional=True)
 
 
 def _pack_posture_arrays(payload: dict[str, Any], dof: np.ndarray, position: Any,

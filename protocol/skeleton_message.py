@@ -63,6 +63,8 @@ class BoneInfo:
     parents: np.ndarray
     offsets: np.ndarray
     nodes: np.ndarray
+    #: the rig map the tree is of (None: the skeleton's own bones)
+    rig: str | None = None
 
     @property
     def n_bones(self) -> int:
@@ -123,7 +125,7 @@ class SkeletonMessage:
         return cls(
             bones=None if bones is None else BoneInfo(
                 list(bones.names), np.asarray(bones.parents), np.asarray(bones.offsets),
-                np.asarray(bones.nodes)),
+                np.asarray(bones.nodes), getattr(bones, "rig", None)),
             agent=agent,
             seq=seq,
             skeleton_version=int(skeleton.version),
@@ -201,6 +203,8 @@ class SkeletonMessage:
                 bone_offsets=pack_f32(b.offsets, (b.n_bones, 3), "bone_offsets"),
                 bone_nodes=_int_list(b.nodes, b.n_bones, "bone_nodes"),
             )
+            if b.rig is not None:
+                payload["bones_rig"] = _check_str(b.rig, "bones_rig")
         # Decoding what we are about to send enforces the index rules on both sides.
         SkeletonMessage.from_payload(payload)
         return payload
@@ -264,7 +268,8 @@ class SkeletonMessage:
                 raise ProtocolError("bone_parents", "expected parents first, bone 0 the only root")
             bones = BoneInfo(f.str_list("bone_names", nb), bone_parents,
                              f.f32("bone_offsets", (nb, 3)),
-                             f.int_array("bone_nodes", nb, minimum=0, maximum=n - 1))
+                             f.int_array("bone_nodes", nb, minimum=0, maximum=n - 1),
+                             f.str("bones_rig", optional=True))
         return cls(
             bones=bones,
             agent=validate_name(f.str("agent"), "agent"),

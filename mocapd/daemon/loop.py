@@ -47,6 +47,7 @@ from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.publisher import Publisher
 from mocapd.daemon.recording_store import RecordingStore
 from mocapd.daemon.runtime import AgentRuntime
+from mocapd.io.retarget import bone_stream
 from mocapd.io.retarget_bones import BoneStream
 from mocapd.outputs.hub import OutputHub
 from mocapd.protocol.schema import (
@@ -141,6 +142,8 @@ class DaemonLoop:
         self.publish_endpoint = self.settings.publish
         #: the agents whose postures carry bones (docs/protocol.md 4.1), by name
         self.bones: dict[str, BoneStream] = {}
+        #: the bone trees of target rigs, by agent (shared with the publisher)
+        self.bone_trees: dict[str, Any] = {}
         for rt in agents.values():
             wanted = getattr(rt.config, "bones", None)
             wanted = self.settings.publish_bones if wanted is None else wanted
@@ -149,15 +152,23 @@ class DaemonLoop:
         self.outputs = OutputHub([(o.kind, o.agent, o.settings) for o in config.outputs],
                                  {name: rt.agent.skeleton for name, rt in agents.items()})
 
-    def set_bones(self, name: str, enabled: bool, joints: list[str] | None = None) -> list[str]:
+    def set_bones(self, name: str, enabled: bool, joints: list[str] | None = None,
+                  target: Any = None) -> list[str]:
         """Switch agent ``name``'s bones field on (every bone, or ``joints`` and their
-        ancestors) or off; the names of the bones sent. KeyError/BvhError if impossible."""
-        if not enabled:
-            self.bones.pop(name, None)
-            return []
-        stream = BoneStream(self.agents[name].agent.skeleton, joints)
-        self.bones[name] = stream
-        return stream.names
+        ancestors; of the rig ``target`` if given) or off; the names of the bones sent.
+        KeyError/BvhError if impossible. A change of rig republishes the skeleton."""
+        rt = self.agents[name]
+        stream = bone_stream(rt.agent.skeleton, joints, target) if enabled else None
+        before = self.bones.pop(name, None)
+        if stream is not None:
+            self.bones[name] = stream
+        trees = self.bone_trees
+        trees.pop(name, None)
+        if stream is not None and stream.rig is not None:
+            trees[name] = stream.tree
+        if self.publisher is not None and (before and before.rig) != (stream and stream.rig):
+            self._publish_skeleton(rt, time.monotonic())
+        return [] if stream is None else stream.names
 
     # -- sockets -------------------------------------------------------------------------
 
@@ -176,6 +187,7 @@ class DaemonLoop:
             raise
         self.publish_endpoint = _last_endpoint(self.publisher.socket, self.publish_endpoint)
         self.control_endpoint = _last_endpoint(self.control.socket, self.control_endpoint)
+        self.publisher.bone_trees = self.bone_trees
         self.outputs.open()
 
     def close(self) -> None:
@@ -400,9 +412,11 @@ class DaemonLoop:
                    for a in agent.actions.values() if a.state.value != "stopped"]
         stream = self.bones.get(agent.name)
         if stream is not None and stream.version != agent.skeleton.version:
-            stream = self.bones[agent.name] = BoneStream(agent.skeleton, stream.subset)
+            stream = self.bones[agent.name] = bone_stream(agent.skeleton, stream.subset,
+                                                          stream.retargeter
+                                                          and stream.retargeter.rig)
         bones = None if stream is None else (*stream.compute(posture.dof, posture.gm),
-                                             stream.indices)
+                                             stream.indices, stream.rig)
         self.publisher.posture(agent.name, int(agent.skeleton.version), posture.dof,
                                posture.gm, joints, actions, stamps, bones)
         if self.outputs.wants(agent.name):

@@ -47,11 +47,11 @@ class _PackedSkeleton:
     """One agent's skeleton payload, built, validated and packed once per skeleton version:
     publishing it or answering ``get_skeleton`` only packs the ``seq`` field anew."""
 
-    def __init__(self, skeleton: Any, agent: str) -> None:
-        self.key = (id(skeleton), int(skeleton.version))
+    def __init__(self, skeleton: Any, agent: str, tree: Any = None) -> None:
+        self.key = (id(skeleton), int(skeleton.version), id(tree))
         #: the payload with ``seq`` 0 (what a recording's header holds)
-        self.payload = SkeletonMessage.from_skeleton(skeleton, agent,
-                                                     bones=_bone_layout(skeleton)).to_payload()
+        bones = _bone_layout(skeleton) if tree is None else tree
+        self.payload = SkeletonMessage.from_skeleton(skeleton, agent, bones=bones).to_payload()
         pairs = [(k, pack(k) + pack(v)) for k, v in self.payload.items()]
         at = [k for k, _ in pairs].index("seq")
         self._head = map_header(len(pairs)) + b"".join(b for _, b in pairs[:at]) + pack("seq")
@@ -122,6 +122,8 @@ class Publisher:
         self.dropped = 0
         self.encode_errors = 0
         self.recordings: dict[str, list[PostureRecording]] = {}
+        #: per agent, the bone tree of a target rig its bones are sent on (set_bones)
+        self.bone_trees: dict[str, Any] = {}
         #: skeleton payloads built and encoded (once per agent and skeleton version)
         self.skeleton_encodes = 0
         self._skeletons: dict[str, _PackedSkeleton] = {}
@@ -176,9 +178,10 @@ class Publisher:
 
     def posture(self, agent: str, skeleton_version: int, dof: np.ndarray, gm: np.ndarray,
                 joints: np.ndarray | None, actions: list[ActionInfo], stamps: Stamps,
-                bones: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None) -> bool:
+                bones: tuple[Any, ...] | None = None) -> bool:
         """Publish one posture; ``stamps.publish_ns`` is taken here, just before encoding.
-        ``bones``: (root position, local quaternions, bone indices or None), if sent."""
+        ``bones``: (root position, local quaternions, bone indices or None, rig name or
+        None), if sent."""
         topic = topics.posture_topic(agent)
         stamps.publish_ns = time.monotonic_ns()
         stamps.publish_wall_ns = time.time_ns()
@@ -188,7 +191,8 @@ class Publisher:
             joints=joints, actions=actions, stamps=stamps,
         )
         if bones is not None:
-            message.bones_root, message.bones, message.bone_indices = bones
+            (message.bones_root, message.bones, message.bone_indices,
+             message.bones_rig) = bones
         sent = self._send(topics.POSTURE, topic, message)
         for rec in self.recordings.get(agent, ()):
             try:
@@ -209,8 +213,9 @@ class Publisher:
 
     def _packed_skeleton(self, agent: str, skeleton: Any) -> _PackedSkeleton:
         cached = self._skeletons.get(agent)
-        if cached is None or cached.key != (id(skeleton), int(skeleton.version)):
-            cached = self._skeletons[agent] = _PackedSkeleton(skeleton, agent)
+        tree = self.bone_trees.get(agent)
+        if cached is None or cached.key != (id(skeleton), int(skeleton.version), id(tree)):
+            cached = self._skeletons[agent] = _PackedSkeleton(skeleton, agent, tree)
             self.skeleton_encodes += 1
         return cached
 

@@ -28,13 +28,14 @@ from mocapd.animation.joint_decomposition import decompose
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import Skeleton
 from mocapd.io.bvh import BvhError
-from mocapd.io.retarget_bones import BoneLayout, bone_layout
+from mocapd.io.retarget_bones import BoneLayout, BoneStream, bone_layout
 from mocapd.rotations import axis_angle_to_matrix
 
 __all__ = [
     "Retargeter",
     "RigBone",
     "RigMap",
+    "bone_stream",
     "load_rig_map",
     "save_rig_map",
     "shipped_rigs",
@@ -341,3 +342,13 @@ def write_bvh_target(path: str | Path, skeleton: Skeleton, dof: np.ndarray, gm: 
     out.extend(["MOTION", f"Frames: {dof.shape[0]}", f"Frame Time: {frame_time:.{precision}g}"])
     out.extend(fmt(row) for row in table)
     Path(path).write_text("\n".join(out) + "\n", encoding="utf-8")
+
+
+def bone_stream(skeleton: Skeleton, subset: list[str] | None = None,
+                target: RigMap | str | Path | None = None) -> BoneStream:
+    """The bones field of ``skeleton``'s postures: its own bones, or a target rig's
+    (a :class:`RigMap`, a shipped rig name or a TOML path); a subset names bones of it."""
+    if target is None:
+        return BoneStream(skeleton, subset)
+    rig = target if isinstance(target, RigMap) else load_rig_map(target)
+    return BoneStream(skeleton, subset, Retargeter(skeleton, rig))

@@ -17,14 +17,15 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from mocapd.animation.skeleton import Skeleton
 from mocapd.io.bvh import BvhError, _bvh_layout
-from mocapd.rotations import matrix_to_quat_single
+from mocapd.rotations import matrix_to_quat, matrix_to_quat_single, quat_to_matrix_batch
 
-__all__ = ["BoneLayout", "BoneStream", "bone_layout"]
+__all__ = ["BoneLayout", "BoneStream", "BoneTree", "bone_layout"]
 
 
 @dataclass(frozen=True)
@@ -62,13 +63,32 @@ class BoneLayout:
 
     def closed_subset(self, names: Iterable[str]) -> np.ndarray:
         """Sorted indices of ``names`` and every ancestor of them (so FK stays exact)."""
-        keep: set[int] = set()
-        for name in names:
-            i = self.index(name)
-            while i >= 0 and i not in keep:
-                keep.add(i)
-                i = int(self.parents[i])
-        return np.array(sorted(keep), dtype=np.int64)
+        return _closed_subset(self.names, self.parents, names)
+
+
+def _closed_subset(all_names: tuple[str, ...], parents: np.ndarray,
+                   names: Iterable[str]) -> np.ndarray:
+    keep: set[int] = set()
+    for name in names:
+        if name not in all_names:
+            raise KeyError(f"no bone {name!r} (bones: {', '.join(all_names[:6])}, ...)")
+        i = all_names.index(name)
+        while i >= 0 and i not in keep:
+            keep.add(i)
+            i = int(parents[i])
+    return np.array(sorted(keep), dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class BoneTree:
+    """The bone tree a skeleton message lists when the bones are of a target rig
+    (``rig``: the rig map's name); see :class:`BoneLayout` for the fields."""
+
+    names: tuple[str, ...]
+    parents: np.ndarray
+    offsets: np.ndarray
+    nodes: np.ndarray
+    rig: str | None = None
 
 
 def bone_layout(skeleton: Skeleton) -> BoneLayout:
@@ -110,12 +130,25 @@ class BoneStream:
 
     ``indices`` are the bones sent (None: all); a subset is closed under ancestry.
     :meth:`compute` costs a few numpy operations per posture (no per-bone Python loop).
+    With a ``retargeter`` (``mocapd.io.retarget.Retargeter``) the bones are the target
+    rig's: ``tree`` lists them (rest offsets), the rotations turn the rig's rest pose.
     """
 
-    def __init__(self, skeleton: Skeleton, subset: Iterable[str] | None = None) -> None:
+    def __init__(self, skeleton: Skeleton, subset: Iterable[str] | None = None,
+                 retargeter: Any = None) -> None:
         self.layout = bone_layout(skeleton)
+        self.retargeter = retargeter
+        if retargeter is None:
+            self.tree: BoneLayout | BoneTree = self.layout
+            self.rig: str | None = None
+        else:
+            self.rig = retargeter.rig.name
+            self.tree = BoneTree(tuple(retargeter.names), retargeter.parents,
+                                 retargeter.offsets, self.layout.nodes[retargeter.sources],
+                                 self.rig)
         self.subset = None if subset is None else list(subset)
-        self.indices = None if subset is None else self.layout.closed_subset(self.subset)
+        self.indices = None if subset is None else _closed_subset(
+            self.tree.names, self.tree.parents, self.subset)
         #: the skeleton version this stream belongs to (a changed skeleton needs a new one)
         self.version = int(getattr(skeleton, "version", 0))
         dofs = self.layout.dofs[1:]
@@ -128,7 +161,7 @@ class BoneStream:
     @property
     def names(self) -> list[str]:
         """Names of the bones sent, in order."""
-        names = self.layout.names
+        names = self.tree.names
         return list(names) if self.indices is None else [names[i] for i in self.indices]
 
     def compute(self, dof: np.ndarray, gm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,9 +175,27 @@ class BoneStream:
         # one sign per quaternion (w >= 0) so that clients see no flips
         quats *= np.where(quats[:, :1] < 0.0, -1.0, 1.0)
         root = np.asarray(gm)[:3, 3] + self._root_offset  # world = T(offset) @ gm
+        if self.retargeter is not None:
+            root, quats = self._on_rig(root, quats)
         if self.indices is not None:
             quats = quats[self.indices]
         return root, quats
+
+
+    def _on_rig(self, root: np.ndarray, quats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The native bones' posture carried over to the target rig."""
+        lay = self.layout
+        rotations = quat_to_matrix_batch(quats)
+        world = np.zeros((lay.n_bones, 4, 4))
+        world[:, 3, 3] = 1.0
+        world[0, :3, :3], world[0, :3, 3] = rotations[0], root
+        for i in range(1, lay.n_bones):
+            parent = world[lay.parents[i]]
+            world[i, :3, :3] = parent[:3, :3] @ rotations[i]
+            world[i, :3, 3] = parent[:3, :3] @ lay.offsets[i] + parent[:3, 3]
+        rig_rot, rig_pos = self.retargeter.solve(world[None])
+        local = self.retargeter.locals(rig_rot)[0]
+        return rig_pos[0, 0], matrix_to_quat(local)
 
 
 def bones_available(skeleton: Skeleton) -> str | None:
