@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from mocapd.cli._common import (
+    MocapdParser,
     endpoint,
     fail,
     open_failure,
@@ -172,7 +173,7 @@ def _run_bvh(args: argparse.Namespace) -> int:
         argv += ["--rate", str(args.rate)]
     if args.overwrite:
         argv.append("--overwrite")
-    parser = argparse.ArgumentParser(prog="mocapd record --bvh")
+    parser = MocapdParser(prog="mocapd record --bvh")
     record_bvh.add_arguments(parser)
     return record_bvh.run(parser.parse_args(argv))
 
