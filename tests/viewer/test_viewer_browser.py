@@ -235,3 +235,93 @@ def test_the_figure_is_a_picture_of_the_viewer():
     assert pixels.shape[:2] == (HEIGHT, WIDTH)
     drawn, _ = _blank_fraction(data)
     assert drawn > 0.02
+
+
+TWO_AGENTS = """
+[daemon]
+control = "tcp://127.0.0.1:*"
+publish = "tcp://127.0.0.1:*"
+rate = 50.0
+status_interval = 0.2
+
+[[agents]]
+name = "alice"
+[[agents.actions]]
+kind = "oscillate"
+name = "wave"
+start = true
+[agents.actions.params]
+parts = ["R_U_ARM"]
+amplitude = 0.6
+frequency = 0.5
+
+[[agents]]
+name = "crate"
+[agents.skeleton]
+type = "object"
+object = "box"
+[agents.carried_by]
+agent = "alice"
+node = "r_wrist"
+offset = [0.0, -0.1, 0.0]
+[[agents.actions]]
+kind = "oscillate"
+name = "lid"
+start = true
+[agents.actions.params]
+dofs = ["lid_opening"]
+amplitude = 0.8
+offset = 0.8
+frequency = 0.5
+"""
+
+
+def test_several_agents_an_object_among_them_drawn_as_the_daemon_computes_them(browser):
+    from mocapd.daemon.config import parse_config
+    from mocapd.daemon.service import Service
+    from mocapd.models.objects import load_object
+
+    skeletons = {"alice": build_humanoid(), "crate": load_object("box")}
+    probes = {"alice": "r_wrist", "crate": "lid"}  # a joint; a segment of the object
+    nodes = {"alice": skeletons["alice"].joint("r_wrist").node,
+             "crate": skeletons["crate"].segments["lid"]}
+    with Service(parse_config(TWO_AGENTS)) as service, Subscriber.recorder(
+            service.endpoints["publish"], topics=("posture",)) as sub, \
+            ViewerServer(service.endpoints["publish"], port=0) as server:
+        postures: dict[tuple[str, int], object] = {}
+
+        def drain() -> None:
+            while (message := sub.recv(timeout=0)) is not None:
+                postures[(message.name, message.seq)] = message
+
+        page = browser(server.url)
+        assert wait_until(lambda: sorted(_hook(page, f"{HOOK}.agents()") or []) ==
+                          ["alice", "crate"], 120.0), page.console
+        for agent in ("alice", "crate"):
+            seen: list[int] = []
+            for _ in range(2):
+                sample: dict = {}
+
+                def drawn(agent: str = agent, seen: list[int] = seen,
+                          sample: dict = sample) -> bool:
+                    drain()
+                    got = _hook(page, f"({{seq: {HOOK}.postureSeq('{agent}'), p: {HOOK}"
+                                      f".jointWorldPosition('{agent}', '{probes[agent]}')}})")
+                    if not got or got["seq"] in seen or (agent, got["seq"]) not in postures:
+                        return False
+                    sample.update(got)
+                    return True
+
+                assert wait_until(drawn, 60.0), (agent, seen)
+                seen.append(sample["seq"])
+                message = postures[(agent, sample["seq"])]
+                fk = forward_kinematics(skeletons[agent], message.dof, message.gm)
+                expected = fk[nodes[agent], :3, 3]
+                assert np.abs(np.asarray(sample["p"]) - expected).max() < 1e-3, (agent, sample)
+        # The crate hangs from alice's wrist: drawn 0.1 m below it (in the wrist frame).
+        both = _hook(page, f"[{HOOK}.jointWorldPosition('alice', 'r_wrist'), "
+                           f"{HOOK}.jointWorldPosition('crate', 'global_motion')]")
+        assert np.linalg.norm(np.subtract(*both)) == pytest.approx(0.1, abs=0.02)
+        png = page.screenshot()
+    drawn_share, _ = _blank_fraction(png)
+    assert drawn_share > 0.02
