@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -88,12 +89,13 @@ class _StoppableLink:
             return self._sliced(lambda s: read(size, max(1, round(s * 1000))), timeout / 1000)
         return self._sliced(lambda s: read(size, s), timeout)
 
-    def recv(self, timeout: float) -> Any:
+    def recv(self, timeout: float | None) -> Any:
         recv = self._link.recv  # type: ignore[attr-defined]
         return self._sliced(recv, timeout)
 
-    def _sliced(self, call: Callable[[float], Any], timeout: float) -> Any:
-        end = time.monotonic() + max(0.0, timeout)
+    def _sliced(self, call: Callable[[float], Any], timeout: float | None) -> Any:
+        # None: wait until something comes (or the stop), as python-can's recv(None)
+        end = math.inf if timeout is None else time.monotonic() + max(0.0, timeout)
         while True:
             if self._stop.is_set():
                 raise DeviceStopped("device stopping")
