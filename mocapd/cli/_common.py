@@ -64,11 +64,25 @@ def plain_text(text: str) -> str:
     return _LITERAL.sub(r"\1", _ROLE.sub(role, text))
 
 
+#: argparse's own text for a bad choice (a model's options parser, a plugin's)
+_INVALID_CHOICE = re.compile(r"invalid choice: '([^']*)' \(choose from ([^)]*)\)")
+
+
+def with_suggestion(message: str) -> str:
+    """``message`` with "did you mean" added after argparse's "invalid choice" text."""
+    match = _INVALID_CHOICE.search(message)
+    if not match:
+        return message
+    choices = [c.strip().strip("'") for c in match.group(2).split(",")]
+    hint = did_you_mean(match.group(1), choices)
+    return message[:match.end()] + hint + message[match.end():] if hint else message
+
+
 def fail(message: str, code: int = 1) -> int:
     """Print ``mocapd COMMAND: error: message`` to stderr and return ``code``; a usage
     error (code 2) ends with the hint to the command's help."""
     hint = f" (see {_prog} --help)" if code == 2 else ""
-    print(f"{_prog}: error: {plain_text(message)}{hint}", file=sys.stderr)
+    print(f"{_prog}: error: {with_suggestion(plain_text(message))}{hint}", file=sys.stderr)
     return code
 
 

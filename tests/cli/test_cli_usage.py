@@ -117,3 +117,15 @@ def test_no_restructuredtext_markup_in_help():
     assert len(texts) > 20
     for prog, text in texts.items():
         assert not markup.search(text), f"{prog} --help: {markup.search(text).group(0)}"
+
+
+def test_a_models_bad_choice_suggests_the_closest(tmp_path, capsys):
+    if "flock" not in registry.driver_classes():
+        pytest.skip("flock driver not registered")
+    raw = tmp_path / "x.bin"
+    raw.write_bytes(b"0")
+    assert main(["decode", "--device", "flock", "--format", "pos-qat", str(raw),
+                 "--jsonl", "-"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "argument --format: invalid choice: 'pos-qat'" in err
+    assert "did you mean pos-quat?" in err and len(err.splitlines()) == 1
