@@ -11,10 +11,15 @@ Per sensor, the messages of one sample arrive in ascending data-identifier order
 when its Quaternion arrives after a time message (SampleTime or GroupCounter) and holds
 every regular message the sensor sent in its first complete sample. A message that does
 not come later in that order than the open sample's last one, or that arrives more than
-half an output period after the open sample's first one, starts the next sample (the
-open one lost its Quaternion). Complete samples of the sensors are grouped into one bus
+half an output period after the open sample's first one with other sensors' traffic in
+between (at least one message per other sensor), starts the next sample (the open one
+lost its Quaternion). A host that reads the adapter late stamps a burst of messages with
+one read time: a sample whose messages straddle two reads has no traffic between them
+and stays whole. Complete samples of the sensors are grouped into one bus
 frame; the group closes when every sensor contributed, when a sensor contributes a second
-sample, or when ``group_window_s`` has passed since the group's first sample.
+sample, or when ``group_window_s`` has passed since the group's first sample (on a
+message, only with other traffic since the group's last sample: a burst read late
+completes the group it continues).
 
 Sample times: each MTi stamps its samples from its own sampling clock (SampleTimeFine).
 Per sensor that clock is mapped to the host by
@@ -186,6 +191,7 @@ class _OpenSample:
     seen: set[str] = field(default_factory=set)
     last_order: int = -1
     first_ns: int = 0
+    last_message: int = 0     # the decoder's message count at the sample's last message
     sample_time: int | None = None
     group_counter: int | None = None
     status: int | None = None
@@ -206,6 +212,7 @@ class _Group:
         self.sample_ns = np.zeros(sensors, dtype=np.int64)
         self.first_ns = 0
         self.last_ns = 0
+        self.last_message = 0     # the decoder's message count at the last contribution
 
     @property
     def empty(self) -> bool:
@@ -275,6 +282,7 @@ class XsensCanDecoder:
         self._last_quat = np.zeros((n, 4))
         self._last_quat_time = np.full(n, -1, dtype=np.int64)
         self._clocks = [SampleClock() for _ in range(n)]
+        self._messages_seen = 0   # sample messages of any sensor so far
         self._clock_raw = np.full(n, -1, dtype=np.int64)   # last SampleTime seen, us
         self._clock_ns = np.zeros(n, dtype=np.int64)       # unwrapped device time, ns
 
@@ -286,7 +294,8 @@ class XsensCanDecoder:
 
     def feed(self, msg: Any, received_ns: int) -> list[SensorFrame]:
         """Decode one CAN message; returns the bus frames it completed (maybe none)."""
-        frames = self.poll(received_ns)
+        traffic = self._messages_seen - self._group.last_message
+        frames = self.poll(received_ns) if traffic >= self.layout.sensors - 1 else []
         if getattr(msg, "is_error_frame", False):
             self.faults.count("bus_error", f"error frame id={msg.arbitration_id:#x}")
             return frames
@@ -312,7 +321,10 @@ class XsensCanDecoder:
         values = definition.decode(data, scaling=False, decode_choices=False)
         sample = self._open[sensor]
         order = XSENS_SLOTS[name]
-        if sample.seen and received_ns - sample.first_ns > self.sample_span_ns:
+        self._messages_seen += 1
+        between = self._messages_seen - 1 - sample.last_message
+        if (sample.seen and received_ns - sample.first_ns > self.sample_span_ns
+                and between >= self.layout.sensors - 1):
             # An MTi sends a sample's messages back to back: the rest of this one is lost.
             self.faults.count("incomplete_sample", f"sensor {sensor}: stale sample")
             sample = self._open[sensor] = _OpenSample()
@@ -325,6 +337,7 @@ class XsensCanDecoder:
             sample.first_ns = received_ns
         sample.seen.add(name)
         sample.last_order = order
+        sample.last_message = self._messages_seen
         if name == "SampleTime":
             sample.sample_time = int(values["SampleTimeFine"])
         elif name == "GroupCounter":
@@ -392,6 +405,7 @@ class XsensCanDecoder:
         if group.empty:
             group.first_ns = received_ns
         group.last_ns = received_ns
+        group.last_message = self._messages_seen
         group.present[sensor] = True
         group.raw[sensor] = raw
         group.sample_time[sensor] = -1 if sample.sample_time is None else sample.sample_time

@@ -275,14 +275,17 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
              family: str = "flock", placement: str | PlacementProfile = "default-12",
              position_noise_mm: float = 0.0, orientation_noise_deg: float = 0.0,
              seed: int = 1, calibration_s: float = 0.5, align: str = "interpolate",
-             hold_s: float = 0.0, progress: Any = None) -> EvaluationReport:
+             hold_s: float = 0.0, host_delay_s: float = 0.0,
+             progress: Any = None) -> EvaluationReport:
     """Run ``dof``/``gm`` frames at ``times`` through ``family`` and compare (module doc).
 
     The motion must start with the performer still in the reference posture for at least
     ``calibration_s`` plus a few frames (``mocapd.evaluation.motions.warm_up`` does).
     ``align`` is the live-mocap action's alignment mode (``interpolate``, ``predict``,
     ``off``). ``hold_s``: how long to go on after the motion's last frame (the performer
-    holds it, as the simulators do).
+    holds it, as the simulators do). ``host_delay_s``: a busy host, which reads its
+    devices at random intervals of up to this long (seeded by ``seed``) and stamps what
+    it reads with the read's time, CAN messages included.
 
     The simulators are stepped in-process on a virtual clock
     (:func:`~mocapd.evaluation.rigs.in_process_rig`): the figures are the same on a
@@ -297,7 +300,8 @@ def evaluate(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray, 
                               position_noise_mm=position_noise_mm,
                               orientation_noise_deg=orientation_noise_deg)
     rig, received, drivers = _play_in_process(family, performer, times, progress,
-                                              max(0.0, float(hold_s)))
+                                              max(0.0, float(hold_s)),
+                                              max(0.0, float(host_delay_s)), seed)
     faults: dict[str, int] = {}
     for driver in drivers:
         for kind, n in driver.faults.snapshot().items():
@@ -313,11 +317,13 @@ STEP_S = 0.002
 
 
 def _play_in_process(family: str, performer: VirtualPerformer, times: np.ndarray,
-                     progress: Any, hold_s: float = 0.0
-                     ) -> tuple[Rig, list[SensorFrame], list[Any]]:
+                     progress: Any, hold_s: float = 0.0, host_delay_s: float = 0.0,
+                     seed: int = 1) -> tuple[Rig, list[SensorFrame], list[Any]]:
     """The motion (and ``hold_s`` of its last pose) through the family's in-process rig
-    on a virtual clock."""
-    rig = in_process_rig(family, performer)
+    on a virtual clock, read every :data:`STEP_S` or, by a busy host, at random
+    intervals of up to ``host_delay_s``."""
+    rig = in_process_rig(family, performer, read_stamps=host_delay_s > 0)
+    rng = np.random.default_rng(seed)
     clock = rig.step_clock
     assert clock is not None
     received: list[SensorFrame] = []
@@ -328,11 +334,14 @@ def _play_in_process(family: str, performer: VirtualPerformer, times: np.ndarray
     # start-up is a simulator bug, not a slow machine.
     limit = clock.now() + float(times[-1] - times[0]) + hold_s + 30.0
     steps = 0
+    next_read = clock.now()
     while True:
         clock.advance(STEP_S)
-        for d in rig.devices:
-            assert d.read is not None
-            received += d.read()
+        if clock.now() >= next_read:
+            for d in rig.devices:
+                assert d.read is not None
+                received += d.read()
+            next_read = clock.now() + float(rng.uniform(0.0, host_delay_s))
         newest = max((len(d.log.times) and d.log.times[-1]) for d in rig.devices)
         if newest >= end:
             break
@@ -433,7 +442,7 @@ def _compare(skeleton: Any, times: np.ndarray, dof: np.ndarray, gm: np.ndarray,
         # A still sensor's true time is not known (any still sample matches), nor is
         # that of a sample measured before the motion started (all at its time 0): the
         # sensor's last sure lateness stands.
-        sure &= t_sensor > 0
+        sure &= (t_sensor > 0) & frame.valid
         r = rows[frame.device][sure]
         frame_late = (frame.sample_times_ns() * 1e-9 - t_sensor)[sure]
         sensor_late[r] = frame_late

@@ -361,7 +361,7 @@ class _BusMessage:
 
 
 def _xsens_in_process(source: SensorSource, sensors: int, motion: MotionClock,
-                      clock: StepClock) -> Rig:
+                      clock: StepClock, read_stamps: bool = False) -> Rig:
     from mocapd.drivers.registry import get_driver
     from mocapd.simulators.xsens_can import XsensCanSimulator
 
@@ -379,7 +379,10 @@ def _xsens_in_process(source: SensorSource, sensors: int, motion: MotionClock,
         sent = bus.advance(clock.now())
         for end, f in sent:
             msg = _BusMessage(f.arbitration_id, f.data, f.length, f.extended, f.remote, end)
-            frames += driver.decoder.feed(msg, round(end * 1e9))
+            # The end of each message's transmission, or (a host reading the adapter
+            # late) the time of the read that got it.
+            frames += driver.decoder.feed(msg, clock.now_ns() if read_stamps
+                                          else round(end * 1e9))
         if not sent:  # a quiet bus closes a group whose window has passed
             frames += driver.decoder.poll(clock.now_ns())
         return frames
@@ -431,18 +434,23 @@ _IN_PROCESS: dict[str, Callable[[SensorSource, int, MotionClock, StepClock], Rig
 }
 
 
-def in_process_rig(family: str, source: SensorSource) -> Rig:
+def in_process_rig(family: str, source: SensorSource, *, read_stamps: bool = False) -> Rig:
     """The simulators of ``family`` reading ``source``, stepped in-process (module doc).
 
     Serial devices have been through their driver's handshake when this returns (on the
     wall clock: its waits are real). Every device's ``read()`` then gives the frames its
     driver decoded from what the simulator sent by ``rig.step_clock``'s time; after
     ``rig.step_clock.go_virtual()`` the caller moves time on with ``advance``. The motion
-    holds at its start until ``rig.clock.arm()``.
+    holds at its start until ``rig.clock.arm()``. With ``read_stamps`` CAN messages are
+    stamped with the time of the read that got them, as by a host that reads its
+    adapter late (serial and HID reads always are).
     """
     try:
         builder = _IN_PROCESS[family]
     except KeyError:
         raise ValueError(f"unknown device family {family!r}; known: "
                          f"{', '.join(_IN_PROCESS)}") from None
+    if family == "xsens-can":
+        return _xsens_in_process(source, source.sensor_count, MotionClock(), StepClock(),
+                                 read_stamps=read_stamps)
     return builder(source, source.sensor_count, MotionClock(), StepClock())

@@ -43,3 +43,16 @@ def test_fastrak_needs_the_alignment(skeleton):
     assert off.worst_sensed_rms_deg() > 1.0, off.table()
     assert on.worst_sensed_rms_deg() < 0.5, on.table()
     assert "brought to one time" in on.table() and "alignment off" in off.table()
+
+
+@pytest.mark.parametrize("family", ["fastrak", "liberty", "xsens-can"])
+def test_stamps_from_the_device_survive_a_busy_host(skeleton, family):
+    """A host that reads its ports (or CAN adapter) at random up to 60 ms late gets the
+    records in bursts stamped with the read's time; the sample times come from the
+    device's clock (cycle and frame counts, the MTi's SampleTime), so the posture stays
+    as close to the motion, and no sample a read splits is lost."""
+    t, dof, gm = _fast_motion(skeleton, family)
+    report = evaluate(skeleton, t, dof, gm, family=family, host_delay_s=0.06)
+    assert report.worst_sensed_rms_deg() < 0.5, report.table()
+    assert abs(report.stamp_late_ms) < 5.0 and report.stamp_spread_ms < 5.0, report.table()
+    assert report.faults == {}, report.table()
