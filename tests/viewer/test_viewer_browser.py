@@ -94,7 +94,12 @@ def demo():
     finally:
         code = demo.stop()
         print("\n".join(demo.lines[-5:]))
-    assert code == 0, demo.lines[-10:]
+    # SIGTERM ends the demo and its viewer cleanly: the summary, no traceback (whether
+    # its live mocap calibrated in time on a loaded machine is tests/apps' business).
+    assert code in (0, 1), demo.lines[-10:]
+    assert any(line.startswith("mocapd demo:") and "postures" in line
+               for line in demo.lines[-5:]), demo.lines[-10:]
+    assert not any("Traceback" in line for line in demo.lines), demo.lines
 
 
 @pytest.fixture
