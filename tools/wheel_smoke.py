@@ -29,7 +29,8 @@ def main() -> int:
             importlib.import_module(info.name)
             imported += 1
     loaded = 0
-    for group in ("mocapd.actions", "mocapd.drivers", "mocapd.links", "mocapd.simulators"):
+    for group in ("mocapd.actions", "mocapd.drivers", "mocapd.links", "mocapd.simulators",
+                  "mocapd.outputs"):
         for entry in importlib.metadata.entry_points(group=group):
             entry.load()
             loaded += 1
@@ -40,8 +41,8 @@ def main() -> int:
 
     data = resources.files("mocapd.data")
     shipped = {folder: sorted(p.name for p in (data / folder).iterdir())
-               for folder in ("placements", "objects", "joint_maps", "clips", "scenarios",
-                              "captures")}
+               for folder in ("placements", "objects", "joint_maps", "rigs", "clips",
+                              "scenarios", "captures")}
     missing = [folder for folder, names in shipped.items() if not names]
     viewer = resources.files("mocapd.viewer") / "static"
     page = ["index.html", "viewer.js", "vendor/VENDORED.md", "vendor/three/three.module.js",

@@ -1,2 +1,3 @@
 """Data shipped with mocapd, read through ``importlib.resources``: placements, object
-agents, joint maps, clips, scenarios and the bundled captures the demo replays."""
+agents, joint maps (inbound), rig maps (outbound retargeting), clips, scenarios and the
+bundled captures the demo replays."""
