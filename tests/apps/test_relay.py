@@ -164,7 +164,10 @@ def test_relay_cli_usage_errors(capsys):
     assert main(["relay", "--xsub", "tcp://127.0.0.1:7701", "--xpub", "tcp://*:7801"]) == 2
     assert "CURVE" in capsys.readouterr().err
     assert main(["relay", "--xsub", ",", "--xpub", "tcp://127.0.0.1:0"]) == 2
-    assert main(["relay", "--xsub", "tcp://127.0.0.1:7701", "--xpub", "bogus"]) == 2
+    with pytest.raises(SystemExit) as exit_:  # refused by the parser's endpoint type
+        main(["relay", "--xsub", "tcp://127.0.0.1:7701", "--xpub", "bogus"])
+    assert exit_.value.code == 2
+    assert "'bogus' is not a ZeroMQ endpoint" in capsys.readouterr().err
 
 
 def test_curve_relay_serves_only_authorised_clients(daemons, tmp_path):
