@@ -69,6 +69,8 @@ MAX_MESSAGE_SIZE = 16 * MAX_REQUEST_SIZE
 RECORDING_CLOSE_DELAY = 0.25
 #: requests of one client read and waiting at most; one more gets a ``busy`` reply
 MAX_QUEUED_PER_CLIENT = 64
+#: refused or failed requests logged per second at most (all are counted in ``errors``)
+LOG_REFUSALS_PER_S = 10
 
 
 def _request_id(raw: bytes) -> Any:
@@ -99,7 +101,8 @@ class LoopAccess(Protocol):
     def call_later(self, delay: float, fn: Callable[[], None]) -> None: ...
     def call_soon(self, fn: Callable[[], None]) -> None: ...
     def publish_skeleton(self, name: str) -> Any: ...
-    def set_bones(self, name: str, enabled: bool, joints: list[str] | None) -> list[str]: ...
+    def set_bones(self, name: str, enabled: bool, joints: list[str] | None,
+                  target: Any = None) -> list[str]: ...
     def status_message(self) -> StatusMessage: ...
     def status_extras(self) -> dict[str, Any]: ...
     def daemon_extras(self) -> dict[str, Any]: ...
@@ -130,6 +133,8 @@ class ControlServer:
         self.served_peak = 0
         self._queues: dict[bytes, deque[tuple[list[bytes], bytes]]] = {}
         self._busy_logged_at = -math.inf
+        self._log_window = -math.inf
+        self._log_count = self._log_skipped = 0
         self._kinds_cache: tuple[tuple, Prepacked] | None = None
         self._watching = False
         #: times the list_actions kinds were built and packed
@@ -247,7 +252,7 @@ class ControlServer:
     def _refuse_busy(self, identity: bytes, raw: bytes) -> None:
         self.busy += 1
         self.errors[ErrorCode.BUSY.value] += 1
-        now = self.clock()
+        now = time.monotonic()
         if now - self._busy_logged_at >= 1.0:
             self._busy_logged_at = now
             log.warning("control client %s has %d requests waiting: refusing more with "
@@ -261,12 +266,27 @@ class ControlServer:
         self.bad_envelopes += 1
         self.errors[ErrorCode.BAD_REQUEST.value] += 1
         shape = ", ".join("empty" if not p else f"{len(p)} B" for p in parts[1:])
-        log.info("refused control request with a malformed envelope: %d frames after the "
-                 "identity (%s)", len(parts) - 1, shape)
+        self._log_refusal("refused control request with a malformed envelope: %d frames "
+                          "after the identity (%s)", len(parts) - 1, shape)
         self._send([parts[0], b""], make_error(
             None, ErrorCode.BAD_REQUEST,
             f"malformed envelope: {len(parts) - 1} frames; a request is one frame "
             "(REQ), or an empty delimiter then one frame (DEALER)"))
+
+    def _log_refusal(self, message: str, *args: Any) -> None:
+        """Log a refused or failed request at info, at most LOG_REFUSALS_PER_S a second (a
+        flood of bad requests must not flood the log; every one is counted anyway)."""
+        now = time.monotonic()
+        if now - self._log_window >= 1.0:
+            if self._log_skipped:
+                log.info("... and %d more refused or failed control requests",
+                         self._log_skipped)
+            self._log_window, self._log_count, self._log_skipped = now, 0, 0
+        if self._log_count < LOG_REFUSALS_PER_S:
+            self._log_count += 1
+            log.info(message, *args)
+        else:
+            self._log_skipped += 1
 
     def _send(self, envelope: list[bytes], reply: bytes) -> None:
         try:
@@ -290,14 +310,14 @@ class ControlServer:
             request = parse_request(raw)
         except ControlError as exc:
             self.errors[exc.code] += 1
-            log.info("refused control request: %s", exc)
+            self._log_refusal("refused control request: %s", exc)
             return error_reply(exc)
         try:
             return make_reply(request.id, self._handlers[request.op](**request.args))
         except ControlError as exc:
             exc.request_id = request.id
             self.errors[exc.code] += 1
-            log.info("control %s failed: %s", request.op, exc)
+            self._log_refusal("control %s failed: %s", request.op, exc)
             return error_reply(exc)
         except Exception as exc:  # a bug: answered, logged with its traceback, counted
             self.errors[ErrorCode.INTERNAL.value] += 1
@@ -587,22 +607,34 @@ class ControlServer:
         self.loop.mark_status_dirty()
         return {"agent": agent, **floor.describe()}
 
-    def set_bones(self, agent: str, enabled: bool, bones: list[str] | None) -> dict[str, Any]:
+    def set_bones(self, agent: str, enabled: bool, bones: list[str] | None,
+                  target: str | None) -> dict[str, Any]:
         from mocapd.io.bvh import BvhError
+        from mocapd.io.retarget import Retargeter, load_rig_map
 
-        self._agent(agent)
-        if not enabled and bones is not None:
-            raise ControlError(ErrorCode.BAD_ARGUMENT, "bones: only with enabled = true",
-                               field="bones")
+        rt = self._agent(agent)
+        for name, value in (("bones", bones), ("target", target)):
+            if not enabled and value is not None:
+                raise ControlError(ErrorCode.BAD_ARGUMENT, f"{name}: only with enabled = true",
+                                   field=name)
+        rig = None
+        if target is not None:
+            try:
+                rig = load_rig_map(target)
+                Retargeter(rt.agent.skeleton, rig)
+            except BvhError as exc:
+                raise ControlError(ErrorCode.BAD_ARGUMENT, f"target: {exc}",
+                                   field="target") from None
         try:
-            names = self.loop.set_bones(agent, enabled, bones)
+            names = self.loop.set_bones(agent, enabled, bones, rig)
         except BvhError as exc:
             raise ControlError(ErrorCode.BAD_ARGUMENT, f"agent {agent!r} has no bones: {exc}",
                                field="agent") from None
         except KeyError as exc:
             raise ControlError(ErrorCode.BAD_ARGUMENT, f"bones: {exc.args[0]}",
                                field="bones") from None
-        return {"agent": agent, "enabled": enabled, "bones": names}
+        return {"agent": agent, "enabled": enabled, "bones": names,
+                "target": None if rig is None else rig.name}
 
     def detach(self, agent: str) -> dict[str, Any]:
         self._agent(agent)

@@ -148,8 +148,9 @@ def test_on_a_stepped_loop_every_iteration_publishes_while_a_flood_is_answered(s
             iterations += 1
             # both agents were due: both published, however many requests wait
             assert loop.publisher.published["posture"] == postures + 2
-            # a budget's worth of answers: 2 ms of control work at about 1 ms a request
-            assert loop.control.requests - served <= 3
+            # a budget's worth of work: 2 ms at 0.5 ms per request read or answered
+            # (4, one more where the sum of the steps rounds below the deadline)
+            assert loop.control.requests - served <= 5
             t += loop.period
             while True:
                 try:
@@ -388,3 +389,25 @@ def test_the_skeleton_is_encoded_once_per_change(stepped):
         publisher.skeleton("arm", changed)
     assert publisher.skeleton_encodes == before + 2
     assert payload["skeleton_version"] == 2 and payload["n_dof"] == 1
+
+
+def test_a_flood_of_bad_requests_does_not_flood_the_log(stepped, caplog):
+    loop = stepped
+    dealer = _dealer(loop.control_endpoint)
+    answered = 0
+    began = time.monotonic()
+    try:
+        with caplog.at_level("INFO", logger="mocapd.daemon.control_server"):
+            for batch in range(4):  # within the client's bound: no busy
+                for i in range(50):
+                    dealer.send_multipart([b"", msgpack.packb({"op": "no_such_op",
+                                                               "id": 50 * batch + i})])
+                deadline = time.monotonic() + 30.0
+                while answered < 50 * (batch + 1) and time.monotonic() < deadline:
+                    answered += loop.control.serve(1.0)
+    finally:
+        dealer.close()
+    seconds = time.monotonic() - began
+    assert answered == 200 and loop.control.errors["unknown_op"] == 200  # all counted
+    refused = [r for r in caplog.records if "refused control request" in r.getMessage()]
+    assert 1 <= len(refused) <= 10 * (2 + int(seconds))
