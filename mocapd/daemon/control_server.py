@@ -608,7 +608,7 @@ class ControlServer:
         return {"agent": agent, **floor.describe()}
 
     def set_bones(self, agent: str, enabled: bool, bones: list[str] | None,
-                  target: str | None) -> dict[str, Any]:
+                  target: str | None = None) -> dict[str, Any]:
         from mocapd.io.bvh import BvhError
         from mocapd.io.retarget import Retargeter, load_rig_map
 
