@@ -44,7 +44,7 @@ from mocapd.mocap.calibration import (
 )
 from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profile
-from mocapd.mocap.solver import OrientationSolver, SolverError
+from mocapd.mocap.solver import DEFAULT_MAX_STEP_DEG, OrientationSolver, SolverError
 from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, AlignedReadings, TimeAligner
 from mocapd.rotations import quat_to_matrix_batch
 
@@ -93,6 +93,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         Param("align", "str", "interpolate", "bring the sensors to one sample time "
               "before solving: interpolate (between each sensor's readings), predict "
               "(extrapolate to the newest reading) or off", choices=MODES),
+        Param("max_joint_step", "float", DEFAULT_MAX_STEP_DEG, "a joint that would turn "
+              "more than this between two postures holds (counted; 3 frames in a row "
+              "confirm a real move; 0: off)", 0.0, 360.0, unit="deg"),
         Param("align_bound", "float", DEFAULT_BOUND_S, "a sensor whose newest reading is "
               "older than the newest of all by more than this is held and faded",
               0.001, 10.0, unit="s"),
@@ -143,6 +146,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         # which solver values reach the scope (a lost sensor's own joints hold).
         self._valid_pattern = np.ones(s_count, dtype=bool).tobytes()
         self._lost: list[str] = []
+        #: the sensors valid at the last solve, None when all were (the rotation limit)
+        self._solved_valid: np.ndarray | None = None
         self._write_values = np.arange(len(self._solver_slot))
         self._write_slots = self._solver_slot
         self._s2s = np.empty((s_count, 4, 4))
@@ -181,7 +186,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self.profile = profile
         location = LOCATION_SEGMENT if p["drive_location"] else None
         try:
-            self.solver = OrientationSolver(skeleton, profile.segments, self._shares, location)
+            self.solver = OrientationSolver(skeleton, profile.segments, self._shares, location,
+                                            max_step=np.radians(p["max_joint_step"]))
         except SolverError as exc:
             raise ActionParameterError(f"{self.kind}: {exc}") from None
         names = skeleton.body_part_names
@@ -313,6 +319,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             raise ActionStateError(
                 f"action '{self.name}' is not calibrated: calibrate it (the performer "
                 "standing still in the reference posture) or load a calibration file")
+        self.solver.reset()  # a new start publishes its first frame as it is
+        self._solved_valid = None
         super().start(*args, **kwargs)
 
     def on_params_changed(self, names: tuple[str, ...]) -> None:
@@ -322,6 +330,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if {"min_cutoff", "beta"} & set(names):
             self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
             self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
+        if "max_joint_step" in names:
+            self.solver.max_step = float(np.radians(p["max_joint_step"]))
         if {"align", "align_bound"} & set(names):
             self.aligner.mode = p["align"]
             self.aligner.bound_s = p["align_bound"]
@@ -370,7 +380,14 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         else:
             np.copyto(self._held_rot, rot, where=valid[:, None, None])
         gm_rot = None if self.scope.drives_location else self.posture.gm[:3, :3]
-        values = self.solver.solve(self._held_rot, gm_rot)
+        # The rotation limit leaves alone the joints of a sensor lost now (held below)
+        # or in the last frame (back from being held).
+        unsure = None if all_valid and self._solved_valid is None else \
+            ~valid if self._solved_valid is None else ~(valid & self._solved_valid)
+        free = self._own_slots[unsure, : self.scope.size].any(axis=0)[self._solver_slot] \
+            if unsure is not None else None
+        self._solved_valid = None if all_valid else valid
+        values = self.solver.solve(self._held_rot, gm_rot, free)
         # A lost sensor's joints hold their last values (its children still follow it).
         if all_valid:
             self.scope.values[self._solver_slot] = values
@@ -382,6 +399,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if aligned.stale.any():
             self.flags["stale_sensors"] = [self.profile.segments[i]
                                            for i in np.flatnonzero(aligned.stale)]
+        if self.solver.refused_now.any():  # rotation limit (docs/live-mocap.md)
+            self.flags["refused_joints"] = [self.solver.step_joints[j] for j in
+                                            np.flatnonzero(self.solver.refused_now)]
         if aligned.target_s is not None:
             self.sample_time_ns = round(aligned.target_s * 1e9)
         self._stamp()

@@ -211,6 +211,7 @@ class OrientationSolver:
 
     def _reset_steps(self) -> None:
         joints = len(self.step_joints)
+        self._free: np.ndarray | None = None
         self._published: np.ndarray | None = None
         self._raw: np.ndarray | None = None
         self._run = np.zeros(joints + 1, dtype=np.int64)   # the last: joints at rest
@@ -232,6 +233,8 @@ class OrientationSolver:
         step = out - published
         _wrap_inplace(step)
         over = np.abs(step) > self.max_step
+        if self._free is not None:
+            over &= ~self._free
         if not over.any():
             self._run[:] = 0
             self.refused_now[:] = False
@@ -255,12 +258,17 @@ class OrientationSolver:
         self._published = result
         return result.copy()
 
-    def solve(self, segment_rot: np.ndarray, gm_rot: np.ndarray | None = None) -> np.ndarray:
+    def solve(self, segment_rot: np.ndarray, gm_rot: np.ndarray | None = None,
+              free: np.ndarray | None = None) -> np.ndarray:
         """DOF values for ``scope_dof`` from the sensed segments' world orientations.
 
         When the location segment is sensed its orientation is the GM rotation (and the
         parent of the groups hanging from the GM frame); otherwise ``gm_rot`` is.
+        ``free`` (bool per output slot) exempts slots from the rotation limit this frame:
+        the caller holds them itself (a lost sensor's joints) or they come back from
+        being held; their values become the reference as they are.
         """
+        self._free = free
         segment_rot = np.asarray(segment_rot, dtype=float)
         out = self.rest_values.copy()
         n = self._n_fit

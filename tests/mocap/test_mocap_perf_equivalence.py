@@ -356,8 +356,9 @@ def test_availability_idles_only_when_settled():
 
 def _calibrated_action(skeleton):
     agent = Agent("perf", skeleton)
+    # Random orientations every frame are no performer: the rotation limit is off.
     action = agent.create_action("live-mocap", "live", tracker_axes=["+z", "-x", "-y"],
-                                 tracker_origin=[0.1, 2.0, -1.0])
+                                 tracker_origin=[0.1, 2.0, -1.0], max_joint_step=0.0)
     cal = action.calibrate(window_s=0.05)
     pos, quat = segment_poses(skeleton, skeleton.rest_dof[None], skeleton.rest_gm[None],
                               SEGMENTS)

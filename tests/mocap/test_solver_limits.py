@@ -83,3 +83,33 @@ def test_fast_but_human_motion_is_never_refused(skeleton):
         deg = 70 + 60 * np.sin(25.0 * k / 60)
         solver.solve(_rot(skeleton, solver, l_knee_flexion=deg, l_elbow_flexion=deg))
     assert solver.refused == 0
+
+
+def test_live_mocap_takes_the_limit_as_a_parameter(skeleton):
+    from mocapd.animation.agent import Agent
+
+    agent = Agent("a", skeleton)
+    action = agent.create_action("live-mocap", "live")
+    assert action.solver.max_step == pytest.approx(LIMIT)
+    action.set_params(max_joint_step=10.0)
+    assert action.solver.max_step == pytest.approx(np.radians(10.0))
+    action.set_params(max_joint_step=0.0)
+    assert not action.solver.max_step
+    other = agent.create_action("live-mocap", "other", max_joint_step=90.0)
+    assert other.solver.max_step == pytest.approx(np.radians(90.0))
+    with pytest.raises(ValueError):
+        agent.create_action("live-mocap", "bad", max_joint_step=-1.0)
+
+
+def test_free_slots_are_not_limited_and_become_the_reference(skeleton):
+    """A lost sensor's joints, held by the caller, come back without being refused."""
+    solver = OrientationSolver(skeleton, SEGMENTS, max_step=LIMIT)
+    solver.solve(_rot(skeleton, solver, l_knee_flexion=0))
+    knee = [list(solver.scope_dof).index(d) for d in skeleton.joint("l_knee").dofs]
+    free = np.zeros(len(solver.scope_dof), dtype=bool)
+    free[knee] = True
+    out = solver.solve(_rot(skeleton, solver, l_knee_flexion=120), free=free)
+    assert _dof(skeleton, solver, out, "l_knee_flexion") == pytest.approx(120.0)
+    assert solver.refused == 0
+    out = solver.solve(_rot(skeleton, solver, l_knee_flexion=122))
+    assert _dof(skeleton, solver, out, "l_knee_flexion") == pytest.approx(122.0)
