@@ -115,4 +115,6 @@ def test_cli_prints_tables_and_json(capsys):
     assert "lid_opening" in capsys.readouterr().out
     assert main(["skeleton", "--object", "piano"]) == 2
     assert "no object 'piano'" in capsys.readouterr().err
-    assert main(["skeleton", "--height", "0"]) == 2
+    with pytest.raises(SystemExit) as exit_:  # refused by the parser's number type
+        main(["skeleton", "--height", "0"])
+    assert exit_.value.code == 2
