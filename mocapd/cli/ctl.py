@@ -15,7 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.cli._common import MocapdParser, endpoint, non_negative_float, positive_float, weight
+from mocapd.cli._common import (
+    MocapdParser,
+    endpoint,
+    non_negative_float,
+    plain_text,
+    positive_float,
+    weight,
+)
 
 COMMAND = "ctl"
 HELP = "send control requests to a running daemon (start/stop/modify actions, status...)"
@@ -261,7 +268,8 @@ def _describe(exc: Any) -> str:
 
 
 def _error(message: str, code: int) -> int:
-    print(f"mocapd ctl: error {message}", file=sys.stderr)
+    hint = " (see mocapd ctl --help)" if code == EXIT_USAGE else ""
+    print(f"mocapd ctl: error {plain_text(message)}{hint}", file=sys.stderr)
     return code
 
 
