@@ -112,10 +112,11 @@ class TimeAligner:
     def align(self, valid: np.ndarray) -> AlignedReadings:
         """The readings of the ``valid`` sensors brought to one time (module doc)."""
         out = self._out
-        newest = self.times[:, -1]
-        has = np.asarray(valid, dtype=bool) & np.isfinite(newest)
-        out.position[:] = self.positions[:, -1]
-        out.orientation[:] = self.orientations[:, -1]
+        times = self.times
+        newest = times[:, -1]
+        has = np.asarray(valid, dtype=bool) & (newest > -np.inf)
+        np.copyto(out.position, self.positions[:, -1])
+        np.copyto(out.orientation, self.orientations[:, -1])
         if not has.any():
             out.target_s = None
             out.fresh[:] = False
@@ -124,35 +125,37 @@ class TimeAligner:
         reference = float(newest[has].max())
         fresh = has & (reference - newest <= self.bound_s)
         out.fresh[:] = fresh
-        out.stale[:] = has & ~fresh
+        np.logical_and(has, ~fresh, out=out.stale)
         if self.mode == "off":
             out.target_s = reference
             return out
         target = reference if self.mode == "predict" else float(newest[fresh].min())
         out.target_s = target
-        depth = self.times.shape[1]
+        depth = times.shape[1]
         # The pair around the target: the last reading at or before it and the next one
         # (the last two when every reading is before it: extrapolation).
-        before = np.count_nonzero(self.times <= target, axis=1) - 1
-        a = np.clip(before, 0, depth - 2)
-        b = a + 1
+        a = np.clip(np.count_nonzero(times <= target, axis=1) - 1, 0, depth - 2)
         rows = self._rows
-        t_a, t_b = self.times[rows, a], self.times[rows, b]
-        gap = t_b - t_a
-        usable = fresh & np.isfinite(t_a) & (gap > 0) & (gap <= self.bound_s)
-        if not usable.any():
+        t_a = times[rows, a]
+        gap = times[rows, a + 1] - t_a
+        usable = fresh & (gap > 0) & (gap <= self.bound_s)  # t_a finite: gap is not
+        if usable.all():
+            u: slice | np.ndarray = slice(None)
+            frac = (target - t_a) / gap
+        elif usable.any():
+            u = np.flatnonzero(usable)
+            frac = (target - t_a[u]) / gap[u]
+        else:
             return out
-        frac = np.where(usable, (target - t_a) / np.where(usable, gap, 1.0), 1.0)
-        frac = np.maximum(frac, 0.0)
-        if self.mode == "interpolate":
-            frac = np.minimum(frac, 1.0)
-        u = np.flatnonzero(usable)
-        f = frac[u, None]
-        ua, ub = a[u], b[u]
-        out.position[u] = (1.0 - f) * self.positions[u, ua] + f * self.positions[u, ub]
-        q_a = self.orientations[u, ua]
-        q_b = self.orientations[u, ub]
-        q_b = q_b * np.where(np.sum(q_a * q_b, axis=1) < 0.0, -1.0, 1.0)[:, None]
-        q = (1.0 - f) * q_a + f * q_b
-        out.orientation[u] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        frac = np.clip(frac, 0.0, 1.0 if self.mode == "interpolate" else np.inf)[:, None]
+        ua = a[u]
+        ru = rows[u]
+        p_a = self.positions[ru, ua]
+        out.position[u] = p_a + frac * (self.positions[ru, ua + 1] - p_a)
+        q_a = self.orientations[ru, ua]
+        q_b = self.orientations[ru, ua + 1]
+        q_b *= np.sign(np.einsum("ij,ij->i", q_a, q_b) + 1e-300)[:, None]
+        q = q_a + frac * (q_b - q_a)
+        q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+        out.orientation[u] = q
         return out
