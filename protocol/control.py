@@ -311,7 +311,7 @@ OPS: dict[str, OpSpec] = {
     ),
     "set_bones": OpSpec(
         {"agent": Arg(arg_name, required=True), "enabled": Arg(arg_bool, required=True),
-         "bones": Arg(arg_str_list)},
+         "bones": Arg(arg_str_list), "target": Arg(arg_str)},
         summary="switch the bones field of an agent's postures on (all or some bones) or off",
     ),
     "get_skeleton": OpSpec(

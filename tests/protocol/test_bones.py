@@ -176,3 +176,44 @@ def test_old_clients_ignore_the_field_and_the_codec_refuses_bad_bones():
         SkeletonMessage.from_skeleton(skeleton, "alice", bones=stream.layout).to_payload())
     assert sk.bones.names == list(stream.layout.names)
     assert forward_kinematics(sk, decoded).shape == (69, 3)
+
+
+def _angle_deg(u: np.ndarray, v: np.ndarray) -> float:
+    cos = float(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)))
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def test_bones_on_a_target_rig_point_where_the_daemons_joints_do():
+    """set_bones with a target: the skeleton message lists the rig's tree (rest offsets),
+    the postures carry the rig's local rotations; rebuilt with forward_kinematics every
+    rig bone points from its joint to its first child's within 1 degree of the daemon's
+    joints (lengths are the rig's rest lengths), the root sits on the GM node."""
+    with Service(_config(publish_bones=False)) as svc, \
+            ControlClient(svc.endpoints["control"]) as ctl, \
+            Subscriber(svc.endpoints["publish"], agents=["alice"], keep_all=True) as sub:
+        reply = ctl.request("set_bones", agent="alice", enabled=True, target="mixamo")
+        assert reply["target"] == "mixamo" and reply["bones"][0] == "mixamorig:Hips"
+        msgs = _postures(sub, 40, lambda m: m.body.bones_rig == "mixamo"
+                         and m.skeleton.bones.rig == "mixamo")
+        with pytest.raises(ControlError, match=r"target: no rig map 'nope'"):
+            ctl.request("set_bones", agent="alice", enabled=True, target="nope")
+        ctl.request("set_bones", agent="alice", enabled=True)  # back to its own bones
+        native = _postures(sub, 5, lambda m: m.body.bones is not None
+                           and m.body.bones_rig is None and m.skeleton.bones.rig is None)
+    tree = msgs[0].skeleton.bones
+    assert tree.names[:2] == ["mixamorig:Hips", "mixamorig:Spine"]
+    children = {p: i for i, p in reversed(list(enumerate(tree.parents))) if p >= 0}
+    worst = 0.0
+    for msg in msgs:
+        rebuilt = forward_kinematics(msg.skeleton, msg.body)
+        own = msg.body.joints[tree.nodes]
+        np.testing.assert_allclose(rebuilt[0], own[0], atol=1e-5)
+        for bone, child in children.items():
+            if np.linalg.norm(tree.offsets[child]) < 1e-6:
+                continue  # a zero-length bone has no direction
+            worst = max(worst, _angle_deg(rebuilt[child] - rebuilt[bone], own[child] - own[bone]))
+    assert worst < 1.0
+    # a posture read against a skeleton message of other bones is refused, not misread
+    with pytest.raises(ProtocolError, match="bones_rig"):
+        forward_kinematics(native[0].skeleton, msgs[0].body)
+    assert _worst(native) < 1e-5
