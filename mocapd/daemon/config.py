@@ -168,6 +168,8 @@ class AgentConfig:
     #: ``bones``: True/False, or the bone names to send (their ancestors come too);
     #: None follows ``[daemon] publish_bones``
     bones: bool | list[str] | None = None
+    #: ``bones_target``: the rig map the bones are sent on (None: the skeleton's own)
+    bones_target: str | None = None
 
     @property
     def fed_by(self) -> set[str]:
@@ -459,14 +461,17 @@ class _Loader:
         floor_s = s.section("floor") if s.has("floor") else None
         carried_s = s.section("carried_by") if s.has("carried_by") else None
         bones = s.get("bones", object, None)
+        bones_target = s.get("bones_target", str, None)
         action_sections = list(s.sections("actions"))
         s.reject_unknown()
         try:
             built_skeleton = skeleton.build()
         except (ValueError, OSError) as exc:
             raise s.error("skeleton", str(exc)) from None
+        if bones_target is not None:
+            agent.bones_target = self._bones_target(s, bones_target, built_skeleton)
         if bones is not None:
-            agent.bones = self._bones(s, bones, built_skeleton)
+            agent.bones = self._bones(s, bones, built_skeleton, agent.bones_target)
         from mocapd.animation.agent import Agent
 
         if floor_s is not None:
@@ -495,9 +500,28 @@ class _Loader:
         return agent
 
     @staticmethod
-    def _bones(s: Section, value: Any, skeleton: Any) -> bool | list[str]:
-        """``bones = true | false | ["bone", ...]`` checked against the skeleton's bones."""
+    def _bones_target(s: Section, value: str, skeleton: Any) -> str:
+        """``bones_target = "mixamo"``: a rig map the skeleton's bones can be put on."""
         from mocapd.io.bvh import BvhError
+        from mocapd.io.retarget import Retargeter, load_rig_map
+
+        path = Path(value).expanduser()
+        if value.endswith(".toml") and not path.is_absolute() and s.doc.file not in (
+                "<string>", "<config>"):
+            value = str(Path(s.doc.file).resolve().parent / path)
+        try:
+            Retargeter(skeleton, load_rig_map(value))
+        except BvhError as exc:
+            raise s.error("bones_target", str(exc)) from None
+        return value
+
+    @staticmethod
+    def _bones(s: Section, value: Any, skeleton: Any,
+               target: str | None = None) -> bool | list[str]:
+        """``bones = true | false | ["bone", ...]`` checked against the skeleton's bones
+        (the rig's with a ``bones_target``)."""
+        from mocapd.io.bvh import BvhError
+        from mocapd.io.retarget import Retargeter, load_rig_map
         from mocapd.io.retarget_bones import bone_layout
 
         if isinstance(value, bool) and not value:
@@ -511,10 +535,13 @@ class _Loader:
             raise s.error("bones", f"this skeleton has no bones: {exc}") from None
         if value is True:
             return True
-        unknown = [v for v in value if v not in layout.names]
+        names = layout.names if target is None else tuple(
+            Retargeter(skeleton, load_rig_map(target)).names)
+        unknown = [v for v in value if v not in names]
         if unknown:
-            raise s.error("bones", f"no bone {unknown[0]!r} in {skeleton.name} (bones are "
-                                   f"its joints and {layout.names[0]})")
+            where = (f"{skeleton.name} (bones are its joints and {layout.names[0]})"
+                     if target is None else f"the rig of bones_target {target!r}")
+            raise s.error("bones", f"no bone {unknown[0]!r} in {where}")
         return list(value)
 
     def _output(self, s: Section, agents: list[AgentConfig]) -> OutputConfig:

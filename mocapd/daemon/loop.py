@@ -148,7 +148,8 @@ class DaemonLoop:
             wanted = getattr(rt.config, "bones", None)
             wanted = self.settings.publish_bones if wanted is None else wanted
             if wanted:
-                self.set_bones(rt.name, True, None if wanted is True else wanted)
+                self.set_bones(rt.name, True, None if wanted is True else wanted,
+                               getattr(rt.config, "bones_target", None))
         self.outputs = OutputHub([(o.kind, o.agent, o.settings) for o in config.outputs],
                                  {name: rt.agent.skeleton for name, rt in agents.items()})
 

@@ -149,6 +149,26 @@ def test_bones_in_the_config_per_agent_and_located_errors():
     with pytest.raises(TomlError, match=r"bones.*true, false or a list"):
         _config(agent_bones='bones = []')
     assert _config(publish_bones=True, agent_bones="bones = false").agents[0].bones is False
+    rig = _config(agent_bones='bones_target = "unity"\nbones = ["LeftHand"]').agents[0]
+    assert rig.bones_target == "unity" and rig.bones == ["LeftHand"]
+    with pytest.raises(TomlError, match=r"bones.*no bone 'l_wrist' in the rig"):
+        _config(agent_bones='bones_target = "unity"\nbones = ["l_wrist"]')
+    with pytest.raises(TomlError, match=r"bones_target.*no rig map 'nope'"):
+        _config(agent_bones='bones_target = "nope"')
+
+
+def test_a_configured_target_rig_is_published_from_the_start():
+    config = _config(publish_bones=False,
+                     agent_bones='bones_target = "unity"\nbones = ["LeftHand"]')
+    with Service(config) as svc, Subscriber(svc.endpoints["publish"], agents=["alice"],
+                                            keep_all=True) as sub:
+        msgs = _postures(sub, 3, lambda m: m.body.bones is not None)
+    tree = msgs[0].skeleton.bones
+    assert tree.rig == "unity" and msgs[0].body.bones_rig == "unity"
+    sent = [tree.names[i] for i in msgs[0].body.bone_indices]
+    assert sent == ["Hips", "Spine", "Chest", "UpperChest", "LeftShoulder", "LeftUpperArm",
+                    "LeftLowerArm", "LeftHand"]
+    assert forward_kinematics(msgs[0].skeleton, msgs[0].body).shape == (8, 3)
 
 
 def test_old_clients_ignore_the_field_and_the_codec_refuses_bad_bones():
