@@ -7,7 +7,8 @@ segment's inverse times the child's, decomposed onto that joint's own DOF axes.
 
 ``placement`` (which sensor rides on which segment), ``alignment`` (tracker frame to
 world), ``calibration`` (sensor-to-segment offsets from a still reference posture),
-``solver`` (segment orientations to joint DOF), ``one_euro`` (smoothing) and
+``solver`` (segment orientations to joint DOF), ``one_euro`` (smoothing),
+``time_alignment`` (every sensor's readings brought to one sample time) and
 ``availability`` (lost sensors fading out). Imports the animation core and the leaf
 modules only; the evaluation against ground truth lives in ``mocapd.evaluation``.
 """
