@@ -548,6 +548,8 @@ class DaemonLoop:
                 extra["buffer"] = dict(rt.last_buffer)
             if rt.pending_starts:
                 extra["waiting_for_calibration"] = sorted(rt.pending_starts)
+            if self.outputs.wants(rt.name):
+                extra["outputs"] = [o.describe() for o in self.outputs.by_agent[rt.name]]
             if extra:
                 out[rt.name] = extra
         return out

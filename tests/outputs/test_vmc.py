@@ -20,7 +20,7 @@ from support import wait_until
 from mocapd.daemon.config import parse_config
 from mocapd.daemon.service import Service
 from mocapd.io.retarget import Retargeter, load_rig_map
-from mocapd.protocol import Subscriber
+from mocapd.protocol import ControlClient, Subscriber
 from mocapd.rotations import quat_to_matrix
 from mocapd.tomlsource import TomlError
 
@@ -181,6 +181,12 @@ def test_a_receiver_that_goes_away_costs_nothing(receiver):
             return msg is not None and msg.kind == "posture" and msg.seq >= before + 30
         assert wait_until(postures_go_on, timeout=60)
         assert svc.loop.stats.agent_errors == 0 and svc.loop.outputs.failures == 0
+        # the status tells: failed sends of the vmc output of alice
+        with ControlClient(svc.endpoints["control"]) as ctl:
+            agents = {a["name"]: a for a in ctl.request("status")["agents"]}
+        status = agents["alice"]["outputs"][0]
+        assert status["kind"] == "vmc" and status["errors"] >= 5
+        assert status["port"] == receiver.port and status["sent"] >= 10
         # every posture was handed to the output: sent or counted as failed
         assert output.sent + output.errors >= svc.loop.publisher.published["posture"] - 1
 
