@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the agent to write (default: the first one)")
     parser.add_argument("--bvh", type=Path, default=None, metavar="FILE",
                         help="write the agent's motion as BVH")
+    parser.add_argument("--target", default=None, metavar="RIG",
+                        help="write --bvh on this rig (mixamo, unity, unreal, cmu or a rig "
+                             "map .toml; docs/outputs.md)")
     parser.add_argument("--jsonl", type=Path, default=None, metavar="FILE",
                         help="write one JSON line per frame (time, DOF, GM, weights)")
     parser.add_argument("--png", type=Path, default=None, metavar="FILE",
@@ -183,6 +186,17 @@ def run(args: argparse.Namespace) -> int:
                       spec.skeleton.rest_gm, 1.0 / rate)
         except BvhError as exc:
             return fail(f"--bvh: agent {spec.name!r}: {exc}", 2)
+    target = None
+    if args.target is not None:
+        from mocapd.io.retarget import Retargeter, load_rig_map
+
+        if args.bvh is None:
+            return fail("--target needs --bvh", 2)
+        try:
+            target = load_rig_map(args.target)
+            Retargeter(spec.skeleton, target)
+        except BvhError as exc:
+            return fail(f"--target: {exc}", 2)
     if args.png_frames < 1:
         return fail(f"--png-frames must be >= 1, got {args.png_frames}", 2)
     outputs = (("--bvh", args.bvh), ("--jsonl", args.jsonl), ("--png", args.png))
@@ -250,7 +264,13 @@ def run(args: argparse.Namespace) -> int:
         written.append(f"{args.jsonl} ({result.n_frames} lines + header)")
     if args.bvh is not None:
         try:
-            write_bvh(args.bvh, result.skeleton, result.dof, result.gm, 1.0 / rate)
+            if target is not None:
+                from mocapd.io.retarget import write_bvh_target
+
+                write_bvh_target(args.bvh, result.skeleton, result.dof, result.gm, 1.0 / rate,
+                                 target)
+            else:
+                write_bvh(args.bvh, result.skeleton, result.dof, result.gm, 1.0 / rate)
         except OSError as exc:
             return fail(f"cannot write {args.bvh}: {exc.strerror or exc}", 1)
         written.append(f"{args.bvh} ({result.n_frames} frames)")

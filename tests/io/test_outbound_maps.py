@@ -244,3 +244,20 @@ def test_record_bvh_refuses_an_unknown_target_in_one_line(tmp_path, capsys):
                  "--target", "nope"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) <= 2 and "--target: no rig map 'nope'" in err[0]
+
+
+def test_animate_target_writes_the_scenario_on_the_rig(tmp_path, capsys):
+    from mocapd.cli.main import main
+
+    out = tmp_path / "demo.bvh"
+    assert main(["animate", "demo", "--bvh", str(out), "--target", "unity", "--duration",
+                 "0.5", "--quiet"]) == 0
+    clip = read_bvh(out)
+    assert clip.joint_names == [b.name for b in load_rig_map("unity").bones]
+    assert clip.n_frames > 10 and np.ptp(clip.frames, axis=0).max() > 0.0
+    assert main(["animate", "demo", "--bvh", str(tmp_path / "x.bvh"), "--target",
+                 "nope"]) == 2
+    assert "--target: no rig map 'nope'" in capsys.readouterr().err
+    assert main(["animate", "demo", "--jsonl", str(tmp_path / "x.jsonl"), "--target",
+                 "unity"]) == 2
+    assert "--target needs --bvh" in capsys.readouterr().err
