@@ -242,4 +242,5 @@ class FastrakDecoder(PolhemusStreamDecoder):
                                 euler if self._has_euler else None, received_ns,
                                 extras={"status": np.uint8(status)},
                                 usable=status == 0x20 or self.accept_status_errors,
-                                sample_ns=self._sample_ns(station, upper_ns))
+                                sample_ns=(self._sample_ns(station, upper_ns)
+                                           if received_ns > 0 else None))

@@ -364,8 +364,8 @@ class FlockDecoder:
             decoded_ns=time.monotonic_ns(),
             has_position=self.format.position,
             extras=extras,
-            sample_ns=np.full(self.sensors, self._first_ns - self.record_wire_ns,
-                              dtype=np.int64),
+            sample_ns=(np.full(self.sensors, self._first_ns - self.record_wire_ns,
+                               dtype=np.int64) if self._first_ns > 0 else None),
         )
         self._sequence += 1
         self._new_frame()

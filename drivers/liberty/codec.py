@@ -225,7 +225,9 @@ class LibertyDecoder(PolhemusStreamDecoder):
         stamp_ms = int(rec["timestamp"]) if "timestamp" in names else None
         new_frame = station <= self._last_station
         self._last_station = station
-        sample_ns = self._sample_ns(frame_id, stamp_ms, new_frame, upper_ns)
+        # No receive time (a raw capture): no sample time either.
+        sample_ns = (self._sample_ns(frame_id, stamp_ms, new_frame, upper_ns)
+                     if received_ns > 0 else None)
         return self._frames.add(station, position, quaternion, euler, received_ns,
                                 frame_id=frame_id, device_time=device_time, extras=extras,
                                 usable=error in _NO_ERROR or self.accept_status_errors,

@@ -498,8 +498,8 @@ class XsensCanDecoder:
                 "status_word": group.status,
                 "error_code": group.error,
             },
-            sample_ns=np.where(present, self._shared_time_base(present, times, group.sample_ns),
-                               group.last_ns),
+            sample_ns=(np.where(present, self._shared_time_base(present, times, group.sample_ns),
+                                group.last_ns) if group.first_ns > 0 else None),
         )
         self._sequence += 1
         return frame
