@@ -47,13 +47,17 @@ def action_strip_figure(path: str | Path, *, frame_times: np.ndarray, points: np
         if np.shape(curve) != times.shape:
             raise ValueError(f"{name}: {np.shape(curve)} weights for {times.shape} times")
     width, height = size_px(len(frame_times))
-    fig = new_figure(width, height)
-    ax_s, ax_w = fig.subplots(2, 1, height_ratios=(5, 4))
-
     x = points[..., 0] - points[:, :1, 0]        # each frame centred on its root
     y = points[..., 1]
     span = float(np.ptp(x)) if x.size else 1.0
     step = max(span, 0.3) * 1.25
+    # The strip is drawn to scale: give it the height its width allows (a long strip of
+    # small figures is flat), the weights the rest.
+    tall = max(float(np.ptp(y)) if y.size else 1.0, 0.3) * 1.3
+    wide = step * max(len(frame_times), 1)
+    share = float(np.clip(0.9 * width * tall / wide / (height - 150), 0.3, 0.6))
+    fig = new_figure(width, height)
+    ax_s, ax_w = fig.subplots(2, 1, height_ratios=(share, 1 - share))
     edges = [(i, int(p)) for i, p in enumerate(parents) if p >= 0]
     for k in range(len(frame_times)):
         xs = x[k] + k * step
