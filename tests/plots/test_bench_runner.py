@@ -151,11 +151,13 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tiny, tmp_path):
     results = tmp_path / "latest"
     proc = subprocess.Popen([sys.executable, str(RUN_ALL), "--benchmarks", str(tiny),
                              "--results", str(results), "--no-plots"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         assert wait_until(lambda: marker.is_file() and marker.read_text(), timeout=60)
         slow_pid = int(marker.read_text())
-        proc.send_signal(signal.SIGINT)        # what Ctrl-C sends the runner
+        # Ctrl-C: the terminal signals its whole foreground process group
+        os.killpg(proc.pid, signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
