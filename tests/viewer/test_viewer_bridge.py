@@ -9,7 +9,6 @@ import asyncio
 import socket
 import textwrap
 
-import numpy as np
 import pytest
 import zmq
 from support import wait_until
@@ -230,4 +229,3 @@ def test_http_addresses():
     assert parse_http("0.0.0.0:8080") == ("0.0.0.0", 8080)
     with pytest.raises(ValueError, match="HOST:PORT"):
         parse_http("localhost:http")
-    assert np.isfinite(1.0)
