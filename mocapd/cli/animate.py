@@ -13,7 +13,7 @@ import numpy as np
 
 from mocapd.animation.agent import Agent
 from mocapd.animation.kinematics import forward_kinematics
-from mocapd.cli._common import fail
+from mocapd.cli._common import fail, non_negative_float, positive_float, positive_int
 from mocapd.io.bvh import BvhError, write_bvh
 from mocapd.io.jsonl import PostureJsonlWriter
 from mocapd.scenario.animate import Rendering, render
@@ -49,9 +49,9 @@ PNG_FRAMES = 8
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", metavar="SCENARIO",
                         help="scenario TOML file, or a shipped scenario name (demo)")
-    parser.add_argument("--rate", type=float, default=None,
+    parser.add_argument("--rate", type=positive_float, default=None,
                         help="frames per second (default: the scenario's rate, else 120)")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
+    parser.add_argument("--duration", type=non_negative_float, default=None, metavar="S",
                         help="seconds to render (default: the scenario's duration)")
     parser.add_argument("--agent", default=None, metavar="NAME",
                         help="the agent to write (default: the first one)")
@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png", type=Path, default=None, metavar="FILE",
                         help="draw the agent as a strip of stick figures above each action's "
                              "weight over time (.png, .svg or .pdf; needs matplotlib)")
-    parser.add_argument("--png-frames", type=int, default=PNG_FRAMES, metavar="N",
+    parser.add_argument("--png-frames", type=positive_int, default=PNG_FRAMES, metavar="N",
                         help=f"stick figures in the --png strip (default {PNG_FRAMES})")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace existing --bvh, --jsonl and --png files")
