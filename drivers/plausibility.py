@@ -53,6 +53,13 @@ DEFAULT_TURN_RATE = HUMAN_PEAK_TURN_RATE * MARGIN    # 45 rad/s
 DEFAULT_POSITION_SLACK = 0.02
 #: The same for orientation: 2 degrees.
 DEFAULT_TURN_SLACK = float(np.radians(2.0))
+#: Peak linear acceleration of a body segment, m/s^2: a hand starting a punch or a
+#: throw reaches 100-200; x 2. With the sensor's speed over its last two readings this
+#: bounds a jump far tighter than the speed alone when the sensor moves slowly.
+DEFAULT_ACCELERATION = 400.0
+#: Peak angular acceleration, rad/s^2: a wrist reaching 30 rad/s within 30 ms is about
+#: 1000; x 2.
+DEFAULT_ANGULAR_ACCELERATION = 2000.0
 DEFAULT_CONFIRM = 3
 DEFAULT_GAP = 0.25
 #: The frame period assumed until a stream has shown its own (20 Hz: the slowest rate
@@ -60,6 +67,9 @@ DEFAULT_GAP = 0.25
 ASSUMED_PERIOD = 0.05
 #: Frames over which a stream's frame period is measured.
 PERIOD_WINDOW = 32
+#: How late a read may deliver frames without the rates clock counting it as time: a
+#: burst of frames read at once after such a delay were still sampled one period apart.
+DELIVERY_ALLOWANCE = 0.1
 
 
 def limit_value(value: Any) -> float | tuple[float, ...]:
@@ -103,6 +113,8 @@ class PlausibilityLimits:
     turn_rate: float | tuple[float, ...] = DEFAULT_TURN_RATE
     position_slack: float = DEFAULT_POSITION_SLACK
     turn_slack: float = DEFAULT_TURN_SLACK
+    acceleration: float = DEFAULT_ACCELERATION
+    angular_acceleration: float = DEFAULT_ANGULAR_ACCELERATION
     confirm: int = DEFAULT_CONFIRM
     gap: float = DEFAULT_GAP
 
@@ -118,6 +130,9 @@ class PlausibilityLimits:
             position_slack=float(get("plausible_position_slack", DEFAULT_POSITION_SLACK)),
             turn_slack=float(np.radians(get("plausible_turn_slack",
                                             np.degrees(DEFAULT_TURN_SLACK)))),
+            acceleration=float(get("plausible_acceleration", DEFAULT_ACCELERATION)),
+            angular_acceleration=float(get("plausible_angular_acceleration",
+                                           DEFAULT_ANGULAR_ACCELERATION)),
             confirm=int(get("plausible_confirm", DEFAULT_CONFIRM)),
             gap=float(get("plausible_gap", DEFAULT_GAP)),
         )
@@ -145,6 +160,7 @@ class PlausibilityFilter:
         """Forget every sensor and the stream's clock (a new session starts warm-up)."""
         self._n = -1
         self._t = 0.0
+        self._rates_t = 0.0
         self._last_ns: int | None = None
         self._recent: deque[int] = deque(maxlen=PERIOD_WINDOW)
 
@@ -160,16 +176,23 @@ class PlausibilityFilter:
         self._turn_rate = np.broadcast_to(np.asarray(lim.turn_rate, dtype=float), (n,))
         self._have = np.zeros(n, dtype=bool)
         self._ref_t = np.zeros(n)
+        self._ref_rt = np.zeros(n)
         self._ref_p = np.zeros((n, 3))
         self._ref_q = np.zeros((n, 4))
+        # speed and turn rate over the last two accepted readings (inf: not known yet)
+        self._ref_v = np.full(n, np.inf)
+        self._ref_w = np.full(n, np.inf)
         self._seen_t = np.full(n, -np.inf)
         self._cand_n = np.zeros(n, dtype=np.int64)
         self._cand_t = np.zeros(n)
         self._cand_p = np.zeros((n, 3))
         self._cand_q = np.zeros((n, 4))
 
-    def _clock(self, received_ns: int) -> float:
-        """The stream time of a frame, s (module doc: never less than a frame period)."""
+    def _clock(self, received_ns: int) -> tuple[float, float]:
+        """Two stream times of a frame, s: for the limits (module doc: steps never less
+        than a frame period, a late read counts in full: lenient) and for the rates of
+        the last two readings (a frame period a frame unless the stream paused longer
+        than ``DELIVERY_ALLOWANCE``: a late burst does not dilute them)."""
         recent = self._recent
         recent.append(int(received_ns))
         span = recent[-1] - recent[0]
@@ -178,11 +201,15 @@ class PlausibilityFilter:
         first = recent[0]
         later = len(recent) - sum(1 for r in recent if r == first)
         period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
+        now = int(received_ns) / 1e9
         if self._last_ns is not None:
             step = (int(received_ns) - self._last_ns) / 1e9
             self._t += max(step, period)
+            self._rates_t = max(self._rates_t + period, now - DELIVERY_ALLOWANCE)
+        else:
+            self._rates_t = now
         self._last_ns = int(received_ns)
-        return self._t
+        return self._t, self._rates_t
 
     def check(self, frame: SensorFrame) -> int:
         """Mark ``frame``'s implausible readings invalid; returns how many were rejected."""
@@ -191,7 +218,7 @@ class PlausibilityFilter:
         n = frame.sensor_count
         if n != self._n:
             self._size(n)
-        t = self._clock(frame.received_ns)
+        t, rt = self._clock(frame.received_ns)
         lim = self.limits
         valid = np.asarray(frame.valid, dtype=bool)
         pos = np.asarray(frame.position, dtype=float)
@@ -199,7 +226,7 @@ class PlausibilityFilter:
         use_pos = frame.has_position and pos.shape == (n, 3)
         warm = ~self._have | (t - self._seen_t > lim.gap)
         ok = self._near(pos if use_pos else None, quat, self._ref_p, self._ref_q,
-                        t - self._ref_t)
+                        t - self._ref_t, self._ref_v, self._ref_w)
         accept = valid & (warm | ok)
         suspect = valid & ~accept
         rejected = suspect
@@ -217,8 +244,18 @@ class PlausibilityFilter:
                 self._cand_p[rejected] = pos[rejected]
         else:
             self._cand_n[accept] = 0
+        # The rates of the new reference: known when it follows a plausible reading,
+        # unknown (inf) after a warm-up or a confirmed jump.
+        dt = np.maximum(rt - self._ref_rt, 1e-6)
+        steady = accept & ok & self._have & ~warm
+        self._ref_w = np.where(steady, _angle(quat, self._ref_q) / dt,
+                               np.where(accept, np.inf, self._ref_w))
+        if use_pos:
+            self._ref_v = np.where(steady, np.linalg.norm(pos - self._ref_p, axis=1) / dt,
+                                   np.where(accept, np.inf, self._ref_v))
         self._have |= accept
         self._ref_t[accept] = t
+        self._ref_rt[accept] = rt
         self._ref_q[accept] = quat[accept]
         if use_pos:
             self._ref_p[accept] = pos[accept]
@@ -232,16 +269,22 @@ class PlausibilityFilter:
         return count
 
     def _near(self, pos: np.ndarray | None, quat: np.ndarray, ref_p: np.ndarray,
-              ref_q: np.ndarray, dt: np.ndarray) -> np.ndarray:
+              ref_q: np.ndarray, dt: np.ndarray, ref_v: np.ndarray | None = None,
+              ref_w: np.ndarray | None = None) -> np.ndarray:
         """Per sensor: whether ``pos``/``quat`` is within the limits of ``ref`` after
-        ``dt`` s (NaN compares as not near)."""
+        ``dt`` s, given the reference's speed and turn rate where known (NaN compares as
+        not near)."""
         lim = self.limits
-        dot = np.abs(np.einsum("ni,ni->n", quat, ref_q))
-        turn = 2.0 * np.arccos(np.minimum(dot, 1.0))
-        ok = turn <= self._turn_rate * dt + lim.turn_slack
+        rate = self._turn_rate
+        if ref_w is not None:
+            rate = np.minimum(rate, ref_w + lim.angular_acceleration * dt / 2)
+        ok = _angle(quat, ref_q) <= rate * dt + lim.turn_slack
         if pos is not None:
+            speed = self._speed
+            if ref_v is not None:
+                speed = np.minimum(speed, ref_v + lim.acceleration * dt / 2)
             jump = np.linalg.norm(pos - ref_p, axis=1)
-            ok &= jump <= self._speed * dt + lim.position_slack
+            ok &= jump <= speed * dt + lim.position_slack
         return ok
 
     def apply(self, frames: Sequence[SensorFrame]) -> Sequence[SensorFrame]:
@@ -249,6 +292,12 @@ class PlausibilityFilter:
         for frame in frames:
             self.check(frame)
         return frames
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) rotation angle between unit quaternions ``a`` and ``b`` (N, 4), radians."""
+    dot = np.abs(np.einsum("ni,ni->n", a, b))
+    return 2.0 * np.arccos(np.minimum(dot, 1.0))
 
 
 class CheckedDecoder:

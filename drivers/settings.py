@@ -180,6 +180,12 @@ class DriverSettings:
     plausible_turn_slack: float = setting(
         float(round(np.degrees(_p.DEFAULT_TURN_SLACK), 6)), "noise allowance on a turn",
         minimum=0.0, maximum=180.0, unit="deg")
+    plausible_acceleration: float = setting(
+        _p.DEFAULT_ACCELERATION, "fastest plausible change of a sensor's speed",
+        minimum=0.0, exclusive_minimum=True, maximum=1e6, unit="m/s^2")
+    plausible_angular_acceleration: float = setting(
+        _p.DEFAULT_ANGULAR_ACCELERATION, "fastest plausible change of a sensor's turn rate",
+        minimum=0.0, exclusive_minimum=True, maximum=1e7, unit="rad/s^2")
     plausible_confirm: int = setting(
         _p.DEFAULT_CONFIRM, "readings in a row, plausible among themselves, that accept a "
         "sensor's new pose", minimum=2, maximum=1000)

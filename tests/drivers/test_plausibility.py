@@ -257,3 +257,20 @@ def test_nan_is_refused_by_the_settings_whatever_the_source():
         cls.from_mapping({"plausible_gap": float("nan")})
     with pytest.raises(SettingError, match="plausible_turn_rate: must be > 0"):
         cls.from_mapping({"plausible_turn_rate": "nan"})
+
+
+def test_a_still_sensor_is_held_to_what_an_acceleration_allows():
+    """Still, a sensor may only start moving as fast as a body accelerates: a 20 degree
+    turn or a 12 cm jump in one 64 Hz frame is rejected, though a sensor already turning
+    or moving fast could do it."""
+    period = int(1e9 / 64)
+    turned = rotvec_to_quat(np.array([[0.0, 0.0, np.radians(20)]]))
+    for pos, quat in (([[0.0, 0.0, 0.0]], turned), ([[0.12, 0.0, 0.0]], None)):
+        still = stage()
+        for k in range(5):
+            still.check(frame([[0.0, 0.0, 0.0]], t_ns=k * period))
+        assert still.check(frame(pos, quat, t_ns=5 * period)) == 1
+    moving = stage()
+    for k in range(6):  # 8 m/s, 20 rad/s: 12.5 cm and 18 degrees a frame
+        q = rotvec_to_quat(np.array([[0.0, 0.0, 20.0 * k / 64]]))
+        assert moving.check(frame([[0.125 * k, 0.0, 0.0]], q, t_ns=k * period)) == 0

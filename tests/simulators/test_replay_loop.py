@@ -23,7 +23,9 @@ def _frames(loop: bool, seconds: float, splice=None) -> tuple[int, SerialReplayD
     clock = StepClock()
     clock.go_virtual()
     link = SteppedSerialLink(SerialStepper(replay, clock.now()), clock)
-    driver = get_driver("flock")("flock", replay.header.settings, sleep=clock.sleep)
+    # At 8x the performer moves 8 times faster than a body can: no plausibility stage.
+    settings = {**replay.header.settings, "plausibility": False}
+    driver = get_driver("flock")("flock", settings, sleep=clock.sleep)
     driver.initialise(link)
     driver.start_streaming(link)
     end = clock.now() + seconds
