@@ -79,3 +79,29 @@ def test_a_motion_moving_the_clavicle_and_pelvis_is_warned_about(skeleton):
     assert "l_clavicle (25.0 deg)" in text and "l_shoulder" in text
     assert "pelvis (10.0 deg)" in text and "Global Motion" in text
     assert "warning: the motion moves l_clavicle" in report.table()
+
+
+def test_eval_mocap_lists_statuses_and_warns_on_stderr(tmp_path, skeleton):
+    import subprocess
+    import sys
+
+    from mocapd.io.bvh import write_bvh
+
+    t, dof, gm = warm_up(skeleton, seconds=1.0, still=0.0)
+    dof = dof.copy()
+    dof[:, skeleton.dof_index("r_clavicle_elevation")] += np.radians(20.0) * t / t[-1]
+    clip = tmp_path / "shrug.bvh"
+    write_bvh(clip, skeleton, dof, gm, float(t[1] - t[0]))
+    out = tmp_path / "eval.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mocapd", "eval-mocap", "--motion", str(clip), "--device",
+         "liberty", "--json", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    rows = {line.split()[0]: line.split()[-1] for line in proc.stdout.splitlines()
+            if line.split() and line.split()[-1] in STATUSES}
+    assert rows["r_clavicle"] == "unobservable" and rows["r_shoulder"] == "sensed"
+    assert len(rows) == len(skeleton.joints)
+    assert "eval-mocap: warning: the motion moves r_clavicle" in proc.stderr
+    data = json.loads(out.read_text())
+    assert {j["name"]: j["status"] for j in data["joints"]}["r_clavicle"] == "unobservable"
+    assert any("r_clavicle" in w for w in data["warnings"])
