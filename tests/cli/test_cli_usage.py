@@ -83,6 +83,8 @@ def test_errors_found_by_a_command_carry_its_name_and_the_hint(tmp_path, capsys)
     ["skeleton", "--height", "-1.7"],
     ["eval-mocap", "--seconds", "nan"],
     ["demo", "--seconds", "inf"],
+    ["animate", "demo", "--rate", "nan"],
+    ["animate", "demo", "--png-frames", "0"],
 ])
 def test_bad_numbers_are_refused_naming_the_option(capsys, argv):
     if "--device" in argv and "flock" not in registry.driver_classes():
