@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="BVH file to write")
     parser.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
                         help="frame rate of the BVH (default: the recorded posture rate)")
+    parser.add_argument("--target", default=None, metavar="RIG",
+                        help="write the BVH on this rig (mixamo, unity, unreal, cmu or a rig "
+                             "map .toml; docs/outputs.md), as record-bvh --target")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --bvh")
     parser.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
                         help="also write the summary as a JSON object")
@@ -43,13 +46,22 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"{args.bvh} exists (use --overwrite)", 2)
     if not args.bvh.parent.is_dir():
         return fail(f"{args.bvh.parent} is not a folder", 2)
+    target = None
+    if args.target is not None:
+        from mocapd.io.bvh import BvhError
+        from mocapd.io.retarget import load_rig_map
+
+        try:
+            target = load_rig_map(args.target)
+        except BvhError as exc:
+            return fail(f"--target: {exc}", 2)
     try:
         recording = PostureRecordingFile.open(args.recording)
     except RecordingError as exc:
         return fail(str(exc), 2)
     try:
         summary = recording_to_bvh(recording, args.bvh, rate=args.rate,
-                                   overwrite=args.overwrite)
+                                   overwrite=args.overwrite, target=target)
     except FileExistsError:
         return fail(f"{args.bvh} exists (use --overwrite)", 2)
     except RecordingError as exc:

@@ -186,3 +186,16 @@ def test_replay_usage_errors(tmp_path, skeleton, capsys):
         taken.bind(f"tcp://127.0.0.1:{port}")
         assert main(["replay", str(rec), "--publish", f"tcp://127.0.0.1:{port}"]) == 1
     assert "a daemon already there?" in capsys.readouterr().err
+
+
+def test_convert_writes_another_rig_with_target(tmp_path, skeleton, capsys):
+    from mocapd.io.bvh import read_bvh
+
+    rec = write_recording(tmp_path / "take.mcp", skeleton)
+    out = tmp_path / "mixamo.bvh"
+    assert main(["convert", str(rec), "--bvh", str(out), "--target", "mixamo"]) == 0
+    clip = read_bvh(out)
+    assert any(name.startswith("mixamorig") for name in clip.joint_names)
+    assert main(["convert", str(rec), "--bvh", str(tmp_path / "x.bvh"), "--target",
+                 "no-such-rig"]) == 2
+    assert "--target" in capsys.readouterr().err and not (tmp_path / "x.bvh").exists()
