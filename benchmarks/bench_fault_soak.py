@@ -59,6 +59,8 @@ def run(family: str, seconds: float, seeds: int, rate: float) -> list[dict[str, 
                 v = fp.judge(got, clean[d.name])
                 for key in ("readings", "wrong", "one_word", "other", "beyond"):
                     setattr(total, key, getattr(total, key) + getattr(v, key))
+                total.worst_m = max(total.worst_m, v.worst_m)
+                total.worst_deg = max(total.worst_deg, v.worst_deg)
                 for kind, n in counted.items():
                     faults[kind] = faults.get(kind, 0) + n
                 row["injected"] = row.get("injected", 0) + sum(injected.values())
@@ -69,6 +71,7 @@ def run(family: str, seconds: float, seeds: int, rate: float) -> list[dict[str, 
                 "one_word": total.one_word, "other": total.other,
                 "implausible": faults.get("implausible", 0),
                 "refused_joints": int(action.solver.refused),
+                "worst_wrong_m": total.worst_m, "worst_wrong_deg": total.worst_deg,
                 "max_posture_step_deg": float(np.degrees(fp.dof_jumps(postures).max())),
             }
         row["injected"] //= 2

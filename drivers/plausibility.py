@@ -67,6 +67,8 @@ DEFAULT_GAP = 0.25
 ASSUMED_PERIOD = 0.05
 #: Frames over which a stream's frame period is measured.
 PERIOD_WINDOW = 32
+#: Frame periods the limits may grow by while a sensor is held (module doc).
+HELD_FRAMES = 3
 #: How late a read may deliver frames without the rates clock counting it as time: a
 #: burst of frames read at once after such a delay were still sampled one period apart.
 DELIVERY_ALLOWANCE = 0.1
@@ -163,6 +165,8 @@ class PlausibilityFilter:
         self._rates_t = 0.0
         self._last_ns: int | None = None
         self._recent: deque[int] = deque(maxlen=PERIOD_WINDOW)
+        #: the stream's frame period as measured, s
+        self.period = ASSUMED_PERIOD
 
     def _size(self, n: int) -> None:
         lim = self.limits
@@ -201,6 +205,7 @@ class PlausibilityFilter:
         first = recent[0]
         later = len(recent) - sum(1 for r in recent if r == first)
         period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
+        self.period = period
         now = int(received_ns) / 1e9
         if self._last_ns is not None:
             step = (int(received_ns) - self._last_ns) / 1e9
@@ -225,8 +230,12 @@ class PlausibilityFilter:
         quat = np.asarray(frame.orientation, dtype=float)
         use_pos = frame.has_position and pos.shape == (n, 3)
         warm = ~self._have | (t - self._seen_t > lim.gap)
+        # After lost or rejected readings the bound grows only up to HELD_FRAMES frame
+        # periods: beyond, a reading far from the held pose needs the confirmation of
+        # the readings that follow it (or the gap rule).
+        since = np.minimum(t - self._ref_t, HELD_FRAMES * self.period)
         ok = self._near(pos if use_pos else None, quat, self._ref_p, self._ref_q,
-                        t - self._ref_t, self._ref_v, self._ref_w)
+                        since, self._ref_v, self._ref_w)
         accept = valid & (warm | ok)
         suspect = valid & ~accept
         rejected = suspect
