@@ -274,3 +274,21 @@ def test_a_still_sensor_is_held_to_what_an_acceleration_allows():
     for k in range(6):  # 8 m/s, 20 rad/s: 12.5 cm and 18 degrees a frame
         q = rotvec_to_quat(np.array([[0.0, 0.0, 20.0 * k / 64]]))
         assert moving.check(frame([[0.125 * k, 0.0, 0.0]], q, t_ns=k * period)) == 0
+
+
+def test_after_lost_readings_a_far_reading_needs_confirmation():
+    """The limits grow for three frame periods at most while a sensor is held: a wrong
+    reading after a few lost ones does not pass because its limit grew."""
+    f = stage(confirm=3)
+    for k in range(20):  # 100 Hz: the stream's period is measured
+        f.check(frame([[0.0, 0.0, 0.0]], t_ns=k * PERIOD_NS))
+    for k in range(20, 28):  # 80 ms lost: within the gap, beyond three periods
+        f.check(frame([[0.0, 0.0, 0.0]], valid=[False], t_ns=k * PERIOD_NS))
+    far = frame([[0.8, 0.0, 0.0]], t_ns=28 * PERIOD_NS)  # 15 m/s * 90 ms would allow it
+    assert f.check(far) == 1
+    got = []
+    for k in range(29, 32):  # the sensor really is there now
+        fr = frame([[0.8, 0.0, 0.0]], t_ns=k * PERIOD_NS)
+        f.check(fr)
+        got.append(bool(fr.valid[0]))
+    assert got == [False, True, True]
