@@ -292,3 +292,53 @@ def test_after_lost_readings_a_far_reading_needs_confirmation():
         f.check(fr)
         got.append(bool(fr.valid[0]))
     assert got == [False, True, True]
+
+
+class _SpikySource:
+    """Two still sensors; every 40th sample, sensor 0 reads 0.5 m off (a reading no
+    decoder can tell from a true one)."""
+
+    sensor_count = 2
+
+    def __init__(self) -> None:
+        self.samples = 0
+
+    def sample(self, t):
+        from mocapd.simulators.source import SensorSample
+
+        self.samples += 1
+        pos = np.array([[0.5, 0.2, 0.3], [0.6, -0.2, 0.3]])
+        if self.samples % 40 == 0:
+            pos[0, 0] += 0.5
+        return SensorSample(pos, np.tile([1.0, 0, 0, 0], (2, 1)), np.ones(2, bool))
+
+
+def test_a_live_device_holds_the_spikes_and_its_stats_count_them():
+    """Flock simulator -> pty -> Device: no spike reaches a frame as valid, and the
+    device's faults (what the status topic shows) count them as implausible."""
+    import queue
+
+    from support import wait_until
+
+    from mocapd.drivers.device import Device, DeviceState
+    from mocapd.drivers.flock.driver import SHORT_WAITS, FlockDriver
+    from mocapd.simulators.flock import FlockSimulator
+
+    sim = FlockSimulator(birds=2, ert=True, source=_SpikySource(), autoconfig_s=0.05).start()
+    frames: queue.SimpleQueue = queue.SimpleQueue()
+    driver = FlockDriver("flock", {"birds": 2, "ert": True, **SHORT_WAITS})
+    device = Device(driver, {"port": sim.path}, frames.put, watchdog_s=5.0, backoff=(0.2,))
+    try:
+        device.start()
+        assert device.wait_for_state(DeviceState.STREAMING, 60.0)
+        assert wait_until(lambda: device.stats().faults.get("implausible", 0) >= 3, 60.0)
+    finally:
+        device.stop(3.0)
+        sim.stop()
+    got = []
+    while not frames.empty():
+        got.append(frames.get())
+    valid = [f.position[0] for f in got if f.valid[0]]
+    assert len(valid) > 50
+    assert max(abs(p[0] - 0.5) for p in valid) < 0.01   # every spike held
+    assert sum(not f.valid[0] for f in got) >= 3            # held: invalid in its frame
