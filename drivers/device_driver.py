@@ -71,6 +71,16 @@ class DeviceDriver(ABC):
         if own is not None and not getattr(own, "_plausibility_checked", False):
             cls.read_frames = _checked_read(own)  # type: ignore[method-assign]
 
+    def check_plausibility(self) -> None:
+        """``SettingError`` if a per-sensor plausibility limit does not have one value per
+        sensor of this driver (the config calls it once the driver is made)."""
+        try:
+            self.plausibility.check_sensors(self.sensor_count)
+        except ValueError as exc:
+            key, _, message = str(exc).partition(": ")
+            model = getattr(self, "model", type(self).__name__)
+            raise SettingError(model, key, message) from None
+
     @classmethod
     def plausibility_limits(cls, settings: Mapping[str, Any]) -> PlausibilityLimits:
         """The plausibility limits ``settings`` give (their ``plausib*`` keys, checked by

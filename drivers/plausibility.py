@@ -168,14 +168,19 @@ class PlausibilityFilter:
         #: the stream's frame period as measured, s
         self.period = ASSUMED_PERIOD
 
+    def check_sensors(self, n: int) -> None:
+        """Raise ``ValueError`` (``key: message``) if a per-sensor limit has not ``n``
+        values."""
+        for key in ("speed", "turn_rate"):
+            value = getattr(self.limits, key)
+            if isinstance(value, tuple) and len(value) != n:
+                raise ValueError(f"plausible_{key}: {len(value)} values for {n} sensors "
+                                 "(one value for all, or one per sensor)")
+
     def _size(self, n: int) -> None:
         lim = self.limits
         self._n = n
-        for key in ("speed", "turn_rate"):
-            value = getattr(lim, key)
-            if isinstance(value, tuple) and len(value) != n:
-                raise ValueError(f"{self.name}: plausible_{key}: {len(value)} values for "
-                                 f"{n} sensors")
+        self.check_sensors(n)
         self._speed = np.broadcast_to(np.asarray(lim.speed, dtype=float), (n,))
         self._turn_rate = np.broadcast_to(np.asarray(lim.turn_rate, dtype=float), (n,))
         self._have = np.zeros(n, dtype=bool)

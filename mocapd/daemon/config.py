@@ -367,6 +367,9 @@ class _Loader:
             device.settings = settings = {**dict(preset), **settings}
         try:
             driver = cls(name, settings)
+            check = getattr(driver, "check_plausibility", None)
+            if check is not None:  # per-sensor limits: one per sensor of this driver
+                check()
         except (ValueError, TypeError, KeyError) as exc:
             raise self._settings_error(settings_s, exc, model) from None
         except Exception as exc:  # a plugin's own failure is still a config problem here

@@ -139,6 +139,14 @@ def test_per_sensor_limits_and_off():
         stage(speed=(1.0, 2.0)).check(frame(np.zeros((3, 3))))
 
 
+def test_a_per_sensor_list_of_the_wrong_length_is_located_in_the_config():
+    text = textwrap.dedent(CONFIG) + "plausible_turn_rate = [30, 30, 30]\n"
+    with pytest.raises(TomlError) as info:
+        parse_config(text, "rig.toml")
+    assert info.value.key == "devices[0].settings.plausible_turn_rate"
+    assert "3 values for 2 sensors" in info.value.message
+
+
 def test_defaults_derive_from_human_peaks_with_a_margin():
     assert DEFAULT_SPEED == 15.0 and DEFAULT_TURN_RATE == 45.0
 
