@@ -68,6 +68,8 @@ class ControlClient:
     def _open(self) -> None:
         sock = self._context.socket(zmq.DEALER)
         sock.linger = 0
+        if "://[" in self.endpoint:
+            sock.ipv6 = True  # tcp://[::1]:PORT: ZeroMQ connects to IPv6 only when asked
         if self._keys is not None:
             configure_client(sock, self._keys)
         sock.connect(self.endpoint)
@@ -185,6 +187,14 @@ class ControlClient:
         """Floor contact for ``agent`` (``touch``, ``no_penetration``) or ``off``."""
         return self.request("set_floor", agent=agent, mode=mode, point=point, normal=normal,
                             offset=offset)
+
+    def set_bones(self, agent: str, enabled: bool = True, bones: list[str] | None = None,
+                  target: str | None = None) -> dict[str, Any]:
+        """Switch the bones field of ``agent``'s postures on (all, or ``bones`` and their
+        ancestors; of the rig map ``target`` if given) or off; the result lists the bones
+        sent (``docs/protocol.md`` 4.1)."""
+        return self.request("set_bones", agent=agent, enabled=enabled, bones=bones,
+                            target=target)
 
     def detach(self, agent: str) -> dict[str, Any]:
         """Let a carried ``agent`` go where it is."""
