@@ -23,7 +23,8 @@ FOLDERS = {"mocapd": "mocapd", "drivers": "mocapd.drivers", "protocol": "mocapd.
            "simulators": "mocapd.simulators"}
 
 #: the leaf modules every room may use; they import nothing of mocapd themselves
-LEAVES = ("mocapd.rotations", "mocapd.faults", "mocapd.tomlsource", "mocapd.__version__")
+LEAVES = ("mocapd.rotations", "mocapd.faults", "mocapd.tomlsource", "mocapd.timecode",
+          "mocapd.__version__")
 CORE = ("mocapd.animation", "mocapd.models")
 LIVE = (*CORE, "mocapd.mocap")
 FILES = (*LIVE, "mocapd.io", "mocapd.actions", "mocapd.scenario")
@@ -35,6 +36,7 @@ RULES: dict[str, tuple[frozenset[str] | None, tuple[str, ...]]] = {
     "mocapd.rotations": (frozenset({"numpy"}), ()),
     "mocapd.faults": (frozenset(), ()),
     "mocapd.tomlsource": (frozenset(), ()),
+    "mocapd.timecode": (frozenset(), ()),
     "mocapd.protocol": (frozenset({"numpy", "msgpack", "zmq"}), ("mocapd.rotations",)),
     "mocapd.drivers": (frozenset({"numpy", "serial", "can", "cantools", "hid"}), LEAVES),
     "mocapd.simulators": (frozenset({"numpy", "serial", "can"}),
