@@ -429,6 +429,12 @@ class PostureMessage:
     bone_indices: np.ndarray | None = None
     #: the rig map the bones are of (None: the skeleton's own bones)
     bones_rig: str | None = None
+    #: SMPTE label ``HH:MM:SS:FF`` (``;`` drop-frame) of the posture (schema 1.1), or None
+    timecode: str | None = None
+    #: frame number of ``timecode``: frames at ``timecode_rate`` since 00:00:00:00
+    frame: int | None = None
+    #: the timecode's rate (``mocapd.timecode.RATES`` names: ``30``, ``29.97df``...)
+    timecode_rate: str | None = None
 
     KIND = "posture"
 
@@ -458,6 +464,8 @@ class PostureMessage:
         if self.bones is not None:
             _pack_bones(payload, self.bones, self.bones_root, self.bone_indices,
                         self.bones_rig)
+        if self.timecode is not None:
+            _pack_timecode(payload, self.timecode, self.frame, self.timecode_rate)
         return payload
 
     @classmethod
@@ -467,6 +475,8 @@ class PostureMessage:
             if isinstance(data, Mapping) and data.get("bones") is not None:
                 (fast.bones, fast.bones_root, fast.bone_indices,
                  fast.bones_rig) = _read_bones(Fields(data))
+            if isinstance(data, Mapping) and data.get("timecode") is not None:
+                fast.timecode, fast.frame, fast.timecode_rate = _read_timecode(Fields(data))
             return fast
         f = Fields(data)
         check_version(f)
@@ -489,7 +499,36 @@ class PostureMessage:
             stamps=Stamps.from_fields(f.map("stamps", optional=True)),
             **dict(zip(("bones", "bones_root", "bone_indices", "bones_rig"), _read_bones(f),
                        strict=True)),
+            **dict(zip(("timecode", "frame", "timecode_rate"), _read_timecode(f),
+                       strict=True)),
         )
+
+
+#: an SMPTE label: ``HH:MM:SS:FF``, ``;`` before the frames at a drop-frame rate
+TIMECODE_PATTERN = re.compile(r"^([01]\d|2[0-3]):[0-5]\d:[0-5]\d[:;]\d\d$")
+
+
+def _pack_timecode(payload: dict[str, Any], timecode: Any, frame: Any, rate: Any) -> None:
+    """The timecode fields (schema 1.1): label, frame number and rate, all three."""
+    if not isinstance(timecode, str) or not TIMECODE_PATTERN.match(timecode):
+        raise ProtocolError("timecode", f"expected HH:MM:SS:FF, got {timecode!r}")
+    if frame is None:
+        raise ProtocolError("frame", "missing (required with timecode)")
+    if rate is None:
+        raise ProtocolError("timecode_rate", "missing (required with timecode)")
+    payload["timecode"] = timecode
+    payload["frame"] = _check_int(frame, "frame")
+    payload["timecode_rate"] = _check_str(rate, "timecode_rate")
+
+
+def _read_timecode(f: Fields) -> tuple[Any, Any, Any]:
+    """``(timecode, frame, timecode_rate)`` of a posture payload; Nones without one."""
+    if not f.has("timecode"):
+        return None, None, None
+    timecode = f.str("timecode")
+    if not TIMECODE_PATTERN.match(timecode):
+        raise ProtocolError("timecode", f"expected HH:MM:SS:FF, got {timecode!r}")
+    return timecode, f.int("frame"), f.str("timecode_rate")
 
 
 def _pack_bones(payload: dict[str, Any], bones: Any, root: Any, indices: Any,
