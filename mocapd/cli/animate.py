@@ -29,7 +29,8 @@ COMMAND = "animate"
 HELP = "render a scenario (agents, actions, timeline) to BVH and JSON lines"
 DESCRIPTION = (
     "Render a scenario file: its agents' actions blended along its timeline of "
-    "commands. Writes the chosen agent as BVH (--bvh, centimetres) and JSON lines "
+    "commands. Writes the chosen agent as BVH (--bvh, centimetres), as a skinned glTF "
+    "2.0 binary (--gltf, .glb) and JSON lines "
     "(--jsonl: per frame the time, DOF vector, GM matrix and each action's weights) "
     "and as a picture (--png: stick-figure frames above each action's weight curve; "
     "needs matplotlib, pip install 'mocapd[plot]'). An existing output file is kept "
@@ -60,6 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target", default=None, metavar="RIG",
                         help="write --bvh on this rig (mixamo, unity, unreal, cmu or a rig "
                              "map .toml; docs/outputs.md)")
+    parser.add_argument("--gltf", type=Path, default=None, metavar="FILE",
+                        help="write the agent's motion as a skinned glTF 2.0 binary (.glb; "
+                             "docs/gltf.md)")
     parser.add_argument("--jsonl", type=Path, default=None, metavar="FILE",
                         help="write one JSON line per frame (time, DOF, GM, weights)")
     parser.add_argument("--png", type=Path, default=None, metavar="FILE",
@@ -68,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png-frames", type=positive_int, default=PNG_FRAMES, metavar="N",
                         help=f"stick figures in the --png strip (default {PNG_FRAMES})")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace existing --bvh, --jsonl and --png files")
+                        help="replace existing --bvh, --gltf, --jsonl and --png files")
     parser.add_argument("--check", action="store_true",
                         help="only check the scenario (file and timeline), render nothing")
     parser.add_argument("--quiet", action="store_true", help="no summary on stderr")
@@ -161,7 +165,7 @@ def _summary(scenario: Scenario, result: Rendering, written: list[str]) -> str:
     if result.faults:
         lines.append("  faults: " + ", ".join(f"{k} {v}" for k, v in sorted(result.faults.items())))
     lines.append("  wrote " + (", ".join(written) if written
-                               else "nothing (no --bvh/--jsonl/--png)"))
+                               else "nothing (no --bvh/--gltf/--jsonl/--png)"))
     return "\n".join(lines)
 
 
@@ -186,6 +190,12 @@ def run(args: argparse.Namespace) -> int:
                       spec.skeleton.rest_gm, 1.0 / rate)
         except BvhError as exc:
             return fail(f"--bvh: agent {spec.name!r}: {exc}", 2)
+    if args.gltf is not None:
+        from mocapd.io.retarget_bones import bones_available
+
+        problem = bones_available(spec.skeleton)
+        if problem:
+            return fail(f"--gltf: agent {spec.name!r}: {problem}", 2)
     target = None
     if args.target is not None:
         from mocapd.io.retarget import Retargeter, load_rig_map
@@ -199,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
             return fail(f"--target: {exc}", 2)
     if args.png_frames < 1:
         return fail(f"--png-frames must be >= 1, got {args.png_frames}", 2)
-    outputs = (("--bvh", args.bvh), ("--jsonl", args.jsonl), ("--png", args.png))
+    outputs = (("--bvh", args.bvh), ("--gltf", args.gltf), ("--jsonl", args.jsonl),
+               ("--png", args.png))
     for option, path in outputs:
         if path is not None and not path.resolve().parent.is_dir():
             return fail(f"{option}: no directory {str(path.parent)!r} to write {path.name} in", 1)
@@ -248,7 +259,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = render(scenario, rate, duration, spec.name,
                         on_frame=write_frame if args.jsonl or strip else None,
-                        progress=progress, keep_frames=args.bvh is not None)
+                        progress=progress,
+                        keep_frames=args.bvh is not None or args.gltf is not None)
     except ScenarioError as exc:
         print(exc, file=sys.stderr)
         return fail(f"bad scenario ({len(exc.errors)} error(s))", 2)
@@ -274,6 +286,18 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             return fail(f"cannot write {args.bvh}: {exc.strerror or exc}", 1)
         written.append(f"{args.bvh} ({result.n_frames} frames)")
+    if args.gltf is not None:
+        from mocapd.io.gltf import write_gltf
+
+        try:
+            gltf = write_gltf(args.gltf, result.skeleton, result.dof, result.gm,
+                              result.times, name=result.agent,
+                              overwrite=args.overwrite)
+        except OSError as exc:
+            return fail(f"cannot write {args.gltf}: {exc.strerror or exc}", 1)
+        except ValueError as exc:
+            return fail(f"--gltf: {exc}", 1)
+        written.append(f"{args.gltf} ({gltf.frames} frames, {gltf.bones} bones)")
     if strip is not None:
         try:
             strip.draw(args.png, f"{Path(scenario.path).name}: agent {result.agent!r}, "
