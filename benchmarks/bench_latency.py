@@ -11,7 +11,15 @@ client: not sharing a Python interpreter with the simulator). Measured per postu
   solve, blend, FK, encode);
 - publish jitter: the spread of the intervals between consecutive postures against the
   spread of the frames' receive intervals (the device's own jitter);
-- the daemon's CPU share at the device's full rate, from ``/proc/<pid>/stat``.
+- the daemon's CPU share at the device's full rate, from ``/proc/<pid>/stat``;
+- ``floor``: in the same run, interleaved with the pipeline's frames, what the bare hops
+  cost: this process writes a frame of the same size to a second pty, a bare Python
+  process reads that pty with ``select`` and republishes each frame's bytes on a ZeroMQ
+  PUB socket over loopback TCP, and a bare SUB socket in a third process holds them (no
+  decoding, solving, blending or encoding). The floor runs through the whole measurement
+  beside the pipeline, one frame per device frame period on its own clock (between the
+  device's frames, not in step with them), so both see the same machine and load. The
+  report gives the pipeline's end-to-end figures over the floor's (``ratio_to_floor``).
 
 Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--out FILE]``.
 Writes ``benchmarks/results/latest/latency.json``. Figures depend on the machine's load.
@@ -26,15 +34,19 @@ import ctypes
 import json
 import os
 import platform
+import select
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
 import textwrap
 import threading
 import time
+import tty
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +68,14 @@ STAGES = {
     "encode prep (blend -> publish)": ("blend", "publish"),
     "transport + decode in subscriber (publish -> held)": ("publish", "held"),
 }
+
+
+#: bytes of one 12-bird group-mode Flock frame (position/quaternion record + address byte)
+FLOOR_FRAME_BYTES = BIRDS * 15
+#: floor frames per second: about the simulated Flock's group-mode frame rate here
+FLOOR_RATE_HZ = 64.0
+#: a floor frame starts with its number and the monotonic time of its write
+_FLOOR_HEAD = struct.Struct("<qq")
 
 
 class WriteLog:
@@ -124,6 +144,17 @@ def _rig(tmp: Path, port: str, control: str, publish: str) -> Path:
     return rig
 
 
+def _child(*args: str) -> subprocess.Popen:
+    """This script again in a child process (a client or a floor process)."""
+    return subprocess.Popen([sys.executable, __file__, *args], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent)
+
+
+def _line(child: subprocess.Popen) -> str:
+    assert child.stdout is not None
+    return child.stdout.readline().strip()
+
+
 def _cpu_ticks(pid: int) -> int:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return int(fields[11]) + int(fields[12])  # utime + stime
@@ -151,6 +182,7 @@ def subscribe(endpoint: str, seconds: float) -> int:
         while time.monotonic() < warm:
             sub.recv(0.1)
         print("ready", flush=True)
+        _wait_for_go(sub.recv)
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
             msg = sub.recv(0.5)
@@ -164,6 +196,118 @@ def subscribe(endpoint: str, seconds: float) -> int:
     return 0
 
 
+def _wait_for_go(drain: Callable[[float], object]) -> None:
+    """Keep draining (``drain(timeout)``) until the parent writes a line on stdin."""
+    while not select.select([sys.stdin], [], [], 0)[0]:
+        drain(0.05)
+    sys.stdin.readline()
+
+
+def floor_relay(path: str, endpoint: str) -> int:
+    """The floor's middle process: read the pty with ``select`` and republish each frame's
+    bytes on a PUB socket (nothing else: the cost of the hops alone)."""
+    import zmq
+
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY)  # raw already (FloorWriter): no flush
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.linger = 0
+    pub.bind(endpoint)
+    buf = bytearray()
+    with contextlib.suppress(KeyboardInterrupt):
+        while True:
+            if not select.select([fd], [], [], 1.0)[0]:
+                continue
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                break
+            buf += chunk
+            while len(buf) >= FLOOR_FRAME_BYTES:
+                pub.send(bytes(buf[:FLOOR_FRAME_BYTES]))
+                del buf[:FLOOR_FRAME_BYTES]
+    pub.close()
+    ctx.term()
+    return 0
+
+
+def floor_subscribe(endpoint: str, seconds: float) -> int:
+    """The floor's third process: a bare SUB socket; prints each frame's latency (write
+    in the benchmark process to held here) as one JSON object."""
+    import zmq
+
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.linger = 0
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.connect(endpoint)
+
+    def drain(timeout: float) -> list[bytes]:
+        got = []
+        if sub.poll(int(timeout * 1000)):
+            while True:
+                try:
+                    got.append(sub.recv(zmq.NOBLOCK))
+                except zmq.Again:
+                    return got
+        return got
+
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not drain(0.5):
+        pass
+    print("ready", flush=True)
+    _wait_for_go(drain)
+    latencies, numbers = [], []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        if not sub.poll(500):
+            continue
+        frame = sub.recv()
+        held = time.monotonic_ns()
+        number, written = _FLOOR_HEAD.unpack_from(frame)
+        latencies.append((held - written) / 1e3)
+        numbers.append(number)
+    lost = int(numbers[-1] - numbers[0] + 1 - len(numbers)) if numbers else 0
+    print(json.dumps({"latencies_us": latencies, "lost": lost}), flush=True)
+    sub.close()
+    ctx.term()
+    return 0
+
+
+class FloorWriter:
+    """Writes floor frames (number, write time, padding) to a pty at a steady rate."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.master, slave = os.openpty()
+        self.path = os.ttyname(slave)
+        tty.setraw(slave)
+        self._slave = slave  # kept open so the pty outlives the relay's reopening
+        self.period = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="floor-writer", daemon=True)
+
+    def start(self) -> FloorWriter:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        pad = bytes(FLOOR_FRAME_BYTES - _FLOOR_HEAD.size)
+        number = 0
+        due = time.monotonic()
+        while not self._stop.is_set():
+            due += self.period
+            self._stop.wait(max(0.0, due - time.monotonic()))
+            with contextlib.suppress(OSError):
+                os.write(self.master, _FLOOR_HEAD.pack(number, time.monotonic_ns()) + pad)
+            number += 1
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        for fd in (self.master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
 def measure(seconds: float) -> dict:
     tap = WriteLog()
     sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap).start()
@@ -173,22 +317,35 @@ def measure(seconds: float) -> dict:
                              str(_rig(tmp, sim.path, control, publish))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_die_with_parent)
-    client = subprocess.Popen([sys.executable, __file__, "--subscriber", publish,
-                               "--seconds", str(seconds)],
-                              stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent)
+    client = _child("--subscriber", publish, "--seconds", str(seconds))
+    writer = FloorWriter(FLOOR_RATE_HZ).start()
+    floor_endpoint = _free_tcp_endpoint()
+    relay = _child("--floor-relay", writer.path, floor_endpoint)
+    floor_client = _child("--floor-subscriber", floor_endpoint, "--seconds", str(seconds))
     try:
-        assert client.stdout is not None
-        if client.stdout.readline().strip() != "ready":
+        if _line(client) != "ready":
             raise RuntimeError(proc.stderr.read() if proc.poll() is not None
                                else "the subscriber never saw a posture")
+        if _line(floor_client) != "ready":
+            raise RuntimeError("the floor's subscriber never saw a frame")
+        load_before = os.getloadavg()
         hz = os.sysconf("SC_CLK_TCK")
         cpu0, t0 = _cpu_ticks(proc.pid), time.monotonic()
-        out = json.loads(client.stdout.readline())
+        for child in (client, floor_client):  # both measure the same seconds
+            assert child.stdin is not None
+            child.stdin.write("go\n")
+            child.stdin.flush()
+        out = json.loads(_line(client))
         cpu = (_cpu_ticks(proc.pid) - cpu0) / hz / (time.monotonic() - t0)
+        floor_out = json.loads(_line(floor_client))
         client.wait(10)
+        floor_client.wait(10)
     finally:
-        if client.poll() is None:
-            client.kill()
+        for child in (client, floor_client, relay):
+            if child.poll() is None:
+                child.kill()
+            child.wait(10)
+        writer.stop()
         proc.terminate()
         proc.wait(10)
         sim.stop()
@@ -208,6 +365,7 @@ def measure(seconds: float) -> dict:
                 stages[name].append((marks[b] - marks[a]) / 1e3)
         publish.append(publish_ns)
         receive.append(receive_ns)
+    pipeline, floor = _stats(end_to_end), _stats(floor_out["latencies_us"])
     pub_iv = np.diff(np.asarray(publish)) / 1e3
     rcv_iv = np.diff(np.asarray(receive)) / 1e3
     return {
@@ -220,7 +378,14 @@ def measure(seconds: float) -> dict:
         "postures": len(publish),
         "posture_rate_hz": round(len(publish) / seconds, 1),
         "sequence_gaps": gaps,
-        "end_to_end_sim_write_to_decoded_posture": _stats(end_to_end),
+        "load_average_1_5_15_min": [round(x, 2) for x in load_before],
+        "end_to_end_sim_write_to_decoded_posture": pipeline,
+        "floor_pty_select_pub_sub": {**floor, "frames_lost": floor_out["lost"],
+                                     "rate_hz": FLOOR_RATE_HZ},
+        "ratio_to_floor": {"median": round(pipeline["median_us"] / floor["median_us"], 2),
+                           "p99": round(pipeline["p99_us"] / floor["p99_us"], 2),
+                           "p99_minus_floor_p99_us": round(pipeline["p99_us"]
+                                                           - floor["p99_us"], 1)},
         "daemon_receive_to_publish": _stats(daemon),
         "stages_median_us": {k: round(float(np.median(v)), 1) for k, v in stages.items()
                              if v},
@@ -233,17 +398,39 @@ def measure(seconds: float) -> dict:
     }
 
 
+def _summary(result: dict) -> str:
+    """The figures side by side: pipeline, floor, their ratio and the stages."""
+    p, f = result["end_to_end_sim_write_to_decoded_posture"], result["floor_pty_select_pub_sub"]
+    r = result["ratio_to_floor"]
+    lines = [f"load average {result['load_average_1_5_15_min']}",
+             f"{'':34}{'median us':>10}{'p99 us':>10}",
+             f"{'pipeline (sim write -> held)':34}{p['median_us']:>10}{p['p99_us']:>10}",
+             f"{'floor (pty -> PUB -> SUB)':34}{f['median_us']:>10}{f['p99_us']:>10}",
+             f"{'ratio pipeline / floor':34}{r['median']:>10}{r['p99']:>10}",
+             "stage medians (us):"]
+    lines += [f"  {name:60}{v:>8}" for name, v in result["stages_median_us"].items()]
+    return "\n".join(lines)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--out", type=Path, default=result_path("latency"))
     parser.add_argument("--subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--floor-relay", nargs=2, metavar=("PTY", "ENDPOINT"),
+                        help=argparse.SUPPRESS)
+    parser.add_argument("--floor-subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.subscriber:
         return subscribe(args.subscriber, args.seconds)
+    if args.floor_relay:
+        return floor_relay(*args.floor_relay)
+    if args.floor_subscriber:
+        return floor_subscribe(args.floor_subscriber, args.seconds)
     result = measure(args.seconds)
     text = json.dumps(result, indent=2)
     print(text)
+    print(_summary(result), file=sys.stderr)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text + "\n")
     return 0
