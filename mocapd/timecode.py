@@ -21,6 +21,7 @@ from typing import Any
 __all__ = [
     "RATES",
     "Rate",
+    "TimecodeClock",
     "frame_at_ns",
     "frame_start_ns",
     "frames_per_day",
@@ -29,6 +30,7 @@ __all__ = [
     "label_frame",
     "parse_rate",
     "parse_timecode",
+    "time_of_day_ns",
     "to_timecode",
 ]
 
@@ -172,3 +174,45 @@ def frame_start_ns(frame: int, rate: Rate) -> int:
     """Nanoseconds from frame 0 to the start of ``frame`` (rounded up, so that
     ``frame_at_ns(frame_start_ns(n)) == n``)."""
     return -((-int(frame) * rate.denominator * NS_PER_S) // rate.numerator)
+
+
+def time_of_day_ns(wall_ns: int, utc_offset_s: int = 0) -> int:
+    """Nanoseconds since midnight of the wall-clock time ``wall_ns`` (ns since the Unix
+    epoch) in a time zone ``utc_offset_s`` east of UTC."""
+    return (int(wall_ns) + int(utc_offset_s) * NS_PER_S) % (SECONDS_PER_DAY * NS_PER_S)
+
+
+class TimecodeClock:
+    """Frame numbers of times on a monotonic clock: ``start_frame`` begins at
+    ``anchor_ns``, and then one frame per ``1 / rate.fps`` seconds (``advance="time"``),
+    or one frame per :meth:`stamp` of each ``key`` (``advance="posture"``: the n-th
+    posture of an agent is ``start_frame + n``, for streams published at the timecode
+    rate). Frame numbers never go below 0. No clock is read here: the caller passes the
+    times."""
+
+    ADVANCES = ("time", "posture")
+
+    def __init__(self, rate: Rate, start_frame: int, anchor_ns: int,
+                 advance: str = "time") -> None:
+        if advance not in self.ADVANCES:
+            raise ValueError(f"advance must be one of {', '.join(self.ADVANCES)}, "
+                             f"got {advance!r}")
+        self.rate = rate
+        self.start_frame = int(start_frame)
+        self.anchor_ns = int(anchor_ns)
+        self.advance = advance
+        self._counts: dict[str, int] = {}
+
+    def frame_at(self, monotonic_ns: int) -> int:
+        """The frame number the time ``monotonic_ns`` falls in."""
+        return max(0, self.start_frame + frame_at_ns(monotonic_ns - self.anchor_ns, self.rate))
+
+    def stamp(self, key: str, monotonic_ns: int) -> tuple[str, int]:
+        """``(label, frame number)`` of the next posture of ``key`` at ``monotonic_ns``."""
+        if self.advance == "posture":
+            n = self._counts.get(key, 0)
+            self._counts[key] = n + 1
+            frame = self.start_frame + n
+        else:
+            frame = self.frame_at(monotonic_ns)
+        return to_timecode(frame, self.rate), frame

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mocapd import timecode as tc
 from mocapd.animation.frame_consumer import DEVICES_PARAM, is_frame_consumer
 from mocapd.animation.location import LOCATION_MODES
 from mocapd.daemon.recording_store import default_recordings_dir
@@ -45,6 +46,35 @@ _HID_KEYS = ("path", "vendor_id", "product_id", "serial_number", "nonblocking")
 BAUDRATE_RANGE = (50, 4_000_000)
 #: CAN bit rates accepted (classic CAN: 10 kbit/s .. 1 Mbit/s)
 BITRATE_RANGE = (5_000, 1_000_000)
+
+
+#: where a timecode's start comes from besides a label: the time of day, local or UTC
+TIMECODE_CLOCKS = ("clock", "utc")
+
+
+@dataclass
+class TimecodeSettings:
+    """The ``[daemon.timecode]`` table: postures carry an SMPTE timecode."""
+
+    rate: tc.Rate = field(default_factory=lambda: tc.RATES["30"])
+    #: ``clock`` (local time of day), ``utc``, or a label ``HH:MM:SS:FF`` at the start
+    start: str = "clock"
+    #: ``time``: the frame the posture's time falls in; ``posture``: one frame a posture
+    advance: str = "time"
+
+    def clock(self, monotonic_ns: int, wall_ns: int, utc_offset_s: int) -> tc.TimecodeClock:
+        """The timecode clock starting now (``monotonic_ns`` and ``wall_ns`` read
+        together; ``utc_offset_s`` the local zone's for ``start = "clock"``)."""
+        if self.start in TIMECODE_CLOCKS:
+            offset = utc_offset_s if self.start == "clock" else 0
+            # The frame the time of day falls in begins before now: anchor at its start,
+            # so labels change on the clock's frame boundaries.
+            day_ns = tc.time_of_day_ns(wall_ns, offset)
+            frame = tc.frame_at_ns(day_ns, self.rate)
+            anchor = monotonic_ns - (day_ns - tc.frame_start_ns(frame, self.rate))
+        else:
+            frame, anchor = tc.from_timecode(self.start, self.rate), monotonic_ns
+        return tc.TimecodeClock(self.rate, frame, anchor, self.advance)
 
 
 @dataclass
@@ -74,6 +104,8 @@ class DaemonSettings:
     recordings_dir: Path = field(default_factory=default_recordings_dir)
     max_recordings: int = 4
     recordings_max_mb: int = 10240
+    #: postures' SMPTE timecode (None: no ``[daemon.timecode]``, postures carry none)
+    timecode: TimecodeSettings | None = None
 
 
 @dataclass
@@ -312,6 +344,7 @@ class _Loader:
             max_recordings=s.get("max_recordings", int, 4, minimum=1, maximum=1000),
             recordings_max_mb=s.get("recordings_max_mb", int, 10240, minimum=1,
                                     maximum=100_000_000),
+            timecode=self._timecode(s),
         )
         s.reject_unknown()
         for key in ("control", "publish"):
@@ -330,6 +363,27 @@ class _Loader:
                 raise s.error("curve_keys", f"{d.curve_keys / AUTHORIZED_DIR}: no folder of "
                                             "authorized client keys (made by 'mocapd keys')")
         return d
+
+    @staticmethod
+    def _timecode(daemon: Section) -> TimecodeSettings | None:
+        present = daemon.has("timecode")
+        s = daemon.section("timecode")
+        if not present:
+            return None
+        try:
+            rate = tc.parse_rate(s.get("rate", object, "30"))
+        except ValueError as exc:
+            raise s.error("rate", str(exc)) from None
+        start = s.get("start", str, "clock")
+        if start not in TIMECODE_CLOCKS:
+            try:
+                tc.from_timecode(start, rate)
+            except ValueError as exc:
+                raise s.error("start", f"{exc}; or one of {', '.join(TIMECODE_CLOCKS)} "
+                                       "(the time of day)") from None
+        advance = s.get("advance", str, "time", choices=tc.TimecodeClock.ADVANCES)
+        s.reject_unknown()
+        return TimecodeSettings(rate=rate, start=start, advance=advance)
 
     # -- [[devices]] ---------------------------------------------------------------------
 

@@ -150,6 +150,11 @@ class DaemonLoop:
             if wanted:
                 self.set_bones(rt.name, True, None if wanted is True else wanted,
                                getattr(rt.config, "bones_target", None))
+        #: the postures' SMPTE timecode (``[daemon.timecode]``), anchored now, or None
+        self.timecode = None
+        if self.settings.timecode is not None:
+            self.timecode = self.settings.timecode.clock(
+                time.monotonic_ns(), time.time_ns(), time.localtime().tm_gmtoff)
         self.outputs = OutputHub([(o.kind, o.agent, o.settings) for o in config.outputs],
                                  {name: rt.agent.skeleton for name, rt in agents.items()})
 
@@ -418,8 +423,13 @@ class DaemonLoop:
                                                           and stream.retargeter.rig)
         bones = None if stream is None else (*stream.compute(posture.dof, posture.gm),
                                              stream.indices, stream.rig)
+        timecode = None
+        if self.timecode is not None:
+            # the time the posture stands for: its device sample's, else the agent's
+            label, frame = self.timecode.stamp(agent.name, stamps.sample_ns or round(t * 1e9))
+            timecode = (label, frame, self.timecode.rate.name)
         self.publisher.posture(agent.name, int(agent.skeleton.version), posture.dof,
-                               posture.gm, joints, actions, stamps, bones)
+                               posture.gm, joints, actions, stamps, bones, timecode)
         if self.outputs.wants(agent.name):
             self.outputs.posture(agent.name, agent.kinematics.global_, t)
         states = tuple((a.name, a.state.value) for a in agent.actions.values())

@@ -178,10 +178,11 @@ class Publisher:
 
     def posture(self, agent: str, skeleton_version: int, dof: np.ndarray, gm: np.ndarray,
                 joints: np.ndarray | None, actions: list[ActionInfo], stamps: Stamps,
-                bones: tuple[Any, ...] | None = None) -> bool:
+                bones: tuple[Any, ...] | None = None,
+                timecode: tuple[str, int, str] | None = None) -> bool:
         """Publish one posture; ``stamps.publish_ns`` is taken here, just before encoding.
         ``bones``: (root position, local quaternions, bone indices or None, rig name or
-        None), if sent."""
+        None), if sent; ``timecode``: (label, frame number, rate name), if any."""
         topic = topics.posture_topic(agent)
         stamps.publish_ns = time.monotonic_ns()
         stamps.publish_wall_ns = time.time_ns()
@@ -193,6 +194,8 @@ class Publisher:
         if bones is not None:
             (message.bones_root, message.bones, message.bone_indices,
              message.bones_rig) = bones
+        if timecode is not None:
+            message.timecode, message.frame, message.timecode_rate = timecode
         sent = self._send(topics.POSTURE, topic, message)
         for rec in self.recordings.get(agent, ()):
             try:

@@ -209,6 +209,11 @@ class RecordingSummary:
     #: sequence numbers of the first and last recorded postures (None: none recorded)
     first_seq: int | None = None
     last_seq: int | None = None
+    #: SMPTE timecodes (label, frame number) of the first and last recorded postures
+    #: that carried one, and their rate (None: the postures carried none)
+    first_timecode: tuple[str, int] | None = None
+    last_timecode: tuple[str, int] | None = None
+    timecode_rate: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able map of the summary."""
@@ -220,7 +225,14 @@ class RecordingSummary:
             "skipped_other_skeleton": self.skipped_other_skeleton,
             "skeleton_version": self.skeleton_version,
             "first_seq": self.first_seq, "last_seq": self.last_seq,
+            "first_timecode": _timecode_dict(self.first_timecode),
+            "last_timecode": _timecode_dict(self.last_timecode),
+            "timecode_rate": self.timecode_rate,
         }
+
+
+def _timecode_dict(value: tuple[str, int] | None) -> dict[str, Any] | None:
+    return None if value is None else {"timecode": value[0], "frame": value[1]}
 
 
 class PostureRecorder:
@@ -257,6 +269,9 @@ class PostureRecorder:
         self._last_seq: int | None = None
         self._first_recorded: int | None = None
         self._last_recorded: int | None = None
+        self._first_timecode: tuple[str, int] | None = None
+        self._last_timecode: tuple[str, int] | None = None
+        self._timecode_rate: str | None = None
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         # Rate estimate: (seq, stamp ns) of the first posture since the last restart, and
         # of the newest one.
@@ -329,6 +344,10 @@ class PostureRecorder:
         if self._first_recorded is None:
             self._first_recorded = seq
         self._last_recorded = seq
+        if message.timecode is not None:
+            self._last_timecode = (message.timecode, message.frame)
+            self._first_timecode = self._first_timecode or self._last_timecode
+            self._timecode_rate = message.timecode_rate
         self._note_stamp(seq, message, received_ns)
         now = time.monotonic()
         if now - self._last_flush >= self.flush_interval_s and self._rate_known():
@@ -419,4 +438,6 @@ class PostureRecorder:
             skipped_before_skeleton=self.skipped_before_skeleton,
             skipped_other_skeleton=self.skipped_other_skeleton, skeleton_version=version,
             first_seq=self._first_recorded, last_seq=self._last_recorded,
+            first_timecode=self._first_timecode, last_timecode=self._last_timecode,
+            timecode_rate=self._timecode_rate,
         )
