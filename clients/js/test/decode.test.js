@@ -1,0 +1,163 @@
+// The decoder and the client without a daemon: frames made here, valid and broken.
+import assert from "node:assert/strict";
+import { readFile } from "node:fs/promises";
+import { dirname, join } from "node:path";
+import { fileURLToPath } from "node:url";
+import { describe, it } from "node:test";
+
+import { encode } from "@msgpack/msgpack";
+
+import {
+  MocapClient, ProtocolError, decodeFrame, forwardKinematics, gmMatrix, prefixesFor, subscription,
+} from "../src/index.js";
+
+const SRC = join(dirname(fileURLToPath(import.meta.url)), "..", "src");
+
+function bin(values) {
+  return new Uint8Array(Float32Array.from(values).buffer);
+}
+
+function frame(topic, payload) {
+  const body = encode(payload, { useBigInt64: true });
+  const out = new Uint8Array(topic.length + 1 + body.length);
+  out.set(new TextEncoder().encode(topic), 0);
+  out.set(body, topic.length + 1);
+  return out;
+}
+
+function posture(overrides = {}) {
+  return {
+    v: [1, 1], seq: 7, agent: "alice", skeleton_version: 1, n_dof: 3,
+    dof: bin([0.1, -0.2, 0.3]), gm_position: bin([0, 1, 0]), gm_quaternion: bin([1, 0, 0, 0]),
+    actions: [{ name: "live", kind: "live-mocap", state: "active", weight: 1.0 }],
+    stamps: { publish_ns: 5n, publish_wall_ns: 1798052953231253425n },
+    ...overrides,
+  };
+}
+
+/** A chain of three nodes, the root the GM node, each bone one node. */
+function skeleton(overrides = {}) {
+  const identity = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
+  return {
+    v: [1, 1], seq: 1, agent: "alice", skeleton_version: 1, skeleton_name: "chain",
+    n_nodes: 3, n_dof: 3, node_names: ["gm", "a", "b"], parents: [-1, 0, 1],
+    node_types: [2, 1, 1], node_dof: [-1, 0, 1], offsets: bin([...identity, ...identity, ...identity]),
+    gm_node: 0, dof_names: ["x", "y", "z"], dof_nodes: [1, 2, 2],
+    dof_axes: bin([0, 0, 1, 0, 0, 1, 1, 0, 0]), dof_limits: bin([-1, 1, -1, 1, -1, 1]),
+    rest_dof: bin([0, 0, 0]),
+    n_bones: 3, bone_names: ["gm", "a", "b"], bone_parents: [-1, 0, 1],
+    bone_offsets: bin([0, 1, 0, 0, 0.5, 0, 0, 0.25, 0]), bone_nodes: [0, 1, 2],
+    ...overrides,
+  };
+}
+
+function refused(payload, field, topic = "posture.alice") {
+  assert.throws(() => decodeFrame(frame(topic, payload)), (error) => {
+    assert.ok(error instanceof ProtocolError, String(error));
+    assert.equal(error.field, field, error.message);
+    return true;
+  });
+}
+
+describe("decodeFrame", () => {
+  it("reads a posture: float32 arrays, actions, 64-bit stamps exact", () => {
+    const { topic, kind, name, message } = decodeFrame(frame("posture.alice", posture()));
+    assert.deepEqual([topic, kind, name], ["posture.alice", "posture", "alice"]);
+    assert.deepEqual(Array.from(message.dof), Array.from(Float32Array.from([0.1, -0.2, 0.3])));
+    assert.equal(message.stamps.publishWallNs, 1798052953231253425n);
+    assert.equal(message.actions[0].kind, "live-mocap");
+    assert.equal(message.bones, null);
+    assert.deepEqual(Array.from(gmMatrix(message)), [1, 0, 0, 0, 0, 1, 0, 1, 0, 0, 1, 0, 0, 0, 0, 1]);
+  });
+
+  it("ignores fields it does not know (a newer minor version)", () => {
+    const message = decodeFrame(frame("posture.alice", posture({ v: [1, 9], future: { x: 1 } }))).message;
+    assert.deepEqual(message.version, [1, 9]);
+  });
+
+  it("refuses what breaks the schema, naming the field", () => {
+    refused(posture({ v: [2, 0] }), "v");
+    refused(posture({ dof: bin([0.1, 0.2]) }), "dof");
+    refused(posture({ dof: bin([0.1, NaN, 0.3]) }), "dof");
+    refused(posture({ gm_quaternion: bin([1, 1, 0, 0]) }), "gm_quaternion");
+    refused(posture({ seq: -1 }), "seq");
+    refused(posture({ seq: 1.5 }), "seq");
+    refused(posture({ agent: undefined }), "agent");
+    refused(posture({ agent: "bob" }), "agent"); // not the topic's name
+    refused(posture({ actions: [{ name: "a", kind: "k", state: "active", weight: 2 }] }), "actions[0].weight");
+    refused(posture({ bones: bin([1, 0, 0, 0]), n_bones: 1 }), "bones_root");
+    refused(posture({ bones: bin([2, 0, 0, 0]), n_bones: 1, bones_root: bin([0, 0, 0]) }), "bones");
+    refused(posture(), "topic", "posture.al.ice");
+    refused(posture(), "topic", "pose.alice");
+    refused(skeleton({ parents: [-1, 2, 1] }), "parents[1]", "skeleton.alice");
+    refused(skeleton({ dof_nodes: [1, 2, 3] }), "dof_nodes[2]", "skeleton.alice");
+    refused(skeleton({ bone_parents: [-1, -1, 1] }), "bone_parents", "skeleton.alice");
+    assert.throws(() => decodeFrame(new Uint8Array([1, 2, 3])), ProtocolError);
+    const truncated = frame("posture.alice", posture());
+    assert.throws(() => decodeFrame(truncated.subarray(0, truncated.length - 3)), (e) => e.field === "payload");
+  });
+
+  it("rebuilds bone positions from the bones field", () => {
+    const sk = decodeFrame(frame("skeleton.alice", skeleton())).message;
+    const half = Math.SQRT1_2;
+    // bone a turned 90 degrees about z: its child b, 0.25 up in a's frame, goes to -x
+    const p = decodeFrame(frame("posture.alice", posture({
+      n_bones: 3, bones: bin([1, 0, 0, 0, half, 0, 0, half, 1, 0, 0, 0]), bones_root: bin([0, 1, 0]),
+    }))).message;
+    const fk = forwardKinematics(sk, p);
+    const expected = [0, 1, 0, 0, 1.5, 0, -0.25, 1.5, 0];
+    fk.forEach((v, i) => assert.ok(Math.abs(v - expected[i]) < 1e-6, `${i}: ${v}`));
+    const subset = decodeFrame(frame("posture.alice", posture({
+      n_bones: 2, bones: bin([1, 0, 0, 0, 1, 0, 0, 0]), bones_root: bin([0, 0, 0]), bone_indices: [0, 2],
+    }))).message;
+    assert.throws(() => forwardKinematics(sk, subset), (e) => e.field === "bone_indices");
+    const rig = decodeFrame(frame("posture.alice", posture({
+      n_bones: 1, bones: bin([1, 0, 0, 0]), bones_root: bin([0, 0, 0]), bones_rig: "mixamo",
+    }))).message;
+    assert.throws(() => forwardKinematics(sk, rig), (e) => e.field === "bones_rig");
+  });
+});
+
+describe("MocapClient without a transport", () => {
+  it("counts bad frames, gaps and restarts and keeps going", () => {
+    const client = new MocapClient();
+    const errors = [];
+    client.on("error", (e) => errors.push(e.field));
+    client.handleFrame(frame("skeleton.alice", skeleton()));
+    for (const seq of [1, 2, 5]) client.handleFrame(frame("posture.alice", posture({ seq })));
+    assert.equal(client.handleFrame(frame("posture.alice", posture({ seq: 6, dof: bin([1]) }))), null);
+    client.handleFrame(frame("posture.alice", posture({ seq: 1 })));
+    // a posture whose DOF count disagrees with the skeleton of its version is dropped
+    assert.equal(client.handleFrame(frame("posture.alice", posture({ seq: 2, n_dof: 1, dof: bin([0]) }))), null);
+    assert.deepEqual(errors, ["dof", "n_dof"]);
+    assert.deepEqual(client.errors, { dof: 1, n_dof: 1 });
+    assert.equal(client.gaps["posture.alice"], 2);
+    assert.equal(client.restarts["posture.alice"], 1);
+    assert.equal(client.latestPosture("alice").seq, 1);
+    assert.equal(client.latestSkeleton("alice").nDof, 3);
+    // a posture of another skeleton version has no skeleton to interpret it
+    const stale = client.handleFrame(frame("posture.alice", posture({ seq: 3, skeleton_version: 2 })));
+    assert.equal(client.skeletonFor(stale), null);
+  });
+
+  it("subscribes by the protocol's prefixes and drops what it did not ask for", () => {
+    assert.equal(subscription("posture", "alice"), "posture.alice\0");
+    assert.deepEqual(prefixesFor(["posture", "status", "sensors.flock"], ["alice"]),
+      ["posture.alice\0", "status\0", "sensors.flock\0"]);
+    assert.throws(() => prefixesFor(["postures"]), ProtocolError);
+    const client = new MocapClient({ agents: ["alice"], topics: ["posture"] });
+    assert.equal(client.handleFrame(frame("posture.alice2", posture({ agent: "alice2" }))), null);
+    assert.equal(client.ignored, 1);
+    assert.ok(client.handleFrame(frame("posture.alice", posture())));
+  });
+
+  it("loads in a browser: the shared modules import no Node module and not zeromq", async () => {
+    for (const file of ["index.js", "client.js", "decode.js", "kinematics.js", "websocket.js"]) {
+      const text = await readFile(join(SRC, file), "utf8");
+      const imports = [...text.matchAll(/^\s*(?:import|export)\s[^;]*?from\s+"([^"]+)"/gm)].map((m) => m[1]);
+      for (const name of imports) {
+        assert.ok(name.startsWith("./") || name === "@msgpack/msgpack", `${file} imports ${name}`);
+      }
+    }
+  });
+});
