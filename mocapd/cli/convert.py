@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --bvh or --gltf")
     parser.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
-                        help="also write the summary as a JSON object")
+                        help="also write the summary as a JSON object (the BVH's, else the glTF's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -136,4 +136,10 @@ def _gltf(recording: Any, args: argparse.Namespace) -> int:
     print(f"mocapd convert: {summary.frames} frames of {recording.agent} to {args.gltf} "
           f"({summary.bones} bones, {summary.duration:.3f} s)"
           f"{'; ' + ', '.join(notes) if notes else ''}", file=sys.stderr)
+    if args.summary_json and args.bvh is None:  # with --bvh the BVH's summary is written
+        facts = {"path": str(summary.path), "agent": recording.agent, "frames": summary.frames,
+                 "bones": summary.bones, "duration": summary.duration, **counts,
+                 "damaged": recording.damaged, "cut": recording.cut,
+                 "recording": str(args.recording)}
+        args.summary_json.write_text(json.dumps(facts, indent=2) + "\n")
     return 0

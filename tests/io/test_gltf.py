@@ -5,6 +5,7 @@ and the sampled animation, to compare with the humanoid's own forward kinematics
 
 from __future__ import annotations
 
+import json
 import struct
 
 import numpy as np
@@ -278,8 +279,11 @@ def test_convert_gltf_writes_the_recording_at_its_sequence_times(tmp_path, skele
 
     rec = write_recording(tmp_path / "take.mcp", skeleton, lose=(20,))
     out = tmp_path / "take.glb"
-    assert main(["convert", str(rec), "--gltf", str(out)]) == 0
+    facts = tmp_path / "s.json"
+    assert main(["convert", str(rec), "--gltf", str(out), "--summary-json", str(facts)]) == 0
     err = capsys.readouterr().err
+    summary = json.loads(facts.read_text())
+    assert summary["frames"] == FRAMES - 1 and summary["gaps"] == 1 and summary["bones"] == 69
     assert f"{FRAMES - 1} frames of alice to {out}" in err and "1 lost (bridged)" in err
     glb = Glb(out.read_bytes())
     times = glb.accessor(glb.gltf.animations[0].samplers[0].input)[:, 0]
@@ -297,5 +301,9 @@ def test_convert_gltf_writes_the_recording_at_its_sequence_times(tmp_path, skele
         assert np.abs(np.array([got[n] for n in names]) - expected[f]).max() < 1e-4
     assert main(["convert", str(rec), "--gltf", str(out)]) == 2
     assert f"{out} exists (use --overwrite)" in capsys.readouterr().err
+    both = tmp_path / "both.glb"
+    assert main(["convert", str(rec), "--gltf", str(both), "--bvh", str(tmp_path / "b.bvh")]) == 0
+    assert both.read_bytes() == out.read_bytes() and (tmp_path / "b.bvh").stat().st_size
+    capsys.readouterr()
     assert main(["convert", str(rec)]) == 2
     assert "give --bvh OUT.bvh, --gltf OUT.glb or both" in capsys.readouterr().err
