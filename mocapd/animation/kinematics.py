@@ -44,6 +44,12 @@ class FkPlan:
     coord_index: np.ndarray | None  # (4 * n_dof,) flat indices into (n_nodes+1)*16
     gm_offset_identity: bool        # the GM node's local is gm itself
     levels: tuple[tuple[np.ndarray, np.ndarray], ...]  # (nodes at depth d, their parents)
+    # Affine fast path of one posture (every offset's last row is (0, 0, 0, 1) and the
+    # coordinate-axis layout applies): the top three rows of every local transform,
+    # node-minor ("structure of arrays", (3, 4, n_nodes + 1)), so that each pointer-
+    # jumping round is one gather and one einsum over contiguous rows (see _compose_affine).
+    affine_offsets: np.ndarray | None = None  # (3, 4, n_nodes + 1)
+    affine_index: np.ndarray | None = None    # coord_index in that layout
 
 
 #: the plan of each live skeleton (a skeleton is immutable, so its plan never changes)
@@ -80,6 +86,13 @@ def fk_plan(skeleton: Skeleton) -> FkPlan:
         (np.nonzero(depth == d)[0], skeleton.parents[depth == d].astype(np.intp))
         for d in range(1, int(depth.max(initial=0)) + 1)
     )
+    affine = coord_index is not None and bool(
+        np.array_equal(offsets[:, 3], np.broadcast_to([0.0, 0.0, 0.0, 1.0], (n + 1, 4))))
+    affine_offsets = affine_index = None
+    if affine:
+        affine_offsets = np.ascontiguousarray(offsets[:, :3, :].transpose(1, 2, 0))
+        # flat (node, row, col) -> (row, col, node); the rotation entries are in rows < 3
+        affine_index = ((coord_index % 16) * (n + 1) + coord_index // 16).astype(np.intp)
     plan = FkPlan(
         n_nodes=n,
         dof_nodes=dof_nodes,
@@ -92,6 +105,8 @@ def fk_plan(skeleton: Skeleton) -> FkPlan:
         coord_index=coord_index,
         gm_offset_identity=gm_offset_identity,
         levels=levels,
+        affine_offsets=affine_offsets if gm_offset_identity else None,
+        affine_index=affine_index if gm_offset_identity else None,
     )
     _PLANS[skeleton] = plan
     return plan
@@ -188,6 +203,50 @@ def local_transforms(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray | None 
     return _locals_with_sentinel(plan, dof, gm)[..., : plan.n_nodes, :, :]
 
 
+_AFFINE_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def _affine_fast(plan: FkPlan, dof: np.ndarray, gm: np.ndarray | None) -> bool:
+    """Whether one posture can take the affine path (:func:`_affine_locals`)."""
+    return (plan.affine_offsets is not None and dof.ndim == 1 and gm is not None
+            and gm.ndim == 2 and plan.gm_node >= 0
+            and gm[3, 0] == 0.0 and gm[3, 1] == 0.0 and gm[3, 2] == 0.0 and gm[3, 3] == 1.0)
+
+
+def _affine_locals(plan: FkPlan, dof: np.ndarray, gm: np.ndarray) -> np.ndarray:
+    """Top three rows of every local transform of one posture, (3, 4, n_nodes + 1)."""
+    local = plan.affine_offsets.copy()
+    s = np.sin(dof)
+    c = np.cos(dof)
+    local.reshape(-1)[plan.affine_index] = np.concatenate((c, c, s, -s))
+    local[:, :, plan.gm_node] = gm[:3]
+    return local
+
+
+def _compose_affine(plan: FkPlan, local: np.ndarray) -> np.ndarray:
+    """Global transforms (3, 4, n_nodes + 1) from affine locals, pointer jumping.
+
+    With the last rows (0, 0, 0, 1) implicit, the product of a round is
+    ``A[:, :3] @ B`` plus ``A[:, 3]`` in the translation column: 36 products per node
+    instead of 64, on rows of all nodes at once.
+    """
+    g = local
+    for ancestors in plan.rounds:
+        a = g.take(ancestors, axis=2)
+        h = np.einsum("ijn,jkn->ikn", a[:, :3], g)
+        h[:, 3] += a[:, 3]
+        g = h
+    return g
+
+
+def _square(plan: FkPlan, rows: np.ndarray) -> np.ndarray:
+    """(n_nodes, 4, 4) transforms from their top rows in the affine layout."""
+    out = np.empty((plan.n_nodes, 4, 4))
+    out[:, :3] = rows[:, :, : plan.n_nodes].transpose(2, 0, 1)
+    out[:, 3] = _AFFINE_ROW
+    return out
+
+
 def _compose(plan: FkPlan, local: np.ndarray) -> np.ndarray:
     """Global transforms from locals (with the identity sentinel last), pointer jumping."""
     g = local
@@ -242,6 +301,8 @@ def forward_kinematics(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray) -> n
     """
     plan = fk_plan(skeleton)
     dof, gm = _check(skeleton, dof, gm)
+    if _affine_fast(plan, dof, gm):
+        return _square(plan, _compose_affine(plan, _affine_locals(plan, dof, gm)))
     if dof.ndim > 1 and int(np.prod(dof.shape[:-1])) >= LEVELS_MIN_BATCH:
         return _batch_fk_levels(plan, dof, gm)
     local = _locals_with_sentinel(plan, dof, gm)
@@ -259,7 +320,8 @@ class KinematicState:
                  gm: np.ndarray | None = None) -> None:
         self.skeleton = skeleton
         self._plan = fk_plan(skeleton)
-        self._local = np.empty((skeleton.n_nodes, 4, 4))
+        self._local: np.ndarray | None = np.empty((skeleton.n_nodes, 4, 4))
+        self._local_rows: np.ndarray | None = None
         self._global = np.empty((skeleton.n_nodes, 4, 4))
         self._local_inv: np.ndarray | None = None
         self._global_inv: np.ndarray | None = None
@@ -271,10 +333,17 @@ class KinematicState:
         dof, gm = _check(self.skeleton, dof, gm)
         if dof.ndim != 1:
             raise ValueError("KinematicState holds one posture: dof must be (n_dof,)")
-        local = _locals_with_sentinel(self._plan, dof, gm)
-        n = self._plan.n_nodes
-        self._local = local[:n]
-        self._global = _compose(self._plan, local)[:n]
+        plan = self._plan
+        if _affine_fast(plan, dof, gm):
+            local = _affine_locals(plan, dof, gm)
+            self._local_rows = local
+            self._local = None  # made from the rows on first use
+            self._global = _square(plan, _compose_affine(plan, local))
+        else:
+            local = _locals_with_sentinel(plan, dof, gm)
+            n = plan.n_nodes
+            self._local = local[:n]
+            self._global = _compose(plan, local)[:n]
         self._local_inv = None
         self._global_inv = None
         self.dof = dof.copy()
@@ -283,6 +352,8 @@ class KinematicState:
     @property
     def local(self) -> np.ndarray:
         """(n_nodes, 4, 4) parent <- node transforms."""
+        if self._local is None:
+            self._local = _square(self._plan, self._local_rows)
         return self._local
 
     @property
@@ -294,7 +365,7 @@ class KinematicState:
     def local_inverse(self) -> np.ndarray:
         """(n_nodes, 4, 4) node <- parent transforms (computed on demand)."""
         if self._local_inv is None:
-            self._local_inv = _general_or_rigid_inverse(self._local)
+            self._local_inv = _general_or_rigid_inverse(self.local)
         return self._local_inv
 
     @property
@@ -312,7 +383,7 @@ class KinematicState:
     def node_local(self, node: int | str) -> np.ndarray:
         """(4, 4) parent <- node transform of one node (index or name)."""
         i = self.skeleton.node_index(node) if isinstance(node, str) else int(node)
-        return self._local[i]
+        return self.local[i]
 
     def joint_positions(self) -> np.ndarray:
         """(n_nodes, 3) world positions of every node origin."""
