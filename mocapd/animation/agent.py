@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ from mocapd.animation.action import (
     ActionStateError,
     PostureView,
 )
+from mocapd.animation.attachment import Attached
 from mocapd.animation.blending import (
     blend_one_level,
     blend_values,
@@ -43,7 +44,7 @@ from mocapd.animation.blending import (
 )
 from mocapd.animation.correction import Correction
 from mocapd.animation.gm_blending import blend_gm
-from mocapd.animation.kinematics import KinematicState
+from mocapd.animation.kinematics import KinematicState, update_states
 from mocapd.animation.motion_flow import MotionFlow
 from mocapd.animation.skeleton import Posture, Skeleton
 from mocapd.faults import FaultCounter
@@ -321,6 +322,12 @@ class Agent:
         The returned posture is also kept as ``self.posture`` and is what the actions see
         next frame; it must not be modified (``copy()`` it to keep one).
         """
+        posture = self._frame(t)
+        self.kinematics.update(posture.dof, posture.gm)
+        return posture
+
+    def _frame(self, t: float) -> Posture:
+        """:meth:`update` but the forward kinematics (what :func:`update_agents` batches)."""
         t = self._clock(t)
         blended, added, blended_values, gms = self._contributions(self._execute(t))
         base, base_gm = self._blend(blended, blended_values, gms)
@@ -329,7 +336,6 @@ class Agent:
         self.posture = posture
         self._view_dof[:] = posture.dof
         self._view_gm[:] = posture.gm
-        self.kinematics.update(posture.dof, posture.gm)
         return posture
 
     def _clock(self, t: float) -> float:
@@ -496,3 +502,43 @@ class Agent:
                 for name, a in self.actions.items()
             },
         }
+
+
+def update_agents(agents: Sequence[Agent], t: float) -> list[Posture]:
+    """Update every agent at time ``t``, in order; returns their postures.
+
+    Each agent's frame is what :meth:`Agent.update` computes; the forward kinematics of
+    the agents that share a skeleton (with the default :class:`KinematicState`) runs as
+    one batch (:func:`mocapd.animation.kinematics.update_states`), which for many
+    agents costs a fraction of one FK per agent. An agent carried by another
+    (:mod:`mocapd.animation.attachment`) reads its carrier's kinematics of this frame,
+    so the agents before it get theirs first, as in a sequence of updates. The postures
+    are those of ``[agent.update(t) for agent in agents]`` and the kinematic states
+    equal theirs to rounding (1e-12).
+    """
+    postures: list[Posture] = []
+    pending: list[int] = []
+    for agent in agents:
+        if pending and any(isinstance(c, Attached) and c.attached for c in agent.corrections):
+            _batch_kinematics(agents, postures, pending)
+            pending = []
+        postures.append(agent._frame(t))
+        pending.append(len(postures) - 1)
+    _batch_kinematics(agents, postures, pending)
+    return postures
+
+
+def _batch_kinematics(agents: Sequence[Agent], postures: list[Posture],
+                      members: list[int]) -> None:
+    """Forward kinematics of ``agents[i]`` for ``i`` in ``members``, batched by skeleton."""
+    groups: dict[int, list[int]] = {}
+    for i in members:
+        agent = agents[i]
+        if type(agent.kinematics) is KinematicState:
+            groups.setdefault(id(agent.skeleton), []).append(i)
+        else:
+            agent.kinematics.update(postures[i].dof, postures[i].gm)
+    for group in groups.values():
+        update_states([agents[i].kinematics for i in group],
+                      np.array([postures[i].dof for i in group]),
+                      np.array([postures[i].gm for i in group]))

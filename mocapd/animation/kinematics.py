@@ -16,6 +16,7 @@ postures costs the same number of numpy calls as one.
 from __future__ import annotations
 
 import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +24,8 @@ import numpy as np
 from mocapd.animation.skeleton import Skeleton
 from mocapd.rotations import rigid_inverse
 
-__all__ = ["FkPlan", "KinematicState", "fk_plan", "forward_kinematics", "local_transforms"]
+__all__ = ["FkPlan", "KinematicState", "fk_plan", "forward_kinematics", "local_transforms",
+           "update_states"]
 
 
 @dataclass(frozen=True)
@@ -349,11 +351,24 @@ class KinematicState:
         self.dof = dof.copy()
         self.gm = gm.copy()
 
+    def _set_batch_result(self, dof: np.ndarray, gm: np.ndarray, global_: np.ndarray) -> None:
+        """Take one posture of a batch evaluated by :func:`update_states`."""
+        self._local = None
+        self._local_rows = None
+        self._global = global_
+        self._local_inv = None
+        self._global_inv = None
+        self.dof = dof
+        self.gm = gm
+
     @property
     def local(self) -> np.ndarray:
         """(n_nodes, 4, 4) parent <- node transforms."""
         if self._local is None:
-            self._local = _square(self._plan, self._local_rows)
+            if self._local_rows is not None:
+                self._local = _square(self._plan, self._local_rows)
+            else:  # set by update_states: the locals were not kept
+                self._local = local_transforms(self.skeleton, self.dof, self.gm)
         return self._local
 
     @property
@@ -388,6 +403,33 @@ class KinematicState:
     def joint_positions(self) -> np.ndarray:
         """(n_nodes, 3) world positions of every node origin."""
         return self._global[:, :3, 3]
+
+
+def update_states(states: Sequence[KinematicState], dof: np.ndarray, gm: np.ndarray) -> None:
+    """Set the postures of several states of one skeleton with one batch FK.
+
+    ``dof`` (N, n_dof) and ``gm`` (N, 4, 4), row ``i`` for ``states[i]``; afterwards
+    each state holds what ``states[i].update(dof[i], gm[i])`` gives (to rounding, 1e-12:
+    the batch composes level by level). For many agents sharing a skeleton this costs a
+    fraction of N single updates: the numpy calls are those of one posture.
+    """
+    if not states:
+        return
+    skeleton = states[0].skeleton
+    if any(state.skeleton is not skeleton for state in states):
+        raise ValueError("update_states: every state must have the same skeleton")
+    dof = np.array(dof, dtype=np.float64)
+    gm = np.array(gm, dtype=np.float64)
+    if dof.shape != (len(states), skeleton.n_dof) or gm.shape != (len(states), 4, 4):
+        raise ValueError(f"update_states: dof must be ({len(states)}, {skeleton.n_dof}) and gm "
+                         f"({len(states)}, 4, 4), got {dof.shape} and {gm.shape}")
+    if len(states) < LEVELS_MIN_BATCH:
+        for state, d, g in zip(states, dof, gm, strict=True):
+            state.update(d, g)
+        return
+    globals_ = np.ascontiguousarray(forward_kinematics(skeleton, dof, gm))
+    for state, d, g, world in zip(states, dof, gm, globals_, strict=True):
+        state._set_batch_result(d, g, world)
 
 
 def _general_or_rigid_inverse(m: np.ndarray) -> np.ndarray:
