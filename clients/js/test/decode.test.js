@@ -1,6 +1,7 @@
 // The decoder and the client without a daemon: frames made here, valid and broken.
 import assert from "node:assert/strict";
 import { readFile } from "node:fs/promises";
+import { createServer } from "node:net";
 import { dirname, join } from "node:path";
 import { fileURLToPath } from "node:url";
 import { describe, it } from "node:test";
@@ -159,5 +160,34 @@ describe("MocapClient without a transport", () => {
         assert.ok(name.startsWith("./") || name === "@msgpack/msgpack", `${file} imports ${name}`);
       }
     }
+  });
+});
+
+function freePort() {
+  return new Promise((resolve) => {
+    const server = createServer().listen(0, "127.0.0.1", () => {
+      const { port } = server.address();
+      server.close(() => resolve(port));
+    });
+  });
+}
+
+describe("connect", () => {
+  it("takes exactly one transport", async () => {
+    await assert.rejects(new MocapClient().connect({}), TypeError);
+    await assert.rejects(new MocapClient().connect({ zmq: "tcp://127.0.0.1:1", ws: "ws://127.0.0.1:1/ws" }), TypeError);
+  });
+
+  it("says so when no bridge answers, and stops trying", async () => {
+    const url = `ws://127.0.0.1:${await freePort()}/ws`;
+    const once = new MocapClient();
+    await assert.rejects(once.connect({ ws: url, reconnect: false }), /cannot open/);
+    const retrying = new MocapClient();
+    const states = [];
+    retrying.on("state", (s) => states.push(s));
+    await assert.rejects(retrying.connect({ ws: url, timeoutMs: 700 }), /no connection to .* within 700 ms/);
+    assert.equal(retrying.state, "closed");
+    assert.equal(retrying.transport, null);
+    assert.ok(states.includes("connecting"));
   });
 });

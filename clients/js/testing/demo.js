@@ -55,6 +55,7 @@ export async function waitFor(predicate, timeoutMs, what) {
  */
 export async function startDemo() {
   if (process.env.MOCAPD_ZMQ) {
+    if (process.env.MOCAPD_CONTROL) await helper("set-bones", process.env.MOCAPD_CONTROL, AGENT);
     return {
       zmq: process.env.MOCAPD_ZMQ, ws: process.env.MOCAPD_WS ?? null,
       control: process.env.MOCAPD_CONTROL ?? null, async stop() {},
