@@ -7,6 +7,7 @@ import { fileURLToPath } from "node:url";
 import { describe, it } from "node:test";
 
 import { encode } from "@msgpack/msgpack";
+import { WebSocketServer } from "ws";
 
 import {
   MocapClient, ProtocolError, decodeFrame, forwardKinematics, gmMatrix, prefixesFor, subscription,
@@ -189,5 +190,49 @@ describe("connect", () => {
     assert.equal(retrying.state, "closed");
     assert.equal(retrying.transport, null);
     assert.ok(states.includes("connecting"));
+  });
+});
+
+/** A stand-in bridge on `port`: each connection gets hello, the skeleton, then postures. */
+function fakeBridge(port, firstSeq) {
+  const server = new WebSocketServer({ host: "127.0.0.1", port });
+  let seq = firstSeq;
+  server.on("connection", (socket) => {
+    socket.send(JSON.stringify({ type: "hello", endpoint: "tcp://127.0.0.1:7701", version: "test" }));
+    socket.send(frame("skeleton.alice", skeleton()));
+    const timer = setInterval(() => socket.send(frame("posture.alice", posture({ seq: seq++ }))), 10);
+    socket.on("close", () => clearInterval(timer));
+  });
+  return new Promise((resolve) => server.on("listening", () => resolve(server)));
+}
+
+function closeServer(server) {
+  for (const socket of server.clients) socket.terminate();
+  return new Promise((resolve) => server.close(resolve));
+}
+
+describe("the WebSocket transport", () => {
+  it("reconnects by itself when the bridge goes away and comes back", async () => {
+    const port = await freePort();
+    let server = await fakeBridge(port, 1);
+    const client = new MocapClient({ agents: ["alice"] });
+    const states = [];
+    client.on("state", (s) => states.push(s));
+    try {
+      await client.connect({ ws: `ws://127.0.0.1:${port}/ws` });
+      await client.next("posture", (p) => p.seq >= 3, 10_000);
+      assert.equal(client.latestBridge().type, "hello");
+      await closeServer(server);
+      await client.next("state", (s) => s === "reconnecting", 10_000);
+      server = await fakeBridge(port, 1000);
+      const after = await client.next("posture", (p) => p.seq >= 1001, 20_000);
+      assert.equal(client.skeletonFor(after).agent, "alice");
+      assert.ok(client.received["skeleton.alice"] >= 2); // the skeleton again, first
+      assert.deepEqual(client.errors, {});
+      assert.ok(states.filter((s) => s === "connected").length >= 2, states.join(" "));
+    } finally {
+      await client.close();
+      await closeServer(server);
+    }
   });
 });
