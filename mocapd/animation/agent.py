@@ -37,9 +37,10 @@ from mocapd.animation.action import (
 )
 from mocapd.animation.attachment import Attached
 from mocapd.animation.blending import (
-    blend_one_level,
     blend_values,
     mix_weights,
+    one_level_values,
+    one_level_weights,
     priority_levels,
 )
 from mocapd.animation.correction import Correction
@@ -89,6 +90,9 @@ class _Layout:
             np.zeros(0, dtype=np.intp))
         self.location_pos = np.array([self.own_starts[i] + blended[i].scope.size
                                       for i in self.movers], dtype=np.intp)
+        #: the one-level weights while the trajectories' arrays stay the same: (those
+        #: arrays, flat, free, flat of the DOF entries, location weights, all driven)
+        self.weights: tuple | None = None
         # (scope, start, end, drives location) of each blended action, for the write-back
         self.spans = [(a.scope, start, start + a.scope.size, a.scope.drives_location)
                       for a, start in zip(blended, self.own_starts, strict=True)]
@@ -389,16 +393,28 @@ class Agent:
         layout = self._layout_for(blended)
         if blended:
             trajectories = [a.scope.trajectory for a in blended]
-            own_flat = np.concatenate([tr.current for tr in trajectories])
-            presence_flat = np.concatenate([tr.presence for tr in trajectories])
-        else:
-            own_flat = presence_flat = np.zeros(0)
+            weights = [tr.current for tr in trajectories] + [tr.presence for tr in trajectories]
         if blended and len(layout.levels) == 1:
-            flat, free, base = blend_one_level(own_flat, presence_flat, layout.own_cols,
-                                               layout.value_cols, layout.value_pos,
-                                               blended_values, self._held_dof)
-            location_weights = flat[layout.location_pos]
+            # The weights half changes only when an own weight or presence does: the
+            # trajectories hand out the same arrays while they hold still.
+            cached = layout.weights
+            if cached is None or any(a is not b for a, b in zip(weights, cached[0],
+                                                                 strict=True)):
+                half = len(blended)
+                flat, free = one_level_weights(np.concatenate(weights[:half]),
+                                               np.concatenate(weights[half:]),
+                                               layout.own_cols, n)
+                cached = layout.weights = (weights, flat, free, flat[layout.value_pos],
+                                           flat[layout.location_pos],
+                                           bool((free[:n] == 0.0).all()))
+            _, flat, free, value_weights, location_weights, all_driven = cached
+            base = one_level_values(value_weights, layout.value_cols, blended_values,
+                                    self._held_dof, free)
         else:
+            all_driven = None
+            if blended:
+                own_flat = np.concatenate(weights[: len(blended)])
+                presence_flat = np.concatenate(weights[len(blended):])
             # Own weights and values, dense over (actions x slots), slot n the location:
             # one scatter of every scope into the layout's buffers.
             own = layout.own
@@ -422,11 +438,12 @@ class Agent:
                 renormalise=self.frames % _RENORMALISE_EVERY == 0,
             )
         # What the remainder keeps from now on: the value of each fully driven slot.
-        driven = free[:n] == 0.0
-        if driven.all():
+        if all_driven is None:
+            all_driven = bool((free[:n] == 0.0).all())
+        if all_driven:
             self._held_dof = base
         else:
-            np.copyto(self._held_dof, base, where=driven)
+            np.copyto(self._held_dof, base, where=free[:n] == 0.0)
         if free[n] == 0.0:
             self._held_gm = base_gm
         self._blend_gm = base_gm

@@ -128,11 +128,26 @@ def blend_one_level(
     (the dense zeros add nothing), so the result equals the reference to the last bit
     with half the array operations.
     """
-    n = held.shape[0]
+    flat, free = one_level_weights(own_flat, presence_flat, own_cols, held.shape[0])
+    return flat, free, one_level_values(flat[value_pos], value_cols, values, held, free)
+
+
+def one_level_weights(own_flat: np.ndarray, presence_flat: np.ndarray, own_cols: np.ndarray,
+                      n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The weights half of :func:`blend_one_level`: (effective weights in the
+    ``own_flat`` layout, free share per slot (n + 1,)). They change only when the own
+    weights or presences do, so the agent keeps them while no transition runs."""
     total = np.bincount(own_cols, weights=own_flat, minlength=n + 1)
     present = np.bincount(own_cols, weights=presence_flat, minlength=n + 1)
     flat = own_flat / np.maximum(total, 1.0)[own_cols]
     scale, free = _occupancy(np.bincount(own_cols, weights=flat, minlength=n + 1), present)
-    flat = flat * scale[own_cols]
-    weighted = np.bincount(value_cols, weights=flat[value_pos] * values, minlength=n)
-    return flat, free, free[:n] * held + weighted
+    return flat * scale[own_cols], free
+
+
+def one_level_values(value_weights: np.ndarray, value_cols: np.ndarray, values: np.ndarray,
+                     held: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """The values half of :func:`blend_one_level`: the blended DOF (n,) from the
+    effective weights of the DOF entries (``flat[value_pos]``) and their values."""
+    n = held.shape[0]
+    weighted = np.bincount(value_cols, weights=value_weights * values, minlength=n)
+    return free[:n] * held + weighted

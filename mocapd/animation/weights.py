@@ -32,6 +32,12 @@ def cubic_step(s: np.ndarray | float) -> np.ndarray | float:
     return s * s * (3.0 - 2.0 * s)
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    view = a.view()
+    view.flags.writeable = False
+    return view
+
+
 class WeightTrajectory:
     """Weights of ``n`` slots moving by a cubic step towards a target.
 
@@ -40,8 +46,8 @@ class WeightTrajectory:
     action started before its agent's first frame). A zero duration jumps at once.
     """
 
-    __slots__ = ("_duration", "_from", "_out", "_p_from", "_p_out", "_p_to", "_pending", "_t0",
-                 "_to", "_transitioning")
+    __slots__ = ("_duration", "_from", "_out", "_out_view", "_p_from", "_p_out", "_p_out_view",
+                 "_p_to", "_pending", "_t0", "_to", "_transitioning")
 
     def __init__(self, n: int, initial: float = 0.0) -> None:
         self._from = np.full(n, float(initial))
@@ -54,6 +60,10 @@ class WeightTrajectory:
         self._duration = 0.0
         self._transitioning = False
         self._pending: tuple[np.ndarray, float] | None = None
+        # (array, its read-only view): the views handed out, made again only when the
+        # array is replaced (the arrays are never written in place once handed out)
+        self._out_view: tuple[np.ndarray, np.ndarray] | None = None
+        self._p_out_view: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def target(self) -> np.ndarray:
@@ -64,17 +74,21 @@ class WeightTrajectory:
 
     @property
     def current(self) -> np.ndarray:
-        """The weights returned by the last :meth:`value` call (read-only view)."""
-        view = self._out.view()
-        view.flags.writeable = False
-        return view
+        """The weights returned by the last :meth:`value` call (read-only view; the same
+        object while the weights do not change)."""
+        cached = self._out_view
+        if cached is None or cached[0] is not self._out:
+            cached = self._out_view = (self._out, _read_only(self._out))
+        return cached[1]
 
     @property
     def presence(self) -> np.ndarray:
-        """The presence of the last :meth:`value` call (read-only view, see module doc)."""
-        view = self._p_out.view()
-        view.flags.writeable = False
-        return view
+        """The presence of the last :meth:`value` call (read-only view, see module doc;
+        the same object while the presence does not change)."""
+        cached = self._p_out_view
+        if cached is None or cached[0] is not self._p_out:
+            cached = self._p_out_view = (self._p_out, _read_only(self._p_out))
+        return cached[1]
 
     def retarget(self, target: np.ndarray | float, duration: float, t: float | None) -> None:
         """Move from the weights at ``t`` to ``target`` over ``duration`` seconds."""
