@@ -5,18 +5,29 @@ per posture; a recording keeps them, convert's summary and replay carry them thr
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
 from support import free_port, wait_until
 
 from mocapd import timecode as tc
-from mocapd.daemon.config import TimecodeSettings, parse_config
+from mocapd.daemon.config import (
+    ActionConfig,
+    AgentConfig,
+    Config,
+    DaemonSettings,
+    TimecodeSettings,
+    parse_config,
+)
 from mocapd.daemon.publisher import PostureRecording, read_posture_recording
 from mocapd.daemon.service import Service
 from mocapd.protocol import ControlClient, Subscriber
 from mocapd.protocol.schema import PostureMessage, ProtocolError, Stamps
 from mocapd.tomlsource import TomlError
+
+SENSORS = 12
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 DAEMON = """
 [daemon]
@@ -250,3 +261,66 @@ def test_convert_and_replay_carry_the_timecodes(tmp_path):
     for p in got:
         assert p.frame == 900_000 + p.seq and p.timecode_rate == "25"
         assert p.timecode == tc.to_timecode(p.frame, tc.RATES["25"])
+
+
+# ---------------------------------------------------------------- device sample times
+
+
+def _live_config(tmp_path) -> Config:
+    from mocapd.mocap.calibration import Calibration
+    from mocapd.mocap.placement import load_profile
+
+    profile = load_profile("default-12")
+    cal = Calibration(segments=profile.segments,
+                      offsets=np.tile([1.0, 0.0, 0.0, 0.0], (SENSORS, 1)),
+                      location_offset=np.zeros(3), pelvis_height=1.0)
+    cal.save(tmp_path / "cal.json")
+    live = ActionConfig(kind="live-mocap", name="live", start=True, duration=0.0,
+                        params={"devices": ["sim"], "calibration": str(tmp_path / "cal.json"),
+                                "stale": 60.0, "fade": 0.0})
+    daemon = DaemonSettings(control="tcp://127.0.0.1:*", publish="tcp://127.0.0.1:*",
+                            rate=5.0, timecode=TimecodeSettings(rate=tc.RATES["25"],
+                                                                start="00:00:00:00"))
+    return Config(daemon=daemon, agents=[AgentConfig(name="alice", actions=[live])])
+
+
+def test_device_driven_postures_carry_their_sample_time_and_its_timecode(tmp_path):
+    """Frames whose sensors were sampled one 25 fps frame apart (a virtual timeline of
+    sample times, received whenever the machine delivers them): each posture stands for
+    its frame's sample time (stamps.sample_ns, not the receive time) and its timecode is
+    one frame after the previous one's."""
+    from mocapd.drivers.frame import SensorFrame
+
+    service = Service(_live_config(tmp_path)).start()
+    period = 40_000_000  # one frame at 25 fps, exactly
+    base = time.monotonic_ns()  # after the timecode began (the loop started)
+    try:
+        with Subscriber(service.endpoints["publish"], agents=["alice"]) as sub:
+            assert _collect(sub, 1)
+            got: dict[int, PostureMessage] = {}
+            for k in range(12):
+                now = time.monotonic_ns()
+                pos = np.zeros((SENSORS, 3))
+                pos[:, 1] = np.linspace(0.2, 1.6, SENSORS)
+                frame = SensorFrame(device="sim", sequence=k, position=pos,
+                                    orientation=np.tile(IDENTITY, (SENSORS, 1)),
+                                    valid=np.ones(SENSORS, dtype=bool), received_ns=now,
+                                    decoded_ns=now,
+                                    sample_ns=np.full(SENSORS, base + k * period))
+                service.inject(frame)
+
+                def arrived(now: int = now) -> bool:
+                    message = sub.recv(0.5)
+                    if message is not None and message.kind == "posture" and (
+                            message.body.stamps.receive_ns == now):
+                        got[now] = message.body
+                    return now in got
+                assert wait_until(arrived, 60.0)
+    finally:
+        service.stop()
+    postures = list(got.values())
+    assert [p.stamps.sample_ns for p in postures] == [base + k * period for k in range(12)]
+    assert all(p.stamps.sample_ns != p.stamps.receive_ns for p in postures)
+    frames = [p.frame for p in postures]
+    assert frames == list(range(frames[0], frames[0] + 12))
+    assert all(p.timecode == tc.to_timecode(p.frame, tc.RATES["25"]) for p in postures)
