@@ -226,7 +226,7 @@ class OrientationSolver:
             self.refused_now[:] = False
             self._published = self._raw
             return out
-        if raw is not None and np.array_equal(out, raw):
+        if raw is not None and bool((out == raw).all()):  # same shape: same solver
             # The same input again: the same decision as last time, not counted again.
             return self._published.copy()
         joints = len(self._run)

@@ -134,7 +134,8 @@ class TimeAligner:
         depth = times.shape[1]
         # The pair around the target: the last reading at or before it and the next one
         # (the last two when every reading is before it: extrapolation).
-        a = np.clip(np.count_nonzero(times <= target, axis=1) - 1, 0, depth - 2)
+        a = np.count_nonzero(times <= target, axis=1) - 1
+        np.minimum(np.maximum(a, 0, out=a), depth - 2, out=a)  # np.clip's wrapper costs more
         rows = self._rows
         t_a = times[rows, a]
         gap = times[rows, a + 1] - t_a
@@ -147,7 +148,10 @@ class TimeAligner:
             frac = (target - t_a[u]) / gap[u]
         else:
             return out
-        frac = np.clip(frac, 0.0, 1.0 if self.mode == "interpolate" else np.inf)[:, None]
+        frac = np.maximum(frac, 0.0)
+        if self.mode == "interpolate":
+            np.minimum(frac, 1.0, out=frac)
+        frac = frac[:, None]
         ua = a[u]
         ru = rows[u]
         p_a = self.positions[ru, ua]
