@@ -146,5 +146,39 @@ def test_fastrak_cycles_on_a_drifting_clock():
     stamps = np.concatenate([f.sample_ns[f.valid] for f in frames]).astype(np.float64)
     true = T0 + np.arange(len(stamps)) * cycle
     residual = (stamps - true)[120 * 10:]
+    print(f"FASTRAK -60 ppm, residual - prompt delay (us): "
+          f"{(residual.min() - PROMPT_NS) / 1e3:.1f}..{(residual.max() - PROMPT_NS) / 1e3:.1f}")
     assert decoder.sample_clock.skew == pytest.approx(-60e-6, abs=5e-6)
     assert residual.min() > -20_000 and residual.max() < PROMPT_NS + 20_000
+
+
+def test_xsens_sample_times_on_a_drifting_clock():
+    """An MTi (SampleTimeFine in microseconds, its own crystal) 100 ppm fast at 100 Hz,
+    its CAN messages read late most of the time: each sample's time keeps to the truth."""
+    import can
+
+    from mocapd.drivers.xsens.codec import XsensCanDecoder, XsensCanLayout
+
+    decoder = XsensCanDecoder("mti", XsensCanLayout(sensors=1, base_id=0, id_stride=0,
+                                                    id_map="xsens"))
+    rng = np.random.default_rng(6)
+    n = 100 * 30
+    delays = _delays(rng, n)
+    period = 10_000_000
+    frames = []
+    for k in range(n):
+        true = T0 + k * period * (1 + 100e-6)
+        time_us = (k * 10_000) % 2**32
+        messages = [(0x005, time_us.to_bytes(4, "big")), (0x011, bytes.fromhex("00000003")),
+                    (0x021, bytes.fromhex("76420000000030FC"))]
+        for i, (can_id, data) in enumerate(messages):
+            msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+            frames += decoder.feed(msg, round(true + delays[k]) + i * 100_000)
+    frames += decoder.flush()
+    stamps = np.array([f.sample_ns[0] for f in frames], dtype=np.float64)
+    true = T0 + np.arange(len(stamps)) * period * (1 + 100e-6)
+    residual = (stamps - true)[100 * 10:]
+    print(f"Xsens 100 ppm, residual - prompt delay (us): "
+          f"{(residual.min() - PROMPT_NS) / 1e3:.1f}..{(residual.max() - PROMPT_NS) / 1e3:.1f}")
+    assert len(stamps) >= n - 1
+    assert residual.min() > PROMPT_NS - 20_000 and residual.max() < PROMPT_NS + 20_000
