@@ -44,7 +44,8 @@ const encoder = new TextEncoder();
 /**
  * A subscriber of mocapd's data stream. Events (`on(type, fn)` or addEventListener):
  * `posture`, `skeleton`, `sensors`, `status` (fn(message, event)), `message` (any of
- * them), `error` (fn(ProtocolError) for a bad frame, counted in `errors` and skipped),
+ * them), `error` (fn(ProtocolError) for a bad frame, counted in `errors` and skipped;
+ * another Error when the ZeroMQ socket fails),
  * `bridge` (the WebSocket bridge's JSON), `state` (connecting, connected, reconnecting,
  * closed).
  */
@@ -100,6 +101,7 @@ export class MocapClient extends EventTarget {
       onBadEnvelope: () => this._error(new ProtocolError("frame", "a multipart message (every data frame is one part)")),
       onBridge: (json) => { this._bridge = json; this._emit("bridge", json); },
       onBadText: () => this._error(new ProtocolError("bridge", "a text message that is not JSON")),
+      onTransportError: (error) => this._emit("error", error),
     };
     if (zmq !== null) {
       const { openZmq } = await import("./zmq.js");

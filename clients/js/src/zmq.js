@@ -7,10 +7,13 @@ import { MAX_FRAME_SIZE } from "./decode.js";
 
 /**
  * Subscribe to `prefixes` on `endpoint`; `onFrame(bytes)` for each one-part message,
- * `onBadEnvelope(parts)` for a multipart one. Returns `{requestSkeleton(agent), close()}`.
+ * `onBadEnvelope(parts)` for a multipart one, `onTransportError(error)` if the socket
+ * fails (then it is closed). Returns `{requestSkeleton(agent), close()}`.
  * ZeroMQ reconnects by itself when the daemon goes away and comes back.
  */
-export async function openZmq(endpoint, prefixes, { onFrame, onBadEnvelope, onState, maxFrameSize = MAX_FRAME_SIZE }) {
+export async function openZmq(endpoint, prefixes, {
+  onFrame, onBadEnvelope, onState, onTransportError, maxFrameSize = MAX_FRAME_SIZE,
+}) {
   const socket = new Subscriber({
     maxMessageSize: maxFrameSize,
     receiveHighWaterMark: 100_000,
@@ -28,7 +31,11 @@ export async function openZmq(endpoint, prefixes, { onFrame, onBadEnvelope, onSt
         else onFrame(parts[0]);
       }
     } catch (error) {
-      if (!closed) throw error;
+      if (!closed) {
+        closed = true;
+        onTransportError(error);
+        onState("closed");
+      }
     }
   })();
   return {
