@@ -1,11 +1,13 @@
 """Agent update per frame: 4 active actions on the 128-DOF humanoid, with forward kinematics.
 
-Measures the median wall time of ``Agent.update`` (execute the actions, Equation-1
-blending, GM blending, forward kinematics of the whole humanoid) for one agent, the
-same without forward kinematics (to separate the meta-controller's share), and one
-frame of 100 agents. The machine is shared: the best median of ten blocks of frames is
-reported too, as the figure least moved by other processes. Writes
-``benchmarks/results/latest/agent.json`` and prints it.
+Measures the median wall time and CPU time of this thread (``time.thread_time``: on a
+shared machine the wall clock also counts other processes' turns) of ``Agent.update``
+(execute the actions, Equation-1 blending, GM blending, forward kinematics of the whole
+humanoid) for one agent, the same without forward kinematics (to separate the
+meta-controller's share), and one frame of 100 agents (one ``Agent.update`` each, and
+``update_agents``: the FK batched, when that exists). The machine is shared: the best
+median of ten blocks of frames is reported too, as the figure least moved by other
+processes. Writes ``benchmarks/results/latest/agent.json`` and prints it.
 """
 
 from __future__ import annotations
@@ -19,6 +21,11 @@ from typing import Any
 from _results import result_path
 
 from mocapd.animation.agent import Agent
+
+try:
+    from mocapd.animation.agent import update_agents
+except ImportError:  # a checkout from before the batch API: per agent only
+    update_agents = None
 from mocapd.models.humanoid import build_humanoid
 
 RESULTS = result_path("agent")
@@ -48,15 +55,23 @@ def make_agent(name: str, skeleton: Any, kinematics: Any = None) -> Agent:
     return agent
 
 
-def time_frames(agents: list[Agent], frames: int) -> list[float]:
-    """Wall time in microseconds of each frame (all ``agents`` updated once)."""
+def time_frames(agents: list[Agent], frames: int, cpu: list[float] | None = None,
+                batched: bool = False) -> list[float]:
+    """Wall time in microseconds of each frame (all ``agents`` updated once); the CPU
+    time of each goes to ``cpu`` when given. ``batched``: through ``update_agents``."""
     out = []
     t = max(agent.time or 0.0 for agent in agents)  # agent clocks only go forward
     for _ in range(frames):
         t += DT
         start = time.perf_counter_ns()
-        for agent in agents:
-            agent.update(t)
+        start_cpu = time.thread_time_ns()
+        if batched:
+            update_agents(agents, t)
+        else:
+            for agent in agents:
+                agent.update(t)
+        if cpu is not None:
+            cpu.append((time.thread_time_ns() - start_cpu) / 1000.0)
         out.append((time.perf_counter_ns() - start) / 1000.0)
     return out
 
@@ -72,13 +87,20 @@ def main() -> int:
     skeleton = build_humanoid()
     one = make_agent("a0", skeleton)
     time_frames([one], 200)  # warm up
-    single = time_frames([one], 3000)
+    single_cpu: list[float] = []
+    single = time_frames([one], 3000, single_cpu)
     bare = make_agent("bare", skeleton, kinematics=_NoKinematics)
     time_frames([bare], 200)
-    no_fk = time_frames([bare], 3000)
+    no_fk_cpu: list[float] = []
+    no_fk = time_frames([bare], 3000, no_fk_cpu)
     crowd = [make_agent(f"a{i}", skeleton) for i in range(100)]
     time_frames(crowd, 5)
-    hundred = time_frames(crowd, 100)
+    hundred_cpu: list[float] = []
+    hundred = time_frames(crowd, 100, hundred_cpu)
+    batched_cpu: list[float] = []
+    if update_agents is not None:
+        time_frames(crowd, 5, batched=True)
+        time_frames(crowd, 100, batched_cpu, batched=True)
     result = {
         "actions": ["oscillate (L_U_ARM + L_L_ARM)", "breathing (added)", "nod", "spin (GM)"],
         "dof": skeleton.n_dof,
@@ -91,6 +113,18 @@ def main() -> int:
         "agent_frame_without_fk_best_block_median_us": _best_block_median(no_fk),
         "agents_100_frame_median_us": round(statistics.median(hundred), 1),
         "agents_100_per_agent_median_us": round(statistics.median(hundred) / 100, 1),
+        # CPU time of this thread (what other processes' turns do not inflate)
+        "agent_frame_cpu_median_us": round(statistics.median(single_cpu), 1),
+        "agent_frame_cpu_best_block_median_us": _best_block_median(single_cpu),
+        "agent_frame_cpu_best_us": round(min(single_cpu), 1),
+        "agent_frame_without_fk_cpu_median_us": round(statistics.median(no_fk_cpu), 1),
+        "agent_frame_without_fk_cpu_best_us": round(min(no_fk_cpu), 1),
+        "agents_100_per_agent_cpu_median_us": round(statistics.median(hundred_cpu) / 100, 1),
+        "agents_100_per_agent_cpu_best_us": round(min(hundred_cpu) / 100, 1),
+        "agents_100_batched_per_agent_cpu_median_us": round(
+            statistics.median(batched_cpu) / 100, 1) if batched_cpu else None,
+        "agents_100_batched_per_agent_cpu_best_us": round(
+            min(batched_cpu) / 100, 1) if batched_cpu else None,
         "frames": {"single": len(single), "hundred": len(hundred)},
         # the machine is shared: its load when the figures were taken
         "load_average_1min": round(os.getloadavg()[0], 2),

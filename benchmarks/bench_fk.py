@@ -23,16 +23,18 @@ from mocapd.models.humanoid import build_humanoid
 RESULTS = result_path("fk")
 
 
-def _timings_us(call, inner: int, repeats: int) -> tuple[float, float]:
+def _timings_us(call, inner: int, repeats: int,
+                clock=time.perf_counter_ns) -> tuple[float, float]:
     """(median, min) over ``repeats`` samples of the mean time of ``inner`` calls, in
-    microseconds. The minimum is the figure least disturbed by other processes."""
+    microseconds, on ``clock`` (wall by default; ``time.thread_time_ns``: CPU time of
+    this thread). The minimum is the figure least disturbed by other processes."""
     call()  # warm caches (the FK plan is built on first use)
     samples = []
     for _ in range(repeats):
-        start = time.perf_counter_ns()
+        start = clock()
         for _ in range(inner):
             call()
-        samples.append((time.perf_counter_ns() - start) / inner / 1e3)
+        samples.append((clock() - start) / inner / 1e3)
     return statistics.median(samples), min(samples)
 
 
@@ -54,6 +56,13 @@ def main() -> int:
     update, update_min = _timings_us(lambda: state.update(dof, gm), 200, args.repeats)
     batch, batch_min = _timings_us(lambda: forward_kinematics(human, batch_dof, batch_gm), 5,
                                    args.repeats)
+    cpu = time.thread_time_ns
+    single_cpu, single_cpu_min = _timings_us(lambda: forward_kinematics(human, dof, gm), 200,
+                                             args.repeats, cpu)
+    update_cpu, update_cpu_min = _timings_us(lambda: state.update(dof, gm), 200,
+                                             args.repeats, cpu)
+    batch_cpu, batch_cpu_min = _timings_us(
+        lambda: forward_kinematics(human, batch_dof, batch_gm), 5, args.repeats, cpu)
     result = {
         "benchmark": "forward kinematics, whole humanoid",
         "nodes": human.n_nodes,
@@ -65,6 +74,13 @@ def main() -> int:
         "batch_100_total_us": round(batch, 1),
         "batch_100_per_posture_us": round(batch / 100, 2),
         "batch_100_per_posture_min_us": round(batch_min / 100, 2),
+        # CPU time of this thread (other processes' turns do not count)
+        "single_posture_cpu_us": round(single_cpu, 2),
+        "single_posture_cpu_min_us": round(single_cpu_min, 2),
+        "kinematic_state_update_cpu_us": round(update_cpu, 2),
+        "kinematic_state_update_cpu_min_us": round(update_cpu_min, 2),
+        "batch_100_per_posture_cpu_us": round(batch_cpu / 100, 2),
+        "batch_100_per_posture_cpu_min_us": round(batch_cpu_min / 100, 2),
         "repeats": args.repeats,
         "load_average_1min": round(os.getloadavg()[0], 2),
         "python": platform.python_version(),

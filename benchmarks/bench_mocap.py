@@ -8,8 +8,10 @@ Measures, on the default-12 placement:
 - ``action_frame_one_lost``: the same with one sensor (the left forearm) lost;
 - ``action_frame_smoothing``: the same with the One Euro filter on.
 
-Median and p99 in microseconds over many frames of a moving performer, with the load
-average before and after. Writes ``benchmarks/results/latest/mocap.json``. ``--baseline``
+Median and p99 in microseconds over many frames of a moving performer (wall time), and
+the median and best CPU time of this thread (``time.thread_time``: what other processes'
+turns on a shared machine do not inflate), with the load average before and after.
+Writes ``benchmarks/results/latest/mocap.json``. ``--baseline``
 stores the run as the file's ``baseline`` entry (run it on an older commit to keep the
 figures to compare with); a normal run keeps the stored baseline (that of the last run,
 else the committed reference's).
@@ -54,10 +56,14 @@ def _motion(skeleton, n):
     return t, dof, gm
 
 
-def _percentiles(samples: list[float]) -> dict[str, float]:
+def _percentiles(samples: list[float], cpu: list[float] | None = None) -> dict[str, float]:
     s = sorted(samples)
-    return {"median_us": round(statistics.median(s), 2),
-            "p99_us": round(s[int(0.99 * (len(s) - 1))], 2)}
+    out = {"median_us": round(statistics.median(s), 2),
+           "p99_us": round(s[int(0.99 * (len(s) - 1))], 2)}
+    if cpu:
+        out |= {"cpu_median_us": round(statistics.median(cpu), 2),
+                "cpu_best_us": round(min(cpu), 2)}
+    return out
 
 
 def _calibrated_action(skeleton, segments, **params: Any):
@@ -76,19 +82,22 @@ def _calibrated_action(skeleton, segments, **params: Any):
     return action
 
 
-def _action_frames(action, pos, quat, valid) -> list[float]:
-    """Microseconds of ``action.execute`` per frame (the feed is not counted)."""
+def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
+    """Wall and CPU microseconds of ``action.execute`` per frame (the feed is not
+    counted)."""
     frames = [SensorFrame("tracker", i, pos[i], quat[i], valid, int(1e9 + i * 1e7))
               for i in range(len(pos))]
-    out = []
+    out, cpu = [], []
     for r in range(REPEAT):
         t0 = 1.0 + r * len(frames) * 0.01
         for i, frame in enumerate(frames):
             action.feed(frame)
+            c = time.thread_time_ns()
             a = time.perf_counter_ns()
             action.execute(t0 + i * 0.01)
             out.append((time.perf_counter_ns() - a) / 1000)
-    return out
+            cpu.append((time.thread_time_ns() - c) / 1000)
+    return out, cpu
 
 
 def _commit() -> str:
@@ -112,12 +121,14 @@ def measure() -> dict[str, Any]:
     one_lost[segments.index(LOST_SEGMENT)] = False
 
     action = _calibrated_action(skeleton, segments)
-    solve = []
+    solve, solve_cpu = [], []
     for _ in range(REPEAT):
         for i in range(FRAMES):
+            c = time.thread_time_ns()
             a = time.perf_counter_ns()
             action.solver.solve(rot[i])
             solve.append((time.perf_counter_ns() - a) / 1000)
+            solve_cpu.append((time.thread_time_ns() - c) / 1000)
     whole = _action_frames(action, pos, quat, all_valid)
     lost = _action_frames(_calibrated_action(skeleton, segments), pos, quat, one_lost)
     smooth = _action_frames(_calibrated_action(skeleton, segments, smoothing=True),
@@ -126,10 +137,10 @@ def measure() -> dict[str, Any]:
         "commit": _commit(),
         "sensors": len(segments),
         "frames": FRAMES * REPEAT,
-        "solve": _percentiles(solve),
-        "action_frame": _percentiles(whole),
-        "action_frame_one_lost": _percentiles(lost) | {"lost": LOST_SEGMENT},
-        "action_frame_smoothing": _percentiles(smooth),
+        "solve": _percentiles(solve, solve_cpu),
+        "action_frame": _percentiles(*whole),
+        "action_frame_one_lost": _percentiles(*lost) | {"lost": LOST_SEGMENT},
+        "action_frame_smoothing": _percentiles(*smooth),
         "load_average_1min": {"before": round(load_before[0], 2),
                               "after": round(os.getloadavg()[0], 2)},
     }
