@@ -62,6 +62,7 @@ HERE = Path(__file__).resolve().parent
 BIRDS = 12
 #: where the time goes, between the daemon's stamps and this process holding the posture
 STAGES = {
+    "pty (simulator write -> receive)": ("written", "receive"),
     "decode (receive -> decode)": ("receive", "decode"),
     "hand-over + solve (decode -> solve)": ("decode", "solve"),
     "blend + FK (solve -> blend)": ("solve", "blend"),
@@ -308,13 +309,16 @@ class FloorWriter:
                 os.close(fd)
 
 
-def measure(seconds: float) -> dict:
+def measure(seconds: float, handoff: str = "loop") -> dict:
     tap = WriteLog()
     sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap).start()
     tmp = Path(tempfile.mkdtemp(prefix="mocapd-bench-"))
     control, publish = _free_tcp_endpoint(), _free_tcp_endpoint()
+    # "thread": the same pty through pyserial's alt:// URL (the same Serial class), which
+    # the loop does not host, so the device thread reads it and hands frames over
+    port = sim.path if handoff == "loop" else f"alt://{sim.path}?class=Serial"
     proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config",
-                             str(_rig(tmp, sim.path, control, publish))],
+                             str(_rig(tmp, port, control, publish))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_die_with_parent)
     client = _child("--subscriber", publish, "--seconds", str(seconds))
@@ -358,7 +362,7 @@ def measure(seconds: float) -> dict:
         if written is not None:
             end_to_end.append((held - written) / 1e3)
         daemon.append((publish_ns - receive_ns) / 1e3)
-        marks = {"receive": receive_ns, "decode": decode_ns, "solve": solve_ns,
+        marks = {"written": written, "receive": receive_ns, "decode": decode_ns, "solve": solve_ns,
                  "blend": blend_ns, "publish": publish_ns, "held": held}
         for name, (a, b) in STAGES.items():
             if marks[a] is not None and marks[b] is not None:
@@ -373,6 +377,7 @@ def measure(seconds: float) -> dict:
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
         "device": f"simulated flock, {BIRDS} birds, group mode, 115200 baud",
+        "handoff": handoff,
         "transport": "ZeroMQ over loopback TCP (127.0.0.1)",
         "seconds": seconds,
         "postures": len(publish),
@@ -402,7 +407,8 @@ def _summary(result: dict) -> str:
     """The figures side by side: pipeline, floor, their ratio and the stages."""
     p, f = result["end_to_end_sim_write_to_decoded_posture"], result["floor_pty_select_pub_sub"]
     r = result["ratio_to_floor"]
-    lines = [f"load average {result['load_average_1_5_15_min']}",
+    lines = [f"hand-off {result['handoff']}, load average "
+             f"{result['load_average_1_5_15_min']}",
              f"{'':34}{'median us':>10}{'p99 us':>10}",
              f"{'pipeline (sim write -> held)':34}{p['median_us']:>10}{p['p99_us']:>10}",
              f"{'floor (pty -> PUB -> SUB)':34}{f['median_us']:>10}{f['p99_us']:>10}",
@@ -416,6 +422,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--out", type=Path, default=result_path("latency"))
+    parser.add_argument("--handoff", choices=("loop", "thread"), default="loop",
+                        help="loop: the daemon loop reads the streaming port (the default); "
+                             "thread: the device thread reads it and hands frames over "
+                             "(as before; for comparison)")
     parser.add_argument("--subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--floor-relay", nargs=2, metavar=("PTY", "ENDPOINT"),
                         help=argparse.SUPPRESS)
@@ -427,7 +437,7 @@ def main() -> int:
         return floor_relay(*args.floor_relay)
     if args.floor_subscriber:
         return floor_subscribe(args.floor_subscriber, args.seconds)
-    result = measure(args.seconds)
+    result = measure(args.seconds, args.handoff)
     text = json.dumps(result, indent=2)
     print(text)
     print(_summary(result), file=sys.stderr)

@@ -22,6 +22,15 @@ driver that has ``resume(link, within)`` gets the chance to bring the stream bac
 short handshake over the open port (the Flock: a POINT probe, then the stream command)
 before the device falls back to the full reset: close, back-off, reopen, initialise.
 
+With a ``stream_host`` (the daemon's frame hand-over), a streaming serial port is handed
+to the host's thread (the daemon loop) while it streams: that thread polls the port's file
+descriptor beside its own sockets and reads and decodes what is there without waiting
+(``read_frames(link, 0)``), so a frame reaches the loop without a thread wake-up in
+between. The reader thread keeps every slow phase (open, handshake, resume, reset,
+back-off) and waits meanwhile; the stream comes back to it when the watchdog fires, a read
+fails (the error is raised in the reader thread as if it had read itself), the device
+stops, or the host stops hosting (the reader thread then reads the port itself again).
+
 The log says once that a device failed (warning) and once that it streams again (info),
 with how long it was without data; each reconnect attempt in between is at debug level.
 
@@ -46,7 +55,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
@@ -63,6 +72,8 @@ log = logging.getLogger(__name__)
 #: the longest single wait on the link while the reader thread runs: how late a stop is
 #: noticed, whatever the driver waits for
 STOP_SLICE_S = 0.05
+#: how long a stopping device waits for its stream host to hand the port back
+HOST_RELEASE_S = 2.0
 
 
 class DeviceStopped(Exception):
@@ -121,6 +132,78 @@ class DeviceState(enum.StrEnum):
 _FAILURE_STATES = (DeviceState.RESETTING, DeviceState.WAITING_FOR_PORT)
 
 StateCallback = Callable[["Device", DeviceState, DeviceState, str], None]
+
+
+class StreamHost(Protocol):
+    """A thread that reads streaming ports for devices (``mocapd.daemon.frames``)."""
+
+    def host(self, stream: HostedStream) -> bool:
+        """Take ``stream`` over (False: not hosting now; the device reads it itself)."""
+
+    def release(self, stream: HostedStream) -> None:
+        """Hand ``stream`` back soon (the device stops); the host calls ``finish``."""
+
+
+class HostedStream:
+    """A device's streaming phase while its host's thread reads the port.
+
+    The host registers :attr:`fd`, calls :meth:`on_readable` when it is readable and
+    :meth:`check` once per iteration; when either returns False it unregisters the fd and
+    then calls :meth:`finish` (only then may the reader thread touch the link again).
+    """
+
+    def __init__(self, device: Device, link: Link, fd: int) -> None:
+        self.device = device
+        self.name = device.name
+        self.link = link
+        self.fd = fd
+        self.delivered = False
+        self.valid = False
+        #: why the host handed the stream back: a watchdog reason, or "" (stop, host gone)
+        self.stalled = ""
+        #: the error a read raised (re-raised in the reader thread)
+        self.error: BaseException | None = None
+        self.done = threading.Event()
+        self._watchdog_ns = int(device.watchdog_s * 1e9)
+        self._last_valid = time.monotonic_ns()
+        self._ended = False
+
+    def on_readable(self) -> bool:
+        """Read and deliver what the port has (host thread); False: hand it back."""
+        if self._ended:
+            return False
+        try:
+            frames = self.device.driver.read_frames(self.link, 0.0)
+        except Exception as exc:  # LinkLost, DeviceError...: the reader thread handles it
+            self.error = exc
+            self._ended = True
+            return False
+        if frames:
+            now = time.monotonic_ns()
+            if any(frame.valid.any() for frame in frames):
+                self._last_valid = now
+                self.valid = True
+            self.delivered = True
+            self.device._deliver(frames, now)
+        return True
+
+    def check(self, now_ns: int) -> bool:
+        """The watchdog and the stop (host thread, every iteration); False: hand it back."""
+        if self._ended or self.device._stop.is_set():
+            return False
+        if now_ns - self._last_valid > self._watchdog_ns:
+            self.stalled = f"no valid reading for {self.device.watchdog_s:g} s"
+            return False
+        return True
+
+    def timeout_s(self, now_ns: int) -> float:
+        """Seconds until :meth:`check` must run again (the watchdog's deadline)."""
+        return max(0.0, (self._last_valid + self._watchdog_ns - now_ns) / 1e9)
+
+    def finish(self) -> None:
+        """The host let go of the port (its fd unregistered): wake the reader thread."""
+        self._ended = True
+        self.done.set()
 FrameCallback = Callable[[SensorFrame], None]
 
 
@@ -161,6 +244,7 @@ class Device:
             (the recorder wraps it to keep both directions).
         read_timeout: the longest a single ``read_frames`` call waits; bounds how late
             ``stop`` and the watchdog are noticed.
+        stream_host: reads the port while it streams (module docstring), if given.
     """
 
     def __init__(self, driver: DeviceDriver, link_settings: Mapping[str, Any],
@@ -168,7 +252,8 @@ class Device:
                  backoff: Sequence[float] = (0.5, 1, 2, 5),
                  on_state: StateCallback | None = None,
                  link_wrapper: Callable[[Link], Link] | None = None,
-                 read_timeout: float = 0.05) -> None:
+                 read_timeout: float = 0.05,
+                 stream_host: StreamHost | None = None) -> None:
         if watchdog_s <= 0:
             raise ValueError("watchdog_s must be positive")
         if not backoff or any(b < 0 for b in backoff):
@@ -182,6 +267,9 @@ class Device:
         self._on_frame = on_frame
         self._on_state = on_state
         self._link_wrapper = link_wrapper
+        self._stream_host = stream_host
+        #: streaming phases read by the stream host's thread
+        self.hosted_streams = 0
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._stop = threading.Event()
@@ -386,6 +474,13 @@ class Device:
         """Read frames until stop (returns ``(delivered, valid, "")``) or the watchdog
         fires (returns ``(delivered, valid, reason)``); ``valid``: a valid reading came."""
         delivered = valid = False
+        hosted = self._hosted(link)
+        if hosted is not None:
+            if hosted.error is not None:
+                raise hosted.error
+            if hosted.stalled or self._stop.is_set():
+                return hosted.delivered, hosted.valid, hosted.stalled
+            delivered, valid = hosted.delivered, hosted.valid  # the host stopped hosting
         watchdog_ns = int(self.watchdog_s * 1e9)
         last = time.monotonic_ns()
         while not self._stop.is_set():
@@ -402,6 +497,32 @@ class Device:
             if now - last > watchdog_ns:
                 return delivered, valid, f"no valid reading for {self.watchdog_s:g} s"
         return delivered, valid, ""
+
+    def _hosted(self, link: Link) -> HostedStream | None:
+        """Hand the streaming port to the stream host and wait until it comes back; None
+        when not hosted (no host, not a serial port with a file descriptor, host idle)."""
+        host = self._stream_host
+        if host is None or self.driver.transport_kind != "serial":
+            return None
+        fileno = getattr(link, "fileno", None)
+        fd = fileno() if callable(fileno) else None
+        if not isinstance(fd, int) or fd < 0:
+            return None
+        stream = HostedStream(self, link, fd)
+        if not host.host(stream):
+            return None
+        with self._lock:
+            self.hosted_streams += 1
+        released_at = None
+        while not stream.done.wait(STOP_SLICE_S):
+            if self._stop.is_set():
+                if released_at is None:
+                    host.release(stream)
+                    released_at = time.monotonic()
+                elif time.monotonic() - released_at > HOST_RELEASE_S:
+                    log.warning("%s: the stream host did not hand the port back", self.name)
+                    break
+        return stream
 
     def _deliver(self, frames: list[SensorFrame], now: int) -> None:
         with self._lock:
@@ -494,4 +615,5 @@ class Device:
             log.info("%s: stopped (%s)", self.name, reason)
 
 
-__all__ = ["Device", "DeviceState", "DeviceStats", "DeviceStopped"]
+__all__ = ["Device", "DeviceState", "DeviceStats", "DeviceStopped", "HostedStream",
+           "StreamHost"]

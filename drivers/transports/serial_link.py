@@ -64,6 +64,16 @@ class SerialLink(LinkBase):
     def baudrate(self) -> int:
         return int(self._serial.baudrate)
 
+    def fileno(self) -> int | None:
+        """The port's file descriptor for a poller: readable when :meth:`read` returns bytes
+        at once. None for a URL port (``loop://``, ``socket://``: pyserial may buffer)."""
+        if "://" in self.port or self._closed:
+            return None
+        try:
+            return int(self._serial.fileno())
+        except (AttributeError, TypeError, ValueError, OSError, serial.SerialException):
+            return None
+
     def read(self, size: int, timeout: float) -> bytes:
         """Up to ``size`` bytes, waiting at most ``timeout`` s for the first; ``b""`` if none.
 

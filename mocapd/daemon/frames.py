@@ -12,6 +12,13 @@ lock held for a few list operations, and the loop is woken through the write end
 non-blocking pipe, which ``zmq.Poller`` polls like a socket. Only the first event after
 the loop's last ``take`` writes a byte, so the pipe never fills and a device thread
 never blocks on the loop, whatever the loop is doing.
+
+Streaming serial ports skip the thread hand-off: a device thread offers its streaming
+port with :meth:`FrameHandover.host` (``mocapd.drivers.device.HostedStream``), the loop
+registers the port's file descriptor in its poller and reads it itself, so a frame is
+decoded, handed over and solved in one thread without a wake-up between (frames put from
+the loop thread do not write the pipe: the loop takes them in the same iteration). The
+port goes back to its device thread for everything slow (watchdog, reset, unplug, stop).
 """
 
 from __future__ import annotations
@@ -35,6 +42,8 @@ class Batch:
     states_changed: bool = False
     stop: bool = False
     calls: list[Any] = field(default_factory=list)
+    #: streams offered to the loop (:meth:`FrameHandover.host`) since the last take
+    hosted: list[Any] = field(default_factory=list)
 
 
 class FrameHandover:
@@ -49,6 +58,9 @@ class FrameHandover:
         self._states_changed = False
         self._stop = False
         self._calls: list[Any] = []
+        self._hosted: list[Any] = []
+        #: the loop thread's ident while it hosts streaming ports (None: not hosting)
+        self._host_thread: int | None = None
         self._signalled = False
         #: frames dropped because their device's deque was full, by device
         self.dropped: dict[str, int] = {}
@@ -78,6 +90,8 @@ class FrameHandover:
                 self.dropped[name] = self.dropped.get(name, 0) + 1
             q.append(frame)
             self.received[name] = self.received.get(name, 0) + 1
+            if threading.get_ident() == self._host_thread:
+                return  # put by the loop itself (a hosted stream): taken this iteration
             wake = not self._signalled
             self._signalled = True
         if wake:
@@ -96,6 +110,33 @@ class FrameHandover:
         with self._lock:
             self._calls.append(fn)
         self._event()
+
+    def host(self, stream: Any) -> bool:
+        """Offer a streaming port to the loop; False when the loop is not hosting (the
+        device thread then reads it itself)."""
+        with self._lock:
+            if self._host_thread is None or self._closed:
+                return False
+            self._hosted.append(stream)
+        self._event()
+        return True
+
+    def release(self, stream: Any) -> None:
+        """The device of a hosted stream stops: wake the loop, whose check hands it back."""
+        self._event()
+
+    def start_hosting(self) -> None:
+        """The calling thread (the loop) hosts streaming ports from now on."""
+        with self._lock:
+            self._host_thread = threading.get_ident()
+
+    def stop_hosting(self) -> list[Any]:
+        """No more hosting; the streams offered but not taken yet (the loop finishes
+        them, so their device threads read their ports again)."""
+        with self._lock:
+            self._host_thread = None
+            pending, self._hosted = self._hosted, []
+        return pending
 
     def _event(self, states: bool = False, stop: bool = False) -> None:
         with self._lock:
@@ -122,7 +163,9 @@ class FrameHandover:
             batch = Batch(
                 frames={name: list(q) for name, q in self._queues.items() if q},
                 states_changed=self._states_changed, stop=self._stop, calls=self._calls,
+                hosted=self._hosted,
             )
+            self._hosted = []
             for q in self._queues.values():
                 q.clear()
             self._states_changed = False

@@ -1,7 +1,8 @@
 """The real-time loop: the one thread that owns every agent and every ZeroMQ socket.
 
 One ``zmq.Poller`` waits on the control ROUTER, the data XPUB (subscription events) and
-the frame hand-over's pipe (:mod:`mocapd.daemon.frames`), with a timeout that ends at
+the frame hand-over's pipe (:mod:`mocapd.daemon.frames`) and the streaming serial ports
+the loop reads itself (hosted streams, ibid.), with a timeout that ends at
 the next due agent, status message or timer: the loop sleeps in the poller and never
 spins. Each iteration:
 
@@ -29,6 +30,7 @@ Agent time: an evaluation triggered by frames runs at the newest frame's sample 
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import logging
 import math
@@ -137,6 +139,9 @@ class DaemonLoop:
         self._timers: list[tuple[float, int, Callable[[], None]]] = []
         self._timer_seq = 0
         self._stop = False
+        #: streaming ports the loop reads itself, by file descriptor (mocapd.daemon.frames)
+        self._streams: dict[int, Any] = {}
+        self._poller: zmq.Poller | None = None
         self.context: zmq.Context | None = None
         self.control_endpoint = self.settings.control
         self.publish_endpoint = self.settings.publish
@@ -235,21 +240,28 @@ class DaemonLoop:
         control_polled = True
         poller.register(self.publisher.socket, zmq.POLLIN)
         poller.register(self.handover.fd, zmq.POLLIN)
+        self._poller = poller
         now = time.monotonic()
         for rt in self.agents.values():
             self._publish_skeleton(rt, now)
             rt.due = now
-        while not self._stop:
-            now = time.monotonic()
-            may_serve = self._control_wait(now) == 0.0
-            if may_serve != control_polled:  # out of credit: do not wake for requests
-                poller.modify(self.control.socket, zmq.POLLIN if may_serve else 0)
-                control_polled = may_serve
-            timeout_ms = self._timeout_ms(now)
-            events = dict(poller.poll(timeout_ms))
-            began = time.monotonic()
-            self.iterate(began, events)
-            self._count_iteration(began)
+        self.handover.start_hosting()
+        try:
+            while not self._stop:
+                now = time.monotonic()
+                may_serve = self._control_wait(now) == 0.0
+                if may_serve != control_polled:  # out of credit: do not wake for requests
+                    poller.modify(self.control.socket, zmq.POLLIN if may_serve else 0)
+                    control_polled = may_serve
+                timeout_ms = self._timeout_ms(now)
+                events = dict(poller.poll(timeout_ms))
+                began = time.monotonic()
+                self.iterate(began, events)
+                self._count_iteration(began)
+        finally:
+            # the device threads read their ports themselves again
+            for stream in [*self._streams.values(), *self.handover.stop_hosting()]:
+                self._unhost(stream)
         self._publish_status(time.monotonic())
 
     def _control_wait(self, now: float) -> float:
@@ -272,6 +284,9 @@ class DaemonLoop:
                 due = min(due, rt.skeleton_sent_at + SKELETON_REPUBLISH_INTERVAL_S)
         if self._timers:
             due = min(due, self._timers[0][0])
+        if self._streams:  # a hosted port's watchdog
+            now_ns = time.monotonic_ns()
+            due = min(due, now + min(st.timeout_s(now_ns) for st in self._streams.values()))
         if self._status_dirty:
             due = min(due, self._last_status + STATUS_MIN_GAP_S)
         return math.ceil(max(0.0, due - now) * 1000.0)
@@ -279,8 +294,11 @@ class DaemonLoop:
     def iterate(self, now: float, events: dict[Any, int]) -> None:
         """One iteration (see the module docstring); ``events`` from the poller."""
         triggered: dict[str, SensorTrigger] = {}
-        if self.handover.fd in events:
+        read = self._read_streams(events) if self._streams else False
+        if read or self.handover.fd in events:
             batch = self.handover.take()
+            for stream in batch.hosted:
+                self._host(stream)
             for fn in batch.calls:
                 try:
                     fn()
@@ -345,6 +363,37 @@ class DaemonLoop:
         return float(sum(1 for t in self._iteration_times if t > now - 1.0))
 
     # -- frames --------------------------------------------------------------------------
+
+    def _read_streams(self, events: dict[Any, int]) -> bool:
+        """Read the hosted ports that are readable (their frames go to the hand-over) and
+        hand back those whose watchdog fired, whose read failed or whose device stops;
+        whether a port was read."""
+        now_ns = time.monotonic_ns()
+        read = False
+        for fd, stream in list(self._streams.items()):
+            keep = True
+            if fd in events:
+                read = True
+                keep = stream.on_readable()
+            if not (keep and stream.check(now_ns)):
+                self._unhost(stream)
+        return read
+
+    def _host(self, stream: Any) -> None:
+        assert self._poller is not None
+        if stream.fd in self._streams:  # a stale stream on a reused fd: never both
+            self._unhost(self._streams[stream.fd])
+        self._poller.register(stream.fd, zmq.POLLIN)
+        self._streams[stream.fd] = stream
+
+    def _unhost(self, stream: Any) -> None:
+        """Unregister the port, then give it back (the device thread may then close it)."""
+        if self._streams.get(stream.fd) is stream:
+            del self._streams[stream.fd]
+            if self._poller is not None:
+                with contextlib.suppress(KeyError):
+                    self._poller.unregister(stream.fd)
+        stream.finish()
 
     def _frames(self, device: str, frames: list[Any],
                 triggered: dict[str, SensorTrigger]) -> None:

@@ -174,7 +174,7 @@ class Service:
         self.devices[cfg.name] = Device(
             driver, link, self.handover.put, watchdog_s=cfg.watchdog, backoff=cfg.backoff,
             on_state=lambda device, old, new, reason: self.handover.notify(),
-            link_wrapper=recording.wrap,
+            link_wrapper=recording.wrap, stream_host=self.handover,
         )
 
     def _build_agent(self, cfg: AgentConfig) -> AgentRuntime:

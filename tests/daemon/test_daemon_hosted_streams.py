@@ -1,0 +1,141 @@
+"""Streaming serial ports read by the daemon loop itself (hosted streams), in process.
+
+Two simulated Flocks on real ptys: while they stream the loop reads their ports (no
+thread hand-off); a device unplugged goes back to its own thread for the reset while the
+other keeps streaming through the loop; a stop ends everything.
+"""
+
+from __future__ import annotations
+
+import select
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from support import wait_until
+
+from mocapd.daemon.config import load_config
+from mocapd.daemon.frames import FrameHandover
+from mocapd.daemon.service import Service
+from mocapd.drivers.device import DeviceState
+from mocapd.drivers.frame import SensorFrame
+from mocapd.simulators.flock import FlockSimulator
+
+BIRDS = 4
+
+
+def _rig(tmp: Path, ports: dict[str, str]) -> Path:
+    devices = "".join(textwrap.dedent(f"""
+        [[devices]]
+        name = "{name}"
+        model = "flock"
+        watchdog = 0.5
+        backoff = [0.2]
+        [devices.link]
+        port = "{port}"
+        [devices.settings]
+        birds = {BIRDS}
+        point_wait_s = 0.05
+        autoconfig_wait_s = 0.15
+        status_wait_s = 0.05
+        command_wait_s = 0.0
+        """) for name, port in ports.items())
+    rig = tmp / "rig.toml"
+    rig.write_text(textwrap.dedent(f"""
+        [daemon]
+        control = "ipc://{tmp}/control"
+        publish = "ipc://{tmp}/publish"
+        rate = 30.0
+        """) + devices, encoding="utf-8")
+    return rig
+
+
+@pytest.fixture
+def two_flocks(tmp_path):
+    sims = {name: FlockSimulator(birds=BIRDS, autoconfig_s=0.05).start() for name in "ab"}
+    service = Service(load_config(_rig(tmp_path, {n: s.path for n, s in sims.items()})))
+    try:
+        service.start()
+        yield service, sims
+    finally:
+        service.stop()
+        for sim in sims.values():
+            sim.stop()
+
+
+def _received(service: Service, name: str) -> int:
+    return service.handover.received.get(name, 0)
+
+
+def test_streaming_ports_are_read_by_the_loop(two_flocks):
+    service, _ = two_flocks
+    assert wait_until(lambda: all(_received(service, n) > 20 for n in "ab"), 30.0)
+    for name in "ab":
+        device = service.devices[name]
+        assert device.state == DeviceState.STREAMING
+        assert device.hosted_streams == 1
+        assert device.stats().frames >= _received(service, name) > 20
+    assert service.handover.total_dropped() == 0
+
+
+def test_an_unplugged_port_goes_back_to_its_thread_and_the_other_streams_on(two_flocks):
+    service, sims = two_flocks
+    assert wait_until(lambda: all(service.devices[n].hosted_streams == 1
+                                  and _received(service, n) > 10 for n in "ab"), 30.0)
+    sims["a"].server.unplug()
+    assert wait_until(lambda: service.devices["a"].state != DeviceState.STREAMING, 10.0)
+    # while a's thread waits for its port, b's frames keep reaching the loop
+    before = _received(service, "b")
+    assert wait_until(lambda: _received(service, "b") > before + 30, 10.0)
+    assert service.devices["a"].state in (DeviceState.WAITING_FOR_PORT,
+                                          DeviceState.RESETTING, DeviceState.OPENING,
+                                          DeviceState.INITIALISING)
+    assert service.devices["b"].hosted_streams == 1
+    sims["a"].server.replug()
+    # a streams again, read by the loop again (a second hosted session)
+    assert wait_until(lambda: service.devices["a"].hosted_streams == 2
+                      and service.devices["a"].state == DeviceState.STREAMING, 30.0)
+    again = _received(service, "a")
+    assert wait_until(lambda: _received(service, "a") > again + 10, 10.0)
+    faults = service.devices["a"].stats().faults
+    assert faults.get("link_lost", 0) + faults.get("watchdog", 0) >= 1
+
+
+def test_a_stop_ends_hosted_devices(two_flocks):
+    service, _ = two_flocks
+    assert wait_until(lambda: all(service.devices[n].hosted_streams == 1 for n in "ab"), 30.0)
+    service.stop()
+    for name in "ab":
+        assert service.devices[name].state == DeviceState.STOPPED
+
+
+def test_handover_hosts_only_while_a_loop_hosts():
+    handover = FrameHandover()
+    try:
+        stream = object()
+        assert not handover.host(stream)  # no loop: the device thread reads itself
+        handover.start_hosting()
+        assert handover.host(stream)
+        assert handover.stop_hosting() == [stream]  # offered, never taken: given back
+        assert not handover.host(stream)
+        handover.start_hosting()
+        assert handover.host(stream)
+        assert handover.take().hosted == [stream]
+        assert handover.take().hosted == []
+    finally:
+        handover.close()
+
+
+def test_frames_put_by_the_hosting_thread_do_not_wake_it():
+    handover = FrameHandover()
+    try:
+        handover.start_hosting()
+        frame = SensorFrame(device="d", sequence=0, position=np.zeros((1, 3)),
+                            orientation=np.tile([1.0, 0, 0, 0], (1, 1)),
+                            valid=np.ones(1, bool), received_ns=1)
+        handover.put(frame)
+        assert not select.select([handover.fd], [], [], 0)[0]
+        assert handover.take().frames["d"] == [frame]
+    finally:
+        handover.close()
