@@ -333,7 +333,7 @@ def test_replayed_capture_decodes_to_the_recorded_frames(tmp_path):
     # paces late may make the driver ask again, each such retry after a counted error.
     retries = device.stats().faults.get("device_error", 0)
     assert replay.stats.host_mismatches <= retries, (replay.stats, retries)
-    assert len(replayed) == len(recorded)
+    assert len(replayed) == len(recorded), (device.stats(), replay.stats)
     for a, b in zip(replayed, recorded, strict=True):
         np.testing.assert_array_equal(a.position, b.position)
         np.testing.assert_array_equal(a.orientation, b.orientation)
