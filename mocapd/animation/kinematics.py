@@ -427,7 +427,9 @@ def update_states(states: Sequence[KinematicState], dof: np.ndarray, gm: np.ndar
         for state, d, g in zip(states, dof, gm, strict=True):
             state.update(d, g)
         return
-    globals_ = np.ascontiguousarray(forward_kinematics(skeleton, dof, gm))
+    # Each state's transforms are a view of the batch (node-major inside: a contiguous
+    # copy per agent would cost as much as the batch FK itself).
+    globals_ = forward_kinematics(skeleton, dof, gm)
     for state, d, g, world in zip(states, dof, gm, globals_, strict=True):
         state._set_batch_result(d, g, world)
 
