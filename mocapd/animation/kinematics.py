@@ -47,10 +47,10 @@ class FkPlan:
     gm_offset_identity: bool        # the GM node's local is gm itself
     levels: tuple[tuple[np.ndarray, np.ndarray], ...]  # (nodes at depth d, their parents)
     # Affine fast path of one posture (every offset's last row is (0, 0, 0, 1) and the
-    # coordinate-axis layout applies): the top three rows of every local transform,
-    # node-minor ("structure of arrays", (3, 4, n_nodes + 1)), so that each pointer-
-    # jumping round is one gather and one einsum over contiguous rows (see _compose_affine).
-    affine_offsets: np.ndarray | None = None  # (3, 4, n_nodes + 1)
+    # coordinate-axis layout applies): every local transform node-minor ("structure of
+    # arrays", (4, 4, n_nodes + 1)), so that each pointer-jumping round is one gather and
+    # one einsum over contiguous rows (see _compose_affine).
+    affine_offsets: np.ndarray | None = None  # (4, 4, n_nodes + 1)
     affine_index: np.ndarray | None = None    # coord_index in that layout
 
 
@@ -92,8 +92,8 @@ def fk_plan(skeleton: Skeleton) -> FkPlan:
         np.array_equal(offsets[:, 3], np.broadcast_to([0.0, 0.0, 0.0, 1.0], (n + 1, 4))))
     affine_offsets = affine_index = None
     if affine:
-        affine_offsets = np.ascontiguousarray(offsets[:, :3, :].transpose(1, 2, 0))
-        # flat (node, row, col) -> (row, col, node); the rotation entries are in rows < 3
+        affine_offsets = np.ascontiguousarray(offsets.transpose(1, 2, 0))
+        # flat (node, row, col) -> (row, col, node)
         affine_index = ((coord_index % 16) * (n + 1) + coord_index // 16).astype(np.intp)
     plan = FkPlan(
         n_nodes=n,
@@ -216,35 +216,40 @@ def _affine_fast(plan: FkPlan, dof: np.ndarray, gm: np.ndarray | None) -> bool:
 
 
 def _affine_locals(plan: FkPlan, dof: np.ndarray, gm: np.ndarray) -> np.ndarray:
-    """Top three rows of every local transform of one posture, (3, 4, n_nodes + 1)."""
+    """Every local transform of one posture, node-minor, (4, 4, n_nodes + 1)."""
     local = plan.affine_offsets.copy()
     s = np.sin(dof)
     c = np.cos(dof)
     local.reshape(-1)[plan.affine_index] = np.concatenate((c, c, s, -s))
-    local[:, :, plan.gm_node] = gm[:3]
+    local[:3, :, plan.gm_node] = gm[:3]
     return local
 
 
-def _compose_affine(plan: FkPlan, local: np.ndarray) -> np.ndarray:
-    """Global transforms (3, 4, n_nodes + 1) from affine locals, pointer jumping.
+def _affine_buffers(plan: FkPlan) -> tuple[np.ndarray, np.ndarray]:
+    """Two work arrays for :func:`_compose_affine` (last rows (0, 0, 0, 1) already)."""
+    return plan.affine_offsets.copy(), plan.affine_offsets.copy()
 
-    With the last rows (0, 0, 0, 1) implicit, the product of a round is
-    ``A[:, :3] @ B`` plus ``A[:, 3]`` in the translation column: 36 products per node
-    instead of 64, on rows of all nodes at once.
+
+def _compose_affine(plan: FkPlan, local: np.ndarray,
+                    buffers: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Global transforms (4, 4, n_nodes + 1) from affine locals, pointer jumping.
+
+    The last rows stay (0, 0, 0, 1): each round writes only the top three rows of the
+    product (48 products per node instead of 64, on rows of all nodes at once), into
+    ``buffers`` in turn (their last rows are never written).
     """
     g = local
-    for ancestors in plan.rounds:
-        a = g.take(ancestors, axis=2)
-        h = np.einsum("ijn,jkn->ikn", a[:, :3], g)
-        h[:, 3] += a[:, 3]
+    for k, ancestors in enumerate(plan.rounds):
+        h = buffers[k & 1]
+        np.einsum("ijn,jkn->ikn", g[:3].take(ancestors, axis=2), g, out=h[:3])
         g = h
     return g
 
 
 def _square(plan: FkPlan, rows: np.ndarray) -> np.ndarray:
-    """(n_nodes, 4, 4) transforms from their top rows in the affine layout."""
+    """(n_nodes, 4, 4) transforms from the affine (node-minor) layout."""
     out = np.empty((plan.n_nodes, 4, 4))
-    out[:, :3] = rows[:, :, : plan.n_nodes].transpose(2, 0, 1)
+    out[:, :3] = rows[:3, :, : plan.n_nodes].transpose(2, 0, 1)
     out[:, 3] = _AFFINE_ROW
     return out
 
@@ -304,7 +309,8 @@ def forward_kinematics(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray) -> n
     plan = fk_plan(skeleton)
     dof, gm = _check(skeleton, dof, gm)
     if _affine_fast(plan, dof, gm):
-        return _square(plan, _compose_affine(plan, _affine_locals(plan, dof, gm)))
+        return _square(plan, _compose_affine(plan, _affine_locals(plan, dof, gm),
+                                             _affine_buffers(plan)))
     if dof.ndim > 1 and int(np.prod(dof.shape[:-1])) >= LEVELS_MIN_BATCH:
         return _batch_fk_levels(plan, dof, gm)
     local = _locals_with_sentinel(plan, dof, gm)
@@ -324,6 +330,7 @@ class KinematicState:
         self._plan = fk_plan(skeleton)
         self._local: np.ndarray | None = np.empty((skeleton.n_nodes, 4, 4))
         self._local_rows: np.ndarray | None = None
+        self._buffers: tuple[np.ndarray, np.ndarray] | None = None  # _compose_affine's
         self._global = np.empty((skeleton.n_nodes, 4, 4))
         self._local_inv: np.ndarray | None = None
         self._global_inv: np.ndarray | None = None
@@ -340,7 +347,9 @@ class KinematicState:
             local = _affine_locals(plan, dof, gm)
             self._local_rows = local
             self._local = None  # made from the rows on first use
-            self._global = _square(plan, _compose_affine(plan, local))
+            if self._buffers is None:
+                self._buffers = _affine_buffers(plan)
+            self._global = _square(plan, _compose_affine(plan, local, self._buffers))
         else:
             local = _locals_with_sentinel(plan, dof, gm)
             n = plan.n_nodes
