@@ -134,11 +134,14 @@ class TimeAligner:
         depth = times.shape[1]
         # The pair around the target: the last reading at or before it and the next one
         # (the last two when every reading is before it: extrapolation).
-        a = np.count_nonzero(times <= target, axis=1) - 1
-        np.minimum(np.maximum(a, 0, out=a), depth - 2, out=a)  # np.clip's wrapper costs more
+        # (np.add.reduce and maximum/minimum: np.count_nonzero's and np.clip's Python
+        # wrappers cost more than the work on a dozen rows)
+        a = np.add.reduce(times <= target, axis=1) - 1
+        np.minimum(np.maximum(a, 0, out=a), depth - 2, out=a)
+        b = a + 1
         rows = self._rows
         t_a = times[rows, a]
-        gap = times[rows, a + 1] - t_a
+        gap = times[rows, b] - t_a
         usable = fresh & (gap > 0) & (gap <= self.bound_s)  # t_a finite: gap is not
         if usable.all():
             u: slice | np.ndarray = slice(None)
@@ -152,12 +155,12 @@ class TimeAligner:
         if self.mode == "interpolate":
             np.minimum(frac, 1.0, out=frac)
         frac = frac[:, None]
-        ua = a[u]
+        ua, ub = a[u], b[u]
         ru = rows[u]
         p_a = self.positions[ru, ua]
-        out.position[u] = p_a + frac * (self.positions[ru, ua + 1] - p_a)
+        out.position[u] = p_a + frac * (self.positions[ru, ub] - p_a)
         q_a = self.orientations[ru, ua]
-        q_b = self.orientations[ru, ua + 1]
+        q_b = self.orientations[ru, ub]
         q_b *= np.sign(np.einsum("ij,ij->i", q_a, q_b) + 1e-300)[:, None]
         q = q_a + frac * (q_b - q_a)
         q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
