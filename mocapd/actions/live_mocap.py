@@ -221,16 +221,22 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         rows, idx = gather
         n = frame.sensor_count
         inside = idx < n
-        if not inside.all():
+        if inside.all():  # the usual case: no subset to gather
+            r, i = rows, idx
+        else:
             self.flags["missing_sensors"] = sorted(int(i) for i in idx[~inside])
-        r, i = rows[inside], idx[inside]
+            r, i = rows[inside], idx[inside]
+            self._valid[rows[~inside]] = False
         self._position[r] = frame.position[i] if frame.has_position else np.nan
         self._orientation[r] = frame.orientation[i]
-        self._valid[r] = frame.valid[i]
-        self._valid[rows[~inside]] = False
-        self._has_position[r] = frame.has_position
         ok = frame.valid[i]
-        if ok.any():
+        self._valid[r] = ok
+        self._has_position[r] = frame.has_position
+        if ok.all():
+            self.aligner.add(r, frame.sample_times_ns()[i] * 1e-9, self._position[r],
+                             self._orientation[r])
+            self._aligned_for = None
+        elif ok.any():
             self.aligner.add(r[ok], frame.sample_times_ns()[i[ok]] * 1e-9,
                              self._position[r[ok]], self._orientation[r[ok]])
             self._aligned_for = None
