@@ -31,7 +31,7 @@ import numpy as np
 
 from mocapd import __version__
 from mocapd.animation.skeleton import Skeleton
-from mocapd.io.retarget_bones import BoneStream
+from mocapd.io.retarget_bones import BoneStream, bone_layout
 from mocapd.rotations import quat_to_matrix_batch
 
 __all__ = ["GltfSummary", "frames_from_postures", "gltf_bytes", "write_gltf"]
@@ -181,6 +181,12 @@ def gltf_bytes(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray, times: np.nd
     """The GLB of ``skeleton`` moving through ``dof`` (F, n_dof) and ``gm`` (F, 4, 4) at
     ``times`` (F,) seconds (increasing). BvhError (a ValueError) for a skeleton without a
     bone tree; ValueError for no frames or times that do not increase."""
+    return _build(skeleton, dof, gm, times, name, mesh)[0]
+
+
+def _build(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray, times: np.ndarray,
+           name: str, mesh: bool) -> tuple[bytes, int]:
+    """The GLB and its mesh's vertex count."""
     dof = np.asarray(dof, dtype=np.float64).reshape(-1, skeleton.n_dof)
     gm = np.asarray(gm, dtype=np.float64).reshape(-1, 4, 4)
     times = np.asarray(times, dtype=np.float64).reshape(-1)
@@ -273,7 +279,7 @@ def gltf_bytes(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray, times: np.nd
     doc["bufferViews"] = buf.views
     binary = buf.data()
     doc["buffers"] = [{"byteLength": len(binary)}]
-    return _glb(doc, binary)
+    return _glb(doc, binary), n_vertices
 
 
 def _glb(doc: dict[str, Any], binary: bytes) -> bytes:
@@ -297,7 +303,7 @@ def write_gltf(path: str | os.PathLike[str], skeleton: Skeleton, dof: np.ndarray
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(str(path))
-    data = gltf_bytes(skeleton, dof, gm, times, name=name)
+    data, n_vertices = _build(skeleton, dof, gm, times, name, True)
     part = path.with_name(f".{path.name}.part")
     try:
         part.write_bytes(data)
@@ -305,12 +311,8 @@ def write_gltf(path: str | os.PathLike[str], skeleton: Skeleton, dof: np.ndarray
     finally:
         if part.exists():
             part.unlink()
-    doc_len = struct.unpack_from("<I", data, 12)[0]
-    doc = json.loads(data[20:20 + doc_len])
-    n_vertices = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]][
-        "count"] if "meshes" in doc else 0
     t = np.asarray(times, dtype=np.float64).reshape(-1)
-    return GltfSummary(path=path, frames=len(t), bones=len(doc["skins"][0]["joints"]),
+    return GltfSummary(path=path, frames=len(t), bones=bone_layout(skeleton).n_bones,
                        vertices=n_vertices, duration=float(t[-1] - t[0]), size=len(data))
 
 

@@ -248,6 +248,7 @@ def test_write_gltf_keeps_an_existing_file_without_overwrite(tmp_path, skeleton)
     assert out.read_bytes() == b"keep"
     summary = write_gltf(out, skeleton, dof, gm, t, overwrite=True)
     assert summary.frames == 5 and summary.bones == 69 and out.stat().st_size == summary.size
+    assert summary.vertices > 0 and summary.vertices % 3 == 0
     assert not list(tmp_path.glob(".*.part"))
 
 
