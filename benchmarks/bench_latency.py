@@ -110,7 +110,26 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
-def _rig(tmp: Path, port: str, control: str, publish: str) -> Path:
+def _other_device(port: str) -> str:
+    """A second Flock no agent reads, with a short watchdog and back-off (--resets)."""
+    return textwrap.dedent(f"""
+        [[devices]]
+        name = "other"
+        model = "flock"
+        watchdog = 0.3
+        backoff = [0.1]
+        [devices.link]
+        port = "{port}"
+        [devices.settings]
+        birds = 4
+        point_wait_s = 0.05
+        autoconfig_wait_s = 0.15
+        status_wait_s = 0.05
+        command_wait_s = 0.0
+        """)
+
+
+def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "") -> Path:
     profile = load_profile("default-12")
     Calibration(segments=profile.segments, offsets=np.tile([1.0, 0, 0, 0], (BIRDS, 1)),
                 location_offset=np.zeros(3), pelvis_height=1.0).save(tmp / "cal.json")
@@ -139,9 +158,10 @@ def _rig(tmp: Path, port: str, control: str, publish: str) -> Path:
         start = true
         duration = 0.0
         [agents.actions.params]
+        devices = ["flock"]
         calibration = "cal.json"
         tracker_axes = ["+z", "-x", "-y"]
-        """), encoding="utf-8")
+        """) + extra, encoding="utf-8")
     return rig
 
 
@@ -309,16 +329,44 @@ class FloorWriter:
                 os.close(fd)
 
 
-def measure(seconds: float, handoff: str = "loop") -> dict:
+class Unplugger:
+    """Unplugs and replugs a simulator's pty every ``period`` seconds (its device resets)."""
+
+    def __init__(self, sim: FlockSimulator, period: float = 0.5) -> None:
+        self.sim, self.period, self.cycles = sim, period, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="unplugger", daemon=True)
+
+    def start(self) -> Unplugger:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self.sim.server.unplug()
+            if self._stop.wait(self.period):
+                break
+            self.sim.server.replug()
+            self.cycles += 1
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def measure(seconds: float, handoff: str = "loop", resets: bool = False) -> dict:
     tap = WriteLog()
     sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap).start()
+    other = FlockSimulator(birds=4, autoconfig_s=0.05).start() if resets else None
+    unplugger = None
     tmp = Path(tempfile.mkdtemp(prefix="mocapd-bench-"))
     control, publish = _free_tcp_endpoint(), _free_tcp_endpoint()
     # "thread": the same pty through pyserial's alt:// URL (the same Serial class), which
     # the loop does not host, so the device thread reads it and hands frames over
     port = sim.path if handoff == "loop" else f"alt://{sim.path}?class=Serial"
     proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config",
-                             str(_rig(tmp, port, control, publish))],
+                             str(_rig(tmp, port, control, publish,
+                                      _other_device(other.path) if other else ""))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_die_with_parent)
     client = _child("--subscriber", publish, "--seconds", str(seconds))
@@ -335,6 +383,8 @@ def measure(seconds: float, handoff: str = "loop") -> dict:
         load_before = os.getloadavg()
         hz = os.sysconf("SC_CLK_TCK")
         cpu0, t0 = _cpu_ticks(proc.pid), time.monotonic()
+        if other is not None:
+            unplugger = Unplugger(other).start()
         for child in (client, floor_client):  # both measure the same seconds
             assert child.stdin is not None
             child.stdin.write("go\n")
@@ -344,7 +394,13 @@ def measure(seconds: float, handoff: str = "loop") -> dict:
         floor_out = json.loads(_line(floor_client))
         client.wait(10)
         floor_client.wait(10)
+        if unplugger is not None:
+            unplugger.stop()
     finally:
+        if unplugger is not None:
+            unplugger.stop()
+        if other is not None:
+            other.stop()
         for child in (client, floor_client, relay):
             if child.poll() is None:
                 child.kill()
@@ -378,6 +434,7 @@ def measure(seconds: float, handoff: str = "loop") -> dict:
         "cpus": os.cpu_count(),
         "device": f"simulated flock, {BIRDS} birds, group mode, 115200 baud",
         "handoff": handoff,
+        "other_device_unplug_cycles": unplugger.cycles if unplugger else None,
         "transport": "ZeroMQ over loopback TCP (127.0.0.1)",
         "seconds": seconds,
         "postures": len(publish),
@@ -407,8 +464,10 @@ def _summary(result: dict) -> str:
     """The figures side by side: pipeline, floor, their ratio and the stages."""
     p, f = result["end_to_end_sim_write_to_decoded_posture"], result["floor_pty_select_pub_sub"]
     r = result["ratio_to_floor"]
+    cycles = result["other_device_unplug_cycles"]
     lines = [f"hand-off {result['handoff']}, load average "
-             f"{result['load_average_1_5_15_min']}",
+             f"{result['load_average_1_5_15_min']}"
+             + (f", another device unplugged {cycles} times meanwhile" if cycles else ""),
              f"{'':34}{'median us':>10}{'p99 us':>10}",
              f"{'pipeline (sim write -> held)':34}{p['median_us']:>10}{p['p99_us']:>10}",
              f"{'floor (pty -> PUB -> SUB)':34}{f['median_us']:>10}{f['p99_us']:>10}",
@@ -426,6 +485,9 @@ def main() -> int:
                         help="loop: the daemon loop reads the streaming port (the default); "
                              "thread: the device thread reads it and hands frames over "
                              "(as before; for comparison)")
+    parser.add_argument("--resets", action="store_true",
+                        help="a second Flock in the daemon is unplugged and replugged every "
+                             "0.5 s while the first one's latency is measured")
     parser.add_argument("--subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--floor-relay", nargs=2, metavar=("PTY", "ENDPOINT"),
                         help=argparse.SUPPRESS)
@@ -437,7 +499,7 @@ def main() -> int:
         return floor_relay(*args.floor_relay)
     if args.floor_subscriber:
         return floor_subscribe(args.floor_subscriber, args.seconds)
-    result = measure(args.seconds, args.handoff)
+    result = measure(args.seconds, args.handoff, args.resets)
     text = json.dumps(result, indent=2)
     print(text)
     print(_summary(result), file=sys.stderr)
