@@ -205,9 +205,6 @@ def local_transforms(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray | None 
     return _locals_with_sentinel(plan, dof, gm)[..., : plan.n_nodes, :, :]
 
 
-_AFFINE_ROW = np.array([0.0, 0.0, 0.0, 1.0])
-
-
 def _affine_fast(plan: FkPlan, dof: np.ndarray, gm: np.ndarray | None) -> bool:
     """Whether one posture can take the affine path (:func:`_affine_locals`)."""
     return (plan.affine_offsets is not None and dof.ndim == 1 and gm is not None
@@ -248,10 +245,7 @@ def _compose_affine(plan: FkPlan, local: np.ndarray,
 
 def _square(plan: FkPlan, rows: np.ndarray) -> np.ndarray:
     """(n_nodes, 4, 4) transforms from the affine (node-minor) layout."""
-    out = np.empty((plan.n_nodes, 4, 4))
-    out[:, :3] = rows[:3, :, : plan.n_nodes].transpose(2, 0, 1)
-    out[:, 3] = _AFFINE_ROW
-    return out
+    return np.ascontiguousarray(rows[:, :, : plan.n_nodes].transpose(2, 0, 1))
 
 
 def _compose(plan: FkPlan, local: np.ndarray) -> np.ndarray:
