@@ -311,7 +311,9 @@ class Device:
         Every wait of the reader thread ends within :data:`STOP_SLICE_S` of the stop, so
         this returns at once unless a driver blocks outside its link (a plugin's own
         sleep); False if the thread did not end within ``timeout``: the link is then
-        cancelled so the thread ends at its next link operation.
+        cancelled so the thread ends at its next link operation. Not from the stream
+        host's thread while it hosts this device's port: the reader thread waits for that
+        thread to hand the port back (at most :data:`HOST_RELEASE_S`).
         """
         self._stop.set()
         thread = self._thread
