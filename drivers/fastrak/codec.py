@@ -212,11 +212,14 @@ class FastrakDecoder(PolhemusStreamDecoder):
         position = quaternion = euler = None
         if self._dtype is not None:
             rec = np.frombuffer(buf, dtype=self._dtype, count=1, offset=pos)[0]
-            position = rec["position"].astype(np.float64)
-            if self._has_quaternion:
-                quaternion = rec["quaternion"].astype(np.float64)
-            if "euler" in rec.dtype.names:
-                euler = rec["euler"].astype(np.float64)
+            # A damaged float32 can be a signalling NaN: widening it raises the invalid
+            # flag. Non-finite readings are refused after decoding (polhemus_items).
+            with np.errstate(invalid="ignore"):
+                position = rec["position"].astype(np.float64)
+                if self._has_quaternion:
+                    quaternion = rec["quaternion"].astype(np.float64)
+                if "euler" in rec.dtype.names:
+                    euler = rec["euler"].astype(np.float64)
         else:
             match = self._ascii_re.fullmatch(buf, pos + HEADER_SIZE, pos + self.length)
             if match is None:

@@ -210,9 +210,12 @@ class LibertyDecoder(PolhemusStreamDecoder):
         names = rec.dtype.names
         station = int(rec["station"])
         error = int(rec["error"])
-        position = rec["position"].astype(np.float64) * self.scale
-        quaternion = rec["quaternion"].astype(np.float64) if self._has_quaternion else None
-        euler = rec["euler"].astype(np.float64) if self._has_euler else None
+        # A damaged float32 can be a signalling NaN; widening it raises the FPU's invalid
+        # flag. Non-finite readings are refused after decoding (polhemus_items), so quiet.
+        with np.errstate(invalid="ignore"):
+            position = rec["position"].astype(np.float64) * self.scale
+            quaternion = rec["quaternion"].astype(np.float64) if self._has_quaternion else None
+            euler = rec["euler"].astype(np.float64) if self._has_euler else None
         extras = {"error": np.uint8(error)}
         for n, key in _EXTRAS.items():
             name = LIBERTY_ITEMS[n].name

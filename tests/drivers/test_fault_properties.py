@@ -42,10 +42,12 @@ from test_fault_properties_streams import (
 )
 
 RATE = 1e-3
-#: Posture margin over the motion's own change per frame: what a wrong reading inside the
-#: plausibility bounds can still do to a joint (largest seen: 26 degrees, a LIBERTY
-#: forearm); the solver's rotation limit (45 degrees a frame) is the hard bound.
-MARGIN_DEG = 30.0
+#: Posture margin over the motion's own change per frame: the solver's rotation limit (45
+#: degrees a frame). A wrong reading inside the plausibility bounds did up to 26 degrees
+#: (a LIBERTY forearm); a FASTRAK shoulder's branch change reaches 50 degrees and falls
+#: in the undamaged run only in some runs (the rig's handshake runs on the wall clock, so
+#: the sampling phase differs): 40.6 and 48.9 were seen against 13 degrees of motion.
+MARGIN_DEG = 45.0
 #: Wrong readings that are not one wrong word, per published reading (seen: up to 1e-4).
 OTHER_PER_READING = 5e-4
 
