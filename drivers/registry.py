@@ -10,13 +10,13 @@ them again.
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 from collections.abc import Mapping
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, NoReturn
 
 from mocapd.drivers.device_driver import DeviceDriver
+from mocapd.entry_groups import forget, group_entry_points
 
 log = logging.getLogger(__name__)
 
@@ -30,26 +30,18 @@ class UnknownModelError(LookupError):
     """No usable plugin of that name; the message lists the known and unavailable ones."""
 
 
-_found: dict[str, dict[str, EntryPoint]] = {}
 _loaded: dict[tuple[str, str], tuple[Any, str | None]] = {}
 
 
 def _entry_points(group: str) -> dict[str, EntryPoint]:
     """The group's entry points, read once per process (see :func:`refresh`)."""
-    found = _found.get(group)
-    if found is None:
-        found = {}
-        for ep in entry_points(group=group):
-            # The first distribution wins, as for console scripts.
-            found.setdefault(ep.name, ep)
-        _found[group] = found
-    return found
+    return group_entry_points(group, entry_points)
 
 
 def refresh() -> None:
     """Read the entry points again: for a plugin installed while the process runs."""
-    importlib.invalidate_caches()
-    _found.clear()
+    forget(DRIVER_GROUP)
+    forget(SIMULATOR_GROUP)
     _loaded.clear()
 
 

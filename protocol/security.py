@@ -15,7 +15,6 @@ unless CURVE server keys are given.
 from __future__ import annotations
 
 import datetime
-import ipaddress
 import logging
 import os
 from dataclasses import dataclass, field
@@ -25,6 +24,8 @@ import zmq
 import zmq.auth
 import zmq.utils.z85
 from zmq.auth.thread import ThreadAuthenticator
+
+from mocapd.loopback import is_loopback_host
 
 log = logging.getLogger(__name__)
 
@@ -256,13 +257,8 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return True
     if transport != "tcp":
         return False
-    host = address.rsplit(":", 1)[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False  # "*", an interface name or a host name: not provably local
+    # "*", an interface name or a host name: not provably local
+    return is_loopback_host(address.rsplit(":", 1)[0])
 
 
 def check_bind(endpoint: str, server_keys: ServerKeys | None) -> None:

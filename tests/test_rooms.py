@@ -24,7 +24,7 @@ FOLDERS = {"mocapd": "mocapd", "drivers": "mocapd.drivers", "protocol": "mocapd.
 
 #: the leaf modules every room may use; they import nothing of mocapd themselves
 LEAVES = ("mocapd.rotations", "mocapd.faults", "mocapd.tomlsource", "mocapd.timecode",
-          "mocapd.__version__")
+          "mocapd.entry_groups", "mocapd.loopback", "mocapd.__version__")
 CORE = ("mocapd.animation", "mocapd.models")
 LIVE = (*CORE, "mocapd.mocap")
 FILES = (*LIVE, "mocapd.io", "mocapd.actions", "mocapd.scenario")
@@ -37,7 +37,10 @@ RULES: dict[str, tuple[frozenset[str] | None, tuple[str, ...]]] = {
     "mocapd.faults": (frozenset(), ()),
     "mocapd.tomlsource": (frozenset(), ()),
     "mocapd.timecode": (frozenset(), ()),
-    "mocapd.protocol": (frozenset({"numpy", "msgpack", "zmq"}), ("mocapd.rotations",)),
+    "mocapd.entry_groups": (frozenset(), ()),
+    "mocapd.loopback": (frozenset(), ()),
+    "mocapd.protocol": (frozenset({"numpy", "msgpack", "zmq"}),
+                        ("mocapd.rotations", "mocapd.loopback")),
     "mocapd.drivers": (frozenset({"numpy", "serial", "can", "cantools", "hid"}), LEAVES),
     "mocapd.simulators": (frozenset({"numpy", "serial", "can"}),
                           (*LEAVES, "mocapd.drivers.frame", "mocapd.drivers.capture")),

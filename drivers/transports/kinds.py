@@ -16,21 +16,18 @@ from typing import Any
 
 from mocapd.drivers.transports.errors import LinkSettingsError
 from mocapd.drivers.transports.protocols import Link
+from mocapd.entry_groups import forget, group_entry_points
 
 LINK_GROUP = "mocapd.links"
 
 
-@functools.cache
 def _entry_points() -> dict[str, EntryPoint]:
-    found: dict[str, EntryPoint] = {}
-    for ep in entry_points(group=LINK_GROUP):
-        found.setdefault(ep.name, ep)  # the first distribution wins
-    return found
+    return group_entry_points(LINK_GROUP, entry_points)
 
 
 def refresh() -> None:
     """Forget what was read from the entry points (after installing a plugin in-process)."""
-    _entry_points.cache_clear()
+    forget(LINK_GROUP)
     link_class.cache_clear()
 
 

@@ -8,12 +8,12 @@ are read once per process; :func:`refresh` reads them again.
 
 from __future__ import annotations
 
-import importlib
 import logging
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
 from mocapd.animation.action import Action, ActionError
+from mocapd.entry_groups import forget, group_entry_points
 
 log = logging.getLogger(__name__)
 
@@ -24,26 +24,17 @@ class UnknownActionKind(ActionError, LookupError):
     """No action plugin of that kind is installed (or it cannot be loaded)."""
 
 
-_found: dict[str, EntryPoint] | None = None
 _loaded: dict[str, type[Action]] = {}
 
 
 def _entry_points() -> dict[str, EntryPoint]:
     """The group's entry points, read once per process (see :func:`refresh`)."""
-    global _found
-    if _found is None:
-        found: dict[str, EntryPoint] = {}
-        for ep in entry_points(group=GROUP):
-            found.setdefault(ep.name, ep)
-        _found = found
-    return _found
+    return group_entry_points(GROUP, entry_points)
 
 
 def refresh() -> None:
     """Read the entry points again: for a plugin installed while the process runs."""
-    global _found
-    importlib.invalidate_caches()
-    _found = None
+    forget(GROUP)
     _loaded.clear()
 
 

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import importlib
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any, ClassVar
 
 import numpy as np
+
+from mocapd.entry_groups import forget, group_entry_points
 
 GROUP = "mocapd.outputs"
 
@@ -63,24 +64,13 @@ class Output:
                 "errors": self.errors}
 
 
-_found: dict[str, EntryPoint] | None = None
-
-
 def _entry_points() -> dict[str, EntryPoint]:
-    global _found
-    if _found is None:
-        found: dict[str, EntryPoint] = {}
-        for ep in entry_points(group=GROUP):
-            found.setdefault(ep.name, ep)
-        _found = found
-    return _found
+    return group_entry_points(GROUP, entry_points)
 
 
 def refresh() -> None:
     """Read the entry points again (a plugin installed while the process runs)."""
-    global _found
-    importlib.invalidate_caches()
-    _found = None
+    forget(GROUP)
 
 
 def output_kinds() -> list[str]:

@@ -16,7 +16,6 @@ refused send (counted in ``errors``) and never as a wait of the loop.
 
 from __future__ import annotations
 
-import ipaddress
 import logging
 import socket
 import struct
@@ -28,6 +27,7 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 
 from mocapd.io.bvh import BvhError
 from mocapd.io.retarget import Retargeter, load_rig_map
+from mocapd.loopback import is_loopback_host
 from mocapd.outputs.base import Output, OutputError
 from mocapd.rotations import matrix_to_quat
 
@@ -37,16 +37,6 @@ DEFAULT_PORT = 39539  #: the VMC protocol's usual receiver port (VSeeFace, EVMC4
 _KEYS = frozenset({"host", "port", "map", "allow_remote"})
 #: Unity's frame is ours mirrored in x (right-handed Y up -> left-handed Y up)
 _MIRROR = np.array([-1.0, 1.0, 1.0])
-
-
-def is_loopback(host: str) -> bool:
-    """Whether ``host`` is a loopback address (or ``localhost``)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def to_unity(positions: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -87,7 +77,7 @@ class VmcOutput(Output):
             raise OutputError("port", f"must be a UDP port (1 to 65535), not {port!r}")
         if not isinstance(out["allow_remote"], bool):
             raise OutputError("allow_remote", "must be true or false")
-        if not is_loopback(out["host"]) and not out["allow_remote"]:
+        if not is_loopback_host(out["host"]) and not out["allow_remote"]:
             raise OutputError("host", f"{out['host']!r} is not a loopback address: sending "
                                       "postures off this machine needs allow_remote = true")
         if not isinstance(out["map"], str) or not out["map"]:

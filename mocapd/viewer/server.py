@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
 import json
 import logging
 import os
@@ -31,6 +30,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 
 from mocapd import __version__
+from mocapd.loopback import is_loopback_host
 from mocapd.protocol.security import ClientKeys
 from mocapd.viewer.bridge import DEFAULT_ENDPOINT, Bridge
 from mocapd.viewer.outbox import Outbox
@@ -61,16 +61,6 @@ def parse_http(text: str) -> tuple[str, int]:
     if not port.isdigit() or not 0 <= int(port) <= 65535:
         raise ValueError(f"--http {text!r}: expected HOST:PORT (e.g. 127.0.0.1:8080) or a port")
     return host, int(port)
-
-
-def is_loopback_host(host: str) -> bool:
-    """Whether ``host`` names this machine only (``localhost``, 127.0.0.0/8, ``::1``)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _url_host(host: str) -> str:

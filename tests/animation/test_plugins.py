@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from support.plugin_install import installed_plugins
 
+from mocapd import entry_groups
 from mocapd.actions.oscillate import OscillateAction
 from mocapd.animation import plugins
 from mocapd.animation.action import SpecialisedAction
@@ -69,7 +70,7 @@ def test_a_broken_plugin_is_reported_not_fatal(tmp_path, monkeypatch, caplog):
         "[mocapd.actions]\nghost = no_such_module_h2:Ghost\nplain = json:JSONDecoder\n"
     )
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(plugins, "_found", None)  # read again now, and after the test
+    monkeypatch.setattr(entry_groups, "_found", {})  # read again now, and after the test
     classes = plugins.action_classes()
     assert "ghost" not in classes and "plain" not in classes and "nod" in classes
     assert "ghost" in caplog.text and "not an Action subclass" in caplog.text

@@ -23,6 +23,6 @@ def test_protocol_imports_no_driver_or_core_module():
                          timeout=60, check=True).stdout
     modules = json.loads(out)
     mocapd_modules = {m for m in modules if m.startswith("mocapd")}
-    allowed = {"mocapd", "mocapd.rotations"}
+    allowed = {"mocapd", "mocapd.rotations", "mocapd.loopback"}  # leaves only
     assert {m for m in mocapd_modules if not m.startswith("mocapd.protocol")} <= allowed
     assert not FORBIDDEN_ROOTS & {m.split(".")[0] for m in modules}
