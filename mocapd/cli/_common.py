@@ -10,6 +10,7 @@ import math
 import re
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, NoReturn
 
 #: The program name of the command being run (``mocapd decode``), for ``fail``.
@@ -84,6 +85,29 @@ def fail(message: str, code: int = 1) -> int:
     hint = f" (see {_prog} --help)" if code == 2 else ""
     print(f"{_prog}: error: {with_suggestion(plain_text(message))}{hint}", file=sys.stderr)
     return code
+
+
+def new_output_problem(path: Path, overwrite: bool) -> str | None:
+    """Why ``path`` cannot be written as a command's output, or None: it exists and
+    ``--overwrite`` was not given, or its folder does not exist."""
+    if path.exists() and not overwrite:
+        return f"{path} exists (use --overwrite)"
+    if not path.parent.is_dir():
+        return f"{path.parent} is not a folder"
+    return None
+
+
+def target_rig(name: str | None) -> tuple[Any, str | None]:
+    """``(the rig map --target names or None, None)`` or ``(None, the error line)``."""
+    if name is None:
+        return None, None
+    from mocapd.io.bvh import BvhError
+    from mocapd.io.retarget import load_rig_map
+
+    try:
+        return load_rig_map(name), None
+    except BvhError as exc:
+        return None, f"--target: {exc}"
 
 
 def did_you_mean(word: str, candidates: Sequence[str]) -> str:

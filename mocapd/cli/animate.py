@@ -13,7 +13,13 @@ import numpy as np
 
 from mocapd.animation.agent import Agent
 from mocapd.animation.kinematics import forward_kinematics
-from mocapd.cli._common import fail, non_negative_float, positive_float, positive_int
+from mocapd.cli._common import (
+    fail,
+    non_negative_float,
+    positive_float,
+    positive_int,
+    target_rig,
+)
 from mocapd.io.bvh import BvhError, write_bvh
 from mocapd.io.jsonl import PostureJsonlWriter
 from mocapd.scenario.animate import Rendering, render
@@ -196,14 +202,15 @@ def run(args: argparse.Namespace) -> int:
         problem = bones_available(spec.skeleton)
         if problem:
             return fail(f"--gltf: agent {spec.name!r}: {problem}", 2)
-    target = None
-    if args.target is not None:
-        from mocapd.io.retarget import Retargeter, load_rig_map
+    if args.target is not None and args.bvh is None:
+        return fail("--target needs --bvh", 2)
+    target, problem = target_rig(args.target)
+    if problem:
+        return fail(problem, 2)
+    if target is not None:
+        from mocapd.io.retarget import Retargeter
 
-        if args.bvh is None:
-            return fail("--target needs --bvh", 2)
         try:
-            target = load_rig_map(args.target)
             Retargeter(spec.skeleton, target)
         except BvhError as exc:
             return fail(f"--target: {exc}", 2)

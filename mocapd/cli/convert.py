@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mocapd.cli._common import fail, positive_float
+from mocapd.cli._common import fail, new_output_problem, positive_float, target_rig
 
 COMMAND = "convert"
 HELP = "convert a daemon's posture recording (ctl record start --agent) to BVH or glTF"
@@ -54,21 +54,14 @@ def run(args: argparse.Namespace) -> int:
     if args.bvh is None and args.gltf is None:
         return fail("give --bvh OUT.bvh, --gltf OUT.glb or both", 2)
     for out in (args.bvh, args.gltf):
-        if out is not None and out.exists() and not args.overwrite:
-            return fail(f"{out} exists (use --overwrite)", 2)
-        if out is not None and not out.parent.is_dir():
-            return fail(f"{out.parent} is not a folder", 2)
+        problem = None if out is None else new_output_problem(out, args.overwrite)
+        if problem:
+            return fail(problem, 2)
     if args.gltf is not None and args.target is not None:
         return fail("--target applies to --bvh only", 2)
-    target = None
-    if args.target is not None:
-        from mocapd.io.bvh import BvhError
-        from mocapd.io.retarget import load_rig_map
-
-        try:
-            target = load_rig_map(args.target)
-        except BvhError as exc:
-            return fail(f"--target: {exc}", 2)
+    target, problem = target_rig(args.target)
+    if problem:
+        return fail(problem, 2)
     try:
         recording = PostureRecordingFile.open(args.recording)
     except RecordingError as exc:

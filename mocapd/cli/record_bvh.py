@@ -8,7 +8,15 @@ import sys
 import time
 from pathlib import Path
 
-from mocapd.cli._common import endpoint, fail, non_negative_int, positive_float, positive_seconds
+from mocapd.cli._common import (
+    endpoint,
+    fail,
+    new_output_problem,
+    non_negative_int,
+    positive_float,
+    positive_seconds,
+    target_rig,
+)
 
 COMMAND = "record-bvh"
 HELP = "record an agent's published postures to BVH (skeleton from the skeleton message)"
@@ -65,26 +73,20 @@ def run(args: argparse.Namespace) -> int:
     import zmq
 
     from mocapd.cli.watch import sigterm_as_ctrl_c
-    from mocapd.io.bvh import BvhError
     from mocapd.io.posture_recording import PostureRecorder
-    from mocapd.io.retarget import load_rig_map
     from mocapd.protocol import ControlClient, ProtocolError, Subscriber
     from mocapd.protocol.topics import is_valid_name
 
     if not is_valid_name(args.agent):
         return fail(f"--agent {args.agent!r} is not a valid agent name", 2)
-    if args.out.exists() and not args.overwrite:
-        return fail(f"{args.out} exists (use --overwrite)", 2)
-    if not args.out.parent.is_dir():
-        return fail(f"{args.out.parent} is not a folder", 2)
+    problem = new_output_problem(args.out, args.overwrite)
+    if problem:
+        return fail(problem, 2)
     if args.rate is not None and not args.rate > 0:
         return fail("--rate must be positive", 2)
-    target = None
-    if args.target is not None:
-        try:
-            target = load_rig_map(args.target)
-        except BvhError as exc:
-            return fail(f"--target: {exc}", 2)
+    target, problem = target_rig(args.target)
+    if problem:
+        return fail(problem, 2)
     recorder = PostureRecorder(args.out, args.agent, rate=args.rate, max_fill=args.max_fill,
                                target=target)
     control = None

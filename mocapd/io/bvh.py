@@ -20,10 +20,8 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +29,7 @@ import numpy as np
 from mocapd.animation.joint_decomposition import decompose, decompose_within_limits
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import NodeType, Skeleton
+from mocapd.io.map_files import MapFileError, read_map_file
 from mocapd.rotations import axis_angle_to_matrix, rigid_inverse
 
 __all__ = [
@@ -517,24 +516,10 @@ def load_joint_map(path_or_name: str | Path) -> JointMap:
     Format: ``name = "..."``, ``root = "<foreign root joint>"`` and a ``[joints]``
     table of ``ForeignJoint = "humanoid_joint"``. Errors name the file and the key.
     """
-    p = Path(path_or_name)
-    if p.suffix != ".toml" and not p.exists():
-        resource = resources.files("mocapd.data") / "joint_maps" / f"{path_or_name}.toml"
-        if not resource.is_file():
-            shipped = sorted(r.name.removesuffix(".toml")
-                             for r in (resources.files("mocapd.data") / "joint_maps").iterdir()
-                             if r.name.endswith(".toml"))
-            raise BvhError(f"no joint map {str(path_or_name)!r} (shipped: {', '.join(shipped)})")
-        text, source = resource.read_text(encoding="utf-8"), f"joint_maps/{p.name}.toml"
-    else:
-        try:
-            text, source = p.read_text(encoding="utf-8"), str(p)
-        except OSError as exc:
-            raise BvhError(f"{p}: cannot read: {exc.strerror or exc}") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise BvhError(f"{source}: invalid TOML: {exc}") from None
+        data, source = read_map_file(path_or_name, "joint_maps", "joint map")
+    except MapFileError as exc:
+        raise BvhError(str(exc)) from None
     for key in ("root", "joints"):
         if key not in data:
             raise BvhError(f"{source}: missing key {key!r}")
@@ -549,7 +534,8 @@ def load_joint_map(path_or_name: str | Path) -> JointMap:
     unknown = set(data) - {"name", "description", "root", "joints"}
     if unknown:
         raise BvhError(f"{source}: unknown key {sorted(unknown)[0]!r}")
-    return JointMap(str(data.get("name", p.stem)), data["root"], dict(joints), source)
+    name = str(data.get("name", Path(path_or_name).stem))
+    return JointMap(name, data["root"], dict(joints), source)
 
 
 # ---------------------------------------------------------------------------- mapping

@@ -17,9 +17,7 @@ joints the rig lacks, e.g. two of its four spine joints).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +26,7 @@ from mocapd.animation.joint_decomposition import decompose
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import Skeleton
 from mocapd.io.bvh import BvhError
+from mocapd.io.map_files import MapFileError, read_map_file, shipped_maps
 from mocapd.io.retarget_bones import BoneLayout, BoneStream, bone_layout
 from mocapd.rotations import axis_angle_to_matrix
 
@@ -75,14 +74,9 @@ class RigMap:
         raise KeyError(f"rig {self.name}: no bone {name!r}")
 
 
-def _rigs_folder():
-    return resources.files("mocapd.data") / "rigs"
-
-
 def shipped_rigs() -> list[str]:
     """Names of the rig maps shipped in ``mocapd/data/rigs``."""
-    return sorted(r.name.removesuffix(".toml") for r in _rigs_folder().iterdir()
-                  if r.name.endswith(".toml"))
+    return shipped_maps("rigs")
 
 
 def load_rig_map(path_or_name: str | Path) -> RigMap:
@@ -90,23 +84,11 @@ def load_rig_map(path_or_name: str | Path) -> RigMap:
 
     Raises :class:`BvhError` naming the file and the key for a bad map.
     """
-    p = Path(path_or_name)
-    if p.suffix != ".toml" and not p.exists():
-        resource = _rigs_folder() / f"{path_or_name}.toml"
-        if not resource.is_file():
-            raise BvhError(f"no rig map {str(path_or_name)!r} (shipped: "
-                           f"{', '.join(shipped_rigs())}; or a .toml file)")
-        text, source = resource.read_text(encoding="utf-8"), f"rigs/{p.name}.toml"
-    else:
-        try:
-            text, source = p.read_text(encoding="utf-8"), str(p)
-        except OSError as exc:
-            raise BvhError(f"{p}: cannot read: {exc.strerror or exc}") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise BvhError(f"{source}: invalid TOML: {exc}") from None
-    return _rig_from_dict(data, source, p.stem)
+        data, source = read_map_file(path_or_name, "rigs", "rig map")
+    except MapFileError as exc:
+        raise BvhError(str(exc)) from None
+    return _rig_from_dict(data, source, Path(path_or_name).stem)
 
 
 def _rig_from_dict(data: dict, source: str, default_name: str) -> RigMap:
