@@ -97,6 +97,19 @@ def new_output_problem(path: Path, overwrite: bool) -> str | None:
     return None
 
 
+def figure_problem(option: str, path: Path) -> str | None:
+    """Why a figure cannot be drawn to ``path`` (matplotlib missing, a suffix it cannot
+    write, no folder), as the error line for ``option``; None when it can."""
+    from mocapd.plots.canvas import PlotUnavailable, check_path, require
+
+    try:
+        require()
+    except PlotUnavailable as exc:
+        return f"{option}: {exc}"
+    problem = check_path(path)
+    return f"{option}: {problem}" if problem else None
+
+
 def target_rig(name: str | None) -> tuple[Any, str | None]:
     """``(the rig map --target names or None, None)`` or ``(None, the error line)``."""
     if name is None:

@@ -15,6 +15,7 @@ from mocapd.animation.agent import Agent
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.cli._common import (
     fail,
+    figure_problem,
     non_negative_float,
     positive_float,
     positive_int,
@@ -224,16 +225,9 @@ def run(args: argparse.Namespace) -> int:
     for option, path in outputs:
         if path is not None and path.exists() and not args.overwrite:
             return fail(f"{option}: {path} exists (use --overwrite)", 2)
-    if args.png is not None:
-        from mocapd.plots.canvas import PlotUnavailable, check_path, require
-
-        try:
-            require()
-        except PlotUnavailable as exc:
-            return fail(f"--png: {exc}", 2)
-        problem = check_path(args.png)
-        if problem:
-            return fail(f"--png: {problem}", 2)
+    problem = None if args.png is None else figure_problem("--png", args.png)
+    if problem:
+        return fail(problem, 2)
     if args.check:
         try:
             check_timeline(scenario, rate, duration)

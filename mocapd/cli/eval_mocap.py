@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mocapd.cli._common import fail, non_negative_float, positive_seconds
+from mocapd.cli._common import fail, figure_problem, non_negative_float, positive_seconds
 
 COMMAND = "eval-mocap"
 HELP = "compare live mocap with a known motion played through a simulated device"
@@ -107,16 +107,9 @@ def run(args: argparse.Namespace) -> int:
     from mocapd.io.bvh import BvhError, clip_to_posture_frames, read_bvh
     from mocapd.models.humanoid import build_humanoid
 
-    if args.plot is not None:
-        from mocapd.plots.canvas import PlotUnavailable, check_path, require
-
-        try:
-            require()
-        except PlotUnavailable as exc:
-            return fail(f"--plot: {exc}", 2)
-        problem = check_path(args.plot)
-        if problem:
-            return fail(f"--plot: {problem}", 2)
+    problem = None if args.plot is None else figure_problem("--plot", args.plot)
+    if problem:
+        return fail(problem, 2)
     skeleton = build_humanoid()
     if args.motion:
         try:

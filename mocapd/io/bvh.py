@@ -29,8 +29,8 @@ import numpy as np
 from mocapd.animation.joint_decomposition import decompose, decompose_within_limits
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import NodeType, Skeleton
-from mocapd.io.map_files import MapFileError, read_map_file
 from mocapd.rotations import axis_angle_to_matrix, rigid_inverse
+from mocapd.shipped_toml import ShippedTomlError, read_shipped_toml
 
 __all__ = [
     "BvhClip",
@@ -517,8 +517,8 @@ def load_joint_map(path_or_name: str | Path) -> JointMap:
     table of ``ForeignJoint = "humanoid_joint"``. Errors name the file and the key.
     """
     try:
-        data, source = read_map_file(path_or_name, "joint_maps", "joint map")
-    except MapFileError as exc:
+        data, source = read_shipped_toml(path_or_name, "joint_maps", "joint map")
+    except ShippedTomlError as exc:
         raise BvhError(str(exc)) from None
     for key in ("root", "joints"):
         if key not in data:

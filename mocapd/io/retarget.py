@@ -26,9 +26,9 @@ from mocapd.animation.joint_decomposition import decompose
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.animation.skeleton import Skeleton
 from mocapd.io.bvh import BvhError
-from mocapd.io.map_files import MapFileError, read_map_file, shipped_maps
 from mocapd.io.retarget_bones import BoneLayout, BoneStream, bone_layout
 from mocapd.rotations import axis_angle_to_matrix
+from mocapd.shipped_toml import ShippedTomlError, read_shipped_toml, shipped_names
 
 __all__ = [
     "Retargeter",
@@ -76,7 +76,7 @@ class RigMap:
 
 def shipped_rigs() -> list[str]:
     """Names of the rig maps shipped in ``mocapd/data/rigs``."""
-    return shipped_maps("rigs")
+    return shipped_names("rigs")
 
 
 def load_rig_map(path_or_name: str | Path) -> RigMap:
@@ -85,8 +85,8 @@ def load_rig_map(path_or_name: str | Path) -> RigMap:
     Raises :class:`BvhError` naming the file and the key for a bad map.
     """
     try:
-        data, source = read_map_file(path_or_name, "rigs", "rig map")
-    except MapFileError as exc:
+        data, source = read_shipped_toml(path_or_name, "rigs", "rig map")
+    except ShippedTomlError as exc:
         raise BvhError(str(exc)) from None
     return _rig_from_dict(data, source, Path(path_or_name).stem)
 

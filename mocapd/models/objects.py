@@ -30,9 +30,7 @@ Bad files raise :class:`ObjectError` naming the file and the key.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Callable
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +38,7 @@ import numpy as np
 
 from mocapd.animation.skeleton import Skeleton, SkeletonBuilder, SkeletonError
 from mocapd.rotations import axis_angle_to_matrix
+from mocapd.shipped_toml import ShippedTomlError, read_shipped_toml, shipped_names
 
 __all__ = ["ObjectError", "list_objects", "load_object", "object_from_dict"]
 
@@ -54,34 +53,17 @@ class ObjectError(ValueError):
     """A bad object description: the message starts with ``file: key:``."""
 
 
-def _objects_dir() -> Any:
-    return resources.files("mocapd.data") / "objects"
-
-
 def list_objects() -> list[str]:
     """Names of the shipped object descriptions."""
-    return sorted(r.name.removesuffix(".toml") for r in _objects_dir().iterdir()
-                  if r.name.endswith(".toml"))
+    return shipped_names("objects")
 
 
 def load_object(path_or_name: str | Path) -> Skeleton:
     """The object skeleton of a TOML file, or of a shipped object by name (``"box"``)."""
-    p = Path(path_or_name)
-    if p.suffix != ".toml" and not p.exists():
-        resource = _objects_dir() / f"{path_or_name}.toml"
-        if not resource.is_file():
-            raise ObjectError(f"no object {str(path_or_name)!r} "
-                              f"(shipped: {', '.join(list_objects())})")
-        text, source = resource.read_text(encoding="utf-8"), f"objects/{p.name}.toml"
-    else:
-        try:
-            text, source = p.read_text(encoding="utf-8"), str(p)
-        except OSError as exc:
-            raise ObjectError(f"{p}: cannot read: {exc.strerror or exc}") from None
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ObjectError(f"{source}: invalid TOML: {exc}") from None
+        data, source = read_shipped_toml(path_or_name, "objects", "object")
+    except ShippedTomlError as exc:
+        raise ObjectError(str(exc)) from None
     return object_from_dict(data, source)
 
 
