@@ -18,7 +18,7 @@ import zmq
 from support import wait_until
 
 from mocapd.cli.main import main
-from mocapd.io.bvh import clip_to_posture_frames, read_bvh
+from mocapd.io.bvh import BvhError, clip_to_posture_frames, read_bvh
 from mocapd.io.posture_recording import BvhStreamWriter, PostureRecorder, skeleton_from_message
 from mocapd.models.humanoid import build_humanoid
 from mocapd.protocol import SkeletonMessage, decode, encode, topics
@@ -193,6 +193,15 @@ def test_object_skeleton_round_trip():
     np.testing.assert_allclose(rebuilt.local_offsets, box.local_offsets, atol=1e-6)
 
 
+def _frames_written(path) -> int:
+    """Frames in the BVH the recorder is writing so far; 0 while it is still being
+    created (a file whose header is not written yet reads as empty)."""
+    try:
+        return read_bvh(path).n_frames if path.exists() else 0
+    except BvhError:
+        return 0
+
+
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_or_sigterm_finishes_the_file(publisher, tmp_path, stop_signal):
     out = tmp_path / "stopped.bvh"
@@ -202,7 +211,7 @@ def test_ctrl_c_or_sigterm_finishes_the_file(publisher, tmp_path, stop_signal):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        assert wait_until(lambda: out.exists() and read_bvh(out).n_frames >= 50, 60.0)
+        assert wait_until(lambda: _frames_written(out) >= 50, 60.0)
         proc.send_signal(stop_signal)
         _, err = proc.communicate(timeout=60.0)
     finally:

@@ -11,10 +11,13 @@ import base64
 import contextlib
 import itertools
 import json
+import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +74,8 @@ class Chromium:
              "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
              "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
              "about:blank"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._log)
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._log,
+            start_new_session=True)  # its helper processes share the group: all stop at close
         active = profile / "DevToolsActivePort"
         if not wait_until(lambda: (active.is_file() and len(active.read_text().split()) >= 2)
                           or self._process.poll() is not None, timeout):
@@ -157,8 +161,21 @@ class Chromium:
             except subprocess.TimeoutExpired:
                 self._process.kill()
                 self._process.wait(10.0)
+        if self._process is not None:
+            # Renderer, GPU and crash-handler processes may outlive the browser and still
+            # write into the profile: stop the whole group before removing it.
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self._process.pid, signal.SIGKILL)
         if hasattr(self, "_log"):
             self._log.close()
+        for _ in range(50):  # a killed helper's last writes may still land once
+            try:
+                shutil.rmtree(self._dir.name)
+                break
+            except FileNotFoundError:
+                break
+            except OSError:
+                time.sleep(0.1)
         self._dir.cleanup()
 
     def __enter__(self) -> Chromium:
