@@ -303,13 +303,18 @@ def test_replayed_capture_decodes_to_the_recorded_frames(tmp_path):
         sim.stop()
         writer.close()
 
-    # What the capture holds after the host's STREAM command, decoded offline.
+    # What the capture holds between the host's STREAM command and its next command (the
+    # stop at the end of the live run), decoded offline. The replay serves what the device
+    # sent after that stop only once a host sends it, which the replayed host, still
+    # streaming, never does.
     decoder = FlockDriver.decoder_for("flock", settings)
     recorded = []
     streaming = False
     for record in open_capture(path):
         if record.direction is Direction.HOST_TO_DEVICE:
-            streaming = streaming or record.payload.endswith(b"\x40")
+            if streaming:
+                break
+            streaming = record.payload.endswith(b"\x40")
         elif streaming:
             recorded += decoder.feed(record.payload, 0)
     assert len(recorded) >= len(live) > 10
