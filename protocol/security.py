@@ -116,6 +116,19 @@ def check_key_dir(directory: str | os.PathLike[str]) -> None:
         log.warning("%s is writable by its group (mode %03o)", path, mode)
 
 
+def check_authorized_dir(authorized_dir: str | os.PathLike[str]) -> None:
+    """Refuse (KeyFileError) a folder of authorised client keys that is missing, that
+    anyone may write in, or that holds a key anyone may write: whoever can write there
+    can authorise themselves. Checked by ``mocapd run --check`` and again at start."""
+    if not Path(authorized_dir).is_dir():
+        raise KeyFileError(f"{authorized_dir}: no such folder of authorized client keys")
+    check_key_dir(authorized_dir)
+    for key in Path(authorized_dir).glob("*.key"):
+        if key.stat().st_mode & 0o002:
+            raise KeyFileError(f"{key} is writable by everyone: anyone could replace this "
+                               f"authorised key; chmod 600 {key}")
+
+
 def _private_dir(path: Path) -> None:
     """``path`` made with mode 0700 whatever the umask, or an existing one checked."""
     try:
@@ -235,13 +248,7 @@ def start_authenticator(context: zmq.Context, authorized_dir: str | os.PathLike[
     Without an authenticator a CURVE server accepts any client that knows the server's
     public key. The caller stops it with ``.stop()``.
     """
-    if not Path(authorized_dir).is_dir():
-        raise KeyFileError(f"{authorized_dir}: no such folder of authorized client keys")
-    check_key_dir(authorized_dir)
-    for key in Path(authorized_dir).glob("*.key"):
-        if key.stat().st_mode & 0o002:
-            raise KeyFileError(f"{key} is writable by everyone: anyone could replace this "
-                               f"authorised key; chmod 600 {key}")
+    check_authorized_dir(authorized_dir)
     auth = ThreadAuthenticator(context)
     auth.start()
     auth.configure_curve(domain="*", location=str(authorized_dir))

@@ -27,6 +27,8 @@ from mocapd.protocol.schema import is_valid_name
 from mocapd.protocol.security import (
     AUTHORIZED_DIR,
     KeyFileError,
+    check_authorized_dir,
+    check_key_dir,
     is_loopback_endpoint,
     load_server_keys,
 )
@@ -359,9 +361,15 @@ class _Loader:
                 load_server_keys(d.curve_keys)
             except KeyFileError as exc:
                 raise s.error("curve_keys", str(exc)) from None
-            if not (d.curve_keys / AUTHORIZED_DIR).is_dir():
-                raise s.error("curve_keys", f"{d.curve_keys / AUTHORIZED_DIR}: no folder of "
+            authorized = d.curve_keys / AUTHORIZED_DIR
+            if not authorized.is_dir():
+                raise s.error("curve_keys", f"{authorized}: no folder of "
                                             "authorized client keys (made by 'mocapd keys')")
+            try:
+                check_key_dir(d.curve_keys)
+                check_authorized_dir(authorized)
+            except KeyFileError as exc:
+                raise s.error("curve_keys", str(exc)) from None
         return d
 
     @staticmethod

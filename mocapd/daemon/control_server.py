@@ -694,6 +694,7 @@ class ControlServer:
             except (OSError, ValueError) as exc:
                 raise ControlError(ErrorCode.FAILED, f"cannot record to {target}: {exc}"
                                    ) from None
+            store.make_private(target)
             self._watch_recordings_soon()
             return {"path": str(target), "name": path, "device": device}
         assert agent is not None
@@ -712,6 +713,7 @@ class ControlServer:
             raise ControlError(ErrorCode.FAILED, f"{target} exists") from None
         except OSError as exc:
             raise ControlError(ErrorCode.FAILED, f"cannot record to {target}: {exc}") from None
+        store.make_private(target)
         publisher.recordings.setdefault(agent, []).append(rec)
         self._watch_recordings_soon()
         return {"path": str(target), "name": path, "agent": agent}

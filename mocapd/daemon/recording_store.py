@@ -55,7 +55,8 @@ class RecordingStore:
 
     def prepare(self, name: str, active: int) -> Path:
         """The file for a new recording ``name`` with ``active`` recordings running: the
-        caps checked, the directory made (mode 0700) if needed."""
+        caps checked, the directory made (mode 0700) if needed; the recording file itself
+        is made 0600 by :meth:`make_private` once its writer has created it."""
         path = self.path_for(name)
         if active >= self.max_recordings:
             self.refused["concurrent"] += 1
@@ -75,6 +76,16 @@ class RecordingStore:
         if self.directory.is_symlink() or not self.directory.is_dir():
             raise ControlError(ErrorCode.FAILED, f"{self.directory} is not a directory")
         return path
+
+    @staticmethod
+    def make_private(path: Path) -> None:
+        """A new recording file readable and writable by the daemon's user only (0600),
+        whatever the umask: it holds what a client asked to keep, and the recordings
+        directory may be an existing folder others can read."""
+        try:
+            os.chmod(path, 0o600)
+        except OSError as exc:
+            log.warning("cannot make %s private: %s", path, exc)
 
     def disk_use(self) -> int:
         """Bytes of the regular files directly in the recordings directory."""

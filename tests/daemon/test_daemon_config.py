@@ -235,6 +235,26 @@ def test_a_key_folder_without_keys_is_refused(tmp_path):
     assert err.key == "daemon.curve_keys"
 
 
+@pytest.mark.parametrize("which", ["folder", "authorized", "client_key"])
+def test_key_files_anyone_may_write_are_refused_before_start(tmp_path, which, capsys):
+    """`run --check` refuses what the daemon's start would refuse: a key folder, its
+    authorised-clients folder or an authorised key that anyone may write."""
+    paths = make_keys(tmp_path / "keys")
+    target = {"folder": paths.directory, "authorized": paths.authorized_dir,
+              "client_key": paths.authorized_dir / "client.key"}[which]
+    target.chmod(0o777 if target.is_dir() else 0o666)
+    text = f'[daemon]\ncurve_keys = "{paths.directory}"\n' + DEVICE + AGENT
+    err = _error(tmp_path, text)
+    assert err.key == "daemon.curve_keys" and err.line == _line_of(text, "curve_keys =")
+    assert "writable by everyone" in err.message and "chmod" in err.message
+    from mocapd.cli.main import main
+
+    assert main(["run", "-c", str(tmp_path / "rig.toml"), "--check"]) == 2
+    assert "writable by everyone" in capsys.readouterr().err
+    target.chmod(0o700 if target.is_dir() else 0o600)
+    load_config(_write(tmp_path, text))  # fixed by its owner: accepted
+
+
 def test_bad_endpoint_syntax(tmp_path):
     err = _error(tmp_path, '[daemon]\ncontrol = "127.0.0.1:7700"\n' + DEVICE + AGENT)
     assert err.key == "daemon.control" and "endpoint" in err.message

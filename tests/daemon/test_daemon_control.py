@@ -250,6 +250,7 @@ def test_device_recording_start_and_stop(rig):
     path = tmp / "recordings" / "flock.mcr"
     frames = service.device("flock").stats().frames
     assert client.start_recording("flock.mcr", device="flock")["path"] == str(path)
+    assert (path.stat().st_mode & 0o777) == 0o600  # whatever the umask
     with pytest.raises(ControlError) as info:
         client.start_recording("other.mcr", device="flock")
     assert info.value.code == "conflict"

@@ -155,3 +155,17 @@ def test_a_recording_that_outgrows_the_cap_is_stopped(rig):
         client.stop_recording(agent="alice")
     assert info.value.code == "not_found"
     assert (directory / "grows.postures").stat().st_size > 0
+
+
+def test_recording_files_are_private_whatever_the_umask(rig):
+    """A recording in an existing, readable folder is still the daemon user's only."""
+    _, client, tmp = rig
+    directory = tmp / "recordings"
+    directory.mkdir(mode=0o755)
+    old = os.umask(0o000)
+    try:
+        client.start_recording("open.postures", agent="alice")
+    finally:
+        os.umask(old)
+    client.stop_recording(agent="alice")
+    assert ((directory / "open.postures").stat().st_mode & 0o777) == 0o600
