@@ -125,6 +125,9 @@ class DeviceConfig:
     #: the driver's short handshake waits (a simulated device answers at once); already
     #: merged into ``settings`` by the loader
     short_waits: bool = False
+    #: ``simulate``: the options of the simulator ``mocapd run`` starts in-process and
+    #: connects this device to ({} for its defaults); None: a real device
+    simulate: dict[str, Any] | None = None
 
 
 @dataclass
@@ -276,6 +279,18 @@ def _resolve_path(section: Section, key: str) -> Path | None:
     return path
 
 
+def _simulate_options(section: Section) -> dict[str, Any] | None:
+    """A device's ``simulate``: true (the simulator's defaults), false, or a table of the
+    simulator's options (checked by ``mocapd run``, which starts the simulator)."""
+    value = section.get("simulate", object, False)
+    if isinstance(value, bool):
+        return {} if value else None
+    if isinstance(value, Mapping):
+        return _plain(value)
+    raise section.error("simulate", "must be true, false or a table of the simulator's "
+                                    f"options ([devices.simulate]), not {value!r}")
+
+
 def _plain(value: Any) -> Any:
     """TOML values as plain Python (tables to dicts, arrays to lists)."""
     if isinstance(value, Mapping):
@@ -418,6 +433,7 @@ class _Loader:
             backoff=tuple(float(b) for b in backoff),
             record=_resolve_path(s, "record"),
             short_waits=s.get("short_waits", bool, False),
+            simulate=_simulate_options(s),
         )
         s.reject_unknown()
         if device.short_waits:
@@ -441,7 +457,8 @@ class _Loader:
             default = getattr(driver, "link_settings", None)
             if callable(default):
                 device.link = dict(default())
-        self._check_link(link_s, cls.transport_kind, device.link)
+        self._check_link(link_s, cls.transport_kind, device.link,
+                         simulated=device.simulate is not None)
         if device.record is not None:
             suffixes = "".join(device.record.suffixes[-2:]).lower()
             wanted = ((".log", ".asc", ".log.gz", ".asc.gz") if cls.transport_kind == "can"
@@ -468,19 +485,22 @@ class _Loader:
         return section.error(None, f"{model}: {text}")
 
     @staticmethod
-    def _check_link(section: Section, kind: str, link: dict[str, Any]) -> None:
+    def _check_link(section: Section, kind: str, link: dict[str, Any], *,
+                    simulated: bool = False) -> None:
+        # A simulated device's port, channel or HID module is the simulator's.
         if kind == "serial":
-            if "port" not in link:
+            if "port" not in link and not simulated:
                 raise section.error("port", "missing (required for a serial device: "
                                             "/dev/ttyUSB0, a pty, a pyserial URL)")
             allowed: tuple[str, ...] | None = _SERIAL_KEYS
         elif kind == "can":
-            if "interface" not in link:
+            if "interface" not in link and not simulated:
                 raise section.error("interface", "missing (python-can interface: socketcan, "
                                                  "slcan, pcan, kvaser, virtual...)")
             allowed = None  # every other key goes to can.Bus
         elif kind == "hid":
-            if "path" not in link and not ("vendor_id" in link and "product_id" in link):
+            if not simulated and "path" not in link and not (
+                    "vendor_id" in link and "product_id" in link):
                 raise section.error(None, "a HID device needs path, or vendor_id and "
                                           "product_id")
             allowed = _HID_KEYS
@@ -512,7 +532,9 @@ class _Loader:
             from mocapd.drivers.transports.serial_link import SerialLink
 
             try:
-                inspect.signature(SerialLink).bind(**link)
+                inspect.signature(SerialLink).bind(**({"port": ""} if simulated else {}),
+                                                   **{k: v for k, v in link.items()
+                                                      if not (simulated and k == "port")})
             except TypeError as exc:
                 raise section.error(None, f"bad serial link settings: {exc}") from None
 
