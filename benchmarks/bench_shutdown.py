@@ -11,7 +11,8 @@ The states, each on a simulated Flock on a pty:
 
 The time is from the signal to the process's exit (``wait``), as a user's shell sees
 it. The tests (``tests/daemon/test_daemon_signals.py``, ``tests/drivers/test_device_stop.py``)
-check that the stop is event-driven; this script reports the figures.
+check that the stop is event-driven; this script reports the figures, with the signal
+tests' harness (``tests/support/run_daemon.py``).
 
 Run: ``.venv/bin/python benchmarks/bench_shutdown.py [--out FILE] [--repeat N]``.
 """
@@ -30,56 +31,18 @@ from pathlib import Path
 
 from _results import result_path
 
-from mocapd.protocol import ControlClient
 from mocapd.simulators.faults import FaultInjector
 from mocapd.simulators.flock import FlockSimulator
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))  # the harness the signal tests use
+
+from support.run_daemon import RunningDaemon, flock_rig  # noqa: E402
+
 STATES = ("handshaking", "streaming", "backoff", "unplugged")
 #: the device state each case waits for before the signal
 WAIT_FOR = {"handshaking": "initialising", "streaming": "streaming", "backoff": "resetting",
             "unplugged": "waiting_for_port"}
-
-
-def _rig(tmp: Path, port: str, device: str, settings: str) -> Path:
-    rig = tmp / "rig.toml"
-    rig.write_text(f"""
-[daemon]
-control = "ipc://{tmp}/control"
-publish = "ipc://{tmp}/publish"
-[[devices]]
-name = "flock"
-model = "flock"
-short_waits = true
-{device}
-[devices.link]
-port = "{port}"
-[devices.settings]
-{settings}
-[[agents]]
-name = "alice"
-[[agents.actions]]
-kind = "breathing"
-name = "breath"
-start = true
-""", encoding="utf-8")
-    return rig
-
-
-def _state(client: ControlClient) -> str:
-    try:
-        return client.status().devices[0].state
-    except Exception:
-        return ""
-
-
-def _wait(predicate, timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return bool(predicate())
 
 
 def measure(state: str, signum: int) -> float:
@@ -94,29 +57,21 @@ def measure(state: str, signum: int) -> float:
         device = {"handshaking": "", "streaming": "", "backoff": "watchdog = 0.2\nbackoff = [30]",
                   "unplugged": "backoff = [30]"}[state]
         settings = "point_wait_s = 30" if state == "handshaking" else ""
-        rig = _rig(tmp, port, device, settings)
-        proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config", str(rig)],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        client = ControlClient(f"ipc://{tmp}/control", timeout=1.0)
+        control = f"ipc://{tmp}/control"
+        rig = flock_rig(tmp, port, control, f"ipc://{tmp}/publish", device=device,
+                        settings=settings)
         try:
-            if state == "backoff":
-                if not _wait(lambda: _state(client) == "streaming", 60.0):
-                    raise RuntimeError("the device never streamed")
-                faults.stall(3600.0, at=time.monotonic())
-            if not _wait(lambda: _state(client) == WAIT_FOR[state], 60.0):
-                raise RuntimeError(f"the device never reached {WAIT_FOR[state]}")
-            sent = time.monotonic()
-            proc.send_signal(signum)
-            proc.wait(60.0)
-            elapsed = time.monotonic() - sent
-            if proc.returncode != 0:
-                raise RuntimeError(f"exit {proc.returncode}: {proc.stderr.read()}")
-            return elapsed
+            with RunningDaemon(rig, control, stdout=subprocess.DEVNULL,
+                               client_timeout=1.0) as daemon:
+                if state == "backoff":
+                    daemon.wait_for_state("streaming")
+                    faults.stall(3600.0, at=time.monotonic())
+                daemon.wait_for_state(WAIT_FOR[state])
+                elapsed, err = daemon.stop_by(signum, 60.0)
+                if daemon.process.returncode != 0:
+                    raise RuntimeError(f"exit {daemon.process.returncode}: {err}")
+                return elapsed
         finally:
-            client.close()
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
             sim.stop()
 
 

@@ -16,6 +16,7 @@ from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_bundle import OscBundle
 from pythonosc.osc_server import BlockingOSCUDPServer
 from support import wait_until
+from support.moving_clip import moving_clip_config
 
 from mocapd.daemon.config import parse_config
 from mocapd.daemon.service import Service
@@ -24,37 +25,18 @@ from mocapd.protocol import ControlClient, Subscriber
 from mocapd.rotations import quat_to_matrix
 from mocapd.tomlsource import TomlError
 
-CONFIG = """
-[daemon]
-control = "tcp://127.0.0.1:*"
-publish = "tcp://127.0.0.1:*"
-rate = 60.0
-
-[[agents]]
-name = "alice"
-[[agents.actions]]
-kind = "oscillate"
-name = "swing"
-start = true
-duration = 0.0
-[agents.actions.params]
-dofs = ["r_shoulder_flexion", "r_elbow_flexion", "l_knee_flexion", "l_hip_flexion",
-        "thoracic_lower_lateral_bend", "neck_lower_rotation", "l_index_pip_flexion"]
-amplitude = 0.6
-offset = 0.3
-frequency = 1.5
-[[agents.actions]]
-kind = "spin"
-name = "turn"
-start = true
-duration = 0.0
-
+OUTPUT = """
 [[outputs]]
 kind = "vmc"
 agent = "alice"
 host = "127.0.0.1"
 port = {port}
 """
+
+
+def _config_text(port: int) -> str:
+    """The moving clip with a VMC output of alice to ``port`` (the last table)."""
+    return moving_clip_config(after=OUTPUT.format(port=port))
 
 
 class Receiver:
@@ -124,7 +106,7 @@ def receiver():
 
 def test_the_receiver_gets_the_performer_one_bundle_per_posture(receiver):
     rig = load_rig_map("unity")
-    config = parse_config(CONFIG.format(port=receiver.port))
+    config = parse_config(_config_text(receiver.port))
     with Service(config) as svc, Subscriber(svc.endpoints["publish"], agents=["alice"],
                                             keep_all=True) as sub:
         postures = []
@@ -168,7 +150,7 @@ def test_the_receiver_gets_the_performer_one_bundle_per_posture(receiver):
 
 
 def test_a_receiver_that_goes_away_costs_nothing(receiver):
-    config = parse_config(CONFIG.format(port=receiver.port))
+    config = parse_config(_config_text(receiver.port))
     with Service(config) as svc, Subscriber(svc.endpoints["publish"], agents=["alice"]) as sub:
         assert wait_until(lambda: receiver.count() >= 10, timeout=60)
         receiver.close()  # the port is closed: the kernel answers "port unreachable"
@@ -198,19 +180,19 @@ def test_a_receiver_that_goes_away_costs_nothing(receiver):
     ('port = 70000', "port.*UDP port"),
 ])
 def test_bad_output_settings_are_located_errors(extra, message):
-    text = CONFIG.format(port=39539).replace('host = "127.0.0.1"\nport = 39539\n', "")
+    text = _config_text(39539).replace('host = "127.0.0.1"\nport = 39539\n', "")
     with pytest.raises(TomlError, match=message):
         parse_config(text + extra + "\n")
 
 
 def test_a_remote_host_named_explicitly_and_unknown_kinds():
-    text = CONFIG.format(port=39539).replace('host = "127.0.0.1"', 'host = "192.0.2.7"')
+    text = _config_text(39539).replace('host = "127.0.0.1"', 'host = "192.0.2.7"')
     config = parse_config(text + "allow_remote = true\n")
     assert config.outputs[0].settings["host"] == "192.0.2.7"
     with pytest.raises(TomlError, match=r"unknown output kind 'osc'.*vmc"):
-        parse_config(CONFIG.format(port=1).replace('kind = "vmc"', 'kind = "osc"'))
+        parse_config(_config_text(1).replace('kind = "vmc"', 'kind = "osc"'))
     with pytest.raises(TomlError, match=r"agent.*no agent 'bob'"):
-        parse_config(CONFIG.format(port=1).replace('agent = "alice"', 'agent = "bob"'))
+        parse_config(_config_text(1).replace('agent = "alice"', 'agent = "bob"'))
 
 
 def test_the_spliced_bundle_is_the_one_python_osc_builds():

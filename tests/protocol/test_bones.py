@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from support import wait_until
+from support.moving_clip import moving_clip_config
 
 from mocapd.daemon.config import parse_config
 from mocapd.daemon.service import Service
@@ -28,33 +29,7 @@ from mocapd.protocol import (
 )
 from mocapd.tomlsource import TomlError
 
-CONFIG = """
-[daemon]
-control = "tcp://127.0.0.1:*"
-publish = "tcp://127.0.0.1:*"
-rate = 60.0
-publish_bones = {publish_bones}
-
-[[agents]]
-name = "alice"
-{agent_bones}
-[[agents.actions]]
-kind = "oscillate"
-name = "swing"
-start = true
-duration = 0.0
-[agents.actions.params]
-dofs = ["r_shoulder_flexion", "r_elbow_flexion", "l_knee_flexion", "l_hip_flexion",
-        "thoracic_lower_lateral_bend", "neck_lower_rotation", "r_index_mcp_flexion"]
-amplitude = 0.6
-offset = 0.3
-frequency = 1.5
-[[agents.actions]]
-kind = "spin"
-name = "turn"
-start = true
-duration = 0.0
-
+BOX = """
 [[agents]]
 name = "box"
 [agents.skeleton]
@@ -64,8 +39,8 @@ object = "box"
 
 
 def _config(publish_bones: bool = True, agent_bones: str = ""):
-    return parse_config(CONFIG.format(publish_bones=str(publish_bones).lower(),
-                                      agent_bones=agent_bones))
+    return parse_config(moving_clip_config(
+        daemon=f"publish_bones = {str(publish_bones).lower()}", agent=agent_bones, after=BOX))
 
 
 def _postures(sub: Subscriber, count: int, want) -> list:
