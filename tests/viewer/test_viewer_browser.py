@@ -14,17 +14,13 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
-import sys
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 from chromium_cdp import Chromium
 from support import REPO, free_port, wait_until
-from viewer_harness import FakeDaemon, read_png
+from viewer_harness import DemoProcess, FakeDaemon, read_png
 
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.models.humanoid import build_humanoid
@@ -42,55 +38,17 @@ FIGURE = REPO / "docs" / "figures" / "viewer.png"
 HOOK = "window.mocapdViewer"
 
 
-class DemoProcess:
-    """``mocapd demo --view`` in a subprocess; its output lines as they come."""
-
-    def __init__(self) -> None:
-        self.lines: list[str] = []
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "mocapd", "demo", "--view", "127.0.0.1:0",
-             "--publish", f"tcp://127.0.0.1:{free_port()}",
-             "--control", f"tcp://127.0.0.1:{free_port()}"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            text=True, cwd=REPO)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.process.stdout is not None
-        for line in self.process.stdout:
-            self.lines.append(line.rstrip("\n"))
-
-    def line(self, text: str) -> str | None:
-        return next((line for line in self.lines if text in line), None)
-
-    def stop(self) -> int:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)  # ends like Ctrl-C
-            try:
-                self.process.wait(60.0)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(10.0)
-        self._reader.join(10.0)
-        return self.process.returncode
-
-
 @pytest.fixture(scope="module")
 def demo():
     demo = DemoProcess()
     try:
-        assert wait_until(lambda: demo.line("3D viewer on") or demo.process.poll() is not None,
-                          120.0), demo.lines
-        viewer_line, publish_line = demo.line("3D viewer on"), demo.line("publishing on")
-        assert viewer_line and publish_line, demo.lines
+        url = f"http://{demo.wait_viewer()}/"
+        publish_line = demo.line("publishing on")
+        assert publish_line and demo.publish in publish_line, demo.lines
         # The URL comes before the first status line (the README's first command).
         status = next((i for i, line in enumerate(demo.lines) if "frames/s" in line), None)
-        assert status is None or demo.lines.index(viewer_line) < status
-        url = viewer_line.split("3D viewer on ", 1)[1].split(":", 2)
-        url = ":".join(url[:2]) + ":" + url[2].split("/", 1)[0] + "/"
-        publish = publish_line.split("publishing on ", 1)[1].split(",", 1)[0]
-        yield demo, url, publish
+        assert status is None or demo.lines.index(demo.line("3D viewer on")) < status
+        yield demo, url, demo.publish
     finally:
         code = demo.stop()
         print("\n".join(demo.lines[-5:]))

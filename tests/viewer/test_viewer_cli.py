@@ -9,11 +9,11 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import urllib.request
 from pathlib import Path
 
 from support import REPO, free_port, wait_until
+from viewer_harness import OutputProcess
 
 from mocapd.viewer.server import STATIC
 
@@ -65,24 +65,11 @@ def test_every_module_the_page_loads_is_a_shipped_file():
     assert (STATIC / "vendor" / "msgpack" / "LICENSE").is_file()
 
 
-class ViewProcess:
+class ViewProcess(OutputProcess):
+    """``mocapd view ARGS`` in a subprocess."""
+
     def __init__(self, *args: str) -> None:
-        self.lines: list[str] = []
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "mocapd", "view", *args], stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.process.stdout is not None
-        for line in self.process.stdout:
-            self.lines.append(line.rstrip("\n"))
-
-    def finish(self, timeout: float = 60.0) -> int:
-        code = self.process.wait(timeout)
-        self._reader.join(10.0)
-        return code
+        super().__init__("view", *args)
 
 
 def test_view_serves_the_page_until_sigterm():

@@ -1,11 +1,16 @@
-"""Helpers of the viewer tests: a WebSocket reader, a small XPUB publisher playing the
+"""Helpers of the viewer tests: ``mocapd demo --view`` on free ports (the JavaScript
+client's tests use it too), a WebSocket reader, a small XPUB publisher playing the
 daemon's data socket, and a PNG reader for screenshots (no imaging library needed)."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import re
+import signal
 import struct
+import subprocess
+import sys
 import threading
 import time
 import zlib
@@ -14,10 +19,73 @@ from collections.abc import Callable
 import aiohttp
 import numpy as np
 import zmq
+from support import REPO, free_port, wait_until
 
 from mocapd.models.humanoid import build_humanoid
 from mocapd.protocol import PostureMessage, SkeletonMessage, encode
 from mocapd.protocol import topics as topic_names
+
+
+class OutputProcess:
+    """A ``mocapd`` command in a subprocess (from the repository's root); its output lines
+    (stdout and stderr) kept as they come."""
+
+    def __init__(self, *args: str) -> None:
+        self.lines: list[str] = []
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "mocapd", *args], stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.process.stdout is not None
+        for line in self.process.stdout:
+            self.lines.append(line.rstrip("\n"))
+
+    def line(self, text: str) -> str | None:
+        """The first output line holding ``text``, or None."""
+        return next((line for line in self.lines if text in line), None)
+
+    def finish(self, timeout: float = 60.0) -> int:
+        """Wait for the exit (and the last line); the exit code."""
+        code = self.process.wait(timeout)
+        self._reader.join(10.0)
+        return code
+
+    def stop(self) -> int:
+        """SIGTERM (it ends like Ctrl-C), SIGKILL after 60 s; the exit code."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(60.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(10.0)
+        self._reader.join(10.0)
+        return self.process.returncode
+
+
+class DemoProcess(OutputProcess):
+    """``mocapd demo --view`` with its data and control sockets on free loopback ports and
+    its viewer on a free one; ``wait_viewer`` gives the page's address once it serves."""
+
+    def __init__(self, *extra: str) -> None:
+        self.publish = f"tcp://127.0.0.1:{free_port()}"
+        self.control = f"tcp://127.0.0.1:{free_port()}"
+        super().__init__("demo", "--view", "127.0.0.1:0", "--publish", self.publish,
+                         "--control", self.control, *extra)
+
+    def wait_viewer(self, timeout: float = 120.0) -> str:
+        """``host:port`` of the viewer once the demo printed its URL (AssertionError with
+        the output if it ended or ``timeout`` passed first)."""
+        assert wait_until(lambda: self.line("3D viewer on") or self.process.poll() is not None,
+                          timeout), self.lines
+        viewer = self.line("3D viewer on")
+        assert viewer and self.process.poll() is None, self.lines
+        match = re.search(r"3D viewer on http://([^/\s]+)/", viewer)
+        assert match, viewer
+        return match.group(1)
 
 
 async def until(predicate: Callable[[], object], timeout: float = 20.0,
