@@ -13,13 +13,8 @@ also writes it there.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import ctypes
 import json
-import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import textwrap
 import time
@@ -27,24 +22,13 @@ from pathlib import Path
 
 import numpy as np
 import zmq
+from _daemon import free_tcp_endpoint, nodding_agent, run_daemon, stop, wait_for_posture
 from _results import result_path
 
 from mocapd.protocol import Subscriber
 
 RATE = 400.0
 HERE = Path(__file__).resolve().parent
-
-
-def _die_with_parent() -> None:
-    """In the child: get SIGTERM when the benchmark dies, even by SIGKILL (Linux)."""
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _rss_kib(pid: int) -> int:
@@ -55,37 +39,18 @@ def _rss_kib(pid: int) -> int:
 
 
 def _start_daemon(tmp: Path) -> tuple[subprocess.Popen, str]:
-    control, publish = _free_port(), _free_port()
+    endpoint = free_tcp_endpoint()
     rig = tmp / "rig.toml"
     rig.write_text(textwrap.dedent(f"""
         [daemon]
-        control = "tcp://127.0.0.1:{control}"
-        publish = "tcp://127.0.0.1:{publish}"
+        control = "{free_tcp_endpoint()}"
+        publish = "{endpoint}"
         rate = {RATE}
         publish_joints = true
         send_hwm = 200
-
-        """) + "".join(f"""
-        [[agents]]
-        name = "{name}"
-        [[agents.actions]]
-        kind = "nod"
-        name = "nod"
-        start = true
-        [[agents.actions]]
-        kind = "breathing"
-        name = "breath"
-        start = true
-        """ for name in ("alice", "bob")), encoding="utf-8")
-    proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config", str(rig)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_die_with_parent)
-    endpoint = f"tcp://127.0.0.1:{publish}"
-    with Subscriber(endpoint, agents=["alice"]) as probe:
-        deadline = time.monotonic() + 60
-        while probe.recv(0.5) is None:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the daemon did not publish: {proc.stderr.read()}")
+        """) + nodding_agent("alice") + nodding_agent("bob"), encoding="utf-8")
+    proc = run_daemon(rig)
+    wait_for_posture(proc, endpoint, "alice")
     return proc, endpoint
 
 
@@ -148,8 +113,7 @@ def measure(seconds: float) -> dict:
             finally:
                 one.close()
         finally:
-            proc.terminate()
-            proc.wait(10)
+            stop([proc])
     return {
         "configured_rate_hz": RATE,
         "rate_hz": round(baseline, 1), "gaps": baseline_gaps,

@@ -26,11 +26,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,6 +37,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _daemon import (
+    die_with_parent,
+    flock_simulator,
+    free_tcp_endpoint,
+    live_mocap_agent,
+    run_daemon,
+    stop,
+)
 from _results import result_path
 
 from mocapd.protocol import ControlClient, Subscriber
@@ -91,18 +96,6 @@ FLOODER = textwrap.dedent("""
 """)
 
 
-def _die_with_parent() -> None:
-    """In the child: get SIGTERM when the benchmark dies, even by SIGKILL (Linux)."""
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _env(source: Path | None) -> dict[str, str]:
     env = dict(os.environ)
     if source is not None:
@@ -115,16 +108,13 @@ CHILD_CWD = tempfile.gettempdir()
 
 
 def _start(tmp: Path, source: Path | None) -> tuple[list[subprocess.Popen], str, str]:
-    sim = subprocess.Popen([sys.executable, "-m", "mocapd", "sim", "flock", "--birds", "12"],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                           env=_env(source), cwd=CHILD_CWD, preexec_fn=_die_with_parent)
-    port = sim.stdout.readline().split("serial port:")[-1].strip()
-    control, publish = _free_port(), _free_port()
+    sim, port = flock_simulator(12, env=_env(source), cwd=CHILD_CWD)
+    ctl, pub = free_tcp_endpoint(), free_tcp_endpoint()
     rig = tmp / "rig.toml"
     rig.write_text(textwrap.dedent(f"""
         [daemon]
-        control = "tcp://127.0.0.1:{control}"
-        publish = "tcp://127.0.0.1:{publish}"
+        control = "{ctl}"
+        publish = "{pub}"
         rate = 60.0
         status_interval = 0.5
         calibration_window = 0.3
@@ -136,22 +126,8 @@ def _start(tmp: Path, source: Path | None) -> tuple[list[subprocess.Popen], str,
         port = "{port}"
         [devices.settings]
         birds = 12
-
-        [[agents]]
-        name = "alice"
-        [[agents.actions]]
-        kind = "live-mocap"
-        name = "live"
-        start = true
-        duration = 0.0
-        [agents.actions.params]
-        tracker_axes = ["+z", "-x", "-y"]
-        """), encoding="utf-8")
-    daemon = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config", str(rig)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                              env=_env(source), cwd=CHILD_CWD,
-                              preexec_fn=_die_with_parent)
-    ctl, pub = f"tcp://127.0.0.1:{control}", f"tcp://127.0.0.1:{publish}"
+        """) + live_mocap_agent(), encoding="utf-8")
+    daemon = run_daemon(rig, env=_env(source), cwd=CHILD_CWD)
     deadline = time.monotonic() + 120
     with ControlClient(ctl, timeout=5.0) as client:
         while True:
@@ -258,7 +234,7 @@ def _flood(ctl: str, probe: Probe, flood: tuple, seconds: float, source: Path | 
     proc = subprocess.Popen([sys.executable, "-c", FLOODER, ctl, op, json.dumps(args), str(n),
                              "1" if read else "0", str(max(seconds, 60.0) if read else seconds)],
                             stdout=subprocess.PIPE, text=True, env=_env(source),
-                            cwd=CHILD_CWD, preexec_fn=_die_with_parent)
+                            cwd=CHILD_CWD, preexec_fn=die_with_parent)
     assert proc.stdout.readline().strip() == "ready"
     figures = probe.window(seconds)
     try:
@@ -292,11 +268,7 @@ def measure(seconds: float, source: Path | None, floods: list[tuple] = FLOODS) -
                     result["recovered_after_s"] = _recovered(probe, quiet["posture_rate_hz"])
                     results.append(result)
         finally:
-            for proc in procs:
-                proc.terminate()
-            for proc in procs:
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    proc.wait(10)
+            stop(procs)
     return {
         "source": "this checkout" if source is None else str(source),
         "window_s": seconds,

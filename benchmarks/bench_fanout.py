@@ -33,8 +33,9 @@ import textwrap
 import time
 from pathlib import Path
 
+from _daemon import die_with_parent, free_tcp_endpoint, nodding_agent, run_daemon, stop
 from _results import result_path
-from bench_latency import _die_with_parent, _free_tcp_endpoint, _stats
+from bench_latency import _stats
 
 #: subscriber sockets per client process
 PER_PROCESS = 10
@@ -48,17 +49,7 @@ def _rig(tmp: Path, index: int, control: str, publish: str) -> Path:
         control = "{control}"
         publish = "{publish}"
         rate = {RATE_HZ}
-        [[agents]]
-        name = "agent{index}"
-        [[agents.actions]]
-        kind = "nod"
-        name = "nod"
-        start = true
-        [[agents.actions]]
-        kind = "breathing"
-        name = "breath"
-        start = true
-        """), encoding="utf-8")
+        """) + nodding_agent(f"agent{index}"), encoding="utf-8")
     return rig
 
 
@@ -137,30 +128,16 @@ def relay_main(upstream: str, bind: str) -> int:
 
 def _child(*args: str, stdout: int | None = subprocess.PIPE) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, __file__, *args], stdin=subprocess.PIPE,
-                            stdout=stdout, text=True, preexec_fn=_die_with_parent)
+                            stdout=stdout, text=True, preexec_fn=die_with_parent)
 
 
 def _daemons(tmp: Path, count: int) -> tuple[list[subprocess.Popen], list[str]]:
     procs, endpoints = [], []
     for i in range(count):
-        control, publish = _free_tcp_endpoint(), _free_tcp_endpoint()
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "mocapd", "run", "--config",
-             str(_rig(tmp, i, control, publish))], stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent))
+        control, publish = free_tcp_endpoint(), free_tcp_endpoint()
+        procs.append(run_daemon(_rig(tmp, i, control, publish), stderr=subprocess.DEVNULL))
         endpoints.append(publish)
     return procs, endpoints
-
-
-def _stop(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
 
 
 def _run_clients(endpoint: str, subscribers: int, seconds: float) -> list[list[list]]:
@@ -183,7 +160,7 @@ def _run_clients(endpoint: str, subscribers: int, seconds: float) -> list[list[l
             assert p.stdout is not None
             rows += json.loads(p.stdout.readline())
     finally:
-        _stop(procs)
+        stop(procs)
     return rows
 
 
@@ -230,13 +207,13 @@ def measure(seconds: float, subscribers: int, daemons: int, relay_subscribers: i
             result[f"one_daemon_{subscribers}_subscribers"] = _report(
                 _run_clients(endpoints[0], subscribers, seconds))
         finally:
-            _stop(procs)
+            stop(procs)
         one = result["one_daemon_1_subscriber"]["publish_to_held"]
         many = result[f"one_daemon_{subscribers}_subscribers"]["publish_to_held"]
         result["p99_many_over_single"] = round(many["p99_us"] / one["p99_us"], 2)
         if daemons:
             procs, endpoints = _daemons(tmp, daemons)
-            relay = _child("--relay", ",".join(endpoints), (bind := _free_tcp_endpoint()))
+            relay = _child("--relay", ",".join(endpoints), (bind := free_tcp_endpoint()))
             try:
                 assert relay.stdout is not None
                 if relay.stdout.readline().strip() != "ready":
@@ -248,7 +225,7 @@ def measure(seconds: float, subscribers: int, daemons: int, relay_subscribers: i
                 with contextlib.suppress(OSError):
                     assert relay.stdin is not None
                     relay.stdin.close()
-                _stop([relay, *procs])
+                stop([relay, *procs])
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return result
