@@ -160,6 +160,55 @@ def test_the_page_draws_the_demo_performer_where_the_daemons_kinematics_put_it(d
         FIGURE.write_bytes(png)
 
 
+def test_the_page_draws_each_sensor_reading_as_axes_where_the_reading_puts_them(demo, browser):
+    """The demo publishes its device's readings (``publish_sensors``, on by default): the
+    page draws one axes per sensor, each at the position and in the orientation of the
+    very reading it drew (matched by the device's frame sequence number), hidden where
+    the reading is invalid."""
+    _, url, publish = demo
+    readings: dict[tuple[str, int], object] = {}
+    with Subscriber.recorder(publish, topics=("sensors",)) as sub:
+        def drain() -> bool:
+            while (message := sub.recv(timeout=0)) is not None:
+                if message.kind == "sensors":
+                    readings[(message.name, message.seq)] = message.body
+            return bool(readings)
+
+        assert wait_until(drain, 60.0), "the demo publishes no sensor readings"
+        device = next(iter(readings))[0]
+        page = browser(url)
+        seen: list[int] = []
+        sample: dict = {}
+
+        def drawn_new_reading() -> bool:
+            drain()
+            got = _hook(page, f"{HOOK}.sensorAxes('{device}')")
+            if not got or got["seq"] in seen or (device, got["seq"]) not in readings:
+                return False
+            sample.update(got)
+            return True
+
+        for _ in range(3):
+            sample.clear()
+            assert wait_until(drawn_new_reading, 60.0), (seen, len(readings), page.console)
+            seen.append(sample["seq"])
+            reading = readings[(device, sample["seq"])]
+            axes = sample["axes"]
+            assert len(axes) == len(reading.orientations)  # one axes per sensor
+            assert [a["visible"] for a in axes] == [bool(v) for v in reading.valid]
+            assert reading.valid.any()
+            for i in np.flatnonzero(reading.valid):
+                q, expected = np.asarray(axes[i]["quaternion"]), reading.orientations[i]
+                assert min(np.abs(q - expected).max(), np.abs(q + expected).max()) < 1e-6, (
+                    i, q, expected)
+                assert reading.positions is not None  # the demo's Flock measures positions
+                np.testing.assert_allclose(axes[i]["position"], reading.positions[i],
+                                           atol=1e-6)
+        assert wait_until(lambda: f"{device}: " in (_hook(page, f"{HOOK}.sensors()") or ""),
+                          10.0)
+        assert "sensors valid" in _hook(page, f"{HOOK}.panelText()")
+
+
 def test_the_page_says_no_data_and_comes_back_after_daemon_and_bridge_restarts(browser):
     port = free_port()
     endpoint = f"tcp://127.0.0.1:{port}"

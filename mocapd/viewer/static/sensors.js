@@ -72,6 +72,16 @@ export class SensorView {
     this.renderer.render(this.scene, this.camera);
   }
 
+  /** What is drawn of a device: the seq of its last reading and per sensor its axes'
+   * visibility, position [x, y, z] and orientation [w, x, y, z] in the tracker frame. */
+  drawn(device) {
+    const e = this.devices.get(device);
+    if (!e || !e.message) return null;
+    return { seq: e.message.seq, axes: e.axes.map((a) => ({ visible: a.visible,
+      position: [a.position.x, a.position.y, a.position.z],
+      quaternion: [a.quaternion.w, a.quaternion.x, a.quaternion.y, a.quaternion.z] })) };
+  }
+
   summary() {
     return [...this.devices.entries()].map(([name, e]) => {
       const valid = e.message ? [...e.message.valid].filter((v) => v === 1).length : 0;

@@ -179,6 +179,8 @@ window.mocapdViewer = {
   devices: () => (viewer.status ? viewer.status.devices.map((d) => ({ name: d.name,
     state: d.state, rate_hz: d.rate_hz, faults: d.faults })) : []),
   sensors: () => sensorView.summary(),
+  /** A device's sensor axes as drawn: {seq, axes: [{visible, position, quaternion}]}. */
+  sensorAxes: (device) => sensorView.drawn(device),
   panelText: () => document.getElementById("panel").innerText,
   bannerText: () => (banner.hidden ? null : banner.textContent),
 };
