@@ -290,6 +290,13 @@ def _batch_fk_levels(plan: FkPlan, dof: np.ndarray, gm: np.ndarray) -> np.ndarra
     return out.reshape(batch + out.shape[1:])
 
 
+_F64 = np.dtype(np.float64)
+_AFFINE_ROW = [0.0, 0.0, 0.0, 1.0]
+try:  # np.einsum without its Python wrapper (which only looks for ``optimize``)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - another numpy layout
+    _einsum = np.einsum
+
 # Batches at least this large are composed by levels (measured crossover, see docs).
 LEVELS_MIN_BATCH = 8
 
@@ -321,34 +328,78 @@ class KinematicState:
     def __init__(self, skeleton: Skeleton, posture_dof: np.ndarray | None = None,
                  gm: np.ndarray | None = None) -> None:
         self.skeleton = skeleton
-        self._plan = fk_plan(skeleton)
+        self._plan = plan = fk_plan(skeleton)
         self._local: np.ndarray | None = np.empty((skeleton.n_nodes, 4, 4))
         self._local_rows: np.ndarray | None = None
-        self._buffers: tuple[np.ndarray, np.ndarray] | None = None  # _compose_affine's
-        self._global = np.empty((skeleton.n_nodes, 4, 4))
+        self._global: np.ndarray | None = np.empty((skeleton.n_nodes, 4, 4))
+        #: the affine path's result, node-minor (4, 4, n_nodes + 1); ``_global`` is
+        #: made from it on first read
+        self._global_rows: np.ndarray | None = None
         self._local_inv: np.ndarray | None = None
         self._global_inv: np.ndarray | None = None
+        # The affine path's preallocated arrays: the locals (only the DOF entries and
+        # the GM node's rows change from frame to frame, the rest stay the offsets), the
+        # two work arrays of the rounds (last rows (0, 0, 0, 1), never written) and the
+        # gathered ancestors.
+        self._rows = self._rows_flat = self._work = self._gathered = None
+        if plan.affine_offsets is not None and plan.gm_node >= 0:
+            self._rows = plan.affine_offsets.copy()
+            self._rows_flat = self._rows.reshape(-1)
+            self._work = _affine_buffers(plan)
+            self._gathered = np.empty((3,) + plan.affine_offsets.shape[1:])
         self.update(skeleton.rest_dof if posture_dof is None else posture_dof,
                     skeleton.rest_gm if gm is None else gm)
 
     def update(self, dof: np.ndarray, gm: np.ndarray) -> None:
         """Set the posture: DOF values (n_dof,) radians and the GM matrix (4, 4)."""
+        rows = self._rows
+        if (rows is not None and type(dof) is np.ndarray and type(gm) is np.ndarray
+                and dof.dtype == _F64 and gm.dtype == _F64
+                and dof.shape == self._plan.dof_nodes.shape and gm.shape == (4, 4)
+                and gm[3].tolist() == _AFFINE_ROW):
+            self._update_affine(dof, gm)
+            return
         dof, gm = _check(self.skeleton, dof, gm)
         if dof.ndim != 1:
             raise ValueError("KinematicState holds one posture: dof must be (n_dof,)")
         plan = self._plan
-        if _affine_fast(plan, dof, gm):
-            local = _affine_locals(plan, dof, gm)
-            self._local_rows = local
-            self._local = None  # made from the rows on first use
-            if self._buffers is None:
-                self._buffers = _affine_buffers(plan)
-            self._global = _square(plan, _compose_affine(plan, local, self._buffers))
-        else:
-            local = _locals_with_sentinel(plan, dof, gm)
-            n = plan.n_nodes
-            self._local = local[:n]
-            self._global = _compose(plan, local)[:n]
+        if rows is not None and _affine_fast(plan, dof, gm):
+            self._update_affine(dof, gm)
+            return
+        local = _locals_with_sentinel(plan, dof, gm)
+        n = plan.n_nodes
+        self._local = local[:n]
+        self._local_rows = None
+        self._global = _compose(plan, local)[:n]
+        self._global_rows = None
+        self._local_inv = None
+        self._global_inv = None
+        self.dof = dof.copy()
+        self.gm = gm.copy()
+
+    def _update_affine(self, dof: np.ndarray, gm: np.ndarray) -> None:
+        """:meth:`update` of an affine posture (float64 arrays, ``gm``'s last row
+        (0, 0, 0, 1)): :func:`_compose_affine` on the preallocated arrays, with no
+        allocation but the sines, the cosines and the copies of the inputs."""
+        plan = self._plan
+        rows = self._rows
+        s = np.sin(dof)
+        c = np.cos(dof)
+        self._rows_flat[plan.affine_index] = np.concatenate((c, c, s, -s))
+        rows[:3, :, plan.gm_node] = gm[:3]
+        g = rows
+        gathered = self._gathered
+        work = self._work
+        for k, ancestors in enumerate(plan.rounds):
+            h = work[k & 1]
+            # mode="clip" (the pointers are in range): with "raise" take buffers its out
+            _einsum("ijn,jkn->ikn", g[:3].take(ancestors, axis=2, out=gathered, mode="clip"),
+                    g, out=h[:3])
+            g = h
+        self._local_rows = rows
+        self._local = None   # made from the rows on first read
+        self._global_rows = g
+        self._global = None  # likewise
         self._local_inv = None
         self._global_inv = None
         self.dof = dof.copy()
@@ -359,6 +410,7 @@ class KinematicState:
         self._local = None
         self._local_rows = None
         self._global = global_
+        self._global_rows = None
         self._local_inv = None
         self._global_inv = None
         self.dof = dof
@@ -377,6 +429,8 @@ class KinematicState:
     @property
     def global_(self) -> np.ndarray:
         """(n_nodes, 4, 4) world <- node transforms (``global`` is a Python keyword)."""
+        if self._global is None:
+            self._global = _square(self._plan, self._global_rows)
         return self._global
 
     @property
@@ -390,12 +444,14 @@ class KinematicState:
     def global_inverse(self) -> np.ndarray:
         """(n_nodes, 4, 4) node <- world transforms (computed on demand)."""
         if self._global_inv is None:
-            self._global_inv = _general_or_rigid_inverse(self._global)
+            self._global_inv = _general_or_rigid_inverse(self.global_)
         return self._global_inv
 
     def node_global(self, node: int | str) -> np.ndarray:
         """(4, 4) world <- node transform of one node (index or name)."""
         i = self.skeleton.node_index(node) if isinstance(node, str) else int(node)
+        if self._global is None:  # one node from the rows, without the whole square array
+            return self._global_rows[:, :, : self._plan.n_nodes][:, :, i].copy()
         return self._global[i]
 
     def node_local(self, node: int | str) -> np.ndarray:
@@ -405,6 +461,8 @@ class KinematicState:
 
     def joint_positions(self) -> np.ndarray:
         """(n_nodes, 3) world positions of every node origin."""
+        if self._global is None:  # straight from the rows (what the daemon publishes)
+            return self._global_rows[:3, 3, : self._plan.n_nodes].T.copy()
         return self._global[:, :3, 3]
 
 
