@@ -393,7 +393,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         free = self._own_slots[unsure, : self.scope.size].any(axis=0)[self._solver_slot] \
             if unsure is not None else None
         self._solved_valid = None if all_valid else valid
-        values = self.solver.solve(self._held_rot, gm_rot, free)
+        # Groups under a held (lost) segment stay continuous at their gimbal lock.
+        values = self.solver.solve(self._held_rot, gm_rot, free,
+                                   None if all_valid else ~valid)
         # A lost sensor's joints hold their last values (its children still follow it).
         if all_valid:
             self.scope.values[self._solver_slot] = values

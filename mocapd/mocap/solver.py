@@ -26,6 +26,15 @@ same new values ``step_confirm`` distinct frames in a row, each within ``max_ste
 the one before, are a real fast move (or a branch change of the decomposition) and are
 published, so a joint is never held forever. A solve of the same input again (the loop
 runs faster than the devices) neither counts nor confirms.
+
+Held parents (docs/live-mocap.md#lost-sensors): a lost sensor's orientation is held, so
+the groups hanging from it mix a parent of an earlier time with a fresh child. Near a
+3-DOF joint's gimbal lock (the middle angle at +-90 degrees: a shoulder abducted to 90)
+the first and third angles are determined only together, and that small mix swings them
+against each other by tens of degrees. For those groups the decomposition stays
+continuous with the last frame along the undetermined direction (a damped least-squares
+step, ``_continue_gimbal``): the DOF move by at most about twice the held parent's own
+error. Groups with fresh parents are decomposed exactly, as before.
 """
 
 from __future__ import annotations
@@ -259,7 +268,8 @@ class OrientationSolver:
         return result.copy()
 
     def solve(self, segment_rot: np.ndarray, gm_rot: np.ndarray | None = None,
-              free: np.ndarray | None = None) -> np.ndarray:
+              free: np.ndarray | None = None,
+              held: np.ndarray | None = None) -> np.ndarray:
         """DOF values for ``scope_dof`` from the sensed segments' world orientations.
 
         When the location segment is sensed its orientation is the GM rotation (and the
@@ -267,8 +277,16 @@ class OrientationSolver:
         ``free`` (bool per output slot) exempts slots from the rotation limit this frame:
         the caller holds them itself (a lost sensor's joints) or they come back from
         being held; their values become the reference as they are.
+        ``held`` (bool per sensor): orientations held from an earlier frame (a lost
+        sensor); the joints of the groups hanging from them are decomposed continuously
+        with the last frame near their gimbal lock (module doc).
         """
         self._free = free
+        if held is None:
+            self._held_parent = None
+        else:
+            self._held_sensors[:-1] = held
+            self._held_parent = self._held_sensors[self._fit_parent_sensor]
         segment_rot = np.asarray(segment_rot, dtype=float)
         out = self.rest_values.copy()
         n = self._n_fit
@@ -321,6 +339,10 @@ class OrientationSolver:
         both = self._both
         angles = both[:n]
         _tait_bryan_xyz(local, angles)
+        if self._held_parent is not None and self._previous is not None:
+            rows = np.flatnonzero(self._held_parent & self._full)
+            if rows.size:
+                self._continue_gimbal(local[rows, 0, 2], angles, rows)
         # Both Tait-Bryan branches of every joint, signs fixed, clamped in one call; the
         # other branch wins for full 3-DOF joints when it fits the limits better (a
         # shoulder abducted past 90 degrees). The other branch is wrap(angles * (1, -1,
@@ -349,7 +371,39 @@ class OrientationSolver:
             use_alt |= tie
         chosen = np.where(use_alt[:, None], clamped[n:], clamped[:n])
         self._previous = chosen
+        self._previous_alt = use_alt
         return chosen
+
+    def _continue_gimbal(self, sin_b: np.ndarray, angles: np.ndarray,
+                         rows: np.ndarray) -> None:
+        """Move the Tait-Bryan angles of ``rows`` (first branch, before the signs and
+        limits) towards the last frame's along the direction the gimbal lock leaves
+        undetermined (module doc: held parents).
+
+        At b = +-pi/2 only a + sign(b) c is determined; moving a by e and c by
+        -sign(b) e turns the rotation by about e * eps (eps = sqrt(2 - 2 |sin b|), the
+        angle from the lock). The move minimises eps^2 (e - 0)^2 + lambda^2 (e - e_last)^2:
+        e = w e_last with w = lambda^2 / (eps^2 + lambda^2). The orientation moves by at
+        most about the held parent's own error; the DOF by at most twice as much
+        instead of that error / eps.
+        """
+        previous = self._previous[rows] * self._flip[rows]        # without the signs
+        alt = self._previous_alt[rows]
+        if alt.any():                                              # back to the first branch
+            previous[alt] = previous[alt] * _NEG_MIDDLE + _FROM_ALT
+        s = np.minimum(np.maximum(sin_b, -1.0), 1.0)
+        sign = np.where(s < 0.0, -1.0, 1.0)
+        w = _GIMBAL_LAMBDA2 / (2.0 * (1.0 - np.abs(s)) + _GIMBAL_LAMBDA2)
+        delta = previous[:, ::2] - angles[rows][:, ::2]
+        _wrap_inplace(delta)
+        e = 0.5 * w * (delta[:, 0] - sign * delta[:, 1])
+        moved = angles[rows]
+        moved[:, 0] += e
+        moved[:, 2] -= sign * e
+        wrapped = moved[:, ::2].copy()
+        _wrap_inplace(wrapped)
+        moved[:, ::2] = wrapped
+        angles[rows] = moved
 
     def _build_fit(self, groups: list[list[int]], shares: Mapping[str, float],
                    slot_of: dict[int, int]) -> None:
@@ -405,6 +459,8 @@ class OrientationSolver:
             share[i] = sum(w * np.outer(a, a) / float(np.abs(a) @ total) for a in axes)
         self._basis_t = np.swapaxes(self._basis, -1, -2).copy()
         self._previous: np.ndarray | None = None
+        self._previous_alt = np.zeros(n, dtype=bool)
+        self._held_parent: np.ndarray | None = None
         self._flip2 = np.concatenate([self._flip, self._flip])
         self._lo2 = np.concatenate([self._limits[..., 0], self._limits[..., 0]])
         self._hi2 = np.concatenate([self._limits[..., 1], self._limits[..., 1]])
@@ -437,6 +493,12 @@ class OrientationSolver:
         n = self._n_fit
         s_count = len(self.nodes)
         fit_parent = self.parent_index[self._group]
+        # Per fitted joint, the sensor its group hangs from (the location sensor for the
+        # groups under the GM frame; the last entry, never held, when that is not sensed).
+        self._fit_parent_sensor = np.where(
+            fit_parent >= 0, fit_parent,
+            self.location_index if self.location_index >= 0 else s_count)
+        self._held_sensors = np.zeros(s_count + 1, dtype=bool)
         self._fit_pairs = np.concatenate([np.where(fit_parent < 0, s_count, fit_parent),
                                           self._group])
         self._fit_pairs_loc = np.concatenate([
@@ -468,6 +530,12 @@ class OrientationSolver:
 
 
 _NEG_ALT_SIGN = np.array([-1.0, 1.0, -1.0])
+# The other Tait-Bryan branch (a + pi, pi - b, c + pi) back to the first one.
+_NEG_MIDDLE = np.array([1.0, -1.0, 1.0])
+_FROM_ALT = np.array([-np.pi, np.pi, -np.pi])
+#: lambda^2 of the gimbal-lock continuity under a held parent: lambda = 0.25 rad, so a
+#: held parent's error turns the DOF by at most twice as much (``_continue_gimbal``).
+_GIMBAL_LAMBDA2 = 0.25 ** 2
 _TWO_PI = 2.0 * np.pi
 # Flattened 3x3 matrix -> the skew-symmetric part w = r[(2,1),(0,2),(1,0)] -
 # r[(1,2),(2,0),(0,1)], and the trace.

@@ -207,8 +207,30 @@ class ReferenceSolve:
     def __init__(self, solver):
         self.s = solver
         self.previous = None
+        self.previous_alt = None
 
-    def __call__(self, segment_rot, gm_rot=None):
+    def _continue_gimbal(self, local, angles, held):
+        """Under a held parent: a, c moved towards the last frame's along the gimbal
+        lock's free direction (a + e, c - sign(b) e), e = w * that direction's share of
+        the difference, w = lambda^2 / (2 - 2 |sin b| + lambda^2)."""
+        s = self.s
+        parent = np.where(s.parent_index[s._group] >= 0, s.parent_index[s._group],
+                          s.location_index)
+        lam2 = 0.25 ** 2
+        for i in range(s._n_fit):
+            if parent[i] < 0 or not held[parent[i]] or not s._full[i]:
+                continue
+            prev = self.previous[i] * s._flip[i]
+            if self.previous_alt[i]:
+                prev = np.array([prev[0] - np.pi, np.pi - prev[1], prev[2] - np.pi])
+            sin_b = float(np.clip(local[i, 0, 2], -1.0, 1.0))
+            sign = -1.0 if sin_b < 0 else 1.0
+            w = lam2 / (2.0 * (1.0 - abs(sin_b)) + lam2)
+            e = 0.5 * w * (_wrap(prev[0] - angles[i, 0]) - sign * _wrap(prev[2] - angles[i, 2]))
+            angles[i, 0] = _wrap(angles[i, 0] + e)
+            angles[i, 2] = _wrap(angles[i, 2] - sign * e)
+
+    def __call__(self, segment_rot, gm_rot=None, held=None):
         s = self.s
         if s.location_index >= 0:
             gm_rot = segment_rot[s.location_index]
@@ -230,6 +252,8 @@ class ReferenceSolve:
             target[s._multi] = np.where(s._takes_rest[:, None, None], residual, shared)
         local = s._basis_t @ target @ s._basis
         angles = _tait_bryan_reference(local)
+        if held is not None and self.previous is not None:
+            self._continue_gimbal(local, angles, held)
         alt_sign = np.array([1.0, -1.0, 1.0])
         both = np.concatenate([angles, _wrap(angles * alt_sign + np.pi)]) * s._flip2
         clamped = _clamp_reference(both, s._lo2, s._hi2)
@@ -245,6 +269,7 @@ class ReferenceSolve:
         use_alt = s._full & (better | (tie & closer))
         chosen = np.where(use_alt[:, None], clamped[n:], clamped[:n])
         self.previous = chosen
+        self.previous_alt = use_alt
         out[s._out_slots] = chosen[s._mask]
         return out
 
@@ -384,6 +409,7 @@ def test_action_frames_equal_the_generic_pipeline_through_sensor_losses(skeleton
     reference = ReferenceSolve(OrientationSolver(skeleton, SEGMENTS))
     # The state the calibrated action starts from (one frame already solved).
     reference.previous = action.solver._previous.copy()
+    reference.previous_alt = action.solver._previous_alt.copy()
     held = action._held_rot.copy()
     held_loc = action._held_loc.copy()
     values = action.scope.values.copy()
@@ -402,7 +428,7 @@ def test_action_frames_equal_the_generic_pipeline_through_sensor_losses(skeleton
         world_q = quat_multiply(action.alignment.rotation, tracker_quat)
         rot = quat_to_matrix(cal.segment_orientations(world_q))
         held[valid] = rot[valid]
-        want = reference(held)
+        want = reference(held, held=None if valid.all() else ~valid)
         own = action._own_slots[~valid]
         keep = own[:, : action.scope.size].any(axis=0)
         new_values = values.copy()
