@@ -25,9 +25,15 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/mocapd demo --view
 
-## make bench: benchmarks and soaks; figures land in benchmarks/results/
+## make bench: benchmarks and soaks; figures land in benchmarks/results/latest/
+## (BENCH_ARGS: run_all.py's arguments, e.g. make bench BENCH_ARGS="decode fk")
+BENCH_ARGS ?=
+# Ctrl-C reaches make too, which reports a recipe that ends by SIGINT ("Interrupt") or
+# with a failure ("Error 130") under the runner's own line. The shell survives SIGINT
+# (trap :), the runner stops cleanly and exits 130, which the recipe counts as done;
+# make then ends by the SIGINT it got (status 130 in the shell), with no line of its own.
 bench: $(STAMP)
-	$(BIN)/python benchmarks/run_all.py
+	@trap : INT; $(BIN)/python benchmarks/run_all.py $(BENCH_ARGS) || [ $$? -eq 130 ]
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

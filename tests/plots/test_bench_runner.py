@@ -6,10 +6,13 @@ from __future__ import annotations
 
 import json
 import os
+import pty
+import shutil
 import signal
 import subprocess
 import sys
 import textwrap
+import threading
 from pathlib import Path
 
 import pytest
@@ -170,6 +173,71 @@ def test_ctrl_c_stops_cleanly_and_keeps_what_finished(tiny, tmp_path):
                                                    "summary.json"}
     summary = json.loads((results / "summary.json").read_text())
     assert set(summary["results"]) == {"tiny_a", "tiny_b"}
+    with pytest.raises(ProcessLookupError):
+        os.kill(slow_pid, 0)                     # the running benchmark was stopped
+
+
+#: runs its arguments with its stdin, a terminal, as its controlling terminal (in a
+#: session of its own): Ctrl-C typed on that terminal reaches its process group
+ON_A_TERMINAL = """
+import fcntl, os, sys, termios
+fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+os.execvp(sys.argv[1], sys.argv[1:])
+"""
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="no make on this machine")
+def test_ctrl_c_in_make_bench_shows_the_runners_line_only(tiny, tmp_path):
+    """``make bench`` on a terminal, Ctrl-C typed while a benchmark runs: the runner's one
+    line, no ``make: *** ... Interrupt`` (or ``Error 130``) line from make, and make ends
+    by the SIGINT (status 130 in the shell)."""
+    marker = tmp_path / "slow.pid"
+    _bench(tiny, "tiny_c_slow", SLOW, marker=str(marker))
+    results = tmp_path / "latest"
+    args = f"--benchmarks {tiny} --results {results} --no-plots"
+    master, slave = pty.openpty()
+    seen = bytearray()
+
+    def drain() -> None:
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:  # the terminal closed: every process on it ended
+                return
+            if not chunk:
+                return
+            seen.extend(chunk)
+
+    # -o: the venv's stamp counts as made (no reinstall), BIN: this interpreter's venv
+    proc = subprocess.Popen(
+        [sys.executable, "-c", ON_A_TERMINAL, "make", "--no-print-directory", "-o",
+         ".venv/.installed-stamp", "bench", f"BIN={Path(sys.executable).parent}",
+         f"BENCH_ARGS={args}"], cwd=REPO, stdin=slave, stdout=slave, stderr=slave,
+        start_new_session=True)
+    os.close(slave)
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    try:
+        assert wait_until(lambda: marker.is_file() and marker.read_text(), timeout=60), (
+            bytes(seen).decode(errors="replace"))
+        slow_pid = int(marker.read_text())
+        os.write(master, b"\x03")             # Ctrl-C, as typed
+        proc.wait(timeout=60)
+        reader.join(timeout=10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        os.close(master)
+    text = bytes(seen).decode(errors="replace")
+    lines = [ln.strip() for ln in text.replace("^C", "").splitlines() if ln.strip()]
+    assert lines[-1].startswith("interrupted during tiny_c_slow after "), lines
+    assert "2 of 3 benchmarks done" in lines[-1]
+    assert not any(ln.startswith("make") for ln in lines), lines
+    assert "Interrupt" not in text and "Error" not in text and "Traceback" not in text
+    assert proc.returncode == -signal.SIGINT      # the shell shows 130
+    assert {p.name for p in results.iterdir()} == {"tiny_a.json", "tiny_b.json",
+                                                   "summary.json"}
     with pytest.raises(ProcessLookupError):
         os.kill(slow_pid, 0)                     # the running benchmark was stopped
 
