@@ -30,7 +30,9 @@ Fault kinds counted in ``faults``: ``lost_sync``, ``discarded_bytes`` (n = bytes
 
 from __future__ import annotations
 
+import bisect
 import logging
+import re
 import time
 from collections.abc import Sequence
 
@@ -43,7 +45,7 @@ from mocapd.drivers.flock.commands import (
     RecordFormat,
     record_length,
 )
-from mocapd.drivers.flock.words import PHASING_BIT, WORD_STEP, unpack_words
+from mocapd.drivers.flock.words import WORD_STEP, unpack_words
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
 from mocapd.rotations import matrix_to_quat, quat_conjugate, quat_normalize, zyx_euler_to_quat
@@ -61,6 +63,9 @@ MATRIX_TOLERANCE = 2.0 * np.sqrt(3.0) * COMPONENT_ERROR + 3.0 * COMPONENT_ERROR*
 #: Elevation (Yang) is defined on +-90 degrees: 16384 counts.
 ELEVATION_LIMIT = 16384
 _BUTTON_VALUES = np.array([0x00, 0x10, 0x30, 0x70])
+_BUTTONS = frozenset(_BUTTON_VALUES.tolist())
+#: a byte with the phasing bit: the first byte of a record
+_PHASING_BYTE = re.compile(rb"[\x80-\xff]")
 
 
 class FlockDecoder:
@@ -133,6 +138,13 @@ class FlockDecoder:
         self._in_bad_run = False
         self._after_lone_start = False
         self._sequence = 0
+        # Records framed but not decoded yet: a frame's records are decoded together when
+        # its last one arrives (or the next frame's first), not one read at a time.
+        self._pending: list[bytes] = []
+        self._pending_ns: list[int] = []
+        #: the bird index the assembly will have placed last once the pending records
+        #: are decoded (``_last_index`` when none is pending)
+        self._expected_last = -1
         self._last_position = np.full((self.sensors, 3), np.nan)
         self._last_ns = np.zeros(self.sensors, dtype=np.int64)
         self._new_frame()
@@ -145,6 +157,9 @@ class FlockDecoder:
         self._chunks.clear()
         self._in_bad_run = False
         self._after_lone_start = False
+        if self._pending:  # a frame cut short: its records' faults still count
+            self._decode_pending()
+        self._expected_last = -1
         self._last_position[:] = np.nan
         self._new_frame()
 
@@ -155,40 +170,77 @@ class FlockDecoder:
 
     def feed(self, data: bytes, received_ns: int) -> list[SensorFrame]:
         """Decode ``data`` (any split of the stream) received at host time ``received_ns``."""
+        buf = self._buf
         if data:
-            self._buf += data
-            self._chunks.append((len(self._buf), int(received_ns)))
-        if not self._buf:
+            was = len(buf)
+            buf += data
+            self._chunks.append((len(buf), int(received_ns)))
+            if was and len(buf) < self.record_length and data.isascii():
+                # The buffer holds one record's start (framing leaves nothing else) and
+                # no phasing byte came: nothing can complete or break before more bytes.
+                return []
+        if not buf:
             return []
-        arr = np.frombuffer(bytes(self._buf), dtype=np.uint8)
-        ends = np.array([end for end, _ in self._chunks])
-        times = np.array([ns for _, ns in self._chunks], dtype=np.int64)
-        starts = self._frame(arr)
+        snapshot = bytes(buf)
+        ends = [end for end, _ in self._chunks]
+        times = [ns for _, ns in self._chunks]
+        starts = self._frame(snapshot)
         if not starts:
             return []
-        first = np.asarray(starts)
-        records = arr[first[:, None] + np.arange(self.record_length)]
-        # the chunk holding each record's last byte
-        record_ns = times[np.searchsorted(ends, first + self.record_length, side="left")]
-        return self._decode(records, record_ns)
+        length = self.record_length
+        complete = False
+        for s in starts:
+            # the chunk holding the record's last byte gives its receive time
+            self._pending.append(snapshot[s:s + length])
+            self._pending_ns.append(times[bisect.bisect_left(ends, s + length)])
+            complete = self._track(snapshot, s) or complete
+        if not complete:
+            return []  # records of a frame still being received: decoded with its last
+        return self._decode_pending()
+
+    def _decode_pending(self) -> list[SensorFrame]:
+        """Decode the records framed so far (their faults counted) and assemble them."""
+        records = np.frombuffer(b"".join(self._pending), dtype=np.uint8).reshape(
+            -1, self.record_length)
+        record_ns = np.array(self._pending_ns, dtype=np.int64)
+        self._pending.clear()
+        self._pending_ns.clear()
+        frames = self._decode(records, record_ns)
+        self._expected_last = self._last_index
+        return frames
+
+    def _track(self, data: bytes, start: int) -> bool:
+        """Follow the record at ``start`` through the address order as :meth:`_assemble`
+        will (``_expected_last``: the bird index it will have last placed); whether it
+        completes a frame, i.e. whether the records pending must be decoded now."""
+        if not self.group:
+            return True  # every stand-alone record is a frame
+        end = start + self.record_length
+        i = int(self._index_of[data[end - 1]])
+        if i < 0 or (self.buttons and data[start + self.format.data_bytes] not in _BUTTONS):
+            return False  # dropped by the decoding (counted there)
+        emits = i <= self._expected_last or i == self.sensors - 1
+        self._expected_last = -1 if i == self.sensors - 1 else i
+        return emits
 
     # -- framing ------------------------------------------------------------------------
 
-    def _frame(self, arr: np.ndarray) -> list[int]:
-        """Start offsets of the well-framed records in ``arr``; trims the buffer."""
+    def _frame(self, arr: bytes) -> list[int]:
+        """Start offsets of the well-framed records in ``arr`` (the buffer's bytes); trims
+        the buffer."""
         n = len(arr)
         length = self.record_length
-        starts = np.flatnonzero(arr & PHASING_BIT)
+        starts = [m.start() for m in _PHASING_BYTE.finditer(arr)]
         good: list[int] = []
         consumed = 0
-        first = int(starts[0]) if len(starts) else n
+        first = starts[0] if starts else n
         if first:
             self._broken(first)
             consumed = first
         last = len(starts) - 1
-        for k, s in enumerate(starts.tolist()):
+        for k, s in enumerate(starts):
             if k < last:
-                span = int(starts[k + 1]) - s
+                span = starts[k + 1] - s
             else:
                 span = n - s
                 if span < length or (span == length and self.confirm_tail):
@@ -213,9 +265,9 @@ class FlockDecoder:
         self._chunks = [(end - consumed, ns) for end, ns in self._chunks if end > consumed]
         return good
 
-    def _tail_is_next(self, arr: np.ndarray, start: int, good: list[int]) -> bool:
+    def _tail_is_next(self, arr: bytes, start: int, good: list[int]) -> bool:
         """Whether the record at ``start`` carries the address of the bird due next."""
-        previous = self._last_index
+        previous = self._expected_last
         for g in reversed(good):   # the last record before it with a known address
             index = int(self._index_of[arr[g + self.record_length - 1]])
             if index >= 0:
@@ -308,30 +360,57 @@ class FlockDecoder:
     def _assemble(self, index: np.ndarray, keep: np.ndarray, plausible: np.ndarray,
                   position: np.ndarray, orientation: np.ndarray, button: np.ndarray | None,
                   record_ns: np.ndarray) -> list[SensorFrame]:
-        """Group records into frames by address order (see docs/devices/flock.md)."""
+        """Group records into frames by address order (see docs/devices/flock.md).
+
+        The records are followed one by one (frame boundaries, receive times, the speed
+        check); their values are placed into the frame being assembled in one step per
+        run of records of one frame (their bird indices increase within a run)."""
         frames: list[SensorFrame] = []
         last_bird = self.sensors - 1
+        indices = index.tolist()
+        times = record_ns.tolist()
+        plausible_ = plausible.tolist()
+        check_speed = self.max_speed is not None and self.format.position
+        rows: list[int] = []
+        birds: list[int] = []
+        oks: list[bool] = []
         for r in np.flatnonzero(keep).tolist():
-            i = int(index[r])
-            received_ns = int(record_ns[r])
+            i = indices[r]
+            received_ns = times[r]
             if i <= self._last_index:  # a new frame starts before the old one completed
+                self._place(rows, birds, oks, position, orientation, button)
                 frames.append(self._emit())
-            ok = bool(plausible[r])
-            if ok and self.max_speed is not None and self.format.position:
+            ok = plausible_[r]
+            if ok and check_speed:
                 ok = self._speed_ok(i, position[r], received_ns)
-            self._pos[i] = position[r]
-            self._quat[i] = orientation[r]
-            self._valid[i] = ok
-            self._filled[i] = True
-            if button is not None:
-                self._button[i] = button[r]
+            rows.append(r)
+            birds.append(i)
+            oks.append(ok)
             self._last_index = i
             if not self._frame_ns:
                 self._first_ns = received_ns
             self._frame_ns = received_ns
             if i == last_bird:
+                self._place(rows, birds, oks, position, orientation, button)
                 frames.append(self._emit())
+        self._place(rows, birds, oks, position, orientation, button)
         return frames
+
+    def _place(self, rows: list[int], birds: list[int], oks: list[bool], position: np.ndarray,
+               orientation: np.ndarray, button: np.ndarray | None) -> None:
+        """Put records ``rows`` (of distinct birds ``birds``) into the frame being
+        assembled; empties the three lists."""
+        if not rows:
+            return
+        self._pos[birds] = position[rows]
+        self._quat[birds] = orientation[rows]
+        self._valid[birds] = oks
+        self._filled[birds] = True
+        if button is not None:
+            self._button[birds] = button[rows]
+        rows.clear()
+        birds.clear()
+        oks.clear()
 
     def _speed_ok(self, i: int, p: np.ndarray, received_ns: int) -> bool:
         last = self._last_position[i]

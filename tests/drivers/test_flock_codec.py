@@ -223,6 +223,48 @@ def test_any_split_of_the_stream_gives_the_same_frames():
         np.testing.assert_array_equal(a.orientation, b.orientation)
 
 
+def test_a_frame_read_piece_by_piece_comes_out_with_its_last_record():
+    # A read usually holds a record or two of a 12-bird frame: the frame is decoded and
+    # handed out by the read that completes it, never earlier and never later, with the
+    # values, receive times and faults one whole read gives.
+    addresses = list(range(1, 13))
+    records = [_group_record(a, a, q=(0.5, -0.5, 0.5, -0.5)) for a in addresses]
+    bad_quat = bytearray(records[4])
+    bad_quat[7] ^= 0x20  # a flipped bit in bird 5's w: fails the norm check
+    stream = b"".join(records[:4]) + bytes(bad_quat) + b"".join(records[5:])
+    stream += _group_record(77, 1) + stream  # a bad address, then a second frame
+    whole = FlockDecoder(addresses=addresses)
+    expected = whole.feed(stream, 5)
+    assert len(expected) == 2
+    split = FlockDecoder(addresses=addresses)
+    got, reads_with_frames = [], []
+    for k, start in enumerate(range(0, len(stream), 22)):
+        frames = split.feed(stream[start:start + 22], 5)
+        if frames:
+            reads_with_frames.append(k)
+        got += frames
+    # bird 12's records end at bytes 180 and 375: reads 8 and 17 (22 bytes each)
+    assert reads_with_frames == [8, 17]
+    for a, b in zip(expected, got, strict=True):
+        np.testing.assert_array_equal(a.position, b.position)
+        np.testing.assert_array_equal(a.orientation, b.orientation)
+        assert a.valid.tolist() == b.valid.tolist()
+        assert a.received_ns == b.received_ns and a.sample_ns.tolist() == b.sample_ns.tolist()
+    assert got[0].valid.tolist() == [True] * 4 + [False] + [True] * 7
+    assert split.faults.snapshot() == whole.faults.snapshot()
+    assert split.faults["quaternion_norm"] == 2 and split.faults["bad_address"] == 1
+
+
+def test_faults_of_a_frame_cut_short_by_a_reset_still_count():
+    d = FlockDecoder(addresses=[1, 2, 3])
+    stream = _group_record(1, 1) + _group_record(99, 1) + _group_record(2, 1)[:4]
+    assert d.feed(stream, 0) == []  # bird 3 never comes: the device is reset
+    d.reset()
+    assert d.faults["bad_address"] == 1
+    (frame,) = d.feed(b"".join(_group_record(a, a) for a in (1, 2, 3)), 0)
+    assert frame.valid.all() and frame.sequence == 0
+
+
 def test_standalone_record_with_an_inserted_byte_never_passes():
     d = FlockDecoder(record_format="pos-quat")
     rec = _group_record(1, 3)[:-1]
