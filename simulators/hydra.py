@@ -238,6 +238,9 @@ class HydraSimulator:
                               start_in_motion_mode=start_in_motion_mode, clock=clock)
         self._attached = False
 
+    #: the controllers it serves (the first two sensors of its source)
+    sensor_count = 2
+
     @property
     def data_path(self) -> bytes:
         return self.base.interfaces[0].info["path"]

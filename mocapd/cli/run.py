@@ -7,6 +7,7 @@ import logging
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from mocapd.cli._common import fail
 
@@ -40,7 +41,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mocapd.daemon.config import endpoint_problem, load_config
-    from mocapd.daemon.service import Service, ServiceError
     from mocapd.tomlsource import TomlError
 
     if args.run_verbose:
@@ -60,15 +60,40 @@ def run(args: argparse.Namespace) -> int:
     control, publish = config.daemon.control, config.daemon.publish
     if control == publish and not control.endswith((":*", ":0")):
         return fail("the control and publish endpoints must differ", 2)
-    if args.check:
-        print(f"{args.config}: OK ({len(config.devices)} devices, {len(config.agents)} agents)")
-        return 0
+    from mocapd.cli.simulated import start_simulated
+
+    try:
+        simulated = start_simulated(config)
+    except TomlError as exc:
+        return fail(str(exc), 2)
+    except OSError as exc:
+        return fail(f"a simulated device's simulator could not start: {exc}", 1)
+    with simulated:
+        for entry in simulated.started:
+            for warning in entry.warnings:
+                print(f"mocapd: simulated device {entry.device}: {warning}", file=sys.stderr,
+                      flush=True)
+        if args.check:
+            sims = (f"; {len(simulated.started)} simulated, their simulators started and "
+                    "stopped" if simulated.started else "")
+            print(f"{args.config}: OK ({len(config.devices)} devices, "
+                  f"{len(config.agents)} agents{sims})")
+            return 0
+        for entry in simulated.started:
+            print(f"mocapd: device {entry.device} on a simulated {entry.model} "
+                  f"({entry.connection})", file=sys.stderr, flush=True)
+        return _serve(config)
+
+
+def _serve(config: Any) -> int:
     from mocapd.animation.action import ActionError
+    from mocapd.daemon.service import Service, ServiceError
 
     try:
         service = Service.from_config(config)
     except (ValueError, OSError, ActionError) as exc:
         return fail(f"cannot build the rig: {exc}", 1)
+
     def ready(started: Service) -> None:
         ep = started.endpoints
         print(f"mocapd: serving {len(config.devices)} devices, {len(config.agents)} agents; "

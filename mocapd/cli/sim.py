@@ -245,8 +245,12 @@ def device_section(model: str, sim: Any, args: argparse.Namespace,
     elif model in ("flock", "fastrak", "liberty"):
         link, settings = _serial_settings(model, sim, args, port or sim.path)
     else:
-        raise ValueError(f"the {model} simulator serves no wire a daemon in another process "
-                         "can open (an in-process double): no device section to print")
+        # No wire another process can open (the Hydra's HID double): the daemon starts
+        # the simulator itself, with these options.
+        settings = _IN_PROCESS_SETTINGS.get(model, {})
+        return [*_table("[[devices]]", {"name": model, "model": model}),
+                *(_table("[devices.settings]", settings) if settings else []),
+                *_table("[devices.simulate]", simulate_table(args))]
     head: dict[str, Any] = {"name": model, "model": model}
     if model == "flock":
         head["short_waits"] = True  # the flock's preset for a device that answers at once
@@ -254,12 +258,50 @@ def device_section(model: str, sim: Any, args: argparse.Namespace,
             *_table("[devices.link]", link), *_table("[devices.settings]", settings)]
 
 
+#: Driver settings for an in-process simulator: the simulated Hydra base answers at once
+#: and sends the performer's positions as they are, with no magnetic point symmetry to
+#: resolve (the docked left/right guess would mirror two sensors on the same side).
+_IN_PROCESS_SETTINGS: dict[str, dict[str, Any]] = {
+    "hydra": {"initial_wait": 0.2, "hemisphere_tracking": False}}
+
+
+def simulate_table(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``[devices.simulate]`` table that has ``mocapd run`` start the simulator
+    ``args`` describe: the model's own options and, with ``--motion``, the performer's
+    (a placement file as its absolute path)."""
+    cls = getattr(args, "_sim_class", None)
+    probe = argparse.ArgumentParser(add_help=False)
+    if cls is not None:
+        cls.add_arguments(probe)
+    dests = [a.dest for a in probe._actions if a.dest not in _COMMON_DESTS]
+    if getattr(args, "motion", None) is not None:
+        dests += ["motion", "placement", "loop", "noise_mm", "noise_deg"]
+        if args.motion == "warm_up":
+            dests.append("seconds")
+    table: dict[str, Any] = {}
+    for dest in dests:
+        value = getattr(args, dest, None)
+        if dest == "placement":
+            as_file = Path(value)
+            value = str(as_file.resolve()) if as_file.is_file() else value
+        elif dest == "motion" and value != "warm_up":
+            value = str(Path(value).resolve())
+        elif dest in ("noise_mm", "noise_deg") and not value:
+            continue
+        if value is not None:
+            table[dest] = str(value) if isinstance(value, Path) else value
+    return table
+
+
 def print_config(model: str, sim: Any, args: argparse.Namespace, performer: Any,
                  port: str | None) -> None:
     """A whole ``mocapd run`` config on stdout for what is served: the device and, with
     --motion, an agent whose live-mocap action tracks the performer (tracker axes and
     origin of the simulated transmitter); where to connect as comments."""
-    lines = [f"# mocapd sim {model}: {sim.connection_info()}",
+    where = (f"# mocapd sim {model}: {sim.connection_info()}" if serves_a_wire(args._sim_class)
+             else f"# mocapd sim {model}: an in-process simulator, started by mocapd run "
+                  "itself ([devices.simulate])")
+    lines = [where,
              "# mocapd run --config THIS_FILE; then mocapd ctl calibrate performer while the",
              "# performer stands still in the reference posture (see docs/cli.md)", "",
              *device_section(model, sim, args, port), ""]
@@ -296,27 +338,64 @@ class _StableLink:
                 self.path.unlink()
 
 
-def run(args: argparse.Namespace) -> int:
+class SimSetupError(Exception):
+    """A simulator that cannot be set up from its options (``code``: the exit code)."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass
+class BuiltSimulator:
+    """A simulator built from ``mocapd sim MODEL`` options, not started yet."""
+
+    sim: Any
+    #: the virtual performer it serves (``--motion``), or None
+    performer: _Performer | None
+    #: the wire faults to schedule once it is started, or None
+    faults: _WireFaults | None
+    #: whether it replays a capture (``--replay``)
+    replay: bool
+
+
+def model_parser(model: str) -> argparse.ArgumentParser | None:
+    """The parser of ``mocapd sim MODEL`` (None for an unregistered model): its actions
+    are the options a simulator of that model takes, with their types and defaults."""
+    parser = argparse.ArgumentParser(prog="mocapd sim")
+    add_arguments(parser)
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices.get(model)
+    return None
+
+
+def build_simulator(model: str, args: argparse.Namespace) -> BuiltSimulator:
+    """The simulator ``args`` (``mocapd sim MODEL``'s namespace) describe: the model's
+    own, strapped on a virtual performer with ``--motion``, or a capture's replay, with
+    the wire faults asked for. ``SimSetupError`` for bad options or an unreadable
+    capture or motion."""
     cls = getattr(args, "_sim_class", None)
     if cls is None:
-        return fail(f"simulator {args.model!r} is unavailable: {args._sim_problem}", 1)
+        raise SimSetupError(f"simulator {model!r} is unavailable: "
+                            f"{getattr(args, '_sim_problem', None)}", 1)
     if not serves_a_wire(cls):
         asked = _wire_options_given(args)
         if asked:
-            return fail(f"{', '.join(asked)}: the {args.model} simulator serves no wire "
-                        "(no serial port or SLCAN adapter) to replay on or damage", 2)
+            raise SimSetupError(f"{', '.join(asked)}: the {model} simulator serves no wire "
+                                "(no serial port or SLCAN adapter) to replay on or damage")
     try:
         faults = _wire_faults(args)
     except ValueError as exc:
-        return fail(str(exc), 2)
+        raise SimSetupError(str(exc)) from None
     replay = getattr(args, "replay", None)
     motion = getattr(args, "motion", None)
     if replay is not None and motion is not None:
-        return fail("--motion and --replay exclude each other", 2)
+        raise SimSetupError("--motion and --replay exclude each other")
     performer = None
     try:
         if replay is not None:
-            sim: Any = _replay(args.model, replay, args.speed, faults)
+            sim: Any = _replay(model, replay, args.speed, faults)
         else:
             hooks: dict[str, Any] = {}
             if faults is not None:
@@ -326,14 +405,42 @@ def run(args: argparse.Namespace) -> int:
                 hooks["source"] = performer.source
             sim = _build(cls, args, hooks)
     except _BadCapture as exc:
-        return fail(str(exc), 2)
+        raise SimSetupError(str(exc)) from None
     except (ValueError, TypeError, OSError) as exc:
-        return fail(f"cannot set up the {args.model} simulator: {exc}", 2)
+        raise SimSetupError(f"cannot set up the {model} simulator: {exc}") from None
+    return BuiltSimulator(sim, performer, faults, replay is not None)
+
+
+def performer_warnings(model: str, args: argparse.Namespace, built: BuiltSimulator
+                       ) -> list[str]:
+    """The warnings about a performer the simulator cannot serve well (clipping, fewer
+    sensors served than placed)."""
+    if built.performer is None:
+        return []
+    found = (clip_warning(model, args, built.performer),
+             coverage_warning(model, built.sim, built.performer))
+    return [w for w in found if w]
+
+
+def run(args: argparse.Namespace) -> int:
+    cls = getattr(args, "_sim_class", None)
+    try:
+        built = build_simulator(args.model, args)
+    except SimSetupError as exc:
+        return fail(str(exc), exc.code)
+    sim, performer, faults, replay = built.sim, built.performer, built.faults, built.replay
+    if args.print_config and not serves_a_wire(cls) and not getattr(args, "link", None):
+        # Nothing another process could open: the config has mocapd run start its own.
+        print_config(args.model, sim, args, performer, None)
+        for warning in performer_warnings(args.model, args, built):
+            print(f"mocapd sim {args.model}: {warning}", file=sys.stderr, flush=True)
+        return 0
     link = _StableLink(args.link) if getattr(args, "link", None) else None
     if (args.print_config or link) and not serves_a_wire(cls):
-        return fail(f"--print-config, --link: the {args.model} simulator serves no wire a "
-                    "daemon in another process can open (an in-process double)", 2)
-    if args.print_config and replay is not None:
+        return fail(f"--link: the {args.model} simulator serves no wire a daemon in "
+                    "another process can open (an in-process double; --print-config "
+                    "prints a config whose mocapd run starts it)", 2)
+    if args.print_config and replay:
         return fail("--print-config describes a simulator; a replay's settings are in its "
                     "capture header", 2)
     try:
@@ -360,11 +467,8 @@ def run(args: argparse.Namespace) -> int:
                       flush=True)
             if performer is not None:
                 print(f"{args.model}: {performer.describe()}", flush=True)
-        if performer is not None:
-            for warning in (clip_warning(args.model, args, performer),
-                            coverage_warning(args.model, sim, performer)):
-                if warning:
-                    print(f"mocapd sim {args.model}: {warning}", file=sys.stderr, flush=True)
+        for warning in performer_warnings(args.model, args, built):
+            print(f"mocapd sim {args.model}: {warning}", file=sys.stderr, flush=True)
         print("serving; Ctrl-C to stop", file=sys.stderr, flush=True)
         with contextlib.suppress(KeyboardInterrupt):
             stop.wait(getattr(args, "duration", None))
@@ -497,7 +601,7 @@ def _served_sensors(model: str, sim: Any) -> int | None:
     nodes, a flock its birds)."""
     device = getattr(sim, "device", None)
     for value in (getattr(device, "plugged", None), getattr(device, "birds", None),
-                  len(getattr(sim, "nodes", ())) or None):
+                  len(getattr(sim, "nodes", ())) or None, getattr(sim, "sensor_count", None)):
         if value is not None:
             return int(value)
     return None
@@ -513,7 +617,11 @@ def coverage_warning(model: str, sim: Any, performer: _Performer) -> str | None:
     return (f"warning: {served} of placement {performer.placement}'s {wanted} sensors are "
             f"served; a live-mocap action on it waits for all of them to calibrate: give "
             f"a placement of {served} (--placement FILE, e.g. "
-            "examples/sim/fastrak-trunk-placement.toml)")
+            f"{_SMALL_PLACEMENTS.get(model, 'examples/sim/fastrak-trunk-placement.toml')})")
+
+
+#: A placement file of as many sensors as a small simulator serves.
+_SMALL_PLACEMENTS = {"hydra": "examples/hydra-trunk-placement.toml"}
 
 
 #: A flock without an ERT measures positions up to 36 inches along each axis.

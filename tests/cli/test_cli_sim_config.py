@@ -45,11 +45,22 @@ def stop(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def test_one_example_per_family_with_a_wire():
-    assert {p.stem for p in EXAMPLES} == {"flock", "fastrak", "liberty", "xsens-can"}
+WIRE_EXAMPLES = [p for p in EXAMPLES if p.stem != "hydra"]
+
+
+def test_one_example_per_family():
+    assert {p.stem for p in EXAMPLES} == {"flock", "fastrak", "liberty", "xsens-can", "hydra"}
 
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+def test_every_example_passes_run_check(path):
+    proc = subprocess.run([sys.executable, "-m", "mocapd", "run", "--check", "--config",
+                           str(path)], env=ENV, text=True, capture_output=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith(f"{path}: OK"), proc.stdout
+
+
+@pytest.mark.parametrize("path", WIRE_EXAMPLES, ids=lambda p: p.name)
 def test_example_checks_and_names_the_path_its_sim_command_links(path, capsys):
     assert main(["run", "--check", "--config", str(path)]) == 0
     text = path.read_text()
@@ -132,10 +143,36 @@ def test_link_makes_a_stable_path_and_removes_it(tmp_path):
     assert proc.returncode == 0 and not os.path.lexists(link)
 
 
-def test_print_config_is_refused_without_a_wire(capsys):
+def test_link_is_refused_without_a_wire(capsys):
     need("hydra")
-    assert main(["sim", "hydra", "--print-config", "--duration", "0.1"]) == 2
+    assert main(["sim", "hydra", "--link", "/tmp/nowhere", "--duration", "0.1"]) == 2
     assert "serves no wire" in capsys.readouterr().err
+
+
+def test_hydra_print_config_has_the_daemon_start_the_simulator(tmp_path, capsys):
+    """No wire to serve: the printed config's [devices.simulate] table has `mocapd run`
+    start the double itself, and the command exits at once."""
+    need("hydra")
+    placement = REPO / "examples" / "hydra-trunk-placement.toml"
+    assert main(["sim", "hydra", "--print-config", "--motion", "warm_up", "--loop",
+                 "--placement", str(placement), "--mode-switch", "0.05"]) == 0
+    out, err = capsys.readouterr()
+    parsed = tomllib.loads(out)
+    device = parsed["devices"][0]
+    assert device["model"] == "hydra"
+    assert device["simulate"]["motion"] == "warm_up" and device["simulate"]["loop"] is True
+    assert device["simulate"]["mode_switch"] == 0.05
+    assert device["simulate"]["placement"] == str(placement.resolve())
+    assert device["settings"]["hemisphere_tracking"] is False
+    assert parsed["agents"][0]["actions"][0]["params"]["devices"] == ["hydra"]
+    assert "warning" not in err
+    config = tmp_path / "hydra.toml"
+    config.write_text(out)
+    assert main(["run", "--check", "--config", str(config)]) == 0
+    assert "1 simulated" in capsys.readouterr().out
+    # the default placement has 12 sensors; the Hydra serves 2 of them
+    assert main(["sim", "hydra", "--print-config", "--motion", "warm_up"]) == 0
+    assert "2 of placement default-12's 12 sensors" in capsys.readouterr().err
 
 
 def test_flock_performer_beyond_the_short_range_warns_and_suggests_ert():
