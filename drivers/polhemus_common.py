@@ -38,13 +38,21 @@ _READ_CHUNK = 4096
 
 # -- waiting on a link -------------------------------------------------------------------
 
+def link_clock(link: ByteLink) -> Callable[[], float]:
+    """The clock a wait on ``link`` is measured on, seconds: the link's own
+    ``monotonic()`` where it has one (a stepped link on a virtual clock,
+    ``mocapd.simulators.stepping``), else ``time.monotonic``."""
+    return getattr(link, "monotonic", None) or time.monotonic
+
+
 def drain_for(link: ByteLink, seconds: float) -> bytes:
     """Read (and return) whatever arrives during ``seconds``: a wait that keeps the port
     empty and ends early when the link is cancelled (``LinkClosed``)."""
+    now = link_clock(link)
     got = bytearray()
-    end = time.monotonic() + max(0.0, seconds)
+    end = now() + max(0.0, seconds)
     while True:
-        left = end - time.monotonic()
+        left = end - now()
         if left <= 0:
             return bytes(got)
         got += link.read(_READ_CHUNK, left)
@@ -54,14 +62,15 @@ def wait_for_quiet(link: ByteLink, quiet: float, longest: float) -> bytes:
     """Discard input until the line stayed silent for ``quiet`` s; returns what was
     discarded. Raises ``DeviceError`` if it never goes quiet within ``longest`` s (a
     device that cannot be stopped)."""
+    now = link_clock(link)
     got = bytearray()
-    end = time.monotonic() + longest
+    end = now() + longest
     while True:
         chunk = drain_for(link, quiet)
         if not chunk:
             return bytes(got)
         got += chunk
-        if time.monotonic() > end:
+        if now() > end:
             raise DeviceError(f"{len(got)} bytes in {longest:g} s after the stop command: "
                               f"the device keeps sending ({bytes(got[:24])!r})")
 
@@ -70,10 +79,11 @@ def read_reply(link: ByteLink, *, timeout: float, terminator: bytes | None = Non
                max_len: int = 4096, quiet: float | None = None) -> bytes:
     """Bytes of one reply: until ``terminator`` appears, ``max_len`` bytes came, the line
     stayed quiet for ``quiet`` s after the first byte, or ``timeout`` passed."""
+    now = link_clock(link)
     got = bytearray()
-    end = time.monotonic() + timeout
+    end = now() + timeout
     while len(got) < max_len:
-        left = end - time.monotonic()
+        left = end - now()
         if left <= 0:
             break
         wait = left if quiet is None or not got else min(left, quiet)

@@ -40,10 +40,15 @@ _MIN_WAIT_S = 5e-4
 
 class StepClock:
     """Monotonic seconds: the wall clock until :meth:`go_virtual`, then virtual time that
-    moves only by :meth:`advance` / :meth:`sleep` (starting where the wall clock was)."""
+    moves only by :meth:`advance` / :meth:`sleep` (starting where the wall clock was).
 
-    def __init__(self) -> None:
-        self._virtual: float | None = None
+    ``start``: virtual from the outset, at ``start`` seconds (a run that must measure the
+    same on every machine and every run, handshakes included: a driver waiting on a
+    :class:`SteppedSerialLink` measures its waits on this clock).
+    """
+
+    def __init__(self, start: float | None = None) -> None:
+        self._virtual: float | None = None if start is None else float(start)
 
     @property
     def virtual(self) -> bool:
@@ -206,6 +211,11 @@ class SteppedSerialLink:
     def baudrate(self) -> int:
         """The device's line rate (as a serial port's)."""
         return int(self.stepper.device.baudrate)
+
+    def monotonic(self) -> float:
+        """The link's clock, seconds: what a driver's waits on this link are measured on
+        (``mocapd.drivers.polhemus_common``), so that a virtual clock measures them."""
+        return self.clock.now()
 
     def read(self, size: int, timeout: float) -> bytes:
         """Up to ``size`` bytes, waiting at most ``timeout`` seconds for the first."""

@@ -11,10 +11,13 @@ sensor truly read at each measurement so frames can be matched with truth.
   ``Device``. Used by ``mocapd calibrate --simulate``, ``mocapd demo``, the capture
   maker and the transport tests.
 - :func:`in_process_rig`: the same simulators stepped in-process on a
-  :class:`~mocapd.simulators.stepping.StepClock` and read by the real drivers' decoders
-  (serial devices also get the real driver handshake, over a stepped link). Once the
-  clock is virtual nothing depends on thread timing or on the machine's load: the
-  ground-truth comparison (``mocapd eval-mocap``) runs this way.
+  :class:`~mocapd.simulators.stepping.StepClock` that is virtual from the outset and
+  read by the real drivers (serial devices also get the real driver handshake, over a
+  stepped link whose waits are measured on that clock). Nothing depends on thread
+  timing or on the machine's load, the handshake included, so every run gives the same
+  stream: the ground-truth comparison (``mocapd eval-mocap``) and the wire-fault
+  properties run this way. Every device's frames pass its driver's plausibility stage,
+  as the daemon's do (``DeviceDriver.read_frames`` is wrapped with it).
 """
 
 from __future__ import annotations
@@ -276,10 +279,12 @@ def default_placement(family: str) -> str:
 # -- in-process rigs -------------------------------------------------------------------
 
 def _serial_in_process(model: str, units: list[tuple[str, dict[str, Any], Any]],
-                       clock: StepClock) -> list[tuple[Any, Callable[[], list[SensorFrame]]]]:
+                       clock: StepClock, **driver_args: Any,
+                       ) -> list[tuple[Any, Callable[[], list[SensorFrame]]]]:
     """Devices ``(name, settings, device state machine)`` powered together, then each
     through the real driver's handshake and stream start over a stepped link; per unit
-    the driver and the read step of its frames."""
+    the driver (made with ``driver_args`` besides its name and settings) and the read
+    step of its frames (``read_frames``: through the plausibility stage)."""
     from mocapd.drivers.registry import get_driver
     from mocapd.simulators.stepping import SerialStepper, SteppedSerialLink
 
@@ -290,7 +295,7 @@ def _serial_in_process(model: str, units: list[tuple[str, dict[str, Any], Any]],
         device.source.zero_s = now
     out = []
     for (name, settings, _), link in zip(units, links, strict=True):
-        driver = get_driver(model)(name, settings)
+        driver = get_driver(model)(name, settings, **driver_args)
         driver.initialise(link)
         driver.start_streaming(link)
         out.append((driver, lambda d=driver, lk=link: d.read_frames(lk, 0.0)))
@@ -305,7 +310,9 @@ def _flock_in_process(source: SensorSource, sensors: int, motion: MotionClock,
     log = SampleLog(source, clock=motion, host_clock=clock.now_ns)
     device = FlockDevice(log, birds=sensors, ert=True, autoconfig_s=0.05)
     settings = {"birds": sensors, "ert": True, "format": "pos-quat", **SHORT_WAITS}
-    [(driver, read)] = _serial_in_process("flock", [("flock", settings, device)], clock)
+    # The Flock driver's handshake waits are a clock's sleeps when it is given one.
+    [(driver, read)] = _serial_in_process("flock", [("flock", settings, device)], clock,
+                                          sleep=clock.sleep)
     dev = RigDevice("flock", "flock", settings, {}, log, list(range(sensors)), read, driver)
     return Rig("flock", [dev], lambda: None, motion, step_clock=clock,
                notes=[f"{sensors} birds + ERT on one 115200 baud line (group mode)"])
@@ -385,6 +392,9 @@ def _xsens_in_process(source: SensorSource, sensors: int, motion: MotionClock,
                                           else round(end * 1e9))
         if not sent:  # a quiet bus closes a group whose window has passed
             frames += driver.decoder.poll(clock.now_ns())
+        # What the daemon's read_frames returns: the driver's own plausibility stage.
+        # (The driver's read_frames itself waits on the wall clock: not on a virtual one.)
+        driver.plausibility.apply(frames)
         return frames
 
     dev = RigDevice("xsens", "xsens-can", settings, {}, log, list(range(sensors)), read,
@@ -417,6 +427,8 @@ def _hydra_in_process(source: SensorSource, sensors: int, motion: MotionClock,
         frames: list[SensorFrame] = []
         while (report := data.read_report(0.0, gone)) is not None:
             frames += driver.decoder.feed(report, clock.now_ns())
+        # What the daemon's read_frames returns: the driver's own plausibility stage.
+        driver.plausibility.apply(frames)
         return frames
 
     dev = RigDevice("hydra", "hydra", settings, {}, log, [0, 1], read, driver)
@@ -426,6 +438,9 @@ def _hydra_in_process(source: SensorSource, sensors: int, motion: MotionClock,
                notes=["Razer Hydra, 2 controllers strapped to the left upper arm and forearm; "
                       "the trunk is not sensed"])
 
+
+#: Where an in-process rig's virtual clock starts, s (any fixed value: every run the same).
+VIRTUAL_START_S = 1000.0
 
 _IN_PROCESS: dict[str, Callable[[SensorSource, int, MotionClock, StepClock], Rig]] = {
     "flock": _flock_in_process, "fastrak": _fastrak_in_process,
@@ -437,10 +452,12 @@ _IN_PROCESS: dict[str, Callable[[SensorSource, int, MotionClock, StepClock], Rig
 def in_process_rig(family: str, source: SensorSource, *, read_stamps: bool = False) -> Rig:
     """The simulators of ``family`` reading ``source``, stepped in-process (module doc).
 
-    Serial devices have been through their driver's handshake when this returns (on the
-    wall clock: its waits are real). Every device's ``read()`` then gives the frames its
-    driver decoded from what the simulator sent by ``rig.step_clock``'s time; after
-    ``rig.step_clock.go_virtual()`` the caller moves time on with ``advance``. The motion
+    ``rig.step_clock`` is virtual from the outset, at :data:`VIRTUAL_START_S`: serial
+    devices have been through their driver's handshake when this returns, on that clock
+    (its waits cost no wall time), so the devices' sampling phase against the motion is
+    the same in every run. Every device's ``read()`` then gives the frames its driver
+    decoded (through its plausibility stage) from what the simulator sent by the
+    clock's time; the caller moves time on with ``rig.step_clock.advance``. The motion
     holds at its start until ``rig.clock.arm()``. With ``read_stamps`` CAN messages are
     stamped with the time of the read that got them, as by a host that reads its
     adapter late (serial and HID reads always are).
@@ -450,7 +467,8 @@ def in_process_rig(family: str, source: SensorSource, *, read_stamps: bool = Fal
     except KeyError:
         raise ValueError(f"unknown device family {family!r}; known: "
                          f"{', '.join(_IN_PROCESS)}") from None
+    clock = StepClock(start=VIRTUAL_START_S)
     if family == "xsens-can":
-        return _xsens_in_process(source, source.sensor_count, MotionClock(), StepClock(),
+        return _xsens_in_process(source, source.sensor_count, MotionClock(), clock,
                                  read_stamps=read_stamps)
-    return builder(source, source.sensor_count, MotionClock(), StepClock())
+    return builder(source, source.sensor_count, MotionClock(), clock)

@@ -375,3 +375,28 @@ def test_a_real_performer_is_never_rejected(family: str) -> None:
     postures, action = solve(stream, by_device)
     assert action.solver.refused == 0
     assert len(postures) > 100
+
+
+def test_the_rig_is_the_same_in_every_run() -> None:
+    """The in-process rig runs on a virtual clock from power-on, the drivers' handshakes
+    included: two rigs give the same chunks at the same times (the undamaged posture
+    allowance of the properties does not move between runs)."""
+    first = _clean_stream.__wrapped__("fastrak", 1.0)
+    second = _clean_stream.__wrapped__("fastrak", 1.0)
+    assert len(first.devices) == 3                       # three units, handshaken in turn
+    for a, b in zip(first.devices, second.devices, strict=True):
+        assert a.times_ns == b.times_ns
+        assert a.chunks == b.chunks
+        assert sum(len(c) for c in a.chunks if c) > 1000
+
+
+@pytest.mark.parametrize("family", ("xsens-can", "hydra"))
+def test_every_rig_reads_through_the_plausibility_stage(family: str) -> None:
+    """The CAN and HID rigs' frames pass the driver's plausibility stage, as the daemon's
+    (its ``read_frames``) do: the stage has measured the stream's frame period."""
+    stream = clean_stream(family)
+    for d in stream.rig.devices:
+        stage = d.driver.plausibility
+        period = frame_period(clean_frames(family)[d.name])
+        assert stage.period == pytest.approx(period, rel=0.2)
+        assert stage.rejected == 0
