@@ -309,6 +309,30 @@ class PolhemusStreamDecoder:
         self._in_sync = False
         self.records = 0
         self.bytes_discarded = 0
+        #: the station of the record just accepted, while nothing has been discarded
+        #: since; None: not known
+        self._last_station_seen: int | None = None
+
+    def _in_turn(self, station: int, next_station: int | None) -> bool | None:
+        """Whether a record of ``station`` comes in the device's turn. Stations come in
+        turn 1..N (docs/devices/fastrak.md, docs/devices/liberty.md): a flipped station
+        byte gives a well-formed record of the wrong sensor, which its neighbours tell.
+        A record that does not follow the record just before it (accepted, nothing
+        discarded between) must be the one before the station of the record after it
+        (``next_station``; None: not received yet, then this returns None: wait for it,
+        at most one record time). With nothing known before it (the first record, the
+        first after a discard) a record is accepted as it is."""
+        n = len(self.stations)
+        last = self._last_station_seen
+        if n == 1 or last is None or station == last % n + 1:
+            return True
+        if next_station is None:
+            return None
+        return next_station == station % n + 1
+
+    def _accepted(self, station: int) -> None:
+        """A record of ``station`` was accepted: the next one follows it."""
+        self._last_station_seen = station
 
     def _skip_to(self, buf: bytes, pos: int, first: bytes) -> int:
         """Where the next ``first`` byte at or after ``pos`` is (``len(buf)``: none),
@@ -326,6 +350,7 @@ class PolhemusStreamDecoder:
     def _discard(self, n: int) -> None:
         if n <= 0:
             return
+        self._last_station_seen = None
         self.bytes_discarded += n
         if self._in_sync:
             self._in_sync = False

@@ -76,7 +76,9 @@ class FastrakDecoder(PolhemusStreamDecoder):
 
     Fault kinds (``faults``): ``lost_sync`` (bytes discarded to find the next record
     after being in sync; once per episode), ``bad_header`` (expected record start with a
-    wrong ``'0'``, station or status byte), ``bad_trailer`` (end item not space / CRLF,
+    wrong ``'0'``, station or status byte, or a station out of turn: neither the one due
+    after the record before nor the one before the record after), ``bad_trailer``
+    (end item not space / CRLF,
     or the record not followed by another record start), ``bad_value`` (ASCII field not
     a number), ``tracker_error`` (a status letter: a BIT error such as ``x`` receiver out of
     the motion box; the reading is ``valid=False`` unless ``accept_status_errors``, the
@@ -173,6 +175,12 @@ class FastrakDecoder(PolhemusStreamDecoder):
             if available == length and self._end_check is None:
                 break  # nothing marks this record's end: wait for the next record's start
             reason = self._validate(buf, pos, available > length)
+            if reason is None:
+                turn = self._in_turn(buf[pos + 1] - 0x30, buf[pos + length + 1] - 0x30
+                                     if available > length + 1 else None)
+                if turn is None:
+                    break
+                reason = None if turn else "bad_header"
             if reason is not None:
                 self._reject(reason, buf, pos)
                 pos += 1
@@ -186,6 +194,7 @@ class FastrakDecoder(PolhemusStreamDecoder):
             out.extend(decoded)
             self.records += 1
             self._in_sync = True
+            self._accepted(buf[pos + 1] - 0x30)
             pos += length
         self._buf = buf[pos:]
         return out

@@ -73,7 +73,9 @@ class LibertyDecoder(PolhemusStreamDecoder):
     wire (``baudrate``); without either item, the first record's latest possible
     measurement time.
     Fault kinds: ``lost_sync``, ``bad_header`` (station outside the active set or
-    initiating command not C/P), ``bad_size``, ``bad_trailer`` (end item wrong, or the
+    initiating command not C/P, or a station out of turn: neither the one due after the
+    record before nor the one before the record after), ``bad_size``, ``bad_trailer``
+    (end item wrong, or the
     record is followed by something other than a preamble), ``tracker_error`` (error
     byte set: the reading is invalid unless ``accept_status_errors``; the code is in
     ``extras["error"]``), ``quaternion_norm``, ``out_of_range``, ``jump``.
@@ -166,6 +168,12 @@ class LibertyDecoder(PolhemusStreamDecoder):
             reason = self._check_header(buf, pos)
             if reason is None and available >= self.length:
                 reason = self._check_end(buf, pos)
+            if reason is None and available >= self.length:
+                turn = self._in_turn(buf[pos + 2], buf[pos + self.length + 2]
+                                     if available > self.length + 2 else None)
+                if turn is None:
+                    break
+                reason = None if turn else "bad_header"
             if reason is not None:
                 self._reject(reason, buf, pos)
                 pos += 1
@@ -176,6 +184,7 @@ class LibertyDecoder(PolhemusStreamDecoder):
             out.extend(self._decode(buf, pos, received_ns, upper_ns))
             self.records += 1
             self._in_sync = True
+            self._accepted(buf[pos + 2])
             pos += self.length
         self._buf = buf[pos:]
         return out

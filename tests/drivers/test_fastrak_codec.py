@@ -218,3 +218,37 @@ def test_bad_decoder_settings_are_refused():
         FastrakDecoder("ft", stations=5)
     with pytest.raises(ValueError):
         FastrakDecoder("ft", units="mm")
+
+
+def test_a_station_out_of_turn_is_refused_and_its_neighbours_kept():
+    """A flipped station byte ('1' -> '3') makes a well-formed record of the wrong sensor:
+    it follows neither the record before it nor precedes the one after it, so it is
+    refused; the records around it, and the next frame, are published."""
+    q = (0.5, 0.5, 0.5, 0.5)
+    frame = [binary_record(s, (s, 0.0, 0.0), q) for s in (1, 2, 3, 4)]
+    flipped = bytearray(frame[0])
+    flipped[1] = ord("3")
+    stream = b"".join(frame) + bytes(flipped) + b"".join(frame[1:]) + b"".join(frame)
+    dec = FastrakDecoder("ft", stations=4)
+    frames = dec.feed(stream, 1) + dec.flush()
+    assert dec.faults["bad_header"] == 1
+    assert dec.records == 11
+    # station 3 never shows station 1's x (1 in): the refused record was not published
+    for f in frames:
+        if f.valid[2]:
+            assert f.position[2, 0] == pytest.approx(3 * 0.0254)
+    assert sum(int(f.valid.sum()) for f in frames) == 11
+
+
+def test_a_skipped_station_waits_for_the_next_record_then_passes():
+    """A record that does not follow the one before it (the device skipped a station) is
+    published once the record after it shows it came in turn."""
+    q = (0.5, 0.5, 0.5, 0.5)
+    one, two, four = (binary_record(s, (s, 0.0, 0.0), q) for s in (1, 2, 4))
+    dec = FastrakDecoder("ft", stations=4)
+    dec.feed(one + two, 1)
+    assert dec.records == 2
+    dec.feed(four, 2)
+    assert dec.records == 2                    # waits: 4 does not follow 2
+    dec.feed(one[:2], 3)
+    assert dec.records == 3 and not dec.faults["bad_header"]
