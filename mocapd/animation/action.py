@@ -55,6 +55,7 @@ class ActionState(StrEnum):
 
 
 RUNNING_STATES = frozenset({ActionState.STARTING, ActionState.ACTIVE, ActionState.STOPPING})
+_STARTING, _ACTIVE, _STOPPING = ActionState.STARTING, ActionState.ACTIVE, ActionState.STOPPING
 
 
 class ActionError(Exception):
@@ -205,7 +206,8 @@ class Action(ABC):
     @property
     def running(self) -> bool:
         """Whether the action is starting, active or stopping (it contributes)."""
-        return self.state in RUNNING_STATES
+        state = self.state
+        return state is _STARTING or state is _ACTIVE or state is _STOPPING
 
     @property
     def holds_parts(self) -> bool:
@@ -375,23 +377,39 @@ class Action(ABC):
     def execute(self, t: float) -> bool:
         """Advance the weights to ``t`` and, while running, run the generator.
 
-        Returns whether the action contributes to this frame.
+        Returns whether the action contributes to this frame. Finite values are kept as
+        the last good ones (what :meth:`hold_last_good` and :meth:`abort` put back).
         """
-        if self.state not in RUNNING_STATES:
-            return False
+        ran = self.advance(t)
+        if ran:
+            self._remember_good()
+        return ran is not None
+
+    def advance(self, t: float) -> bool | None:
+        """:meth:`execute` without keeping the last good values: ``None`` when the
+        action does not contribute to this frame, else whether its generator ran.
+
+        The agent calls this, tests all its actions' values for finiteness at once and
+        then gives each action whose generator ran its last good values
+        (:meth:`keep_good`).
+        """
+        state = self.state
+        # identity tests: a StrEnum member's hash is a Python-level call
+        if state is not _STARTING and state is not _ACTIVE and state is not _STOPPING:
+            return None
         trajectory = self.scope.trajectory
         trajectory.value(t)
         if not trajectory.in_transition():
-            if self.state == ActionState.STOPPING:
+            if state is _STOPPING:
                 self.state = ActionState.STOPPED
                 self.activated_at = None
                 self._aborted = False
                 self.scope.clear_effective()
                 log.debug("action %s: stopped", self.name)
-                return False
-            self.state = ActionState.ACTIVE
+                return None
+            self.state = _ACTIVE
         if self._aborted:
-            return True  # fading out on the values of the last good frame
+            return False  # fading out on the values of the last good frame
         if self._needs_activation:
             self._needs_activation = False
             # The generator's time origin is the start's own time when it was given (a
@@ -400,13 +418,24 @@ class Action(ABC):
             self.activated_at = t if at is None or at > t else at
             self.on_activate(self.activated_at)
         self.generate(t)
+        state = self.state
+        if state is _STARTING or state is _ACTIVE or state is _STOPPING:
+            return True
+        self._remember_good()  # its generator ran, though it no longer contributes
+        return None
+
+    def _remember_good(self) -> None:
+        """Keep the scope's values as the last good ones if they are finite."""
         values = self.scope.values
         if np.isfinite(values).all():
-            if self._last_good is None or self._last_good.shape != values.shape:
-                self._last_good = values.copy()
-            else:
-                self._last_good[:] = values
-        return self.state in RUNNING_STATES
+            # a new array: the last one may be a view the agent shares between actions
+            self._last_good = values.copy()
+
+    def keep_good(self, values: np.ndarray) -> None:
+        """Take ``values`` (finite, this frame's output of the generator, not to be
+        written by anyone) as the last good values (the agent calls this after its one
+        finiteness test of every action's output)."""
+        self._last_good = values
 
     def hold_last_good(self) -> bool:
         """Put back the values of the last frame whose output was finite (False if the

@@ -39,18 +39,25 @@ from mocapd.animation.attachment import Attached
 from mocapd.animation.blending import (
     blend_values,
     mix_weights,
-    one_level_values,
+    one_level_values_held,
     one_level_weights,
     priority_levels,
 )
 from mocapd.animation.correction import Correction
 from mocapd.animation.gm_blending import blend_gm
 from mocapd.animation.kinematics import KinematicState, update_states
+from mocapd.animation.location import DEFAULT as DEFAULT_LOCATION
 from mocapd.animation.motion_flow import MotionFlow
 from mocapd.animation.skeleton import Posture, Skeleton
+from mocapd.animation.weights import WeightTrajectory
 from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
+
+try:  # the clip ufunc itself, without np.clip's Python wrapper
+    from numpy._core.umath import clip as _clip
+except ImportError:  # pragma: no cover - another numpy layout
+    _clip = np.clip
 
 # The GM rotation is a product of rotations: round-off drift away from orthonormal
 # grows by ~1e-16 per frame, so one Newton step every so many frames is plenty.
@@ -79,6 +86,13 @@ class _Layout:
                     for a in blended]
         self.own_rows, self.own_cols, self.own_starts = self._indices(own_cols)
         self.value_rows, self.value_cols, _ = self._indices([a.scope.dof for a in blended])
+        #: the blended actions' weight trajectories (set by the agent), and whether
+        #: they are all plain :class:`WeightTrajectory` (whose ``generation`` counts
+        #: every change of what they hand out)
+        self.trajectories: list = []
+        self.counted = False
+        #: the slots of the blended values then of the held DOF (one weighted sum)
+        self.held_cols = np.concatenate((self.value_cols, np.arange(n, dtype=np.intp)))
         self.own = np.zeros((len(blended), n + 1))
         self.presence = np.zeros((len(blended), n + 1))
         self.values = np.zeros((len(blended), n))
@@ -90,8 +104,9 @@ class _Layout:
             np.zeros(0, dtype=np.intp))
         self.location_pos = np.array([self.own_starts[i] + blended[i].scope.size
                                       for i in self.movers], dtype=np.intp)
-        #: the one-level weights while the trajectories' arrays stay the same: (those
-        #: arrays, flat, free, flat of the DOF entries, location weights, all driven)
+        #: the one-level weights while the trajectories' generations stay the same:
+        #: (those generations, location weights, all driven, driven DOF, weights of the
+        #: value and held entries, free share of the location)
         self.weights: tuple | None = None
         # (scope, start, end, drives location) of each blended action, for the write-back
         self.spans = [(a.scope, start, start + a.scope.size, a.scope.drives_location)
@@ -104,6 +119,51 @@ class _Layout:
         flat = np.concatenate(cols).astype(np.intp) if cols else np.zeros(0, dtype=np.intp)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int).tolist() if cols else []
         return rows, flat, starts
+
+
+class _Offsets:
+    """Where each action's output lies in a frame's gathered vector (see
+    :meth:`Agent._gather`), for one list of blended and one of added actions."""
+
+    __slots__ = ("added", "added_start", "blended", "gm_end", "gm_start", "movers", "starts",
+                 "value_size")
+
+    def __init__(self, blended: list[Action], added: list[Action], n: int) -> None:
+        self.blended = blended
+        self.added = added
+        self.starts: dict[Action, int] = {}
+        at = 0
+        for a in blended:
+            self.starts[a] = at
+            at += a.scope.size
+        self.value_size = at
+        self.movers = [a for a in blended if a.scope.drives_location]
+        self.gm_start = at + n
+        self.gm_end = self.gm_start + 16 * len(self.movers)
+        at = self.added_start = self.gm_end
+        for a in added:
+            self.starts[a] = at
+            at += a.scope.size
+
+
+class _Frame:
+    """One frame's contributors and their gathered outputs (see
+    :meth:`Agent._contributions`)."""
+
+    __slots__ = ("added", "added_start", "blended", "everything", "gm_end", "gm_start", "gms",
+                 "movers", "starts", "value_size")
+
+    def __init__(self, offsets: _Offsets, everything: np.ndarray) -> None:
+        self.blended = offsets.blended
+        self.added = offsets.added
+        self.everything = everything
+        self.starts = offsets.starts
+        self.value_size = offsets.value_size
+        self.movers = offsets.movers
+        self.gm_start = offsets.gm_start
+        self.gm_end = offsets.gm_end
+        self.added_start = offsets.added_start
+        self.gms: np.ndarray | None = None
 
 
 class Agent:
@@ -129,6 +189,7 @@ class Agent:
         self.time: float | None = None
         self.frames = 0
         self._layout: _Layout | None = None
+        self._offsets: _Offsets | None = None
         rest = skeleton.rest_posture()
         self.posture = rest.copy()
         # The blending state: per DOF (and the location), the blended value of the last
@@ -275,22 +336,29 @@ class Agent:
 
     # -- the frame -----------------------------------------------------------------------
 
-    def _execute(self, t: float) -> list[Action]:
-        """Run every running action; a failing one is counted, stopped and left out."""
+    def _execute(self, t: float) -> tuple[list[Action], list[Action]]:
+        """Run every running action; a failing one is counted, stopped and left out.
+
+        Returns the contributing actions and those of them whose generator ran (whose
+        output becomes their last good values if it is finite).
+        """
         contributing = []
+        fresh = []
         for action in self.actions.values():
-            if not action.running:
-                continue
             try:
-                if action.execute(t):
-                    contributing.append(action)
+                ran = action.advance(t)
             except Exception as exc:  # a plugin's bug must not take the agent down
                 self.faults.count("action_failed", f"{action.name}: {exc!r}; action stopped")
                 log.debug("action %s failed", action.name, exc_info=True)
                 action.abort(t)
                 if action.running:  # it fades out on its last good values, from now
                     contributing.append(action)
-        return contributing
+                continue
+            if ran is not None:
+                contributing.append(action)
+                if ran:
+                    fresh.append(action)
+        return contributing, fresh
 
     def _drop_non_finite(self, actions: list[Action]) -> list[Action]:
         """Actions whose output is not finite: their last finite DOF values stand in for
@@ -318,6 +386,9 @@ class Agent:
         key = tuple([(a, a.priority, a.scope) for a in blended])
         if self._layout is None or self._layout.key != key:
             self._layout = _Layout(key, blended, self.skeleton.n_dof)
+            self._layout.trajectories = [a.scope.trajectory for a in blended]
+            self._layout.counted = all(type(tr) is WeightTrajectory
+                                       for tr in self._layout.trajectories)
         return self._layout
 
     def update(self, t: float) -> Posture:
@@ -333,9 +404,9 @@ class Agent:
     def _frame(self, t: float) -> Posture:
         """:meth:`update` but the forward kinematics (what :func:`update_agents` batches)."""
         t = self._clock(t)
-        blended, added, blended_values, gms = self._contributions(self._execute(t))
-        base, base_gm = self._blend(blended, blended_values, gms)
-        out = self._add(base, added)
+        frame = self._contributions(*self._execute(t))
+        base, base_gm = self._blend(frame)
+        out = self._add(base, frame)
         posture = self._correct(Posture(out, base_gm.copy()))
         self.posture = posture
         self._view_dof[:] = posture.dof
@@ -354,112 +425,154 @@ class Agent:
         self.frames += 1
         return t
 
-    def _contributions(
-        self, contributing: list[Action]
-    ) -> tuple[list[Action], list[Action], np.ndarray | None, np.ndarray | None]:
-        """Blended and added actions with finite output, the blended values gathered
-        into one vector and the location contributions stacked (None when empty).
+    def _contributions(self, contributing: list[Action], fresh: list[Action]) -> _Frame:
+        """This frame's blended and added actions with finite output and their outputs.
 
-        One finiteness test over everything (on the vectors the blend gathers anyway);
-        the per-action search only runs on a failure.
+        Everything the frame reads (the blended values, the held DOF, the locations,
+        the added values) is gathered into one vector, tested for finiteness once (its
+        sum: any NaN or infinity makes it non-finite; an overflow only sends the frame
+        through the per-action search, which then finds nothing). The finite output of
+        each action whose generator ran becomes its last good values (a view of that
+        vector, which nobody writes). The per-action search runs only on a failure.
         """
         blended = [a for a in contributing if a.mode != ADDED]
-        added = [a for a in contributing if a.mode == ADDED]
-        for attempt in range(2):
-            gm_list = [a.scope.gm for a in blended if a.scope.drives_location]
-            # Blended values first (the blend's vector is a view of them), then the
-            # locations and the added values: one concatenation, one test.
-            pieces = [a.scope.values for a in blended]
-            size = sum(len(p) for p in pieces)
-            pieces += [g.ravel() for g in gm_list] + [a.scope.values for a in added]
-            everything = np.concatenate(pieces) if pieces else np.zeros(0)
-            values = everything[:size] if blended else None
-            if attempt or np.isfinite(everything).all():
-                break
+        added = [a for a in contributing if a.mode == ADDED] if len(blended) < len(
+            contributing) else []
+        everything = self._gather(blended, added)
+        if not math.isfinite(everything.sum()):
+            for action in fresh:  # each finite output is still its action's last good
+                action._remember_good()
+            fresh = []
             blended = self._drop_non_finite(blended)
             added = self._drop_non_finite(added)
+            everything = self._gather(blended, added)
+        offsets = self._offsets
+        if offsets is None or offsets.blended != blended or offsets.added != added:
+            offsets = self._offsets = _Offsets(blended, added, self.skeleton.n_dof)
+        frame = _Frame(offsets, everything)
+        if fresh:
+            starts = frame.starts
+            for action in fresh:
+                start = starts[action]
+                action.keep_good(everything[start:start + action.scope.size])
         # Each location through its action's location mode (paper 4.1), against where
-        # the agent was last frame.
-        movers = [a for a in blended if a.scope.drives_location]
-        gms = np.array([a.location.apply(a.scope.gm, self._blend_gm) for a in movers]) \
-            if movers else None
-        return blended, added, values, gms
+        # the agent was last frame; in the default mode the gathered copy as it is.
+        movers = frame.movers
+        if not movers:
+            frame.gms = None
+        elif all(a.location.mode == DEFAULT_LOCATION for a in movers):
+            frame.gms = everything[frame.gm_start:frame.gm_end].reshape(-1, 4, 4)
+        else:
+            frame.gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
+                                  for a in movers])
+        return frame
 
-    def _blend(
-        self, blended: list[Action], blended_values: np.ndarray | None, gms: np.ndarray | None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _gather(self, blended: list[Action], added: list[Action]) -> np.ndarray:
+        """One vector: blended values, held DOF, locations (flat), added values."""
+        pieces = [a.scope.values for a in blended]
+        pieces.append(self._held_dof)
+        for a in blended:
+            if a.scope.drives_location:
+                pieces.append(a.scope.gm.reshape(16))
+        for a in added:
+            pieces.append(a.scope.values)
+        return np.concatenate(pieces)
+
+    def _blend(self, frame: _Frame) -> tuple[np.ndarray, np.ndarray]:
         """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights."""
         n = self.skeleton.n_dof
+        blended = frame.blended
         layout = self._layout_for(blended)
-        if blended:
-            trajectories = [a.scope.trajectory for a in blended]
-            weights = [tr.current for tr in trajectories] + [tr.presence for tr in trajectories]
         if blended and len(layout.levels) == 1:
-            # The weights half changes only when an own weight or presence does: the
-            # trajectories hand out the same arrays while they hold still.
+            # The weights half changes only when an own weight or presence does (the
+            # trajectories count those changes); the effective weights written into the
+            # scopes stay those of the cached weights.
+            trajectories = layout.trajectories
             cached = layout.weights
-            if cached is None or any(a is not b for a, b in zip(weights, cached[0],
-                                                                 strict=True)):
-                half = len(blended)
-                flat, free = one_level_weights(np.concatenate(weights[:half]),
-                                               np.concatenate(weights[half:]),
-                                               layout.own_cols, n)
-                cached = layout.weights = (weights, flat, free, flat[layout.value_pos],
-                                           flat[layout.location_pos],
-                                           bool((free[:n] == 0.0).all()))
-            _, flat, free, value_weights, location_weights, all_driven = cached
-            base = one_level_values(value_weights, layout.value_cols, blended_values,
-                                    self._held_dof, free)
+            if layout.counted:
+                key: list = [tr.generation for tr in trajectories]
+                stale = cached is None or cached[0] != key
+            else:  # a subclass may hand out new arrays without counting: their identities
+                key = [tr.current for tr in trajectories] + [tr.presence for tr in trajectories]
+                stale = cached is None or any(a is not b for a, b in zip(key, cached[0],
+                                                                         strict=True))
+            if stale:
+                flat, free = one_level_weights(
+                    np.concatenate([tr.current for tr in trajectories]),
+                    np.concatenate([tr.presence for tr in trajectories]),
+                    layout.own_cols, n)
+                driven = free[:n] == 0.0
+                all_driven = bool(driven.all())
+                # Equation 1 as one weighted sum: each DOF's blended terms in action
+                # order, then its held value times the free share (added last, which
+                # is the reference's free * held + sum, to the bit).
+                cached = layout.weights = (
+                    key, flat[layout.location_pos], all_driven, driven,
+                    np.concatenate((flat[layout.value_pos], free[:n])), free[n])
+                for scope, start, end, moves in layout.spans:
+                    scope.effective[:] = flat[start:end]
+                    scope.gm_effective = float(flat[end]) if moves else 0.0
+            _, location_weights, all_driven, driven, weights, free_location = cached
+            base = one_level_values_held(weights, layout.held_cols, frame.everything, n)
         else:
-            all_driven = None
+            values = frame.everything[: frame.value_size]
             if blended:
-                own_flat = np.concatenate(weights[: len(blended)])
-                presence_flat = np.concatenate(weights[len(blended):])
+                trajectories = [a.scope.trajectory for a in blended]
+                own_flat = np.concatenate([tr.current for tr in trajectories])
+                presence_flat = np.concatenate([tr.presence for tr in trajectories])
             # Own weights and values, dense over (actions x slots), slot n the location:
             # one scatter of every scope into the layout's buffers.
             own = layout.own
             presence = layout.presence
-            values = layout.values
+            dense = layout.values
             if blended:
                 own[layout.own_rows, layout.own_cols] = own_flat
                 presence[layout.own_rows, layout.own_cols] = presence_flat
-                values[layout.value_rows, layout.value_cols] = blended_values
+                dense[layout.value_rows, layout.value_cols] = values
             effective, free = mix_weights(own, presence, layout.priority, layout.levels)
-            base = blend_values(self._held_dof, values, effective[:, :n], free[:n])
+            base = blend_values(self._held_dof, dense, effective[:, :n], free[:n])
             flat = effective[layout.own_rows, layout.own_cols]
             location_weights = effective[layout.mover_cols, n]
+            driven = free[:n] == 0.0
+            all_driven = bool(driven.all())
+            free_location = free[n]
+            for scope, start, end, moves in layout.spans:
+                scope.effective[:] = flat[start:end]
+                scope.gm_effective = float(flat[end]) if moves else 0.0
         base_gm = self._held_gm
-        if gms is not None:
+        if frame.gms is not None:
             base_gm = blend_gm(
                 self._held_gm,
-                gms,
+                frame.gms,
                 location_weights,
                 layout.tracks,
                 renormalise=self.frames % _RENORMALISE_EVERY == 0,
             )
         # What the remainder keeps from now on: the value of each fully driven slot.
-        if all_driven is None:
-            all_driven = bool((free[:n] == 0.0).all())
         if all_driven:
             self._held_dof = base
         else:
-            np.copyto(self._held_dof, base, where=free[:n] == 0.0)
-        if free[n] == 0.0:
+            np.copyto(self._held_dof, base, where=driven)
+        if free_location == 0.0:
             self._held_gm = base_gm
         self._blend_gm = base_gm
-        for scope, start, end, moves in layout.spans:
-            scope.effective[:] = flat[start:end]
-            scope.gm_effective = float(flat[end]) if moves else 0.0
         return base, base_gm
 
-    def _add(self, base: np.ndarray, added: list[Action]) -> np.ndarray:
+    def _add(self, base: np.ndarray, frame: _Frame) -> np.ndarray:
         """Equation 1's added mode on top of ``base``, then the DOF limits."""
-        out = base.copy()
-        for action in added:  # not mixed with anything: own weight = effective weight
-            scope = action.scope
-            scope.effective[:] = scope.trajectory.current[: scope.size]
-            out[scope.dof] += scope.effective * scope.values
-        return np.minimum(np.maximum(out, self._lower, out=out), self._upper, out=out)
+        out = base.copy() if base is self._held_dof else base
+        added = frame.added
+        if added:
+            everything = frame.everything
+            start = frame.added_start
+            for action in added:  # not mixed with anything: own weight = effective weight
+                scope = action.scope
+                size = scope.size
+                effective = scope.effective
+                effective[:] = scope.trajectory.current[:size]
+                out[scope.dof] += effective * everything[start:start + size]
+                start += size
+        return _clip(out, self._lower, self._upper, out=out)
 
     def _correct(self, posture: Posture) -> Posture:
         """Run the corrections in order; a failing one is counted and skipped."""

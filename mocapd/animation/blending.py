@@ -151,3 +151,17 @@ def one_level_values(value_weights: np.ndarray, value_cols: np.ndarray, values: 
     n = held.shape[0]
     weighted = np.bincount(value_cols, weights=value_weights * values, minlength=n)
     return free[:n] * held + weighted
+
+
+def one_level_values_held(weights: np.ndarray, cols: np.ndarray, gathered: np.ndarray,
+                          n: int) -> np.ndarray:
+    """:func:`one_level_values` as one weighted sum: the blended DOF (n,).
+
+    ``gathered`` starts with the scopes' DOF values then the held DOF (n), ``cols`` is
+    ``value_cols`` then ``0 .. n-1`` and ``weights`` the effective weights of the DOF
+    entries then the free share of each DOF. ``np.bincount`` adds each DOF's value
+    terms in action order, then its ``free * held`` term: the reference's
+    ``free * held + sum`` to the last bit (one addition, which commutes), in two array
+    operations instead of four.
+    """
+    return np.bincount(cols, weights=weights * gathered[: cols.shape[0]], minlength=n)

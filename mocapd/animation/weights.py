@@ -47,7 +47,7 @@ class WeightTrajectory:
     """
 
     __slots__ = ("_duration", "_from", "_out", "_out_view", "_p_from", "_p_out", "_p_out_view",
-                 "_p_to", "_pending", "_t0", "_to", "_transitioning")
+                 "_p_to", "_pending", "_t0", "_to", "_transitioning", "generation")
 
     def __init__(self, n: int, initial: float = 0.0) -> None:
         self._from = np.full(n, float(initial))
@@ -64,6 +64,9 @@ class WeightTrajectory:
         # array is replaced (the arrays are never written in place once handed out)
         self._out_view: tuple[np.ndarray, np.ndarray] | None = None
         self._p_out_view: tuple[np.ndarray, np.ndarray] | None = None
+        #: counts the changes of the weights or presences handed out (a cache of
+        #: anything computed from them holds while it stays the same)
+        self.generation = 0
 
     @property
     def target(self) -> np.ndarray:
@@ -118,6 +121,7 @@ class WeightTrajectory:
         self._p_out = self._p_from.copy()
         self._transitioning = False
         self._pending = None
+        self.generation += 1
 
     def value(self, t: float) -> np.ndarray:
         """The weights at time ``t`` (seconds); the returned array must not be modified."""
@@ -131,11 +135,13 @@ class WeightTrajectory:
             self._out = self._to.copy()
             self._p_out = self._p_to.copy()
             self._transitioning = False
+            self.generation += 1
             return self._out
         s = (t - self._t0) / self._duration
         c = cubic_step(float(s))
         self._out = self._from + (self._to - self._from) * c
         self._p_out = self._p_from + (self._p_to - self._p_from) * c
+        self.generation += 1
         return self._out
 
     def in_transition(self) -> bool:
