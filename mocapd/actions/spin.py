@@ -9,8 +9,6 @@ import numpy as np
 
 from mocapd.animation.action import BLENDED, ActionParameterError, Param, SpecialisedAction
 
-_IDENTITY = np.eye(3)
-
 
 class SpinAction(SpecialisedAction):
     """Turns the agent at ``speed`` rad/s about ``axis`` (world frame) through its position.
@@ -31,7 +29,7 @@ class SpinAction(SpecialisedAction):
     def __init__(self, name: str, skeleton: Any, **params: Any) -> None:
         super().__init__(name, skeleton, **params)
         self._set_axis(self.params["axis"])
-        self._origin = np.eye(4)
+        self._set_origin(np.eye(4))
         self._angle = 0.0
         self._last_t: float | None = None
 
@@ -40,6 +38,19 @@ class SpinAction(SpecialisedAction):
         x, y, z = self._unit_axis(axis)
         self._k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
         self._k2 = self._k @ self._k
+
+    def _set_origin(self, origin: np.ndarray) -> None:
+        """Turn from ``origin`` (4, 4) from now on: R(angle) @ O = O + sin(angle) K O +
+        (1 - cos(angle)) K^2 O, so each frame is two scaled sums of 3x3 matrices (the
+        products by O taken here); the translation, constant, is written here too."""
+        self._origin = origin
+        rotation = origin[:3, :3]
+        self._rotation = rotation.copy()
+        self._k_origin = self._k @ rotation
+        self._k2_origin = self._k2 @ rotation
+        gm = self.scope.gm
+        gm[:3, 3] = origin[:3, 3]
+        gm[3] = (0.0, 0.0, 0.0, 1.0)
 
     @staticmethod
     def _unit_axis(axis: tuple[float, float, float]) -> np.ndarray:
@@ -62,12 +73,13 @@ class SpinAction(SpecialisedAction):
     def on_params_changed(self, names: tuple[str, ...]) -> None:
         if "axis" in names:
             # Keep the turn made so far; continue about the new axis from here.
-            self._origin = self.scope.gm.copy()
+            origin = self.scope.gm.copy()
             self._angle = 0.0
             self._set_axis(self.params["axis"])
+            self._set_origin(origin)
 
     def on_activate(self, t: float) -> None:
-        self._origin = np.array(self.posture.gm, dtype=float)
+        self._set_origin(np.array(self.posture.gm, dtype=float))
         self._angle = 0.0
         self._last_t = t
 
@@ -80,8 +92,7 @@ class SpinAction(SpecialisedAction):
         dt = 0.0 if self._last_t is None else t - self._last_t
         self._last_t = t
         self._angle += self.params["speed"] * dt
-        gm = self.scope.gm
         a = self._angle
-        turn = _IDENTITY + math.sin(a) * self._k + (1.0 - math.cos(a)) * self._k2
-        gm[:3, :3] = turn @ self._origin[:3, :3]
-        gm[:3, 3] = self._origin[:3, 3]
+        rotation = self._rotation + math.sin(a) * self._k_origin
+        rotation += (1.0 - math.cos(a)) * self._k2_origin
+        self.scope.gm[:3, :3] = rotation

@@ -54,6 +54,8 @@ from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
 
+_sum = np.add.reduce  # ndarray.sum without its Python wrapper
+
 try:  # the clip ufunc itself, without np.clip's Python wrapper
     from numpy._core.umath import clip as _clip
 except ImportError:  # pragma: no cover - another numpy layout
@@ -125,16 +127,17 @@ class _Offsets:
     """Where each action's output lies in a frame's gathered vector (see
     :meth:`Agent._gather`), for one list of blended and one of added actions."""
 
-    __slots__ = ("added", "added_start", "blended", "gm_end", "gm_start", "movers", "starts",
-                 "value_size")
+    __slots__ = ("added", "added_spans", "added_start", "blended", "generations", "gm_end",
+                 "gm_start", "movers", "spans", "value_size")
 
     def __init__(self, blended: list[Action], added: list[Action], n: int) -> None:
         self.blended = blended
         self.added = added
-        self.starts: dict[Action, int] = {}
+        #: (action, start, end) of each action's DOF values, blended then added
+        self.spans: list[tuple[Action, int, int]] = []
         at = 0
         for a in blended:
-            self.starts[a] = at
+            self.spans.append((a, at, at + a.scope.size))
             at += a.scope.size
         self.value_size = at
         self.movers = [a for a in blended if a.scope.drives_location]
@@ -142,28 +145,25 @@ class _Offsets:
         self.gm_end = self.gm_start + 16 * len(self.movers)
         at = self.added_start = self.gm_end
         for a in added:
-            self.starts[a] = at
+            self.spans.append((a, at, at + a.scope.size))
             at += a.scope.size
+        self.added_spans = self.spans[len(blended):]
+        #: per added action, the generation of the weights last written into its
+        #: scope's effective weights (None: not written, or not counted)
+        self.generations: list[int | None] = [None] * len(added)
 
 
 class _Frame:
     """One frame's contributors and their gathered outputs (see
     :meth:`Agent._contributions`)."""
 
-    __slots__ = ("added", "added_start", "blended", "everything", "gm_end", "gm_start", "gms",
-                 "movers", "starts", "value_size")
+    __slots__ = ("everything", "gms", "offsets")
 
-    def __init__(self, offsets: _Offsets, everything: np.ndarray) -> None:
-        self.blended = offsets.blended
-        self.added = offsets.added
+    def __init__(self, offsets: _Offsets, everything: np.ndarray,
+                 gms: np.ndarray | None) -> None:
+        self.offsets = offsets
         self.everything = everything
-        self.starts = offsets.starts
-        self.value_size = offsets.value_size
-        self.movers = offsets.movers
-        self.gm_start = offsets.gm_start
-        self.gm_end = offsets.gm_end
-        self.added_start = offsets.added_start
-        self.gms: np.ndarray | None = None
+        self.gms = gms
 
 
 class Agent:
@@ -439,7 +439,7 @@ class Agent:
         added = [a for a in contributing if a.mode == ADDED] if len(blended) < len(
             contributing) else []
         everything = self._gather(blended, added)
-        if not math.isfinite(everything.sum()):
+        if not math.isfinite(_sum(everything)):
             for action in fresh:  # each finite output is still its action's last good
                 action._remember_good()
             fresh = []
@@ -449,23 +449,22 @@ class Agent:
         offsets = self._offsets
         if offsets is None or offsets.blended != blended or offsets.added != added:
             offsets = self._offsets = _Offsets(blended, added, self.skeleton.n_dof)
-        frame = _Frame(offsets, everything)
         if fresh:
-            starts = frame.starts
-            for action in fresh:
-                start = starts[action]
-                action.keep_good(everything[start:start + action.scope.size])
+            every = len(fresh) == len(contributing)
+            for action, start, end in offsets.spans:
+                if every or action in fresh:
+                    action.keep_good(everything[start:end])
         # Each location through its action's location mode (paper 4.1), against where
         # the agent was last frame; in the default mode the gathered copy as it is.
-        movers = frame.movers
-        if not movers:
-            frame.gms = None
-        elif all(a.location.mode == DEFAULT_LOCATION for a in movers):
-            frame.gms = everything[frame.gm_start:frame.gm_end].reshape(-1, 4, 4)
-        else:
-            frame.gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
-                                  for a in movers])
-        return frame
+        movers = offsets.movers
+        gms = None
+        if movers:
+            if all(a.location.mode == DEFAULT_LOCATION for a in movers):
+                gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
+            else:
+                gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
+                                for a in movers])
+        return _Frame(offsets, everything, gms)
 
     def _gather(self, blended: list[Action], added: list[Action]) -> np.ndarray:
         """One vector: blended values, held DOF, locations (flat), added values."""
@@ -481,7 +480,7 @@ class Agent:
     def _blend(self, frame: _Frame) -> tuple[np.ndarray, np.ndarray]:
         """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights."""
         n = self.skeleton.n_dof
-        blended = frame.blended
+        blended = frame.offsets.blended
         layout = self._layout_for(blended)
         if blended and len(layout.levels) == 1:
             # The weights half changes only when an own weight or presence does (the
@@ -515,7 +514,7 @@ class Agent:
             _, location_weights, all_driven, driven, weights, free_location = cached
             base = one_level_values_held(weights, layout.held_cols, frame.everything, n)
         else:
-            values = frame.everything[: frame.value_size]
+            values = frame.everything[: frame.offsets.value_size]
             if blended:
                 trajectories = [a.scope.trajectory for a in blended]
                 own_flat = np.concatenate([tr.current for tr in trajectories])
@@ -561,17 +560,22 @@ class Agent:
     def _add(self, base: np.ndarray, frame: _Frame) -> np.ndarray:
         """Equation 1's added mode on top of ``base``, then the DOF limits."""
         out = base.copy() if base is self._held_dof else base
-        added = frame.added
-        if added:
+        offsets = frame.offsets
+        if offsets.added:
             everything = frame.everything
-            start = frame.added_start
-            for action in added:  # not mixed with anything: own weight = effective weight
+            generations = offsets.generations
+            for i, (action, start, end) in enumerate(offsets.added_spans):
+                # not mixed with anything: own weight = effective weight (written again
+                # only when the trajectory's weights change)
                 scope = action.scope
-                size = scope.size
                 effective = scope.effective
-                effective[:] = scope.trajectory.current[:size]
-                out[scope.dof] += effective * everything[start:start + size]
-                start += size
+                trajectory = scope.trajectory
+                if type(trajectory) is not WeightTrajectory:
+                    effective[:] = trajectory.current[: end - start]
+                elif generations[i] != trajectory.generation:
+                    effective[:] = trajectory.current[: end - start]
+                    generations[i] = trajectory.generation
+                out[scope.dof] += effective * everything[start:end]
         return _clip(out, self._lower, self._upper, out=out)
 
     def _correct(self, posture: Posture) -> Posture:

@@ -257,6 +257,7 @@ def _scripted(cls, human):
     agent.add_action(_Glitchy("fresh-nan", human, bad_from_start=True))
     agent.add_action(_Glitchy("fails", human, fail_at=15))
     agent.add_action(_Glitchy("added-nan", human, bad={10}))
+    agent.add_action(_Glitchy("added-fresh-nan", human, bad_from_start=True))
     agent.add_action(_BadPlace("place", human, bad={5, 6}))
     return agent
 
@@ -274,6 +275,7 @@ _SCRIPT = {
     45: [("start", "fails", {"priority": 5, "duration": 0.0})],
     50: [("stop", "spin", {"duration": 0.0}), ("stop", "nod", {"duration": 0.0})],
     55: [("start", "place", {"priority": 6, "duration": 0.1, "location": "dynamic"})],
+    60: [("start", "added-fresh-nan", {"mode": "added", "weight": 0.5})],
     70: [("start", "fresh-nan", {"priority": 7, "duration": 0.0}),
          ("stop", "glitch", {"duration": 0.1})],
     80: [("start", "spin", {"duration": 0.3, "priority": 8, "location": "offset"})],
@@ -298,7 +300,7 @@ def test_the_agent_frame_equals_the_reference_frame_to_the_bit(human) -> None:
         np.testing.assert_array_equal(a.dof, b.dof, err_msg=f"frame {frame}")
         np.testing.assert_array_equal(a.gm, b.gm, err_msg=f"frame {frame}")
         assert fast.effective_weights() == reference.effective_weights(), frame
-        for name in ("arm", "nod", "glitch", "place"):
+        for name in ("arm", "nod", "glitch", "place", "added-fresh-nan", "breath"):
             assert fast.part_weights(name) == reference.part_weights(name), frame
         assert fast.describe() == reference.describe(), frame
     counts = fast.faults.snapshot()
