@@ -85,18 +85,19 @@ def _calibrated_action(skeleton, segments, **params: Any):
 def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
     """Wall and CPU microseconds of ``action.execute`` per frame (the feed is not
     counted)."""
-    frames = [SensorFrame("tracker", i, pos[i], quat[i], valid, int(1e9 + i * 1e7))
-              for i in range(len(pos))]
+    # The motion plays REPEAT times on one clock: every frame's time is newer than the
+    # last (a frame not newer than a sensor's last reading would only replace it).
+    n = len(pos)
+    frames = [SensorFrame("tracker", k, pos[k % n], quat[k % n], valid, int(1e9 + k * 1e7))
+              for k in range(REPEAT * n)]
     out, cpu = [], []
-    for r in range(REPEAT):
-        t0 = 1.0 + r * len(frames) * 0.01
-        for i, frame in enumerate(frames):
-            action.feed(frame)
-            c = time.thread_time_ns()
-            a = time.perf_counter_ns()
-            action.execute(t0 + i * 0.01)
-            out.append((time.perf_counter_ns() - a) / 1000)
-            cpu.append((time.thread_time_ns() - c) / 1000)
+    for k, frame in enumerate(frames):
+        action.feed(frame)
+        c = time.thread_time_ns()
+        a = time.perf_counter_ns()
+        action.execute(1.0 + k * 0.01)
+        out.append((time.perf_counter_ns() - a) / 1000)
+        cpu.append((time.thread_time_ns() - c) / 1000)
     return out, cpu
 
 

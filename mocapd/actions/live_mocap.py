@@ -46,11 +46,12 @@ from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profile
 from mocapd.mocap.solver import DEFAULT_MAX_STEP_DEG, OrientationSolver, SolverError
 from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, AlignedReadings, TimeAligner
-from mocapd.rotations import quat_to_matrix_batch
+from mocapd.rotations import _IDENTITY_FLAT, _QUAT_PRODUCT_COEF, quat_to_matrix_batch
 
 log = logging.getLogger(__name__)
 
 LOCATION_SEGMENT = "pelvis"
+_IDENTITY_3 = np.eye(3)
 
 
 class LiveMocapAction(SpecialisedAction, FrameConsumer):
@@ -154,6 +155,16 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._s2s_offsets: np.ndarray | None = None
         self._s2s_alignment: TrackerAlignment | None = None
         self._offsets_map_cache = np.empty((s_count, 4, 4))
+        self._quadratic = np.empty((s_count, 9, 16))
+        self._quadratic_of: np.ndarray | None = None
+        self._qq = np.empty((s_count, 4, 4))
+        self._qq_column = self._qq.reshape(s_count, 16, 1)
+        self._held_rot_column = self._held_rot.reshape(s_count, 9, 1)
+        self._held_rot_flat = self._held_rot.reshape(s_count, 9)
+        # The solver's values reach the scope in order (the usual case): a slice.
+        identity = np.array_equal(self._solver_slot, np.arange(len(self._solver_slot)))
+        self._solver_dest = slice(0, len(self._solver_slot)) if identity \
+            else self._solver_slot
         self._offsets_map_of: np.ndarray | None = None
         self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
         self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
@@ -365,9 +376,12 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             if seen is None or not t - seen <= stale_after:
                 valid[rows] = False
         aligned = self._align(valid)
-        if aligned.stale.any():
+        stale_any = bool(aligned.stale.any())
+        if stale_any:
             valid &= ~aligned.stale
-        pattern = valid.tobytes()
+            pattern = valid.tobytes()
+        else:
+            pattern = self._aligned_for
         if pattern != self._valid_pattern:
             self._new_valid_pattern(valid, pattern)
         all_valid = not self._lost
@@ -375,16 +389,26 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             pos, quat = self._world(aligned.position, aligned.orientation)
             pos = self._pos_filter(pos, t, valid)
             quat = self._rot_filter(quat, t, valid)
-            segment_quat = np.matmul(self._offsets_map(cal), quat[:, :, None])
+            rot = quat_to_matrix_batch(np.matmul(self._offsets_map(cal), quat[:, :, None]))
+            if all_valid:
+                self._held_rot[...] = rot
+            else:
+                np.copyto(self._held_rot, rot, where=valid[:, None, None])
         else:
             pos = None  # only the location sensor's position is needed: see _place
-            segment_quat = np.matmul(self._sensor_to_segment(cal),
-                                     aligned.orientation[:, :, None])
-        rot = quat_to_matrix_batch(segment_quat)
-        if all_valid:
-            self._held_rot[...] = rot
-        else:
-            np.copyto(self._held_rot, rot, where=valid[:, None, None])
+            # Tracker-frame quaternion q -> segment rotation in one product: the matrix
+            # entries are a quadratic form of q per sensor (``_segment_quadratic``).
+            q = aligned.orientation
+            qq = np.multiply(q[:, :, None], q[:, None, :], out=self._qq)
+            if all_valid:
+                np.matmul(self._segment_quadratic(cal), self._qq_column,
+                          out=self._held_rot_column)
+                self._held_rot_flat += _IDENTITY_FLAT
+            else:
+                rot = np.matmul(self._segment_quadratic(cal), qq.reshape(-1, 16, 1))
+                rot = rot.reshape(-1, 3, 3)
+                rot += _IDENTITY_3
+                np.copyto(self._held_rot, rot, where=valid[:, None, None])
         gm_rot = None if self.scope.drives_location else self.posture.gm[:3, :3]
         # The rotation limit leaves alone the joints of a sensor lost now (held below)
         # or in the last frame (back from being held).
@@ -398,13 +422,13 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                                    None if all_valid else ~valid)
         # A lost sensor's joints hold their last values (its children still follow it).
         if all_valid:
-            self.scope.values[self._solver_slot] = values
+            self.scope.values[self._solver_dest] = values
         else:
             self.scope.values[self._write_slots] = values[self._write_values]
         if self.scope.drives_location:
             self._place(pos, valid, aligned.position)
         self.flags = {"lost_sensors": list(self._lost)} if self._lost else {}
-        if aligned.stale.any():
+        if stale_any:
             self.flags["stale_sensors"] = [self.profile.segments[i]
                                            for i in np.flatnonzero(aligned.stale)]
         if self.solver.refused_now.any():  # rotation limit (docs/live-mocap.md)
@@ -446,6 +470,18 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self._s2s_alignment = self.alignment
         return self._s2s
 
+    def _segment_quadratic(self, cal: Calibration) -> np.ndarray:
+        """(S, 9, 16): the flattened segment rotation less the identity as a linear map
+        of q (x) q, q the tracker-frame sensor quaternion: the rotation of the segment
+        quaternion p = K q (K: :meth:`_sensor_to_segment`) is I + L (p (x) p) with L
+        the map of ``quat_to_matrix_batch``, and p (x) p = (K (x) K)(q (x) q)."""
+        s2s = self._sensor_to_segment(cal)
+        if s2s is not self._quadratic_of:
+            kron = np.einsum("sik,sjl->sijkl", s2s, s2s).reshape(len(s2s), 16, 16)
+            self._quadratic = np.matmul(_QUAT_PRODUCT_COEF.T, kron)
+            self._quadratic_of = s2s
+        return self._quadratic
+
     def _offsets_map(self, cal: Calibration) -> np.ndarray:
         """(S, 4, 4): world sensor quaternion -> world segment quaternion."""
         if cal.offsets is not self._offsets_map_of:
@@ -465,12 +501,13 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 and cal.location_offset is not None:
             if pos is None:
                 p = sensor_pos[i]
-                if np.isnan(p).any():
+                x, y, z = p.tolist()
+                if x != x or y != y or z != z:       # NaN: no position on that axis
                     p = np.where(np.isnan(p), 0.0, p)
                 p = self.alignment.apply_position(p)
             else:
                 p = pos[i]
-            self._held_loc = p + self._held_rot[i] @ cal.location_offset
+            self._held_loc = p + np.dot(self._held_rot[i], cal.location_offset)
         if self._held_loc is not None:
             gm[:3, 3] = self._held_loc
         else:

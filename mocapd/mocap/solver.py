@@ -226,6 +226,15 @@ class OrientationSolver:
         self._run = np.zeros(joints + 1, dtype=np.int64)   # the last: joints at rest
         #: (joints,) bool: the joints the last solve refused (names: ``step_joints``)
         self.refused_now = np.zeros(joints, dtype=bool)
+        self._quiet = True           # _run and refused_now are all zero
+
+    def _within_limit(self, out: np.ndarray) -> np.ndarray:
+        if not self._quiet:          # (the counters are reset once, not every frame)
+            self._run[:] = 0
+            self.refused_now[:] = False
+            self._quiet = True
+        self._published = self._raw
+        return out
 
     def _limit_steps(self, out: np.ndarray) -> np.ndarray:
         """``out`` with the joints that turned beyond ``max_step`` held (module doc)."""
@@ -239,16 +248,16 @@ class OrientationSolver:
             # The same input again: the same decision as last time, not counted again.
             return self._published.copy()
         joints = len(self._run)
-        step = out - published
-        _wrap_inplace(step)
-        over = np.abs(step) > self.max_step
+        # |wrap(step)| > max_step as cos(step) < cos(max_step) (max_step < pi; none is
+        # beyond pi): three calls instead of six.
+        if self.max_step >= np.pi:
+            return self._within_limit(out)
+        over = np.cos(out - published) < np.cos(self.max_step)
         if self._free is not None:
             over &= ~self._free
         if not over.any():
-            self._run[:] = 0
-            self.refused_now[:] = False
-            self._published = self._raw
-            return out
+            return self._within_limit(out)
+        self._quiet = False
         beyond = np.bincount(self._slot_joint[over], minlength=joints) > 0
         follows = np.zeros(joints, dtype=bool)
         if raw is not None:
@@ -288,10 +297,9 @@ class OrientationSolver:
             self._held_sensors[:-1] = held
             self._held_parent = self._held_sensors[self._fit_parent_sensor]
         segment_rot = np.asarray(segment_rot, dtype=float)
-        out = self.rest_values.copy()
         n = self._n_fit
         if not n:
-            return out
+            return self.rest_values.copy()
         # Each fitted joint's target: its group's rotation relative to the group's parent.
         if self.location_index >= 0:
             pairs = segment_rot[self._fit_pairs_loc]      # parents, then children
@@ -300,13 +308,46 @@ class OrientationSolver:
             frames[:-1] = segment_rot
             frames[-1] = _EYE if gm_rot is None else gm_rot
             pairs = frames[self._fit_pairs]
-        target = np.matmul(pairs[:n].transpose(0, 2, 1), pairs[n:])
+        target = np.matmul(pairs[:n].transpose(0, 2, 1), pairs[n:], out=self._target[:n])
         if self._multi.size:
-            self._split_multijoint(target)
-        local = np.matmul(np.matmul(self._basis_t, target), self._basis)
-        chosen = self._angles(local)
-        out[self._out_slots] = chosen[self._mask]
-        return self._limit_steps(out)
+            if self._split_plan is not None:
+                self._split_in_place()
+            else:
+                self._split_multijoint(target)
+        if self._tb_take is not None:
+            # Signed-permutation bases (every axis a +-x, y or z): the five entries of
+            # basis^T target basis that the angles need are signed entries of target.
+            g = target.reshape(-1).take(self._tb_take).reshape(n, 5)
+            g *= self._tb_sign
+        else:
+            local = np.matmul(np.matmul(self._basis_t, target), self._basis)
+            g = local.reshape(n, 9)[:, _TB_GATHER]
+            g *= _TB_SIGN
+        chosen = self._angles(g)
+        # The output: the fitted angles and the rest values in one gather.
+        values = self._values
+        values[: 3 * n] = chosen.reshape(-1)
+        return self._limit_steps(values.take(self._out_take))
+
+    def _split_in_place(self) -> None:
+        """:meth:`_split_multijoint` on the target buffer when the multijoint items are
+        its first rows (the usual case): the pieces are written there directly and the
+        buffer's last row, the identity, stands for a missing neighbour."""
+        target = self._target
+        rows, takers, neighbours = self._split_plan
+        group_rel = target[takers]                # the takers' group rotations (a copy)
+        m = rows.stop
+        own = np.matmul(self._multi_own, _log(target[rows])[:, :, None])
+        trig = self._multi_trig
+        np.cos(own[:, :, 0], out=trig[:, :, 1])
+        np.sin(own[:, :, 0], out=trig[:, :, 2])
+        np.matmul(_trig_products(trig), self._shared_coef,
+                  out=target[rows].reshape(m, 1, 9))
+        p = target[neighbours]                    # (2, 2 takers, 3, 3)
+        around = np.matmul(p[0], p[1])            # before, then after, each taker
+        t = len(takers)
+        target[takers] = np.matmul(np.matmul(around[:t].transpose(0, 2, 1), group_rel),
+                                   around[t:].transpose(0, 2, 1))
 
     def _split_multijoint(self, target: np.ndarray) -> None:
         """Replace the multijoint items' targets (their group's rotation) by their pieces.
@@ -333,16 +374,18 @@ class OrientationSolver:
         pieces[self._takers] = residual
         target[self._multi_rows] = pieces[:-1]
 
-    def _angles(self, local: np.ndarray) -> np.ndarray:
-        """(n, 3) DOF angles of every fitted joint from its local rotation (n, 3, 3)."""
+    def _angles(self, g: np.ndarray) -> np.ndarray:
+        """(n, 3) DOF angles of every fitted joint from the entries -r12, -r01, r22,
+        r00, r02 of its local rotation r (``g``, (n, 5))."""
         n = self._n_fit
         both = self._both
         angles = both[:n]
-        _tait_bryan_xyz(local, angles)
+        np.arctan2(g[:, :2], g[:, 2:4], out=angles[:, ::2])
+        np.arcsin(np.minimum(np.maximum(g[:, 4], -1.0), 1.0), out=angles[:, 1])
         if self._held_parent is not None and self._previous is not None:
             rows = np.flatnonzero(self._held_parent & self._full)
             if rows.size:
-                self._continue_gimbal(local[rows, 0, 2], angles, rows)
+                self._continue_gimbal(g[rows, 4], angles, rows)
         # Both Tait-Bryan branches of every joint, signs fixed, clamped in one call; the
         # other branch wins for full 3-DOF joints when it fits the limits better (a
         # shoulder abducted past 90 degrees). The other branch is wrap(angles * (1, -1,
@@ -352,7 +395,10 @@ class OrientationSolver:
         np.mod(alt, _TWO_PI, out=alt)
         np.subtract(np.pi, alt, out=alt)
         both *= self._flip2
-        clamped = _clamp(both, self._lo2, self._hi2, self._limit_gap)
+        if self._clamp_centre is not None:
+            clamped = self._clamp_fast(both)
+        else:
+            clamped = _clamp(both, self._lo2, self._hi2, self._limit_gap)
         miss = np.add.reduce(np.abs(clamped - both), axis=1)
         miss_first, miss_alt = miss[:n], miss[n:]
         use_alt = miss_alt + 1e-9 < miss_first
@@ -373,6 +419,19 @@ class OrientationSolver:
         self._previous = chosen
         self._previous_alt = use_alt
         return chosen
+
+    def _clamp_fast(self, both: np.ndarray) -> np.ndarray:
+        """:func:`_clamp` of angles in [-pi, pi] for limits within [-pi, pi] (checked at
+        construction), in five calls: with t = mod(pi + centre - a, 2 pi), the angle is
+        inside its range when |pi - t| <= half the range; clamped = pi + centre -
+        clip(t, pi - half, pi + half) (the nearer limit around the circle outside; a NaN
+        angle goes to the upper limit, as in _clamp)."""
+        t = self._clamp_t
+        np.subtract(self._clamp_centre, both, out=t)
+        np.mod(t, _TWO_PI, out=t)
+        np.fmax(t, self._clamp_low, out=t)
+        np.fmin(t, self._clamp_high, out=t)
+        return np.subtract(self._clamp_centre, t, out=t)
 
     def _continue_gimbal(self, sin_b: np.ndarray, angles: np.ndarray,
                          rows: np.ndarray) -> None:
@@ -524,9 +583,46 @@ class OrientationSolver:
             np.concatenate([self._before[takers, 0], self._after[takers, 0]]),
             np.concatenate([self._before[takers, 1], self._after[takers, 1]])])
         self._both = np.empty((2 * n, 3))
+        self._target = np.empty((n + 1, 3, 3))
+        self._target[n] = _EYE
+        # In-place split plan: multijoint items first (rows 0..m-1), their takers, and
+        # the neighbours before / after each taker as target rows (n: the identity).
+        self._split_plan = None
+        if m and isinstance(self._multi_rows, slice) and self._multi_rows.start == 0:
+            to_row = np.append(self._multi, n)          # multijoint piece index -> row
+            self._split_plan = (slice(0, m), self._multi[takers], to_row[self._taker_pieces])
+        # Output gather: (fitted angles (n, 3) flat, then the rest values) -> scope slots.
+        self._values = np.concatenate([np.zeros(3 * n), self.rest_values])
+        take = 3 * n + np.arange(len(self.rest_values))
+        flat = np.flatnonzero(self._mask.reshape(-1))
+        take[self._out_slots] = flat
+        self._out_take = take
         self._jump = np.empty((2, n, 3))
         self._never = np.zeros(n, dtype=bool)
         self._limit_gap = np.empty((2, 2 * n, 3))
+        # Signed-permutation bases: the five Tait-Bryan entries of basis^T target basis
+        # as signed entries of target (flat indices into target, signs with the
+        # numerators' negation).
+        self._tb_take: np.ndarray | None = None
+        self._tb_sign = np.empty((n, 5))
+        perm = np.argmax(np.abs(self._basis), axis=1)             # (n, 3): column -> row
+        sign = np.take_along_axis(self._basis, perm[:, None, :], axis=1)[:, 0, :]
+        if n and np.array_equal(np.abs(sign), np.ones((n, 3))) and np.allclose(
+                np.abs(self._basis).sum(axis=1), 1.0, atol=0.0):
+            rows, cols = _TB_GATHER // 3, _TB_GATHER % 3
+            pr, pc = perm[:, rows], perm[:, cols]                 # (n, 5)
+            self._tb_take = (np.arange(n)[:, None] * 9 + pr * 3 + pc).ravel()
+            self._tb_sign = sign[:, rows] * sign[:, cols] * _TB_SIGN
+        # The five-call clamp when every limit lies in [-pi, pi].
+        lo, hi = self._lo2, self._hi2
+        self._clamp_centre: np.ndarray | None = None
+        if (lo >= -np.pi).all() and (hi <= np.pi).all() and (lo <= hi).all() \
+                and (hi - lo < _TWO_PI).all():
+            half = (hi - lo) / 2.0
+            self._clamp_centre = np.pi + (lo + hi) / 2.0
+            self._clamp_low = np.pi - half
+            self._clamp_high = np.pi + half
+            self._clamp_t = np.empty((2 * n, 3))
 
 
 _NEG_ALT_SIGN = np.array([-1.0, 1.0, -1.0])
@@ -545,6 +641,7 @@ _LOG_MAP[[5, 6, 1], [0, 1, 2]] = -1.0
 _LOG_MAP[[0, 4, 8], 3] = 1.0
 # Flat indices for the Tait-Bryan angles: r12, r01 (negated numerators), r22, r00, r02.
 _TB_GATHER = np.array([5, 1, 8, 0, 2])
+_TB_SIGN = np.array([-1.0, -1.0, 1.0, 1.0, 1.0])
 
 
 def _xyz_coefficients() -> np.ndarray:
@@ -613,5 +710,6 @@ def _log(r: np.ndarray) -> np.ndarray:
     w = g[:, :3]
     s = np.sqrt(np.einsum("ij,ij->i", w, w))
     angle = np.arctan2(s, g[:, 3] - 1.0)
-    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 0.5)
-    return w * scale[:, None]
+    # angle / s -> 1/2 as s -> 0 (below 1e-12 the same to 1e-24 times w); s = 0: w = 0
+    angle /= np.maximum(s, 1e-300)
+    return w * angle[:, None]

@@ -80,6 +80,15 @@ class TimeAligner:
                                     np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
         self._out.orientation[:, 0] = 1.0
         self._rows = np.arange(n)
+        # The common case, kept by add(): the last add gave every sensor a new reading
+        # of one time (a device that measures all its sensors at once). Then the target
+        # is that time and each sensor's reading there is its newest: align() needs no
+        # search. ``_uniform_s``: that time, else None; ``_uniform_before_s``: the
+        # oldest of the readings just before it (their pairs' other ends).
+        self._uniform_s: float | None = None
+        self._uniform_rows: np.ndarray | None = None      # bool per sensor; None: all
+        self._uniform_before_s = -np.inf
+        self._out_all_fresh = False
 
     @property
     def sensor_count(self) -> int:
@@ -88,6 +97,7 @@ class TimeAligner:
     def clear(self) -> None:
         """Forget every reading."""
         self.times[:] = -np.inf
+        self._uniform_s = None
 
     def add(self, rows: np.ndarray, sample_s: np.ndarray, position: np.ndarray,
             orientation: np.ndarray) -> None:
@@ -99,6 +109,38 @@ class TimeAligner:
         if rows.size == 0:
             return
         sample_s = np.asarray(sample_s, dtype=float)
+        times = self.times
+        first = float(sample_s[0])
+        if rows.size == len(times):
+            # every sensor once (the caller's rows are distinct)
+            if first > float(np.maximum.reduce(times[:, -1])) and \
+                    bool(np.equal(sample_s, first).all()):
+                times[:, :-1] = times[:, 1:]
+                self.positions[:, :-1] = self.positions[:, 1:]
+                self.orientations[:, :-1] = self.orientations[:, 1:]
+                times[rows, -1] = first
+                self.positions[rows, -1] = position
+                self.orientations[rows, -1] = orientation
+                self._uniform_s = first
+                self._uniform_rows = None
+                self._uniform_before_s = float(np.minimum.reduce(times[:, -2]))
+                return
+        elif first > float(np.maximum.reduce(times[rows, -1])) and \
+                bool(np.equal(sample_s, first).all()):
+            # some sensors (the others lost): the same, those rows only
+            times[rows, :-1] = times[rows, 1:]
+            self.positions[rows, :-1] = self.positions[rows, 1:]
+            self.orientations[rows, :-1] = self.orientations[rows, 1:]
+            times[rows, -1] = first
+            self.positions[rows, -1] = position
+            self.orientations[rows, -1] = orientation
+            self._uniform_s = first
+            mask = np.zeros(len(times), dtype=bool)
+            mask[rows] = True
+            self._uniform_rows = mask
+            self._uniform_before_s = float(np.minimum.reduce(times[rows, -2]))
+            return
+        self._uniform_s = None
         repeat = sample_s <= self.times[rows, -1]
         shift = rows[~repeat]
         if shift.size:
@@ -112,9 +154,18 @@ class TimeAligner:
     def align(self, valid: np.ndarray) -> AlignedReadings:
         """The readings of the ``valid`` sensors brought to one time (module doc)."""
         out = self._out
+        valid = np.asarray(valid, dtype=bool)
+        uniform = self._uniform_s
+        if uniform is not None and uniform - self._uniform_before_s <= self.bound_s:
+            if valid.all():
+                if self._uniform_rows is None:
+                    return self._align_uniform(uniform, None)
+            elif self._uniform_rows is None or not (valid > self._uniform_rows).any():
+                return self._align_uniform(uniform, valid)
+        self._out_all_fresh = False
         times = self.times
         newest = times[:, -1]
-        has = np.asarray(valid, dtype=bool) & (newest > -np.inf)
+        has = valid & (newest > -np.inf)
         np.copyto(out.position, self.positions[:, -1])
         np.copyto(out.orientation, self.orientations[:, -1])
         if not has.any():
@@ -165,4 +216,47 @@ class TimeAligner:
         q = q_a + frac * (q_b - q_a)
         q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
         out.orientation[u] = q
+        return out
+
+    def _align_uniform(self, target: float, valid: np.ndarray | None) -> AlignedReadings:
+        """align() when the last add gave every valid sensor (``valid``; None: all) a
+        new reading of ``target``, less than the bound after the reading before it.
+
+        The valid sensors are fresh, none is stale, the target is ``target`` in every
+        mode, and each valid sensor's pair is its last two readings with the target at
+        the newer one: the newest reading, the orientation normalised (``align``
+        interpolates there with a fraction of 1: the same to rounding, and the same
+        rotation whatever the quaternion's sign; ``off`` takes it as it is). The others
+        keep their newest reading as it is.
+        """
+        out = self._out
+        out.target_s = target
+        if valid is None:
+            if not self._out_all_fresh:
+                out.fresh[:] = True
+                out.stale[:] = False
+                self._out_all_fresh = True
+        else:
+            np.copyto(out.fresh, valid)
+            out.stale[:] = False
+            self._out_all_fresh = False
+        q = self.orientations[:, -1]
+        if self.mode == "off":        # the newest readings as they are
+            np.copyto(out.position, self.positions[:, -1])
+            np.copyto(out.orientation, q)
+            return out
+        # p_a + 1 (p_b - p_a), as interpolated (NaN where either lacks a position)
+        p_a, p_b = self.positions[:, -2], self.positions[:, -1]
+        if valid is None:
+            np.add(p_a, p_b - p_a, out=out.position)
+        else:
+            np.copyto(out.position, p_b)
+            np.copyto(out.position, p_a + (p_b - p_a), where=valid[:, None])
+        norm = np.sqrt(np.einsum("ij,ij->i", q, q))
+        if valid is None:
+            np.divide(q, norm[:, None], out=out.orientation)
+        else:     # (an invalid reading may be all zeros: no division by zero)
+            unit = np.divide(q, np.maximum(norm, 1e-300)[:, None])
+            np.copyto(out.orientation, q)
+            np.copyto(out.orientation, unit, where=valid[:, None])
         return out

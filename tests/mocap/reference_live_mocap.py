@@ -1,0 +1,504 @@
+"""FROZEN REFERENCE for tests/mocap/test_live_mocap_reference_equivalence.py: the
+live-mocap per-frame code as of commit 3d07447 (before the call-count work of
+issue 12), kept to check the optimised code gives the same results. Do not edit.
+
+The live-mocap specialised action: tracker sensors drive the humanoid (Molet 1999).
+
+Frames from one or more devices are handed to :meth:`LiveMocapAction.feed` as they
+arrive (the daemon's loop does it before updating the agent). Each frame, the action
+brings every placed sensor's readings to one sample time
+(:class:`~mocapd.mocap.time_alignment.TimeAligner`: interpolation between each sensor's
+readings, by their ``sample_ns``), maps them to the world
+(:class:`~mocapd.mocap.alignment.TrackerAlignment`), optionally smooths it (One Euro),
+turns it into segment orientations with the calibration offsets, and solves the joint
+DOF (:class:`~mocapd.mocap.solver.OrientationSolver`). The pelvis sensor places the
+Global Motion node. A sensor that is invalid or stale holds its segment's last
+orientation and its body parts fade out through the ordinary blending (and back in when
+it returns); so does a sensor whose newest reading is older than the newest of all by
+more than ``align_bound`` (it is never combined with fresh ones). The action cannot
+start before it is calibrated.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from reference_solver import DEFAULT_MAX_STEP_DEG, OrientationSolver, SolverError
+from reference_time_alignment import DEFAULT_BOUND_S, MODES, AlignedReadings, TimeAligner
+
+from mocapd.animation.action import (
+    BLENDED,
+    ActionParameterError,
+    ActionStateError,
+    Param,
+    SpecialisedAction,
+)
+from mocapd.animation.frame_consumer import CalibrationProgress, FrameConsumer
+from mocapd.drivers.frame import SensorFrame
+from mocapd.mocap.alignment import TrackerAlignment
+from mocapd.mocap.availability import AvailabilityTrajectory
+from mocapd.mocap.calibration import (
+    Calibration,
+    CalibrationError,
+    CalibrationStatus,
+    Calibrator,
+)
+from mocapd.mocap.one_euro import OneEuroFilter
+from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profile
+from mocapd.rotations import quat_to_matrix_batch
+
+log = logging.getLogger(__name__)
+
+LOCATION_SEGMENT = "pelvis"
+
+
+class LiveMocapAction(SpecialisedAction, FrameConsumer):
+    """Drives the body parts its sensors cover from live tracker readings.
+
+    Scope: the body parts on the paths between sensed segments (default-12: pelvis,
+    spine, neck, head, both arms down to the forearm, both legs down to the shank) and
+    the location when the pelvis is sensed. Blended mode only (it gives absolute values).
+    """
+
+    kind: ClassVar[str] = "live-mocap"
+    needs_calibration: ClassVar[bool] = True
+    modes: ClassVar[tuple[str, ...]] = (BLENDED,)
+    PARAMS: ClassVar[tuple[Param, ...]] = (
+        Param("placement", "str", DEFAULT_PROFILE,
+              "placement profile: a shipped name or a TOML file", runtime=False,
+              path="file_or_name"),
+        Param("devices", "str_list", ("tracker",),
+              "devices feeding this action; sensors without a device use the first",
+              runtime=False),
+        Param("tracker_axes", "str_list", ("+x", "+y", "+z"),
+              "the tracker's x, y, z axes in world terms, e.g. +z,-x,-y for a "
+              "transmitter with Z down and X forward", runtime=False),
+        Param("tracker_origin", "vec3", (0.0, 0.0, 0.0),
+              "the transmitter's position in the world", runtime=False, unit="m"),
+        Param("calibration", "str", "", "calibration file to load at creation",
+              runtime=False, path="file"),
+        Param("heading", "float", 0.0, "the performer's facing direction at calibration, "
+              "about world Y (0 = +Z)", -np.pi, np.pi, unit="rad"),
+        Param("drive_location", "bool", True,
+              "place the agent from the pelvis sensor", runtime=False),
+        Param("fade", "float", 0.3, "fade of the body parts of a lost sensor", 0.0, 10.0,
+              unit="s"),
+        Param("stale", "float", 0.25, "a sensor with no new reading for this long is lost",
+              0.001, 60.0, unit="s"),
+        Param("smoothing", "bool", False, "One Euro filter on every sensor"),
+        Param("min_cutoff", "float", 1.5, "One Euro minimum cutoff (delay at rest is "
+              "1/(2 pi min_cutoff))", 0.01, 100.0, unit="Hz"),
+        Param("beta", "float", 0.5, "One Euro speed coefficient", 0.0, 100.0),
+        Param("align", "str", "interpolate", "bring the sensors to one sample time "
+              "before solving: interpolate (between each sensor's readings), predict "
+              "(extrapolate to the newest reading) or off", choices=MODES),
+        Param("max_joint_step", "float", DEFAULT_MAX_STEP_DEG, "a joint that would turn "
+              "more than this between two postures holds (counted; 3 frames in a row "
+              "confirm a real move; 0: off)", 0.0, 360.0, unit="deg"),
+        Param("align_bound", "float", DEFAULT_BOUND_S, "a sensor whose newest reading is "
+              "older than the newest of all by more than this is held and faded",
+              0.001, 10.0, unit="s"),
+    )
+
+    def __init__(self, name: str, skeleton: Any, *, profile: PlacementProfile | None = None,
+                 shares: dict[str, float] | None = None, **params: Any) -> None:
+        self._profile_override = profile
+        self._shares = shares
+        super().__init__(name, skeleton, **params)
+        p = self.params
+        try:
+            self.alignment = TrackerAlignment.from_axes(p["tracker_axes"], p["tracker_origin"])
+        except ValueError as exc:
+            raise ActionParameterError(f"{self.kind}: {exc}") from None
+        n = self.scope.size
+        self.scope.trajectory = AvailabilityTrajectory(
+            n + (1 if self.scope.drives_location else 0), p["fade"])
+        self._solver_slot = np.searchsorted(self.scope.dof, self.solver.scope_dof)
+        self.scope.values[:] = np.asarray(skeleton.rest_dof, dtype=float)[self.scope.dof]
+        # Sensor gathering: per device, the placement rows and the device's sensor indices.
+        devices = list(p["devices"])
+        self.devices = devices
+        per_device: dict[str, tuple[list[int], list[int]]] = {}
+        for row, s in enumerate(self.profile.sensors):
+            dev = s.resolved_device(devices)
+            if dev not in devices:
+                raise ActionParameterError(
+                    f"{self.kind}: placement {self.profile.name!r} uses device {dev!r}, "
+                    f"not among this action's devices {devices}")
+            rows, idx = per_device.setdefault(dev, ([], []))
+            rows.append(row)
+            idx.append(s.sensor)
+        self._gather = {d: (np.array(r, dtype=np.intp), np.array(i, dtype=np.intp))
+                        for d, (r, i) in per_device.items()}
+        s_count = len(self.profile.sensors)
+        self._frames: dict[str, SensorFrame] = {}
+        self._frame_seen_at: dict[str, float] = {}
+        self._new_frame: set[str] = set()
+        self._position = np.zeros((s_count, 3))
+        self._orientation = np.tile([1.0, 0.0, 0.0, 0.0], (s_count, 1))
+        self._valid = np.zeros(s_count, dtype=bool)
+        self._has_position = np.zeros(s_count, dtype=bool)
+        self._held_rot = np.broadcast_to(np.eye(3), (s_count, 3, 3)).copy()
+        self._held_loc: np.ndarray | None = None
+        self._own_slots = self._own_slot_matrix()
+        # Per set of valid sensors (cached: it rarely changes): the lost segments and
+        # which solver values reach the scope (a lost sensor's own joints hold).
+        self._valid_pattern = np.ones(s_count, dtype=bool).tobytes()
+        self._lost: list[str] = []
+        #: the sensors valid at the last solve, None when all were (the rotation limit)
+        self._solved_valid: np.ndarray | None = None
+        self._write_values = np.arange(len(self._solver_slot))
+        self._write_slots = self._solver_slot
+        self._s2s = np.empty((s_count, 4, 4))
+        self._s2s_offsets: np.ndarray | None = None
+        self._s2s_alignment: TrackerAlignment | None = None
+        self._offsets_map_cache = np.empty((s_count, 4, 4))
+        self._offsets_map_of: np.ndarray | None = None
+        self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
+        self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
+        self.aligner = TimeAligner(s_count, mode=p["align"], bound_s=p["align_bound"])
+        self._aligned = self.aligner.align(self._valid)
+        self._aligned_for: bytes | None = None
+        #: the sample time (frames' clock, ns) the last solved posture stands for: the
+        #: aligned time, or the newest reading's with ``align = "off"``
+        self.sample_time_ns: int | None = None
+        self.calibration: Calibration | None = None
+        self.calibrator: Calibrator | None = None
+        self.flags: dict[str, Any] = {}
+        self.stamps: dict[str, int | None] = {"sample": None, "received": None,
+                                               "decoded": None, "solved": None}
+        if p["calibration"]:
+            try:
+                self.set_calibration(Calibration.load(p["calibration"]))
+            except CalibrationError as exc:
+                raise ActionParameterError(f"{self.kind}: {exc}") from None
+
+    # -- scope ---------------------------------------------------------------------------
+
+    def build_scope(self, skeleton: Any) -> tuple[Iterable[str], np.ndarray, bool]:
+        p = self.params
+        try:
+            profile = self._profile_override or load_profile(p["placement"])
+            profile.check(set(skeleton.segments))
+        except ValueError as exc:
+            raise ActionParameterError(f"{self.kind}: {exc}") from None
+        self.profile = profile
+        location = LOCATION_SEGMENT if p["drive_location"] else None
+        try:
+            self.solver = OrientationSolver(skeleton, profile.segments, self._shares, location,
+                                            max_step=np.radians(p["max_joint_step"]))
+        except SolverError as exc:
+            raise ActionParameterError(f"{self.kind}: {exc}") from None
+        names = skeleton.body_part_names
+        part_index = np.unique(np.asarray(skeleton.part_of_dof)[self.solver.scope_dof])
+        parts = {names[int(i)] for i in part_index}
+        dof = np.flatnonzero(skeleton.body_part_mask(parts))
+        drives = self.solver.location_index >= 0
+        return parts, dof, drives
+
+    def _own_slot_matrix(self) -> np.ndarray:
+        """(S, slots) which scope slots (and the location slot) each sensor drives itself."""
+        solver = self.solver
+        n = self.scope.size
+        own = np.zeros((len(solver.segments), n + (1 if self.scope.drives_location else 0)),
+                       dtype=bool)
+        sk = self.skeleton
+        for g, chain in enumerate(solver.group_joints):
+            dofs = [int(d) for j in chain for d in sk.joints[j].dofs]
+            own[g, np.searchsorted(self.scope.dof, dofs)] = True
+        if self.scope.drives_location:
+            own[solver.location_index, n] = True
+        return own
+
+    # -- input ---------------------------------------------------------------------------
+
+    def feed(self, frame: SensorFrame) -> None:
+        """A new frame from one of this action's devices (others are ignored)."""
+        gather = self._gather.get(frame.device)
+        if gather is None:
+            return
+        rows, idx = gather
+        n = frame.sensor_count
+        inside = idx < n
+        if inside.all():  # the usual case: no subset to gather
+            r, i = rows, idx
+        else:
+            self.flags["missing_sensors"] = sorted(int(i) for i in idx[~inside])
+            r, i = rows[inside], idx[inside]
+            self._valid[rows[~inside]] = False
+        self._position[r] = frame.position[i] if frame.has_position else np.nan
+        self._orientation[r] = frame.orientation[i]
+        ok = frame.valid[i]
+        self._valid[r] = ok
+        self._has_position[r] = frame.has_position
+        if ok.all():
+            self.aligner.add(r, frame.sample_times_ns()[i] * 1e-9, self._position[r],
+                             self._orientation[r])
+            self._aligned_for = None
+        elif ok.any():
+            self.aligner.add(r[ok], frame.sample_times_ns()[i[ok]] * 1e-9,
+                             self._position[r[ok]], self._orientation[r[ok]])
+            self._aligned_for = None
+        self._frames[frame.device] = frame
+        self._new_frame.add(frame.device)
+        if self.calibrator is not None and self.calibrator.result is None:
+            self._calibration_sample(frame)
+
+    def _world(self, position: np.ndarray | None = None,
+               orientation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        position = self._position if position is None else position
+        orientation = self._orientation if orientation is None else orientation
+        pos = np.where(np.isnan(position), 0.0, position)
+        return self.alignment.apply(pos, orientation)
+
+    # -- calibration ---------------------------------------------------------------------
+
+    def calibrate(self, *, window_s: float = 1.0, still_deg: float = 2.0,
+                  still_mm: float = 10.0, rest_location: np.ndarray | None = None
+                  ) -> Calibrator:
+        """Begin a calibration: the next frames are collected until everything is still.
+
+        ``rest_location``: the world position of the pelvis node in the reference
+        posture (NaN x / z: straight above its sensor); default its rest height.
+        """
+        if rest_location is None:
+            rest_location = np.array([np.nan, float(self.skeleton.rest_gm[1, 3]), np.nan])
+        self.calibrator = Calibrator(
+            self.profile.segments, window_s=window_s, still_deg=still_deg, still_mm=still_mm,
+            heading=self.params["heading"],
+            location_segment=LOCATION_SEGMENT if self.scope.drives_location else None,
+            rest_location=rest_location, has_position=bool(self._has_position.any()
+                                                           or not self._frames),
+        )
+        return self.calibrator
+
+    def _calibration_sample(self, frame: SensorFrame) -> None:
+        assert self.calibrator is not None
+        if frame.device != self.devices[0] and len(self.devices) > 1:
+            return  # one sample per frame of the first device
+        pos, quat = self._world()
+        self.calibrator.has_position = bool(self._has_position.all())
+        status: CalibrationStatus = self.calibrator.add(
+            frame.received_ns * 1e-9, pos, quat, self._valid)
+        if status.state == "done" and self.calibrator.result is not None:
+            self.set_calibration(self.calibrator.result)
+
+    @property
+    def calibrated(self) -> bool:
+        return self.calibration is not None
+
+    def calibration_progress(self) -> CalibrationProgress | None:
+        if self.calibrator is None:
+            return None
+        status = self.calibrator.status
+        return CalibrationProgress(status.state, float(status.progress), status.reason)
+
+    def load_calibration(self, path: str | Path) -> None:
+        self.set_calibration(Calibration.load(path))
+
+    def save_calibration(self, path: str | Path) -> None:
+        if self.calibration is None:
+            raise ActionStateError(f"action '{self.name}' is not calibrated: nothing to save")
+        self.calibration.save(path)
+
+    @property
+    def solved_ns(self) -> int | None:
+        return self.stamps.get("solved")
+
+    def set_calibration(self, calibration: Calibration) -> None:
+        """Use ``calibration`` (its segments must match the placement's)."""
+        if calibration.segments != self.profile.segments:
+            raise CalibrationError(
+                f"calibration is for segments {calibration.segments}, the placement "
+                f"{self.profile.name!r} has {self.profile.segments}")
+        self.calibration = calibration
+        self._held_rot[:] = np.eye(3)
+        log.info("action %s: calibrated (%d sensors, worst residual %.2f deg)", self.name,
+                 len(calibration.segments),
+                 float(np.max(calibration.angular_residual_deg, initial=0.0)))
+
+    # -- life cycle ----------------------------------------------------------------------
+
+    def start(self, *args: Any, **kwargs: Any) -> None:
+        if self.calibration is None:
+            raise ActionStateError(
+                f"action '{self.name}' is not calibrated: calibrate it (the performer "
+                "standing still in the reference posture) or load a calibration file")
+        self.solver.reset()  # a new start publishes its first frame as it is
+        self._solved_valid = None
+        super().start(*args, **kwargs)
+
+    def on_params_changed(self, names: tuple[str, ...]) -> None:
+        p = self.params
+        if "fade" in names:
+            self.scope.trajectory.fade_s = p["fade"]
+        if {"min_cutoff", "beta"} & set(names):
+            self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
+            self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
+        if "max_joint_step" in names:
+            self.solver.max_step = float(np.radians(p["max_joint_step"]))
+        if {"align", "align_bound"} & set(names):
+            self.aligner.mode = p["align"]
+            self.aligner.bound_s = p["align_bound"]
+            self._aligned_for = None
+
+    @property
+    def smoothing_delay_s(self) -> float:
+        """Delay the One Euro filter adds at rest (0 when smoothing is off)."""
+        return self._rot_filter.delay_s if self.params["smoothing"] else 0.0
+
+    # -- the frame -----------------------------------------------------------------------
+
+    def generate(self, t: float) -> None:
+        cal = self.calibration
+        if cal is None:
+            return
+        if self._new_frame:
+            for device in self._new_frame:
+                self._frame_seen_at[device] = t
+            self._new_frame.clear()
+        stale_after = self.params["stale"]
+        valid = self._valid.copy()
+        for device, (rows, _) in self._gather.items():
+            seen = self._frame_seen_at.get(device)
+            if seen is None or not t - seen <= stale_after:
+                valid[rows] = False
+        aligned = self._align(valid)
+        if aligned.stale.any():
+            valid &= ~aligned.stale
+        pattern = valid.tobytes()
+        if pattern != self._valid_pattern:
+            self._new_valid_pattern(valid, pattern)
+        all_valid = not self._lost
+        if self.params["smoothing"]:
+            pos, quat = self._world(aligned.position, aligned.orientation)
+            pos = self._pos_filter(pos, t, valid)
+            quat = self._rot_filter(quat, t, valid)
+            segment_quat = np.matmul(self._offsets_map(cal), quat[:, :, None])
+        else:
+            pos = None  # only the location sensor's position is needed: see _place
+            segment_quat = np.matmul(self._sensor_to_segment(cal),
+                                     aligned.orientation[:, :, None])
+        rot = quat_to_matrix_batch(segment_quat)
+        if all_valid:
+            self._held_rot[...] = rot
+        else:
+            np.copyto(self._held_rot, rot, where=valid[:, None, None])
+        gm_rot = None if self.scope.drives_location else self.posture.gm[:3, :3]
+        # The rotation limit leaves alone the joints of a sensor lost now (held below)
+        # or in the last frame (back from being held).
+        unsure = None if all_valid and self._solved_valid is None else \
+            ~valid if self._solved_valid is None else ~(valid & self._solved_valid)
+        free = self._own_slots[unsure, : self.scope.size].any(axis=0)[self._solver_slot] \
+            if unsure is not None else None
+        self._solved_valid = None if all_valid else valid
+        # Groups under a held (lost) segment stay continuous at their gimbal lock.
+        values = self.solver.solve(self._held_rot, gm_rot, free,
+                                   None if all_valid else ~valid)
+        # A lost sensor's joints hold their last values (its children still follow it).
+        if all_valid:
+            self.scope.values[self._solver_slot] = values
+        else:
+            self.scope.values[self._write_slots] = values[self._write_values]
+        if self.scope.drives_location:
+            self._place(pos, valid, aligned.position)
+        self.flags = {"lost_sensors": list(self._lost)} if self._lost else {}
+        if aligned.stale.any():
+            self.flags["stale_sensors"] = [self.profile.segments[i]
+                                           for i in np.flatnonzero(aligned.stale)]
+        if self.solver.refused_now.any():  # rotation limit (docs/live-mocap.md)
+            self.flags["refused_joints"] = [self.solver.step_joints[j] for j in
+                                            np.flatnonzero(self.solver.refused_now)]
+        if aligned.target_s is not None:
+            self.sample_time_ns = round(aligned.target_s * 1e9)
+        self._stamp()
+
+    def _align(self, valid: np.ndarray) -> AlignedReadings:
+        """The sensors' readings at one time (again only when readings or validity
+        changed: between frames the loop may run several times)."""
+        key = valid.tobytes()
+        if self._aligned_for != key:
+            self._aligned = self.aligner.align(valid)
+            self._aligned_for = key
+        return self._aligned
+
+    def _new_valid_pattern(self, valid: np.ndarray, pattern: bytes) -> None:
+        """Availability, held slots and lost names for a new set of valid sensors."""
+        lost = ~valid
+        n = self.scope.size
+        keep = self._own_slots[lost, :n].any(axis=0)[self._solver_slot]
+        self._write_values = np.flatnonzero(~keep)
+        self._write_slots = self._solver_slot[self._write_values]
+        self.scope.trajectory.set_available(~(self._own_slots[lost].any(axis=0)))
+        self._lost = [self.profile.segments[i] for i in np.flatnonzero(lost)]
+        self._valid_pattern = pattern
+
+    def _sensor_to_segment(self, cal: Calibration) -> np.ndarray:
+        """(S, 4, 4): tracker-frame sensor quaternion -> world segment quaternion.
+
+        Made again when the calibration's offsets array or the alignment is replaced
+        (both are replaced, never edited in place, by this action).
+        """
+        if cal.offsets is not self._s2s_offsets or self.alignment is not self._s2s_alignment:
+            self._s2s = cal.sensor_to_segment(self.alignment.rotation)
+            self._s2s_offsets = cal.offsets
+            self._s2s_alignment = self.alignment
+        return self._s2s
+
+    def _offsets_map(self, cal: Calibration) -> np.ndarray:
+        """(S, 4, 4): world sensor quaternion -> world segment quaternion."""
+        if cal.offsets is not self._offsets_map_of:
+            self._offsets_map_cache = cal.sensor_to_segment()
+            self._offsets_map_of = cal.offsets
+        return self._offsets_map_cache
+
+    def _place(self, pos: np.ndarray | None, valid: np.ndarray,
+               sensor_pos: np.ndarray) -> None:
+        """The Global Motion matrix from the pelvis sensor (``pos``: smoothed world
+        positions, else None; ``sensor_pos``: the aligned tracker-frame positions)."""
+        cal = self.calibration
+        i = self.solver.location_index
+        gm = self.scope.gm
+        gm[:3, :3] = self._held_rot[i]
+        if valid[i] and self._has_position[i] and cal is not None \
+                and cal.location_offset is not None:
+            if pos is None:
+                p = sensor_pos[i]
+                if np.isnan(p).any():
+                    p = np.where(np.isnan(p), 0.0, p)
+                p = self.alignment.apply_position(p)
+            else:
+                p = pos[i]
+            self._held_loc = p + self._held_rot[i] @ cal.location_offset
+        if self._held_loc is not None:
+            gm[:3, 3] = self._held_loc
+        else:
+            gm[:3, 3] = self.posture.gm[:3, 3]
+
+    def _stamp(self) -> None:
+        frames = self._frames
+        if len(frames) == 1:
+            newest = next(iter(frames.values()))
+        elif frames:
+            newest = max(frames.values(), key=lambda f: f.received_ns)
+        else:
+            return
+        self.stamps = {
+            "sample": self.sample_time_ns or newest.received_ns,
+            "received": newest.received_ns,
+            "decoded": newest.decoded_ns or None,
+            "solved": time.monotonic_ns(),
+        }
+
+    def describe_state(self) -> dict[str, Any]:
+        out = super().describe_state()
+        out["calibrated"] = self.calibration is not None
+        out["sensors"] = len(self.profile.sensors)
+        out["flags"] = dict(self.flags)
+        out["smoothing_delay_s"] = self.smoothing_delay_s
+        return out

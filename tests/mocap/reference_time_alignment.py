@@ -1,0 +1,172 @@
+"""FROZEN REFERENCE for tests/mocap/test_live_mocap_reference_equivalence.py: the
+live-mocap per-frame code as of commit 3d07447 (before the call-count work of
+issue 12), kept to check the optimised code gives the same results. Do not edit.
+
+Sensors brought to one time before solving: interpolation between readings.
+
+Sensors of one rig are measured at different instants: a FASTRAK takes its stations in
+turn (a cycle apart, four cycles per round), several devices run on their own clocks,
+and CAN nodes a busy host reads late arrive out of step. Joint angles computed from
+readings of different times mix poses of different times: a shoulder between a thorax
+read 30 ms ago and an upper arm read now is wrong by the arm's motion in 30 ms.
+
+:class:`TimeAligner` keeps the last readings of every sensor with their sample times
+(``SensorFrame.sample_ns``: each driver stamps them from the device's clock or from the
+order its protocol samples in) and gives, for all sensors at once (numpy, no loop per
+sensor):
+
+- the *reference*: the newest reading of any valid sensor;
+- the *fresh* sensors: valid ones whose newest reading is at most ``bound_s`` older than
+  the reference. A sensor beyond the bound is not combined with the others: the caller
+  holds its segment and fades its body parts, as for a lost sensor;
+- the *target* time: ``interpolate`` (default) the oldest newest reading of the fresh
+  sensors, so every fresh sensor has readings on both sides of it (or at it) and is
+  interpolated between them (no guess, at most one sample period of added latency);
+  ``predict`` the reference itself, the older sensors extrapolated from their last two
+  readings (no added latency, errors grow with acceleration and noise);
+- per sensor the reading at the target: positions linearly, orientations by normalised
+  linear interpolation in one hemisphere (readings are a few degrees apart at most).
+  Two readings further apart than ``bound_s`` are never blended: the newer one is
+  taken as it is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Modes of :class:`TimeAligner` (``off``: the newest readings as they are).
+MODES = ("interpolate", "predict", "off")
+#: Default bound: a reading older than the newest one by more than this is stale.
+DEFAULT_BOUND_S = 0.1
+#: Readings kept per sensor (enough for a 240 Hz sensor beside a 30 Hz one).
+DEFAULT_DEPTH = 16
+
+
+@dataclass
+class AlignedReadings:
+    """The readings of all sensors at one time (arrays owned by the aligner: copy to keep).
+
+    ``target_s``: the common time, seconds on the frames' clock (None: no valid
+    reading). ``position`` (S, 3) (NaN where the sensor has none), ``orientation``
+    (S, 4), ``fresh`` (S,) the sensors brought to the target, ``stale`` (S,) valid
+    sensors left out because their newest reading is older than the bound allows.
+    """
+
+    target_s: float | None
+    position: np.ndarray
+    orientation: np.ndarray
+    fresh: np.ndarray
+    stale: np.ndarray
+
+
+class TimeAligner:
+    """Reading history of ``sensors`` sensors and their alignment (module doc)."""
+
+    def __init__(self, sensors: int, *, mode: str = "interpolate",
+                 bound_s: float = DEFAULT_BOUND_S, depth: int = DEFAULT_DEPTH) -> None:
+        if mode not in MODES:
+            raise ValueError(f"alignment mode must be one of {', '.join(MODES)}, not {mode!r}")
+        if not bound_s > 0:
+            raise ValueError("bound_s must be > 0")
+        if depth < 2:
+            raise ValueError("depth must be >= 2")
+        self.mode = mode
+        self.bound_s = float(bound_s)
+        n = int(sensors)
+        # Oldest first along axis 1; -inf marks an empty slot.
+        self.times = np.full((n, depth), -np.inf)
+        self.positions = np.full((n, depth, 3), np.nan)
+        self.orientations = np.zeros((n, depth, 4))
+        self.orientations[..., 0] = 1.0
+        self._out = AlignedReadings(None, np.full((n, 3), np.nan), np.zeros((n, 4)),
+                                    np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
+        self._out.orientation[:, 0] = 1.0
+        self._rows = np.arange(n)
+
+    @property
+    def sensor_count(self) -> int:
+        return int(self.times.shape[0])
+
+    def clear(self) -> None:
+        """Forget every reading."""
+        self.times[:] = -np.inf
+
+    def add(self, rows: np.ndarray, sample_s: np.ndarray, position: np.ndarray,
+            orientation: np.ndarray) -> None:
+        """New readings of sensors ``rows`` measured at ``sample_s`` (seconds).
+
+        A reading not newer than the sensor's last one replaces it (a repeated frame).
+        """
+        rows = np.asarray(rows, dtype=np.intp)
+        if rows.size == 0:
+            return
+        sample_s = np.asarray(sample_s, dtype=float)
+        repeat = sample_s <= self.times[rows, -1]
+        shift = rows[~repeat]
+        if shift.size:
+            self.times[shift, :-1] = self.times[shift, 1:]
+            self.positions[shift, :-1] = self.positions[shift, 1:]
+            self.orientations[shift, :-1] = self.orientations[shift, 1:]
+        self.times[rows, -1] = np.maximum(sample_s, self.times[rows, -1])
+        self.positions[rows, -1] = position
+        self.orientations[rows, -1] = orientation
+
+    def align(self, valid: np.ndarray) -> AlignedReadings:
+        """The readings of the ``valid`` sensors brought to one time (module doc)."""
+        out = self._out
+        times = self.times
+        newest = times[:, -1]
+        has = np.asarray(valid, dtype=bool) & (newest > -np.inf)
+        np.copyto(out.position, self.positions[:, -1])
+        np.copyto(out.orientation, self.orientations[:, -1])
+        if not has.any():
+            out.target_s = None
+            out.fresh[:] = False
+            out.stale[:] = False
+            return out
+        reference = float(newest[has].max())
+        fresh = has & (reference - newest <= self.bound_s)
+        out.fresh[:] = fresh
+        np.logical_and(has, ~fresh, out=out.stale)
+        if self.mode == "off":
+            out.target_s = reference
+            return out
+        target = reference if self.mode == "predict" else float(newest[fresh].min())
+        out.target_s = target
+        depth = times.shape[1]
+        # The pair around the target: the last reading at or before it and the next one
+        # (the last two when every reading is before it: extrapolation).
+        # (np.add.reduce and maximum/minimum: np.count_nonzero's and np.clip's Python
+        # wrappers cost more than the work on a dozen rows)
+        a = np.add.reduce(times <= target, axis=1) - 1
+        np.minimum(np.maximum(a, 0, out=a), depth - 2, out=a)
+        b = a + 1
+        rows = self._rows
+        t_a = times[rows, a]
+        gap = times[rows, b] - t_a
+        usable = fresh & (gap > 0) & (gap <= self.bound_s)  # t_a finite: gap is not
+        if usable.all():
+            u: slice | np.ndarray = slice(None)
+            frac = (target - t_a) / gap
+        elif usable.any():
+            u = np.flatnonzero(usable)
+            frac = (target - t_a[u]) / gap[u]
+        else:
+            return out
+        frac = np.maximum(frac, 0.0)
+        if self.mode == "interpolate":
+            np.minimum(frac, 1.0, out=frac)
+        frac = frac[:, None]
+        ua, ub = a[u], b[u]
+        ru = rows[u]
+        p_a = self.positions[ru, ua]
+        out.position[u] = p_a + frac * (self.positions[ru, ub] - p_a)
+        q_a = self.orientations[ru, ua]
+        q_b = self.orientations[ru, ub]
+        q_b *= np.sign(np.einsum("ij,ij->i", q_a, q_b) + 1e-300)[:, None]
+        q = q_a + frac * (q_b - q_a)
+        q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+        out.orientation[u] = q
+        return out
