@@ -52,6 +52,9 @@ class FkPlan:
     # one einsum over contiguous rows (see _compose_affine).
     affine_offsets: np.ndarray | None = None  # (4, 4, n_nodes + 1)
     affine_index: np.ndarray | None = None    # coord_index in that layout
+    # The same offsets node-major, (n_nodes + 1, 4, 4), for batches of affine postures
+    # (see _batch_affine_rows); None where the affine path does not apply.
+    node_major_offsets: np.ndarray | None = None
 
 
 #: the plan of each live skeleton (a skeleton is immutable, so its plan never changes)
@@ -109,6 +112,8 @@ def fk_plan(skeleton: Skeleton) -> FkPlan:
         levels=levels,
         affine_offsets=affine_offsets if gm_offset_identity else None,
         affine_index=affine_index if gm_offset_identity else None,
+        node_major_offsets=offsets if affine and gm_offset_identity and skeleton.gm_node >= 0
+        else None,
     )
     _PLANS[skeleton] = plan
     return plan
@@ -297,6 +302,34 @@ try:  # np.einsum without its Python wrapper (which only looks for ``optimize``)
 except ImportError:  # pragma: no cover - another numpy layout
     _einsum = np.einsum
 
+def _batch_affine_rows(plan: FkPlan, dof: np.ndarray, gm: np.ndarray) -> np.ndarray:
+    """Global transforms of a batch of affine postures, node-major with the frames
+    innermost: (n_nodes + 1, 4, 4, F) (the last node the identity sentinel).
+
+    Depth level by level, in place (a level reads its parents, finished, and its own
+    locals, not yet overwritten): one product per node. With the frames innermost each
+    level's einsum runs over rows of F values, and only the top three rows are
+    computed (the last rows stay (0, 0, 0, 1)): about 9 us per posture where the
+    (node, frame, 4, 4) stack of 4x4 matmuls costs about 16.
+    """
+    frames = dof.shape[0]
+    g = np.empty(plan.node_major_offsets.shape + (frames,))
+    g[...] = plan.node_major_offsets[..., None]
+    s = np.sin(dof)
+    c = np.cos(dof)
+    g.reshape(-1, frames)[plan.coord_index] = np.concatenate((c, c, s, -s), axis=1).T
+    g[plan.gm_node, :3] = gm[:, :3].transpose(1, 2, 0)
+    for nodes, parents in plan.levels:
+        g[nodes, :3] = _einsum("kijf,kjlf->kilf", g[parents, :3], g[nodes])
+    return g
+
+
+def _batch_is_affine(plan: FkPlan, dof: np.ndarray, gm: np.ndarray) -> bool:
+    """Whether a batch (F, n_dof), (F, 4, 4) can take :func:`_batch_affine_rows`."""
+    return (plan.node_major_offsets is not None and dof.ndim == 2 and gm.ndim == 3
+            and gm.shape[0] == dof.shape[0] and bool((gm[:, 3] == _AFFINE_ROW).all()))
+
+
 # Batches at least this large are composed by levels (measured crossover, see docs).
 LEVELS_MIN_BATCH = 8
 
@@ -313,6 +346,12 @@ def forward_kinematics(skeleton: Skeleton, dof: np.ndarray, gm: np.ndarray) -> n
         return _square(plan, _compose_affine(plan, _affine_locals(plan, dof, gm),
                                              _affine_buffers(plan)))
     if dof.ndim > 1 and int(np.prod(dof.shape[:-1])) >= LEVELS_MIN_BATCH:
+        flat_dof = dof.reshape(-1, dof.shape[-1])
+        flat_gm = gm.reshape(-1, 4, 4)
+        if _batch_is_affine(plan, flat_dof, flat_gm):
+            rows = _batch_affine_rows(plan, flat_dof, flat_gm)
+            out = np.moveaxis(rows[: plan.n_nodes], -1, 0)
+            return out.reshape(dof.shape[:-1] + out.shape[1:])
         return _batch_fk_levels(plan, dof, gm)
     local = _locals_with_sentinel(plan, dof, gm)
     return _compose(plan, local)[..., : plan.n_nodes, :, :]
@@ -490,6 +529,12 @@ def update_states(states: Sequence[KinematicState], dof: np.ndarray, gm: np.ndar
         return
     # Each state's transforms are a view of the batch (node-major inside: a contiguous
     # copy per agent would cost as much as the batch FK itself).
+    plan = fk_plan(skeleton)
+    if _batch_is_affine(plan, dof, gm):
+        rows = _batch_affine_rows(plan, dof, gm)[: plan.n_nodes]
+        for i, state in enumerate(states):
+            state._set_batch_result(dof[i], gm[i], rows[..., i])
+        return
     globals_ = forward_kinematics(skeleton, dof, gm)
     for state, d, g, world in zip(states, dof, gm, globals_, strict=True):
         state._set_batch_result(d, g, world)

@@ -27,7 +27,12 @@ from mocapd.animation.blending import (
     one_level_weights,
 )
 from mocapd.animation.gm_blending import blend_gm
-from mocapd.animation.kinematics import KinematicState, forward_kinematics, local_transforms
+from mocapd.animation.kinematics import (
+    KinematicState,
+    forward_kinematics,
+    local_transforms,
+    update_states,
+)
 from mocapd.animation.skeleton import Posture
 from mocapd.animation.weights import WeightTrajectory
 from mocapd.models.humanoid import build_humanoid
@@ -369,3 +374,23 @@ def test_a_trajectory_that_does_not_count_its_changes_is_never_cached(human) -> 
         np.testing.assert_array_equal(a.dof, b.dof)
         assert agents[0].effective_weights() == agents[1].effective_weights()
     assert agents[0].effective_weights()["one"] < 1.0
+
+
+@pytest.mark.parametrize("projective", [False, True])
+def test_batch_fk_of_affine_postures_equals_one_posture_at_a_time(human, projective) -> None:
+    """The batch levels on the node-major, frames-innermost layout (and, with one
+    projective GM in the batch, the general levels) against single postures."""
+    lo, hi = human.dof_limits.T
+    dofs = RNG.uniform(lo, hi, (12, human.n_dof))
+    gms = np.array([_random_gm() for _ in range(12)])
+    if projective:
+        gms[4, 3] = (0.0, 0.02, 0.0, 1.0)
+    batch = forward_kinematics(human, dofs.reshape(3, 4, -1), gms.reshape(3, 4, 4, 4))
+    states = [KinematicState(human) for _ in range(12)]
+    update_states(states, dofs, gms)
+    for i in range(12):
+        one = forward_kinematics(human, dofs[i], gms[i])
+        np.testing.assert_allclose(batch.reshape(12, *one.shape)[i], one, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(states[i].global_, one, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(states[i].joint_positions(), one[:, :3, 3], rtol=0,
+                                   atol=1e-12)
