@@ -76,16 +76,15 @@ def test_a_burst_is_read_whole_in_few_reads(adapter_with):
     model = ScriptedBus(frames, period=0.001)  # 12 Xsens nodes at 100 Hz come to 1200/s
     adapter = adapter_with(model, rx_fifo=4096)  # a late adapter thread must not drop
     with FastSlcanBus(channel=adapter.path, bitrate=1_000_000, sleep_after_open=0) as bus:
-        port = bus.serialPortOrig
         reads: list[int] = []
-        original = port.read
+        original = bus._read_block
 
-        def counted(size: int = 1) -> bytes:
-            data = original(size)
+        def counted(fd: int) -> bytes:
+            data = original(fd)
             reads.append(len(data))
             return data
 
-        port.read = counted  # type: ignore[method-assign]
+        bus._read_block = counted  # type: ignore[method-assign]
         model.start = time.monotonic()
         got = _receive(bus, len(frames))
     assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
