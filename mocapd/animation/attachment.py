@@ -153,5 +153,14 @@ class Scene:
         return sorted(self.agents, key=lambda name: depth[name])
 
     def update(self, t: float) -> dict[str, Posture]:
-        """Every agent's posture at ``t``, in chain order."""
-        return {name: self.agents[name].update(t) for name in self.order()}
+        """Every agent's posture at ``t``, in chain order.
+
+        Through :func:`mocapd.animation.agent.update_agents`: the postures of one
+        ``update`` per agent in that order, the forward kinematics batched across the
+        agents of a skeleton (a carried agent still reads its carrier's of this frame).
+        """
+        from mocapd.animation.agent import update_agents  # agent imports this module
+
+        names = self.order()
+        postures = update_agents([self.agents[name] for name in names], t)
+        return dict(zip(names, postures, strict=True))

@@ -98,3 +98,44 @@ def test_unknown_agents_and_nodes_are_named(skeleton):
         scene.attach("human", "claw", "box")
     with pytest.raises(AttachmentError, match="is not attached"):
         scene.detach("box")
+
+
+def test_scene_update_gives_the_postures_of_one_update_per_agent_in_chain_order(skeleton):
+    """Scene.update runs update_agents (the forward kinematics batched): the postures
+    of agent.update one by one in chain order, through an attachment chain, a detach
+    and a role reversal (a carried agent's location to rounding: it is its carrier's
+    node, computed by the batch)."""
+    def build():
+        people = [_human(skeleton) for _ in range(9)]
+        for k, person in enumerate(people):
+            person.name = f"human{k}"
+        box = _object("box", "box", velocity=(0.4, 0.0, 0.0))
+        balloon = _object("balloon", "balloon", velocity=(0.0, 0.3, 0.0),
+                          start=(0.0, 1.3, 0.5))
+        scene = Scene([balloon, box, *people])
+        scene.update(0.0)
+        scene.attach("human8", "r_hand", "box")
+        scene.attach("box", "global_motion", "balloon")
+        return scene
+
+    batched, single = build(), build()
+    for k in range(1, 90):
+        t = k * DT
+        if k == 40:
+            for scene in (batched, single):
+                scene.detach("balloon")
+        if k == 60:
+            for scene in (batched, single):
+                scene.attach("balloon", "balloon_knot", "human3")
+        got = batched.update(t)
+        assert list(got) == batched.order()
+        want = {name: single.agents[name].update(t) for name in single.order()}
+        for name, posture in got.items():
+            carried = name in batched.links or name == "balloon"
+            tolerance = 1e-12 if carried else 0.0
+            np.testing.assert_allclose(posture.dof, want[name].dof, rtol=0, atol=tolerance)
+            np.testing.assert_allclose(posture.gm, want[name].gm, rtol=0, atol=tolerance)
+            np.testing.assert_allclose(batched.agents[name].kinematics.global_,
+                                       single.agents[name].kinematics.global_,
+                                       rtol=0, atol=1e-12)
+            assert batched.agents[name].posture is posture
