@@ -52,6 +52,10 @@ log = logging.getLogger(__name__)
 
 LOCATION_SEGMENT = "pelvis"
 _IDENTITY_3 = np.eye(3)
+# ufunc reductions called directly: ndarray.any / all go through a Python wrapper
+# that costs more than the work on a few dozen flags
+_any = np.logical_or.reduce
+_all = np.logical_and.reduce
 
 
 class LiveMocapAction(SpecialisedAction, FrameConsumer):
@@ -142,6 +146,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._has_position = np.zeros(s_count, dtype=bool)
         self._held_rot = np.broadcast_to(np.eye(3), (s_count, 3, 3)).copy()
         self._held_loc: np.ndarray | None = None
+        self._loc = np.zeros(3)
+        self._rows_of: TrackerAlignment | None = None
         self._own_slots = self._own_slot_matrix()
         # Per set of valid sensors (cached: it rarely changes): the lost segments and
         # which solver values reach the scope (a lost sensor's own joints hold).
@@ -232,7 +238,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         rows, idx = gather
         n = frame.sensor_count
         inside = idx < n
-        if inside.all():  # the usual case: no subset to gather
+        if _all(inside):  # the usual case: no subset to gather
             r, i = rows, idx
         else:
             self.flags["missing_sensors"] = sorted(int(i) for i in idx[~inside])
@@ -243,11 +249,11 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         ok = frame.valid[i]
         self._valid[r] = ok
         self._has_position[r] = frame.has_position
-        if ok.all():
+        if _all(ok):
             self.aligner.add(r, frame.sample_times_ns()[i] * 1e-9, self._position[r],
                              self._orientation[r])
             self._aligned_for = None
-        elif ok.any():
+        elif _any(ok):
             self.aligner.add(r[ok], frame.sample_times_ns()[i[ok]] * 1e-9,
                              self._position[r[ok]], self._orientation[r[ok]])
             self._aligned_for = None
@@ -376,7 +382,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             if seen is None or not t - seen <= stale_after:
                 valid[rows] = False
         aligned = self._align(valid)
-        stale_any = bool(aligned.stale.any())
+        stale_any = bool(_any(aligned.stale))
         if stale_any:
             valid &= ~aligned.stale
             pattern = valid.tobytes()
@@ -431,7 +437,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if stale_any:
             self.flags["stale_sensors"] = [self.profile.segments[i]
                                            for i in np.flatnonzero(aligned.stale)]
-        if self.solver.refused_now.any():  # rotation limit (docs/live-mocap.md)
+        if _any(self.solver.refused_now):  # rotation limit (docs/live-mocap.md)
             self.flags["refused_joints"] = [self.solver.step_joints[j] for j in
                                             np.flatnonzero(self.solver.refused_now)]
         if aligned.target_s is not None:
@@ -496,22 +502,42 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         cal = self.calibration
         i = self.solver.location_index
         gm = self.scope.gm
-        gm[:3, :3] = self._held_rot[i]
+        rot = self._held_rot[i]
+        gm[:3, :3] = rot
         if valid[i] and self._has_position[i] and cal is not None \
                 and cal.location_offset is not None:
+            # Three-vectors on Python floats: cheaper than numpy's calls on them.
             if pos is None:
-                p = sensor_pos[i]
-                x, y, z = p.tolist()
-                if x != x or y != y or z != z:       # NaN: no position on that axis
-                    p = np.where(np.isnan(p), 0.0, p)
-                p = self.alignment.apply_position(p)
+                x, y, z = sensor_pos[i].tolist()
+                x, y, z = (0.0 if x != x else x), (0.0 if y != y else y), \
+                    (0.0 if z != z else z)        # NaN: no position on that axis
+                (m0, m1, m2), (tx, ty, tz) = self._alignment_rows()
+                px = m0[0] * x + m0[1] * y + m0[2] * z + tx
+                py = m1[0] * x + m1[1] * y + m1[2] * z + ty
+                pz = m2[0] * x + m2[1] * y + m2[2] * z + tz
             else:
-                p = pos[i]
-            self._held_loc = p + np.dot(self._held_rot[i], cal.location_offset)
+                px, py, pz = pos[i].tolist()
+            r0, r1, r2 = rot.tolist()
+            ox, oy, oz = cal.location_offset.tolist()
+            loc = self._loc
+            loc[0] = px + (r0[0] * ox + r0[1] * oy + r0[2] * oz)
+            loc[1] = py + (r1[0] * ox + r1[1] * oy + r1[2] * oz)
+            loc[2] = pz + (r2[0] * ox + r2[1] * oy + r2[2] * oz)
+            self._held_loc = loc
         if self._held_loc is not None:
             gm[:3, 3] = self._held_loc
         else:
             gm[:3, 3] = self.posture.gm[:3, 3]
+
+    def _alignment_rows(self) -> tuple[tuple[list[float], list[float], list[float]],
+                                       list[float]]:
+        """The tracker-to-world rotation's rows and translation as Python floats
+        (again when the alignment is replaced)."""
+        if self._rows_of is not self.alignment:
+            self._rows = (tuple(self.alignment.rotation_matrix.tolist()),
+                          self.alignment.translation.tolist())
+            self._rows_of = self.alignment
+        return self._rows
 
     def _stamp(self) -> None:
         frames = self._frames

@@ -62,6 +62,11 @@ class TrackerAlignment:
         return cls(matrix_to_quat(axes_matrix(axes)), np.asarray(origin, dtype=float))
 
     @property
+    def rotation_matrix(self) -> np.ndarray:
+        """The 3x3 world <- tracker rotation (the one ``apply`` uses; do not modify)."""
+        return self._matrix  # type: ignore[attr-defined]
+
+    @property
     def matrix(self) -> np.ndarray:
         """The 4x4 world <- tracker transform."""
         m = np.eye(4)

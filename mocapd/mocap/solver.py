@@ -56,6 +56,10 @@ DEFAULT_MAX_STEP_DEG = 45.0
 DEFAULT_STEP_CONFIRM = 3
 
 _EYE = np.eye(3)
+# ufunc reductions called directly: ndarray.any / all go through a Python wrapper
+# that costs more than the work on a few dozen flags
+_any = np.logical_or.reduce
+_all = np.logical_and.reduce
 
 
 class SolverError(ValueError):
@@ -244,7 +248,8 @@ class OrientationSolver:
             self.refused_now[:] = False
             self._published = self._raw
             return out
-        if raw is not None and bool((out == raw).all()):  # same shape: same solver
+        # (while nothing is held, the same input again gives the same decision anyway)
+        if not self._quiet and raw is not None and bool(_all(np.equal(out, raw))):
             # The same input again: the same decision as last time, not counted again.
             return self._published.copy()
         joints = len(self._run)
@@ -255,7 +260,7 @@ class OrientationSolver:
         over = np.cos(out - published) < np.cos(self.max_step)
         if self._free is not None:
             over &= ~self._free
-        if not over.any():
+        if not _any(over):
             return self._within_limit(out)
         self._quiet = False
         beyond = np.bincount(self._slot_joint[over], minlength=joints) > 0
@@ -337,7 +342,16 @@ class OrientationSolver:
         rows, takers, neighbours = self._split_plan
         group_rel = target[takers]                # the takers' group rotations (a copy)
         m = rows.stop
-        own = np.matmul(self._multi_own, _log(target[rows])[:, :, None])
+        # One product gives each item's unscaled own angles (its share of the skew part
+        # w, in its basis), w and the trace; then the rotation vector's scale
+        # angle / |w| (as _log: angle / s -> 1/2 as s -> 0, w = 0 at s = 0).
+        g = np.matmul(self._log_own, target[rows].reshape(m, 9, 1)).reshape(m, 7)
+        w = g[:, 3:6]
+        s = np.sqrt(np.einsum("ij,ij->i", w, w))
+        g[:, 6] -= 1.0
+        angle = np.arctan2(s, g[:, 6])
+        angle /= np.maximum(s, 1e-300)
+        own = np.multiply(g[:, :3], angle[:, None])[:, :, None]
         trig = self._multi_trig
         np.cos(own[:, :, 0], out=trig[:, :, 1])
         np.sin(own[:, :, 0], out=trig[:, :, 2])
@@ -386,6 +400,15 @@ class OrientationSolver:
             rows = np.flatnonzero(self._held_parent & self._full)
             if rows.size:
                 self._continue_gimbal(g[rows, 4], angles, rows)
+        # The usual case in a dozen calls: every first-branch angle inside its limits,
+        # and the other branch of every full joint certainly outside them (beyond
+        # 1e-9 on its first or last axis: see _first_branch_fits). Then the first
+        # branch is what the branch choice below gives, exactly.
+        first = np.multiply(angles, self._flip)
+        if self._first_branch_fits(first):
+            self._previous = first
+            self._previous_alt = self._no_alt
+            return first
         # Both Tait-Bryan branches of every joint, signs fixed, clamped in one call; the
         # other branch wins for full 3-DOF joints when it fits the limits better (a
         # shoulder abducted past 90 degrees). The other branch is wrap(angles * (1, -1,
@@ -400,14 +423,15 @@ class OrientationSolver:
         else:
             clamped = _clamp(both, self._lo2, self._hi2, self._limit_gap)
         miss = np.add.reduce(np.abs(clamped - both), axis=1)
-        miss_first, miss_alt = miss[:n], miss[n:]
+        miss_first = miss[:n]
+        # The other branch counts for full 3-DOF joints only: + inf for the others.
+        miss_alt = np.add(miss[n:], self._alt_penalty)
         use_alt = miss_alt + 1e-9 < miss_first
-        use_alt &= self._full
-        tie = np.abs(miss_alt - miss_first) <= 1e-9
-        tie &= self._full
+        gap = np.abs(miss_alt - miss_first)
         # Between branches that fit the limits equally, the one nearer the last frame's
         # angles: no flip to the other branch from one frame to the next.
-        if self._previous is not None and tie.any():
+        if self._previous is not None and float(np.fmin.reduce(gap)) <= 1e-9:
+            tie = gap <= 1e-9
             jump = self._jump
             np.subtract(clamped.reshape(2, n, 3), self._previous, out=jump)
             _wrap_inplace(jump)
@@ -419,6 +443,24 @@ class OrientationSolver:
         self._previous = chosen
         self._previous_alt = use_alt
         return chosen
+
+    def _first_branch_fits(self, first: np.ndarray) -> bool:
+        """Whether every fitted angle of the first branch (signs applied) lies within its
+        limits and, for every full joint, the other branch misses its limits by more
+        than 1e-9 on its first or last axis.
+
+        There the other branch's angle is a + pi (a sign aside): for a inside [lo, hi]
+        it lies pi - max(a - lo, hi - a) outside the range around the circle (its
+        distance to the nearer limit, which the branch choice's miss is at least).
+        Axes a joint lacks count as inside.
+        """
+        above = np.subtract(first, self._lo_fit)
+        below = np.subtract(self._hi_fit, first)
+        if not _all(np.minimum(above, below) >= 0.0, axis=None):
+            return False
+        reach = np.maximum(above, below)
+        margin = np.minimum(reach[:, 0], reach[:, 2]) < _ALT_MARGIN
+        return bool(_all(margin | self._not_full))
 
     def _clamp_fast(self, both: np.ndarray) -> np.ndarray:
         """:func:`_clamp` of angles in [-pi, pi] for limits within [-pi, pi] (checked at
@@ -567,6 +609,10 @@ class OrientationSolver:
         # own angles = basis^T (share @ log(R_rel)), one matrix per multijoint item.
         self._multi_own = np.einsum("nji,njk->nik", self._multi_basis, self._multi_share)
         self._multi_trig = np.ones((m, 3, 3))      # per angle: 1, cos, sin
+        # Flattened R_rel -> (own angles before the scale, w, trace) per item.
+        log_t = _LOG_MAP.T                              # (4, 9): w, trace
+        self._log_own = np.concatenate([np.matmul(self._multi_own, log_t[:3]),
+                                        np.broadcast_to(log_t, (m, 4, 9))], axis=1)
         # basis @ Rx Ry Rz @ basis^T as a linear map of the trigonometric products.
         self._shared_coef = np.einsum("krs,npr,nqs->nkpq", _XYZ_COEF.reshape(27, 3, 3),
                                       self._multi_basis, self._multi_basis).reshape(m, 27, 9)
@@ -583,6 +629,12 @@ class OrientationSolver:
             np.concatenate([self._before[takers, 0], self._after[takers, 0]]),
             np.concatenate([self._before[takers, 1], self._after[takers, 1]])])
         self._both = np.empty((2 * n, 3))
+        self._alt_penalty = np.where(self._full, 0.0, np.inf)
+        # _first_branch_fits: limits with the axes a joint lacks open
+        self._lo_fit = np.where(self._mask, self._limits[..., 0], -np.inf)
+        self._hi_fit = np.where(self._mask, self._limits[..., 1], np.inf)
+        self._not_full = ~self._full
+        self._no_alt = np.zeros(n, dtype=bool)
         self._target = np.empty((n + 1, 3, 3))
         self._target[n] = _EYE
         # In-place split plan: multijoint items first (rows 0..m-1), their takers, and
@@ -642,6 +694,9 @@ _LOG_MAP[[0, 4, 8], 3] = 1.0
 # Flat indices for the Tait-Bryan angles: r12, r01 (negated numerators), r22, r00, r02.
 _TB_GATHER = np.array([5, 1, 8, 0, 2])
 _TB_SIGN = np.array([-1.0, -1.0, 1.0, 1.0, 1.0])
+#: _first_branch_fits: the other branch misses by pi - reach > 1e-9 (with room for the
+#: rounding of reach)
+_ALT_MARGIN = np.pi - 2e-9
 
 
 def _xyz_coefficients() -> np.ndarray:

@@ -38,6 +38,10 @@ MODES = ("interpolate", "predict", "off")
 DEFAULT_BOUND_S = 0.1
 #: Readings kept per sensor (enough for a 240 Hz sensor beside a 30 Hz one).
 DEFAULT_DEPTH = 16
+# ufunc reductions called directly: ndarray.any / all go through a Python wrapper
+# that costs more than the work on a few dozen flags
+_any = np.logical_or.reduce
+_all = np.logical_and.reduce
 
 
 @dataclass
@@ -114,7 +118,7 @@ class TimeAligner:
         if rows.size == len(times):
             # every sensor once (the caller's rows are distinct)
             if first > float(np.maximum.reduce(times[:, -1])) and \
-                    bool(np.equal(sample_s, first).all()):
+                    bool(_all(np.equal(sample_s, first))):
                 times[:, :-1] = times[:, 1:]
                 self.positions[:, :-1] = self.positions[:, 1:]
                 self.orientations[:, :-1] = self.orientations[:, 1:]
@@ -126,7 +130,7 @@ class TimeAligner:
                 self._uniform_before_s = float(np.minimum.reduce(times[:, -2]))
                 return
         elif first > float(np.maximum.reduce(times[rows, -1])) and \
-                bool(np.equal(sample_s, first).all()):
+                bool(_all(np.equal(sample_s, first))):
             # some sensors (the others lost): the same, those rows only
             times[rows, :-1] = times[rows, 1:]
             self.positions[rows, :-1] = self.positions[rows, 1:]
@@ -157,10 +161,10 @@ class TimeAligner:
         valid = np.asarray(valid, dtype=bool)
         uniform = self._uniform_s
         if uniform is not None and uniform - self._uniform_before_s <= self.bound_s:
-            if valid.all():
+            if _all(valid):
                 if self._uniform_rows is None:
                     return self._align_uniform(uniform, None)
-            elif self._uniform_rows is None or not (valid > self._uniform_rows).any():
+            elif self._uniform_rows is None or not _any(valid > self._uniform_rows):
                 return self._align_uniform(uniform, valid)
         self._out_all_fresh = False
         times = self.times
@@ -168,7 +172,7 @@ class TimeAligner:
         has = valid & (newest > -np.inf)
         np.copyto(out.position, self.positions[:, -1])
         np.copyto(out.orientation, self.orientations[:, -1])
-        if not has.any():
+        if not _any(has):
             out.target_s = None
             out.fresh[:] = False
             out.stale[:] = False
@@ -194,10 +198,10 @@ class TimeAligner:
         t_a = times[rows, a]
         gap = times[rows, b] - t_a
         usable = fresh & (gap > 0) & (gap <= self.bound_s)  # t_a finite: gap is not
-        if usable.all():
+        if _all(usable):
             u: slice | np.ndarray = slice(None)
             frac = (target - t_a) / gap
-        elif usable.any():
+        elif _any(usable):
             u = np.flatnonzero(usable)
             frac = (target - t_a[u]) / gap[u]
         else:

@@ -228,3 +228,83 @@ def test_action_frames_equal_the_reference(skeleton, params):
             np.testing.assert_array_equal(new.scope.trajectory._avail_target,
                                           old.scope.trajectory._avail_target)
             t += 0.004
+
+
+# -- recorded streams: the simulators on the virtual clock -----------------------------
+
+
+def _recorded_frames(skeleton, family, seconds):
+    """The frames a rig of ``family`` gives while the warm-up plays (virtual clock)."""
+    from mocapd.evaluation.ground_truth import rig_performer
+    from mocapd.evaluation.motions import warm_up
+    from mocapd.evaluation.rigs import default_placement, in_process_rig
+    from mocapd.simulators.source import TrackSource
+
+    times, dof, gm = warm_up(skeleton, seconds=seconds, still=1.0)
+    profile = load_profile(default_placement(family))
+    seg_pos, seg_quat = segment_poses(skeleton, dof, gm, profile.segments)
+    rig = in_process_rig(family, rig_performer(
+        TrackSource(times, seg_pos, seg_quat, loop=False), len(profile.segments), seed=1))
+    try:
+        clock = rig.step_clock
+        clock.go_virtual()
+        rig.clock.arm()
+        frames = []
+        end = float(times[-1])
+        while max((len(d.log.times) and d.log.times[-1]) for d in rig.devices) < end:
+            clock.advance(0.002)
+            for d in rig.devices:
+                frames += d.read()
+        return rig, profile, frames
+    finally:
+        rig.stop()
+
+
+@pytest.mark.parametrize("family", ["fastrak", "xsens-can"])
+def test_action_frames_on_recorded_streams_equal_the_reference(skeleton, family):
+    """Stations measured in turn on three FASTRAK units (the interpolating aligner),
+    MTi nodes on CAN with clocks of their own: the same postures as the reference."""
+    from mocapd.evaluation.ground_truth import (
+        TRANSMITTER_AXES,
+        TRANSMITTER_ORIGIN,
+        _device_profile,
+    )
+
+    rig, profile, frames = _recorded_frames(skeleton, family, 2.0)
+    params = dict(profile=_device_profile(rig, profile),
+                  devices=[d.name for d in rig.devices], tracker_axes=TRANSMITTER_AXES,
+                  tracker_origin=TRANSMITTER_ORIGIN, shares=rig.shares)
+    pair = []
+    for make in ("new", "old"):
+        agent = Agent(f"perf-{make}", skeleton)
+        if make == "new":
+            action = agent.create_action("live-mocap", "live", **params)
+        else:
+            action = agent.add_action(reference_live_mocap.LiveMocapAction(
+                "live", skeleton, **params))
+        pair.append((agent, action))
+    (agent_n, new), (agent_o, old) = pair
+    cal = new.calibrate(window_s=0.5, still_deg=0.5, still_mm=3.0)
+    start = 0
+    while cal.result is None:
+        new.feed(frames[start])
+        start += 1
+        assert start < len(frames), cal.status
+    old.set_calibration(cal.result)
+    for agent in (agent_n, agent_o):
+        agent.start("live", duration=0.0)
+    solved = 0
+    for frame in frames[start:]:
+        for action in (new, old):
+            action.feed(frame)
+        if frame.device != rig.devices[0].name:
+            continue
+        t = frame.received_ns * 1e-9
+        for action in (new, old):
+            action.execute(t)
+        solved += 1
+        np.testing.assert_allclose(new.scope.values, old.scope.values, rtol=0.0, atol=ATOL)
+        np.testing.assert_allclose(new.scope.gm, old.scope.gm, rtol=0.0, atol=ATOL)
+        assert new.flags == old.flags
+        assert new.sample_time_ns == old.sample_time_ns
+    assert solved > 20
