@@ -41,13 +41,13 @@ class SpinAction(SpecialisedAction):
 
     def _set_origin(self, origin: np.ndarray) -> None:
         """Turn from ``origin`` (4, 4) from now on: R(angle) @ O = O + sin(angle) K O +
-        (1 - cos(angle)) K^2 O, so each frame is two scaled sums of 3x3 matrices (the
-        products by O taken here); the translation, constant, is written here too."""
+        (1 - cos(angle)) K^2 O, so each frame is one product of the coefficients
+        (1, sin, 1 - cos) with the three matrices stacked here; the translation,
+        constant, is written here too."""
         self._origin = origin
         rotation = origin[:3, :3]
-        self._rotation = rotation.copy()
-        self._k_origin = self._k @ rotation
-        self._k2_origin = self._k2 @ rotation
+        self._basis = np.stack([rotation, self._k @ rotation, self._k2 @ rotation]).reshape(3, 9)
+        self._coefficients = np.ones(3)
         gm = self.scope.gm
         gm[:3, 3] = origin[:3, 3]
         gm[3] = (0.0, 0.0, 0.0, 1.0)
@@ -93,6 +93,7 @@ class SpinAction(SpecialisedAction):
         self._last_t = t
         self._angle += self.params["speed"] * dt
         a = self._angle
-        rotation = self._rotation + math.sin(a) * self._k_origin
-        rotation += (1.0 - math.cos(a)) * self._k2_origin
-        self.scope.gm[:3, :3] = rotation
+        coefficients = self._coefficients
+        coefficients[1] = math.sin(a)
+        coefficients[2] = 1.0 - math.cos(a)
+        self.scope.gm[:3, :3] = (coefficients @ self._basis).reshape(3, 3)

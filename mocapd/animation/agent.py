@@ -449,21 +449,25 @@ class Agent:
         offsets = self._offsets
         if offsets is None or offsets.blended != blended or offsets.added != added:
             offsets = self._offsets = _Offsets(blended, added, self.skeleton.n_dof)
-        if fresh:
-            every = len(fresh) == len(contributing)
+        if len(fresh) == len(contributing):
             for action, start, end in offsets.spans:
-                if every or action in fresh:
+                action._last_good = everything[start:end]  # Action.keep_good, inlined
+        else:
+            for action, start, end in offsets.spans:
+                if action in fresh:
                     action.keep_good(everything[start:end])
         # Each location through its action's location mode (paper 4.1), against where
         # the agent was last frame; in the default mode the gathered copy as it is.
         movers = offsets.movers
         gms = None
         if movers:
-            if all(a.location.mode == DEFAULT_LOCATION for a in movers):
-                gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
+            for a in movers:
+                if a.location.mode != DEFAULT_LOCATION:
+                    gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
+                                    for a in movers])
+                    break
             else:
-                gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
-                                for a in movers])
+                gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
         return _Frame(offsets, everything, gms)
 
     def _gather(self, blended: list[Action], added: list[Action]) -> np.ndarray:
