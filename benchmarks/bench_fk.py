@@ -1,7 +1,9 @@
 """Forward kinematics of the whole 128-DOF humanoid: one posture, and 100 batched.
 
 Prints and writes ``benchmarks/results/latest/fk.json``: median and minimum microseconds, and
-the load average (the machine may be shared).
+the load average (the machine may be shared). ``KinematicState.update`` builds the square
+global transforms on first read: the ``..._and_joints`` and ``..._and_globals`` figures
+add that read (the joint positions the daemon publishes, the globals an output reads).
 Run: ``.venv/bin/python benchmarks/bench_fk.py [--repeats N]``.
 """
 
@@ -63,6 +65,12 @@ def main() -> int:
                                              args.repeats, cpu)
     batch_cpu, batch_cpu_min = _timings_us(
         lambda: forward_kinematics(human, batch_dof, batch_gm), 5, args.repeats, cpu)
+    # The square (n_nodes, 4, 4) globals are built on first read: what a reader of every
+    # frame pays (the daemon reads the joint positions, an output plugin the globals).
+    joints_cpu, joints_cpu_min = _timings_us(
+        lambda: (state.update(dof, gm), state.joint_positions()), 200, args.repeats, cpu)
+    globals_cpu, globals_cpu_min = _timings_us(
+        lambda: (state.update(dof, gm), state.global_), 200, args.repeats, cpu)
     result = {
         "benchmark": "forward kinematics, whole humanoid",
         "nodes": human.n_nodes,
@@ -79,6 +87,10 @@ def main() -> int:
         "single_posture_cpu_min_us": round(single_cpu_min, 2),
         "kinematic_state_update_cpu_us": round(update_cpu, 2),
         "kinematic_state_update_cpu_min_us": round(update_cpu_min, 2),
+        "kinematic_state_update_and_joints_cpu_us": round(joints_cpu, 2),
+        "kinematic_state_update_and_joints_cpu_min_us": round(joints_cpu_min, 2),
+        "kinematic_state_update_and_globals_cpu_us": round(globals_cpu, 2),
+        "kinematic_state_update_and_globals_cpu_min_us": round(globals_cpu_min, 2),
         "batch_100_per_posture_cpu_us": round(batch_cpu / 100, 2),
         "batch_100_per_posture_cpu_min_us": round(batch_cpu_min / 100, 2),
         "repeats": args.repeats,
