@@ -155,6 +155,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._lost: list[str] = []
         #: the sensors valid at the last solve, None when all were (the rotation limit)
         self._solved_valid: np.ndarray | None = None
+        self._solved_pattern: bytes | None = None
+        self._lost_free = np.zeros(len(self._solver_slot), dtype=bool)
+        self._lost_mask = np.zeros(s_count, dtype=bool)
         self._write_values = np.arange(len(self._solver_slot))
         self._write_slots = self._solver_slot
         self._s2s = np.empty((s_count, 4, 4))
@@ -418,14 +421,19 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         gm_rot = None if self.scope.drives_location else self.posture.gm[:3, :3]
         # The rotation limit leaves alone the joints of a sensor lost now (held below)
         # or in the last frame (back from being held).
-        unsure = None if all_valid and self._solved_valid is None else \
-            ~valid if self._solved_valid is None else ~(valid & self._solved_valid)
-        free = self._own_slots[unsure, : self.scope.size].any(axis=0)[self._solver_slot] \
-            if unsure is not None else None
+        # (the same sensors lost as in the last frame: the set's cached slots)
+        if all_valid and self._solved_valid is None:
+            free = None
+        elif self._solved_valid is not None and pattern == self._solved_pattern:
+            free = self._lost_free
+        else:
+            unsure = ~valid if self._solved_valid is None else ~(valid & self._solved_valid)
+            free = self._own_slots[unsure, : self.scope.size].any(axis=0)[self._solver_slot]
         self._solved_valid = None if all_valid else valid
+        self._solved_pattern = pattern
         # Groups under a held (lost) segment stay continuous at their gimbal lock.
         values = self.solver.solve(self._held_rot, gm_rot, free,
-                                   None if all_valid else ~valid)
+                                   None if all_valid else self._lost_mask)
         # A lost sensor's joints hold their last values (its children still follow it).
         if all_valid:
             self.scope.values[self._solver_dest] = values
@@ -458,6 +466,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         lost = ~valid
         n = self.scope.size
         keep = self._own_slots[lost, :n].any(axis=0)[self._solver_slot]
+        self._lost_free = keep        # the rotation limit's free slots while this set holds
+        self._lost_mask = lost
         self._write_values = np.flatnonzero(~keep)
         self._write_slots = self._solver_slot[self._write_values]
         self.scope.trajectory.set_available(~(self._own_slots[lost].any(axis=0)))

@@ -297,10 +297,15 @@ class OrientationSolver:
         """
         self._free = free
         if held is None:
-            self._held_parent = None
+            self._gimbal_rows = None
         else:
-            self._held_sensors[:-1] = held
-            self._held_parent = self._held_sensors[self._fit_parent_sensor]
+            key = held.tobytes()                  # (the held set rarely changes)
+            if key != self._held_key:
+                self._held_sensors[:-1] = held
+                parent = self._held_sensors[self._fit_parent_sensor]
+                self._held_rows = np.flatnonzero(parent & self._full)
+                self._held_key = key
+            self._gimbal_rows = self._held_rows if self._held_rows.size else None
         segment_rot = np.asarray(segment_rot, dtype=float)
         n = self._n_fit
         if not n:
@@ -396,10 +401,9 @@ class OrientationSolver:
         angles = both[:n]
         np.arctan2(g[:, :2], g[:, 2:4], out=angles[:, ::2])
         np.arcsin(np.minimum(np.maximum(g[:, 4], -1.0), 1.0), out=angles[:, 1])
-        if self._held_parent is not None and self._previous is not None:
-            rows = np.flatnonzero(self._held_parent & self._full)
-            if rows.size:
-                self._continue_gimbal(g[rows, 4], angles, rows)
+        rows = self._gimbal_rows
+        if rows is not None and self._previous is not None:
+            self._continue_gimbal(g[rows, 4], angles, rows)
         # The usual case in a dozen calls: every first-branch angle inside its limits,
         # and the other branch of every full joint certainly outside them (beyond
         # 1e-9 on its first or last axis: see _first_branch_fits). Then the first
@@ -561,7 +565,10 @@ class OrientationSolver:
         self._basis_t = np.swapaxes(self._basis, -1, -2).copy()
         self._previous: np.ndarray | None = None
         self._previous_alt = np.zeros(n, dtype=bool)
-        self._held_parent: np.ndarray | None = None
+        # solve(held=): the full joints under held sensors (cached per held set)
+        self._gimbal_rows: np.ndarray | None = None
+        self._held_rows = np.zeros(0, dtype=np.intp)
+        self._held_key: bytes | None = None
         self._flip2 = np.concatenate([self._flip, self._flip])
         self._lo2 = np.concatenate([self._limits[..., 0], self._limits[..., 0]])
         self._hi2 = np.concatenate([self._limits[..., 1], self._limits[..., 1]])
