@@ -11,7 +11,8 @@ twice:
 
 Figures per family and seed: published readings; wrong ones (matching no true record);
 of those, beyond the plausibility bounds of the truth (the gross ones: a misframed
-record, a wrong position of tens of centimetres), in one data word, other; readings
+record, a wrong position of tens of centimetres), in one data word, other (several
+words each one bit off: ``flips``; the rest: ``misframed``); readings
 rejected as implausible; the largest posture DOF change between two postures against
 the motion's own. JSON to ``benchmarks/results/latest/fault_soak.json``, a table on
 stdout (docs/plausibility.md#measured quotes it).
@@ -56,8 +57,9 @@ def run(family: str, seconds: float, seeds: int, rate: float) -> list[dict[str, 
             for d in stream.devices:
                 chunks, injected = fp.damage(d, rate, seed)
                 got, counted = fp.decode(d, chunks, checked=checked)
-                v = fp.judge(got, clean[d.name])
-                for key in ("readings", "wrong", "one_word", "other", "beyond"):
+                v = fp.judge(got, clean[d.name], unit=fp.POSITION_WORD_UNIT.get(family))
+                for key in ("readings", "wrong", "one_word", "other", "flips", "misframed",
+                            "beyond"):
                     setattr(total, key, getattr(total, key) + getattr(v, key))
                 total.worst_m = max(total.worst_m, v.worst_m)
                 total.worst_deg = max(total.worst_deg, v.worst_deg)
@@ -68,7 +70,8 @@ def run(family: str, seconds: float, seeds: int, rate: float) -> list[dict[str, 
             postures, action = fp.solve(stream, frames, max_joint_step=limit)
             row[stage] = {
                 "readings": total.readings, "wrong": total.wrong, "beyond": total.beyond,
-                "one_word": total.one_word, "other": total.other,
+                "one_word": total.one_word, "other": total.other, "flips": total.flips,
+                "misframed": total.misframed,
                 "implausible": faults.get("implausible", 0),
                 "refused_joints": int(action.solver.refused),
                 "worst_wrong_m": total.worst_m, "worst_wrong_deg": total.worst_deg,
@@ -79,7 +82,8 @@ def run(family: str, seconds: float, seeds: int, rate: float) -> list[dict[str, 
         b, a = row["before"], row["after"]
         print(f"{family:<10} seed {seed}: wrong {b['wrong']:>4} -> {a['wrong']:>4}  beyond "
               f"{b['beyond']:>3} -> {a['beyond']:>3}  other {b['other']:>3} -> "
-              f"{a['other']:>3}  one-word left {a['one_word']:>4}  rejected "
+              f"{a['other']:>3} (flips {a['flips']}, misframed {b['misframed']} -> "
+              f"{a['misframed']})  one-word left {a['one_word']:>4}  rejected "
               f"{a['implausible']:>3}  refused {a['refused_joints']:>2}  posture step "
               f"{b['max_posture_step_deg']:6.1f} -> {a['max_posture_step_deg']:5.1f} deg "
               f"(motion {row['motion_step_deg']:.1f})", flush=True)

@@ -125,12 +125,20 @@ def euler_deg_to_quat(angles_deg: np.ndarray) -> np.ndarray:
     return zyx_euler_to_quat(np.radians(np.asarray(angles_deg, dtype=float)))
 
 
+#: The smallest non-zero position component a reading can have, m (``PlausibilityCheck``).
+MIN_COMPONENT_M = 1e-9
+
+
 class PlausibilityCheck:
     """Rejects readings that framing cannot catch (a flipped bit inside a value).
 
     - ``quaternion_norm``: | |q| - 1 | above ``norm_tolerance`` (from the format).
     - ``out_of_range``: a position component beyond ``max_range_m``, an azimuth or roll
-      outside [-180, 180] degrees, an elevation outside [-90, 90], a non-finite value.
+      outside [-180, 180] degrees, an elevation outside [-90, 90], a non-finite value; or
+      a position component that is not zero but smaller than ``MIN_COMPONENT_M`` (a
+      nanometre: no tracker resolves it, while a float32 whose bytes were shifted by a
+      dropped and an inserted byte takes its exponent from a neighbouring byte and is
+      that small about four times in ten).
     - ``jump``: a sensor moved faster than ``max_speed_m_s`` (0 disables) or turned faster
       than ``max_turn_rate_rad_s`` (0 disables; a flipped sign bit of a quaternion
       component keeps the norm, only this check can see it) since its last accepted
@@ -166,8 +174,9 @@ class PlausibilityCheck:
         """
         ok = valid.copy()
         finite = np.isfinite(position).all(axis=1)
-        in_range = finite & (np.abs(np.where(finite[:, None], position, 0.0))
-                             <= self.max_range_m).all(axis=1)
+        size = np.abs(np.where(finite[:, None], position, 0.0))
+        in_range = finite & (size <= self.max_range_m).all(axis=1) \
+            & ~((size > 0.0) & (size < MIN_COMPONENT_M)).any(axis=1)
         if euler_deg is not None:
             e_finite = np.isfinite(euler_deg).all(axis=1)
             e = np.where(e_finite[:, None], euler_deg, 0.0)

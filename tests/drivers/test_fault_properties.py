@@ -32,6 +32,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_fault_properties_streams import (
     FAMILIES,
+    POSITION_WORD_UNIT,
     Verdict,
     clean_frames,
     clean_stream,
@@ -79,8 +80,8 @@ def _run(family: str, seed: int) -> tuple[Verdict, dict[str, int], float, float]
         clean = clean_frames(family)[d.name]
         chunks, injected = damage(d, RATE, seed)
         frames, counted = decode(d, chunks, checked=True)
-        v = judge(frames, clean)
-        for key in ("readings", "wrong", "one_word", "other", "beyond"):
+        v = judge(frames, clean, unit=POSITION_WORD_UNIT.get(family))
+        for key in ("readings", "wrong", "one_word", "other", "flips", "misframed", "beyond"):
             setattr(total, key, getattr(total, key) + getattr(v, key))
         total.samples += v.samples
         for kind, n in counted.items():
@@ -102,12 +103,14 @@ def test_wire_faults_do_not_reach_postures(family, seed, capsys):
     v, faults, jump_deg, allowed_deg = _run(family, seed)
     with capsys.disabled():
         print(f"\n{family} seed {seed}: {v.readings} readings published, {v.wrong} wrong "
-              f"({v.one_word} in one word, {v.other} other), {v.beyond} beyond the "
+              f"({v.one_word} in one word, {v.flips} in several words each one bit off, "
+              f"{v.misframed} misframed), {v.beyond} beyond the "
               f"bounds; {faults.get('implausible', 0)} rejected as implausible; largest "
               f"posture DOF change {jump_deg:.1f} deg (motion {allowed_deg:.1f} deg)")
     injected = sum(n for k, n in faults.items() if k.startswith("injected_"))
     assert injected > 100                      # the stream really was damaged
     assert v.readings > 1000
     assert v.beyond == 0, v.samples
+    assert v.misframed == 0, v.samples
     assert v.other <= max(2, OTHER_PER_READING * v.readings), v.samples
     assert jump_deg <= allowed_deg + MEASURED_EXCESS_DEG[family] + MARGIN_ALLOWANCE_DEG

@@ -188,7 +188,9 @@ class Verdict:
     readings: int = 0
     wrong: int = 0          # match no true record
     one_word: int = 0       # of those: wrong in one position word, or the orientation only
-    other: int = 0          # of those: anything else
+    other: int = 0          # of those: anything else (flips + misframed)
+    flips: int = 0          # of the other: several words, each position word one bit off
+    misframed: int = 0      # of the other: the rest (shifted bytes, another record's words)
     beyond: int = 0         # of those: farther from the truth than the checks allow
     worst_m: float = 0.0    # the largest position error of a wrong reading
     worst_deg: float = 0.0
@@ -205,8 +207,27 @@ def truth_index(frames: list[SensorFrame]) -> dict[tuple[int, bytes, bytes], int
     return out
 
 
-def judge(frames: list[SensorFrame], clean: list[SensorFrame]) -> Verdict:
-    """Every published reading of ``frames`` against the true ones (``clean``)."""
+#: The unit of a family's position words where they are float32 (the Polhemus binary
+#: formats, inches by default): the judge tells one-bit flips of them from other damage.
+POSITION_WORD_UNIT = {"fastrak": 0.0254, "liberty": 0.0254}
+
+
+def _one_bit_off(a: np.ndarray, b: np.ndarray, unit: float) -> np.ndarray:
+    """Per element: whether float32 words ``a / unit`` and ``b / unit`` differ in one bit."""
+    xa = np.asarray(a / unit, dtype=np.float32).view(np.uint32)
+    xb = np.asarray(b / unit, dtype=np.float32).view(np.uint32)
+    x = xa ^ xb
+    return (x != 0) & ((x & (x - np.uint32(1))) == 0)
+
+
+def judge(frames: list[SensorFrame], clean: list[SensorFrame], *,
+          unit: float | None = None) -> Verdict:
+    """Every published reading of ``frames`` against the true ones (``clean``).
+
+    ``unit``: the family's float32 position word unit (:data:`POSITION_WORD_UNIT`):
+    a reading wrong in several words counts as ``flips`` when each wrong position word
+    is one bit off the nearest true record's (the orientation, normalised, as one word
+    besides), else as ``misframed``; without it every such reading is ``misframed``."""
     truth = truth_index(clean)
     period = frame_period(clean)
     by_sensor: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
@@ -231,6 +252,7 @@ def judge(frames: list[SensorFrame], clean: list[SensorFrame]) -> Verdict:
             near = np.flatnonzero(np.abs(t - f.received_ns) <= 60_000_000)
             if near.size == 0:
                 v.other += 1
+                v.misframed += 1
                 continue
             turn = 2 * np.degrees(np.arccos(np.minimum(
                 np.abs(tq[near] @ f.orientation[i]), 1.0)))
@@ -262,6 +284,12 @@ def judge(frames: list[SensorFrame], clean: list[SensorFrame]) -> Verdict:
                 v.one_word += 1
             else:
                 v.other += 1
+                differ = tp[near[k]] != f.position[i]
+                if unit is not None and _one_bit_off(
+                        tp[near[k]][differ], f.position[i][differ], unit).all():
+                    v.flips += 1
+                    continue
+                v.misframed += 1
                 if len(v.samples) < 5:
                     v.samples.append(f"sensor {i} at {f.received_ns / 1e9:.3f} s: "
                                      f"{dist[k] * 100:.1f} cm, {turn[k]:.1f} deg off")

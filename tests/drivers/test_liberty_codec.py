@@ -157,3 +157,17 @@ def test_unsupported_item_lists():
         LibertyDecoder("lib", items="2,3,7")
     with pytest.raises(ValueError, match="quaternion"):
         LibertyDecoder("lib", items="2,4,5")
+
+
+def test_a_position_word_with_shifted_bytes_is_refused():
+    """A byte dropped in one position word and one inserted in the next keep the record's
+    length; the first word then takes its exponent from a neighbouring byte and is
+    typically far below anything a tracker resolves (seen: -1.46e-35 in). Refused as
+    out_of_range; an exact zero (a sensor on the transmitter's axis plane) is kept."""
+    q = (1.0, 0.0, 0.0, 0.0)
+    dec = LibertyDecoder("lib")
+    frames = dec.feed(record(1, (34.1, -1.46e-35, 40.9), q, frame=1)
+                      + record(1, (34.1, 0.0, 40.9), q, frame=2)
+                      + record(1, (34.1, 0.8, 40.9), q, frame=3), 1)
+    assert [bool(f.valid[0]) for f in frames[:2]] == [False, True]
+    assert dec.faults["out_of_range"] == 1

@@ -164,7 +164,10 @@ def replay_capture(path: Path, driver: Any, expected_frames: int) -> tuple[list,
 
 # -- byte faults ---------------------------------------------------------------------------
 
-coordinate = st.floats(-60.0, 60.0, allow_nan=False, width=32)
+#: A position component in device units: none is smaller than a tracker resolves but zero
+#: (smaller ones come only from a damaged word: ``polhemus_items.MIN_COMPONENT_M``).
+coordinate = st.floats(-60.0, 60.0, allow_nan=False, width=32).map(
+    lambda x: x if abs(x) >= 1e-6 else 0.0)
 component = st.floats(-1.0, 1.0, allow_nan=False, width=32)
 
 
