@@ -35,7 +35,6 @@ from mocapd.animation.action import (
     ActionStateError,
     PostureView,
 )
-from mocapd.animation.attachment import Attached
 from mocapd.animation.blending import (
     blend_values,
     mix_weights,
@@ -648,16 +647,18 @@ def update_agents(agents: Sequence[Agent], t: float) -> list[Posture]:
     Each agent's frame is what :meth:`Agent.update` computes; the forward kinematics of
     the agents that share a skeleton (with the default :class:`KinematicState`) runs as
     one batch (:func:`mocapd.animation.kinematics.update_states`), which for many
-    agents costs a fraction of one FK per agent. An agent carried by another
-    (:mod:`mocapd.animation.attachment`) reads its carrier's kinematics of this frame,
-    so the agents before it get theirs first, as in a sequence of updates. The postures
+    agents costs a fraction of one FK per agent. An agent with a correction that reads
+    another agent's kinematics of this frame (``Correction.reads_other_agents``: one
+    carried by another, :mod:`mocapd.animation.attachment`) gets the agents before it
+    their FK first, as in a sequence of updates. The postures
     are those of ``[agent.update(t) for agent in agents]`` and the kinematic states
     equal theirs to rounding (1e-12).
     """
     postures: list[Posture] = []
     pending: list[int] = []
     for agent in agents:
-        if pending and any(isinstance(c, Attached) and c.attached for c in agent.corrections):
+        if pending and any(getattr(c, "reads_other_agents", False)
+                           for c in agent.corrections):
             _batch_kinematics(agents, postures, pending)
             pending = []
         postures.append(agent._frame(t))

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from mocapd.animation.agent import update_agents
 from mocapd.animation.correction import Correction
 from mocapd.animation.skeleton import Posture
 from mocapd.rotations import rigid_inverse
@@ -46,6 +47,11 @@ class Attached(Correction):
     @property
     def attached(self) -> bool:
         """Whether an active agent carries the passive one now."""
+        return self.active is not None
+
+    @property
+    def reads_other_agents(self) -> bool:
+        """While attached, :meth:`apply` reads the carrier's node of this frame."""
         return self.active is not None
 
     def apply(self, agent: Any, posture: Posture) -> Posture:
@@ -159,8 +165,6 @@ class Scene:
         ``update`` per agent in that order, the forward kinematics batched across the
         agents of a skeleton (a carried agent still reads its carrier's of this frame).
         """
-        from mocapd.animation.agent import update_agents  # agent imports this module
-
         names = self.order()
         postures = update_agents([self.agents[name] for name in names], t)
         return dict(zip(names, postures, strict=True))

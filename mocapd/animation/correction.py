@@ -27,3 +27,10 @@ class Correction(ABC):
     @abstractmethod
     def apply(self, agent: Any, posture: Posture) -> Posture:
         """Return the corrected posture (a new object or ``posture`` itself)."""
+
+    @property
+    def reads_other_agents(self) -> bool:
+        """Whether :meth:`apply` reads another agent's forward kinematics of the same
+        frame (an attachment): a batch update gives the agents before this one their
+        FK first (:func:`mocapd.animation.agent.update_agents`)."""
+        return False
