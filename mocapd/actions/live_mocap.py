@@ -445,7 +445,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if stale_any:
             self.flags["stale_sensors"] = [self.profile.segments[i]
                                            for i in np.flatnonzero(aligned.stale)]
-        if _any(self.solver.refused_now):  # rotation limit (docs/live-mocap.md)
+        # rotation limit (docs/live-mocap.md)
+        if self.solver.holding and _any(self.solver.refused_now):
             self.flags["refused_joints"] = [self.solver.step_joints[j] for j in
                                             np.flatnonzero(self.solver.refused_now)]
         if aligned.target_s is not None:

@@ -232,6 +232,12 @@ class OrientationSolver:
         self.refused_now = np.zeros(joints, dtype=bool)
         self._quiet = True           # _run and refused_now are all zero
 
+    @property
+    def holding(self) -> bool:
+        """False when the rotation limit holds no joint and counts no run (then
+        ``refused_now`` is all False; True does not mean a joint was refused now)."""
+        return not self._quiet
+
     def _within_limit(self, out: np.ndarray) -> np.ndarray:
         if not self._quiet:          # (the counters are reset once, not every frame)
             self._run[:] = 0
@@ -451,20 +457,17 @@ class OrientationSolver:
     def _first_branch_fits(self, first: np.ndarray) -> bool:
         """Whether every fitted angle of the first branch (signs applied) lies within its
         limits and, for every full joint, the other branch misses its limits by more
-        than 1e-9 on its first or last axis.
+        than 1e-9 on the narrower of its first and last axes, in four calls.
 
         There the other branch's angle is a + pi (a sign aside): for a inside [lo, hi]
-        it lies pi - max(a - lo, hi - a) outside the range around the circle (its
-        distance to the nearer limit, which the branch choice's miss is at least).
-        Axes a joint lacks count as inside.
+        it lies pi - max(a - lo, hi - a) = pi - half - |a - mid| outside the range
+        around the circle (its distance to the nearer limit, which the branch choice's
+        miss is at least). So both hold when |a - mid| <= min(half, pi - half - 2e-9)
+        on that axis and |a - mid| <= half on the others (axes a joint lacks: open).
         """
-        above = np.subtract(first, self._lo_fit)
-        below = np.subtract(self._hi_fit, first)
-        if not _all(np.minimum(above, below) >= 0.0, axis=None):
-            return False
-        reach = np.maximum(above, below)
-        margin = np.minimum(reach[:, 0], reach[:, 2]) < _ALT_MARGIN
-        return bool(_all(margin | self._not_full))
+        d = np.subtract(first, self._fit_mid)
+        np.abs(d, out=d)
+        return bool(_all(np.less_equal(d, self._fit_reach), axis=None))
 
     def _clamp_fast(self, both: np.ndarray) -> np.ndarray:
         """:func:`_clamp` of angles in [-pi, pi] for limits within [-pi, pi] (checked at
@@ -637,10 +640,18 @@ class OrientationSolver:
             np.concatenate([self._before[takers, 1], self._after[takers, 1]])])
         self._both = np.empty((2 * n, 3))
         self._alt_penalty = np.where(self._full, 0.0, np.inf)
-        # _first_branch_fits: limits with the axes a joint lacks open
-        self._lo_fit = np.where(self._mask, self._limits[..., 0], -np.inf)
-        self._hi_fit = np.where(self._mask, self._limits[..., 1], np.inf)
-        self._not_full = ~self._full
+        # _first_branch_fits: per angle the middle of its range and how far from it the
+        # angle may be (half the range; on the margin axis of a full joint, the narrower
+        # of its first and last, also the other branch's margin; axes a joint lacks open)
+        lo, hi = self._limits[..., 0], self._limits[..., 1]
+        self._fit_mid = np.where(self._mask, (lo + hi) / 2.0, 0.0)
+        half = (hi - lo) / 2.0
+        reach = np.where(self._mask, half, np.inf)
+        axis = np.where(half[:, 2] < half[:, 0], 2, 0)
+        rows = np.flatnonzero(self._full)
+        reach[rows, axis[rows]] = np.minimum(half[rows, axis[rows]],
+                                             _ALT_MARGIN - half[rows, axis[rows]])
+        self._fit_reach = reach
         self._no_alt = np.zeros(n, dtype=bool)
         self._target = np.empty((n + 1, 3, 3))
         self._target[n] = _EYE
