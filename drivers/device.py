@@ -47,6 +47,7 @@ States::
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import logging
 import math
@@ -67,8 +68,19 @@ from mocapd.drivers.transports import (
     open_link,
 )
 
+try:
+    import termios
+except ImportError:  # not a POSIX system: hosted ports are read chunk by chunk
+    termios = None  # type: ignore[assignment]
+
 log = logging.getLogger(__name__)
 
+#: the largest VMIN of a tty (one byte of its termios c_cc)
+_VMIN_MAX = 255
+#: the largest VMIN with which a non-blocking read still returns everything there: above
+#: it Linux returns 64 bytes per read (its line discipline's chunk), so VMIN goes down to 1
+#: for the read itself
+_VMIN_WHOLE_READ = 64
 #: the longest single wait on the link while the reader thread runs: how late a stop is
 #: noticed, whatever the driver waits for
 STOP_SLICE_S = 0.05
@@ -96,6 +108,10 @@ class _StoppableLink:
 
     def read(self, size: int, timeout: float) -> bytes:
         read = self._link.read  # type: ignore[attr-defined]
+        if timeout <= 0 and self._kind != "hid":  # what is there, never waiting (hosted)
+            if self._stop.is_set():
+                raise DeviceStopped("device stopping")
+            return read(size, 0.0)
         if self._kind == "hid":  # HidLink.read takes milliseconds
             return self._sliced(lambda s: read(size, max(1, round(s * 1000))), timeout / 1000)
         return self._sliced(lambda s: read(size, s), timeout)
@@ -150,6 +166,16 @@ class HostedStream:
     The host registers :attr:`fd`, calls :meth:`on_readable` when it is readable and
     :meth:`check` once per iteration; when either returns False it unregisters the fd and
     then calls :meth:`finish` (only then may the reader thread touch the link again).
+
+    A serial port trickles a frame in over milliseconds (a 12-bird Flock frame: 15.6 ms
+    at 115200 baud), and its descriptor is readable as soon as a byte is in. When the
+    driver knows how many bytes the next frame still needs (``bytes_to_frame``), the
+    port's ``VMIN`` is set to that after each read (at most 255): a non-canonical tty's
+    ``poll`` then reports readable only once that many bytes are in (a hang-up is
+    reported at once), so the host reads a frame once instead of once per chunk. A VMIN
+    above 64 is lowered to 1 for the read itself (above 64 Linux hands a non-blocking
+    read 64 bytes at a time and pyserial would wait for the rest). :meth:`finish` puts
+    ``VMIN`` back before the reader thread takes the port again.
     """
 
     def __init__(self, device: Device, link: Link, fd: int) -> None:
@@ -167,13 +193,27 @@ class HostedStream:
         self._watchdog_ns = int(device.watchdog_s * 1e9)
         self._last_valid = time.monotonic_ns()
         self._ended = False
+        #: reads by the host, and whether the last one delivered frames
+        self.reads = 0
+        self.fresh = False
+        #: the port's termios attributes once its VMIN was changed, the VMIN set, the
+        #: one to restore; ``_vmin_unusable``: not a tty that honours VMIN in poll
+        self._attrs: list[Any] | None = None
+        self._vmin = 0
+        self._vmin_before = 0
+        self._vmin_unusable = termios is None
 
     def on_readable(self) -> bool:
         """Read and deliver what the port has (host thread); False: hand it back."""
+        self.fresh = False
         if self._ended:
             return False
+        self.reads += 1
+        driver = self.device.driver
+        if self._vmin > _VMIN_WHOLE_READ:
+            self._set_vmin(1)  # else a read returns 64 bytes (Linux) and pyserial waits
         try:
-            frames = self.device.driver.read_frames(self.link, 0.0)
+            frames = driver.read_frames(self.link, 0.0)
         except Exception as exc:  # LinkLost, DeviceError...: the reader thread handles it
             self.error = exc
             self._ended = True
@@ -184,8 +224,43 @@ class HostedStream:
                 self._last_valid = now
                 self.valid = True
             self.delivered = True
+            self.fresh = True
             self.device._deliver(frames, now)
+        if not self._vmin_unusable:
+            self._set_vmin(min(max(1, int(driver.bytes_to_frame())), _VMIN_MAX))
         return True
+
+    def _set_vmin(self, n: int) -> None:
+        """Have the port report readable once ``n`` bytes are in (its VMIN)."""
+        if n == self._vmin or (self._attrs is None and n == 1) or self._vmin_unusable:
+            return
+        try:
+            attrs = self._attrs
+            if attrs is None:
+                attrs = termios.tcgetattr(self.fd)
+                cc = attrs[6]
+                # poll honours VMIN only in non-canonical mode without VTIME
+                if attrs[3] & termios.ICANON or cc[termios.VTIME]:
+                    self._vmin_unusable = True
+                    return
+                self._vmin_before = self._vmin = int(cc[termios.VMIN])
+                self._attrs = attrs
+                if n == self._vmin:
+                    return
+            attrs[6][termios.VMIN] = n
+            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+            self._vmin = n
+        except (termios.error, OSError, TypeError, ValueError):
+            self._vmin_unusable = True  # not a tty (or gone): read each chunk as it comes
+
+    def _restore_vmin(self) -> None:
+        attrs = self._attrs
+        if attrs is None or self._vmin == self._vmin_before:
+            return
+        attrs[6][termios.VMIN] = self._vmin_before
+        with contextlib.suppress(termios.error, OSError, ValueError):
+            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        self._vmin = self._vmin_before
 
     def check(self, now_ns: int) -> bool:
         """The watchdog and the stop (host thread, every iteration); False: hand it back."""
@@ -201,8 +276,11 @@ class HostedStream:
         return max(0.0, (self._last_valid + self._watchdog_ns - now_ns) / 1e9)
 
     def finish(self) -> None:
-        """The host let go of the port (its fd unregistered): wake the reader thread."""
+        """The host let go of the port (its fd unregistered): its VMIN as it was, then
+        wake the reader thread."""
         self._ended = True
+        if not self.done.is_set():
+            self._restore_vmin()
         self.done.set()
 FrameCallback = Callable[[SensorFrame], None]
 

@@ -120,6 +120,14 @@ class DeviceDriver(ABC):
         ``self.faults`` and never becomes a frame.
         """
 
+    def bytes_to_frame(self) -> int:
+        """The fewest bytes a byte stream must still deliver before the next
+        ``read_frames`` can complete a frame; 1 (the default) when the driver does not
+        know. A stream host (the daemon loop) asks the port to report readable only once
+        that many bytes are in, so a frame that trickles in over several milliseconds
+        costs one read rather than one per chunk."""
+        return 1
+
     @abstractmethod
     def shutdown(self, link: Link) -> None:
         """Stop streaming and put the device to rest the way its manual says."""

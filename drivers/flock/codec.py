@@ -94,7 +94,8 @@ class FlockDecoder:
     Sample times: in group mode the flock measures every bird at once and sends the
     frame when its UART is free, with no time stamp; a frame's ``sample_ns`` (the same
     for every bird) is the latest time it can have been measured: its first record's
-    receive time less that record's time on the wire.
+    receive time less that record's time on the wire, or its last record's receive time
+    less the time of all its records on the wire, whichever is earlier.
     """
 
     def __init__(self, name: str = "flock", *, record_format: str = "pos-quat",
@@ -425,6 +426,25 @@ class FlockDecoder:
         self._last_ns[i] = received_ns
         return True
 
+    def _sample_bound(self) -> int:
+        """The latest time the frame being assembled can have been measured: before its
+        first record went out, which is at least one record's time on the wire before
+        that record was received and, the records following one another on the line, at
+        least all its records' time before its last one was (the tighter of the two:
+        a read that brings the whole frame at once stamps every record with its end)."""
+        placed = int(self._filled.sum())
+        return min(self._first_ns - self.record_wire_ns,
+                   self._frame_ns - placed * self.record_wire_ns)
+
+    def bytes_to_frame(self) -> int:
+        """The fewest bytes still to come before the next ``feed`` can complete a frame
+        (every configured bird's record, as the address order expects them; 1 at least).
+        A port reader may wait for that many (``HostedStream``): fewer cannot complete
+        one, as long as no byte was lost."""
+        records = self.sensors - 1 - self._expected_last if self.group else 1
+        wanted = records * self.record_length - len(self._buf) + int(self.confirm_tail)
+        return max(1, wanted)
+
     def _emit(self) -> SensorFrame:
         missing = int((~self._filled).sum())
         if missing:
@@ -443,8 +463,8 @@ class FlockDecoder:
             decoded_ns=time.monotonic_ns(),
             has_position=self.format.position,
             extras=extras,
-            sample_ns=(np.full(self.sensors, self._first_ns - self.record_wire_ns,
-                               dtype=np.int64) if self._first_ns > 0 else None),
+            sample_ns=(np.full(self.sensors, self._sample_bound(), dtype=np.int64)
+                       if self._first_ns > 0 else None),
         )
         self._sequence += 1
         self._new_frame()

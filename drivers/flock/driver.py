@@ -314,6 +314,9 @@ class FlockDriver(DeviceDriver):
         received_ns = getattr(link, "received_ns", 0) or time.monotonic_ns()
         return self.decoder.feed(data, received_ns)
 
+    def bytes_to_frame(self) -> int:
+        return self.decoder.bytes_to_frame()
+
     def shutdown(self, link: ByteLink) -> None:
         link.write(bytes([c.POINT]))
         if self.config.master:

@@ -294,8 +294,8 @@ class DaemonLoop:
     def iterate(self, now: float, events: dict[Any, int]) -> None:
         """One iteration (see the module docstring); ``events`` from the poller."""
         triggered: dict[str, SensorTrigger] = {}
-        read = self._read_streams(events) if self._streams else False
-        if read or self.handover.fd in events:
+        fresh = self._read_streams(events) if self._streams else False
+        if fresh or self.handover.fd in events:
             batch = self.handover.take()
             for stream in batch.hosted:
                 self._host(stream)
@@ -367,17 +367,17 @@ class DaemonLoop:
     def _read_streams(self, events: dict[Any, int]) -> bool:
         """Read the hosted ports that are readable (their frames go to the hand-over) and
         hand back those whose watchdog fired, whose read failed or whose device stops;
-        whether a port was read."""
+        whether a read delivered frames (put by this thread: no wake-up of the pipe)."""
         now_ns = time.monotonic_ns()
-        read = False
+        fresh = False
         for fd, stream in list(self._streams.items()):
             keep = True
             if fd in events:
-                read = True
                 keep = stream.on_readable()
+                fresh = fresh or stream.fresh
             if not (keep and stream.check(now_ns)):
                 self._unhost(stream)
-        return read
+        return fresh
 
     def _host(self, stream: Any) -> None:
         assert self._poller is not None
