@@ -386,6 +386,9 @@ class KinematicState:
             self._rows_flat = self._rows.reshape(-1)
             self._work = _affine_buffers(plan)
             self._gathered = np.empty((3,) + plan.affine_offsets.shape[1:])
+            self._rows_top = self._rows[:3]
+            self._work_tops = (self._work[0][:3], self._work[1][:3])
+            self._gm_rows = self._rows[:3, :, plan.gm_node]
         self.update(skeleton.rest_dof if posture_dof is None else posture_dof,
                     skeleton.rest_gm if gm is None else gm)
 
@@ -418,24 +421,23 @@ class KinematicState:
 
     def _update_affine(self, dof: np.ndarray, gm: np.ndarray) -> None:
         """:meth:`update` of an affine posture (float64 arrays, ``gm``'s last row
-        (0, 0, 0, 1)): :func:`_compose_affine` on the preallocated arrays, with no
-        allocation but the sines, the cosines and the copies of the inputs."""
+        (0, 0, 0, 1)): :func:`_compose_affine` on the preallocated arrays (and their
+        top-rows views, made once), with no allocation but the sines, the cosines and
+        the copies of the inputs."""
         plan = self._plan
-        rows = self._rows
         s = np.sin(dof)
         c = np.cos(dof)
         self._rows_flat[plan.affine_index] = np.concatenate((c, c, s, -s))
-        rows[:3, :, plan.gm_node] = gm[:3]
-        g = rows
+        self._gm_rows[...] = gm[:3]
+        g, top = self._rows, self._rows_top
         gathered = self._gathered
-        work = self._work
+        work, tops = self._work, self._work_tops
         for k, ancestors in enumerate(plan.rounds):
-            h = work[k & 1]
             # mode="clip" (the pointers are in range): with "raise" take buffers its out
-            _einsum("ijn,jkn->ikn", g[:3].take(ancestors, axis=2, out=gathered, mode="clip"),
-                    g, out=h[:3])
-            g = h
-        self._local_rows = rows
+            _einsum("ijn,jkn->ikn", top.take(ancestors, axis=2, out=gathered, mode="clip"),
+                    g, out=tops[k & 1])
+            g, top = work[k & 1], tops[k & 1]
+        self._local_rows = self._rows
         self._local = None   # made from the rows on first read
         self._global_rows = g
         self._global = None  # likewise
