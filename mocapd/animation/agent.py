@@ -382,7 +382,8 @@ class Agent:
 
     def _layout_for(self, blended: list[Action]) -> _Layout:
         """Index arrays of the dense matrices, rebuilt only when the contributors change."""
-        key = tuple([(a, a.priority, a.scope) for a in blended])
+        # the trajectory too: the layout keeps them (a scope's may be replaced)
+        key = tuple([(a, a.priority, a.scope, a.scope.trajectory) for a in blended])
         if self._layout is None or self._layout.key != key:
             self._layout = _Layout(key, blended, self.skeleton.n_dof)
             self._layout.trajectories = [a.scope.trajectory for a in blended]

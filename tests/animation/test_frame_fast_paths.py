@@ -394,3 +394,26 @@ def test_batch_fk_of_affine_postures_equals_one_posture_at_a_time(human, project
         np.testing.assert_allclose(states[i].global_, one, rtol=0, atol=1e-12)
         np.testing.assert_allclose(states[i].joint_positions(), one[:, :3, 3], rtol=0,
                                    atol=1e-12)
+
+
+def test_a_trajectory_replaced_while_running_is_the_one_read(human) -> None:
+    """The blend layout keeps the blended actions' trajectories: one replaced while its
+    action runs (the same weights, then a modify) is read from the next frame on."""
+    agents = []
+    for cls in (Agent, _ReferenceAgent):
+        agent = cls("a", human)
+        for name, part in (("one", "L_L_ARM"), ("two", "L_U_ARM")):
+            agent.create_action("oscillate", name, parts=[part], amplitude=0.4)
+            agent.start(name, duration=0.0, weight=0.7)
+        agents.append(agent)
+    for frame in range(30):
+        if frame == 10:
+            for agent in agents:
+                scope = agent.actions["one"].scope
+                scope.trajectory = _Scaled(scope.size)
+                scope.trajectory.retarget(0.7, 0.0, frame / 60.0)
+                scope.trajectory.factor = 0.5
+        a, b = (agent.update(frame / 60.0) for agent in agents)
+        np.testing.assert_array_equal(a.dof, b.dof)
+        assert agents[0].effective_weights() == agents[1].effective_weights()
+    assert agents[0].effective_weights()["one"] == pytest.approx(0.5)  # presence 0.5
