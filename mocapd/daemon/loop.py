@@ -24,8 +24,12 @@ spins. Each iteration:
 5. publishes ``status`` when something changed and every ``status_interval``.
 
 Agent time: an evaluation triggered by frames runs at the newest frame's sample time
-(its host receive time), a rate-driven one at the loop's monotonic clock; both are
-``time.monotonic_ns`` based and never go back for one agent.
+(its host receive time), a rate-driven one at the loop's monotonic clock (read once per
+iteration for all of them); both are ``time.monotonic_ns`` based and never go back for
+one agent. Agents evaluated one after the other at the same time (rate-driven ones,
+those driven by one device's frame, carried ones) are updated as one batch
+(``mocapd.animation.agent.update_agents``: one forward-kinematics step for all of them),
+with the postures of one update each.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from mocapd.animation.agent import update_agents
 from mocapd.animation.attachment import Scene
 from mocapd.daemon.config import Config
 from mocapd.daemon.frames import FrameHandover
@@ -322,9 +327,12 @@ class DaemonLoop:
                 self._want_skeleton(rt, time.monotonic())
         runs: dict[str, tuple[float, SensorTrigger | None]] = {
             name: (trigger.time_s, trigger) for name, trigger in triggered.items()}
+        clock = None  # one time for every rate-driven agent: they can share a batch
         for rt in self.agents.values():
             if rt.name not in runs and now >= rt.due:
-                runs[rt.name] = (time.monotonic(), None)
+                if clock is None:
+                    clock = time.monotonic()
+                runs[rt.name] = (clock, None)
                 # A fixed-rate schedule (not "period after the last one"), so the poll's
                 # millisecond timeout does not slow the rate; a missed slot is skipped.
                 rt.due += self.period
@@ -339,8 +347,7 @@ class DaemonLoop:
             order = [name for name in self.scene.order() if name in runs]
         else:
             order = list(runs)
-        for name in order:
-            self._evaluate(self.agents[name], *runs[name])
+        self._evaluate_all([(self.agents[name], *runs[name]) for name in order])
         if self._timers:
             self._run_timers(time.monotonic())
         end = time.monotonic()
@@ -423,21 +430,69 @@ class DaemonLoop:
 
     # -- agents --------------------------------------------------------------------------
 
-    def _evaluate(self, rt: AgentRuntime, t: float, trigger: SensorTrigger | None) -> None:
+    def _evaluate_all(self, runs: list[tuple[AgentRuntime, float, SensorTrigger | None]]
+                      ) -> None:
+        """Evaluate and publish the agents of ``runs`` (in that order) at their times.
+        Consecutive agents at the same time are updated as one batch
+        (:func:`mocapd.animation.agent.update_agents`: their forward kinematics in one
+        step); their postures are those of one update each."""
+        batch: list[tuple[AgentRuntime, float, SensorTrigger | None]] = []
+        for rt, t, trigger in runs:
+            agent = rt.agent
+            if agent.time is not None and t < agent.time:
+                t = agent.time
+            if batch and t != batch[0][1]:
+                self._evaluate_batch(batch)
+                batch = []
+            batch.append((rt, t, trigger))
+        if batch:
+            self._evaluate_batch(batch)
+
+    def _evaluate_batch(self, batch: list[tuple[AgentRuntime, float, SensorTrigger | None]]
+                        ) -> None:
+        """Update the agents of ``batch`` (one time ``t``) and publish their postures."""
+        t = batch[0][1]
+        ready = []
+        for rt, _, trigger in batch:
+            try:
+                if rt.sequencer is not None and rt.sequencer.pending:
+                    rt.sequencer.run_due(t)
+                    self._status_dirty = True
+            except Exception as exc:
+                self._agent_failed(rt, exc)
+                continue
+            ready.append((rt, trigger))
+        if len(ready) > 1:
+            try:
+                postures = update_agents([rt.agent for rt, _ in ready], t)
+            except Exception:
+                # Which agent failed is not known: each is evaluated on its own (those
+                # updated before the failure once more, at the same time).
+                log.debug("a batch of %d agents failed; one by one", len(ready),
+                          exc_info=True)
+                postures = None
+            if postures is not None:
+                blend_ns = time.monotonic_ns()
+                for (rt, trigger), posture in zip(ready, postures, strict=True):
+                    self._publish_evaluation(rt, t, trigger, posture, blend_ns)
+                return
+        for rt, trigger in ready:
+            try:
+                posture = rt.agent.update(t)
+            except Exception as exc:  # a bug in an action or correction must not stop
+                self._agent_failed(rt, exc)  # the loop
+                continue
+            self._publish_evaluation(rt, t, trigger, posture, time.monotonic_ns())
+
+    def _agent_failed(self, rt: AgentRuntime, exc: Exception) -> None:
+        self.stats.agent_errors += 1
+        rt.agent.faults.count("update_failed", repr(exc))
+        log.debug("agent %s update failed", rt.name, exc_info=True)
+
+    def _publish_evaluation(self, rt: AgentRuntime, t: float, trigger: SensorTrigger | None,
+                            posture: Any, blend_ns: int) -> None:
+        """What follows an agent's update: its schedule, stamps, posture, outputs."""
         agent = rt.agent
-        if agent.time is not None and t < agent.time:
-            t = agent.time
-        try:
-            if rt.sequencer is not None and rt.sequencer.pending:
-                rt.sequencer.run_due(t)
-                self._status_dirty = True
-            posture = agent.update(t)
-        except Exception as exc:  # a bug in an action or correction must not stop the loop
-            self.stats.agent_errors += 1
-            agent.faults.count("update_failed", repr(exc))
-            log.debug("agent %s update failed", agent.name, exc_info=True)
-            return
-        blend_ns = time.monotonic_ns()
         self.stats.evaluations += 1
         if trigger is not None:
             # Frames drive this agent. The rate takes over when they stop: one output

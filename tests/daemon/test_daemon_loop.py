@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
 import threading
 import time
@@ -306,3 +307,67 @@ def test_an_agent_fed_by_several_devices_is_evaluated_on_its_first_devices_frame
             service.inject(_frame("sim-b", seq=i))      # fed, but triggers nothing
     triggered = [m.stamps.receive_ns for m in postures if m.stamps.receive_ns is not None]
     assert triggered == first
+
+
+def test_agents_driven_by_one_frame_are_updated_as_one_batch_with_their_own_postures(
+        tmp_path, service_factory, monkeypatch):
+    # Three agents read one device: each frame evaluates them in one iteration, at one
+    # time, so the loop updates them as one batch (update_agents: one FK step for the
+    # three). Each agent's postures are those of its own updates offline, sequences
+    # contiguous.
+    import mocapd.daemon.loop as loop_module
+
+    batches: list[int] = []
+    batch_update = loop_module.update_agents
+
+    def counting(agents, t):
+        batches.append(len(agents))
+        return batch_update(agents, t)
+
+    monkeypatch.setattr(loop_module, "update_agents", counting)
+    config = _config(tmp_path, rate=2.0, breathing=True)
+    config.agents[0].actions[0].params.update(stale=60.0, fade=0.0)
+    names = ["alice", "bob", "carol"]
+    for name in names[1:]:
+        agent = copy.deepcopy(config.agents[0])
+        agent.name = name
+        config.agents.append(agent)
+    config.agents[2].actions = config.agents[2].actions[:1]  # carol: no breathing
+    service = service_factory(config)
+    frames = []
+    for i in range(15):
+        frame = _frame(seq=i)
+        # each sensor turned its own way: the joints between them bend
+        frame.orientation = np.array([rotvec_to_quat(np.array([0.0, 0.02 * i * k, 0.01 * k]))
+                                      for k in range(SENSORS)])
+        frames.append(frame)
+    with Subscriber(service.endpoints["publish"], agents=names) as sub:
+        _postures_until(sub, lambda out: {m.name for m in out} == set(names))  # connected
+        postures = []
+        for frame in frames:
+            service.inject(frame)
+            postures += _postures_until(
+                sub, lambda out, ns=frame.received_ns: sum(
+                    m.stamps.receive_ns == ns for m in out) == 3)
+        gaps = dict(sub.gaps)
+    assert 3 in batches
+    assert all(gaps.get(f"posture.{n}", 0) == 0 for n in names)
+    offline = Service(config)
+    try:
+        for name in names:
+            mine = [m for m in postures if m.name == name]
+            assert [m.seq for m in mine] == list(range(mine[0].seq, mine[0].seq + len(mine)))
+            rt = offline.agents[name]
+            agent, live = rt.agent, rt.consumers["live"]
+            by_time = {m.stamps.receive_ns: m for m in mine if m.stamps.receive_ns}
+            for frame in frames:
+                live.feed(frame)
+                posture = agent.update(max(frame.received_ns * 1e-9, agent.time or 0.0))
+                published = by_time[frame.received_ns]
+                np.testing.assert_allclose(published.dof, posture.dof, atol=2e-4)
+                np.testing.assert_allclose(published.gm[:3, 3], posture.gm[:3, 3], atol=1e-5)
+                np.testing.assert_allclose(published.joints,
+                                           agent.kinematics.joint_positions(), atol=1e-4)
+            assert np.ptp([by_time[f.received_ns].dof for f in frames], axis=0).max() > 0.1
+    finally:
+        offline.stop()
