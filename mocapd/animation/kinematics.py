@@ -5,12 +5,18 @@
 others; ``global(node) = global(parent) @ local(node)`` (parents before children, the
 paper's default motion flow).
 
-The composition runs as pointer jumping over the tree: every node holds the product of
-the transforms between an ancestor pointer and itself, and each round multiplies in the
-ancestor's product and doubles the pointer (a sentinel identity node after the last node
-is every finished node's pointer, so each round is one gather and one matmul). A tree
-of depth D needs ceil(log2 D) rounds instead of D dependent levels, and a batch of F
-postures costs the same number of numpy calls as one.
+One posture (and batches of fewer than ``LEVELS_MIN_BATCH``) is composed by pointer
+jumping over the tree: every node holds the product of the transforms between an
+ancestor pointer and itself, and each round multiplies in the ancestor's product and
+doubles the pointer (a sentinel identity node after the last node is every finished
+node's pointer, so each round is one gather and one product). A tree of depth D needs
+ceil(log2 D) rounds instead of D dependent levels: five for the humanoid, where level
+by level costs several times more for one posture (per-call costs dominate). When
+every local transform is affine the nodes are the innermost axis ((4, 4, nodes): each
+round one einsum of the top three rows over rows of all nodes), and
+:class:`KinematicState` keeps those arrays between frames. Larger batches go level by
+level (one product per node: the arithmetic dominates there), with the frames
+innermost when the postures are affine.
 """
 
 from __future__ import annotations
