@@ -137,6 +137,12 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._gather = {d: (np.array(r, dtype=np.intp), np.array(i, dtype=np.intp))
                         for d, (r, i) in per_device.items()}
         s_count = len(self.profile.sensors)
+        # The device (if any) whose sensors 0..S-1 are the placement's rows in order.
+        everything = np.arange(s_count)
+        self._whole_device = next(
+            (d for d, (r, i) in self._gather.items()
+             if np.array_equal(r, everything) and np.array_equal(i, everything)), None)
+        self._all_rows = everything
         self._frames: dict[str, SensorFrame] = {}
         self._frame_seen_at: dict[str, float] = {}
         self._new_frame: set[str] = set()
@@ -240,6 +246,44 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             return
         rows, idx = gather
         n = frame.sensor_count
+        s_count = len(self._valid)
+        if frame.device == self._whole_device and n >= s_count:
+            self._feed_whole(frame, s_count)
+        else:
+            self._feed_rows(frame, rows, idx, n)
+        self._frames[frame.device] = frame
+        self._new_frame.add(frame.device)
+        if self.calibrator is not None and self.calibrator.result is None:
+            self._calibration_sample(frame)
+
+    def _feed_whole(self, frame: SensorFrame, s_count: int) -> None:
+        """feed() of the device whose sensors 0..S-1 are the placement's rows 0..S-1 in
+        order (the usual single-device case): slices instead of index arrays."""
+        if frame.has_position:
+            self._position[:] = frame.position[:s_count]
+        else:
+            self._position[:] = np.nan
+        self._orientation[:] = frame.orientation[:s_count]
+        ok = frame.valid[:s_count]
+        self._valid[:] = ok
+        self._has_position[:] = frame.has_position
+        if _all(ok):
+            if frame.sample_ns is None:       # every sensor at the frame's time
+                self.aligner.add_all(frame.received_ns * 1e-9, self._position,
+                                     self._orientation)
+            else:
+                self.aligner.add(self._all_rows, frame.sample_times_ns()[:s_count] * 1e-9,
+                                 self._position, self._orientation)
+            self._aligned_for = None
+        elif _any(ok):
+            r = np.flatnonzero(ok)
+            self.aligner.add(r, frame.sample_times_ns()[r] * 1e-9, self._position[r],
+                             self._orientation[r])
+            self._aligned_for = None
+
+    def _feed_rows(self, frame: SensorFrame, rows: np.ndarray, idx: np.ndarray,
+                   n: int) -> None:
+        """feed() through the device's placement rows and sensor indices."""
         inside = idx < n
         if _all(inside):  # the usual case: no subset to gather
             r, i = rows, idx
@@ -260,10 +304,6 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self.aligner.add(r[ok], frame.sample_times_ns()[i[ok]] * 1e-9,
                              self._position[r[ok]], self._orientation[r[ok]])
             self._aligned_for = None
-        self._frames[frame.device] = frame
-        self._new_frame.add(frame.device)
-        if self.calibrator is not None and self.calibrator.result is None:
-            self._calibration_sample(frame)
 
     def _world(self, position: np.ndarray | None = None,
                orientation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

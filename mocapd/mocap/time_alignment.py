@@ -155,6 +155,24 @@ class TimeAligner:
         self.positions[rows, -1] = position
         self.orientations[rows, -1] = orientation
 
+    def add_all(self, sample_s: float, position: np.ndarray, orientation: np.ndarray
+                ) -> None:
+        """:meth:`add` of every sensor's new reading (``position`` (S, 3),
+        ``orientation`` (S, 4)), all measured at ``sample_s``."""
+        times = self.times
+        if not sample_s > float(np.maximum.reduce(times[:, -1])):
+            self.add(self._rows, np.full(len(times), float(sample_s)), position, orientation)
+            return
+        times[:, :-1] = times[:, 1:]
+        self.positions[:, :-1] = self.positions[:, 1:]
+        self.orientations[:, :-1] = self.orientations[:, 1:]
+        times[:, -1] = sample_s
+        self.positions[:, -1] = position
+        self.orientations[:, -1] = orientation
+        self._uniform_s = float(sample_s)
+        self._uniform_rows = None
+        self._uniform_before_s = float(np.minimum.reduce(times[:, -2]))
+
     def align(self, valid: np.ndarray) -> AlignedReadings:
         """The readings of the ``valid`` sensors brought to one time (module doc)."""
         out = self._out
