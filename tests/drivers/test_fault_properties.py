@@ -54,7 +54,7 @@ RATE = 1e-3
 #: plausibility bound, and a flipped orientation word inside that bound moved a
 #: shoulder by 47 degrees beyond the motion's 12.8.
 MARGIN_ALLOWANCE_DEG = 3.0
-MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 47.3, "liberty": 12.0, "xsens-can": 10.4,
+MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 47.3, "liberty": 11.5, "xsens-can": 10.4,
                        "hydra": 0.0}
 #: Wrong readings that are not one wrong word, per published reading (seen: up to 1e-4).
 OTHER_PER_READING = 5e-4
