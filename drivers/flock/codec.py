@@ -48,7 +48,13 @@ from mocapd.drivers.flock.commands import (
 from mocapd.drivers.flock.words import WORD_STEP, unpack_words
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
-from mocapd.rotations import matrix_to_quat, quat_conjugate, quat_normalize, zyx_euler_to_quat
+from mocapd.rotations import (
+    EPS,
+    matrix_to_quat,
+    quat_conjugate,
+    quat_normalize,
+    zyx_euler_to_quat,
+)
 
 log = logging.getLogger(__name__)
 
@@ -308,19 +314,20 @@ class FlockDecoder:
                                   n=int(bad.sum()))
                 keep &= ~bad
 
-        position = np.full((n_rec, 3), np.nan)
-        orientation = np.zeros((n_rec, 4))
-        orientation[:, 0] = 1.0
         plausible = np.ones(n_rec, dtype=bool)
         o = 0
         if fmt.position:
             position = words[:, :3] * self.position_scale
             o = 3
+        else:
+            position = np.full((n_rec, 3), np.nan)
         if fmt.orientation == "quaternion":
             q = words[:, o:o + 4] / WORD_FULL_SCALE
-            off = np.abs(np.linalg.norm(q, axis=1) - 1.0) > self.quaternion_tolerance
+            norm = np.sqrt(np.add.reduce(q * q, axis=1))  # as np.linalg.norm, once
+            off = np.abs(norm - 1.0) > self.quaternion_tolerance
             self._reject(off & keep, "quaternion_norm", plausible)
-            q = quat_normalize(q)
+            # what quat_normalize gives, without its checks unless a norm is zero
+            q = q / norm[:, None] if (norm > EPS).all() else quat_normalize(q)
             orientation = quat_conjugate(q) if self.conjugate else q
         elif fmt.orientation == "matrix":
             # Words are M11, M21, M31, M12... of the manual's M (transmitter -> sensor);
@@ -335,6 +342,9 @@ class FlockDecoder:
             self._reject((np.abs(elevation_words) > ELEVATION_LIMIT) & keep,
                          "elevation_range", plausible)
             orientation = angles_to_quat(words[:, o:o + 3] * (np.pi / WORD_FULL_SCALE))
+        else:
+            orientation = np.zeros((n_rec, 4))
+            orientation[:, 0] = 1.0
         return self._assemble(index, keep, plausible, position, orientation, button,
                               record_ns)
 
@@ -403,12 +413,19 @@ class FlockDecoder:
         assembled; empties the three lists."""
         if not rows:
             return
-        self._pos[birds] = position[rows]
-        self._quat[birds] = orientation[rows]
-        self._valid[birds] = oks
-        self._filled[birds] = True
+        count = len(rows)
+        if birds[-1] - birds[0] == count - 1 and rows[-1] - rows[0] == count - 1:
+            # consecutive birds from consecutive records (the usual frame): slices
+            at: slice | list[int] = slice(birds[0], birds[-1] + 1)
+            of: slice | list[int] = slice(rows[0], rows[-1] + 1)
+        else:
+            at, of = birds, rows
+        self._pos[at] = position[of]
+        self._quat[at] = orientation[of]
+        self._valid[at] = oks
+        self._filled[at] = True
         if button is not None:
-            self._button[birds] = button[rows]
+            self._button[at] = button[of]
         rows.clear()
         birds.clear()
         oks.clear()
