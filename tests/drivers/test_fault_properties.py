@@ -9,9 +9,10 @@ live mocap on the stream's own virtual clock. Claims:
    plausibility stage allows (twice its per-reading bound, since the reading before may
    be off by as much);
 2. the wrong readings that remain are, all but a few, wrong in one data word: one
-   position word, or the orientation alone (its words are normalised together). The
-   rest (two faults in one record, a misframed record) are counted: at most
-   ``OTHER_PER_READING`` of the readings; each family's figures are printed;
+   position word, or the orientation alone (its words are normalised together). None
+   is misframed (shifted bytes, another sensor's record); the rest are several flipped
+   words of one record, each position word one bit off (two flips in one record), at
+   most ``OTHER_PER_READING`` of the readings; each family's figures are printed;
 3. no posture DOF changes between two postures by more than the motion's own largest
    change in a frame period (or the undamaged stream's largest posture change, when
    that is larger: the solver's branch choice) plus the family's margin (the excess
@@ -56,7 +57,7 @@ RATE = 1e-3
 MARGIN_ALLOWANCE_DEG = 3.0
 MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 47.3, "liberty": 11.5, "xsens-can": 10.4,
                        "hydra": 0.0}
-#: Wrong readings that are not one wrong word, per published reading (seen: up to 1e-4).
+#: Several-word flips per published reading (seen in long runs: up to 0.9e-4).
 OTHER_PER_READING = 5e-4
 
 
