@@ -77,6 +77,12 @@ log = logging.getLogger(__name__)
 
 #: the largest VMIN of a tty (one byte of its termios c_cc)
 _VMIN_MAX = 255
+#: a hosted port whose frame still needs more than twice the bytes of this many seconds
+#: wakes its host that long before the frame's last byte is due, for one read of what is
+#: in (framed only): on a loaded machine a thread that slept through a whole frame
+#: (15.6 ms for 12 Flock birds) took 40-70 us longer to read its last byte than one that
+#: had run 3 ms before (pty micro-benchmark, docs/performance.md#latency)
+WAKE_AHEAD_S = 0.003
 #: the largest VMIN with which a non-blocking read still returns everything there: above
 #: it Linux returns 64 bytes per read (its line discipline's chunk), so VMIN goes down to 1
 #: for the read itself
@@ -172,7 +178,9 @@ class HostedStream:
     driver knows how many bytes the next frame still needs (``bytes_to_frame``), the
     port's ``VMIN`` is set to that after each read (at most 255): a non-canonical tty's
     ``poll`` then reports readable only once that many bytes are in (a hang-up is
-    reported at once), so the host reads a frame once instead of once per chunk. A VMIN
+    reported at once), so the host reads a frame once or twice instead of once per chunk
+    (twice when the frame still needs more than ``2 * WAKE_AHEAD_S`` of the line: a
+    first read :data:`WAKE_AHEAD_S` before its end, which only frames bytes). A VMIN
     above 64 is lowered to 1 for the read itself (above 64 Linux hands a non-blocking
     read 64 bytes at a time and pyserial would wait for the rest). :meth:`finish` puts
     ``VMIN`` back before the reader thread takes the port again.
@@ -202,6 +210,10 @@ class HostedStream:
         self._vmin = 0
         self._vmin_before = 0
         self._vmin_unusable = termios is None
+        #: bytes the line carries in WAKE_AHEAD_S
+        baudrate = getattr(link, "baudrate", None)
+        rate = baudrate if isinstance(baudrate, int) and baudrate > 0 else 115200
+        self._ahead = math.ceil(rate / 10 * WAKE_AHEAD_S)
 
     def on_readable(self) -> bool:
         """Read and deliver what the port has (host thread); False: hand it back."""
@@ -227,7 +239,10 @@ class HostedStream:
             self.fresh = True
             self.device._deliver(frames, now)
         if not self._vmin_unusable:
-            self._set_vmin(min(max(1, int(driver.bytes_to_frame())), _VMIN_MAX))
+            wanted = max(1, int(driver.bytes_to_frame()))
+            if wanted > 2 * self._ahead:
+                wanted -= self._ahead  # a read shortly before the frame's end (framing)
+            self._set_vmin(min(wanted, _VMIN_MAX))
         return True
 
     def _set_vmin(self, n: int) -> None:

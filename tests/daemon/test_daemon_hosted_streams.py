@@ -3,11 +3,12 @@
 Two simulated Flocks on real ptys: while they stream the loop reads their ports (no
 thread hand-off); a device unplugged goes back to its own thread for the reset while the
 other keeps streaming through the loop; a stop ends everything. A hosted port is read
-once per frame (its VMIN), and goes back to its thread as it was.
+once or twice per frame (its VMIN), and goes back to its thread as it was.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import termios
@@ -22,7 +23,7 @@ from support import wait_until
 from mocapd.daemon.config import load_config
 from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.service import Service
-from mocapd.drivers.device import Device, DeviceState, HostedStream
+from mocapd.drivers.device import WAKE_AHEAD_S, Device, DeviceState, HostedStream
 from mocapd.drivers.flock.driver import FlockDriver
 from mocapd.drivers.flock.words import pack_words
 from mocapd.drivers.frame import SensorFrame
@@ -155,40 +156,53 @@ def _flock_frame(birds: int, x: int) -> bytes:
     return b"".join(record + bytes([a]) for a in range(1, birds + 1))
 
 
-def test_a_hosted_port_is_read_once_per_frame(tmp_path):
+def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
     # A 12-bird frame (180 bytes) trickles in over 15.6 ms: the port reports readable
-    # only once the bytes the frame still needs are in (its VMIN), so the loop reads a
-    # frame once, not once per chunk; the reader thread gets the port back as it was.
+    # only once the frame's bytes are in but the last 3 ms of them (its VMIN; a read that
+    # frames what is there), then once the rest is in: two reads per frame, not one per
+    # chunk. The reader thread gets the port back as it was.
     master, slave = os.openpty()
     tty.setraw(slave)
     link = open_link("serial", {"port": os.ttyname(slave)})
     got: list[SensorFrame] = []
     device = Device(FlockDriver("f", {"birds": 12}), {"port": os.ttyname(slave)}, got.append)
     stream = HostedStream(device, link, link.fileno())
+    ahead = math.ceil(115200 / 10 * WAKE_AHEAD_S)  # bytes of the line's 3 ms
+    assert ahead == 35
     waiting = select.poll()
     waiting.register(stream.fd, select.POLLIN)
 
     def vmin() -> int:
         return termios.tcgetattr(stream.fd)[6][termios.VMIN]
 
+    def arrived(n: int) -> bool:
+        return link._serial.in_waiting == n
+
     try:
         first, second = _flock_frame(12, 400), _flock_frame(12, 800)
         os.write(master, first[:20])
         assert wait_until(lambda: waiting.poll(0), 10.0)  # nothing asked yet: any byte
         assert stream.on_readable() and got == []
-        assert vmin() == 160  # what the frame still needs
-        os.write(master, first[20:170])
-        assert wait_until(lambda: link._serial.in_waiting == 150, 10.0)
-        assert waiting.poll(0) == []  # 150 of 160 bytes: no wake-up
+        assert vmin() == 160 - ahead  # what the frame still needs, but its last 3 ms
+        os.write(master, first[20:144])
+        assert wait_until(lambda: arrived(124), 10.0)
+        assert waiting.poll(0) == []  # 124 of 125 bytes: no wake-up
+        os.write(master, first[144:150])
+        assert wait_until(lambda: waiting.poll(0), 10.0)
+        assert stream.on_readable() and got == [] and not stream.fresh
+        assert vmin() == 30  # the frame's last two records
+        os.write(master, first[150:170])
+        assert wait_until(lambda: arrived(20), 10.0)
+        assert waiting.poll(0) == []
         os.write(master, first[170:] + second[:7])
         assert wait_until(lambda: waiting.poll(0), 10.0)
         assert stream.on_readable() and stream.fresh
-        assert len(got) == 1 and got[0].valid.all()  # the whole rest in one read
+        assert len(got) == 1 and got[0].valid.all()  # the rest in one read
         assert link._serial.in_waiting == 0
-        assert vmin() == 173  # the next frame's 7 bytes are in
-        os.write(master, second[7:])
+        assert vmin() == 173 - ahead  # the next frame's 7 bytes are in
+        os.write(master, second[7:])  # all at once: one read takes it
         assert wait_until(lambda: waiting.poll(0), 10.0)
-        assert stream.on_readable() and len(got) == 2 and stream.reads == 3
+        assert stream.on_readable() and len(got) == 2 and stream.reads == 4
         stream.finish()
         assert vmin() == 0  # as pyserial set it: the reader thread reads chunk by chunk
         os.write(master, first[:5])
