@@ -83,6 +83,20 @@ def test_solver_equals_the_reference_through_branch_ties_and_gimbal_lock(skeleto
             _same_solve(new, old, rot, held=held if k % 3 == 1 else None)
 
 
+def test_solver_generic_paths_equal_the_reference(skeleton):
+    """The paths for skeletons the index plans do not fit (axes that are not signed x, y,
+    z; limits beyond [-pi, pi]; multijoint items not first) give the same angles."""
+    rng = np.random.default_rng(25)
+    new = OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0))
+    new._tb_take = None
+    new._clamp_centre = None
+    new._split_plan = None
+    old = reference_solver.OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0))
+    for dof in _random_poses(skeleton, rng, 80):
+        rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[new.nodes, :3, :3]
+        _same_solve(new, old, rot)
+
+
 def test_solver_equals_the_reference_with_three_sharing_joints(skeleton):
     shares = {"lumbar_lower": 1.0, "lumbar_upper": 1.0, "thoracic_lower": 1.0,
               "thoracic_upper": 0.0}
