@@ -46,12 +46,20 @@ from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profile
 from mocapd.mocap.solver import DEFAULT_MAX_STEP_DEG, OrientationSolver, SolverError
 from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, AlignedReadings, TimeAligner
-from mocapd.rotations import _IDENTITY_FLAT, _QUAT_PRODUCT_COEF, quat_to_matrix_batch
+from mocapd.rotations import _IDENTITY_FLAT, _QUAT_PRODUCT_COEF
 
 log = logging.getLogger(__name__)
 
 LOCATION_SEGMENT = "pelvis"
 _IDENTITY_3 = np.eye(3)
+
+
+def _quadratic_of(maps: np.ndarray) -> np.ndarray:
+    """(S, 9, 16) for quaternion maps K (S, 4, 4): the rotation of p = K q, less the
+    identity, as a linear map of q (x) q (``quat_to_matrix_batch``'s L times K (x) K)."""
+    kron = np.einsum("sik,sjl->sijkl", maps, maps).reshape(len(maps), 16, 16)
+    return np.matmul(_QUAT_PRODUCT_COEF.T, kron)
+
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
 # that costs more than the work on a few dozen flags
 _any = np.logical_or.reduce
@@ -172,6 +180,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._offsets_map_cache = np.empty((s_count, 4, 4))
         self._quadratic = np.empty((s_count, 9, 16))
         self._quadratic_of: np.ndarray | None = None
+        self._offsets_quadratic_cache = np.empty((s_count, 9, 16))
+        self._offsets_quadratic_of: np.ndarray | None = None
         self._qq = np.empty((s_count, 4, 4))
         self._qq_column = self._qq.reshape(s_count, 16, 1)
         self._held_rot_column = self._held_rot.reshape(s_count, 9, 1)
@@ -438,26 +448,14 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             pos, quat = self._world(aligned.position, aligned.orientation)
             pos = self._pos_filter(pos, t, valid)
             quat = self._rot_filter(quat, t, valid)
-            rot = quat_to_matrix_batch(np.matmul(self._offsets_map(cal), quat[:, :, None]))
-            if all_valid:
-                self._held_rot[...] = rot
-            else:
-                np.copyto(self._held_rot, rot, where=valid[:, None, None])
+            # world quaternion -> segment rotation (``_segment_quadratic``)
+            self._segment_rotations(quat, self._offsets_quadratic(cal), all_valid, valid)
         else:
             pos = None  # only the location sensor's position is needed: see _place
             # Tracker-frame quaternion q -> segment rotation in one product: the matrix
             # entries are a quadratic form of q per sensor (``_segment_quadratic``).
-            q = aligned.orientation
-            qq = np.multiply(q[:, :, None], q[:, None, :], out=self._qq)
-            if all_valid:
-                np.matmul(self._segment_quadratic(cal), self._qq_column,
-                          out=self._held_rot_column)
-                self._held_rot_flat += _IDENTITY_FLAT
-            else:
-                rot = np.matmul(self._segment_quadratic(cal), qq.reshape(-1, 16, 1))
-                rot = rot.reshape(-1, 3, 3)
-                rot += _IDENTITY_3
-                np.copyto(self._held_rot, rot, where=valid[:, None, None])
+            self._segment_rotations(aligned.orientation, self._segment_quadratic(cal),
+                                    all_valid, valid)
         gm_rot = None if self.scope.drives_location else self.posture.gm[:3, :3]
         # The rotation limit leaves alone the joints of a sensor lost now (held below)
         # or in the last frame (back from being held).
@@ -527,6 +525,27 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self._s2s_alignment = self.alignment
         return self._s2s
 
+    def _segment_rotations(self, q: np.ndarray, quadratic: np.ndarray, all_valid: bool,
+                           valid: np.ndarray) -> None:
+        """The held rotations of the valid sensors from their quaternions ``q`` (S, 4)
+        and a quadratic form (``_segment_quadratic``)."""
+        qq = np.multiply(q[:, :, None], q[:, None, :], out=self._qq)
+        if all_valid:
+            np.matmul(quadratic, self._qq_column, out=self._held_rot_column)
+            self._held_rot_flat += _IDENTITY_FLAT
+        else:
+            rot = np.matmul(quadratic, qq.reshape(-1, 16, 1)).reshape(-1, 3, 3)
+            rot += _IDENTITY_3
+            np.copyto(self._held_rot, rot, where=valid[:, None, None])
+
+    def _offsets_quadratic(self, cal: Calibration) -> np.ndarray:
+        """``_segment_quadratic`` for world-frame quaternions (the smoothed path)."""
+        offsets = self._offsets_map(cal)
+        if offsets is not self._offsets_quadratic_of:
+            self._offsets_quadratic_cache = _quadratic_of(offsets)
+            self._offsets_quadratic_of = offsets
+        return self._offsets_quadratic_cache
+
     def _segment_quadratic(self, cal: Calibration) -> np.ndarray:
         """(S, 9, 16): the flattened segment rotation less the identity as a linear map
         of q (x) q, q the tracker-frame sensor quaternion: the rotation of the segment
@@ -534,8 +553,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         the map of ``quat_to_matrix_batch``, and p (x) p = (K (x) K)(q (x) q)."""
         s2s = self._sensor_to_segment(cal)
         if s2s is not self._quadratic_of:
-            kron = np.einsum("sik,sjl->sijkl", s2s, s2s).reshape(len(s2s), 16, 16)
-            self._quadratic = np.matmul(_QUAT_PRODUCT_COEF.T, kron)
+            self._quadratic = _quadratic_of(s2s)
             self._quadratic_of = s2s
         return self._quadratic
 
