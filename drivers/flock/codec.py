@@ -202,7 +202,12 @@ class FlockDecoder:
             self._pending_ns.append(times[bisect.bisect_left(ends, s + length)])
             complete = self._track(snapshot, s) or complete
         if not complete:
-            return []  # records of a frame still being received: decoded with its last
+            # records of a frame still being received: decoded with its last, or now if
+            # they are half of it or more (then the read that completes the frame, the
+            # one its latency waits for, decodes only the rest)
+            if 2 * len(self._pending) >= self.sensors:
+                self._decode_pending()
+            return []
         return self._decode_pending()
 
     def _decode_pending(self) -> list[SensorFrame]:
