@@ -20,7 +20,8 @@ class AvailabilityTrajectory(WeightTrajectory):
     """A :class:`WeightTrajectory` times a per-slot availability (see module doc)."""
 
     __slots__ = ("_avail_factor", "_avail_moving", "_avail_progress", "_avail_t",
-                 "_avail_target", "_presence_product", "_product", "fade_s")
+                 "_avail_target", "_current_view", "_of_own", "_of_presence",
+                 "_presence_product", "_presence_view", "_product", "fade_s")
 
     def __init__(self, n: int, fade_s: float = 0.3) -> None:
         super().__init__(n)
@@ -32,6 +33,16 @@ class AvailabilityTrajectory(WeightTrajectory):
         self._presence_product = np.zeros(n)
         self._avail_factor = np.ones(n)   # cubic_step(_avail_progress)
         self._avail_moving = False        # some slot's progress differs from its target
+        # The own weights and presence the products were made of (the parent class
+        # replaces its arrays, never edits them), and read-only views of the products:
+        # while neither changes the same views are handed out, so the agent sees by
+        # their identity that the weights did not change (agent.py's weights cache).
+        self._of_own: np.ndarray | None = None
+        self._of_presence: np.ndarray | None = None
+        self._current_view = self._product.view()
+        self._current_view.flags.writeable = False
+        self._presence_view = self._presence_product.view()
+        self._presence_view.flags.writeable = False
 
     def set_available(self, available: np.ndarray) -> None:
         """The slots that should be (True) or not be (False) available from now on."""
@@ -45,6 +56,7 @@ class AvailabilityTrajectory(WeightTrajectory):
 
     def value(self, t: float) -> np.ndarray:
         own = super().value(t)
+        changed = False
         if self._avail_moving and self._avail_t is not None and t > self._avail_t:
             dt = t - self._avail_t
             step = 1.0 if self.fade_s <= 0 else dt / self.fade_s
@@ -52,20 +64,23 @@ class AvailabilityTrajectory(WeightTrajectory):
             self._avail_progress = self._avail_progress + delta
             self._avail_factor = cubic_step(self._avail_progress)
             self._avail_moving = not np.array_equal(self._avail_progress, self._avail_target)
+            changed = True
         self._avail_t = t
-        self._product = own * self._avail_factor
-        # A lost sensor fades its slots out to nothing (or to the other actions there).
-        self._presence_product = self._p_out * self._avail_factor
+        if changed or own is not self._of_own or self._p_out is not self._of_presence:
+            self._product = own * self._avail_factor
+            # A lost sensor fades its slots out to nothing (or to the other actions there).
+            self._presence_product = self._p_out * self._avail_factor
+            self._of_own, self._of_presence = own, self._p_out
+            self._current_view = self._product.view()
+            self._current_view.flags.writeable = False
+            self._presence_view = self._presence_product.view()
+            self._presence_view.flags.writeable = False
         return self._product
 
     @property
     def presence(self) -> np.ndarray:
-        view = self._presence_product.view()
-        view.flags.writeable = False
-        return view
+        return self._presence_view
 
     @property
     def current(self) -> np.ndarray:
-        view = self._product.view()
-        view.flags.writeable = False
-        return view
+        return self._current_view

@@ -444,3 +444,26 @@ def test_action_frames_equal_the_generic_pipeline_through_sensor_losses(skeleton
         assert action.flags == ({"lost_sensors": lost} if lost else {})
         np.testing.assert_array_equal(action.scope.trajectory._avail_target,
                                       (~own.any(axis=0)).astype(float))
+
+
+def test_availability_hands_out_the_same_views_while_nothing_changes():
+    """The agent caches its blend weights while its trajectories hand out the same
+    arrays: a settled availability keeps its views, a change gives new ones with the
+    new values."""
+    traj = AvailabilityTrajectory(4, 0.3)
+    traj.retarget(1.0, 0.0, 0.0)
+    traj.value(0.0)
+    current, presence = traj.current, traj.presence
+    traj.value(0.1)
+    assert traj.current is current and traj.presence is presence
+    assert not current.flags.writeable
+    traj.set_available(np.array([True, False, True, True]))
+    traj.value(0.2)
+    assert traj.current is not current
+    np.testing.assert_allclose(traj.current, [1.0, cubic_step(1.0 - 0.1 / 0.3), 1.0, 1.0])
+    for t in (0.6, 0.7):                      # settled again: the views stay
+        traj.value(t)
+    settled = traj.current
+    traj.value(0.8)
+    assert traj.current is settled
+    np.testing.assert_array_equal(settled, [1.0, 0.0, 1.0, 1.0])
