@@ -472,6 +472,8 @@ def _summary(result: dict) -> str:
              f"{'pipeline (sim write -> held)':34}{p['median_us']:>10}{p['p99_us']:>10}",
              f"{'floor (pty -> PUB -> SUB)':34}{f['median_us']:>10}{f['p99_us']:>10}",
              f"{'ratio pipeline / floor':34}{r['median']:>10}{r['p99']:>10}",
+             f"daemon CPU {result['daemon_cpu_share_of_one_core']} of a core, "
+             f"{result['postures']} postures, {result['sequence_gaps']} sequence gaps",
              "stage medians (us):"]
     lines += [f"  {name:60}{v:>8}" for name, v in result["stages_median_us"].items()]
     return "\n".join(lines)
