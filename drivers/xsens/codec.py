@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +46,7 @@ import numpy as np
 
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.sample_clock import SampleClock
+from mocapd.drivers.xsens.dbc_plan import MessagePlan, compile_plans
 from mocapd.faults import FaultCounter
 
 log = logging.getLogger(__name__)
@@ -105,11 +108,15 @@ MAX_TIME_REJECTS = 3
 #: StatusWord bit 1: the orientation filter output is valid.
 STATUS_FILTER_VALID = 1 << 1
 
-#: The kinds of the messages the decoder assembles (others are known and ignored).
+#: The kinds of the messages the decoder assembles (others are known and ignored); a
+#: sample's messages are a bit mask of their indices here.
 _SAMPLE_KINDS = ("Error", "Warning", "SampleTime", "GroupCounter", "StatusWord", "Quaternion")
+_ERROR, _WARNING, _SAMPLE_TIME, _GROUP_COUNTER, _STATUS, _QUATERNION = range(6)
+_IGNORED = -1
 
 #: The regular (every-sample) messages whose absence makes a sample incomplete.
 _PROFILE_KINDS = frozenset(("SampleTime", "GroupCounter", "StatusWord", "Quaternion"))
+_PROFILE_MASK = sum(1 << _SAMPLE_KINDS.index(k) for k in _PROFILE_KINDS)
 #: Incomplete samples in a row after which a sensor's message profile is learnt again.
 MAX_PROFILE_MISSES = 3
 
@@ -184,39 +191,22 @@ class XsensCanLayout:
         }
 
 
-@dataclass(slots=True)
-class _OpenSample:
-    """The messages of one sensor's sample received so far (raw integers)."""
-
-    seen: set[str] = field(default_factory=set)
-    last_order: int = -1
-    first_ns: int = 0
-    last_message: int = 0     # the decoder's message count at the sample's last message
-    sample_time: int | None = None
-    group_counter: int | None = None
-    status: int | None = None
-    error: int | None = None
-    warning: int | None = None
+def _kind_names(mask: int) -> list[str]:
+    """The names of the message kinds in a bit mask, sorted."""
+    return sorted(k for i, k in enumerate(_SAMPLE_KINDS) if mask >> i & 1)
 
 
-class _Group:
-    """Complete per-sensor samples waiting to become one bus frame."""
-
-    def __init__(self, sensors: int) -> None:
-        self.raw = np.zeros((sensors, 4), dtype=np.int64)
-        self.present = np.zeros(sensors, dtype=bool)
-        self.sample_time = np.full(sensors, -1, dtype=np.int64)
-        self.group_counter = np.full(sensors, -1, dtype=np.int64)
-        self.status = np.full(sensors, -1, dtype=np.int64)
-        self.error = np.zeros(sensors, dtype=np.int64)
-        self.sample_ns = np.zeros(sensors, dtype=np.int64)
-        self.first_ns = 0
-        self.last_ns = 0
-        self.last_message = 0     # the decoder's message count at the last contribution
-
-    @property
-    def empty(self) -> bool:
-        return not self.present.any()
+#: An open sample per sensor is a list (no object per message or sample):
+_SEEN, _LAST_ORDER, _FIRST_NS, _LAST_MESSAGE, _TIME, _COUNTER, _STATUS_WORD, _ERROR_CODE = (
+    range(8))
+#: ... seen (bit mask of kinds), last data identifier, first receive time, the decoder's
+#: message count at its last message, SampleTime, GroupCounter, StatusWord, Error code.
+_FRESH = (0, -1, 0, 0, None, None, None, None)
+#: A group's row of a sensor: Q1..Q4 raw, SampleTime, GroupCounter, StatusWord, Error
+#: code, sample time on the host (ns); the row of a sensor absent from the group:
+_ABSENT = (0, 0, 0, 0, -1, -1, -1, 0, 0)
+_ROW = len(_ABSENT)
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 class XsensCanDecoder:
@@ -239,6 +229,7 @@ class XsensCanDecoder:
         max_angular_speed: float = 0.0,
         faults: FaultCounter | None = None,
         dbc_path: Path = DBC_PATH,
+        plans: Mapping[str, MessagePlan] | None = None,
     ) -> None:
         if quat_scale not in QUAT_SCALES:
             raise ValueError(f"quat_scale must be one of {sorted(QUAT_SCALES)}")
@@ -262,6 +253,8 @@ class XsensCanDecoder:
         self.max_angular_speed = float(max_angular_speed)
         self._db = cantools.database.load_file(str(dbc_path))
         self._messages = {m.name: m for m in self._db.messages}
+        #: each message's decoding plan, compiled from the DBC (dbc_plan.py).
+        self.plans = dict(plans) if plans is not None else compile_plans(self._db.messages)
         if quat_scale == "dbc":
             scale = self._messages["Quaternion"].get_signal_by_name("Q1").scale
         else:
@@ -269,22 +262,33 @@ class XsensCanDecoder:
         self.quat_scale = float(scale)
         self.norm_bound = quaternion_norm_bound(self.quat_scale)
         self._table = layout.table()
+        #: arbitration id -> (sensor, message name, kind, data identifier, DLC, unpack).
+        self._routes = {
+            can_id: (sensor, name,
+                     _SAMPLE_KINDS.index(name) if name in _SAMPLE_KINDS else _IGNORED,
+                     XSENS_SLOTS[name], self.plans[name].length, self.plans[name].unpack)
+            for can_id, (sensor, name) in self._table.items()}
         self._extended = layout.is_extended
         n = layout.sensors
-        self._open = [_OpenSample() for _ in range(n)]
-        self._group = _Group(n)
+        #: messages of the other sensors that show a gap was not a late read of a burst.
+        self._others = n - 1
+        self._open = [list(_FRESH) for _ in range(n)]
+        self._new_group()
         self._sequence = 0
         self._last_counter = np.full(n, -1, dtype=np.int64)
-        self._profile: list[frozenset[str] | None] = [None] * n
+        self._profile: list[int | None] = [None] * n   # bit masks of kinds
         self._profile_misses = [0] * n
         self._last_time = np.full(n, -1, dtype=np.int64)
         self._time_rejects = np.zeros(n, dtype=np.int64)
+        self._time_tolerance = max(TIME_TOLERANCE, 2.0 / self.period_us)
+        self._no_sensors = np.zeros(n, dtype=bool)   # read-only
         self._last_quat = np.zeros((n, 4))
         self._last_quat_time = np.full(n, -1, dtype=np.int64)
+        self._no_position = np.full((n, 3), np.nan)
         self._clocks = [SampleClock() for _ in range(n)]
         self._messages_seen = 0   # sample messages of any sensor so far
-        self._clock_raw = np.full(n, -1, dtype=np.int64)   # last SampleTime seen, us
-        self._clock_ns = np.zeros(n, dtype=np.int64)       # unwrapped device time, ns
+        self._clock_raw = [-1] * n   # last SampleTime seen, us
+        self._clock_ns = [0] * n     # unwrapped device time, ns
 
     @property
     def sensor_count(self) -> int:
@@ -294,139 +298,147 @@ class XsensCanDecoder:
 
     def feed(self, msg: Any, received_ns: int) -> list[SensorFrame]:
         """Decode one CAN message; returns the bus frames it completed (maybe none)."""
-        traffic = self._messages_seen - self._group.last_message
-        frames = self.poll(received_ns) if traffic >= self.layout.sensors - 1 else []
+        others = self._others
+        if self._group_size and self._messages_seen - self._group_last_message >= others:
+            frames = self.poll(received_ns)
+        else:
+            frames = []
         if getattr(msg, "is_error_frame", False):
             self.faults.count("bus_error", f"error frame id={msg.arbitration_id:#x}")
             return frames
         if getattr(msg, "is_remote_frame", False) or getattr(msg, "is_fd", False):
             self.faults.count("unexpected_frame", f"remote/FD frame id={msg.arbitration_id:#x}")
             return frames
-        entry = self._table.get(msg.arbitration_id)
-        if entry is None or bool(msg.is_extended_id) != self._extended:
+        route = self._routes.get(msg.arbitration_id)
+        if route is None or bool(msg.is_extended_id) != self._extended:
             kind = "29" if msg.is_extended_id else "11"
             self.faults.count("unknown_id", f"{kind}-bit id {msg.arbitration_id:#x}")
             return frames
-        sensor, name = entry
-        definition = self._messages[name]
-        data = bytes(msg.data)
-        if len(data) != definition.length or msg.dlc != definition.length:
+        sensor, name, kind, order, length, unpack = route
+        data = msg.data
+        if len(data) != length or msg.dlc != length:
             self.faults.count(
-                "bad_dlc", f"{name} of sensor {sensor}: {len(data)} bytes, "
-                f"expected {definition.length}"
-            )
+                "bad_dlc", f"{name} of sensor {sensor}: {len(data)} bytes, expected {length}")
             return frames
-        if name not in _SAMPLE_KINDS:
+        if kind < 0:
             return frames  # a known output this decoder does not use
-        values = definition.decode(data, scaling=False, decode_choices=False)
+        try:
+            values = unpack(data)
+        except TypeError:  # data given as a sequence of ints
+            values = unpack(bytes(data))
         sample = self._open[sensor]
-        order = XSENS_SLOTS[name]
         self._messages_seen += 1
-        between = self._messages_seen - 1 - sample.last_message
-        if (sample.seen and received_ns - sample.first_ns > self.sample_span_ns
-                and between >= self.layout.sensors - 1):
-            # An MTi sends a sample's messages back to back: the rest of this one is lost.
-            self.faults.count("incomplete_sample", f"sensor {sensor}: stale sample")
-            sample = self._open[sensor] = _OpenSample()
-        elif sample.seen and order <= sample.last_order:
-            # Messages of a sample come in data-identifier order: this one starts the next
-            # sample, so the open one never got its Quaternion.
-            self.faults.count("incomplete_sample", f"sensor {sensor}: {name} before Quaternion")
-            sample = self._open[sensor] = _OpenSample()
-        if not sample.seen:
-            sample.first_ns = received_ns
-        sample.seen.add(name)
-        sample.last_order = order
-        sample.last_message = self._messages_seen
-        if name == "SampleTime":
-            sample.sample_time = int(values["SampleTimeFine"])
-        elif name == "GroupCounter":
-            sample.group_counter = int(values["GroupCounter"])
-        elif name == "StatusWord":
-            sample.status = int(values["StatusWord"])
-        elif name == "Error":
-            sample.error = int(values["ErrorCode"])
-        elif name == "Warning":
-            sample.warning = int(values["WarningCode"])
-            self.faults.count("device_warning", f"sensor {sensor}: code {sample.warning:#04x}")
-        else:  # Quaternion
-            self._open[sensor] = _OpenSample()
-            if sample.sample_time is None and sample.group_counter is None:
+        seen = sample[_SEEN]
+        if seen:
+            if (received_ns - sample[_FIRST_NS] > self.sample_span_ns
+                    and self._messages_seen - 1 - sample[_LAST_MESSAGE] >= others):
+                # An MTi sends a sample's messages back to back: the rest of this one is
+                # lost.
+                self.faults.count("incomplete_sample", f"sensor {sensor}: stale sample")
+                sample[:] = _FRESH
+                seen = 0
+            elif order <= sample[_LAST_ORDER]:
+                # Messages of a sample come in data-identifier order: this one starts the
+                # next sample, so the open one never got its Quaternion.
+                self.faults.count("incomplete_sample",
+                                  f"sensor {sensor}: {name} before Quaternion")
+                sample[:] = _FRESH
+                seen = 0
+        if not seen:
+            sample[_FIRST_NS] = received_ns
+        seen |= 1 << kind
+        sample[_SEEN] = seen
+        sample[_LAST_ORDER] = order
+        sample[_LAST_MESSAGE] = self._messages_seen
+        if kind == _QUATERNION:
+            self._open[sensor] = list(_FRESH)
+            if sample[_TIME] is None and sample[_COUNTER] is None:
                 self.faults.count("orphan_quaternion", f"sensor {sensor}: no time message")
                 return frames
-            if not self._matches_profile(sensor, sample.seen):
+            if not self._matches_profile(sensor, seen):
                 return frames
-            raw = (values["Q1"], values["Q2"], values["Q3"], values["Q4"])
-            frames += self._contribute(sensor, sample, raw, received_ns)
+            return self._contribute(sensor, sample, values, received_ns, frames)
+        if kind == _SAMPLE_TIME:
+            sample[_TIME] = values[0]
+        elif kind == _GROUP_COUNTER:
+            sample[_COUNTER] = values[0]
+        elif kind == _STATUS:
+            sample[_STATUS_WORD] = values[0]
+        elif kind == _ERROR:
+            sample[_ERROR_CODE] = values[0]
+        else:  # Warning
+            self.faults.count("device_warning", f"sensor {sensor}: code {values[0]:#04x}")
         return frames
 
-    def _matches_profile(self, sensor: int, seen: set[str]) -> bool:
+    def _matches_profile(self, sensor: int, seen: int) -> bool:
         """Whether a sample holds every regular message the sensor sent in the sample that
         set its profile (the first complete one). A sample that lacks one lost it, or was
         re-started by a stray message: it is not trusted (``incomplete_sample``). After
         ``MAX_PROFILE_MISSES`` in a row the profile is learnt again (outputs changed)."""
-        kinds = frozenset(seen & _PROFILE_KINDS)
+        kinds = seen & _PROFILE_MASK
         profile = self._profile[sensor]
-        if profile is None or kinds >= profile:
+        if profile is None or kinds & profile == profile:
             if profile is None:
                 self._profile[sensor] = kinds
             self._profile_misses[sensor] = 0
             return True
         self._profile_misses[sensor] += 1
         if self._profile_misses[sensor] >= MAX_PROFILE_MISSES:
-            log.info("%s: sensor %d now sends %s", self.name, sensor, sorted(kinds))
+            log.info("%s: sensor %d now sends %s", self.name, sensor, _kind_names(kinds))
             self._profile[sensor] = kinds
             self._profile_misses[sensor] = 0
             return True
         self.faults.count("incomplete_sample",
-                          f"sensor {sensor}: sample lacks {sorted(profile - kinds)}")
+                          f"sensor {sensor}: sample lacks {_kind_names(profile & ~kinds)}")
         return False
 
     def poll(self, now_ns: int) -> list[SensorFrame]:
         """Close the open group if its window has passed by ``now_ns``."""
-        group = self._group
-        if not group.empty and now_ns - group.first_ns > self.window_ns:
+        if self._group_size and now_ns - self._group_first_ns > self.window_ns:
             return [self._emit()]
         return []
 
     def flush(self) -> list[SensorFrame]:
         """Close the open group now (end of a capture)."""
-        return [] if self._group.empty else [self._emit()]
+        return [self._emit()] if self._group_size else []
 
     # -- grouping -------------------------------------------------------------------------
 
-    def _contribute(self, sensor: int, sample: _OpenSample, raw: tuple[int, ...],
-                    received_ns: int) -> list[SensorFrame]:
-        frames: list[SensorFrame] = []
-        group = self._group
-        if not group.empty and group.present[sensor]:
+    def _new_group(self) -> None:
+        self._rows: list[tuple[int, ...] | None] = [None] * self.layout.sensors
+        self._group_size = 0          # sensors in the open group
+        self._group_first_ns = 0
+        self._group_last_ns = 0
+        self._group_last_message = 0  # the decoder's message count at the last contribution
+
+    def _contribute(self, sensor: int, sample: list[Any], raw: tuple[int, ...],
+                    received_ns: int, frames: list[SensorFrame]) -> list[SensorFrame]:
+        if self._rows[sensor] is not None:
             frames.append(self._emit())
-            group = self._group
-        if group.empty:
-            group.first_ns = received_ns
-        group.last_ns = received_ns
-        group.last_message = self._messages_seen
-        group.present[sensor] = True
-        group.raw[sensor] = raw
-        group.sample_time[sensor] = -1 if sample.sample_time is None else sample.sample_time
-        group.group_counter[sensor] = -1 if sample.group_counter is None else sample.group_counter
-        group.status[sensor] = -1 if sample.status is None else sample.status
-        group.error[sensor] = 0 if sample.error is None else sample.error
-        group.sample_ns[sensor] = self._sample_ns(sensor, sample)
-        if group.present.all():
+        if not self._group_size:
+            self._group_first_ns = received_ns
+        self._group_last_ns = received_ns
+        self._group_last_message = self._messages_seen
+        sample_time, counter, status, error = sample[_TIME:]
+        self._rows[sensor] = (
+            *raw, -1 if sample_time is None else sample_time,
+            -1 if counter is None else counter, -1 if status is None else status,
+            0 if error is None else error, self._sample_ns(sensor, sample))
+        self._group_size += 1
+        if self._group_size == self.layout.sensors:
             frames.append(self._emit())
         return frames
 
-    def _sample_ns(self, sensor: int, sample: _OpenSample) -> int:
+    def _sample_ns(self, sensor: int, sample: list[Any]) -> int:
         """The host time the sensor measured ``sample`` at (module doc)."""
-        if sample.sample_time is None:
-            return sample.first_ns
-        raw = sample.sample_time
-        last = int(self._clock_raw[sensor])
+        raw = sample[_TIME]
+        if raw is None:
+            return sample[_FIRST_NS]
+        last = self._clock_raw[sensor]
         if last >= 0:
             self._clock_ns[sensor] += ((raw - last) % (1 << 32)) * 1000
         self._clock_raw[sensor] = raw
-        return self._clocks[sensor].stamp(int(self._clock_ns[sensor]), sample.first_ns)
+        return self._clocks[sensor].stamp(self._clock_ns[sensor], sample[_FIRST_NS])
 
     @staticmethod
     def _shared_time_base(present: np.ndarray, times: np.ndarray,
@@ -442,70 +454,80 @@ class XsensCanDecoder:
         return out
 
     def _emit(self) -> SensorFrame:
-        group = self._group
-        self._group = _Group(self.layout.sensors)
+        rows = self._rows
         n = self.layout.sensors
-        present = group.present
-        missing = int(n - present.sum())
+        missing = n - self._group_size
+        first_ns, last_ns = self._group_first_ns, self._group_last_ns
+        self._new_group()
         if missing:
             self.faults.count("missing_sensor", f"{missing} of {n} sensors", n=missing)
-        quat = group.raw.astype(np.float64) * self.quat_scale
-        norms = np.linalg.norm(quat, axis=1)
-        valid = present.copy()
+        present = np.array([row is not None for row in rows])
+        filled = [_ABSENT if row is None else row for row in rows]
+        table = np.fromiter(chain.from_iterable(filled), dtype=np.int64,
+                            count=n * _ROW).reshape(n, _ROW)
+        columns = table[:, 4:].T.copy()   # one contiguous row per field
+        times, counters, status, errors, sample_ns = columns
+        quat = table[:, :4].astype(np.float64) * self.quat_scale
+        norms = np.sqrt(np.add.reduce(quat * quat, axis=1))   # np.linalg.norm's formula
 
-        bad_norm = valid & (np.abs(norms - 1.0) > self.norm_bound)
+        bad_norm = present & (np.abs(norms - 1.0) > self.norm_bound)
         self._reject(bad_norm, "quaternion_norm", norms)
-        valid &= ~bad_norm
+        valid = present & ~bad_norm
 
-        has_status = group.status >= 0
         if self.require_filter_valid:
-            filt = valid & has_status & ((group.status & STATUS_FILTER_VALID) == 0)
-            self._reject(filt, "filter_invalid", group.status)
+            filt = valid & (status >= 0) & ((status & STATUS_FILTER_VALID) == 0)
+            self._reject(filt, "filter_invalid", status)
             valid &= ~filt
 
-        err = valid & (group.error != 0)
-        self._reject(err, "device_error", group.error)
+        err = valid & (errors != 0)
+        self._reject(err, "device_error", errors)
         valid &= ~err
 
-        time_bad, lost_by_time = self._time_jumps(present, valid, group.sample_time)
+        time_bad, lost_by_time = self._time_jumps(present, valid, times)
         valid &= ~time_bad
-        self._count_gaps(present, group.group_counter, lost_by_time)
+        self._count_gaps(present, counters, lost_by_time)
 
         safe = np.where(norms > 0, norms, 1.0)[:, None]
-        orientation = np.where(valid[:, None], quat / safe, np.array([1.0, 0.0, 0.0, 0.0]))
+        orientation = np.where(valid[:, None], quat / safe, _IDENTITY)
         if self.max_angular_speed > 0:
-            valid &= ~self._jumps(valid, orientation, group.sample_time)
-            orientation[~valid] = (1.0, 0.0, 0.0, 0.0)
-        self._last_quat[valid] = orientation[valid]
-        self._last_quat_time[valid] = group.sample_time[valid]
+            valid &= ~self._jumps(valid, orientation, times)
+            orientation[~valid] = _IDENTITY
+        np.copyto(self._last_quat, orientation, where=valid[:, None])
+        np.copyto(self._last_quat_time, times, where=valid)
 
-        times = group.sample_time
-        first_valid = np.flatnonzero(valid & (times >= 0))
-        device_time = float(times[first_valid[0]]) * 1e-6 if len(first_valid) else None
+        timed = valid & (times >= 0)
+        first = int(timed.argmax())
+        device_time = float(times[first]) * 1e-6 if timed[first] else None
+        if first_ns > 0:
+            stamped = [row[4] for row in filled if row[4] >= 0]
+            if len(set(stamped)) < len(stamped):  # sensors on one sync line
+                sample_ns = self._shared_time_base(present, times, sample_ns)
+            frame_sample_ns = np.where(present, sample_ns, last_ns)
+        else:
+            frame_sample_ns = None
         frame = SensorFrame(
             device=self.name,
             sequence=self._sequence,
-            position=np.full((n, 3), np.nan),
+            position=self._no_position.copy(),
             orientation=orientation,
             valid=valid,
-            received_ns=group.last_ns,
+            received_ns=last_ns,
             decoded_ns=time.monotonic_ns(),
             device_time=device_time,
             has_position=False,
             extras={
                 "sample_time_us": times,
-                "group_counter": group.group_counter,
-                "status_word": group.status,
-                "error_code": group.error,
+                "group_counter": counters,
+                "status_word": status,
+                "error_code": errors,
             },
-            sample_ns=(np.where(present, self._shared_time_base(present, times, group.sample_ns),
-                                group.last_ns) if group.first_ns > 0 else None),
+            sample_ns=frame_sample_ns,
         )
         self._sequence += 1
         return frame
 
     def _reject(self, mask: np.ndarray, kind: str, values: np.ndarray) -> None:
-        count = int(mask.sum())
+        count = np.count_nonzero(mask)
         if count:
             sensors = np.flatnonzero(mask).tolist()
             self.faults.count(kind, f"sensors {sensors}: {values[mask].tolist()}", n=count)
@@ -519,10 +541,10 @@ class XsensCanDecoder:
         by_counter = (counters - previous - 1) % 65536
         by_counter = np.where(has & (previous >= 0) & (by_counter < 32768), by_counter, 0)
         lost = np.where(lost_by_time >= 0, lost_by_time, by_counter)
-        if lost.any():
+        if np.count_nonzero(lost):
             self.faults.count("sample_gap", f"sensors {np.flatnonzero(lost).tolist()}",
                               n=int(lost.sum()))
-        self._last_counter[has] = counters[has]
+        np.copyto(self._last_counter, counters, where=has)
 
     def _time_jumps(self, present: np.ndarray, valid: np.ndarray,
                     times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -535,19 +557,22 @@ class XsensCanDecoder:
         the sensor is re-anchored on its new time (a corrupted first sample cannot make
         every later one look wrong)."""
         previous = self._last_time
-        known = present & (times >= 0) & (previous >= 0)
+        stamped = present & (times >= 0)
+        known = stamped & (previous >= 0)
         step = (times - previous) % (1 << 32)
         periods = step / self.period_us
         nearest = np.rint(periods)
-        tolerance = max(TIME_TOLERANCE, 2.0 / self.period_us)
         off = known & ((nearest < 1) | (nearest > MAX_LOST_PERIODS)
-                       | (np.abs(periods - nearest) > tolerance))
+                       | (np.abs(periods - nearest) > self._time_tolerance))
+        if not np.count_nonzero(off):  # the usual case: every step a whole number of periods
+            self._time_rejects[:] = 0
+            np.copyto(self._last_time, times, where=stamped)
+            return self._no_sensors, np.where(known, nearest - 1, -1).astype(np.int64)
         held = off & (self._time_rejects < MAX_TIME_REJECTS)  # not re-anchored yet
         self._time_rejects = np.where(held, self._time_rejects + 1, 0)
         bad = held & valid
         self._reject(bad, "time_jump", step)
-        good = present & (times >= 0) & ~held
-        self._last_time[good] = times[good]
+        np.copyto(self._last_time, times, where=stamped & ~held)
         lost = np.where(known & ~off, nearest - 1, -1).astype(np.int64)
         return bad, lost
 
