@@ -167,6 +167,13 @@ class PlausibilityFilter:
         self._recent: deque[int] = deque(maxlen=PERIOD_WINDOW)
         #: the stream's frame period as measured, s
         self.period = ASSUMED_PERIOD
+        # Every sensor was accepted in the last frame (none warming up, none pending
+        # confirmation): the precondition of the fast path (``_check_steady``). While it
+        # holds, the per-sensor times are all ``_steady_t`` / ``_steady_rt`` and the
+        # arrays ``_ref_t``, ``_ref_rt``, ``_seen_t`` are stale (``_leave_steady``).
+        self._steady = False
+        self._steady_t = 0.0
+        self._steady_rt = 0.0
 
     def check_sensors(self, n: int) -> None:
         """Raise ``ValueError`` (``key: message``) if a per-sensor limit has not ``n``
@@ -181,16 +188,30 @@ class PlausibilityFilter:
         lim = self.limits
         self._n = n
         self.check_sensors(n)
-        self._speed = np.broadcast_to(np.asarray(lim.speed, dtype=float), (n,))
-        self._turn_rate = np.broadcast_to(np.asarray(lim.turn_rate, dtype=float), (n,))
+        self._steady = False
+        # Row 0 orientation, row 1 position: both tests in one pass over (2, n) arrays.
+        self._caps = np.empty((2, n))
+        self._caps[0] = lim.turn_rate
+        self._caps[1] = lim.speed
+        self._turn_rate = self._caps[0]
+        self._speed = self._caps[1]
+        # speed and turn rate over the last two accepted readings (inf: not known yet)
+        self._rates = np.full((2, n), np.inf)
+        self._ref_w = self._rates[0]
+        self._ref_v = self._rates[1]
+        self._acc = np.array([[lim.angular_acceleration], [lim.acceleration]])
+        self._slack = np.array([[lim.turn_slack], [lim.position_slack]])
+        self._measure = np.empty((2, n))
+        self._diff = np.empty((n, 3))
+        # (measures, rates, caps, accelerations, slacks): orientation and position rows,
+        # or the orientation row alone (orientation-only devices)
+        rows = (self._measure, self._rates, self._caps, self._acc, self._slack)
+        self._rows = {True: rows, False: tuple(a[:1] for a in rows)}
         self._have = np.zeros(n, dtype=bool)
         self._ref_t = np.zeros(n)
         self._ref_rt = np.zeros(n)
         self._ref_p = np.zeros((n, 3))
         self._ref_q = np.zeros((n, 4))
-        # speed and turn rate over the last two accepted readings (inf: not known yet)
-        self._ref_v = np.full(n, np.inf)
-        self._ref_w = np.full(n, np.inf)
         self._seen_t = np.full(n, -np.inf)
         self._cand_n = np.zeros(n, dtype=np.int64)
         self._cand_t = np.zeros(n)
@@ -202,51 +223,107 @@ class PlausibilityFilter:
         than a frame period, a late read counts in full: lenient) and for the rates of
         the last two readings (a frame period a frame unless the stream paused longer
         than ``DELIVERY_ALLOWANCE``: a late burst does not dilute them)."""
+        received_ns = int(received_ns)
         recent = self._recent
-        recent.append(int(received_ns))
-        span = recent[-1] - recent[0]
+        recent.append(received_ns)
+        first = recent[0]
+        span = received_ns - first
         # The frames of the window's first read were sampled before it: the span covers
         # the others.
-        first = recent[0]
-        later = len(recent) - sum(1 for r in recent if r == first)
+        later = len(recent) - recent.count(first)
         period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
         self.period = period
-        now = int(received_ns) / 1e9
+        now = received_ns / 1e9
         if self._last_ns is not None:
-            step = (int(received_ns) - self._last_ns) / 1e9
+            step = (received_ns - self._last_ns) / 1e9
             self._t += max(step, period)
             self._rates_t = max(self._rates_t + period, now - DELIVERY_ALLOWANCE)
         else:
             self._rates_t = now
-        self._last_ns = int(received_ns)
+        self._last_ns = received_ns
         return self._t, self._rates_t
 
     def check(self, frame: SensorFrame) -> int:
         """Mark ``frame``'s implausible readings invalid; returns how many were rejected."""
-        if not self.limits.enabled:
+        lim = self.limits
+        if not lim.enabled:
             return 0
         n = frame.sensor_count
         if n != self._n:
             self._size(n)
         t, rt = self._clock(frame.received_ns)
-        lim = self.limits
         valid = np.asarray(frame.valid, dtype=bool)
         pos = np.asarray(frame.position, dtype=float)
         quat = np.asarray(frame.orientation, dtype=float)
-        use_pos = frame.has_position and pos.shape == (n, 3)
+        checked_pos = pos if frame.has_position and pos.shape == (n, 3) else None
+        if self._steady:
+            if (t - self._steady_t <= lim.gap and valid.all()
+                    and self._check_steady(checked_pos, quat, t, rt)):
+                return 0
+            self._leave_steady()
+        return self._check_any(frame, valid, checked_pos, quat, t, rt)
+
+    def _check_steady(self, pos: np.ndarray | None, quat: np.ndarray, t: float,
+                      rt: float) -> bool:
+        """The usual frame, every sensor valid after a frame that accepted all: if every
+        reading is within its limits, take them all as the new references and return
+        True; else change nothing and return False (``_check_any`` decides).
+
+        The same arithmetic as ``_near`` and ``_check_any`` (identical results), with
+        the sensors' common times as scalars and both tests in one pass."""
+        measure, rates, caps, acc, slack = self._rows[pos is not None]
+        since = min(t - self._steady_t, HELD_FRAMES * self.period)
+        turn = self._measure[0]
+        np.einsum("ni,ni->n", quat, self._ref_q, out=turn)
+        np.abs(turn, out=turn)
+        np.minimum(turn, 1.0, out=turn)
+        np.arccos(turn, out=turn)
+        np.multiply(turn, 2.0, out=turn)
+        if pos is not None:
+            diff = self._diff
+            np.subtract(pos, self._ref_p, out=diff)
+            np.multiply(diff, diff, out=diff)
+            jump = self._measure[1]
+            np.add.reduce(diff, axis=1, out=jump)
+            np.sqrt(jump, out=jump)
+        bound = rates + acc * since / 2
+        np.minimum(caps, bound, out=bound)
+        bound *= since
+        bound += slack
+        if not (measure <= bound).all():
+            return False
+        np.divide(measure, max(rt - self._steady_rt, 1e-6), out=rates)
+        np.copyto(self._ref_q, quat)
+        if pos is not None:
+            np.copyto(self._ref_p, pos)
+        self._steady_t = t
+        self._steady_rt = rt
+        return True
+
+    def _leave_steady(self) -> None:
+        """Write the sensors' common times of the steady state into their arrays."""
+        self._steady = False
+        self._ref_t.fill(self._steady_t)
+        self._seen_t.fill(self._steady_t)
+        self._ref_rt.fill(self._steady_rt)
+
+    def _check_any(self, frame: SensorFrame, valid: np.ndarray, pos: np.ndarray | None,
+                   quat: np.ndarray, t: float, rt: float) -> int:
+        """Any frame: warm-up, rejections, confirmations, lost readings."""
+        lim = self.limits
         warm = ~self._have | (t - self._seen_t > lim.gap)
         # After lost or rejected readings the bound grows only up to HELD_FRAMES frame
         # periods: beyond, a reading far from the held pose needs the confirmation of
         # the readings that follow it (or the gap rule).
         since = np.minimum(t - self._ref_t, HELD_FRAMES * self.period)
-        ok = self._near(pos if use_pos else None, quat, self._ref_p, self._ref_q,
-                        since, self._ref_v, self._ref_w)
+        ok = self._near(pos, quat, self._ref_p, self._ref_q, since, self._ref_v,
+                        self._ref_w)
         accept = valid & (warm | ok)
         suspect = valid & ~accept
         rejected = suspect
         if suspect.any():
             follows = (self._cand_n > 0) & self._near(
-                pos if use_pos else None, quat, self._cand_p, self._cand_q, t - self._cand_t)
+                pos, quat, self._cand_p, self._cand_q, t - self._cand_t)
             run = np.where(follows, self._cand_n + 1, 1)
             confirmed = suspect & (run >= lim.confirm)
             accept |= confirmed
@@ -254,7 +331,7 @@ class PlausibilityFilter:
             self._cand_n = np.where(rejected, run, np.where(accept, 0, self._cand_n))
             self._cand_t = np.where(rejected, t, self._cand_t)
             self._cand_q[rejected] = quat[rejected]
-            if use_pos:
+            if pos is not None:
                 self._cand_p[rejected] = pos[rejected]
         else:
             self._cand_n[accept] = 0
@@ -262,18 +339,22 @@ class PlausibilityFilter:
         # unknown (inf) after a warm-up or a confirmed jump.
         dt = np.maximum(rt - self._ref_rt, 1e-6)
         steady = accept & ok & self._have & ~warm
-        self._ref_w = np.where(steady, _angle(quat, self._ref_q) / dt,
-                               np.where(accept, np.inf, self._ref_w))
-        if use_pos:
-            self._ref_v = np.where(steady, np.linalg.norm(pos - self._ref_p, axis=1) / dt,
-                                   np.where(accept, np.inf, self._ref_v))
+        self._ref_w[...] = np.where(steady, _angle(quat, self._ref_q) / dt,
+                                    np.where(accept, np.inf, self._ref_w))
+        if pos is not None:
+            self._ref_v[...] = np.where(steady, _distance(pos, self._ref_p) / dt,
+                                        np.where(accept, np.inf, self._ref_v))
         self._have |= accept
         self._ref_t[accept] = t
         self._ref_rt[accept] = rt
         self._ref_q[accept] = quat[accept]
-        if use_pos:
+        if pos is not None:
             self._ref_p[accept] = pos[accept]
         self._seen_t[valid] = t
+        if accept.all():  # every sensor valid and accepted: nothing pending
+            self._steady = True
+            self._steady_t = t
+            self._steady_rt = rt
         count = int(rejected.sum())
         if count:
             frame.valid = valid & ~rejected
@@ -297,8 +378,7 @@ class PlausibilityFilter:
             speed = self._speed
             if ref_v is not None:
                 speed = np.minimum(speed, ref_v + lim.acceleration * dt / 2)
-            jump = np.linalg.norm(pos - ref_p, axis=1)
-            ok &= jump <= speed * dt + lim.position_slack
+            ok &= _distance(pos, ref_p) <= speed * dt + lim.position_slack
         return ok
 
     def apply(self, frames: Sequence[SensorFrame]) -> Sequence[SensorFrame]:
@@ -312,6 +392,13 @@ def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N,) rotation angle between unit quaternions ``a`` and ``b`` (N, 4), radians."""
     dot = np.abs(np.einsum("ni,ni->n", a, b))
     return 2.0 * np.arccos(np.minimum(dot, 1.0))
+
+
+def _distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) distance between points ``a`` and ``b`` (N, 3): ``np.linalg.norm(a - b,
+    axis=1)``'s arithmetic without its wrapper (einsum sums in another order)."""
+    d = a - b
+    return np.sqrt(np.add.reduce(d * d, axis=1))
 
 
 class CheckedDecoder:
