@@ -28,6 +28,7 @@ import zmq
 from mocapd.protocol import topics
 from mocapd.protocol.codec import encode, pack
 from mocapd.protocol.control import Prepacked, map_header
+from mocapd.protocol.posture_encoder import PostureEncoder
 from mocapd.protocol.schema import (
     ActionInfo,
     PostureMessage,
@@ -97,8 +98,13 @@ class PostureRecording:
                                "skeleton": skeleton_payload}))
 
     def write(self, payload: dict[str, Any]) -> None:
+        """Append one posture payload map."""
+        self.write_packed(pack(payload))
+
+    def write_packed(self, packed: bytes) -> None:
+        """Append one posture payload already packed (the bytes of a published frame)."""
         try:
-            self._file.write(pack(payload))
+            self._file.write(packed)
             self.written += 1
         except (OSError, ValueError) as exc:
             self.errors += 1
@@ -127,6 +133,8 @@ class Publisher:
         #: skeleton payloads built and encoded (once per agent and skeleton version)
         self.skeleton_encodes = 0
         self._skeletons: dict[str, _PackedSkeleton] = {}
+        #: per agent, its posture frames' template encoder
+        self._posture_encoders: dict[str, PostureEncoder] = {}
 
     @classmethod
     def bind(cls, context: zmq.Context, endpoint: str, send_hwm: int,
@@ -165,6 +173,9 @@ class Publisher:
             self.dropped += 1
             log.error("not published on %s (invalid message): %s", topic, exc)
             return False
+        return self._send_frame(kind, topic, frame)
+
+    def _send_frame(self, kind: str, topic: str, frame: bytes) -> bool:
         try:
             self.socket.send(frame, zmq.NOBLOCK, copy=len(frame) < 65536)
         except zmq.Again:
@@ -196,12 +207,24 @@ class Publisher:
              message.bones_rig) = bones
         if timecode is not None:
             message.timecode, message.frame, message.timecode_rate = timecode
-        sent = self._send(topics.POSTURE, topic, message)
-        for rec in self.recordings.get(agent, ()):
-            try:
-                rec.write(message.to_payload())
-            except ProtocolError:
+        encoder = self._posture_encoders.get(agent)
+        if encoder is None:
+            encoder = self._posture_encoders[agent] = PostureEncoder(agent)
+        try:
+            frame = encoder.encode(message)
+        except ProtocolError as exc:
+            self.encode_errors += 1
+            self.dropped += 1
+            log.error("not published on %s (invalid message): %s", topic, exc)
+            for rec in self.recordings.get(agent, ()):
                 rec.errors += 1
+            return False
+        sent = self._send_frame(topics.POSTURE, topic, frame)
+        recordings = self.recordings.get(agent)
+        if recordings:
+            payload = frame[len(encoder.prefix):]  # the payload exactly as sent
+            for rec in recordings:
+                rec.write_packed(payload)
         return sent
 
     def sensors(self, frame: Any) -> bool:

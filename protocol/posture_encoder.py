@@ -1,0 +1,334 @@
+"""One agent's posture frames from a per-layout template: the same bytes as ``codec.encode``.
+
+A posture's msgpack layout is the same every frame for an agent (the same keys in the
+same order, the same DOF, node and bone counts, the float32 ``bin`` fields of fixed
+sizes), so :class:`PostureEncoder` packs the constant parts once per layout and per
+posture only joins them with what changes: ``seq``, ``skeleton_version``, the float
+bytes (one float32 cast of all arrays), the actions, the stamps and the timecode. Every
+variable-width msgpack item (ints, strings, arrays) is packed per posture in its
+smallest form, as msgpack itself packs it, so the frame stays byte for byte what
+:func:`mocapd.protocol.codec.encode` gives. A message the fast path is unsure of
+(another agent, an unusual type, NaN, a quaternion off unit length...) goes to the
+general encoder, which encodes it or raises the ProtocolError naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from itertools import chain
+from operator import attrgetter, itemgetter
+from typing import Any
+
+import numpy as np
+
+from mocapd.protocol import topics
+from mocapd.protocol.codec import encode, pack
+from mocapd.protocol.control import map_header
+from mocapd.protocol.schema import (
+    QUATERNION_NORM_TOLERANCE,
+    SCHEMA_VERSION,
+    STAMP_FIELDS,
+    TIMECODE_PATTERN,
+    UINT64_MAX,
+    WIRE_FLOAT,
+    ActionInfo,
+    PostureMessage,
+    Stamps,
+    _index_list,
+)
+
+_DOUBLE = struct.Struct(">d")
+#: the packed ``"key"`` of every stamp field
+_STAMP_KEYS = tuple((name, pack(name)) for name in STAMP_FIELDS)
+#: (name, kind, state) -> the packed action map up to the weight's value
+_ACTION_HEADS_MAX = 256
+#: layouts kept per agent (bones or timecode switched on and off keep theirs)
+_LAYOUTS_MAX = 8
+
+
+def pack_uint(value: int) -> bytes:
+    """A non-negative int (< 2**64) in msgpack's smallest form, as ``msgpack.packb``."""
+    if value < 0x80:
+        return bytes((value,))
+    if value < 0x100:
+        return b"\xcc" + bytes((value,))
+    if value < 0x10000:
+        return b"\xcd" + value.to_bytes(2, "big")
+    if value < 0x100000000:
+        return b"\xce" + value.to_bytes(4, "big")
+    return b"\xcf" + value.to_bytes(8, "big")
+
+
+def array_header(count: int) -> bytes:
+    """The msgpack header of an array of ``count`` items."""
+    if count < 16:
+        return bytes((0x90 | count,))
+    if count < 1 << 16:
+        return b"\xdc" + count.to_bytes(2, "big")
+    return b"\xdd" + count.to_bytes(4, "big")
+
+
+def bin_header(size: int) -> bytes:
+    """The msgpack header of a ``bin`` of ``size`` bytes."""
+    if size < 1 << 8:
+        return b"\xc4" + bytes((size,))
+    if size < 1 << 16:
+        return b"\xc5" + size.to_bytes(2, "big")
+    return b"\xc6" + size.to_bytes(4, "big")
+
+
+def _is_float_array(a: Any, ndim: int) -> bool:
+    return type(a) is np.ndarray and a.ndim == ndim and a.dtype.kind == "f"
+
+
+class _Layout:
+    """The constant parts of one layout's payload, and where each float array sits."""
+
+    def __init__(self, agent: str, n_dof: int, n_nodes: int | None,
+                 bones: tuple[int, Any, str | None] | None, timecode_rate: str | None) -> None:
+        fields = 10 + (2 if n_nodes is not None else 0) + (3 if timecode_rate is not None else 0)
+        if bones is not None:
+            fields += 3 + (bones[1] is not None) + (bones[2] is not None)
+        self.head = (map_header(fields) + pack("v") + pack(list(SCHEMA_VERSION))
+                     + pack("seq"))
+        self.after_seq = pack("agent") + pack(agent) + pack("skeleton_version")
+        self.n_dof = n_dof
+        self.n_nodes = n_nodes
+        #: the constant bytes before each float array of the wire vector, in order
+        self.floats_heads = [
+            pack("n_dof") + pack(n_dof) + pack("dof") + bin_header(4 * n_dof),
+            pack("gm_position") + bin_header(12),
+            pack("gm_quaternion") + bin_header(16),
+        ]
+        #: the float count of each array of the wire vector, in order
+        self.floats_sizes = [n_dof, 3, 4]
+        if n_nodes is not None:
+            self.floats_heads.append(pack("n_nodes") + pack(n_nodes) + pack("joints")
+                                     + bin_header(12 * n_nodes))
+            self.floats_sizes.append(3 * n_nodes)
+        self.before_actions = pack("actions")
+        self.before_stamps = pack("stamps")
+        self.n_bones = None
+        self.bones_tail = b""
+        if bones is not None:
+            n_bones, indices, rig = bones
+            self.n_bones = n_bones
+            self.bones_heads = [pack("n_bones") + pack(n_bones) + pack("bones")
+                                + bin_header(16 * n_bones), pack("bones_root") + bin_header(12)]
+            if indices is not None:
+                self.bones_tail += pack("bone_indices") + pack(list(indices))
+            if rig is not None:
+                self.bones_tail += pack("bones_rig") + pack(rig)
+        self.timecode_rate = timecode_rate
+        if timecode_rate is not None:
+            self.before_label = pack("timecode")
+            self.before_frame = pack("frame")
+            self.timecode_tail = pack("timecode_rate") + pack(timecode_rate)
+
+
+class PostureEncoder:
+    """Posture frames of one agent, byte-identical to :func:`codec.encode` of the message.
+
+    ``fast`` and ``general`` count the frames each path encoded (a posture the fast path
+    left to the general encoder that raised is counted in neither).
+    """
+
+    def __init__(self, agent: str) -> None:
+        topic = topics.posture_topic(agent)
+        topics.parse_topic(topic)
+        self.agent = agent
+        self.prefix = topic.encode("ascii") + topics.TERMINATOR
+        self.fast = 0
+        self.general = 0
+        self._layouts: dict[tuple[Any, ...], _Layout] = {}
+        self._action_heads: dict[tuple[str, str, str], bytes] = {}
+        #: the last bone indices seen, as (dtype, bytes), and their validated tuple
+        self._indices_key: tuple[str, bytes] | None = None
+        self._indices: tuple[int, ...] | None = None
+
+    def encode(self, message: PostureMessage) -> bytes:
+        """One ZeroMQ frame for ``message``; ProtocolError for a malformed message."""
+        frame = self._fast(message)
+        if frame is None:
+            frame = encode(message)
+            self.general += 1
+        else:
+            self.fast += 1
+        return frame
+
+    # -- the fast path: None at the first doubt ------------------------------------------
+
+    def _fast(self, m: PostureMessage) -> bytes | None:
+        seq, version = m.seq, m.skeleton_version
+        if (type(m) is not PostureMessage or m.agent != self.agent
+                or type(seq) is not int or not 0 <= seq <= UINT64_MAX
+                or type(version) is not int or not 0 <= version <= UINT64_MAX):
+            return None
+        dof, position, quaternion, joints = m.dof, m.gm_position, m.gm_quaternion, m.joints
+        if not (_is_float_array(dof, 1) and _is_float_array(position, 1)
+                and position.shape[0] == 3 and _is_float_array(quaternion, 1)
+                and quaternion.shape[0] == 4):
+            return None
+        w, x, y, z = quaternion.tolist()
+        if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
+            return None
+        arrays = [dof, position, quaternion]
+        n_nodes = None
+        if joints is not None:
+            if not (_is_float_array(joints, 2) and joints.shape[1] == 3):
+                return None
+            n_nodes = joints.shape[0]
+            arrays.append(joints.reshape(-1))
+        bones_key = None
+        if m.bones is not None:
+            bones, root, rig = m.bones, m.bones_root, m.bones_rig
+            if not (_is_float_array(bones, 2) and bones.shape[1] == 4
+                    and _is_float_array(root, 1) and root.shape[0] == 3
+                    and (rig is None or type(rig) is str)):
+                return None
+            indices = self._bone_indices(m.bone_indices, bones.shape[0])
+            if indices is False:
+                return None
+            bones_key = (bones.shape[0], indices, rig)
+            arrays.append(bones.reshape(-1))
+            arrays.append(root)
+        rate = None
+        if m.timecode is not None:
+            label, frame, rate = m.timecode, m.frame, m.timecode_rate
+            if not (type(label) is str and TIMECODE_PATTERN.match(label)
+                    and type(frame) is int and 0 <= frame <= UINT64_MAX and type(rate) is str):
+                return None
+        with np.errstate(over="ignore"):  # beyond float32: inf, refused just below
+            wire = np.concatenate(arrays, dtype=WIRE_FLOAT, casting="same_kind")
+            # The sum of squares is finite only if every value is (NaN and inf stay so);
+            # a huge finite value may overflow it, which only costs the general path.
+            finite = math.isfinite(wire @ wire)
+        if not finite:
+            return None
+        actions = self._actions(m.actions)
+        stamps = _stamps(m.stamps)
+        if actions is None or stamps is None:
+            return None
+        key = (dof.shape[0], n_nodes, bones_key, rate)
+        layout = self._layouts.get(key)
+        if layout is None:
+            if len(self._layouts) >= _LAYOUTS_MAX:
+                self._layouts.clear()
+            layout = self._layouts[key] = _Layout(self.agent, *key)
+        data = memoryview(wire.tobytes())
+        parts = [self.prefix, layout.head, pack_uint(seq), layout.after_seq, pack_uint(version)]
+        at = 0
+        for head, size in zip(layout.floats_heads, layout.floats_sizes, strict=True):
+            parts.append(head)
+            parts.append(data[4 * at:4 * (at + size)])
+            at += size
+        parts += (layout.before_actions, actions, layout.before_stamps, stamps)
+        if bones_key is not None:
+            n_bones = bones_key[0]
+            q = wire[at:at + 4 * n_bones].reshape(n_bones, 4).astype(np.float64)
+            if not (np.abs(np.sqrt((q * q).sum(axis=-1)) - 1.0)
+                    <= QUATERNION_NORM_TOLERANCE).all():
+                return None
+            parts += (layout.bones_heads[0], data[4 * at:4 * (at + 4 * n_bones)],
+                      layout.bones_heads[1], data[4 * (at + 4 * n_bones):],
+                      layout.bones_tail)
+        if rate is not None:
+            parts += (layout.before_label, pack(label), layout.before_frame, pack_uint(frame),
+                      layout.timecode_tail)
+        return b"".join(parts)
+
+    def _bone_indices(self, indices: Any, n_bones: int) -> tuple[int, ...] | bool | None:
+        """The validated bone indices (None: all bones), False to leave to the general path."""
+        if indices is None:
+            return None
+        if type(indices) is not np.ndarray:
+            return False
+        key = (indices.dtype.str, indices.shape, indices.tobytes())
+        if key != self._indices_key:
+            try:
+                self._indices = tuple(_index_list(indices, n_bones, "bone_indices"))
+            except ValueError:
+                self._indices_key = None
+                return False
+            self._indices_key = key
+        return self._indices
+
+    def _actions(self, actions: Any) -> bytes | None:
+        """The packed ``actions`` array, or None for the general path."""
+        if type(actions) is not list:
+            return None
+        parts = [array_header(len(actions))]
+        heads = self._action_heads
+        for a in actions:
+            if type(a) is not ActionInfo:
+                return None
+            weight = a.weight
+            if type(weight) is not float or not 0.0 <= weight <= 1.0:
+                return None
+            key = (a.name, a.kind, a.state)
+            head = heads.get(key)
+            if head is None:
+                if not all(type(s) is str for s in key):
+                    return None
+                if len(heads) >= _ACTION_HEADS_MAX:
+                    heads.clear()
+                head = heads[key] = (b"\x84" + pack("name") + pack(a.name) + pack("kind")
+                                     + pack(a.kind) + pack("state") + pack(a.state)
+                                     + pack("weight") + b"\xcb")
+            parts.append(head)
+            parts.append(_DOUBLE.pack(weight))
+        return b"".join(parts)
+
+
+def _stamps(stamps: Any) -> bytes | None:
+    """The packed ``stamps`` map, or None for the general path."""
+    if type(stamps) is not Stamps:
+        return None
+    values = _STAMP_VALUES(stamps)
+    shape = _STAMP_SHAPES.get(tuple(map(type, values)))
+    if shape is None:
+        shape = _stamp_shape(values)
+        if shape is None:
+            return None
+    wide, present, keys = shape
+    if wide is None:
+        return b"\x80"
+    ints = present(values)
+    # monotonic_ns and time_ns stamps are past 2**32: all 8-byte uints, one struct call
+    if min(ints) > 0xFFFFFFFF and max(ints) <= UINT64_MAX:
+        return wide.pack(*chain.from_iterable(zip(keys, ints, strict=True)))
+    parts = [bytes((0x80 | len(ints),))]
+    for (_, packed_key), value in zip(_STAMP_KEYS, values, strict=True):
+        if value is not None:
+            if not 0 <= value <= UINT64_MAX:
+                return None
+            parts.append(packed_key)
+            parts.append(pack_uint(value))
+    return b"".join(parts)
+
+
+#: the stamp values of a Stamps, in wire order
+_STAMP_VALUES = attrgetter(*STAMP_FIELDS)
+#: per pattern of present stamps (a tuple of int/NoneType): (struct of the map with every
+#: value an 8-byte uint, the getter of the present values, their packed keys)
+_STAMP_SHAPES: dict[tuple[type, ...], tuple[Any, Any, tuple[bytes, ...]]] = {}
+
+
+def _stamp_shape(values: tuple[Any, ...]) -> tuple[Any, Any, tuple[bytes, ...]] | None:
+    """The shape of a pattern of present stamps (cached), None if one is not a plain int."""
+    types = tuple(map(type, values))
+    if not all(t is int or t is type(None) for t in types):
+        return None
+    at = [i for i, t in enumerate(types) if t is int]
+    if not at:
+        shape: tuple[Any, Any, tuple[bytes, ...]] = (None, None, ())
+    else:
+        keys = tuple(_STAMP_KEYS[i][1] + b"\xcf" for i in at)
+        # The map header goes in front of the first key (a fixmap: at most 7 stamps).
+        keys = (bytes((0x80 | len(at),)) + keys[0], *keys[1:])
+        wide = struct.Struct(">" + "".join(f"{len(k)}sQ" for k in keys))
+        getter = itemgetter(*at) if len(at) > 1 else (lambda v, i=at[0]: (v[i],))
+        shape = (wide, getter, keys)
+    _STAMP_SHAPES[types] = shape
+    return shape
