@@ -1,5 +1,11 @@
 """Benchmark of the wire format: encode+decode of a 128-DOF posture, PUB/SUB throughput.
 
+Also the daemon's side of one posture: ``Publisher.posture`` (quaternion, encoding,
+``send`` to a loopback subscriber) in the publishing thread's CPU time, with the
+per-agent template encoder (``mocapd.protocol.posture_encoder``, what the daemon runs)
+and with the general ``codec.encode`` it replaced, alternated in the same run. Each
+figure carries the 1-minute load average it was taken at.
+
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--out FILE] [--messages N]``.
 Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/protocol.json``)
 also writes it there.
@@ -19,7 +25,9 @@ import numpy as np
 import zmq
 from _results import result_path
 
+from mocapd.daemon.publisher import Publisher
 from mocapd.protocol import codec
+from mocapd.protocol.posture_encoder import PostureEncoder
 from mocapd.protocol.schema import ActionInfo, PostureMessage, Stamps
 from mocapd.protocol.subscriber import Subscriber
 
@@ -54,9 +62,13 @@ def time_per_call(fn, repeat: int) -> float:
 def bench_codec(joints: bool, repeat: int = 2000) -> dict[str, float]:
     msg = make_posture(0, joints)
     frame = codec.encode(msg)
+    template = PostureEncoder(msg.agent)
+    assert template.encode(msg) == frame
     return {
         "frame_bytes": len(frame),
+        "load_1min": round(os.getloadavg()[0], 2),
         "encode_us": round(time_per_call(lambda: codec.encode(msg), repeat), 2),
+        "template_encode_us": round(time_per_call(lambda: template.encode(msg), repeat), 2),
         "decode_us": round(time_per_call(lambda: codec.decode(frame), repeat), 2),
         "encode_decode_us": round(
             time_per_call(lambda: codec.decode(codec.encode(msg)), repeat), 2
@@ -110,6 +122,101 @@ def bench_pubsub(messages: int, joints: bool) -> dict[str, float]:
     }
 
 
+class _GeneralEncoder:
+    """What ``Publisher.posture`` encoded with before the template: ``codec.encode``."""
+
+    def __init__(self, agent: str) -> None:
+        self.prefix = f"posture.{agent}".encode() + b"\0"
+
+    encode = staticmethod(codec.encode)
+
+
+#: bytes written between two postures in the cold variant: more than the caches hold
+_EVICT_BYTES = 8 << 20
+
+
+def _publish_cpu_us(pub: Publisher, joints: bool, postures: int, cold: bool = False) -> float:
+    """Publishing-thread CPU microseconds per ``Publisher.posture`` call. ``cold``: the
+    caches evicted before each call (the daemon publishes one posture per 64 Hz frame,
+    between them other work), only the calls themselves timed."""
+    rng = np.random.default_rng(1)
+    dofs = rng.uniform(-1, 1, (64, N_DOF))
+    joint_sets = rng.uniform(-1, 1, (64, N_NODES, 3)) if joints else None
+    gm = np.eye(4)
+    gm[:3, 3] = [0.1, 0.9, 0.2]
+    actions = [ActionInfo("mocap", "live_mocap", "active", 1.0),
+               ActionInfo("breathing", "breathing", "active", 0.3)]
+    evict = np.zeros(_EVICT_BYTES // 8) if cold else None
+    spent = 0
+    start = time.thread_time_ns()
+    for i in range(postures):
+        if evict is not None:
+            evict += 1.0
+            start = time.thread_time_ns()
+        now = time.monotonic_ns()
+        stamps = Stamps(sample_ns=now - 5000, receive_ns=now - 4000, decode_ns=now - 3000,
+                        solve_ns=now - 2000, blend_ns=now - 1000)
+        pub.posture("alice", 1, dofs[i % 64], gm,
+                    None if joint_sets is None else joint_sets[i % 64], actions, stamps)
+        if evict is not None:
+            spent += time.thread_time_ns() - start
+    if evict is None:
+        spent = time.thread_time_ns() - start
+    return spent / postures / 1e3
+
+
+def bench_publish(joints: bool, postures: int = 4000, pairs: int = 5,
+                  cold: bool = False) -> dict[str, object]:
+    """``Publisher.posture`` CPU per posture, general encoder vs template, ``pairs``
+    alternating runs of ``postures`` each into a draining loopback subscriber."""
+    ctx = zmq.Context()
+    pub = Publisher.bind(ctx, "tcp://127.0.0.1:*", send_hwm=100000)
+    endpoint = pub.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+    sub = ctx.socket(zmq.SUB)
+    sub.linger = 0
+    sub.subscribe(b"posture.alice")
+    sub.connect(endpoint)
+    deadline = time.monotonic() + 10
+    while not pub.subscriptions() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop = threading.Event()
+
+    def drain() -> None:
+        while not stop.is_set():
+            if sub.poll(50):
+                while sub.poll(0):
+                    sub.recv()
+
+    thread = threading.Thread(target=drain, daemon=True)
+    thread.start()
+    runs: dict[str, list[float]] = {"general": [], "template": []}
+    loads = []
+    try:
+        for _ in range(pairs):
+            loads.append(round(os.getloadavg()[0], 2))
+            for name in ("general", "template"):
+                pub._posture_encoders["alice"] = (
+                    _GeneralEncoder("alice") if name == "general" else PostureEncoder("alice"))
+                runs[name].append(_publish_cpu_us(pub, joints, postures, cold))
+    finally:
+        stop.set()
+        thread.join(5)
+        sub.close(linger=0)
+        pub.close()
+        ctx.term()
+    general, template = float(np.median(runs["general"])), float(np.median(runs["template"]))
+    return {
+        "postures_per_run": postures,
+        "caches": "evicted before each posture" if cold else "hot",
+        "load_1min_per_pair": loads,
+        "general_cpu_us_per_posture_runs": [round(x, 2) for x in runs["general"]],
+        "template_cpu_us_per_posture_runs": [round(x, 2) for x in runs["template"]],
+        "general_cpu_us_per_posture_median": round(general, 2),
+        "template_cpu_us_per_posture_median": round(template, 2),
+        "saved_us_per_posture": round(general - template, 2),
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--messages", type=int, default=20000)
@@ -122,6 +229,10 @@ def main() -> int:
         "cpus": os.cpu_count(),
         "posture_128dof": bench_codec(joints=False),
         "posture_128dof_with_joints": bench_codec(joints=True),
+        "publish_128dof": bench_publish(joints=False),
+        "publish_128dof_with_joints": bench_publish(joints=True),
+        "publish_128dof_cold": bench_publish(joints=False, postures=800, cold=True),
+        "publish_128dof_with_joints_cold": bench_publish(joints=True, postures=800, cold=True),
         "pubsub_128dof": bench_pubsub(args.messages, joints=False),
         "pubsub_128dof_with_joints": bench_pubsub(args.messages, joints=True),
     }
