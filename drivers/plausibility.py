@@ -167,13 +167,19 @@ class PlausibilityFilter:
         self._recent: deque[int] = deque(maxlen=PERIOD_WINDOW)
         #: the stream's frame period as measured, s
         self.period = ASSUMED_PERIOD
-        # Every sensor was accepted in the last frame (none warming up, none pending
-        # confirmation): the precondition of the fast path (``_check_steady``). While it
-        # holds, the per-sensor times are all ``_steady_t`` / ``_steady_rt`` and the
-        # arrays ``_ref_t``, ``_ref_rt``, ``_seen_t`` are stale (``_leave_steady``).
+        # Every valid reading of the last frame was accepted (none rejected, so none
+        # pending confirmation): the precondition of the fast path (``_check_steady``)
+        # for a frame whose valid sensors are the same. While it holds, the times of
+        # those sensors (``_mask``) are all ``_steady_t`` / ``_steady_rt``, and the
+        # arrays ``_ref_t``, ``_ref_rt``, ``_seen_t`` hold them only once the fast path
+        # is left (``_leave_steady``). The other sensors' state is not touched by a
+        # frame in which they are invalid.
         self._steady = False
         self._steady_t = 0.0
         self._steady_rt = 0.0
+        self._mask: np.ndarray | bool = True
+        self._mask_col: np.ndarray | bool = True
+        self._mask_bytes = b""
 
     def check_sensors(self, n: int) -> None:
         """Raise ``ValueError`` (``key: message``) if a per-sensor limit has not ``n``
@@ -257,7 +263,7 @@ class PlausibilityFilter:
         quat = np.asarray(frame.orientation, dtype=float)
         checked_pos = pos if frame.has_position and pos.shape == (n, 3) else None
         if self._steady:
-            if (t - self._steady_t <= lim.gap and valid.all()
+            if (t - self._steady_t <= lim.gap and valid.tobytes() == self._mask_bytes
                     and self._check_steady(checked_pos, quat, t, rt)):
                 return 0
             self._leave_steady()
@@ -265,9 +271,10 @@ class PlausibilityFilter:
 
     def _check_steady(self, pos: np.ndarray | None, quat: np.ndarray, t: float,
                       rt: float) -> bool:
-        """The usual frame, every sensor valid after a frame that accepted all: if every
-        reading is within its limits, take them all as the new references and return
-        True; else change nothing and return False (``_check_any`` decides).
+        """The usual frame, the same sensors valid as in a frame that accepted all its
+        readings: if every valid reading is within its limits, take them all as the new
+        references and return True; else change nothing and return False
+        (``_check_any`` decides).
 
         The same arithmetic as ``_near`` and ``_check_any`` (identical results), with
         the sensors' common times as scalars and both tests in one pass."""
@@ -290,12 +297,13 @@ class PlausibilityFilter:
         np.minimum(caps, bound, out=bound)
         bound *= since
         bound += slack
-        if not (measure <= bound).all():
+        mask = self._mask
+        if not (measure <= bound).all(where=mask):
             return False
-        np.divide(measure, max(rt - self._steady_rt, 1e-6), out=rates)
-        np.copyto(self._ref_q, quat)
+        np.divide(measure, max(rt - self._steady_rt, 1e-6), out=rates, where=mask)
+        np.copyto(self._ref_q, quat, where=self._mask_col)
         if pos is not None:
-            np.copyto(self._ref_p, pos)
+            np.copyto(self._ref_p, pos, where=self._mask_col)
         self._steady_t = t
         self._steady_rt = rt
         return True
@@ -303,9 +311,15 @@ class PlausibilityFilter:
     def _leave_steady(self) -> None:
         """Write the sensors' common times of the steady state into their arrays."""
         self._steady = False
-        self._ref_t.fill(self._steady_t)
-        self._seen_t.fill(self._steady_t)
-        self._ref_rt.fill(self._steady_rt)
+        mask = self._mask
+        if mask is True:
+            self._ref_t.fill(self._steady_t)
+            self._seen_t.fill(self._steady_t)
+            self._ref_rt.fill(self._steady_rt)
+        else:
+            self._ref_t[mask] = self._steady_t
+            self._seen_t[mask] = self._steady_t
+            self._ref_rt[mask] = self._steady_rt
 
     def _check_any(self, frame: SensorFrame, valid: np.ndarray, pos: np.ndarray | None,
                    quat: np.ndarray, t: float, rt: float) -> int:
@@ -351,10 +365,15 @@ class PlausibilityFilter:
         if pos is not None:
             self._ref_p[accept] = pos[accept]
         self._seen_t[valid] = t
-        if accept.all():  # every sensor valid and accepted: nothing pending
+        # every valid reading accepted: nothing pending, the fast path may follow
+        if accept.any() and (accept == valid).all():
             self._steady = True
             self._steady_t = t
             self._steady_rt = rt
+            every = bool(accept.all())
+            self._mask = True if every else accept
+            self._mask_col = True if every else accept[:, None]
+            self._mask_bytes = accept.tobytes()
         count = int(rejected.sum())
         if count:
             frame.valid = valid & ~rejected

@@ -68,6 +68,7 @@ def stream(n: int, has_position: bool, period_ns: int, frames: int, seed: int,
     speed = rng.choice([0.0, 0.03, 0.3, 0.97], size=n) * top_v          # m/s
     turn = rng.choice([0.0, 0.05, 0.4, 0.98], size=n) * top_w           # rad/s
     heading = rng.normal(size=(n, 3))
+    dead = np.zeros(n, bool)  # sensors lost for a stretch of frames (occluded, unplugged)
     t_ns = 10**9
     k = 0
     while k < frames:
@@ -78,6 +79,8 @@ def stream(n: int, has_position: bool, period_ns: int, frames: int, seed: int,
         elif late < 0.05 * faults:
             t_ns += int(rng.uniform(1, 4) * period_ns)
         t_ns += period_ns * burst + int(rng.normal(0, period_ns * 0.05))
+        if k % 60 == 0 and n > 1:
+            dead = rng.random(n) < 0.2 * min(faults, 1.0)
         for _ in range(burst):
             dt = period_ns / 1e9
             heading = heading + rng.normal(0, 0.1, (n, 3))
@@ -102,6 +105,7 @@ def stream(n: int, has_position: bool, period_ns: int, frames: int, seed: int,
             quat[jump] = unit(rng.normal(size=(int(jump.sum()), 4)))
             p[jump], q[jump] = pos[jump], quat[jump]
             valid[(roll >= 0.04 * faults) & (roll < 0.08 * faults)] = False
+            valid[dead] = False
             bad = (roll >= 0.08 * faults) & (roll < 0.085 * faults)
             p[bad] = np.nan
             q[bad, 0] = np.nan
@@ -119,7 +123,7 @@ def compare(a, b, where: str) -> None:
     for key, scalar in times.items():
         held = getattr(b, key)
         if b._steady:  # the arrays are written when the fast path is left
-            held = np.full_like(held, getattr(b, scalar))
+            held = np.where(b._mask, getattr(b, scalar), held)
         np.testing.assert_array_equal(getattr(a, key), held, err_msg=f"{where}: {key}")
     assert (a._t, a._rates_t, a.period, a.rejected) == (b._t, b._rates_t, b.period,
                                                         b.rejected), where
@@ -131,7 +135,7 @@ def run_side_by_side(shape: str, kind: str, seed: int, faults: float,
     n, has_position, period_ns = SHAPES[shape]
     a = ref.PlausibilityFilter(limits(ref, kind, n), FaultCounter("d"), "d")
     b = new.PlausibilityFilter(limits(new, kind, n), FaultCounter("d"), "d")
-    seen = {"fast": 0, "rejected": 0, "confirmed": 0}
+    seen = {"fast": 0, "fast, some lost": 0, "rejected": 0, "confirmed": 0}
     for k, (p, q, valid, t_ns) in enumerate(stream(n, has_position, period_ns, frames,
                                                    seed, faults, a.limits)):
         if k == frames // 2:  # a new session mid-stream
@@ -148,6 +152,7 @@ def run_side_by_side(shape: str, kind: str, seed: int, faults: float,
         np.testing.assert_array_equal(ra.valid, rb.valid, err_msg=where)
         compare(a, b, where)
         seen["fast"] += fast and b._steady
+        seen["fast, some lost"] += fast and b._steady and not valid.all()
         # a run of rejected readings long enough to confirm, now accepted
         seen["confirmed"] += int(np.sum((before >= a.limits.confirm - 1)
                                         & (a._cand_n == 0) & ra.valid))
@@ -158,13 +163,14 @@ def run_side_by_side(shape: str, kind: str, seed: int, faults: float,
 @pytest.mark.parametrize("kind", sorted(LIMITS))
 @pytest.mark.parametrize("shape", sorted(SHAPES))
 def test_fast_path_decides_and_holds_exactly_as_before(shape, kind):
-    totals = {"fast": 0, "rejected": 0, "confirmed": 0}
+    totals = {"fast": 0, "fast, some lost": 0, "rejected": 0, "confirmed": 0}
     for seed, faults in ((0, 0.0), (1, 1.0), (2, 3.0)):
         for key, value in run_side_by_side(shape, kind, seed, faults).items():
             totals[key] += value
     print(shape, kind, totals)
     # The streams reach every branch the comparison is meant to cover.
     assert totals["fast"] > 50
+    assert totals["fast, some lost"] > 20 or shape == "single"
     assert totals["rejected"] > 0
     assert totals["confirmed"] > 0 or shape == "single"
 
