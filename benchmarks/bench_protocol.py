@@ -126,7 +126,8 @@ class _GeneralEncoder:
     """What ``Publisher.posture`` encoded with before the template: ``codec.encode``."""
 
     def __init__(self, agent: str) -> None:
-        self.prefix = f"posture.{agent}".encode() + b"\0"
+        self.topic = f"posture.{agent}"
+        self.prefix = self.topic.encode() + b"\0"
 
     encode = staticmethod(codec.encode)
 

@@ -1,4 +1,4 @@
-"""One agent's posture frames from a per-layout template: the same bytes as ``codec.encode``.
+"""Posture (and sensors) frames from per-layout templates: the same bytes as ``codec.encode``.
 
 A posture's msgpack layout is the same every frame for an agent (the same keys in the
 same order, the same DOF, node and bone counts, the float32 ``bin`` fields of fixed
@@ -10,6 +10,7 @@ smallest form, as msgpack itself packs it, so the frame stays byte for byte what
 :func:`mocapd.protocol.codec.encode` gives. A message the fast path is unsure of
 (another agent, an unusual type, NaN, a quaternion off unit length...) goes to the
 general encoder, which encodes it or raises the ProtocolError naming the field.
+:class:`SensorsEncoder` does the same for a device's ``sensors`` frames.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from mocapd.protocol.schema import (
     WIRE_FLOAT,
     ActionInfo,
     PostureMessage,
+    SensorsMessage,
     Stamps,
     _index_list,
 )
@@ -137,6 +139,8 @@ class PostureEncoder:
     def __init__(self, agent: str) -> None:
         topic = topics.posture_topic(agent)
         topics.parse_topic(topic)
+        #: the topic the frames are published on
+        self.topic = topic
         self.agent = agent
         self.prefix = topic.encode("ascii") + topics.TERMINATOR
         self.fast = 0
@@ -332,3 +336,91 @@ def _stamp_shape(values: tuple[Any, ...]) -> tuple[Any, Any, tuple[bytes, ...]] 
         shape = (wide, getter, keys)
     _STAMP_SHAPES[types] = shape
     return shape
+
+
+class SensorsEncoder:
+    """``sensors.<device>`` frames of one device, byte-identical to :func:`codec.encode`.
+
+    The template covers the usual frame: every sensor valid (``valid`` a bool array),
+    float orientations (and positions), ``device_time`` a float or None. A frame with an
+    invalid sensor, or anything else unusual, goes to the general encoder.
+    """
+
+    #: inside the general check |sqrt(w^2+x^2+y^2+z^2) - 1| <= 1e-3 with float64 margin
+    _NORM2_SLACK = 2 * QUATERNION_NORM_TOLERANCE - 1.1e-6
+
+    def __init__(self, device: str) -> None:
+        topic = topics.sensors_topic(device)
+        topics.parse_topic(topic)
+        self.topic = topic
+        self.device = device
+        self.prefix = topic.encode("ascii") + topics.TERMINATOR
+        self.fast = 0
+        self.general = 0
+        self._layouts: dict[tuple[int, bool, bool], tuple[bytes, ...]] = {}
+
+    def encode(self, message: SensorsMessage) -> bytes:
+        """One ZeroMQ frame for ``message``; ProtocolError for a malformed message."""
+        frame = self._fast(message)
+        if frame is None:
+            frame = encode(message)
+            self.general += 1
+        else:
+            self.fast += 1
+        return frame
+
+    def _fast(self, m: SensorsMessage) -> bytes | None:
+        seq, valid, orientations, positions = m.seq, m.valid, m.orientations, m.positions
+        device_time = m.device_time
+        if (type(m) is not SensorsMessage or m.device != self.device
+                or type(seq) is not int or not 0 <= seq <= UINT64_MAX
+                or type(valid) is not np.ndarray or valid.dtype != np.bool_ or valid.ndim != 1
+                or type(orientations) is not np.ndarray or orientations.dtype.kind != "f"
+                or (device_time is not None and type(device_time) is not float)):
+            return None
+        n = valid.shape[0]
+        if orientations.shape != (n, 4) or not valid.all():
+            return None
+        arrays = [orientations.reshape(-1)]
+        if positions is not None:
+            if (type(positions) is not np.ndarray or positions.dtype.kind != "f"
+                    or positions.shape != (n, 3)):
+                return None
+            arrays.append(positions.reshape(-1))
+        if device_time is not None and not math.isfinite(device_time):
+            return None
+        with np.errstate(over="ignore"):  # beyond float32: inf, refused just below
+            wire = np.concatenate(arrays, dtype=WIRE_FLOAT, casting="same_kind")
+            finite = math.isfinite(wire @ wire)  # as in PostureEncoder
+        if not finite:
+            return None
+        if n:
+            q = wire[:4 * n].reshape(n, 4).astype(np.float64)
+            # squared norms well inside the general check's bounds (NaN fails too)
+            if not np.abs((q * q).sum(axis=1) - 1.0).max() <= self._NORM2_SLACK:
+                return None
+        stamps = _stamps(m.stamps)
+        if stamps is None:
+            return None
+        key = (n, positions is not None, device_time is not None)
+        layout = self._layouts.get(key)
+        if layout is None:
+            if len(self._layouts) >= _LAYOUTS_MAX:
+                self._layouts.clear()
+            layout = self._layouts[key] = self._layout(*key)
+        head, after_seq, after_orientations, after_positions, before_stamps = layout
+        data = wire.tobytes()
+        return b"".join((
+            self.prefix, head, pack_uint(seq), after_seq, data[:16 * n], after_orientations,
+            data[16 * n:], after_positions,
+            b"" if device_time is None else b"\xcb" + _DOUBLE.pack(device_time),
+            before_stamps, stamps))
+
+    def _layout(self, n: int, positions: bool, device_time: bool) -> tuple[bytes, ...]:
+        head = map_header(9) + pack("v") + pack(list(SCHEMA_VERSION)) + pack("seq")
+        after_seq = (pack("device") + pack(self.device) + pack("n_sensors") + pack(n)
+                     + pack("orientations") + bin_header(16 * n))
+        after_orientations = pack("positions") + (bin_header(12 * n) if positions else b"")
+        after_positions = (b"" if positions else pack(None)) + pack("valid") + pack(
+            b"\x01" * n) + pack("device_time") + (b"" if device_time else pack(None))
+        return head, after_seq, after_orientations, after_positions, pack("stamps")

@@ -28,7 +28,7 @@ import zmq
 from mocapd.protocol import topics
 from mocapd.protocol.codec import encode, pack
 from mocapd.protocol.control import Prepacked, map_header
-from mocapd.protocol.posture_encoder import PostureEncoder
+from mocapd.protocol.posture_encoder import PostureEncoder, SensorsEncoder
 from mocapd.protocol.schema import (
     ActionInfo,
     PostureMessage,
@@ -135,6 +135,8 @@ class Publisher:
         self._skeletons: dict[str, _PackedSkeleton] = {}
         #: per agent, its posture frames' template encoder
         self._posture_encoders: dict[str, PostureEncoder] = {}
+        #: per device, its sensors frames' template encoder
+        self._sensors_encoders: dict[str, SensorsEncoder] = {}
 
     @classmethod
     def bind(cls, context: zmq.Context, endpoint: str, send_hwm: int,
@@ -194,7 +196,10 @@ class Publisher:
         """Publish one posture; ``stamps.publish_ns`` is taken here, just before encoding.
         ``bones``: (root position, local quaternions, bone indices or None, rig name or
         None), if sent; ``timecode``: (label, frame number, rate name), if any."""
-        topic = topics.posture_topic(agent)
+        encoder = self._posture_encoders.get(agent)
+        if encoder is None:
+            encoder = self._posture_encoders[agent] = PostureEncoder(agent)
+        topic = encoder.topic
         stamps.publish_ns = time.monotonic_ns()
         stamps.publish_wall_ns = time.time_ns()
         message = PostureMessage(
@@ -207,9 +212,6 @@ class Publisher:
              message.bones_rig) = bones
         if timecode is not None:
             message.timecode, message.frame, message.timecode_rate = timecode
-        encoder = self._posture_encoders.get(agent)
-        if encoder is None:
-            encoder = self._posture_encoders[agent] = PostureEncoder(agent)
         try:
             frame = encoder.encode(message)
         except ProtocolError as exc:
@@ -228,14 +230,24 @@ class Publisher:
         return sent
 
     def sensors(self, frame: Any) -> bool:
-        topic = topics.sensors_topic(frame.device)
+        encoder = self._sensors_encoders.get(frame.device)
+        if encoder is None:
+            encoder = self._sensors_encoders[frame.device] = SensorsEncoder(frame.device)
+        topic = encoder.topic
         stamps = Stamps(receive_ns=frame.received_ns or None,
                         decode_ns=frame.decoded_ns or None,
                         publish_ns=time.monotonic_ns(), publish_wall_ns=time.time_ns())
         # seq is the device's frame sequence number (protocol 4.3): a frame the hand-over
         # had to drop shows as a gap.
         message = SensorsMessage.from_sensor_frame(frame, stamps=stamps)
-        return self._send(topics.SENSORS, topic, message)
+        try:
+            encoded = encoder.encode(message)
+        except ProtocolError as exc:
+            self.encode_errors += 1
+            self.dropped += 1
+            log.error("not published on %s (invalid message): %s", topic, exc)
+            return False
+        return self._send_frame(topics.SENSORS, topic, encoded)
 
     def _packed_skeleton(self, agent: str, skeleton: Any) -> _PackedSkeleton:
         cached = self._skeletons.get(agent)

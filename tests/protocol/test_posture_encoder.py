@@ -1,10 +1,11 @@
-"""The per-agent template encoder of postures gives the general encoder's bytes, exactly.
+"""The template encoders of postures and sensors give the general encoder's bytes, exactly.
 
 Over every layout the daemon publishes (joints, bones with and without a subset and a
 rig, timecode, stamps present or not), sequence numbers and other ints across msgpack's
 width boundaries, random values; a message it cannot vouch for goes to the general
 encoder (which names the bad field); and through the daemon's Publisher on a real
-loopback socket a Subscriber decodes the same postures as from the general encoder.
+loopback socket a Subscriber decodes the same postures as from the general encoder. The
+same for a device's sensors frames.
 """
 
 from __future__ import annotations
@@ -19,9 +20,22 @@ import zmq
 from support import wait_until
 
 from mocapd.daemon.publisher import PostureRecording, Publisher, read_posture_recording
+from mocapd.drivers.frame import SensorFrame
 from mocapd.protocol import Subscriber, codec
-from mocapd.protocol.posture_encoder import PostureEncoder, array_header, bin_header, pack_uint
-from mocapd.protocol.schema import ActionInfo, PostureMessage, ProtocolError, Stamps
+from mocapd.protocol.posture_encoder import (
+    PostureEncoder,
+    SensorsEncoder,
+    array_header,
+    bin_header,
+    pack_uint,
+)
+from mocapd.protocol.schema import (
+    ActionInfo,
+    PostureMessage,
+    ProtocolError,
+    SensorsMessage,
+    Stamps,
+)
 
 #: ints on both sides of every msgpack uint width boundary
 BOUNDARIES = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**32 + 1,
@@ -242,3 +256,97 @@ def _drain_sub(sub: Subscriber, out: list) -> int:
     while (msg := sub.recv(timeout=0.05)) is not None:
         out.append(msg)
     return len(out)
+
+
+def _sensors(rng: np.random.Generator, seq: int, n: int, positions: bool,
+             device_time: bool, stamps: str) -> SensorsMessage:
+    now = time.monotonic_ns()
+    stamp_values = {"all": dict(receive_ns=now - 100, decode_ns=now - 50, publish_ns=now,
+                                publish_wall_ns=time.time_ns()),
+                    "none": {},
+                    "small": dict(receive_ns=seq % 2**64, publish_ns=2**32 - (seq % 2))}[stamps]
+    return SensorsMessage(
+        device="flock", seq=seq, orientations=_unit(rng, n), valid=np.ones(n, bool),
+        positions=rng.uniform(-1, 1, (n, 3)) if positions else None,
+        device_time=float(rng.uniform(0, 1e5)) if device_time else None,
+        stamps=Stamps(**stamp_values))
+
+
+@pytest.mark.parametrize(("n", "positions", "device_time", "stamps"), list(itertools.product(
+    [0, 1, 12, 64], [False, True], [False, True], ["all", "none", "small"])))
+def test_sensors_frames_are_byte_identical(n, positions, device_time, stamps):
+    rng = np.random.default_rng(n * 8 + positions * 4 + device_time * 2)
+    encoder = SensorsEncoder("flock")
+    for seq in BOUNDARIES + [int(s) for s in rng.integers(0, 2**63, 10)]:
+        message = _sensors(rng, seq, n, positions, device_time, stamps)
+        assert encoder.encode(message) == codec.encode(message), seq
+    assert encoder.general == 0
+
+
+@pytest.mark.parametrize("spoil", ["invalid_sensor_nan", "bad_quaternion", "nan_position",
+                                   "int_valid", "numpy_time", "inf_time", "other_device"])
+def test_sensors_frames_the_template_cannot_vouch_for_go_to_the_general_encoder(spoil):
+    rng = np.random.default_rng(5)
+    encoder = SensorsEncoder("flock")
+    m = _sensors(rng, 300, 12, True, True, "all")
+    if spoil == "invalid_sensor_nan":  # allowed: an invalid sensor may carry NaN
+        m.valid[3] = False
+        m.orientations[3] = np.nan
+    elif spoil == "bad_quaternion":
+        m.orientations[2] = [1.0, 0.05, 0.0, 0.0]
+    elif spoil == "nan_position":
+        m.positions[5, 1] = np.nan
+    elif spoil == "int_valid":
+        m.valid = np.ones(12, np.uint8)
+    elif spoil == "numpy_time":
+        m.device_time = np.float64(12.5)
+    elif spoil == "inf_time":
+        m.device_time = float("inf")
+    elif spoil == "other_device":
+        m.device = "polhemus"
+    try:
+        expected = codec.encode(m)
+    except ProtocolError as exc:
+        with pytest.raises(ProtocolError) as raised:
+            encoder.encode(m)
+        assert raised.value.field == exc.field
+    else:
+        assert encoder.encode(m) == expected
+    assert encoder.fast == 0
+
+
+def test_the_daemon_publisher_sends_sensors_frames_a_subscriber_decodes():
+    """Publisher.sensors of SensorFrames on a real loopback XPUB: a Subscriber gets every
+    frame, decoded, and each frame is the general encoder's bytes of its message."""
+    ctx = zmq.Context()
+    pub = Publisher.bind(ctx, "tcp://127.0.0.1:*", send_hwm=10000)
+    endpoint = pub.socket.getsockopt_string(zmq.LAST_ENDPOINT)
+    sub = Subscriber(endpoint, agents=None, topics=["sensors"], keep_all=True,
+                     context=ctx)
+    rng = np.random.default_rng(2)
+    frames = []
+    try:
+        subs: list[bytes] = []
+        assert wait_until(lambda: subs.extend(pub.subscriptions())
+                          or any(s.startswith(b"sensors") for s in subs), timeout=10)
+        for i in range(200):
+            frame = SensorFrame(device="flock", sequence=i * 300, position=rng.uniform(
+                -1, 1, (12, 3)), orientation=_unit(rng, 12), valid=np.ones(12, bool),
+                received_ns=time.monotonic_ns(), decoded_ns=time.monotonic_ns(),
+                device_time=i / 64 if i % 2 else None, has_position=i % 3 != 0)
+            frames.append(frame)
+            assert pub.sensors(frame)
+        got = []
+        assert wait_until(lambda: _drain_sub(sub, got) >= 200, timeout=20), len(got)
+    finally:
+        sub.close()
+        pub.close()
+        ctx.term()
+    assert pub._sensors_encoders["flock"].fast == 200
+    for frame, msg in zip(frames, got, strict=True):
+        body = msg.body
+        assert body.seq == frame.sequence
+        assert codec.encode(body) == msg.raw
+        assert np.array_equal(body.orientations, frame.orientation.astype(np.float32))
+        assert (body.positions is None) == (not frame.has_position)
+        assert body.device_time == frame.device_time
