@@ -3,8 +3,9 @@
 Also the daemon's side of one posture: ``Publisher.posture`` (quaternion, encoding,
 ``send`` to a loopback subscriber) in the publishing thread's CPU time, with the
 per-agent template encoder (``mocapd.protocol.posture_encoder``, what the daemon runs)
-and with the general ``codec.encode`` it replaced, alternated in the same run. Each
-figure carries the 1-minute load average it was taken at.
+and with the general ``codec.encode`` it replaced, alternated in the same run; the
+encoders alone, hot and with the caches evicted before each call (a 64 Hz daemon runs
+cold), for postures and 12-sensor frames. Each figure carries the 1-minute load average.
 
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--out FILE] [--messages N]``.
 Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/protocol.json``)
@@ -27,8 +28,8 @@ from _results import result_path
 
 from mocapd.daemon.publisher import Publisher
 from mocapd.protocol import codec
-from mocapd.protocol.posture_encoder import PostureEncoder
-from mocapd.protocol.schema import ActionInfo, PostureMessage, Stamps
+from mocapd.protocol.posture_encoder import PostureEncoder, SensorsEncoder
+from mocapd.protocol.schema import ActionInfo, PostureMessage, SensorsMessage, Stamps
 from mocapd.protocol.subscriber import Subscriber
 
 N_DOF = 128
@@ -57,6 +58,17 @@ def time_per_call(fn, repeat: int) -> float:
             fn()
         runs.append((time.perf_counter() - start) / repeat * 1e6)
     return float(np.median(runs))
+
+
+def bench_sensors_codec(repeat: int = 2000) -> dict[str, float]:
+    msg = make_sensors(0)
+    template = SensorsEncoder("flock")
+    assert template.encode(msg) == codec.encode(msg)
+    return {
+        "load_1min": round(os.getloadavg()[0], 2),
+        "encode_us": round(time_per_call(lambda: codec.encode(msg), repeat), 2),
+        "template_encode_us": round(time_per_call(lambda: template.encode(msg), repeat), 2),
+    }
 
 
 def bench_codec(joints: bool, repeat: int = 2000) -> dict[str, float]:
@@ -120,6 +132,47 @@ def bench_pubsub(messages: int, joints: bool) -> dict[str, float]:
         "send_rate_msg_s": round(messages / (send_end - start)),
         "end_to_end_rate_msg_s": round(result["received"] / elapsed),
     }
+
+
+def cold_us_per_call(fn, calls: int = 400) -> float:
+    """Median thread-CPU microseconds of one call with the caches evicted before it."""
+    evict = np.zeros(_EVICT_BYTES // 8)
+    spent = []
+    for _ in range(calls):
+        evict += 1.0
+        start = time.thread_time_ns()
+        fn()
+        spent.append(time.thread_time_ns() - start)
+    return float(np.median(spent)) / 1e3
+
+
+def bench_encoders_cold(calls: int = 400) -> dict[str, float]:
+    """General encoder vs template, cold: a 128-DOF posture (with and without joints) and
+    a 12-sensor Flock frame."""
+    posture, with_joints = make_posture(0, False), make_posture(0, True)
+    sensors = make_sensors(0)
+    encoders = {"posture": PostureEncoder("alice"), "sensors": SensorsEncoder("flock")}
+    out: dict[str, float] = {"load_1min": round(os.getloadavg()[0], 2)}
+    for name, msg, enc in (("posture_128dof", posture, encoders["posture"]),
+                           ("posture_128dof_with_joints", with_joints, encoders["posture"]),
+                           ("sensors_12", sensors, encoders["sensors"])):
+        assert enc.encode(msg) == codec.encode(msg)
+        out[f"{name}_general_us"] = round(cold_us_per_call(lambda m=msg: codec.encode(m),
+                                                           calls), 2)
+        out[f"{name}_template_us"] = round(cold_us_per_call(lambda m=msg, e=enc: e.encode(m),
+                                                            calls), 2)
+    return out
+
+
+def make_sensors(seq: int, n: int = 12) -> SensorsMessage:
+    rng = np.random.default_rng(seq)
+    q = rng.normal(size=(n, 4))
+    now = time.monotonic_ns()
+    return SensorsMessage(
+        device="flock", seq=seq, orientations=q / np.linalg.norm(q, axis=1, keepdims=True),
+        valid=np.ones(n, bool), positions=rng.uniform(-1, 1, (n, 3)), device_time=seq / 64,
+        stamps=Stamps(receive_ns=now - 100, decode_ns=now - 50, publish_ns=now,
+                      publish_wall_ns=time.time_ns()))
 
 
 class _GeneralEncoder:
@@ -230,6 +283,8 @@ def main() -> int:
         "cpus": os.cpu_count(),
         "posture_128dof": bench_codec(joints=False),
         "posture_128dof_with_joints": bench_codec(joints=True),
+        "sensors_12": bench_sensors_codec(),
+        "encoders_cold": bench_encoders_cold(),
         "publish_128dof": bench_publish(joints=False),
         "publish_128dof_with_joints": bench_publish(joints=True),
         "publish_128dof_cold": bench_publish(joints=False, postures=800, cold=True),
