@@ -14,7 +14,11 @@ power-up and are run on a virtual clock directly.
 
 Figures per model: frames/s and sensor records/s decoded, bytes/s, the device's own
 frame rate in that configuration, and the share of one core the decoding takes at that
-rate (CPU time per second of stream). JSON to ``benchmarks/results/latest/decode.json``.
+rate (CPU time per second of stream); for CAN models also the decoder's CPU time per CAN
+message (``feed``), the figure the SLCAN soak's reader budget is made of. JSON to
+``benchmarks/results/latest/decode.json``.
+
+``python benchmarks/bench_decode.py [MODEL ...]`` (default: every registered model).
 """
 
 from __future__ import annotations
@@ -220,16 +224,28 @@ def bench_model(model: str, driver_cls: Any) -> dict[str, Any]:
         items, stream_s = can_stream(sim_cls, plan)
     else:
         items, stream_s = hid_stream(import_module(sim_cls.__module__))
-    return {"transport": kind, **bench_decoder(driver_cls, plan, items, stream_s)}
+    row = {"transport": kind, **bench_decoder(driver_cls, plan, items, stream_s)}
+    if kind == "can":
+        # CPU share = messages a second x cost of one: the cost of one feed call.
+        row["decode_us_per_message"] = round(
+            1e6 * row["cpu_share_of_one_core_at_device_rate"] * stream_s / len(items), 3)
+    return row
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.ERROR)
     from mocapd.drivers import registry
 
     drivers = registry.driver_classes()
     results: dict[str, Any] = {}
-    for model in registry.registered_models():
+    wanted = list(sys.argv[1:] if argv is None else argv)
+    models = registry.registered_models()
+    unknown = sorted(set(wanted) - set(models))
+    if unknown:
+        print(f"bench_decode: unknown model(s) {unknown}; models: {', '.join(models)}",
+              file=sys.stderr)
+        return 2
+    for model in [m for m in models if not wanted or m in wanted]:
         if model not in drivers:
             reason = registry.unavailable_drivers().get(model, "not registered")
             results[model] = {"skipped": f"driver unavailable: {reason}"}
@@ -245,7 +261,9 @@ def main() -> int:
             print(f"{model:10s} {row['sensors']:2d} sensors  {row['device_frame_rate_hz']:7.1f} "
                   f"frames/s on the device  decode {row['decode_frames_per_s']:10.0f} frames/s "
                   f"{row['decode_records_per_s']:10.0f} records/s  "
-                  f"CPU at device rate {100 * row['cpu_share_of_one_core_at_device_rate']:.2f}%")
+                  f"CPU at device rate {100 * row['cpu_share_of_one_core_at_device_rate']:.2f}%"
+                  + (f"  {row['decode_us_per_message']:.2f} us per CAN message"
+                     if "decode_us_per_message" in row else ""))
     # A 12-sensor rig of FASTRAKs is three units of four stations, each its own device
     # with its own decoder: three times one unit's cost.
     rigs: dict[str, Any] = {}
