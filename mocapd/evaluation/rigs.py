@@ -208,9 +208,9 @@ def _liberty(source: SensorSource, sensors: int, clock: MotionClock) -> Rig:
                notes=[f"LIBERTY with {sensors} stations at 240 Hz on a 921600 baud line"])
 
 
-#: python-can's slcan reader takes one byte per call; at 100 Hz x 12 nodes it loses
-#: samples on a busy machine (docs/devices/xsens-can.md), so the rig runs at 50 Hz.
-XSENS_RATE_HZ = 50.0
+#: The MTi's usual output rate: 12 nodes at 100 Hz through the SLCAN adapter lose no
+#: sample with FastSlcanBus, quiet or loaded (docs/performance.md, "Xsens over CAN").
+XSENS_RATE_HZ = 100.0
 
 
 def _xsens(source: SensorSource, sensors: int, clock: MotionClock) -> Rig:
