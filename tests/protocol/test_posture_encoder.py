@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import zmq
 from support import wait_until
+from support.run_daemon import RunningDaemon, flock_rig
 
 from mocapd.daemon.publisher import PostureRecording, Publisher, read_posture_recording
 from mocapd.drivers.frame import SensorFrame
@@ -36,6 +37,7 @@ from mocapd.protocol.schema import (
     SensorsMessage,
     Stamps,
 )
+from mocapd.simulators.flock import FlockSimulator
 
 #: ints on both sides of every msgpack uint width boundary
 BOUNDARIES = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**32 + 1,
@@ -350,3 +352,34 @@ def test_the_daemon_publisher_sends_sensors_frames_a_subscriber_decodes():
         assert np.array_equal(body.orientations, frame.orientation.astype(np.float32))
         assert (body.positions is None) == (not frame.has_position)
         assert body.device_time == frame.device_time
+
+
+def test_a_running_daemon_publishes_the_general_encoders_bytes(tmp_path):
+    """``mocapd run`` on a simulated Flock: every posture and sensors frame a Subscriber
+    receives decodes, and is exactly what the general encoder makes of the decoded
+    message; posture sequence numbers are contiguous."""
+    sim = FlockSimulator(birds=1, autoconfig_s=0.05).start()
+    control, publish = f"ipc://{tmp_path}/control", f"ipc://{tmp_path}/publish"
+    rig = flock_rig(tmp_path, sim.path, control, publish)
+    got: dict[str, list] = {"posture": [], "sensors": []}
+
+    def collect(sub: Subscriber) -> bool:
+        msg = sub.recv(timeout=0.05)
+        if msg is not None:
+            got[msg.kind].append(msg)
+        return len(got["posture"]) >= 40 and len(got["sensors"]) >= 40
+
+    try:
+        with RunningDaemon(rig, control) as daemon:
+            daemon.wait_for_state("streaming")
+            with Subscriber(publish, agents=None, topics=["posture", "sensors"],
+                            keep_all=True) as sub:
+                assert wait_until(lambda: collect(sub), 60.0), {
+                    k: len(v) for k, v in got.items()}
+    finally:
+        sim.stop()
+    for msg in got["posture"] + got["sensors"]:
+        assert codec.encode(msg.body) == msg.raw
+    seqs = [m.seq for m in got["posture"]]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert all(m.body.agent == "alice" and m.body.actions for m in got["posture"])
