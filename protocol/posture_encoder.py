@@ -395,9 +395,11 @@ class SensorsEncoder:
         if not finite:
             return None
         if n:
-            q = wire[:4 * n].reshape(n, 4).astype(np.float64)
-            # squared norms well inside the general check's bounds (NaN fails too)
-            if not np.abs((q * q).sum(axis=1) - 1.0).max() <= self._NORM2_SLACK:
+            q = wire[:4 * n].reshape(n, 4)
+            # squared norms (float64, as the general check) well inside its bounds; NaN fails
+            norm2 = np.einsum("ij,ij->i", q, q, dtype=np.float64)
+            if not (norm2.min() >= 1.0 - self._NORM2_SLACK
+                    and norm2.max() <= 1.0 + self._NORM2_SLACK):
                 return None
         stamps = _stamps(m.stamps)
         if stamps is None:
