@@ -1,9 +1,12 @@
 """The data socket: one ZeroMQ XPUB that binds and publishes single-frame messages.
 
 Every message is ``topic + b"\\0" + msgpack`` (``mocapd.protocol.codec.encode``), so a
-latest-only subscriber can set ``CONFLATE``. Sequence numbers are kept per topic and
-only advance for a message that was really handed to ZeroMQ, so they stay contiguous
-(``sensors.<device>`` carries the device's own frame numbers instead).
+latest-only subscriber can set ``CONFLATE``. Postures and sensors frames are encoded
+from per-agent and per-device templates (``mocapd.protocol.posture_encoder``: the same
+bytes with fewer Python and numpy calls); a posture recording gets the sent payload as
+it is. Sequence numbers are kept per topic and only advance for a message that was
+really handed to ZeroMQ, so they stay contiguous (``sensors.<device>`` carries the
+device's own frame numbers instead).
 The socket has a send high-water mark: ZeroMQ drops messages for a subscriber whose
 queue is full instead of blocking, so a slow or stuck subscriber never slows the loop
 and the daemon's memory stays bounded (about ``send_hwm`` messages per subscriber).
