@@ -21,7 +21,10 @@ spins. Each iteration:
 4. evaluates the agents that are due: every agent not evaluated for one output period
    (``[daemon] rate``), so an agent whose device stops (unplugged) keeps publishing and
    its consumers fade out;
-5. publishes ``status`` when something changed and every ``status_interval``.
+5. publishes ``status`` when something changed and every ``status_interval``;
+6. then runs the cyclic garbage collection that is due (:mod:`mocapd.daemon.idle_gc`:
+   the automatic collector is off while the loop runs, so a collection never falls
+   between a frame and its posture).
 
 Agent time: an evaluation triggered by frames runs at the newest frame's sample time
 (its host receive time), a rate-driven one at the loop's monotonic clock (read once per
@@ -51,6 +54,7 @@ from mocapd.animation.agent import update_agents
 from mocapd.animation.attachment import Scene
 from mocapd.daemon.config import Config
 from mocapd.daemon.frames import FrameHandover
+from mocapd.daemon.idle_gc import IdleCollector
 from mocapd.daemon.publisher import Publisher
 from mocapd.daemon.recording_store import RecordingStore
 from mocapd.daemon.runtime import AgentRuntime
@@ -147,6 +151,8 @@ class DaemonLoop:
         #: streaming ports the loop reads itself, by file descriptor (mocapd.daemon.frames)
         self._streams: dict[int, Any] = {}
         self._poller: zmq.Poller | None = None
+        #: garbage collection at the loop's idle points while it runs (idle_gc)
+        self.collector = IdleCollector()
         self.context: zmq.Context | None = None
         self.control_endpoint = self.settings.control
         self.publish_endpoint = self.settings.publish
@@ -251,6 +257,7 @@ class DaemonLoop:
             self._publish_skeleton(rt, now)
             rt.due = now
         self.handover.start_hosting()
+        self.collector.start()
         try:
             while not self._stop:
                 now = time.monotonic()
@@ -263,7 +270,9 @@ class DaemonLoop:
                 began = time.monotonic()
                 self.iterate(began, events)
                 self._count_iteration(began)
+                self.collector.collect()  # the posture is out: nobody waits
         finally:
+            self.collector.stop()
             # the device threads read their ports themselves again
             for stream in [*self._streams.values(), *self.handover.stop_hosting()]:
                 self._unhost(stream)

@@ -129,6 +129,17 @@ class TimeAligner:
                 self._uniform_rows = None
                 self._uniform_before_s = float(np.minimum.reduce(times[:, -2]))
                 return
+            if not _any(sample_s <= times[rows, -1]):
+                # every sensor newer, at its own time (a device that samples its sensors
+                # in turn, e.g. a Flock in group mode): every row shifts, by slices
+                self._uniform_s = None
+                times[:, :-1] = times[:, 1:]
+                self.positions[:, :-1] = self.positions[:, 1:]
+                self.orientations[:, :-1] = self.orientations[:, 1:]
+                times[rows, -1] = sample_s
+                self.positions[rows, -1] = position
+                self.orientations[rows, -1] = orientation
+                return
         elif first > float(np.maximum.reduce(times[rows, -1])) and \
                 bool(_all(np.equal(sample_s, first))):
             # some sensors (the others lost): the same, those rows only
