@@ -1,12 +1,13 @@
 """Python's cyclic garbage collection moved to the loop's idle points.
 
-Left automatic, a collection runs inside whichever allocation crosses the threshold: in
-the daemon that is usually the loop thread between a frame's decoding and its posture
-(a probe of the loaded daemon at 12 sensors x 64 Hz: a young collection about every
-fourth frame, 0.14 ms; a middle one every second or so, 2.4 ms; a full one 15.6 ms).
-While the loop runs, :class:`IdleCollector` switches the automatic collector off,
-freezes what the start-up made (``gc.freeze``: configuration, skeletons, plans, modules;
-never garbage, and no longer traversed by every full collection), and the loop calls
+Left automatic, a collection runs inside whichever allocation crosses the threshold,
+often in the loop thread between a frame's decoding and its posture. The loop allocates
+few long-lived objects, so that is rare (a probe of the daemon at 12 sensors x 64 Hz: 5
+collections in the loop thread in about 10 s, 3 of them inside an iteration, 0.35 ms
+mean, 0.9 ms max), but a full collection walks every object start-up made (50 000:
+32-60 ms under load). While the loop runs, :class:`IdleCollector` switches the
+automatic collector off, freezes what start-up made (``gc.freeze``: configuration,
+skeletons, plans, modules; no longer walked by any collection), and the loop calls
 :meth:`IdleCollector.collect` after each iteration, when the posture is out: the same
 generations as the automatic collector would take (a generation is collected once its
 count passes its threshold), at a time nobody waits for. Garbage made by other threads

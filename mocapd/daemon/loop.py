@@ -256,8 +256,12 @@ class DaemonLoop:
         for rt in self.agents.values():
             self._publish_skeleton(rt, now)
             rt.due = now
-        self.handover.start_hosting()
-        self.collector.start()
+        self.collector.start()  # its full collection before the ports are read
+        try:
+            self.handover.start_hosting()
+        except BaseException:
+            self.collector.stop()
+            raise
         try:
             while not self._stop:
                 now = time.monotonic()
