@@ -65,6 +65,11 @@ class Chromium:
             raise RuntimeError("no chromium on PATH")
         profile = Path(self._dir.name) / "profile"
         self._log = open(Path(self._dir.name) / "stderr.log", "wb")  # noqa: SIM115
+        # Chromium puts its singleton socket in a folder of its own under TMPDIR: inside
+        # ours, it goes with the profile at close instead of staying in /tmp.
+        scratch = Path(self._dir.name) / "tmp"
+        scratch.mkdir()
+        env = {**os.environ, "TMPDIR": str(scratch)}
         self._process = subprocess.Popen(
             [path, "--headless=new", "--no-sandbox", "--remote-debugging-port=0",
              f"--user-data-dir={profile}", f"--window-size={self.width},{self.height}",
@@ -74,7 +79,7 @@ class Chromium:
              "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
              "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
              "about:blank"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._log,
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._log, env=env,
             start_new_session=True)  # its helper processes share the group: all stop at close
         active = profile / "DevToolsActivePort"
         if not wait_until(lambda: (active.is_file() and len(active.read_text().split()) >= 2)
