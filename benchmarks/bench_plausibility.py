@@ -8,7 +8,8 @@ sensor moves 1 mm and turns 0.2 degrees a frame at 64 Hz (nothing is rejected).
 
 Both implementations run, alternating in rounds, on the same frames: **before** the
 frozen copy in ``tests/drivers/reference_plausibility.py``, **after** the current
-``mocapd.drivers.plausibility``. Figures: per case and implementation the median and
+``mocapd.drivers.plausibility``, and the current one with its single-word sign-flip test
+off (``flip_check=False``: what the test costs). Figures: per case and implementation the median and
 best of the rounds' thread CPU per frame (us), and the 1-minute load average at the
 start and end (a loaded machine inflates both alike). JSON to
 ``benchmarks/results/latest/plausibility.json``.
@@ -70,9 +71,10 @@ def stream(sensors: int, has_position: bool, lost: tuple[int, ...], frames: int,
     return out
 
 
-def cpu_per_frame_us(module: Any, frames: list[SensorFrame]) -> float:
+def cpu_per_frame_us(module: Any, frames: list[SensorFrame], **limits: Any) -> float:
     """Thread CPU per frame of a fresh stage over ``frames``, us."""
-    stage = module.PlausibilityFilter(module.PlausibilityLimits(), FaultCounter("d"), "d")
+    stage = module.PlausibilityFilter(module.PlausibilityLimits(**limits), FaultCounter("d"),
+                                      "d")
     for f in frames:  # a fresh copy of the flags: a rejection would change them
         f.valid = f.valid.copy()
     start = time.thread_time_ns()
@@ -93,10 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {}
     for name, (sensors, has_position, lost) in CASES.items():
         frames = stream(sensors, has_position, lost, args.frames)
-        times: dict[str, list[float]] = {"before": [], "after": []}
+        times: dict[str, list[float]] = {"before": [], "after": [], "no_flip_test": []}
         for _ in range(args.rounds):
             times["before"].append(cpu_per_frame_us(before, frames))
             times["after"].append(cpu_per_frame_us(after, frames))
+            times["no_flip_test"].append(cpu_per_frame_us(after, frames, flip_check=False))
         row = {impl: {"median_us": round(statistics.median(t), 2),
                       "best_us": round(min(t), 2)} for impl, t in times.items()}
         row["speedup_median"] = round(row["before"]["median_us"]
@@ -105,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:30s} before {row['before']['median_us']:6.1f} us "
               f"(best {row['before']['best_us']:5.1f})  after "
               f"{row['after']['median_us']:6.1f} us (best {row['after']['best_us']:5.1f})"
-              f"  x{row['speedup_median']}")
+              f"  x{row['speedup_median']}  (no flip test "
+              f"{row['no_flip_test']['median_us']:5.1f})")
     load_end = os.getloadavg()[0]
     print(f"load average (1 min): {load_start:.2f} at start, {load_end:.2f} at end")
     out = {"frames": args.frames, "rounds": args.rounds, "period_ns": PERIOD_NS,

@@ -15,7 +15,18 @@ per sensor, with numpy over all sensors of a frame (docs/plausibility.md):
 - a sustained new pose is not held forever: ``confirm`` rejected readings in a row that
   are plausible among themselves (each against the one before) are a sensor that really
   moved (or was moved while unseen); the last of them is accepted and becomes the new
-  reference.
+  reference;
+- a single-word sign flip: a flipped sign bit of one quaternion component keeps the
+  norm (the decoder cannot see it) and may stay within the turn limit at low rates. A
+  reading turned more than ``flip_turn`` plus twice what the sensor's turn rate over
+  its last two readings predicts (``w * dt``) from the last accepted orientation is
+  compared with the four quaternions that differ from it in one component's sign: if
+  one of them is within ``flip_turn + w * dt`` of the last accepted orientation and
+  less than half the reading's own turn, the reading is taken for a flipped one and
+  rejected like a jump (the confirmation above accepts a real turn that looks like one
+  a reading or two later). The same for positions with ``flip_jump`` and the speed
+  (one axis negated). A sensor whose rates are not known (after a warm-up or a
+  confirmed jump) is not tested; only readings beyond the thresholds pay for it.
 
 ``dt`` is the time since the sensor's last accepted reading on the stream's own clock:
 each frame advances it by the time between the frames' receive stamps, but by at least
@@ -62,6 +73,12 @@ DEFAULT_ACCELERATION = 400.0
 DEFAULT_ANGULAR_ACCELERATION = 2000.0
 DEFAULT_CONFIRM = 3
 DEFAULT_GAP = 0.25
+#: A reading turned farther than this from its sensor's last accepted orientation is
+#: tested for a single-word sign flip (module doc): above the per-frame turn of most
+#: body motion at 30 Hz, below what a flip of a component of 0.2 or more does.
+DEFAULT_FLIP_TURN = float(np.radians(20.0))
+#: The same for positions, m: a sign flip of a position word moves it by twice the word.
+DEFAULT_FLIP_JUMP = 0.05
 #: The frame period assumed until a stream has shown its own (20 Hz: the slowest rate
 #: a supported device streams at; lenient for the faster ones during their first read).
 ASSUMED_PERIOD = 0.05
@@ -119,6 +136,10 @@ class PlausibilityLimits:
     angular_acceleration: float = DEFAULT_ANGULAR_ACCELERATION
     confirm: int = DEFAULT_CONFIRM
     gap: float = DEFAULT_GAP
+    #: the single-word sign-flip test (module doc); off: the stage before it
+    flip_check: bool = True
+    flip_turn: float = DEFAULT_FLIP_TURN
+    flip_jump: float = DEFAULT_FLIP_JUMP
 
     @classmethod
     def from_settings(cls, settings: Any) -> PlausibilityLimits:
@@ -137,6 +158,10 @@ class PlausibilityLimits:
                                            DEFAULT_ANGULAR_ACCELERATION)),
             confirm=int(get("plausible_confirm", DEFAULT_CONFIRM)),
             gap=float(get("plausible_gap", DEFAULT_GAP)),
+            flip_check=bool(get("plausible_flip_check", True)),
+            flip_turn=float(np.radians(get("plausible_flip_turn",
+                                           np.degrees(DEFAULT_FLIP_TURN)))),
+            flip_jump=float(get("plausible_flip_jump", DEFAULT_FLIP_JUMP)),
         )
 
 
@@ -213,6 +238,10 @@ class PlausibilityFilter:
         # or the orientation row alone (orientation-only devices)
         rows = (self._measure, self._rates, self._caps, self._acc, self._slack)
         self._rows = {True: rows, False: tuple(a[:1] for a in rows)}
+        # the fast path takes no reading beyond the sign-flip thresholds: those go the
+        # general way, where the flip test runs
+        flip = np.array([[lim.flip_turn], [lim.flip_jump]])
+        self._flip_rows = {True: flip, False: flip[:1]} if lim.flip_check else None
         self._have = np.zeros(n, dtype=bool)
         self._ref_t = np.zeros(n)
         self._ref_rt = np.zeros(n)
@@ -297,6 +326,10 @@ class PlausibilityFilter:
         np.minimum(caps, bound, out=bound)
         bound *= since
         bound += slack
+        if self._flip_rows is not None:
+            # a reading beyond the sign-flip thresholds goes the general way, where
+            # ``_flipped`` tests it (one op here: the usual reading is far below them)
+            np.minimum(bound, self._flip_rows[pos is not None], out=bound)
         mask = self._mask
         if not (measure <= bound).all(where=mask):
             return False
@@ -332,6 +365,11 @@ class PlausibilityFilter:
         since = np.minimum(t - self._ref_t, HELD_FRAMES * self.period)
         ok = self._near(pos, quat, self._ref_p, self._ref_q, since, self._ref_v,
                         self._ref_w)
+        flipped = None
+        if lim.flip_check:
+            flipped = self._flipped(valid & ok & ~warm, pos, quat, since)
+            if flipped is not None:
+                ok &= ~flipped
         accept = valid & (warm | ok)
         suspect = valid & ~accept
         rejected = suspect
@@ -378,9 +416,57 @@ class PlausibilityFilter:
         if count:
             frame.valid = valid & ~rejected
             self.rejected += count
+            why = "moved or turned faster than a body can"
+            if flipped is not None and (flipped & rejected).any():
+                why += " or had one word's sign flipped"
             self.faults.count("implausible", f"sensor(s) {np.flatnonzero(rejected).tolist()} "
-                              f"moved or turned faster than a body can", count)
+                              f"{why}", count)
         return count
+
+    def _flipped(self, within: np.ndarray, pos: np.ndarray | None, quat: np.ndarray,
+                 since: np.ndarray) -> np.ndarray | None:
+        """Per sensor: whether its reading, within the limits (``within``), looks like
+        its last accepted one with one word's sign flipped (module doc); None when no
+        reading is beyond the thresholds."""
+        lim = self.limits
+        idx = np.flatnonzero(within)
+        if not idx.size:
+            return None
+        q, ref_q, dt = quat[idx], self._ref_q[idx], since[idx]
+        # what the sensor's own recent rate predicts (inf, not known: no test)
+        expect = self._ref_w[idx] * dt
+        turn = _angle(q, ref_q)
+        far = turn > lim.flip_turn + 2.0 * expect
+        jump = None
+        if pos is not None:
+            p, ref_p = pos[idx], self._ref_p[idx]
+            expect_p = self._ref_v[idx] * dt
+            jump = _distance(p, ref_p)
+            far_p = jump > lim.flip_jump + 2.0 * expect_p
+            far_any = far | far_p
+        else:
+            far_any = far
+        if not far_any.any():
+            return None
+        out = np.zeros(within.shape, dtype=bool)
+        if far.any():
+            k = np.flatnonzero(far)
+            # one component's sign flipped changes the dot product by 2 q_j r_j
+            dot = np.einsum("ni,ni->n", q[k], ref_q[k])
+            flips = np.abs(dot[:, None] - 2.0 * q[k] * ref_q[k])
+            near = 2.0 * np.arccos(np.minimum(flips.max(axis=1), 1.0))
+            hit = (near <= lim.flip_turn + expect[k]) & (near < turn[k] / 2)
+            out[idx[k[hit]]] = True
+        if jump is not None and far_p.any():
+            k = np.flatnonzero(far_p)
+            d = p[k] - ref_p[k]
+            sq = np.add.reduce(d * d, axis=1)
+            # one axis negated: d_j = p_j - r_j becomes -p_j - r_j = d_j - 2 p_j
+            alt = d - 2.0 * p[k]
+            near = np.sqrt(sq[:, None] - d * d + alt * alt).min(axis=1)
+            hit = (near <= lim.flip_jump + expect_p[k]) & (near < jump[k] / 2)
+            out[idx[k[hit]]] = True
+        return out
 
     def _near(self, pos: np.ndarray | None, quat: np.ndarray, ref_p: np.ndarray,
               ref_q: np.ndarray, dt: np.ndarray, ref_v: np.ndarray | None = None,

@@ -50,12 +50,13 @@ RATE = 1e-3
 #: Posture margin over the allowed step (the motion's own change per frame, or the
 #: undamaged stream's largest, whichever is larger), per family, degrees: the largest
 #: excess measured over damage seeds 0-11 on the (deterministic) rig plus
-#: ``MARGIN_ALLOWANCE_DEG`` (docs/plausibility.md#measured). The FASTRAK's is set by its
-#: 30 Hz per-station frames: a still sensor may turn 66 degrees a frame by the
-#: plausibility bound, and a flipped orientation word inside that bound moved a
-#: shoulder by 47 degrees beyond the motion's 12.8.
+#: ``MARGIN_ALLOWANCE_DEG`` (docs/plausibility.md#measured). The FASTRAK's is set by one
+#: run (seed 10) in which every published reading is true: live mocap moved a shoulder's
+#: flexion 47 degrees beyond the motion's 12.8 while sensors of three units were lost
+#: (refused records). The flipped orientation words that moved it as far before (seed 6,
+#: 57.7 degrees) are held by the plausibility stage's sign-flip test (seed 6: 20.4).
 MARGIN_ALLOWANCE_DEG = 3.0
-MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 47.3, "liberty": 11.5, "xsens-can": 10.4,
+MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 47.3, "liberty": 8.7, "xsens-can": 10.4,
                        "hydra": 0.0}
 #: Several-word flips per published reading (seen in long runs: up to 0.9e-4).
 OTHER_PER_READING = 5e-4

@@ -350,3 +350,96 @@ def test_a_live_device_holds_the_spikes_and_its_stats_count_them():
     assert len(valid) > 50
     assert max(abs(p[0] - 0.5) for p in valid) < 0.01   # every spike held
     assert sum(not f.valid[0] for f in got) >= 3            # held: invalid in its frame
+
+
+FASTRAK_PERIOD_NS = 33_333_333  # 30 Hz per station: the stage allows a still sensor ~66 deg
+
+
+def _about_x(deg: float) -> np.ndarray:
+    return rotvec_to_quat(np.array([[np.radians(deg), 0.0, 0.0]]))
+
+
+def _flip_stream(flip_check: bool):
+    """A sensor turning slowly at 30 Hz; reading 10 has one quaternion word's sign
+    flipped (the norm kept: no decoder can see it). Returns the stage and the flags."""
+    f = stage(flip_check=flip_check)
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    base = np.array([0.9, 0.2, 0.35, -0.15])
+    base /= np.linalg.norm(base)
+    flags = []
+    for k in range(16):
+        step = rotvec_to_quat((axis * np.radians(1.5) * k)[None])[0]  # 45 deg/s
+        w1, v1, w2, v2 = step[0], step[1:], base[0], base[1:]
+        q = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+        if k == 10:
+            q = q * np.array([1.0, -1.0, 1.0, 1.0])  # x's sign bit flipped
+        fr = frame([[0.3, -0.2, 1.0]], q[None], t_ns=k * FASTRAK_PERIOD_NS)
+        f.check(fr)
+        flags.append(bool(fr.valid[0]))
+    return f, flags
+
+
+def test_a_sign_flipped_quaternion_word_is_held_and_the_next_true_reading_accepted():
+    _, flags_off = _flip_stream(flip_check=False)
+    # without the test the flipped reading (a 25 deg turn the motion never made) passes
+    assert all(flags_off)
+    f, flags = _flip_stream(flip_check=True)
+    assert flags[10] is False                        # held, as if lost
+    assert all(flags[:10]) and all(flags[11:])       # the next true reading is accepted
+    assert f.faults["implausible"] == 1 and f.rejected == 1
+
+
+def test_a_sign_flipped_position_word_is_held():
+    f = stage()
+    for k in range(8):
+        y = -0.04 if k != 5 else 0.04                 # 8 cm: within a still sensor's 24
+        fr = frame([[0.3 + 0.001 * k, y, 1.0]], t_ns=k * FASTRAK_PERIOD_NS)
+        f.check(fr)
+        assert fr.valid[0] == (k != 5), k
+    assert f.faults["implausible"] == 1
+
+
+def test_a_real_turn_that_looks_like_a_sign_flip_is_accepted_a_reading_later():
+    """A sensor still at +25 deg about x starts turning at -60 deg a frame (1800 deg/s)
+    and keeps on: its first reading, -35 deg, is exactly the still pose with the x
+    word's sign flipped, so it is held; the turn is not lost: every reading after it is
+    accepted, and the stage keeps following the turn."""
+    f = stage()
+    flags = []
+    angles = [25.0] * 6 + [25.0 - 60.0 * k for k in range(1, 10)]
+    for k, deg in enumerate(angles):
+        fr = frame([[0.0, 0.0, 1.0]], _about_x(deg), t_ns=k * FASTRAK_PERIOD_NS)
+        f.check(fr)
+        flags.append(bool(fr.valid[0]))
+    assert all(flags[:6])
+    assert flags[6] is False                         # -35 deg: suspected, held
+    assert all(flags[7:])                            # the turn itself is accepted
+    assert f.rejected == 1
+    # the same turn without the suspicion test: nothing held
+    g = stage(flip_check=False)
+    for k, deg in enumerate(angles):
+        fr = frame([[0.0, 0.0, 1.0]], _about_x(deg), t_ns=k * FASTRAK_PERIOD_NS)
+        assert g.check(fr) == 0
+
+
+def test_a_sustained_turn_held_as_a_flip_is_accepted_after_confirmation():
+    """A turn whose readings keep looking like flips of the held pose (a tight limit
+    after a still sensor keeps them all suspect) is accepted after ``confirm``."""
+    f = stage(angular_acceleration=200.0)             # a still sensor may turn ~8 deg
+    flags = []
+    angles = [25.0] * 6 + [-35.0 - 0.5 * k for k in range(8)]   # moved, stays there
+    for k, deg in enumerate(angles):
+        fr = frame([[0.0, 0.0, 1.0]], _about_x(deg), t_ns=k * FASTRAK_PERIOD_NS)
+        f.check(fr)
+        flags.append(bool(fr.valid[0]))
+    assert flags[6:9] == [False, False, True]        # confirmed by the third reading
+    assert all(flags[9:])
+
+
+def test_flip_settings_from_a_mapping():
+    lim = PlausibilityLimits.from_settings({"plausible_flip_turn": 30.0,
+                                            "plausible_flip_jump": 0.1,
+                                            "plausible_flip_check": False})
+    assert lim.flip_turn == pytest.approx(np.radians(30.0))
+    assert lim.flip_jump == 0.1 and lim.flip_check is False
+    assert PlausibilityLimits.from_settings({}).flip_check is True

@@ -2,7 +2,8 @@
 
 ``reference_plausibility`` is a frozen copy of ``mocapd.drivers.plausibility`` before
 the fast path (issue 12). Both run side by side over random and fault-injected streams
-of every family's frame shape; every frame's flags and rejection count, every counter
+of every family's frame shape (the single-word sign-flip test, which came later, off);
+every frame's flags and rejection count, every counter
 and every held value (references, rates, candidates, clocks) must be identical, bit for
 bit.
 """
@@ -47,6 +48,8 @@ def limits(module, kind: str, n: int):
         if kw.get(key) == "ramp":
             base = new.DEFAULT_SPEED if key == "speed" else new.DEFAULT_TURN_RATE
             kw[key] = tuple(base * (0.2 + 0.8 * k / max(n - 1, 1)) for k in range(n))
+    if module is new:  # the sign-flip test came after the reference: off to compare
+        kw["flip_check"] = False
     return module.PlausibilityLimits(**kw)
 
 
@@ -177,7 +180,8 @@ def test_fast_path_decides_and_holds_exactly_as_before(shape, kind):
 
 def test_sensor_count_change_and_disabled_stage_match():
     a = ref.PlausibilityFilter(ref.PlausibilityLimits(), FaultCounter("d"), "d")
-    b = new.PlausibilityFilter(new.PlausibilityLimits(), FaultCounter("d"), "d")
+    b = new.PlausibilityFilter(new.PlausibilityLimits(flip_check=False), FaultCounter("d"),
+                               "d")
     for shape, seed in (("flock-12", 5), ("fastrak-4", 6), ("flock-12", 7)):
         n, has_position, period_ns = SHAPES[shape]
         for k, (p, q, valid, t_ns) in enumerate(stream(n, has_position, period_ns, 80,
