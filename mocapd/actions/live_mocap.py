@@ -44,7 +44,12 @@ from mocapd.mocap.calibration import (
 )
 from mocapd.mocap.one_euro import OneEuroFilter
 from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profile
-from mocapd.mocap.solver import DEFAULT_MAX_STEP_DEG, OrientationSolver, SolverError
+from mocapd.mocap.solver import (
+    DEFAULT_LOCK_RESOLUTION,
+    DEFAULT_MAX_STEP_DEG,
+    OrientationSolver,
+    SolverError,
+)
 from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, AlignedReadings, TimeAligner
 from mocapd.rotations import _IDENTITY_FLAT, _QUAT_PRODUCT_COEF
 
@@ -109,6 +114,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         Param("max_joint_step", "float", DEFAULT_MAX_STEP_DEG, "a joint that would turn "
               "more than this between two postures holds (counted; 3 frames in a row "
               "confirm a real move; 0: off)", 0.0, 360.0, unit="deg"),
+        Param("lock_resolution", "float", float(np.degrees(DEFAULT_LOCK_RESOLUTION)),
+              "the readings' orientation resolution: near a shoulder's or hip's gimbal "
+              "lock the split of its first and third angles follows the last posture "
+              "(0: exact decomposition)", 0.0, 1.0, unit="deg"),
         Param("align_bound", "float", DEFAULT_BOUND_S, "a sensor whose newest reading is "
               "older than the newest of all by more than this is held and faded",
               0.001, 10.0, unit="s"),
@@ -223,7 +232,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         location = LOCATION_SEGMENT if p["drive_location"] else None
         try:
             self.solver = OrientationSolver(skeleton, profile.segments, self._shares, location,
-                                            max_step=np.radians(p["max_joint_step"]))
+                                            max_step=np.radians(p["max_joint_step"]),
+                                            lock_resolution=np.radians(p["lock_resolution"]))
         except SolverError as exc:
             raise ActionParameterError(f"{self.kind}: {exc}") from None
         names = skeleton.body_part_names
@@ -408,6 +418,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
         if "max_joint_step" in names:
             self.solver.max_step = float(np.radians(p["max_joint_step"]))
+        if "lock_resolution" in names:
+            self.solver.lock_resolution = float(np.radians(p["lock_resolution"]))
         if {"align", "align_bound"} & set(names):
             self.aligner.mode = p["align"]
             self.aligner.bound_s = p["align_bound"]

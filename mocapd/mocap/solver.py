@@ -34,7 +34,16 @@ the first and third angles are determined only together, and that small mix swin
 against each other by tens of degrees. For those groups the decomposition stays
 continuous with the last frame along the undetermined direction (a damped least-squares
 step, ``_continue_gimbal``): the DOF move by at most about twice the held parent's own
-error. Groups with fresh parents are decomposed exactly, as before.
+error. Groups with fresh parents are decomposed exactly, except at the lock itself.
+
+At the lock (docs/live-mocap.md#lost-sensors), within 10 ``lock_resolution`` of it, the
+first and third angles' arctangents divide vanishing entries: the readings' rounding sets
+their split, and exactly at the lock even exact readings give (0, 90, 0). There the one
+determined combination a + sign(b) c is taken from entries that stay well conditioned
+(``_lock_combination``) and split continuously with the last frame by the same damped
+step with lambda = ``lock_resolution`` (the orientation kept to lambda / 2 times the
+split's change). The step compares the split as one wrapped angle: both branches of the
+decomposition meet at the lock, and are the same point on it.
 """
 
 from __future__ import annotations
@@ -54,6 +63,9 @@ DEFAULT_ZERO_SHARE = ("pelvis", "clavicle", "arm_twist", "hip_girdle", "thigh_tw
 DEFAULT_MAX_STEP_DEG = 45.0
 #: Distinct frames in a row that confirm a joint's new values beyond the limit.
 DEFAULT_STEP_CONFIRM = 3
+#: the readings' orientation resolution assumed near a gimbal lock, radians (0.057 deg:
+#: coarser than the trackers' own quantisation, 1e-4 rad and below; ``lock_resolution``)
+DEFAULT_LOCK_RESOLUTION = 1e-3
 
 _EYE = np.eye(3)
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
@@ -113,8 +125,13 @@ class OrientationSolver:
                  shares: Mapping[str, float] | None = None,
                  location_segment: str | None = "pelvis", *,
                  max_step: float | None = None,
-                 step_confirm: int = DEFAULT_STEP_CONFIRM) -> None:
+                 step_confirm: int = DEFAULT_STEP_CONFIRM,
+                 lock_resolution: float = DEFAULT_LOCK_RESOLUTION) -> None:
         self.skeleton = skeleton
+        #: the readings' orientation resolution, radians: near a 3-DOF joint's gimbal
+        #: lock the split of its first and third angles follows the last frame (module
+        #: doc; 0: exact decomposition there too)
+        self.lock_resolution = lock_resolution
         #: the rotation limit, radians per solved frame (None or 0: off; module doc)
         self.max_step = max_step
         if step_confirm < 2:
@@ -339,6 +356,7 @@ class OrientationSolver:
             local = np.matmul(np.matmul(self._basis_t, target), self._basis)
             g = local.reshape(n, 9)[:, _TB_GATHER]
             g *= _TB_SIGN
+        self._cur_target = target
         chosen = self._angles(g)
         # The output: the fitted angles and the rest values in one gather.
         values = self._values
@@ -407,9 +425,23 @@ class OrientationSolver:
         angles = both[:n]
         np.arctan2(g[:, :2], g[:, 2:4], out=angles[:, ::2])
         np.arcsin(np.minimum(np.maximum(g[:, 4], -1.0), 1.0), out=angles[:, 1])
-        rows = self._gimbal_rows
-        if rows is not None and self._previous is not None:
-            self._continue_gimbal(g[rows, 4], angles, rows)
+        if self._previous is not None:
+            rows = self._gimbal_rows
+            lam = self.lock_resolution
+            near = None
+            if lam > 0.0:
+                full = self._full_rows
+                at = np.greater(np.abs(g[full, 4]), 1.0 - 50.0 * lam * lam)  # eps < 10 lam
+                if _any(at):
+                    near = full[at]
+                    self._lock_combination(near, g, angles)
+            if rows is not None:
+                self._continue_gimbal(g[rows, 4], angles, rows, _GIMBAL_LAMBDA2)
+            if near is not None:
+                if rows is not None:
+                    near = near[~np.isin(near, rows)]
+                if near.size:
+                    self._continue_gimbal(g[near, 4], angles, near, lam * lam)
         # The usual case in a dozen calls: every first-branch angle inside its limits,
         # and the other branch of every full joint certainly outside them (beyond
         # 1e-9 on its first or last axis: see _first_branch_fits). Then the first
@@ -482,8 +514,27 @@ class OrientationSolver:
         np.fmin(t, self._clamp_high, out=t)
         return np.subtract(self._clamp_centre, t, out=t)
 
+    def _lock_combination(self, rows: np.ndarray, g: np.ndarray, angles: np.ndarray
+                          ) -> None:
+        """Near the lock of ``rows`` the first and third angles' arctangents take ratios
+        of entries that vanish there; their one determined combination a + sign(b) c is
+        sign(b) atan2(r10, r11), well conditioned. Set it, moving both by half."""
+        local = np.matmul(np.matmul(self._basis_t[rows], self._cur_target[rows]),
+                          self._basis[rows])
+        sign = np.where(g[rows, 4] < 0.0, -1.0, 1.0)
+        phi = sign * np.arctan2(local[:, 1, 0], local[:, 1, 1])
+        a = angles[rows, 0]
+        c = angles[rows, 2]
+        delta = (phi - (a + sign * c))[:, None]
+        _wrap_inplace(delta)
+        half = 0.5 * delta[:, 0]
+        both = np.stack([a + half, c + sign * half], axis=1)
+        _wrap_inplace(both)
+        angles[rows, 0] = both[:, 0]
+        angles[rows, 2] = both[:, 1]
+
     def _continue_gimbal(self, sin_b: np.ndarray, angles: np.ndarray,
-                         rows: np.ndarray) -> None:
+                         rows: np.ndarray, lambda2: float) -> None:
         """Move the Tait-Bryan angles of ``rows`` (first branch, before the signs and
         limits) towards the last frame's along the direction the gimbal lock leaves
         undetermined (module doc: held parents).
@@ -501,10 +552,14 @@ class OrientationSolver:
             previous[alt] = previous[alt] * _NEG_MIDDLE + _FROM_ALT
         s = np.minimum(np.maximum(sin_b, -1.0), 1.0)
         sign = np.where(s < 0.0, -1.0, 1.0)
-        w = _GIMBAL_LAMBDA2 / (2.0 * (1.0 - np.abs(s)) + _GIMBAL_LAMBDA2)
+        w = lambda2 / (2.0 * (1.0 - np.abs(s)) + lambda2)
         delta = previous[:, ::2] - angles[rows][:, ::2]
         _wrap_inplace(delta)
-        e = 0.5 * w * (delta[:, 0] - sign * delta[:, 1])
+        # the undetermined direction's difference, wrapped as one angle: the other branch
+        # (a + pi, pi - b, c + pi) of the same rotation is the same point on it
+        free = (delta[:, 0] - sign * delta[:, 1])[:, None]
+        _wrap_inplace(free)
+        e = 0.5 * w * free[:, 0]
         moved = angles[rows]
         moved[:, 0] += e
         moved[:, 2] -= sign * e
@@ -649,6 +704,7 @@ class OrientationSolver:
         reach = np.where(self._mask, half, np.inf)
         axis = np.where(half[:, 2] < half[:, 0], 2, 0)
         rows = np.flatnonzero(self._full)
+        self._full_rows = rows
         reach[rows, axis[rows]] = np.minimum(half[rows, axis[rows]],
                                              _ALT_MARGIN - half[rows, axis[rows]])
         self._fit_reach = reach

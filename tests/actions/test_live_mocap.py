@@ -86,12 +86,17 @@ def _calibrate(action, perf, t, skeleton, rest_location=None):
     return i
 
 
-def test_reconstructs_the_source_motion(skeleton):
+@pytest.mark.parametrize("lock_resolution", [0.0, None])
+def test_reconstructs_the_source_motion(skeleton, lock_resolution):
+    """Exact readings give the motion back exactly with the exact decomposition; with the
+    gimbal-lock continuity on (the default) the segments' orientations still do, and the
+    DOF within its small step where the motion passes near a shoulder's or hip's lock."""
     t, dof, gm = _motion(skeleton)
     segments = load_profile("default-12").segments
     perf, _mounts = _performer(skeleton, t, dof, gm, segments)
     agent = Agent("performer", skeleton)
-    action = _action(agent)
+    action = _action(agent) if lock_resolution is None else _action(
+        agent, lock_resolution=lock_resolution)
     with pytest.raises(ActionStateError, match="not calibrated"):
         agent.start("live")
     pelvis_rest = skeleton.rest_gm[:3, 3]
@@ -101,6 +106,7 @@ def test_reconstructs_the_source_motion(skeleton):
     agent.start("live", duration=0.0)
     worst_angle = 0.0
     worst_position = 0.0
+    worst_turn = 0.0
     for i in range(i0, len(t)):
         action.feed(_frame("tracker", i, perf.sample(t[i]), t[i]))
         posture = agent.update(t[i])
@@ -108,8 +114,17 @@ def test_reconstructs_the_source_motion(skeleton):
             d = skeleton.joint(name).dofs
             worst_angle = max(worst_angle, float(np.abs(posture.dof[d] - dof[i, d]).max()))
         worst_position = max(worst_position, float(np.abs(posture.gm[:3, 3] - gm[i, :3, 3]).max()))
-    assert np.degrees(worst_angle) < 1e-6
+        _, got = segment_poses(skeleton, posture.dof[None], posture.gm[None], segments)
+        _, want = segment_poses(skeleton, dof[i][None], gm[i][None], segments)
+        dots = np.minimum(np.abs(np.einsum("ij,ij->i", got[0], want[0])), 1.0)
+        worst_turn = max(worst_turn, float(np.degrees(2.0 * np.arccos(dots)).max()))
     assert worst_position < 1e-9
+    if lock_resolution == 0.0:
+        assert np.degrees(worst_angle) < 1e-6
+        assert worst_turn < 1e-4
+    else:
+        assert np.degrees(worst_angle) < 1.0
+        assert worst_turn < 0.02
 
 
 def test_segment_orientations_match_with_the_spine_shared(skeleton):

@@ -56,10 +56,15 @@ def _calibrated(skeleton):
     return agent, action
 
 
-def _postures(skeleton, dof, gm, lost):
-    """Posture DOF per frame with the sensors of ``lost[i]`` invalid in frame i."""
+def _postures(skeleton, dof, gm, lost, rounding=None, **params):
+    """Posture DOF per frame with the sensors of ``lost[i]`` invalid in frame i (the
+    quaternions rounded to ``rounding`` as a tracker's words round them)."""
     agent, action = _calibrated(skeleton)
+    if params:
+        action.set_params(**params)
     pos, quat = segment_poses(skeleton, dof, gm, SEGMENTS)
+    if rounding is not None:
+        quat = np.round(quat / rounding) * rounding
     out = []
     for i in range(len(dof)):
         valid = np.ones(len(SEGMENTS), dtype=bool)
@@ -106,3 +111,26 @@ def test_a_sensor_back_after_a_gap_continues_from_its_held_joint_values(skeleton
     assert (step <= motion + MARGIN_DEG).all(), (step, motion)
     # The fitted angles are right again once the arm is back and away from the lock.
     np.testing.assert_allclose(got[-1, shoulder], dof[-1, shoulder], atol=np.radians(0.5))
+
+
+@pytest.mark.parametrize("rounding", [None, 2.0 ** -15])
+@pytest.mark.parametrize("offset_deg", [0.0, 0.004, -0.01])
+def test_fresh_readings_at_the_lock_itself_make_no_posture_step(skeleton, offset_deg,
+                                                                rounding):
+    """No sensor lost, but the arm passes through 90 degrees of abduction in a frame (or
+    within 1e-4 rad of it), with exact readings or readings rounded as a tracker's 16-bit
+    words are: there the first and third angles' arctangents divide vanishing entries.
+    The default keeps their split continuous with the last posture; the exact
+    decomposition (lock_resolution 0) swings them by up to 17 degrees."""
+    frames, cross = 30, 15
+    dof, gm = _motion(skeleton, frames, cross, offset_deg)
+    motion = _largest_step_deg(dof)
+    got = _postures(skeleton, dof, gm, {}, rounding)[SETTLE:]
+    assert _largest_step_deg(got) <= motion + MARGIN_DEG
+    shoulder = [skeleton.dof_index(f"l_shoulder_{a}")
+                for a in ("flexion", "abduction", "medial_rotation")]
+    np.testing.assert_allclose(got[cross - SETTLE, shoulder], dof[cross, shoulder],
+                               atol=np.radians(0.5))
+    exact = _postures(skeleton, dof, gm, {}, rounding, lock_resolution=0.0)[SETTLE:]
+    if offset_deg == 0.0 or rounding is not None:
+        assert _largest_step_deg(exact) > motion + MARGIN_DEG   # what the default prevents

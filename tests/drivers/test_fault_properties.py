@@ -50,14 +50,14 @@ RATE = 1e-3
 #: Posture margin over the allowed step (the motion's own change per frame, or the
 #: undamaged stream's largest, whichever is larger), per family, degrees: the largest
 #: excess measured over damage seeds 0-11 on the (deterministic) rig plus
-#: ``MARGIN_ALLOWANCE_DEG`` (docs/plausibility.md#measured). The FASTRAK's is set by one
-#: run (seed 10) in which every published reading is true: live mocap moved a shoulder's
-#: flexion 47 degrees beyond the motion's 12.8 while sensors of three units were lost
-#: (refused records). The flipped orientation words that moved it as far before (seed 6,
-#: 57.7 degrees) are held by the plausibility stage's sign-flip test (seed 6: 20.4).
+#: ``MARGIN_ALLOWANCE_DEG`` (docs/plausibility.md#the-posture-margin). The flipped
+#: orientation words that moved a FASTRAK shoulder by 57.7 degrees (seed 6) are held by
+#: the plausibility stage's sign-flip test; the steps of true readings at a shoulder's
+#: gimbal lock (FASTRAK seed 10: 60.1, Xsens seed 4 at 100 Hz: 37.0) by the solver's
+#: continuous split there.
 MARGIN_ALLOWANCE_DEG = 3.0
-MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 47.3, "liberty": 8.7, "xsens-can": 10.4,
-                       "hydra": 0.0}
+MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 15.0, "liberty": 8.7, "xsens-can": 4.4,
+                       "hydra": 0.4}
 #: Several-word flips per published reading (seen in long runs: up to 0.9e-4).
 OTHER_PER_READING = 5e-4
 

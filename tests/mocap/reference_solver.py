@@ -1,6 +1,7 @@
 """FROZEN REFERENCE for tests/mocap/test_live_mocap_reference_equivalence.py: the
 live-mocap per-frame code as of commit 3d07447 (before the call-count work of
-issue 12), kept to check the optimised code gives the same results. Do not edit.
+issue 12), kept to check the optimised code gives the same results. Edited once since, where
+marked: the gimbal step wraps the undetermined direction as one angle, as the solver does.
 
 Sensed segment orientations -> joint DOF values (the live-mocap conversion).
 
@@ -400,7 +401,11 @@ class OrientationSolver:
         w = _GIMBAL_LAMBDA2 / (2.0 * (1.0 - np.abs(s)) + _GIMBAL_LAMBDA2)
         delta = previous[:, ::2] - angles[rows][:, ::2]
         _wrap_inplace(delta)
-        e = 0.5 * w * (delta[:, 0] - sign * delta[:, 1])
+        # (since frozen: the undetermined direction's difference wrapped as one angle,
+        # as the solver now does; the other branch is the same point on it)
+        free = (delta[:, 0] - sign * delta[:, 1])[:, None]
+        _wrap_inplace(free)
+        e = 0.5 * w * free[:, 0]
         moved = angles[rows]
         moved[:, 0] += e
         moved[:, 2] -= sign * e

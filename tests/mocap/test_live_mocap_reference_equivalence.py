@@ -46,7 +46,8 @@ def _same_solve(new, old, rot, gm_rot=None, free=None, held=None):
 @pytest.mark.parametrize("max_step", [None, np.radians(45.0)])
 def test_solver_equals_the_reference_on_poses_and_orientations(skeleton, location, max_step):
     rng = np.random.default_rng(21)
-    new = OrientationSolver(skeleton, SEGMENTS, location_segment=location, max_step=max_step)
+    new = OrientationSolver(skeleton, SEGMENTS, location_segment=location, max_step=max_step,
+                             lock_resolution=0.0)
     old = reference_solver.OrientationSolver(skeleton, SEGMENTS, location_segment=location,
                                              max_step=max_step)
     gm = skeleton.rest_gm.copy()
@@ -67,7 +68,7 @@ def test_solver_equals_the_reference_on_poses_and_orientations(skeleton, locatio
 
 
 def test_solver_equals_the_reference_through_branch_ties_and_gimbal_lock(skeleton):
-    new = OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0))
+    new = OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0), lock_resolution=0.0)
     old = reference_solver.OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0))
     index = [skeleton.dof_index(f"l_shoulder_{axis}")
              for axis in ("flexion", "abduction", "medial_rotation")]
@@ -87,7 +88,7 @@ def test_solver_generic_paths_equal_the_reference(skeleton):
     """The paths for skeletons the index plans do not fit (axes that are not signed x, y,
     z; limits beyond [-pi, pi]; multijoint items not first) give the same angles."""
     rng = np.random.default_rng(25)
-    new = OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0))
+    new = OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0), lock_resolution=0.0)
     new._tb_take = None
     new._clamp_centre = None
     new._split_plan = None
@@ -101,7 +102,7 @@ def test_solver_equals_the_reference_with_three_sharing_joints(skeleton):
     shares = {"lumbar_lower": 1.0, "lumbar_upper": 1.0, "thoracic_lower": 1.0,
               "thoracic_upper": 0.0}
     segments = ["pelvis", "thorax", "head", "l_upper_arm"]
-    new = OrientationSolver(skeleton, segments, shares)
+    new = OrientationSolver(skeleton, segments, shares, lock_resolution=0.0)
     old = reference_solver.OrientationSolver(skeleton, segments, shares)
     rng = np.random.default_rng(22)
     for dof in _random_poses(skeleton, rng, 60):

@@ -226,7 +226,10 @@ class ReferenceSolve:
             sin_b = float(np.clip(local[i, 0, 2], -1.0, 1.0))
             sign = -1.0 if sin_b < 0 else 1.0
             w = lam2 / (2.0 * (1.0 - abs(sin_b)) + lam2)
-            e = 0.5 * w * (_wrap(prev[0] - angles[i, 0]) - sign * _wrap(prev[2] - angles[i, 2]))
+            # the free direction's difference wrapped as one angle (the other branch is
+            # the same point on it)
+            e = 0.5 * w * _wrap(_wrap(prev[0] - angles[i, 0])
+                                - sign * _wrap(prev[2] - angles[i, 2]))
             angles[i, 0] = _wrap(angles[i, 0] + e)
             angles[i, 2] = _wrap(angles[i, 2] - sign * e)
 
@@ -286,7 +289,8 @@ def _random_poses(skeleton, rng, n):
 @pytest.mark.parametrize("location", ["pelvis", None])
 def test_solver_equals_its_reference_on_random_poses(skeleton, location):
     rng = np.random.default_rng(7)
-    solver = OrientationSolver(skeleton, SEGMENTS, location_segment=location)
+    solver = OrientationSolver(skeleton, SEGMENTS, location_segment=location,
+                               lock_resolution=0.0)
     reference = ReferenceSolve(OrientationSolver(skeleton, SEGMENTS, location_segment=location))
     gm = skeleton.rest_gm.copy()
     for dof in _random_poses(skeleton, rng, 120):
@@ -301,7 +305,7 @@ def test_solver_equals_its_reference_through_branch_ties(skeleton):
     """A shoulder turned onto its medial rotation limit: there both Tait-Bryan branches
     fit the limits exactly (flexion -30, abduction 150, rotation 90 degrees is also
     flexion 150, abduction 30, rotation -90), and the last frame's branch decides."""
-    solver = OrientationSolver(skeleton, SEGMENTS)
+    solver = OrientationSolver(skeleton, SEGMENTS, lock_resolution=0.0)
     reference = ReferenceSolve(OrientationSolver(skeleton, SEGMENTS))
     index = [skeleton.dof_index(f"l_shoulder_{axis}")
              for axis in ("flexion", "abduction", "medial_rotation")]
@@ -319,7 +323,7 @@ def test_solver_equals_its_reference_with_three_sharing_joints(skeleton):
     shares = {"lumbar_lower": 1.0, "lumbar_upper": 1.0, "thoracic_lower": 1.0,
               "thoracic_upper": 0.0}
     segments = ["pelvis", "thorax", "head", "l_upper_arm"]
-    solver = OrientationSolver(skeleton, segments, shares)
+    solver = OrientationSolver(skeleton, segments, shares, lock_resolution=0.0)
     reference = ReferenceSolve(OrientationSolver(skeleton, segments, shares))
     rng = np.random.default_rng(8)
     for dof in _random_poses(skeleton, rng, 60):
@@ -330,7 +334,7 @@ def test_solver_equals_its_reference_with_three_sharing_joints(skeleton):
 def test_solver_equals_its_reference_on_arbitrary_orientations(skeleton):
     """Sensor orientations no posture explains: clamping and branch choice everywhere."""
     rng = np.random.default_rng(9)
-    solver = OrientationSolver(skeleton, SEGMENTS)
+    solver = OrientationSolver(skeleton, SEGMENTS, lock_resolution=0.0)
     reference = ReferenceSolve(OrientationSolver(skeleton, SEGMENTS))
     for _ in range(200):
         v = rng.normal(size=(len(SEGMENTS), 3))
@@ -381,9 +385,11 @@ def test_availability_idles_only_when_settled():
 
 def _calibrated_action(skeleton):
     agent = Agent("perf", skeleton)
-    # Random orientations every frame are no performer: the rotation limit is off.
+    # Random orientations every frame are no performer: the rotation limit and the
+    # gimbal-lock continuity (each frame unrelated to the last) are off.
     action = agent.create_action("live-mocap", "live", tracker_axes=["+z", "-x", "-y"],
-                                 tracker_origin=[0.1, 2.0, -1.0], max_joint_step=0.0)
+                                 tracker_origin=[0.1, 2.0, -1.0], max_joint_step=0.0,
+                                 lock_resolution=0.0)
     cal = action.calibrate(window_s=0.05)
     pos, quat = segment_poses(skeleton, skeleton.rest_dof[None], skeleton.rest_gm[None],
                               SEGMENTS)
