@@ -192,6 +192,16 @@ class DriverSettings:
     plausible_gap: float = setting(
         _p.DEFAULT_GAP, "a sensor unseen this long takes its next reading as it is",
         minimum=0.0, exclusive_minimum=True, maximum=3600.0, unit="s")
+    plausible_flip_check: bool = setting(
+        True, "hold a reading that one flipped sign of a data word would bring back near "
+        "the sensor's last pose, until readings confirm it")
+    plausible_flip_turn: float = setting(
+        float(round(np.degrees(_p.DEFAULT_FLIP_TURN), 6)), "turn beyond which the sign-flip "
+        "test runs (plus twice the sensor's own recent turn)", minimum=0.0, maximum=180.0,
+        unit="deg")
+    plausible_flip_jump: float = setting(
+        _p.DEFAULT_FLIP_JUMP, "position jump beyond which the sign-flip test runs",
+        minimum=0.0, maximum=10.0, unit="m")
 
     @classmethod
     def fields(cls) -> tuple[Field, ...]:

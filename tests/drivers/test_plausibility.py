@@ -236,6 +236,9 @@ birds = 2
     ("plausible_gap = nan", "finite"),
     ("plausible_confirm = 1", "must be >= 2"),
     ("plausibility = 1", "true or false"),
+    ("plausible_flip_check = 1", "true or false"),
+    ("plausible_flip_turn = 200", "must be <= 180"),
+    ("plausible_flip_jump = -0.1", "must be >= 0"),
 ])
 def test_a_bad_plausibility_setting_is_located_in_the_config(line, message):
     text = textwrap.dedent(CONFIG) + line + "\n"
@@ -255,6 +258,12 @@ def test_plausibility_settings_from_the_config_reach_the_driver():
     limits = cls(config.devices[0].name, config.devices[0].settings).plausibility.limits
     assert limits.speed == (20.0, 5.0) and limits.turn_rate == 30.0
     assert limits.confirm == 4 and limits.turn_slack == pytest.approx(np.radians(5.0))
+    assert limits.flip_check and limits.flip_turn == pytest.approx(np.radians(20.0))
+    text += "plausible_flip_check = false\nplausible_flip_turn = 30\nplausible_flip_jump = 0.1\n"
+    config = parse_config(text, "rig.toml")
+    limits = cls(config.devices[0].name, config.devices[0].settings).plausibility.limits
+    assert not limits.flip_check and limits.flip_jump == 0.1
+    assert limits.flip_turn == pytest.approx(np.radians(30.0))
     with pytest.raises(SettingError, match="plausible_gap"):
         cls("f", {"plausible_gap": 0.0})
 
