@@ -129,29 +129,23 @@ class _Layout:
             self.timecode_tail = pack("timecode_rate") + pack(timecode_rate)
 
 
-class PostureEncoder:
-    """Posture frames of one agent, byte-identical to :func:`codec.encode` of the message.
+class _TemplateEncoder:
+    """The frames of one topic: a template path (``_fast``: None at the first doubt)
+    and :func:`codec.encode` for what it leaves; ``fast`` and ``general`` count the
+    frames each encoded (a message the general encoder refused is counted in neither)."""
 
-    ``fast`` and ``general`` count the frames each path encoded (a posture the fast path
-    left to the general encoder that raised is counted in neither).
-    """
-
-    def __init__(self, agent: str) -> None:
-        topic = topics.posture_topic(agent)
+    def __init__(self, topic: str) -> None:
         topics.parse_topic(topic)
         #: the topic the frames are published on
         self.topic = topic
-        self.agent = agent
         self.prefix = topic.encode("ascii") + topics.TERMINATOR
         self.fast = 0
         self.general = 0
-        self._layouts: dict[tuple[Any, ...], _Layout] = {}
-        self._action_heads: dict[tuple[str, str, str], bytes] = {}
-        #: the last bone indices seen, as (dtype, bytes), and their validated tuple
-        self._indices_key: tuple[str, bytes] | None = None
-        self._indices: tuple[int, ...] | None = None
 
-    def encode(self, message: PostureMessage) -> bytes:
+    def _fast(self, message: Any) -> bytes | None:
+        raise NotImplementedError
+
+    def encode(self, message: Any) -> bytes:
         """One ZeroMQ frame for ``message``; ProtocolError for a malformed message."""
         frame = self._fast(message)
         if frame is None:
@@ -160,6 +154,23 @@ class PostureEncoder:
         else:
             self.fast += 1
         return frame
+
+
+class PostureEncoder(_TemplateEncoder):
+    """Posture frames of one agent, byte-identical to :func:`codec.encode` of the message.
+
+    ``fast`` and ``general`` count the frames each path encoded (a posture the fast path
+    left to the general encoder that raised is counted in neither).
+    """
+
+    def __init__(self, agent: str) -> None:
+        super().__init__(topics.posture_topic(agent))
+        self.agent = agent
+        self._layouts: dict[tuple[Any, ...], _Layout] = {}
+        self._action_heads: dict[tuple[str, str, str], bytes] = {}
+        #: the last bone indices seen, as (dtype, bytes), and their validated tuple
+        self._indices_key: tuple[str, bytes] | None = None
+        self._indices: tuple[int, ...] | None = None
 
     # -- the fast path: None at the first doubt ------------------------------------------
 
@@ -338,7 +349,7 @@ def _stamp_shape(values: tuple[Any, ...]) -> tuple[Any, Any, tuple[bytes, ...]] 
     return shape
 
 
-class SensorsEncoder:
+class SensorsEncoder(_TemplateEncoder):
     """``sensors.<device>`` frames of one device, byte-identical to :func:`codec.encode`.
 
     The template covers the usual frame: every sensor valid (``valid`` a bool array),
@@ -350,24 +361,9 @@ class SensorsEncoder:
     _NORM2_SLACK = 2 * QUATERNION_NORM_TOLERANCE - 1.1e-6
 
     def __init__(self, device: str) -> None:
-        topic = topics.sensors_topic(device)
-        topics.parse_topic(topic)
-        self.topic = topic
+        super().__init__(topics.sensors_topic(device))
         self.device = device
-        self.prefix = topic.encode("ascii") + topics.TERMINATOR
-        self.fast = 0
-        self.general = 0
         self._layouts: dict[tuple[int, bool, bool], tuple[bytes, ...]] = {}
-
-    def encode(self, message: SensorsMessage) -> bytes:
-        """One ZeroMQ frame for ``message``; ProtocolError for a malformed message."""
-        frame = self._fast(message)
-        if frame is None:
-            frame = encode(message)
-            self.general += 1
-        else:
-            self.fast += 1
-        return frame
 
     def _fast(self, m: SensorsMessage) -> bytes | None:
         seq, valid, orientations, positions = m.seq, m.valid, m.orientations, m.positions

@@ -215,12 +215,8 @@ class Publisher:
              message.bones_rig) = bones
         if timecode is not None:
             message.timecode, message.frame, message.timecode_rate = timecode
-        try:
-            frame = encoder.encode(message)
-        except ProtocolError as exc:
-            self.encode_errors += 1
-            self.dropped += 1
-            log.error("not published on %s (invalid message): %s", topic, exc)
+        frame = self._encoded(encoder, message)
+        if frame is None:
             for rec in self.recordings.get(agent, ()):
                 rec.errors += 1
             return False
@@ -243,14 +239,20 @@ class Publisher:
         # seq is the device's frame sequence number (protocol 4.3): a frame the hand-over
         # had to drop shows as a gap.
         message = SensorsMessage.from_sensor_frame(frame, stamps=stamps)
+        encoded = self._encoded(encoder, message)
+        if encoded is None:
+            return False
+        return self._send_frame(topics.SENSORS, topic, encoded)
+
+    def _encoded(self, encoder: Any, message: Any) -> bytes | None:
+        """``message`` encoded, or None for a malformed one (counted, logged, dropped)."""
         try:
-            encoded = encoder.encode(message)
+            return encoder.encode(message)
         except ProtocolError as exc:
             self.encode_errors += 1
             self.dropped += 1
-            log.error("not published on %s (invalid message): %s", topic, exc)
-            return False
-        return self._send_frame(topics.SENSORS, topic, encoded)
+            log.error("not published on %s (invalid message): %s", encoder.topic, exc)
+            return None
 
     def _packed_skeleton(self, agent: str, skeleton: Any) -> _PackedSkeleton:
         cached = self._skeletons.get(agent)
