@@ -5,6 +5,9 @@ Tait-Bryan flexion and medial rotation are only determined together, and a paren
 segment held one frame back (its sensor lost while the trunk turns) swings them against
 each other by tens of degrees while the arm's orientation moves by a fraction of one.
 The Xsens wire-fault soak showed such a 36 degree posture step (docs/plausibility.md).
+At the lock itself fresh readings need the same care: the first and third angles'
+arctangents divide vanishing entries there, so the readings' rounding (or, exactly at
+90 degrees, nothing at all) sets their split unless the solver keeps it continuous.
 The virtual clock here is the frames' own times: no wall clock is read.
 """
 
@@ -26,9 +29,9 @@ SETTLE = 4
 
 def _motion(skeleton, frames, cross_at, offset_deg):
     """Rest, then the left shoulder's abduction rising 1 degree a frame through 90
-    (``offset_deg`` short of it at frame ``cross_at``; never exactly 90 in a frame, where
-    even exact readings leave flexion against rotation undetermined), medially rotated,
-    while the trunk twists 1.3 degrees a frame."""
+    (``offset_deg`` short of it at frame ``cross_at``; 0 puts a frame exactly at the lock,
+    where the readings alone leave flexion against rotation undetermined), medially
+    rotated, while the trunk twists 1.3 degrees a frame."""
     dof = np.tile(skeleton.rest_dof, (frames, 1))
     k = np.arange(frames) - cross_at
     dof[:, skeleton.dof_index("l_shoulder_abduction")] = np.radians(90.0 - offset_deg + k)
