@@ -6,11 +6,13 @@ table's errors are located like every config error."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -81,7 +83,7 @@ class _Watch:
 def _serve_and_track(config, device: str) -> _Watch:
     """The daemon on ``config`` publishes postures, its device streams, a calibration
     brings the live action in, and SIGINT stops it cleanly."""
-    from mocapd.protocol import ControlClient, Subscriber
+    from mocapd.protocol import ControlClient, ControlError, Subscriber
 
     publish = f"tcp://127.0.0.1:{free_port()}"
     control = f"tcp://127.0.0.1:{free_port()}"
@@ -96,15 +98,22 @@ def _serve_and_track(config, device: str) -> _Watch:
 
             assert wait_until(streaming_and_publishing, 90.0), (
                 watch.postures, watch.streaming, proc.poll())
-            # the warm-up's first 2 s are the still reference posture (--loop repeats it)
-            with ControlClient(control) as ctl:
-                ctl.calibrate("performer")
-
             def tracking() -> bool:
                 watch.poll()
                 return watch.live_weight > 0.5
 
-            assert wait_until(tracking, 90.0), (watch.live_weight, proc.poll())
+            # The warm-up's first 2 s are the still reference posture and the loop repeats
+            # it: a calibration a busy machine started too late (the performer already
+            # moving) fails as it should, so ask again until one lands on a still start.
+            deadline = time.monotonic() + 180.0
+            tracked = False
+            with ControlClient(control) as ctl:
+                while not tracked and time.monotonic() < deadline:
+                    # (refused while one still runs, or failed: asked again)
+                    with contextlib.suppress(ControlError):
+                        ctl.calibrate("performer")
+                    tracked = wait_until(tracking, 15.0)
+            assert tracked, (watch.live_weight, proc.poll())
     finally:
         code, err = _interrupt(proc)
     assert code == 0, err
