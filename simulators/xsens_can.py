@@ -45,6 +45,9 @@ DEFAULT_OUTPUTS = ("SampleTime", "GroupCounter", "StatusWord", "Quaternion")
 #: (docs/devices/xsens-can.md#xsens-messages).
 ERROR_BUFFER_OVERFLOW = 0x01
 
+#: How late the simulator's thread may reach a sample and still send it (seconds).
+CATCH_UP_S = 0.1
+
 
 def encode_quaternion(q: Sequence[float], scale: str = "dbc") -> bytes:
     """Quaternion w, x, y, z as 4 big-endian int16, rounded to nearest, saturated."""
@@ -119,21 +122,23 @@ class MtiNode:
         return frames
 
     def due(self, now: float, busy: bool) -> list[CanFrame]:
-        """Frames of the newest sample due by ``now``. A sample due while ``busy`` (the
-        node's previous frames still wait for the bus), or overtaken by a newer one, is
-        lost as when the MTi's output buffer overflows; the next sample sent carries an
-        Error 0x01 message and the GroupCounter shows the gap."""
+        """Frames of every sample due by ``now``, each measured and stamped at its own
+        time. An MTi samples on its own clock, so a sample this simulator's thread
+        reaches late (a busy host) is still sent as the hardware would have sent it;
+        only a sample due while ``busy`` (the node's previous frames still wait for the
+        bus), or older than ``CATCH_UP_S`` (the simulator stalled), is lost as when the
+        MTi's output buffer overflows: the next sample sent carries an Error 0x01
+        message and the GroupCounter shows the gap."""
         frames: list[CanFrame] = []
         while self.next_sample <= now:
             t, index = self.next_sample, self.counter
             self.counter += 1
             self.next_sample = self.start_time + self.counter * self.period
-            if busy or frames:
+            if busy or now - t > CATCH_UP_S:
                 self.skipped += 1
                 self._overflowed = True
-                if busy:
-                    continue
-            frames = self.sample_frames(t, index)
+                continue
+            frames += self.sample_frames(t, index)
         return frames
 
 

@@ -9,8 +9,9 @@ sensor ``offset = q_sensor^-1 * q_segment_rest``. At run time
 
 The :class:`Calibrator` waits until every sensor is valid and still over a window
 (angular and linear spread under thresholds), averages the window and builds a
-:class:`Calibration`. It refuses a window with a missing sensor or motion, saying which
-sensor and by how much.
+:class:`Calibration`. It refuses a window with motion or a sensor missing for longer than
+``max_gap_s``, saying which sensor and by how much; a sample with a sensor missing for a
+moment (a lost CAN frame) is passed over, since the performer did not move for it.
 """
 
 from __future__ import annotations
@@ -165,14 +166,18 @@ class Calibrator:
             NaN for x / z meaning "straight over (under) its sensor" (no horizontal
             offset): the spot the performer stands on, if one is marked.
         has_position: False for orientation-only sensors (no position checks).
+        max_gap_s: longest time without a sample of every sensor that the window spans;
+            samples with a sensor missing are passed over, a longer gap restarts it.
     """
 
     def __init__(self, segments: list[str], *, window_s: float = 1.0, still_deg: float = 2.0,
                  still_mm: float = 10.0, heading: float = 0.0,
                  location_segment: str | None = "pelvis",
-                 rest_location: np.ndarray | None = None, has_position: bool = True) -> None:
+                 rest_location: np.ndarray | None = None, has_position: bool = True,
+                 max_gap_s: float = 0.1) -> None:
         if window_s <= 0:
             raise ValueError("calibration window must be > 0 s")
+        self.max_gap_s = float(max_gap_s)
         self.segments = list(segments)
         self.window_s = float(window_s)
         self.still_deg = float(still_deg)
@@ -193,17 +198,24 @@ class Calibrator:
         if self.result is not None:
             return self.status
         valid = np.asarray(valid, dtype=bool)
+        t = float(t)
+        if self._samples and t - self._samples[-1][0] > self.max_gap_s:
+            self._samples.clear()
         if not valid.all():
             missing = [self.segments[i] for i in np.flatnonzero(~valid)]
-            self._samples.clear()
             reason = f"no valid reading from sensor(s) on {', '.join(missing)}"
-            self.status = CalibrationStatus("waiting", 0.0, reason)
+            if self._samples:  # a moment's gap: the window goes on
+                span = self._samples[-1][0] - self._samples[0][0]
+                self.status = CalibrationStatus("collecting", min(span / self.window_s, 1.0),
+                                                reason)
+            else:
+                self.status = CalibrationStatus("waiting", 0.0, reason)
             return self.status
         q = quat_normalize(np.asarray(orientation, dtype=float))
         if self._samples:  # one hemisphere per sensor so averages are meaningful
             ref = self._samples[0][2]
             q = np.where(np.sum(q * ref, axis=1, keepdims=True) < 0, -q, q)
-        self._samples.append((float(t), np.asarray(position, dtype=float).copy(), q))
+        self._samples.append((t, np.asarray(position, dtype=float).copy(), q))
         # Keep the shortest run of samples that still spans the window.
         while len(self._samples) > 1 and t - self._samples[1][0] >= self.window_s:
             self._samples.popleft()

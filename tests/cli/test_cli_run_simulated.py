@@ -96,23 +96,24 @@ def _serve_and_track(config, device: str) -> _Watch:
                 watch.poll()
                 return watch.postures >= 10 and watch.streaming
 
-            assert wait_until(streaming_and_publishing, 90.0), (
+            assert wait_until(streaming_and_publishing, 60.0), (
                 watch.postures, watch.streaming, proc.poll())
             def tracking() -> bool:
                 watch.poll()
                 return watch.live_weight > 0.5
 
             # The warm-up's first 2 s are the still reference posture and the loop repeats
-            # it: a calibration a busy machine started too late (the performer already
-            # moving) fails as it should, so ask again until one lands on a still start.
-            deadline = time.monotonic() + 180.0
+            # it every 20 s; the calibrator waits for it, and is asked again in case a
+            # busy machine broke one still phase. The deadlines stay inside the test's
+            # timeout so a failure says where it stood.
+            deadline = time.monotonic() + 150.0
             tracked = False
             with ControlClient(control) as ctl:
                 while not tracked and time.monotonic() < deadline:
                     # (refused while one still runs, or failed: asked again)
                     with contextlib.suppress(ControlError):
                         ctl.calibrate("performer")
-                    tracked = wait_until(tracking, 15.0)
+                    tracked = wait_until(tracking, 25.0)
             assert tracked, (watch.live_weight, proc.poll())
     finally:
         code, err = _interrupt(proc)
@@ -122,6 +123,7 @@ def _serve_and_track(config, device: str) -> _Watch:
     return watch
 
 
+@pytest.mark.timeout(300)
 def test_run_on_the_hydra_example_publishes_and_stops_on_sigint():
     need("hydra")
     watch = _serve_and_track(REPO / "examples" / "sim" / "hydra.toml", "hydra")
@@ -129,6 +131,7 @@ def test_run_on_the_hydra_example_publishes_and_stops_on_sigint():
     assert watch.gm is not None and np.linalg.norm(watch.gm[[0, 2]]) < 0.5, watch.gm
 
 
+@pytest.mark.timeout(300)
 def test_run_on_a_simulated_can_bus_through_the_slcan_pty(tmp_path):
     need("xsens-can")
     config = tmp_path / "xsens.toml"
