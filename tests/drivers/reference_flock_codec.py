@@ -1,0 +1,522 @@
+"""FROZEN copy of ``mocapd.drivers.flock.codec`` (and the ``words`` function it uses)
+before its per-frame fast path (issue 12).
+
+Do not edit: ``test_flock_codec_equivalence.py`` runs this decoder and the current one
+side by side and requires identical frames and fault counts. Original module docstring
+follows.
+
+Stream decoder of Flock of Birds records: bytes in, validated ``SensorFrame``s out.
+
+Framing (docs/devices/flock.md#flock-framing): every bird record starts with the only byte whose MSB
+(the phasing bit) is set. A record is accepted only when
+
+- it is exactly ``2 * words + buttons + group`` bytes from its phasing byte to the next
+  phasing byte (so no byte of it has the MSB set, and none was lost or added), and
+- the byte after it, when it has arrived, is the next record's phasing byte.
+
+A record that ends the data received so far is accepted at once in group mode (its
+address byte, checked against the configured bird, confirms the length); a stand-alone
+record is held until the next byte arrives (``confirm_tail``), so that a byte inserted
+into it can never pass. Anything else is a framing fault: the bytes up to the next
+phasing byte are discarded, the decoder resumes with that byte (the leftover is kept,
+as IGSTK does, not flushed as VRPN does), and one ``lost_sync`` is counted per run of
+consecutive broken records. A lone phasing byte also voids the record that follows it:
+a stray phasing byte right after a record's first byte would otherwise pass as that
+record with a wrong first byte.
+
+Plausibility on records whose framing is intact (a flipped bit inside a word):
+quaternions whose norm is off by more than the 14-bit quantisation allows, matrices
+that are not rotations within the same bound, elevations beyond +-90 degrees and,
+optionally, positions that moved faster than ``max_speed``. Such a sensor is
+``valid=False`` in its frame; the other sensors still count.
+
+Fault kinds counted in ``faults``: ``lost_sync``, ``discarded_bytes`` (n = bytes),
+``bad_address``, ``bad_button``, ``quaternion_norm``, ``matrix_not_rotation``,
+``elevation_range``, ``jump``, ``missing_bird`` (n = birds absent from an emitted frame).
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import re
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from mocapd.drivers.flock.commands import (
+    FORMATS,
+    INCH,
+    WORD_FULL_SCALE,
+    RecordFormat,
+    record_length,
+)
+from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
+from mocapd.rotations import (
+    EPS,
+    matrix_to_quat,
+    quat_conjugate,
+    quat_normalize,
+    zyx_euler_to_quat,
+)
+
+log = logging.getLogger(__name__)
+
+#: the step between two transmitted word values (the 2 LSBs are never sent)
+WORD_STEP = 4
+
+
+def unpack_words(raw: np.ndarray) -> np.ndarray:
+    """(..., 2k) uint8 record bytes to (..., k) int16 words (phasing bits ignored)."""
+    raw = np.asarray(raw, dtype=np.uint8)
+    if raw.shape[-1] % 2:
+        raise ValueError("a word record has an even number of bytes")
+    ls = (raw[..., 0::2] & 0x7F).astype(np.uint16)
+    ms = (raw[..., 1::2] & 0x7F).astype(np.uint16)
+    return ((ms << 9) | (ls << 2)).view(np.int16)
+
+
+#: Largest error of one transmitted unit-range component: the device drops the 2 LSBs
+#: of a 16-bit word (< 4 counts) after its own rounding (< 1 count): < 4/32768 = 2^-13.
+COMPONENT_ERROR = WORD_STEP / WORD_FULL_SCALE
+#: | |q| - 1 | <= |e| <= sqrt(4) * 2^-13 for a quaternion whose 4 components are each off
+#: by less than 2^-13 (w = 1 itself is not encodable: it is sent as 0x7FFC, 1.2e-4 low).
+QUATERNION_NORM_TOLERANCE = 2.0 * COMPONENT_ERROR
+#: |(M M^T - I)_ij| <= |c_i||e_j| + |e_i||c_j| + |e_i||e_j| with |e| <= sqrt(3) * 2^-13.
+MATRIX_TOLERANCE = 2.0 * np.sqrt(3.0) * COMPONENT_ERROR + 3.0 * COMPONENT_ERROR**2
+#: Elevation (Yang) is defined on +-90 degrees: 16384 counts.
+ELEVATION_LIMIT = 16384
+_BUTTON_VALUES = np.array([0x00, 0x10, 0x30, 0x70])
+_BUTTONS = frozenset(_BUTTON_VALUES.tolist())
+#: a byte with the phasing bit: the first byte of a record
+_PHASING_BYTE = re.compile(rb"[\x80-\xff]")
+
+
+class FlockDecoder:
+    """Streaming decoder of one Flock port: ``feed(data, received_ns) -> list[SensorFrame]``.
+
+    Args:
+        name: device name put in the frames.
+        record_format: a key of ``commands.FORMATS`` (``"pos-quat"``, ``"pos-angles"``...).
+        addresses: group mode: the FBB addresses of the configured birds, in sensor order
+            (sensor i is ``addresses[i]``; records carry their address byte). None:
+            stand-alone or one port per bird (no address byte, one sensor).
+        scale_in: position full scale in inches (36, 72 or 144 with an ERT).
+        buttons: button mode on (one button byte after the data words).
+        conjugate: conjugate quaternion records (for a site whose quaternions prove to be
+            the inverse of the manual's definition;
+            docs/devices/flock.md#flock-orientation-sense).
+        max_speed: reject positions that moved faster than this (m/s); None: off.
+        measurement_period_s: the shortest time between two readings of one bird, used
+            by the speed check when several records arrive in one read.
+        quaternion_tolerance: allowed | |q| - 1 |; default from the quantisation.
+        confirm_tail: hold a record that ends the received data until the next byte
+            shows it is whole; default True stand-alone, False in group mode.
+        faults: counter to use (a new one when None).
+        baudrate: the line rate (how long a record takes on the wire).
+
+    Sample times: in group mode the flock measures every bird at once and sends the
+    frame when its UART is free, with no time stamp; a frame's ``sample_ns`` (the same
+    for every bird) is the latest time it can have been measured: its first record's
+    receive time less that record's time on the wire, or its last record's receive time
+    less the time of all its records on the wire, whichever is earlier.
+    """
+
+    def __init__(self, name: str = "flock", *, record_format: str = "pos-quat",
+                 addresses: Sequence[int] | None = None, scale_in: float = 36.0,
+                 buttons: bool = False, conjugate: bool = False,
+                 max_speed: float | None = None, measurement_period_s: float = 1 / 103.3,
+                 quaternion_tolerance: float = QUATERNION_NORM_TOLERANCE,
+                 confirm_tail: bool | None = None, faults: FaultCounter | None = None,
+                 baudrate: float = 115200.0) -> None:
+        if record_format not in FORMATS:
+            raise ValueError(f"unknown record format {record_format!r}; "
+                             f"one of {', '.join(FORMATS)}")
+        self.name = name
+        self.format: RecordFormat = FORMATS[record_format]
+        self.group = addresses is not None
+        self.addresses = list(addresses) if addresses is not None else []
+        if self.group:
+            if not self.addresses:
+                raise ValueError("group mode needs at least one bird address")
+            if sorted(set(self.addresses)) != self.addresses or not (
+                    self.addresses[0] >= 1 and self.addresses[-1] <= 126):
+                raise ValueError(f"bird addresses must increase within 1..126: {addresses}")
+        self.sensors = len(self.addresses) if self.group else 1
+        self.buttons = bool(buttons)
+        self.record_length = record_length(self.format, group=self.group, buttons=self.buttons)
+        self.position_scale = float(scale_in) * INCH / WORD_FULL_SCALE
+        self.conjugate = bool(conjugate)
+        self.max_speed = max_speed
+        self.measurement_period_s = float(measurement_period_s)
+        self.quaternion_tolerance = float(quaternion_tolerance)
+        self.confirm_tail = (not self.group) if confirm_tail is None else bool(confirm_tail)
+        self.faults = faults or FaultCounter(name)
+        self.record_wire_ns = round(self.record_length * 10 * 1e9 / float(baudrate))
+        self._index_of = np.full(256, -1, dtype=np.int64)
+        for i, a in enumerate(self.addresses):
+            self._index_of[a] = i
+        self._buf = bytearray()
+        # (end offset in _buf, received_ns) of each fed chunk still buffered: a record
+        # held back keeps the receive time of its own last byte
+        self._chunks: list[tuple[int, int]] = []
+        self._in_bad_run = False
+        self._after_lone_start = False
+        self._sequence = 0
+        # Records framed but not decoded yet: a frame's records are decoded together when
+        # its last one arrives (or the next frame's first), not one read at a time.
+        self._pending: list[bytes] = []
+        self._pending_ns: list[int] = []
+        #: the bird index the assembly will have placed last once the pending records
+        #: are decoded (``_last_index`` when none is pending)
+        self._expected_last = -1
+        self._last_position = np.full((self.sensors, 3), np.nan)
+        self._last_ns = np.zeros(self.sensors, dtype=np.int64)
+        self._new_frame()
+
+    # -- public -------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget buffered bytes and the frame being assembled (after a device reset)."""
+        self._buf.clear()
+        self._chunks.clear()
+        self._in_bad_run = False
+        self._after_lone_start = False
+        if self._pending:  # a frame cut short: its records' faults still count
+            self._decode_pending()
+        self._expected_last = -1
+        self._last_position[:] = np.nan
+        self._new_frame()
+
+    @property
+    def buffered(self) -> int:
+        """Bytes kept for the next ``feed`` (an incomplete or unconfirmed record)."""
+        return len(self._buf)
+
+    def feed(self, data: bytes, received_ns: int) -> list[SensorFrame]:
+        """Decode ``data`` (any split of the stream) received at host time ``received_ns``."""
+        buf = self._buf
+        if data:
+            was = len(buf)
+            buf += data
+            self._chunks.append((len(buf), int(received_ns)))
+            if was and len(buf) < self.record_length and data.isascii():
+                # The buffer holds one record's start (framing leaves nothing else) and
+                # no phasing byte came: nothing can complete or break before more bytes.
+                return []
+        if not buf:
+            return []
+        snapshot = bytes(buf)
+        ends = [end for end, _ in self._chunks]
+        times = [ns for _, ns in self._chunks]
+        starts = self._frame(snapshot)
+        if not starts:
+            return []
+        length = self.record_length
+        complete = False
+        for s in starts:
+            # the chunk holding the record's last byte gives its receive time
+            self._pending.append(snapshot[s:s + length])
+            self._pending_ns.append(times[bisect.bisect_left(ends, s + length)])
+            complete = self._track(snapshot, s) or complete
+        if not complete:
+            # records of a frame still being received: decoded with its last, or now if
+            # they are half of it or more (then the read that completes the frame, the
+            # one its latency waits for, decodes only the rest)
+            if 2 * len(self._pending) >= self.sensors:
+                self._decode_pending()
+            return []
+        return self._decode_pending()
+
+    def _decode_pending(self) -> list[SensorFrame]:
+        """Decode the records framed so far (their faults counted) and assemble them."""
+        records = np.frombuffer(b"".join(self._pending), dtype=np.uint8).reshape(
+            -1, self.record_length)
+        record_ns = np.array(self._pending_ns, dtype=np.int64)
+        self._pending.clear()
+        self._pending_ns.clear()
+        frames = self._decode(records, record_ns)
+        self._expected_last = self._last_index
+        return frames
+
+    def _track(self, data: bytes, start: int) -> bool:
+        """Follow the record at ``start`` through the address order as :meth:`_assemble`
+        will (``_expected_last``: the bird index it will have last placed); whether it
+        completes a frame, i.e. whether the records pending must be decoded now."""
+        if not self.group:
+            return True  # every stand-alone record is a frame
+        end = start + self.record_length
+        i = int(self._index_of[data[end - 1]])
+        if i < 0 or (self.buttons and data[start + self.format.data_bytes] not in _BUTTONS):
+            return False  # dropped by the decoding (counted there)
+        emits = i <= self._expected_last or i == self.sensors - 1
+        self._expected_last = -1 if i == self.sensors - 1 else i
+        return emits
+
+    # -- framing ------------------------------------------------------------------------
+
+    def _frame(self, arr: bytes) -> list[int]:
+        """Start offsets of the well-framed records in ``arr`` (the buffer's bytes); trims
+        the buffer."""
+        n = len(arr)
+        length = self.record_length
+        starts = [m.start() for m in _PHASING_BYTE.finditer(arr)]
+        good: list[int] = []
+        consumed = 0
+        first = starts[0] if starts else n
+        if first:
+            self._broken(first)
+            consumed = first
+        last = len(starts) - 1
+        for k, s in enumerate(starts):
+            if k < last:
+                span = starts[k + 1] - s
+            else:
+                span = n - s
+                if span < length or (span == length and self.confirm_tail):
+                    break  # incomplete, or whole but not yet confirmed by the next byte
+                if span == length and self.group and not self._tail_is_next(arr, s, good):
+                    # A record ending the read is taken unconfirmed only when its address
+                    # is the bird expected next; else (an inserted byte can make a false
+                    # record end with another bird's address) wait for the next byte.
+                    break
+            if span == length and not self._after_lone_start:
+                good.append(s)
+                self._in_bad_run = False
+            else:
+                self._broken(span)
+            # A lone phasing byte followed by a record-long span is either a stray byte
+            # before a good record or a stray phasing byte that took the place of a
+            # record's first byte (its X word would be wrong): the two cannot be told
+            # apart, so that record is dropped too.
+            self._after_lone_start = span == 1
+            consumed = s + span
+        del self._buf[:consumed]
+        self._chunks = [(end - consumed, ns) for end, ns in self._chunks if end > consumed]
+        return good
+
+    def _tail_is_next(self, arr: bytes, start: int, good: list[int]) -> bool:
+        """Whether the record at ``start`` carries the address of the bird due next."""
+        previous = self._expected_last
+        for g in reversed(good):   # the last record before it with a known address
+            index = int(self._index_of[arr[g + self.record_length - 1]])
+            if index >= 0:
+                previous = index
+                break
+        expected = previous + 1 if 0 <= previous < self.sensors - 1 else 0
+        return int(self._index_of[arr[start + self.record_length - 1]]) == expected
+
+    def _broken(self, nbytes: int) -> None:
+        self.faults.count("discarded_bytes", f"{nbytes} bytes", n=nbytes)
+        if not self._in_bad_run:
+            self._in_bad_run = True
+            self.faults.count("lost_sync", f"{nbytes} bytes out of record framing")
+
+    # -- values -------------------------------------------------------------------------
+
+    def _decode(self, records: np.ndarray, record_ns: np.ndarray) -> list[SensorFrame]:
+        fmt = self.format
+        n_rec = len(records)
+        words = unpack_words(records[:, :fmt.data_bytes]).astype(np.float64)
+        keep = np.ones(n_rec, dtype=bool)
+        if self.group:
+            index = self._index_of[records[:, -1]]
+            bad = index < 0
+            if bad.any():
+                self.faults.count("bad_address", f"address bytes {records[bad, -1].tolist()}",
+                                  n=int(bad.sum()))
+                keep &= ~bad
+        else:
+            index = np.zeros(n_rec, dtype=np.int64)
+        button = None
+        if self.buttons:
+            button = records[:, fmt.data_bytes].astype(np.int64)
+            bad = ~np.isin(button, _BUTTON_VALUES)
+            if bad.any():
+                self.faults.count("bad_button", f"button bytes {button[bad].tolist()}",
+                                  n=int(bad.sum()))
+                keep &= ~bad
+
+        plausible = np.ones(n_rec, dtype=bool)
+        o = 0
+        if fmt.position:
+            position = words[:, :3] * self.position_scale
+            o = 3
+        else:
+            position = np.full((n_rec, 3), np.nan)
+        if fmt.orientation == "quaternion":
+            q = words[:, o:o + 4] / WORD_FULL_SCALE
+            norm = np.sqrt(np.add.reduce(q * q, axis=1))  # as np.linalg.norm, once
+            off = np.abs(norm - 1.0) > self.quaternion_tolerance
+            self._reject(off & keep, "quaternion_norm", plausible)
+            # what quat_normalize gives, without its checks unless a norm is zero
+            q = q / norm[:, None] if (norm > EPS).all() else quat_normalize(q)
+            orientation = quat_conjugate(q) if self.conjugate else q
+        elif fmt.orientation == "matrix":
+            # Words are M11, M21, M31, M12... of the manual's M (transmitter -> sensor);
+            # read row-major they are M^T, the sensor's orientation in the tracker frame.
+            rot = words[:, o:o + 9].reshape(n_rec, 3, 3) / WORD_FULL_SCALE
+            err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+            off = (err > MATRIX_TOLERANCE) | (np.linalg.det(rot) <= 0)
+            self._reject(off & keep, "matrix_not_rotation", plausible)
+            orientation = matrix_to_quat(rot)
+        elif fmt.orientation == "angles":
+            elevation_words = words[:, o + 1]
+            self._reject((np.abs(elevation_words) > ELEVATION_LIMIT) & keep,
+                         "elevation_range", plausible)
+            orientation = angles_to_quat(words[:, o:o + 3] * (np.pi / WORD_FULL_SCALE))
+        else:
+            orientation = np.zeros((n_rec, 4))
+            orientation[:, 0] = 1.0
+        return self._assemble(index, keep, plausible, position, orientation, button,
+                              record_ns)
+
+    def _reject(self, mask: np.ndarray, kind: str, plausible: np.ndarray) -> None:
+        if mask.any():
+            self.faults.count(kind, f"{int(mask.sum())} sensor readings rejected",
+                              n=int(mask.sum()))
+            plausible &= ~mask
+
+    # -- frames -------------------------------------------------------------------------
+
+    def _new_frame(self) -> None:
+        n = self.sensors
+        self._pos = np.full((n, 3), np.nan)
+        self._quat = np.zeros((n, 4))
+        self._quat[:, 0] = 1.0
+        self._valid = np.zeros(n, dtype=bool)
+        self._filled = np.zeros(n, dtype=bool)
+        self._button = np.zeros(n, dtype=np.int64)
+        self._last_index = -1
+        self._frame_ns = 0
+        self._first_ns = 0
+
+    def _assemble(self, index: np.ndarray, keep: np.ndarray, plausible: np.ndarray,
+                  position: np.ndarray, orientation: np.ndarray, button: np.ndarray | None,
+                  record_ns: np.ndarray) -> list[SensorFrame]:
+        """Group records into frames by address order (see docs/devices/flock.md).
+
+        The records are followed one by one (frame boundaries, receive times, the speed
+        check); their values are placed into the frame being assembled in one step per
+        run of records of one frame (their bird indices increase within a run)."""
+        frames: list[SensorFrame] = []
+        last_bird = self.sensors - 1
+        indices = index.tolist()
+        times = record_ns.tolist()
+        plausible_ = plausible.tolist()
+        check_speed = self.max_speed is not None and self.format.position
+        rows: list[int] = []
+        birds: list[int] = []
+        oks: list[bool] = []
+        for r in np.flatnonzero(keep).tolist():
+            i = indices[r]
+            received_ns = times[r]
+            if i <= self._last_index:  # a new frame starts before the old one completed
+                self._place(rows, birds, oks, position, orientation, button)
+                frames.append(self._emit())
+            ok = plausible_[r]
+            if ok and check_speed:
+                ok = self._speed_ok(i, position[r], received_ns)
+            rows.append(r)
+            birds.append(i)
+            oks.append(ok)
+            self._last_index = i
+            if not self._frame_ns:
+                self._first_ns = received_ns
+            self._frame_ns = received_ns
+            if i == last_bird:
+                self._place(rows, birds, oks, position, orientation, button)
+                frames.append(self._emit())
+        self._place(rows, birds, oks, position, orientation, button)
+        return frames
+
+    def _place(self, rows: list[int], birds: list[int], oks: list[bool], position: np.ndarray,
+               orientation: np.ndarray, button: np.ndarray | None) -> None:
+        """Put records ``rows`` (of distinct birds ``birds``) into the frame being
+        assembled; empties the three lists."""
+        if not rows:
+            return
+        count = len(rows)
+        if birds[-1] - birds[0] == count - 1 and rows[-1] - rows[0] == count - 1:
+            # consecutive birds from consecutive records (the usual frame): slices
+            at: slice | list[int] = slice(birds[0], birds[-1] + 1)
+            of: slice | list[int] = slice(rows[0], rows[-1] + 1)
+        else:
+            at, of = birds, rows
+        self._pos[at] = position[of]
+        self._quat[at] = orientation[of]
+        self._valid[at] = oks
+        self._filled[at] = True
+        if button is not None:
+            self._button[at] = button[of]
+        rows.clear()
+        birds.clear()
+        oks.clear()
+
+    def _speed_ok(self, i: int, p: np.ndarray, received_ns: int) -> bool:
+        last = self._last_position[i]
+        if not np.isnan(last[0]):
+            dt = max((received_ns - int(self._last_ns[i])) * 1e-9, self.measurement_period_s)
+            slack = 2.0 * np.sqrt(3.0) * WORD_STEP * self.position_scale
+            distance = float(np.linalg.norm(p - last))
+            if distance > self.max_speed * dt + slack:
+                self.faults.count("jump", f"sensor {i} moved {distance:.3f} m in {dt:.3f} s")
+                return False
+        self._last_position[i] = p
+        self._last_ns[i] = received_ns
+        return True
+
+    def _sample_bound(self) -> int:
+        """The latest time the frame being assembled can have been measured: before its
+        first record went out, which is at least one record's time on the wire before
+        that record was received and, the records following one another on the line, at
+        least all its records' time before its last one was (the tighter of the two:
+        a read that brings the whole frame at once stamps every record with its end)."""
+        placed = int(self._filled.sum())
+        return min(self._first_ns - self.record_wire_ns,
+                   self._frame_ns - placed * self.record_wire_ns)
+
+    def bytes_to_frame(self) -> int:
+        """The fewest bytes still to come before the next ``feed`` can complete a frame
+        (every configured bird's record, as the address order expects them; 1 at least).
+        A port reader may wait for that many (``HostedStream``): fewer cannot complete
+        one, as long as no byte was lost."""
+        records = self.sensors - 1 - self._expected_last if self.group else 1
+        wanted = records * self.record_length - len(self._buf) + int(self.confirm_tail)
+        return max(1, wanted)
+
+    def _emit(self) -> SensorFrame:
+        missing = int((~self._filled).sum())
+        if missing:
+            absent = [self.addresses[i] for i in np.flatnonzero(~self._filled)]
+            self.faults.count("missing_bird", f"no record from address {absent}", n=missing)
+        extras = {}
+        if self.buttons:
+            extras["buttons"] = self._button.copy()
+        frame = SensorFrame(
+            device=self.name,
+            sequence=self._sequence,
+            position=self._pos,
+            orientation=self._quat,
+            valid=self._valid & self._filled,
+            received_ns=self._frame_ns,
+            decoded_ns=time.monotonic_ns(),
+            has_position=self.format.position,
+            extras=extras,
+            sample_ns=(np.full(self.sensors, self._sample_bound(), dtype=np.int64)
+                       if self._first_ns > 0 else None),
+        )
+        self._sequence += 1
+        self._new_frame()
+        return frame
+
+
+def angles_to_quat(zyx: np.ndarray) -> np.ndarray:
+    """(R, 3) azimuth, elevation, roll (radians, rotations about Z, Y, X) to quaternions.
+
+    The sensor's orientation is Rz(azimuth) Ry(elevation) Rx(roll), the transpose of the
+    manual's matrix M, so all record formats decode to the same rotation.
+    """
+    return zyx_euler_to_quat(zyx)
