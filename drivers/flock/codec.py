@@ -45,7 +45,7 @@ from mocapd.drivers.flock.commands import (
     RecordFormat,
     record_length,
 )
-from mocapd.drivers.flock.words import WORD_STEP, unpack_words
+from mocapd.drivers.flock.words import WORD_STEP, word_table
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
 from mocapd.rotations import (
@@ -72,6 +72,12 @@ _BUTTON_VALUES = np.array([0x00, 0x10, 0x30, 0x70])
 _BUTTONS = frozenset(_BUTTON_VALUES.tolist())
 #: a byte with the phasing bit: the first byte of a record
 _PHASING_BYTE = re.compile(rb"[\x80-\xff]")
+#: the value of each byte pair (indexed by the pair as a little-endian uint16), as a word
+#: and as a unit-range value (matrix elements, quaternion components)
+_WORDS = word_table()
+_UNIT = _WORDS / WORD_FULL_SCALE
+#: word tables of position scales in use (one per scale, shared by decoders)
+_POSITION_TABLES: dict[float, np.ndarray] = {}
 
 
 class FlockDecoder:
@@ -138,6 +144,25 @@ class FlockDecoder:
         self._index_of = np.full(256, -1, dtype=np.int64)
         for i, a in enumerate(self.addresses):
             self._index_of[a] = i
+        if self.position_scale not in _POSITION_TABLES:
+            _POSITION_TABLES[self.position_scale] = _WORDS * self.position_scale
+        self._position_table = _POSITION_TABLES[self.position_scale]
+        length = self.record_length
+        # A buffer of whole records at offsets 0, L, 2L... and at most the start of one
+        # more: the usual read, framed without a search for phasing bytes.
+        self._clean = re.compile(
+            rb"(?:[\x80-\xff][\x00-\x7f]{%d})*(?:[\x80-\xff][\x00-\x7f]{0,%d})?"
+            % (length - 1, length - 2))
+        # The address bytes of consecutive records of birds in order, from any bird on,
+        # over more records than one read can hold (None: stand-alone, no address byte).
+        self._cycle = (bytes(self.addresses) * (2 + 16384 // (length * self.sensors))
+                       if self.group else None)
+        # A quaternion whose norm is within the tolerance of 1 is not zero: no zero check.
+        self._norm_bound_nonzero = 1.0 - self.quaternion_tolerance > EPS
+        self._identity = np.zeros((self.sensors, 4))
+        self._identity[:, 0] = 1.0
+        self._no_position = np.full((self.sensors, 3), np.nan)
+        self._ones_ns = np.ones(self.sensors, dtype=np.int64)
         self._buf = bytearray()
         # (end offset in _buf, received_ns) of each fed chunk still buffered: a record
         # held back keeps the receive time of its own last byte
@@ -147,8 +172,13 @@ class FlockDecoder:
         self._sequence = 0
         # Records framed but not decoded yet: a frame's records are decoded together when
         # its last one arrives (or the next frame's first), not one read at a time.
+        # ``_pending`` holds runs of whole records, ``_pending_ns`` a time per record;
+        # ``_pending_run``: they are of birds in address order from the one after the
+        # last placed, with valid addresses (stand-alone: any records).
         self._pending: list[bytes] = []
         self._pending_ns: list[int] = []
+        self._pending_n = 0
+        self._pending_run = True
         #: the bird index the assembly will have placed last once the pending records
         #: are decoded (``_last_index`` when none is pending)
         self._expected_last = -1
@@ -189,35 +219,100 @@ class FlockDecoder:
         if not buf:
             return []
         snapshot = bytes(buf)
+        if self._after_lone_start or self._clean.fullmatch(snapshot) is None:
+            complete = self._feed_framed(snapshot)
+        else:
+            complete = self._feed_clean(snapshot)
+            if complete is None:
+                complete = self._feed_framed(snapshot)
+        if not complete:
+            # records of a frame still being received: decoded with its last, or now if
+            # they are half of it or more (then the read that completes the frame, the
+            # one its latency waits for, decodes only the rest)
+            if self._pending_n and 2 * self._pending_n >= self.sensors:
+                self._decode_pending()
+            return []
+        return self._decode_pending()
+
+    def _feed_clean(self, snapshot: bytes) -> bool | None:
+        """Take the whole records of a buffer that holds nothing else (but the start of one
+        more), as :meth:`_frame` and :meth:`_track` would; whether they complete a frame.
+        None, with nothing changed: not birds in address order, or button mode (its
+        bytes are checked record by record): the general path decides."""
+        length = self.record_length
+        n = len(snapshot)
+        taken = n // length
+        if taken * length == n and self.confirm_tail:
+            taken -= 1  # the last record waits for the next byte
+        if not taken:
+            return False
+        if self.buttons:
+            return None
+        sensors = self.sensors
+        expected = self._expected_last
+        if self.group:
+            first = expected + 1
+            addresses = snapshot[length - 1:taken * length:length]
+            # In address order the last record is also the bird due next, so the general
+            # path's check of a record ending the read (_tail_is_next) holds.
+            if addresses != self._cycle[first:first + taken]:
+                return None
+        consumed = taken * length
+        chunks = self._chunks
+        if len(chunks) == 1 or chunks[-2][0] < length:
+            self._pending_ns += [chunks[-1][1]] * taken
+        else:
+            ends = [end for end, _ in chunks]
+            times = [ns for _, ns in chunks]
+            self._pending_ns += [times[bisect.bisect_left(ends, end)]
+                                 for end in range(length, consumed + 1, length)]
+        self._pending.append(snapshot if consumed == n else snapshot[:consumed])
+        self._pending_n += taken
+        self._in_bad_run = False
+        del self._buf[:consumed]
+        rest = n - consumed
+        if not rest:
+            chunks.clear()
+        elif len(chunks) == 1:
+            chunks[0] = (rest, chunks[0][1])
+        else:
+            self._chunks = [(end - consumed, ns) for end, ns in chunks if end > consumed]
+        last = expected + taken
+        if last < sensors - 1:
+            self._expected_last = last
+            return False
+        last %= sensors
+        self._expected_last = -1 if last == sensors - 1 else last
+        return True
+
+    def _feed_framed(self, snapshot: bytes) -> bool:
+        """Frame the buffer by its phasing bytes (any damage) and take its good records;
+        whether they complete a frame."""
         ends = [end for end, _ in self._chunks]
         times = [ns for _, ns in self._chunks]
         starts = self._frame(snapshot)
         if not starts:
-            return []
+            return False
         length = self.record_length
         complete = False
+        self._pending_run = False
         for s in starts:
             # the chunk holding the record's last byte gives its receive time
             self._pending.append(snapshot[s:s + length])
             self._pending_ns.append(times[bisect.bisect_left(ends, s + length)])
             complete = self._track(snapshot, s) or complete
-        if not complete:
-            # records of a frame still being received: decoded with its last, or now if
-            # they are half of it or more (then the read that completes the frame, the
-            # one its latency waits for, decodes only the rest)
-            if 2 * len(self._pending) >= self.sensors:
-                self._decode_pending()
-            return []
-        return self._decode_pending()
+        self._pending_n += len(starts)
+        return complete
 
     def _decode_pending(self) -> list[SensorFrame]:
         """Decode the records framed so far (their faults counted) and assemble them."""
-        records = np.frombuffer(b"".join(self._pending), dtype=np.uint8).reshape(
-            -1, self.record_length)
-        record_ns = np.array(self._pending_ns, dtype=np.int64)
-        self._pending.clear()
-        self._pending_ns.clear()
-        frames = self._decode(records, record_ns)
+        pending = self._pending
+        data = pending[0] if len(pending) == 1 else b"".join(pending)
+        frames = self._decode(data, self._pending_n, self._pending_ns, self._pending_run)
+        self._pending = []
+        self._pending_ns = []
+        self._pending_n = 0
+        self._pending_run = True
         self._expected_last = self._last_index
         return frames
 
@@ -296,86 +391,133 @@ class FlockDecoder:
 
     # -- values -------------------------------------------------------------------------
 
-    def _decode(self, records: np.ndarray, record_ns: np.ndarray) -> list[SensorFrame]:
+    def _decode(self, data: bytes, n_rec: int, record_ns: list[int],
+                run: bool) -> list[SensorFrame]:
+        """Decode ``n_rec`` whole records packed in ``data`` (``run``: birds in address
+        order from the one after the last placed, all addresses valid, no button byte
+        checked) and assemble them into frames."""
         fmt = self.format
-        n_rec = len(records)
-        words = unpack_words(records[:, :fmt.data_bytes]).astype(np.float64)
-        keep = np.ones(n_rec, dtype=bool)
-        if self.group:
-            index = self._index_of[records[:, -1]]
-            bad = index < 0
-            if bad.any():
-                self.faults.count("bad_address", f"address bytes {records[bad, -1].tolist()}",
-                                  n=int(bad.sum()))
-                keep &= ~bad
-        else:
-            index = np.zeros(n_rec, dtype=np.int64)
-        button = None
-        if self.buttons:
-            button = records[:, fmt.data_bytes].astype(np.int64)
-            bad = ~np.isin(button, _BUTTON_VALUES)
-            if bad.any():
-                self.faults.count("bad_button", f"button bytes {button[bad].tolist()}",
-                                  n=int(bad.sum()))
-                keep &= ~bad
+        length = self.record_length
+        # the records' byte pairs as little-endian uint16: indices of the word tables
+        pairs = np.ndarray((n_rec, fmt.words), dtype="<u2", buffer=data,
+                           strides=(length, 2))
+        keep = index = button = None
+        if not run:
+            records = np.frombuffer(data, dtype=np.uint8).reshape(n_rec, length)
+            keep = np.ones(n_rec, dtype=bool)
+            if self.group:
+                index = self._index_of[records[:, -1]]
+                bad = index < 0
+                if bad.any():
+                    self.faults.count("bad_address",
+                                      f"address bytes {records[bad, -1].tolist()}",
+                                      n=int(bad.sum()))
+                    keep &= ~bad
+            if self.buttons:
+                button = records[:, fmt.data_bytes].astype(np.int64)
+                bad = ~np.isin(button, _BUTTON_VALUES)
+                if bad.any():
+                    self.faults.count("bad_button", f"button bytes {button[bad].tolist()}",
+                                      n=int(bad.sum()))
+                    keep &= ~bad
 
-        plausible = np.ones(n_rec, dtype=bool)
+        # plausible: None when every record is
+        plausible = position = orientation = None
         o = 0
         if fmt.position:
-            position = words[:, :3] * self.position_scale
+            position = self._position_table[pairs[:, :3]]
             o = 3
-        else:
-            position = np.full((n_rec, 3), np.nan)
         if fmt.orientation == "quaternion":
-            q = words[:, o:o + 4] / WORD_FULL_SCALE
+            q = _UNIT[pairs[:, o:o + 4]]
             norm = np.sqrt(np.add.reduce(q * q, axis=1))  # as np.linalg.norm, once
             off = np.abs(norm - 1.0) > self.quaternion_tolerance
-            self._reject(off & keep, "quaternion_norm", plausible)
-            # what quat_normalize gives, without its checks unless a norm is zero
-            q = q / norm[:, None] if (norm > EPS).all() else quat_normalize(q)
+            if not off.any() and self._norm_bound_nonzero:
+                q = q / norm[:, None]
+            else:
+                plausible = self._reject(off, keep, "quaternion_norm")
+                # what quat_normalize gives, without its checks unless a norm is zero
+                q = q / norm[:, None] if (norm > EPS).all() else quat_normalize(q)
             orientation = quat_conjugate(q) if self.conjugate else q
         elif fmt.orientation == "matrix":
             # Words are M11, M21, M31, M12... of the manual's M (transmitter -> sensor);
             # read row-major they are M^T, the sensor's orientation in the tracker frame.
-            rot = words[:, o:o + 9].reshape(n_rec, 3, 3) / WORD_FULL_SCALE
+            rot = _UNIT[pairs[:, o:o + 9]].reshape(n_rec, 3, 3)
             err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
             off = (err > MATRIX_TOLERANCE) | (np.linalg.det(rot) <= 0)
-            self._reject(off & keep, "matrix_not_rotation", plausible)
+            plausible = self._reject(off, keep, "matrix_not_rotation")
             orientation = matrix_to_quat(rot)
         elif fmt.orientation == "angles":
-            elevation_words = words[:, o + 1]
-            self._reject((np.abs(elevation_words) > ELEVATION_LIMIT) & keep,
-                         "elevation_range", plausible)
-            orientation = angles_to_quat(words[:, o:o + 3] * (np.pi / WORD_FULL_SCALE))
+            words = _WORDS[pairs[:, o:o + 3]]
+            plausible = self._reject(np.abs(words[:, 1]) > ELEVATION_LIMIT, keep,
+                                     "elevation_range")
+            orientation = angles_to_quat(words * (np.pi / WORD_FULL_SCALE))
+        if run and not (self.max_speed is not None and fmt.position) and 0 not in record_ns:
+            return self._assemble_run(n_rec, plausible, position, orientation, record_ns)
+        if index is None:  # birds in order from the one after the last placed
+            first = self._last_index + 1
+            indices = [(first + r) % self.sensors for r in range(n_rec)]
         else:
-            orientation = np.zeros((n_rec, 4))
-            orientation[:, 0] = 1.0
-        return self._assemble(index, keep, plausible, position, orientation, button,
-                              record_ns)
+            indices = index.tolist()
+        return self._assemble(indices, None if keep is None else keep.tolist(), plausible,
+                              position, orientation, button, record_ns)
 
-    def _reject(self, mask: np.ndarray, kind: str, plausible: np.ndarray) -> None:
-        if mask.any():
-            self.faults.count(kind, f"{int(mask.sum())} sensor readings rejected",
-                              n=int(mask.sum()))
-            plausible &= ~mask
+    def _reject(self, off: np.ndarray, keep: np.ndarray | None, kind: str) -> np.ndarray | None:
+        """Count the kept records ``off`` marks; the records' plausibility (None: all)."""
+        mask = off if keep is None else off & keep
+        if not mask.any():
+            return None
+        n = int(mask.sum())
+        self.faults.count(kind, f"{n} sensor readings rejected", n=n)
+        return ~mask
 
     # -- frames -------------------------------------------------------------------------
 
     def _new_frame(self) -> None:
         n = self.sensors
-        self._pos = np.full((n, 3), np.nan)
-        self._quat = np.zeros((n, 4))
-        self._quat[:, 0] = 1.0
+        self._pos = self._no_position.copy()
+        self._quat = self._identity.copy()
         self._valid = np.zeros(n, dtype=bool)
         self._filled = np.zeros(n, dtype=bool)
-        self._button = np.zeros(n, dtype=np.int64)
+        self._placed = 0
+        if self.buttons:
+            self._button = np.zeros(n, dtype=np.int64)
         self._last_index = -1
         self._frame_ns = 0
         self._first_ns = 0
 
-    def _assemble(self, index: np.ndarray, keep: np.ndarray, plausible: np.ndarray,
-                  position: np.ndarray, orientation: np.ndarray, button: np.ndarray | None,
-                  record_ns: np.ndarray) -> list[SensorFrame]:
+    def _assemble_run(self, n_rec: int, plausible: np.ndarray | None,
+                      position: np.ndarray | None, orientation: np.ndarray | None,
+                      times: list[int]) -> list[SensorFrame]:
+        """:meth:`_assemble` of records of birds in address order from the one after the
+        last placed, all kept, no speed check, no zero receive time: the frames they
+        complete, each frame's share placed with slices."""
+        frames: list[SensorFrame] = []
+        sensors = self.sensors
+        a = 0
+        while a < n_rec:
+            lo = self._last_index + 1
+            b = min(n_rec, a + sensors - lo)
+            hi = lo + b - a
+            if not self._frame_ns:
+                self._first_ns = times[a]
+            self._frame_ns = times[b - 1]
+            if position is not None:
+                self._pos[lo:hi] = position[a:b]
+            if orientation is not None:
+                self._quat[lo:hi] = orientation[a:b]
+            self._valid[lo:hi] = True if plausible is None else plausible[a:b]
+            self._filled[lo:hi] = True
+            self._placed += b - a
+            self._last_index = hi - 1
+            if hi == sensors:
+                frames.append(self._emit())
+            a = b
+        return frames
+
+    def _assemble(self, indices: list[int], keep: list[bool] | None,
+                  plausible: np.ndarray | None, position: np.ndarray | None,
+                  orientation: np.ndarray | None, button: np.ndarray | None,
+                  times: list[int]) -> list[SensorFrame]:
         """Group records into frames by address order (see docs/devices/flock.md).
 
         The records are followed one by one (frame boundaries, receive times, the speed
@@ -383,14 +525,13 @@ class FlockDecoder:
         run of records of one frame (their bird indices increase within a run)."""
         frames: list[SensorFrame] = []
         last_bird = self.sensors - 1
-        indices = index.tolist()
-        times = record_ns.tolist()
-        plausible_ = plausible.tolist()
+        plausible_ = [True] * len(indices) if plausible is None else plausible.tolist()
         check_speed = self.max_speed is not None and self.format.position
         rows: list[int] = []
         birds: list[int] = []
         oks: list[bool] = []
-        for r in np.flatnonzero(keep).tolist():
+        kept = range(len(indices)) if keep is None else [r for r, k in enumerate(keep) if k]
+        for r in kept:
             i = indices[r]
             received_ns = times[r]
             if i <= self._last_index:  # a new frame starts before the old one completed
@@ -412,8 +553,9 @@ class FlockDecoder:
         self._place(rows, birds, oks, position, orientation, button)
         return frames
 
-    def _place(self, rows: list[int], birds: list[int], oks: list[bool], position: np.ndarray,
-               orientation: np.ndarray, button: np.ndarray | None) -> None:
+    def _place(self, rows: list[int], birds: list[int], oks: list[bool],
+               position: np.ndarray | None, orientation: np.ndarray | None,
+               button: np.ndarray | None) -> None:
         """Put records ``rows`` (of distinct birds ``birds``) into the frame being
         assembled; empties the three lists."""
         if not rows:
@@ -425,10 +567,13 @@ class FlockDecoder:
             of: slice | list[int] = slice(rows[0], rows[-1] + 1)
         else:
             at, of = birds, rows
-        self._pos[at] = position[of]
-        self._quat[at] = orientation[of]
+        if position is not None:
+            self._pos[at] = position[of]
+        if orientation is not None:
+            self._quat[at] = orientation[of]
         self._valid[at] = oks
         self._filled[at] = True
+        self._placed += count
         if button is not None:
             self._button[at] = button[of]
         rows.clear()
@@ -454,9 +599,9 @@ class FlockDecoder:
         that record was received and, the records following one another on the line, at
         least all its records' time before its last one was (the tighter of the two:
         a read that brings the whole frame at once stamps every record with its end)."""
-        placed = int(self._filled.sum())
-        return min(self._first_ns - self.record_wire_ns,
-                   self._frame_ns - placed * self.record_wire_ns)
+        first = self._first_ns - self.record_wire_ns
+        last = self._frame_ns - self._placed * self.record_wire_ns
+        return first if first < last else last
 
     def bytes_to_frame(self) -> int:
         """The fewest bytes still to come before the next ``feed`` can complete a frame
@@ -468,25 +613,23 @@ class FlockDecoder:
         return max(1, wanted)
 
     def _emit(self) -> SensorFrame:
-        missing = int((~self._filled).sum())
+        missing = self.sensors - self._placed
         if missing:
             absent = [self.addresses[i] for i in np.flatnonzero(~self._filled)]
             self.faults.count("missing_bird", f"no record from address {absent}", n=missing)
-        extras = {}
-        if self.buttons:
-            extras["buttons"] = self._button.copy()
+        # A frame owns the arrays it is handed (the next frame gets new ones); valid is
+        # set only where a record was placed.
         frame = SensorFrame(
             device=self.name,
             sequence=self._sequence,
             position=self._pos,
             orientation=self._quat,
-            valid=self._valid & self._filled,
+            valid=self._valid,
             received_ns=self._frame_ns,
             decoded_ns=time.monotonic_ns(),
             has_position=self.format.position,
-            extras=extras,
-            sample_ns=(np.full(self.sensors, self._sample_bound(), dtype=np.int64)
-                       if self._first_ns > 0 else None),
+            extras={"buttons": self._button} if self.buttons else {},
+            sample_ns=self._ones_ns * self._sample_bound() if self._first_ns > 0 else None,
         )
         self._sequence += 1
         self._new_frame()

@@ -29,6 +29,17 @@ def unpack_words(raw: np.ndarray) -> np.ndarray:
     return ((ms << 9) | (ls << 2)).view(np.int16)
 
 
+def word_table() -> np.ndarray:
+    """(65536,) float64: the word each byte pair stands for, indexed by the pair read as a
+    little-endian uint16 (LS byte first), the 0x7F masks folded in (phasing bits ignored).
+
+    ``word_table()[pairs]`` equals ``unpack_words(raw).astype(np.float64)`` for the pairs
+    of ``raw`` viewed as ``"<u2"``: one lookup in place of the shifts and masks.
+    """
+    pair = np.arange(1 << 16, dtype="<u2")
+    return unpack_words(pair.view(np.uint8).reshape(-1, 2)).reshape(-1).astype(np.float64)
+
+
 def pack_words(words: np.ndarray, *, phasing: bool = True) -> np.ndarray:
     """(..., k) int16 words to (..., 2k) uint8 bytes; the 2 LSBs of each word are dropped.
 
