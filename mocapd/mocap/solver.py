@@ -248,6 +248,9 @@ class OrientationSolver:
         #: (joints,) bool: the joints the last solve refused (names: ``step_joints``)
         self.refused_now = np.zeros(joints, dtype=bool)
         self._quiet = True           # _run and refused_now are all zero
+        self._cos_of: float | None = None     # the max_step of _cos_max_step
+        self._cos_max_step = 1.0
+        self._step = np.empty(len(self.scope_dof))
 
     @property
     def holding(self) -> bool:
@@ -280,7 +283,10 @@ class OrientationSolver:
         # beyond pi): three calls instead of six.
         if self.max_step >= np.pi:
             return self._within_limit(out)
-        over = np.cos(out - published) < np.cos(self.max_step)
+        if self.max_step != self._cos_of:
+            self._cos_max_step = float(np.cos(self.max_step))
+            self._cos_of = self.max_step
+        over = np.cos(np.subtract(out, published, out=self._step)) < self._cos_max_step
         if self._free is not None:
             over &= ~self._free
         if not _any(over):
@@ -334,63 +340,66 @@ class OrientationSolver:
         if not n:
             return self.rest_values.copy()
         # Each fitted joint's target: its group's rotation relative to the group's parent.
+        # (the gathers and products write into buffers and views made once:
+        # _prepare_per_frame)
         if self.location_index >= 0:
-            pairs = segment_rot[self._fit_pairs_loc]      # parents, then children
+            segment_rot.take(self._fit_pairs_loc, axis=0, out=self._pairs)
         else:
             frames = self._parent_frames
             frames[:-1] = segment_rot
             frames[-1] = _EYE if gm_rot is None else gm_rot
-            pairs = frames[self._fit_pairs]
-        target = np.matmul(pairs[:n].transpose(0, 2, 1), pairs[n:], out=self._target[:n])
+            frames.take(self._fit_pairs, axis=0, out=self._pairs)
+        target = np.matmul(self._pairs_parent_t, self._pairs_child, out=self._target_fit)
         if self._multi.size:
             if self._split_plan is not None:
                 self._split_in_place()
             else:
                 self._split_multijoint(target)
+        g = self._g
         if self._tb_take is not None:
             # Signed-permutation bases (every axis a +-x, y or z): the five entries of
             # basis^T target basis that the angles need are signed entries of target.
-            g = target.reshape(-1).take(self._tb_take).reshape(n, 5)
-            g *= self._tb_sign
+            self._target_rows.take(self._tb_take, out=g)
+            np.multiply(g, self._tb_sign, out=g)
         else:
             local = np.matmul(np.matmul(self._basis_t, target), self._basis)
-            g = local.reshape(n, 9)[:, _TB_GATHER]
-            g *= _TB_SIGN
+            np.multiply(local.reshape(n, 9)[:, _TB_GATHER], _TB_SIGN, out=g)
         self._cur_target = target
         chosen = self._angles(g)
         # The output: the fitted angles and the rest values in one gather.
-        values = self._values
-        values[: 3 * n] = chosen.reshape(-1)
-        return self._limit_steps(values.take(self._out_take))
+        self._values_fit[...] = chosen
+        return self._limit_steps(self._values.take(self._out_take))
 
     def _split_in_place(self) -> None:
         """:meth:`_split_multijoint` on the target buffer when the multijoint items are
         its first rows (the usual case): the pieces are written there directly and the
-        buffer's last row, the identity, stands for a missing neighbour."""
+        buffer's last row, the identity, stands for a missing neighbour. Every
+        intermediate goes to a buffer or view made once (``_prepare_per_frame``)."""
         target = self._target
-        rows, takers, neighbours = self._split_plan
-        group_rel = target[takers]                # the takers' group rotations (a copy)
-        m = rows.stop
+        _, takers, neighbours = self._split_plan
+        group_rel = target.take(takers, axis=0, out=self._group_rel)   # read before writes
         # One product gives each item's unscaled own angles (its share of the skew part
-        # w, in its basis), w and the trace; then the rotation vector's scale
-        # angle / |w| (as _log: angle / s -> 1/2 as s -> 0, w = 0 at s = 0).
-        g = np.matmul(self._log_own, target[rows].reshape(m, 9, 1)).reshape(m, 7)
-        w = g[:, 3:6]
-        s = np.sqrt(np.einsum("ij,ij->i", w, w))
-        g[:, 6] -= 1.0
-        angle = np.arctan2(s, g[:, 6])
-        angle /= np.maximum(s, 1e-300)
-        own = np.multiply(g[:, :3], angle[:, None])[:, :, None]
-        trig = self._multi_trig
-        np.cos(own[:, :, 0], out=trig[:, :, 1])
-        np.sin(own[:, :, 0], out=trig[:, :, 2])
-        np.matmul(_trig_products(trig), self._shared_coef,
-                  out=target[rows].reshape(m, 1, 9))
-        p = target[neighbours]                    # (2, 2 takers, 3, 3)
-        around = np.matmul(p[0], p[1])            # before, then after, each taker
-        t = len(takers)
-        target[takers] = np.matmul(np.matmul(around[:t].transpose(0, 2, 1), group_rel),
-                                   around[t:].transpose(0, 2, 1))
+        # w, in its basis), w and the trace less 1 (the target rows' constant last
+        # column); then the rotation vector's scale angle / |w| (as _log: angle / s ->
+        # 1/2 as s -> 0, w = 0 at s = 0).
+        np.matmul(self._log_own, self._multi_column, out=self._log_g)
+        s = np.matmul(self._log_w_row, self._log_w, out=self._log_ss)
+        np.sqrt(s, out=s)
+        s = self._log_s
+        angle = np.arctan2(s, self._log_trace, out=self._log_angle)
+        np.maximum(s, 1e-300, out=s)
+        np.divide(angle, s, out=angle)
+        own = np.multiply(self._log_unscaled, self._log_angle_column, out=self._own)
+        np.cos(own, out=self._trig_cos)
+        np.sin(own, out=self._trig_sin)
+        # the products u_i v_j w_k (_trig_products) and the pieces they make
+        np.multiply(self._trig_u, self._trig_v, out=self._trig_uv)
+        np.multiply(self._trig_uv, self._trig_w, out=self._trig_uvw)
+        np.matmul(self._trig_flat, self._shared_coef, out=self._multi_out)
+        p = target.take(neighbours, axis=0, out=self._neighbours)   # (2, 2 takers, 3, 3)
+        np.matmul(p[0], p[1], out=self._around)   # before, then after, each taker
+        residual = np.matmul(self._around_before_t, group_rel, out=self._residual_half)
+        target[takers] = np.matmul(residual, self._around_after_t, out=self._residual)
 
     def _split_multijoint(self, target: np.ndarray) -> None:
         """Replace the multijoint items' targets (their group's rotation) by their pieces.
@@ -419,38 +428,41 @@ class OrientationSolver:
 
     def _angles(self, g: np.ndarray) -> np.ndarray:
         """(n, 3) DOF angles of every fitted joint from the entries -r12, -r01, r22,
-        r00, r02 of its local rotation r (``g``, (n, 5))."""
+        r00, r02 of its local rotation r (``g``, (n, 5): the buffer ``_g``)."""
         n = self._n_fit
+        np.arctan2(self._g_num, self._g_den, out=self._y_outer)
+        clip = np.maximum(self._g_sin, -1.0, out=self._sin_clip)
+        np.minimum(clip, 1.0, out=clip)
+        np.arcsin(clip, out=self._y_middle)
+        # The usual frame in six calls: no held parent, no full joint near its lock
+        # (|sin b| within the lock's threshold) and the first branch fits (below). Then
+        # what follows gives the first branch, exactly. The check runs over the sine
+        # beside the angles: (sin b, a, b, c) per joint, signs applied, against (its
+        # threshold, the first-branch reaches).
+        # Else, when no full joint is near its lock (nor a NaN sine), only the first
+        # branch does not fit: straight to the branch choice.
+        no_lock = False
+        if self._gimbal_rows is None:
+            if self._check_lam != self.lock_resolution:
+                self._set_check_reach()
+            first = np.multiply(self._check, self._check_flip)
+            d = np.subtract(first, self._check_mid, out=self._check_d)
+            np.abs(d, out=d)
+            if _all(np.less_equal(d, self._check_reach, out=self._check_ok), axis=None):
+                first = first[:, 1:]
+                self._previous = first
+                self._previous_alt = self._no_alt
+                return first
+            no_lock = bool(_all(self._check_ok_lock))
         both = self._both
         angles = both[:n]
-        np.arctan2(g[:, :2], g[:, 2:4], out=angles[:, ::2])
-        np.arcsin(np.minimum(np.maximum(g[:, 4], -1.0), 1.0), out=angles[:, 1])
-        if self._previous is not None:
-            rows = self._gimbal_rows
-            lam = self.lock_resolution
-            near = None
-            if lam > 0.0:
-                full = self._full_rows
-                at = np.greater(np.abs(g[full, 4]), 1.0 - 50.0 * lam * lam)  # eps < 10 lam
-                if _any(at):
-                    near = full[at]
-                    self._lock_combination(near, g, angles)
-            if rows is not None:
-                self._continue_gimbal(g[rows, 4], angles, rows, _GIMBAL_LAMBDA2)
-            if near is not None:
-                if rows is not None:
-                    near = near[~np.isin(near, rows)]
-                if near.size:
-                    self._continue_gimbal(g[near, 4], angles, near, lam * lam)
-        # The usual case in a dozen calls: every first-branch angle inside its limits,
-        # and the other branch of every full joint certainly outside them (beyond
-        # 1e-9 on its first or last axis: see _first_branch_fits). Then the first
-        # branch is what the branch choice below gives, exactly.
-        first = np.multiply(angles, self._flip)
-        if self._first_branch_fits(first):
-            self._previous = first
-            self._previous_alt = self._no_alt
-            return first
+        angles[...] = self._y_angles
+        if not no_lock:
+            first = self._lock_and_first(g, angles)
+            if first is not None:
+                self._previous = first
+                self._previous_alt = self._no_alt
+                return first
         # Both Tait-Bryan branches of every joint, signs fixed, clamped in one call; the
         # other branch wins for full 3-DOF joints when it fits the limits better (a
         # shoulder abducted past 90 degrees). The other branch is wrap(angles * (1, -1,
@@ -485,6 +497,47 @@ class OrientationSolver:
         self._previous = chosen
         self._previous_alt = use_alt
         return chosen
+
+    def _lock_and_first(self, g: np.ndarray, angles: np.ndarray) -> np.ndarray | None:
+        """``angles`` near a lock (``_lock_combination``) and under held parents
+        (``_continue_gimbal``) in place; then the first branch (signs applied) when it
+        fits, else None."""
+        if self._previous is not None:
+            rows = self._gimbal_rows
+            lam = self.lock_resolution
+            near = None
+            if lam > 0.0:
+                full = self._full_rows
+                at = np.greater(np.abs(g[full, 4]), 1.0 - 50.0 * lam * lam)  # eps < 10 lam
+                if _any(at):
+                    near = full[at]
+                    self._lock_combination(near, g, angles)
+            if rows is not None:
+                self._continue_gimbal(g[rows, 4], angles, rows, _GIMBAL_LAMBDA2)
+            if near is not None:
+                if rows is not None:
+                    near = near[~np.isin(near, rows)]
+                if near.size:
+                    self._continue_gimbal(g[near, 4], angles, near, lam * lam)
+        # Every first-branch angle inside its limits, and the other branch of every
+        # full joint certainly outside them (beyond 1e-9 on its first or last axis: see
+        # _first_branch_fits): then the first branch is what the branch choice gives,
+        # exactly.
+        first = np.multiply(angles, self._flip)
+        return first if self._first_branch_fits(first) else None
+
+    def _set_check_reach(self) -> None:
+        """The fast check's reaches (``_angles``) for the current ``lock_resolution``:
+        a full joint's |sin b| at most 1 - 50 lambda^2 (not near its lock), the others'
+        open; then the first branch's reaches."""
+        lam = self.lock_resolution
+        reach = self._check_reach
+        reach[:, 1:] = self._fit_reach
+        reach[:, 0] = np.inf
+        if lam > 0.0:
+            reach[self._full_rows, 0] = 1.0 - 50.0 * lam * lam
+        self._check_mid = np.concatenate([np.zeros((len(reach), 1)), self._fit_mid], axis=1)
+        self._check_lam = lam
 
     def _first_branch_fits(self, first: np.ndarray) -> bool:
         """Whether every fitted angle of the first branch (signs applied) lies within its
@@ -709,16 +762,44 @@ class OrientationSolver:
                                              _ALT_MARGIN - half[rows, axis[rows]])
         self._fit_reach = reach
         self._no_alt = np.zeros(n, dtype=bool)
-        self._target = np.empty((n + 1, 3, 3))
+        # The targets, one row per fitted joint and the identity last, each row's 9
+        # entries followed by a constant 1 (the log map's trace less 1 in one product).
+        self._target_rows = np.zeros((n + 1, 10))
+        self._target_rows[:, 9] = 1.0
+        self._target = self._target_rows[:, :9].reshape(n + 1, 3, 3)    # a view
         self._target[n] = _EYE
+        self._target_fit = self._target[:n]
+        self._pairs = np.empty((2 * n, 3, 3))
+        self._pairs_parent_t = self._pairs[:n].transpose(0, 2, 1)
+        self._pairs_child = self._pairs[n:]
+        # (n, 5) the Tait-Bryan entries, then |the middle angle's sine| beside the angles
+        # (``_angles``): one (n, 8) buffer, the entries' last column shared
+        self._gy = np.zeros((n, 8))
+        self._g = self._gy[:, :5]
+        self._g_num = self._gy[:, 0:2]
+        self._g_den = self._gy[:, 2:4]
+        self._g_sin = self._gy[:, 4]
+        self._check = self._gy[:, 4:]
+        self._y_angles = self._gy[:, 5:]
+        self._y_outer = self._gy[:, 5::2]
+        self._y_middle = self._gy[:, 6]
+        self._sin_clip = np.empty(n)
+        self._check_d = np.empty((n, 4))
+        self._check_ok = np.empty((n, 4), dtype=bool)
+        self._check_ok_lock = self._check_ok[:, 0]
+        self._check_flip = np.concatenate([np.ones((n, 1)), self._flip], axis=1)
+        self._check_lam: float | None = None
+        self._check_reach = np.empty((n, 4))
         # In-place split plan: multijoint items first (rows 0..m-1), their takers, and
         # the neighbours before / after each taker as target rows (n: the identity).
         self._split_plan = None
         if m and isinstance(self._multi_rows, slice) and self._multi_rows.start == 0:
             to_row = np.append(self._multi, n)          # multijoint piece index -> row
             self._split_plan = (slice(0, m), self._multi[takers], to_row[self._taker_pieces])
+            self._prepare_split(m, len(takers))
         # Output gather: (fitted angles (n, 3) flat, then the rest values) -> scope slots.
         self._values = np.concatenate([np.zeros(3 * n), self.rest_values])
+        self._values_fit = self._values[: 3 * n].reshape(n, 3)
         take = 3 * n + np.arange(len(self.rest_values))
         flat = np.flatnonzero(self._mask.reshape(-1))
         take[self._out_slots] = flat
@@ -737,7 +818,8 @@ class OrientationSolver:
                 np.abs(self._basis).sum(axis=1), 1.0, atol=0.0):
             rows, cols = _TB_GATHER // 3, _TB_GATHER % 3
             pr, pc = perm[:, rows], perm[:, cols]                 # (n, 5)
-            self._tb_take = (np.arange(n)[:, None] * 9 + pr * 3 + pc).ravel()
+            # (n, 5) indices into the flat (n + 1, 10) target rows
+            self._tb_take = np.arange(n)[:, None] * 10 + pr * 3 + pc
             self._tb_sign = sign[:, rows] * sign[:, cols] * _TB_SIGN
         # The five-call clamp when every limit lies in [-pi, pi].
         lo, hi = self._lo2, self._hi2
@@ -749,6 +831,44 @@ class OrientationSolver:
             self._clamp_low = np.pi - half
             self._clamp_high = np.pi + half
             self._clamp_t = np.empty((2 * n, 3))
+
+
+    def _prepare_split(self, m: int, t: int) -> None:
+        """Buffers and views of :meth:`_split_in_place` (``m`` multijoint items, the
+        target's first rows; ``t`` takers)."""
+        # the log map's product reads the rows' constant 1: the trace less 1 directly
+        log_own = np.zeros((m, 7, 10))
+        log_own[:, :, :9] = self._log_own
+        log_own[:, 6, 9] = -1.0
+        self._log_own = log_own
+        self._multi_column = self._target_rows[:m].reshape(m, 10, 1)
+        self._log_g = np.empty((m, 7, 1))
+        self._log_w = self._log_g[:, 3:6]
+        self._log_w_row = self._log_w.transpose(0, 2, 1)
+        self._log_ss = np.empty((m, 1, 1))
+        self._log_s = self._log_ss.reshape(m)
+        self._log_trace = self._log_g[:, 6, 0]
+        self._log_unscaled = self._log_g[:, :3, 0]
+        self._log_angle = np.empty(m)
+        self._log_angle_column = self._log_angle[:, None]
+        self._own = np.empty((m, 3))
+        trig = self._multi_trig
+        self._trig_cos = trig[:, :, 1]
+        self._trig_sin = trig[:, :, 2]
+        self._trig_u = trig[:, 0, :, None, None]
+        self._trig_v = trig[:, 1, None, :, None]
+        self._trig_w = trig[:, 2, None, None, :]
+        self._trig_uv = np.empty((m, 3, 3, 1))
+        self._trig_uvw = np.empty((m, 3, 3, 3))
+        self._trig_flat = self._trig_uvw.reshape(m, 1, 27)
+        self._multi_out = self._target_rows[:m, :9].reshape(m, 1, 9)
+        self._group_rel = np.empty((t, 3, 3))
+        self._neighbours = np.empty((2, 2 * t, 3, 3))
+        self._around = np.empty((2 * t, 3, 3))
+        self._around_before_t = self._around[:t].transpose(0, 2, 1)
+        self._around_after_t = self._around[t:].transpose(0, 2, 1)
+        self._residual_half = np.empty((t, 3, 3))
+        self._residual = np.empty((t, 3, 3))
 
 
 _NEG_ALT_SIGN = np.array([-1.0, 1.0, -1.0])
