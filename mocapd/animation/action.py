@@ -23,6 +23,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
+from operator import attrgetter
 from pathlib import PurePath
 from typing import Any, ClassVar
 
@@ -32,6 +33,7 @@ from mocapd.animation.gm_blending import LocationTrack
 from mocapd.animation.location import DEFAULT as DEFAULT_LOCATION
 from mocapd.animation.location import LOCATION_MODES, LocationAdjust
 from mocapd.animation.scope import Scope
+from mocapd.animation.weights import WeightTrajectory
 
 log = logging.getLogger(__name__)
 
@@ -53,9 +55,16 @@ class ActionState(StrEnum):
     STOPPING = "stopping"
     STOPPED = "stopped"
 
+    def __init__(self, value: str) -> None:
+        #: whether an action in this state contributes to the frames (starting, active or
+        #: stopping): a plain attribute, so that ``Action.running`` reads it without a
+        #: Python-level call (a StrEnum member's hash, for a set test, is one)
+        self.contributes = value in ("starting", "active", "stopping")
+
 
 RUNNING_STATES = frozenset({ActionState.STARTING, ActionState.ACTIVE, ActionState.STOPPING})
 _STARTING, _ACTIVE, _STOPPING = ActionState.STARTING, ActionState.ACTIVE, ActionState.STOPPING
+_IN_TRANSITION = WeightTrajectory.in_transition
 
 
 class ActionError(Exception):
@@ -203,11 +212,9 @@ class Action(ABC):
         """Give the action its agent's read-only posture view (called by the agent)."""
         self._posture = view
 
-    @property
-    def running(self) -> bool:
-        """Whether the action is starting, active or stopping (it contributes)."""
-        state = self.state
-        return state is _STARTING or state is _ACTIVE or state is _STOPPING
+    # A property whose getter is C (the daemon reads it several times a frame).
+    running = property(attrgetter("state.contributes"),
+                       doc="Whether the action is starting, active or stopping (it contributes).")
 
     @property
     def holds_parts(self) -> bool:
@@ -399,7 +406,12 @@ class Action(ABC):
             return None
         trajectory = self.scope.trajectory
         trajectory.value(t)
-        if not trajectory.in_transition():
+        # in_transition() read in place (its body) unless a subclass has its own
+        if type(trajectory).in_transition is _IN_TRANSITION:
+            moving = trajectory._transitioning or trajectory._pending is not None
+        else:
+            moving = trajectory.in_transition()
+        if not moving:
             if state is _STOPPING:
                 self.state = ActionState.STOPPED
                 self.activated_at = None

@@ -22,6 +22,8 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
+from itertools import chain
+from operator import attrgetter, is_not
 from typing import Any
 
 import numpy as np
@@ -64,6 +66,33 @@ except ImportError:  # pragma: no cover - another numpy layout
 # grows by ~1e-16 per frame, so one Newton step every so many frames is plenty.
 _RENORMALISE_EVERY = 64
 
+# Per-frame reads of every action as C calls (map over a list), not comprehensions.
+_VALUES = attrgetter("scope.values")
+#: what a blend layout depends on besides the actions themselves
+_LAYOUT_KEY = attrgetter("priority", "scope", "scope.trajectory")
+_GENERATION = attrgetter("generation")
+_WEIGHT_ARRAYS = attrgetter("current", "presence")
+
+
+def _identity_selection(weights: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray | None:
+    """Where the weighted sum of Equation 1 only selects: for each of the ``n`` DOF, the
+    one entry of weight 1 (the others weigh 0), else None.
+
+    Then ``np.bincount(cols, weights * gathered, n)`` is ``gathered[selection] + 0.0``
+    to the bit, for finite ``gathered``: ``1 * x`` is ``x``, each ``0 * y`` a signed
+    zero, and a sum that starts at +0 is unchanged by zeros but for a -0 (made +0, as
+    ``x + 0.0`` does).
+    """
+    one = weights == 1.0
+    if not (one | (weights == 0.0)).all():
+        return None
+    chosen = cols[one]
+    if not (np.bincount(chosen, minlength=n) == 1).all():
+        return None
+    selection = np.empty(n, dtype=np.intp)
+    selection[chosen] = np.flatnonzero(one)
+    return selection
+
 
 class _Layout:
     """Where each blended scope goes, in the scopes' concatenated vectors and in the
@@ -76,11 +105,14 @@ class _Layout:
     Slot ``n_dof`` is the location.
     """
 
-    def __init__(self, key: tuple, blended: list[Action], n: int) -> None:
+    def __init__(self, key: list, blended: list[Action], n: int) -> None:
+        #: the blended actions and, per action, what :data:`_LAYOUT_KEY` reads
+        self.blended = list(blended)
         self.key = key
         self.priority = np.array([a.priority for a in blended], dtype=int)
         self.levels = priority_levels(self.priority)
         self.movers = [i for i, a in enumerate(blended) if a.scope.drives_location]
+        self.sole_mover = len(self.movers) == 1
         self.mover_cols = np.array(self.movers, dtype=np.intp)
         self.tracks = [blended[i].location_track for i in self.movers]
         own_cols = [np.append(a.scope.dof, n) if a.scope.drives_location else a.scope.dof
@@ -107,7 +139,8 @@ class _Layout:
                                       for i in self.movers], dtype=np.intp)
         #: the one-level weights while the trajectories' generations stay the same:
         #: (those generations, location weights, all driven, driven DOF, weights of the
-        #: value and held entries, free share of the location)
+        #: value and held entries, free share of the location, the identity selection
+        #: of those weights or None, whether one mover has the whole location)
         self.weights: tuple | None = None
         # (scope, start, end, drives location) of each blended action, for the write-back
         self.spans = [(a.scope, start, start + a.scope.size, a.scope.drives_location)
@@ -152,19 +185,6 @@ class _Offsets:
         self.generations: list[int | None] = [None] * len(added)
 
 
-class _Frame:
-    """One frame's contributors and their gathered outputs (see
-    :meth:`Agent._contributions`)."""
-
-    __slots__ = ("everything", "gms", "offsets")
-
-    def __init__(self, offsets: _Offsets, everything: np.ndarray,
-                 gms: np.ndarray | None) -> None:
-        self.offsets = offsets
-        self.everything = everything
-        self.gms = gms
-
-
 class Agent:
     """An articulated (or rigid) object animated by its own actions.
 
@@ -187,6 +207,7 @@ class Agent:
         self.faults = FaultCounter(f"agent {name}", logger=log)
         self.time: float | None = None
         self.frames = 0
+        self._n_dof = skeleton.n_dof
         self._layout: _Layout | None = None
         self._offsets: _Offsets | None = None
         rest = skeleton.rest_posture()
@@ -208,6 +229,10 @@ class Agent:
         self._upper = limits[:, 1].copy()
         self.kinematics = kinematics(skeleton)
         self.kinematics.update(self.posture.dof, self.posture.gm)
+        # The default state takes the posture's arrays without copying them (the posture
+        # must not be modified), while it is the agent's and no correction made them.
+        self._owned_kinematics = (self.kinematics if type(self.kinematics) is KinematicState
+                                  else None)
 
     # -- actions -------------------------------------------------------------------------
 
@@ -335,13 +360,15 @@ class Agent:
 
     # -- the frame -----------------------------------------------------------------------
 
-    def _execute(self, t: float) -> tuple[list[Action], list[Action]]:
+    def _execute(self, t: float) -> tuple[list[Action], list[Action], list[Action]]:
         """Run every running action; a failing one is counted, stopped and left out.
 
-        Returns the contributing actions and those of them whose generator ran (whose
-        output becomes their last good values if it is finite).
+        Returns the contributing actions in blended mode and those in added mode (each in
+        creation order), and those of them whose generator ran (whose output becomes
+        their last good values if it is finite).
         """
-        contributing = []
+        blended = []
+        added = []
         fresh = []
         for action in self.actions.values():
             try:
@@ -351,13 +378,16 @@ class Agent:
                 log.debug("action %s failed", action.name, exc_info=True)
                 action.abort(t)
                 if action.running:  # it fades out on its last good values, from now
-                    contributing.append(action)
+                    (added if action.mode == ADDED else blended).append(action)
                 continue
             if ran is not None:
-                contributing.append(action)
+                if action.mode == ADDED:
+                    added.append(action)
+                else:
+                    blended.append(action)
                 if ran:
                     fresh.append(action)
-        return contributing, fresh
+        return blended, added, fresh
 
     def _drop_non_finite(self, actions: list[Action]) -> list[Action]:
         """Actions whose output is not finite: their last finite DOF values stand in for
@@ -382,14 +412,14 @@ class Agent:
 
     def _layout_for(self, blended: list[Action]) -> _Layout:
         """Index arrays of the dense matrices, rebuilt only when the contributors change."""
+        layout = self._layout
         # the trajectory too: the layout keeps them (a scope's may be replaced)
-        key = tuple([(a, a.priority, a.scope, a.scope.trajectory) for a in blended])
-        if self._layout is None or self._layout.key != key:
-            self._layout = _Layout(key, blended, self.skeleton.n_dof)
-            self._layout.trajectories = [a.scope.trajectory for a in blended]
-            self._layout.counted = all(type(tr) is WeightTrajectory
-                                       for tr in self._layout.trajectories)
-        return self._layout
+        key = list(map(_LAYOUT_KEY, blended))
+        if layout is None or layout.key != key or layout.blended != blended:
+            layout = self._layout = _Layout(key, blended, self._n_dof)
+            layout.trajectories = [a.scope.trajectory for a in blended]
+            layout.counted = all(type(tr) is WeightTrajectory for tr in layout.trajectories)
+        return layout
 
     def update(self, t: float) -> Posture:
         """Compute the posture at time ``t`` (seconds, monotonic) and return it.
@@ -398,16 +428,31 @@ class Agent:
         next frame; it must not be modified (``copy()`` it to keep one).
         """
         posture = self._frame(t)
-        self.kinematics.update(posture.dof, posture.gm)
+        kinematics = self.kinematics
+        if kinematics is self._owned_kinematics and not self.corrections:
+            kinematics.update(posture.dof, posture.gm, copy=False)
+        else:
+            kinematics.update(posture.dof, posture.gm)
         return posture
 
     def _frame(self, t: float) -> Posture:
         """:meth:`update` but the forward kinematics (what :func:`update_agents` batches)."""
-        t = self._clock(t)
-        frame = self._contributions(*self._execute(t))
-        base, base_gm = self._blend(frame)
-        out = self._add(base, frame)
-        posture = self._correct(Posture(out, base_gm.copy()))
+        t = float(t)
+        last = self.time
+        if math.isfinite(t) and (last is None or t >= last):  # :meth:`_clock`, inlined
+            self.time = t
+            self.frames += 1
+        else:
+            t = self._clock(t)
+        offsets, everything, gms = self._contributions(*self._execute(t))
+        base, base_gm = self._blend(offsets, everything, gms)
+        out = base.copy() if base is self._held_dof else base
+        if offsets.added:
+            self._add(out, offsets, everything)
+        _clip(out, self._lower, self._upper, out=out)
+        posture = Posture(out, base_gm.copy())
+        if self.corrections:
+            posture = self._correct(posture)
         self.posture = posture
         self._view_dof[:] = posture.dof
         self._view_gm[:] = posture.gm
@@ -425,8 +470,10 @@ class Agent:
         self.frames += 1
         return t
 
-    def _contributions(self, contributing: list[Action], fresh: list[Action]) -> _Frame:
-        """This frame's blended and added actions with finite output and their outputs.
+    def _contributions(self, blended: list[Action], added: list[Action], fresh: list[Action]
+                       ) -> tuple[_Offsets, np.ndarray, np.ndarray | None]:
+        """This frame's blended and added actions with finite output and their outputs:
+        ``(offsets, everything, locations)``.
 
         Everything the frame reads (the blended values, the held DOF, the locations,
         the added values) is gathered into one vector, tested for finiteness once (its
@@ -434,22 +481,19 @@ class Agent:
         through the per-action search, which then finds nothing). The finite output of
         each action whose generator ran becomes its last good values (a view of that
         vector, which nobody writes). The per-action search runs only on a failure.
+        ``locations`` is (movers, 4, 4), None without a mover.
         """
-        blended = [a for a in contributing if a.mode != ADDED]
-        added = [a for a in contributing if a.mode == ADDED] if len(blended) < len(
-            contributing) else []
-        everything = self._gather(blended, added)
+        contributing = len(blended) + len(added)
+        offsets = self._offsets_for(blended, added)
+        everything = self._gather(offsets)
         if not math.isfinite(_sum(everything)):
             for action in fresh:  # each finite output is still its action's last good
                 action._remember_good()
             fresh = []
-            blended = self._drop_non_finite(blended)
-            added = self._drop_non_finite(added)
-            everything = self._gather(blended, added)
-        offsets = self._offsets
-        if offsets is None or offsets.blended != blended or offsets.added != added:
-            offsets = self._offsets = _Offsets(blended, added, self.skeleton.n_dof)
-        if len(fresh) == len(contributing):
+            offsets = self._offsets_for(self._drop_non_finite(blended),
+                                        self._drop_non_finite(added))
+            everything = self._gather(offsets)
+        if len(fresh) == contributing:
             for action, start, end in offsets.spans:
                 action._last_good = everything[start:end]  # Action.keep_good, inlined
         else:
@@ -468,23 +512,30 @@ class Agent:
                     break
             else:
                 gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
-        return _Frame(offsets, everything, gms)
+        return offsets, everything, gms
 
-    def _gather(self, blended: list[Action], added: list[Action]) -> np.ndarray:
+    def _offsets_for(self, blended: list[Action], added: list[Action]) -> _Offsets:
+        """The offsets of these contributors (kept while they stay the same)."""
+        offsets = self._offsets
+        if offsets is None or offsets.blended != blended or offsets.added != added:
+            offsets = self._offsets = _Offsets(blended, added, self._n_dof)
+        return offsets
+
+    def _gather(self, offsets: _Offsets) -> np.ndarray:
         """One vector: blended values, held DOF, locations (flat), added values."""
-        pieces = [a.scope.values for a in blended]
+        pieces = list(map(_VALUES, offsets.blended))
         pieces.append(self._held_dof)
-        for a in blended:
-            if a.scope.drives_location:
-                pieces.append(a.scope.gm.reshape(16))
-        for a in added:
-            pieces.append(a.scope.values)
+        for a in offsets.movers:
+            pieces.append(a.scope.gm.reshape(16))
+        if offsets.added:
+            pieces.extend(map(_VALUES, offsets.added))
         return np.concatenate(pieces)
 
-    def _blend(self, frame: _Frame) -> tuple[np.ndarray, np.ndarray]:
+    def _blend(self, offsets: _Offsets, everything: np.ndarray, gms: np.ndarray | None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights."""
-        n = self.skeleton.n_dof
-        blended = frame.offsets.blended
+        n = self._n_dof
+        blended = offsets.blended
         layout = self._layout_for(blended)
         if blended and len(layout.levels) == 1:
             # The weights half changes only when an own weight or presence does (the
@@ -493,12 +544,11 @@ class Agent:
             trajectories = layout.trajectories
             cached = layout.weights
             if layout.counted:
-                key: list = [tr.generation for tr in trajectories]
+                key: list = list(map(_GENERATION, trajectories))
                 stale = cached is None or cached[0] != key
             else:  # a subclass may hand out new arrays without counting: their identities
-                key = [tr.current for tr in trajectories] + [tr.presence for tr in trajectories]
-                stale = cached is None or any(a is not b for a, b in zip(key, cached[0],
-                                                                         strict=True))
+                key = list(chain.from_iterable(map(_WEIGHT_ARRAYS, trajectories)))
+                stale = cached is None or any(map(is_not, key, cached[0]))
             if stale:
                 flat, free = one_level_weights(
                     np.concatenate([tr.current for tr in trajectories]),
@@ -509,16 +559,24 @@ class Agent:
                 # Equation 1 as one weighted sum: each DOF's blended terms in action
                 # order, then its held value times the free share (added last, which
                 # is the reference's free * held + sum, to the bit).
+                weights = np.concatenate((flat[layout.value_pos], free[:n]))
+                location_weights = flat[layout.location_pos]
                 cached = layout.weights = (
-                    key, flat[layout.location_pos], all_driven, driven,
-                    np.concatenate((flat[layout.value_pos], free[:n])), free[n])
+                    key, location_weights, all_driven, driven, weights, free[n],
+                    _identity_selection(weights, layout.held_cols, n),
+                    layout.sole_mover and bool(location_weights[0] == 1.0))
                 for scope, start, end, moves in layout.spans:
                     scope.effective[:] = flat[start:end]
                     scope.gm_effective = float(flat[end]) if moves else 0.0
-            _, location_weights, all_driven, driven, weights, free_location = cached
-            base = one_level_values_held(weights, layout.held_cols, frame.everything, n)
+            (_, location_weights, all_driven, driven, weights, free_location, selection,
+             sole_location) = cached
+            if selection is not None:  # one action (or none) per DOF, at full weight
+                base = everything[selection]
+                base += 0.0  # what the weighted sum gives a -0 (see _identity_selection)
+            else:
+                base = one_level_values_held(weights, layout.held_cols, everything, n)
         else:
-            values = frame.everything[: frame.offsets.value_size]
+            values = everything[: offsets.value_size]
             if blended:
                 trajectories = [a.scope.trajectory for a in blended]
                 own_flat = np.concatenate([tr.current for tr in trajectories])
@@ -539,18 +597,26 @@ class Agent:
             driven = free[:n] == 0.0
             all_driven = bool(driven.all())
             free_location = free[n]
+            sole_location = False
             for scope, start, end, moves in layout.spans:
                 scope.effective[:] = flat[start:end]
                 scope.gm_effective = float(flat[end]) if moves else 0.0
         base_gm = self._held_gm
-        if frame.gms is not None:
-            base_gm = blend_gm(
-                self._held_gm,
-                frame.gms,
-                location_weights,
-                layout.tracks,
-                renormalise=self.frames % _RENORMALISE_EVERY == 0,
-            )
+        if gms is not None:
+            if sole_location and self.frames % _RENORMALISE_EVERY:
+                # blend_gm's case of a sole contribution at full weight, without its
+                # copy: the contribution is a view of what nobody writes (the frame's
+                # gathered vector, or the located copies)
+                layout.tracks[0].rotvec = None
+                base_gm = gms[0]
+            else:
+                base_gm = blend_gm(
+                    self._held_gm,
+                    gms,
+                    location_weights,
+                    layout.tracks,
+                    renormalise=self.frames % _RENORMALISE_EVERY == 0,
+                )
         # What the remainder keeps from now on: the value of each fully driven slot.
         if all_driven:
             self._held_dof = base
@@ -561,26 +627,21 @@ class Agent:
         self._blend_gm = base_gm
         return base, base_gm
 
-    def _add(self, base: np.ndarray, frame: _Frame) -> np.ndarray:
-        """Equation 1's added mode on top of ``base``, then the DOF limits."""
-        out = base.copy() if base is self._held_dof else base
-        offsets = frame.offsets
-        if offsets.added:
-            everything = frame.everything
-            generations = offsets.generations
-            for i, (action, start, end) in enumerate(offsets.added_spans):
-                # not mixed with anything: own weight = effective weight (written again
-                # only when the trajectory's weights change)
-                scope = action.scope
-                effective = scope.effective
-                trajectory = scope.trajectory
-                if type(trajectory) is not WeightTrajectory:
-                    effective[:] = trajectory.current[: end - start]
-                elif generations[i] != trajectory.generation:
-                    effective[:] = trajectory.current[: end - start]
-                    generations[i] = trajectory.generation
-                out[scope.dof] += effective * everything[start:end]
-        return _clip(out, self._lower, self._upper, out=out)
+    def _add(self, out: np.ndarray, offsets: _Offsets, everything: np.ndarray) -> None:
+        """Equation 1's added mode on top of the blended ``out``, in place."""
+        generations = offsets.generations
+        for i, (action, start, end) in enumerate(offsets.added_spans):
+            # not mixed with anything: own weight = effective weight (written again
+            # only when the trajectory's weights change)
+            scope = action.scope
+            effective = scope.effective
+            trajectory = scope.trajectory
+            if type(trajectory) is not WeightTrajectory:
+                effective[:] = trajectory.current[: end - start]
+            elif generations[i] != trajectory.generation:
+                effective[:] = trajectory.current[: end - start]
+                generations[i] = trajectory.generation
+            out[scope.dof] += effective * everything[start:end]
 
     def _correct(self, posture: Posture) -> Posture:
         """Run the corrections in order; a failing one is counted and skipped."""
@@ -608,11 +669,15 @@ class Agent:
         """
         out = {}
         for name, action in self.actions.items():
+            if not action.running:
+                out[name] = 0.0
+                continue
             scope = action.scope
-            w = float(scope.effective.max()) if scope.size else 0.0
+            effective = scope.effective
+            w = float(effective.max()) if effective.size else 0.0
             if scope.drives_location:
                 w = max(w, scope.gm_effective)
-            out[name] = w if action.running else 0.0
+            out[name] = w
         return out
 
     def part_weights(self, name: str) -> dict[str, float]:
@@ -658,8 +723,8 @@ def update_agents(agents: Sequence[Agent], t: float) -> list[Posture]:
     postures: list[Posture] = []
     pending: list[int] = []
     for agent in agents:
-        if pending and any(getattr(c, "reads_other_agents", False)
-                           for c in agent.corrections):
+        if pending and agent.corrections and any(getattr(c, "reads_other_agents", False)
+                                                 for c in agent.corrections):
             _batch_kinematics(agents, postures, pending)
             pending = []
         postures.append(agent._frame(t))
@@ -679,6 +744,12 @@ def _batch_kinematics(agents: Sequence[Agent], postures: list[Posture],
         else:
             agent.kinematics.update(postures[i].dof, postures[i].gm)
     for group in groups.values():
+        if len(group) == 1:  # one posture: the agent's own update of its state
+            agent, posture = agents[group[0]], postures[group[0]]
+            owned = not agent.corrections
+            agent.kinematics.update(posture.dof, posture.gm, copy=not owned)
+            continue
+        # fresh arrays of this frame's postures: the states may keep views of them
         update_states([agents[i].kinematics for i in group],
                       np.array([postures[i].dof for i in group]),
-                      np.array([postures[i].gm for i in group]))
+                      np.array([postures[i].gm for i in group]), copy=False)

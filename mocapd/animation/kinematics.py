@@ -395,62 +395,75 @@ class KinematicState:
             self._rows_top = self._rows[:3]
             self._work_tops = (self._work[0][:3], self._work[1][:3])
             self._gm_rows = self._rows[:3, :, plan.gm_node]
+            # per round: the ancestor pointers, where the product goes (the top rows of
+            # a work array), and that work array and its top rows (the next round's input)
+            self._schedule = tuple(
+                (ancestors, self._work_tops[k & 1], self._work[k & 1], self._work_tops[k & 1])
+                for k, ancestors in enumerate(plan.rounds))
+            # the entries of the DOF rotations, (cos, cos, sin, -sin) as affine_index
+            # lists them, written by the ufuncs in place
+            n_dof = len(plan.dof_nodes)
+            self._trig = np.empty(4 * n_dof)
+            self._trig_parts = tuple(self._trig[i * n_dof:(i + 1) * n_dof] for i in range(4))
         self.update(skeleton.rest_dof if posture_dof is None else posture_dof,
                     skeleton.rest_gm if gm is None else gm)
 
-    def update(self, dof: np.ndarray, gm: np.ndarray) -> None:
-        """Set the posture: DOF values (n_dof,) radians and the GM matrix (4, 4)."""
-        rows = self._rows
-        if (rows is not None and type(dof) is np.ndarray and type(gm) is np.ndarray
-                and dof.dtype == _F64 and gm.dtype == _F64
-                and dof.shape == self._plan.dof_nodes.shape and gm.shape == (4, 4)
-                and gm[3].tolist() == _AFFINE_ROW):
-            self._update_affine(dof, gm)
-            return
-        dof, gm = _check(self.skeleton, dof, gm)
-        if dof.ndim != 1:
-            raise ValueError("KinematicState holds one posture: dof must be (n_dof,)")
-        plan = self._plan
-        if rows is not None and _affine_fast(plan, dof, gm):
-            self._update_affine(dof, gm)
-            return
-        local = _locals_with_sentinel(plan, dof, gm)
-        n = plan.n_nodes
-        self._local = local[:n]
-        self._local_rows = None
-        self._global = _compose(plan, local)[:n]
-        self._global_rows = None
-        self._local_inv = None
-        self._global_inv = None
-        self.dof = dof.copy()
-        self.gm = gm.copy()
+    def update(self, dof: np.ndarray, gm: np.ndarray, copy: bool = True) -> None:
+        """Set the posture: DOF values (n_dof,) radians and the GM matrix (4, 4).
 
-    def _update_affine(self, dof: np.ndarray, gm: np.ndarray) -> None:
-        """:meth:`update` of an affine posture (float64 arrays, ``gm``'s last row
-        (0, 0, 0, 1)): :func:`_compose_affine` on the preallocated arrays (and their
-        top-rows views, made once), with no allocation but the sines, the cosines and
-        the copies of the inputs."""
+        ``copy=False``: the state may keep ``dof`` and ``gm`` themselves (as ``dof`` and
+        ``gm``) instead of copies; the caller must not write them afterwards.
+        """
+        rows = self._rows
         plan = self._plan
-        s = np.sin(dof)
-        c = np.cos(dof)
-        self._rows_flat[plan.affine_index] = np.concatenate((c, c, s, -s))
+        if not (rows is not None and type(dof) is np.ndarray and type(gm) is np.ndarray
+                and dof.dtype == _F64 and gm.dtype == _F64
+                and dof.shape == plan.dof_nodes.shape and gm.shape == (4, 4)
+                and gm[3].tolist() == _AFFINE_ROW):
+            dof, gm = _check(self.skeleton, dof, gm)
+            if dof.ndim != 1:
+                raise ValueError("KinematicState holds one posture: dof must be (n_dof,)")
+            if rows is None or not _affine_fast(plan, dof, gm):
+                local = _locals_with_sentinel(plan, dof, gm)
+                n = plan.n_nodes
+                self._local = local[:n]
+                self._local_rows = None
+                self._global = _compose(plan, local)[:n]
+                self._global_rows = None
+                self._local_inv = None
+                self._global_inv = None
+                self.dof = dof.copy()
+                self.gm = gm.copy()
+                return
+        # An affine posture (float64, gm's last row (0, 0, 0, 1)): _compose_affine on the
+        # preallocated arrays (and their top-rows views, made once), with no allocation
+        # but the copies of the inputs.
+        cos, cos_again, sin, minus_sin = self._trig_parts
+        np.cos(dof, cos)
+        cos_again[:] = cos
+        np.sin(dof, sin)
+        np.negative(sin, minus_sin)
+        self._rows_flat[plan.affine_index] = self._trig
         self._gm_rows[...] = gm[:3]
-        g, top = self._rows, self._rows_top
+        g, top = rows, self._rows_top
         gathered = self._gathered
-        work, tops = self._work, self._work_tops
-        for k, ancestors in enumerate(plan.rounds):
+        for ancestors, product, work, work_top in self._schedule:
             # mode="clip" (the pointers are in range): with "raise" take buffers its out
             _einsum("ijn,jkn->ikn", top.take(ancestors, axis=2, out=gathered, mode="clip"),
-                    g, out=tops[k & 1])
-            g, top = work[k & 1], tops[k & 1]
-        self._local_rows = self._rows
+                    g, out=product)
+            g, top = work, work_top
+        self._local_rows = rows
         self._local = None   # made from the rows on first read
         self._global_rows = g
         self._global = None  # likewise
         self._local_inv = None
         self._global_inv = None
-        self.dof = dof.copy()
-        self.gm = gm.copy()
+        if copy:
+            self.dof = dof.copy()
+            self.gm = gm.copy()
+        else:
+            self.dof = dof
+            self.gm = gm
 
     def _set_batch_result(self, dof: np.ndarray, gm: np.ndarray, global_: np.ndarray) -> None:
         """Take one posture of a batch evaluated by :func:`update_states`."""
@@ -513,35 +526,43 @@ class KinematicState:
         return self._global[:, :3, 3]
 
 
-def update_states(states: Sequence[KinematicState], dof: np.ndarray, gm: np.ndarray) -> None:
+def update_states(states: Sequence[KinematicState], dof: np.ndarray, gm: np.ndarray,
+                  copy: bool = True) -> None:
     """Set the postures of several states of one skeleton with one batch FK.
 
     ``dof`` (N, n_dof) and ``gm`` (N, 4, 4), row ``i`` for ``states[i]``; afterwards
     each state holds what ``states[i].update(dof[i], gm[i])`` gives (to rounding, 1e-12:
     the batch composes level by level). For many agents sharing a skeleton this costs a
     fraction of N single updates: the numpy calls are those of one posture.
+    ``copy=False``: float64 ``dof`` and ``gm`` are not copied first (the states keep
+    views of them; the caller must not write them afterwards).
     """
     if not states:
         return
     skeleton = states[0].skeleton
     if any(state.skeleton is not skeleton for state in states):
         raise ValueError("update_states: every state must have the same skeleton")
-    dof = np.array(dof, dtype=np.float64)
-    gm = np.array(gm, dtype=np.float64)
+    dof = np.array(dof, dtype=np.float64, copy=True if copy else None)
+    gm = np.array(gm, dtype=np.float64, copy=True if copy else None)
     if dof.shape != (len(states), skeleton.n_dof) or gm.shape != (len(states), 4, 4):
         raise ValueError(f"update_states: dof must be ({len(states)}, {skeleton.n_dof}) and gm "
                          f"({len(states)}, 4, 4), got {dof.shape} and {gm.shape}")
     if len(states) < LEVELS_MIN_BATCH:
         for state, d, g in zip(states, dof, gm, strict=True):
-            state.update(d, g)
+            state.update(d, g, copy=False)  # d, g: rows of the (copied or fresh) arrays
         return
     # Each state's transforms are a view of the batch (node-major inside: a contiguous
     # copy per agent would cost as much as the batch FK itself).
     plan = fk_plan(skeleton)
     if _batch_is_affine(plan, dof, gm):
         rows = _batch_affine_rows(plan, dof, gm)[: plan.n_nodes]
-        for i, state in enumerate(states):
-            state._set_batch_result(dof[i], gm[i], rows[..., i])
+        for state, d, g, i in zip(states, dof, gm, range(len(states)), strict=True):
+            # _set_batch_result, inlined (one Python call less per state)
+            state._local = state._local_rows = state._global_rows = None
+            state._local_inv = state._global_inv = None
+            state._global = rows[..., i]
+            state.dof = d
+            state.gm = g
         return
     globals_ = forward_kinematics(skeleton, dof, gm)
     for state, d, g, world in zip(states, dof, gm, globals_, strict=True):
