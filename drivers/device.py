@@ -47,6 +47,7 @@ States::
 
 from __future__ import annotations
 
+import array
 import contextlib
 import enum
 import logging
@@ -69,8 +70,10 @@ from mocapd.drivers.transports import (
 )
 
 try:
+    import fcntl
     import termios
 except ImportError:  # not a POSIX system: hosted ports are read chunk by chunk
+    fcntl = None  # type: ignore[assignment]
     termios = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
@@ -138,6 +141,41 @@ class _StoppableLink:
                 return got
 
 
+class _HostedLink:
+    """The link as the driver sees it in the stream host's thread: a read that does not
+    wait goes straight to the device's link (the reader thread's link wrapper checks the
+    stop first, as :class:`_StoppableLink` does), and the link's ``received_ns`` is
+    copied here after each read, so that a driver finds it without a call through the
+    wrappers' ``__getattr__``. Everything else is the given link's."""
+
+    def __init__(self, link: Link) -> None:
+        self._link = link
+        self._raw: Any = link
+        self._stop: threading.Event | None = None
+        if isinstance(link, _StoppableLink) and link._kind != "hid":
+            self._raw = link._link
+            self._stop = link._stop
+        self._stamped = hasattr(self._raw, "received_ns")
+        if self._stamped:
+            self.received_ns = self._raw.received_ns
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._link, name)
+
+    def read(self, size: int, timeout: float) -> bytes:
+        if timeout > 0:
+            data = self._link.read(size, timeout)  # type: ignore[attr-defined]
+        elif self._stop is None:
+            data = self._link.read(size, 0.0)  # type: ignore[attr-defined]
+        else:
+            if self._stop.is_set():
+                raise DeviceStopped("device stopping")
+            data = self._raw.read(size, 0.0)
+        if self._stamped:
+            self.received_ns = self._raw.received_ns
+        return data
+
+
 class DeviceState(enum.StrEnum):
     """Where a device is in its life cycle (the strings appear in status messages)."""
 
@@ -181,9 +219,11 @@ class HostedStream:
     reported at once), so the host reads a frame once or twice instead of once per chunk
     (twice when the frame still needs more than ``2 * WAKE_AHEAD_S`` of the line: a
     first read :data:`WAKE_AHEAD_S` before its end, which only frames bytes). A VMIN
-    above 64 is lowered to 1 for the read itself (above 64 Linux hands a non-blocking
-    read 64 bytes at a time and pyserial would wait for the rest). :meth:`finish` puts
-    ``VMIN`` back before the reader thread takes the port again.
+    above 64 is lowered for the read itself (above 64 Linux hands a non-blocking read 64
+    bytes at a time): to the VMIN the frame will want after the read when the bytes in
+    do not complete it (one ``tcsetattr`` where lowering to 1 and raising again took
+    two), else to 1. A VMIN is set only when it changes. :meth:`finish` puts ``VMIN``
+    back before the reader thread takes the port again.
     """
 
     def __init__(self, device: Device, link: Link, fd: int) -> None:
@@ -210,10 +250,15 @@ class HostedStream:
         self._vmin = 0
         self._vmin_before = 0
         self._vmin_unusable = termios is None
+        #: what the driver said the frame still needed after the last read
+        self._needed = 1
+        self._inq = array.array("i", [0])
         #: bytes the line carries in WAKE_AHEAD_S
         baudrate = getattr(link, "baudrate", None)
         rate = baudrate if isinstance(baudrate, int) and baudrate > 0 else 115200
         self._ahead = math.ceil(rate / 10 * WAKE_AHEAD_S)
+        #: the link as the driver sees it in the host's thread
+        self._view = _HostedLink(link)
 
     def on_readable(self) -> bool:
         """Read and deliver what the port has (host thread); False: hand it back."""
@@ -223,27 +268,54 @@ class HostedStream:
         self.reads += 1
         driver = self.device.driver
         if self._vmin > _VMIN_WHOLE_READ:
-            self._set_vmin(1)  # else a read returns 64 bytes (Linux) and pyserial waits
+            self._lower_vmin()  # else a read returns 64 bytes (Linux)
         try:
-            frames = driver.read_frames(self.link, 0.0)
+            frames = driver.read_frames(self._view, 0.0)
         except Exception as exc:  # LinkLost, DeviceError...: the reader thread handles it
             self.error = exc
             self._ended = True
             return False
         if frames:
             now = time.monotonic_ns()
-            if any(frame.valid.any() for frame in frames):
-                self._last_valid = now
-                self.valid = True
+            for frame in frames:
+                if frame.valid.any():
+                    self._last_valid = now
+                    self.valid = True
+                    break
             self.delivered = True
             self.fresh = True
             self.device._deliver(frames, now)
         if not self._vmin_unusable:
-            wanted = max(1, int(driver.bytes_to_frame()))
-            if wanted > 2 * self._ahead:
-                wanted -= self._ahead  # a read shortly before the frame's end (framing)
-            self._set_vmin(min(wanted, _VMIN_MAX))
+            needed = int(driver.bytes_to_frame())
+            if needed < 1:
+                needed = 1
+            self._needed = needed
+            ahead = self._ahead
+            # a read shortly before the frame's end (framing)
+            wanted = needed - ahead if needed > 2 * ahead else needed
+            if wanted > _VMIN_MAX:
+                wanted = _VMIN_MAX
+            if wanted != self._vmin:
+                self._set_vmin(wanted)
         return True
+
+    def _lower_vmin(self) -> None:
+        """Before a read at a VMIN above 64: the VMIN the frame will want once the bytes
+        in are read, if they do not complete it and it is at most 64 (what the driver
+        needed less what is in), else 1."""
+        n = 1
+        try:
+            fcntl.ioctl(self.fd, termios.FIONREAD, self._inq, True)
+        except (OSError, ValueError, TypeError):
+            pass
+        else:
+            left = self._needed - self._inq[0]
+            if left > 0:
+                ahead = self._ahead
+                wanted = left - ahead if left > 2 * ahead else left
+                if wanted <= _VMIN_WHOLE_READ:
+                    n = wanted
+        self._set_vmin(n)
 
     def _set_vmin(self, n: int) -> None:
         """Have the port report readable once ``n`` bytes are in (its VMIN)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -14,6 +15,11 @@ import serial
 from mocapd.drivers.transports.errors import LinkClosed, LinkError, LinkLost, open_error
 from mocapd.drivers.transports.link_base import LinkBase
 
+try:
+    from serial.serialposix import Serial as _PosixSerial
+except ImportError:  # not a POSIX system: every read goes through pyserial
+    _PosixSerial = None
+
 log = logging.getLogger(__name__)
 
 
@@ -23,7 +29,10 @@ class SerialLink(LinkBase):
 
     ``read`` waits at most ``timeout`` seconds for the first byte and then returns at once
     with whatever else is already buffered (up to ``size``): a driver gets data as soon as
-    it arrives instead of waiting for ``size`` bytes.
+    it arrives instead of waiting for ``size`` bytes. A read that does not wait
+    (``timeout`` 0, as a stream host's) of a device node or pty is one ``os.read`` of
+    pyserial's non-blocking descriptor; anything but data or "nothing there" goes the
+    pyserial way, so errors are pyserial's.
 
     Not thread-safe, except ``cancel`` which another thread may call to abort a read.
     """
@@ -58,6 +67,8 @@ class SerialLink(LinkBase):
         except (serial.SerialException, OSError) as exc:
             code = getattr(exc, "errno", None)
             raise open_error(self.port, code, _reason(exc)) from exc
+        #: pyserial's own POSIX port, whose descriptor it opened non-blocking
+        self._direct = _PosixSerial is not None and type(self._serial) is _PosixSerial
         log.debug("opened %s at %s baud", self.port, baudrate)
 
     @property
@@ -79,8 +90,25 @@ class SerialLink(LinkBase):
 
         Raises ``LinkLost`` when the port went away, ``LinkClosed`` after ``close``/``cancel``.
         """
-        self._check_open()
+        if self._closed or self._cancelled.is_set():
+            self._check_open()
         s = self._serial
+        if timeout == 0 and self._direct:
+            fd = s.fd
+            if fd is not None:
+                try:
+                    data = os.read(fd, size)
+                except BlockingIOError:
+                    data = None  # nothing there
+                except (OSError, TypeError):
+                    data = b""  # pyserial's read below says what it is
+                if data:
+                    self.received_ns = time.monotonic_ns()
+                    return data
+                if data is None:
+                    if self._cancelled.is_set():
+                        raise LinkClosed(f"{self.port}: link cancelled")
+                    return b""
         try:
             waiting = s.in_waiting
             if waiting:

@@ -96,6 +96,8 @@ class DeviceRecording:
         return path, writer
 
     def wrap(self, link: Any) -> Any:
+        if getattr(link, "kind", None) == "serial":
+            return _RecordableSerialLink(link, self)
         return _RecordableLink(link, self)
 
 
@@ -121,6 +123,25 @@ class _RecordableLink:
         if name.startswith("_"):
             raise AttributeError(name)
         return getattr(self._current(), name)
+
+
+class _RecordableSerialLink(_RecordableLink):
+    """A serial link's recordable proxy with the per-frame calls made cheap: ``read``
+    (the recording's generation looked at inline, not through ``__getattr__``) and
+    ``received_ns``, copied here after each read (only a read changes a serial link's)
+    so that a reader finds it without a call."""
+
+    def __init__(self, link: Any, recording: DeviceRecording) -> None:
+        super().__init__(link, recording)
+        self._stamped = "received_ns" in getattr(link, "__dict__", ())
+
+    def read(self, size: int, timeout: float) -> bytes:
+        if self._recording._state[0] != self._generation:
+            self._current()
+        data: bytes = self._target.read(size, timeout)
+        if self._stamped:
+            self.received_ns = self._link.received_ns
+        return data
 
 
 # --------------------------------------------------------------------------- the service

@@ -12,6 +12,7 @@ from typing import ClassVar
 
 import can
 import pytest
+from support import wait_until
 
 from mocapd.drivers.transports import (
     ByteLink,
@@ -152,6 +153,60 @@ def test_closed_serial_link_raises_link_closed(pty_pair):
         link.read(1, 0.01)
     with pytest.raises(LinkClosed):
         link.write(b"x")
+
+
+def _nonwaiting_reads(path: str, master: int, direct: bool) -> list[object]:
+    """What reads that do not wait give on a pty, through ``os.read`` (``direct``) or
+    pyserial: nothing, bytes, all that is in (up to the size), then after a cancel, a
+    close and the pty's hang-up."""
+    seen: list[object] = []
+
+    def read(link: SerialLink, size: int) -> None:
+        try:
+            seen.append(link.read(size, 0.0))
+        except LinkClosed as exc:
+            seen.append(("closed", str(exc).replace(path, "PORT")))
+        except LinkLost as exc:
+            seen.append(("lost", str(exc).replace(path, "PORT")))
+
+    with SerialLink(path) as link:
+        assert link._direct  # pyserial's POSIX port: the direct read is taken
+        link._direct = direct
+        read(link, 10)
+        os.write(master, b"0123456789abcdef")
+        assert wait_until(lambda: link._serial.in_waiting == 16)
+        read(link, 4)
+        read(link, 4096)
+        assert link.received_ns
+        read(link, 4096)
+        os.close(master)
+        read(link, 4096)  # hung up
+        link.cancel()
+        read(link, 1)
+    read(link, 1)  # closed
+    return seen
+
+
+def test_a_read_without_waiting_is_the_same_direct_or_through_pyserial():
+    results = []
+    for direct in (False, True):
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        try:
+            results.append(_nonwaiting_reads(os.ttyname(slave), master, direct))
+        finally:
+            os.close(slave)
+    assert results[0] == results[1]
+    assert results[1][:4] == [b"", b"0123", b"456789abcdef", b""]
+    assert results[1][4][0] == "lost"
+
+
+def test_a_read_without_waiting_of_a_url_port_goes_through_pyserial():
+    with open_link("serial", {"port": "loop://"}) as link:
+        assert not link._direct
+        link.write(b"xyz")
+        assert wait_until(lambda: link._serial.in_waiting == 3)
+        assert link.read(10, 0.0) == b"xyz"
 
 
 def test_cancel_aborts_a_blocking_read(pty_pair):
