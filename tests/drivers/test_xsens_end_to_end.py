@@ -4,7 +4,6 @@ python-can slcan -> CanLink -> Device -> XsensCanDriver -> frames equal to the s
 from __future__ import annotations
 
 import argparse
-import contextlib
 import queue
 import time
 
@@ -37,11 +36,23 @@ def test_twelve_sensors_through_device_equal_the_source():
         device = Device(driver, link_settings(sim), frames.put_nowait, watchdog_s=2.0)
         device.start()
         try:
+            # Six frames in a row with every reading valid. A host stall longer than the
+            # simulator's catch-up loses a sample, and the node sends its next one with
+            # Error 0x01 (buffer overflow), flagged invalid: such a frame starts the run
+            # again; any other invalid reading fails.
             got = []
             deadline = time.monotonic() + 60.0
             while len(got) < 6 and time.monotonic() < deadline:
-                with contextlib.suppress(queue.Empty):
-                    got.append(frames.get(timeout=0.5))
+                try:
+                    frame = frames.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                if frame.valid.all():
+                    got.append(frame)
+                    continue
+                errors = np.asarray(frame.extras["error_code"])[~frame.valid]
+                assert np.all(errors == 1), f"invalid readings without an overflow: {frame}"
+                got = []
             assert device.state == DeviceState.STREAMING
         finally:
             device.stop()
@@ -49,7 +60,6 @@ def test_twelve_sensors_through_device_equal_the_source():
     truth = default_orientations(12)
     for frame in got:
         assert frame.sensor_count == 12 and not frame.has_position
-        assert frame.valid.all(), frame.valid
         np.testing.assert_allclose(frame.orientation, truth, atol=2 * LSB)
         assert frame.received_ns > 0 and frame.device_time is not None
     # Consecutive frames: every sensor advanced by exactly one period (50 000 us).
