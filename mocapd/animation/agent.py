@@ -111,6 +111,8 @@ class _Layout:
         self.key = key
         self.priority = np.array([a.priority for a in blended], dtype=int)
         self.levels = priority_levels(self.priority)
+        #: some blended action, all of one priority level (the vector form of Equation 1)
+        self.one_level = bool(blended) and len(self.levels) == 1
         self.movers = [i for i, a in enumerate(blended) if a.scope.drives_location]
         self.sole_mover = len(self.movers) == 1
         self.mover_cols = np.array(self.movers, dtype=np.intp)
@@ -360,16 +362,17 @@ class Agent:
 
     # -- the frame -----------------------------------------------------------------------
 
-    def _execute(self, t: float) -> tuple[list[Action], list[Action], list[Action]]:
+    def _execute(self, t: float) -> tuple[list[Action], list[Action], list[Action] | None]:
         """Run every running action; a failing one is counted, stopped and left out.
 
         Returns the contributing actions in blended mode and those in added mode (each in
         creation order), and those of them whose generator ran (whose output becomes
-        their last good values if it is finite).
+        their last good values if it is finite), None when that is all of them.
         """
         blended = []
         added = []
         fresh = []
+        held = False  # some contributor's generator did not run
         for action in self.actions.values():
             try:
                 ran = action.advance(t)
@@ -379,6 +382,7 @@ class Agent:
                 action.abort(t)
                 if action.running:  # it fades out on its last good values, from now
                     (added if action.mode == ADDED else blended).append(action)
+                    held = True
                 continue
             if ran is not None:
                 if action.mode == ADDED:
@@ -387,7 +391,9 @@ class Agent:
                     blended.append(action)
                 if ran:
                     fresh.append(action)
-        return blended, added, fresh
+                else:
+                    held = True
+        return blended, added, fresh if held else None
 
     def _drop_non_finite(self, actions: list[Action]) -> list[Action]:
         """Actions whose output is not finite: their last finite DOF values stand in for
@@ -470,7 +476,8 @@ class Agent:
         self.frames += 1
         return t
 
-    def _contributions(self, blended: list[Action], added: list[Action], fresh: list[Action]
+    def _contributions(self, blended: list[Action], added: list[Action],
+                       fresh: list[Action] | None
                        ) -> tuple[_Offsets, np.ndarray, np.ndarray | None]:
         """This frame's blended and added actions with finite output and their outputs:
         ``(offsets, everything, locations)``.
@@ -481,19 +488,22 @@ class Agent:
         through the per-action search, which then finds nothing). The finite output of
         each action whose generator ran becomes its last good values (a view of that
         vector, which nobody writes). The per-action search runs only on a failure.
-        ``locations`` is (movers, 4, 4), None without a mover.
+        ``fresh``: the actions whose generator ran, None for all. ``locations`` is
+        (movers, 4, 4), None without a mover.
         """
-        contributing = len(blended) + len(added)
-        offsets = self._offsets_for(blended, added)
+        offsets = self._offsets  # _offsets_for, inlined
+        if offsets is None or offsets.blended != blended or offsets.added != added:
+            offsets = self._offsets = _Offsets(blended, added, self._n_dof)
         everything = self._gather(offsets)
         if not math.isfinite(_sum(everything)):
-            for action in fresh:  # each finite output is still its action's last good
+            # each finite output is still its action's last good
+            for action in blended + added if fresh is None else fresh:
                 action._remember_good()
             fresh = []
             offsets = self._offsets_for(self._drop_non_finite(blended),
                                         self._drop_non_finite(added))
             everything = self._gather(offsets)
-        if len(fresh) == contributing:
+        if fresh is None:
             for action, start, end in offsets.spans:
                 action._last_good = everything[start:end]  # Action.keep_good, inlined
         else:
@@ -536,8 +546,11 @@ class Agent:
         """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights."""
         n = self._n_dof
         blended = offsets.blended
-        layout = self._layout_for(blended)
-        if blended and len(layout.levels) == 1:
+        layout = self._layout  # _layout_for, inlined
+        if layout is None or layout.key != list(map(_LAYOUT_KEY, blended)) or (
+                layout.blended != blended):
+            layout = self._layout_for(blended)
+        if layout.one_level:
             # The weights half changes only when an own weight or presence does (the
             # trajectories count those changes); the effective weights written into the
             # scopes stay those of the cached weights.
