@@ -132,6 +132,9 @@ class ControlServer:
         self.queue_peak = 0
         self.served_peak = 0
         self._queues: dict[bytes, deque[tuple[list[bytes], bytes]]] = {}
+        #: requests read and waiting in the per-client queues (kept as they change: the
+        #: loop asks twice per iteration)
+        self.pending = 0
         self._busy_logged_at = -math.inf
         self._log_window = -math.inf
         self._log_count = self._log_skipped = 0
@@ -185,11 +188,6 @@ class ControlServer:
 
     # -- serving -------------------------------------------------------------------------
 
-    @property
-    def pending(self) -> int:
-        """Requests read and waiting in the per-client queues."""
-        return sum(len(q) for q in self._queues.values())
-
     def serve(self, budget_s: float) -> int:
         """Read waiting requests and answer them for about ``budget_s`` seconds (at least
         one answered when any waits); returns how many were answered.
@@ -209,6 +207,7 @@ class ControlServer:
             identity = next(iter(queues))
             queue = queues.pop(identity)
             envelope, raw = queue.popleft()
+            self.pending -= 1
             if queue:
                 queues[identity] = queue  # to the end of the round
             self._raw = raw
@@ -242,6 +241,7 @@ class ControlServer:
                     self._refuse_busy(identity, raw)
                 else:
                     queue.append(([identity, b""], raw))
+                    self.pending += 1
                     if len(queue) > self.queue_peak:
                         self.queue_peak = len(queue)
             else:

@@ -69,12 +69,10 @@ class FrameHandover:
         self._read_fd, self._write_fd = os.pipe()
         os.set_blocking(self._read_fd, False)
         os.set_blocking(self._write_fd, False)
+        #: the file descriptor the loop polls for reading (an attribute: the loop looks
+        #: at it every iteration)
+        self.fd = self._read_fd
         self._closed = False
-
-    @property
-    def fd(self) -> int:
-        """The file descriptor the loop polls for reading."""
-        return self._read_fd
 
     # -- producer side (any thread) ------------------------------------------------------
 
@@ -156,18 +154,20 @@ class FrameHandover:
 
     def take(self) -> Batch:
         """Everything handed over since the last call (and clear the wake-up)."""
-        with contextlib.suppress(BlockingIOError, OSError):
+        try:  # noqa: SIM105 - contextlib.suppress costs three calls, for every frame
             os.read(self._read_fd, 4096)
+        except OSError:  # BlockingIOError included: nothing to read
+            pass
+        frames = {}
         with self._lock:
             self._signalled = False
-            batch = Batch(
-                frames={name: list(q) for name, q in self._queues.items() if q},
-                states_changed=self._states_changed, stop=self._stop, calls=self._calls,
-                hosted=self._hosted,
-            )
+            for name, q in self._queues.items():
+                if q:
+                    frames[name] = list(q)
+                    q.clear()
+            batch = Batch(frames=frames, states_changed=self._states_changed, stop=self._stop,
+                          calls=self._calls, hosted=self._hosted)
             self._hosted = []
-            for q in self._queues.values():
-                q.clear()
             self._states_changed = False
             self._calls = []
         return batch

@@ -37,6 +37,7 @@ with the postures of one update each.
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import heapq
 import logging
@@ -262,19 +263,30 @@ class DaemonLoop:
         except BaseException:
             self.collector.stop()
             raise
+        # What every iteration calls, looked up once (a 64 Hz loop runs with cold caches:
+        # its cost follows the number of calls and lookups).
+        monotonic, control_wait, timeout_ms = time.monotonic, self._control_wait, self._timeout_ms
+        iterate, collect = self.iterate, self.collector.collect
+        control_socket, stats, times = self.control.socket, self.stats, self._iteration_times
+        # zmq.Poller.poll without its wrapper (the timeout is always an int >= 0); the
+        # poller's list of sockets is changed in place by register/modify/unregister
+        poll, poll_items = zmq.zmq_poll, poller.sockets
         try:
             while not self._stop:
-                now = time.monotonic()
-                may_serve = self._control_wait(now) == 0.0
+                now = monotonic()
+                wait = control_wait(now)
+                may_serve = wait == 0.0
                 if may_serve != control_polled:  # out of credit: do not wake for requests
-                    poller.modify(self.control.socket, zmq.POLLIN if may_serve else 0)
+                    poller.modify(control_socket, zmq.POLLIN if may_serve else 0)
                     control_polled = may_serve
-                timeout_ms = self._timeout_ms(now)
-                events = dict(poller.poll(timeout_ms))
-                began = time.monotonic()
-                self.iterate(began, events)
-                self._count_iteration(began)
-                self.collector.collect()  # the posture is out: nobody waits
+                events = dict(poll(poll_items, timeout_ms(now, wait)))
+                began = monotonic()
+                iterate(began, events)
+                stats.iterations += 1
+                times.append(began)
+                while times and times[0] < began - 1.0:
+                    times.popleft()
+                collect()  # the posture is out: nobody waits
         finally:
             self.collector.stop()
             # the device threads read their ports themselves again
@@ -284,30 +296,46 @@ class DaemonLoop:
 
     def _control_wait(self, now: float) -> float:
         """Seconds until the loop may do control work again (0: now)."""
-        credit = min(self.control_budget_s,
-                     self._control_credit + (now - self._credit_at) * CONTROL_SHARE)
+        credit = self._control_credit + (now - self._credit_at) * CONTROL_SHARE
+        if not credit < self.control_budget_s:
+            credit = self.control_budget_s
         self._control_credit, self._credit_at = credit, now
         return 0.0 if credit > 0.0 else -credit / CONTROL_SHARE
 
-    def _timeout_ms(self, now: float) -> int:
-        due = min([rt.due for rt in self.agents.values()] + [self._status_due])
-        if self.control is not None:
-            wait = self._control_wait(now)
-            if wait > 0.0:
-                due = min(due, now + wait)  # then the socket is polled again
-            elif self.control.pending:
-                return 0  # requests read and waiting: answer them in the next iteration
+    def _timeout_ms(self, now: float, wait: float | None = None) -> int:
+        """The poll's timeout: milliseconds until the next due agent, skeleton, status,
+        timer or watchdog. ``wait``: :meth:`_control_wait` of ``now``, if taken already
+        (a second call at the same time gives the same)."""
+        # min() of each candidate as comparisons (no calls; the values are never NaN)
+        due = self._status_due
         for rt in self.agents.values():
+            if rt.due < due:
+                due = rt.due
             if rt.skeleton_pending:
-                due = min(due, rt.skeleton_sent_at + SKELETON_REPUBLISH_INTERVAL_S)
-        if self._timers:
-            due = min(due, self._timers[0][0])
+                at = rt.skeleton_sent_at + SKELETON_REPUBLISH_INTERVAL_S
+                if at < due:
+                    due = at
+        control = self.control
+        if control is not None:
+            if wait is None:
+                wait = self._control_wait(now)
+            if wait > 0.0:
+                if now + wait < due:
+                    due = now + wait  # then the socket is polled again
+            elif control.pending:
+                return 0  # requests read and waiting: answer them in the next iteration
+        if self._timers and self._timers[0][0] < due:
+            due = self._timers[0][0]
         if self._streams:  # a hosted port's watchdog
             now_ns = time.monotonic_ns()
-            due = min(due, now + min(st.timeout_s(now_ns) for st in self._streams.values()))
-        if self._status_dirty:
-            due = min(due, self._last_status + STATUS_MIN_GAP_S)
-        return math.ceil(max(0.0, due - now) * 1000.0)
+            for st in self._streams.values():
+                at = now + st.timeout_s(now_ns)
+                if at < due:
+                    due = at
+        if self._status_dirty and self._last_status + STATUS_MIN_GAP_S < due:
+            due = self._last_status + STATUS_MIN_GAP_S
+        left = due - now
+        return math.ceil(left * 1000.0) if left > 0.0 else 0
 
     def iterate(self, now: float, events: dict[Any, int]) -> None:
         """One iteration (see the module docstring); ``events`` from the poller."""
@@ -328,24 +356,27 @@ class DaemonLoop:
                 self._frames(device, frames, triggered)
             if batch.stop:
                 self._stop = True
-        if (self.control.socket in events or self.control.pending) \
-                and self._control_wait(now) == 0.0:
+        control = self.control
+        if (control.socket in events or control.pending) and self._control_wait(now) == 0.0:
             began = time.monotonic()
             self.control.serve(min(self.control_budget_s, self._control_credit))
             self._control_credit -= time.monotonic() - began
         if self.publisher.socket in events:
             self._subscriptions()
-        for rt in self.agents.values():
-            if rt.skeleton_pending:
-                self._want_skeleton(rt, time.monotonic())
-        runs: dict[str, tuple[float, SensorTrigger | None]] = {
-            name: (trigger.time_s, trigger) for name, trigger in triggered.items()}
+        agents = self.agents  # by name (each runtime's agent's name)
+        # (runtime, time, trigger) of each agent to evaluate, by name
+        runs: dict[str, tuple[AgentRuntime, float, SensorTrigger | None]] = {}
+        if triggered:
+            for name, trigger in triggered.items():
+                runs[name] = (agents[name], trigger.frame.received_ns * 1e-9, trigger)
         clock = None  # one time for every rate-driven agent: they can share a batch
-        for rt in self.agents.values():
-            if rt.name not in runs and now >= rt.due:
+        for name, rt in agents.items():
+            if rt.skeleton_pending:  # (published before any evaluation)
+                self._want_skeleton(rt, time.monotonic())
+            if now >= rt.due and name not in runs:
                 if clock is None:
                     clock = time.monotonic()
-                runs[rt.name] = (clock, None)
+                runs[name] = (rt, clock, None)
                 # A fixed-rate schedule (not "period after the last one"), so the poll's
                 # millisecond timeout does not slow the rate; a missed slot is skipped.
                 rt.due += self.period
@@ -356,11 +387,10 @@ class DaemonLoop:
             for name in self.scene.order():
                 carrier = self.scene.links.get(name)
                 if carrier is not None and carrier[0] in runs and name not in runs:
-                    runs[name] = (runs[carrier[0]][0], None)
-            order = [name for name in self.scene.order() if name in runs]
-        else:
-            order = list(runs)
-        self._evaluate_all([(self.agents[name], *runs[name]) for name in order])
+                    runs[name] = (agents[name], runs[carrier[0]][1], None)
+            self._evaluate_all([runs[name] for name in self.scene.order() if name in runs])
+        elif runs:
+            self._evaluate_all(list(runs.values()))
         if self._timers:
             self._run_timers(time.monotonic())
         end = time.monotonic()
@@ -370,17 +400,12 @@ class DaemonLoop:
         if end - now > self.period:
             self.stats.late += 1
 
-    def _count_iteration(self, began: float) -> None:
-        self.stats.iterations += 1
-        times = self._iteration_times
-        times.append(began)
-        while times and times[0] < began - 1.0:
-            times.popleft()
-
     @property
     def loop_rate_hz(self) -> float:
-        now = time.monotonic()
-        return float(sum(1 for t in self._iteration_times if t > now - 1.0))
+        # the times are in order (one monotonic reading per iteration): those in the last
+        # second are after the last one at or before ``now - 1.0``
+        times = self._iteration_times
+        return float(len(times) - bisect.bisect_right(times, time.monotonic() - 1.0))
 
     # -- frames --------------------------------------------------------------------------
 
@@ -421,7 +446,7 @@ class DaemonLoop:
             for frame in frames:
                 self.publisher.sensors(frame)
         newest = frames[-1]
-        for rt in self.agents.values():
+        for name, rt in self.agents.items():
             listeners = rt.listeners.get(device)
             if not listeners:
                 continue
@@ -432,14 +457,21 @@ class DaemonLoop:
                     except Exception as exc:
                         rt.agent.faults.count("feed_failed", f"{action.name}: {exc!r}")
             # An agent fed by several devices (three Fastraks, one port per bird) is
-            # evaluated on the frames of its consumer's first device, the others
-            # being fed as they come: one posture per frame of that device, not one per
-            # frame of each (the rate takes over if the first device falls silent).
-            if any(a.running and _primary(a, device) for a in listeners):
-                trigger = triggered.get(rt.name)
-                if trigger is None or newest.received_ns > trigger.frame.received_ns:
-                    triggered[rt.name] = SensorTrigger(newest)
-                self.stats.coalesced += len(frames) - 1
+            # evaluated on the frames of its consumer's first device (a consumer without
+            # a device list: on every device's), the others being fed as they come: one
+            # posture per frame of that device, not one per frame of each (the rate
+            # takes over if the first device falls silent).
+            for a in listeners:
+                if a.running:
+                    devices = getattr(a, "devices", None)
+                    if not devices or devices[0] == device:
+                        break
+            else:
+                continue
+            trigger = triggered.get(name)
+            if trigger is None or newest.received_ns > trigger.frame.received_ns:
+                triggered[name] = SensorTrigger(newest)
+            self.stats.coalesced += len(frames) - 1
 
     # -- agents --------------------------------------------------------------------------
 
@@ -520,23 +552,39 @@ class DaemonLoop:
             rt.due = now + max(self.period, 1.5 * min(rt.frame_interval, 1.0))
         if agent.skeleton.version != rt.skeleton_version:
             self._publish_skeleton(rt, time.monotonic())
-        stamps = Stamps(blend_ns=blend_ns)
         if trigger is not None:
             frame = trigger.frame
             # the sample time the posture stands for (the live-mocap action's aligned
-            # time, on the device's clock mapped to the host's), else the receive time
-            sampled = [a.sample_time_ns for a in rt.consumers.values()
-                       if a.running and getattr(a, "sample_time_ns", None)]
-            stamps.sample_ns = max(sampled) if sampled else frame.received_ns or None
-            stamps.receive_ns = frame.received_ns or None
-            stamps.decode_ns = frame.decoded_ns or None
-            solved = [a.solved_ns for a in rt.consumers.values()
-                      if a.running and a.solved_ns]
-            stamps.solve_ns = max(solved) if solved else None
+            # time, on the device's clock mapped to the host's), else the receive time;
+            # the newest of the running consumers' (max() as comparisons)
+            sampled = solved = None
+            for a in rt.consumers.values():
+                if a.running:
+                    at = getattr(a, "sample_time_ns", None)
+                    if at and (sampled is None or at > sampled):
+                        sampled = at
+                    at = a.solved_ns
+                    if at and (solved is None or at > solved):
+                        solved = at
+            received = frame.received_ns
+            stamps = Stamps(sample_ns=sampled if sampled is not None else received or None,
+                            receive_ns=received or None, decode_ns=frame.decoded_ns or None,
+                            solve_ns=solved, blend_ns=blend_ns)
+        else:
+            stamps = Stamps(blend_ns=blend_ns)
         joints = agent.kinematics.joint_positions() if self.settings.publish_joints else None
         weights = agent.effective_weights()
-        actions = [ActionInfo(a.name, a.kind, a.state.value, min(1.0, max(0.0, weights[a.name])))
-                   for a in agent.actions.values() if a.state.value != "stopped"]
+        # The posture's actions (those not stopped) and every action's state, for the
+        # status; ``_value_`` is the state's ``.value`` without the enum's property.
+        actions = []
+        states = []
+        for a in agent.actions.values():
+            name, state = a.name, a.state._value_
+            states.append((name, state))
+            if state != "stopped":
+                weight = weights[name]  # clipped to [0, 1] as min(1.0, max(0.0, weight))
+                weight = weight if weight > 0.0 else 0.0
+                actions.append(ActionInfo(name, a.kind, state, weight if weight < 1.0 else 1.0))
         stream = self.bones.get(agent.name)
         if stream is not None and stream.version != agent.skeleton.version:
             stream = self.bones[agent.name] = bone_stream(agent.skeleton, stream.subset,
@@ -553,9 +601,9 @@ class DaemonLoop:
                                posture.gm, joints, actions, stamps, bones, timecode)
         if self.outputs.wants(agent.name):
             self.outputs.posture(agent.name, agent.kinematics.global_, t)
-        states = tuple((a.name, a.state.value) for a in agent.actions.values())
-        if states != rt.action_states:
-            rt.action_states = states
+        action_states = tuple(states)
+        if action_states != rt.action_states:
+            rt.action_states = action_states
             self._status_dirty = True
         if rt.calibrating is not None:
             self._calibration_progress(rt)
@@ -722,9 +770,3 @@ def _last_endpoint(sock: zmq.Socket, fallback: str) -> str:
 
 
 __all__ = ["DaemonLoop", "LoopStats", "SensorTrigger"]
-
-
-def _primary(action: Any, device: str) -> bool:
-    """Whether ``device`` is the one whose frames trigger ``action``'s agent."""
-    devices = getattr(action, "devices", None)
-    return not devices or devices[0] == device

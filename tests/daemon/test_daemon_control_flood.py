@@ -411,3 +411,49 @@ def test_a_flood_of_bad_requests_does_not_flood_the_log(stepped, caplog):
     assert answered == 200 and loop.control.errors["unknown_op"] == 200  # all counted
     refused = [r for r in caplog.records if "refused control request" in r.getMessage()]
     assert 1 <= len(refused) <= 10 * (2 + int(seconds))
+
+
+class _ScriptedRouter:
+    """A ROUTER as far as ``ControlServer`` uses it: scripted messages in, replies kept."""
+
+    def __init__(self) -> None:
+        self.incoming: list[list[bytes]] = []
+        self.replies: list[list[bytes]] = []
+
+    def recv_multipart(self, flags: int = 0, copy: bool = True) -> list[bytes]:
+        if not self.incoming:
+            raise zmq.Again()
+        return self.incoming.pop(0)
+
+    def send_multipart(self, parts: list[bytes], flags: int = 0) -> None:
+        self.replies.append(parts)
+
+
+def test_the_pending_count_is_the_requests_waiting_in_the_queues() -> None:
+    """``pending`` is kept as requests are queued and answered (the loop reads it twice
+    per iteration): it equals the requests waiting, through floods, busy refusals, bad
+    envelopes and budgets that answer some of them."""
+    import random
+
+    from mocapd.daemon.control_server import ControlServer
+
+    rng = random.Random(3)
+    ticks = iter(range(10**9))
+    router = _ScriptedRouter()
+    server = ControlServer(router, loop=None, clock=lambda: next(ticks) * 1e-4)  # type: ignore[arg-type]
+    clients = [b"c%d" % i for i in range(4)]
+    for _ in range(300):
+        for _ in range(rng.choice([0, 1, 5, 40, 100])):
+            client = rng.choice(clients)
+            router.incoming.append(rng.choice([
+                [client, b"", b"\x80"], [client, b"not msgpack"], [client],
+                [client, b"x", b"y"]]))
+        server.serve(rng.choice([0.0, 0.0005, 0.002, 1.0]))
+        assert server.pending == sum(len(q) for q in server._queues.values())
+        assert server.pending <= len(clients) * MAX_QUEUED_PER_CLIENT
+    assert server.busy and server.bad_envelopes and server.queue_peak == MAX_QUEUED_PER_CLIENT
+    while server.pending:
+        server.serve(1.0)
+    assert not server._queues
+    assert server.requests + server.busy + server.bad_envelopes + server.unaddressable \
+        == server.received
