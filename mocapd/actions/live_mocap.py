@@ -163,13 +163,19 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._frames: dict[str, SensorFrame] = {}
         self._frame_seen_at: dict[str, float] = {}
         self._new_frame: set[str] = set()
-        self._position = np.zeros((s_count, 3))
-        self._orientation = np.tile([1.0, 0.0, 0.0, 0.0], (s_count, 1))
+        # The newest readings per placement row: position, then orientation (one
+        # buffer: the aligner takes a whole device's in one copy).
+        self._readings = np.zeros((s_count, 7))
+        self._readings[:, 3] = 1.0
+        self._position = self._readings[:, :3]
+        self._orientation = self._readings[:, 3:]
         self._valid = np.zeros(s_count, dtype=bool)
         self._has_position = np.zeros(s_count, dtype=bool)
         self._held_rot = np.broadcast_to(np.eye(3), (s_count, 3, 3)).copy()
         self._held_loc: np.ndarray | None = None
         self._loc = np.zeros(3)
+        self._offset_of: np.ndarray | None = None   # the location offset of _offset
+        self._offset: list[float] = []
         self._rows_of: TrackerAlignment | None = None
         self._own_slots = self._own_slot_matrix()
         # Per set of valid sensors (cached: it rarely changes): the lost segments and
@@ -193,6 +199,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._offsets_quadratic_of: np.ndarray | None = None
         self._qq = np.empty((s_count, 4, 4))
         self._qq_column = self._qq.reshape(s_count, 16, 1)
+        self._qq_of: np.ndarray | None = None
+        self._qq_pair: tuple[np.ndarray, np.ndarray] | None = None
         self._held_rot_column = self._held_rot.reshape(s_count, 9, 1)
         self._held_rot_flat = self._held_rot.reshape(s_count, 9)
         # The solver's values reach the scope in order (the usual case): a slice.
@@ -292,8 +300,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 self.aligner.add_all(frame.received_ns * 1e-9, self._position,
                                      self._orientation)
             else:
-                self.aligner.add(self._all_rows, frame.sample_times_ns()[:s_count] * 1e-9,
-                                 self._position, self._orientation)
+                self.aligner.add_readings(frame.sample_times_ns()[:s_count] * 1e-9,
+                                          self._readings)
             self._aligned_for = None
         elif _any(ok):
             r = np.flatnonzero(ok)
@@ -441,15 +449,18 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 self._frame_seen_at[device] = t
             self._new_frame.clear()
         stale_after = self.params["stale"]
-        valid = self._valid.copy()
+        # (a copy only when this frame changes it or keeps it: _solved_valid)
+        valid = self._valid
         for device, (rows, _) in self._gather.items():
             seen = self._frame_seen_at.get(device)
             if seen is None or not t - seen <= stale_after:
+                if valid is self._valid:
+                    valid = valid.copy()
                 valid[rows] = False
         aligned = self._align(valid)
-        stale_any = bool(_any(aligned.stale))
+        stale_any = aligned.any_stale
         if stale_any:
-            valid &= ~aligned.stale
+            valid = valid & ~aligned.stale
             pattern = valid.tobytes()
         else:
             pattern = self._aligned_for
@@ -479,7 +490,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         else:
             unsure = ~valid if self._solved_valid is None else ~(valid & self._solved_valid)
             free = self._own_slots[unsure, : self.scope.size].any(axis=0)[self._solver_slot]
-        self._solved_valid = None if all_valid else valid
+        if all_valid:
+            self._solved_valid = None
+        else:
+            self._solved_valid = valid.copy() if valid is self._valid else valid
         self._solved_pattern = pattern
         # Groups under a held (lost) segment stay continuous at their gimbal lock.
         values = self.solver.solve(self._held_rot, gm_rot, free,
@@ -541,7 +555,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                            valid: np.ndarray) -> None:
         """The held rotations of the valid sensors from their quaternions ``q`` (S, 4)
         and a quadratic form (``_segment_quadratic``)."""
-        qq = np.multiply(q[:, :, None], q[:, None, :], out=self._qq)
+        if q is not self._qq_of:       # (the aligner's buffer, or the filter's output)
+            self._qq_pair = (q[:, :, None], q[:, None, :])
+            self._qq_of = q
+        qq = np.multiply(*self._qq_pair, out=self._qq)
         if all_valid:
             np.matmul(quadratic, self._qq_column, out=self._held_rot_column)
             self._held_rot_flat += _IDENTITY_FLAT
@@ -599,7 +616,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             else:
                 px, py, pz = pos[i].tolist()
             r0, r1, r2 = rot.tolist()
-            ox, oy, oz = cal.location_offset.tolist()
+            if cal.location_offset is not self._offset_of:   # (replaced, never edited)
+                self._offset = cal.location_offset.tolist()
+                self._offset_of = cal.location_offset
+            ox, oy, oz = self._offset
             loc = self._loc
             loc[0] = px + (r0[0] * ox + r0[1] * oy + r0[2] * oz)
             loc[1] = py + (r1[0] * ox + r1[1] * oy + r1[2] * oz)

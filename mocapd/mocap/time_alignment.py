@@ -59,6 +59,8 @@ class AlignedReadings:
     orientation: np.ndarray
     fresh: np.ndarray
     stale: np.ndarray
+    #: whether any sensor is stale (``stale.any()``, kept by the aligner)
+    any_stale: bool = False
 
 
 class TimeAligner:
@@ -75,15 +77,35 @@ class TimeAligner:
         self.mode = mode
         self.bound_s = float(bound_s)
         n = int(sensors)
-        # Oldest first along axis 1; -inf marks an empty slot.
-        self.times = np.full((n, depth), -np.inf)
-        self.positions = np.full((n, depth, 3), np.nan)
-        self.orientations = np.zeros((n, depth, 4))
+        # Oldest first along axis 1; -inf marks an empty slot. One buffer per sensor and
+        # slot: the time, the position, the orientation (a shift or a new reading of
+        # every sensor is one copy); ``times``, ``positions``, ``orientations`` are views.
+        self._history = np.empty((n, depth, 8))
+        self.times = self._history[:, :, 0]
+        self.positions = self._history[:, :, 1:4]
+        self.orientations = self._history[:, :, 4:]
+        self.times[:] = -np.inf
+        self.positions[:] = np.nan
+        self.orientations[:] = 0.0
         self.orientations[..., 0] = 1.0
         self._out = AlignedReadings(None, np.full((n, 3), np.nan), np.zeros((n, 4)),
                                     np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
         self._out.orientation[:, 0] = 1.0
         self._rows = np.arange(n)
+        # Views and buffers of the every-sensor paths (add_readings, _align_uniform).
+        self._older = self._history[:, :-1]
+        self._newer = self._history[:, 1:]
+        self._last_time = self.times[:, -1]
+        self._before_time = self.times[:, -2]
+        self._last_readings = self._history[:, -1, 1:]
+        self._last_q = self.orientations[:, -1]
+        self._last_q_row = self._last_q[:, None, :]
+        self._last_q_column = self._last_q[:, :, None]
+        self._p_a = self.positions[:, -2]
+        self._p_b = self.positions[:, -1]
+        self._p_step = np.empty((n, 3))
+        self._norm = np.empty((n, 1, 1))
+        self._norm_column = self._norm.reshape(n, 1)
         # The common case, kept by add(): the last add gave every sensor a new reading
         # of one time (a device that measures all its sensors at once). Then the target
         # is that time and each sensor's reading there is its newest: align() needs no
@@ -119,9 +141,7 @@ class TimeAligner:
             # every sensor once (the caller's rows are distinct)
             if first > float(np.maximum.reduce(times[:, -1])) and \
                     bool(_all(np.equal(sample_s, first))):
-                times[:, :-1] = times[:, 1:]
-                self.positions[:, :-1] = self.positions[:, 1:]
-                self.orientations[:, :-1] = self.orientations[:, 1:]
+                np.copyto(self._older, self._newer)        # every row shifts
                 times[rows, -1] = first
                 self.positions[rows, -1] = position
                 self.orientations[rows, -1] = orientation
@@ -133,9 +153,7 @@ class TimeAligner:
                 # every sensor newer, at its own time (a device that samples its sensors
                 # in turn, e.g. a Flock in group mode): every row shifts, by slices
                 self._uniform_s = None
-                times[:, :-1] = times[:, 1:]
-                self.positions[:, :-1] = self.positions[:, 1:]
-                self.orientations[:, :-1] = self.orientations[:, 1:]
+                np.copyto(self._older, self._newer)        # every row shifts
                 times[rows, -1] = sample_s
                 self.positions[rows, -1] = position
                 self.orientations[rows, -1] = orientation
@@ -143,9 +161,7 @@ class TimeAligner:
         elif first > float(np.maximum.reduce(times[rows, -1])) and \
                 bool(_all(np.equal(sample_s, first))):
             # some sensors (the others lost): the same, those rows only
-            times[rows, :-1] = times[rows, 1:]
-            self.positions[rows, :-1] = self.positions[rows, 1:]
-            self.orientations[rows, :-1] = self.orientations[rows, 1:]
+            self._history[rows, :-1] = self._history[rows, 1:]
             times[rows, -1] = first
             self.positions[rows, -1] = position
             self.orientations[rows, -1] = orientation
@@ -159,12 +175,26 @@ class TimeAligner:
         repeat = sample_s <= self.times[rows, -1]
         shift = rows[~repeat]
         if shift.size:
-            self.times[shift, :-1] = self.times[shift, 1:]
-            self.positions[shift, :-1] = self.positions[shift, 1:]
-            self.orientations[shift, :-1] = self.orientations[shift, 1:]
+            self._history[shift, :-1] = self._history[shift, 1:]
         self.times[rows, -1] = np.maximum(sample_s, self.times[rows, -1])
         self.positions[rows, -1] = position
         self.orientations[rows, -1] = orientation
+
+    def add_readings(self, sample_s: np.ndarray, readings: np.ndarray) -> None:
+        """:meth:`add` of every sensor (rows 0..S-1) at ``sample_s`` (S,) seconds, with
+        ``readings`` (S, 7): the position, then the orientation."""
+        times = self._last_time
+        first = float(sample_s[0])
+        if first > float(np.maximum.reduce(times)) and bool(_all(np.equal(sample_s, first))):
+            # every sensor newer, all at one time: the shift and the readings in two copies
+            np.copyto(self._older, self._newer)
+            times[:] = first
+            np.copyto(self._last_readings, readings)
+            self._uniform_s = first
+            self._uniform_rows = None
+            self._uniform_before_s = float(np.minimum.reduce(self._before_time))
+            return
+        self.add(self._rows, sample_s, readings[:, :3], readings[:, 3:])
 
     def add_all(self, sample_s: float, position: np.ndarray, orientation: np.ndarray
                 ) -> None:
@@ -174,9 +204,7 @@ class TimeAligner:
         if not sample_s > float(np.maximum.reduce(times[:, -1])):
             self.add(self._rows, np.full(len(times), float(sample_s)), position, orientation)
             return
-        times[:, :-1] = times[:, 1:]
-        self.positions[:, :-1] = self.positions[:, 1:]
-        self.orientations[:, :-1] = self.orientations[:, 1:]
+        np.copyto(self._older, self._newer)
         times[:, -1] = sample_s
         self.positions[:, -1] = position
         self.orientations[:, -1] = orientation
@@ -205,11 +233,13 @@ class TimeAligner:
             out.target_s = None
             out.fresh[:] = False
             out.stale[:] = False
+            out.any_stale = False
             return out
         reference = float(newest[has].max())
         fresh = has & (reference - newest <= self.bound_s)
         out.fresh[:] = fresh
         np.logical_and(has, ~fresh, out=out.stale)
+        out.any_stale = bool(_any(out.stale))
         if self.mode == "off":
             out.target_s = reference
             return out
@@ -264,6 +294,7 @@ class TimeAligner:
         """
         out = self._out
         out.target_s = target
+        out.any_stale = False
         if valid is None:
             if not self._out_all_fresh:
                 out.fresh[:] = True
@@ -273,23 +304,27 @@ class TimeAligner:
             np.copyto(out.fresh, valid)
             out.stale[:] = False
             self._out_all_fresh = False
-        q = self.orientations[:, -1]
+        q = self._last_q
         if self.mode == "off":        # the newest readings as they are
-            np.copyto(out.position, self.positions[:, -1])
+            np.copyto(out.position, self._p_b)
             np.copyto(out.orientation, q)
             return out
         # p_a + 1 (p_b - p_a), as interpolated (NaN where either lacks a position)
-        p_a, p_b = self.positions[:, -2], self.positions[:, -1]
+        p_a, p_b = self._p_a, self._p_b
+        step = np.subtract(p_b, p_a, out=self._p_step)
         if valid is None:
-            np.add(p_a, p_b - p_a, out=out.position)
+            np.add(p_a, step, out=out.position)
         else:
             np.copyto(out.position, p_b)
-            np.copyto(out.position, p_a + (p_b - p_a), where=valid[:, None])
-        norm = np.sqrt(np.einsum("ij,ij->i", q, q))
+            np.copyto(out.position, p_a + step, where=valid[:, None])
+        # |q| per sensor: (1, 4) @ (4, 1) products, into a buffer
+        norm = np.matmul(self._last_q_row, self._last_q_column, out=self._norm)
+        np.sqrt(norm, out=norm)
+        norm = self._norm_column
         if valid is None:
-            np.divide(q, norm[:, None], out=out.orientation)
+            np.divide(q, norm, out=out.orientation)
         else:     # (an invalid reading may be all zeros: no division by zero)
-            unit = np.divide(q, np.maximum(norm, 1e-300)[:, None])
+            unit = np.divide(q, np.maximum(norm, 1e-300))
             np.copyto(out.orientation, q)
             np.copyto(out.orientation, unit, where=valid[:, None])
         return out

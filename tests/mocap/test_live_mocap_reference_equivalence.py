@@ -149,8 +149,11 @@ def test_time_alignment_equals_the_reference(mode):
             sample = np.full(rows.size, t - 0.01)
         else:
             sample = np.full(rows.size, t)
-        for a in (new, old):
-            a.add(rows, sample, p[rows], q_in[rows])
+        if rows.size == n and k % 2:              # a whole device's readings at once
+            new.add_readings(sample, np.concatenate([p, q_in], axis=1))
+        else:
+            new.add(rows, sample, p[rows], q_in[rows])
+        old.add(rows, sample, p[rows], q_in[rows])
         valid = np.ones(n, dtype=bool)
         if kind in (3, 4, 8):
             valid[rng.uniform(size=n) < 0.3] = False
@@ -226,6 +229,8 @@ def test_action_frames_equal_the_reference(skeleton, params):
         sample = None
         if 28 <= kind < 34:                      # stations in turn, a few ms apart
             sample = t_ns - rng.integers(0, 20_000_000, len(SEGMENTS))
+        elif 34 <= kind < 38:                    # every station at one time (a Flock's)
+            sample = np.full(len(SEGMENTS), t_ns - (kind == 37) * int(1e9 / 60))
         q = quat[i] * rng.choice([-1.0, 1.0], (len(SEGMENTS), 1))
         frame = SensorFrame("tracker", 100 + i, pos[i], q, v, t_ns, sample_ns=sample)
         for action in (new, old):
