@@ -80,8 +80,22 @@ def bin_header(size: int) -> bytes:
     return b"\xc6" + size.to_bytes(4, "big")
 
 
+#: array headers of up to 15 items (a posture's actions), packed
+_FIXARRAY_HEADERS = tuple(bytes((0x90 | n,)) for n in range(16))
+
+
 def _is_float_array(a: Any, ndim: int) -> bool:
     return type(a) is np.ndarray and a.ndim == ndim and a.dtype.kind == "f"
+
+
+# errstate as a decorator: one call more per frame, not the three of a ``with`` block's
+@np.errstate(over="ignore")  # beyond float32: inf, refused by the caller
+def _wire(arrays: list[np.ndarray]) -> tuple[np.ndarray, bool]:
+    """The float32 wire vector of ``arrays`` (cast ``same_kind``), and whether every value
+    is finite: the sum of squares is finite only if every value is (NaN and inf stay so);
+    a huge finite value may overflow it, which only costs the general path."""
+    wire = np.concatenate(arrays, dtype=WIRE_FLOAT, casting="same_kind")
+    return wire, math.isfinite(wire @ wire)
 
 
 class _Layout:
@@ -109,6 +123,14 @@ class _Layout:
             self.floats_heads.append(pack("n_nodes") + pack(n_nodes) + pack("joints")
                                      + bin_header(12 * n_nodes))
             self.floats_sizes.append(3 * n_nodes)
+        #: (constant head, first byte, end byte in the wire bytes) of each float array,
+        #: and the floats they hold together
+        self.floats_slices: list[tuple[bytes, int, int]] = []
+        self.floats_end = 0
+        for head, size in zip(self.floats_heads, self.floats_sizes, strict=True):
+            self.floats_slices.append(
+                (head, 4 * self.floats_end, 4 * (self.floats_end + size)))
+            self.floats_end += size
         self.before_actions = pack("actions")
         self.before_stamps = pack("stamps")
         self.n_bones = None
@@ -168,6 +190,9 @@ class PostureEncoder(_TemplateEncoder):
         self.agent = agent
         self._layouts: dict[tuple[Any, ...], _Layout] = {}
         self._action_heads: dict[tuple[str, str, str], bytes] = {}
+        #: the last skeleton version seen and its packed form
+        self._version: int = -1
+        self._packed_version = b""
         #: the last bone indices seen, as (dtype, bytes), and their validated tuple
         self._indices_key: tuple[str, bytes] | None = None
         self._indices: tuple[int, ...] | None = None
@@ -181,9 +206,12 @@ class PostureEncoder(_TemplateEncoder):
                 or type(version) is not int or not 0 <= version <= UINT64_MAX):
             return None
         dof, position, quaternion, joints = m.dof, m.gm_position, m.gm_quaternion, m.joints
-        if not (_is_float_array(dof, 1) and _is_float_array(position, 1)
-                and position.shape[0] == 3 and _is_float_array(quaternion, 1)
-                and quaternion.shape[0] == 4):
+        # _is_float_array(a, 1) of each, written out (every posture: no call per array)
+        if not (type(dof) is np.ndarray and dof.ndim == 1 and dof.dtype.kind == "f"
+                and type(position) is np.ndarray and position.shape == (3,)
+                and position.dtype.kind == "f"
+                and type(quaternion) is np.ndarray and quaternion.shape == (4,)
+                and quaternion.dtype.kind == "f"):
             return None
         w, x, y, z = quaternion.tolist()
         if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
@@ -191,7 +219,8 @@ class PostureEncoder(_TemplateEncoder):
         arrays = [dof, position, quaternion]
         n_nodes = None
         if joints is not None:
-            if not (_is_float_array(joints, 2) and joints.shape[1] == 3):
+            if not (type(joints) is np.ndarray and joints.ndim == 2 and joints.shape[1] == 3
+                    and joints.dtype.kind == "f"):
                 return None
             n_nodes = joints.shape[0]
             arrays.append(joints.reshape(-1))
@@ -214,11 +243,7 @@ class PostureEncoder(_TemplateEncoder):
             if not (type(label) is str and TIMECODE_PATTERN.match(label)
                     and type(frame) is int and 0 <= frame <= UINT64_MAX and type(rate) is str):
                 return None
-        with np.errstate(over="ignore"):  # beyond float32: inf, refused just below
-            wire = np.concatenate(arrays, dtype=WIRE_FLOAT, casting="same_kind")
-            # The sum of squares is finite only if every value is (NaN and inf stay so);
-            # a huge finite value may overflow it, which only costs the general path.
-            finite = math.isfinite(wire @ wire)
+        wire, finite = _wire(arrays)
         if not finite:
             return None
         actions = self._actions(m.actions)
@@ -231,13 +256,14 @@ class PostureEncoder(_TemplateEncoder):
             if len(self._layouts) >= _LAYOUTS_MAX:
                 self._layouts.clear()
             layout = self._layouts[key] = _Layout(self.agent, *key)
+        if version != self._version:
+            self._packed_version, self._version = pack_uint(version), version
         data = memoryview(wire.tobytes())
-        parts = [self.prefix, layout.head, pack_uint(seq), layout.after_seq, pack_uint(version)]
-        at = 0
-        for head, size in zip(layout.floats_heads, layout.floats_sizes, strict=True):
-            parts.append(head)
-            parts.append(data[4 * at:4 * (at + size)])
-            at += size
+        parts = [self.prefix, layout.head, pack_uint(seq), layout.after_seq,
+                 self._packed_version]
+        for head, start, end in layout.floats_slices:
+            parts += (head, data[start:end])
+        at = layout.floats_end
         parts += (layout.before_actions, actions, layout.before_stamps, stamps)
         if bones_key is not None:
             n_bones = bones_key[0]
@@ -273,7 +299,8 @@ class PostureEncoder(_TemplateEncoder):
         """The packed ``actions`` array, or None for the general path."""
         if type(actions) is not list:
             return None
-        parts = [array_header(len(actions))]
+        count = len(actions)
+        parts = [_FIXARRAY_HEADERS[count] if count < 16 else array_header(count)]
         heads = self._action_heads
         for a in actions:
             if type(a) is not ActionInfo:
@@ -291,8 +318,7 @@ class PostureEncoder(_TemplateEncoder):
                 head = heads[key] = (b"\x84" + pack("name") + pack(a.name) + pack("kind")
                                      + pack(a.kind) + pack("state") + pack(a.state)
                                      + pack("weight") + b"\xcb")
-            parts.append(head)
-            parts.append(_DOUBLE.pack(weight))
+            parts += (head, _DOUBLE.pack(weight))
         return b"".join(parts)
 
 
@@ -385,9 +411,7 @@ class SensorsEncoder(_TemplateEncoder):
             arrays.append(positions.reshape(-1))
         if device_time is not None and not math.isfinite(device_time):
             return None
-        with np.errstate(over="ignore"):  # beyond float32: inf, refused just below
-            wire = np.concatenate(arrays, dtype=WIRE_FLOAT, casting="same_kind")
-            finite = math.isfinite(wire @ wire)  # as in PostureEncoder
+        wire, finite = _wire(arrays)
         if not finite:
             return None
         if n:

@@ -206,7 +206,7 @@ class Publisher:
         stamps.publish_ns = time.monotonic_ns()
         stamps.publish_wall_ns = time.time_ns()
         message = PostureMessage(
-            agent=agent, seq=self.next_seq(topic), skeleton_version=skeleton_version,
+            agent=agent, seq=self._seq.get(topic, 0), skeleton_version=skeleton_version,
             dof=dof, gm_position=gm[:3, 3], gm_quaternion=matrix_to_quat_single(gm[:3, :3]),
             joints=joints, actions=actions, stamps=stamps,
         )
@@ -215,8 +215,10 @@ class Publisher:
              message.bones_rig) = bones
         if timecode is not None:
             message.timecode, message.frame, message.timecode_rate = timecode
-        frame = self._encoded(encoder, message)
-        if frame is None:
+        try:  # (no helper call in the way: every posture)
+            frame = encoder.encode(message)
+        except ProtocolError as exc:
+            self._refused(encoder, exc)
             for rec in self.recordings.get(agent, ()):
                 rec.errors += 1
             return False
@@ -239,20 +241,18 @@ class Publisher:
         # seq is the device's frame sequence number (protocol 4.3): a frame the hand-over
         # had to drop shows as a gap.
         message = SensorsMessage.from_sensor_frame(frame, stamps=stamps)
-        encoded = self._encoded(encoder, message)
-        if encoded is None:
+        try:
+            encoded = encoder.encode(message)
+        except ProtocolError as exc:
+            self._refused(encoder, exc)
             return False
         return self._send_frame(topics.SENSORS, topic, encoded)
 
-    def _encoded(self, encoder: Any, message: Any) -> bytes | None:
-        """``message`` encoded, or None for a malformed one (counted, logged, dropped)."""
-        try:
-            return encoder.encode(message)
-        except ProtocolError as exc:
-            self.encode_errors += 1
-            self.dropped += 1
-            log.error("not published on %s (invalid message): %s", encoder.topic, exc)
-            return None
+    def _refused(self, encoder: Any, exc: ProtocolError) -> None:
+        """A malformed message ``encoder`` refused with ``exc``: counted, logged, dropped."""
+        self.encode_errors += 1
+        self.dropped += 1
+        log.error("not published on %s (invalid message): %s", encoder.topic, exc)
 
     def _packed_skeleton(self, agent: str, skeleton: Any) -> _PackedSkeleton:
         cached = self._skeletons.get(agent)
