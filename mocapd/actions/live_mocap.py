@@ -273,7 +273,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if gather is None:
             return
         rows, idx = gather
-        n = frame.sensor_count
+        n = len(frame.valid)
         s_count = len(self._valid)
         if frame.device == self._whole_device and n >= s_count:
             self._feed_whole(frame, s_count)
@@ -510,7 +510,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self.flags["stale_sensors"] = [self.profile.segments[i]
                                            for i in np.flatnonzero(aligned.stale)]
         # rotation limit (docs/live-mocap.md)
-        if self.solver.holding and _any(self.solver.refused_now):
+        if not self.solver._quiet and _any(self.solver.refused_now):   # (holding)
             self.flags["refused_joints"] = [self.solver.step_joints[j] for j in
                                             np.flatnonzero(self.solver.refused_now)]
         if aligned.target_s is not None:
@@ -580,6 +580,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         of q (x) q, q the tracker-frame sensor quaternion: the rotation of the segment
         quaternion p = K q (K: :meth:`_sensor_to_segment`) is I + L (p (x) p) with L
         the map of ``quat_to_matrix_batch``, and p (x) p = (K (x) K)(q (x) q)."""
+        if cal.offsets is self._s2s_offsets and self.alignment is self._s2s_alignment \
+                and self._s2s is self._quadratic_of:
+            return self._quadratic      # (the usual frame: one check, no call)
         s2s = self._sensor_to_segment(cal)
         if s2s is not self._quadratic_of:
             self._quadratic = _quadratic_of(s2s)
@@ -609,7 +612,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 x, y, z = sensor_pos[i].tolist()
                 x, y, z = (0.0 if x != x else x), (0.0 if y != y else y), \
                     (0.0 if z != z else z)        # NaN: no position on that axis
-                (m0, m1, m2), (tx, ty, tz) = self._alignment_rows()
+                (m0, m1, m2), (tx, ty, tz) = self._rows if self._rows_of is self.alignment \
+                    else self._alignment_rows()
                 px = m0[0] * x + m0[1] * y + m0[2] * z + tx
                 py = m1[0] * x + m1[1] * y + m1[2] * z + ty
                 pz = m2[0] * x + m2[1] * y + m2[2] * z + tz

@@ -476,10 +476,12 @@ class OrientationSolver:
             clamped = self._clamp_fast(both)
         else:
             clamped = _clamp(both, self._lo2, self._hi2, self._limit_gap)
-        miss = np.add.reduce(np.abs(clamped - both), axis=1)
-        miss_first = miss[:n]
+        miss = np.subtract(clamped, both, out=self._miss_terms)
+        np.abs(miss, out=miss)
+        np.add.reduce(miss, axis=1, out=self._miss)
+        miss_first = self._miss_first
         # The other branch counts for full 3-DOF joints only: + inf for the others.
-        miss_alt = np.add(miss[n:], self._alt_penalty)
+        miss_alt = np.add(self._miss_alt, self._alt_penalty)
         use_alt = miss_alt + 1e-9 < miss_first
         gap = np.abs(miss_alt - miss_first)
         # Between branches that fit the limits equally, the one nearer the last frame's
@@ -493,7 +495,10 @@ class OrientationSolver:
             distance = np.add.reduce(jump, axis=2)
             tie &= distance[1] < distance[0]
             use_alt |= tie
-        chosen = np.where(use_alt[:, None], clamped[n:], clamped[:n])
+        if clamped is self._clamp_t:
+            chosen = np.where(use_alt[:, None], self._clamp_alt, self._clamp_first)
+        else:
+            chosen = np.where(use_alt[:, None], clamped[n:], clamped[:n])
         self._previous = chosen
         self._previous_alt = use_alt
         return chosen
@@ -831,6 +836,12 @@ class OrientationSolver:
             self._clamp_low = np.pi - half
             self._clamp_high = np.pi + half
             self._clamp_t = np.empty((2 * n, 3))
+            self._clamp_first = self._clamp_t[:n]
+            self._clamp_alt = self._clamp_t[n:]
+        self._miss_terms = np.empty((2 * n, 3))
+        self._miss = np.empty(2 * n)
+        self._miss_first = self._miss[:n]
+        self._miss_alt = self._miss[n:]
 
 
     def _prepare_split(self, m: int, t: int) -> None:
