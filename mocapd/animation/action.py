@@ -405,12 +405,18 @@ class Action(ABC):
         if state is not _STARTING and state is not _ACTIVE and state is not _STOPPING:
             return None
         trajectory = self.scope.trajectory
-        trajectory.value(t)
-        # in_transition() read in place (its body) unless a subclass has its own
-        if type(trajectory).in_transition is _IN_TRANSITION:
-            moving = trajectory._transitioning or trajectory._pending is not None
+        # The trajectory's value(t) and in_transition() read in place where that is
+        # what they do: a plain trajectory at rest has nothing to advance.
+        if type(trajectory) is WeightTrajectory:
+            if trajectory._pending is not None or trajectory._transitioning:
+                trajectory.value(t)
+            moving = trajectory._transitioning  # value(t) has taken any pending retarget
         else:
-            moving = trajectory.in_transition()
+            trajectory.value(t)
+            if type(trajectory).in_transition is _IN_TRANSITION:
+                moving = trajectory._transitioning or trajectory._pending is not None
+            else:
+                moving = trajectory.in_transition()
         if not moving:
             if state is _STOPPING:
                 self.state = ActionState.STOPPED

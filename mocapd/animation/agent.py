@@ -72,6 +72,9 @@ _VALUES = attrgetter("scope.values")
 _LAYOUT_KEY = attrgetter("priority", "scope", "scope.trajectory")
 _GENERATION = attrgetter("generation")
 _WEIGHT_ARRAYS = attrgetter("current", "presence")
+# The C functions behind numpy's dispatchers (whose Python-level dispatch runs each call).
+_concatenate = getattr(np.concatenate, "_implementation", np.concatenate)
+_copyto = getattr(np.copyto, "_implementation", np.copyto)
 
 
 def _identity_selection(weights: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray | None:
@@ -362,17 +365,17 @@ class Agent:
 
     # -- the frame -----------------------------------------------------------------------
 
-    def _execute(self, t: float) -> tuple[list[Action], list[Action], list[Action] | None]:
+    def _execute(self, t: float) -> tuple[list[Action], list[Action], list[Action]]:
         """Run every running action; a failing one is counted, stopped and left out.
 
         Returns the contributing actions in blended mode and those in added mode (each in
-        creation order), and those of them whose generator ran (whose output becomes
-        their last good values if it is finite), None when that is all of them.
+        creation order), and those of them whose generator did not run (fading out on
+        their last good values; the others' output becomes their last good values if it
+        is finite).
         """
         blended = []
         added = []
-        fresh = []
-        held = False  # some contributor's generator did not run
+        held = []
         for action in self.actions.values():
             try:
                 ran = action.advance(t)
@@ -382,18 +385,16 @@ class Agent:
                 action.abort(t)
                 if action.running:  # it fades out on its last good values, from now
                     (added if action.mode == ADDED else blended).append(action)
-                    held = True
+                    held.append(action)
                 continue
             if ran is not None:
                 if action.mode == ADDED:
                     added.append(action)
                 else:
                     blended.append(action)
-                if ran:
-                    fresh.append(action)
-                else:
-                    held = True
-        return blended, added, fresh if held else None
+                if not ran:
+                    held.append(action)
+        return blended, added, held
 
     def _drop_non_finite(self, actions: list[Action]) -> list[Action]:
         """Actions whose output is not finite: their last finite DOF values stand in for
@@ -476,8 +477,7 @@ class Agent:
         self.frames += 1
         return t
 
-    def _contributions(self, blended: list[Action], added: list[Action],
-                       fresh: list[Action] | None
+    def _contributions(self, blended: list[Action], added: list[Action], held: list[Action]
                        ) -> tuple[_Offsets, np.ndarray, np.ndarray | None]:
         """This frame's blended and added actions with finite output and their outputs:
         ``(offsets, everything, locations)``.
@@ -488,7 +488,7 @@ class Agent:
         through the per-action search, which then finds nothing). The finite output of
         each action whose generator ran becomes its last good values (a view of that
         vector, which nobody writes). The per-action search runs only on a failure.
-        ``fresh``: the actions whose generator ran, None for all. ``locations`` is
+        ``held``: the contributors whose generator did not run. ``locations`` is
         (movers, 4, 4), None without a mover.
         """
         offsets = self._offsets  # _offsets_for, inlined
@@ -496,19 +496,20 @@ class Agent:
             offsets = self._offsets = _Offsets(blended, added, self._n_dof)
         everything = self._gather(offsets)
         if not math.isfinite(_sum(everything)):
-            # each finite output is still its action's last good
-            for action in blended + added if fresh is None else fresh:
-                action._remember_good()
-            fresh = []
+            contributing = blended + added
+            for action in contributing:  # each finite output is still its last good
+                if action not in held:
+                    action._remember_good()
+            held = contributing  # nothing else is kept this frame
             offsets = self._offsets_for(self._drop_non_finite(blended),
                                         self._drop_non_finite(added))
             everything = self._gather(offsets)
-        if fresh is None:
+        if not held:
             for action, start, end in offsets.spans:
                 action._last_good = everything[start:end]  # Action.keep_good, inlined
         else:
             for action, start, end in offsets.spans:
-                if action in fresh:
+                if action not in held:
                     action.keep_good(everything[start:end])
         # Each location through its action's location mode (paper 4.1), against where
         # the agent was last frame; in the default mode the gathered copy as it is.
@@ -533,13 +534,12 @@ class Agent:
 
     def _gather(self, offsets: _Offsets) -> np.ndarray:
         """One vector: blended values, held DOF, locations (flat), added values."""
-        pieces = list(map(_VALUES, offsets.blended))
-        pieces.append(self._held_dof)
+        pieces = [*map(_VALUES, offsets.blended), self._held_dof]
         for a in offsets.movers:
             pieces.append(a.scope.gm.reshape(16))
         if offsets.added:
             pieces.extend(map(_VALUES, offsets.added))
-        return np.concatenate(pieces)
+        return _concatenate(pieces)
 
     def _blend(self, offsets: _Offsets, everything: np.ndarray, gms: np.ndarray | None
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -634,7 +634,7 @@ class Agent:
         if all_driven:
             self._held_dof = base
         else:
-            np.copyto(self._held_dof, base, where=driven)
+            _copyto(self._held_dof, base, where=driven)
         if free_location == 0.0:
             self._held_gm = base_gm
         self._blend_gm = base_gm

@@ -5,7 +5,9 @@
 :class:`ReferenceAgent` is an :class:`~mocapd.animation.agent.Agent` whose frame (execute,
 contributions, blend, add, corrections) is that code, unchanged; its forward kinematics
 is :class:`reference_kinematics.ReferenceKinematicState` (the frozen
-``KinematicState.update``). :func:`reference_update_agents` is the frozen batch update.
+``KinematicState.update``). :func:`reference_update_agents` is the frozen batch update,
+:func:`reference_advance` the frozen ``Action.advance`` (of ``mocapd/animation/action.py``
+at 24faea7; an action whose class has it as ``advance`` runs the frame of that commit).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 from reference_kinematics import ReferenceKinematicState, reference_update_states
 
-from mocapd.animation.action import ADDED, Action
+from mocapd.animation.action import ADDED, Action, ActionState
 from mocapd.animation.agent import Agent
 from mocapd.animation.blending import (
     blend_values,
@@ -43,6 +45,50 @@ except ImportError:  # pragma: no cover - another numpy layout
 # The GM rotation is a product of rotations: round-off drift away from orthonormal
 # grows by ~1e-16 per frame, so one Newton step every so many frames is plenty.
 _RENORMALISE_EVERY = 64
+
+_STARTING, _ACTIVE, _STOPPING = ActionState.STARTING, ActionState.ACTIVE, ActionState.STOPPING
+_action_log = logging.getLogger("mocapd.animation.action")
+
+
+def reference_advance(self: Action, t: float) -> bool | None:
+    """:meth:`execute` without keeping the last good values: ``None`` when the
+    action does not contribute to this frame, else whether its generator ran.
+
+    The agent calls this, tests all its actions' values for finiteness at once and
+    then gives each action whose generator ran its last good values
+    (:meth:`keep_good`).
+    """
+    state = self.state
+    # identity tests: a StrEnum member's hash is a Python-level call
+    if state is not _STARTING and state is not _ACTIVE and state is not _STOPPING:
+        return None
+    trajectory = self.scope.trajectory
+    trajectory.value(t)
+    if not trajectory.in_transition():
+        if state is _STOPPING:
+            self.state = ActionState.STOPPED
+            self.activated_at = None
+            self._aborted = False
+            self.scope.clear_effective()
+            _action_log.debug("action %s: stopped", self.name)
+            return None
+        self.state = _ACTIVE
+    if self._aborted:
+        return False  # fading out on the values of the last good frame
+    if self._needs_activation:
+        self._needs_activation = False
+        # The generator's time origin is the start's own time when it was given (a
+        # scenario command between two frames), else this first frame.
+        at = self._activation_time
+        self.activated_at = t if at is None or at > t else at
+        self.on_activate(self.activated_at)
+    self.generate(t)
+    state = self.state
+    if state is _STARTING or state is _ACTIVE or state is _STOPPING:
+        return True
+    self._remember_good()  # its generator ran, though it no longer contributes
+    return None
+
 
 class _Layout:
     """Where each blended scope goes, in the scopes' concatenated vectors and in the
@@ -145,7 +191,15 @@ class _Frame:
 
 
 class ReferenceAgent(Agent):
-    """The agent with the frame of 24faea7 (see the module doc)."""
+    """The agent with the frame of 24faea7 (see the module doc); the actions it is given
+    advance as :func:`reference_advance` (each gets a subclass of its class with it)."""
+
+    def add_action(self, action: Action) -> Action:
+        cls = type(action)
+        if cls.advance is not reference_advance:
+            action.__class__ = type(f"Reference{cls.__name__}", (cls,),
+                                    {"advance": reference_advance, "__slots__": ()})
+        return super().add_action(action)
 
     def __init__(self, name: str, skeleton: Skeleton, kinematics=None) -> None:
         super().__init__(name, skeleton,

@@ -1,6 +1,6 @@
 """The agent frame and the forward kinematics give, to the bit, what the frozen copies of
-their code before the frame fast paths of issue 12 give (``reference_agent.py``,
-``reference_kinematics.py``).
+their code before the frame fast paths of issue 12 give (``reference_agent.py``: the
+frame and ``Action.advance``; ``reference_kinematics.py``).
 
 Random scripts of starts (full and partial weights, zero and non-zero fades, priority
 takeovers, added mode, location modes), stops and modifies over actions that share DOF,
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from reference_agent import ReferenceAgent, reference_update_agents
+from reference_agent import ReferenceAgent, reference_advance, reference_update_agents
 from reference_kinematics import ReferenceKinematicState
 
 from mocapd.animation.action import ADDED, BLENDED, ActionError, SpecialisedAction
@@ -188,6 +188,7 @@ def test_random_scripts_give_the_reference_frames_to_the_bit(human, seed) -> Non
     rng = np.random.default_rng(seed)
     fast, reference = _agent(Agent, human), _agent(ReferenceAgent, human)
     assert type(reference.kinematics) is ReferenceKinematicState
+    assert all(type(a).advance is reference_advance for a in reference.actions.values())
     _run_commands((fast, reference), [("start", "body", {"duration": 0.0})])
     dt = 1.0 / 64.0
     for frame in range(260):
