@@ -50,6 +50,13 @@ import numpy as np
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
 
+try:  # what np.einsum calls, without its Python dispatch (six calls a frame)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # another numpy: its public einsum
+    _einsum = np.einsum
+#: what ``ndarray.all`` calls, without its Python layer
+_all_of = np.logical_and.reduce
+
 #: Peak linear speed of a body segment, m/s: a fast hand (punch, throw) reaches about 10.
 HUMAN_PEAK_SPEED = 10.0
 #: Peak angular speed of a body segment, rad/s: a fast wrist reaches about 30.
@@ -234,9 +241,10 @@ class PlausibilityFilter:
         self._slack = np.array([[lim.turn_slack], [lim.position_slack]])
         self._measure = np.empty((2, n))
         self._diff = np.empty((n, 3))
-        # (measures, rates, caps, accelerations, slacks): orientation and position rows,
-        # or the orientation row alone (orientation-only devices)
-        rows = (self._measure, self._rates, self._caps, self._acc, self._slack)
+        # (measures, rates, caps, half accelerations, slacks): orientation and position
+        # rows, or the orientation row alone (orientation-only devices). ``a / 2 * s`` is
+        # ``a * s / 2`` bit for bit (halving is exact and commutes with the rounding).
+        rows = (self._measure, self._rates, self._caps, self._acc / 2, self._slack)
         self._rows = {True: rows, False: tuple(a[:1] for a in rows)}
         # the fast path takes no reading beyond the sign-flip thresholds: those go the
         # general way, where the flip test runs
@@ -253,12 +261,20 @@ class PlausibilityFilter:
         self._cand_p = np.zeros((n, 3))
         self._cand_q = np.zeros((n, 4))
 
-    def _clock(self, received_ns: int) -> tuple[float, float]:
-        """Two stream times of a frame, s: for the limits (module doc: steps never less
-        than a frame period, a late read counts in full: lenient) and for the rates of
-        the last two readings (a frame period a frame unless the stream paused longer
-        than ``DELIVERY_ALLOWANCE``: a late burst does not dilute them)."""
-        received_ns = int(received_ns)
+    def check(self, frame: SensorFrame) -> int:
+        """Mark ``frame``'s implausible readings invalid; returns how many were rejected."""
+        lim = self.limits
+        if not lim.enabled:
+            return 0
+        n = frame.valid.shape[0]  # frame.sensor_count without its call
+        if n != self._n:
+            self._size(n)
+        # The frame's two stream times, s: ``t`` for the limits (module doc: steps never
+        # less than a frame period, a late read counts in full: lenient) and ``rt`` for
+        # the rates of the last two readings (a frame period a frame unless the stream
+        # paused longer than DELIVERY_ALLOWANCE: a late burst does not dilute them).
+        # Inline, and max / min as comparisons: fewer calls a frame.
+        received_ns = int(frame.received_ns)
         recent = self._recent
         recent.append(received_ns)
         first = recent[0]
@@ -271,22 +287,16 @@ class PlausibilityFilter:
         now = received_ns / 1e9
         if self._last_ns is not None:
             step = (received_ns - self._last_ns) / 1e9
-            self._t += max(step, period)
-            self._rates_t = max(self._rates_t + period, now - DELIVERY_ALLOWANCE)
+            t = self._t = self._t + (period if period > step else step)
+            rt = self._rates_t + period
+            late = now - DELIVERY_ALLOWANCE
+            if late > rt:
+                rt = late
+            self._rates_t = rt
         else:
-            self._rates_t = now
+            t = self._t
+            rt = self._rates_t = now
         self._last_ns = received_ns
-        return self._t, self._rates_t
-
-    def check(self, frame: SensorFrame) -> int:
-        """Mark ``frame``'s implausible readings invalid; returns how many were rejected."""
-        lim = self.limits
-        if not lim.enabled:
-            return 0
-        n = frame.sensor_count
-        if n != self._n:
-            self._size(n)
-        t, rt = self._clock(frame.received_ns)
         valid = np.asarray(frame.valid, dtype=bool)
         pos = np.asarray(frame.position, dtype=float)
         quat = np.asarray(frame.orientation, dtype=float)
@@ -307,10 +317,13 @@ class PlausibilityFilter:
 
         The same arithmetic as ``_near`` and ``_check_any`` (identical results), with
         the sensors' common times as scalars and both tests in one pass."""
-        measure, rates, caps, acc, slack = self._rows[pos is not None]
-        since = min(t - self._steady_t, HELD_FRAMES * self.period)
+        measure, rates, caps, half_acc, slack = self._rows[pos is not None]
+        since = t - self._steady_t
+        held = HELD_FRAMES * self.period
+        if held < since:  # min(since, held)
+            since = held
         turn = self._measure[0]
-        np.einsum("ni,ni->n", quat, self._ref_q, out=turn)
+        _einsum("ni,ni->n", quat, self._ref_q, out=turn)
         np.abs(turn, out=turn)
         np.minimum(turn, 1.0, out=turn)
         np.arccos(turn, out=turn)
@@ -322,7 +335,7 @@ class PlausibilityFilter:
             jump = self._measure[1]
             np.add.reduce(diff, axis=1, out=jump)
             np.sqrt(jump, out=jump)
-        bound = rates + acc * since / 2
+        bound = rates + half_acc * since
         np.minimum(caps, bound, out=bound)
         bound *= since
         bound += slack
@@ -331,12 +344,21 @@ class PlausibilityFilter:
             # ``_flipped`` tests it (one op here: the usual reading is far below them)
             np.minimum(bound, self._flip_rows[pos is not None], out=bound)
         mask = self._mask
-        if not (measure <= bound).all(where=mask):
+        if mask is True:
+            if not _all_of(measure <= bound, None):
+                return False
+        elif not _all_of(measure <= bound, None, where=mask):
             return False
-        np.divide(measure, max(rt - self._steady_rt, 1e-6), out=rates, where=mask)
-        np.copyto(self._ref_q, quat, where=self._mask_col)
-        if pos is not None:
-            np.copyto(self._ref_p, pos, where=self._mask_col)
+        dt = rt - self._steady_rt
+        np.divide(measure, 1e-6 if dt < 1e-6 else dt, out=rates, where=mask)
+        if mask is True:  # every sensor: a plain copy (np.copyto dispatches in Python)
+            self._ref_q[...] = quat
+            if pos is not None:
+                self._ref_p[...] = pos
+        else:
+            np.copyto(self._ref_q, quat, where=self._mask_col)
+            if pos is not None:
+                np.copyto(self._ref_p, pos, where=self._mask_col)
         self._steady_t = t
         self._steady_rt = rt
         return True

@@ -1,0 +1,546 @@
+"""FROZEN copy of ``mocapd.drivers.plausibility`` with its fast path and sign-flip test,
+before issue 12's per-frame savings (the stream clock inline, max / min as comparisons,
+half accelerations, no ``sensor_count`` call).
+
+Do not edit: ``test_plausibility_fast_equivalence.py`` runs this implementation and the
+current one side by side and requires identical flags, held values and counters, with
+the sign-flip test on and off. Original module docstring follows.
+
+Plausibility of body-worn sensor readings: the stage every driver's frames pass.
+
+A wire fault that a decoder cannot see (a flipped bit inside a data word, two faults in
+one record whose lengths cancel) gives a reading that is well formed but wrong. On a
+performer such a reading is usually impossible: the sensor would have moved or turned
+faster than a human segment can. :class:`PlausibilityFilter` rejects those readings,
+per sensor, with numpy over all sensors of a frame (docs/plausibility.md):
+
+- a reading farther than ``speed * dt + position_slack`` from the sensor's last accepted
+  position, or turned more than ``turn_rate * dt + turn_slack`` from its last accepted
+  orientation, is rejected: counted as an ``implausible`` fault, and the sensor holds as
+  for a lost one (its reading is marked invalid in the frame);
+- warm-up: a sensor's first reading, and its first after ``gap`` seconds without any
+  reading, is accepted as it is;
+- a sustained new pose is not held forever: ``confirm`` rejected readings in a row that
+  are plausible among themselves (each against the one before) are a sensor that really
+  moved (or was moved while unseen); the last of them is accepted and becomes the new
+  reference;
+- a single-word sign flip: a flipped sign bit of one quaternion component keeps the
+  norm (the decoder cannot see it) and may stay within the turn limit at low rates. A
+  reading turned more than ``flip_turn`` plus twice what the sensor's turn rate over
+  its last two readings predicts (``w * dt``) from the last accepted orientation is
+  compared with the four quaternions that differ from it in one component's sign: if
+  one of them is within ``flip_turn + w * dt`` of the last accepted orientation and
+  less than half the reading's own turn, the reading is taken for a flipped one and
+  rejected like a jump (the confirmation above accepts a real turn that looks like one
+  a reading or two later). The same for positions with ``flip_jump`` and the speed
+  (one axis negated). A sensor whose rates are not known (after a warm-up or a
+  confirmed jump) is not tested; only readings beyond the thresholds pay for it.
+
+``dt`` is the time since the sensor's last accepted reading on the stream's own clock:
+each frame advances it by the time between the frames' receive stamps, but by at least
+the stream's measured frame period (frames decoded from one read share a receive time),
+so it is never much shorter than the true sampling interval.
+
+:class:`PlausibilitySettings` are the fields every driver's settings inherit
+(``mocapd.drivers.settings.DriverSettings``), configurable per device in the daemon
+config and on the command line.
+"""
+
+# ruff: noqa
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
+
+#: Peak linear speed of a body segment, m/s: a fast hand (punch, throw) reaches about 10.
+HUMAN_PEAK_SPEED = 10.0
+#: Peak angular speed of a body segment, rad/s: a fast wrist reaches about 30.
+HUMAN_PEAK_TURN_RATE = 30.0
+#: Margin over the human peaks for the default limits (sports motion, timing jitter).
+MARGIN = 1.5
+
+DEFAULT_SPEED = HUMAN_PEAK_SPEED * MARGIN            # 15 m/s
+DEFAULT_TURN_RATE = HUMAN_PEAK_TURN_RATE * MARGIN    # 45 rad/s
+#: Noise and quantisation allowance on top of ``speed * dt``: every supported tracker's
+#: static noise and position step stays below a few millimetres; 2 cm leaves room.
+DEFAULT_POSITION_SLACK = 0.02
+#: The same for orientation: 2 degrees.
+DEFAULT_TURN_SLACK = float(np.radians(2.0))
+#: Peak linear acceleration of a body segment, m/s^2: a hand starting a punch or a
+#: throw reaches 100-200; x 2. With the sensor's speed over its last two readings this
+#: bounds a jump far tighter than the speed alone when the sensor moves slowly.
+DEFAULT_ACCELERATION = 400.0
+#: Peak angular acceleration, rad/s^2: a wrist reaching 30 rad/s within 30 ms is about
+#: 1000; x 2.
+DEFAULT_ANGULAR_ACCELERATION = 2000.0
+DEFAULT_CONFIRM = 3
+DEFAULT_GAP = 0.25
+#: A reading turned farther than this from its sensor's last accepted orientation is
+#: tested for a single-word sign flip (module doc): above the per-frame turn of most
+#: body motion at 30 Hz, below what a flip of a component of 0.2 or more does.
+DEFAULT_FLIP_TURN = float(np.radians(20.0))
+#: The same for positions, m: a sign flip of a position word moves it by twice the word.
+DEFAULT_FLIP_JUMP = 0.05
+#: The frame period assumed until a stream has shown its own (20 Hz: the slowest rate
+#: a supported device streams at; lenient for the faster ones during their first read).
+ASSUMED_PERIOD = 0.05
+#: Frames over which a stream's frame period is measured.
+PERIOD_WINDOW = 32
+#: Frame periods the limits may grow by while a sensor is held (module doc).
+HELD_FRAMES = 3
+#: How late a read may deliver frames without the rates clock counting it as time: a
+#: burst of frames read at once after such a delay were still sampled one period apart.
+DELIVERY_ALLOWANCE = 0.1
+
+
+def limit_value(value: Any) -> float | tuple[float, ...]:
+    """A limit: one number for every sensor, or one per sensor (``[15, 15, 5]``,
+    ``"15,15,5"``); each > 0."""
+    if isinstance(value, str):
+        parts = [p for p in value.replace(" ", "").split(",") if p]
+        try:
+            value = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"must be a number or a list of numbers; got {value!r}") from None
+        if len(value) == 1:
+            value = value[0]
+    if isinstance(value, bool):
+        raise TypeError(f"must be a number or a list of numbers, not bool {value!r}")
+    if isinstance(value, int | float):
+        out = float(value)
+        if not out > 0 or not np.isfinite(out):
+            raise ValueError(f"must be > 0 and finite; got {value!r}")
+        return out
+    if isinstance(value, list | tuple):
+        if not value:
+            raise ValueError("must not be an empty list")
+        items = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise TypeError(f"must hold numbers only; got {v!r}")
+            if not float(v) > 0 or not np.isfinite(float(v)):
+                raise ValueError(f"every value must be > 0 and finite; got {v!r}")
+            items.append(float(v))
+        return tuple(items)
+    raise TypeError(f"must be a number or a list of numbers, not {type(value).__name__}")
+
+
+@dataclass(frozen=True, slots=True)
+class PlausibilityLimits:
+    """The limits of one device's plausibility stage (module doc)."""
+
+    enabled: bool = True
+    speed: float | tuple[float, ...] = DEFAULT_SPEED
+    turn_rate: float | tuple[float, ...] = DEFAULT_TURN_RATE
+    position_slack: float = DEFAULT_POSITION_SLACK
+    turn_slack: float = DEFAULT_TURN_SLACK
+    acceleration: float = DEFAULT_ACCELERATION
+    angular_acceleration: float = DEFAULT_ANGULAR_ACCELERATION
+    confirm: int = DEFAULT_CONFIRM
+    gap: float = DEFAULT_GAP
+    #: the single-word sign-flip test (module doc); off: the stage before it
+    flip_check: bool = True
+    flip_turn: float = DEFAULT_FLIP_TURN
+    flip_jump: float = DEFAULT_FLIP_JUMP
+
+    @classmethod
+    def from_settings(cls, settings: Any) -> PlausibilityLimits:
+        """The limits a driver's settings object (or a mapping of them) gives."""
+        get = settings.get if isinstance(settings, Mapping) else (
+            lambda key, default: getattr(settings, key, default))
+        return cls(
+            enabled=bool(get("plausibility", True)),
+            speed=get("plausible_speed", DEFAULT_SPEED),
+            turn_rate=get("plausible_turn_rate", DEFAULT_TURN_RATE),
+            position_slack=float(get("plausible_position_slack", DEFAULT_POSITION_SLACK)),
+            turn_slack=float(np.radians(get("plausible_turn_slack",
+                                            np.degrees(DEFAULT_TURN_SLACK)))),
+            acceleration=float(get("plausible_acceleration", DEFAULT_ACCELERATION)),
+            angular_acceleration=float(get("plausible_angular_acceleration",
+                                           DEFAULT_ANGULAR_ACCELERATION)),
+            confirm=int(get("plausible_confirm", DEFAULT_CONFIRM)),
+            gap=float(get("plausible_gap", DEFAULT_GAP)),
+            flip_check=bool(get("plausible_flip_check", True)),
+            flip_turn=float(np.radians(get("plausible_flip_turn",
+                                           np.degrees(DEFAULT_FLIP_TURN)))),
+            flip_jump=float(get("plausible_flip_jump", DEFAULT_FLIP_JUMP)),
+        )
+
+
+class PlausibilityFilter:
+    """Rejects, in place, readings of a frame that no body-worn sensor can produce.
+
+    Args:
+        limits: the limits (module doc).
+        faults: where rejected readings are counted (kind ``implausible``).
+        name: the device, for error messages.
+    """
+
+    def __init__(self, limits: PlausibilityLimits, faults: FaultCounter,
+                 name: str = "") -> None:
+        self.limits = limits
+        self.faults = faults
+        self.name = name
+        self.rejected = 0
+        self._n = -1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sensor and the stream's clock (a new session starts warm-up)."""
+        self._n = -1
+        self._t = 0.0
+        self._rates_t = 0.0
+        self._last_ns: int | None = None
+        self._recent: deque[int] = deque(maxlen=PERIOD_WINDOW)
+        #: the stream's frame period as measured, s
+        self.period = ASSUMED_PERIOD
+        # Every valid reading of the last frame was accepted (none rejected, so none
+        # pending confirmation): the precondition of the fast path (``_check_steady``)
+        # for a frame whose valid sensors are the same. While it holds, the times of
+        # those sensors (``_mask``) are all ``_steady_t`` / ``_steady_rt``, and the
+        # arrays ``_ref_t``, ``_ref_rt``, ``_seen_t`` hold them only once the fast path
+        # is left (``_leave_steady``). The other sensors' state is not touched by a
+        # frame in which they are invalid.
+        self._steady = False
+        self._steady_t = 0.0
+        self._steady_rt = 0.0
+        self._mask: np.ndarray | bool = True
+        self._mask_col: np.ndarray | bool = True
+        self._mask_bytes = b""
+
+    def check_sensors(self, n: int) -> None:
+        """Raise ``ValueError`` (``key: message``) if a per-sensor limit has not ``n``
+        values."""
+        for key in ("speed", "turn_rate"):
+            value = getattr(self.limits, key)
+            if isinstance(value, tuple) and len(value) != n:
+                raise ValueError(f"plausible_{key}: {len(value)} values for {n} sensors "
+                                 "(one value for all, or one per sensor)")
+
+    def _size(self, n: int) -> None:
+        lim = self.limits
+        self._n = n
+        self.check_sensors(n)
+        self._steady = False
+        # Row 0 orientation, row 1 position: both tests in one pass over (2, n) arrays.
+        self._caps = np.empty((2, n))
+        self._caps[0] = lim.turn_rate
+        self._caps[1] = lim.speed
+        self._turn_rate = self._caps[0]
+        self._speed = self._caps[1]
+        # speed and turn rate over the last two accepted readings (inf: not known yet)
+        self._rates = np.full((2, n), np.inf)
+        self._ref_w = self._rates[0]
+        self._ref_v = self._rates[1]
+        self._acc = np.array([[lim.angular_acceleration], [lim.acceleration]])
+        self._slack = np.array([[lim.turn_slack], [lim.position_slack]])
+        self._measure = np.empty((2, n))
+        self._diff = np.empty((n, 3))
+        # (measures, rates, caps, accelerations, slacks): orientation and position rows,
+        # or the orientation row alone (orientation-only devices)
+        rows = (self._measure, self._rates, self._caps, self._acc, self._slack)
+        self._rows = {True: rows, False: tuple(a[:1] for a in rows)}
+        # the fast path takes no reading beyond the sign-flip thresholds: those go the
+        # general way, where the flip test runs
+        flip = np.array([[lim.flip_turn], [lim.flip_jump]])
+        self._flip_rows = {True: flip, False: flip[:1]} if lim.flip_check else None
+        self._have = np.zeros(n, dtype=bool)
+        self._ref_t = np.zeros(n)
+        self._ref_rt = np.zeros(n)
+        self._ref_p = np.zeros((n, 3))
+        self._ref_q = np.zeros((n, 4))
+        self._seen_t = np.full(n, -np.inf)
+        self._cand_n = np.zeros(n, dtype=np.int64)
+        self._cand_t = np.zeros(n)
+        self._cand_p = np.zeros((n, 3))
+        self._cand_q = np.zeros((n, 4))
+
+    def _clock(self, received_ns: int) -> tuple[float, float]:
+        """Two stream times of a frame, s: for the limits (module doc: steps never less
+        than a frame period, a late read counts in full: lenient) and for the rates of
+        the last two readings (a frame period a frame unless the stream paused longer
+        than ``DELIVERY_ALLOWANCE``: a late burst does not dilute them)."""
+        received_ns = int(received_ns)
+        recent = self._recent
+        recent.append(received_ns)
+        first = recent[0]
+        span = received_ns - first
+        # The frames of the window's first read were sampled before it: the span covers
+        # the others.
+        later = len(recent) - recent.count(first)
+        period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
+        self.period = period
+        now = received_ns / 1e9
+        if self._last_ns is not None:
+            step = (received_ns - self._last_ns) / 1e9
+            self._t += max(step, period)
+            self._rates_t = max(self._rates_t + period, now - DELIVERY_ALLOWANCE)
+        else:
+            self._rates_t = now
+        self._last_ns = received_ns
+        return self._t, self._rates_t
+
+    def check(self, frame: SensorFrame) -> int:
+        """Mark ``frame``'s implausible readings invalid; returns how many were rejected."""
+        lim = self.limits
+        if not lim.enabled:
+            return 0
+        n = frame.sensor_count
+        if n != self._n:
+            self._size(n)
+        t, rt = self._clock(frame.received_ns)
+        valid = np.asarray(frame.valid, dtype=bool)
+        pos = np.asarray(frame.position, dtype=float)
+        quat = np.asarray(frame.orientation, dtype=float)
+        checked_pos = pos if frame.has_position and pos.shape == (n, 3) else None
+        if self._steady:
+            if (t - self._steady_t <= lim.gap and valid.tobytes() == self._mask_bytes
+                    and self._check_steady(checked_pos, quat, t, rt)):
+                return 0
+            self._leave_steady()
+        return self._check_any(frame, valid, checked_pos, quat, t, rt)
+
+    def _check_steady(self, pos: np.ndarray | None, quat: np.ndarray, t: float,
+                      rt: float) -> bool:
+        """The usual frame, the same sensors valid as in a frame that accepted all its
+        readings: if every valid reading is within its limits, take them all as the new
+        references and return True; else change nothing and return False
+        (``_check_any`` decides).
+
+        The same arithmetic as ``_near`` and ``_check_any`` (identical results), with
+        the sensors' common times as scalars and both tests in one pass."""
+        measure, rates, caps, acc, slack = self._rows[pos is not None]
+        since = min(t - self._steady_t, HELD_FRAMES * self.period)
+        turn = self._measure[0]
+        np.einsum("ni,ni->n", quat, self._ref_q, out=turn)
+        np.abs(turn, out=turn)
+        np.minimum(turn, 1.0, out=turn)
+        np.arccos(turn, out=turn)
+        np.multiply(turn, 2.0, out=turn)
+        if pos is not None:
+            diff = self._diff
+            np.subtract(pos, self._ref_p, out=diff)
+            np.multiply(diff, diff, out=diff)
+            jump = self._measure[1]
+            np.add.reduce(diff, axis=1, out=jump)
+            np.sqrt(jump, out=jump)
+        bound = rates + acc * since / 2
+        np.minimum(caps, bound, out=bound)
+        bound *= since
+        bound += slack
+        if self._flip_rows is not None:
+            # a reading beyond the sign-flip thresholds goes the general way, where
+            # ``_flipped`` tests it (one op here: the usual reading is far below them)
+            np.minimum(bound, self._flip_rows[pos is not None], out=bound)
+        mask = self._mask
+        if not (measure <= bound).all(where=mask):
+            return False
+        np.divide(measure, max(rt - self._steady_rt, 1e-6), out=rates, where=mask)
+        np.copyto(self._ref_q, quat, where=self._mask_col)
+        if pos is not None:
+            np.copyto(self._ref_p, pos, where=self._mask_col)
+        self._steady_t = t
+        self._steady_rt = rt
+        return True
+
+    def _leave_steady(self) -> None:
+        """Write the sensors' common times of the steady state into their arrays."""
+        self._steady = False
+        mask = self._mask
+        if mask is True:
+            self._ref_t.fill(self._steady_t)
+            self._seen_t.fill(self._steady_t)
+            self._ref_rt.fill(self._steady_rt)
+        else:
+            self._ref_t[mask] = self._steady_t
+            self._seen_t[mask] = self._steady_t
+            self._ref_rt[mask] = self._steady_rt
+
+    def _check_any(self, frame: SensorFrame, valid: np.ndarray, pos: np.ndarray | None,
+                   quat: np.ndarray, t: float, rt: float) -> int:
+        """Any frame: warm-up, rejections, confirmations, lost readings."""
+        lim = self.limits
+        warm = ~self._have | (t - self._seen_t > lim.gap)
+        # After lost or rejected readings the bound grows only up to HELD_FRAMES frame
+        # periods: beyond, a reading far from the held pose needs the confirmation of
+        # the readings that follow it (or the gap rule).
+        since = np.minimum(t - self._ref_t, HELD_FRAMES * self.period)
+        ok = self._near(pos, quat, self._ref_p, self._ref_q, since, self._ref_v,
+                        self._ref_w)
+        flipped = None
+        if lim.flip_check:
+            flipped = self._flipped(valid & ok & ~warm, pos, quat, since)
+            if flipped is not None:
+                ok &= ~flipped
+        accept = valid & (warm | ok)
+        suspect = valid & ~accept
+        rejected = suspect
+        if suspect.any():
+            follows = (self._cand_n > 0) & self._near(
+                pos, quat, self._cand_p, self._cand_q, t - self._cand_t)
+            run = np.where(follows, self._cand_n + 1, 1)
+            confirmed = suspect & (run >= lim.confirm)
+            accept |= confirmed
+            rejected = suspect & ~confirmed
+            self._cand_n = np.where(rejected, run, np.where(accept, 0, self._cand_n))
+            self._cand_t = np.where(rejected, t, self._cand_t)
+            self._cand_q[rejected] = quat[rejected]
+            if pos is not None:
+                self._cand_p[rejected] = pos[rejected]
+        else:
+            self._cand_n[accept] = 0
+        # The rates of the new reference: known when it follows a plausible reading,
+        # unknown (inf) after a warm-up or a confirmed jump.
+        dt = np.maximum(rt - self._ref_rt, 1e-6)
+        steady = accept & ok & self._have & ~warm
+        self._ref_w[...] = np.where(steady, _angle(quat, self._ref_q) / dt,
+                                    np.where(accept, np.inf, self._ref_w))
+        if pos is not None:
+            self._ref_v[...] = np.where(steady, _distance(pos, self._ref_p) / dt,
+                                        np.where(accept, np.inf, self._ref_v))
+        self._have |= accept
+        self._ref_t[accept] = t
+        self._ref_rt[accept] = rt
+        self._ref_q[accept] = quat[accept]
+        if pos is not None:
+            self._ref_p[accept] = pos[accept]
+        self._seen_t[valid] = t
+        # every valid reading accepted: nothing pending, the fast path may follow
+        if accept.any() and (accept == valid).all():
+            self._steady = True
+            self._steady_t = t
+            self._steady_rt = rt
+            every = bool(accept.all())
+            self._mask = True if every else accept
+            self._mask_col = True if every else accept[:, None]
+            self._mask_bytes = accept.tobytes()
+        count = int(rejected.sum())
+        if count:
+            frame.valid = valid & ~rejected
+            self.rejected += count
+            why = "moved or turned faster than a body can"
+            if flipped is not None and (flipped & rejected).any():
+                why += " or had one word's sign flipped"
+            self.faults.count("implausible", f"sensor(s) {np.flatnonzero(rejected).tolist()} "
+                              f"{why}", count)
+        return count
+
+    def _flipped(self, within: np.ndarray, pos: np.ndarray | None, quat: np.ndarray,
+                 since: np.ndarray) -> np.ndarray | None:
+        """Per sensor: whether its reading, within the limits (``within``), looks like
+        its last accepted one with one word's sign flipped (module doc); None when no
+        reading is beyond the thresholds."""
+        lim = self.limits
+        idx = np.flatnonzero(within)
+        if not idx.size:
+            return None
+        q, ref_q, dt = quat[idx], self._ref_q[idx], since[idx]
+        # what the sensor's own recent rate predicts (inf, not known: no test)
+        expect = self._ref_w[idx] * dt
+        turn = _angle(q, ref_q)
+        far = turn > lim.flip_turn + 2.0 * expect
+        jump = None
+        if pos is not None:
+            p, ref_p = pos[idx], self._ref_p[idx]
+            expect_p = self._ref_v[idx] * dt
+            jump = _distance(p, ref_p)
+            far_p = jump > lim.flip_jump + 2.0 * expect_p
+            far_any = far | far_p
+        else:
+            far_any = far
+        if not far_any.any():
+            return None
+        out = np.zeros(within.shape, dtype=bool)
+        if far.any():
+            k = np.flatnonzero(far)
+            # one component's sign flipped changes the dot product by 2 q_j r_j
+            dot = np.einsum("ni,ni->n", q[k], ref_q[k])
+            flips = np.abs(dot[:, None] - 2.0 * q[k] * ref_q[k])
+            near = 2.0 * np.arccos(np.minimum(flips.max(axis=1), 1.0))
+            hit = (near <= lim.flip_turn + expect[k]) & (near < turn[k] / 2)
+            out[idx[k[hit]]] = True
+        if jump is not None and far_p.any():
+            k = np.flatnonzero(far_p)
+            d = p[k] - ref_p[k]
+            sq = np.add.reduce(d * d, axis=1)
+            # one axis negated: d_j = p_j - r_j becomes -p_j - r_j = d_j - 2 p_j
+            alt = d - 2.0 * p[k]
+            near = np.sqrt(sq[:, None] - d * d + alt * alt).min(axis=1)
+            hit = (near <= lim.flip_jump + expect_p[k]) & (near < jump[k] / 2)
+            out[idx[k[hit]]] = True
+        return out
+
+    def _near(self, pos: np.ndarray | None, quat: np.ndarray, ref_p: np.ndarray,
+              ref_q: np.ndarray, dt: np.ndarray, ref_v: np.ndarray | None = None,
+              ref_w: np.ndarray | None = None) -> np.ndarray:
+        """Per sensor: whether ``pos``/``quat`` is within the limits of ``ref`` after
+        ``dt`` s, given the reference's speed and turn rate where known (NaN compares as
+        not near)."""
+        lim = self.limits
+        rate = self._turn_rate
+        if ref_w is not None:
+            rate = np.minimum(rate, ref_w + lim.angular_acceleration * dt / 2)
+        ok = _angle(quat, ref_q) <= rate * dt + lim.turn_slack
+        if pos is not None:
+            speed = self._speed
+            if ref_v is not None:
+                speed = np.minimum(speed, ref_v + lim.acceleration * dt / 2)
+            ok &= _distance(pos, ref_p) <= speed * dt + lim.position_slack
+        return ok
+
+    def apply(self, frames: Sequence[SensorFrame]) -> Sequence[SensorFrame]:
+        """:meth:`check` every frame, in order; returns ``frames``."""
+        for frame in frames:
+            self.check(frame)
+        return frames
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) rotation angle between unit quaternions ``a`` and ``b`` (N, 4), radians."""
+    dot = np.abs(np.einsum("ni,ni->n", a, b))
+    return 2.0 * np.arccos(np.minimum(dot, 1.0))
+
+
+def _distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) distance between points ``a`` and ``b`` (N, 3): ``np.linalg.norm(a - b,
+    axis=1)``'s arithmetic without its wrapper (einsum sums in another order)."""
+    d = a - b
+    return np.sqrt(np.add.reduce(d * d, axis=1))
+
+
+class CheckedDecoder:
+    """A decoder whose every frame passes a :class:`PlausibilityFilter`.
+
+    ``feed`` (and ``flush`` / ``poll`` where the decoder has them) return the decoder's
+    frames after the filter; every other attribute is the decoder's own.
+    """
+
+    def __init__(self, decoder: Any, plausibility: PlausibilityFilter) -> None:
+        object.__setattr__(self, "decoder", decoder)
+        object.__setattr__(self, "plausibility", plausibility)
+
+    def feed(self, chunk: Any, received_ns: int) -> list[SensorFrame]:
+        return list(self.plausibility.apply(self.decoder.feed(chunk, received_ns)))
+
+    def flush(self, *args: Any, **kwargs: Any) -> list[SensorFrame]:
+        return list(self.plausibility.apply(self.decoder.flush(*args, **kwargs)))
+
+    def poll(self, *args: Any, **kwargs: Any) -> list[SensorFrame]:
+        return list(self.plausibility.apply(self.decoder.poll(*args, **kwargs)))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.decoder, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self.decoder, name, value)
+
+
+__all__ = ["CheckedDecoder", "PlausibilityFilter", "PlausibilityLimits", "limit_value"]
