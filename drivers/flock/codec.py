@@ -51,7 +51,6 @@ from mocapd.faults import FaultCounter
 from mocapd.rotations import (
     EPS,
     matrix_to_quat,
-    quat_conjugate,
     quat_normalize,
     zyx_euler_to_quat,
 )
@@ -273,8 +272,8 @@ class FlockDecoder:
         rest = n - consumed
         if not rest:
             chunks.clear()
-        elif len(chunks) == 1:
-            chunks[0] = (rest, chunks[0][1])
+        elif len(chunks) == 1 or chunks[-2][0] <= consumed:
+            self._chunks = [(rest, chunks[-1][1])]
         else:
             self._chunks = [(end - consumed, ns) for end, ns in chunks if end > consumed]
         last = expected + taken
@@ -421,41 +420,69 @@ class FlockDecoder:
                                       n=int(bad.sum()))
                     keep &= ~bad
 
+        # A run that stays within the frame being assembled (the usual read) is decoded
+        # straight into that frame's arrays (rows lo..hi).
+        lo = self._last_index + 1
+        hi = lo + n_rec
+        runs = run and not (self.max_speed is not None and fmt.position) and \
+            0 not in record_ns
+        direct = runs and hi <= self.sensors
         # plausible: None when every record is
         plausible = position = orientation = None
         o = 0
         if fmt.position:
-            position = self._position_table[pairs[:, :3]]
+            position = self._position_table.take(
+                pairs[:, :3], out=self._pos[lo:hi] if direct else None, mode="clip")
             o = 3
         if fmt.orientation == "quaternion":
-            q = _UNIT[pairs[:, o:o + 4]]
+            q = _UNIT.take(pairs[:, o:o + 4], out=self._quat[lo:hi] if direct else None,
+                           mode="clip")
             norm = np.sqrt(np.add.reduce(q * q, axis=1))  # as np.linalg.norm, once
-            off = np.abs(norm - 1.0) > self.quaternion_tolerance
-            if not off.any() and self._norm_bound_nonzero:
-                q = q / norm[:, None]
+            if self._norm_bound_nonzero and \
+                    np.abs(norm - 1.0).max() <= self.quaternion_tolerance:
+                q /= norm[:, None]
             else:
-                plausible = self._reject(off, keep, "quaternion_norm")
+                plausible = self._reject(np.abs(norm - 1.0) > self.quaternion_tolerance,
+                                         keep, "quaternion_norm")
                 # what quat_normalize gives, without its checks unless a norm is zero
-                q = q / norm[:, None] if (norm > EPS).all() else quat_normalize(q)
-            orientation = quat_conjugate(q) if self.conjugate else q
+                if (norm > EPS).all():
+                    q /= norm[:, None]
+                else:
+                    q[...] = quat_normalize(q)
+            if self.conjugate:
+                q[:, 1:] *= -1.0  # quat_conjugate, in place
+            orientation = q
         elif fmt.orientation == "matrix":
             # Words are M11, M21, M31, M12... of the manual's M (transmitter -> sensor);
             # read row-major they are M^T, the sensor's orientation in the tracker frame.
-            rot = _UNIT[pairs[:, o:o + 9]].reshape(n_rec, 3, 3)
+            rot = _UNIT.take(pairs[:, o:o + 9], mode="clip").reshape(n_rec, 3, 3)
             err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
             off = (err > MATRIX_TOLERANCE) | (np.linalg.det(rot) <= 0)
             plausible = self._reject(off, keep, "matrix_not_rotation")
             orientation = matrix_to_quat(rot)
         elif fmt.orientation == "angles":
-            words = _WORDS[pairs[:, o:o + 3]]
+            words = _WORDS.take(pairs[:, o:o + 3], mode="clip")
             plausible = self._reject(np.abs(words[:, 1]) > ELEVATION_LIMIT, keep,
                                      "elevation_range")
             orientation = angles_to_quat(words * (np.pi / WORD_FULL_SCALE))
-        if run and not (self.max_speed is not None and fmt.position) and 0 not in record_ns:
+        if direct:
+            # _assemble_run's one step: the values are in place already
+            if orientation is not None and fmt.orientation != "quaternion":
+                self._quat[lo:hi] = orientation
+            if not self._frame_ns:
+                self._first_ns = record_ns[0]
+            self._frame_ns = record_ns[-1]
+            self._valid[lo:hi] = True if plausible is None else plausible
+            self._filled |= (1 << hi) - (1 << lo)
+            self._placed += n_rec
+            if hi == self.sensors:
+                return [self._emit()]
+            self._last_index = hi - 1
+            return []
+        if runs:
             return self._assemble_run(n_rec, plausible, position, orientation, record_ns)
         if index is None:  # birds in order from the one after the last placed
-            first = self._last_index + 1
-            indices = [(first + r) % self.sensors for r in range(n_rec)]
+            indices = [(lo + r) % self.sensors for r in range(n_rec)]
         else:
             indices = index.tolist()
         return self._assemble(indices, None if keep is None else keep.tolist(), plausible,
@@ -477,7 +504,7 @@ class FlockDecoder:
         self._pos = self._no_position.copy()
         self._quat = self._identity.copy()
         self._valid = np.zeros(n, dtype=bool)
-        self._filled = np.zeros(n, dtype=bool)
+        self._filled = 0  # bit i: bird i placed
         self._placed = 0
         if self.buttons:
             self._button = np.zeros(n, dtype=np.int64)
@@ -496,7 +523,9 @@ class FlockDecoder:
         a = 0
         while a < n_rec:
             lo = self._last_index + 1
-            b = min(n_rec, a + sensors - lo)
+            b = a + sensors - lo
+            if b > n_rec:
+                b = n_rec
             hi = lo + b - a
             if not self._frame_ns:
                 self._first_ns = times[a]
@@ -506,7 +535,7 @@ class FlockDecoder:
             if orientation is not None:
                 self._quat[lo:hi] = orientation[a:b]
             self._valid[lo:hi] = True if plausible is None else plausible[a:b]
-            self._filled[lo:hi] = True
+            self._filled |= (1 << hi) - (1 << lo)
             self._placed += b - a
             self._last_index = hi - 1
             if hi == sensors:
@@ -572,7 +601,8 @@ class FlockDecoder:
         if orientation is not None:
             self._quat[at] = orientation[of]
         self._valid[at] = oks
-        self._filled[at] = True
+        for i in birds:
+            self._filled |= 1 << i
         self._placed += count
         if button is not None:
             self._button[at] = button[of]
@@ -615,7 +645,7 @@ class FlockDecoder:
     def _emit(self) -> SensorFrame:
         missing = self.sensors - self._placed
         if missing:
-            absent = [self.addresses[i] for i in np.flatnonzero(~self._filled)]
+            absent = [a for i, a in enumerate(self.addresses) if not self._filled >> i & 1]
             self.faults.count("missing_bird", f"no record from address {absent}", n=missing)
         # A frame owns the arrays it is handed (the next frame gets new ones); valid is
         # set only where a record was placed.

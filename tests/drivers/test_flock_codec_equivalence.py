@@ -6,9 +6,9 @@ streams side by side: every record format, group and stand-alone, button mode, t
 speed check, conjugation, a tolerance that lets a zero quaternion through, streams
 damaged by dropped, inserted and flipped bytes, garbage records, random read splits
 (empty reads and zero receive times among them) and resets. Every frame (every field,
-bit for bit; ``decoded_ns`` from a counting clock), every fault count and the decoders'
-``buffered`` and ``bytes_to_frame`` must be identical after every read, and no frame
-handed out may change afterwards.
+bit for bit; ``decoded_ns`` from a counting clock), every fault count and fault log line,
+and the decoders' ``buffered`` and ``bytes_to_frame`` must be identical after every read,
+and no frame handed out may change afterwards.
 """
 
 from __future__ import annotations
@@ -22,11 +22,22 @@ import reference_flock_codec as ref
 from mocapd.drivers.flock import codec as new
 from mocapd.drivers.flock.commands import FORMATS
 from mocapd.drivers.frame import SensorFrame
+from mocapd.faults import FaultCounter
 from mocapd.simulators.faults import FaultInjector
 from mocapd.simulators.flock import encode_record
 
 STREAMS = 300
 BUTTONS = (0x00, 0x10, 0x30, 0x70)
+
+
+class _FaultLog:
+    """Logger stand-in: keeps every fault line (with the counter's rate limit off)."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+
+    def warning(self, message: str, *args: object) -> None:
+        self.lines.append(message % args)
 
 
 class _CountingClock:
@@ -150,8 +161,11 @@ def test_fast_path_decodes_as_the_frozen_decoder(seed, monkeypatch):
     data = _stream(rng, kwargs)
     reads = _reads(rng, data)
     resets = set(rng.integers(0, len(reads) + 1, size=int(rng.integers(0, 3))).tolist())
-    decoder = new.FlockDecoder("flock", **kwargs)
-    reference = ref.FlockDecoder("flock", **kwargs)
+    log, reference_log = _FaultLog(), _FaultLog()
+    decoder = new.FlockDecoder(
+        "flock", faults=FaultCounter("flock", log, log_interval_s=0.0), **kwargs)
+    reference = ref.FlockDecoder(
+        "flock", faults=FaultCounter("flock", reference_log, log_interval_s=0.0), **kwargs)
     handed: list[tuple[SensorFrame, SensorFrame]] = []
     for k, (chunk, received_ns) in enumerate(reads):
         if k in resets:
@@ -164,11 +178,13 @@ def test_fast_path_decodes_as_the_frozen_decoder(seed, monkeypatch):
             _assert_same_frame(g, w)
             handed.append((g, _frozen(g)))
         assert decoder.faults.snapshot() == reference.faults.snapshot(), f"read {k}"
+        assert log.lines == reference_log.lines, f"read {k}"
         assert decoder.buffered == reference.buffered
         assert decoder.bytes_to_frame() == reference.bytes_to_frame()
     decoder.reset()
     reference.reset()
     assert decoder.faults.snapshot() == reference.faults.snapshot()
+    assert log.lines == reference_log.lines
     for frame, at_emission in handed:
         _assert_same_frame(frame, at_emission)
 
