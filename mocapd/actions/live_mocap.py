@@ -171,6 +171,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._orientation = self._readings[:, 3:]
         self._valid = np.zeros(s_count, dtype=bool)
         self._has_position = np.zeros(s_count, dtype=bool)
+        # the has_position the last whole-device feed set on every row (None: rows
+        # set otherwise since)
+        self._whole_has_position: bool | None = None
         self._held_rot = np.broadcast_to(np.eye(3), (s_count, 3, 3)).copy()
         self._held_loc: np.ndarray | None = None
         self._loc = np.zeros(3)
@@ -287,20 +290,24 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
     def _feed_whole(self, frame: SensorFrame, s_count: int) -> None:
         """feed() of the device whose sensors 0..S-1 are the placement's rows 0..S-1 in
         order (the usual single-device case): slices instead of index arrays."""
+        exact = len(frame.valid) == s_count       # (no slicing then)
         if frame.has_position:
-            self._position[:] = frame.position[:s_count]
+            self._position[:] = frame.position if exact else frame.position[:s_count]
         else:
             self._position[:] = np.nan
-        self._orientation[:] = frame.orientation[:s_count]
-        ok = frame.valid[:s_count]
+        self._orientation[:] = frame.orientation if exact else frame.orientation[:s_count]
+        ok = frame.valid if exact else frame.valid[:s_count]
         self._valid[:] = ok
-        self._has_position[:] = frame.has_position
+        if frame.has_position is not self._whole_has_position:
+            self._has_position[:] = frame.has_position
+            self._whole_has_position = frame.has_position
         if _all(ok):
             if frame.sample_ns is None:       # every sensor at the frame's time
                 self.aligner.add_all(frame.received_ns * 1e-9, self._position,
                                      self._orientation)
             else:
-                self.aligner.add_readings(frame.sample_times_ns()[:s_count] * 1e-9,
+                sample = frame.sample_times_ns()
+                self.aligner.add_readings((sample if exact else sample[:s_count]) * 1e-9,
                                           self._readings)
             self._aligned_for = None
         elif _any(ok):
@@ -324,6 +331,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         ok = frame.valid[i]
         self._valid[r] = ok
         self._has_position[r] = frame.has_position
+        self._whole_has_position = None
         if _all(ok):
             self.aligner.add(r, frame.sample_times_ns()[i] * 1e-9, self._position[r],
                              self._orientation[r])

@@ -371,17 +371,16 @@ class OrientationSolver:
         return self._limit_steps(self._values.take(self._out_take))
 
     def _split_in_place(self) -> None:
-        """:meth:`_split_multijoint` on the target buffer when the multijoint items are
-        its first rows (the usual case): the pieces are written there directly and the
-        buffer's last row, the identity, stands for a missing neighbour. Every
-        intermediate goes to a buffer or view made once (``_prepare_per_frame``)."""
-        target = self._target
-        _, takers, neighbours = self._split_plan
-        group_rel = target.take(takers, axis=0, out=self._group_rel)   # read before writes
-        # One product gives each item's unscaled own angles (its share of the skew part
-        # w, in its basis), w and the trace less 1 (the target rows' constant last
-        # column); then the rotation vector's scale angle / |w| (as _log: angle / s ->
-        # 1/2 as s -> 0, w = 0 at s = 0).
+        """:meth:`_split_multijoint` on the target buffer when its first rows are the
+        multijoint items, the sharing joints before the residual takers (as
+        ``_build_fit`` orders them): the sharing joints' pieces are written over their
+        rows, the takers' residuals over theirs, and the buffer's last row, the
+        identity, stands for a missing neighbour. Every intermediate goes to a buffer or
+        view made once (``_prepare_split``)."""
+        # One product gives each sharing joint's unscaled own angles (its share of the
+        # skew part w, in its basis), w and the trace less 1 (the target rows' constant
+        # last column); then the rotation vector's scale angle / |w| (as _log: angle / s
+        # -> 1/2 as s -> 0, w = 0 at s = 0).
         np.matmul(self._log_own, self._multi_column, out=self._log_g)
         s = np.matmul(self._log_w_row, self._log_w, out=self._log_ss)
         np.sqrt(s, out=s)
@@ -395,11 +394,13 @@ class OrientationSolver:
         # the products u_i v_j w_k (_trig_products) and the pieces they make
         np.multiply(self._trig_u, self._trig_v, out=self._trig_uv)
         np.multiply(self._trig_uv, self._trig_w, out=self._trig_uvw)
-        np.matmul(self._trig_flat, self._shared_coef, out=self._multi_out)
-        p = target.take(neighbours, axis=0, out=self._neighbours)   # (2, 2 takers, 3, 3)
+        np.matmul(self._trig_flat, self._split_coef, out=self._multi_out)
+        # each taker's residual: before^T R_rel after^T, over its own row
+        p = self._target.take(self._split_plan[2], axis=0, out=self._neighbours)
         np.matmul(p[0], p[1], out=self._around)   # before, then after, each taker
-        residual = np.matmul(self._around_before_t, group_rel, out=self._residual_half)
-        target[takers] = np.matmul(residual, self._around_after_t, out=self._residual)
+        residual = np.matmul(self._around_before_t, self._taker_rows,
+                             out=self._residual_half)
+        np.matmul(residual, self._around_after_t, out=self._taker_rows)
 
     def _split_multijoint(self, target: np.ndarray) -> None:
         """Replace the multijoint items' targets (their group's rotation) by their pieces.
@@ -645,10 +646,13 @@ class OrientationSolver:
                              default=0)
             for pos, j in enumerate(active):
                 items.append((g, j, pos, pos == rest_taker))
+        sizes = {g: sum(1 for it in items if it[0] == g) for g, *_ in items}
+        # Rows: the multijoint groups' sharing joints, then their residual takers, then
+        # the single joints (the split's pieces and residuals are then contiguous rows).
+        items.sort(key=lambda it: 2 if sizes[it[0]] == 1 else 1 if it[3] else 0)
         n = len(items)
         self._n_fit = n
         self._group = np.array([it[0] for it in items], dtype=np.intp)
-        sizes = {g: sum(1 for it in items if it[0] == g) for g, *_ in items}
         self._multi = np.array([i for i, it in enumerate(items) if sizes[it[0]] > 1],
                                dtype=np.intp)
         self._basis = np.zeros((n, 3, 3))
@@ -798,7 +802,8 @@ class OrientationSolver:
         # In-place split plan: multijoint items first (rows 0..m-1), their takers, and
         # the neighbours before / after each taker as target rows (n: the identity).
         self._split_plan = None
-        if m and isinstance(self._multi_rows, slice) and self._multi_rows.start == 0:
+        if m and isinstance(self._multi_rows, slice) and self._multi_rows.start == 0 \
+                and np.array_equal(takers, np.arange(m - len(takers), m)):
             to_row = np.append(self._multi, n)          # multijoint piece index -> row
             self._split_plan = (slice(0, m), self._multi[takers], to_row[self._taker_pieces])
             self._prepare_split(m, len(takers))
@@ -846,41 +851,41 @@ class OrientationSolver:
 
     def _prepare_split(self, m: int, t: int) -> None:
         """Buffers and views of :meth:`_split_in_place` (``m`` multijoint items, the
-        target's first rows; ``t`` takers)."""
+        target's first rows, the last ``t`` of them the takers)."""
+        q = m - t                     # the sharing joints: rows 0 .. q - 1
         # the log map's product reads the rows' constant 1: the trace less 1 directly
-        log_own = np.zeros((m, 7, 10))
-        log_own[:, :, :9] = self._log_own
+        log_own = np.zeros((q, 7, 10))
+        log_own[:, :, :9] = self._log_own[:q]
         log_own[:, 6, 9] = -1.0
         self._log_own = log_own
-        self._multi_column = self._target_rows[:m].reshape(m, 10, 1)
-        self._log_g = np.empty((m, 7, 1))
+        self._multi_column = self._target_rows[:q].reshape(q, 10, 1)
+        self._log_g = np.empty((q, 7, 1))
         self._log_w = self._log_g[:, 3:6]
         self._log_w_row = self._log_w.transpose(0, 2, 1)
-        self._log_ss = np.empty((m, 1, 1))
-        self._log_s = self._log_ss.reshape(m)
+        self._log_ss = np.empty((q, 1, 1))
+        self._log_s = self._log_ss.reshape(q)
         self._log_trace = self._log_g[:, 6, 0]
         self._log_unscaled = self._log_g[:, :3, 0]
-        self._log_angle = np.empty(m)
+        self._log_angle = np.empty(q)
         self._log_angle_column = self._log_angle[:, None]
-        self._own = np.empty((m, 3))
-        trig = self._multi_trig
+        self._own = np.empty((q, 3))
+        trig = np.ones((q, 3, 3))                  # per angle: 1, cos, sin
         self._trig_cos = trig[:, :, 1]
         self._trig_sin = trig[:, :, 2]
         self._trig_u = trig[:, 0, :, None, None]
         self._trig_v = trig[:, 1, None, :, None]
         self._trig_w = trig[:, 2, None, None, :]
-        self._trig_uv = np.empty((m, 3, 3, 1))
-        self._trig_uvw = np.empty((m, 3, 3, 3))
-        self._trig_flat = self._trig_uvw.reshape(m, 1, 27)
-        self._multi_out = self._target_rows[:m, :9].reshape(m, 1, 9)
-        self._group_rel = np.empty((t, 3, 3))
+        self._trig_uv = np.empty((q, 3, 3, 1))
+        self._trig_uvw = np.empty((q, 3, 3, 3))
+        self._trig_flat = self._trig_uvw.reshape(q, 1, 27)
+        self._split_coef = self._shared_coef[:q]
+        self._multi_out = self._target_rows[:q, :9].reshape(q, 1, 9)
+        self._taker_rows = self._target[q:m]
         self._neighbours = np.empty((2, 2 * t, 3, 3))
         self._around = np.empty((2 * t, 3, 3))
         self._around_before_t = self._around[:t].transpose(0, 2, 1)
         self._around_after_t = self._around[t:].transpose(0, 2, 1)
         self._residual_half = np.empty((t, 3, 3))
-        self._residual = np.empty((t, 3, 3))
-
 
 _NEG_ALT_SIGN = np.array([-1.0, 1.0, -1.0])
 # The other Tait-Bryan branch (a + pi, pi - b, c + pi) back to the first one.
