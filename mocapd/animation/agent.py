@@ -494,7 +494,12 @@ class Agent:
         offsets = self._offsets  # _offsets_for, inlined
         if offsets is None or offsets.blended != blended or offsets.added != added:
             offsets = self._offsets = _Offsets(blended, added, self._n_dof)
-        everything = self._gather(offsets)
+        pieces = [*map(_VALUES, blended), self._held_dof]  # _gather, inlined
+        for a in offsets.movers:
+            pieces.append(a.scope.gm.reshape(16))
+        if added:
+            pieces.extend(map(_VALUES, added))
+        everything = _concatenate(pieces)
         if not math.isfinite(_sum(everything)):
             contributing = blended + added
             for action in contributing:  # each finite output is still its last good
