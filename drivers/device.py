@@ -59,6 +59,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
+import numpy as np
+
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
 from mocapd.drivers.transports import (
@@ -95,6 +97,8 @@ _VMIN_WHOLE_READ = 64
 STOP_SLICE_S = 0.05
 #: how long a stopping device waits for its stream host to hand the port back
 HOST_RELEASE_S = 2.0
+#: what ``ndarray.any`` calls, without its Python layer
+_any_of = np.logical_or.reduce
 
 
 class DeviceStopped(Exception):
@@ -278,7 +282,7 @@ class HostedStream:
         if frames:
             now = time.monotonic_ns()
             for frame in frames:
-                if frame.valid.any():
+                if _any_of(frame.valid, None):
                     self._last_valid = now
                     self.valid = True
                     break
@@ -296,7 +300,17 @@ class HostedStream:
             if wanted > _VMIN_MAX:
                 wanted = _VMIN_MAX
             if wanted != self._vmin:
-                self._set_vmin(wanted)
+                attrs = self._attrs
+                if attrs is None:
+                    self._set_vmin(wanted)
+                else:  # _set_vmin's usual case inline (one call less a frame)
+                    attrs[6][termios.VMIN] = wanted
+                    try:
+                        termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+                    except (termios.error, OSError, TypeError, ValueError):
+                        self._vmin_unusable = True
+                    else:
+                        self._vmin = wanted
         return True
 
     def _lower_vmin(self) -> None:
@@ -315,7 +329,17 @@ class HostedStream:
                 wanted = left - ahead if left > 2 * ahead else left
                 if wanted <= _VMIN_WHOLE_READ:
                     n = wanted
-        self._set_vmin(n)
+        attrs = self._attrs  # set: the VMIN above 64 is this stream's
+        if attrs is None:
+            self._set_vmin(n)
+            return
+        attrs[6][termios.VMIN] = n
+        try:
+            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+        except (termios.error, OSError, TypeError, ValueError):
+            self._vmin_unusable = True
+        else:
+            self._vmin = n
 
     def _set_vmin(self, n: int) -> None:
         """Have the port report readable once ``n`` bytes are in (its VMIN)."""
@@ -693,14 +717,17 @@ class Device:
 
     def _deliver(self, frames: list[SensorFrame], now: int) -> None:
         with self._lock:
+            recent = self._recent
             for frame in frames:
                 frame.sequence = self._frames
                 self._frames += 1
                 if not frame.decoded_ns:
                     frame.decoded_ns = now
-                self._recent.append(now)
+                recent.append(now)
             self._last_frame_ns = now
-            self._trim(now)
+            horizon = now - 1_000_000_000  # the one-second window (_trim, inline)
+            while recent and recent[0] <= horizon:
+                recent.popleft()
         for frame in frames:
             try:
                 self._on_frame(frame)
