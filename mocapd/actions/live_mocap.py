@@ -50,7 +50,7 @@ from mocapd.mocap.solver import (
     OrientationSolver,
     SolverError,
 )
-from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, AlignedReadings, TimeAligner
+from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, TimeAligner
 from mocapd.rotations import _IDENTITY_FLAT, _QUAT_PRODUCT_COEF
 
 log = logging.getLogger(__name__)
@@ -161,6 +161,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
              if np.array_equal(r, everything) and np.array_equal(i, everything)), None)
         self._all_rows = everything
         self._frames: dict[str, SensorFrame] = {}
+        self._last_frame: SensorFrame | None = None
         self._frame_seen_at: dict[str, float] = {}
         self._new_frame: set[str] = set()
         # The newest readings per placement row: position, then orientation (one
@@ -279,18 +280,19 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         n = len(frame.valid)
         s_count = len(self._valid)
         if frame.device == self._whole_device and n >= s_count:
-            self._feed_whole(frame, s_count)
+            self._feed_whole(frame, s_count, n == s_count)
         else:
             self._feed_rows(frame, rows, idx, n)
         self._frames[frame.device] = frame
+        self._last_frame = frame
         self._new_frame.add(frame.device)
         if self.calibrator is not None and self.calibrator.result is None:
             self._calibration_sample(frame)
 
-    def _feed_whole(self, frame: SensorFrame, s_count: int) -> None:
+    def _feed_whole(self, frame: SensorFrame, s_count: int, exact: bool) -> None:
         """feed() of the device whose sensors 0..S-1 are the placement's rows 0..S-1 in
-        order (the usual single-device case): slices instead of index arrays."""
-        exact = len(frame.valid) == s_count       # (no slicing then)
+        order (the usual single-device case): slices instead of index arrays (none when
+        the frame has exactly S sensors, ``exact``)."""
         if frame.has_position:
             self._position[:] = frame.position if exact else frame.position[:s_count]
         else:
@@ -465,7 +467,13 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 if valid is self._valid:
                     valid = valid.copy()
                 valid[rows] = False
-        aligned = self._align(valid)
+        # The readings at one time, again only when readings or validity changed
+        # (between frames the loop may run several times).
+        key = valid.tobytes()
+        if self._aligned_for != key:
+            self._aligned = self.aligner.align(valid)
+            self._aligned_for = key
+        aligned = self._aligned
         stale_any = aligned.any_stale
         if stale_any:
             valid = valid & ~aligned.stale
@@ -524,15 +532,6 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if aligned.target_s is not None:
             self.sample_time_ns = round(aligned.target_s * 1e9)
         self._stamp()
-
-    def _align(self, valid: np.ndarray) -> AlignedReadings:
-        """The sensors' readings at one time (again only when readings or validity
-        changed: between frames the loop may run several times)."""
-        key = valid.tobytes()
-        if self._aligned_for != key:
-            self._aligned = self.aligner.align(valid)
-            self._aligned_for = key
-        return self._aligned
 
     def _new_valid_pattern(self, valid: np.ndarray, pattern: bytes) -> None:
         """Availability, held slots and lost names for a new set of valid sensors."""
@@ -655,7 +654,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
     def _stamp(self) -> None:
         frames = self._frames
         if len(frames) == 1:
-            newest = next(iter(frames.values()))
+            newest = self._last_frame         # (one device: its last frame)
         elif frames:
             newest = max(frames.values(), key=lambda f: f.received_ns)
         else:

@@ -278,7 +278,6 @@ class OrientationSolver:
         if not self._quiet and raw is not None and bool(_all(np.equal(out, raw))):
             # The same input again: the same decision as last time, not counted again.
             return self._published.copy()
-        joints = len(self._run)
         # |wrap(step)| > max_step as cos(step) < cos(max_step) (max_step < pi; none is
         # beyond pi): three calls instead of six.
         if self.max_step >= np.pi:
@@ -290,7 +289,11 @@ class OrientationSolver:
         if self._free is not None:
             over &= ~self._free
         if not _any(over):
+            if self._quiet:           # (_within_limit, the usual frame)
+                self._published = self._raw
+                return out
             return self._within_limit(out)
+        joints = len(self._run)
         self._quiet = False
         beyond = np.bincount(self._slot_joint[over], minlength=joints) > 0
         follows = np.zeros(joints, dtype=bool)
@@ -474,7 +477,17 @@ class OrientationSolver:
         np.subtract(np.pi, alt, out=alt)
         both *= self._flip2
         if self._clamp_centre is not None:
-            clamped = self._clamp_fast(both)
+            # _clamp of angles in [-pi, pi] for limits within [-pi, pi] (checked at
+            # construction) in five calls: with t = mod(pi + centre - a, 2 pi), the
+            # angle is inside its range when |pi - t| <= half the range; clamped = pi +
+            # centre - clip(t, pi - half, pi + half) (the nearer limit around the
+            # circle outside; a NaN angle goes to the upper limit, as in _clamp).
+            clamped = self._clamp_t
+            np.subtract(self._clamp_centre, both, out=clamped)
+            np.mod(clamped, _TWO_PI, out=clamped)
+            np.fmax(clamped, self._clamp_low, out=clamped)
+            np.fmin(clamped, self._clamp_high, out=clamped)
+            np.subtract(self._clamp_centre, clamped, out=clamped)
         else:
             clamped = _clamp(both, self._lo2, self._hi2, self._limit_gap)
         miss = np.subtract(clamped, both, out=self._miss_terms)
@@ -559,19 +572,6 @@ class OrientationSolver:
         d = np.subtract(first, self._fit_mid)
         np.abs(d, out=d)
         return bool(_all(np.less_equal(d, self._fit_reach), axis=None))
-
-    def _clamp_fast(self, both: np.ndarray) -> np.ndarray:
-        """:func:`_clamp` of angles in [-pi, pi] for limits within [-pi, pi] (checked at
-        construction), in five calls: with t = mod(pi + centre - a, 2 pi), the angle is
-        inside its range when |pi - t| <= half the range; clamped = pi + centre -
-        clip(t, pi - half, pi + half) (the nearer limit around the circle outside; a NaN
-        angle goes to the upper limit, as in _clamp)."""
-        t = self._clamp_t
-        np.subtract(self._clamp_centre, both, out=t)
-        np.mod(t, _TWO_PI, out=t)
-        np.fmax(t, self._clamp_low, out=t)
-        np.fmin(t, self._clamp_high, out=t)
-        return np.subtract(self._clamp_centre, t, out=t)
 
     def _lock_combination(self, rows: np.ndarray, g: np.ndarray, angles: np.ndarray
                           ) -> None:
