@@ -46,7 +46,7 @@ from mocapd.animation.blending import (
 )
 from mocapd.animation.correction import Correction
 from mocapd.animation.gm_blending import blend_gm
-from mocapd.animation.kinematics import KinematicState, update_states
+from mocapd.animation.kinematics import LEVELS_MIN_BATCH, KinematicState, update_states
 from mocapd.animation.location import DEFAULT as DEFAULT_LOCATION
 from mocapd.animation.motion_flow import MotionFlow
 from mocapd.animation.skeleton import Posture, Skeleton
@@ -762,10 +762,13 @@ def _batch_kinematics(agents: Sequence[Agent], postures: list[Posture],
         else:
             agent.kinematics.update(postures[i].dof, postures[i].gm)
     for group in groups.values():
-        if len(group) == 1:  # one posture: the agent's own update of its state
-            agent, posture = agents[group[0]], postures[group[0]]
-            owned = not agent.corrections
-            agent.kinematics.update(posture.dof, posture.gm, copy=not owned)
+        if len(group) < LEVELS_MIN_BATCH:
+            # what update_states does with so few: one update per state (here on the
+            # postures' own arrays, kept without a copy as Agent.update does)
+            for i in group:
+                agent, posture = agents[i], postures[i]
+                agent.kinematics.update(posture.dof, posture.gm,
+                                        copy=bool(agent.corrections))
             continue
         # fresh arrays of this frame's postures: the states may keep views of them
         update_states([agents[i].kinematics for i in group],
