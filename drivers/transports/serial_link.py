@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -49,7 +48,8 @@ class SerialLink(LinkBase):
         self._timeout: float | None = 0.0
         self._rts_unsupported_logged = False
         self._closed = False
-        self._cancelled = threading.Event()
+        #: set by ``cancel`` (a plain flag: a read looks at it without a call)
+        self._cancelled = False
         options: dict[str, Any] = dict(
             baudrate=baudrate, bytesize=bytesize, parity=parity, stopbits=stopbits,
             xonxoff=xonxoff, rtscts=rtscts, timeout=self._timeout, write_timeout=write_timeout,
@@ -90,7 +90,7 @@ class SerialLink(LinkBase):
 
         Raises ``LinkLost`` when the port went away, ``LinkClosed`` after ``close``/``cancel``.
         """
-        if self._closed or self._cancelled.is_set():
+        if self._closed or self._cancelled:
             self._check_open()
         s = self._serial
         if timeout == 0 and self._direct:
@@ -106,7 +106,7 @@ class SerialLink(LinkBase):
                     self.received_ns = time.monotonic_ns()
                     return data
                 if data is None:
-                    if self._cancelled.is_set():
+                    if self._cancelled:
                         raise LinkClosed(f"{self.port}: link cancelled")
                     return b""
         try:
@@ -128,7 +128,7 @@ class SerialLink(LinkBase):
             raise LinkLost(f"{self.port}: port lost: {_reason(exc)}") from exc
         if data:
             self.received_ns = time.monotonic_ns()
-        elif self._cancelled.is_set():
+        elif self._cancelled:
             raise LinkClosed(f"{self.port}: link cancelled")
         return bytes(data)
 
@@ -169,7 +169,7 @@ class SerialLink(LinkBase):
 
     def cancel(self) -> None:
         """From another thread: abort a blocking read; later reads raise ``LinkClosed``."""
-        self._cancelled.set()
+        self._cancelled = True
         cancel_read = getattr(self._serial, "cancel_read", None)
         if cancel_read is not None:
             with contextlib.suppress(serial.SerialException, OSError, NotImplementedError):
@@ -181,9 +181,6 @@ class SerialLink(LinkBase):
 
     def _close_handle(self) -> None:
         self._serial.close()
-
-    def _is_cancelled(self) -> bool:
-        return self._cancelled.is_set()
 
 
 def _reason(exc: BaseException) -> str:

@@ -17,6 +17,7 @@ import os
 import select
 import sys
 import termios
+import threading
 import tty
 from pathlib import Path
 from typing import Any
@@ -56,8 +57,21 @@ class CountedLink(_Counted, SerialLink):
     pass
 
 
+class _Flag(threading.Event):
+    """The cancel flag as the frozen read had it (an event), true once set."""
+
+    def __bool__(self) -> bool:
+        return self.is_set()
+
+
 class CountedReferenceLink(_Counted, reference.ReferenceSerialLink):
-    pass
+    def __init__(self, port: str) -> None:
+        super().__init__(port)
+        self._cancelled = _Flag()
+
+    def cancel(self) -> None:
+        self._cancelled.set()
+        self._serial.cancel_read()
 
 
 class Side:
