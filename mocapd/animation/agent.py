@@ -56,6 +56,7 @@ from mocapd.faults import FaultCounter
 log = logging.getLogger(__name__)
 
 _sum = np.add.reduce  # ndarray.sum without its Python wrapper
+_max = np.maximum.reduce  # ndarray.max likewise
 
 try:  # the clip ufunc itself, without np.clip's Python wrapper
     from numpy._core.umath import clip as _clip
@@ -692,9 +693,9 @@ class Agent:
                 continue
             scope = action.scope
             effective = scope.effective
-            w = float(effective.max()) if effective.size else 0.0
-            if scope.drives_location:
-                w = max(w, scope.gm_effective)
+            w = float(_max(effective)) if effective.size else 0.0
+            if scope.drives_location and scope.gm_effective > w:  # max(w, gm_effective)
+                w = scope.gm_effective
             out[name] = w
         return out
 
