@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import random
 from collections import deque
 from types import SimpleNamespace
@@ -14,6 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import reference_loop as ref
+import zmq
 
 from mocapd.animation.action import ActionState
 from mocapd.daemon.loop import DaemonLoop, LoopStats, SensorTrigger
@@ -158,3 +160,24 @@ def test_what_follows_an_update_is_that_of_the_reference(
                                            old_rt.due, old_rt.frame_interval,
                                            old_rt.last_triggered)
             assert loop.stats == old_loop.stats
+
+
+def test_the_pollers_list_the_loop_polls_is_changed_in_place() -> None:
+    """The loop polls ``zmq.Poller.sockets`` itself (``zmq_poll``, without the poller's
+    wrapper), taken once: register, modify (0 included) and unregister must change that
+    list, not replace it."""
+    poller = zmq.Poller()
+    items = poller.sockets
+    r, w = os.pipe()
+    try:
+        poller.register(r, zmq.POLLIN)
+        poller.modify(r, 0)
+        poller.register(w, zmq.POLLOUT)
+        poller.modify(r, zmq.POLLIN)
+        poller.unregister(w)
+        assert poller.sockets is items and items == [(r, zmq.POLLIN)]
+        os.write(w, b"x")
+        assert zmq.zmq_poll(items, 0) == poller.poll(0) == [(r, zmq.POLLIN)]
+    finally:
+        os.close(r)
+        os.close(w)
