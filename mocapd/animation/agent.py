@@ -570,15 +570,15 @@ class Agent:
                 stale = cached is None or any(map(is_not, key, cached[0]))
             if stale:
                 flat, free = one_level_weights(
-                    np.concatenate([tr.current for tr in trajectories]),
-                    np.concatenate([tr.presence for tr in trajectories]),
+                    _concatenate([tr.current for tr in trajectories]),
+                    _concatenate([tr.presence for tr in trajectories]),
                     layout.own_cols, n)
                 driven = free[:n] == 0.0
                 all_driven = bool(driven.all())
                 # Equation 1 as one weighted sum: each DOF's blended terms in action
                 # order, then its held value times the free share (added last, which
                 # is the reference's free * held + sum, to the bit).
-                weights = np.concatenate((flat[layout.value_pos], free[:n]))
+                weights = _concatenate((flat[layout.value_pos], free[:n]))
                 location_weights = flat[layout.location_pos]
                 cached = layout.weights = (
                     key, location_weights, all_driven, driven, weights, free[n],
@@ -598,8 +598,8 @@ class Agent:
             values = everything[: offsets.value_size]
             if blended:
                 trajectories = [a.scope.trajectory for a in blended]
-                own_flat = np.concatenate([tr.current for tr in trajectories])
-                presence_flat = np.concatenate([tr.presence for tr in trajectories])
+                own_flat = _concatenate([tr.current for tr in trajectories])
+                presence_flat = _concatenate([tr.presence for tr in trajectories])
             # Own weights and values, dense over (actions x slots), slot n the location:
             # one scatter of every scope into the layout's buffers.
             own = layout.own
