@@ -170,16 +170,25 @@ def _checked_read(read: Callable[..., list[SensorFrame]]) -> Callable[..., list[
 
     @functools.wraps(read)
     def read_frames(self: DeviceDriver, link: Link, timeout: float) -> list[SensorFrame]:
-        depth = getattr(self, "_checking", 0)
+        # getattr(self, name, default) without its call (a subclass may not have run
+        # DeviceDriver.__init__)
+        try:
+            depth = self._checking
+        except AttributeError:
+            depth = 0
         self._checking = depth + 1
         try:
             frames = read(self, link, timeout)
         finally:
             self._checking = depth
-        stage = getattr(self, "plausibility", None)
-        if depth or stage is None or not frames:
+        if depth or not frames:
             return frames
-        stage.apply(frames)
+        try:
+            stage = self.plausibility
+        except AttributeError:
+            return frames
+        if stage is not None:
+            stage.apply(frames)
         return frames
 
     read_frames._plausibility_checked = True  # type: ignore[attr-defined]
