@@ -4,8 +4,10 @@ Measures the median wall time and CPU time of this thread (``time.thread_time``:
 shared machine the wall clock also counts other processes' turns) of ``Agent.update``
 (execute the actions, Equation-1 blending, GM blending, forward kinematics of the whole
 humanoid) for one agent, the same without forward kinematics (to separate the
-meta-controller's share), and one frame of 100 agents (one ``Agent.update`` each, and
-``update_agents``: the FK batched, when that exists). The machine is shared: the best
+meta-controller's share), one agent playing one clip over the whole body and its
+location at full weight (the daemon's usual frame: one live-mocap action), and one frame
+of 100 agents (one ``Agent.update`` each, and ``update_agents``: the FK batched, when that
+exists). The machine is shared: the best
 median of ten blocks of frames is reported too, as the figure least moved by other
 processes. Writes ``benchmarks/results/latest/agent.json`` and prints it.
 """
@@ -55,6 +57,16 @@ def make_agent(name: str, skeleton: Any, kinematics: Any = None) -> Agent:
     return agent
 
 
+def make_clip_agent(name: str, skeleton: Any) -> Agent:
+    """One keyframe action (the shipped ``sway`` clip, looped) driving every DOF and the
+    location at full weight."""
+    agent = Agent(name, skeleton)
+    agent.create_action("keyframe", "clip", clip="sway", loop=True)
+    agent.start("clip", duration=0.0)
+    agent.update(0.0)
+    return agent
+
+
 def time_frames(agents: list[Agent], frames: int, cpu: list[float] | None = None,
                 batched: bool = False) -> list[float]:
     """Wall time in microseconds of each frame (all ``agents`` updated once); the CPU
@@ -93,6 +105,10 @@ def main() -> int:
     time_frames([bare], 200)
     no_fk_cpu: list[float] = []
     no_fk = time_frames([bare], 3000, no_fk_cpu)
+    clip = make_clip_agent("clip", skeleton)
+    time_frames([clip], 200)
+    clip_cpu: list[float] = []
+    clip_frames = time_frames([clip], 3000, clip_cpu)
     crowd = [make_agent(f"a{i}", skeleton) for i in range(100)]
     time_frames(crowd, 5)
     hundred_cpu: list[float] = []
@@ -111,6 +127,10 @@ def main() -> int:
         "agent_frame_best_block_median_us": _best_block_median(single),
         "agent_frame_without_fk_median_us": round(statistics.median(no_fk), 1),
         "agent_frame_without_fk_best_block_median_us": _best_block_median(no_fk),
+        # one action over the whole body and the location, at full weight, with FK
+        "one_clip_frame_median_us": round(statistics.median(clip_frames), 1),
+        "one_clip_frame_best_block_median_us": _best_block_median(clip_frames),
+        "one_clip_frame_cpu_best_us": round(min(clip_cpu), 1),
         "agents_100_frame_median_us": round(statistics.median(hundred), 1),
         "agents_100_per_agent_median_us": round(statistics.median(hundred) / 100, 1),
         # CPU time of this thread (what other processes' turns do not inflate)
@@ -125,7 +145,8 @@ def main() -> int:
             statistics.median(batched_cpu) / 100, 1) if batched_cpu else None,
         "agents_100_batched_per_agent_cpu_best_us": round(
             min(batched_cpu) / 100, 1) if batched_cpu else None,
-        "frames": {"single": len(single), "hundred": len(hundred)},
+        "frames": {"single": len(single), "one_clip": len(clip_frames),
+                   "hundred": len(hundred)},
         # the machine is shared: its load when the figures were taken
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
