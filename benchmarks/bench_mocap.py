@@ -6,7 +6,10 @@ Measures, on the default-12 placement:
   readings, tracker-to-world, calibration offsets, solve, location, lost-sensor
   bookkeeping, stamps), without the agent's blending and FK, every sensor valid;
 - ``action_frame_one_lost``: the same with one sensor (the left forearm) lost;
-- ``action_frame_smoothing``: the same with the One Euro filter on.
+- ``action_frame_smoothing``: the same with the One Euro filter on;
+- ``action_frame_cold``: ``action_frame`` at the daemon's pace, one frame every 1/64 s
+  with the thread asleep between (caches and branch predictors cold, as in the daemon,
+  where the device's frames come apart: the NUMBER of calls a frame is what counts).
 
 Median and p99 in microseconds over many frames of a moving performer (wall time), and
 the median and best CPU time of this thread (``time.thread_time``: what other processes'
@@ -40,6 +43,9 @@ from mocapd.rotations import quat_to_matrix
 
 FRAMES = 3000
 REPEAT = 5
+#: frames of the cold run, and its frame period (the Flock's group-mode rate)
+COLD_FRAMES = 300
+COLD_PERIOD_S = 1.0 / 64.0
 LOST_SEGMENT = "l_forearm"
 OUT = result_path("mocap")
 
@@ -101,6 +107,24 @@ def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
     return out, cpu
 
 
+def _cold_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
+    """Wall and CPU microseconds of ``action.execute`` per frame, one frame every
+    COLD_PERIOD_S with the thread asleep in between (the feed is not counted)."""
+    n = len(pos)
+    out, cpu = [], []
+    for k in range(COLD_FRAMES):
+        frame = SensorFrame("tracker", k, pos[k % n], quat[k % n], valid,
+                            int(1e12 + k * 1e7))
+        time.sleep(COLD_PERIOD_S)
+        action.feed(frame)
+        c = time.thread_time_ns()
+        a = time.perf_counter_ns()
+        action.execute(1e3 + k * 0.01)
+        out.append((time.perf_counter_ns() - a) / 1000)
+        cpu.append((time.thread_time_ns() - c) / 1000)
+    return out, cpu
+
+
 def _commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -134,6 +158,7 @@ def measure() -> dict[str, Any]:
     lost = _action_frames(_calibrated_action(skeleton, segments), pos, quat, one_lost)
     smooth = _action_frames(_calibrated_action(skeleton, segments, smoothing=True),
                             pos, quat, all_valid)
+    cold = _cold_frames(action, pos, quat, all_valid)
     return {
         "commit": _commit(),
         "sensors": len(segments),
@@ -142,6 +167,7 @@ def measure() -> dict[str, Any]:
         "action_frame": _percentiles(*whole),
         "action_frame_one_lost": _percentiles(*lost) | {"lost": LOST_SEGMENT},
         "action_frame_smoothing": _percentiles(*smooth),
+        "action_frame_cold": _percentiles(*cold) | {"period_s": round(COLD_PERIOD_S, 4)},
         "load_average_1min": {"before": round(load_before[0], 2),
                               "after": round(os.getloadavg()[0], 2)},
     }
