@@ -106,6 +106,24 @@ class DeviceStopped(Exception):
     ends whatever the driver was waiting for (a handshake reply, a settle time)."""
 
 
+class _StopFlag(threading.Event):
+    """A device's stop: an event (its waits end when it is set) whose state is also the
+    plain attribute ``asked``, which the stream host's per-frame checks read without a
+    call."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.asked = False
+
+    def set(self) -> None:
+        self.asked = True
+        super().set()
+
+    def clear(self) -> None:
+        super().clear()
+        self.asked = False
+
+
 class _StoppableLink:
     """The link as the driver sees it while the device runs: reads and receives wait in
     slices of at most :data:`STOP_SLICE_S` and raise :class:`DeviceStopped` once ``stop``
@@ -159,6 +177,7 @@ class _HostedLink:
         if isinstance(link, _StoppableLink) and link._kind != "hid":
             self._raw = link._link
             self._stop = link._stop
+        self._flagged = isinstance(self._stop, _StopFlag)
         self._stamped = hasattr(self._raw, "received_ns")
         if self._stamped:
             self.received_ns = self._raw.received_ns
@@ -172,7 +191,8 @@ class _HostedLink:
         elif self._stop is None:
             data = self._link.read(size, 0.0)  # type: ignore[attr-defined]
         else:
-            if self._stop.is_set():
+            stop = self._stop
+            if stop.asked if self._flagged else stop.is_set():  # type: ignore[attr-defined]
                 raise DeviceStopped("device stopping")
             data = self._raw.read(size, 0.0)
         if self._stamped:
@@ -244,6 +264,8 @@ class HostedStream:
         self.done = threading.Event()
         self._watchdog_ns = int(device.watchdog_s * 1e9)
         self._last_valid = time.monotonic_ns()
+        self._stop = device._stop
+        self._flagged = isinstance(self._stop, _StopFlag)
         self._ended = False
         #: reads by the host, and whether the last one delivered frames
         self.reads = 0
@@ -375,7 +397,8 @@ class HostedStream:
 
     def check(self, now_ns: int) -> bool:
         """The watchdog and the stop (host thread, every iteration); False: hand it back."""
-        if self._ended or self.device._stop.is_set():
+        stop = self._stop
+        if self._ended or (stop.asked if self._flagged else stop.is_set()):
             return False
         if now_ns - self._last_valid > self._watchdog_ns:
             self.stalled = f"no valid reading for {self.device.watchdog_s:g} s"
@@ -461,7 +484,7 @@ class Device:
         self.hosted_streams = 0
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
-        self._stop = threading.Event()
+        self._stop = _StopFlag()
         self._thread: threading.Thread | None = None
         self._link: Link | None = None
         self._state = DeviceState.CLOSED
