@@ -126,8 +126,8 @@ class _Layout:
         self.own_rows, self.own_cols, self.own_starts = self._indices(own_cols)
         self.value_rows, self.value_cols, _ = self._indices([a.scope.dof for a in blended])
         #: the blended actions' weight trajectories (set by the agent), and whether
-        #: they are all plain :class:`WeightTrajectory` (whose ``generation`` counts
-        #: every change of what they hand out)
+        #: their ``generation`` counts every change of what they hand out (all of them
+        #: say so: :attr:`WeightTrajectory.counts_changes`)
         self.trajectories: list = []
         self.counted = False
         #: the slots of the blended values then of the held DOF (one weighted sum)
@@ -426,7 +426,8 @@ class Agent:
         if layout is None or layout.key != key or layout.blended != blended:
             layout = self._layout = _Layout(key, blended, self._n_dof)
             layout.trajectories = [a.scope.trajectory for a in blended]
-            layout.counted = all(type(tr) is WeightTrajectory for tr in layout.trajectories)
+            layout.counted = all(getattr(type(tr), "counts_changes", False)
+                                 for tr in layout.trajectories)
         return layout
 
     def update(self, t: float) -> Posture:
@@ -655,7 +656,8 @@ class Agent:
             scope = action.scope
             effective = scope.effective
             trajectory = scope.trajectory
-            if type(trajectory) is not WeightTrajectory:
+            if type(trajectory) is not WeightTrajectory and not getattr(
+                    type(trajectory), "counts_changes", False):
                 effective[:] = trajectory.current[: end - start]
             elif generations[i] != trajectory.generation:
                 effective[:] = trajectory.current[: end - start]

@@ -19,6 +19,7 @@ sharing a DOF; the presence says how far it has faded in from (or out to) nothin
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -48,6 +49,18 @@ class WeightTrajectory:
 
     __slots__ = ("_duration", "_from", "_out", "_out_view", "_p_from", "_p_out", "_p_out_view",
                  "_p_to", "_pending", "_t0", "_to", "_transitioning", "generation")
+
+    #: whether ``generation`` counts every change of what ``current`` and ``presence``
+    #: hand out, so that a cache of anything computed from them holds while it stays the
+    #: same (the agent's blend weights). A subclass is taken not to unless it says so
+    #: itself (one that hands out other arrays, as the live-mocap availability does, must
+    #: count those changes too before it may).
+    counts_changes: ClassVar[bool] = True
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        if "counts_changes" not in cls.__dict__:
+            cls.counts_changes = False
 
     def __init__(self, n: int, initial: float = 0.0) -> None:
         self._from = np.full(n, float(initial))

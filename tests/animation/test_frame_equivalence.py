@@ -103,6 +103,65 @@ class _Scaled(WeightTrajectory):
         return self._p_out * self.factor
 
 
+class _CountedScaled(WeightTrajectory):
+    """Weights times a factor, handed out as new arrays only when they change, each
+    change counted in ``generation`` (so the agent may cache what it makes of them)."""
+
+    __slots__ = ("_made_of", "_scaled", "_scaled_presence", "factor")
+    counts_changes = True
+
+    def __init__(self, n: int) -> None:
+        super().__init__(n)
+        self.factor = 1.0
+        self._made_of = None
+        self._scaled = self._scaled_presence = np.zeros(n)
+
+    def value(self, t: float) -> np.ndarray:
+        own = super().value(t)
+        made_of = (own, self._p_out, self.factor)
+        if self._made_of is None or any(a is not b for a, b in zip(made_of, self._made_of,
+                                                                    strict=True)):
+            self._scaled = own * self.factor
+            self._scaled_presence = self._p_out * self.factor
+            self._made_of = made_of
+            self.generation += 1
+        return self._scaled
+
+    @property
+    def current(self) -> np.ndarray:
+        return self._scaled
+
+    @property
+    def presence(self) -> np.ndarray:
+        return self._scaled_presence
+
+
+def test_a_subclass_counting_its_changes_is_cached_and_one_that_does_not_is_not() -> None:
+    assert WeightTrajectory.counts_changes and _CountedScaled.counts_changes
+    assert not _Scaled.counts_changes and not AvailabilityTrajectory.counts_changes
+
+
+def test_a_trajectory_that_counts_its_changes_gives_the_reference_frames(human) -> None:
+    agents = []
+    for cls in (Agent, ReferenceAgent):
+        agent = cls("a", human)
+        for name, part, mode in (("one", "L_L_ARM", None), ("two", "L_U_ARM", None),
+                                 ("three", "R_U_ARM", ADDED)):
+            action = agent.create_action("oscillate", name, parts=[part], amplitude=0.4)
+            action.scope.trajectory = _CountedScaled(action.scope.size)
+            agent.start(name, duration=0.1, weight=0.7, mode=mode)
+        agents.append(agent)
+    for frame in range(60):
+        for agent in agents:
+            for name in ("one", "two", "three"):
+                agent.actions[name].scope.trajectory.factor = 1.0 - 0.05 * (frame // 9)
+        t = frame / 64.0
+        a, b = (agent.update(t) for agent in agents)
+        _same_bytes(a.dof, b.dof, str(frame))
+        assert agents[0].effective_weights() == agents[1].effective_weights(), frame
+    assert agents[0]._layout.counted
+
+
 def _agent(cls, human, name="a"):
     agent = cls(name, human)
     agent.create_action("oscillate", "arm", parts=["L_U_ARM", "L_L_ARM"], amplitude=0.4)
