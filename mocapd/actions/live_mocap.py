@@ -56,7 +56,6 @@ from mocapd.rotations import _IDENTITY_FLAT, _QUAT_PRODUCT_COEF
 log = logging.getLogger(__name__)
 
 LOCATION_SEGMENT = "pelvis"
-_IDENTITY_3 = np.eye(3)
 
 
 def _quadratic_of(maps: np.ndarray) -> np.ndarray:
@@ -207,6 +206,14 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._qq_pair: tuple[np.ndarray, np.ndarray] | None = None
         self._held_rot_column = self._held_rot.reshape(s_count, 9, 1)
         self._held_rot_flat = self._held_rot.reshape(s_count, 9)
+        self._rot = np.empty((s_count, 3, 3))      # the new rotations, some sensors lost
+        self._rot_column = self._rot.reshape(s_count, 9, 1)
+        self._rot_flat = self._rot.reshape(s_count, 9)
+        self._location_rot = self._held_rot[max(self.solver.location_index, 0)]
+        self._gm_of: np.ndarray | None = None          # the scope GM of _gm_rot, _gm_loc
+        self._gm_rot = self._gm_loc = self._location_rot
+        self._sensor_pos_of: np.ndarray | None = None  # the positions of _sensor_pos_row
+        self._sensor_pos_row = self._loc
         # The solver's values reach the scope in order (the usual case): a slice.
         identity = np.array_equal(self._solver_slot, np.arange(len(self._solver_slot)))
         self._solver_dest = slice(0, len(self._solver_slot)) if identity \
@@ -520,7 +527,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         else:
             self.scope.values[self._write_slots] = values[self._write_values]
         if self.scope.drives_location:
-            self._place(pos, valid, aligned.position)
+            self._place(pos, valid, aligned.position, all_valid)
         self.flags = {"lost_sensors": list(self._lost)} if self._lost else {}
         if stale_any:
             self.flags["stale_sensors"] = [self.profile.segments[i]
@@ -565,14 +572,14 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if q is not self._qq_of:       # (the aligner's buffer, or the filter's output)
             self._qq_pair = (q[:, :, None], q[:, None, :])
             self._qq_of = q
-        qq = np.multiply(*self._qq_pair, out=self._qq)
+        np.multiply(*self._qq_pair, out=self._qq)
         if all_valid:
             np.matmul(quadratic, self._qq_column, out=self._held_rot_column)
             self._held_rot_flat += _IDENTITY_FLAT
         else:
-            rot = np.matmul(quadratic, qq.reshape(-1, 16, 1)).reshape(-1, 3, 3)
-            rot += _IDENTITY_3
-            np.copyto(self._held_rot, rot, where=valid[:, None, None])
+            np.matmul(quadratic, self._qq_column, out=self._rot_column)
+            self._rot_flat += _IDENTITY_FLAT
+            np.copyto(self._held_rot, self._rot, where=valid[:, None, None])
 
     def _offsets_quadratic(self, cal: Calibration) -> np.ndarray:
         """``_segment_quadratic`` for world-frame quaternions (the smoothed path)."""
@@ -604,19 +611,28 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         return self._offsets_map_cache
 
     def _place(self, pos: np.ndarray | None, valid: np.ndarray,
-               sensor_pos: np.ndarray) -> None:
+               sensor_pos: np.ndarray, all_valid: bool) -> None:
         """The Global Motion matrix from the pelvis sensor (``pos``: smoothed world
-        positions, else None; ``sensor_pos``: the aligned tracker-frame positions)."""
+        positions, else None; ``sensor_pos``: the aligned tracker-frame positions;
+        ``all_valid``: every sensor of ``valid`` is)."""
         cal = self.calibration
         i = self.solver.location_index
         gm = self.scope.gm
-        rot = self._held_rot[i]
-        gm[:3, :3] = rot
-        if valid[i] and self._has_position[i] and cal is not None \
+        if gm is not self._gm_of:              # (views of the scope's GM matrix)
+            self._gm_rot, self._gm_loc, self._gm_of = gm[:3, :3], gm[:3, 3], gm
+        rot = self._location_rot
+        self._gm_rot[...] = rot
+        has_position = self._whole_has_position
+        if has_position is None:
+            has_position = self._has_position[i]
+        if (all_valid or valid[i]) and has_position and cal is not None \
                 and cal.location_offset is not None:
             # Three-vectors on Python floats: cheaper than numpy's calls on them.
             if pos is None:
-                x, y, z = sensor_pos[i].tolist()
+                if sensor_pos is not self._sensor_pos_of:   # (the aligner's buffer)
+                    self._sensor_pos_row = sensor_pos[i]
+                    self._sensor_pos_of = sensor_pos
+                x, y, z = self._sensor_pos_row.tolist()
                 x, y, z = (0.0 if x != x else x), (0.0 if y != y else y), \
                     (0.0 if z != z else z)        # NaN: no position on that axis
                 (m0, m1, m2), (tx, ty, tz) = self._rows if self._rows_of is self.alignment \
@@ -637,9 +653,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             loc[2] = pz + (r2[0] * ox + r2[1] * oy + r2[2] * oz)
             self._held_loc = loc
         if self._held_loc is not None:
-            gm[:3, 3] = self._held_loc
+            self._gm_loc[...] = self._held_loc
         else:
-            gm[:3, 3] = self.posture.gm[:3, 3]
+            self._gm_loc[...] = self.posture.gm[:3, 3]
 
     def _alignment_rows(self) -> tuple[tuple[list[float], list[float], list[float]],
                                        list[float]]:
