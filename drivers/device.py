@@ -407,7 +407,8 @@ class HostedStream:
 
     def timeout_s(self, now_ns: int) -> float:
         """Seconds until :meth:`check` must run again (the watchdog's deadline)."""
-        return max(0.0, (self._last_valid + self._watchdog_ns - now_ns) / 1e9)
+        left = (self._last_valid + self._watchdog_ns - now_ns) / 1e9
+        return left if left > 0.0 else 0.0  # max(0.0, left) without its call
 
     def finish(self) -> None:
         """The host let go of the port (its fd unregistered): its VMIN as it was, then
