@@ -165,10 +165,10 @@ class _StoppableLink:
 
 class _HostedLink:
     """The link as the driver sees it in the stream host's thread: a read that does not
-    wait goes straight to the device's link (the reader thread's link wrapper checks the
-    stop first, as :class:`_StoppableLink` does), and the link's ``received_ns`` is
-    copied here after each read, so that a driver finds it without a call through the
-    wrappers' ``__getattr__``. Everything else is the given link's."""
+    wait checks the stop as :class:`_StoppableLink` does and goes straight to the link
+    that one wraps, and the link's ``received_ns`` is copied here after each read, so
+    that a driver finds it without a call through the wrappers' ``__getattr__``.
+    Everything else is the given link's."""
 
     def __init__(self, link: Link) -> None:
         self._link = link
