@@ -13,6 +13,10 @@ import math
 
 import numpy as np
 
+# ufunc reductions called directly: ndarray.any goes through a Python wrapper that costs
+# more than the work on a dozen flags
+_any = np.logical_or.reduce
+
 
 class OneEuroFilter:
     """Filters arrays of shape (N, D) (N sensors, D components) sample by sample."""
@@ -47,29 +51,29 @@ class OneEuroFilter:
             return self._x.copy()
         if self.quaternion:
             flip = _row_dot(x, self._x) < 0
-            if flip.any():
-                x = np.where(flip[..., None], -x, x)
+            if _any(flip, axis=None):
+                x = np.where(flip, -x, x)
         dt = t - self._t
         step = x - self._x
-        dx_hat = self._dx + _alpha_scalar(self.d_cutoff, dt) * (step / dt - self._dx)
-        speed = np.sqrt(_row_dot(dx_hat, dx_hat))[..., None]
+        # the derivative's alpha, 1 / (1 + tau / dt) with tau = 1 / (2 pi d_cutoff)
+        dx_hat = self._dx + 1.0 / (1.0 + 1.0 / (2.0 * math.pi * self.d_cutoff) / dt) * (
+            step / dt - self._dx)
+        speed = np.sqrt(_row_dot(dx_hat, dx_hat))
         # alpha = 1 / (1 + tau / dt) with tau = 1 / (2 pi cutoff): k / (k + 1), k = 2 pi dt cutoff
         k = (self.min_cutoff + self.beta * speed) * (2.0 * math.pi * dt)
         x_hat = self._x + k / (k + 1.0) * step
         if self.quaternion:
-            x_hat /= np.sqrt(_row_dot(x_hat, x_hat))[..., None]
+            x_hat /= np.sqrt(_row_dot(x_hat, x_hat))
         if valid is not None:
             restart = ~np.asarray(valid, dtype=bool)
-            if restart.any():
+            if _any(restart, axis=None):
                 x_hat[restart] = x[restart]
                 dx_hat[restart] = 0.0
         self._x, self._dx, self._t = x_hat, dx_hat, t
         return x_hat.copy()
 
 
-def _alpha_scalar(cutoff: float, dt: float) -> float:
-    return 1.0 / (1.0 + 1.0 / (2.0 * math.pi * cutoff) / dt)
-
-
 def _row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("...i,...i->...", a, b)
+    """Row-wise dot products (..., 1) of ``a`` and ``b`` (..., D), in two calls (no
+    einsum: its Python layers cost more than the work on a dozen rows)."""
+    return np.add.reduce(np.multiply(a, b), axis=-1, keepdims=True)
