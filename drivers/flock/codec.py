@@ -75,6 +75,8 @@ _PHASING_BYTE = re.compile(rb"[\x80-\xff]")
 #: and as a unit-range value (matrix elements, quaternion components)
 _WORDS = word_table()
 _UNIT = _WORDS / WORD_FULL_SCALE
+#: frames whose arrays are allocated together
+_BLOCK_FRAMES = 16
 #: word tables of position scales in use (one per scale, shared by decoders)
 _POSITION_TABLES: dict[float, np.ndarray] = {}
 
@@ -158,9 +160,14 @@ class FlockDecoder:
                        if self.group else None)
         # A quaternion whose norm is within the tolerance of 1 is not zero: no zero check.
         self._norm_bound_nonzero = 1.0 - self.quaternion_tolerance > EPS
-        self._identity = np.zeros((self.sensors, 4))
+        # The frames' position, orientation and valid arrays are rows of blocks of
+        # _BLOCK_FRAMES frames (one allocation each per block; a read that completes a
+        # frame and starts the next is decoded into both in one step).
+        self._block_rows = _BLOCK_FRAMES * self.sensors
+        self._identity = np.zeros((self._block_rows, 4))
         self._identity[:, 0] = 1.0
-        self._no_position = np.full((self.sensors, 3), np.nan)
+        self._no_position = np.full((self._block_rows, 3), np.nan)
+        self._row = self._block_rows  # no block yet
         self._ones_ns = np.ones(self.sensors, dtype=np.int64)
         self._buf = bytearray()
         # (end offset in _buf, received_ns) of each fed chunk still buffered: a record
@@ -207,82 +214,78 @@ class FlockDecoder:
     def feed(self, data: bytes, received_ns: int) -> list[SensorFrame]:
         """Decode ``data`` (any split of the stream) received at host time ``received_ns``."""
         buf = self._buf
+        length = self.record_length
         if data:
             was = len(buf)
             buf += data
-            self._chunks.append((len(buf), int(received_ns)))
-            if was and len(buf) < self.record_length and data.isascii():
+            n = len(buf)
+            self._chunks.append((n, int(received_ns)))
+            if was and n < length and data.isascii():
                 # The buffer holds one record's start (framing leaves nothing else) and
                 # no phasing byte came: nothing can complete or break before more bytes.
                 return []
-        if not buf:
-            return []
-        snapshot = bytes(buf)
-        if self._after_lone_start or self._clean.fullmatch(snapshot) is None:
-            complete = self._feed_framed(snapshot)
         else:
-            complete = self._feed_clean(snapshot)
-            if complete is None:
-                complete = self._feed_framed(snapshot)
+            n = len(buf)
+            if not n:
+                return []
+        snapshot = bytes(buf)
+        complete = None
+        if not self._after_lone_start and not self.buttons and \
+                self._clean.fullmatch(snapshot) is not None:
+            # The usual read: whole records at offsets 0, L, 2L... and at most the start
+            # of one more. Their framing is known; they are taken as _frame and _track
+            # would take them when their birds are in address order (button bytes are
+            # checked record by record: the general path).
+            taken = n // length
+            if taken * length == n and self.confirm_tail:
+                taken -= 1  # the last record waits for the next byte
+            if not taken:
+                return []
+            expected = self._expected_last
+            first = expected + 1
+            # In address order the last record is also the bird due next, so the general
+            # path's check of a record ending the read (_tail_is_next) holds.
+            if not self.group or snapshot[length - 1:taken * length:length] == \
+                    self._cycle[first:first + taken]:
+                consumed = taken * length
+                chunks = self._chunks
+                if len(chunks) == 1 or chunks[-2][0] < length:
+                    self._pending_ns += [chunks[-1][1]] * taken
+                else:  # the chunk holding each record's last byte gives its receive time
+                    ends = [end for end, _ in chunks]
+                    times = [ns for _, ns in chunks]
+                    self._pending_ns += [times[bisect.bisect_left(ends, end)]
+                                         for end in range(length, consumed + 1, length)]
+                self._pending.append(snapshot if consumed == n else snapshot[:consumed])
+                self._pending_n += taken
+                self._in_bad_run = False
+                del self._buf[:consumed]
+                rest = n - consumed
+                if not rest:
+                    chunks.clear()
+                elif len(chunks) == 1 or chunks[-2][0] <= consumed:
+                    self._chunks = [(rest, chunks[-1][1])]
+                else:
+                    self._chunks = [(end - consumed, ns) for end, ns in chunks
+                                    if end > consumed]
+                sensors = self.sensors
+                last = expected + taken
+                complete = last >= sensors - 1
+                if complete:
+                    last %= sensors
+                    if last == sensors - 1:
+                        last = -1
+                self._expected_last = last
+        if complete is None:
+            complete = self._feed_framed(snapshot)
         if not complete:
             # records of a frame still being received: decoded with its last, or now if
             # they are half of it or more (then the read that completes the frame, the
             # one its latency waits for, decodes only the rest)
-            if self._pending_n and 2 * self._pending_n >= self.sensors:
+            if 2 * self._pending_n >= self.sensors:
                 self._decode_pending()
             return []
         return self._decode_pending()
-
-    def _feed_clean(self, snapshot: bytes) -> bool | None:
-        """Take the whole records of a buffer that holds nothing else (but the start of one
-        more), as :meth:`_frame` and :meth:`_track` would; whether they complete a frame.
-        None, with nothing changed: not birds in address order, or button mode (its
-        bytes are checked record by record): the general path decides."""
-        length = self.record_length
-        n = len(snapshot)
-        taken = n // length
-        if taken * length == n and self.confirm_tail:
-            taken -= 1  # the last record waits for the next byte
-        if not taken:
-            return False
-        if self.buttons:
-            return None
-        sensors = self.sensors
-        expected = self._expected_last
-        if self.group:
-            first = expected + 1
-            addresses = snapshot[length - 1:taken * length:length]
-            # In address order the last record is also the bird due next, so the general
-            # path's check of a record ending the read (_tail_is_next) holds.
-            if addresses != self._cycle[first:first + taken]:
-                return None
-        consumed = taken * length
-        chunks = self._chunks
-        if len(chunks) == 1 or chunks[-2][0] < length:
-            self._pending_ns += [chunks[-1][1]] * taken
-        else:
-            ends = [end for end, _ in chunks]
-            times = [ns for _, ns in chunks]
-            self._pending_ns += [times[bisect.bisect_left(ends, end)]
-                                 for end in range(length, consumed + 1, length)]
-        self._pending.append(snapshot if consumed == n else snapshot[:consumed])
-        self._pending_n += taken
-        self._in_bad_run = False
-        del self._buf[:consumed]
-        rest = n - consumed
-        if not rest:
-            chunks.clear()
-        elif len(chunks) == 1 or chunks[-2][0] <= consumed:
-            self._chunks = [(rest, chunks[-1][1])]
-        else:
-            self._chunks = [(end - consumed, ns) for end, ns in chunks if end > consumed]
-        last = expected + taken
-        if last < sensors - 1:
-            self._expected_last = last
-            return False
-        last %= sensors
-        self._expected_last = -1 if last == sensors - 1 else last
-        return True
 
     def _feed_framed(self, snapshot: bytes) -> bool:
         """Frame the buffer by its phasing bytes (any damage) and take its good records;
@@ -397,9 +400,9 @@ class FlockDecoder:
         checked) and assemble them into frames."""
         fmt = self.format
         length = self.record_length
-        # the records' byte pairs as little-endian uint16: indices of the word tables
-        pairs = np.ndarray((n_rec, fmt.words), dtype="<u2", buffer=data,
-                           strides=(length, 2))
+        # Words k..k+m-1 of each record are the byte pairs viewed as little-endian uint16
+        # (np.ndarray(shape, dtype, buffer, offset, strides)): the word tables' indices.
+        strides = (length, 2)
         keep = index = button = None
         if not run:
             records = np.frombuffer(data, dtype=np.uint8).reshape(n_rec, length)
@@ -420,33 +423,37 @@ class FlockDecoder:
                                       n=int(bad.sum()))
                     keep &= ~bad
 
-        # A run that stays within the frame being assembled (the usual read) is decoded
-        # straight into that frame's arrays (rows lo..hi).
+        # A run (the usual read) is decoded straight into the arrays of the frames it
+        # goes to: rows of the block that holds the frame being assembled and the next.
         lo = self._last_index + 1
         hi = lo + n_rec
+        base = self._row + lo
+        end = base + n_rec
         runs = run and not (self.max_speed is not None and fmt.position) and \
             0 not in record_ns
-        direct = runs and hi <= self.sensors
+        direct = runs and end <= self._block_rows
         # plausible: None when every record is
         plausible = position = orientation = None
         o = 0
         if fmt.position:
             position = self._position_table.take(
-                pairs[:, :3], out=self._pos[lo:hi] if direct else None, mode="clip")
+                np.ndarray((n_rec, 3), "<u2", data, 0, strides),
+                out=self._block_pos[base:end] if direct else None, mode="clip")
             o = 3
         if fmt.orientation == "quaternion":
-            q = _UNIT.take(pairs[:, o:o + 4], out=self._quat[lo:hi] if direct else None,
-                           mode="clip")
-            norm = np.sqrt(np.add.reduce(q * q, axis=1))  # as np.linalg.norm, once
+            q = _UNIT.take(np.ndarray((n_rec, 4), "<u2", data, 2 * o, strides),
+                           out=self._block_quat[base:end] if direct else None, mode="clip")
+            norm = np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))  # as np.linalg.norm
             if self._norm_bound_nonzero and \
                     np.abs(norm - 1.0).max() <= self.quaternion_tolerance:
-                q /= norm[:, None]
+                q /= norm
             else:
-                plausible = self._reject(np.abs(norm - 1.0) > self.quaternion_tolerance,
-                                         keep, "quaternion_norm")
+                plausible = self._reject(
+                    np.abs(norm[:, 0] - 1.0) > self.quaternion_tolerance, keep,
+                    "quaternion_norm")
                 # what quat_normalize gives, without its checks unless a norm is zero
                 if (norm > EPS).all():
-                    q /= norm[:, None]
+                    q /= norm
                 else:
                     q[...] = quat_normalize(q)
             if self.conjugate:
@@ -455,38 +462,59 @@ class FlockDecoder:
         elif fmt.orientation == "matrix":
             # Words are M11, M21, M31, M12... of the manual's M (transmitter -> sensor);
             # read row-major they are M^T, the sensor's orientation in the tracker frame.
-            rot = _UNIT.take(pairs[:, o:o + 9], mode="clip").reshape(n_rec, 3, 3)
+            rot = _UNIT.take(np.ndarray((n_rec, 9), "<u2", data, 2 * o, strides),
+                             mode="clip").reshape(n_rec, 3, 3)
             err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
             off = (err > MATRIX_TOLERANCE) | (np.linalg.det(rot) <= 0)
             plausible = self._reject(off, keep, "matrix_not_rotation")
             orientation = matrix_to_quat(rot)
         elif fmt.orientation == "angles":
-            words = _WORDS.take(pairs[:, o:o + 3], mode="clip")
+            words = _WORDS.take(np.ndarray((n_rec, 3), "<u2", data, 2 * o, strides),
+                                mode="clip")
             plausible = self._reject(np.abs(words[:, 1]) > ELEVATION_LIMIT, keep,
                                      "elevation_range")
             orientation = angles_to_quat(words * (np.pi / WORD_FULL_SCALE))
-        if direct:
-            # _assemble_run's one step: the values are in place already
-            if orientation is not None and fmt.orientation != "quaternion":
-                self._quat[lo:hi] = orientation
+        if not direct:
+            if runs:
+                return self._assemble_run(n_rec, plausible, position, orientation,
+                                          record_ns)
+            if index is None:  # birds in order from the one after the last placed
+                indices = [(lo + r) % self.sensors for r in range(n_rec)]
+            else:
+                indices = index.tolist()
+            return self._assemble(indices, None if keep is None else keep.tolist(),
+                                  plausible, position, orientation, button, record_ns)
+        # _assemble_run with the values in place already
+        if orientation is not None and fmt.orientation != "quaternion":
+            self._block_quat[base:end] = orientation
+        self._block_valid[base:end] = True if plausible is None else plausible
+        sensors = self.sensors
+        if hi < sensors:  # within the frame being assembled
             if not self._frame_ns:
                 self._first_ns = record_ns[0]
             self._frame_ns = record_ns[-1]
-            self._valid[lo:hi] = True if plausible is None else plausible
             self._filled |= (1 << hi) - (1 << lo)
             self._placed += n_rec
-            if hi == self.sensors:
-                return [self._emit()]
             self._last_index = hi - 1
             return []
-        if runs:
-            return self._assemble_run(n_rec, plausible, position, orientation, record_ns)
-        if index is None:  # birds in order from the one after the last placed
-            indices = [(lo + r) % self.sensors for r in range(n_rec)]
-        else:
-            indices = index.tolist()
-        return self._assemble(indices, None if keep is None else keep.tolist(), plausible,
-                              position, orientation, button, record_ns)
+        frames: list[SensorFrame] = []
+        a = 0
+        while a < n_rec:
+            lo = self._last_index + 1
+            b = a + sensors - lo
+            if b > n_rec:
+                b = n_rec
+            hi = lo + b - a
+            if not self._frame_ns:
+                self._first_ns = record_ns[a]
+            self._frame_ns = record_ns[b - 1]
+            self._filled |= (1 << hi) - (1 << lo)
+            self._placed += b - a
+            self._last_index = hi - 1
+            if hi == sensors:
+                frames.append(self._emit())
+            a = b
+        return frames
 
     def _reject(self, off: np.ndarray, keep: np.ndarray | None, kind: str) -> np.ndarray | None:
         """Count the kept records ``off`` marks; the records' plausibility (None: all)."""
@@ -501,9 +529,16 @@ class FlockDecoder:
 
     def _new_frame(self) -> None:
         n = self.sensors
-        self._pos = self._no_position.copy()
-        self._quat = self._identity.copy()
-        self._valid = np.zeros(n, dtype=bool)
+        row = self._row + n
+        if row + n > self._block_rows:
+            self._block_pos = self._no_position.copy()
+            self._block_quat = self._identity.copy()
+            self._block_valid = np.zeros(self._block_rows, dtype=bool)
+            row = 0
+        self._row = row
+        self._pos = self._block_pos[row:row + n]
+        self._quat = self._block_quat[row:row + n]
+        self._valid = self._block_valid[row:row + n]
         self._filled = 0  # bit i: bird i placed
         self._placed = 0
         if self.buttons:
@@ -623,16 +658,6 @@ class FlockDecoder:
         self._last_ns[i] = received_ns
         return True
 
-    def _sample_bound(self) -> int:
-        """The latest time the frame being assembled can have been measured: before its
-        first record went out, which is at least one record's time on the wire before
-        that record was received and, the records following one another on the line, at
-        least all its records' time before its last one was (the tighter of the two:
-        a read that brings the whole frame at once stamps every record with its end)."""
-        first = self._first_ns - self.record_wire_ns
-        last = self._frame_ns - self._placed * self.record_wire_ns
-        return first if first < last else last
-
     def bytes_to_frame(self) -> int:
         """The fewest bytes still to come before the next ``feed`` can complete a frame
         (every configured bird's record, as the address order expects them; 1 at least).
@@ -640,15 +665,26 @@ class FlockDecoder:
         one, as long as no byte was lost."""
         records = self.sensors - 1 - self._expected_last if self.group else 1
         wanted = records * self.record_length - len(self._buf) + int(self.confirm_tail)
-        return max(1, wanted)
+        return wanted if wanted > 1 else 1
 
     def _emit(self) -> SensorFrame:
         missing = self.sensors - self._placed
+        sample_ns = None
+        if self._first_ns > 0:
+            # The latest time the frame can have been measured: before its first record
+            # went out, which is at least one record's time on the wire before that
+            # record was received and, the records following one another on the line, at
+            # least all its records' time before its last one was (the tighter of the
+            # two: a read that brings the whole frame at once stamps every record with
+            # its end).
+            first = self._first_ns - self.record_wire_ns
+            last = self._frame_ns - self._placed * self.record_wire_ns
+            sample_ns = self._ones_ns * (first if first < last else last)
         if missing:
             absent = [a for i, a in enumerate(self.addresses) if not self._filled >> i & 1]
             self.faults.count("missing_bird", f"no record from address {absent}", n=missing)
-        # A frame owns the arrays it is handed (the next frame gets new ones); valid is
-        # set only where a record was placed.
+        # The frame's arrays are its own rows of the blocks, never written again; valid
+        # is set only where a record was placed.
         frame = SensorFrame(
             device=self.name,
             sequence=self._sequence,
@@ -659,7 +695,7 @@ class FlockDecoder:
             decoded_ns=time.monotonic_ns(),
             has_position=self.format.position,
             extras={"buttons": self._button} if self.buttons else {},
-            sample_ns=self._ones_ns * self._sample_bound() if self._first_ns > 0 else None,
+            sample_ns=sample_ns,
         )
         self._sequence += 1
         self._new_frame()
