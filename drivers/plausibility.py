@@ -49,11 +49,8 @@ import numpy as np
 
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
+from mocapd.numpy_direct import einsum as _einsum
 
-try:  # what np.einsum calls, without its Python dispatch (six calls a frame)
-    from numpy._core.multiarray import c_einsum as _einsum
-except ImportError:  # another numpy: its public einsum
-    _einsum = np.einsum
 #: what ``ndarray.all`` calls, without its Python layer
 _all_of = np.logical_and.reduce
 

@@ -52,16 +52,14 @@ from mocapd.animation.motion_flow import MotionFlow
 from mocapd.animation.skeleton import Posture, Skeleton
 from mocapd.animation.weights import WeightTrajectory
 from mocapd.faults import FaultCounter
+from mocapd.numpy_direct import clip as _clip
+from mocapd.numpy_direct import concatenate as _concatenate
+from mocapd.numpy_direct import copyto as _copyto
 
 log = logging.getLogger(__name__)
 
 _sum = np.add.reduce  # ndarray.sum without its Python wrapper
 _max = np.maximum.reduce  # ndarray.max likewise
-
-try:  # the clip ufunc itself, without np.clip's Python wrapper
-    from numpy._core.umath import clip as _clip
-except ImportError:  # pragma: no cover - another numpy layout
-    _clip = np.clip
 
 # The GM rotation is a product of rotations: round-off drift away from orthonormal
 # grows by ~1e-16 per frame, so one Newton step every so many frames is plenty.
@@ -73,9 +71,6 @@ _VALUES = attrgetter("scope.values")
 _LAYOUT_KEY = attrgetter("priority", "scope", "scope.trajectory")
 _GENERATION = attrgetter("generation")
 _WEIGHT_ARRAYS = attrgetter("current", "presence")
-# The C functions behind numpy's dispatchers (whose Python-level dispatch runs each call).
-_concatenate = getattr(np.concatenate, "_implementation", np.concatenate)
-_copyto = getattr(np.copyto, "_implementation", np.copyto)
 
 
 def _identity_selection(weights: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray | None:

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocapd.animation.skeleton import Skeleton
+from mocapd.numpy_direct import einsum as _einsum
 from mocapd.rotations import rigid_inverse
 
 __all__ = ["FkPlan", "KinematicState", "fk_plan", "forward_kinematics", "local_transforms",
@@ -303,10 +304,6 @@ def _batch_fk_levels(plan: FkPlan, dof: np.ndarray, gm: np.ndarray) -> np.ndarra
 
 _F64 = np.dtype(np.float64)
 _AFFINE_ROW = [0.0, 0.0, 0.0, 1.0]
-try:  # np.einsum without its Python wrapper (which only looks for ``optimize``)
-    from numpy._core.multiarray import c_einsum as _einsum
-except ImportError:  # pragma: no cover - another numpy layout
-    _einsum = np.einsum
 
 def _batch_affine_rows(plan: FkPlan, dof: np.ndarray, gm: np.ndarray) -> np.ndarray:
     """Global transforms of a batch of affine postures, node-major with the frames
