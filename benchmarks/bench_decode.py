@@ -18,6 +18,15 @@ rate (CPU time per second of stream); for CAN models also the decoder's CPU time
 message (``feed``), the figure the SLCAN soak's reader budget is made of. JSON to
 ``benchmarks/results/latest/decode.json``.
 
+For a decoder that tells how many bytes its next frame still needs (``bytes_to_frame``:
+the Flock), the stream is also read as the daemon's host thread reads the port
+(``HostedStream``: a read once that many bytes are in, the first of two
+``WAKE_AHEAD_S`` before the frame's end when it needs more than twice that, plus
+``HOSTED_WAKE_S`` of wake-up), and the decode time per frame is given warm (every read
+right after the last) and cold (``COLD_EVICT_BYTES`` of memory read between two reads, as
+the daemon's other work does in the 15.6 ms between two Flock frames): the per-frame cost
+the daemon sees, where the Python and numpy calls on cold caches dominate.
+
 ``python benchmarks/bench_decode.py [MODEL ...]`` (default: every registered model).
 """
 
@@ -40,6 +49,14 @@ HERE = Path(__file__).resolve().parent
 RESULTS = results_dir()
 SECONDS = 20.0  # virtual seconds of stream per model
 MIN_BENCH_S = 1.0  # decode repeatedly for at least this long
+#: the daemon's hosted reads: wake-ahead before a frame's end (drivers/device.py), the
+#: largest VMIN, and the time from the wanted byte to the read (host thread wake-up)
+WAKE_AHEAD_S = 0.003
+VMIN_MAX = 255
+HOSTED_WAKE_S = 100e-6
+#: memory read between two hosted reads for the cold figure (beyond L2)
+COLD_EVICT_BYTES = 2 << 20
+HOSTED_REPEATS = 7
 
 log = logging.getLogger("bench_decode")
 
@@ -214,6 +231,59 @@ def bench_decoder(driver_cls: Any, plan: Plan, items: list[tuple[Any, int]],
     }
 
 
+def hosted_reads(decoder: Any, items: list[tuple[bytes, int]],
+                 baudrate: float) -> list[tuple[bytes, int]]:
+    """``items`` (chunks with the receive time of their last byte) re-cut into the reads
+    the daemon's host thread makes: when ``wanted`` bytes are in (what the frame still
+    needs, less ``WAKE_AHEAD_S`` of the line for a first read when it needs more than
+    twice that), ``HOSTED_WAKE_S`` later, everything in by then."""
+    byte_ns = 10e9 / baudrate
+    data = b"".join(chunk for chunk, _ in items)
+    arrival = np.concatenate([ns - byte_ns * np.arange(len(chunk) - 1, -1, -1)
+                              for chunk, ns in items])
+    ahead = int(np.ceil(baudrate / 10 * WAKE_AHEAD_S))
+    reads: list[tuple[bytes, int]] = []
+    k = 0
+    while k < len(data):
+        needed = max(1, int(decoder.bytes_to_frame()))
+        wanted = min(needed - ahead if needed > 2 * ahead else needed, VMIN_MAX)
+        due = k + wanted - 1
+        if due >= len(data):
+            break
+        read_at = arrival[due] + HOSTED_WAKE_S * 1e9
+        end = int(np.searchsorted(arrival, read_at, side="right"))
+        chunk = data[k:end]
+        reads.append((chunk, int(read_at)))
+        decoder.feed(chunk, int(read_at))
+        k = end
+    return reads
+
+
+def bench_hosted(driver_cls: Any, plan: Plan, reads: list[tuple[bytes, int]]) -> dict[str, Any]:
+    """Decode time per frame of the hosted reads, warm and cold (best of repeats)."""
+    evict = np.ones(COLD_EVICT_BYTES, dtype=np.uint8)
+    best = {"warm": float("inf"), "cold": float("inf")}
+    frames = 0
+    for _ in range(HOSTED_REPEATS):
+        for kind in best:
+            decoder = driver_cls.decoder_for(driver_cls.model, plan.settings)
+            feed = decoder.feed
+            total = 0
+            frames = 0
+            for chunk, received_ns in reads:
+                if kind == "cold":
+                    evict.sum()
+                t0 = time.perf_counter_ns()
+                frames += len(feed(chunk, received_ns))
+                total += time.perf_counter_ns() - t0
+            best[kind] = min(best[kind], total / max(frames, 1) / 1000)
+    return {
+        "hosted_reads_per_frame": round(len(reads) / max(frames, 1), 3),
+        "hosted_us_per_frame_warm": round(best["warm"], 2),
+        "hosted_us_per_frame_cold": round(best["cold"], 2),
+    }
+
+
 def bench_model(model: str, driver_cls: Any) -> dict[str, Any]:
     plan = PLANS.get(model, Plan(1))
     sim_cls = simulator_class(model)
@@ -225,6 +295,10 @@ def bench_model(model: str, driver_cls: Any) -> dict[str, Any]:
     else:
         items, stream_s = hid_stream(import_module(sim_cls.__module__))
     row = {"transport": kind, **bench_decoder(driver_cls, plan, items, stream_s)}
+    probe = driver_cls.decoder_for(driver_cls.model, plan.settings)
+    if kind == "serial" and hasattr(probe, "bytes_to_frame"):
+        baudrate = float(getattr(probe, "baudrate", 0) or 115200.0)
+        row.update(bench_hosted(driver_cls, plan, hosted_reads(probe, items, baudrate)))
     if kind == "can":
         # CPU share = messages a second x cost of one: the cost of one feed call.
         row["decode_us_per_message"] = round(
@@ -263,7 +337,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"{row['decode_records_per_s']:10.0f} records/s  "
                   f"CPU at device rate {100 * row['cpu_share_of_one_core_at_device_rate']:.2f}%"
                   + (f"  {row['decode_us_per_message']:.2f} us per CAN message"
-                     if "decode_us_per_message" in row else ""))
+                     if "decode_us_per_message" in row else "")
+                  + (f"  hosted reads ({row['hosted_reads_per_frame']:.2f} a frame): "
+                     f"{row['hosted_us_per_frame_warm']:.1f} us a frame warm, "
+                     f"{row['hosted_us_per_frame_cold']:.1f} cold"
+                     if "hosted_us_per_frame_warm" in row else ""))
     # A 12-sensor rig of FASTRAKs is three units of four stations, each its own device
     # with its own decoder: three times one unit's cost.
     rigs: dict[str, Any] = {}

@@ -278,14 +278,21 @@ class FlockDecoder:
                 self._expected_last = last
         if complete is None:
             complete = self._feed_framed(snapshot)
-        if not complete:
-            # records of a frame still being received: decoded with its last, or now if
-            # they are half of it or more (then the read that completes the frame, the
-            # one its latency waits for, decodes only the rest)
-            if 2 * self._pending_n >= self.sensors:
-                self._decode_pending()
+        # Records of a frame still being received are decoded with its last, or now if
+        # they are half of it or more (then the read that completes the frame, the one
+        # its latency waits for, decodes only the rest).
+        if not complete and 2 * self._pending_n < self.sensors:
             return []
-        return self._decode_pending()
+        # _decode_pending, inline
+        pending = self._pending
+        frames = self._decode(pending[0] if len(pending) == 1 else b"".join(pending),
+                              self._pending_n, self._pending_ns, self._pending_run)
+        self._pending = []
+        self._pending_ns = []
+        self._pending_n = 0
+        self._pending_run = True
+        self._expected_last = self._last_index
+        return frames if complete else []
 
     def _feed_framed(self, snapshot: bytes) -> bool:
         """Frame the buffer by its phasing bytes (any damage) and take its good records;
