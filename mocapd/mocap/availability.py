@@ -7,9 +7,14 @@ trajectory with a per-slot availability factor in [0, 1] multiplied in: every sl
 towards its own target (0 or 1) along a cubic step of ``fade_s`` seconds, on its own
 clock, so overlapping losses and returns of different sensors never disturb each other.
 The agent sees the product as the action's own weight and blends as usual.
+
+``generation`` counts every change of the products handed out (``current``,
+``presence``): the agent caches its blend weights by it (``counts_changes``).
 """
 
 from __future__ import annotations
+
+from typing import ClassVar
 
 import numpy as np
 
@@ -22,6 +27,9 @@ class AvailabilityTrajectory(WeightTrajectory):
     __slots__ = ("_avail_factor", "_avail_moving", "_avail_progress", "_avail_t",
                  "_avail_target", "_current_view", "_of_own", "_of_presence",
                  "_presence_product", "_presence_view", "_product", "fade_s")
+
+    #: ``generation`` also counts every replacement of the products (``value``)
+    counts_changes: ClassVar[bool] = True
 
     def __init__(self, n: int, fade_s: float = 0.3) -> None:
         super().__init__(n)
@@ -55,7 +63,10 @@ class AvailabilityTrajectory(WeightTrajectory):
         return cubic_step(self._avail_progress)
 
     def value(self, t: float) -> np.ndarray:
-        own = super().value(t)
+        # (the parent's value(t) only when it has something to do: at rest it hands
+        # out the same array)
+        own = super().value(t) if self._pending is not None or self._transitioning \
+            else self._out
         changed = False
         if self._avail_moving and self._avail_t is not None and t > self._avail_t:
             dt = t - self._avail_t
@@ -75,6 +86,7 @@ class AvailabilityTrajectory(WeightTrajectory):
             self._current_view.flags.writeable = False
             self._presence_view = self._presence_product.view()
             self._presence_view.flags.writeable = False
+            self.generation += 1      # new arrays handed out (counts_changes)
         return self._product
 
     @property
