@@ -1,8 +1,6 @@
 """What the daemon benchmarks share: ``mocapd run`` (and a simulated Flock) in child
 processes that die with the benchmark, free loopback endpoints, the TOML of their agents
 and devices, waiting until a daemon publishes, and stopping them all.
-
-``bench_latency.py`` still has its own copies of the first two.
 """
 
 from __future__ import annotations

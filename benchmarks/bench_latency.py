@@ -2,7 +2,17 @@
 
 A ``FlockSimulator`` (12 birds, group mode, 115200 baud) runs in this process on a pty,
 ``mocapd run`` in a subprocess, a keep-all ``Subscriber`` in a third process (as a real
-client: not sharing a Python interpreter with the simulator). Measured per posture:
+client: not sharing a Python interpreter with the simulator).
+
+The rig (``--rig``, recorded in the JSON): ``performer`` (the default) streams what
+``mocapd sim flock --motion warm_up --loop --ert`` does, a performer moving, and the
+agent "alice" tracks it with the simulated transmitter's axes and origin and the
+calibration its still start gives (computed from the simulator's known sensor mounting),
+so the solver sees the frames of a calibrated performer; ``static`` is the rig of the
+earlier figures: the simulator's static sensor poses and an identity calibration, whose
+solved knees, hips and elbows lie far outside their limits on nearly every frame.
+
+Measured per posture:
 
 - ``end_to_end``: from the simulator's write of the frame's last bytes to the pty (its
   tap's time stamp, the latest write before the daemon's ``receive_ns``) to the moment
@@ -21,7 +31,8 @@ client: not sharing a Python interpreter with the simulator). Measured per postu
   device's frames, not in step with them), so both see the same machine and load. The
   report gives the pipeline's end-to-end figures over the floor's (``ratio_to_floor``).
 
-Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--out FILE]``.
+Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--rig performer|static]
+[--out FILE]``.
 Writes ``benchmarks/results/latest/latency.json``. Figures depend on the machine's load.
 """
 
@@ -30,14 +41,11 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
-import ctypes
 import json
 import os
 import platform
 import select
 import shutil
-import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -50,16 +58,43 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from _daemon import die_with_parent, free_tcp_endpoint, live_mocap_agent
 from _results import result_path
 
+from mocapd.evaluation.ground_truth import (
+    TRANSMITTER_AXES,
+    TRANSMITTER_ORIGIN,
+    rig_performer,
+    sensor_mounts,
+)
+from mocapd.evaluation.motions import warm_up
+from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.calibration import Calibration
 from mocapd.mocap.placement import load_profile
+from mocapd.models.humanoid import build_humanoid
 from mocapd.protocol import Subscriber
+from mocapd.rotations import quat_conjugate
 from mocapd.simulators.flock import FlockSimulator
 from mocapd.simulators.pty_server import Direction
+from mocapd.simulators.source import TrackSource
 
 HERE = Path(__file__).resolve().parent
 BIRDS = 12
+#: the placement the performer wears and the agent tracks
+PLACEMENT = "default-12"
+#: mounting seed of the performer's sensors (``mocapd sim --motion``'s)
+MOUNT_SEED = 1
+#: seconds of warm-up motion after its 2 s still start; the lap repeats (``--loop``)
+WARM_UP_S = 20.0
+#: the rigs: what the simulator streams and how the agent is calibrated
+RIGS = {
+    "performer": "a performer doing the looped warm-up (mocapd sim flock --motion warm_up "
+                 "--loop --ert), the agent calibrated on its still start from the "
+                 "simulator's sensor mounting, the simulated transmitter's axes and origin",
+    "static": "the simulator's default static sensor poses, an identity calibration "
+              "(the rig of the earlier figures: the solver's joint limits clamp on most "
+              "frames)",
+}
 #: where the time goes, between the daemon's stamps and this process holding the posture
 STAGES = {
     "pty (simulator write -> receive)": ("written", "receive"),
@@ -97,19 +132,6 @@ class WriteLog:
             return self.times[i] if i >= 0 else None
 
 
-def _free_tcp_endpoint() -> str:
-    """A loopback TCP endpoint on a port that is free now (the issue measures loopback)."""
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp://127.0.0.1:{probe.getsockname()[1]}"
-
-
-def _die_with_parent() -> None:
-    """In the child: get SIGTERM when the benchmark dies, even by SIGKILL (Linux)."""
-    with contextlib.suppress(OSError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
 def _other_device(port: str) -> str:
     """A second Flock no agent reads, with a short watchdog and back-off (--resets)."""
     return textwrap.dedent(f"""
@@ -129,12 +151,71 @@ def _other_device(port: str) -> str:
         """)
 
 
-def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "") -> Path:
-    profile = load_profile("default-12")
-    Calibration(segments=profile.segments, offsets=np.tile([1.0, 0, 0, 0], (BIRDS, 1)),
-                location_offset=np.zeros(3), pelvis_height=1.0).save(tmp / "cal.json")
-    rig = tmp / "rig.toml"
-    rig.write_text(textwrap.dedent(f"""
+def performer_source() -> object:
+    """The virtual performer ``mocapd sim flock --motion warm_up --loop`` streams: the
+    warm-up (a still reference posture first) on the humanoid, sensors strapped on by
+    :func:`rig_performer`'s mounting (seed :data:`MOUNT_SEED`), read by the simulated
+    transmitter."""
+    skeleton = build_humanoid()
+    times, dof, gm = warm_up(skeleton, seconds=WARM_UP_S)
+    profile = load_profile(PLACEMENT)
+    seg_pos, seg_quat = segment_poses(skeleton, dof, gm, profile.segments)
+    return rig_performer(TrackSource(times, seg_pos, seg_quat, loop=True),
+                         len(profile.segments), seed=MOUNT_SEED)
+
+
+def performer_calibration() -> Calibration:
+    """The calibration the performer's still start gives, from the known mounting (what
+    ``mocapd calibrate --simulate`` measures, without its noise).
+
+    In the reference posture every segment's world orientation is the identity (heading
+    0), so a sensor reads its mount rotation and ``offset = mount^-1``. The pelvis sensor
+    sits at the pelvis node plus its mount offset; the calibrator keeps the sensor's
+    horizontal place and takes the node's rest height, so the location offset is the
+    mount offset's height, negated."""
+    skeleton = build_humanoid()
+    profile = load_profile(PLACEMENT)
+    mounts = sensor_mounts(len(profile.segments), MOUNT_SEED)
+    pos, _ = segment_poses(skeleton, skeleton.rest_dof[None], skeleton.rest_gm[None],
+                           profile.segments)
+    pelvis = mounts[0]
+    return Calibration(segments=list(profile.segments),
+                       offsets=quat_conjugate(np.stack([m.rotation for m in mounts])),
+                       location_offset=np.array([0.0, -float(pelvis.offset[1]), 0.0]),
+                       pelvis_height=float(pos[0, pelvis.segment, 1]))
+
+
+#: the name the profiling harness (and earlier scripts) import
+_free_tcp_endpoint = free_tcp_endpoint
+
+
+def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "",
+         rig: str = "static") -> Path:
+    """The daemon's config (and its calibration file, ``cal.json`` next to it) for rig
+    ``rig`` of :data:`RIGS` (default ``static``, as for the scripts written before the
+    performer rig; ``measure`` passes its own)."""
+    if rig == "performer":
+        performer_calibration().save(tmp / "cal.json")
+        settings = "ert = true\n"
+        params = f"""
+            devices = ["flock"]
+            placement = "{PLACEMENT}"
+            calibration = "cal.json"
+            tracker_axes = {json.dumps(list(TRANSMITTER_AXES))}
+            tracker_origin = {json.dumps([float(v) for v in TRANSMITTER_ORIGIN])}
+            """
+    else:
+        profile = load_profile(PLACEMENT)
+        Calibration(segments=profile.segments, offsets=np.tile([1.0, 0, 0, 0], (BIRDS, 1)),
+                    location_offset=np.zeros(3), pelvis_height=1.0).save(tmp / "cal.json")
+        settings = ""
+        params = """
+            devices = ["flock"]
+            calibration = "cal.json"
+            tracker_axes = ["+z", "-x", "-y"]
+            """
+    path = tmp / "rig.toml"
+    path.write_text(textwrap.dedent(f"""
         [daemon]
         control = "{control}"
         publish = "{publish}"
@@ -150,25 +231,14 @@ def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "") -> P
         autoconfig_wait_s = 0.15
         status_wait_s = 0.05
         command_wait_s = 0.0
-        [[agents]]
-        name = "alice"
-        [[agents.actions]]
-        kind = "live-mocap"
-        name = "live"
-        start = true
-        duration = 0.0
-        [agents.actions.params]
-        devices = ["flock"]
-        calibration = "cal.json"
-        tracker_axes = ["+z", "-x", "-y"]
-        """) + extra, encoding="utf-8")
-    return rig
+        """) + settings + live_mocap_agent("alice", params) + extra, encoding="utf-8")
+    return path
 
 
 def _child(*args: str) -> subprocess.Popen:
     """This script again in a child process (a client or a floor process)."""
     return subprocess.Popen([sys.executable, __file__, *args], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True, preexec_fn=_die_with_parent)
+                            stdout=subprocess.PIPE, text=True, preexec_fn=die_with_parent)
 
 
 def _line(child: subprocess.Popen) -> str:
@@ -354,24 +424,27 @@ class Unplugger:
         self._thread.join(5)
 
 
-def measure(seconds: float, handoff: str = "loop", resets: bool = False) -> dict:
+def measure(seconds: float, handoff: str = "loop", resets: bool = False,
+            rig: str = "performer") -> dict:
     tap = WriteLog()
-    sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap).start()
+    moving = rig == "performer"
+    sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap, ert=moving,
+                         source=performer_source() if moving else None).start()
     other = FlockSimulator(birds=4, autoconfig_s=0.05).start() if resets else None
     unplugger = None
     tmp = Path(tempfile.mkdtemp(prefix="mocapd-bench-"))
-    control, publish = _free_tcp_endpoint(), _free_tcp_endpoint()
+    control, publish = free_tcp_endpoint(), free_tcp_endpoint()
     # "thread": the same pty through pyserial's alt:// URL (the same Serial class), which
     # the loop does not host, so the device thread reads it and hands frames over
     port = sim.path if handoff == "loop" else f"alt://{sim.path}?class=Serial"
     proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config",
                              str(_rig(tmp, port, control, publish,
-                                      _other_device(other.path) if other else ""))],
+                                      _other_device(other.path) if other else "", rig))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_die_with_parent)
+                            preexec_fn=die_with_parent)
     client = _child("--subscriber", publish, "--seconds", str(seconds))
     writer = FloorWriter(FLOOR_RATE_HZ).start()
-    floor_endpoint = _free_tcp_endpoint()
+    floor_endpoint = free_tcp_endpoint()
     relay = _child("--floor-relay", writer.path, floor_endpoint)
     floor_client = _child("--floor-subscriber", floor_endpoint, "--seconds", str(seconds))
     try:
@@ -432,7 +505,10 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False) -> dict
         "benchmark": "latency",
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
-        "device": f"simulated flock, {BIRDS} birds, group mode, 115200 baud",
+        "device": f"simulated flock, {BIRDS} birds, group mode, 115200 baud"
+                  + (", extended range transmitter" if moving else ""),
+        "rig": rig,
+        "rig_description": RIGS[rig],
         "handoff": handoff,
         "other_device_unplug_cycles": unplugger.cycles if unplugger else None,
         "transport": "ZeroMQ over loopback TCP (127.0.0.1)",
@@ -465,7 +541,7 @@ def _summary(result: dict) -> str:
     p, f = result["end_to_end_sim_write_to_decoded_posture"], result["floor_pty_select_pub_sub"]
     r = result["ratio_to_floor"]
     cycles = result["other_device_unplug_cycles"]
-    lines = [f"hand-off {result['handoff']}, load average "
+    lines = [f"rig {result['rig']}, hand-off {result['handoff']}, load average "
              f"{result['load_average_1_5_15_min']}"
              + (f", another device unplugged {cycles} times meanwhile" if cycles else ""),
              f"{'':34}{'median us':>10}{'p99 us':>10}",
@@ -487,6 +563,10 @@ def main() -> int:
                         help="loop: the daemon loop reads the streaming port (the default); "
                              "thread: the device thread reads it and hands frames over "
                              "(as before; for comparison)")
+    parser.add_argument("--rig", choices=tuple(RIGS), default="performer",
+                        help="performer: a moving, calibrated performer (the default); "
+                             "static: the static sensor poses and identity calibration "
+                             "of the earlier figures")
     parser.add_argument("--resets", action="store_true",
                         help="a second Flock in the daemon is unplugged and replugged every "
                              "0.5 s while the first one's latency is measured")
@@ -501,7 +581,7 @@ def main() -> int:
         return floor_relay(*args.floor_relay)
     if args.floor_subscriber:
         return floor_subscribe(args.floor_subscriber, args.seconds)
-    result = measure(args.seconds, args.handoff, args.resets)
+    result = measure(args.seconds, args.handoff, args.resets, args.rig)
     text = json.dumps(result, indent=2)
     print(text)
     print(_summary(result), file=sys.stderr)

@@ -1,0 +1,58 @@
+"""The latency benchmark's performer rig: its calibration, computed from the simulator's
+sensor mounting, is the one the performer's still start gives (segments at rest, the
+pelvis node at its rest height above where the pelvis sensor stands), and its config
+names that rig's transmitter."""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from support import REPO
+
+from mocapd.evaluation.ground_truth import TRANSMITTER_AXES, TRANSMITTER_ORIGIN
+from mocapd.mocap.calibration import Calibration
+from mocapd.rotations import quat_to_matrix
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+import bench_latency
+
+
+@pytest.mark.parametrize("t", [0.0, 0.7, 1.9])
+def test_calibration_puts_the_still_start_at_rest(t: float) -> None:
+    performer = bench_latency.performer_source()
+    cal = bench_latency.performer_calibration()
+    p_ws, q_ws, valid = performer.true_world_poses(t)
+    assert np.all(valid)
+    seg = cal.segment_orientations(q_ws)
+    # unit quaternions at the identity, up to sign
+    np.testing.assert_allclose(np.abs(seg[:, 0]), 1.0, atol=1e-9)
+    node = p_ws[0] + quat_to_matrix(seg[0]) @ cal.location_offset
+    np.testing.assert_allclose(node[[0, 2]], p_ws[0][[0, 2]], atol=1e-12)
+    assert node[1] == pytest.approx(cal.pelvis_height, abs=1e-9)
+
+
+def test_performer_moves_after_its_still_start() -> None:
+    performer = bench_latency.performer_source()
+    still = performer.true_world_poses(0.5)[1]
+    moving = performer.true_world_poses(4.0)[1]
+    assert np.abs(np.abs(np.sum(still * moving, axis=1)) - 1.0).max() > 1e-3
+
+
+@pytest.mark.parametrize("rig", sorted(bench_latency.RIGS))
+def test_rig_config(tmp_path: Path, rig: str) -> None:
+    path = bench_latency._rig(tmp_path, "/dev/null", "tcp://127.0.0.1:1",
+                              "tcp://127.0.0.1:2", rig=rig)
+    config = tomllib.loads(path.read_text())
+    params = config["agents"][0]["actions"][0]["params"]
+    Calibration.load(tmp_path / params["calibration"])
+    assert params["tracker_axes"] == list(TRANSMITTER_AXES)
+    settings = config["devices"][0]["settings"]
+    if rig == "performer":
+        assert params["tracker_origin"] == list(TRANSMITTER_ORIGIN)
+        assert settings["ert"] is True
+    else:
+        assert "tracker_origin" not in params and "ert" not in settings
