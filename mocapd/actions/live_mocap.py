@@ -170,6 +170,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._position = self._readings[:, :3]
         self._orientation = self._readings[:, 3:]
         self._valid = np.zeros(s_count, dtype=bool)
+        #: every entry of _valid is True (the last feed set them all so)
+        self._fed_all = False
+        self._all_valid_key = np.ones(s_count, dtype=bool).tobytes()
         self._has_position = np.zeros(s_count, dtype=bool)
         # the has_position the last whole-device feed set on every row (None: rows
         # set otherwise since)
@@ -311,15 +314,17 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self._has_position[:] = frame.has_position
             self._whole_has_position = frame.has_position
         if _all(ok):
+            self._fed_all = True
             if frame.sample_ns is None:       # every sensor at the frame's time
-                self.aligner.add_all(frame.received_ns * 1e-9, self._position,
-                                     self._orientation)
+                self.aligner.add_all_readings(frame.received_ns * 1e-9, self._readings)
             else:
                 sample = frame.sample_times_ns()
                 self.aligner.add_readings((sample if exact else sample[:s_count]) * 1e-9,
                                           self._readings)
             self._aligned_for = None
-        elif _any(ok):
+            return
+        self._fed_all = False
+        if _any(ok):
             r = np.flatnonzero(ok)
             self.aligner.add(r, frame.sample_times_ns()[r] * 1e-9, self._position[r],
                              self._orientation[r])
@@ -328,6 +333,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
     def _feed_rows(self, frame: SensorFrame, rows: np.ndarray, idx: np.ndarray,
                    n: int) -> None:
         """feed() through the device's placement rows and sensor indices."""
+        self._fed_all = False
         inside = idx < n
         if _all(inside):  # the usual case: no subset to gather
             r, i = rows, idx
@@ -476,10 +482,16 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 valid[rows] = False
         # The readings at one time, again only when readings or validity changed
         # (between frames the loop may run several times).
-        key = valid.tobytes()
-        if self._aligned_for != key:
-            self._aligned = self.aligner.align(valid)
-            self._aligned_for = key
+        if valid is self._valid and self._fed_all:     # (the usual frame)
+            key = self._all_valid_key
+            if self._aligned_for != key:
+                self._aligned = self.aligner.align_all()
+                self._aligned_for = key
+        else:
+            key = valid.tobytes()
+            if self._aligned_for != key:
+                self._aligned = self.aligner.align(valid)
+                self._aligned_for = key
         aligned = self._aligned
         stale_any = aligned.any_stale
         if stale_any:

@@ -92,6 +92,7 @@ class TimeAligner:
                                     np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
         self._out.orientation[:, 0] = 1.0
         self._rows = np.arange(n)
+        self._all_valid = np.ones(n, dtype=bool)
         # Views and buffers of the every-sensor paths (add_readings, _align_uniform).
         self._older = self._history[:, :-1]
         self._newer = self._history[:, 1:]
@@ -184,15 +185,26 @@ class TimeAligner:
         """:meth:`add` of every sensor (rows 0..S-1) at ``sample_s`` (S,) seconds, with
         ``readings`` (S, 7): the position, then the orientation."""
         times = self._last_time
-        first = float(sample_s[0])
-        if first > float(np.maximum.reduce(times)) and bool(_all(np.equal(sample_s, first))):
+        samples = sample_s.tolist()
+        first = samples[0]
+        if first > float(np.maximum.reduce(times)) and samples.count(first) == len(samples):
             # every sensor newer, all at one time: the shift and the readings in two copies
+            # (a NaN first never gets here; a NaN elsewhere is not counted equal, as in
+            # np.equal)
             np.copyto(self._older, self._newer)
             times[:] = first
             np.copyto(self._last_readings, readings)
             self._uniform_s = first
             self._uniform_rows = None
             self._uniform_before_s = float(np.minimum.reduce(self._before_time))
+            return
+        if _all(np.greater(sample_s, times)):
+            # every sensor newer, at its own time (a device that samples its sensors in
+            # turn, e.g. a Flock in group mode): the shift, the times and the readings
+            self._uniform_s = None
+            np.copyto(self._older, self._newer)
+            np.copyto(times, sample_s)
+            np.copyto(self._last_readings, readings)
             return
         self.add(self._rows, sample_s, readings[:, :3], readings[:, 3:])
 
@@ -211,6 +223,29 @@ class TimeAligner:
         self._uniform_s = float(sample_s)
         self._uniform_rows = None
         self._uniform_before_s = float(np.minimum.reduce(times[:, -2]))
+
+    def add_all_readings(self, sample_s: float, readings: np.ndarray) -> None:
+        """:meth:`add_all` with the readings as one (S, 7) array (the position, then the
+        orientation): one copy, through views made once."""
+        times = self._last_time
+        if not sample_s > float(np.maximum.reduce(times)):
+            self.add(self._rows, np.full(len(times), float(sample_s)), readings[:, :3],
+                     readings[:, 3:])
+            return
+        np.copyto(self._older, self._newer)
+        times[:] = sample_s
+        np.copyto(self._last_readings, readings)
+        self._uniform_s = float(sample_s)
+        self._uniform_rows = None
+        self._uniform_before_s = float(np.minimum.reduce(self._before_time))
+
+    def align_all(self) -> AlignedReadings:
+        """:meth:`align` with every sensor valid."""
+        uniform = self._uniform_s
+        if uniform is not None and self._uniform_rows is None and \
+                uniform - self._uniform_before_s <= self.bound_s:
+            return self._align_uniform(uniform, None)
+        return self.align(self._all_valid)
 
     def align(self, valid: np.ndarray) -> AlignedReadings:
         """The readings of the ``valid`` sensors brought to one time (module doc)."""

@@ -145,12 +145,16 @@ def test_time_alignment_equals_the_reference(mode):
             rows = np.flatnonzero(rng.uniform(size=n) < 0.7)
         if kind == 5:                             # staggered sample times (in turn)
             sample = t - rng.uniform(0.0, 0.03, rows.size)
-        elif kind == 6:                           # a repeated frame
+        elif kind in (6, 7):                      # a repeated frame
             sample = np.full(rows.size, t - 0.01)
         else:
             sample = np.full(rows.size, t)
         if rows.size == n and k % 2:              # a whole device's readings at once
-            new.add_readings(sample, np.concatenate([p, q_in], axis=1))
+            readings = np.concatenate([p, q_in], axis=1)
+            if k % 4 == 1 and np.all(sample == sample[0]):
+                new.add_all_readings(float(sample[0]), readings)
+            else:
+                new.add_readings(sample, readings)
         else:
             new.add(rows, sample, p[rows], q_in[rows])
         old.add(rows, sample, p[rows], q_in[rows])
@@ -159,7 +163,8 @@ def test_time_alignment_equals_the_reference(mode):
             valid[rng.uniform(size=n) < 0.3] = False
         if k % 50 == 0:
             new.bound_s = old.bound_s = float(rng.choice([0.1, 0.02]))
-        _same_alignment(new.align(valid), old.align(valid))
+        got = new.align_all() if k % 3 == 0 and valid.all() else new.align(valid)
+        _same_alignment(got, old.align(valid))
 
 
 # -- the whole action ------------------------------------------------------------------
