@@ -483,6 +483,9 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         proc.wait(10)
         sim.stop()
         shutil.rmtree(tmp, ignore_errors=True)
+    if not out["rows"] or not floor_out["latencies_us"]:
+        raise RuntimeError(f"nothing measured: {len(out['rows'])} postures, "
+                           f"{len(floor_out['latencies_us'])} floor frames in {seconds} s")
     gaps = out["gaps"]
     end_to_end, daemon, publish, receive = [], [], [], []
     stages: dict[str, list[float]] = {k: [] for k in STAGES}
