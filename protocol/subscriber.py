@@ -21,8 +21,9 @@ import numpy as np
 import zmq
 
 from mocapd.protocol import topics as topic_names
-from mocapd.protocol.codec import MAX_FRAME_SIZE, AnyMessage, decode
+from mocapd.protocol.codec import MAX_FRAME_SIZE, AnyMessage
 from mocapd.protocol.control import ControlError
+from mocapd.protocol.posture_decoder import FrameDecoder
 from mocapd.protocol.schema import ActionInfo, PostureMessage, ProtocolError, Stamps
 from mocapd.protocol.security import ClientKeys, configure_client, load_client_keys
 from mocapd.protocol.skeleton_message import SkeletonMessage
@@ -112,6 +113,8 @@ class Subscriber:
         self.dtype = np.dtype(dtype)
         self.control = control
         self.max_frame_size = max_frame_size
+        #: the frames' decoder (postures through per-agent templates)
+        self.decoder = FrameDecoder(max_frame_size)
         self._keys = (
             curve if curve is None or isinstance(curve, ClientKeys) else load_client_keys(curve)
         )
@@ -258,7 +261,7 @@ class Subscriber:
         received_ns = time.monotonic_ns()
         received_wall = time.time_ns()
         try:
-            decoded = decode(frame, self.max_frame_size)
+            decoded = self.decoder.decode(frame)
         except ProtocolError as exc:
             self.errors[exc.field] += 1
             if self.errors[exc.field] in (1, 10, 100) or self.errors[exc.field] % 1000 == 0:

@@ -1,0 +1,247 @@
+"""Posture frames read from per-layout templates: the same messages as ``codec.decode``.
+
+The inverse of :mod:`mocapd.protocol.posture_encoder`. An agent's posture frames have
+the same layout every frame (the same keys in the same order, the same DOF and node
+counts, the same actions, the same stamps present), so once the general decoder has
+read one, :class:`FrameDecoder` keeps that frame's layout as a template: the constant
+bytes (topic, keys, counts, ``bin`` headers, action names) and where the per-frame
+parts sit (``seq``, ``skeleton_version``, the float bytes, the action weights, the
+stamps). A later frame of that topic is read with one ``struct`` call after comparing
+its constant bytes with the template's, and the same value checks as the general
+decoder (finite floats, unit quaternion, weights in [0, 1]). Anything else (another
+layout, an unusual msgpack form, a bad value, a truncated or mutated frame) goes to
+:func:`mocapd.protocol.codec.decode`, which reads it or raises the ProtocolError naming
+the field: the template only ever returns what the general decoder would have.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from typing import Any
+
+import numpy as np
+
+from mocapd.protocol import topics
+from mocapd.protocol.codec import MAX_FRAME_SIZE, Decoded, decode, pack
+from mocapd.protocol.control import map_header
+from mocapd.protocol.posture_encoder import _Layout, array_header
+from mocapd.protocol.schema import (
+    QUATERNION_NORM_TOLERANCE,
+    STAMP_FIELDS,
+    WIRE_FLOAT,
+    ActionInfo,
+    PostureMessage,
+    Stamps,
+)
+
+#: ufunc C entry points: ``ndarray.all`` would go through numpy's Python layer
+_all = np.logical_and.reduce
+_isfinite = np.isfinite
+_U16 = struct.Struct(">H")
+_U32 = struct.Struct(">I")
+_U64 = struct.Struct(">Q")
+#: templates kept (one per posture topic; more topics than this: the oldest dropped)
+_TEMPLATES_MAX = 64
+#: the struct code and the type byte of a msgpack uint of each width, as ``pack_uint``
+_UINT_FORMS = ((0x100, "B", b"\xcc"), (0x10000, "H", b"\xcd"), (0x100000000, "I", b"\xce"),
+               (1 << 64, "Q", b"\xcf"))
+
+
+def _uint_form(value: int) -> tuple[bytes, str, bool]:
+    """``(type byte, struct code, positive fixint?)`` of ``value`` packed as msgpack packs it."""
+    if value < 0x80:
+        return b"", "B", True
+    for limit, code, head in _UINT_FORMS:
+        if value < limit:
+            return head, code, False
+    raise ValueError(value)
+
+
+def _read_uint(frame: bytes, at: int) -> tuple[int, int] | None:
+    """``(value, next offset)`` of a msgpack non-negative int at ``at``, None if not one."""
+    b = frame[at]
+    if b < 0x80:
+        return b, at + 1
+    if b == 0xcd:
+        return _U16.unpack_from(frame, at + 1)[0], at + 3
+    if b == 0xce:
+        return _U32.unpack_from(frame, at + 1)[0], at + 5
+    if b == 0xcf:
+        return _U64.unpack_from(frame, at + 1)[0], at + 9
+    if b == 0xcc:
+        return frame[at + 1], at + 2
+    return None
+
+
+class _Template:
+    """One posture topic's layout: constant bytes, and one struct for everything after
+    ``skeleton_version`` (float bytes, weights, stamps) alternating constant and variable
+    items, so that ``values[0::2]`` are the constant bytes and ``values[1::2]`` the parts."""
+
+    def __init__(self, topic: str, message: PostureMessage) -> None:
+        agent = message.agent
+        n_dof = message.dof.shape[0]
+        n_nodes = None if message.joints is None else message.joints.shape[0]
+        layout = _Layout(agent, n_dof, n_nodes, None, None)
+        self.topic = topic
+        self.name = agent
+        self.start = topic.encode("ascii") + topics.TERMINATOR + layout.head
+        self.after_seq = layout.after_seq
+        self.n_dof = n_dof
+        self.n_nodes = n_nodes
+        self.n_floats = layout.floats_end
+        self.n_arrays = len(layout.floats_sizes)
+        items: list[tuple[bytes, str]] = []  # (constant bytes, the struct code after them)
+        for head, size in zip(layout.floats_heads, layout.floats_sizes, strict=True):
+            items.append((head, f"{4 * size}s"))
+        actions = message.actions
+        #: (name, kind, state) of each action, in order
+        self.actions = tuple((a.name, a.kind, a.state) for a in actions)
+        tail = layout.before_actions + array_header(len(actions))
+        for name, kind, state in self.actions:
+            items.append((tail + b"\x84" + pack("name") + pack(name) + pack("kind") + pack(kind)
+                          + pack("state") + pack(state) + pack("weight") + b"\xcb", "d"))
+            tail = b""
+        tail += layout.before_stamps
+        present = [(name, getattr(message.stamps, name)) for name in STAMP_FIELDS]
+        present = [(name, value) for name, value in present if value is not None]
+        tail += map_header(len(present))
+        #: the stamp fields present, in wire order
+        self.stamp_names = tuple(name for name, _ in present)
+        #: indices in the variable parts of stamps packed as positive fixints (< 0x80)
+        small = []
+        for i, (name, value) in enumerate(present):
+            head, code, fixint = _uint_form(value)
+            if fixint:
+                small.append(self.n_arrays + len(self.actions) + i)
+            items.append((tail + pack(name) + head, code))
+            tail = b""
+        self.small = tuple(small)
+        self.all_stamps = len(present) == len(STAMP_FIELDS)
+        fmt = ">" + "".join(f"{len(const)}s{code}" for const, code in items)
+        if tail:
+            fmt += f"{len(tail)}s"
+        self.struct = struct.Struct(fmt)
+        self.constants = tuple(const for const, _ in items) + ((tail,) if tail else ())
+        #: the identity of this layout (a message of another one makes a new template)
+        self.key = layout_key(message)
+
+    def read(self, frame: bytes) -> PostureMessage | None:
+        """The posture in ``frame``, or None if the frame is not of this layout or any
+        value needs the general decoder's checks (which then refuse or accept it)."""
+        if not frame.startswith(self.start):
+            return None
+        at = len(self.start)
+        seq = frame[at]
+        if seq < 0x80:  # a positive fixint, read inline (as skeleton_version's below)
+            at += 1
+        else:
+            got = _read_uint(frame, at)
+            if got is None:
+                return None
+            seq, at = got
+        if not frame.startswith(self.after_seq, at):
+            return None
+        at += len(self.after_seq)
+        version = frame[at]
+        if version < 0x80:
+            at += 1
+        else:
+            got = _read_uint(frame, at)
+            if got is None:
+                return None
+            version, at = got
+        if len(frame) - at != self.struct.size:
+            return None
+        values = self.struct.unpack_from(frame, at)
+        if values[0::2] != self.constants:
+            return None
+        parts = values[1::2]
+        n_arrays = self.n_arrays
+        n_actions = len(self.actions)
+        for i in self.small:
+            if parts[i] >= 0x80:
+                return None
+        infos = []
+        for (name, kind, state), weight in zip(self.actions,
+                                               parts[n_arrays:n_arrays + n_actions],
+                                               strict=True):
+            if not 0.0 <= weight <= 1.0:  # NaN fails too
+                return None
+            infos.append(ActionInfo(name, kind, state, weight))
+        floats = np.frombuffer(b"".join(parts[:n_arrays]), dtype=WIRE_FLOAT).astype(np.float32)
+        if not _all(_isfinite(floats)):
+            return None
+        n_dof = self.n_dof
+        q = floats[n_dof + 3:n_dof + 7]
+        w, x, y, z = q.tolist()
+        if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
+            return None
+        stamp_values = parts[n_arrays + n_actions:]
+        stamps = (Stamps(*stamp_values) if self.all_stamps
+                  else Stamps(**dict(zip(self.stamp_names, stamp_values, strict=True))))
+        return PostureMessage(
+            agent=self.name, seq=seq, skeleton_version=version, dof=floats[:n_dof],
+            gm_position=floats[n_dof:n_dof + 3], gm_quaternion=q,
+            joints=None if self.n_nodes is None else floats[n_dof + 7:].reshape(self.n_nodes, 3),
+            actions=infos, stamps=stamps,
+        )
+
+
+def layout_key(message: PostureMessage) -> tuple[Any, ...]:
+    """What makes a posture's layout (the template's constant bytes) that of another."""
+    stamps = [getattr(message.stamps, name) for name in STAMP_FIELDS]
+    return (message.agent, message.dof.shape[0],
+            None if message.joints is None else message.joints.shape[0],
+            tuple((a.name, a.kind, a.state) for a in message.actions),
+            tuple(None if v is None else _uint_form(v)[:2] for v in stamps))
+
+
+class FrameDecoder:
+    """:func:`codec.decode` of every frame, posture frames through per-topic templates.
+
+    ``fast`` and ``general`` count the frames each path decoded (a frame the general
+    decoder refused is counted in neither). Not thread-safe.
+    """
+
+    def __init__(self, max_size: int = MAX_FRAME_SIZE) -> None:
+        self.max_size = max_size
+        self.fast = 0
+        self.general = 0
+        #: topic + NUL (bytes) -> the template of that posture topic
+        self._templates: dict[bytes, _Template] = {}
+
+    def decode(self, frame: Any) -> Decoded:
+        """The decoded frame, as :func:`codec.decode`; ProtocolError for a bad frame."""
+        prefix = None
+        if type(frame) is bytes and len(frame) <= self.max_size:
+            end = frame.find(topics.TERMINATOR, 0, topics.TOPIC_MAX_LENGTH + 1)
+            prefix = frame[:end + 1]
+            template = self._templates.get(prefix)
+            if template is not None:
+                try:
+                    message = template.read(frame)
+                except (IndexError, struct.error):  # cut short: the general decoder says so
+                    message = None
+                if message is not None:
+                    self.fast += 1
+                    return Decoded(template.topic, topics.POSTURE, template.name, message)
+        decoded = decode(frame, self.max_size)
+        self.general += 1
+        message = decoded.message
+        if (prefix is not None and decoded.kind == topics.POSTURE
+                and type(message) is PostureMessage and message.bones is None
+                and message.timecode is None):
+            self._learn(prefix, decoded.topic, message)
+        return decoded
+
+    def _learn(self, prefix: bytes, topic: str, message: PostureMessage) -> None:
+        """A template of ``message``'s layout for ``topic``, unless it has one already."""
+        old = self._templates.get(prefix)
+        if old is not None and old.key == layout_key(message):
+            return
+        template = _Template(topic, message)
+        if old is None and len(self._templates) >= _TEMPLATES_MAX:
+            del self._templates[next(iter(self._templates))]
+        self._templates[prefix] = template
