@@ -222,6 +222,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._solver_dest = slice(0, len(self._solver_slot)) if identity \
             else self._solver_slot
         self._offsets_map_of: np.ndarray | None = None
+        # the scope values' view the solver writes into (None: not a slice), and the
+        # values array it is of
+        self._solver_out: np.ndarray | None = None
+        self._solver_out_of: np.ndarray | None = None
         self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
         self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
         self.aligner = TimeAligner(s_count, mode=p["align"], bound_s=p["align_bound"])
@@ -531,12 +535,22 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self._solved_valid = valid.copy() if valid is self._valid else valid
         self._solved_pattern = pattern
         # Groups under a held (lost) segment stay continuous at their gimbal lock.
-        values = self.solver.solve(self._held_rot, gm_rot, free,
-                                   None if all_valid else self._lost_mask)
-        # A lost sensor's joints hold their last values (its children still follow it).
         if all_valid:
-            self.scope.values[self._solver_dest] = values
+            # the solver writes straight into the scope's values
+            scope_values = self.scope.values
+            if scope_values is not self._solver_out_of:
+                self._solver_out = scope_values[self._solver_dest] \
+                    if isinstance(self._solver_dest, slice) else None
+                self._solver_out_of = scope_values
+            if self._solver_out is not None:
+                self.solver.solve(self._held_rot, gm_rot, free, out=self._solver_out)
+            else:
+                scope_values[self._solver_dest] = self.solver.solve(self._held_rot, gm_rot,
+                                                                    free)
         else:
+            values = self.solver.solve(self._held_rot, gm_rot, free, self._lost_mask)
+            # A lost sensor's joints hold their last values (its children still follow
+            # it).
             self.scope.values[self._write_slots] = values[self._write_values]
         if self.scope.drives_location:
             self._place(pos, valid, aligned.position, all_valid)

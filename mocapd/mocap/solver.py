@@ -267,9 +267,12 @@ class OrientationSolver:
         return out
 
     def _limit_steps(self, out: np.ndarray) -> np.ndarray:
-        """``out`` with the joints that turned beyond ``max_step`` held (module doc)."""
+        """``out`` with the joints that turned beyond ``max_step`` held (module doc).
+
+        ``out``: the raw values, kept as the reference (``_raw``; a buffer of the
+        solver's that is neither ``_raw`` nor ``_published``: see solve)."""
         published, raw = self._published, self._raw
-        self._raw = out.copy()
+        self._raw = out
         if published is None or not self.max_step:
             self.refused_now[:] = False
             self._published = self._raw
@@ -285,14 +288,25 @@ class OrientationSolver:
         if self.max_step != self._cos_of:
             self._cos_max_step = float(np.cos(self.max_step))
             self._cos_of = self.max_step
-        over = np.cos(np.subtract(out, published, out=self._step)) < self._cos_max_step
-        if self._free is not None:
+        step = np.subtract(out, published, out=self._step)
+        np.cos(step, out=step)
+        if self._free is None:
+            # no slot over: the least cosine (NaN aside, as the comparison leaves them
+            # out) not below the limit's
+            if not np.fmin.reduce(step) < self._cos_max_step:
+                if self._quiet:       # (_within_limit, the usual frame)
+                    self._published = out
+                    return out
+                return self._within_limit(out)
+            over = step < self._cos_max_step
+        else:
+            over = step < self._cos_max_step
             over &= ~self._free
-        if not _any(over):
-            if self._quiet:           # (_within_limit, the usual frame)
-                self._published = self._raw
-                return out
-            return self._within_limit(out)
+            if not _any(over):
+                if self._quiet:
+                    self._published = out
+                    return out
+                return self._within_limit(out)
         joints = len(self._run)
         self._quiet = False
         beyond = np.bincount(self._slot_joint[over], minlength=joints) > 0
@@ -315,7 +329,8 @@ class OrientationSolver:
 
     def solve(self, segment_rot: np.ndarray, gm_rot: np.ndarray | None = None,
               free: np.ndarray | None = None,
-              held: np.ndarray | None = None) -> np.ndarray:
+              held: np.ndarray | None = None, *,
+              out: np.ndarray | None = None) -> np.ndarray:
         """DOF values for ``scope_dof`` from the sensed segments' world orientations.
 
         When the location segment is sensed its orientation is the GM rotation (and the
@@ -326,6 +341,8 @@ class OrientationSolver:
         ``held`` (bool per sensor): orientations held from an earlier frame (a lost
         sensor); the joints of the groups hanging from them are decomposed continuously
         with the last frame near their gimbal lock (module doc).
+        ``out``: a float array (len(scope_dof),) to write the values into (returned);
+        else they are returned in a new array.
         """
         self._free = free
         if held is None:
@@ -341,7 +358,10 @@ class OrientationSolver:
         segment_rot = np.asarray(segment_rot, dtype=float)
         n = self._n_fit
         if not n:
-            return self.rest_values.copy()
+            if out is None:
+                return self.rest_values.copy()
+            np.copyto(out, self.rest_values)
+            return out
         # Each fitted joint's target: its group's rotation relative to the group's parent.
         # (the gathers and products write into buffers and views made once:
         # _prepare_per_frame)
@@ -368,10 +388,24 @@ class OrientationSolver:
             local = np.matmul(np.matmul(self._basis_t, target), self._basis)
             np.multiply(local.reshape(n, 9)[:, _TB_GATHER], _TB_SIGN, out=g)
         self._cur_target = target
+        k = 1 if self._previous is self._chosen_views[0] else 0
+        self._buffer = k
         chosen = self._angles(g)
+        if chosen is not self._chosen_views[k]:      # (the fast path wrote them there)
+            self._chosen_views[k][...] = chosen
         # The output: the fitted angles and the rest values in one gather.
-        self._values_fit[...] = chosen
-        return self._limit_steps(self._values.take(self._out_take))
+        raw_buffers = self._raw_buffers
+        raw = raw_buffers[0]
+        if raw is self._raw or raw is self._published:
+            raw = raw_buffers[1]
+            if raw is self._raw or raw is self._published:
+                raw = raw_buffers[2]
+        self._value_buffers[k].take(self._out_take, out=raw)
+        result = self._limit_steps(raw)
+        if out is None:
+            return result.copy() if result is raw else result
+        np.copyto(out, result)
+        return out
 
     def _split_in_place(self) -> None:
         """:meth:`_split_multijoint` on the target buffer when its first rows are the
@@ -449,11 +483,12 @@ class OrientationSolver:
         if self._gimbal_rows is None:
             if self._check_lam != self.lock_resolution:
                 self._set_check_reach()
-            first = np.multiply(self._check, self._check_flip)
+            k = self._buffer
+            first = np.multiply(self._check, self._check_flip, out=self._check_rows[k])
             d = np.subtract(first, self._check_mid, out=self._check_d)
             np.abs(d, out=d)
             if _all(np.less_equal(d, self._check_reach, out=self._check_ok), axis=None):
-                first = first[:, 1:]
+                first = self._chosen_views[k]
                 self._previous = first
                 self._previous_alt = self._no_alt
                 return first
@@ -808,12 +843,22 @@ class OrientationSolver:
             self._split_plan = (slice(0, m), self._multi[takers], to_row[self._taker_pieces])
             self._prepare_split(m, len(takers))
         # Output gather: (fitted angles (n, 3) flat, then the rest values) -> scope slots.
-        self._values = np.concatenate([np.zeros(3 * n), self.rest_values])
-        self._values_fit = self._values[: 3 * n].reshape(n, 3)
         take = 3 * n + np.arange(len(self.rest_values))
         flat = np.flatnonzero(self._mask.reshape(-1))
         take[self._out_slots] = flat
-        self._out_take = take
+        # Double-buffered: each buffer holds the fast check's (sin b, a, b, c) rows
+        # (``_angles`` writes them in place, the angles are columns 1..3), then the rest
+        # values; a solve writes into the buffer the last frame's angles
+        # (``_previous``) do not view.
+        self._value_buffers = [np.concatenate([np.zeros(4 * n), self.rest_values])
+                               for _ in range(2)]
+        self._check_rows = [b[: 4 * n].reshape(n, 4) for b in self._value_buffers]
+        self._chosen_views = [rows[:, 1:] for rows in self._check_rows]
+        self._out_take = np.where(take < 3 * n, 4 * (take // 3) + 1 + take % 3, take + n)
+        self._buffer = 0
+        # The raw values (the rotation limit's reference, ``_raw``): three buffers, a
+        # solve writes into one that neither ``_raw`` nor ``_published`` is.
+        self._raw_buffers = [np.empty(len(self.rest_values)) for _ in range(3)]
         self._jump = np.empty((2, n, 3))
         self._never = np.zeros(n, dtype=bool)
         self._limit_gap = np.empty((2, 2 * n, 3))

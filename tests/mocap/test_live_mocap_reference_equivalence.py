@@ -98,6 +98,40 @@ def test_solver_generic_paths_equal_the_reference(skeleton):
         _same_solve(new, old, rot)
 
 
+def test_solver_outputs_stay_the_callers_through_holds_and_limit_changes(skeleton):
+    """The solver writes into buffers of its own (double-buffered angles, the raw values'
+    reference): what it returns, or writes into ``out``, stays the caller's, through
+    holds, repeated inputs and the limit switched off and on while joints are held."""
+    rng = np.random.default_rng(26)
+    new = OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0), lock_resolution=0.0)
+    old = reference_solver.OrientationSolver(skeleton, SEGMENTS, max_step=np.radians(45.0))
+    dest = np.full(len(new.scope_dof), np.nan)
+    kept = []
+    held_frames = 0
+    for k, dof in enumerate(_random_poses(skeleton, rng, 160)):
+        if k % 17 == 5:
+            new.max_step = old.max_step = 0.0
+        elif k % 17 == 8:
+            new.max_step = old.max_step = np.radians(45.0)
+        rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[new.nodes, :3, :3]
+        for _ in range(1 + (k % 3 == 0)):            # now and then the same input again
+            if k % 2:
+                got = new.solve(rot, out=dest)
+                assert got is dest
+                got = got.copy()
+            else:
+                got = new.solve(rot)
+            want = old.solve(rot)
+            np.testing.assert_allclose(got, want, rtol=0.0, atol=ATOL)
+            np.testing.assert_array_equal(new.refused_now, old.refused_now)
+            assert new.refused == old.refused
+            held_frames += bool(old.refused_now.any())
+            kept.append((got, want))
+    for got, want in kept:
+        np.testing.assert_allclose(got, want, rtol=0.0, atol=ATOL)
+    assert held_frames > 10
+
+
 def test_solver_equals_the_reference_with_three_sharing_joints(skeleton):
     shares = {"lumbar_lower": 1.0, "lumbar_upper": 1.0, "thoracic_lower": 1.0,
               "thoracic_upper": 0.0}
