@@ -57,6 +57,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from types import SimpleNamespace
 from typing import Any, Protocol
 
 import numpy as np
@@ -122,6 +123,10 @@ class _StopFlag(threading.Event):
     def clear(self) -> None:
         super().clear()
         self.asked = False
+
+
+#: the :attr:`HostedStream.stop_flag` of a stop event that has no ``asked``
+_ALWAYS_ASKED = SimpleNamespace(asked=True)
 
 
 class _StoppableLink:
@@ -231,9 +236,13 @@ class StreamHost(Protocol):
 class HostedStream:
     """A device's streaming phase while its host's thread reads the port.
 
-    The host registers :attr:`fd`, calls :meth:`on_readable` when it is readable and
-    :meth:`check` once per iteration; when either returns False it unregisters the fd and
-    then calls :meth:`finish` (only then may the reader thread touch the link again).
+    The host registers :attr:`fd` and calls :meth:`on_readable` when it is readable, then
+    :meth:`rearm` before it polls again (after it handled the frames the read delivered:
+    the ``tcsetattr`` is not between a frame and its posture), and :meth:`check` once per
+    iteration, or only when :attr:`ended` or :attr:`stop_flag`'s ``asked`` is true or
+    :attr:`watchdog_due_ns` has passed (otherwise it returns True); when either returns
+    False it unregisters the fd and then calls :meth:`finish` (only then may the reader
+    thread touch the link again).
 
     A serial port trickles a frame in over milliseconds (a 12-bird Flock frame: 15.6 ms
     at 115200 baud), and its descriptor is readable as soon as a byte is in. When the
@@ -263,10 +272,16 @@ class HostedStream:
         self.error: BaseException | None = None
         self.done = threading.Event()
         self._watchdog_ns = int(device.watchdog_s * 1e9)
-        self._last_valid = time.monotonic_ns()
+        #: when the watchdog fires (monotonic ns): one watchdog period after the last
+        #: frame with a valid reading
+        self.watchdog_due_ns = time.monotonic_ns() + self._watchdog_ns
         self._stop = device._stop
         self._flagged = isinstance(self._stop, _StopFlag)
-        self._ended = False
+        #: whose ``asked`` tells the host that the device may be stopping (an event
+        #: without that attribute: always, so the host calls :meth:`check` every time)
+        self.stop_flag: Any = self._stop if self._flagged else _ALWAYS_ASKED
+        #: the host must hand the stream back (a read failed, or it was finished)
+        self.ended = False
         #: reads by the host, and whether the last one delivered frames
         self.reads = 0
         self.fresh = False
@@ -289,30 +304,34 @@ class HostedStream:
     def on_readable(self) -> bool:
         """Read and deliver what the port has (host thread); False: hand it back."""
         self.fresh = False
-        if self._ended:
+        if self.ended:
             return False
         self.reads += 1
-        driver = self.device.driver
         if self._vmin > _VMIN_WHOLE_READ:
             self._lower_vmin()  # else a read returns 64 bytes (Linux)
         try:
-            frames = driver.read_frames(self._view, 0.0)
+            frames = self.device.driver.read_frames(self._view, 0.0)
         except Exception as exc:  # LinkLost, DeviceError...: the reader thread handles it
             self.error = exc
-            self._ended = True
+            self.ended = True
             return False
         if frames:
             now = time.monotonic_ns()
             for frame in frames:
                 if _any_of(frame.valid, None):
-                    self._last_valid = now
+                    self.watchdog_due_ns = now + self._watchdog_ns
                     self.valid = True
                     break
             self.delivered = True
             self.fresh = True
             self.device._deliver(frames, now)
-        if not self._vmin_unusable:
-            needed = int(driver.bytes_to_frame())
+        return True
+
+    def rearm(self) -> None:
+        """After a read (and what the host did with its frames), before the next poll:
+        the port's VMIN to what the driver's next frame needs (host thread)."""
+        if not self._vmin_unusable and not self.ended:
+            needed = int(self.device.driver.bytes_to_frame())
             if needed < 1:
                 needed = 1
             self._needed = needed
@@ -333,7 +352,6 @@ class HostedStream:
                         self._vmin_unusable = True
                     else:
                         self._vmin = wanted
-        return True
 
     def _lower_vmin(self) -> None:
         """Before a read at a VMIN above 64: the VMIN the frame will want once the bytes
@@ -398,22 +416,22 @@ class HostedStream:
     def check(self, now_ns: int) -> bool:
         """The watchdog and the stop (host thread, every iteration); False: hand it back."""
         stop = self._stop
-        if self._ended or (stop.asked if self._flagged else stop.is_set()):
+        if self.ended or (stop.asked if self._flagged else stop.is_set()):
             return False
-        if now_ns - self._last_valid > self._watchdog_ns:
+        if now_ns > self.watchdog_due_ns:
             self.stalled = f"no valid reading for {self.device.watchdog_s:g} s"
             return False
         return True
 
     def timeout_s(self, now_ns: int) -> float:
         """Seconds until :meth:`check` must run again (the watchdog's deadline)."""
-        left = (self._last_valid + self._watchdog_ns - now_ns) / 1e9
+        left = (self.watchdog_due_ns - now_ns) / 1e9
         return left if left > 0.0 else 0.0  # max(0.0, left) without its call
 
     def finish(self) -> None:
         """The host let go of the port (its fd unregistered): its VMIN as it was, then
         wake the reader thread."""
-        self._ended = True
+        self.ended = True
         if not self.done.is_set():
             self._restore_vmin()
         self.done.set()

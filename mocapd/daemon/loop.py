@@ -151,6 +151,9 @@ class DaemonLoop:
         self._stop = False
         #: streaming ports the loop reads itself, by file descriptor (mocapd.daemon.frames)
         self._streams: dict[int, Any] = {}
+        #: hosted streams whose read in this iteration delivered frames: rearmed (their
+        #: VMIN set for the next frame) once the iteration handled the frames
+        self._rearm: list[Any] = []
         self._poller: zmq.Poller | None = None
         #: garbage collection at the loop's idle points while it runs (idle_gc)
         self.collector = IdleCollector()
@@ -268,13 +271,15 @@ class DaemonLoop:
         monotonic, control_wait, timeout_ms = time.monotonic, self._control_wait, self._timeout_ms
         iterate, collect = self.iterate, self.collector.collect
         control_socket, stats, times = self.control.socket, self.stats, self._iteration_times
+        budget, rearm = self.control_budget_s, self._rearm
         # zmq.Poller.poll without its wrapper (the timeout is always an int >= 0); the
         # poller's list of sockets is changed in place by register/modify/unregister
         poll, poll_items = zmq.zmq_poll, poller.sockets
         try:
             while not self._stop:
                 now = monotonic()
-                wait = control_wait(now)
+                # a full credit stays full whenever it is refilled: nothing to compute
+                wait = control_wait(now) if self._control_credit < budget else 0.0
                 may_serve = wait == 0.0
                 if may_serve != control_polled:  # out of credit: do not wake for requests
                     poller.modify(control_socket, zmq.POLLIN if may_serve else 0)
@@ -282,6 +287,10 @@ class DaemonLoop:
                 events = dict(poll(poll_items, timeout_ms(now, wait)))
                 began = monotonic()
                 iterate(began, events)
+                if rearm:  # the postures of their frames are out
+                    for stream in rearm:
+                        stream.rearm()
+                    rearm.clear()
                 stats.iterations += 1
                 times.append(began)
                 while times and times[0] < began - 1.0:
@@ -326,12 +335,17 @@ class DaemonLoop:
                 return 0  # requests read and waiting: answer them in the next iteration
         if self._timers and self._timers[0][0] < due:
             due = self._timers[0][0]
-        if self._streams:  # a hosted port's watchdog
+        if self._streams:  # the hosted ports' first watchdog
             now_ns = time.monotonic_ns()
+            first = -1
             for st in self._streams.values():
-                at = now + st.timeout_s(now_ns)
-                if at < due:
-                    due = at
+                at_ns = st.watchdog_due_ns
+                if first < 0 or at_ns < first:
+                    first = at_ns
+            left = (first - now_ns) / 1e9
+            at = now + left if left > 0.0 else now
+            if at < due:
+                due = at
         if self._status_dirty and self._last_status + STATUS_MIN_GAP_S < due:
             due = self._last_status + STATUS_MIN_GAP_S
         left = due - now
@@ -340,7 +354,31 @@ class DaemonLoop:
     def iterate(self, now: float, events: dict[Any, int]) -> None:
         """One iteration (see the module docstring); ``events`` from the poller."""
         triggered: dict[str, SensorTrigger] = {}
-        fresh = self._read_streams(events) if self._streams else False
+        fresh = False
+        if self._streams:
+            # The hosted ports (inline: this runs about twice per frame).
+            # Read those that are readable (their frames go to the hand-over, put by this
+            # thread: no wake-up of the pipe) and hand back those whose watchdog fired,
+            # whose read failed or whose device stops; a stream is checked only when one
+            # of those may be so.
+            now_ns = time.monotonic_ns()
+            gone = None
+            for fd, stream in self._streams.items():
+                if fd in events:
+                    if not stream.on_readable():
+                        gone = [stream] if gone is None else [*gone, stream]
+                        continue
+                    if stream.fresh:
+                        fresh = True
+                        self._rearm.append(stream)
+                    else:
+                        stream.rearm()  # no frame: nothing to publish first
+                if (stream.stop_flag.asked or stream.ended
+                        or now_ns > stream.watchdog_due_ns) and not stream.check(now_ns):
+                    gone = [stream] if gone is None else [*gone, stream]
+            if gone is not None:
+                for stream in gone:
+                    self._unhost(stream)
         if fresh or self.handover.fd in events:
             batch = self.handover.take()
             for stream in batch.hosted:
@@ -408,21 +446,6 @@ class DaemonLoop:
         return float(len(times) - bisect.bisect_right(times, time.monotonic() - 1.0))
 
     # -- frames --------------------------------------------------------------------------
-
-    def _read_streams(self, events: dict[Any, int]) -> bool:
-        """Read the hosted ports that are readable (their frames go to the hand-over) and
-        hand back those whose watchdog fired, whose read failed or whose device stops;
-        whether a read delivered frames (put by this thread: no wake-up of the pipe)."""
-        now_ns = time.monotonic_ns()
-        fresh = False
-        for fd, stream in list(self._streams.items()):
-            keep = True
-            if fd in events:
-                keep = stream.on_readable()
-                fresh = fresh or stream.fresh
-            if not (keep and stream.check(now_ns)):
-                self._unhost(stream)
-        return fresh
 
     def _host(self, stream: Any) -> None:
         assert self._poller is not None

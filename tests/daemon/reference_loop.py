@@ -112,3 +112,75 @@ def _publish_evaluation(self, rt: AgentRuntime, t: float, trigger: SensorTrigger
     if rt.calibrating is not None:
         self._calibration_progress(rt)
 
+
+# -- issue 12, the hosted streams' round: the methods as they were before the loop read
+# the streams' watchdog time and stop flag as attributes (and checked a stream only when
+# one of them said so). ``_timeout_ms_with_wait`` is ``DaemonLoop._timeout_ms``,
+# ``_read_streams`` ``DaemonLoop._read_streams``, ``stream_check`` and
+# ``stream_timeout_s`` ``HostedStream.check`` and ``HostedStream.timeout_s`` (taking the
+# stream as ``self``), all unchanged.
+
+def _timeout_ms_with_wait(self, now: float, wait: float | None = None) -> int:
+    """The poll's timeout: milliseconds until the next due agent, skeleton, status,
+    timer or watchdog. ``wait``: :meth:`_control_wait` of ``now``, if taken already
+    (a second call at the same time gives the same)."""
+    # min() of each candidate as comparisons (no calls; the values are never NaN)
+    due = self._status_due
+    for rt in self.agents.values():
+        if rt.due < due:
+            due = rt.due
+        if rt.skeleton_pending:
+            at = rt.skeleton_sent_at + SKELETON_REPUBLISH_INTERVAL_S
+            if at < due:
+                due = at
+    control = self.control
+    if control is not None:
+        if wait is None:
+            wait = self._control_wait(now)
+        if wait > 0.0:
+            if now + wait < due:
+                due = now + wait  # then the socket is polled again
+        elif control.pending:
+            return 0  # requests read and waiting: answer them in the next iteration
+    if self._timers and self._timers[0][0] < due:
+        due = self._timers[0][0]
+    if self._streams:  # a hosted port's watchdog
+        now_ns = time.monotonic_ns()
+        for st in self._streams.values():
+            at = now + st.timeout_s(now_ns)
+            if at < due:
+                due = at
+    if self._status_dirty and self._last_status + STATUS_MIN_GAP_S < due:
+        due = self._last_status + STATUS_MIN_GAP_S
+    left = due - now
+    return math.ceil(left * 1000.0) if left > 0.0 else 0
+
+def _read_streams(self, events: dict[Any, int]) -> bool:
+    """Read the hosted ports that are readable (their frames go to the hand-over) and
+    hand back those whose watchdog fired, whose read failed or whose device stops;
+    whether a read delivered frames (put by this thread: no wake-up of the pipe)."""
+    now_ns = time.monotonic_ns()
+    fresh = False
+    for fd, stream in list(self._streams.items()):
+        keep = True
+        if fd in events:
+            keep = stream.on_readable()
+            fresh = fresh or stream.fresh
+        if not (keep and stream.check(now_ns)):
+            self._unhost(stream)
+    return fresh
+
+def stream_check(self, now_ns: int) -> bool:
+    """The watchdog and the stop (host thread, every iteration); False: hand it back."""
+    stop = self._stop
+    if self._ended or (stop.asked if self._flagged else stop.is_set()):
+        return False
+    if now_ns - self._last_valid > self._watchdog_ns:
+        self.stalled = f"no valid reading for {self.device.watchdog_s:g} s"
+        return False
+    return True
+
+def stream_timeout_s(self, now_ns: int) -> float:
+    """Seconds until :meth:`check` must run again (the watchdog's deadline)."""
+    left = (self._last_valid + self._watchdog_ns - now_ns) / 1e9
+    return left if left > 0.0 else 0.0  # max(0.0, left) without its call

@@ -160,7 +160,8 @@ def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
     # A 12-bird frame (180 bytes) trickles in over 15.6 ms: the port reports readable
     # only once the frame's bytes are in but the last 3 ms of them (its VMIN; a read that
     # frames what is there), then once the rest is in: two reads per frame, not one per
-    # chunk. The reader thread gets the port back as it was.
+    # chunk. The reader thread gets the port back as it was. (The host rearms the port,
+    # sets its VMIN, after each read, once it handled the read's frames.)
     master, slave = os.openpty()
     tty.setraw(slave)
     link = open_link("serial", {"port": os.ttyname(slave)})
@@ -183,6 +184,8 @@ def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
         os.write(master, first[:20])
         assert wait_until(lambda: waiting.poll(0), 10.0)  # nothing asked yet: any byte
         assert stream.on_readable() and got == []
+        assert vmin() == 0  # the VMIN is the rearm's
+        stream.rearm()
         assert vmin() == 160 - ahead  # what the frame still needs, but its last 3 ms
         os.write(master, first[20:144])
         assert wait_until(lambda: arrived(124), 10.0)
@@ -190,6 +193,7 @@ def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
         os.write(master, first[144:150])
         assert wait_until(lambda: waiting.poll(0), 10.0)
         assert stream.on_readable() and got == [] and not stream.fresh
+        stream.rearm()
         assert vmin() == 30  # the frame's last two records
         os.write(master, first[150:170])
         assert wait_until(lambda: arrived(20), 10.0)
@@ -197,6 +201,8 @@ def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
         os.write(master, first[170:] + second[:7])
         assert wait_until(lambda: waiting.poll(0), 10.0)
         assert stream.on_readable() and stream.fresh
+        assert vmin() == 30  # the frame's posture before the tcsetattr
+        stream.rearm()
         assert len(got) == 1 and got[0].valid.all()  # the rest in one read
         assert link._serial.in_waiting == 0
         assert vmin() == 173 - ahead  # the next frame's 7 bytes are in

@@ -1,7 +1,8 @@
 """The loop's methods rewritten for fewer calls per iteration and per evaluation give what
 the frozen copies of ``reference_loop`` gave: the poll's timeout and the control credit,
-the loop rate, and what follows an agent's update (the posture's stamps and actions, the
-agent's schedule, the status dirtiness), over many random fake loops."""
+the loop rate, what follows an agent's update (the posture's stamps and actions, the
+agent's schedule, the status dirtiness), the hosted streams' reads, checks and hand-backs
+and the control credit over a run, over many random fake loops."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import copy
 import math
 import os
 import random
+import threading
 from collections import deque
 from types import SimpleNamespace
 
@@ -19,8 +21,58 @@ import zmq
 
 from mocapd.animation.action import ActionState
 from mocapd.daemon.loop import DaemonLoop, LoopStats, SensorTrigger
+from mocapd.drivers.device import _ALWAYS_ASKED, HostedStream, _StopFlag
 
 CASES = 3000
+#: what ``time.monotonic_ns`` says while a case runs
+NOW_NS = 5_000_000_000_000
+
+
+class _Stream:
+    """A hosted stream as the loop (and the frozen ``check``/``timeout_s``) see it: its
+    watchdog due ``left_ns`` after :data:`NOW_NS`, the read scripted."""
+
+    def __init__(self, fd: int, left_ns: int, stop: object, ended: bool, kept: bool,
+                 fresh: bool, as_it_was: bool) -> None:
+        self.fd = fd
+        self.device = SimpleNamespace(watchdog_s=2.0)
+        self.stalled = ""
+        self._watchdog_ns = 2_000_000_000
+        self._stop = stop
+        self._flagged = isinstance(stop, _StopFlag)
+        self.stop_flag = stop if self._flagged else _ALWAYS_ASKED
+        self._ended = self.ended = ended
+        self.watchdog_due_ns = NOW_NS + left_ns
+        self._last_valid = self.watchdog_due_ns - self._watchdog_ns
+        self._kept, self._fresh, self.fresh = kept, fresh, False
+        self.as_it_was = as_it_was
+        self.calls: list[str] = []
+
+    def on_readable(self) -> bool:
+        self.calls.append("read")
+        self.fresh = self._kept and self._fresh
+        return self._kept
+
+    def rearm(self) -> None:
+        self.calls.append("rearm")
+
+    def check(self, now_ns: int) -> bool:
+        self.calls.append("check")
+        if self.as_it_was:
+            return ref.stream_check(self, now_ns)
+        return HostedStream.check(self, now_ns)  # type: ignore[arg-type]
+
+    def timeout_s(self, now_ns: int) -> float:
+        return ref.stream_timeout_s(self, now_ns)
+
+
+def _stream_pair(rng: random.Random, fd: int) -> tuple[_Stream, _Stream]:
+    left_ns = rng.choice([0, 1, -1, rng.randint(-500_000_000, 2_000_000_000)])
+    stop = rng.choice([_StopFlag, threading.Event])()
+    if rng.random() < 0.2:
+        stop.set()
+    args = (fd, left_ns, stop, rng.random() < 0.1, rng.random() < 0.9, rng.random() < 0.5)
+    return _Stream(*args, as_it_was=True), _Stream(*args, as_it_was=False)
 
 
 def _fake_timing(rng: random.Random) -> SimpleNamespace:
@@ -38,9 +90,8 @@ def _fake_timing(rng: random.Random) -> SimpleNamespace:
         control = SimpleNamespace(pending=rng.choice([0, 0, 1, 7]))
     timers = sorted((rng.uniform(0.0, 3.0), i, None) for i in range(rng.choice([0, 0, 1, 3])))
     streams = {}
-    for fd in range(rng.choice([0, 1, 2])):
-        left = rng.uniform(-0.5, 2.0)
-        streams[fd] = SimpleNamespace(timeout_s=lambda now_ns, left=left: left)
+    for fd in range(rng.choice([0, 1, 2, 3])):
+        streams[fd] = _stream_pair(rng, fd)[0]  # both views of a stream's watchdog
     budget = rng.choice([0.002, 0.0005])
     return SimpleNamespace(
         agents=agents, control=control, _timers=timers, _streams=streams,
@@ -56,7 +107,9 @@ def _bind(fake: SimpleNamespace, control_wait) -> SimpleNamespace:
     return fake
 
 
-def test_the_poll_timeout_and_the_control_credit_are_those_of_the_reference() -> None:
+def test_the_poll_timeout_and_the_control_credit_are_those_of_the_reference(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("time.monotonic_ns", lambda: NOW_NS)
     rng = random.Random(12)
     for _ in range(CASES):
         fake = _fake_timing(rng)
@@ -65,6 +118,8 @@ def test_the_poll_timeout_and_the_control_credit_are_those_of_the_reference() ->
         new = _bind(copy.copy(fake), DaemonLoop._control_wait)
         expected = ref._timeout_ms(old, now)
         assert DaemonLoop._timeout_ms(new, now) == expected
+        assert ref._timeout_ms_with_wait(_bind(copy.copy(fake), ref._control_wait),
+                                         now) == expected
         assert (new._control_credit, new._credit_at) == (old._control_credit, old._credit_at)
         # as the loop runs them: the credit taken first (and handed over, now)
         old = _bind(copy.copy(fake), ref._control_wait)
@@ -75,6 +130,89 @@ def test_the_poll_timeout_and_the_control_credit_are_those_of_the_reference() ->
         assert wait == expected_wait
         assert DaemonLoop._timeout_ms(new, now, wait) == expected
         assert (new._control_credit, new._credit_at) == (old._control_credit, old._credit_at)
+
+
+def test_a_full_control_credit_need_not_be_refilled() -> None:
+    """The loop takes the control credit before each poll only when it is not full (a
+    full one stays full): over random runs of polls and served requests, its waits and
+    credits are those of taking it every time."""
+    rng = random.Random(7)
+    for _ in range(300):
+        budget = rng.choice([0.002, 0.0005])
+        old = SimpleNamespace(control_budget_s=budget, _control_credit=budget,
+                              _credit_at=0.0)
+        new = copy.copy(old)
+        now = 0.0
+        for _ in range(200):
+            now += rng.choice([0.0, rng.uniform(0.0, 0.02), rng.uniform(0.0, 0.0005)])
+            wait = ref._control_wait(old, now)
+            assert (DaemonLoop._control_wait(new, now) if new._control_credit < budget
+                    else 0.0) == wait
+            assert new._control_credit == old._control_credit
+            if wait == 0.0 and rng.random() < 0.4:  # iterate serves requests
+                now += rng.uniform(0.0, 0.0001)
+                assert DaemonLoop._control_wait(new, now) == ref._control_wait(old, now)
+                spent = rng.uniform(0.0, 0.004)
+                old._control_credit -= spent
+                new._control_credit -= spent
+            assert new._control_credit == old._control_credit
+
+
+def _batch() -> SimpleNamespace:
+    return SimpleNamespace(hosted=[], calls=[], states_changed=False, frames={}, stop=False)
+
+
+def _iteration_loop(streams: dict[int, _Stream]) -> SimpleNamespace:
+    """A loop as far as ``iterate`` looks at it with no agent, timer or request."""
+    loop = SimpleNamespace(
+        _streams=dict(streams), _rearm=[], unhosted=[], taken=0, agents={},
+        control=SimpleNamespace(socket="control", pending=0),
+        publisher=SimpleNamespace(socket="publisher"), scene=SimpleNamespace(links={}),
+        _timers=[], _status_due=math.inf, _status_dirty=False, _last_status=0.0,
+        period=math.inf, stats=LoopStats())
+
+    def take() -> SimpleNamespace:
+        loop.taken += 1
+        return _batch()
+
+    def unhost(stream: _Stream) -> None:
+        loop.unhosted.append(stream.fd)
+        del loop._streams[stream.fd]
+
+    loop.handover = SimpleNamespace(fd=-1, take=take)
+    loop._unhost = unhost
+    return loop
+
+
+def test_the_hosted_streams_are_read_checked_and_handed_back_as_they_were(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """An iteration reads, checks and hands back hosted streams as the frozen
+    ``_read_streams`` did (a stream not checked is one whose check would have passed);
+    each stream read and kept is rearmed: at once when its read delivered nothing, after
+    the iteration (the loop's ``_rearm``) when it delivered frames."""
+    monkeypatch.setattr("time.monotonic_ns", lambda: NOW_NS)
+    rng = random.Random(3)
+    for _ in range(CASES):
+        pairs = [_stream_pair(rng, fd) for fd in range(rng.choice([1, 1, 2, 3]))]
+        events = {fd: 1 for fd in range(len(pairs)) if rng.random() < 0.7}
+        if rng.random() < 0.2:
+            events[-1] = 1  # the hand-over's pipe
+        old = _iteration_loop({s.fd: s for s, _ in pairs})
+        new = _iteration_loop({s.fd: s for _, s in pairs})
+        fresh = ref._read_streams(old, events)
+        DaemonLoop.iterate(new, 1.0, events)
+        assert new.unhosted == old.unhosted
+        assert new.taken == int(fresh or -1 in events)
+        assert list(new._streams) == list(old._streams)
+        for a, b in pairs:
+            assert b.stalled == a.stalled
+            assert b.fresh == a.fresh
+            assert [c for c in b.calls if c == "read"] == [c for c in a.calls if c == "read"]
+            if "check" not in b.calls:
+                assert "check" not in a.calls or a.fd not in old.unhosted
+            read_kept = "read" in b.calls and b._kept
+            assert (b in new._rearm) == (read_kept and b.fresh)
+            assert ("rearm" in b.calls) == (read_kept and not b.fresh)
 
 
 def test_the_loop_rate_is_that_of_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -3,7 +3,9 @@
 Two Flocks' ports, one read the way it was (pyserial's read, VMIN lowered to 1 before a
 read above 64, the recordable proxy's ``__getattr__``), one the current way (``os.read``,
 VMIN lowered straight to what the frame will want, the serial proxy's own ``read``), get
-the same bytes in the same chunks, damaged at random: both must report readable alike
+the same bytes in the same chunks, damaged at random (the current one rearmed, its VMIN
+set, after each read, as its host does once it handled the read's frames): both must
+report readable alike
 and read the same bytes, give the same frames, faults and VMINs, record the same bytes
 while a recording runs, hand the port back as pyserial set it and fail alike when the
 pty hangs up.
@@ -116,6 +118,14 @@ class Side:
     def readable(self) -> bool:
         return bool(self.poller.poll(0))
 
+    def read(self) -> bool:
+        """A read as the host does it: ``on_readable``, then (current) ``rearm``."""
+        kept = self.stream.on_readable()
+        rearm = getattr(self.stream, "rearm", None)
+        if rearm is not None:
+            rearm()
+        return kept
+
     def close(self) -> None:
         self.link.close()
         if self.master >= 0:
@@ -203,7 +213,7 @@ def test_the_hosted_read_is_the_same_as_it_was(sides, tmp_path, seed):
             assert readable[0] == readable[1], f"chunk {i}"
             if not readable[0]:
                 break
-            kept = [side.stream.on_readable() for side in sides]
+            kept = [side.read() for side in sides]
             assert kept == [True, True]
             assert [s.stream.fresh for s in sides] == [sides[0].stream.fresh] * 2
             assert sides[0].link.taken == sides[1].link.taken
@@ -231,11 +241,11 @@ def test_the_hosted_read_is_the_same_as_it_was(sides, tmp_path, seed):
         os.write(side.master, chunks[0][:20])
         side.written += 20
         assert wait_until(side.readable, 10.0)
-        assert side.stream.on_readable() is True
+        assert side.read() is True
         os.close(side.master)
         side.master = -1
         assert wait_until(side.readable, 10.0)
-        assert side.stream.on_readable() is False
+        assert side.read() is False
         side.stream.finish()
     assert type(old.stream.error) is type(new.stream.error) is LinkLost
     assert str(old.stream.error).replace(old.link.port, "") == \
@@ -248,6 +258,6 @@ def test_a_stop_ends_the_hosted_read_as_it_did(sides):
         side.written += 15
         assert wait_until(side.settled, 10.0)
         side.device._stop.set()
-        assert side.stream.on_readable() is False
+        assert side.read() is False
         assert isinstance(side.stream.error, DeviceStopped)
         assert side.link.taken == 0
