@@ -5,7 +5,9 @@ Also the daemon's side of one posture: ``Publisher.posture`` (quaternion, encodi
 per-agent template encoder (``mocapd.protocol.posture_encoder``, what the daemon runs)
 and with the general ``codec.encode`` it replaced, alternated in the same run; the
 encoders alone, hot and with the caches evicted before each call (a 64 Hz daemon runs
-cold), for postures and 12-sensor frames. Each figure carries the 1-minute load average.
+cold), for postures and 12-sensor frames; a Subscriber's decode of one posture with its
+per-agent template decoder (``mocapd.protocol.posture_decoder``) and with the general
+``codec.decode``, hot and cold. Each figure carries the 1-minute load average.
 
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--out FILE] [--messages N]``.
 Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/protocol.json``)
@@ -164,6 +166,59 @@ def bench_encoders_cold(calls: int = 400) -> dict[str, float]:
     return out
 
 
+def _daemon_frames(count: int, joints: bool) -> list[bytes]:
+    """Posture frames as the daemon publishes them: its template encoder, every stamp a
+    host clock reading, sequence numbers past 65535 (a stream running for a while)."""
+    encoder = PostureEncoder("alice")
+    frames = []
+    for i in range(count):
+        msg = make_posture(70_000 + i, joints)
+        now = time.monotonic_ns()
+        msg.stamps = Stamps(sample_ns=now - 900, receive_ns=now - 800, decode_ns=now - 700,
+                            solve_ns=now - 600, blend_ns=now - 500, publish_ns=now,
+                            publish_wall_ns=time.time_ns())
+        frames.append(encoder.encode(msg))
+    return frames
+
+
+def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
+    """A Subscriber's decode of one posture frame (``_accept``: the frame to the Message it
+    returns), with the per-agent template decoder it runs and with the general
+    ``codec.decode`` it replaced: hot (mean of a loop) and cold (caches evicted before each
+    call, as at 64 Hz)."""
+    out: dict[str, float] = {"load_1min": round(os.getloadavg()[0], 2)}
+    for name, joints in (("posture_128dof", False), ("posture_128dof_with_joints", True)):
+        frames = _daemon_frames(256, joints)
+        for variant in ("general", "template"):
+            sub = Subscriber("tcp://127.0.0.1:1", agents=["alice"], topics=["posture"],
+                             keep_all=True)
+            try:
+                if variant == "general":
+                    sub.decoder = _GeneralDecoder(sub.max_frame_size)
+                feed = iter(frames * (1 + 5 * 2000 // len(frames)))
+                assert sub._accept(next(feed)) is not None
+                out[f"{name}_{variant}_hot_us"] = round(
+                    time_per_call(lambda s=sub, f=feed: s._accept(next(f)), 2000), 2)
+                cold = iter(frames * (1 + calls // len(frames)))
+                out[f"{name}_{variant}_cold_us"] = round(
+                    cold_us_per_call(lambda s=sub, f=cold: s._accept(next(f)), calls), 2)
+                if variant == "template":
+                    assert sub.decoder.general == 1, "every frame but the first: template"
+            finally:
+                sub.close()
+    return out
+
+
+class _GeneralDecoder:
+    """What ``Subscriber`` decoded with before the template decoder: ``codec.decode``."""
+
+    def __init__(self, max_size: int) -> None:
+        self.max_size = max_size
+
+    def decode(self, frame: bytes) -> codec.Decoded:
+        return codec.decode(frame, self.max_size)
+
+
 def make_sensors(seq: int, n: int = 12) -> SensorsMessage:
     rng = np.random.default_rng(seq)
     q = rng.normal(size=(n, 4))
@@ -285,6 +340,7 @@ def main() -> int:
         "posture_128dof_with_joints": bench_codec(joints=True),
         "sensors_12": bench_sensors_codec(),
         "encoders_cold": bench_encoders_cold(),
+        "subscriber_decode": bench_subscriber_decode(),
         "publish_128dof": bench_publish(joints=False),
         "publish_128dof_with_joints": bench_publish(joints=True),
         "publish_128dof_cold": bench_publish(joints=False, postures=800, cold=True),
