@@ -51,6 +51,7 @@ from mocapd.mocap.solver import (
     SolverError,
 )
 from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, TimeAligner
+from mocapd.numpy_direct import copyto
 from mocapd.rotations import _IDENTITY_FLAT, _QUAT_PRODUCT_COEF
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,8 @@ def _quadratic_of(maps: np.ndarray) -> np.ndarray:
     identity, as a linear map of q (x) q (``quat_to_matrix_batch``'s L times K (x) K)."""
     kron = np.einsum("sik,sjl->sijkl", maps, maps).reshape(len(maps), 16, 16)
     return np.matmul(_QUAT_PRODUCT_COEF.T, kron)
+
+_INT64 = np.dtype(np.int64)
 
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
 # that costs more than the work on a few dozen flags
@@ -322,7 +325,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             if frame.sample_ns is None:       # every sensor at the frame's time
                 self.aligner.add_all_readings(frame.received_ns * 1e-9, self._readings)
             else:
-                sample = frame.sample_times_ns()
+                sample = frame.sample_ns          # (sample_times_ns() as it is, no call)
+                if sample.__class__ is not np.ndarray or sample.dtype is not _INT64:
+                    sample = frame.sample_times_ns()
                 self.aligner.add_readings((sample if exact else sample[:s_count]) * 1e-9,
                                           self._readings)
             self._aligned_for = None
@@ -605,7 +610,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         else:
             np.matmul(quadratic, self._qq_column, out=self._rot_column)
             self._rot_flat += _IDENTITY_FLAT
-            np.copyto(self._held_rot, self._rot, where=valid[:, None, None])
+            copyto(self._held_rot, self._rot, where=valid[:, None, None])
 
     def _offsets_quadratic(self, cal: Calibration) -> np.ndarray:
         """``_segment_quadratic`` for world-frame quaternions (the smoothed path)."""

@@ -53,6 +53,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from mocapd.animation.skeleton import NodeType, Skeleton
+from mocapd.numpy_direct import clip, copyto
 
 #: Joints that carry a rotation another joint of the same group can carry too; they stay
 #: at rest unless a share is configured (see docs/live-mocap.md).
@@ -68,6 +69,7 @@ DEFAULT_STEP_CONFIRM = 3
 DEFAULT_LOCK_RESOLUTION = 1e-3
 
 _EYE = np.eye(3)
+_FLOAT64 = np.dtype(np.float64)
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
 # that costs more than the work on a few dozen flags
 _any = np.logical_or.reduce
@@ -355,12 +357,13 @@ class OrientationSolver:
                 self._held_rows = np.flatnonzero(parent & self._full)
                 self._held_key = key
             self._gimbal_rows = self._held_rows if self._held_rows.size else None
-        segment_rot = np.asarray(segment_rot, dtype=float)
+        if segment_rot.__class__ is not np.ndarray or segment_rot.dtype is not _FLOAT64:
+            segment_rot = np.asarray(segment_rot, dtype=float)
         n = self._n_fit
         if not n:
             if out is None:
                 return self.rest_values.copy()
-            np.copyto(out, self.rest_values)
+            copyto(out, self.rest_values)
             return out
         # Each fitted joint's target: its group's rotation relative to the group's parent.
         # (the gathers and products write into buffers and views made once:
@@ -404,7 +407,7 @@ class OrientationSolver:
         result = self._limit_steps(raw)
         if out is None:
             return result.copy() if result is raw else result
-        np.copyto(out, result)
+        copyto(out, result)
         return out
 
     def _split_in_place(self) -> None:
@@ -469,9 +472,7 @@ class OrientationSolver:
         r00, r02 of its local rotation r (``g``, (n, 5): the buffer ``_g``)."""
         n = self._n_fit
         np.arctan2(self._g_num, self._g_den, out=self._y_outer)
-        clip = np.maximum(self._g_sin, -1.0, out=self._sin_clip)
-        np.minimum(clip, 1.0, out=clip)
-        np.arcsin(clip, out=self._y_middle)
+        np.arcsin(clip(self._g_sin, -1.0, 1.0, out=self._sin_clip), out=self._y_middle)
         # The usual frame in six calls: no held parent, no full joint near its lock
         # (|sin b| within the lock's threshold) and the first branch fits (below). Then
         # what follows gives the first branch, exactly. The check runs over the sine

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocapd.numpy_direct import copyto
+
 #: Modes of :class:`TimeAligner` (``off``: the newest readings as they are).
 MODES = ("interpolate", "predict", "off")
 #: Default bound: a reading older than the newest one by more than this is stale.
@@ -142,7 +144,7 @@ class TimeAligner:
             # every sensor once (the caller's rows are distinct)
             if first > float(np.maximum.reduce(times[:, -1])) and \
                     bool(_all(np.equal(sample_s, first))):
-                np.copyto(self._older, self._newer)        # every row shifts
+                copyto(self._older, self._newer)        # every row shifts
                 times[rows, -1] = first
                 self.positions[rows, -1] = position
                 self.orientations[rows, -1] = orientation
@@ -154,7 +156,7 @@ class TimeAligner:
                 # every sensor newer, at its own time (a device that samples its sensors
                 # in turn, e.g. a Flock in group mode): every row shifts, by slices
                 self._uniform_s = None
-                np.copyto(self._older, self._newer)        # every row shifts
+                copyto(self._older, self._newer)        # every row shifts
                 times[rows, -1] = sample_s
                 self.positions[rows, -1] = position
                 self.orientations[rows, -1] = orientation
@@ -191,9 +193,9 @@ class TimeAligner:
             # every sensor newer, all at one time: the shift and the readings in two copies
             # (a NaN first never gets here; a NaN elsewhere is not counted equal, as in
             # np.equal)
-            np.copyto(self._older, self._newer)
+            copyto(self._older, self._newer)
             times[:] = first
-            np.copyto(self._last_readings, readings)
+            copyto(self._last_readings, readings)
             self._uniform_s = first
             self._uniform_rows = None
             self._uniform_before_s = float(np.minimum.reduce(self._before_time))
@@ -202,9 +204,9 @@ class TimeAligner:
             # every sensor newer, at its own time (a device that samples its sensors in
             # turn, e.g. a Flock in group mode): the shift, the times and the readings
             self._uniform_s = None
-            np.copyto(self._older, self._newer)
-            np.copyto(times, sample_s)
-            np.copyto(self._last_readings, readings)
+            copyto(self._older, self._newer)
+            copyto(times, sample_s)
+            copyto(self._last_readings, readings)
             return
         self.add(self._rows, sample_s, readings[:, :3], readings[:, 3:])
 
@@ -216,7 +218,7 @@ class TimeAligner:
         if not sample_s > float(np.maximum.reduce(times[:, -1])):
             self.add(self._rows, np.full(len(times), float(sample_s)), position, orientation)
             return
-        np.copyto(self._older, self._newer)
+        copyto(self._older, self._newer)
         times[:, -1] = sample_s
         self.positions[:, -1] = position
         self.orientations[:, -1] = orientation
@@ -232,9 +234,9 @@ class TimeAligner:
             self.add(self._rows, np.full(len(times), float(sample_s)), readings[:, :3],
                      readings[:, 3:])
             return
-        np.copyto(self._older, self._newer)
+        copyto(self._older, self._newer)
         times[:] = sample_s
-        np.copyto(self._last_readings, readings)
+        copyto(self._last_readings, readings)
         self._uniform_s = float(sample_s)
         self._uniform_rows = None
         self._uniform_before_s = float(np.minimum.reduce(self._before_time))
@@ -262,8 +264,8 @@ class TimeAligner:
         times = self.times
         newest = times[:, -1]
         has = valid & (newest > -np.inf)
-        np.copyto(out.position, self.positions[:, -1])
-        np.copyto(out.orientation, self.orientations[:, -1])
+        copyto(out.position, self.positions[:, -1])
+        copyto(out.orientation, self.orientations[:, -1])
         if not _any(has):
             out.target_s = None
             out.fresh[:] = False
@@ -336,13 +338,13 @@ class TimeAligner:
                 out.stale[:] = False
                 self._out_all_fresh = True
         else:
-            np.copyto(out.fresh, valid)
+            copyto(out.fresh, valid)
             out.stale[:] = False
             self._out_all_fresh = False
         q = self._last_q
         if self.mode == "off":        # the newest readings as they are
-            np.copyto(out.position, self._p_b)
-            np.copyto(out.orientation, q)
+            copyto(out.position, self._p_b)
+            copyto(out.orientation, q)
             return out
         # p_a + 1 (p_b - p_a), as interpolated (NaN where either lacks a position)
         p_a, p_b = self._p_a, self._p_b
@@ -350,8 +352,8 @@ class TimeAligner:
         if valid is None:
             np.add(p_a, step, out=out.position)
         else:
-            np.copyto(out.position, p_b)
-            np.copyto(out.position, p_a + step, where=valid[:, None])
+            copyto(out.position, p_b)
+            copyto(out.position, p_a + step, where=valid[:, None])
         # |q| per sensor: (1, 4) @ (4, 1) products, into a buffer
         norm = np.matmul(self._last_q_row, self._last_q_column, out=self._norm)
         np.sqrt(norm, out=norm)
@@ -360,6 +362,6 @@ class TimeAligner:
             np.divide(q, norm, out=out.orientation)
         else:     # (an invalid reading may be all zeros: no division by zero)
             unit = np.divide(q, np.maximum(norm, 1e-300))
-            np.copyto(out.orientation, q)
-            np.copyto(out.orientation, unit, where=valid[:, None])
+            copyto(out.orientation, q)
+            copyto(out.orientation, unit, where=valid[:, None])
         return out
