@@ -70,6 +70,8 @@ DEFAULT_LOCK_RESOLUTION = 1e-3
 
 _EYE = np.eye(3)
 _FLOAT64 = np.dtype(np.float64)
+#: np.where without its array-function dispatch (a Python call)
+_where = getattr(np.where, "_implementation", np.where)
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
 # that costs more than the work on a few dozen flags
 _any = np.logical_or.reduce
@@ -546,9 +548,9 @@ class OrientationSolver:
             tie &= distance[1] < distance[0]
             use_alt |= tie
         if clamped is self._clamp_t:
-            chosen = np.where(use_alt[:, None], self._clamp_alt, self._clamp_first)
+            chosen = _where(use_alt[:, None], self._clamp_alt, self._clamp_first)
         else:
-            chosen = np.where(use_alt[:, None], clamped[n:], clamped[:n])
+            chosen = _where(use_alt[:, None], clamped[n:], clamped[:n])
         self._previous = chosen
         self._previous_alt = use_alt
         return chosen

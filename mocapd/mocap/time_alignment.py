@@ -95,6 +95,7 @@ class TimeAligner:
         self._out.orientation[:, 0] = 1.0
         self._rows = np.arange(n)
         self._all_valid = np.ones(n, dtype=bool)
+        self._n = n
         # Views and buffers of the every-sensor paths (add_readings, _align_uniform).
         self._older = self._history[:, :-1]
         self._newer = self._history[:, 1:]
@@ -189,7 +190,7 @@ class TimeAligner:
         times = self._last_time
         samples = sample_s.tolist()
         first = samples[0]
-        if first > float(np.maximum.reduce(times)) and samples.count(first) == len(samples):
+        if first > float(np.maximum.reduce(times)) and samples.count(first) == self._n:
             # every sensor newer, all at one time: the shift and the readings in two copies
             # (a NaN first never gets here; a NaN elsewhere is not counted equal, as in
             # np.equal)
