@@ -247,16 +247,16 @@ class HostedStream:
     A serial port trickles a frame in over milliseconds (a 12-bird Flock frame: 15.6 ms
     at 115200 baud), and its descriptor is readable as soon as a byte is in. When the
     driver knows how many bytes the next frame still needs (``bytes_to_frame``), the
-    port's ``VMIN`` is set to that after each read (at most 255): a non-canonical tty's
-    ``poll`` then reports readable only once that many bytes are in (a hang-up is
-    reported at once), so the host reads a frame once or twice instead of once per chunk
-    (twice when the frame still needs more than ``2 * WAKE_AHEAD_S`` of the line: a
-    first read :data:`WAKE_AHEAD_S` before its end, which only frames bytes). A VMIN
-    above 64 is lowered for the read itself (above 64 Linux hands a non-blocking read 64
-    bytes at a time): to the VMIN the frame will want after the read when the bytes in
-    do not complete it (one ``tcsetattr`` where lowering to 1 and raising again took
-    two), else to 1. A VMIN is set only when it changes. :meth:`finish` puts ``VMIN``
-    back before the reader thread takes the port again.
+    port's ``VMIN`` is set to that by the :meth:`rearm` after each read (at most 255):
+    a non-canonical tty's ``poll`` then reports readable only once that many bytes are
+    in (a hang-up is reported at once), so the host reads a frame once or twice instead
+    of once per chunk (twice when the frame still needs more than ``2 * WAKE_AHEAD_S``
+    of the line: a first read :data:`WAKE_AHEAD_S` before its end, which only frames
+    bytes). A VMIN above 64 is lowered for the read itself (above 64 Linux hands a
+    non-blocking read 64 bytes at a time): to the VMIN the frame will want after the read
+    when the bytes in do not complete it (one ``tcsetattr`` where lowering to 1 and
+    raising again took two), else to 1. A VMIN is set only when it changes.
+    :meth:`finish` puts ``VMIN`` back before the reader thread takes the port again.
     """
 
     def __init__(self, device: Device, link: Link, fd: int) -> None:
