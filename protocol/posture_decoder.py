@@ -1,4 +1,4 @@
-"""Posture frames read from per-layout templates: the same messages as ``codec.decode``.
+"""Posture (and sensors) frames read from per-layout templates: ``codec.decode``'s messages.
 
 The inverse of :mod:`mocapd.protocol.posture_encoder`. An agent's posture frames have
 the same layout every frame (the same keys in the same order, the same DOF and node
@@ -11,7 +11,9 @@ its constant bytes with the template's, and the same value checks as the general
 decoder (finite floats, unit quaternion, weights in [0, 1]). Anything else (another
 layout, an unusual msgpack form, a bad value, a truncated or mutated frame) goes to
 :func:`mocapd.protocol.codec.decode`, which reads it or raises the ProtocolError naming
-the field: the template only ever returns what the general decoder would have.
+the field: the template only ever returns what the general decoder would have. A
+device's ``sensors`` frames go the same way (the layout :class:`SensorsEncoder` packs:
+every sensor valid).
 """
 
 from __future__ import annotations
@@ -25,13 +27,15 @@ import numpy as np
 from mocapd.protocol import topics
 from mocapd.protocol.codec import MAX_FRAME_SIZE, Decoded, decode, pack
 from mocapd.protocol.control import map_header
-from mocapd.protocol.posture_encoder import _Layout, array_header
+from mocapd.protocol.posture_encoder import _Layout, array_header, bin_header
 from mocapd.protocol.schema import (
     QUATERNION_NORM_TOLERANCE,
+    SCHEMA_VERSION,
     STAMP_FIELDS,
     WIRE_FLOAT,
     ActionInfo,
     PostureMessage,
+    SensorsMessage,
     Stamps,
 )
 
@@ -79,6 +83,8 @@ class _Template:
     ``skeleton_version`` (float bytes, weights, stamps) alternating constant and variable
     items, so that ``values[0::2]`` are the constant bytes and ``values[1::2]`` the parts."""
 
+    kind = topics.POSTURE
+
     def __init__(self, topic: str, message: PostureMessage) -> None:
         agent = message.agent
         n_dof = message.dof.shape[0]
@@ -104,26 +110,9 @@ class _Template:
                           + pack("state") + pack(state) + pack("weight") + b"\xcb", "d"))
             tail = b""
         tail += layout.before_stamps
-        present = [(name, getattr(message.stamps, name)) for name in STAMP_FIELDS]
-        present = [(name, value) for name, value in present if value is not None]
-        tail += map_header(len(present))
-        #: the stamp fields present, in wire order
-        self.stamp_names = tuple(name for name, _ in present)
-        #: indices in the variable parts of stamps packed as positive fixints (< 0x80)
-        small = []
-        for i, (name, value) in enumerate(present):
-            head, code, fixint = _uint_form(value)
-            if fixint:
-                small.append(self.n_arrays + len(self.actions) + i)
-            items.append((tail + pack(name) + head, code))
-            tail = b""
-        self.small = tuple(small)
-        self.all_stamps = len(present) == len(STAMP_FIELDS)
-        fmt = ">" + "".join(f"{len(const)}s{code}" for const, code in items)
-        if tail:
-            fmt += f"{len(tail)}s"
-        self.struct = struct.Struct(fmt)
-        self.constants = tuple(const for const, _ in items) + ((tail,) if tail else ())
+        self.stamp_names, self.all_stamps, self.small, tail = _stamp_items(
+            message.stamps, tail, self.n_arrays + len(self.actions), items)
+        self.struct, self.constants = _struct_of(items, tail)
         #: the identity of this layout (a message of another one makes a new template)
         self.key = layout_key(message)
 
@@ -179,14 +168,148 @@ class _Template:
         if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
             return None
         stamp_values = parts[n_arrays + n_actions:]
-        stamps = (Stamps(*stamp_values) if self.all_stamps
-                  else Stamps(**dict(zip(self.stamp_names, stamp_values, strict=True))))
+        stamps = Stamps(*stamp_values) if self.all_stamps else _stamps_of(self, stamp_values)
         return PostureMessage(
             agent=self.name, seq=seq, skeleton_version=version, dof=floats[:n_dof],
             gm_position=floats[n_dof:n_dof + 3], gm_quaternion=q,
             joints=None if self.n_nodes is None else floats[n_dof + 7:].reshape(self.n_nodes, 3),
             actions=infos, stamps=stamps,
         )
+
+
+def _stamp_items(stamps: Stamps, tail: bytes, first: int,
+                 items: list[tuple[bytes, str]]) -> tuple[tuple[str, ...], bool,
+                                                         tuple[int, ...], bytes]:
+    """Append the stamps map's items (after the constant ``tail``) to ``items``: ``(the
+    stamp fields present, whether all are, the indices in the variable parts, counted
+    from ``first``, of those packed as positive fixints, the constant tail left)``."""
+    present = [(name, getattr(stamps, name)) for name in STAMP_FIELDS]
+    present = [(name, value) for name, value in present if value is not None]
+    tail += map_header(len(present))
+    small = []
+    for i, (name, value) in enumerate(present):
+        head, code, fixint = _uint_form(value)
+        if fixint:
+            small.append(first + i)
+        items.append((tail + pack(name) + head, code))
+        tail = b""
+    return (tuple(name for name, _ in present), len(present) == len(STAMP_FIELDS),
+            tuple(small), tail)
+
+
+def _struct_of(items: list[tuple[bytes, str]], tail: bytes) -> tuple[struct.Struct,
+                                                                     tuple[bytes, ...]]:
+    """The struct of ``items`` (constant bytes, then the code of a variable part) and a
+    constant ``tail``, and the constants in order."""
+    fmt = ">" + "".join(f"{len(const)}s{code}" for const, code in items)
+    if tail:
+        fmt += f"{len(tail)}s"
+    return struct.Struct(fmt), tuple(const for const, _ in items) + ((tail,) if tail else ())
+
+
+def _stamps_of(template: Any, values: tuple[Any, ...]) -> Stamps:
+    """The Stamps of a template's stamp values (a subset of the fields)."""
+    return Stamps(**dict(zip(template.stamp_names, values, strict=True)))
+
+
+class _SensorsTemplate:
+    """One ``sensors`` topic's layout, as :class:`SensorsEncoder` packs it: every sensor
+    valid, positions present or not, ``device_time`` a float or nil."""
+
+    kind = topics.SENSORS
+
+    def __init__(self, topic: str, message: SensorsMessage) -> None:
+        device = message.device
+        n = message.valid.shape[0]
+        self.topic = topic
+        self.name = device
+        self.n = n
+        self.positions = message.positions is not None
+        self.device_time = message.device_time is not None
+        self.start = (topic.encode("ascii") + topics.TERMINATOR + map_header(9) + pack("v")
+                      + pack(list(SCHEMA_VERSION)) + pack("seq"))
+        items: list[tuple[bytes, str]] = [(
+            pack("device") + pack(device) + pack("n_sensors") + pack(n) + pack("orientations")
+            + bin_header(16 * n), f"{16 * n}s")]
+        tail = pack("positions")
+        if self.positions:
+            items.append((tail + bin_header(12 * n), f"{12 * n}s"))
+            tail = b""
+        else:
+            tail += pack(None)
+        tail += pack("valid") + pack(b"\x01" * n) + pack("device_time")
+        if self.device_time:
+            items.append((tail + b"\xcb", "d"))
+            tail = b""
+        else:
+            tail += pack(None)
+        tail += pack("stamps")
+        self.n_parts = len(items)
+        self.stamp_names, self.all_stamps, self.small, tail = _stamp_items(
+            message.stamps, tail, self.n_parts, items)
+        self.struct, self.constants = _struct_of(items, tail)
+        self.key = sensors_layout_key(message)
+
+    def read(self, frame: bytes) -> SensorsMessage | None:
+        """The sensors message in ``frame``, or None (as :meth:`_Template.read`)."""
+        if not frame.startswith(self.start):
+            return None
+        at = len(self.start)
+        seq = frame[at]
+        if seq < 0x80:
+            at += 1
+        else:
+            got = _read_uint(frame, at)
+            if got is None:
+                return None
+            seq, at = got
+        if len(frame) - at != self.struct.size:
+            return None
+        values = self.struct.unpack_from(frame, at)
+        if values[0::2] != self.constants:
+            return None
+        parts = values[1::2]
+        for i in self.small:
+            if parts[i] >= 0x80:
+                return None
+        n = self.n
+        orientations = np.frombuffer(parts[0], dtype=WIRE_FLOAT).astype(np.float32).reshape(
+            n, 4)
+        positions = None
+        if self.positions:
+            positions = np.frombuffer(parts[1], dtype=WIRE_FLOAT).astype(np.float32).reshape(
+                n, 3)
+            if not _all(_isfinite(positions), axis=None):
+                return None
+        if not _all(_isfinite(orientations), axis=None):
+            return None
+        # the general decoder's unit check, on the same float64 values
+        q = orientations.astype(np.float64)
+        norms = np.sqrt((q * q).sum(axis=-1))
+        if not (np.abs(norms - 1.0) <= QUATERNION_NORM_TOLERANCE).all():
+            return None
+        device_time = None
+        if self.device_time:
+            device_time = parts[self.n_parts - 1]
+            if not math.isfinite(device_time):
+                return None
+        stamp_values = parts[self.n_parts:]
+        stamps = Stamps(*stamp_values) if self.all_stamps else _stamps_of(self, stamp_values)
+        return SensorsMessage(
+            device=self.name, seq=seq, orientations=orientations, valid=np.ones(n, dtype=bool),
+            positions=positions, device_time=device_time, stamps=stamps,
+        )
+
+
+def sensors_layout_key(message: SensorsMessage) -> tuple[Any, ...] | None:
+    """What makes a sensors frame's layout that of another; None for a layout no template
+    covers (a sensor not valid)."""
+    if not message.valid.all():
+        return None
+    stamps = [getattr(message.stamps, name) for name in STAMP_FIELDS]
+    return (message.device, message.valid.shape[0], message.positions is None,
+            message.device_time is None,
+            tuple(None if v is None else _uint_form(v)[:2] for v in stamps))
 
 
 def layout_key(message: PostureMessage) -> tuple[Any, ...]:
@@ -199,7 +322,8 @@ def layout_key(message: PostureMessage) -> tuple[Any, ...]:
 
 
 class FrameDecoder:
-    """:func:`codec.decode` of every frame, posture frames through per-topic templates.
+    """:func:`codec.decode` of every frame, posture and sensors frames through per-topic
+    templates.
 
     ``fast`` and ``general`` count the frames each path decoded (a frame the general
     decoder refused is counted in neither). Not thread-safe.
@@ -226,22 +350,31 @@ class FrameDecoder:
                     message = None
                 if message is not None:
                     self.fast += 1
-                    return Decoded(template.topic, topics.POSTURE, template.name, message)
+                    return Decoded(template.topic, template.kind, template.name, message)
         decoded = decode(frame, self.max_size)
         self.general += 1
-        message = decoded.message
-        if (prefix is not None and decoded.kind == topics.POSTURE
-                and type(message) is PostureMessage and message.bones is None
-                and message.timecode is None):
-            self._learn(prefix, decoded.topic, message)
+        if prefix is not None:
+            self._learn(prefix, decoded)
         return decoded
 
-    def _learn(self, prefix: bytes, topic: str, message: PostureMessage) -> None:
-        """A template of ``message``'s layout for ``topic``, unless it has one already."""
-        old = self._templates.get(prefix)
-        if old is not None and old.key == layout_key(message):
+    def _learn(self, prefix: bytes, decoded: Decoded) -> None:
+        """A template of the layout of the message in ``decoded`` for its topic, unless it
+        has one already or no template covers that layout."""
+        message = decoded.message
+        if type(message) is PostureMessage:
+            if message.bones is not None or message.timecode is not None:
+                return
+            key, make = layout_key(message), _Template
+        elif type(message) is SensorsMessage:
+            key, make = sensors_layout_key(message), _SensorsTemplate
+            if key is None:
+                return
+        else:
             return
-        template = _Template(topic, message)
+        old = self._templates.get(prefix)
+        if old is not None and old.key == key:
+            return
+        template = make(decoded.topic, message)
         if old is None and len(self._templates) >= _TEMPLATES_MAX:
             del self._templates[next(iter(self._templates))]
         self._templates[prefix] = template

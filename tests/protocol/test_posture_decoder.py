@@ -6,9 +6,9 @@ of other kinds, and damaged frames (cut short, bytes changed, NaN, a quaternion 
 length, bad weights and ints, extra or missing keys): every frame decodes to the same
 message (field values and types, arrays bit for bit with the same dtype, shape, strides
 and flags) or is refused with the same ProtocolError as by the frozen copy of the
-decoder the Subscriber ran before. And through a real PUB/SUB on loopback, a Subscriber
-with the template decoder receives what one with the frozen decoder receives, with the
-same counters.
+decoder the Subscriber ran before. The same for sensors frames. And through a real
+PUB/SUB on loopback, a Subscriber with the template decoder receives what one with the
+frozen decoder receives, with the same counters.
 """
 
 from __future__ import annotations
@@ -293,10 +293,10 @@ def test_a_hand_made_frame_of_the_same_layout_with_narrow_stamps_falls_back():
 
 
 def _subscribers(ctx: zmq.Context, endpoint: str) -> tuple[Subscriber, Subscriber]:
-    new = Subscriber.recorder(endpoint, agents=["alice", "probe"], topics=("posture",),
-                              context=ctx)
-    old = Subscriber.recorder(endpoint, agents=["alice", "probe"], topics=("posture",),
-                              context=ctx)
+    new = Subscriber.recorder(endpoint, agents=["alice", "probe"],
+                              topics=("posture", "sensors"), context=ctx)
+    old = Subscriber.recorder(endpoint, agents=["alice", "probe"],
+                              topics=("posture", "sensors"), context=ctx)
     old.decoder = SimpleNamespace(decode=lambda frame: reference_decode(frame,
                                                                         old.max_frame_size))
     return new, old
@@ -312,6 +312,7 @@ def test_a_subscriber_on_loopback_receives_what_the_general_decoder_gave():
     rng = np.random.default_rng(17)
     probe = PostureEncoder("probe")
     alice = PostureEncoder("alice")
+    sensors = SensorsEncoder("flock")
     try:
         got: dict[int, list] = {id(new): [], id(old): []}
 
@@ -337,6 +338,10 @@ def test_a_subscriber_on_loopback_receives_what_the_general_decoder_gave():
                 frames.extend(_spoiled(frame)[int(rng.integers(40))::41])
             if i % 23 == 0:
                 frames.append(frame[:int(rng.integers(len(frame)))])
+            if i % 3 == 0:
+                frames.append(sensors.encode(_sensors(rng, i, 12, True, True, "all")))
+                if i % 27 == 0:
+                    frames.extend(_spoiled_sensors(frames[-1])[int(rng.integers(5))::6])
         for frame in frames:
             pub.send(frame)
         assert wait_until(lambda: probed(1), timeout=30), "every frame through"
@@ -345,19 +350,102 @@ def test_a_subscriber_on_loopback_receives_what_the_general_decoder_gave():
         old.close()
         pub.close(linger=0)
         ctx.term()
-    received = {key: [m for m in msgs if m.topic == "posture.alice"]
+    received = {key: [m for m in msgs if m.topic != "posture.probe"]
                 for key, msgs in got.items()}
     mine, theirs = received[id(new)], received[id(old)]
-    assert len(mine) == len(theirs) > 400
+    assert len(mine) == len(theirs) > 500
     for a, b in zip(mine, theirs, strict=True):
         assert a.raw == b.raw
         for name in ("topic", "kind", "name", "seq", "body", "dof", "joints", "actions",
                      "stamps", "skeleton"):
             assert _describe(getattr(a, name)) == _describe(getattr(b, name)), name
         assert (a.age_ns is None) == (b.age_ns is None)
-        assert a.gm is not None and np.array_equal(a.gm, b.gm)
+        assert (a.gm is None) == (a.kind == "sensors")
+        assert a.gm is None or np.array_equal(a.gm, b.gm)
     assert new.errors == old.errors and sum(new.errors.values()) > 40
     for counter in ("received", "gaps", "restarts"):
-        assert getattr(new, counter)["posture.alice"] == getattr(old, counter)["posture.alice"]
+        for topic in ("posture.alice", "sensors.flock"):
+            assert getattr(new, counter)[topic] == getattr(old, counter)[topic]
     assert new.restarts["posture.alice"] >= 1 and new.gaps["posture.alice"] > 0
-    assert new.decoder.fast > 300  # (the damaged frames of other valid layouts: general)
+    assert new.decoder.fast > 400  # (the damaged frames of other valid layouts: general)
+
+
+def _sensors(rng: np.random.Generator, seq: int, n: int, positions: bool,
+             device_time: bool, stamps: str) -> SensorsMessage:
+    return SensorsMessage(
+        device="flock", seq=seq, orientations=_unit(rng, n), valid=np.ones(n, bool),
+        positions=rng.uniform(-1, 1, (n, 3)) if positions else None,
+        device_time=float(rng.uniform(0, 1e5)) if device_time else None,
+        stamps=_posture(rng, seq, n_dof=0, stamps=stamps).stamps)
+
+
+@pytest.mark.parametrize(("n", "positions", "device_time", "stamps"),
+                         list(itertools.product([0, 1, 12, 16], [False, True], [False, True],
+                                                STAMP_KINDS)))
+def test_random_sensors_frames_equal_the_general_decoder(n, positions, device_time, stamps):
+    rng = np.random.default_rng(abs(hash((n, positions, device_time, stamps))) % 10_000)
+    encoder, decoder = SensorsEncoder("flock"), FrameDecoder()
+    seqs = BOUNDARIES + [int(s) for s in rng.integers(0, 2**63, 12)]
+    for seq in seqs:
+        frame = encoder.encode(_sensors(rng, seq, n, positions, device_time, stamps))
+        assert _same(decoder, frame)[0] == "ok"
+    if stamps != "small":
+        assert decoder.fast == len(seqs) - 1
+
+
+def _spoiled_sensors(frame: bytes) -> list[bytes]:
+    prefix, p = _payload(frame)
+    n = p["n_sensors"]
+    cases: list[dict] = []
+
+    def case(**changes: Any) -> None:
+        cases.append({**p, **changes})
+
+    orientations = np.frombuffer(p["orientations"], "<f4").reshape(n, 4)
+    for bad in (np.nan, np.inf, 3e38, 0.0, 1.01):
+        spoilt = orientations.copy()
+        spoilt[-1] = [bad, 0, 0, 0]
+        case(orientations=spoilt.tobytes())
+        if p["positions"] is not None:
+            positions = np.frombuffer(p["positions"], "<f4").copy()
+            positions[-1] = bad
+            case(positions=positions.tobytes())
+        valid = bytearray(p["valid"])
+        valid[-1] = 0  # an invalid sensor may carry anything
+        case(orientations=spoilt.tobytes(), valid=bytes(valid))
+    for value in (math.nan, math.inf, 1, None, "1", True):
+        case(device_time=value)
+    case(valid=b"\x02" * n)
+    case(valid=b"\x01" * (n + 1))
+    case(n_sensors=n + 1)
+    case(device="other")
+    case(positions=None)
+    case(seq=-1)
+    case(seq=1.0)
+    case(extra=1)
+    cases.append(dict(reversed(p.items())))
+    return [_repack(prefix, c) for c in cases]
+
+
+@pytest.mark.parametrize(("n", "positions", "device_time"),
+                         [(12, True, True), (3, False, False), (1, True, False)])
+def test_damaged_sensors_frames_have_the_general_decoders_outcome(n, positions, device_time):
+    rng = np.random.default_rng(n)
+    encoder, decoder = SensorsEncoder("flock"), FrameDecoder()
+    good = [encoder.encode(_sensors(rng, 100 + i, n, positions, device_time, "all"))
+            for i in range(4)]
+    assert _same(decoder, good[0])[0] == "ok"
+    frame = good[1]
+    damaged = _spoiled_sensors(frame) + [frame[:cut] for cut in range(len(frame))]
+    damaged += [frame + b"\0"]
+    for at in range(len(frame)):
+        for value in {frame[at] ^ 0xFF, frame[at] ^ 0x01, 0x00, 0x7F, 0xC0, 0xCB}:
+            damaged.append(frame[:at] + bytes((value,)) + frame[at + 1:])
+    outcomes = Counter()
+    for bad in damaged:
+        outcomes[_same(decoder, bad)[0]] += 1
+        assert _same(decoder, good[2])[0] == "ok"
+        fast = decoder.fast
+        assert _same(decoder, good[3])[0] == "ok"
+        assert decoder.fast == fast + 1
+    assert outcomes["raised"] > len(frame)
