@@ -7,7 +7,8 @@ and with the general ``codec.encode`` it replaced, alternated in the same run; t
 encoders alone, hot and with the caches evicted before each call (a 64 Hz daemon runs
 cold), for postures and 12-sensor frames; a Subscriber's decode of one posture with its
 per-agent template decoder (``mocapd.protocol.posture_decoder``) and with the general
-``codec.decode``, hot and cold. Each figure carries the 1-minute load average.
+``codec.decode``, hot and cold (and of a 12-sensor frame). Each figure carries the
+1-minute load average.
 
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--out FILE] [--messages N]``.
 Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/protocol.json``)
@@ -183,15 +184,18 @@ def _daemon_frames(count: int, joints: bool) -> list[bytes]:
 
 def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
     """A Subscriber's decode of one posture frame (``_accept``: the frame to the Message it
-    returns), with the per-agent template decoder it runs and with the general
-    ``codec.decode`` it replaced: hot (mean of a loop) and cold (caches evicted before each
-    call, as at 64 Hz)."""
+    returns), and of one 12-sensor frame, with the per-topic template decoder it runs and
+    with the general ``codec.decode`` it replaced: hot (mean of a loop) and cold (caches
+    evicted before each call, as at 64 Hz)."""
     out: dict[str, float] = {"load_1min": round(os.getloadavg()[0], 2)}
-    for name, joints in (("posture_128dof", False), ("posture_128dof_with_joints", True)):
-        frames = _daemon_frames(256, joints)
+    sensors = SensorsEncoder("flock")
+    for name, frames in (
+            ("posture_128dof", _daemon_frames(256, False)),
+            ("posture_128dof_with_joints", _daemon_frames(256, True)),
+            ("sensors_12", [sensors.encode(make_sensors(70_000 + i)) for i in range(256)])):
         for variant in ("general", "template"):
-            sub = Subscriber("tcp://127.0.0.1:1", agents=["alice"], topics=["posture"],
-                             keep_all=True)
+            sub = Subscriber("tcp://127.0.0.1:1", agents=["alice"],
+                             topics=["posture", "sensors"], keep_all=True)
             try:
                 if variant == "general":
                     sub.decoder = _GeneralDecoder(sub.max_frame_size)
