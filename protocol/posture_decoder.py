@@ -92,7 +92,10 @@ class _Template:
         layout = _Layout(agent, n_dof, n_nodes, None, None)
         self.topic = topic
         self.name = agent
+        #: the frame's first bytes: topic, map header, ``v``, the ``seq`` key
         self.start = topic.encode("ascii") + topics.TERMINATOR + layout.head
+        self.start_len = len(self.start)
+        self.after_seq_len = len(layout.after_seq)
         self.after_seq = layout.after_seq
         self.n_dof = n_dof
         self.n_nodes = n_nodes
@@ -118,10 +121,9 @@ class _Template:
 
     def read(self, frame: bytes) -> PostureMessage | None:
         """The posture in ``frame``, or None if the frame is not of this layout or any
-        value needs the general decoder's checks (which then refuse or accept it)."""
-        if not frame.startswith(self.start):
-            return None
-        at = len(self.start)
+        value needs the general decoder's checks (which then refuse or accept it). The
+        caller has checked that ``frame`` starts with :attr:`start`."""
+        at = self.start_len
         seq = frame[at]
         if seq < 0x80:  # a positive fixint, read inline (as skeleton_version's below)
             at += 1
@@ -132,7 +134,7 @@ class _Template:
             seq, at = got
         if not frame.startswith(self.after_seq, at):
             return None
-        at += len(self.after_seq)
+        at += self.after_seq_len
         version = frame[at]
         if version < 0x80:
             at += 1
@@ -228,6 +230,7 @@ class _SensorsTemplate:
         self.device_time = message.device_time is not None
         self.start = (topic.encode("ascii") + topics.TERMINATOR + map_header(9) + pack("v")
                       + pack(list(SCHEMA_VERSION)) + pack("seq"))
+        self.start_len = len(self.start)
         items: list[tuple[bytes, str]] = [(
             pack("device") + pack(device) + pack("n_sensors") + pack(n) + pack("orientations")
             + bin_header(16 * n), f"{16 * n}s")]
@@ -252,9 +255,7 @@ class _SensorsTemplate:
 
     def read(self, frame: bytes) -> SensorsMessage | None:
         """The sensors message in ``frame``, or None (as :meth:`_Template.read`)."""
-        if not frame.startswith(self.start):
-            return None
-        at = len(self.start)
+        at = self.start_len
         seq = frame[at]
         if seq < 0x80:
             at += 1
@@ -333,17 +334,24 @@ class FrameDecoder:
         self.max_size = max_size
         self.fast = 0
         self.general = 0
-        #: topic + NUL (bytes) -> the template of that posture topic
-        self._templates: dict[bytes, _Template] = {}
+        #: topic + NUL (bytes) -> the template of that posture or sensors topic
+        self._templates: dict[bytes, _Template | _SensorsTemplate] = {}
+        self._last: _Template | _SensorsTemplate | None = None
 
     def decode(self, frame: Any) -> Decoded:
         """The decoded frame, as :func:`codec.decode`; ProtocolError for a bad frame."""
         prefix = None
         if type(frame) is bytes and len(frame) <= self.max_size:
-            end = frame.find(topics.TERMINATOR, 0, topics.TOPIC_MAX_LENGTH + 1)
-            prefix = frame[:end + 1]
-            template = self._templates.get(prefix)
+            template = self._last
+            # the last frame's template (one agent: no topic look-up), else the topic's
+            if template is None or not frame.startswith(template.start):
+                end = frame.find(topics.TERMINATOR, 0, topics.TOPIC_MAX_LENGTH + 1)
+                prefix = frame[:end + 1]
+                template = self._templates.get(prefix)
+                if template is not None and not frame.startswith(template.start):
+                    template = None
             if template is not None:
+                self._last = template
                 try:
                     message = template.read(frame)
                 except (IndexError, struct.error):  # cut short: the general decoder says so
@@ -353,7 +361,9 @@ class FrameDecoder:
                     return Decoded(template.topic, template.kind, template.name, message)
         decoded = decode(frame, self.max_size)
         self.general += 1
-        if prefix is not None:
+        if type(frame) is bytes and len(frame) <= self.max_size:
+            if prefix is None:
+                prefix = frame[:frame.find(topics.TERMINATOR) + 1]
             self._learn(prefix, decoded)
         return decoded
 
@@ -378,3 +388,4 @@ class FrameDecoder:
         if old is None and len(self._templates) >= _TEMPLATES_MAX:
             del self._templates[next(iter(self._templates))]
         self._templates[prefix] = template
+        self._last = None  # (it may be the one replaced or dropped)
