@@ -99,7 +99,6 @@ class _Template:
         self.after_seq = layout.after_seq
         self.n_dof = n_dof
         self.n_nodes = n_nodes
-        self.n_floats = layout.floats_end
         self.n_arrays = len(layout.floats_sizes)
         items: list[tuple[bytes, str]] = []  # (constant bytes, the struct code after them)
         for head, size in zip(layout.floats_heads, layout.floats_sizes, strict=True):
