@@ -521,8 +521,11 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             pos = None  # only the location sensor's position is needed: see _place
             # Tracker-frame quaternion q -> segment rotation in one product: the matrix
             # entries are a quadratic form of q per sensor (``_segment_quadratic``).
-            self._segment_rotations(aligned.orientation, self._segment_quadratic(cal),
-                                    all_valid, valid)
+            # (the usual frame: _segment_quadratic's check inline, no call)
+            quadratic = self._quadratic if cal.offsets is self._s2s_offsets and \
+                self.alignment is self._s2s_alignment and self._s2s is self._quadratic_of \
+                else self._segment_quadratic(cal)
+            self._segment_rotations(aligned.orientation, quadratic, all_valid, valid)
         gm_rot = None if self.scope.drives_location else self.posture.gm[:3, :3]
         # The rotation limit leaves alone the joints of a sensor lost now (held below)
         # or in the last frame (back from being held).
