@@ -7,6 +7,8 @@ Measures, on the default-12 placement:
   bookkeeping, stamps), without the agent's blending and FK, every sensor valid;
 - ``action_frame_one_lost``: the same with one sensor (the left forearm) lost;
 - ``action_frame_smoothing``: the same with the One Euro filter on;
+- each action frame's ``fast_path``: the share of frames whose solve took the solver's
+  usual-frame path (no gimbal lock near, the first branch within the limits);
 - ``action_frame_cold``: ``action_frame`` at the daemon's pace, one frame every 1/64 s
   with the thread asleep between (caches and branch predictors cold, as in the daemon,
   where the device's frames come apart: the NUMBER of calls a frame is what counts).
@@ -88,15 +90,22 @@ def _calibrated_action(skeleton, segments, **params: Any):
     return action
 
 
-def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
+def _fast_path(solver) -> bool:
+    """Whether the solver's last solve took its usual-frame path (no lock near, the
+    first branch fits: its angles are then one of its output buffers' views)."""
+    return any(solver._previous is v for v in solver._chosen_views)
+
+
+def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float], float]:
     """Wall and CPU microseconds of ``action.execute`` per frame (the feed is not
-    counted)."""
+    counted), and the share of frames whose solve took the usual-frame path."""
     # The motion plays REPEAT times on one clock: every frame's time is newer than the
     # last (a frame not newer than a sensor's last reading would only replace it).
     n = len(pos)
     frames = [SensorFrame("tracker", k, pos[k % n], quat[k % n], valid, int(1e9 + k * 1e7))
               for k in range(REPEAT * n)]
     out, cpu = [], []
+    fast = 0
     for k, frame in enumerate(frames):
         action.feed(frame)
         c = time.thread_time_ns()
@@ -104,7 +113,8 @@ def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
         action.execute(1.0 + k * 0.01)
         out.append((time.perf_counter_ns() - a) / 1000)
         cpu.append((time.thread_time_ns() - c) / 1000)
-    return out, cpu
+        fast += _fast_path(action.solver)
+    return out, cpu, fast / len(frames)
 
 
 def _cold_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
@@ -159,14 +169,17 @@ def measure() -> dict[str, Any]:
     smooth = _action_frames(_calibrated_action(skeleton, segments, smoothing=True),
                             pos, quat, all_valid)
     cold = _cold_frames(action, pos, quat, all_valid)
+    def frame_figures(figures: tuple[list[float], list[float], float]) -> dict[str, float]:
+        return _percentiles(figures[0], figures[1]) | {"fast_path": round(figures[2], 3)}
+
     return {
         "commit": _commit(),
         "sensors": len(segments),
         "frames": FRAMES * REPEAT,
         "solve": _percentiles(solve, solve_cpu),
-        "action_frame": _percentiles(*whole),
-        "action_frame_one_lost": _percentiles(*lost) | {"lost": LOST_SEGMENT},
-        "action_frame_smoothing": _percentiles(*smooth),
+        "action_frame": frame_figures(whole),
+        "action_frame_one_lost": frame_figures(lost) | {"lost": LOST_SEGMENT},
+        "action_frame_smoothing": frame_figures(smooth),
         "action_frame_cold": _percentiles(*cold) | {"period_s": round(COLD_PERIOD_S, 4)},
         "load_average_1min": {"before": round(load_before[0], 2),
                               "after": round(os.getloadavg()[0], 2)},
