@@ -27,7 +27,7 @@ import numpy as np
 from mocapd.protocol import topics
 from mocapd.protocol.codec import MAX_FRAME_SIZE, Decoded, decode, pack
 from mocapd.protocol.control import map_header
-from mocapd.protocol.posture_encoder import _Layout, array_header, bin_header
+from mocapd.protocol.posture_encoder import PostureLayout, array_header, bin_header
 from mocapd.protocol.schema import (
     QUATERNION_NORM_TOLERANCE,
     SCHEMA_VERSION,
@@ -89,7 +89,7 @@ class _Template:
         agent = message.agent
         n_dof = message.dof.shape[0]
         n_nodes = None if message.joints is None else message.joints.shape[0]
-        layout = _Layout(agent, n_dof, n_nodes, None, None)
+        layout = PostureLayout(agent, n_dof, n_nodes, None, None)
         self.topic = topic
         self.name = agent
         #: the frame's first bytes: topic, map header, ``v``, the ``seq`` key

@@ -98,7 +98,7 @@ def _wire(arrays: list[np.ndarray]) -> tuple[np.ndarray, bool]:
     return wire, math.isfinite(wire @ wire)
 
 
-class _Layout:
+class PostureLayout:
     """The constant parts of one layout's payload, and where each float array sits."""
 
     def __init__(self, agent: str, n_dof: int, n_nodes: int | None,
@@ -188,7 +188,7 @@ class PostureEncoder(_TemplateEncoder):
     def __init__(self, agent: str) -> None:
         super().__init__(topics.posture_topic(agent))
         self.agent = agent
-        self._layouts: dict[tuple[Any, ...], _Layout] = {}
+        self._layouts: dict[tuple[Any, ...], PostureLayout] = {}
         self._action_heads: dict[tuple[str, str, str], bytes] = {}
         #: the last skeleton version seen and its packed form
         self._version: int = -1
@@ -255,7 +255,7 @@ class PostureEncoder(_TemplateEncoder):
         if layout is None:
             if len(self._layouts) >= _LAYOUTS_MAX:
                 self._layouts.clear()
-            layout = self._layouts[key] = _Layout(self.agent, *key)
+            layout = self._layouts[key] = PostureLayout(self.agent, *key)
         if version != self._version:
             self._packed_version, self._version = pack_uint(version), version
         data = memoryview(wire.tobytes())
