@@ -138,7 +138,8 @@ class _CountedScaled(WeightTrajectory):
 
 def test_a_subclass_counting_its_changes_is_cached_and_one_that_does_not_is_not() -> None:
     assert WeightTrajectory.counts_changes and _CountedScaled.counts_changes
-    assert not _Scaled.counts_changes and not AvailabilityTrajectory.counts_changes
+    assert not _Scaled.counts_changes
+    assert AvailabilityTrajectory.counts_changes  # live mocap's weights count theirs too
 
 
 def test_a_trajectory_that_counts_its_changes_gives_the_reference_frames(human) -> None:
