@@ -496,6 +496,15 @@ class OrientationSolver:
                 self._previous_alt = self._no_alt
                 return first
             no_lock = bool(_all(self._check_ok_lock))
+            # No lock near: the first branch (signs applied) and its |a - mid| are in
+            # the fast check's buffers. A miss that only a clamp of the first branch
+            # mends (a straight elbow's rounding past its limit) needs no branch choice.
+            if no_lock and self._cf_bound is not None:
+                first = self._chosen_views[k]
+                if self._clamped_first(first):
+                    self._previous = first
+                    self._previous_alt = self._cf_alt
+                    return first
         both = self._both
         angles = both[:n]
         angles[...] = self._y_angles
@@ -505,6 +514,14 @@ class OrientationSolver:
                 self._previous = first
                 self._previous_alt = self._no_alt
                 return first
+            if self._cf_bound is not None:
+                first = np.multiply(angles, self._flip, out=self._chosen_views[self._buffer])
+                d = np.subtract(first, self._fit_mid, out=self._cf_d)
+                np.abs(d, out=d)
+                if self._clamped_first(first):
+                    self._previous = first
+                    self._previous_alt = self._cf_alt
+                    return first
         # Both Tait-Bryan branches of every joint, signs fixed, clamped in one call; the
         # other branch wins for full 3-DOF joints when it fits the limits better (a
         # shoulder abducted past 90 degrees). The other branch is wrap(angles * (1, -1,
@@ -554,6 +571,35 @@ class OrientationSolver:
         self._previous = chosen
         self._previous_alt = use_alt
         return chosen
+
+    def _clamped_first(self, first: np.ndarray) -> bool:
+        """Whether the branch choice (below in ``_angles``) would take the clamped first
+        branch of every joint; then write it over ``first`` (n, 3), signs applied,
+        exactly as the branch choice's clamp computes it. ``_cf_d`` holds |first - mid|.
+
+        The branch choice takes the other branch of a full joint only when its miss is
+        within 1e-9 of the first's (or below). On the first and last axes the other
+        branch's angle is a + pi: around the circle at least pi - half - |a - mid| from
+        the range, which its miss (the linear distance to the nearer limit) is at
+        least. The first branch's miss is sum |t - clip(t)| with t = mod(pi + mid - a,
+        2 pi) of the five-call clamp while every |a - mid| < pi (on the middle axis:
+        b in [-pi/2, pi/2] and a middle within pi/2 of 0, else not certified; on the
+        first and last axes, |a - mid| >= pi alone exceeds the bound). So the first
+        branch wins, beyond every tie, when |a - mid| + |c - mid| + miss is below
+        2 pi - half_a - half_c by ``_CF_MARGIN``. Joints with fewer axes never take
+        the other branch (a NaN fails the check: the branch choice handles it).
+        """
+        t = np.subtract(self._cf_centre, first, out=self._cf_t)
+        np.mod(t, _TWO_PI, out=t)
+        u = np.fmax(t, self._cf_low, out=self._cf_u)
+        np.fmin(u, self._cf_high, out=u)
+        miss = np.subtract(t, u, out=self._cf_miss)
+        np.abs(miss, out=miss)
+        total = np.matmul(self._cf_terms, self._cf_weights, out=self._cf_total)
+        if not _all(np.less(total, self._cf_bound, out=self._cf_ok)):
+            return False
+        np.subtract(self._cf_centre, u, out=first)
+        return True
 
     def _lock_and_first(self, g: np.ndarray, angles: np.ndarray) -> np.ndarray | None:
         """``angles`` near a lock (``_lock_combination``) and under held parents
@@ -831,7 +877,12 @@ class OrientationSolver:
         self._y_outer = self._gy[:, 5::2]
         self._y_middle = self._gy[:, 6]
         self._sin_clip = np.empty(n)
-        self._check_d = np.empty((n, 4))
+        # the fast check's |(sin b, a, b, c) - mid| then _clamped_first's first-branch
+        # misses |t - clip(t)|: one buffer, so one product weighs them
+        self._cf_terms = np.zeros((n, 7))
+        self._check_d = self._cf_terms[:, :4]
+        self._cf_d = self._cf_terms[:, 1:4]
+        self._cf_miss = self._cf_terms[:, 4:]
         self._check_ok = np.empty((n, 4), dtype=bool)
         self._check_ok_lock = self._check_ok[:, 0]
         self._check_flip = np.concatenate([np.ones((n, 1)), self._flip], axis=1)
@@ -891,6 +942,29 @@ class OrientationSolver:
             self._clamp_t = np.empty((2 * n, 3))
             self._clamp_first = self._clamp_t[:n]
             self._clamp_alt = self._clamp_t[n:]
+        # _clamped_first: the first branch's clamp (the five-call clamp's first rows) and
+        # the bound its |a - mid| (first and last axes) and misses must stay below
+        self._cf_bound: np.ndarray | None = None
+        if self._clamp_centre is not None:
+            self._cf_centre = self._clamp_centre[:n]
+            self._cf_low = self._clamp_low[:n]
+            self._cf_high = self._clamp_high[:n]
+            self._cf_t = np.empty((n, 3))
+            self._cf_u = np.empty((n, 3))
+            self._cf_total = np.empty(n)
+            self._cf_ok = np.empty(n, dtype=bool)
+            self._cf_weights = np.array([0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0])
+            half = (self._hi2[:n] - self._lo2[:n]) / 2.0
+            mid = (self._hi2[:n] + self._lo2[:n]) / 2.0
+            bound = np.where(self._full, _TWO_PI - half[:, 0] - half[:, 2] - _CF_MARGIN,
+                             np.inf)
+            # a middle range centred beyond +-(pi/2 - 1e-6) could put b pi or more from
+            # its middle, where the linear miss is not the circular one: not certified
+            bound[self._full & (np.abs(mid[:, 1]) >= np.pi / 2.0 - 1e-6)] = -np.inf
+            self._cf_bound = bound
+        #: _previous_alt after a _clamped_first solve (all False; its own array, so a
+        #: probe can tell the paths apart)
+        self._cf_alt = np.zeros(n, dtype=bool)
         self._miss_terms = np.empty((2 * n, 3))
         self._miss = np.empty(2 * n)
         self._miss_first = self._miss[:n]
@@ -955,6 +1029,9 @@ _TB_SIGN = np.array([-1.0, -1.0, 1.0, 1.0, 1.0])
 #: _first_branch_fits: the other branch misses by pi - reach > 1e-9 (with room for the
 #: rounding of reach)
 _ALT_MARGIN = np.pi - 2e-9
+#: _clamped_first: the other branch misses by more than the first plus this (beyond the
+#: branch choice's 1e-9, with room for the rounding of both misses)
+_CF_MARGIN = 1e-8
 
 
 def _xyz_coefficients() -> np.ndarray:

@@ -1,0 +1,141 @@
+"""The solver against a frozen copy of itself from before the clamped-first-branch path
+(``reference_solver_clamp``): a joint whose first Tait-Bryan branch misses its limits by
+what a clamp mends, the other branch certainly worse, takes the clamped first branch
+without the branch choice.
+
+The same DOF values BIT FOR BIT, the same last-frame angles (the continuity's
+reference), the same refusals, over poses with the readings' rounding (joints on a limit,
+a straight elbow or knee, a few thousandths of a degree past it), joints far past limits,
+shoulders abducted past 90 degrees (the other branch wins), near-lock poses,
+arbitrary orientations, held sensors, NaN readings, the rotation limit on and off, with
+or without the location segment.
+"""
+
+import numpy as np
+import pytest
+import reference_solver_clamp
+
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.mocap.placement import load_profile
+from mocapd.mocap.solver import DEFAULT_ZERO_SHARE, OrientationSolver
+from mocapd.rotations import rotvec_to_matrix
+
+SEGMENTS = load_profile("default-12").segments
+LOCK_DOF = ("l_shoulder_abduction", "r_shoulder_abduction", "l_hip_abduction")
+
+
+def _frames(skeleton, nodes, rng, n):
+    """Segment rotations and GM rotations of many kinds of pose (module doc)."""
+    lim = skeleton.dof_limits
+    lock = [skeleton.dof_index(name) for name in LOCK_DOF]
+    rest = [int(d) for j in skeleton.joints for d in j.dofs
+            if (j.name[2:] if j.name[:2] in ("l_", "r_") else j.name) in DEFAULT_ZERO_SHARE]
+    dof = skeleton.rest_dof.copy()
+    gm = skeleton.rest_gm.copy()
+    out = []
+    for k in range(n):
+        kind = k % 8
+        if kind == 0:
+            dof = rng.uniform(lim[:, 0], lim[:, 1])
+        elif kind in (1, 2):
+            dof = np.clip(dof + rng.normal(0.0, 0.02, len(dof)), lim[:, 0], lim[:, 1])
+        elif kind == 3:
+            # some DOF on a limit (then the rounding puts them just past it)
+            dof = rng.uniform(lim[:, 0], lim[:, 1])
+            at = rng.random(len(dof)) < 0.4
+            dof[at] = np.where(rng.random(at.sum()) < 0.5, lim[at, 0], lim[at, 1])
+        elif kind == 4:
+            # some DOF past a limit by up to 1 rad
+            dof = rng.uniform(lim[:, 0], lim[:, 1])
+            past = rng.random(len(dof)) < 0.3
+            over = rng.uniform(0.0, 1.0, past.sum())
+            dof[past] = np.where(rng.random(past.sum()) < 0.5, lim[past, 0] - over,
+                                 lim[past, 1] + over)
+        dof[rest] = skeleton.rest_dof[rest]
+        if kind in (5, 6):
+            for d in lock:
+                # near the lock and past it: pi/2 off by 0, 1e-9 .. 0.5 rad either way
+                off = 0.0 if k % 11 == 0 else 10.0 ** rng.uniform(-9, -0.3) * rng.choice(
+                    [-1, 1])
+                dof[d] = np.pi / 2 + off
+        gm[:3, :3] = rotvec_to_matrix(rng.normal(0.0, 1.0, 3))
+        rot = forward_kinematics(skeleton, dof, gm)[nodes, :3, :3]
+        if kind != 7 and k % 3:
+            # the readings' rounding: about 1e-5 .. 1e-3 rad about a random axis
+            v = rng.normal(size=(len(nodes), 3))
+            v *= (10.0 ** rng.uniform(-5, -3, len(nodes)) / np.linalg.norm(v, axis=1))[:, None]
+            rot = rot @ rotvec_to_matrix(v)
+        if kind == 7:
+            v = rng.normal(size=(len(nodes), 3))
+            v *= (rng.uniform(0.0, 3.0, len(nodes)) / np.linalg.norm(v, axis=1))[:, None]
+            rot = rotvec_to_matrix(v)
+        out.append((rot, gm[:3, :3].copy()))
+    return out
+
+
+def _path(solver) -> str:
+    if solver._previous_alt is solver._cf_alt:
+        return "clamped"
+    if any(solver._previous is v for v in solver._chosen_views):
+        return "usual"
+    return "general"
+
+
+@pytest.mark.parametrize("location", ["pelvis", None])
+@pytest.mark.parametrize("max_step", [np.radians(45.0), None])
+def test_solver_equals_the_frozen_copy_bit_for_bit(skeleton, location, max_step):
+    rng = np.random.default_rng(41)
+    kw = dict(location_segment=location, max_step=max_step)
+    new = OrientationSolver(skeleton, SEGMENTS, **kw)
+    old = reference_solver_clamp.OrientationSolver(skeleton, SEGMENTS, **kw)
+    s_count = len(SEGMENTS)
+    paths = {"usual": 0, "clamped": 0, "general": 0}
+    for k, (rot, gm_rot) in enumerate(_frames(skeleton, new.nodes, rng, 800)):
+        held = None
+        if k % 13 in (3, 4, 5):               # a sensor (or two) held for a while
+            held = np.zeros(s_count, dtype=bool)
+            held[rng.choice(s_count, 1 + k % 2, replace=False)] = True
+        free = None if held is None else rng.random(len(new.scope_dof)) < 0.3
+        if k % 37 == 36:
+            rot = rot.copy()
+            rot[rng.integers(s_count)] = np.nan
+        if k == 500:                           # the parameter changed at run time
+            new.lock_resolution = old.lock_resolution = 0.02
+        if k == 650:
+            new.lock_resolution = old.lock_resolution = 0.0
+        got = new.solve(rot, gm_rot, free, held)
+        want = old.solve(rot, gm_rot, free, held)
+        paths[_path(new)] += 1
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(new._previous, old._previous)
+        np.testing.assert_array_equal(new._previous_alt, old._previous_alt)
+        np.testing.assert_array_equal(new.refused_now, old.refused_now)
+        assert new.refused == old.refused
+        # the same input again (the loop faster than the device)
+        np.testing.assert_array_equal(new.solve(rot, gm_rot, free, held),
+                                      old.solve(rot, gm_rot, free, held))
+    # every path taken often
+    assert min(paths.values()) > 30, paths
+
+
+def test_straight_limbs_take_the_clamped_first_branch(skeleton):
+    """Elbows and knees straight (flexion on its limit 0): the readings' rounding alone
+    puts them a few thousandths of a degree past it, and that no longer needs the branch
+    choice: the clamped first branch, as the frozen copy's branch choice gives."""
+    rng = np.random.default_rng(42)
+    new = OrientationSolver(skeleton, SEGMENTS)
+    old = reference_solver_clamp.OrientationSolver(skeleton, SEGMENTS)
+    lim = skeleton.dof_limits
+    straight = [skeleton.dof_index(f"{s}_{j}_flexion") for s in "lr" for j in ("elbow", "knee")]
+    clamped = 0
+    for _ in range(200):
+        dof = lim.mean(axis=1) + 0.2 * (lim[:, 1] - lim[:, 0]) / 2 * rng.uniform(-1, 1, len(lim))
+        dof[straight] = lim[straight, 0]
+        rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[new.nodes, :3, :3]
+        v = rng.normal(size=(len(new.nodes), 3))
+        v *= (2.4e-4 / np.linalg.norm(v, axis=1))[:, None]
+        rot = rot @ rotvec_to_matrix(v)
+        np.testing.assert_array_equal(new.solve(rot), old.solve(rot))
+        np.testing.assert_array_equal(new._previous, old._previous)
+        clamped += _path(new) == "clamped"
+    assert clamped > 100
