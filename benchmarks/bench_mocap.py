@@ -8,7 +8,9 @@ Measures, on the default-12 placement:
 - ``action_frame_one_lost``: the same with one sensor (the left forearm) lost;
 - ``action_frame_smoothing``: the same with the One Euro filter on;
 - each action frame's ``fast_path``: the share of frames whose solve took the solver's
-  usual-frame path (no gimbal lock near, the first branch within the limits);
+  usual-frame path (no gimbal lock near, the first branch within the limits), and
+  ``clamp_path``: the share that took the clamped first branch (a joint just past a
+  limit, the other branch certainly worse: no branch choice);
 - ``action_frame_cold``: ``action_frame`` at the daemon's pace, one frame every 1/64 s
   with the thread asleep between (caches and branch predictors cold, as in the daemon,
   where the device's frames come apart: the NUMBER of calls a frame is what counts).
@@ -90,22 +92,26 @@ def _calibrated_action(skeleton, segments, **params: Any):
     return action
 
 
-def _fast_path(solver) -> bool:
+def _solve_path(solver) -> tuple[bool, bool]:
     """Whether the solver's last solve took its usual-frame path (no lock near, the
-    first branch fits: its angles are then one of its output buffers' views)."""
-    return any(solver._previous is v for v in solver._chosen_views)
+    first branch fits: its angles are then one of its output buffers' views), and
+    whether it took the clamped first branch (its own all-False ``_previous_alt``)."""
+    clamped = solver._previous_alt is getattr(solver, "_cf_alt", None)
+    return not clamped and any(solver._previous is v for v in solver._chosen_views), clamped
 
 
-def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float], float]:
+def _action_frames(action, pos, quat, valid
+                   ) -> tuple[list[float], list[float], float, float]:
     """Wall and CPU microseconds of ``action.execute`` per frame (the feed is not
-    counted), and the share of frames whose solve took the usual-frame path."""
+    counted), and the shares of frames whose solve took the usual-frame path and the
+    clamped first branch."""
     # The motion plays REPEAT times on one clock: every frame's time is newer than the
     # last (a frame not newer than a sensor's last reading would only replace it).
     n = len(pos)
     frames = [SensorFrame("tracker", k, pos[k % n], quat[k % n], valid, int(1e9 + k * 1e7))
               for k in range(REPEAT * n)]
     out, cpu = [], []
-    fast = 0
+    fast = clamp = 0
     for k, frame in enumerate(frames):
         action.feed(frame)
         c = time.thread_time_ns()
@@ -113,8 +119,10 @@ def _action_frames(action, pos, quat, valid) -> tuple[list[float], list[float], 
         action.execute(1.0 + k * 0.01)
         out.append((time.perf_counter_ns() - a) / 1000)
         cpu.append((time.thread_time_ns() - c) / 1000)
-        fast += _fast_path(action.solver)
-    return out, cpu, fast / len(frames)
+        usual, clamped = _solve_path(action.solver)
+        fast += usual
+        clamp += clamped
+    return out, cpu, fast / len(frames), clamp / len(frames)
 
 
 def _cold_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
@@ -169,8 +177,10 @@ def measure() -> dict[str, Any]:
     smooth = _action_frames(_calibrated_action(skeleton, segments, smoothing=True),
                             pos, quat, all_valid)
     cold = _cold_frames(action, pos, quat, all_valid)
-    def frame_figures(figures: tuple[list[float], list[float], float]) -> dict[str, float]:
-        return _percentiles(figures[0], figures[1]) | {"fast_path": round(figures[2], 3)}
+    def frame_figures(figures: tuple[list[float], list[float], float, float]
+                      ) -> dict[str, float]:
+        return _percentiles(figures[0], figures[1]) | {"fast_path": round(figures[2], 3),
+                                                       "clamp_path": round(figures[3], 3)}
 
     return {
         "commit": _commit(),
