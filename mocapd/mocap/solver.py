@@ -578,16 +578,17 @@ class OrientationSolver:
         exactly as the branch choice's clamp computes it. ``_cf_d`` holds |first - mid|.
 
         The branch choice takes the other branch of a full joint only when its miss is
-        within 1e-9 of the first's (or below). On the first and last axes the other
+        within 1e-9 of the first's or below. On the first and last axes the other
         branch's angle is a + pi: around the circle at least pi - half - |a - mid| from
-        the range, which its miss (the linear distance to the nearer limit) is at
-        least. The first branch's miss is sum |t - clip(t)| with t = mod(pi + mid - a,
-        2 pi) of the five-call clamp while every |a - mid| < pi (on the middle axis:
-        b in [-pi/2, pi/2] and a middle within pi/2 of 0, else not certified; on the
-        first and last axes, |a - mid| >= pi alone exceeds the bound). So the first
-        branch wins, beyond every tie, when |a - mid| + |c - mid| + miss is below
-        2 pi - half_a - half_c by ``_CF_MARGIN``. Joints with fewer axes never take
-        the other branch (a NaN fails the check: the branch choice handles it).
+        the range, and its miss (the linear distance to the nearer limit) is at least
+        that. The first branch's miss is sum |t - clip(t)|, t = mod(pi + mid - a, 2 pi)
+        of the five-call clamp, while every |a - mid| < pi: on the middle axis b lies
+        in [-pi/2, pi/2], so a middle range centred within pi/2 of 0 ensures it (other
+        joints are not certified); on the first and last axes |a - mid| >= pi makes the
+        sum below exceed its bound. So the first branch wins, beyond every tie, when
+        |a - mid| + |c - mid| + the miss stays below 2 pi - half_a - half_c by
+        ``_CF_MARGIN``. Joints with fewer axes never take the other branch. A NaN fails
+        the check (the branch choice handles it).
         """
         t = np.subtract(self._cf_centre, first, out=self._cf_t)
         np.mod(t, _TWO_PI, out=t)
