@@ -581,25 +581,27 @@ class OrientationSolver:
         within 1e-9 of the first's or below. On the first and last axes the other
         branch's angle is a + pi: around the circle at least pi - half - |a - mid| from
         the range, and its miss (the linear distance to the nearer limit) is at least
-        that. The first branch's miss is sum |t - clip(t)|, t = mod(pi + mid - a, 2 pi)
-        of the five-call clamp, while every |a - mid| < pi: on the middle axis b lies
-        in [-pi/2, pi/2], so a middle range centred within pi/2 of 0 ensures it (other
-        joints are not certified); on the first and last axes |a - mid| >= pi makes the
-        sum below exceed its bound. So the first branch wins, beyond every tie, when
-        |a - mid| + |c - mid| + the miss stays below 2 pi - half_a - half_c by
-        ``_CF_MARGIN``. Joints with fewer axes never take the other branch. A NaN fails
-        the check (the branch choice handles it).
+        that. The first branch's miss is the sum of max(|a - mid| - half, 0) while
+        every |a - mid| < pi: on the middle axis b lies in [-pi/2, pi/2], so a middle
+        range centred within pi/2 of 0 ensures it (other joints are not certified); on
+        the first and last axes |a - mid| >= pi makes the sum below exceed its bound.
+        So the first branch wins, beyond every tie, when |a - mid| + |c - mid| + the
+        miss stays below 2 pi - half_a - half_c by ``_CF_MARGIN``. Joints with fewer
+        axes never take the other branch. A NaN fails the check (the branch choice
+        handles it).
         """
-        t = np.subtract(self._cf_centre, first, out=self._cf_t)
-        np.mod(t, _TWO_PI, out=t)
-        u = np.fmax(t, self._cf_low, out=self._cf_u)
-        np.fmin(u, self._cf_high, out=u)
-        miss = np.subtract(t, u, out=self._cf_miss)
-        np.abs(miss, out=miss)
-        total = np.matmul(self._cf_terms, self._cf_weights, out=self._cf_total)
+        miss = np.subtract(self._check_d, self._cf_half, out=self._cf_miss)
+        np.maximum(miss, 0.0, out=miss)
+        np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
+        total = np.add(self._cf_spread, self._cf_misses, out=self._cf_total)
         if not _all(np.less(total, self._cf_bound, out=self._cf_ok)):
             return False
-        np.subtract(self._cf_centre, u, out=first)
+        # the five-call clamp of the branch choice, on the first branch's rows
+        t = np.subtract(self._cf_centre, first, out=self._cf_t)
+        np.mod(t, _TWO_PI, out=t)
+        np.fmax(t, self._cf_low, out=t)
+        np.fmin(t, self._cf_high, out=t)
+        np.subtract(self._cf_centre, t, out=first)
         return True
 
     def _lock_and_first(self, g: np.ndarray, angles: np.ndarray) -> np.ndarray | None:
@@ -878,12 +880,13 @@ class OrientationSolver:
         self._y_outer = self._gy[:, 5::2]
         self._y_middle = self._gy[:, 6]
         self._sin_clip = np.empty(n)
-        # the fast check's |(sin b, a, b, c) - mid| then _clamped_first's first-branch
-        # misses |t - clip(t)|: one buffer, so one product weighs them
-        self._cf_terms = np.zeros((n, 7))
-        self._check_d = self._cf_terms[:, :4]
-        self._cf_d = self._cf_terms[:, 1:4]
-        self._cf_miss = self._cf_terms[:, 4:]
+        # the fast check's |(sin b, a, b, c) - mid| (rows 0..n-1), then _clamped_first's
+        # first-branch misses (rows n..2n-1): one buffer, one product weighs both; each
+        # half contiguous (the fast check's calls are slower on a strided view)
+        self._cf_terms = np.zeros((2 * n, 4))
+        self._check_d = self._cf_terms[:n]
+        self._cf_d = self._check_d[:, 1:]
+        self._cf_miss = self._cf_terms[n:]
         self._check_ok = np.empty((n, 4), dtype=bool)
         self._check_ok_lock = self._check_ok[:, 0]
         self._check_flip = np.concatenate([np.ones((n, 1)), self._flip], axis=1)
@@ -951,12 +954,18 @@ class OrientationSolver:
             self._cf_low = self._clamp_low[:n]
             self._cf_high = self._clamp_high[:n]
             self._cf_t = np.empty((n, 3))
-            self._cf_u = np.empty((n, 3))
-            self._cf_total = np.empty(n)
             self._cf_ok = np.empty(n, dtype=bool)
-            self._cf_weights = np.array([0.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0])
             half = (self._hi2[:n] - self._lo2[:n]) / 2.0
             mid = (self._hi2[:n] + self._lo2[:n]) / 2.0
+            # per row of _cf_terms, (n, 4): the sine's column none, the half ranges
+            self._cf_half = np.concatenate([np.full((n, 1), np.inf), half], axis=1)
+            # column 0: |a - mid| + |c - mid| of the first rows, column 1: the sum of
+            # the misses of the last ones
+            self._cf_weights = np.array([[0.0, 0.0], [1.0, 1.0], [0.0, 1.0], [1.0, 1.0]])
+            self._cf_sums = np.empty((2 * n, 2))
+            self._cf_spread = self._cf_sums[:n, 0]
+            self._cf_misses = self._cf_sums[n:, 1]
+            self._cf_total = np.empty(n)
             bound = np.where(self._full, _TWO_PI - half[:, 0] - half[:, 2] - _CF_MARGIN,
                              np.inf)
             # a middle range centred beyond +-(pi/2 - 1e-6) could put b pi or more from
