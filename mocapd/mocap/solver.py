@@ -499,9 +499,19 @@ class OrientationSolver:
             # No lock near: the first branch (signs applied) and its |a - mid| are in
             # the fast check's buffers. A miss that only a clamp of the first branch
             # mends (a straight elbow's rounding past its limit) needs no branch choice.
+            # (_clamped_first inline: one Python call less a frame)
             if no_lock and self._cf_bound is not None:
-                first = self._chosen_views[k]
-                if self._clamped_first(first):
+                miss = np.subtract(self._check_d, self._cf_half, out=self._cf_miss)
+                np.maximum(miss, 0.0, out=miss)
+                np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
+                total = np.add(self._cf_spread, self._cf_misses, out=self._cf_total)
+                if _all(np.less(total, self._cf_bound, out=self._cf_ok)):
+                    first = self._chosen_views[k]
+                    t = np.subtract(self._cf_centre, first, out=self._cf_t)
+                    np.mod(t, _TWO_PI, out=t)
+                    np.fmax(t, self._cf_low, out=t)
+                    np.fmin(t, self._cf_high, out=t)
+                    np.subtract(self._cf_centre, t, out=first)
                     self._previous = first
                     self._previous_alt = self._cf_alt
                     return first

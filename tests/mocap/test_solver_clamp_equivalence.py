@@ -90,6 +90,7 @@ def test_solver_equals_the_frozen_copy_bit_for_bit(skeleton, location, max_step)
     old = reference_solver_clamp.OrientationSolver(skeleton, SEGMENTS, **kw)
     s_count = len(SEGMENTS)
     paths = {"usual": 0, "clamped": 0, "general": 0}
+    paths_held = dict.fromkeys(paths, 0)
     for k, (rot, gm_rot) in enumerate(_frames(skeleton, new.nodes, rng, 800)):
         held = None
         if k % 13 in (3, 4, 5):               # a sensor (or two) held for a while
@@ -106,6 +107,8 @@ def test_solver_equals_the_frozen_copy_bit_for_bit(skeleton, location, max_step)
         got = new.solve(rot, gm_rot, free, held)
         want = old.solve(rot, gm_rot, free, held)
         paths[_path(new)] += 1
+        if held is not None:
+            paths_held[_path(new)] += 1
         np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(new._previous, old._previous)
         np.testing.assert_array_equal(new._previous_alt, old._previous_alt)
@@ -116,6 +119,7 @@ def test_solver_equals_the_frozen_copy_bit_for_bit(skeleton, location, max_step)
                                       old.solve(rot, gm_rot, free, held))
     # every path taken often
     assert min(paths.values()) > 30, paths
+    assert paths_held["clamped"] > 5, paths_held     # (after the lock handling)
 
 
 def test_straight_limbs_take_the_clamped_first_branch(skeleton):
