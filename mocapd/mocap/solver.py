@@ -501,11 +501,11 @@ class OrientationSolver:
             # mends (a straight elbow's rounding past its limit) needs no branch choice.
             # (_clamped_first inline: one Python call less a frame)
             if no_lock and self._cf_bound is not None:
-                miss = np.subtract(self._check_d, self._cf_half, out=self._cf_miss)
-                np.maximum(miss, 0.0, out=miss)
+                np.subtract(self._check_d3, self._cf_h, out=self._cf_e)
+                np.maximum(self._cf_e, 0.0, out=self._cf_p)
                 np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
-                total = np.add(self._cf_spread, self._cf_misses, out=self._cf_total)
-                if _all(np.less(total, self._cf_bound, out=self._cf_ok)):
+                if _all(np.greater(self._cf_sums, self._cf_bound, out=self._cf_ok),
+                        axis=None):
                     first = self._chosen_views[k]
                     t = np.subtract(self._cf_centre, first, out=self._cf_t)
                     np.mod(t, _TWO_PI, out=t)
@@ -588,23 +588,27 @@ class OrientationSolver:
         exactly as the branch choice's clamp computes it. ``_cf_d`` holds |first - mid|.
 
         The branch choice takes the other branch of a full joint only when its miss is
-        within 1e-9 of the first's or below. On the first and last axes the other
-        branch's angle is a + pi: around the circle at least pi - half - |a - mid| from
-        the range, and its miss (the linear distance to the nearer limit) is at least
-        that. The first branch's miss is the sum of max(|a - mid| - half, 0) while
-        every |a - mid| < pi: on the middle axis b lies in [-pi/2, pi/2], so a middle
-        range centred within pi/2 of 0 ensures it (other joints are not certified); on
-        the first and last axes |a - mid| >= pi makes the sum below exceed its bound.
-        So the first branch wins, beyond every tie, when |a - mid| + |c - mid| + the
-        miss stays below 2 pi - half_a - half_c by ``_CF_MARGIN``. Joints with fewer
-        axes never take the other branch. A NaN fails the check (the branch choice
-        handles it).
+        within 1e-9 of the first's or below (a tie between them also only then). Each
+        branch's miss is the sum over the axes of the linear distance from the angle
+        to the limit the clamp picks, at least the distance around the circle to the
+        range: max(|v| - half, 0), v the angle's offset from mid wrapped to [-pi, pi].
+        While |u| = |a - mid| < pi, v = u: the first branch's miss on that axis is
+        max(|u| - half, 0) exactly; on the first and last axes the other branch's
+        angle is a + pi, so its |v| = pi - |u| and its miss is at least max(pi - half
+        - |u|, 0). On the middle axis the other angle is pi - b, offset pi - u - 2 mid,
+        so its miss is at least max(pi - half - 2 |mid| - |u|, 0), and b in [-pi/2,
+        pi/2] with a middle range centred within pi/2 of 0 keeps |u| < pi (other joints
+        are not certified). On the first and last axes |u| < pi holds when the first
+        branch's miss there, max(|u| - half, 0), stays below pi - half. So the first
+        branch wins, beyond every tie, when (the other's lower bounds less the first's
+        misses) exceeds ``_CF_MARGIN`` and each of those two misses stays below pi -
+        half by it. Joints with fewer axes never take the other branch. A NaN fails the
+        check (the branch choice handles it).
         """
-        miss = np.subtract(self._check_d, self._cf_half, out=self._cf_miss)
-        np.maximum(miss, 0.0, out=miss)
+        np.subtract(self._check_d3, self._cf_h, out=self._cf_e)
+        np.maximum(self._cf_e, 0.0, out=self._cf_p)
         np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
-        total = np.add(self._cf_spread, self._cf_misses, out=self._cf_total)
-        if not _all(np.less(total, self._cf_bound, out=self._cf_ok)):
+        if not _all(np.greater(self._cf_sums, self._cf_bound, out=self._cf_ok), axis=None):
             return False
         # the five-call clamp of the branch choice, on the first branch's rows
         t = np.subtract(self._cf_centre, first, out=self._cf_t)
@@ -890,13 +894,11 @@ class OrientationSolver:
         self._y_outer = self._gy[:, 5::2]
         self._y_middle = self._gy[:, 6]
         self._sin_clip = np.empty(n)
-        # the fast check's |(sin b, a, b, c) - mid| (rows 0..n-1), then _clamped_first's
-        # first-branch misses (rows n..2n-1): one buffer, one product weighs both; each
-        # half contiguous (the fast check's calls are slower on a strided view)
-        self._cf_terms = np.zeros((2 * n, 4))
-        self._check_d = self._cf_terms[:n]
+        # the fast check's |(sin b, a, b, c) - mid| (contiguous: the fast check's calls
+        # are slower on a strided view)
+        self._check_d = np.zeros((n, 4))
         self._cf_d = self._check_d[:, 1:]
-        self._cf_miss = self._cf_terms[n:]
+        self._check_d3 = self._check_d[:, None, :]
         self._check_ok = np.empty((n, 4), dtype=bool)
         self._check_ok_lock = self._check_ok[:, 0]
         self._check_flip = np.concatenate([np.ones((n, 1)), self._flip], axis=1)
@@ -964,23 +966,38 @@ class OrientationSolver:
             self._cf_low = self._clamp_low[:n]
             self._cf_high = self._clamp_high[:n]
             self._cf_t = np.empty((n, 3))
-            self._cf_ok = np.empty(n, dtype=bool)
             half = (self._hi2[:n] - self._lo2[:n]) / 2.0
             mid = (self._hi2[:n] + self._lo2[:n]) / 2.0
-            # per row of _cf_terms, (n, 4): the sine's column none, the half ranges
-            self._cf_half = np.concatenate([np.full((n, 1), np.inf), half], axis=1)
-            # column 0: |a - mid| + |c - mid| of the first rows, column 1: the sum of
-            # the misses of the last ones
-            self._cf_weights = np.array([[0.0, 0.0], [1.0, 1.0], [0.0, 1.0], [1.0, 1.0]])
-            self._cf_sums = np.empty((2 * n, 2))
-            self._cf_spread = self._cf_sums[:n, 0]
-            self._cf_misses = self._cf_sums[n:, 1]
-            self._cf_total = np.empty(n)
-            bound = np.where(self._full, _TWO_PI - half[:, 0] - half[:, 2] - _CF_MARGIN,
-                             np.inf)
+            # per joint (n, 2, 2, 4): e = |(sin b, a, b, c) - mid| less (the half
+            # ranges; pi less them, on the middle axis also less 2 |mid|), then
+            # p = max(e, 0); the sine's column weighs nothing
+            self._cf_terms = np.zeros((n, 16))
+            parts = self._cf_terms.reshape(n, 2, 2, 4)
+            self._cf_e, self._cf_p = parts[:, 0], parts[:, 1]
+            self._cf_h = np.zeros((n, 2, 4))
+            self._cf_h[:, 0, 1:] = half
+            self._cf_h[:, 1, 1:] = np.pi - half
+            self._cf_h[:, 1, 2] -= 2.0 * np.abs(mid[:, 1])
+            # (n, 3) sums: the other branch's per-axis misses at least (max(e, 0) - e
+            # of the second rows) less the first's (max(e, 0) of the first rows); then
+            # the first's misses on the first and the last axis alone, negated
+            weights = np.zeros((2, 2, 4, 3))
+            weights[1, 0, 1:, 0] = -1.0
+            weights[1, 1, 1:, 0] = 1.0
+            weights[0, 1, 1:, 0] = -1.0
+            weights[1, 0, 1, 1] = -1.0
+            weights[1, 0, 3, 2] = -1.0
+            self._cf_weights = weights.reshape(16, 3)
+            self._cf_sums = np.empty((n, 3))
+            self._cf_ok = np.empty((n, 3), dtype=bool)
+            full = self._full
+            bound = np.full((n, 3), -np.inf)
+            bound[full, 0] = _CF_MARGIN
+            bound[full, 1] = _CF_MARGIN - (np.pi - half[full, 0])
+            bound[full, 2] = _CF_MARGIN - (np.pi - half[full, 2])
             # a middle range centred beyond +-(pi/2 - 1e-6) could put b pi or more from
             # its middle, where the linear miss is not the circular one: not certified
-            bound[self._full & (np.abs(mid[:, 1]) >= np.pi / 2.0 - 1e-6)] = -np.inf
+            bound[full & (np.abs(mid[:, 1]) >= np.pi / 2.0 - 1e-6), 0] = np.inf
             self._cf_bound = bound
         #: _previous_alt after a _clamped_first solve (all False; its own array, so a
         #: probe can tell the paths apart)

@@ -143,3 +143,66 @@ def test_straight_limbs_take_the_clamped_first_branch(skeleton):
         np.testing.assert_array_equal(new._previous, old._previous)
         clamped += _path(new) == "clamped"
     assert clamped > 100
+
+
+def _shoulder_poses(skeleton):
+    """Shoulder DOF (flexion, abduction, medial rotation) in degrees, both shoulders:
+    flexion and abduction swept near and past 90 degrees and across both sides of each
+    limit, the rotation near its limits and near +-180 degrees."""
+    flexion = (-75, -61, -59, -30, 0, 45, 89, 90, 91, 120, 150, 170, 179, 181, 190)
+    abduction = (-60, -46, -44, -10, 0, 30, 80, 89, 89.9, 90, 90.1, 91, 100, 135, 179)
+    rotation = (-179.9, -120, -91, -89, -45, 0, 45, 70, 89, 91, 120, 179.9, 180)
+    for k, (f, a, r) in enumerate((f, a, r) for f in flexion for a in abduction
+                                  for r in rotation):
+        if k % 2:
+            yield f, a, r
+
+
+@pytest.mark.parametrize("max_step", [np.radians(45.0), None])
+def test_shoulder_sweeps_equal_the_frozen_copy(skeleton, max_step):
+    """Shoulder-heavy poses (``_shoulder_poses``) with the readings' rounding, elbows
+    straight (on their limit, rounded past it): the same values bit for bit, and every
+    path taken: the usual one, the clamped first branch (also where a flexion beyond
+    [0, 120] or a rotation past a limit made the old certificate's bound fail), and the
+    branch choice (where the other branch wins: the shoulder abducted past 90)."""
+    rng = np.random.default_rng(43)
+    new = OrientationSolver(skeleton, SEGMENTS, max_step=max_step)
+    old = reference_solver_clamp.OrientationSolver(skeleton, SEGMENTS, max_step=max_step)
+    lim = skeleton.dof_limits
+    sides = [[skeleton.dof_index(f"{s}_shoulder_{d}") for d in
+              ("flexion", "abduction", "medial_rotation")] for s in "lr"]
+    straight = [skeleton.dof_index(f"{s}_elbow_flexion") for s in "lr"]
+    paths = {"usual": 0, "clamped": 0, "general": 0}
+    won_by_alt = beyond_old_bound = 0
+    full = np.flatnonzero(new._full)
+    n = len(new._full)
+    half = (new._hi2[:n] - new._lo2[:n])[full] / 2.0
+    for k, pose in enumerate(_shoulder_poses(skeleton)):
+        dof = skeleton.rest_dof.copy()
+        dof[sides[k % 2]] = np.radians(pose)
+        other = np.radians(pose) + np.radians(rng.normal(0.0, 3.0, 3))
+        dof[sides[1 - k % 2]] = np.clip(other, lim[sides[1 - k % 2], 0],
+                                        lim[sides[1 - k % 2], 1])
+        if k % 3 == 0:
+            dof[straight] = lim[straight, 0]
+        rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[new.nodes, :3, :3]
+        if k % 4:
+            v = rng.normal(size=(len(new.nodes), 3))
+            v *= (10.0 ** rng.uniform(-5, -3, len(new.nodes)) / np.linalg.norm(v, axis=1))[
+                :, None]
+            rot = rot @ rotvec_to_matrix(v)
+        np.testing.assert_array_equal(new.solve(rot), old.solve(rot))
+        np.testing.assert_array_equal(new._previous, old._previous)
+        np.testing.assert_array_equal(new._previous_alt, old._previous_alt)
+        paths[_path(new)] += 1
+        won_by_alt += bool(old._previous_alt.any())
+        if _path(new) == "clamped":
+            # the previous certificate: |a - mid| + |c - mid| + the first branch's misses
+            # below 2 pi - half_a - half_c (less 1e-8) for every full joint
+            d = new._check_d[full, 1:]
+            spread = d[:, 0] + d[:, 2] + np.maximum(d - half, 0.0).sum(axis=1)
+            beyond_old_bound += bool(
+                (spread >= 2 * np.pi - half[:, 0] - half[:, 2] - 1e-8).any())
+    assert min(paths.values()) > 40, paths
+    assert won_by_alt > 100
+    assert beyond_old_bound > 50, beyond_old_bound
