@@ -474,12 +474,13 @@ class OrientationSolver:
         r00, r02 of its local rotation r (``g``, (n, 5): the buffer ``_g``)."""
         n = self._n_fit
         np.arctan2(self._g_num, self._g_den, out=self._y_outer)
-        np.arcsin(clip(self._g_sin, -1.0, 1.0, out=self._sin_clip), out=self._y_middle)
+        clip(self._g_sin, -1.0, 1.0, out=self._sin_clip)
+        np.arcsin(self._sin_clip_column, out=self._y_middle)
         # The usual frame in six calls: no held parent, no full joint near its lock
         # (|sin b| within the lock's threshold) and the first branch fits (below). Then
         # what follows gives the first branch, exactly. The check runs over the sine
-        # beside the angles: (sin b, a, b, c) per joint, signs applied, against (its
-        # threshold, the first-branch reaches).
+        # beside the angles: (sin b, a, b, c, b) per joint, signs applied, against (its
+        # threshold, the first-branch reaches; the second b, for _clamped_first, open).
         # Else, when no full joint is near its lock (nor a NaN sine), only the first
         # branch does not fit: straight to the branch choice.
         no_lock = False
@@ -525,8 +526,10 @@ class OrientationSolver:
                 self._previous_alt = self._no_alt
                 return first
             if self._cf_bound is not None:
+                rows = self._check_rows[self._buffer]
                 first = np.multiply(angles, self._flip, out=self._chosen_views[self._buffer])
-                d = np.subtract(first, self._fit_mid, out=self._cf_d)
+                rows[:, 4] = rows[:, 2]
+                d = np.subtract(rows[:, 1:], self._cf_mid, out=self._cf_d)
                 np.abs(d, out=d)
                 if self._clamped_first(first):
                     self._previous = first
@@ -652,11 +655,10 @@ class OrientationSolver:
         open; then the first branch's reaches."""
         lam = self.lock_resolution
         reach = self._check_reach
-        reach[:, 1:] = self._fit_reach
-        reach[:, 0] = np.inf
+        reach[:, 1:4] = self._fit_reach
+        reach[:, 0] = reach[:, 4] = np.inf
         if lam > 0.0:
             reach[self._full_rows, 0] = 1.0 - 50.0 * lam * lam
-        self._check_mid = np.concatenate([np.zeros((len(reach), 1)), self._fit_mid], axis=1)
         self._check_lam = lam
 
     def _first_branch_fits(self, first: np.ndarray) -> bool:
@@ -884,26 +886,32 @@ class OrientationSolver:
         self._pairs_child = self._pairs[n:]
         # (n, 5) the Tait-Bryan entries, then |the middle angle's sine| beside the angles
         # (``_angles``): one (n, 8) buffer, the entries' last column shared
-        self._gy = np.zeros((n, 8))
+        self._gy = np.zeros((n, 9))
         self._g = self._gy[:, :5]
         self._g_num = self._gy[:, 0:2]
         self._g_den = self._gy[:, 2:4]
         self._g_sin = self._gy[:, 4]
         self._check = self._gy[:, 4:]
-        self._y_angles = self._gy[:, 5:]
-        self._y_outer = self._gy[:, 5::2]
-        self._y_middle = self._gy[:, 6]
+        self._y_angles = self._gy[:, 5:8]
+        self._y_outer = self._gy[:, 5:8:2]
+        self._y_middle = self._gy[:, 6::2]             # b, and again in the last column
         self._sin_clip = np.empty(n)
-        # the fast check's |(sin b, a, b, c) - mid| (contiguous: the fast check's calls
-        # are slower on a strided view)
-        self._check_d = np.zeros((n, 4))
+        self._sin_clip_column = self._sin_clip[:, None]
+        # the fast check's |(sin b, a, b, c, b) - (0, mid, -mid_b)| (contiguous: the
+        # fast check's calls are slower on a strided view)
+        self._check_d = np.zeros((n, 5))
         self._cf_d = self._check_d[:, 1:]
         self._check_d3 = self._check_d[:, None, :]
-        self._check_ok = np.empty((n, 4), dtype=bool)
+        self._check_ok = np.empty((n, 5), dtype=bool)
         self._check_ok_lock = self._check_ok[:, 0]
-        self._check_flip = np.concatenate([np.ones((n, 1)), self._flip], axis=1)
+        self._check_flip = np.concatenate([np.ones((n, 1)), self._flip, self._flip[:, 1:2]],
+                                          axis=1)
         self._check_lam: float | None = None
-        self._check_reach = np.empty((n, 4))
+        self._check_reach = np.empty((n, 5))
+        # (the second b against -mid: |b + mid|, _clamped_first's other-branch bound)
+        self._check_mid = np.concatenate([np.zeros((n, 1)), self._fit_mid,
+                                          -self._fit_mid[:, 1:2]], axis=1)
+        self._cf_mid = self._check_mid[:, 1:]
         # In-place split plan: multijoint items first (rows 0..m-1), their takers, and
         # the neighbours before / after each taker as target rows (n: the identity).
         self._split_plan = None
@@ -916,15 +924,16 @@ class OrientationSolver:
         take = 3 * n + np.arange(len(self.rest_values))
         flat = np.flatnonzero(self._mask.reshape(-1))
         take[self._out_slots] = flat
-        # Double-buffered: each buffer holds the fast check's (sin b, a, b, c) rows
+        # Double-buffered: each buffer holds the fast check's (sin b, a, b, c, b) rows
         # (``_angles`` writes them in place, the angles are columns 1..3), then the rest
         # values; a solve writes into the buffer the last frame's angles
         # (``_previous``) do not view.
-        self._value_buffers = [np.concatenate([np.zeros(4 * n), self.rest_values])
+        self._value_buffers = [np.concatenate([np.zeros(5 * n), self.rest_values])
                                for _ in range(2)]
-        self._check_rows = [b[: 4 * n].reshape(n, 4) for b in self._value_buffers]
-        self._chosen_views = [rows[:, 1:] for rows in self._check_rows]
-        self._out_take = np.where(take < 3 * n, 4 * (take // 3) + 1 + take % 3, take + n)
+        self._check_rows = [b[: 5 * n].reshape(n, 5) for b in self._value_buffers]
+        self._chosen_views = [rows[:, 1:4] for rows in self._check_rows]
+        self._out_take = np.where(take < 3 * n, 5 * (take // 3) + 1 + take % 3,
+                                  take + 2 * n)
         self._buffer = 0
         # The raw values (the rotation limit's reference, ``_raw``): three buffers, a
         # solve writes into one that neither ``_raw`` nor ``_published`` is.
@@ -968,26 +977,27 @@ class OrientationSolver:
             self._cf_t = np.empty((n, 3))
             half = (self._hi2[:n] - self._lo2[:n]) / 2.0
             mid = (self._hi2[:n] + self._lo2[:n]) / 2.0
-            # per joint (n, 2, 2, 4): e = |(sin b, a, b, c) - mid| less (the half
-            # ranges; pi less them, on the middle axis also less 2 |mid|), then
-            # p = max(e, 0); the sine's column weighs nothing
-            self._cf_terms = np.zeros((n, 16))
-            parts = self._cf_terms.reshape(n, 2, 2, 4)
+            # per joint (n, 2, 2, 5): e = the fast check's |(sin b, a, b, c, b) - (0,
+            # mid, -mid_b)| less (0, half, 0) (the first row) and less (0, pi - half_a,
+            # 0, pi - half_c, pi - half_b) (the second), then p = max(e, 0); columns
+            # without a term weigh nothing
+            self._cf_terms = np.zeros((n, 20))
+            parts = self._cf_terms.reshape(n, 2, 2, 5)
             self._cf_e, self._cf_p = parts[:, 0], parts[:, 1]
-            self._cf_h = np.zeros((n, 2, 4))
-            self._cf_h[:, 0, 1:] = half
-            self._cf_h[:, 1, 1:] = np.pi - half
-            self._cf_h[:, 1, 2] -= 2.0 * np.abs(mid[:, 1])
-            # (n, 3) sums: the other branch's per-axis misses at least (max(e, 0) - e
-            # of the second rows) less the first's (max(e, 0) of the first rows); then
-            # the first's misses on the first and the last axis alone, negated
-            weights = np.zeros((2, 2, 4, 3))
-            weights[1, 0, 1:, 0] = -1.0
-            weights[1, 1, 1:, 0] = 1.0
-            weights[0, 1, 1:, 0] = -1.0
+            self._cf_h = np.zeros((n, 2, 5))
+            self._cf_h[:, 0, 1:4] = half
+            self._cf_h[:, 1, 1:4] = np.pi - half
+            self._cf_h[:, 1, [2, 4]] = self._cf_h[:, 1, [4, 2]]
+            # (n, 3) sums: the other branch's per-axis misses at least (p - e of the
+            # second rows) less the first's (p of the first rows); then the first's
+            # misses on the first and the last axis alone, negated
+            weights = np.zeros((2, 2, 5, 3))
+            weights[1, 0, 1:4, 0] = -1.0
+            weights[1, 1, [1, 3, 4], 0] = 1.0
+            weights[0, 1, [1, 3, 4], 0] = -1.0
             weights[1, 0, 1, 1] = -1.0
             weights[1, 0, 3, 2] = -1.0
-            self._cf_weights = weights.reshape(16, 3)
+            self._cf_weights = weights.reshape(20, 3)
             self._cf_sums = np.empty((n, 3))
             self._cf_ok = np.empty((n, 3), dtype=bool)
             full = self._full

@@ -161,7 +161,8 @@ def _shoulder_poses(skeleton):
 @pytest.mark.parametrize("max_step", [np.radians(45.0), None])
 def test_shoulder_sweeps_equal_the_frozen_copy(skeleton, max_step):
     """Shoulder-heavy poses (``_shoulder_poses``) with the readings' rounding, elbows
-    straight (on their limit, rounded past it): the same values bit for bit, and every
+    straight (on their limit, rounded past it), some frames with a sensor held (the
+    first too): the same values bit for bit, and every
     path taken: the usual one, the clamped first branch (also where a flexion beyond
     [0, 120] or a rotation past a limit made the old certificate's bound fail), and the
     branch choice (where the other branch wins: the shoulder abducted past 90)."""
@@ -173,6 +174,7 @@ def test_shoulder_sweeps_equal_the_frozen_copy(skeleton, max_step):
               ("flexion", "abduction", "medial_rotation")] for s in "lr"]
     straight = [skeleton.dof_index(f"{s}_elbow_flexion") for s in "lr"]
     paths = {"usual": 0, "clamped": 0, "general": 0}
+    paths_held = dict.fromkeys(paths, 0)
     won_by_alt = beyond_old_bound = 0
     full = np.flatnonzero(new._full)
     n = len(new._full)
@@ -191,18 +193,25 @@ def test_shoulder_sweeps_equal_the_frozen_copy(skeleton, max_step):
             v *= (10.0 ** rng.uniform(-5, -3, len(new.nodes)) / np.linalg.norm(v, axis=1))[
                 :, None]
             rot = rot @ rotvec_to_matrix(v)
-        np.testing.assert_array_equal(new.solve(rot), old.solve(rot))
+        held = None
+        if k % 7 in (0, 1):                   # a sensor held (from the first frame on)
+            held = np.zeros(len(SEGMENTS), dtype=bool)
+            held[rng.integers(len(SEGMENTS))] = True
+        np.testing.assert_array_equal(new.solve(rot, None, None, held),
+                                      old.solve(rot, None, None, held))
         np.testing.assert_array_equal(new._previous, old._previous)
         np.testing.assert_array_equal(new._previous_alt, old._previous_alt)
         paths[_path(new)] += 1
+        paths_held[_path(new)] += held is not None
         won_by_alt += bool(old._previous_alt.any())
         if _path(new) == "clamped":
             # the previous certificate: |a - mid| + |c - mid| + the first branch's misses
             # below 2 pi - half_a - half_c (less 1e-8) for every full joint
-            d = new._check_d[full, 1:]
+            d = new._check_d[full, 1:4]
             spread = d[:, 0] + d[:, 2] + np.maximum(d - half, 0.0).sum(axis=1)
             beyond_old_bound += bool(
                 (spread >= 2 * np.pi - half[:, 0] - half[:, 2] - 1e-8).any())
     assert min(paths.values()) > 40, paths
     assert won_by_alt > 100
     assert beyond_old_bound > 50, beyond_old_bound
+    assert paths_held["clamped"] > 10, paths_held
