@@ -588,7 +588,8 @@ class OrientationSolver:
     def _clamped_first(self, first: np.ndarray) -> bool:
         """Whether the branch choice (below in ``_angles``) would take the clamped first
         branch of every joint; then write it over ``first`` (n, 3), signs applied,
-        exactly as the branch choice's clamp computes it. ``_cf_d`` holds |first - mid|.
+        exactly as the branch choice's clamp computes it. ``_cf_d`` holds |first - mid|
+        and then |b + mid_b|.
 
         The branch choice takes the other branch of a full joint only when its miss is
         within 1e-9 of the first's or below (a tie between them also only then). Each
@@ -598,10 +599,11 @@ class OrientationSolver:
         While |u| = |a - mid| < pi, v = u: the first branch's miss on that axis is
         max(|u| - half, 0) exactly; on the first and last axes the other branch's
         angle is a + pi, so its |v| = pi - |u| and its miss is at least max(pi - half
-        - |u|, 0). On the middle axis the other angle is pi - b, offset pi - u - 2 mid,
-        so its miss is at least max(pi - half - 2 |mid| - |u|, 0), and b in [-pi/2,
-        pi/2] with a middle range centred within pi/2 of 0 keeps |u| < pi (other joints
-        are not certified). On the first and last axes |u| < pi holds when the first
+        - |u|, 0). On the middle axis the other angle is pi - b, offset pi - (b + mid)
+        from mid, so its miss is at least max(pi - half - |b + mid|, 0) (also when
+        |b + mid| > pi: then that is 0); b in [-pi/2, pi/2] with a middle range
+        centred within pi/2 of 0 keeps |u| < pi there (other joints are not
+        certified). On the first and last axes |u| < pi holds when the first
         branch's miss there, max(|u| - half, 0), stays below pi - half. So the first
         branch wins, beyond every tie, when (the other's lower bounds less the first's
         misses) exceeds ``_CF_MARGIN`` and each of those two misses stays below pi -
