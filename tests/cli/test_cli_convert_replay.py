@@ -134,7 +134,12 @@ def test_replay_publishes_like_a_daemon(tmp_path, skeleton):
     assert {m.name for m in got} == {"bob"}
     seqs = [m.seq for m in got]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # no gap, no restart at a lap
-    assert got[0].skeleton is not None  # the skeleton came first, as from a daemon
+    # The skeleton is sent to each new skeleton subscriber, as from a daemon; the posture
+    # and skeleton sockets subscribe separately, so a busy machine may deliver a posture
+    # or two first. From the skeleton on, every posture carries it.
+    with_skeleton = [m.skeleton is not None for m in got]
+    assert any(with_skeleton)
+    assert all(with_skeleton[with_skeleton.index(True):])
     ramp = [float(m.body.dof[MOVING]) for m in got]
     first = round(ramp[0] / STEP)
     expected = [STEP * ((first + k) % FRAMES) for k in range(len(ramp))]
