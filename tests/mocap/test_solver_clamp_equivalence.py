@@ -14,63 +14,22 @@ or without the location segment.
 import numpy as np
 import pytest
 import reference_solver_clamp
+import solver_poses
 
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.mocap.placement import load_profile
-from mocapd.mocap.solver import DEFAULT_ZERO_SHARE, OrientationSolver
-from mocapd.rotations import rotvec_to_matrix
+from mocapd.mocap.solver import OrientationSolver
 
 SEGMENTS = load_profile("default-12").segments
-LOCK_DOF = ("l_shoulder_abduction", "r_shoulder_abduction", "l_hip_abduction")
 
 
 def _frames(skeleton, nodes, rng, n):
     """Segment rotations and GM rotations of many kinds of pose (module doc)."""
-    lim = skeleton.dof_limits
-    lock = [skeleton.dof_index(name) for name in LOCK_DOF]
-    rest = [int(d) for j in skeleton.joints for d in j.dofs
-            if (j.name[2:] if j.name[:2] in ("l_", "r_") else j.name) in DEFAULT_ZERO_SHARE]
-    dof = skeleton.rest_dof.copy()
-    gm = skeleton.rest_gm.copy()
-    out = []
-    for k in range(n):
-        kind = k % 8
-        if kind == 0:
-            dof = rng.uniform(lim[:, 0], lim[:, 1])
-        elif kind in (1, 2):
-            dof = np.clip(dof + rng.normal(0.0, 0.02, len(dof)), lim[:, 0], lim[:, 1])
-        elif kind == 3:
-            # some DOF on a limit (then the rounding puts them just past it)
-            dof = rng.uniform(lim[:, 0], lim[:, 1])
-            at = rng.random(len(dof)) < 0.4
-            dof[at] = np.where(rng.random(at.sum()) < 0.5, lim[at, 0], lim[at, 1])
-        elif kind == 4:
-            # some DOF past a limit by up to 1 rad
-            dof = rng.uniform(lim[:, 0], lim[:, 1])
-            past = rng.random(len(dof)) < 0.3
-            over = rng.uniform(0.0, 1.0, past.sum())
-            dof[past] = np.where(rng.random(past.sum()) < 0.5, lim[past, 0] - over,
-                                 lim[past, 1] + over)
-        dof[rest] = skeleton.rest_dof[rest]
-        if kind in (5, 6):
-            for d in lock:
-                # near the lock and past it: pi/2 off by 0, 1e-9 .. 0.5 rad either way
-                off = 0.0 if k % 11 == 0 else 10.0 ** rng.uniform(-9, -0.3) * rng.choice(
-                    [-1, 1])
-                dof[d] = np.pi / 2 + off
-        gm[:3, :3] = rotvec_to_matrix(rng.normal(0.0, 1.0, 3))
-        rot = forward_kinematics(skeleton, dof, gm)[nodes, :3, :3]
-        if kind != 7 and k % 3:
-            # the readings' rounding: about 1e-5 .. 1e-3 rad about a random axis
-            v = rng.normal(size=(len(nodes), 3))
-            v *= (10.0 ** rng.uniform(-5, -3, len(nodes)) / np.linalg.norm(v, axis=1))[:, None]
-            rot = rot @ rotvec_to_matrix(v)
-        if kind == 7:
-            v = rng.normal(size=(len(nodes), 3))
-            v *= (rng.uniform(0.0, 3.0, len(nodes)) / np.linalg.norm(v, axis=1))[:, None]
-            rot = rotvec_to_matrix(v)
-        out.append((rot, gm[:3, :3].copy()))
-    return out
+    return solver_poses.frames(
+        skeleton, nodes, rng, n,
+        cycle=("random", "step", "step", "on_limit", "past_limit", "same", "same", "arbitrary"),
+        step=0.02, lock_at=(5, 6), lock_exponents=(-9, -0.3), exact_lock_every=11,
+        rounding_every=3)
 
 
 def _path(solver) -> str:
@@ -88,18 +47,11 @@ def test_solver_equals_the_frozen_copy_bit_for_bit(skeleton, location, max_step)
     kw = dict(location_segment=location, max_step=max_step)
     new = OrientationSolver(skeleton, SEGMENTS, **kw)
     old = reference_solver_clamp.OrientationSolver(skeleton, SEGMENTS, **kw)
-    s_count = len(SEGMENTS)
     paths = {"usual": 0, "clamped": 0, "general": 0}
     paths_held = dict.fromkeys(paths, 0)
-    for k, (rot, gm_rot) in enumerate(_frames(skeleton, new.nodes, rng, 800)):
-        held = None
-        if k % 13 in (3, 4, 5):               # a sensor (or two) held for a while
-            held = np.zeros(s_count, dtype=bool)
-            held[rng.choice(s_count, 1 + k % 2, replace=False)] = True
-        free = None if held is None else rng.random(len(new.scope_dof)) < 0.3
-        if k % 37 == 36:
-            rot = rot.copy()
-            rot[rng.integers(s_count)] = np.nan
+    frames = _frames(skeleton, new.nodes, rng, 800)
+    for k, rot, gm_rot, free, held in solver_poses.inputs(
+            frames, rng, len(new.scope_dof), held_every=13, nan_every=37):
         if k == 500:                           # the parameter changed at run time
             new.lock_resolution = old.lock_resolution = 0.02
         if k == 650:
@@ -136,9 +88,7 @@ def test_straight_limbs_take_the_clamped_first_branch(skeleton):
         dof = lim.mean(axis=1) + 0.2 * (lim[:, 1] - lim[:, 0]) / 2 * rng.uniform(-1, 1, len(lim))
         dof[straight] = lim[straight, 0]
         rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[new.nodes, :3, :3]
-        v = rng.normal(size=(len(new.nodes), 3))
-        v *= (2.4e-4 / np.linalg.norm(v, axis=1))[:, None]
-        rot = rot @ rotvec_to_matrix(v)
+        rot = rot @ solver_poses.turns(rng, len(new.nodes), 2.4e-4)
         np.testing.assert_array_equal(new.solve(rot), old.solve(rot))
         np.testing.assert_array_equal(new._previous, old._previous)
         clamped += _path(new) == "clamped"
@@ -189,10 +139,7 @@ def test_shoulder_sweeps_equal_the_frozen_copy(skeleton, max_step):
             dof[straight] = lim[straight, 0]
         rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[new.nodes, :3, :3]
         if k % 4:
-            v = rng.normal(size=(len(new.nodes), 3))
-            v *= (10.0 ** rng.uniform(-5, -3, len(new.nodes)) / np.linalg.norm(v, axis=1))[
-                :, None]
-            rot = rot @ rotvec_to_matrix(v)
+            rot = rot @ solver_poses.turns(rng, len(new.nodes), (-5.0, -3.0), log=True)
         held = None
         if k % 7 in (0, 1):                   # a sensor held (from the first frame on)
             held = np.zeros(len(SEGMENTS), dtype=bool)
