@@ -336,11 +336,32 @@ def _render(op: str, result: Any, as_json: bool) -> str:
         for kind in result.get("kinds") or []:
             params = ", ".join(p.get("name", "?") for p in kind.get("parameters") or [])
             lines.append(f"kind {kind.get('kind')} ({kind.get('mode', '')}): "
-                         f"{kind.get('description', '')} [{params}]")
+                         f"{plain_text(str(kind.get('description', '')))} [{params}]")
         return "\n".join(lines) or "(nothing)"
     if op in ("start_action", "stop_action", "modify_action") and isinstance(result, dict):
         return _action_text(result)
+    if op == "calibrate" and isinstance(result, dict) and "state" in result:
+        return _calibration_text(result)
+    if op in ("start_recording", "stop_recording") and isinstance(result, dict) \
+            and "path" in result:
+        return _recording_text(op, result)
     return json.dumps(_plain(result))
+
+
+def _calibration_text(c: dict[str, Any]) -> str:
+    """A calibration's progress as one line (``calibration of live: collecting 50%``)."""
+    progress = c.get("progress")
+    percent = f" {100 * progress:.0f}%" if isinstance(progress, int | float) else ""
+    reason = f" ({c['reason']})" if c.get("reason") else ""
+    return f"calibration of {c.get('action')}: {c.get('state')}{percent}{reason}"
+
+
+def _recording_text(op: str, r: dict[str, Any]) -> str:
+    """A started or stopped recording as one line: what is recorded, where, how much."""
+    words = ["recording" if op == "start_recording" else "recorded"]
+    words += [f"{k} {r[k]}" for k in ("agent", "device") if r.get(k)]
+    count = next((f", {r[k]} {k}" for k in ("postures", "frames") if k in r), "")
+    return f"{' '.join(words)} to {r['path']}{count}"
 
 
 def _action_text(a: dict[str, Any]) -> str:
@@ -368,7 +389,8 @@ def format_status(status: Any, payload: dict[str, Any] | None = None) -> str:
               if isinstance(a, dict)}
     d = status.daemon
     lines = [f"daemon: up {d.uptime_s:.1f} s, loop {d.loop_rate_hz:.1f}/s, dropped {d.dropped}, "
-             f"late {d.late}, published {dict(d.published) or '-'}"]
+             f"late {d.late}, published "
+             f"{', '.join(f'{k} {v}' for k, v in d.published.items()) or '-'}"]
     for dev in status.devices:
         faults = ", ".join(f"{k}={v}" for k, v in sorted(dev.faults.items())) or "none"
         lines.append(f"device {dev.name} ({dev.model}): {dev.state}, {dev.rate_hz:.1f} frames/s, "
@@ -380,11 +402,7 @@ def format_status(status: Any, payload: dict[str, Any] | None = None) -> str:
         extra = extras.get(agent.name, {})
         calibration = extra.get("calibration")
         if isinstance(calibration, dict):
-            progress = calibration.get("progress")
-            percent = f" {100 * progress:.0f}%" if isinstance(progress, int | float) else ""
-            reason = f" ({calibration['reason']})" if calibration.get("reason") else ""
-            lines.append(f"  calibration of {calibration.get('action')}: "
-                         f"{calibration.get('state')}{percent}{reason}")
+            lines.append(f"  {_calibration_text(calibration)}")
         waiting = extra.get("waiting_for_calibration")
         if waiting:
             lines.append(f"  waiting for a calibration: {', '.join(map(str, waiting))}")

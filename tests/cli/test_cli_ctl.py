@@ -78,6 +78,15 @@ class FakeDaemon:
                     "state": "starting", "weight": 0.0, "priority": 0, "mode": "blended"}
         if request.op == "start_recording":
             return {"path": request.args["path"]}
+        if request.op == "stop_recording":
+            return {"path": "/rec/take", "name": "take", "agent": "alice", "postures": 459}
+        if request.op == "calibrate":
+            return {"action": "live", "state": "waiting", "progress": 0.0,
+                    "reason": "no samples yet", "window_s": 1.0, "devices": ["flock"]}
+        if request.op == "list_actions":
+            return {"actions": [], "kinds": [
+                {"kind": "nod", "mode": "blended", "parameters": [{"name": "count"}],
+                 "description": "Nods ``count`` times, then stops over :attr:`release` s."}]}
         return {}
 
     def _serve(self) -> None:
@@ -120,6 +129,22 @@ def test_status_prints_devices_and_agents_and_json(daemon, capsys):
     parsed = json.loads(capsys.readouterr().out)
     assert parsed["devices"][0]["frames"] == 1234
     assert parsed["daemon"]["loop_rate_hz"] == 99.0
+
+
+def test_replies_print_as_plain_lines_not_json_or_markup(daemon, capsys):
+    """calibrate, record stop and list actions print sentences; a kind's description
+    (the action's docstring) loses its reStructuredText markup; the published counts of
+    status are words, not a Python dict."""
+    assert ctl(daemon, "calibrate", "alice") == 0
+    assert capsys.readouterr().out == "calibration of live: waiting 0% (no samples yet)\n"
+    assert ctl(daemon, "record", "stop", "--agent", "alice") == 0
+    assert capsys.readouterr().out == "recorded agent alice to /rec/take, 459 postures\n"
+    assert ctl(daemon, "list", "actions", "--agent", "alice") == 0
+    out = capsys.readouterr().out
+    assert "kind nod (blended): Nods count times, then stops over release s. [count]" in out
+    assert ctl(daemon, "status") == 0
+    out = capsys.readouterr().out
+    assert "published posture 1200" in out and "{" not in out
 
 
 def test_start_sends_typed_params_and_defaults_left_to_the_daemon(daemon, capsys):
