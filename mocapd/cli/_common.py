@@ -124,9 +124,23 @@ def target_rig(name: str | None) -> tuple[Any, str | None]:
 
 
 def did_you_mean(word: str, candidates: Sequence[str]) -> str:
-    """``"; did you mean X?"`` for the closest candidate, or ``""``."""
-    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
-    return f"; did you mean {close[0]}?" if close else ""
+    """``"; did you mean X?"`` for the closest candidate, or ``""``.
+
+    Options are compared without their leading dashes, which every flag shares (with
+    them ``--port`` is as close to ``--ert`` as ``--secnds`` is to ``--seconds``), a
+    negative ``--no-X`` only for a word that starts with "no", and only a close match is
+    offered (a typo, not a word sharing a few letters: ``--port`` is not ``--format``)."""
+    def bare(text: str) -> str:
+        return text.lstrip("-") if text.startswith("--") else text
+
+    negative = bare(word).startswith("no")
+    by_bare: dict[str, str] = {}
+    for candidate in candidates:
+        if candidate.startswith("--no-") and not negative:
+            continue
+        by_bare.setdefault(bare(candidate), candidate)
+    close = difflib.get_close_matches(bare(word), list(by_bare), n=1, cutoff=0.7)
+    return f"; did you mean {by_bare[close[0]]}?" if close else ""
 
 
 class MocapdParser(argparse.ArgumentParser):

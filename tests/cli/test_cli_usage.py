@@ -45,6 +45,17 @@ def test_mistyped_option_suggests_the_closest(capsys):
     assert err.startswith("mocapd watch: error:")
 
 
+def test_an_option_far_from_every_flag_gets_no_suggestion(capsys):
+    """The shared leading dashes do not make a flag close: decode has no --port, and
+    --ert (the only flag with "rt") is no suggestion for it."""
+    if "flock" not in registry.driver_classes():
+        pytest.skip("flock driver not registered")
+    err = usage_error(capsys, "decode", "--device", "flock", "--port", "x", "f", "--jsonl", "-")
+    assert "unrecognized arguments: --port" in err and "did you mean" not in err
+    err = usage_error(capsys, "decode", "--device", "flock", "--brids", "3", "f", "--jsonl", "-")
+    assert "did you mean --birds?" in err
+
+
 def test_missing_required_option_is_one_line(capsys):
     err = usage_error(capsys, "record-bvh", "out.bvh")
     assert "required: --agent" in err and err.endswith("(see mocapd record-bvh --help)")
