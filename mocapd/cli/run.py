@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = load_config(args.config)
     except TomlError as exc:
-        return fail(str(exc), 2)
+        return fail(_placement_hint(args.config) or str(exc), 2)
     daemon = config.daemon
     overrides = {k: v for k, v in (("control", args.control), ("publish", args.publish)) if v}
     for option, endpoint in overrides.items():
@@ -83,6 +83,23 @@ def run(args: argparse.Namespace) -> int:
             print(f"mocapd: device {entry.device} on a simulated {entry.model} "
                   f"({entry.connection})", file=sys.stderr, flush=True)
         return _serve(config)
+
+
+def _placement_hint(path: Path) -> str | None:
+    """What to say when ``path`` is a sensor placement file rather than a daemon config
+    (examples/ keeps both side by side), or None."""
+    import tomllib
+
+    try:
+        table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    if "sensor" not in table or "devices" in table or "agents" in table:
+        return None
+    return (f"{path} is a sensor placement ([[sensor]] tables binding sensors to "
+            "segments), not a daemon config: a live-mocap action names it "
+            "(params.placement), mocapd sim --placement and mocapd eval-mocap --placement "
+            "take it")
 
 
 def _serve(config: Any) -> int:

@@ -60,6 +60,19 @@ def test_every_example_passes_run_check(path):
     assert proc.stdout.startswith(f"{path}: OK"), proc.stdout
 
 
+PLACEMENTS = sorted((REPO / "examples").glob("**/*-placement.toml"))
+
+
+@pytest.mark.parametrize("path", PLACEMENTS, ids=lambda p: p.name)
+def test_run_check_on_a_placement_says_what_the_file_is(path, capsys):
+    """examples/ keeps placements beside the configs: run --check on one says it is a
+    placement and who takes it, not "name: unknown key"."""
+    assert main(["run", "--check", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path} is a sensor placement" in err and "unknown key" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("path", WIRE_EXAMPLES, ids=lambda p: p.name)
 def test_example_checks_and_names_the_path_its_sim_command_links(path, capsys):
     assert main(["run", "--check", "--config", str(path)]) == 0
