@@ -153,15 +153,39 @@ class MocapdParser(argparse.ArgumentParser):
     """
 
     unknown_option_hint: Callable[[str], str | None] | None = None
+    #: ``(label, actions)``: options the usage line folds into one ``[label]`` after its
+    #: first part (a device model's options: ``--device flock [flock options]``)
+    usage_folded: tuple[str, Sequence[argparse.Action]] | None = None
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {plain_text(message)} (see {self.prog} --help)\n")
 
     def format_help(self) -> str:
-        return plain_text(super().format_help())
+        return plain_text(self._with_folded_usage(super().format_help))
 
     def format_usage(self) -> str:
-        return plain_text(super().format_usage())
+        return plain_text(self._with_folded_usage(super().format_usage))
+
+    def _with_folded_usage(self, render: Callable[[], str]) -> str:
+        if self.usage_folded is None or self.usage is not None:
+            return render()
+        label, folded = self.usage_folded
+        shown = [a for a in self._actions if a not in folded]
+        formatter = self._get_formatter()
+        prefix = "usage: "
+        formatter.add_usage(None, shown, self._mutually_exclusive_groups, prefix=prefix)
+        line = formatter.format_help().strip()[len(prefix):]
+        device = next((a for a in shown if "--device" in a.option_strings), None)
+        where = f"--device {device.metavar}" if device is not None else None
+        if where and where in line:
+            line = line.replace(where, f"{where} [{label}]", 1)
+        else:
+            line = f"{line} [{label}]"
+        self.usage = line.replace("%", "%%").replace(self.prog, "%(prog)s", 1)
+        try:
+            return render()
+        finally:
+            self.usage = None
 
     def _check_value(self, action: argparse.Action, value: Any) -> None:
         if action.choices is None or value in action.choices:

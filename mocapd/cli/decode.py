@@ -70,10 +70,14 @@ def add_model_options(parser: argparse.ArgumentParser) -> registry.ModelOptions:
                          f"{parser.prog} --device MODEL --help lists them.")
     else:
         shown = dict(classes)
+    before = set(parser._actions)
     options = registry.ModelOptions(parser, shown)
     parser.set_defaults(_model_options=options)
     if isinstance(parser, MocapdParser):
         parser.unknown_option_hint = _other_model_hint(chosen, classes)
+        if len(shown) == 1:  # the usage line folds the model's options into one word
+            added = [a for a in parser._actions if a not in before]
+            parser.usage_folded = (f"{chosen} options", added)
     return options
 
 

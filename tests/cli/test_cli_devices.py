@@ -3,7 +3,9 @@ bytes through the registered drivers, and the exit codes of bad input."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import re
 import threading
 import tomllib
 from importlib.metadata import EntryPoint
@@ -88,6 +90,9 @@ def test_help_with_a_device_lists_that_models_options_only(command, capsys):
     models = sorted(registry.driver_classes())
     if len(models) < 2:
         pytest.skip("needs two drivers")
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    own_flags = set(re.findall(r"--[a-z][a-z0-9-]*", capsys.readouterr().out))
     for model in models:
         with pytest.raises(SystemExit) as exit_:
             main([command, "--device", model, "--help"])
@@ -96,6 +101,16 @@ def test_help_with_a_device_lists_that_models_options_only(command, capsys):
         assert f"{model} options (--device {model})" in text
         others = [m for m in models if f"{m} options (--device {m})" in text and m != model]
         assert not others, f"{command} --device {model} --help lists {others}"
+        # The usage line names the model's options as one word, not each of them (they
+        # are listed below it once); the command's own options stay in it.
+        usage = text.split("\n\n", 1)[0]
+        assert f"--device MODEL [{model} options]" in usage, usage
+        probe = argparse.ArgumentParser(add_help=False)
+        registry.driver_classes()[model].add_arguments(probe)
+        model_flags = {f for f in probe._option_string_actions if f.startswith("--")}
+        listed = sorted(f for f in model_flags - own_flags
+                        if f"[{f} " in usage or f"[{f}]" in usage)
+        assert not listed, f"{command} --device {model} --help's usage lists {listed}"
 
 
 def test_sim_model_help_lists_its_options(capsys, declared_simulators):
