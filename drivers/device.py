@@ -52,6 +52,7 @@ import contextlib
 import enum
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -93,6 +94,12 @@ WAKE_AHEAD_S = 0.003
 #: it Linux returns 64 bytes per read (its line discipline's chunk), so VMIN goes down to 1
 #: for the read itself
 _VMIN_WHOLE_READ = 64
+#: Linux's struct termios as the TCGETS/TCSETS ioctls carry it (four flag words, the line
+#: discipline byte, the control characters): ``termios.tcsetattr`` makes three or four
+#: ioctls (a TCGETS of its own, glibc's), one TCSETS of the kernel's bytes sets the same.
+#: The layout is checked against ``tcgetattr`` on each port before it is used.
+_KERNEL_TERMIOS_BYTES = 36
+_KERNEL_CC_AT = 17
 #: the longest single wait on the link while the reader thread runs: how late a stop is
 #: noticed, whatever the driver waits for
 STOP_SLICE_S = 0.05
@@ -233,6 +240,32 @@ class StreamHost(Protocol):
         """Hand ``stream`` back soon (the device stops); the host calls ``finish``."""
 
 
+_TCGETS = getattr(termios, "TCGETS", None)
+_TCSETS = getattr(termios, "TCSETS", None)
+
+
+def _kernel_termios(fd: int, attrs: list[Any]) -> bytearray | None:
+    """The port's termios as the kernel's TCGETS gives it, if its layout is the one
+    :data:`_KERNEL_CC_AT` assumes (flag words and every control character equal to what
+    ``tcgetattr`` read into ``attrs``); None where it is not, or not Linux's."""
+    if _TCGETS is None or _TCSETS is None:
+        return None
+    try:
+        raw = bytearray(fcntl.ioctl(fd, _TCGETS, bytes(_KERNEL_TERMIOS_BYTES)))
+    except (OSError, ValueError, TypeError):
+        return None
+    flags = [int.from_bytes(raw[4 * k:4 * k + 4], sys.byteorder) for k in range(4)]
+    cc = attrs[6]
+    n_cc = _KERNEL_TERMIOS_BYTES - _KERNEL_CC_AT
+    if flags != [int(a) for a in attrs[:4]] or len(cc) < n_cc:
+        return None
+    for k in range(n_cc):  # VMIN and VTIME are ints, the other characters 1-byte bytes
+        value = cc[k] if isinstance(cc[k], int) else cc[k][0]
+        if raw[_KERNEL_CC_AT + k] != value:
+            return None
+    return raw
+
+
 class HostedStream:
     """A device's streaming phase while its host's thread reads the port.
 
@@ -291,6 +324,10 @@ class HostedStream:
         self._vmin = 0
         self._vmin_before = 0
         self._vmin_unusable = termios is None
+        #: the kernel's termios bytes of the port (Linux, layout checked), whose VMIN
+        #: byte one ioctl sets; None: ``termios.tcsetattr`` with ``_attrs``
+        self._raw: bytearray | None = None
+        self._raw_vmin = _KERNEL_CC_AT + (termios.VMIN if termios is not None else 0)
         #: what the driver said the frame still needed after the last read
         self._needed = 1
         self._inq = array.array("i", [0])
@@ -341,14 +378,14 @@ class HostedStream:
             if wanted > _VMIN_MAX:
                 wanted = _VMIN_MAX
             if wanted != self._vmin:
-                attrs = self._attrs
-                if attrs is None:
+                raw = self._raw
+                if raw is None:
                     self._set_vmin(wanted)
                 else:  # _set_vmin's usual case inline (one call less a frame)
-                    attrs[6][termios.VMIN] = wanted
+                    raw[self._raw_vmin] = wanted
                     try:
-                        termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
-                    except (termios.error, OSError, TypeError, ValueError):
+                        fcntl.ioctl(self.fd, _TCSETS, raw)
+                    except (OSError, ValueError, TypeError):
                         self._vmin_unusable = True
                     else:
                         self._vmin = wanted
@@ -369,14 +406,14 @@ class HostedStream:
                 wanted = left - ahead if left > 2 * ahead else left
                 if wanted <= _VMIN_WHOLE_READ:
                     n = wanted
-        attrs = self._attrs  # set: the VMIN above 64 is this stream's
-        if attrs is None:
+        raw = self._raw  # set: the VMIN above 64 is this stream's
+        if raw is None:
             self._set_vmin(n)
             return
-        attrs[6][termios.VMIN] = n
+        raw[self._raw_vmin] = n
         try:
-            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
-        except (termios.error, OSError, TypeError, ValueError):
+            fcntl.ioctl(self.fd, _TCSETS, raw)
+        except (OSError, ValueError, TypeError):
             self._vmin_unusable = True
         else:
             self._vmin = n
@@ -396,10 +433,16 @@ class HostedStream:
                     return
                 self._vmin_before = self._vmin = int(cc[termios.VMIN])
                 self._attrs = attrs
+                self._raw = _kernel_termios(self.fd, attrs)
                 if n == self._vmin:
                     return
-            attrs[6][termios.VMIN] = n
-            termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
+            raw = self._raw
+            if raw is not None:
+                raw[self._raw_vmin] = n
+                fcntl.ioctl(self.fd, _TCSETS, raw)
+            else:
+                attrs[6][termios.VMIN] = n
+                termios.tcsetattr(self.fd, termios.TCSANOW, attrs)
             self._vmin = n
         except (termios.error, OSError, TypeError, ValueError):
             self._vmin_unusable = True  # not a tty (or gone): read each chunk as it comes

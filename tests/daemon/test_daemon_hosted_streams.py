@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import select
+import sys
 import termios
 import textwrap
 import tty
@@ -23,6 +24,7 @@ from support import wait_until
 from mocapd.daemon.config import load_config
 from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.service import Service
+from mocapd.drivers import device as device_module
 from mocapd.drivers.device import WAKE_AHEAD_S, Device, DeviceState, HostedStream
 from mocapd.drivers.flock.driver import FlockDriver
 from mocapd.drivers.flock.words import pack_words
@@ -156,12 +158,17 @@ def _flock_frame(birds: int, x: int) -> bytes:
     return b"".join(record + bytes([a]) for a in range(1, birds + 1))
 
 
-def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
+@pytest.mark.parametrize("kernel_bytes", [True, False], ids=["one-ioctl", "tcsetattr"])
+def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path, monkeypatch, kernel_bytes):
     # A 12-bird frame (180 bytes) trickles in over 15.6 ms: the port reports readable
     # only once the frame's bytes are in but the last 3 ms of them (its VMIN; a read that
     # frames what is there), then once the rest is in: two reads per frame, not one per
     # chunk. The reader thread gets the port back as it was. (The host rearms the port,
-    # sets its VMIN, after each read, once it handled the read's frames.)
+    # sets its VMIN, after each read, once it handled the read's frames.) The VMIN is
+    # written by one TCSETS of the kernel's termios bytes on Linux, by tcsetattr where
+    # their layout is not the one checked: the port's settings but VMIN stay as they were.
+    if not kernel_bytes:
+        monkeypatch.setattr(device_module, "_kernel_termios", lambda fd, attrs: None)
     master, slave = os.openpty()
     tty.setraw(slave)
     link = open_link("serial", {"port": os.ttyname(slave)})
@@ -172,9 +179,14 @@ def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
     assert ahead == 35
     waiting = select.poll()
     waiting.register(stream.fd, select.POLLIN)
+    settings = termios.tcgetattr(stream.fd)
 
     def vmin() -> int:
-        return termios.tcgetattr(stream.fd)[6][termios.VMIN]
+        now = termios.tcgetattr(stream.fd)
+        assert now[:6] == settings[:6]
+        assert [c for k, c in enumerate(now[6]) if k != termios.VMIN] == \
+            [c for k, c in enumerate(settings[6]) if k != termios.VMIN]
+        return now[6][termios.VMIN]
 
     def arrived(n: int) -> bool:
         return link._serial.in_waiting == n
@@ -187,6 +199,8 @@ def test_a_hosted_port_is_read_once_or_twice_per_frame(tmp_path):
         assert vmin() == 0  # the VMIN is the rearm's
         stream.rearm()
         assert vmin() == 160 - ahead  # what the frame still needs, but its last 3 ms
+        if sys.platform.startswith("linux"):
+            assert (stream._raw is not None) == kernel_bytes
         os.write(master, first[20:144])
         assert wait_until(lambda: arrived(124), 10.0)
         assert waiting.poll(0) == []  # 124 of 125 bytes: no wake-up
