@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from mocapd.cli._common import (
+    did_you_mean,
     fail,
     non_negative_float,
     non_negative_int,
@@ -572,6 +573,10 @@ def _performer(args: argparse.Namespace) -> _Performer:
             raise ValueError(f"--seconds must be > 0, not {args.seconds}")
         times, dof, gm = warm_up(skeleton, seconds=args.seconds)
     else:
+        if not Path(args.motion).exists():
+            hint = did_you_mean(str(args.motion), ["warm_up"])
+            raise ValueError(f"--motion {args.motion}: no such BVH file"
+                             f"{hint or ' (the built-in motion is warm_up)'}")
         try:
             clip = read_bvh(args.motion)
             dof, gm = clip_to_posture_frames(clip, skeleton)

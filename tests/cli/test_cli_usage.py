@@ -142,3 +142,15 @@ def test_a_models_bad_choice_suggests_the_closest(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "argument --format: invalid choice: 'pos-qat'" in err
     assert "did you mean pos-quat?" in err and len(err.splitlines()) == 1
+
+
+def test_a_mistyped_built_in_motion_suggests_it(capsys):
+    """sim --motion takes warm_up or a BVH file: a near miss of warm_up says so."""
+    if "flock" not in registry.simulator_classes():
+        pytest.skip("flock simulator not registered")
+    assert main(["sim", "flock", "--motion", "warmup"]) == 2
+    err = capsys.readouterr().err
+    assert "--motion warmup: no such BVH file; did you mean warm_up?" in err
+    assert len(err.strip().splitlines()) == 1, err
+    assert main(["sim", "flock", "--motion", "nowhere/take.bvh"]) == 2
+    assert "no such BVH file (the built-in motion is warm_up)" in capsys.readouterr().err
