@@ -92,7 +92,7 @@ def _placement_hint(path: Path) -> str | None:
 
     try:
         table = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+    except (OSError, UnicodeDecodeError, RecursionError, tomllib.TOMLDecodeError):
         return None
     if "sensor" not in table or "devices" in table or "agents" in table:
         return None
