@@ -29,6 +29,8 @@ from mocapd.cli._common import (
 from mocapd.drivers import registry
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from mocapd.drivers.capture import Capture
 
 COMMAND = "sim"
@@ -588,6 +590,8 @@ def _performer(args: argparse.Namespace) -> _Performer:
                                               dof, gm)
     profile = load_profile(args.placement)
     seg_pos, seg_quat = segment_poses(skeleton, dof, gm, profile.segments)
+    if args.loop:
+        times, seg_pos, seg_quat = closed_loop(times, seg_pos, seg_quat)
     track = TrackSource(times, seg_pos, seg_quat, loop=args.loop)
     source = rig_performer(track, len(profile.segments), seed=_MOUNT_SEED,
                            position_noise_mm=args.noise_mm,
@@ -599,6 +603,38 @@ def _performer(args: argparse.Namespace) -> _Performer:
     ref = str(as_file.resolve()) if as_file.is_file() else profile.name
     return _Performer(source, args.motion, float(times[-1] - times[0]), profile.name,
                       tuple(TRANSMITTER_AXES), tuple(TRANSMITTER_ORIGIN), reach, ref)
+
+
+#: how long a looped motion that ends away from its start takes to return to it
+RETURN_S = 1.0
+
+
+def closed_loop(times: np.ndarray, position: np.ndarray, orientation: np.ndarray,
+                seconds: float = RETURN_S) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sensor track ``(times (T,), position (T, N, 3), orientation (T, N, 4))`` with a
+    return leg of ``seconds`` appended when its last pose is not its first, so a looped
+    replay wraps without a jump (the warm-up ends a few centimetres from where it began:
+    repeated as is, each lap's seam moves the sensors faster than a body can, and the
+    daemon's plausibility stage rejects those readings). The leg eases from the last
+    pose to the first (smoothstep, positions linear, orientations normalised-linear
+    along the short way); its last sample is the first pose, which the loop repeats."""
+    import numpy as np
+
+    short_way = np.where(np.sum(orientation[0] * orientation[-1], axis=-1) < 0, -1.0, 1.0)
+    first_q = orientation[0] * short_way[..., None]
+    if (np.abs(position[-1] - position[0]).max() < 1e-6
+            and np.abs(first_q - orientation[-1]).max() < 1e-6) or len(times) < 2:
+        return times, position, orientation
+    step = float(np.median(np.diff(times)))
+    n = max(round(seconds / step), 1)
+    u = np.arange(1, n + 1) / n
+    ease = (u * u * (3 - 2 * u))[:, None, None]
+    leg_pos = position[-1] + ease * (position[0] - position[-1])
+    leg_q = (1 - ease) * orientation[-1] + ease * first_q
+    leg_q /= np.linalg.norm(leg_q, axis=-1, keepdims=True)
+    leg_t = times[-1] + step * np.arange(1, n + 1)
+    return (np.concatenate([times, leg_t]), np.concatenate([position, leg_pos]),
+            np.concatenate([orientation, leg_q]))
 
 
 def _served_sensors(model: str, sim: Any) -> int | None:

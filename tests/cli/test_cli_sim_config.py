@@ -198,6 +198,29 @@ def test_flock_performer_beyond_the_short_range_warns_and_suggests_ert():
         assert ("clip" in proc.stderr and "--ert" in proc.stderr) is warns, proc.stderr
 
 
+def test_a_looped_performer_returns_to_its_start_without_a_jump(monkeypatch):
+    """The warm-up ends centimetres from where it began: --loop appends an eased return
+    leg, so the sensors never move faster than a body at the seam (the daemon's
+    plausibility stage rejected the wrap's readings each lap before)."""
+    import argparse
+
+    import numpy as np
+
+    from mocapd.cli import sim
+
+    def top_speed(performer) -> float:
+        ts = np.arange(0.0, 2 * performer.seconds + 1.0, 1 / 250)
+        pos = np.array([performer.source.sample(t).position for t in ts])
+        return float(np.linalg.norm(np.diff(pos, axis=0), axis=-1).max() * 250)
+
+    args = argparse.Namespace(motion="warm_up", seconds=4.0, loop=True, noise_mm=0.0,
+                              noise_deg=0.0,
+                              placement=str(REPO / "examples" / "hydra-trunk-placement.toml"))
+    assert top_speed(sim._performer(args)) < 2.0  # m/s: the warm-up's own pace
+    monkeypatch.setattr(sim, "closed_loop", lambda *track: track)
+    assert top_speed(sim._performer(args)) > 15.0  # the seam as it was: a jump
+
+
 def test_fewer_sensors_served_than_placed_warns(tmp_path):
     need("fastrak")
     proc = subprocess.run([sys.executable, "-m", "mocapd", "sim", "fastrak", "--motion",
