@@ -12,8 +12,9 @@ import sys
 import urllib.request
 from pathlib import Path
 
+import pytest
 from support import REPO, free_port, wait_until
-from viewer_harness import OutputProcess
+from viewer_harness import DemoProcess, OutputProcess
 
 from mocapd.viewer.server import STATIC
 
@@ -113,3 +114,24 @@ def test_a_taken_http_port_fails_clearly():
                               capture_output=True, text=True, timeout=60, cwd=REPO)
     assert done.returncode == 1, done
     assert f"cannot serve on {port}" in done.stderr, done.stderr
+
+
+@pytest.mark.timeout(300)
+def test_make_demo_prints_the_viewer_url_before_the_status_lines():
+    """The README's first command: make demo runs the demo with its viewer, whose URL
+    comes before the first once-a-second status line (so it is not scrolled away)."""
+    makefile = (REPO / "Makefile").read_text(encoding="utf-8")
+    recipe = re.search(r"^demo:.*\n\t(.*)$", makefile, re.MULTILINE)
+    assert recipe and recipe.group(1).split()[-2:] == ["demo", "--view"], recipe
+    demo = DemoProcess("--seconds", "3")
+    try:
+        assert demo.finish(180.0) == 0, demo.lines
+    finally:
+        demo.stop()
+    status = re.compile(r"^\[\s*\d+\.\d s\] ")
+    url = next(i for i, line in enumerate(demo.lines) if "3D viewer on http://" in line)
+    first_status = next(i for i, line in enumerate(demo.lines) if status.match(line))
+    assert url < first_status, demo.lines
+    # Normal behaviour logs no warning: the live mocap waiting for its calibration is
+    # said at info level (faults a busy machine may cause are not asserted on).
+    assert not [line for line in demo.lines if "once it is calibrated" in line], demo.lines
