@@ -87,6 +87,31 @@ def fail(message: str, code: int = 1) -> int:
     return code
 
 
+def recording_path(recording: Path) -> Path:
+    """Where the posture recording ``recording`` is: the path itself when it exists, else,
+    for a bare name (``mocapd ctl record start --agent A NAME``'s NAME), that file in the
+    daemon's default recordings directory when it is there; else the path unchanged (for
+    the caller's error)."""
+    from mocapd.daemon.recording_store import default_recordings_dir
+
+    if recording.exists() or len(recording.parts) != 1:
+        return recording
+    stored = default_recordings_dir() / recording
+    return stored if stored.is_file() else recording
+
+
+def recording_missing(recording: Path) -> str | None:
+    """The error for a recording that is not there: the places looked in, or None."""
+    from mocapd.daemon.recording_store import default_recordings_dir
+
+    if recording.exists():
+        return None
+    where = (f" nor in the daemon's default recordings directory {default_recordings_dir()}"
+             " (a config's [daemon] recordings_dir: give the path)"
+             if len(recording.parts) == 1 else "")
+    return f"{recording}: no such file here{where}"
+
+
 def new_output_problem(path: Path, overwrite: bool) -> str | None:
     """Why ``path`` cannot be written as a command's output, or None: it exists and
     ``--overwrite`` was not given, or its folder does not exist."""

@@ -8,7 +8,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mocapd.cli._common import fail, new_output_problem, positive_float, target_rig
+from mocapd.cli._common import (
+    fail,
+    new_output_problem,
+    positive_float,
+    recording_missing,
+    recording_path,
+    target_rig,
+)
 
 COMMAND = "convert"
 HELP = "convert a daemon's posture recording (ctl record start --agent) to BVH or glTF"
@@ -31,7 +38,8 @@ not a posture recording."""
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("recording", type=Path, metavar="REC",
-                        help="posture recording written by the daemon")
+                        help="posture recording written by the daemon: a path, or the NAME of ctl "
+                             "record start (in the default recordings directory)")
     parser.add_argument("--bvh", type=Path, default=None, metavar="OUT.bvh",
                         help="BVH file to write")
     parser.add_argument("--gltf", type=Path, default=None, metavar="OUT.glb",
@@ -62,6 +70,10 @@ def run(args: argparse.Namespace) -> int:
     target, problem = target_rig(args.target)
     if problem:
         return fail(problem, 2)
+    args.recording = recording_path(args.recording)
+    missing = recording_missing(args.recording)
+    if missing:
+        return fail(missing, 2)
     try:
         recording = PostureRecordingFile.open(args.recording)
     except RecordingError as exc:

@@ -7,7 +7,14 @@ import sys
 import threading
 from pathlib import Path
 
-from mocapd.cli._common import endpoint, fail, positive_or_inf, positive_seconds
+from mocapd.cli._common import (
+    endpoint,
+    fail,
+    positive_or_inf,
+    positive_seconds,
+    recording_missing,
+    recording_path,
+)
 
 COMMAND = "replay"
 HELP = "publish a daemon's posture recording as a live stream (for watch, clients, viewers)"
@@ -28,7 +35,8 @@ usage or a file that is not a posture recording."""
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("recording", type=Path, metavar="REC",
-                        help="posture recording written by the daemon")
+                        help="posture recording written by the daemon: a path, or the NAME of ctl "
+                             "record start (in the default recordings directory)")
     parser.add_argument("--publish", type=endpoint, default="tcp://127.0.0.1:7701",
                         metavar="EP", help="where to publish (default %(default)s)")
     parser.add_argument("--agent", default=None, metavar="NAME",
@@ -57,6 +65,10 @@ def run(args: argparse.Namespace) -> int:
             validate_name(args.agent, "agent")
         except ProtocolError:
             return fail(f"--agent {args.agent!r} is not a valid agent name", 2)
+    args.recording = recording_path(args.recording)
+    missing = recording_missing(args.recording)
+    if missing:
+        return fail(missing, 2)
     try:
         recording = PostureRecordingFile.open(args.recording)
     except RecordingError as exc:

@@ -97,6 +97,29 @@ def test_convert_of_a_cut_recording_keeps_its_whole_postures(tmp_path, skeleton,
     assert f"{FRAMES} frames" in err and "cut short" in err
 
 
+def test_a_recording_is_found_by_its_ctl_name_in_the_recordings_directory(
+        tmp_path, skeleton, capsys, monkeypatch):
+    """The README's `mocapd convert take1` / `mocapd replay take1`: NAME of ctl record
+    start is looked up in the daemon's default recordings directory when no such file
+    is here; a name found nowhere says where it was looked for."""
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    stored = tmp_path / "data" / "mocapd" / "recordings"
+    stored.mkdir(parents=True)
+    write_recording(stored / "take1", skeleton)
+    monkeypatch.chdir(tmp_path)
+    assert main(["convert", "take1", "--bvh", str(tmp_path / "take1.bvh")]) == 0
+    assert "40 frames of alice" in capsys.readouterr().err
+    assert (tmp_path / "take1.bvh").read_text().startswith("HIERARCHY")
+    assert main(["convert", "take2", "--bvh", str(tmp_path / "take2.bvh")]) == 2
+    err = capsys.readouterr().err
+    assert f"take2: no such file here nor in the daemon's default recordings directory " \
+           f"{stored}" in err
+    port = free_port()
+    assert main(["replay", "take1", "--publish", f"tcp://127.0.0.1:{port}", "--speed", "inf",
+                 "--seconds", "30"]) == 0
+    assert f"alice from {stored / 'take1'}" in capsys.readouterr().err
+
+
 def test_convert_refuses_what_is_not_a_posture_recording(tmp_path, capsys):
     other = tmp_path / "x.mcp"
     other.write_bytes(b"\x93\x01\x02\x03")
