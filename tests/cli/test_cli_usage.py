@@ -154,3 +154,36 @@ def test_a_mistyped_built_in_motion_suggests_it(capsys):
     assert len(err.strip().splitlines()) == 1, err
     assert main(["sim", "flock", "--motion", "nowhere/take.bvh"]) == 2
     assert "no such BVH file (the built-in motion is warm_up)" in capsys.readouterr().err
+
+
+def readme_commands() -> list[list[str]]:
+    """The mocapd command lines of the README's shell blocks (comments and a trailing &
+    dropped)."""
+    import re
+    import shlex
+
+    from support import REPO
+
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    lines = []
+    for block in re.findall(r"```sh\n(.*?)```", text, re.DOTALL):
+        for line in block.splitlines():
+            line = line.split(" #", 1)[0].strip().rstrip("&").strip()
+            if line.startswith(".venv/bin/mocapd "):
+                lines.append(shlex.split(line)[1:])
+    return lines
+
+
+def test_every_readme_command_line_parses():
+    """A new user copies the README's commands: each parses (no usage error)."""
+    from mocapd.cli.main import build_parser
+
+    commands = readme_commands()
+    assert len(commands) > 10
+    for argv in commands:
+        if argv == ["--help"]:
+            continue
+        try:
+            build_parser(argv).parse_args(argv)
+        except SystemExit as exc:  # pragma: no cover - the failure's message
+            raise AssertionError(f"README: mocapd {' '.join(argv)}: usage error") from exc
