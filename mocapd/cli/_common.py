@@ -145,7 +145,12 @@ def target_rig(name: str | None) -> tuple[Any, str | None]:
     try:
         return load_rig_map(name), None
     except BvhError as exc:
-        return None, f"--target: {exc}"
+        hint = ""
+        if not Path(name).exists() and len(Path(name).parts) == 1:
+            from mocapd.io.retarget import shipped_rigs
+
+            hint = did_you_mean(name, shipped_rigs())
+        return None, f"--target: {exc}{hint}"
 
 
 def did_you_mean(word: str, candidates: Sequence[str]) -> str:
@@ -154,7 +159,8 @@ def did_you_mean(word: str, candidates: Sequence[str]) -> str:
     Options are compared without their leading dashes, which every flag shares (with
     them ``--port`` is as close to ``--ert`` as ``--secnds`` is to ``--seconds``), a
     negative ``--no-X`` only for a word that starts with "no", and only a close match is
-    offered (a typo, not a word sharing a few letters: ``--port`` is not ``--format``)."""
+    offered (a typo, not a word sharing a few letters: ``--port`` is not ``--format``);
+    a word that begins exactly one candidate is taken as that one cut short."""
     def bare(text: str) -> str:
         return text.lstrip("-") if text.startswith("--") else text
 
@@ -164,7 +170,10 @@ def did_you_mean(word: str, candidates: Sequence[str]) -> str:
         if candidate.startswith("--no-") and not negative:
             continue
         by_bare.setdefault(bare(candidate), candidate)
-    close = difflib.get_close_matches(bare(word), list(by_bare), n=1, cutoff=0.7)
+    # A word that starts one candidate alone is that one cut short (stat: status).
+    starting = [c for c in by_bare if c.startswith(bare(word))] if bare(word) else []
+    close = starting if len(starting) == 1 else difflib.get_close_matches(
+        bare(word), list(by_bare), n=1, cutoff=0.7)
     return f"; did you mean {by_bare[close[0]]}?" if close else ""
 
 

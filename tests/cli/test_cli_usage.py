@@ -45,6 +45,20 @@ def test_mistyped_option_suggests_the_closest(capsys):
     assert err.startswith("mocapd watch: error:")
 
 
+def test_a_word_cut_short_suggests_the_one_it_begins(capsys):
+    """ctl stat is status cut short (start is closer letter by letter)."""
+    err = usage_error(capsys, "ctl", "stat")
+    assert "unknown command 'stat'; did you mean status?" in err
+
+
+def test_a_mistyped_rig_suggests_the_shipped_one(capsys, tmp_path):
+    assert main(["animate", "demo", "--target", "mixamoo", "--bvh",
+                 str(tmp_path / "out.bvh")]) == 2
+    err = capsys.readouterr().err
+    assert "no rig map 'mixamoo'" in err and "did you mean mixamo?" in err
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_an_option_far_from_every_flag_gets_no_suggestion(capsys):
     """The shared leading dashes do not make a flag close: decode has no --port, and
     --ert (the only flag with "rt") is no suggestion for it."""
