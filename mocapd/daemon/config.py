@@ -22,7 +22,7 @@ from typing import Any
 from mocapd import timecode as tc
 from mocapd.animation.frame_consumer import DEVICES_PARAM, is_frame_consumer
 from mocapd.animation.location import LOCATION_MODES
-from mocapd.daemon.recording_store import default_recordings_dir
+from mocapd.daemon.recording_store import default_recordings_dir, directory_problem
 from mocapd.protocol.schema import is_valid_name
 from mocapd.protocol.security import (
     AUTHORIZED_DIR,
@@ -385,6 +385,9 @@ class _Loader:
                 check_authorized_dir(authorized)
             except KeyFileError as exc:
                 raise s.error("curve_keys", str(exc)) from None
+        problem = directory_problem(d.recordings_dir)
+        if problem:
+            raise s.error("recordings_dir", problem)
         return d
 
     @staticmethod

@@ -41,7 +41,12 @@ from mocapd.animation import plugins
 from mocapd.animation.attachment import AttachmentError
 from mocapd.animation.frame_consumer import is_frame_consumer
 from mocapd.daemon.config import param_named
-from mocapd.daemon.recording_store import MIB, WATCH_INTERVAL_S, RecordingStore
+from mocapd.daemon.recording_store import (
+    MIB,
+    WATCH_INTERVAL_S,
+    RecordingStore,
+    private_files,
+)
 from mocapd.protocol.control import (
     MAX_REQUEST_SIZE,
     ControlError,
@@ -686,7 +691,8 @@ class ControlServer:
                                                        f"to {recordings[device].path}")
             target = store.prepare(path, self._active_recordings())
             try:
-                recordings[device].start(target)
+                with private_files():
+                    recordings[device].start(target)
             except FileExistsError:
                 raise ControlError(ErrorCode.FAILED, f"{target} exists") from None
             except RuntimeError as exc:
@@ -708,7 +714,8 @@ class ControlServer:
         target = store.prepare(path, self._active_recordings())
         try:
             skeleton = publisher.skeleton_header(agent, rt.agent.skeleton)
-            rec = PostureRecording(target, agent, skeleton)
+            with private_files():
+                rec = PostureRecording(target, agent, skeleton)
         except FileExistsError:
             raise ControlError(ErrorCode.FAILED, f"{target} exists") from None
         except OSError as exc:

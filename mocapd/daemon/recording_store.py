@@ -9,12 +9,21 @@ than ``max_recordings`` at once, or a start while the directory already holds
 ``recordings_max_mb`` (both ``limit``). A recording that makes the directory outgrow the
 cap while it runs is stopped by the control server's watch (checked every
 :data:`WATCH_INTERVAL_S`).
+
+Permissions follow the rule of the key files (``mocapd.protocol.security``): the
+directory is made 0700; a directory anyone may write in is refused (``mocapd run
+--check`` when it exists, and every ``start_recording``: ``failed``), since anyone could
+plant, replace or delete recordings there; each recording file is created 0600 whatever
+the umask (:func:`private_files`) and made so again once written (:meth:`RecordingStore.
+make_private`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 from mocapd.protocol.control import ControlError, ErrorCode, arg_recording_name
@@ -31,6 +40,33 @@ def default_recordings_dir() -> Path:
     base = os.environ.get("XDG_DATA_HOME") or os.path.join(os.path.expanduser("~"), ".local",
                                                            "share")
     return Path(base) / "mocapd" / "recordings"
+
+
+def directory_problem(directory: Path) -> str | None:
+    """Why ``directory`` may not hold recordings (anyone may write in it), or None (also
+    when it does not exist yet: it is made 0700 at the first recording)."""
+    try:
+        mode = directory.stat().st_mode & 0o777
+    except OSError:
+        return None
+    if mode & 0o002:
+        return (f"{directory} is writable by everyone (mode {mode:03o}): anyone could plant, "
+                f"replace or delete recordings there; make it private (chmod 700 {directory})"
+                " or choose another [daemon] recordings_dir")
+    return None
+
+
+@contextlib.contextmanager
+def private_files() -> Iterator[None]:
+    """Files created inside the block get no group or other permissions whatever the
+    umask (the umask is 077 for the block: process-wide, so keep the block to the
+    ``open`` of a recording file; other threads' files made meanwhile are only made
+    more private)."""
+    old = os.umask(0o077)
+    try:
+        yield
+    finally:
+        os.umask(old)
 
 
 class RecordingStore:
@@ -55,8 +91,9 @@ class RecordingStore:
 
     def prepare(self, name: str, active: int) -> Path:
         """The file for a new recording ``name`` with ``active`` recordings running: the
-        caps checked, the directory made (mode 0700) if needed; the recording file itself
-        is made 0600 by :meth:`make_private` once its writer has created it."""
+        caps checked, the directory made (mode 0700) if needed and refused (``failed``)
+        when anyone may write in it; the caller creates the recording file inside
+        :func:`private_files` and calls :meth:`make_private` once it exists."""
         path = self.path_for(name)
         if active >= self.max_recordings:
             self.refused["concurrent"] += 1
@@ -75,6 +112,9 @@ class RecordingStore:
                                f"{self.directory}: {exc}") from None
         if self.directory.is_symlink() or not self.directory.is_dir():
             raise ControlError(ErrorCode.FAILED, f"{self.directory} is not a directory")
+        problem = directory_problem(self.directory)
+        if problem:
+            raise ControlError(ErrorCode.FAILED, problem)
         return path
 
     @staticmethod

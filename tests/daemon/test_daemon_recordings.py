@@ -13,7 +13,7 @@ import zmq
 from support import wait_until
 
 from mocapd.daemon.config import load_config, parse_config
-from mocapd.daemon.recording_store import MIB, default_recordings_dir
+from mocapd.daemon.recording_store import MIB, RecordingStore, default_recordings_dir
 from mocapd.daemon.service import Service
 from mocapd.protocol import ControlClient, ControlError
 from mocapd.tomlsource import TomlError
@@ -169,3 +169,51 @@ def test_recording_files_are_private_whatever_the_umask(rig):
         os.umask(old)
     client.stop_recording(agent="alice")
     assert ((directory / "open.postures").stat().st_mode & 0o777) == 0o600
+
+
+def test_recording_files_are_created_private(rig, monkeypatch):
+    """Private from their creation, not only once made so: with the later chmod switched
+    off and umask 000, the new file still has no group or other permissions, and the
+    daemon's umask is as it was."""
+    _, client, tmp = rig
+    directory = tmp / "recordings"
+    directory.mkdir(mode=0o755)
+    monkeypatch.setattr(RecordingStore, "make_private", staticmethod(lambda path: None))
+    old = os.umask(0o000)
+    try:
+        client.start_recording("created.postures", agent="alice")
+        assert os.umask(0o000) == 0o000
+    finally:
+        os.umask(old)
+    client.stop_recording(agent="alice")
+    assert ((directory / "created.postures").stat().st_mode & 0o777) == 0o600
+
+
+def test_a_recordings_dir_anyone_may_write_in_is_refused(rig, tmp_path):
+    """As key folders are: located by ``--check`` (when the folder exists), and a
+    structured ``failed`` at ``start_recording`` (when it became so later), nothing
+    written."""
+    open_dir = tmp_path / "open"
+    open_dir.mkdir()
+    open_dir.chmod(0o777)
+    path = tmp_path / "rig.toml"
+    path.write_text(DAEMON.format(extra=f'recordings_dir = "{open_dir}"') + AGENTS)
+    with pytest.raises(TomlError) as info:
+        load_config(path)
+    assert info.value.key == "daemon.recordings_dir"
+    assert "writable by everyone" in str(info.value)
+    open_dir.chmod(0o1777)                     # sticky or not: anyone may plant names
+    with pytest.raises(TomlError):
+        load_config(path)
+
+    _, client, tmp = rig
+    directory = tmp / "recordings"
+    directory.mkdir(mode=0o700)
+    directory.chmod(0o777)
+    with pytest.raises(ControlError) as err:
+        client.start_recording("late.postures", agent="alice")
+    assert err.value.code == "failed" and "writable by everyone" in err.value.message
+    assert list(directory.iterdir()) == []
+    directory.chmod(0o700)
+    client.start_recording("late.postures", agent="alice")
+    client.stop_recording(agent="alice")
