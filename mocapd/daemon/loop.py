@@ -42,6 +42,7 @@ import contextlib
 import heapq
 import logging
 import math
+import select
 import time
 from collections import deque
 from collections.abc import Callable
@@ -88,6 +89,12 @@ CONTROL_SHARE = 0.25
 #: an agent's skeleton is republished (get_skeleton, a new subscriber) at most once per
 #: this many seconds; a changed skeleton is published at once
 SKELETON_REPUBLISH_INTERVAL_S = 0.25
+#: the loop polls its sockets' descriptors (``zmq.FD``: readable when a socket has
+#: commands to process) with ``select.poll``, one system call per wake-up where
+#: ``zmq_poll`` made seven to nine; a socket's own sends can take that wake-up, so after
+#: any send the publisher is asked for subscriptions within this many seconds (and the
+#: control socket after each time it was served)
+SUBSCRIPTION_CHECK_S = 0.05
 #: shortest gap between two on-change status messages (a calibration in progress
 #: changes something every frame)
 STATUS_MIN_GAP_S = 0.1
@@ -154,7 +161,11 @@ class DaemonLoop:
         #: hosted streams whose read in this iteration delivered frames: rearmed (their
         #: VMIN set for the next frame) once the iteration handled the frames
         self._rearm: list[Any] = []
-        self._poller: zmq.Poller | None = None
+        self._poller: select.poll | None = None
+        #: what ``iterate``'s events say of the control and publisher sockets: the sockets
+        #: (as ``zmq.Poller`` gives them) until ``run`` polls their descriptors
+        self._control_key: Any = None
+        self._publisher_key: Any = None
         #: garbage collection at the loop's idle points while it runs (idle_gc)
         self.collector = IdleCollector()
         self.context: zmq.Context | None = None
@@ -211,6 +222,7 @@ class DaemonLoop:
         except zmq.ZMQError:
             self.publisher.close()
             raise
+        self._control_key, self._publisher_key = self.control.socket, self.publisher.socket
         self.publish_endpoint = _last_endpoint(self.publisher.socket, self.publish_endpoint)
         self.control_endpoint = _last_endpoint(self.control.socket, self.control_endpoint)
         self.publisher.bone_trees = self.bone_trees
@@ -250,12 +262,16 @@ class DaemonLoop:
     def run(self) -> None:
         """Serve until :meth:`FrameHandover.request_stop`; publishes a last status."""
         assert self.publisher is not None and self.control is not None
-        poller = zmq.Poller()
-        poller.register(self.control.socket, zmq.POLLIN)
+        control_socket, publisher_socket = self.control.socket, self.publisher.socket
+        control_fd = control_socket.getsockopt(zmq.FD)
+        publisher_fd = publisher_socket.getsockopt(zmq.FD)
+        poller = select.poll()
+        poller.register(control_fd, select.POLLIN)
         control_polled = True
-        poller.register(self.publisher.socket, zmq.POLLIN)
-        poller.register(self.handover.fd, zmq.POLLIN)
+        poller.register(publisher_fd, select.POLLIN)
+        poller.register(self.handover.fd, select.POLLIN)
         self._poller = poller
+        self._control_key, self._publisher_key = control_fd, publisher_fd
         now = time.monotonic()
         for rt in self.agents.values():
             self._publish_skeleton(rt, now)
@@ -270,11 +286,15 @@ class DaemonLoop:
         # its cost follows the number of calls and lookups).
         monotonic, control_wait, timeout_ms = time.monotonic, self._control_wait, self._timeout_ms
         iterate, collect = self.iterate, self.collector.collect
-        control_socket, stats, times = self.control.socket, self.stats, self._iteration_times
-        budget, rearm = self.control_budget_s, self._rearm
-        # zmq.Poller.poll without its wrapper (the timeout is always an int >= 0); the
-        # poller's list of sockets is changed in place by register/modify/unregister
-        poll, poll_items = zmq.zmq_poll, poller.sockets
+        stats, times = self.stats, self._iteration_times
+        budget, rearm, publisher = self.control_budget_s, self._rearm, self.publisher
+        control = self.control
+        poll, events_of, ready = poller.poll, zmq.EVENTS, zmq.POLLIN
+        # Sockets whose descriptor may not wake the loop for what they hold: the
+        # publisher's subscriptions are asked for by then, the control socket when it was
+        # served and still had requests.
+        subscriptions_due = 0.0
+        control_waiting = False
         try:
             while not self._stop:
                 now = monotonic()
@@ -282,11 +302,30 @@ class DaemonLoop:
                 wait = control_wait(now) if self._control_credit < budget else 0.0
                 may_serve = wait == 0.0
                 if may_serve != control_polled:  # out of credit: do not wake for requests
-                    poller.modify(control_socket, zmq.POLLIN if may_serve else 0)
+                    poller.modify(control_fd, select.POLLIN if may_serve else 0)
                     control_polled = may_serve
-                events = dict(poll(poll_items, timeout_ms(now, wait)))
+                timeout = timeout_ms(now, wait)
+                if timeout:
+                    if control_waiting and may_serve:
+                        timeout = 0
+                    elif publisher.sent:
+                        left = subscriptions_due - now
+                        due_ms = math.ceil(left * 1000.0) if left > 0.0 else 0
+                        if due_ms < timeout:
+                            timeout = due_ms
+                events = dict(poll(timeout))
                 began = monotonic()
+                if control_waiting and may_serve:
+                    events[control_fd] = ready
+                if publisher.sent and began >= subscriptions_due:
+                    publisher.sent = False
+                    subscriptions_due = began + SUBSCRIPTION_CHECK_S
+                    if publisher_socket.getsockopt(events_of) & ready:
+                        events[publisher_fd] = ready
+                served = control.pending or control_fd in events  # iterate may serve
                 iterate(began, events)
+                if served:  # its replies' sends may have taken a request's wake-up
+                    control_waiting = bool(control_socket.getsockopt(events_of) & ready)
                 if rearm:  # the postures of their frames are out
                     for stream in rearm:
                         stream.rearm()
@@ -395,11 +434,11 @@ class DaemonLoop:
             if batch.stop:
                 self._stop = True
         control = self.control
-        if (control.socket in events or control.pending) and self._control_wait(now) == 0.0:
+        if (self._control_key in events or control.pending) and self._control_wait(now) == 0.0:
             began = time.monotonic()
             self.control.serve(min(self.control_budget_s, self._control_credit))
             self._control_credit -= time.monotonic() - began
-        if self.publisher.socket in events:
+        if self._publisher_key in events:
             self._subscriptions()
         agents = self.agents  # by name (each runtime's agent's name)
         # (runtime, time, trigger) of each agent to evaluate, by name
@@ -451,7 +490,7 @@ class DaemonLoop:
         assert self._poller is not None
         if stream.fd in self._streams:  # a stale stream on a reused fd: never both
             self._unhost(self._streams[stream.fd])
-        self._poller.register(stream.fd, zmq.POLLIN)
+        self._poller.register(stream.fd, select.POLLIN)
         self._streams[stream.fd] = stream
 
     def _unhost(self, stream: Any) -> None:

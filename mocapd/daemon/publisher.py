@@ -124,6 +124,10 @@ class Publisher:
 
     def __init__(self, socket: zmq.Socket) -> None:
         self.socket = socket
+        #: a send was made since the loop last asked the socket for subscriptions: a send
+        #: processes the socket's commands, which can take the wake-up of its descriptor
+        #: (``zmq.FD``) that a subscription arriving then would have given
+        self.sent = False
         self._seq: dict[str, int] = {}
         #: messages published by kind (posture, skeleton, sensors, status)
         self.published: Counter[str] = Counter()
@@ -182,6 +186,7 @@ class Publisher:
 
     def _send_frame(self, kind: str, topic: str, frame: bytes) -> bool:
         try:
+            self.sent = True
             self.socket.send(frame, zmq.NOBLOCK, copy=len(frame) < 65536)
         except zmq.Again:
             self.dropped += 1
@@ -274,6 +279,7 @@ class Publisher:
             return False
         frame = topic.encode("ascii") + topics.TERMINATOR + cached.packed(self.next_seq(topic))
         try:
+            self.sent = True
             self.socket.send(frame, zmq.NOBLOCK, copy=len(frame) < 65536)
         except zmq.Again:
             self.dropped += 1
@@ -307,6 +313,7 @@ class Publisher:
             return False
         frame = topics.STATUS.encode() + topics.TERMINATOR + pack(payload)
         try:
+            self.sent = True
             self.socket.send(frame, zmq.NOBLOCK)
         except zmq.Again:
             self.dropped += 1

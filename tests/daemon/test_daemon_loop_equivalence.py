@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import random
 import threading
 from collections import deque
@@ -17,7 +16,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import reference_loop as ref
-import zmq
 
 from mocapd.animation.action import ActionState
 from mocapd.daemon.loop import DaemonLoop, LoopStats, SensorTrigger
@@ -168,6 +166,7 @@ def _iteration_loop(streams: dict[int, _Stream]) -> SimpleNamespace:
         _streams=dict(streams), _rearm=[], unhosted=[], taken=0, agents={},
         control=SimpleNamespace(socket="control", pending=0),
         publisher=SimpleNamespace(socket="publisher"), scene=SimpleNamespace(links={}),
+        _control_key="control", _publisher_key="publisher",
         _timers=[], _status_due=math.inf, _status_dirty=False, _last_status=0.0,
         period=math.inf, stats=LoopStats())
 
@@ -298,24 +297,3 @@ def test_what_follows_an_update_is_that_of_the_reference(
                                            old_rt.due, old_rt.frame_interval,
                                            old_rt.last_triggered)
             assert loop.stats == old_loop.stats
-
-
-def test_the_pollers_list_the_loop_polls_is_changed_in_place() -> None:
-    """The loop polls ``zmq.Poller.sockets`` itself (``zmq_poll``, without the poller's
-    wrapper), taken once: register, modify (0 included) and unregister must change that
-    list, not replace it."""
-    poller = zmq.Poller()
-    items = poller.sockets
-    r, w = os.pipe()
-    try:
-        poller.register(r, zmq.POLLIN)
-        poller.modify(r, 0)
-        poller.register(w, zmq.POLLOUT)
-        poller.modify(r, zmq.POLLIN)
-        poller.unregister(w)
-        assert poller.sockets is items and items == [(r, zmq.POLLIN)]
-        os.write(w, b"x")
-        assert zmq.zmq_poll(items, 0) == poller.poll(0) == [(r, zmq.POLLIN)]
-    finally:
-        os.close(r)
-        os.close(w)
