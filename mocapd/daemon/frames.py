@@ -9,7 +9,7 @@ may only be used by one thread, so every device thread would need its own PUSH s
 (and the loop a PULL), and an inproc queue holds messages the loop no longer wants.
 Here each device has a bounded deque (``depth`` frames, drop-oldest, counted) behind one
 lock held for a few list operations, and the loop is woken through the write end of a
-non-blocking pipe, which ``zmq.Poller`` polls like a socket. Only the first event after
+non-blocking pipe, which the loop polls beside its sockets' descriptors. Only the first event after
 the loop's last ``take`` writes a byte, so the pipe never fills and a device thread
 never blocks on the loop, whatever the loop is doing.
 
