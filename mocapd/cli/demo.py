@@ -110,6 +110,11 @@ def run(args: argparse.Namespace) -> int:
         return _run(args)
 
 
+def fault_text(faults: dict[str, int]) -> str:
+    """Counted faults as the device lines give them (``implausible=12, lost_sync=1``)."""
+    return ", ".join(f"{kind}={n}" for kind, n in sorted(faults.items()) if n) or "none"
+
+
 def _run(args: argparse.Namespace) -> int:
     import zmq
 
@@ -250,7 +255,7 @@ def _run(args: argparse.Namespace) -> int:
             faults[kind] = faults.get(kind, 0) + n
     print(f"mocapd demo: {elapsed:.1f} s, {received} postures ({received / elapsed:.1f}/s), "
           f"{device_frames} device frames, {age_text}, gaps {stats.gaps_total[DEMO_AGENT]}, "
-          f"faults {faults or 'none'}", flush=True)
+          f"faults {fault_text(faults)}", flush=True)
     if not received:
         return fail("no posture was received", 1)
     if demo.calibrated_at is None and elapsed > 10.0:

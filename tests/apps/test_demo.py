@@ -322,3 +322,10 @@ def test_ctrl_c_ends_the_demo_with_a_summary():
         out.append(line)
     assert proc.returncode == 0, "\n".join(out)
     assert re.search(r"\d+ postures \([\d.]+/s\), \d+ device frames, age median", out[-1])
+
+
+def test_the_summary_counts_faults_as_words_not_a_python_dict():
+    from mocapd.cli.demo import fault_text
+
+    assert fault_text({}) == "none"
+    assert fault_text({"lost_sync": 1, "implausible": 12}) == "implausible=12, lost_sync=1"
