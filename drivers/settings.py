@@ -34,6 +34,8 @@ from mocapd.drivers import plausibility as _p
 
 _SPEC = "mocapd.setting"
 
+#: units as the help says them ("in" alone reads like cut-off text)
+_UNIT_WORDS = {"in": "inches", "s": "seconds", "deg": "degrees"}
 _TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
 
 
@@ -256,7 +258,7 @@ class DriverSettings:
             if f.spec.minimum is not None and f.spec.maximum is not None:
                 help_text += f", {f.spec.minimum:g}..{f.spec.maximum:g}"
             if f.spec.unit:
-                help_text += f", {f.spec.unit}"
+                help_text += f", in {_UNIT_WORDS.get(f.spec.unit, f.spec.unit)}"
             if f.default is not None:
                 help_text += f" (default {f.describe_default()})"
             help_text = help_text.replace("%", "%%")
