@@ -4,7 +4,11 @@ Prints and writes ``benchmarks/results/latest/fk.json``: median and minimum micr
 the load average (the machine may be shared). ``KinematicState.update`` builds the square
 global transforms on first read: the ``..._and_joints`` and ``..._and_globals`` figures
 add that read (the joint positions the daemon publishes, the globals an output reads).
-Run: ``.venv/bin/python benchmarks/bench_fk.py [--repeats N]``.
+``KinematicState.update`` runs its compiled kernel when JIT is on (``mocapd.jit``; off with
+``MOCAPD_JIT=0``): the ``..._numpy_...`` figures are the numpy path, timed beside it.
+``--cold``: also one update every 1/64 s, as the daemon runs it (caches cold), the
+median thread CPU of a call over ``--cold-calls`` calls, numpy path and kernel in turn.
+Run: ``.venv/bin/python benchmarks/bench_fk.py [--repeats N] [--cold]``.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import time
 import numpy as np
 from _results import result_path
 
+from mocapd import jit
 from mocapd.animation.kinematics import KinematicState, forward_kinematics
 from mocapd.models.humanoid import build_humanoid
 
@@ -40,9 +45,41 @@ def _timings_us(call, inner: int, repeats: int,
     return statistics.median(samples), min(samples)
 
 
+def _numpy_state(skeleton) -> KinematicState:
+    """A state on the numpy path whatever the switch says."""
+    saved = os.environ.get(jit.ENV)
+    os.environ[jit.ENV] = "0"
+    try:
+        return KinematicState(skeleton)
+    finally:
+        if saved is None:
+            del os.environ[jit.ENV]
+        else:
+            os.environ[jit.ENV] = saved
+
+
+def _cold_us(call, calls: int, period: float = 1 / 64) -> tuple[float, float]:
+    """(median, 10th percentile) thread CPU in microseconds of ``call`` made once every
+    ``period`` seconds (the daemon's rate: each call finds its caches cold)."""
+    samples = []
+    deadline = time.monotonic()
+    for _ in range(calls):
+        deadline += period
+        time.sleep(max(0.0, deadline - time.monotonic()))
+        start = time.thread_time_ns()
+        call()
+        samples.append((time.thread_time_ns() - start) / 1e3)
+    samples.sort()
+    return statistics.median(samples), samples[len(samples) // 10]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=31, help="timing samples (median)")
+    parser.add_argument("--cold", action="store_true",
+                        help="also time one update every 1/64 s (thread CPU, caches cold)")
+    parser.add_argument("--cold-calls", type=int, default=320,
+                        help="calls per cold timing (--cold)")
     args = parser.parse_args()
     human = build_humanoid()
     rng = np.random.default_rng(0)
@@ -52,6 +89,7 @@ def main() -> int:
     batch_dof = rng.uniform(lo, hi, (100, human.n_dof))
     batch_gm = np.broadcast_to(gm, (100, 4, 4)).copy()
     state = KinematicState(human)
+    numpy_state = _numpy_state(human)
 
     single, single_min = _timings_us(lambda: forward_kinematics(human, dof, gm), 200,
                                      args.repeats)
@@ -63,6 +101,8 @@ def main() -> int:
                                              args.repeats, cpu)
     update_cpu, update_cpu_min = _timings_us(lambda: state.update(dof, gm), 200,
                                              args.repeats, cpu)
+    numpy_cpu, numpy_cpu_min = _timings_us(lambda: numpy_state.update(dof, gm), 200,
+                                           args.repeats, cpu)
     batch_cpu, batch_cpu_min = _timings_us(
         lambda: forward_kinematics(human, batch_dof, batch_gm), 5, args.repeats, cpu)
     # The square (n_nodes, 4, 4) globals are built on first read: what a reader of every
@@ -71,10 +111,18 @@ def main() -> int:
         lambda: (state.update(dof, gm), state.joint_positions()), 200, args.repeats, cpu)
     globals_cpu, globals_cpu_min = _timings_us(
         lambda: (state.update(dof, gm), state.global_), 200, args.repeats, cpu)
+    cold = {}
+    if args.cold:
+        for _ in range(2):  # in turn, twice: the machine's load drifts
+            for name, each in (("numpy", numpy_state), ("jit", state)):
+                median, p10 = _cold_us(lambda each=each: each.update(dof, gm), args.cold_calls)
+                cold.setdefault(f"cold_update_{name}_cpu_us", []).append(round(median, 1))
+                cold.setdefault(f"cold_update_{name}_cpu_p10_us", []).append(round(p10, 1))
     result = {
         "benchmark": "forward kinematics, whole humanoid",
         "nodes": human.n_nodes,
         "dof": human.n_dof,
+        "jit": state._kernel is not None,
         "single_posture_us": round(single, 2),
         "single_posture_min_us": round(single_min, 2),
         "kinematic_state_update_us": round(update, 2),
@@ -87,12 +135,15 @@ def main() -> int:
         "single_posture_cpu_min_us": round(single_cpu_min, 2),
         "kinematic_state_update_cpu_us": round(update_cpu, 2),
         "kinematic_state_update_cpu_min_us": round(update_cpu_min, 2),
+        "kinematic_state_update_numpy_cpu_us": round(numpy_cpu, 2),
+        "kinematic_state_update_numpy_cpu_min_us": round(numpy_cpu_min, 2),
         "kinematic_state_update_and_joints_cpu_us": round(joints_cpu, 2),
         "kinematic_state_update_and_joints_cpu_min_us": round(joints_cpu_min, 2),
         "kinematic_state_update_and_globals_cpu_us": round(globals_cpu, 2),
         "kinematic_state_update_and_globals_cpu_min_us": round(globals_cpu_min, 2),
         "batch_100_per_posture_cpu_us": round(batch_cpu / 100, 2),
         "batch_100_per_posture_cpu_min_us": round(batch_cpu_min / 100, 2),
+        **cold,
         "repeats": args.repeats,
         "load_average_1min": round(os.getloadavg()[0], 2),
         "python": platform.python_version(),

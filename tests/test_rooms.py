@@ -25,7 +25,7 @@ FOLDERS = {"mocapd": "mocapd", "drivers": "mocapd.drivers", "protocol": "mocapd.
 #: the leaf modules every room may use; they import nothing of mocapd themselves
 LEAVES = ("mocapd.rotations", "mocapd.faults", "mocapd.tomlsource", "mocapd.timecode",
           "mocapd.entry_groups", "mocapd.loopback", "mocapd.shipped_toml",
-          "mocapd.numpy_direct", "mocapd.__version__")
+          "mocapd.numpy_direct", "mocapd.jit", "mocapd.__version__")
 CORE = ("mocapd.animation", "mocapd.models")
 LIVE = (*CORE, "mocapd.mocap")
 FILES = (*LIVE, "mocapd.io", "mocapd.actions", "mocapd.scenario")
@@ -42,6 +42,8 @@ RULES: dict[str, tuple[frozenset[str] | None, tuple[str, ...]]] = {
     "mocapd.loopback": (frozenset(), ()),
     "mocapd.shipped_toml": (frozenset(), ()),
     "mocapd.numpy_direct": (frozenset({"numpy"}), ()),
+    # the one importer of numba (compiled per-frame kernels, imported on first use)
+    "mocapd.jit": (frozenset({"numba"}), ()),
     "mocapd.protocol": (frozenset({"numpy", "msgpack", "zmq"}),
                         ("mocapd.rotations", "mocapd.loopback")),
     "mocapd.drivers": (frozenset({"numpy", "serial", "can", "cantools", "hid"}), LEAVES),

@@ -17,6 +17,12 @@ round one einsum of the top three rows over rows of all nodes), and
 :class:`KinematicState` keeps those arrays between frames. Larger batches go level by
 level (one product per node: the arithmetic dominates there), with the frames
 innermost when the postures are affine.
+
+With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) :class:`KinematicState`'s
+affine single-posture update is one compiled call instead (``_affine_update_kernel``:
+the DOF entries into the same node-minor locals, then the globals parents first), on the
+same preallocated arrays, so that every reader is unchanged. Its transforms equal the
+numpy path's to rounding (1e-12), not bit for bit.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocapd import jit
 from mocapd.animation.skeleton import Skeleton
 from mocapd.numpy_direct import einsum as _einsum
 from mocapd.rotations import rigid_inverse
@@ -255,6 +262,56 @@ def _compose_affine(plan: FkPlan, local: np.ndarray,
     return g
 
 
+#: any float64 array of that dimension (writable or not, any layout: read only)
+_ANY_F8_1D = "Array(float64, 1, 'A', readonly=True)"
+_ANY_F8_2D = "Array(float64, 2, 'A', readonly=True)"
+
+
+# One signature, compiled (or loaded) when the kernel is built: a state built on a
+# skeleton's read-only rest posture and fed fresh arrays never compiles in the loop.
+@jit.njit(f"void({_ANY_F8_1D}, {_ANY_F8_2D}, intp[::1], intp, intp[::1], float64[:, :, ::1],"
+          " float64[:, :, ::1])")
+def _affine_update_kernel(dof: np.ndarray, gm: np.ndarray, index: np.ndarray, gm_node: int,
+                          parents: np.ndarray, rows: np.ndarray, out: np.ndarray) -> None:
+    """One affine posture's locals and globals, node-minor (4, 4, n_nodes + 1), in place.
+
+    The compiled form of :class:`KinematicState`'s affine path (see :mod:`mocapd.jit`):
+    the DOF entries (cos, cos, sin, -sin at ``index``, the plan's ``affine_index``) and
+    the GM node's top rows into the locals ``rows``, then the top three rows of every
+    node's global into ``out``, parents first (``global(parent) @ local(node)``); the last
+    rows of both stay (0, 0, 0, 1), the sentinel column is not written. Equal to the numpy
+    path to rounding (1e-12), not bit for bit: the numpy path composes by pointer jumping
+    (other products in another order) and takes numpy's sine and cosine.
+    """
+    n_dof = dof.shape[0]
+    flat = rows.reshape(-1)
+    for k in range(n_dof):
+        c = np.cos(dof[k])
+        s = np.sin(dof[k])
+        flat[index[k]] = c
+        flat[index[n_dof + k]] = c
+        flat[index[2 * n_dof + k]] = s
+        flat[index[3 * n_dof + k]] = -s
+    for r in range(3):
+        for col in range(4):
+            rows[r, col, gm_node] = gm[r, col]
+    for i in range(parents.shape[0]):
+        p = parents[i]
+        if p < 0:
+            for r in range(3):
+                for col in range(4):
+                    out[r, col, i] = rows[r, col, i]
+            continue
+        for r in range(3):
+            g0 = out[r, 0, p]
+            g1 = out[r, 1, p]
+            g2 = out[r, 2, p]
+            g3 = out[r, 3, p]
+            for col in range(4):
+                out[r, col, i] = (g0 * rows[0, col, i] + g1 * rows[1, col, i]
+                                  + g2 * rows[2, col, i] + g3 * rows[3, col, i])
+
+
 def _square(plan: FkPlan, rows: np.ndarray) -> np.ndarray:
     """(n_nodes, 4, 4) transforms from the affine (node-minor) layout."""
     return np.ascontiguousarray(rows[:, :, : plan.n_nodes].transpose(2, 0, 1))
@@ -365,6 +422,9 @@ class KinematicState:
 
     ``update(dof, gm)`` recomputes the direct transforms; the inverses are computed on
     first use after an update. Arrays returned are views of internal state: do not write.
+    An affine posture runs the compiled kernel when JIT was on where the state was built
+    (:mod:`mocapd.jit`): the transforms then equal the numpy path's to 1e-12, not bit for
+    bit (the DOF and GM held are the same either way).
     """
 
     def __init__(self, skeleton: Skeleton, posture_dof: np.ndarray | None = None,
@@ -384,6 +444,7 @@ class KinematicState:
         # two work arrays of the rounds (last rows (0, 0, 0, 1), never written) and the
         # gathered ancestors.
         self._rows = self._rows_flat = self._work = self._gathered = None
+        self._kernel = None
         if plan.affine_offsets is not None and plan.gm_node >= 0:
             self._rows = plan.affine_offsets.copy()
             self._rows_flat = self._rows.reshape(-1)
@@ -402,6 +463,12 @@ class KinematicState:
             n_dof = len(plan.dof_nodes)
             self._trig = np.empty(4 * n_dof)
             self._trig_parts = tuple(self._trig[i * n_dof:(i + 1) * n_dof] for i in range(4))
+            # The compiled form of this path (mocapd.jit; None when JIT is off): one call
+            # for the DOF entries, the GM rows and the composition (parents first), the
+            # globals into the first work array.
+            self._kernel = _affine_update_kernel.compiled()
+            self._parents = skeleton.parents.astype(np.intp)
+            self._gm_node = int(plan.gm_node)
         self.update(skeleton.rest_dof if posture_dof is None else posture_dof,
                     skeleton.rest_gm if gm is None else gm)
 
@@ -432,23 +499,28 @@ class KinematicState:
                 self.dof = dof.copy()
                 self.gm = gm.copy()
                 return
-        # An affine posture (float64, gm's last row (0, 0, 0, 1)): _compose_affine on the
-        # preallocated arrays (and their top-rows views, made once), with no allocation
-        # but the copies of the inputs.
-        cos, cos_again, sin, minus_sin = self._trig_parts
-        np.cos(dof, cos)
-        cos_again[:] = cos
-        np.sin(dof, sin)
-        np.negative(sin, minus_sin)
-        self._rows_flat[plan.affine_index] = self._trig
-        self._gm_rows[...] = gm[:3]
-        g, top = rows, self._rows_top
-        gathered = self._gathered
-        for ancestors, product, work, work_top in self._schedule:
-            # mode="clip" (the pointers are in range): with "raise" take buffers its out
-            _einsum("ijn,jkn->ikn", top.take(ancestors, axis=2, out=gathered, mode="clip"),
-                    g, out=product)
-            g, top = work, work_top
+        # An affine posture (float64, gm's last row (0, 0, 0, 1)): on the preallocated
+        # arrays, with no allocation but the copies of the inputs.
+        kernel = self._kernel
+        if kernel is not None:
+            g = self._work[0]
+            kernel(dof, gm, plan.affine_index, self._gm_node, self._parents, rows, g)
+        else:
+            # _compose_affine on the preallocated arrays and their top-rows views
+            cos, cos_again, sin, minus_sin = self._trig_parts
+            np.cos(dof, cos)
+            cos_again[:] = cos
+            np.sin(dof, sin)
+            np.negative(sin, minus_sin)
+            self._rows_flat[plan.affine_index] = self._trig
+            self._gm_rows[...] = gm[:3]
+            g, top = rows, self._rows_top
+            gathered = self._gathered
+            for ancestors, product, work, work_top in self._schedule:
+                # mode="clip" (the pointers are in range): with "raise" take buffers its out
+                _einsum("ijn,jkn->ikn", top.take(ancestors, axis=2, out=gathered, mode="clip"),
+                        g, out=product)
+                g, top = work, work_top
         self._local_rows = rows
         self._local = None   # made from the rows on first read
         self._global_rows = g

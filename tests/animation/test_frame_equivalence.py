@@ -8,6 +8,10 @@ drive the location, output NaN or infinity, raise, and weigh through trajectorie
 do not count their changes (the live-mocap availability, a scaled one): the postures
 (bytes, so a -0 would show), the effective weights, the descriptions, the fault counts
 and the kinematic states, one agent at a time and batched (``update_agents``).
+
+Each test runs on both paths of the per-frame FK (the ``fk_path`` fixture): the numpy
+path's transforms to the bit, the compiled kernel's (``mocapd.jit``) to 1e-12 (the
+kernel composes in another order); the postures to the bit on both.
 """
 
 from __future__ import annotations
@@ -229,7 +233,13 @@ def _disturb(agents, rng, frame) -> None:
             agent.actions["scaled"].scope.trajectory.factor = 1.0 - 0.02 * (frame % 9)
 
 
-def _compare(fast: Agent, reference: Agent, a, b, frame) -> None:
+def _on_path(states, fk_path: str) -> None:
+    """Every state runs the FK path under test."""
+    for state in states:
+        assert (state._kernel is not None) == (fk_path == "jit")
+
+
+def _compare(fast: Agent, reference: Agent, a, b, frame, same_fk) -> None:
     _same_bytes(a.dof, b.dof, f"dof, frame {frame}")
     _same_bytes(a.gm, b.gm, f"gm, frame {frame}")
     assert fast.effective_weights() == reference.effective_weights(), frame
@@ -237,16 +247,18 @@ def _compare(fast: Agent, reference: Agent, a, b, frame) -> None:
     for name in ("arm", "body", "glitch"):
         if name in fast.actions:
             assert fast.part_weights(name) == reference.part_weights(name), frame
-    _same_bytes(fast.kinematics.joint_positions(), reference.kinematics.joint_positions(),
-                f"joints, frame {frame}")
-    _same_bytes(fast.kinematics.global_, reference.kinematics.global_, f"globals {frame}")
+    same_fk(fast.kinematics.joint_positions(), reference.kinematics.joint_positions(),
+            f"joints, frame {frame}")
+    same_fk(fast.kinematics.global_, reference.kinematics.global_, f"globals {frame}")
     _same_bytes(fast.kinematics.dof, reference.kinematics.dof, f"state dof {frame}")
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_random_scripts_give_the_reference_frames_to_the_bit(human, seed) -> None:
+def test_random_scripts_give_the_reference_frames_to_the_bit(human, seed, fk_path,
+                                                            same_fk) -> None:
     rng = np.random.default_rng(seed)
     fast, reference = _agent(Agent, human), _agent(ReferenceAgent, human)
+    _on_path([fast.kinematics], fk_path)
     assert type(reference.kinematics) is ReferenceKinematicState
     assert all(type(a).advance is reference_advance for a in reference.actions.values())
     _run_commands((fast, reference), [("start", "body", {"duration": 0.0})])
@@ -260,16 +272,18 @@ def test_random_scripts_give_the_reference_frames_to_the_bit(human, seed) -> Non
         if frame % 50 == 49:  # a time that goes back: counted, the last kept
             t -= 0.5
         a, b = fast.update(t), reference.update(t)
-        _compare(fast, reference, a, b, frame)
+        _compare(fast, reference, a, b, frame, same_fk)
     assert fast.faults.snapshot() == reference.faults.snapshot()
 
 
 @pytest.mark.parametrize("whole", [False, True])
-def test_the_daemon_frame_one_live_action_at_full_weight(human, whole) -> None:
+def test_the_daemon_frame_one_live_action_at_full_weight(human, whole, fk_path,
+                                                        same_fk) -> None:
     """The one blended action that drives the location at full weight (the identity
     selection of the weights, the sole location taken as it is), with sensors lost and
     back and the renormalising frames among them; ``whole``: every DOF driven."""
     fast, reference = Agent("a", human), ReferenceAgent("a", human)
+    _on_path([fast.kinematics], fk_path)
     for agent in (fast, reference):
         body = agent.add_action(_Body("body", human, whole=whole))
         body.scope.trajectory = AvailabilityTrajectory(body.scope.size + 1, 0.1)
@@ -286,14 +300,16 @@ def test_the_daemon_frame_one_live_action_at_full_weight(human, whole) -> None:
                     np.ones(agent.actions["body"].scope.size + 1, dtype=bool))
         t = frame / 64.0
         a, b = fast.update(t), reference.update(t)
-        _compare(fast, reference, a, b, frame)
+        _compare(fast, reference, a, b, frame, same_fk)
     assert fast._layout.weights[6] is not None  # the identity selection was in use
 
 
 @pytest.mark.parametrize("count", [1, 3, 12])
-def test_update_agents_gives_the_reference_batch_to_the_bit(human, count) -> None:
+def test_update_agents_gives_the_reference_batch_to_the_bit(human, count, fk_path,
+                                                           same_fk) -> None:
     rng = np.random.default_rng(count)
     fast = [_agent(Agent, human, f"a{i}") for i in range(count)]
+    _on_path([agent.kinematics for agent in fast], fk_path)
     reference = [_agent(ReferenceAgent, human, f"a{i}") for i in range(count)]
     for frame in range(120):
         t = frame / 64.0
@@ -303,14 +319,16 @@ def test_update_agents_gives_the_reference_batch_to_the_bit(human, count) -> Non
             _disturb((fast[i], reference[i]), rng, frame)
         got, want = update_agents(fast, t), reference_update_agents(reference, t)
         for i in range(count):
-            _compare(fast[i], reference[i], got[i], want[i], frame)
+            _compare(fast[i], reference[i], got[i], want[i], frame, same_fk)
 
 
-def test_kinematic_state_update_gives_the_reference_update_to_the_bit(human) -> None:
+def test_kinematic_state_update_gives_the_reference_update_to_the_bit(human, fk_path,
+                                                                     same_fk) -> None:
     rng = np.random.default_rng(3)
     lo, hi = human.dof_limits.T
     fast, owned, reference = (KinematicState(human), KinematicState(human),
                               ReferenceKinematicState(human))
+    _on_path([fast, owned], fk_path)
     for frame in range(40):
         dof = rng.uniform(lo, hi)
         dof[::9] = -0.0
@@ -325,9 +343,9 @@ def test_kinematic_state_update_gives_the_reference_update_to_the_bit(human) -> 
         owned.update(dof.copy(), gm.copy(), copy=False)
         reference.update(*given)
         for state in (fast, owned):
-            _same_bytes(state.joint_positions(), reference.joint_positions(), str(frame))
-            _same_bytes(state.global_, reference.global_, str(frame))
-            _same_bytes(state.local, reference.local, str(frame))
+            same_fk(state.joint_positions(), reference.joint_positions(), str(frame))
+            same_fk(state.global_, reference.global_, str(frame))
+            same_fk(state.local, reference.local, str(frame))
             _same_bytes(state.dof, reference.dof, str(frame))
             _same_bytes(state.gm, reference.gm, str(frame))
     dof = rng.uniform(lo, hi)

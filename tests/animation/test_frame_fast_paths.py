@@ -64,9 +64,12 @@ def _reference_globals(skel, dof: np.ndarray, gm: np.ndarray) -> np.ndarray:
     return g
 
 
-def test_kinematic_state_fast_update_equals_the_general_routines(human) -> None:
+def test_kinematic_state_fast_update_equals_the_general_routines(human, fk_path,
+                                                                 same_fk) -> None:
+    """The numpy path to the bit, the compiled kernel to 1e-12 (``same_fk``)."""
     lo, hi = human.dof_limits.T
     state = KinematicState(human)
+    assert (state._kernel is not None) == (fk_path == "jit")
     kept = []
     for frame in range(12):
         dof = RNG.uniform(lo, hi)
@@ -80,17 +83,17 @@ def test_kinematic_state_fast_update_equals_the_general_routines(human) -> None:
                                    atol=1e-12)
         positions = state.joint_positions()  # read before the square array exists
         index = int(RNG.integers(human.n_nodes))
-        np.testing.assert_array_equal(state.node_global(index), want[index])
-        np.testing.assert_array_equal(positions, want[:, :3, 3])
-        np.testing.assert_array_equal(state.global_, want)
-        np.testing.assert_array_equal(state.local, local_transforms(human, dof, gm))
+        same_fk(state.node_global(index), want[index])
+        same_fk(positions, want[:, :3, 3])
+        same_fk(state.global_, want)
+        same_fk(state.local, local_transforms(human, dof, gm))
         np.testing.assert_array_equal(state.dof, dof)
         np.testing.assert_array_equal(state.gm, gm)
         kept.append((positions, state.global_, state.local, want))
     # what one frame handed out stays that frame's (the arrays are the caller's)
     for positions, global_, _, want in kept:
-        np.testing.assert_array_equal(positions, want[:, :3, 3])
-        np.testing.assert_array_equal(global_, want)
+        same_fk(positions, want[:, :3, 3])
+        same_fk(global_, want)
     assert not np.array_equal(kept[0][2], kept[1][2])
 
 

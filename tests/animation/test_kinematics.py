@@ -129,7 +129,8 @@ def test_general_axes_and_rotated_offsets():
 def test_kinematic_state_dit(human, rng):
     state = KinematicState(human)
     rest = forward_kinematics(human, human.rest_dof, human.rest_gm)
-    np.testing.assert_allclose(state.global_, rest)
+    # atol: entries that are zero but for rounding (the compiled kernel rounds differently)
+    np.testing.assert_allclose(state.global_, rest, atol=1e-12)
     dof = rng.uniform(-1, 1, human.n_dof)
     gm = _random_gm(rng)
     state.update(dof, gm)

@@ -42,7 +42,7 @@ def test_matrix_to_quat_single_of_a_bad_matrix_is_that_of_matrix_to_quat() -> No
             np.testing.assert_array_equal(matrix_to_quat_single(bad), matrix_to_quat(bad))
 
 
-def test_single_posture_fk_matches_the_batch_path() -> None:
+def test_single_posture_fk_matches_the_batch_path(fk_path, same_fk) -> None:
     human = build_humanoid()
     lo, hi = human.dof_limits.T
     dofs = RNG.uniform(lo, hi, (20, human.n_dof))
@@ -59,7 +59,7 @@ def test_single_posture_fk_matches_the_batch_path() -> None:
         np.testing.assert_allclose(one, pairs.reshape(20, *one.shape)[i], rtol=0, atol=1e-12)
         np.testing.assert_allclose(one, levels[i], rtol=0, atol=1e-12)
         state.update(dofs[i], gms[i])
-        np.testing.assert_array_equal(state.global_, one)
+        same_fk(state.global_, one)  # the numpy path to the bit, the kernel to 1e-12
         if i < 2:
             np.testing.assert_array_equal(local_transforms(human, dofs[i], gms[i]),
                                           local_batch[i])
