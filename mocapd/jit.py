@@ -89,11 +89,19 @@ class Kernel(Generic[F]):
                 return None
             with _lock:
                 if self._compiled is None:
-                    if self.signature is None:
-                        self._compiled = numba.njit(cache=True)(self.py_func)
-                    else:
-                        self._compiled = numba.njit(self.signature, cache=True)(self.py_func)
+                    self._compiled = self._build(numba)
         return self._compiled
+
+    def _build(self, numba: Any) -> F:
+        args = () if self.signature is None else (self.signature,)
+        try:
+            return numba.njit(*args, cache=True)(self.py_func)
+        except RuntimeError as exc:
+            # numba found no writable cache place (a read-only install and no user
+            # cache directory): compiled in every process instead of loaded
+            if "cannot cache" not in str(exc):
+                raise
+            return numba.njit(*args)(self.py_func)
 
 
 def njit(signature: str | None = None) -> Callable[[F], Kernel[F]]:

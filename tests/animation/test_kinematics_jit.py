@@ -194,3 +194,24 @@ def test_a_process_with_the_switch_off_runs_numpy_and_never_imports_numba() -> N
 
 def test_numba_is_imported_by_the_first_kernel_not_by_import_mocapd() -> None:
     assert _run(_PROBE) == "False True True True"
+
+
+def test_a_kernel_without_a_cache_place_is_compiled_uncached() -> None:
+    """numba refuses ``cache=True`` where it finds no writable cache place: the kernel is
+    built without the cache instead of failing."""
+    built = []
+
+    class _Numba:
+        @staticmethod
+        def njit(*args, cache=False):
+            if cache:
+                raise RuntimeError("cannot cache function 'f': no locator available")
+            built.append(args)
+            return lambda function: function
+
+    def twice(x):
+        return 2 * x
+
+    kernel = jit.njit("float64(float64)")(twice)
+    assert kernel._build(_Numba())(2.0) == 4.0
+    assert built == [("float64(float64)",)]
