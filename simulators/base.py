@@ -8,7 +8,23 @@ and lets one server, fault injector and recorder serve all devices.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
+
+
+def require_positive(**values: float) -> None:
+    """ValueError naming the first of ``values`` that is not a finite number > 0 (a rate,
+    a line rate: NaN passes every comparison, so it is refused by name too)."""
+    for name, value in values.items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, not {value!r}")
+
+
+def require_non_negative(**values: float) -> None:
+    """ValueError naming the first of ``values`` that is not a finite number >= 0."""
+    for name, value in values.items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0, not {value!r}")
 
 
 class SimulatedSerialDevice(ABC):

@@ -32,7 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.simulators.base import SimulatedSerialDevice
+from mocapd.simulators.base import (
+    SimulatedSerialDevice,
+    require_non_negative,
+    require_positive,
+)
 from mocapd.simulators.polhemus_common import (
     CM_M,
     CR,
@@ -71,6 +75,8 @@ class FastrakDevice(SimulatedSerialDevice):
                  cycle_hz: float = 120.0) -> None:
         if not 1 <= stations <= 4:
             raise ValueError("a FASTRAK has 1..4 stations")
+        require_positive(baudrate=baudrate, cycle_hz=cycle_hz)
+        require_non_negative(reset_delay_s=reset_delay_s)
         self.source = source_for(source, stations)
         self.plugged = stations
         self.baudrate = int(baudrate)

@@ -31,7 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.simulators.base import SimulatedSerialDevice
+from mocapd.simulators.base import (
+    SimulatedSerialDevice,
+    require_non_negative,
+    require_positive,
+)
 from mocapd.simulators.source import SensorSource, StaticSource
 
 log = logging.getLogger(__name__)
@@ -189,6 +193,8 @@ class FlockDevice(SimulatedSerialDevice):
         self.source = source if source is not None else default_source(birds)
         if self.source.sensor_count != birds:
             raise ValueError(f"source has {self.source.sensor_count} sensors, flock {birds}")
+        require_positive(baudrate=baudrate, rate_hz=rate_hz)
+        require_non_negative(autoconfig_s=autoconfig_s)
         self.birds = birds
         self.ert = bool(ert)
         self.baudrate = int(baudrate)

@@ -19,6 +19,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from mocapd.simulators.base import require_non_negative, require_positive
 from mocapd.simulators.hid_double import HidDouble, device_info
 from mocapd.simulators.source import SensorSource, StaticSource
 
@@ -89,6 +90,8 @@ class HydraBase:
                                   np.array([[1.0, 0, 0, 0], [1.0, 0, 0, 0]]))
         if source.sensor_count < 2:
             raise ValueError("the Hydra source needs 2 sensors")
+        require_positive(rate_hz=rate_hz)
+        require_non_negative(mode_switch_s=mode_switch_s)
         self.source = source
         self.period = 1.0 / rate_hz
         self.mode_switch_s = mode_switch_s

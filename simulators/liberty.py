@@ -29,7 +29,11 @@ import logging
 import struct
 from typing import Any
 
-from mocapd.simulators.base import SimulatedSerialDevice
+from mocapd.simulators.base import (
+    SimulatedSerialDevice,
+    require_non_negative,
+    require_positive,
+)
 from mocapd.simulators.polhemus_common import (
     CM_M,
     CR,
@@ -79,6 +83,8 @@ class LibertyDevice(SimulatedSerialDevice):
             stations = source.sensor_count if source is not None else DEFAULT_STATIONS[model]
         if not 1 <= stations <= MAX_STATIONS[model]:
             raise ValueError(f"a {model} has 1..{MAX_STATIONS[model]} stations")
+        require_positive(baudrate=baudrate, rate_hz=rate_hz)
+        require_non_negative(reset_delay_s=reset_delay_s)
         self.source = source_for(source, stations)
         self.model = model
         self.preamble = PREAMBLES[model]

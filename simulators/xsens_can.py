@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from mocapd.simulators.base import require_positive
 from mocapd.simulators.slcan import CanFrame, SlcanAdapter
 from mocapd.simulators.source import SensorSource, StaticSource
 from mocapd.simulators.stepping import CanBusStepper
@@ -196,6 +197,11 @@ class XsensCanSimulator:
                  outputs: Sequence[str] = DEFAULT_OUTPUTS, seed: int = 1,
                  faults: Any = None, link_dir: str | None = None,
                  synchronised: bool = False) -> None:
+        if not (isinstance(sensors, int) and sensors >= 1):
+            raise ValueError(f"sensors must be an integer >= 1, not {sensors!r}")
+        require_positive(bitrate=bitrate)
+        if serial_baud is not None:
+            require_positive(serial_baud=serial_baud)
         if source is None:
             source = StaticSource(np.zeros((sensors, 3)), default_orientations(sensors))
         if source.sensor_count < sensors:

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 from mocapd.cli._common import (
     did_you_mean,
     fail,
+    finite_float,
     non_negative_float,
     non_negative_int,
     plain_text,
@@ -95,6 +96,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         except Exception as exc:  # a plugin bug must not break the whole CLI
             sub.set_defaults(_sim_class=None, _sim_problem=f"add_arguments failed: {exc!r}")
             continue
+        for action in sub._actions:  # a simulator's plain float options: NaN and inf too
+            if action.type is float:
+                action.type = finite_float
         sub.set_defaults(_own=_add_common(sub, has_wire=serves_a_wire(cls)))
 
 
