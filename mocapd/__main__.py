@@ -1,3 +1,3 @@
-from mocapd.cli.main import main
+from mocapd.cli.main import console
 
-raise SystemExit(main())
+console()

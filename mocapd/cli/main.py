@@ -19,11 +19,15 @@ Exit codes scripts can rely on: 0 success, 1 the job failed (device, data),
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
 import importlib
 import logging
+import os
 import pkgutil
 import sys
 from types import ModuleType
+from typing import NoReturn
 
 import mocapd
 from mocapd.cli._common import MocapdParser, set_command_line, set_prog
@@ -87,3 +91,40 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         sys.stderr.close()
         return EXIT_OK
+
+
+def console() -> NoReturn:
+    """The ``mocapd`` console script (and ``python -m mocapd``): :func:`main`, then the
+    process ends. Where numba was loaded (the compiled per-frame kernels, ``mocapd.jit``)
+    the interpreter's own teardown of its modules takes about 0.3 s, so a stopped daemon
+    would take that long to exit: the exit handlers run and the process ends without it
+    (:func:`fast_exit`)."""
+    try:
+        code = main()
+    except SystemExit as exc:  # a usage error (argparse exits)
+        code = exc.code
+    if "numba" in sys.modules:
+        fast_exit(code)
+    raise SystemExit(code)
+
+
+def fast_exit(code: object) -> NoReturn:
+    """End the process with ``code`` (as ``SystemExit`` reads it) after the exit handlers
+    (``atexit``: logging's flush among them) and a flush of the standard streams, without
+    the interpreter's teardown. Only for the end of a command, once it closed its files."""
+    if code is None:
+        status = EXIT_OK
+    elif isinstance(code, int):
+        status = code
+    else:
+        print(code, file=sys.stderr)
+        status = EXIT_FAILURE
+    run_handlers = getattr(atexit, "_run_exitfuncs", None)
+    if run_handlers is not None:
+        run_handlers()
+    else:
+        logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # closed, or a reader gone
+            stream.flush()
+    os._exit(status)
