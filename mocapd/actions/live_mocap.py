@@ -11,8 +11,10 @@ DOF (:class:`~mocapd.mocap.solver.OrientationSolver`). The pelvis sensor places 
 Global Motion node. A sensor that is invalid or stale holds its segment's last
 orientation and its body parts fade out through the ordinary blending (and back in when
 it returns); so does a sensor whose newest reading is older than the newest of all by
-more than ``align_bound`` (it is never combined with fresh ones). The action cannot
-start before it is calibrated.
+more than ``align_bound`` (it is never combined with fresh ones). A sensor whose
+readings are missing for less than ``align_bound`` is instead carried on its recent
+motion (``carry``: extrapolated from its recent readings to the frame's time;
+docs/live-mocap.md#lost-sensors). The action cannot start before it is calibrated.
 """
 
 from __future__ import annotations
@@ -123,6 +125,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         Param("align_bound", "float", DEFAULT_BOUND_S, "a sensor whose newest reading is "
               "older than the newest of all by more than this is held and faded",
               0.001, 10.0, unit="s"),
+        Param("carry", "bool", True, "a sensor whose readings are missing for less "
+              "than align_bound is extrapolated on its recent motion instead of held "
+              "(align interpolate or predict; off: held and faded at once)"),
     )
 
     def __init__(self, name: str, skeleton: Any, *, profile: PlacementProfile | None = None,
@@ -231,7 +236,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._solver_out_of: np.ndarray | None = None
         self._pos_filter = OneEuroFilter(p["min_cutoff"], p["beta"])
         self._rot_filter = OneEuroFilter(p["min_cutoff"], p["beta"], quaternion=True)
-        self.aligner = TimeAligner(s_count, mode=p["align"], bound_s=p["align_bound"])
+        self.aligner = TimeAligner(s_count, mode=p["align"], bound_s=p["align_bound"],
+                                   carry=p["carry"])
         self._aligned = self.aligner.align(self._valid)
         self._aligned_for: bytes | None = None
         #: the sample time (frames' clock, ns) the last solved posture stands for: the
@@ -460,9 +466,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self.solver.max_step = float(np.radians(p["max_joint_step"]))
         if "lock_resolution" in names:
             self.solver.lock_resolution = float(np.radians(p["lock_resolution"]))
-        if {"align", "align_bound"} & set(names):
+        if {"align", "align_bound", "carry"} & set(names):
             self.aligner.mode = p["align"]
             self.aligner.bound_s = p["align_bound"]
+            self.aligner.carry = p["carry"]
             self._aligned_for = None
 
     @property
@@ -508,6 +515,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             pattern = valid.tobytes()
         else:
             pattern = self._aligned_for
+        if aligned.any_carried:
+            # missing for less than the bound: on their recent motion, not held
+            valid = valid | aligned.carried
+            pattern = valid.tobytes()
         if pattern != self._valid_pattern:
             self._new_valid_pattern(valid, pattern)
         all_valid = not self._lost
@@ -542,7 +553,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         else:
             self._solved_valid = valid.copy() if valid is self._valid else valid
         self._solved_pattern = pattern
-        # Groups under a held (lost) segment stay continuous at their gimbal lock.
+        # Groups under a held (lost) segment stay continuous at their gimbal lock; so do
+        # a carried segment's own group and those under it (its orientation is an
+        # estimate from earlier readings too).
+        carried = self._carried_held(aligned.carried) if aligned.any_carried else None
         if all_valid:
             # the solver writes straight into the scope's values
             scope_values = self.scope.values
@@ -551,12 +565,14 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                     if isinstance(self._solver_dest, slice) else None
                 self._solver_out_of = scope_values
             if self._solver_out is not None:
-                self.solver.solve(self._held_rot, gm_rot, free, out=self._solver_out)
+                self.solver.solve(self._held_rot, gm_rot, free, carried,
+                                  out=self._solver_out)
             else:
                 scope_values[self._solver_dest] = self.solver.solve(self._held_rot, gm_rot,
-                                                                    free)
+                                                                    free, carried)
         else:
-            values = self.solver.solve(self._held_rot, gm_rot, free, self._lost_mask)
+            held = self._lost_mask if carried is None else self._lost_mask | carried
+            values = self.solver.solve(self._held_rot, gm_rot, free, held)
             # A lost sensor's joints hold their last values (its children still follow
             # it).
             self.scope.values[self._write_slots] = values[self._write_values]
@@ -573,6 +589,16 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if aligned.target_s is not None:
             self.sample_time_ns = round(aligned.target_s * 1e9)
         self._stamp()
+
+    def _carried_held(self, carried: np.ndarray) -> np.ndarray:
+        """The sensors the solver takes for held (its gimbal-lock continuity) when
+        ``carried`` are: those and the ones their own groups hang from."""
+        held = carried.copy()
+        parents = self.solver.parent_index[carried]
+        # (-1: under the GM frame, which the location sensor places when there is one)
+        parents = np.where(parents >= 0, parents, self.solver.location_index)
+        held[parents[parents >= 0]] = True
+        return held
 
     def _new_valid_pattern(self, valid: np.ndarray, pattern: bytes) -> None:
         """Availability, held slots and lost names for a new set of valid sensors."""

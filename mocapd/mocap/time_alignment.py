@@ -23,7 +23,15 @@ sensor):
 - per sensor the reading at the target: positions linearly, orientations by normalised
   linear interpolation in one hemisphere (readings are a few degrees apart at most).
   Two readings further apart than ``bound_s`` are never blended: the newer one is
-  taken as it is.
+  taken as it is;
+- with ``carry`` (``interpolate`` and ``predict``), the *carried* sensors: invalid in
+  this frame (a reading lost or rejected) but with a newest reading at most ``bound_s``
+  older than the reference, extrapolated to the target on their recent motion (taken
+  over at least as long as the extrapolation, within the bound; interpolated where they
+  have readings on both sides of it), so that a short gap follows the sensor's own
+  motion instead of holding it. A sensor whose last motion differs from the one before
+  it by more than a body accelerates (``CARRY_ACCELERATION``,
+  ``CARRY_ANGULAR_ACCELERATION``: a wrong reading, a jump) is not carried.
 """
 
 from __future__ import annotations
@@ -40,6 +48,11 @@ MODES = ("interpolate", "predict", "off")
 DEFAULT_BOUND_S = 0.1
 #: Readings kept per sensor (enough for a 240 Hz sensor beside a 30 Hz one).
 DEFAULT_DEPTH = 16
+#: A carried sensor's last motion may differ from the one before it by at most this
+#: acceleration, m/s^2 and rad/s^2: a body's own peaks (a hand starting a punch, a wrist
+#: reaching 30 rad/s in 30 ms; the plausibility stage allows twice as much).
+CARRY_ACCELERATION = 200.0
+CARRY_ANGULAR_ACCELERATION = 1000.0
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
 # that costs more than the work on a few dozen flags
 _any = np.logical_or.reduce
@@ -53,7 +66,9 @@ class AlignedReadings:
     ``target_s``: the common time, seconds on the frames' clock (None: no valid
     reading). ``position`` (S, 3) (NaN where the sensor has none), ``orientation``
     (S, 4), ``fresh`` (S,) the sensors brought to the target, ``stale`` (S,) valid
-    sensors left out because their newest reading is older than the bound allows.
+    sensors left out because their newest reading is older than the bound allows,
+    ``carried`` (S,) invalid sensors brought to the target on their recent motion
+    (``TimeAligner.carry``).
     """
 
     target_s: float | None
@@ -63,13 +78,21 @@ class AlignedReadings:
     stale: np.ndarray
     #: whether any sensor is stale (``stale.any()``, kept by the aligner)
     any_stale: bool = False
+    carried: np.ndarray | None = None
+    #: whether any sensor is carried (``carried.any()``)
+    any_carried: bool = False
 
 
 class TimeAligner:
-    """Reading history of ``sensors`` sensors and their alignment (module doc)."""
+    """Reading history of ``sensors`` sensors and their alignment (module doc).
+
+    ``carry``: invalid sensors with a reading within ``bound_s`` of the reference are
+    extrapolated to the target (``AlignedReadings.carried``); off, they are left out.
+    """
 
     def __init__(self, sensors: int, *, mode: str = "interpolate",
-                 bound_s: float = DEFAULT_BOUND_S, depth: int = DEFAULT_DEPTH) -> None:
+                 bound_s: float = DEFAULT_BOUND_S, depth: int = DEFAULT_DEPTH,
+                 carry: bool = False) -> None:
         if mode not in MODES:
             raise ValueError(f"alignment mode must be one of {', '.join(MODES)}, not {mode!r}")
         if not bound_s > 0:
@@ -78,6 +101,7 @@ class TimeAligner:
             raise ValueError("depth must be >= 2")
         self.mode = mode
         self.bound_s = float(bound_s)
+        self.carry = bool(carry)
         n = int(sensors)
         # Oldest first along axis 1; -inf marks an empty slot. One buffer per sensor and
         # slot: the time, the position, the orientation (a shift or a new reading of
@@ -93,6 +117,7 @@ class TimeAligner:
         self._out = AlignedReadings(None, np.full((n, 3), np.nan), np.zeros((n, 4)),
                                     np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
         self._out.orientation[:, 0] = 1.0
+        self._out.carried = np.zeros(n, dtype=bool)
         self._rows = np.arange(n)
         self._all_valid = np.ones(n, dtype=bool)
         self._n = n
@@ -247,13 +272,102 @@ class TimeAligner:
         uniform = self._uniform_s
         if uniform is not None and self._uniform_rows is None and \
                 uniform - self._uniform_before_s <= self.bound_s:
+            out = self._out
+            if out.any_carried:          # (none is: every sensor is valid)
+                out.carried[:] = False
+                out.any_carried = False
             return self._align_uniform(uniform, None)
         return self.align(self._all_valid)
 
     def align(self, valid: np.ndarray) -> AlignedReadings:
         """The readings of the ``valid`` sensors brought to one time (module doc)."""
-        out = self._out
         valid = np.asarray(valid, dtype=bool)
+        out = self._out
+        if out.any_carried:
+            out.carried[:] = False
+            out.any_carried = False
+        out = self._align(valid)
+        if self.carry and out.target_s is not None and self.mode != "off" and \
+                not _all(valid):
+            self._carry(valid)
+        return out
+
+    def _carry(self, valid: np.ndarray) -> None:
+        """Bring the invalid sensors with a reading within the bound of the reference
+        to the target on their recent motion (``carry``; after an alignment)."""
+        out = self._out
+        newest = self._last_time
+        # (no valid sensor, or none with a reading: no reference, nothing carried)
+        reference = float(np.maximum.reduce(newest, where=valid, initial=-np.inf))
+        if reference == -np.inf:
+            return
+        rows = np.flatnonzero(~valid & (reference - newest <= self.bound_s))
+        if rows.size == 0:
+            return
+        target = out.target_s
+        assert target is not None
+        times = self.times[rows]
+        # the pair around the target, the last two when every reading is before it
+        a = np.add.reduce(times <= target, axis=1) - 1
+        np.minimum(np.maximum(a, 0, out=a), times.shape[1] - 2, out=a)
+        b = a + 1
+        index = np.arange(rows.size)
+        t_b = times[index, b]
+        # Extrapolating (the target after the newest reading): the motion over at least
+        # as long as the extrapolation, but within the bound, so that an error of the
+        # last readings (noise, a wrong word left) grows at most twofold.
+        ahead = np.maximum(target - t_b, 0.0)
+        longer = np.add.reduce(times <= (t_b - ahead)[:, None], axis=1) - 1
+        np.maximum(longer, np.add.reduce(times < (t_b - self.bound_s)[:, None], axis=1),
+                   out=longer)
+        a = np.where(ahead > 0.0, np.minimum(longer, a), a)
+        t_a = times[index, a]
+        gap = t_b - t_a
+        usable = (gap > 0) & (gap <= self.bound_s)
+        if not _any(usable):
+            return
+        rows, a, b, t_a, gap = rows[usable], a[usable], b[usable], t_a[usable], gap[usable]
+        p_a = self.positions[rows, a]
+        p_b = self.positions[rows, b]
+        q_a = self.orientations[rows, a]
+        q_b = self.orientations[rows, b]
+        q_b *= np.sign(np.einsum("ij,ij->i", q_a, q_b) + 1e-300)[:, None]
+        # The motion extrapolated must agree with the one before it (the pair as long,
+        # just before): else a wrong reading (one the checks let through) or a jump
+        # would be carried on, so the sensor is left out (held) instead.
+        ahead = ahead[usable]
+        a0 = np.maximum(2 * a - b, 0)
+        t_a0 = self.times[rows, a0]
+        gap0 = t_a - t_a0
+        check = (ahead > 0.0) & (gap0 > 0) & (gap0 <= self.bound_s)
+        if _any(check):
+            q_a0 = self.orientations[rows, a0]
+            q_a0 *= np.sign(np.einsum("ij,ij->i", q_a, q_a0) + 1e-300)[:, None]
+            span = 0.5 * (gap + gap0)
+            turn = (q_b - q_a) / gap[:, None] - (q_a - q_a0) / gap0[:, None]
+            # (|dq/dt| is half the turn rate)
+            spin = 2.0 * np.sqrt(np.einsum("ij,ij->i", turn, turn)) / span
+            move = (p_b - p_a) / gap[:, None] - (p_a - self.positions[rows, a0]) / \
+                gap0[:, None]
+            accel = np.sqrt(np.einsum("ij,ij->i", move, move)) / span   # (NaN: passes)
+            keep = ~(check & ((spin > CARRY_ANGULAR_ACCELERATION) |
+                              (accel > CARRY_ACCELERATION)))
+            if not _all(keep):
+                if not _any(keep):
+                    return
+                rows, t_a, gap = rows[keep], t_a[keep], gap[keep]
+                p_a, p_b, q_a, q_b = p_a[keep], p_b[keep], q_a[keep], q_b[keep]
+        frac = np.maximum((target - t_a) / gap, 0.0)[:, None]   # beyond 1: extrapolated
+        out.position[rows] = p_a + frac * (p_b - p_a)
+        q = q_a + frac * (q_b - q_a)
+        q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+        out.orientation[rows] = q
+        out.carried[rows] = True
+        out.any_carried = True
+
+    def _align(self, valid: np.ndarray) -> AlignedReadings:
+        """align() before carrying."""
+        out = self._out
         uniform = self._uniform_s
         if uniform is not None and uniform - self._uniform_before_s <= self.bound_s:
             if _all(valid):

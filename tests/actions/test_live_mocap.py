@@ -193,7 +193,9 @@ def test_lost_sensor_fades_its_parts_and_comes_back(skeleton):
     lost = segments.index("l_forearm")
     perf, _ = _performer(skeleton, t, dof, gm, segments, dropouts=[(lost, 2.0, 3.0)])
     agent = Agent("performer", skeleton)
-    action = _action(agent, fade=0.2)
+    # (carry off: lost from its first frame; carried, the first 0.1 s follow its last
+    # readings: tests/actions/test_live_mocap_carry.py)
+    action = _action(agent, fade=0.2, carry=False)
     i0 = _calibrate(action, perf, t, skeleton)
     agent.start("live", duration=0.0)
     elbow = skeleton.joint("l_elbow").dofs

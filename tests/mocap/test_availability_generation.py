@@ -69,8 +69,9 @@ def _frame(seq, sample, t):
 
 def _run(skeleton, segments, t, perf, counted: bool):
     agent = Agent("performer", skeleton)
+    # (carry off: the head's 20 ms dropout is then lost and held, not carried)
     action = agent.create_action("live-mocap", "live", fade=0.2, tracker_axes=("+z", "-x", "-y"),
-                                 tracker_origin=(0.0, 2.2, -1.0))
+                                 tracker_origin=(0.0, 2.2, -1.0), carry=False)
     if not counted:
         action.scope.trajectory.__class__ = _Uncounted
     cal = action.calibrate(window_s=0.5)

@@ -212,7 +212,8 @@ def _pair(skeleton, **params):
     for make in ("new", "old"):
         agent = Agent(f"perf-{make}", skeleton)
         if make == "new":
-            action = agent.create_action("live-mocap", "live", **params)
+            # (carry off: the reference holds lost sensors)
+            action = agent.create_action("live-mocap", "live", carry=False, **params)
         else:
             action = agent.add_action(reference_live_mocap.LiveMocapAction(
                 "live", skeleton, **params))

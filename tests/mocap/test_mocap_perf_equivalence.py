@@ -386,10 +386,11 @@ def test_availability_idles_only_when_settled():
 def _calibrated_action(skeleton):
     agent = Agent("perf", skeleton)
     # Random orientations every frame are no performer: the rotation limit and the
-    # gimbal-lock continuity (each frame unrelated to the last) are off.
+    # gimbal-lock continuity (each frame unrelated to the last) are off; so is carrying
+    # lost sensors (the generic pipeline holds them).
     action = agent.create_action("live-mocap", "live", tracker_axes=["+z", "-x", "-y"],
                                  tracker_origin=[0.1, 2.0, -1.0], max_joint_step=0.0,
-                                 lock_resolution=0.0)
+                                 lock_resolution=0.0, carry=False)
     cal = action.calibrate(window_s=0.05)
     pos, quat = segment_poses(skeleton, skeleton.rest_dof[None], skeleton.rest_gm[None],
                               SEGMENTS)

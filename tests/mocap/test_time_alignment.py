@@ -169,3 +169,90 @@ def test_sample_clock_restarts_when_records_go_uncounted():
     assert late[0] < 10**9 + 100 * 8_333_333 + rnd  # at first: the old offset
     assert late[-1] == 10**9 + 129 * 8_333_333 + rnd + 100_000
     assert clock.restarts == 1
+
+
+def _steady(aligner, frames, lost, rate=100.0, deg_per_s=100.0):
+    """Two sensors of one device turning at ``deg_per_s`` and moving 1 m/s along x,
+    sensor 1 invalid in the frames ``lost``; the alignment of the last frame."""
+    out = None
+    for k in range(frames):
+        t = k / rate
+        valid = np.array([True, k not in lost])
+        rows = np.flatnonzero(valid)
+        aligner.add(rows, np.full(rows.size, t), np.array([[t, 0.0, 0.0]] * rows.size),
+                    np.stack([_turn(deg_per_s * t)] * rows.size))
+        out = aligner.align(valid)
+    return out
+
+
+@pytest.mark.parametrize("mode", ["interpolate", "predict"])
+@pytest.mark.parametrize("gap", [1, 3])
+def test_a_sensor_lost_for_a_short_gap_is_carried_on_its_recent_motion(mode, gap):
+    frames = 10
+    out = _steady(TimeAligner(2, mode=mode, carry=True), frames,
+                  set(range(frames - gap, frames)))
+    t = (frames - 1) / 100.0
+    assert out.target_s == pytest.approx(t)
+    assert out.carried.tolist() == [False, True] and out.any_carried
+    assert out.fresh.tolist() == [True, False]
+    assert _angle_deg(out.orientation[1]) == pytest.approx(100 * t, abs=0.01)  # nlerp
+    assert out.position[1, 0] == pytest.approx(t)
+    # back: nothing carried
+    aligner = TimeAligner(2, mode=mode, carry=True)
+    _steady(aligner, frames, set(range(frames - gap, frames)))
+    assert not aligner.align(np.ones(2, dtype=bool)).any_carried
+    assert not aligner.align_all().carried.any()
+
+
+def test_carry_off_beyond_the_bound_or_with_no_valid_sensor_leaves_the_sensor_out():
+    frames = 20
+    lost = set(range(frames - 3, frames))
+    for aligner in (TimeAligner(2), TimeAligner(2, mode="off", carry=True),
+                    TimeAligner(2, carry=True, bound_s=0.025)):
+        out = _steady(aligner, frames, lost)
+        assert not out.any_carried and not out.carried.any()
+        # held: its newest reading as it is
+        assert out.position[1, 0] == pytest.approx((frames - 4) / 100.0)
+    aligner = TimeAligner(2, carry=True)
+    _steady(aligner, frames, set())
+    out = aligner.align(np.zeros(2, dtype=bool))      # no valid sensor: no reference
+    assert not out.any_carried
+
+
+def test_a_carried_sensor_grows_an_error_of_its_last_reading_at_most_twofold():
+    """At 100 Hz a sensor lost for 8 frames: its motion is taken over at least as long
+    as the extrapolation, so an error of 1 degree in its last reading stays within 2."""
+    aligner = TimeAligner(2, carry=True)
+    frames = 20
+    for k in range(frames):
+        t = k / 100.0
+        valid = np.array([True, k < frames - 8])
+        rows = np.flatnonzero(valid)
+        deg = np.full(rows.size, 100.0 * t)
+        if k == frames - 9:
+            deg[1] += 1.0                    # the last reading before the gap: 1 deg off
+        aligner.add(rows, np.full(rows.size, t), np.zeros((rows.size, 3)),
+                    np.stack([_turn(d) for d in deg]))
+        out = aligner.align(valid)
+    assert out.any_carried
+    assert abs(_angle_deg(out.orientation[1]) - 100.0 * (frames - 1) / 100.0) <= 2.0 + 1e-6
+
+
+def test_a_sensor_whose_last_motion_a_body_cannot_make_is_not_carried():
+    """A last reading turned 17 degrees in one 240 Hz frame from a still sensor (a
+    quaternion word's sign flipped, within what the plausibility stage lets through),
+    then the sensor lost: extrapolating would carry the wrong turn on, so it is held."""
+    aligner = TimeAligner(2, carry=True)
+    frames = 12
+    for k in range(frames):
+        t = k / 240.0
+        valid = np.array([True, k < frames - 1])
+        rows = np.flatnonzero(valid)
+        deg = np.zeros(rows.size)
+        if k == frames - 2:
+            deg[1] = 17.0
+        aligner.add(rows, np.full(rows.size, t), np.zeros((rows.size, 3)),
+                    np.stack([_turn(d) for d in deg]))
+        out = aligner.align(valid)
+    assert not out.any_carried
+    assert _angle_deg(out.orientation[1]) == pytest.approx(17.0)
