@@ -616,7 +616,9 @@ def update_states(states: Sequence[KinematicState], dof: np.ndarray, gm: np.ndar
     if dof.shape != (len(states), skeleton.n_dof) or gm.shape != (len(states), 4, 4):
         raise ValueError(f"update_states: dof must be ({len(states)}, {skeleton.n_dof}) and gm "
                          f"({len(states)}, 4, 4), got {dof.shape} and {gm.shape}")
-    if len(states) < LEVELS_MIN_BATCH:
+    if len(states) < LEVELS_MIN_BATCH or states[0]._kernel is not None:
+        # few states, or compiled single updates (one call each: cheaper than the
+        # batch's numpy calls per level and its per-state views)
         for state, d, g in zip(states, dof, gm, strict=True):
             state.update(d, g, copy=False)  # d, g: rows of the (copied or fresh) arrays
         return
