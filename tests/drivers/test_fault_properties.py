@@ -54,9 +54,11 @@ RATE = 1e-3
 #: orientation words that moved a FASTRAK shoulder by 57.7 degrees (seed 6) are held by
 #: the plausibility stage's sign-flip test; the steps of true readings at a shoulder's
 #: gimbal lock (FASTRAK seed 10: 60.1, Xsens seed 4 at 100 Hz: 37.0) by the solver's
-#: continuous split there.
+#: continuous split there; the catch-up after a sensor lost for a frame or two by live
+#: mocap carrying it on its recent motion (excess before: flock 6.8, FASTRAK 15.0,
+#: LIBERTY 8.7, Xsens 4.4).
 MARGIN_ALLOWANCE_DEG = 3.0
-MEASURED_EXCESS_DEG = {"flock": 6.8, "fastrak": 15.0, "liberty": 8.7, "xsens-can": 4.4,
+MEASURED_EXCESS_DEG = {"flock": 1.5, "fastrak": 6.4, "liberty": 6.1, "xsens-can": 3.1,
                        "hydra": 0.4}
 #: Several-word flips per published reading (seen in long runs: up to 0.9e-4).
 OTHER_PER_READING = 5e-4
