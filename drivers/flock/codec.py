@@ -38,6 +38,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from mocapd import jit
 from mocapd.drivers.flock.commands import (
     FORMATS,
     INCH,
@@ -79,6 +80,53 @@ _UNIT = _WORDS / WORD_FULL_SCALE
 _BLOCK_FRAMES = 16
 #: word tables of position scales in use (one per scale, shared by decoders)
 _POSITION_TABLES: dict[float, np.ndarray] = {}
+
+
+# One signature, compiled (or loaded) where the first decoder is built: a read never
+# compiles. ``data`` is the records' bytes as fed (Python bytes).
+@jit.njit("boolean(Bytes(uint8, 1, 'C', readonly=True), intp, intp, boolean, float64[::1],"
+          " float64[::1], float64[:, ::1], float64[:, ::1], boolean[::1], intp, float64,"
+          " boolean)")
+def _clean_read_kernel(data: bytes, n_rec: int, length: int, positions: bool,
+                       position_table: np.ndarray, unit: np.ndarray, block_pos: np.ndarray,
+                       block_quat: np.ndarray, block_valid: np.ndarray, base: int,
+                       tolerance: float, conjugate: bool) -> bool:
+    """A clean read of quaternion records into rows ``base..base + n_rec`` of the blocks:
+    whether every quaternion's norm is within ``tolerance`` of 1 (False: rows may be
+    partly written; the caller decodes the read with the numpy path, which counts).
+
+    The compiled form of :meth:`FlockDecoder._decode`'s direct path (see
+    :mod:`mocapd.jit`), bit for bit: the same table lookups, the norm as numpy reduces 4
+    contiguous values (``((q0^2 + q1^2) + q2^2) + q3^2``, then its square root), the
+    division by it and the conjugation as ``* -1.0``; the rows' valid flags set.
+    """
+    o = 6 if positions else 0
+    for r in range(n_rec):
+        at = r * length
+        row = base + r
+        if positions:
+            for k in range(3):
+                j = at + 2 * k
+                block_pos[row, k] = position_table[data[j] | (data[j + 1] << 8)]
+        j = at + o
+        q0 = unit[data[j] | (data[j + 1] << 8)]
+        q1 = unit[data[j + 2] | (data[j + 3] << 8)]
+        q2 = unit[data[j + 4] | (data[j + 5] << 8)]
+        q3 = unit[data[j + 6] | (data[j + 7] << 8)]
+        norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+        if not abs(norm - 1.0) <= tolerance:
+            return False
+        block_quat[row, 0] = q0 / norm
+        if conjugate:
+            block_quat[row, 1] = (q1 / norm) * -1.0
+            block_quat[row, 2] = (q2 / norm) * -1.0
+            block_quat[row, 3] = (q3 / norm) * -1.0
+        else:
+            block_quat[row, 1] = q1 / norm
+            block_quat[row, 2] = q2 / norm
+            block_quat[row, 3] = q3 / norm
+        block_valid[row] = True
+    return True
 
 
 class FlockDecoder:
@@ -160,6 +208,10 @@ class FlockDecoder:
                        if self.group else None)
         # A quaternion whose norm is within the tolerance of 1 is not zero: no zero check.
         self._norm_bound_nonzero = 1.0 - self.quaternion_tolerance > EPS
+        # The compiled form of a clean read of quaternion records decoded in place (None:
+        # the numpy path; mocapd.jit), built with the decoder, not per read.
+        self._kernel = _clean_read_kernel.compiled() if (
+            self.format.orientation == "quaternion" and self._norm_bound_nonzero) else None
         # The frames' position, orientation and valid arrays are rows of blocks of
         # _BLOCK_FRAMES frames (one allocation each per block; a read that completes a
         # frame and starts the next is decoded into both in one step).
@@ -407,29 +459,6 @@ class FlockDecoder:
         checked) and assemble them into frames."""
         fmt = self.format
         length = self.record_length
-        # Words k..k+m-1 of each record are the byte pairs viewed as little-endian uint16
-        # (np.ndarray(shape, dtype, buffer, offset, strides)): the word tables' indices.
-        strides = (length, 2)
-        keep = index = button = None
-        if not run:
-            records = np.frombuffer(data, dtype=np.uint8).reshape(n_rec, length)
-            keep = np.ones(n_rec, dtype=bool)
-            if self.group:
-                index = self._index_of[records[:, -1]]
-                bad = index < 0
-                if bad.any():
-                    self.faults.count("bad_address",
-                                      f"address bytes {records[bad, -1].tolist()}",
-                                      n=int(bad.sum()))
-                    keep &= ~bad
-            if self.buttons:
-                button = records[:, fmt.data_bytes].astype(np.int64)
-                bad = ~np.isin(button, _BUTTON_VALUES)
-                if bad.any():
-                    self.faults.count("bad_button", f"button bytes {button[bad].tolist()}",
-                                      n=int(bad.sum()))
-                    keep &= ~bad
-
         # A run (the usual read) is decoded straight into the arrays of the frames it
         # goes to: rows of the block that holds the frame being assembled and the next.
         lo = self._last_index + 1
@@ -439,62 +468,93 @@ class FlockDecoder:
         runs = run and not (self.max_speed is not None and fmt.position) and \
             0 not in record_ns
         direct = runs and end <= self._block_rows
-        # plausible: None when every record is
-        plausible = position = orientation = None
-        o = 0
-        if fmt.position:
-            position = self._position_table.take(
-                np.ndarray((n_rec, 3), "<u2", data, 0, strides),
-                out=self._block_pos[base:end] if direct else None, mode="clip")
-            o = 3
-        if fmt.orientation == "quaternion":
-            q = _UNIT.take(np.ndarray((n_rec, 4), "<u2", data, 2 * o, strides),
-                           out=self._block_quat[base:end] if direct else None, mode="clip")
-            norm = np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))  # as np.linalg.norm
-            if self._norm_bound_nonzero and \
-                    np.abs(norm - 1.0).max() <= self.quaternion_tolerance:
-                q /= norm
-            else:
-                plausible = self._reject(
-                    np.abs(norm[:, 0] - 1.0) > self.quaternion_tolerance, keep,
-                    "quaternion_norm")
-                # what quat_normalize gives, without its checks unless a norm is zero
-                if (norm > EPS).all():
+        kernel = self._kernel
+        # With JIT on a direct run is one kernel call that puts the values and valid flags
+        # in place; when it finds a quaternion out of tolerance (rare) the numpy path
+        # decodes the read again and counts it.
+        if not (direct and kernel is not None and kernel(
+                data, n_rec, length, fmt.position, self._position_table, _UNIT,
+                self._block_pos, self._block_quat, self._block_valid, base,
+                self.quaternion_tolerance, self.conjugate)):
+            # Words k..k+m-1 of each record are the byte pairs viewed as little-endian uint16
+            # (np.ndarray(shape, dtype, buffer, offset, strides)): the word tables' indices.
+            strides = (length, 2)
+            keep = index = button = None
+            if not run:
+                records = np.frombuffer(data, dtype=np.uint8).reshape(n_rec, length)
+                keep = np.ones(n_rec, dtype=bool)
+                if self.group:
+                    index = self._index_of[records[:, -1]]
+                    bad = index < 0
+                    if bad.any():
+                        self.faults.count("bad_address",
+                                          f"address bytes {records[bad, -1].tolist()}",
+                                          n=int(bad.sum()))
+                        keep &= ~bad
+                if self.buttons:
+                    button = records[:, fmt.data_bytes].astype(np.int64)
+                    bad = ~np.isin(button, _BUTTON_VALUES)
+                    if bad.any():
+                        self.faults.count("bad_button", f"button bytes {button[bad].tolist()}",
+                                          n=int(bad.sum()))
+                        keep &= ~bad
+
+            # plausible: None when every record is
+            plausible = position = orientation = None
+            o = 0
+            if fmt.position:
+                position = self._position_table.take(
+                    np.ndarray((n_rec, 3), "<u2", data, 0, strides),
+                    out=self._block_pos[base:end] if direct else None, mode="clip")
+                o = 3
+            if fmt.orientation == "quaternion":
+                q = _UNIT.take(np.ndarray((n_rec, 4), "<u2", data, 2 * o, strides),
+                               out=self._block_quat[base:end] if direct else None, mode="clip")
+                norm = np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))  # as np.linalg.norm
+                if self._norm_bound_nonzero and \
+                        np.abs(norm - 1.0).max() <= self.quaternion_tolerance:
                     q /= norm
                 else:
-                    q[...] = quat_normalize(q)
-            if self.conjugate:
-                q[:, 1:] *= -1.0  # quat_conjugate, in place
-            orientation = q
-        elif fmt.orientation == "matrix":
-            # Words are M11, M21, M31, M12... of the manual's M (transmitter -> sensor);
-            # read row-major they are M^T, the sensor's orientation in the tracker frame.
-            rot = _UNIT.take(np.ndarray((n_rec, 9), "<u2", data, 2 * o, strides),
-                             mode="clip").reshape(n_rec, 3, 3)
-            err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
-            off = (err > MATRIX_TOLERANCE) | (np.linalg.det(rot) <= 0)
-            plausible = self._reject(off, keep, "matrix_not_rotation")
-            orientation = matrix_to_quat(rot)
-        elif fmt.orientation == "angles":
-            words = _WORDS.take(np.ndarray((n_rec, 3), "<u2", data, 2 * o, strides),
-                                mode="clip")
-            plausible = self._reject(np.abs(words[:, 1]) > ELEVATION_LIMIT, keep,
-                                     "elevation_range")
-            orientation = angles_to_quat(words * (np.pi / WORD_FULL_SCALE))
-        if not direct:
-            if runs:
-                return self._assemble_run(n_rec, plausible, position, orientation,
-                                          record_ns)
-            if index is None:  # birds in order from the one after the last placed
-                indices = [(lo + r) % self.sensors for r in range(n_rec)]
-            else:
-                indices = index.tolist()
-            return self._assemble(indices, None if keep is None else keep.tolist(),
-                                  plausible, position, orientation, button, record_ns)
-        # _assemble_run with the values in place already
-        if orientation is not None and fmt.orientation != "quaternion":
-            self._block_quat[base:end] = orientation
-        self._block_valid[base:end] = True if plausible is None else plausible
+                    plausible = self._reject(
+                        np.abs(norm[:, 0] - 1.0) > self.quaternion_tolerance, keep,
+                        "quaternion_norm")
+                    # what quat_normalize gives, without its checks unless a norm is zero
+                    if (norm > EPS).all():
+                        q /= norm
+                    else:
+                        q[...] = quat_normalize(q)
+                if self.conjugate:
+                    q[:, 1:] *= -1.0  # quat_conjugate, in place
+                orientation = q
+            elif fmt.orientation == "matrix":
+                # Words are M11, M21, M31, M12... of the manual's M (transmitter -> sensor);
+                # read row-major they are M^T, the sensor's orientation in the tracker frame.
+                rot = _UNIT.take(np.ndarray((n_rec, 9), "<u2", data, 2 * o, strides),
+                                 mode="clip").reshape(n_rec, 3, 3)
+                err = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+                off = (err > MATRIX_TOLERANCE) | (np.linalg.det(rot) <= 0)
+                plausible = self._reject(off, keep, "matrix_not_rotation")
+                orientation = matrix_to_quat(rot)
+            elif fmt.orientation == "angles":
+                words = _WORDS.take(np.ndarray((n_rec, 3), "<u2", data, 2 * o, strides),
+                                    mode="clip")
+                plausible = self._reject(np.abs(words[:, 1]) > ELEVATION_LIMIT, keep,
+                                         "elevation_range")
+                orientation = angles_to_quat(words * (np.pi / WORD_FULL_SCALE))
+            if not direct:
+                if runs:
+                    return self._assemble_run(n_rec, plausible, position, orientation,
+                                              record_ns)
+                if index is None:  # birds in order from the one after the last placed
+                    indices = [(lo + r) % self.sensors for r in range(n_rec)]
+                else:
+                    indices = index.tolist()
+                return self._assemble(indices, None if keep is None else keep.tolist(),
+                                      plausible, position, orientation, button, record_ns)
+            # _assemble_run with the values in place already
+            if orientation is not None and fmt.orientation != "quaternion":
+                self._block_quat[base:end] = orientation
+            self._block_valid[base:end] = True if plausible is None else plausible
         sensors = self.sensors
         if hi < sensors:  # within the frame being assembled
             if not self._frame_ns:
