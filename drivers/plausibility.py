@@ -28,6 +28,11 @@ per sensor, with numpy over all sensors of a frame (docs/plausibility.md):
   (one axis negated). A sensor whose rates are not known (after a warm-up or a
   confirmed jump) is not tested; only readings beyond the thresholds pay for it.
 
+With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) the usual frame's test
+(``_check_steady``) is one compiled call (``_steady_kernel``) instead of its numpy
+operations: the same decisions and state (the turn rates to the last bit of an arc
+cosine: ``_steady_kernel``).
+
 ``dt`` is the time since the sensor's last accepted reading on the stream's own clock:
 each frame advances it by the time between the frames' receive stamps, but by at least
 the stream's measured frame period (frames decoded from one read share a receive time),
@@ -47,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from mocapd import jit
 from mocapd.drivers.frame import SensorFrame
 from mocapd.faults import FaultCounter
 from mocapd.numpy_direct import einsum as _einsum
@@ -169,6 +175,89 @@ class PlausibilityLimits:
         )
 
 
+#: any float64 matrix (writable or not, any layout: read only)
+_ANY_F8_2D = "Array(float64, 2, 'A', readonly=True)"
+
+
+# One signature, compiled (or loaded) when a stage is built: a frame never compiles.
+@jit.njit(f"intp({_ANY_F8_2D}, {_ANY_F8_2D}, intp, float64[:, ::1], float64[:, ::1],"
+          " float64[:, ::1], float64[:, ::1], float64[::1], boolean[::1], float64, float64)")
+def _steady_kernel(quat: np.ndarray, pos: np.ndarray, rows: int, ref_q: np.ndarray,
+                   ref_p: np.ndarray, rates: np.ndarray, caps: np.ndarray,
+                   limits: np.ndarray, mask: np.ndarray, since: float, dt: float) -> int:
+    """The usual frame's test and update (``PlausibilityFilter._check_steady``) in one
+    call: 1 if every reading of a ``mask`` sensor is within its bound (then their rates
+    and references are written, as the numpy path writes them), 0 if one is not (nothing
+    written), -1 if ``quat`` is not (n, 4) or ``pos`` (``rows`` 2) not (n, 3) (nothing
+    written: the numpy path decides such a frame).
+
+    ``rows``: 2 with positions, 1 without (``pos`` is then not read). ``limits``: the
+    half accelerations, the slacks and the sign-flip thresholds (inf: the test off), each
+    (orientation, position). ``since``: the limits' time, ``dt``: the rates' (not yet
+    clamped to 1e-6 s).
+
+    The numpy path's arithmetic in its order (the dot product as ``einsum`` sums it:
+    the components in pairs, (0 + 2) + (1 + 3), where they are contiguous, left to right
+    where not; the jump's squares left to right; ``minimum`` passing NaN on), so every
+    value but one is the numpy path's bit for bit. The one: the arc cosine of the turn,
+    which numba takes from the C library and numpy from its own SIMD routines; they
+    differ in the last bit for a few percent of arguments, so the turn rates equal the
+    numpy path's to 1e-12 relative (1e-15 measured), not bit for bit, and a decision
+    could differ only for a reading within a last bit of its bound.
+    """
+    n = ref_q.shape[0]
+    if (quat.shape[0] != n or quat.shape[1] != 4
+            or (rows == 2 and (pos.shape[0] != n or pos.shape[1] != 3))):
+        return -1
+    if dt < 1e-6:
+        dt = 1e-6
+    paired = quat.strides[1] == 8  # einsum's order (docstring)
+    # two passes over the sensors: the test (nothing written until every reading has
+    # passed), then the same values again into the rates and references
+    for write in range(2):
+        for i in range(n):
+            if not mask[i]:
+                continue
+            p0 = quat[i, 0] * ref_q[i, 0]
+            p1 = quat[i, 1] * ref_q[i, 1]
+            p2 = quat[i, 2] * ref_q[i, 2]
+            p3 = quat[i, 3] * ref_q[i, 3]
+            dot = abs((p0 + p2) + (p1 + p3) if paired else ((p0 + p1) + p2) + p3)
+            if dot > 1.0:  # np.minimum(dot, 1.0): NaN stays NaN
+                dot = 1.0
+            turn = np.arccos(dot) * 2.0
+            jump = 0.0
+            if rows == 2:
+                d0 = pos[i, 0] - ref_p[i, 0]
+                d1 = pos[i, 1] - ref_p[i, 1]
+                d2 = pos[i, 2] - ref_p[i, 2]
+                jump = np.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+            if write:
+                rates[0, i] = turn / dt
+                for k in range(4):
+                    ref_q[i, k] = quat[i, k]
+                if rows == 2:
+                    rates[1, i] = jump / dt
+                    for k in range(3):
+                        ref_p[i, k] = pos[i, k]
+                continue
+            for r in range(rows):
+                measure = turn if r == 0 else jump
+                # np.minimum(caps, rates + half_acc * since) * since + slack, then
+                # np.minimum with the sign-flip threshold (NaN passes on, as there)
+                bound = rates[r, i] + limits[r] * since
+                cap = caps[r, i]
+                if cap < bound or cap != cap:
+                    bound = cap
+                bound = bound * since + limits[2 + r]
+                flip = limits[4 + r]
+                if flip < bound or flip != flip:
+                    bound = flip
+                if not measure <= bound:
+                    return 0
+    return 1
+
+
 class PlausibilityFilter:
     """Rejects, in place, readings of a frame that no body-worn sensor can produce.
 
@@ -185,6 +274,16 @@ class PlausibilityFilter:
         self.name = name
         self.rejected = 0
         self._n = -1
+        # the usual frame's compiled form (mocapd.jit; None when JIT is off): built once
+        # here, so that no frame imports numba or loads the kernel
+        self._kernel = _steady_kernel.compiled() if limits.enabled else None
+        if self._kernel is not None:
+            # numba matches a call's argument types to the signature on their first
+            # call in a process (17 ms for the first kind): here, for C-ordered arrays
+            # (what decoders make), not on a stream's first usual frame
+            q, p = np.empty((0, 4)), np.empty((0, 3))
+            self._kernel(q, p, 2, q, p, np.empty((2, 0)), np.empty((2, 0)), np.empty(6),
+                         np.empty(0, dtype=bool), 0.0, 0.0)
         self.reset()
 
     def reset(self) -> None:
@@ -208,6 +307,8 @@ class PlausibilityFilter:
         self._steady_rt = 0.0
         self._mask: np.ndarray | bool = True
         self._mask_col: np.ndarray | bool = True
+        #: ``_mask`` as an array, for the kernel
+        self._mask_arr = np.ones(0, dtype=bool)
         self._mask_bytes = b""
 
     def check_sensors(self, n: int) -> None:
@@ -247,6 +348,13 @@ class PlausibilityFilter:
         # general way, where the flip test runs
         flip = np.array([[lim.flip_turn], [lim.flip_jump]])
         self._flip_rows = {True: flip, False: flip[:1]} if lim.flip_check else None
+        # the kernel's (half accelerations, slacks, sign-flip thresholds), each
+        # (orientation, position); a threshold of inf is the test off (minimum(b, inf)
+        # is b, NaN included)
+        self._kernel_limits = np.concatenate(
+            [(self._acc / 2)[:, 0], self._slack[:, 0],
+             flip[:, 0] if lim.flip_check else np.full(2, np.inf)])
+        self._every = np.ones(n, dtype=bool)
         self._have = np.zeros(n, dtype=bool)
         self._ref_t = np.zeros(n)
         self._ref_rt = np.zeros(n)
@@ -299,9 +407,27 @@ class PlausibilityFilter:
         quat = np.asarray(frame.orientation, dtype=float)
         checked_pos = pos if frame.has_position and pos.shape == (n, 3) else None
         if self._steady:
-            if (t - self._steady_t <= lim.gap and valid.tobytes() == self._mask_bytes
-                    and self._check_steady(checked_pos, quat, t, rt)):
-                return 0
+            if t - self._steady_t <= lim.gap and valid.tobytes() == self._mask_bytes:
+                kernel = self._kernel
+                if kernel is None:
+                    if self._check_steady(checked_pos, quat, t, rt):
+                        return 0
+                else:
+                    # _check_steady in one compiled call (its times here)
+                    since = t - self._steady_t
+                    held = HELD_FRAMES * self.period
+                    if held < since:
+                        since = held
+                    done = kernel(quat, quat if checked_pos is None else checked_pos,
+                                  1 if checked_pos is None else 2, self._ref_q, self._ref_p,
+                                  self._rates, self._caps, self._kernel_limits,
+                                  self._mask_arr, since, rt - self._steady_rt)
+                    if done > 0:
+                        self._steady_t = t
+                        self._steady_rt = rt
+                        return 0
+                    if done < 0 and self._check_steady(checked_pos, quat, t, rt):
+                        return 0
             self._leave_steady()
         return self._check_any(frame, valid, checked_pos, quat, t, rt)
 
@@ -313,7 +439,9 @@ class PlausibilityFilter:
         (``_check_any`` decides).
 
         The same arithmetic as ``_near`` and ``_check_any`` (identical results), with
-        the sensors' common times as scalars and both tests in one pass."""
+        the sensors' common times as scalars and both tests in one pass. The numpy path:
+        with JIT on, :meth:`check` calls ``_steady_kernel`` instead (and this only for
+        a frame of shapes the kernel declines)."""
         measure, rates, caps, half_acc, slack = self._rows[pos is not None]
         since = t - self._steady_t
         held = HELD_FRAMES * self.period
@@ -430,6 +558,7 @@ class PlausibilityFilter:
             every = bool(accept.all())
             self._mask = True if every else accept
             self._mask_col = True if every else accept[:, None]
+            self._mask_arr = self._every if every else accept
             self._mask_bytes = accept.tobytes()
         count = int(rejected.sum())
         if count:

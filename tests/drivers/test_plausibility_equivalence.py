@@ -5,7 +5,8 @@ the fast path (issue 12). Both run side by side over random and fault-injected s
 of every family's frame shape (the single-word sign-flip test, which came later, off);
 every frame's flags and rejection count, every counter
 and every held value (references, rates, candidates, clocks) must be identical, bit for
-bit.
+bit; with the compiled kernel of the usual frame (JIT on, ``mocapd.jit``) the turn rates
+to ``JIT_RTOL`` (its arc cosine is not numpy's: see ``plausibility._steady_kernel``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,23 @@ LIMITS = {
 
 STATE = ("_have", "_ref_p", "_ref_q", "_ref_w", "_ref_v", "_cand_n", "_cand_t",
          "_cand_p", "_cand_q")
+
+#: how close the turn rates written by the compiled kernel are to the numpy path's
+#: (relative; the numpy path's are compared bit for bit)
+JIT_RTOL = 1e-12
+#: the held arrays that hold turn rates
+TURN_RATES = ("_ref_w", "_rates")
+
+
+def same_held(want: np.ndarray, got: np.ndarray, key: str, compiled: bool,
+              where: str) -> None:
+    """``got`` (the stage under test's ``key``) is ``want``: bit for bit, the turn
+    rates of a stage with the compiled kernel (``compiled``) to ``JIT_RTOL``."""
+    if compiled and key in TURN_RATES:
+        np.testing.assert_allclose(got, want, rtol=JIT_RTOL, atol=0,
+                                   err_msg=f"{where}: {key}")
+    else:
+        np.testing.assert_array_equal(want, got, err_msg=f"{where}: {key}")
 
 
 def limits(module, kind: str, n: int):
@@ -120,8 +138,7 @@ def stream(n: int, has_position: bool, period_ns: int, frames: int, seed: int,
 
 def compare(a, b, where: str) -> None:
     for key in STATE:
-        np.testing.assert_array_equal(getattr(a, key), getattr(b, key),
-                                      err_msg=f"{where}: {key}")
+        same_held(getattr(a, key), getattr(b, key), key, b._kernel is not None, where)
     times = {"_ref_t": "_steady_t", "_ref_rt": "_steady_rt", "_seen_t": "_steady_t"}
     for key, scalar in times.items():
         held = getattr(b, key)

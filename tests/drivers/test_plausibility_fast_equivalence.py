@@ -5,7 +5,8 @@ Both run side by side over the random and fault-injected streams of
 ``test_plausibility_equivalence`` (every family's frame shape, every limit set, spikes,
 sustained jumps, lost and NaN readings, bursts, late reads, gaps, a reset mid-stream,
 sign flips): every frame's flags and rejection count, every counter, every held value
-and the fast path's own state must be identical, bit for bit.
+and the fast path's own state must be identical, bit for bit (the turn rates to
+``JIT_RTOL`` with the compiled kernel: ``test_plausibility_equivalence.same_held``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import reference_plausibility_fast as ref
-from test_plausibility_equivalence import LIMITS, SHAPES, STATE, stream
+from test_plausibility_equivalence import LIMITS, SHAPES, STATE, same_held, stream
 
 from mocapd.drivers import plausibility as new
 from mocapd.drivers.frame import SensorFrame
@@ -47,8 +48,7 @@ def _flip_some(rng: np.random.Generator, p: np.ndarray, q: np.ndarray) -> None:
 
 def _compare(a, b, where: str) -> None:
     for key in STATE + HELD:
-        np.testing.assert_array_equal(getattr(a, key), getattr(b, key),
-                                      err_msg=f"{where}: {key}")
+        same_held(getattr(a, key), getattr(b, key), key, b._kernel is not None, where)
     for key in SCALARS:
         assert getattr(a, key) == getattr(b, key), f"{where}: {key}"
     assert list(a._recent) == list(b._recent), where
