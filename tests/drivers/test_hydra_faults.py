@@ -15,7 +15,7 @@ bits. Claims checked (docs/devices/hydra.md, "What a decoder can see"):
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from mocapd.drivers.hydra.codec import NORM_BOUND, HydraDecoder
@@ -53,6 +53,7 @@ def controller_of(byte: int) -> int | None:
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(op, max_size=6))
+@example(ops=[("drop", 43, 0, 0), ("flip", 44, 256, 0)])  # a true reading after a taken flip
 def test_report_faults(ops):
     drops, resized, flips = set(), {}, {}
     for kind, k, bit, size in ops:
@@ -64,6 +65,10 @@ def test_report_faults(ops):
             flips.setdefault(k, set()).add(bit)
     dec = HydraDecoder("hydra", max_speed=MAX_SPEED)
     last_good_ns = np.full(2, 0)
+    # whether the last reading the decoder took of a controller was a damaged one (a
+    # flip that passed its checks): the next true reading may then be refused as a jump
+    # from it (which of the two is wrong cannot be told from two readings)
+    took_damaged = [False, False]
     for k in range(REPORTS):
         if k in drops:
             continue
@@ -81,7 +86,9 @@ def test_report_faults(ops):
         touched = {controller_of(b // 8) for b in flips.get(k, ())} - {None}
         for c in range(2):
             if c not in touched:
-                assert frame.valid[c], (k, c, ops)
+                assert frame.valid[c] or took_damaged[c], (k, c, ops)
+                if not frame.valid[c]:
+                    continue
                 np.testing.assert_allclose(frame.position[c], pos[c], atol=0.0005 + 1e-9)
                 np.testing.assert_allclose(frame.orientation[c], quat[c], atol=2 / 32768 * 2)
             elif frame.valid[c]:
@@ -91,4 +98,5 @@ def test_report_faults(ops):
                 assert np.linalg.norm(frame.position[c] - pos[c]) <= MAX_SPEED * dt + 0.02
             if frame.valid[c]:
                 last_good_ns[c] = k * DT_NS
+                took_damaged[c] = c in touched
     assert dec.faults["bad_report_size"] == len([k for k in resized if k not in drops])
