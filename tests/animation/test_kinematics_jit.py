@@ -12,13 +12,11 @@ where a state is built; a process with ``MOCAPD_JIT=0`` never imports numba, and
 from __future__ import annotations
 
 import importlib.util
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from conftest import JIT_ATOL
+from support.python_process import run_python
 
 from mocapd import jit
 from mocapd.animation.kinematics import (
@@ -169,15 +167,6 @@ def test_the_switch_is_read_where_a_state_is_built(monkeypatch) -> None:
     assert KinematicState(load_object("horizontal_bar"))._kernel is None
 
 
-def _run(code: str, **env: str) -> str:
-    environ = {k: v for k, v in os.environ.items() if k != jit.ENV}
-    environ.update(env)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env=environ, timeout=170, check=False)
-    assert done.returncode == 0, done.stderr
-    return done.stdout.strip()
-
-
 _PROBE = """
 import sys
 import mocapd, mocapd.jit, mocapd.animation.kinematics as k, mocapd.animation.agent
@@ -189,11 +178,11 @@ print(before, state._kernel is not None, "numba" in sys.modules, mocapd.jit.enab
 
 
 def test_a_process_with_the_switch_off_runs_numpy_and_never_imports_numba() -> None:
-    assert _run(_PROBE, **{jit.ENV: "0"}) == "False False False False"
+    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False False False"
 
 
 def test_numba_is_imported_by_the_first_kernel_not_by_import_mocapd() -> None:
-    assert _run(_PROBE) == "False True True True"
+    assert run_python(_PROBE) == "False True True True"
 
 
 def test_a_kernel_without_a_cache_place_is_compiled_uncached() -> None:

@@ -15,12 +15,10 @@ normalisation and conjugate bit for bit on millions of random words.
 from __future__ import annotations
 
 import importlib.util
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from support.python_process import run_python
 
 from mocapd import jit
 from mocapd.drivers.flock import codec
@@ -338,18 +336,9 @@ print(decoder._kernel is not None, "numba" in sys.modules, len(frames),
 """
 
 
-def _run(code: str, **env: str) -> str:
-    environ = {k: v for k, v in os.environ.items() if k != jit.ENV}
-    environ.update(env)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env=environ, timeout=170, check=False)
-    assert done.returncode == 0, done.stderr
-    return done.stdout.strip()
-
-
 def test_a_process_with_the_switch_off_decodes_with_numpy_and_never_imports_numba() -> None:
-    assert _run(_PROBE, **{jit.ENV: "0"}) == "False False 1 True"
+    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False 1 True"
 
 
 def test_a_process_with_the_switch_on_decodes_with_the_kernel() -> None:
-    assert _run(_PROBE) == "True True 1 True"
+    assert run_python(_PROBE) == "True True 1 True"

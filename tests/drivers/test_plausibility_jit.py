@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from support.python_process import run_python
 from test_plausibility_equivalence import JIT_RTOL, LIMITS, SHAPES, STATE, same_held, stream
 from test_plausibility_fast_equivalence import _flip_some
 
@@ -336,15 +334,6 @@ def test_the_kernel_is_built_with_the_stage_not_per_frame(monkeypatch):
     assert plausibility.PlausibilityFilter(off, FaultCounter("d"), "d")._kernel is None
 
 
-def _run(code: str, **env: str) -> str:
-    environ = {k: v for k, v in os.environ.items() if k != jit.ENV}
-    environ.update(env)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env=environ, timeout=170, check=False)
-    assert done.returncode == 0, done.stderr
-    return done.stdout.strip()
-
-
 _PROBE = """
 import sys
 import numpy as np
@@ -360,8 +349,8 @@ print(stage._kernel is not None, stage._steady, "numba" in sys.modules)
 
 
 def test_a_process_with_the_switch_off_runs_the_numpy_path_without_numba():
-    assert _run(_PROBE, **{jit.ENV: "0"}) == "False True False"
+    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False True False"
 
 
 def test_a_process_with_the_switch_on_runs_the_kernel():
-    assert _run(_PROBE) == "True True True"
+    assert run_python(_PROBE) == "True True True"
