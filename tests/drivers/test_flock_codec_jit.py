@@ -19,6 +19,7 @@ import importlib.util
 import numpy as np
 import pytest
 from support.python_process import run_python
+from test_flock_codec_equivalence import BUTTONS, _FaultLog
 
 from mocapd import jit
 from mocapd.drivers.flock import codec
@@ -32,17 +33,6 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
                                 reason="numba is not installed")
 
 STREAMS = 200
-BUTTONS = (0x00, 0x10, 0x30, 0x70)
-
-
-class _FaultLog:
-    """Logger stand-in: keeps every fault line (with the counter's rate limit off)."""
-
-    def __init__(self) -> None:
-        self.lines: list[str] = []
-
-    def warning(self, message: str, *args: object) -> None:
-        self.lines.append(message % args)
 
 
 class _StillClock:
