@@ -10,8 +10,8 @@ virtual clock here is the frames' own times: no wall clock is read.
 
 import numpy as np
 import pytest
+from support.live_mocap import calibrated_live
 
-from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
 from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import load_profile
@@ -36,18 +36,9 @@ def _motion(skeleton, frames):
 def _postures(skeleton, dof, gm, lost, **params):
     """Posture DOF per frame with the sensors ``LEG`` invalid in the frames ``lost``;
     and the action's lost sensors per frame."""
-    agent = Agent("performer", skeleton)
-    action = agent.create_action("live-mocap", "live", **params)
+    agent, action = calibrated_live(skeleton, SEGMENTS, **params)
     pos, quat = segment_poses(skeleton, dof, gm, SEGMENTS)
-    r_pos, r_quat = segment_poses(skeleton, skeleton.rest_dof[None],
-                                  skeleton.rest_gm[None], SEGMENTS)
-    cal = action.calibrate(window_s=0.05)
     all_valid = np.ones(len(SEGMENTS), dtype=bool)
-    k = 0
-    while cal.result is None:
-        action.feed(SensorFrame("tracker", k, r_pos[0], r_quat[0], all_valid, int(k * 1e7)))
-        k += 1
-    agent.start("live", duration=0.0)
     out, flagged = [], []
     for i in range(len(dof)):
         valid = all_valid.copy()

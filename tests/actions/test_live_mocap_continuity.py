@@ -13,8 +13,8 @@ The virtual clock here is the frames' own times: no wall clock is read.
 
 import numpy as np
 import pytest
+from support.live_mocap import calibrated_live
 
-from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
 from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import load_profile
@@ -43,26 +43,10 @@ def _motion(skeleton, frames, cross_at, offset_deg):
     return dof, gm
 
 
-def _calibrated(skeleton):
-    agent = Agent("performer", skeleton)
-    action = agent.create_action("live-mocap", "live")
-    cal = action.calibrate(window_s=0.05)
-    pos, quat = segment_poses(skeleton, skeleton.rest_dof[None], skeleton.rest_gm[None],
-                              SEGMENTS)
-    valid = np.ones(len(SEGMENTS), dtype=bool)
-    k = 0
-    while cal.result is None:
-        action.feed(SensorFrame("tracker", k, pos[0], quat[0], valid, int(k * 1e7)))
-        k += 1
-    agent.start("live", duration=0.0)
-    agent.update(0.0)
-    return agent, action
-
-
 def _postures(skeleton, dof, gm, lost, rounding=None, **params):
     """Posture DOF per frame with the sensors of ``lost[i]`` invalid in frame i (the
     quaternions rounded to ``rounding`` as a tracker's words round them)."""
-    agent, action = _calibrated(skeleton)
+    agent, action = calibrated_live(skeleton, SEGMENTS)
     if params:
         action.set_params(**params)
     pos, quat = segment_poses(skeleton, dof, gm, SEGMENTS)
