@@ -48,10 +48,12 @@ decomposition meet at the lock, and are the same point on it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from mocapd import jit
 from mocapd.animation.skeleton import NodeType, Skeleton
 from mocapd.numpy_direct import clip, copyto
 
@@ -428,14 +430,17 @@ class OrientationSolver:
         np.sqrt(s, out=s)
         s = self._log_s
         angle = np.arctan2(s, self._log_trace, out=self._log_angle)
-        np.maximum(s, 1e-300, out=s)
-        np.divide(angle, s, out=angle)
-        own = np.multiply(self._log_unscaled, self._log_angle_column, out=self._own)
-        np.cos(own, out=self._trig_cos)
-        np.sin(own, out=self._trig_sin)
-        # the products u_i v_j w_k (_trig_products) and the pieces they make
-        np.multiply(self._trig_u, self._trig_v, out=self._trig_uv)
-        np.multiply(self._trig_uv, self._trig_w, out=self._trig_uvw)
+        if self._split_kernel is not None:
+            self._split_kernel(self._log_g, s, angle, self._split_products)
+        else:
+            np.maximum(s, 1e-300, out=s)
+            np.divide(angle, s, out=angle)
+            own = np.multiply(self._log_unscaled, self._log_angle_column, out=self._own)
+            np.cos(own, out=self._trig_cos)
+            np.sin(own, out=self._trig_sin)
+            # the products u_i v_j w_k (_trig_products) and the pieces they make
+            np.multiply(self._trig_u, self._trig_v, out=self._trig_uv)
+            np.multiply(self._trig_uv, self._trig_w, out=self._trig_uvw)
         np.matmul(self._trig_flat, self._split_coef, out=self._multi_out)
         # each taker's residual: before^T R_rel after^T, over its own row
         p = self._target.take(self._split_plan[2], axis=0, out=self._neighbours)
@@ -488,34 +493,57 @@ class OrientationSolver:
             if self._check_lam != self.lock_resolution:
                 self._set_check_reach()
             k = self._buffer
-            first = np.multiply(self._check, self._check_flip, out=self._check_rows[k])
-            d = np.subtract(first, self._check_mid, out=self._check_d)
-            np.abs(d, out=d)
-            if _all(np.less_equal(d, self._check_reach, out=self._check_ok), axis=None):
-                first = self._chosen_views[k]
-                self._previous = first
-                self._previous_alt = self._no_alt
-                return first
-            no_lock = bool(_all(self._check_ok_lock))
-            # No lock near: the first branch (signs applied) and its |a - mid| are in
-            # the fast check's buffers. A miss that only a clamp of the first branch
-            # mends (a straight elbow's rounding past its limit) needs no branch choice.
-            # (_clamped_first inline: one Python call less a frame)
-            if no_lock and self._cf_bound is not None:
-                np.subtract(self._check_d3, self._cf_h, out=self._cf_e)
-                np.maximum(self._cf_e, 0.0, out=self._cf_p)
-                np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
-                if _all(np.greater(self._cf_sums, self._cf_bound, out=self._cf_ok),
-                        axis=None):
+            kernel = self._angles_kernel
+            if kernel is not None:
+                # the check, the clamped first branch and the branch choice in one call
+                # (_angles_kernel); -1: a lock near, no_lock stays False
+                previous = self._previous
+                path = kernel(self._gy, self._kernel_consts, self._check_reach,
+                              self._cf_weights, self._value_buffers[k],
+                              self._no_previous if previous is None else previous,
+                              previous is not None, self._branch_chosen, self._branch_alt,
+                              self._check_d, self._kernel_scratch)
+                if path >= 0:
                     first = self._chosen_views[k]
-                    t = np.subtract(self._cf_centre, first, out=self._cf_t)
-                    np.mod(t, _TWO_PI, out=t)
-                    np.fmax(t, self._cf_low, out=t)
-                    np.fmin(t, self._cf_high, out=t)
-                    np.subtract(self._cf_centre, t, out=first)
-                    self._previous = first
-                    self._previous_alt = self._cf_alt
+                    if path == 0:
+                        self._previous = first
+                        self._previous_alt = self._no_alt
+                    elif path == 1:
+                        self._previous = first
+                        self._previous_alt = self._cf_alt
+                    else:
+                        self._previous = self._branch_chosen
+                        self._previous_alt = self._branch_alt
                     return first
+            else:
+                first = np.multiply(self._check, self._check_flip, out=self._check_rows[k])
+                d = np.subtract(first, self._check_mid, out=self._check_d)
+                np.abs(d, out=d)
+                if _all(np.less_equal(d, self._check_reach, out=self._check_ok), axis=None):
+                    first = self._chosen_views[k]
+                    self._previous = first
+                    self._previous_alt = self._no_alt
+                    return first
+                no_lock = bool(_all(self._check_ok_lock))
+                # No lock near: the first branch (signs applied) and its |a - mid| are in
+                # the fast check's buffers. A miss that only a clamp of the first branch
+                # mends (a straight elbow's rounding past its limit) needs no branch choice.
+                # (_clamped_first inline: one Python call less a frame)
+                if no_lock and self._cf_bound is not None:
+                    np.subtract(self._check_d3, self._cf_h, out=self._cf_e)
+                    np.maximum(self._cf_e, 0.0, out=self._cf_p)
+                    np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
+                    if _all(np.greater(self._cf_sums, self._cf_bound, out=self._cf_ok),
+                            axis=None):
+                        first = self._chosen_views[k]
+                        t = np.subtract(self._cf_centre, first, out=self._cf_t)
+                        np.mod(t, _TWO_PI, out=t)
+                        np.fmax(t, self._cf_low, out=t)
+                        np.fmin(t, self._cf_high, out=t)
+                        np.subtract(self._cf_centre, t, out=first)
+                        self._previous = first
+                        self._previous_alt = self._cf_alt
+                        return first
         both = self._both
         angles = both[:n]
         angles[...] = self._y_angles
@@ -1018,6 +1046,42 @@ class OrientationSolver:
         self._miss = np.empty(2 * n)
         self._miss_first = self._miss[:n]
         self._miss_alt = self._miss[n:]
+        self._prepare_kernels()
+
+    def _prepare_kernels(self) -> None:
+        """The compiled kernels of the per-frame path (``mocapd.jit``) and their
+        arguments; None where the numpy operations run (JIT off, or a layout the
+        kernels do not take)."""
+        n = self._n_fit
+        self._split_kernel = None
+        if self._split_plan is not None:
+            self._split_kernel = _split_trig_kernel.compiled()
+        self._angles_kernel = None
+        if not n or self._cf_bound is None:
+            return
+        kernel = _angles_kernel.compiled()
+        if kernel is None:
+            return
+        consts = np.zeros((n, _K_WIDTH))
+        consts[:, _K_FLIP5:_K_FLIP5 + 5] = self._check_flip
+        consts[:, _K_MID5:_K_MID5 + 5] = self._check_mid
+        consts[:, _K_CF_H:_K_CF_H + 10] = self._cf_h.reshape(n, 10)
+        consts[:, _K_CF_BOUND:_K_CF_BOUND + 3] = self._cf_bound
+        consts[:, _K_FLIP:_K_FLIP + 3] = self._flip
+        for column, both in ((_K_CENTRE, self._clamp_centre), (_K_LOW, self._clamp_low),
+                             (_K_HIGH, self._clamp_high)):
+            consts[:, column:column + 3] = both[:n]
+            consts[:, column + 3:column + 6] = both[n:]
+        consts[:, _K_PENALTY] = self._alt_penalty
+        self._kernel_consts = consts
+        # the branch choice's angles and winners (``_previous`` and ``_previous_alt``
+        # after a branch choice of the kernel), its work rows, and the last frame's
+        # angles before the first
+        self._branch_chosen = np.zeros((n, 3))
+        self._branch_alt = np.zeros(n, dtype=bool)
+        self._kernel_scratch = np.empty((n, 8))
+        self._no_previous = np.zeros((n, 3))
+        self._angles_kernel = kernel
 
 
     def _prepare_split(self, m: int, t: int) -> None:
@@ -1049,6 +1113,7 @@ class OrientationSolver:
         self._trig_uv = np.empty((q, 3, 3, 1))
         self._trig_uvw = np.empty((q, 3, 3, 3))
         self._trig_flat = self._trig_uvw.reshape(q, 1, 27)
+        self._split_products = self._trig_uvw.reshape(q, 27)
         self._split_coef = self._shared_coef[:q]
         self._multi_out = self._target_rows[:q, :9].reshape(q, 1, 9)
         self._taker_rows = self._target[q:m]
@@ -1152,3 +1217,161 @@ def _log(r: np.ndarray) -> np.ndarray:
     # angle / s -> 1/2 as s -> 0 (below 1e-12 the same to 1e-24 times w); s = 0: w = 0
     angle /= np.maximum(s, 1e-300)
     return w * angle[:, None]
+
+
+# -- compiled kernels (mocapd.jit) ---------------------------------------------------------
+#
+# Bit for bit the numpy operations they replace: IEEE sums and products in numpy's order
+# (its reductions over 3 entries add left to right), remainders as np.mod, sine and cosine
+# of the C library as numpy's float64 ones. What numpy computes otherwise (its arc
+# tangent and arc sine, the matrix products through BLAS) stays numpy's, between them.
+
+@jit.njit("void(float64[:, :, ::1], float64[::1], float64[::1], float64[:, ::1])")
+def _split_trig_kernel(log_g: np.ndarray, s: np.ndarray, angle: np.ndarray,
+                       products: np.ndarray) -> None:
+    """:meth:`OrientationSolver._split_in_place` from the rotation vectors' scale to the
+    trigonometric products: per sharing joint its own angles (the unscaled ones, rows
+    0..2 of ``log_g`` (q, 7, 1), times ``angle`` / max(``s``, 1e-300)) and the products
+    u_i v_j w_k of (1, cos, sin) of them into ``products`` (q, 27)."""
+    for i in range(s.shape[0]):
+        scale = s[i]
+        if not scale >= 1e-300:       # np.maximum: a NaN stays
+            scale = scale if scale != scale else 1e-300
+        s[i] = scale
+        a = angle[i] / scale
+        angle[i] = a
+        x = log_g[i, 0, 0] * a
+        y = log_g[i, 1, 0] * a
+        z = log_g[i, 2, 0] * a
+        u1, u2 = math.cos(x), math.sin(x)
+        v1, v2 = math.cos(y), math.sin(y)
+        w1, w2 = math.cos(z), math.sin(z)
+        for p in range(3):
+            up = 1.0 if p == 0 else u1 if p == 1 else u2
+            for r in range(3):
+                uv = up * (1.0 if r == 0 else v1 if r == 1 else v2)
+                base = 9 * p + 3 * r
+                products[i, base] = uv * 1.0
+                products[i, base + 1] = uv * w1
+                products[i, base + 2] = uv * w2
+
+
+# Per fitted joint, the constants of _angles_kernel: column offsets into one (n, 45) row.
+_K_FLIP5, _K_MID5, _K_CF_H, _K_CF_BOUND, _K_FLIP = 0, 5, 10, 20, 23
+_K_CENTRE, _K_LOW, _K_HIGH, _K_PENALTY = 26, 32, 38, 44
+_K_WIDTH = 45
+
+
+@jit.njit("intp(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1],"
+          " float64[::1], Array(float64, 2, 'A', readonly=True), boolean,"
+          " float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1])")
+def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
+                   weights: np.ndarray, values: np.ndarray, previous: np.ndarray,
+                   has_previous: bool, chosen: np.ndarray, chosen_alt: np.ndarray,
+                   check_d: np.ndarray, scratch: np.ndarray) -> int:
+    """:meth:`OrientationSolver._angles` after the arc tangents and sines (``gy``, (n, 9):
+    the entries, then a, b, c, b) with no held parent: the usual frame's check, then the
+    clamped first branch or the branch choice. Writes the fast check's rows (sin b, a,
+    b, c, b), signs applied, into ``values`` (the value buffer, its angles replaced by
+    the chosen ones) and their |offsets| into ``check_d``. Returns 0 (the usual frame),
+    1 (the clamped first branch), 2 (the branch choice: its angles also into
+    ``chosen``, whether the other branch won into ``chosen_alt``), -1 (a full joint
+    near its lock, or a NaN: the numpy path goes on from the check)."""
+    n = gy.shape[0]
+    usual = True
+    no_lock = True
+    for i in range(n):
+        for j in range(5):
+            v = gy[i, 4 + j] * consts[i, _K_FLIP5 + j]
+            values[5 * i + j] = v
+            d = abs(v - consts[i, _K_MID5 + j])
+            check_d[i, j] = d
+            if not d <= reach[i, j]:
+                usual = False
+                if j == 0:
+                    no_lock = False
+    if usual:
+        return 0
+    if not no_lock:
+        return -1
+    # the clamped first branch (_clamped_first): terms (e, then max(e, 0)) of the two
+    # rows against the weights, in the product's order
+    clamped_first = True
+    for i in range(n):
+        for col in range(3):
+            acc = 0.0
+            for x in range(20):
+                e = check_d[i, x % 5] - consts[i, _K_CF_H + x % 10]
+                if x >= 10 and e < 0.0:
+                    e = 0.0
+                acc += e * weights[x, col]
+            if not acc > consts[i, _K_CF_BOUND + col]:
+                clamped_first = False
+    if clamped_first:
+        for i in range(n):
+            for j in range(3):
+                centre = consts[i, _K_CENTRE + j]
+                t = (centre - values[5 * i + 1 + j]) % _TWO_PI
+                low = consts[i, _K_LOW + j]
+                if not t >= low:
+                    t = low
+                high = consts[i, _K_HIGH + j]
+                if not t <= high:
+                    t = high
+                values[5 * i + 1 + j] = centre - t
+        return 1
+    # the branch choice: both branches clamped (scratch columns 0..5), the misses' gap
+    # (column 6)
+    tie = False
+    for i in range(n):
+        miss_first = 0.0
+        miss_alt = 0.0
+        for b in range(2):
+            miss = 0.0
+            for j in range(3):
+                a = gy[i, 5 + j]
+                if b == 1:
+                    a = np.pi - (a * (1.0 if j == 1 else -1.0)) % _TWO_PI
+                a = a * consts[i, _K_FLIP + j]
+                centre = consts[i, _K_CENTRE + 3 * b + j]
+                t = (centre - a) % _TWO_PI
+                low = consts[i, _K_LOW + 3 * b + j]
+                if not t >= low:
+                    t = low
+                high = consts[i, _K_HIGH + 3 * b + j]
+                if not t <= high:
+                    t = high
+                clamped = centre - t
+                scratch[i, 3 * b + j] = clamped
+                m = abs(clamped - a)
+                miss = m if j == 0 else miss + m
+            if b == 0:
+                miss_first = miss
+            else:
+                miss_alt = miss
+        miss_alt = miss_alt + consts[i, _K_PENALTY]
+        chosen_alt[i] = miss_alt + 1e-9 < miss_first
+        gap = abs(miss_alt - miss_first)
+        scratch[i, 6] = gap
+        if gap <= 1e-9:
+            tie = True
+    if has_previous and tie:
+        for i in range(n):
+            if scratch[i, 6] <= 1e-9:
+                distance_first = 0.0
+                distance_alt = 0.0
+                for j in range(3):
+                    d0 = abs(np.pi - (np.pi - (scratch[i, j] - previous[i, j])) % _TWO_PI)
+                    d1 = abs(np.pi - (np.pi - (scratch[i, 3 + j] - previous[i, j]))
+                             % _TWO_PI)
+                    distance_first = d0 if j == 0 else distance_first + d0
+                    distance_alt = d1 if j == 0 else distance_alt + d1
+                if distance_alt < distance_first:
+                    chosen_alt[i] = True
+    for i in range(n):
+        b = 3 if chosen_alt[i] else 0
+        for j in range(3):
+            v = scratch[i, b + j]
+            chosen[i, j] = v
+            values[5 * i + 1 + j] = v
+    return 2

@@ -1,0 +1,221 @@
+"""The solver's compiled kernels give what its numpy path gives, bit for bit.
+
+With JIT on (``mocapd.jit``) ``OrientationSolver`` runs the multijoint split's
+trigonometric products in ``_split_trig_kernel`` and, with no held parent, the usual
+frame's check, the clamped first branch and the branch choice in one call of
+``_angles_kernel`` (a lock near: the numpy path goes on); with ``MOCAPD_JIT=0`` it runs
+the numpy operations. The kernels keep numpy's operations and their order, and leave
+numpy's arc tangents, arc sines and matrix products to numpy: two solvers, one of each,
+run side by side over many random poses (limits, past limits, gimbal lock, arbitrary
+orientations, the readings' rounding, held sensors, free DOF, NaN readings, steps
+beyond ``max_step``, a reset, ``lock_resolution`` changed at run time) must give the
+same values, last-frame angles and branches, refusals and run state, and take the same
+path (the benchmark's probe). A process with ``MOCAPD_JIT=0`` runs the numpy path and
+never imports numba.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import solver_poses
+from support.python_process import run_python
+
+from mocapd import jit
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.mocap import solver as solver_module
+from mocapd.mocap.placement import load_profile
+from mocapd.mocap.solver import OrientationSolver
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
+                                reason="numba is not installed")
+
+SEGMENTS = load_profile("default-12").segments
+#: a spine of three joints (two sharing, a residual taker), a neck of three, an arm
+SHARES = {"lumbar_lower": 1.0, "lumbar_upper": 1.0, "thoracic_lower": 1.0,
+          "thoracic_upper": 0.0}
+SPINE = ["pelvis", "thorax", "head", "l_upper_arm"]
+
+
+def _solvers(monkeypatch: pytest.MonkeyPatch, *args, **kw
+             ) -> tuple[OrientationSolver, OrientationSolver]:
+    """(kernel solver, numpy solver) of the same arguments."""
+    monkeypatch.delenv(jit.ENV, raising=False)
+    compiled = OrientationSolver(*args, **kw)
+    monkeypatch.setenv(jit.ENV, "0")
+    numpy_path = OrientationSolver(*args, **kw)
+    monkeypatch.delenv(jit.ENV)
+    assert compiled._angles_kernel is not None
+    assert compiled._split_kernel is not None
+    assert numpy_path._angles_kernel is None
+    assert numpy_path._split_kernel is None
+    return compiled, numpy_path
+
+
+def _counting(solver: OrientationSolver) -> dict[int, int]:
+    """Count the angles kernel's answers (0 usual, 1 clamped, 2 branch choice, -1 on
+    to the numpy path)."""
+    kernel = solver._angles_kernel
+    answers = {0: 0, 1: 0, 2: 0, -1: 0}
+
+    def counted(*args):
+        done = kernel(*args)
+        answers[done] += 1
+        return done
+
+    solver._angles_kernel = counted
+    return answers
+
+
+def _path(solver: OrientationSolver) -> str:
+    """The benchmark's probe of the last solve's path."""
+    if solver._previous_alt is solver._cf_alt:
+        return "clamped"
+    if any(solver._previous is v for v in solver._chosen_views):
+        return "usual"
+    return "general"
+
+
+def _same(compiled: OrientationSolver, numpy_path: OrientationSolver, got: np.ndarray,
+          want: np.ndarray, where: str) -> None:
+    np.testing.assert_array_equal(got, want, err_msg=where)
+    np.testing.assert_array_equal(compiled._previous, numpy_path._previous, err_msg=where)
+    np.testing.assert_array_equal(compiled._previous_alt, numpy_path._previous_alt,
+                                  err_msg=where)
+    np.testing.assert_array_equal(compiled.refused_now, numpy_path.refused_now,
+                                  err_msg=where)
+    np.testing.assert_array_equal(compiled._run, numpy_path._run, err_msg=where)
+    assert compiled.refused == numpy_path.refused, where
+    assert compiled.holding == numpy_path.holding, where
+    assert _path(compiled) == _path(numpy_path), where
+
+
+def _frames(skeleton, nodes, rng, n, rounding: bool):
+    return solver_poses.frames(
+        skeleton, nodes, rng, n,
+        cycle=("random", "step", "step", "on_limit", "past_limit", "same", "step",
+               "arbitrary"),
+        step=0.02, lock_at=(5, 6), lock_exponents=(-9, -0.3), exact_lock_every=11,
+        rounding_every=3 if rounding else None)
+
+
+@pytest.mark.parametrize("location", ["pelvis", None])
+@pytest.mark.parametrize("max_step", [np.radians(45.0), np.radians(5.0), None])
+def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, max_step):
+    answers_total = {0: 0, 1: 0, 2: 0, -1: 0}
+    refused = 0
+    for seed in range(3):
+        rng = np.random.default_rng(100 * seed + 7)
+        kw = dict(location_segment=location, max_step=max_step)
+        compiled, numpy_path = _solvers(monkeypatch, skeleton, SEGMENTS, **kw)
+        answers = _counting(compiled)
+        frames = _frames(skeleton, compiled.nodes, rng, 500, rounding=seed != 1)
+        scope = len(compiled.scope_dof)
+        out = np.empty(scope)
+        for k, rot, gm_rot, free, held in solver_poses.inputs(
+                frames, rng, scope, held_every=13, nan_every=37):
+            if k == 250:                       # parameters changed at run time
+                compiled.lock_resolution = numpy_path.lock_resolution = 0.02
+            if k == 380:
+                compiled.lock_resolution = numpy_path.lock_resolution = 0.0
+            if k == 300:                       # a new start
+                compiled.reset()
+                numpy_path.reset()
+            if k % 5 == 0:                     # into a caller's array
+                got = compiled.solve(rot, gm_rot, free, held, out=out).copy()
+            else:
+                got = compiled.solve(rot, gm_rot, free, held)
+            want = numpy_path.solve(rot, gm_rot, free, held)
+            _same(compiled, numpy_path, got, want, f"seed {seed} frame {k}")
+            # the same input again (the loop faster than the device)
+            got = compiled.solve(rot, gm_rot, free, held)
+            want = numpy_path.solve(rot, gm_rot, free, held)
+            _same(compiled, numpy_path, got, want, f"seed {seed} frame {k} again")
+        refused += compiled.refused
+        for key, count in answers.items():
+            answers_total[key] += count
+    # every answer of the kernel given often
+    assert min(answers_total.values()) > 50, answers_total
+    if max_step is not None:
+        assert refused > 20
+
+
+def test_the_kernels_solve_a_spine_of_three_sharing_joints(skeleton, monkeypatch):
+    rng = np.random.default_rng(5)
+    compiled, numpy_path = _solvers(monkeypatch, skeleton, SPINE, SHARES,
+                                    max_step=np.radians(45.0))
+    # the spine's and the neck's groups: three joints each, two sharing, one taker
+    assert len(compiled._multi) == 6 and len(compiled._takers) == 2
+    answers = _counting(compiled)
+    frames = _frames(skeleton, compiled.nodes, rng, 400, rounding=True)
+    for k, rot, gm_rot, free, held in solver_poses.inputs(
+            frames, rng, len(compiled.scope_dof), held_every=17, nan_every=41):
+        got = compiled.solve(rot, gm_rot, free, held)
+        want = numpy_path.solve(rot, gm_rot, free, held)
+        _same(compiled, numpy_path, got, want, f"frame {k}")
+    assert answers[0] > 20 and answers[2] > 20, answers
+
+
+def test_the_kernels_follow_a_moving_performer(skeleton, monkeypatch):
+    """Small steps through shoulder abductions past 90 degrees and back (the other
+    branch wins, ties at the limits) and near the shoulders' lock, with the readings'
+    rounding: every path in turn."""
+    rng = np.random.default_rng(11)
+    compiled, numpy_path = _solvers(monkeypatch, skeleton, SEGMENTS,
+                                    max_step=np.radians(45.0))
+    answers = _counting(compiled)
+    abduction = [skeleton.dof_index(f"{side}_shoulder_abduction") for side in "lr"]
+    flexion = [skeleton.dof_index(f"{side}_elbow_flexion") for side in "lr"]
+    lim = skeleton.dof_limits
+    for k in range(600):
+        dof = skeleton.rest_dof.copy()
+        dof[abduction] = np.pi / 2 + 1.2 * np.sin(k / 40.0 + np.array([0.0, 1.0]))
+        dof[flexion] = np.clip(lim[flexion, 1] * (0.5 + 0.6 * np.sin(k / 25.0)),
+                               lim[flexion, 0], lim[flexion, 1])
+        rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[compiled.nodes, :3, :3]
+        rot = rot @ solver_poses.turns(rng, len(rot), (-5.0, -3.0), log=True)
+        got = compiled.solve(rot)
+        want = numpy_path.solve(rot)
+        _same(compiled, numpy_path, got, want, f"frame {k}")
+    assert min(answers[0], answers[1], answers[2]) > 20 and answers[-1] > 0, answers
+
+
+def test_a_solve_builds_no_kernel(skeleton, monkeypatch):
+    compiled, _ = _solvers(monkeypatch, skeleton, SEGMENTS)
+
+    def refuse():
+        raise AssertionError("a solve built a kernel")
+
+    monkeypatch.setattr(solver_module._angles_kernel, "compiled", refuse)
+    monkeypatch.setattr(solver_module._split_trig_kernel, "compiled", refuse)
+    answers = _counting(compiled)
+    rng = np.random.default_rng(3)
+    for rot, gm_rot in _frames(skeleton, compiled.nodes, rng, 40, rounding=True):
+        compiled.solve(rot, gm_rot)
+    assert answers[0] + answers[1] + answers[2] > 20, answers
+
+
+_PROBE = """
+import sys
+import numpy as np
+from mocapd.animation.kinematics import forward_kinematics
+from mocapd.mocap.placement import load_profile
+from mocapd.mocap.solver import OrientationSolver
+from mocapd.models.humanoid import build_humanoid
+skeleton = build_humanoid()
+solver = OrientationSolver(skeleton, load_profile("default-12").segments)
+rot = forward_kinematics(skeleton, skeleton.rest_dof, skeleton.rest_gm)[solver.nodes, :3, :3]
+values = solver.solve(rot)
+print(solver._angles_kernel is not None, solver._split_kernel is not None,
+      bool(np.allclose(values, solver.rest_values, atol=1e-9)), "numba" in sys.modules)
+"""
+
+
+def test_a_process_with_the_switch_off_runs_the_numpy_path_without_numba():
+    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False True False"
+
+
+def test_a_process_with_the_switch_on_runs_the_kernels():
+    assert run_python(_PROBE) == "True True True True"
