@@ -27,6 +27,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from mocapd import jit
 from mocapd.animation.action import (
     BLENDED,
     ActionParameterError,
@@ -68,6 +69,74 @@ def _quadratic_of(maps: np.ndarray) -> np.ndarray:
     return np.matmul(_QUAT_PRODUCT_COEF.T, kron)
 
 _INT64 = np.dtype(np.int64)
+#: sample_ns of a frame that has none (the aligner's frame kernel: every sensor at the
+#: frame's receive time)
+_NO_SAMPLES = np.zeros(0, dtype=np.int64)
+
+
+# One signature, loaded when the action is built: a frame never compiles.
+@jit.njit("void(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1],"
+          " float64[:, :, ::1], float64[::1], intp, float64[:, :], float64[::1])")
+def _frame_kernel(history: np.ndarray, out_pos: np.ndarray, out_q: np.ndarray,
+                  quadratic: np.ndarray, held_rot: np.ndarray, place: np.ndarray,
+                  location: int, gm: np.ndarray, loc: np.ndarray) -> None:
+    """The usual frame up to the solve in one call: every sensor fresh at the time of
+    its newest reading (``TimeAligner._align_uniform`` with every sensor valid, into the
+    aligner's ``out_pos``, ``out_q`` from its ``history``), their segment rotations
+    (``_segment_rotations``: I + the quadratic form of q (x) q, into ``held_rot``) and,
+    with ``location`` >= 0 (the location sensor's row, its position known and the
+    calibration's location offset), the Global Motion rotation and location
+    (``_place``: into ``gm`` and ``loc``; ``place``: the alignment's rotation rows and
+    translation, then the location offset).
+
+    The numpy path's arithmetic in its order (the quaternion's squared norm summed left
+    to right as BLAS's dot does for four values; ``_place``'s Python sums), bit for bit,
+    but for the quadratic form's 16 products: summed left to right here, by BLAS's
+    matrix-vector kernel in its own order on the numpy path, so the rotations equal the
+    numpy path's to a few units of the last place (1e-15; the joint angles to 1e-12).
+    """
+    s_count = held_rot.shape[0]
+    last = history.shape[1] - 1
+    qq = np.empty(16)
+    for s in range(s_count):
+        for c in range(3):
+            p_a = history[s, last - 1, 1 + c]
+            out_pos[s, c] = p_a + (history[s, last, 1 + c] - p_a)
+        q0 = history[s, last, 4]
+        q1 = history[s, last, 5]
+        q2 = history[s, last, 6]
+        q3 = history[s, last, 7]
+        norm = np.sqrt(((q0 * q0 + q1 * q1) + q2 * q2) + q3 * q3)
+        out_q[s, 0] = q0 = q0 / norm
+        out_q[s, 1] = q1 = q1 / norm
+        out_q[s, 2] = q2 = q2 / norm
+        out_q[s, 3] = q3 = q3 / norm
+        for i in range(4):
+            qi = out_q[s, i]
+            for j in range(4):
+                qq[4 * i + j] = qi * out_q[s, j]
+        for r in range(9):
+            acc = 0.0
+            for c in range(16):
+                acc += quadratic[s, r, c] * qq[c]
+            held_rot[s, r // 3, r % 3] = acc + (1.0 if r % 4 == 0 else 0.0)
+    if location < 0:
+        return
+    for r in range(3):
+        for c in range(3):
+            gm[r, c] = held_rot[location, r, c]
+    x = out_pos[location, 0]
+    y = out_pos[location, 1]
+    z = out_pos[location, 2]
+    x = 0.0 if x != x else x          # NaN: no position on that axis
+    y = 0.0 if y != y else y
+    z = 0.0 if z != z else z
+    for r in range(3):
+        world = ((place[3 * r] * x + place[3 * r + 1] * y) + place[3 * r + 2] * z) + \
+            place[9 + r]
+        rot = held_rot[location, r]
+        loc[r] = world + ((rot[0] * place[12] + rot[1] * place[13]) + rot[2] * place[14])
+        gm[r, 3] = loc[r]
 
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
 # that costs more than the work on a few dozen flags
@@ -240,6 +309,26 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                                    carry=p["carry"])
         self._aligned = self.aligner.align(self._valid)
         self._aligned_for: bytes | None = None
+        # The usual frame's compiled forms (mocapd.jit; None when JIT is off), loaded
+        # here so that no frame loads them: a whole device's frame into the readings and
+        # the aligner (the aligner's frame kernel), the frame up to the solve
+        # (_frame_kernel). Each is called once here on empty arrays of a frame's types
+        # (numba matches a kind of arguments to the signature on its first call).
+        self._frame_kernel = _frame_kernel.compiled()
+        self._feed_kernel = self.aligner.frame_kernel() \
+            if self._frame_kernel is not None and self._whole_device is not None else None
+        #: _place's alignment rows, translation and location offset for _frame_kernel,
+        #: and the alignment and offset they are of
+        self._place_row = np.zeros(15)
+        self._place_of: tuple[TrackerAlignment, np.ndarray] | None = None
+        if self._frame_kernel is not None:
+            self._frame_kernel(np.zeros((0, 2, 8)), np.zeros((0, 3)), np.zeros((0, 4)),
+                               np.zeros((0, 9, 16)), np.zeros((0, 3, 3)), self._place_row,
+                               -1, np.eye(4), self._loc)
+        if self._feed_kernel is not None:
+            self._feed_kernel(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, dtype=bool),
+                              _NO_SAMPLES, 0.0, True, np.zeros((0, 7)),
+                              np.zeros(0, dtype=bool), np.zeros((0, 2, 8)), np.zeros(2))
         #: the sample time (frames' clock, ns) the last solved posture stands for: the
         #: aligned time, or the newest reading's with ``align = "off"``
         self.sample_time_ns: int | None = None
@@ -296,16 +385,45 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
 
     def feed(self, frame: SensorFrame) -> None:
         """A new frame from one of this action's devices (others are ignored)."""
-        gather = self._gather.get(frame.device)
-        if gather is None:
-            return
-        rows, idx = gather
-        n = len(frame.valid)
-        s_count = len(self._valid)
-        if frame.device == self._whole_device and n >= s_count:
-            self._feed_whole(frame, s_count, n == s_count)
-        else:
-            self._feed_rows(frame, rows, idx, n)
+        device = frame.device
+        kernel = self._feed_kernel
+        code = 0
+        if kernel is not None and device == self._whole_device:
+            # (the usual frame: every sensor valid and newer, in one compiled call)
+            aligner = self.aligner
+            sample = frame.sample_ns
+            try:
+                code = kernel(frame.position, frame.orientation, frame.valid,
+                              _NO_SAMPLES if sample is None else sample,
+                              frame.received_ns * 1e-9, frame.has_position,
+                              self._readings, self._valid, aligner._history,
+                              aligner.frame_uniform)
+            except TypeError:    # arrays of other types than a decoder's: numpy path
+                code = 0
+            if code:
+                has_position = frame.has_position
+                if has_position is not self._whole_has_position:
+                    self._has_position[:] = has_position
+                    self._whole_has_position = has_position
+                self._fed_all = True
+                if code == 1:
+                    aligner._uniform_s, aligner._uniform_before_s = \
+                        aligner.frame_uniform.tolist()
+                    aligner._uniform_rows = None
+                else:
+                    aligner._uniform_s = None
+                self._aligned_for = None
+        if not code:
+            gather = self._gather.get(device)
+            if gather is None:
+                return
+            rows, idx = gather
+            n = len(frame.valid)
+            s_count = len(self._valid)
+            if device == self._whole_device and n >= s_count:
+                self._feed_whole(frame, s_count, n == s_count)
+            else:
+                self._feed_rows(frame, rows, idx, n)
         self._frames[frame.device] = frame
         self._last_frame = frame
         self._new_frame.add(frame.device)
@@ -496,6 +614,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 if valid is self._valid:
                     valid = valid.copy()
                 valid[rows] = False
+        if valid is self._valid and self._fed_all and self._frame_kernel is not None and \
+                self._usual_frame(cal):
+            return
         # The readings at one time, again only when readings or validity changed
         # (between frames the loop may run several times).
         if valid is self._valid and self._fed_all:     # (the usual frame)
@@ -589,6 +710,79 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if aligned.target_s is not None:
             self.sample_time_ns = round(aligned.target_s * 1e9)
         self._stamp()
+
+    def _usual_frame(self, cal: Calibration) -> bool:
+        """The rest of :meth:`generate` for the usual frame with JIT on: every sensor
+        valid, fed by one whole device at one time (the aligner's uniform case), none
+        lost now or in the last frame, no smoothing, the calibration's maps made; the
+        alignment, segment rotations and placement in one ``_frame_kernel`` call, then
+        the solve, flags and stamps as generate() makes them. False (nothing done) for
+        any other frame: generate() goes on on the numpy path."""
+        aligner = self.aligner
+        uniform = aligner._uniform_s
+        out = aligner._out
+        if uniform is None or aligner._uniform_rows is not None or self._lost or \
+                self._solved_valid is not None or out.any_carried or \
+                not uniform - aligner._uniform_before_s <= aligner.bound_s or \
+                aligner.mode == "off" or self.params["smoothing"] or \
+                cal.offsets is not self._s2s_offsets or \
+                self.alignment is not self._s2s_alignment or \
+                self._s2s is not self._quadratic_of:
+            return False
+        scope = self.scope
+        location = -1
+        gm = self._held_rot[0]             # (not written: no location)
+        if scope.drives_location and self._whole_has_position and \
+                cal.location_offset is not None:
+            offset = cal.location_offset
+            place_of = self._place_of
+            if place_of is None or place_of[0] is not self.alignment or \
+                    place_of[1] is not offset:
+                row = self._place_row
+                row[:9] = self.alignment.rotation_matrix.ravel()
+                row[9:12] = self.alignment.translation
+                row[12:] = offset
+                self._place_of = (self.alignment, offset)
+            location = self.solver.location_index
+            gm = scope.gm
+        try:
+            self._frame_kernel(aligner._history, out.position, out.orientation,
+                               self._quadratic, self._held_rot, self._place_row, location,
+                               gm, self._loc)
+        except TypeError:     # (a GM matrix of another type: the numpy path)
+            return False
+        # (what align_all leaves in the aligner's output)
+        out.target_s = uniform
+        out.any_stale = False
+        if not aligner._out_all_fresh:
+            out.fresh[:] = True
+            out.stale[:] = False
+            aligner._out_all_fresh = True
+        self._aligned = out
+        self._aligned_for = self._solved_pattern = self._all_valid_key
+        gm_rot = None if scope.drives_location else self.posture.gm[:3, :3]
+        scope_values = scope.values
+        if scope_values is not self._solver_out_of:
+            self._solver_out = scope_values[self._solver_dest] \
+                if isinstance(self._solver_dest, slice) else None
+            self._solver_out_of = scope_values
+        solver = self.solver
+        if self._solver_out is not None:
+            solver.solve(self._held_rot, gm_rot, None, None, out=self._solver_out)
+        else:
+            scope_values[self._solver_dest] = solver.solve(self._held_rot, gm_rot, None,
+                                                           None)
+        if location >= 0:
+            self._held_loc = self._loc
+        elif scope.drives_location:
+            self._place(None, self._valid, out.position, True)
+        self.flags = {}
+        if not solver._quiet and _any(solver.refused_now):   # (holding)
+            self.flags["refused_joints"] = [solver.step_joints[j] for j in
+                                            np.flatnonzero(solver.refused_now)]
+        self.sample_time_ns = round(uniform * 1e9)
+        self._stamp()
+        return True
 
     def _carried_held(self, carried: np.ndarray) -> np.ndarray:
         """The sensors the solver takes for held (its gimbal-lock continuity) when
