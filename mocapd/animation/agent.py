@@ -7,6 +7,12 @@ the corrections (an ordered list of :class:`Correction`, empty by default), and 
 the forward kinematics. Only the agent writes postures; actions read them through a
 read-only :class:`~mocapd.animation.action.PostureView`.
 
+With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) a frame whose blended
+actions share one priority level ends in one compiled call (``_frame_kernel``: Equation 1
+as one weighted sum, the remainder, the added actions, the limits, the actions' view and,
+in :meth:`Agent.update` without corrections, the default state's forward kinematics),
+with the numpy path's results to the bit.
+
 Commands (start, stop, modify) take effect at the next :meth:`Agent.update`: that frame
 is the first of the transition and, for a start, the action's time origin.
 
@@ -28,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from mocapd import jit
 from mocapd.animation import plugins
 from mocapd.animation.action import (
     ADDED,
@@ -71,6 +78,112 @@ _VALUES = attrgetter("scope.values")
 _LAYOUT_KEY = attrgetter("priority", "scope", "scope.trajectory")
 _GENERATION = attrgetter("generation")
 _WEIGHT_ARRAYS = attrgetter("current", "presence")
+_EFFECTIVE = attrgetter("scope.effective")
+_NO_INDEX = np.zeros(0, dtype=np.intp)
+_NO_WEIGHTS = np.zeros(0)
+_NO_ROWS = np.zeros((0, 0, 0))
+#: the frame kernel's arguments of a frame without its forward kinematics
+_NO_FK = (_NO_INDEX, 0, _NO_INDEX, _NO_ROWS, _NO_ROWS)
+_empty = np.empty
+
+
+# One signature, compiled (or loaded) when an agent is built (mocapd.jit): the agent's
+# own contiguous float64 / intp vectors, the location any matrix, the kinematic state's
+# preallocated node-minor arrays.
+@jit.njit("boolean(float64[::1], float64[::1], intp[::1], float64[::1], intp[::1],"
+          " float64[::1], intp, float64[:, ::1], float64[::1], float64[::1], boolean,"
+          " Array(float64, 2, 'A', readonly=True), float64[:, ::1], intp[::1], intp,"
+          " intp[::1], float64[:, :, ::1], float64[:, :, ::1])")
+def _frame_kernel(gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
+                  held: np.ndarray, added_dof: np.ndarray, added_weights: np.ndarray,
+                  added_start: int, limits: np.ndarray, out: np.ndarray, view: np.ndarray,
+                  write_view: bool, gm: np.ndarray, gm_out: np.ndarray, fk_index: np.ndarray,
+                  gm_node: int, parents: np.ndarray, rows: np.ndarray,
+                  globals_: np.ndarray) -> bool:
+    """The rest of a one-level frame once its weights are known, and its forward
+    kinematics, in one compiled call; whether it ran the forward kinematics.
+
+    What :class:`Agent`'s numpy path does in several array operations, to the bit (the
+    same products and sums in the same order, none contracted into a fused multiply-add):
+    ``one_level_values_held(weights, cols, gathered, n)`` into ``out``;
+    ``held[d] = out[d]`` where DOF ``d`` was fully driven (its free share, the weight of
+    its held entry, among the last ``n`` of ``weights``, is 0); each added action's
+    ``effective * values`` onto its DOF (``added_dof``, ``added_weights``, the values
+    from ``gathered[added_start:]``), one action after the other; numpy's ``clip`` to
+    ``limits`` (rows lower, upper: ``max`` then ``min``, a NaN kept as its comparisons
+    keep it); the location ``gm`` copied into ``gm_out``; with ``write_view``, ``out``
+    then ``gm`` (flat) into ``view``, the actions' view of the posture.
+
+    Then, given ``parents`` (not empty) and an affine ``gm_out`` (last row exactly
+    (0, 0, 0, 1)), the forward kinematics of ``(out, gm_out)`` into a
+    :class:`KinematicState`'s arrays (``fk_index`` its plan's ``affine_index``,
+    ``rows`` its locals, ``globals_`` its first work array): the statements of
+    :func:`mocapd.animation.kinematics._affine_update_kernel`, so its results to the bit.
+    """
+    n = out.shape[0]
+    m = cols.shape[0]
+    for d in range(n):
+        out[d] = 0.0
+    for i in range(m):
+        out[cols[i]] += weights[i] * gathered[i]
+    first_held = m - n
+    for d in range(n):
+        if weights[first_held + d] == 0.0:
+            held[d] = out[d]
+    for k in range(added_dof.shape[0]):
+        out[added_dof[k]] += added_weights[k] * gathered[added_start + k]
+    for d in range(n):
+        x = out[d]
+        if x == x:  # numpy's clip: NaN stays, else max(x, lower) then min(., upper)
+            lo = limits[0, d]
+            x = x if x > lo else lo
+            if x == x:
+                hi = limits[1, d]
+                x = x if x < hi else hi
+        out[d] = x
+        if write_view:
+            view[d] = x
+    for r in range(4):
+        for c in range(4):
+            g = gm[r, c]
+            gm_out[r, c] = g
+            if write_view:
+                view[n + 4 * r + c] = g
+    if parents.shape[0] == 0 or not (gm_out[3, 0] == 0.0 and gm_out[3, 1] == 0.0
+                                     and gm_out[3, 2] == 0.0 and gm_out[3, 3] == 1.0):
+        return False
+    # _affine_update_kernel(out, gm_out, fk_index, gm_node, parents, rows, globals_)
+    dof = out
+    index = fk_index
+    out = globals_
+    n_dof = dof.shape[0]
+    flat = rows.reshape(-1)
+    for k in range(n_dof):
+        c = np.cos(dof[k])
+        s = np.sin(dof[k])
+        flat[index[k]] = c
+        flat[index[n_dof + k]] = c
+        flat[index[2 * n_dof + k]] = s
+        flat[index[3 * n_dof + k]] = -s
+    for r in range(3):
+        for col in range(4):
+            rows[r, col, gm_node] = gm_out[r, col]
+    for i in range(parents.shape[0]):
+        p = parents[i]
+        if p < 0:
+            for r in range(3):
+                for col in range(4):
+                    out[r, col, i] = rows[r, col, i]
+            continue
+        for r in range(3):
+            g0 = out[r, 0, p]
+            g1 = out[r, 1, p]
+            g2 = out[r, 2, p]
+            g3 = out[r, 3, p]
+            for col in range(4):
+                out[r, col, i] = (g0 * rows[0, col, i] + g1 * rows[1, col, i]
+                                  + g2 * rows[2, col, i] + g3 * rows[3, col, i])
+    return True
 
 
 def _identity_selection(weights: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray | None:
@@ -160,8 +273,8 @@ class _Offsets:
     """Where each action's output lies in a frame's gathered vector (see
     :meth:`Agent._gather`), for one list of blended and one of added actions."""
 
-    __slots__ = ("added", "added_spans", "added_start", "blended", "generations", "gm_end",
-                 "gm_start", "movers", "spans", "value_size")
+    __slots__ = ("added", "added_dof", "added_spans", "added_start", "blended", "generations",
+                 "gm_end", "gm_start", "movers", "spans", "value_size")
 
     def __init__(self, blended: list[Action], added: list[Action], n: int) -> None:
         self.blended = blended
@@ -181,6 +294,9 @@ class _Offsets:
             self.spans.append((a, at, at + a.scope.size))
             at += a.scope.size
         self.added_spans = self.spans[len(blended):]
+        #: the added actions' DOF one after the other (for the compiled frame)
+        self.added_dof = (np.concatenate([a.scope.dof for a in added]).astype(np.intp)
+                          if added else _NO_INDEX)
         #: per added action, the generation of the weights last written into its
         #: scope's effective weights (None: not written, or not counted)
         self.generations: list[int | None] = [None] * len(added)
@@ -221,19 +337,35 @@ class Agent:
         self._held_gm = np.array(rest.gm, dtype=float)
         #: last frame's blended location (what the location modes adjust against)
         self._blend_gm = np.array(rest.gm, dtype=float)
-        # What actions see: the last published posture, read-only.
-        self._view_dof = np.array(rest.dof, dtype=float)
-        self._view_gm = np.array(rest.gm, dtype=float)
+        # What actions see: the last published posture, read-only (one vector: the DOF
+        # then the GM, which the frame kernel writes).
+        self._view = np.concatenate((np.asarray(rest.dof, dtype=float).reshape(-1),
+                                     np.asarray(rest.gm, dtype=float).reshape(16)))
+        self._view_dof = self._view[: self._n_dof]
+        self._view_gm = self._view[self._n_dof:].reshape(4, 4)
         self.view = PostureView(self._view_dof, self._view_gm)
-        limits = np.asarray(skeleton.dof_limits, dtype=float)
-        self._lower = limits[:, 0].copy()
-        self._upper = limits[:, 1].copy()
+        #: the DOF limits, rows lower and upper
+        self._limits = np.array(np.asarray(skeleton.dof_limits, dtype=float).T, order="C")
+        self._lower = self._limits[0]
+        self._upper = self._limits[1]
         self.kinematics = kinematics(skeleton)
         self.kinematics.update(self.posture.dof, self.posture.gm)
         # The default state takes the posture's arrays without copying them (the posture
         # must not be modified), while it is the agent's and no correction made them.
         self._owned_kinematics = (self.kinematics if type(self.kinematics) is KinematicState
                                   else None)
+        # The compiled rest of a one-level frame and its forward kinematics (mocapd.jit;
+        # None: the numpy path), and that kinematics' arguments (the default state's
+        # compiled affine path only; else it updates itself).
+        self._finish = _frame_kernel.compiled()
+        self._fk = _NO_FK
+        state = self._owned_kinematics
+        if self._finish is not None and state is not None and state._kernel is not None:
+            self._fk = (state._plan.affine_index, state._gm_node, state._parents,
+                        state._rows, state._work[0])
+        #: whether the last frame ran the forward kinematics too
+        self._fk_done = False
+        self._plain_frame = type(self)._frame is Agent._frame
 
     # -- actions -------------------------------------------------------------------------
 
@@ -431,16 +563,25 @@ class Agent:
         The returned posture is also kept as ``self.posture`` and is what the actions see
         next frame; it must not be modified (``copy()`` it to keep one).
         """
-        posture = self._frame(t)
         kinematics = self.kinematics
-        if kinematics is self._owned_kinematics and not self.corrections:
+        if self._plain_frame:
+            posture = self._frame(t, kinematics is self._owned_kinematics)
+        else:  # a subclass's frame
+            posture = self._frame(t)
+        if self._fk_done:
+            kinematics._take_posture(posture.dof, posture.gm)
+        elif kinematics is self._owned_kinematics and not self.corrections:
             kinematics.update(posture.dof, posture.gm, copy=False)
         else:
             kinematics.update(posture.dof, posture.gm)
         return posture
 
-    def _frame(self, t: float) -> Posture:
-        """:meth:`update` but the forward kinematics (what :func:`update_agents` batches)."""
+    def _frame(self, t: float, fk: bool = False) -> Posture:
+        """:meth:`update` but the forward kinematics (what :func:`update_agents` batches).
+
+        ``fk``: the frame kernel may run the default state's forward kinematics too
+        (``_fk_done`` says whether it did; the state then takes the posture).
+        """
         t = float(t)
         last = self.time
         if math.isfinite(t) and (last is None or t >= last):  # :meth:`_clock`, inlined
@@ -449,7 +590,15 @@ class Agent:
         else:
             t = self._clock(t)
         offsets, everything, gms = self._contributions(*self._execute(t))
-        base, base_gm = self._blend(offsets, everything, gms)
+        base, base_gm, gm = self._blend(offsets, everything, gms, fk)
+        if gm is not None:  # the compiled frame: added, clipped, the view written
+            posture = Posture(base, gm)
+            if self.corrections:
+                posture = self._correct(posture)
+                self._view_dof[:] = posture.dof
+                self._view_gm[:] = posture.gm
+            self.posture = posture
+            return posture
         out = base.copy() if base is self._held_dof else base
         if offsets.added:
             self._add(out, offsets, everything)
@@ -543,10 +692,19 @@ class Agent:
             pieces.extend(map(_VALUES, offsets.added))
         return _concatenate(pieces)
 
-    def _blend(self, offsets: _Offsets, everything: np.ndarray, gms: np.ndarray | None
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights."""
+    def _blend(self, offsets: _Offsets, everything: np.ndarray, gms: np.ndarray | None,
+               fk: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights.
+
+        ``(DOF, location, None)``; with the frame kernel (one priority level) the
+        frame's posture instead, ``(DOF, location, its copy)``: the added actions, the
+        limits and (without corrections) the actions' view already applied, and with
+        ``fk`` (and no corrections) the forward kinematics if the kernel can
+        (``_fk_done``).
+        """
         n = self._n_dof
+        self._fk_done = False
+        finish = None
         blended = offsets.blended
         layout = self._layout  # _layout_for, inlined
         if layout is None or layout.key != list(map(_LAYOUT_KEY, blended)) or (
@@ -585,7 +743,10 @@ class Agent:
                     scope.gm_effective = float(flat[end]) if moves else 0.0
             (_, location_weights, all_driven, driven, weights, free_location, selection,
              sole_location) = cached
-            if selection is not None:  # one action (or none) per DOF, at full weight
+            finish = self._finish
+            if finish is not None:
+                base = None  # the kernel's, once the location is blended
+            elif selection is not None:  # one action (or none) per DOF, at full weight
                 base = everything[selection]
                 base += 0.0  # what the weighted sum gives a -0 (see _identity_selection)
             else:
@@ -632,15 +793,46 @@ class Agent:
                     layout.tracks,
                     renormalise=self.frames % _RENORMALISE_EVERY == 0,
                 )
+        gm = None
+        if finish is not None:
+            # Equation 1 as the weighted sum, the remainder's update, the added actions,
+            # the limits and the copies in one call (the selection's result to the bit).
+            if offsets.added:
+                added_weights = self._added_weights(offsets)
+                added_dof = offsets.added_dof
+            else:
+                added_weights, added_dof = _NO_WEIGHTS, _NO_INDEX
+            base = _empty(n)
+            gm = _empty((4, 4))
+            plain = not self.corrections
+            self._fk_done = finish(everything, weights, layout.held_cols, self._held_dof,
+                                   added_dof, added_weights, offsets.added_start,
+                                   self._limits, base, self._view, plain, base_gm, gm,
+                                   *(self._fk if fk and plain else _NO_FK))
         # What the remainder keeps from now on: the value of each fully driven slot.
-        if all_driven:
+        elif all_driven:
             self._held_dof = base
         else:
             _copyto(self._held_dof, base, where=driven)
         if free_location == 0.0:
             self._held_gm = base_gm
         self._blend_gm = base_gm
-        return base, base_gm
+        return base, base_gm, gm
+
+    def _added_weights(self, offsets: _Offsets) -> np.ndarray:
+        """The added actions' effective weights one after the other (written into their
+        scopes as :meth:`_add` does: anew only when their trajectory's weights change)."""
+        generations = offsets.generations
+        for i, (action, start, end) in enumerate(offsets.added_spans):
+            scope = action.scope
+            trajectory = scope.trajectory
+            if type(trajectory) is not WeightTrajectory and not getattr(
+                    type(trajectory), "counts_changes", False):
+                scope.effective[:] = trajectory.current[: end - start]
+            elif generations[i] != trajectory.generation:
+                scope.effective[:] = trajectory.current[: end - start]
+                generations[i] = trajectory.generation
+        return _concatenate(list(map(_EFFECTIVE, offsets.added)))
 
     def _add(self, out: np.ndarray, offsets: _Offsets, everything: np.ndarray) -> None:
         """Equation 1's added mode on top of the blended ``out``, in place."""

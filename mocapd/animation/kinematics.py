@@ -534,6 +534,19 @@ class KinematicState:
             self.dof = dof
             self.gm = gm
 
+    def _take_posture(self, dof: np.ndarray, gm: np.ndarray) -> None:
+        """Take ``(dof, gm)`` (kept, not copied) as the posture whose locals and globals
+        were just written into the affine path's arrays by another compiled call (the
+        agent's frame kernel, with this state's ``_kernel`` statements)."""
+        self._local_rows = self._rows
+        self._local = None
+        self._global_rows = self._work[0]
+        self._global = None
+        self._local_inv = None
+        self._global_inv = None
+        self.dof = dof
+        self.gm = gm
+
     def _set_batch_result(self, dof: np.ndarray, gm: np.ndarray, global_: np.ndarray) -> None:
         """Take one posture of a batch evaluated by :func:`update_states`."""
         self._local = None
