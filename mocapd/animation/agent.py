@@ -921,7 +921,9 @@ def update_agents(agents: Sequence[Agent], t: float) -> list[Posture]:
     Each agent's frame is what :meth:`Agent.update` computes; the forward kinematics of
     the agents that share a skeleton (with the default :class:`KinematicState`) runs as
     one batch (:func:`mocapd.animation.kinematics.update_states`), which for many
-    agents costs a fraction of one FK per agent. An agent with a correction that reads
+    agents costs a fraction of one FK per agent; an agent whose frame kernel
+    (:mod:`mocapd.jit`) runs its FK is left out of the batch, its state then that of
+    :meth:`Agent.update`. An agent with a correction that reads
     another agent's kinematics of this frame (``Correction.reads_other_agents``: one
     carried by another, :mod:`mocapd.animation.attachment`) gets the agents before it
     their FK first, as in a sequence of updates. The postures
@@ -935,7 +937,16 @@ def update_agents(agents: Sequence[Agent], t: float) -> list[Posture]:
                                                  for c in agent.corrections):
             _batch_kinematics(agents, postures, pending)
             pending = []
-        postures.append(agent._frame(t))
+        if agent._plain_frame:
+            kinematics = agent.kinematics
+            posture = agent._frame(t, kinematics is agent._owned_kinematics)
+            if agent._fk_done:  # the frame kernel ran its FK: as Agent.update does
+                kinematics._take_posture(posture.dof, posture.gm)
+                postures.append(posture)
+                continue
+        else:
+            posture = agent._frame(t)
+        postures.append(posture)
         pending.append(len(postures) - 1)
     _batch_kinematics(agents, postures, pending)
     return postures

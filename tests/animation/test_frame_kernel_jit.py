@@ -193,23 +193,30 @@ def test_agents_with_and_without_the_kernel_give_the_same_frames(human, kernel, 
     assert (ran == 0) == corrected  # the kernel's FK ran, but never with a correction
 
 
-def test_batches_with_and_without_the_kernel_give_the_same_frames(human, kernel) -> None:
-    """update_agents: each frame through the kernel without its FK (batched after)."""
+@pytest.mark.parametrize("count", [4, 10])
+def test_batches_with_and_without_the_kernel_give_the_same_frames(human, kernel,
+                                                                   count) -> None:
+    """update_agents: an agent whose kernel runs its FK is left out of the batch (the
+    last agent has a correction: always in it), the others batched as before."""
     rng = np.random.default_rng(5)
-    pairs = [_pair(human, False) for _ in range(3)]
+    pairs = [_pair(human, i == count - 1) for i in range(count)]
     compiled = [a for a, _ in pairs]
     numpy_path = [b for _, b in pairs]
     everyone = compiled + numpy_path
     _run_commands(everyone, [("start", "body", {"duration": 0.0})])
+    ran = 0
     for frame in range(150):
         t = frame / 64.0
         if rng.uniform() < 0.2:
             _run_commands(everyone, [_command(rng)])
         _disturb(everyone, rng, frame)
         got, want = update_agents(compiled, t), update_agents(numpy_path, t)
+        ran += compiled[0]._fk_done
+        assert not compiled[-1]._fk_done
         for a, b, pa, pb in zip(compiled, numpy_path, got, want, strict=True):
-            assert not a._fk_done
+            assert not b._fk_done
             _same_agents(a, b, pa, pb, frame)
+    assert ran
 
 
 _PROBE = """
