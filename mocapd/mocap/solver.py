@@ -313,6 +313,34 @@ class OrientationSolver:
                     self._published = out
                     return out
                 return self._within_limit(out)
+        return self._hold(out, published, raw, over)
+
+    def _limit_steps_tested(self, out: np.ndarray) -> np.ndarray:
+        """:meth:`_limit_steps` after the kernel's step test (``_angles_kernel``: the
+        cosines in ``_step``, whether a slot not free turned beyond the limit in
+        ``_steps_over``)."""
+        published, raw = self._published, self._raw
+        self._raw = out
+        if published is None or not self.max_step:
+            self.refused_now[:] = False
+            self._published = self._raw
+            return out
+        if not self._quiet and raw is not None and bool(_all(np.equal(out, raw))):
+            return self._published.copy()
+        if self.max_step >= np.pi or not self._steps_over:
+            if self._quiet:
+                self._published = out
+                return out
+            return self._within_limit(out)
+        over = np.less(self._step, self._cos_max_step)
+        if self._free is not None:
+            over &= ~self._free
+        return self._hold(out, published, raw, over)
+
+    def _hold(self, out: np.ndarray, published: np.ndarray, raw: np.ndarray | None,
+              over: np.ndarray) -> np.ndarray:
+        """:meth:`_limit_steps` where slots (``over``) turned beyond the limit: the
+        joints held, their runs counted."""
         joints = len(self._run)
         self._quiet = False
         beyond = np.bincount(self._slot_joint[over], minlength=joints) > 0
@@ -397,18 +425,23 @@ class OrientationSolver:
         self._cur_target = target
         k = 1 if self._previous is self._chosen_views[0] else 0
         self._buffer = k
-        chosen = self._angles(g)
-        if chosen is not self._chosen_views[k]:      # (the fast path wrote them there)
-            self._chosen_views[k][...] = chosen
-        # The output: the fitted angles and the rest values in one gather.
+        # The output's buffer: one that neither _raw nor _published is.
         raw_buffers = self._raw_buffers
         raw = raw_buffers[0]
         if raw is self._raw or raw is self._published:
             raw = raw_buffers[1]
             if raw is self._raw or raw is self._published:
                 raw = raw_buffers[2]
-        self._value_buffers[k].take(self._out_take, out=raw)
-        result = self._limit_steps(raw)
+        chosen = self._angles(g, raw)
+        if chosen is None:
+            # (the kernel wrote the output and tested the steps: _angles)
+            result = self._limit_steps_tested(raw)
+        else:
+            if chosen is not self._chosen_views[k]:      # (the fast path wrote them there)
+                self._chosen_views[k][...] = chosen
+            # The output: the fitted angles and the rest values in one gather.
+            self._value_buffers[k].take(self._out_take, out=raw)
+            result = self._limit_steps(raw)
         if out is None:
             return result.copy() if result is raw else result
         copyto(out, result)
@@ -474,9 +507,11 @@ class OrientationSolver:
         pieces[self._takers] = residual
         target[self._multi_rows] = pieces[:-1]
 
-    def _angles(self, g: np.ndarray) -> np.ndarray:
+    def _angles(self, g: np.ndarray, raw: np.ndarray) -> np.ndarray | None:
         """(n, 3) DOF angles of every fitted joint from the entries -r12, -r01, r22,
-        r00, r02 of its local rotation r (``g``, (n, 5): the buffer ``_g``)."""
+        r00, r02 of its local rotation r (``g``, (n, 5): the buffer ``_g``); None when
+        the kernel (``_angles_kernel``) took the frame: then the output is in ``raw``
+        and the step test's answer in ``_steps_over``."""
         n = self._n_fit
         np.arctan2(self._g_num, self._g_den, out=self._y_outer)
         clip(self._g_sin, -1.0, 1.0, out=self._sin_clip)
@@ -498,12 +533,25 @@ class OrientationSolver:
                 # the check, the clamped first branch and the branch choice in one call
                 # (_angles_kernel); -1: a lock near, no_lock stays False
                 previous = self._previous
+                published = self._published
+                free = self._free
+                # the rotation limit's step test (_limit_steps) in the same call
+                max_step = self.max_step
+                test = published is not None and bool(max_step) and max_step < np.pi
+                if test and max_step != self._cos_of:
+                    self._cos_max_step = float(np.cos(max_step))
+                    self._cos_of = max_step
                 path = kernel(self._gy, self._kernel_consts, self._check_reach,
                               self._cf_weights, self._value_buffers[k],
                               self._no_previous if previous is None else previous,
                               previous is not None, self._branch_chosen, self._branch_alt,
-                              self._check_d, self._kernel_scratch)
+                              self._check_d, self._kernel_scratch, self._out_take, raw,
+                              test, published if test else raw,
+                              self._never_free if free is None else free, free is not None,
+                              self._cos_max_step, self._step)
                 if path >= 0:
+                    self._steps_over = path >= 4
+                    path &= 3
                     first = self._chosen_views[k]
                     if path == 0:
                         self._previous = first
@@ -514,7 +562,7 @@ class OrientationSolver:
                     else:
                         self._previous = self._branch_chosen
                         self._previous_alt = self._branch_alt
-                    return first
+                    return None
             else:
                 first = np.multiply(self._check, self._check_flip, out=self._check_rows[k])
                 d = np.subtract(first, self._check_mid, out=self._check_d)
@@ -1081,6 +1129,8 @@ class OrientationSolver:
         self._branch_alt = np.zeros(n, dtype=bool)
         self._kernel_scratch = np.empty((n, 8))
         self._no_previous = np.zeros((n, 3))
+        self._never_free = np.zeros(len(self.rest_values), dtype=bool)
+        self._steps_over = False
         self._angles_kernel = kernel
 
 
@@ -1264,11 +1314,16 @@ _K_WIDTH = 45
 
 @jit.njit("intp(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1],"
           " float64[::1], Array(float64, 2, 'A', readonly=True), boolean,"
-          " float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1])")
+          " float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1], intp[::1],"
+          " float64[::1], boolean, Array(float64, 1, 'A', readonly=True),"
+          " Array(boolean, 1, 'A', readonly=True), boolean, float64, float64[::1])")
 def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                    weights: np.ndarray, values: np.ndarray, previous: np.ndarray,
                    has_previous: bool, chosen: np.ndarray, chosen_alt: np.ndarray,
-                   check_d: np.ndarray, scratch: np.ndarray) -> int:
+                   check_d: np.ndarray, scratch: np.ndarray, take: np.ndarray,
+                   raw: np.ndarray, test_steps: bool, published: np.ndarray,
+                   free: np.ndarray, has_free: bool, cos_max_step: float,
+                   step: np.ndarray) -> int:
     """:meth:`OrientationSolver._angles` after the arc tangents and sines (``gy``, (n, 9):
     the entries, then a, b, c, b) with no held parent: the usual frame's check, then the
     clamped first branch or the branch choice. Writes the fast check's rows (sin b, a,
@@ -1276,7 +1331,11 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
     the chosen ones) and their |offsets| into ``check_d``. Returns 0 (the usual frame),
     1 (the clamped first branch), 2 (the branch choice: its angles also into
     ``chosen``, whether the other branch won into ``chosen_alt``), -1 (a full joint
-    near its lock, or a NaN: the numpy path goes on from the check)."""
+    near its lock, or a NaN: the numpy path goes on from the check). Unless -1, also
+    the output gather (``take``) into ``raw`` and, with ``test_steps``, the rotation
+    limit's step test (:meth:`OrientationSolver._limit_steps`): cos(raw - published)
+    into ``step``, and 4 added to the answer when a slot not ``free`` (with
+    ``has_free``) turned beyond ``cos_max_step``."""
     n = gy.shape[0]
     usual = True
     no_lock = True
@@ -1290,88 +1349,102 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                 usual = False
                 if j == 0:
                     no_lock = False
-    if usual:
-        return 0
-    if not no_lock:
+    if not (usual or no_lock):
         return -1
-    # the clamped first branch (_clamped_first): terms (e, then max(e, 0)) of the two
-    # rows against the weights, in the product's order
-    clamped_first = True
-    for i in range(n):
-        for col in range(3):
-            acc = 0.0
-            for x in range(20):
-                e = check_d[i, x % 5] - consts[i, _K_CF_H + x % 10]
-                if x >= 10 and e < 0.0:
-                    e = 0.0
-                acc += e * weights[x, col]
-            if not acc > consts[i, _K_CF_BOUND + col]:
-                clamped_first = False
-    if clamped_first:
+    path = 0
+    if not usual:
+        path = 2
+        # the clamped first branch (_clamped_first): terms (e, then max(e, 0)) of the two
+        # rows against the weights, in the product's order
+        clamped_first = True
         for i in range(n):
-            for j in range(3):
-                centre = consts[i, _K_CENTRE + j]
-                t = (centre - values[5 * i + 1 + j]) % _TWO_PI
-                low = consts[i, _K_LOW + j]
-                if not t >= low:
-                    t = low
-                high = consts[i, _K_HIGH + j]
-                if not t <= high:
-                    t = high
-                values[5 * i + 1 + j] = centre - t
-        return 1
-    # the branch choice: both branches clamped (scratch columns 0..5), the misses' gap
-    # (column 6)
-    tie = False
-    for i in range(n):
-        miss_first = 0.0
-        miss_alt = 0.0
-        for b in range(2):
-            miss = 0.0
-            for j in range(3):
-                a = gy[i, 5 + j]
-                if b == 1:
-                    a = np.pi - (a * (1.0 if j == 1 else -1.0)) % _TWO_PI
-                a = a * consts[i, _K_FLIP + j]
-                centre = consts[i, _K_CENTRE + 3 * b + j]
-                t = (centre - a) % _TWO_PI
-                low = consts[i, _K_LOW + 3 * b + j]
-                if not t >= low:
-                    t = low
-                high = consts[i, _K_HIGH + 3 * b + j]
-                if not t <= high:
-                    t = high
-                clamped = centre - t
-                scratch[i, 3 * b + j] = clamped
-                m = abs(clamped - a)
-                miss = m if j == 0 else miss + m
-            if b == 0:
-                miss_first = miss
-            else:
-                miss_alt = miss
-        miss_alt = miss_alt + consts[i, _K_PENALTY]
-        chosen_alt[i] = miss_alt + 1e-9 < miss_first
-        gap = abs(miss_alt - miss_first)
-        scratch[i, 6] = gap
-        if gap <= 1e-9:
-            tie = True
-    if has_previous and tie:
-        for i in range(n):
-            if scratch[i, 6] <= 1e-9:
-                distance_first = 0.0
-                distance_alt = 0.0
+            for col in range(3):
+                acc = 0.0
+                for x in range(20):
+                    e = check_d[i, x % 5] - consts[i, _K_CF_H + x % 10]
+                    if x >= 10 and e < 0.0:
+                        e = 0.0
+                    acc += e * weights[x, col]
+                if not acc > consts[i, _K_CF_BOUND + col]:
+                    clamped_first = False
+        if clamped_first:
+            for i in range(n):
                 for j in range(3):
-                    d0 = abs(np.pi - (np.pi - (scratch[i, j] - previous[i, j])) % _TWO_PI)
-                    d1 = abs(np.pi - (np.pi - (scratch[i, 3 + j] - previous[i, j]))
-                             % _TWO_PI)
-                    distance_first = d0 if j == 0 else distance_first + d0
-                    distance_alt = d1 if j == 0 else distance_alt + d1
-                if distance_alt < distance_first:
-                    chosen_alt[i] = True
-    for i in range(n):
-        b = 3 if chosen_alt[i] else 0
-        for j in range(3):
-            v = scratch[i, b + j]
-            chosen[i, j] = v
-            values[5 * i + 1 + j] = v
-    return 2
+                    centre = consts[i, _K_CENTRE + j]
+                    t = (centre - values[5 * i + 1 + j]) % _TWO_PI
+                    low = consts[i, _K_LOW + j]
+                    if not t >= low:
+                        t = low
+                    high = consts[i, _K_HIGH + j]
+                    if not t <= high:
+                        t = high
+                    values[5 * i + 1 + j] = centre - t
+            path = 1
+        else:
+            # the branch choice: both branches clamped (scratch columns 0..5), the
+            # misses' gap (column 6)
+            tie = False
+            for i in range(n):
+                miss_first = miss_alt = 0.0
+                for b in range(2):
+                    miss = 0.0
+                    for j in range(3):
+                        a = gy[i, 5 + j]
+                        if b == 1:
+                            a = np.pi - (a * (1.0 if j == 1 else -1.0)) % _TWO_PI
+                        a = a * consts[i, _K_FLIP + j]
+                        centre = consts[i, _K_CENTRE + 3 * b + j]
+                        t = (centre - a) % _TWO_PI
+                        low = consts[i, _K_LOW + 3 * b + j]
+                        if not t >= low:
+                            t = low
+                        high = consts[i, _K_HIGH + 3 * b + j]
+                        if not t <= high:
+                            t = high
+                        clamped = centre - t
+                        scratch[i, 3 * b + j] = clamped
+                        m = abs(clamped - a)
+                        miss = m if j == 0 else miss + m
+                    if b == 0:
+                        miss_first = miss
+                    else:
+                        miss_alt = miss
+                miss_alt = miss_alt + consts[i, _K_PENALTY]
+                chosen_alt[i] = miss_alt + 1e-9 < miss_first
+                gap = abs(miss_alt - miss_first)
+                scratch[i, 6] = gap
+                if gap <= 1e-9:
+                    tie = True
+            if has_previous and tie:
+                for i in range(n):
+                    if scratch[i, 6] <= 1e-9:
+                        distance_first = 0.0
+                        distance_alt = 0.0
+                        for j in range(3):
+                            d0 = scratch[i, j] - previous[i, j]
+                            d0 = abs(np.pi - (np.pi - d0) % _TWO_PI)
+                            d1 = scratch[i, 3 + j] - previous[i, j]
+                            d1 = abs(np.pi - (np.pi - d1) % _TWO_PI)
+                            distance_first = d0 if j == 0 else distance_first + d0
+                            distance_alt = d1 if j == 0 else distance_alt + d1
+                        if distance_alt < distance_first:
+                            chosen_alt[i] = True
+            for i in range(n):
+                b = 3 if chosen_alt[i] else 0
+                for j in range(3):
+                    v = scratch[i, b + j]
+                    chosen[i, j] = v
+                    values[5 * i + 1 + j] = v
+    for j in range(raw.shape[0]):
+        raw[j] = values[take[j]]
+    if test_steps:
+        over = False
+        for j in range(raw.shape[0]):
+            c = math.cos(raw[j] - published[j])
+            step[j] = c
+            if c < cos_max_step and not (has_free and free[j]):
+                over = True
+        if over:
+            return path + 4
+    return path
+

@@ -7,11 +7,12 @@ frame's check, the clamped first branch and the branch choice in one call of
 the numpy operations. The kernels keep numpy's operations and their order, and leave
 numpy's arc tangents, arc sines and matrix products to numpy: two solvers, one of each,
 run side by side over many random poses (limits, past limits, gimbal lock, arbitrary
-orientations, the readings' rounding, held sensors, free DOF, NaN readings, steps
-beyond ``max_step``, a reset, ``lock_resolution`` changed at run time) must give the
-same values, last-frame angles and branches, refusals and run state, and take the same
-path (the benchmark's probe). A process with ``MOCAPD_JIT=0`` runs the numpy path and
-never imports numba.
+orientations, the readings' rounding, held sensors, free DOF with and without held
+sensors, NaN readings, steps beyond ``max_step``, a reset, ``lock_resolution`` changed
+at run time) must give the same values, last-frame angles and branches, refusals and
+run state, and take the same path (the benchmark's probe); the kernels also write the
+output and test the rotation limit's steps. A process with ``MOCAPD_JIT=0`` runs the
+numpy path and never imports numba.
 """
 
 from __future__ import annotations
@@ -56,13 +57,15 @@ def _solvers(monkeypatch: pytest.MonkeyPatch, *args, **kw
 
 def _counting(solver: OrientationSolver) -> dict[int, int]:
     """Count the angles kernel's answers (0 usual, 1 clamped, 2 branch choice, -1 on
-    to the numpy path)."""
+    to the numpy path; "over": a step beyond the limit, "free": slots free)."""
     kernel = solver._angles_kernel
-    answers = {0: 0, 1: 0, 2: 0, -1: 0}
+    answers = {0: 0, 1: 0, 2: 0, -1: 0, "over": 0, "free": 0}
 
     def counted(*args):
         done = kernel(*args)
-        answers[done] += 1
+        answers[done & 3 if done >= 0 else -1] += 1
+        answers["over"] += done >= 4
+        answers["free"] += done >= 4 and args[16]
         return done
 
     solver._angles_kernel = counted
@@ -104,7 +107,7 @@ def _frames(skeleton, nodes, rng, n, rounding: bool):
 @pytest.mark.parametrize("location", ["pelvis", None])
 @pytest.mark.parametrize("max_step", [np.radians(45.0), np.radians(5.0), None])
 def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, max_step):
-    answers_total = {0: 0, 1: 0, 2: 0, -1: 0}
+    answers_total = {0: 0, 1: 0, 2: 0, -1: 0, "over": 0, "free": 0}
     refused = 0
     for seed in range(3):
         rng = np.random.default_rng(100 * seed + 7)
@@ -116,6 +119,8 @@ def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, ma
         out = np.empty(scope)
         for k, rot, gm_rot, free, held in solver_poses.inputs(
                 frames, rng, scope, held_every=13, nan_every=37):
+            if held is None and k % 7 == 2:    # slots free with no sensor held
+                free = rng.random(scope) < 0.3
             if k == 250:                       # parameters changed at run time
                 compiled.lock_resolution = numpy_path.lock_resolution = 0.02
             if k == 380:
@@ -137,9 +142,10 @@ def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, ma
         for key, count in answers.items():
             answers_total[key] += count
     # every answer of the kernel given often
-    assert min(answers_total.values()) > 50, answers_total
+    assert min(answers_total[path] for path in (0, 1, 2, -1)) > 50, answers_total
     if max_step is not None:
-        assert refused > 20
+        assert refused > 20 and answers_total["over"] > 20, answers_total
+        assert answers_total["free"] > 5, answers_total
 
 
 def test_the_kernels_solve_a_spine_of_three_sharing_joints(skeleton, monkeypatch):
