@@ -45,6 +45,13 @@ _isfinite = np.isfinite
 _U16 = struct.Struct(">H")
 _U32 = struct.Struct(">I")
 _U64 = struct.Struct(">Q")
+#: a posture's quaternion (w, x, y, z) in the wire bytes (``WIRE_FLOAT``: little-endian)
+_QUATERNION = struct.Struct("<4f")
+_U32_LE = struct.Struct("<I")
+#: the wire's floats are native float32 (a little-endian host)
+_NATIVE_WIRE = np.dtype(np.float32) == WIRE_FLOAT
+#: bytes joined into a (writeable) bytearray
+_join = bytearray().join
 #: templates kept (one per posture topic; more topics than this: the oldest dropped)
 _TEMPLATES_MAX = 64
 #: the struct code and the type byte of a msgpack uint of each width, as ``pack_uint``
@@ -100,6 +107,14 @@ class _Template:
         self.n_dof = n_dof
         self.n_nodes = n_nodes
         self.n_arrays = len(layout.floats_sizes)
+        n_floats = sum(layout.floats_sizes)
+        #: the exponent bits of every float32 of the wire bytes (little-endian, read as
+        #: one little-endian int), the lowest of them, and the sign bits (see :meth:`read`)
+        self.exponents = int.from_bytes(_U32_LE.pack(0x7F800000) * n_floats, "little")
+        self.exponent_ones = int.from_bytes(_U32_LE.pack(0x00800000) * n_floats, "little")
+        self.signs = int.from_bytes(_U32_LE.pack(0x80000000) * n_floats, "little")
+        #: where the quaternion's floats start in the wire bytes
+        self.quaternion_at = 4 * (n_dof + 3)
         items: list[tuple[bytes, str]] = []  # (constant bytes, the struct code after them)
         for head, size in zip(layout.floats_heads, layout.floats_sizes, strict=True):
             items.append((head, f"{4 * size}s"))
@@ -148,11 +163,19 @@ class _Template:
         if values[0::2] != self.constants:
             return None
         parts = values[1::2]
-        n_arrays = self.n_arrays
-        n_actions = len(self.actions)
         for i in self.small:
             if parts[i] >= 0x80:
                 return None
+        n_arrays = self.n_arrays
+        data = _join(parts[:n_arrays])
+        # Every float finite, without numpy: one whose exponent bits are all ones carries
+        # into its sign bit when one is added to its exponent (no carry crosses floats).
+        if ((int.from_bytes(data, "little") & self.exponents) + self.exponent_ones) & self.signs:
+            return None
+        w, x, y, z = _QUATERNION.unpack_from(data, self.quaternion_at)
+        if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
+            return None
+        n_actions = len(self.actions)
         infos = []
         for (name, kind, state), weight in zip(self.actions,
                                                parts[n_arrays:n_arrays + n_actions],
@@ -160,21 +183,18 @@ class _Template:
             if not 0.0 <= weight <= 1.0:  # NaN fails too
                 return None
             infos.append(ActionInfo(name, kind, state, weight))
-        floats = np.frombuffer(b"".join(parts[:n_arrays]), dtype=WIRE_FLOAT).astype(np.float32)
-        if not _all(_isfinite(floats)):
-            return None
-        n_dof = self.n_dof
-        q = floats[n_dof + 3:n_dof + 7]
-        w, x, y, z = q.tolist()
-        if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
-            return None
         stamp_values = parts[n_arrays + n_actions:]
         stamps = Stamps(*stamp_values) if self.all_stamps else _stamps_of(self, stamp_values)
+        # The floats as the general decoder's (a float32 copy of the wire's), in one numpy
+        # call: the joined bytes are already a native float32 copy on a little-endian host.
+        floats = (np.frombuffer(data, np.float32) if _NATIVE_WIRE
+                  else np.frombuffer(data, WIRE_FLOAT).astype(np.float32))
+        n_dof = self.n_dof
         return PostureMessage(
-            agent=self.name, seq=seq, skeleton_version=version, dof=floats[:n_dof],
-            gm_position=floats[n_dof:n_dof + 3], gm_quaternion=q,
-            joints=None if self.n_nodes is None else floats[n_dof + 7:].reshape(self.n_nodes, 3),
-            actions=infos, stamps=stamps,
+            self.name, seq, version, floats[:n_dof], floats[n_dof:n_dof + 3],
+            floats[n_dof + 3:n_dof + 7],
+            None if self.n_nodes is None else floats[n_dof + 7:].reshape(self.n_nodes, 3),
+            infos, stamps,
         )
 
 

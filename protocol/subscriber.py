@@ -130,6 +130,9 @@ class Subscriber:
         self._skeleton_asked: dict[str, tuple[int, float]] = {}
         self._sockets: list[zmq.Socket] = []
         self._poller = zmq.Poller()
+        #: the socket when there is one (received from directly), and its RCVTIMEO
+        self._single: zmq.Socket | None = None
+        self._rcvtimeo = -1
         self._closed = False
         try:
             self._open(self._filters(agents, topics))
@@ -195,6 +198,8 @@ class Subscriber:
                 sock.setsockopt(zmq.SUBSCRIBE, prefix)
             sock.connect(self.endpoint)
             self._poller.register(sock, zmq.POLLIN)
+        if len(self._sockets) == 1:
+            self._single = self._sockets[0]
 
     def close(self) -> None:
         """Close the sockets (and the context if this subscriber made it)."""
@@ -204,6 +209,7 @@ class Subscriber:
         for sock in self._sockets:
             sock.close(linger=0)
         self._sockets.clear()
+        self._single = None
         if self._own_context:
             self._context.term()
 
@@ -226,13 +232,17 @@ class Subscriber:
         """The next raw frame (undecoded, not counted), or None after ``timeout`` seconds."""
         if self._closed:
             raise RuntimeError("Subscriber is closed")
-        timeout_ms = None if timeout is None else max(0, int(timeout * 1000))
-        if len(self._sockets) == 1:
-            # The subscriber's own poller: Socket.poll would build a new one per call.
-            sock = self._sockets[0]
-            if not self._poller.poll(timeout_ms):
+        timeout_ms = -1 if timeout is None else max(0, int(timeout * 1000))
+        if self._single is not None:
+            # One socket: a blocking recv with a receive timeout, not a poll then a recv
+            # (half the system calls per message; the option set only when it changes).
+            sock = self._single
+            if timeout_ms != self._rcvtimeo:
+                sock.rcvtimeo = self._rcvtimeo = timeout_ms
+            try:
+                return sock.recv(copy=True)
+            except zmq.Again:
                 return None
-            return sock.recv(copy=True)
         events = dict(self._poller.poll(timeout_ms))
         # Skeleton (keep-all) socket last in the list: serve it first so postures find it cached.
         for sock in reversed(self._sockets):
@@ -245,16 +255,25 @@ class Subscriber:
 
         ``timeout=None`` waits forever. Invalid frames are counted in ``errors`` and skipped.
         """
-        deadline = None if timeout is None else time.monotonic() + timeout
+        if timeout is None:
+            while True:
+                frame = self.recv_frame(None)
+                if frame is None:
+                    return None
+                msg = self._accept(frame)
+                if msg is not None:
+                    return msg
+        deadline = time.monotonic() + timeout
+        remaining = timeout
         while True:
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
             frame = self.recv_frame(remaining)
             if frame is None:
                 return None
             msg = self._accept(frame)
             if msg is not None:
                 return msg
-            if deadline is not None and time.monotonic() >= deadline:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
                 return None
 
     def _accept(self, frame: bytes) -> Message | None:
@@ -269,31 +288,38 @@ class Subscriber:
                             self.endpoint, self.errors[exc.field], exc.field, exc)
             return None
         body = decoded.message
-        self._count(decoded.topic, body.seq)
-        msg = Message(
-            topic=decoded.topic, kind=decoded.kind, name=decoded.name, seq=body.seq, body=body,
-            raw=frame, received_ns=received_ns,
-        )
+        topic = decoded.topic
+        seq = body.seq
+        self._count(topic, seq)
         stamps = getattr(body, "stamps", None)
+        age_ns = wall_age_ns = None
         if stamps is not None:
-            msg.stamps = stamps
             if stamps.publish_ns is not None:
-                msg.age_ns = received_ns - stamps.publish_ns
+                age_ns = received_ns - stamps.publish_ns
             if stamps.publish_wall_ns is not None:
-                msg.wall_age_ns = received_wall - stamps.publish_wall_ns
-        if isinstance(body, SkeletonMessage):
-            self._store_skeleton(body)
-        elif isinstance(body, PostureMessage):
-            msg.dof = body.dof.astype(self.dtype)
-            msg.joints = None if body.joints is None else body.joints.astype(self.dtype)
-            msg.actions = body.actions
-            msg.skeleton = self._skeleton_for(body)
-            if msg.skeleton is not None and msg.skeleton.n_dof != body.dof.shape[0]:
+                wall_age_ns = received_wall - stamps.publish_wall_ns
+        if isinstance(body, PostureMessage):
+            dof = body.dof
+            skeleton = self.skeletons.get(body.agent)
+            if skeleton is None or skeleton.skeleton_version != body.skeleton_version:
+                skeleton = None if self.control is None else self._skeleton_for(body)
+            if skeleton is not None and skeleton.n_dof != dof.shape[0]:
                 self.errors["n_dof"] += 1
                 log.warning("posture of %s has %d DOF, its skeleton version %d has %d: dropped",
-                            body.agent, body.dof.shape[0], body.skeleton_version,
-                            msg.skeleton.n_dof)
+                            body.agent, dof.shape[0], body.skeleton_version, skeleton.n_dof)
                 return None
+            joints = body.joints
+            # (one construction: no default list and Stamps made and replaced)
+            return Message(topic, decoded.kind, decoded.name, seq, body, frame, received_ns,
+                           age_ns, wall_age_ns, dof.astype(self.dtype),
+                           None if joints is None else joints.astype(self.dtype), body.actions,
+                           Stamps() if stamps is None else stamps, skeleton)
+        if isinstance(body, SkeletonMessage):
+            self._store_skeleton(body)
+        msg = Message(topic, decoded.kind, decoded.name, seq, body, frame, received_ns, age_ns,
+                      wall_age_ns)
+        if stamps is not None:
+            msg.stamps = stamps
         return msg
 
     def _count(self, topic: str, seq: int) -> None:
