@@ -337,6 +337,10 @@ class HostedStream:
         self._ahead = math.ceil(rate / 10 * WAKE_AHEAD_S)
         #: the link as the driver sees it in the host's thread
         self._view = _HostedLink(link)
+        #: ``read_frames(view, 0)`` as the driver offers it in one call, and the
+        #: driver's ``bytes_to_frame`` (bound once: both run each read)
+        self._read = device.driver.stream_reader(self._view)
+        self._bytes_to_frame = device.driver.bytes_to_frame
 
     def on_readable(self) -> bool:
         """Read and deliver what the port has (host thread); False: hand it back."""
@@ -347,7 +351,7 @@ class HostedStream:
         if self._vmin > _VMIN_WHOLE_READ:
             self._lower_vmin()  # else a read returns 64 bytes (Linux)
         try:
-            frames = self.device.driver.read_frames(self._view, 0.0)
+            frames = self._read()
         except Exception as exc:  # LinkLost, DeviceError...: the reader thread handles it
             self.error = exc
             self.ended = True
@@ -368,7 +372,7 @@ class HostedStream:
         """After a read (and what the host did with its frames), before the next poll:
         the port's VMIN to what the driver's next frame needs (host thread)."""
         if not self._vmin_unusable and not self.ended:
-            needed = int(self.device.driver.bytes_to_frame())
+            needed = int(self._bytes_to_frame())
             if needed < 1:
                 needed = 1
             self._needed = needed

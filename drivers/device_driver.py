@@ -120,6 +120,12 @@ class DeviceDriver(ABC):
         ``self.faults`` and never becomes a frame.
         """
 
+    def stream_reader(self, link: Link) -> Callable[[], list[SensorFrame]]:
+        """A callable that does what ``read_frames(link, 0)`` does (what the link has,
+        decoded, through the plausibility stage), for a stream host that calls it each
+        time the port is readable. A driver may return one with fewer calls per read."""
+        return functools.partial(self.read_frames, link, 0.0)
+
     def bytes_to_frame(self) -> int:
         """The fewest bytes a byte stream must still deliver before the next
         ``read_frames`` can complete a frame; 1 (the default) when the driver does not

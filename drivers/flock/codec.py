@@ -82,25 +82,83 @@ _BLOCK_FRAMES = 16
 _POSITION_TABLES: dict[float, np.ndarray] = {}
 
 
-# One signature, compiled (or loaded) where the first decoder is built: a read never
-# compiles. ``data`` is the records' bytes as fed (Python bytes).
-@jit.njit("boolean(Bytes(uint8, 1, 'C', readonly=True), intp, intp, boolean, float64[::1],"
-          " float64[::1], float64[:, ::1], float64[:, ::1], boolean[::1], intp, float64,"
-          " boolean)")
-def _clean_read_kernel(data: bytes, n_rec: int, length: int, positions: bool,
-                       position_table: np.ndarray, unit: np.ndarray, block_pos: np.ndarray,
-                       block_quat: np.ndarray, block_valid: np.ndarray, base: int,
-                       tolerance: float, conjugate: bool) -> bool:
-    """A clean read of quaternion records into rows ``base..base + n_rec`` of the blocks:
-    whether every quaternion's norm is within ``tolerance`` of 1 (False: rows may be
-    partly written; the caller decodes the read with the numpy path, which counts).
+#: the decoder's layout as the read kernel takes it (an int64 vector): these entries, then
+#: the configured birds' FBB addresses in sensor order
+_CFG_LENGTH, _CFG_POSITIONS, _CFG_CONJUGATE, _CFG_GROUP, _CFG_CONFIRM, _CFG_SENSORS, \
+    _CFG_CYCLE, _CFG_BLOCK_ROWS, _CFG_ADDRESSES = range(9)
 
-    The compiled form of :meth:`FlockDecoder._decode`'s direct path (see
-    :mod:`mocapd.jit`), bit for bit: the same table lookups, the norm as numpy reduces 4
-    contiguous values (``((q0^2 + q1^2) + q2^2) + q3^2``, then its square root), the
-    division by it and the conjugation as ``* -1.0``; the rows' valid flags set.
+
+# One signature, compiled (or loaded) where the first decoder is built: a read never
+# compiles. ``data`` is the records' bytes (Python bytes).
+@jit.njit("intp(Bytes(uint8, 1, 'C', readonly=True), intp, intp, intp, int64[::1],"
+          " float64[::1], float64[::1], float64[:, ::1], float64[:, ::1], boolean[::1],"
+          " float64)")
+def _read_kernel(data: bytes, count: int, first: int, base: int, cfg: np.ndarray,
+                 position_table: np.ndarray, unit: np.ndarray, block_pos: np.ndarray,
+                 block_quat: np.ndarray, block_valid: np.ndarray, tolerance: float) -> int:
+    """Quaternion records decoded into rows ``base..`` of the blocks, their valid flags
+    set; how many, or -1 when the read is not one it takes (nothing is written then).
+
+    ``count >= 0``: :meth:`FlockDecoder._decode`'s direct run of ``count`` whole records
+    packed in ``data``; -1 when a quaternion's norm is off 1 by more than ``tolerance``
+    (the numpy path decodes the read and counts it).
+
+    ``count < 0``: the whole of :meth:`FlockDecoder.feed`'s clean read of the buffer
+    ``data`` (the bird due next has index ``first``): the phasing bit on the bytes at
+    offsets 0, L, 2L... and on no other byte (the ``_clean`` regex's full match), the
+    records it takes (the whole ones, less one that ends the data when ``confirm_tail``),
+    in group mode their address bytes those of the birds in order from ``first`` (the
+    compare with ``_cycle``), their rows within the block and every quaternion within
+    the tolerance; else -1 (the decoder's general path takes the read).
+
+    The values are :meth:`FlockDecoder._decode`'s numpy path's, bit for bit: the same
+    table lookups, the norm as numpy reduces 4 contiguous values (``((q0^2 + q1^2) +
+    q2^2) + q3^2``, then its square root), the division by it and the conjugation as
+    ``* -1.0``.
     """
+    length = cfg[_CFG_LENGTH]
+    if count >= 0:
+        n_rec = count
+    else:
+        n = len(data)
+        at = 0
+        while at < n:  # a record's phasing byte, then no phasing bit to its end
+            if data[at] < 128:
+                return -1
+            end = at + length if at + length < n else n
+            for i in range(at + 1, end):
+                if data[i] >= 128:
+                    return -1
+            at += length
+        n_rec = n // length
+        if n_rec * length == n and cfg[_CFG_CONFIRM]:
+            n_rec -= 1
+        if n_rec <= 0:
+            return 0
+        if cfg[_CFG_GROUP]:
+            if first + n_rec > cfg[_CFG_CYCLE]:
+                return -1
+            sensors = cfg[_CFG_SENSORS]
+            bird = first
+            for r in range(n_rec):
+                if data[r * length + length - 1] != cfg[_CFG_ADDRESSES + bird]:
+                    return -1
+                bird += 1
+                if bird == sensors:
+                    bird = 0
+        if base + n_rec > cfg[_CFG_BLOCK_ROWS]:
+            return -1
+    positions = cfg[_CFG_POSITIONS] != 0
     o = 6 if positions else 0
+    for r in range(n_rec):  # every norm before any row is written
+        j = r * length + o
+        q0 = unit[data[j] | (data[j + 1] << 8)]
+        q1 = unit[data[j + 2] | (data[j + 3] << 8)]
+        q2 = unit[data[j + 4] | (data[j + 5] << 8)]
+        q3 = unit[data[j + 6] | (data[j + 7] << 8)]
+        if not abs(np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3) - 1.0) <= tolerance:
+            return -1
+    conjugate = cfg[_CFG_CONJUGATE] != 0
     for r in range(n_rec):
         at = r * length
         row = base + r
@@ -114,8 +172,6 @@ def _clean_read_kernel(data: bytes, n_rec: int, length: int, positions: bool,
         q2 = unit[data[j + 4] | (data[j + 5] << 8)]
         q3 = unit[data[j + 6] | (data[j + 7] << 8)]
         norm = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
-        if not abs(norm - 1.0) <= tolerance:
-            return False
         block_quat[row, 0] = q0 / norm
         if conjugate:
             block_quat[row, 1] = (q1 / norm) * -1.0
@@ -126,7 +182,7 @@ def _clean_read_kernel(data: bytes, n_rec: int, length: int, positions: bool,
             block_quat[row, 2] = q2 / norm
             block_quat[row, 3] = q3 / norm
         block_valid[row] = True
-    return True
+    return n_rec
 
 
 class FlockDecoder:
@@ -210,12 +266,22 @@ class FlockDecoder:
         self._norm_bound_nonzero = 1.0 - self.quaternion_tolerance > EPS
         # The compiled form of a clean read of quaternion records decoded in place (None:
         # the numpy path; mocapd.jit), built with the decoder, not per read.
-        self._kernel = _clean_read_kernel.compiled() if (
+        self._kernel = _read_kernel.compiled() if (
             self.format.orientation == "quaternion" and self._norm_bound_nonzero) else None
         # The frames' position, orientation and valid arrays are rows of blocks of
         # _BLOCK_FRAMES frames (one allocation each per block; a read that completes a
         # frame and starts the next is decoded into both in one step).
         self._block_rows = _BLOCK_FRAMES * self.sensors
+        self._cfg = np.array([length, self.format.position, self.conjugate, self.group,
+                              self.confirm_tail, self.sensors,
+                              len(self._cycle) if self._cycle is not None else 0,
+                              self._block_rows, *self.addresses], dtype=np.int64)
+        # With the kernel, a feed whose buffer holds at most one record's start and whose
+        # records need no other check (no button byte, no speed check) goes to it first:
+        # its framing, decoding and placing in one call (_read_kernel).
+        self._fast = self._kernel is not None and not self.buttons and not (
+            self.max_speed is not None and self.format.position)
+        self._has_position = self.format.position
         self._identity = np.zeros((self._block_rows, 4))
         self._identity[:, 0] = 1.0
         self._no_position = np.full((self._block_rows, 3), np.nan)
@@ -237,6 +303,10 @@ class FlockDecoder:
         self._pending_ns: list[int] = []
         self._pending_n = 0
         self._pending_run = True
+        #: records the kernel's feed placed that the numpy path would still hold pending
+        #: (its half-frame rule counts them: the numpy path decodes, and counts faults,
+        #: when the records held are half a frame)
+        self._held = 0
         #: the bird index the assembly will have placed last once the pending records
         #: are decoded (``_last_index`` when none is pending)
         self._expected_last = -1
@@ -254,6 +324,7 @@ class FlockDecoder:
         self._after_lone_start = False
         if self._pending:  # a frame cut short: its records' faults still count
             self._decode_pending()
+        self._held = 0
         self._expected_last = -1
         self._last_position[:] = np.nan
         self._new_frame()
@@ -271,11 +342,56 @@ class FlockDecoder:
             was = len(buf)
             buf += data
             n = len(buf)
-            self._chunks.append((n, int(received_ns)))
+            received_ns = int(received_ns)
+            self._chunks.append((n, received_ns))
             if was and n < length and data.isascii():
                 # The buffer holds one record's start (framing leaves nothing else) and
                 # no phasing byte came: nothing can complete or break before more bytes.
                 return []
+            if self._fast and was < length and received_ns and not self._pending and \
+                    not self._after_lone_start:
+                # The usual read with the kernel: at most a record's start was buffered,
+                # so every record taken ends in this chunk and has its receive time. The
+                # records are framed, decoded and placed at once (not held as pending:
+                # their quaternions are within the tolerance, so no fault is counted
+                # whenever they are decoded); -1: the general path below takes the read.
+                lo = self._last_index + 1
+                taken = self._kernel(bytes(buf), -1, lo, self._row + lo, self._cfg,
+                                     self._position_table, _UNIT, self._block_pos,
+                                     self._block_quat, self._block_valid,
+                                     self.quaternion_tolerance)
+                if taken >= 0:
+                    if not taken:
+                        return []
+                    consumed = taken * length
+                    del buf[:consumed]
+                    self._chunks = [(n - consumed, received_ns)] if n > consumed else []
+                    self._in_bad_run = False
+                    # _assemble_run's placing, the values in place already
+                    sensors = self.sensors
+                    frames: list[SensorFrame] = []
+                    while True:
+                        hi = lo + taken
+                        if hi > sensors:
+                            hi = sensors
+                        if not self._frame_ns:
+                            self._first_ns = received_ns
+                        self._frame_ns = received_ns
+                        self._filled |= (1 << hi) - (1 << lo)
+                        self._placed += hi - lo
+                        if hi < sensors:  # within the frame being assembled
+                            self._last_index = self._expected_last = hi - 1
+                            if not frames:  # the numpy path's half-frame rule
+                                held = self._held + hi - lo
+                                self._held = held if 2 * held < sensors else 0
+                            return frames
+                        self._held = 0
+                        frames.append(self._emit())
+                        taken -= sensors - lo
+                        if not taken:
+                            self._expected_last = -1
+                            return frames
+                        lo = 0
         else:
             n = len(buf)
             if not n:
@@ -333,7 +449,7 @@ class FlockDecoder:
         # Records of a frame still being received are decoded with its last, or now if
         # they are half of it or more (then the read that completes the frame, the one
         # its latency waits for, decodes only the rest).
-        if not complete and 2 * self._pending_n < self.sensors:
+        if not complete and 2 * (self._pending_n + self._held) < self.sensors:
             return []
         # _decode_pending, inline
         pending = self._pending
@@ -342,6 +458,7 @@ class FlockDecoder:
         self._pending = []
         self._pending_ns = []
         self._pending_n = 0
+        self._held = 0
         self._pending_run = True
         self._expected_last = self._last_index
         return frames if complete else []
@@ -373,6 +490,7 @@ class FlockDecoder:
         self._pending = []
         self._pending_ns = []
         self._pending_n = 0
+        self._held = 0
         self._pending_run = True
         self._expected_last = self._last_index
         return frames
@@ -473,9 +591,9 @@ class FlockDecoder:
         # in place; when it finds a quaternion out of tolerance (rare) the numpy path
         # decodes the read again and counts it.
         if not (direct and kernel is not None and kernel(
-                data, n_rec, length, fmt.position, self._position_table, _UNIT,
-                self._block_pos, self._block_quat, self._block_valid, base,
-                self.quaternion_tolerance, self.conjugate)):
+                data, n_rec, 0, base, self._cfg, self._position_table, _UNIT,
+                self._block_pos, self._block_quat, self._block_valid,
+                self.quaternion_tolerance) >= 0):
             # Words k..k+m-1 of each record are the byte pairs viewed as little-endian uint16
             # (np.ndarray(shape, dtype, buffer, offset, strides)): the word tables' indices.
             strides = (length, 2)
@@ -735,37 +853,49 @@ class FlockDecoder:
         return wanted if wanted > 1 else 1
 
     def _emit(self) -> SensorFrame:
-        missing = self.sensors - self._placed
+        placed = self._placed
+        first_ns = self._first_ns
         sample_ns = None
-        if self._first_ns > 0:
+        if first_ns > 0:
             # The latest time the frame can have been measured: before its first record
             # went out, which is at least one record's time on the wire before that
             # record was received and, the records following one another on the line, at
             # least all its records' time before its last one was (the tighter of the
             # two: a read that brings the whole frame at once stamps every record with
             # its end).
-            first = self._first_ns - self.record_wire_ns
-            last = self._frame_ns - self._placed * self.record_wire_ns
+            wire = self.record_wire_ns
+            first = first_ns - wire
+            last = self._frame_ns - placed * wire
             sample_ns = self._ones_ns * (first if first < last else last)
-        if missing:
+        n = self.sensors
+        if placed != n:
             absent = [a for i, a in enumerate(self.addresses) if not self._filled >> i & 1]
-            self.faults.count("missing_bird", f"no record from address {absent}", n=missing)
+            self.faults.count("missing_bird", f"no record from address {absent}",
+                              n=n - placed)
         # The frame's arrays are its own rows of the blocks, never written again; valid
-        # is set only where a record was placed.
-        frame = SensorFrame(
-            device=self.name,
-            sequence=self._sequence,
-            position=self._pos,
-            orientation=self._quat,
-            valid=self._valid,
-            received_ns=self._frame_ns,
-            decoded_ns=time.monotonic_ns(),
-            has_position=self.format.position,
-            extras={"buttons": self._button} if self.buttons else {},
-            sample_ns=sample_ns,
-        )
+        # is set only where a record was placed. (SensorFrame's fields in order.)
+        frame = SensorFrame(self.name, self._sequence, self._pos, self._quat, self._valid,
+                            self._frame_ns, time.monotonic_ns(), None, self._has_position,
+                            {"buttons": self._button} if self.buttons else {}, sample_ns)
         self._sequence += 1
-        self._new_frame()
+        # _new_frame, inline
+        row = self._row + n
+        if row + n > self._block_rows:
+            self._block_pos = self._no_position.copy()
+            self._block_quat = self._identity.copy()
+            self._block_valid = np.zeros(self._block_rows, dtype=bool)
+            row = 0
+        self._row = row
+        self._pos = self._block_pos[row:row + n]
+        self._quat = self._block_quat[row:row + n]
+        self._valid = self._block_valid[row:row + n]
+        self._filled = 0
+        self._placed = 0
+        if self.buttons:
+            self._button = np.zeros(n, dtype=np.int64)
+        self._last_index = -1
+        self._frame_ns = 0
+        self._first_ns = 0
         return frame
 
 

@@ -140,6 +140,9 @@ class FlockDriver(DeviceDriver):
         self.config = FlockSettings.from_mapping(settings)
         self._sleep = sleep
         self.decoder = self.decoder_for(name, settings, faults=self.faults)
+        if type(self).bytes_to_frame is FlockDriver.bytes_to_frame:
+            # the decoder's own (the stream host asks it after every read): one call
+            self.bytes_to_frame = self.decoder.bytes_to_frame  # type: ignore[method-assign]
         #: measurement rate read back from the flock (EXAMINE 2 and 6), Hz
         self.measurement_rate_hz: float | None = None
         #: flock status (EXAMINE 36, group mode) or bird status word (EXAMINE 0) as read
@@ -313,6 +316,28 @@ class FlockDriver(DeviceDriver):
             return []
         received_ns = getattr(link, "received_ns", 0) or time.monotonic_ns()
         return self.decoder.feed(data, received_ns)
+
+    def stream_reader(self, link: ByteLink) -> Callable[[], list[SensorFrame]]:
+        """:meth:`read_frames` with timeout 0 and its plausibility stage (the wrapper of
+        ``DeviceDriver``) in one function: two calls less per read of a stream host."""
+        if type(self).read_frames is not FlockDriver.read_frames:
+            return super().stream_reader(link)  # a subclass reads its own way
+        read = link.read
+        feed = self.decoder.feed
+
+        def read_now() -> list[SensorFrame]:
+            data = read(4096, 0.0)
+            if not data:
+                return []
+            frames = feed(data, getattr(link, "received_ns", 0) or time.monotonic_ns())
+            if frames:
+                # _checked_read's stage, as at its outermost call
+                stage = getattr(self, "plausibility", None)
+                if stage is not None:
+                    stage.apply(frames)
+            return frames
+
+        return read_now
 
     def bytes_to_frame(self) -> int:
         return self.decoder.bytes_to_frame()

@@ -90,10 +90,9 @@ class FrameHandover:
             self.received[name] = self.received.get(name, 0) + 1
             if threading.get_ident() == self._host_thread:
                 return  # put by the loop itself (a hosted stream): taken this iteration
-            wake = not self._signalled
-            self._signalled = True
-        if wake:
-            self._wake()
+            if not self._signalled:
+                self._signalled = True
+                self._wake()
 
     def notify(self) -> None:
         """A device changed state: the loop republishes the status."""
@@ -140,12 +139,13 @@ class FrameHandover:
         with self._lock:
             self._states_changed |= states
             self._stop |= stop
-            wake = not self._signalled
-            self._signalled = True
-        if wake:
-            self._wake()
+            if not self._signalled:
+                self._signalled = True
+                self._wake()
 
     def _wake(self) -> None:
+        # Under the lock (as take's read), so that the pipe holds a byte only while
+        # _signalled is set: a take with nothing signalled has nothing to read.
         # Non-blocking: a full pipe already wakes the loop; a closed one means shutdown.
         with contextlib.suppress(BlockingIOError, OSError):
             os.write(self._write_fd, b"\1")
@@ -154,13 +154,14 @@ class FrameHandover:
 
     def take(self) -> Batch:
         """Everything handed over since the last call (and clear the wake-up)."""
-        try:  # noqa: SIM105 - contextlib.suppress costs three calls, for every frame
-            os.read(self._read_fd, 4096)
-        except OSError:  # BlockingIOError included: nothing to read
-            pass
         frames = {}
         with self._lock:
-            self._signalled = False
+            if self._signalled:  # else the pipe is empty (the loop's own puts skip it)
+                try:  # noqa: SIM105 - contextlib.suppress costs three calls
+                    os.read(self._read_fd, 4096)
+                except OSError:  # BlockingIOError included: nothing to read
+                    pass
+                self._signalled = False
             for name, q in self._queues.items():
                 if q:
                     frames[name] = list(q)

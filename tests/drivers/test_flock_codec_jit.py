@@ -1,16 +1,18 @@
 """The Flock decoder's compiled clean read (``mocapd.jit``) decodes bit for bit as its
 numpy path.
 
-With JIT on, a read of whole quaternion records of birds in address order, decoded into
-the frames' rows in place, is one call of ``_clean_read_kernel``; a quaternion out of
-tolerance sends the read to the numpy path, which decodes every other read too and the
-whole decoder when ``MOCAPD_JIT=0``. Two decoders, one with the kernel and one without,
-decode the same streams side by side: clean and damaged, garbage records among them,
-split into whole records (the daemon's reads), half frames and random byte counts. Every
-frame (every field, bit for bit), every fault count and log line, and ``buffered`` and
-``bytes_to_frame`` agree after every read. The kernel itself gives numpy's norm,
-normalisation and conjugate bit for bit on millions of random words.
-"""
+With JIT on, a feed whose buffer holds at most one record's start goes to
+``_read_kernel`` first: a clean read (whole quaternion records of birds in address
+order) is framed, decoded into the frames' rows and placed in that one call, and the
+records the general path frames are decoded in place by the same kernel; a quaternion out
+of tolerance, damage or a record out of order sends the read to the numpy path, which
+decodes every other read too and the whole decoder when ``MOCAPD_JIT=0``. Two decoders,
+one with the kernel and one without, decode the same streams side by side: clean and
+damaged, garbage records among them, split into whole records (the daemon's reads), half
+frames and random byte counts, and streams of more records than the address cycle holds
+in one read. Every frame (every field, bit for bit), every fault count and log line, and
+``buffered`` and ``bytes_to_frame`` agree after every read. The kernel itself gives
+numpy's norm, normalisation and conjugate bit for bit on millions of random words."""
 
 from __future__ import annotations
 
@@ -44,15 +46,16 @@ class _StillClock:
 
 
 class _CountedKernel:
-    """The compiled kernel, its calls and answers counted."""
+    """The compiled kernel, its calls and answers counted: ``(feed, answer)``, ``feed``
+    whether it was the feed's framing call (``count < 0``) rather than ``_decode``'s."""
 
     def __init__(self, kernel: object) -> None:
         self.kernel = kernel
-        self.answers: list[bool] = []
+        self.answers: list[tuple[bool, int]] = []
 
-    def __call__(self, *args: object) -> bool:
+    def __call__(self, *args: object) -> int:
         answer = self.kernel(*args)
-        self.answers.append(answer)
+        self.answers.append((args[1] < 0, answer))
         return answer
 
 
@@ -179,7 +182,8 @@ def _pair(kwargs: dict, monkeypatch: pytest.MonkeyPatch
     return compiled, logs[0], numpy_path, logs[1]
 
 
-def _decode_side_by_side(seed: int, monkeypatch: pytest.MonkeyPatch) -> list[bool]:
+def _decode_side_by_side(seed: int, monkeypatch: pytest.MonkeyPatch
+                         ) -> list[tuple[bool, int]]:
     """Decode stream ``seed`` with and without the kernel, asserting they agree; the
     kernel's answers."""
     monkeypatch.setattr(codec, "time", _StillClock())
@@ -226,13 +230,20 @@ def test_the_kernel_decodes_as_the_numpy_path(seed, monkeypatch) -> None:
 
 
 def test_the_streams_reach_the_kernel_and_its_fallback(monkeypatch) -> None:
-    """The streams above run the kernel on most clean reads, and some clean reads carry a
-    quaternion out of tolerance (the kernel hands them to the numpy path)."""
-    answers: list[bool] = []
+    """The streams above run the kernel on most clean reads, from the feed (framed,
+    decoded and placed in the call) and from ``_decode`` (the records of reads the
+    general path framed), and some reads carry a quaternion out of tolerance or are not
+    clean (the kernel hands them to the numpy path)."""
+    answers: list[tuple[bool, int]] = []
     for seed in range(STREAMS):
         answers += _decode_side_by_side(seed, monkeypatch)
-    assert answers.count(True) > 1500
-    assert answers.count(False) > 100
+    feed = [a for f, a in answers if f]
+    decode = [a for f, a in answers if not f]
+    assert sum(a > 0 for a in feed) > 1500
+    assert feed.count(0) > 50
+    assert feed.count(-1) > 500
+    assert sum(a >= 0 for a in decode) > 200
+    assert decode.count(-1) > 100
 
 
 def _numpy_clean_read(data: bytes, n_rec: int, length: int, positions: bool,
@@ -259,33 +270,46 @@ def _numpy_clean_read(data: bytes, n_rec: int, length: int, positions: bool,
 @pytest.mark.parametrize("conjugate", [False, True])
 def test_the_kernel_gives_numpys_norm_bit_for_bit(positions, conjugate, monkeypatch) -> None:
     """On random words (any byte pairs: most norms far from 1, all within a tolerance of
-    0.9999) the kernel writes what the numpy formulation gives, bit for bit; at the first
-    norm out of tolerance it answers False."""
+    0.9999) the kernel writes what the numpy formulation gives, bit for bit; a read with a
+    norm out of tolerance it answers -1 and writes nothing."""
     monkeypatch.delenv(jit.ENV, raising=False)
-    kernel = codec._clean_read_kernel.compiled()
+    kernel = codec._read_kernel.compiled()
     assert kernel is not None
     rng = np.random.default_rng(int(positions) + 2 * int(conjugate))
     length = 15 if positions else 9
     table = codec._WORDS * (72.0 * 0.0254 / 32768.0)
     n_rec = 250_000  # a million quaternion words
-    data = rng.integers(0, 256, size=(n_rec, length), dtype=np.uint8).tobytes()
+    cfg = _cfg(length, positions, conjugate, n_rec + 3)
+    records = rng.integers(0, 256, size=(n_rec, length), dtype=np.uint8)
+    _, _, within = _numpy_clean_read(records.tobytes(), n_rec, length, positions, table,
+                                     0.9999, conjugate)
+    n_rec = int(within.sum())
+    data = records[within].tobytes()
     position, quaternion, within = _numpy_clean_read(data, n_rec, length, positions, table,
                                                      0.9999, conjugate)
+    assert within.all()
     block_pos = np.full((n_rec + 3, 3), np.nan)
     block_quat = np.zeros((n_rec + 3, 4))
     block_valid = np.zeros(n_rec + 3, dtype=bool)
-    first_off = n_rec if within.all() else int(np.argmin(within))
-    answer = kernel(data, n_rec, length, positions, table, codec._UNIT, block_pos,
-                    block_quat, block_valid, 2, 0.9999, conjugate)
-    assert answer == (first_off == n_rec)
-    rows = slice(2, 2 + first_off)
-    assert block_quat[rows].tobytes() == quaternion[:first_off].tobytes()
+    assert kernel(data, n_rec, 0, 2, cfg, table, codec._UNIT, block_pos, block_quat,
+                  block_valid, 0.9999) == n_rec
+    rows = slice(2, 2 + n_rec)
+    assert block_quat[rows].tobytes() == quaternion.tobytes()
     assert block_valid[rows].all() and not block_valid[:2].any()
     if positions:
-        assert block_pos[rows].tobytes() == position[:first_off].tobytes()
+        assert block_pos[rows].tobytes() == position.tobytes()
     else:
         assert np.isnan(block_pos).all()
-    assert not block_valid[2 + first_off:].any()
+    assert not block_valid[2 + n_rec:].any()
+    # one record out of tolerance among them: nothing written
+    far = bytearray(data[:length * 5])
+    o = 6 if positions else 0
+    far[3 * length + o:3 * length + o + 8] = bytes(8)  # a zero quaternion
+    block_quat = np.zeros((8, 4))
+    block_valid = np.zeros(8, dtype=bool)
+    assert kernel(bytes(far), 5, 0, 0, cfg, table, codec._UNIT, block_pos[:8].copy(),
+                  block_quat, block_valid, 0.9999) == -1
+    assert not block_quat.any() and not block_valid.any()
 
     # unit quaternions as the device sends them, at the codec's tolerance
     data = b"".join(encode_record(0x5C, np.zeros(3), _random_quaternion(rng), scale_in=36.0)
@@ -294,10 +318,15 @@ def test_the_kernel_gives_numpys_norm_bit_for_bit(positions, conjugate, monkeypa
                                               codec.QUATERNION_NORM_TOLERANCE, conjugate)
     assert within.all()
     block_quat = np.zeros((20_000, 4))
-    assert kernel(data, 20_000, 8, False, table, codec._UNIT, block_pos, block_quat,
-                  np.zeros(20_000, dtype=bool), 0, codec.QUATERNION_NORM_TOLERANCE,
-                  conjugate)
+    assert kernel(data, 20_000, 0, 0, _cfg(8, False, conjugate, 20_000), table, codec._UNIT,
+                  block_pos, block_quat, np.zeros(20_000, dtype=bool),
+                  codec.QUATERNION_NORM_TOLERANCE) == 20_000
     assert block_quat.tobytes() == quaternion.tobytes()
+
+
+def _cfg(length: int, positions: bool, conjugate: bool, rows: int) -> np.ndarray:
+    """The kernel's layout vector of a stand-alone decoder with blocks of ``rows``."""
+    return np.array([length, positions, conjugate, False, True, 1, 0, rows], dtype=np.int64)
 
 
 def test_the_switch_is_read_where_a_decoder_is_built(monkeypatch) -> None:
@@ -332,3 +361,28 @@ def test_a_process_with_the_switch_off_decodes_with_numpy_and_never_imports_numb
 
 def test_a_process_with_the_switch_on_decodes_with_the_kernel() -> None:
     assert run_python(_PROBE) == "True True 1 True"
+
+
+def test_a_read_longer_than_the_address_cycle_decodes_as_the_numpy_path(monkeypatch) -> None:
+    """An offline decode's reads can hold more records than ``_cycle``: such a read goes
+    to the general path with and without the kernel; a clean stream in reads of every
+    size up to that gives the same frames."""
+    monkeypatch.setattr(codec, "time", _StillClock())
+    rng = np.random.default_rng(7)
+    kwargs = {"addresses": list(range(1, 13))}
+    data = b"".join(encode_record(0x5D, rng.uniform(-0.5, 0.5, 3), _random_quaternion(rng),
+                                  scale_in=36.0, address=a)
+                    for _ in range(150) for a in range(1, 13))
+    compiled, log, numpy_path, numpy_log = _pair(kwargs, monkeypatch)
+    k = 0
+    for size in (len(data) - 180 * 5, 7, 180 * 3 + 11, 180, 1000):
+        chunk = data[k:k + size]
+        k += size
+        got, want = compiled.feed(chunk, 10**9 + k), numpy_path.feed(chunk, 10**9 + k)
+        assert len(got) == len(want)
+        for g, w in zip(got, want, strict=True):
+            _same_frame(g, w, f"size {size}")
+        assert compiled.faults.snapshot() == numpy_path.faults.snapshot()
+        assert compiled.buffered == numpy_path.buffered
+        assert compiled.bytes_to_frame() == numpy_path.bytes_to_frame()
+    assert log.lines == numpy_log.lines
