@@ -9,11 +9,15 @@ location at full weight (the daemon's usual frame: one live-mocap action), and o
 of 100 agents (one ``Agent.update`` each, and ``update_agents``: the FK batched, when that
 exists). The machine is shared: the best
 median of ten blocks of frames is reported too, as the figure least moved by other
-processes. Writes ``benchmarks/results/latest/agent.json`` and prints it.
+processes. Cold figures: the same single agent and clip agent with one frame every
+1/64 s (the daemon's rate, where caches are evicted between frames), CPU time per frame
+(``--cold-frames N``, 0 skips them). Writes ``benchmarks/results/latest/agent.json``
+and prints it.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import statistics
@@ -32,6 +36,8 @@ from mocapd.models.humanoid import build_humanoid
 
 RESULTS = result_path("agent")
 DT = 1.0 / 120.0
+#: the cold figures' frame interval (a 64 Hz tracker)
+COLD_DT = 1.0 / 64.0
 
 
 class _NoKinematics:
@@ -88,6 +94,20 @@ def time_frames(agents: list[Agent], frames: int, cpu: list[float] | None = None
     return out
 
 
+def cold_frames_cpu(agent: Agent, frames: int) -> list[float]:
+    """CPU microseconds of each of ``frames`` updates of ``agent``, one every
+    :data:`COLD_DT` (slept between them: every frame runs with cold caches)."""
+    out = []
+    t = agent.time or 0.0
+    for _ in range(frames):
+        t += COLD_DT
+        time.sleep(COLD_DT)
+        start = time.thread_time_ns()
+        agent.update(t)
+        out.append((time.thread_time_ns() - start) / 1000.0)
+    return out
+
+
 def _best_block_median(samples: list[float], blocks: int = 10) -> float:
     """The smallest of the medians of ``blocks`` consecutive runs of samples."""
     size = len(samples) // blocks
@@ -95,7 +115,11 @@ def _best_block_median(samples: list[float], blocks: int = 10) -> float:
                      for i in range(blocks)), 1)
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cold-frames", type=int, default=300,
+                        help="frames of each cold figure (one every 1/64 s; 0: none)")
+    args = parser.parse_args(argv)
     skeleton = build_humanoid()
     one = make_agent("a0", skeleton)
     time_frames([one], 200)  # warm up
@@ -117,6 +141,8 @@ def main() -> int:
     if update_agents is not None:
         time_frames(crowd, 5, batched=True)
         time_frames(crowd, 100, batched_cpu, batched=True)
+    cold = cold_frames_cpu(one, args.cold_frames) if args.cold_frames > 0 else []
+    cold_clip = cold_frames_cpu(clip, args.cold_frames) if args.cold_frames > 0 else []
     result = {
         "actions": ["oscillate (L_U_ARM + L_L_ARM)", "breathing (added)", "nod", "spin (GM)"],
         "dof": skeleton.n_dof,
@@ -145,8 +171,14 @@ def main() -> int:
             statistics.median(batched_cpu) / 100, 1) if batched_cpu else None,
         "agents_100_batched_per_agent_cpu_best_us": round(
             min(batched_cpu) / 100, 1) if batched_cpu else None,
+        # one frame every 1/64 s (cold caches), CPU time; None with --cold-frames 0
+        "agent_frame_cold_cpu_median_us": round(statistics.median(cold), 1) if cold else None,
+        "agent_frame_cold_cpu_best_us": round(min(cold), 1) if cold else None,
+        "one_clip_frame_cold_cpu_median_us": round(statistics.median(cold_clip), 1)
+        if cold_clip else None,
+        "one_clip_frame_cold_cpu_best_us": round(min(cold_clip), 1) if cold_clip else None,
         "frames": {"single": len(single), "one_clip": len(clip_frames),
-                   "hundred": len(hundred)},
+                   "hundred": len(hundred), "cold": len(cold)},
         # the machine is shared: its load when the figures were taken
         "load_average_1min": round(os.getloadavg()[0], 2),
     }

@@ -6,9 +6,10 @@ ways: one ``Agent.update`` per agent, and ``update_agents`` (the same frames, th
 forward kinematics of all agents as one batch). Per agent-frame CPU time of this thread
 (``time.thread_time``: on a shared machine the wall clock counts other processes'
 turns), median and best over the frames, and the share of one core the crowd takes at
-its rate (``per agent-frame x agents x rate``). Writes
-``benchmarks/results/latest/many_agents.json``.
-Run: ``.venv/bin/python benchmarks/bench_many_agents.py [--frames N]``.
+its rate (``per agent-frame x agents x rate``). ``--cold``: each frame after a sleep of
+one frame interval, as at the crowd's real rate (caches evicted between frames).
+Writes ``benchmarks/results/latest/many_agents.json``.
+Run: ``.venv/bin/python benchmarks/bench_many_agents.py [--frames N] [--cold]``.
 """
 
 from __future__ import annotations
@@ -39,11 +40,14 @@ CROWDS = ((100, 120.0), (1000, 30.0))
 
 
 def _frames_cpu_us(agents: list[Agent], rate: float, frames: int, batched: bool,
-                   t: float) -> tuple[list[float], float]:
-    """Per agent-frame CPU microseconds of each frame, and the clock after them."""
+                   t: float, cold: bool = False) -> tuple[list[float], float]:
+    """Per agent-frame CPU microseconds of each frame, and the clock after them;
+    ``cold``: a sleep of one frame interval before each."""
     out = []
     for _ in range(frames):
         t += 1.0 / rate
+        if cold:
+            time.sleep(1.0 / rate)
         start = time.thread_time_ns()
         if batched:
             update_agents(agents, t)
@@ -54,7 +58,7 @@ def _frames_cpu_us(agents: list[Agent], rate: float, frames: int, batched: bool,
     return out, t
 
 
-def _crowd(count: int, rate: float, frames: int) -> dict[str, Any]:
+def _crowd(count: int, rate: float, frames: int, cold: bool = False) -> dict[str, Any]:
     skeleton = build_humanoid()
     agents = [make_agent(f"a{i}", skeleton) for i in range(count)]
     t = 0.0
@@ -64,12 +68,13 @@ def _crowd(count: int, rate: float, frames: int) -> dict[str, Any]:
         _, t = _frames_cpu_us(agents, rate, 3, True, t)
     one, batch = [], []
     for _ in range(frames):  # interleaved, so that both see the same load
-        sample, t = _frames_cpu_us(agents, rate, 1, False, t)
+        sample, t = _frames_cpu_us(agents, rate, 1, False, t, cold)
         one += sample
         if batched:
-            sample, t = _frames_cpu_us(agents, rate, 1, True, t)
+            sample, t = _frames_cpu_us(agents, rate, 1, True, t, cold)
             batch += sample
-    result: dict[str, Any] = {"agents": count, "rate_hz": rate, "frames": frames}
+    result: dict[str, Any] = {"agents": count, "rate_hz": rate, "frames": frames,
+                              "cold": cold}
     for key, samples in (("per_agent", one), ("batched", batch)):
         if not samples:
             continue
@@ -85,9 +90,12 @@ def _crowd(count: int, rate: float, frames: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=20, help="frames per crowd and path")
+    parser.add_argument("--cold", action="store_true",
+                        help="sleep one frame interval before each frame")
     args = parser.parse_args(argv)
     load_before = os.getloadavg()[0]
-    crowds = [_crowd(count, rate, max(2, args.frames if count <= 100 else args.frames // 4))
+    crowds = [_crowd(count, rate, max(2, args.frames if count <= 100 else args.frames // 4),
+                     args.cold)
               for count, rate in CROWDS]
     result = {
         "benchmark": "many agents, 4 actions each + FK, 128-DOF humanoid",
