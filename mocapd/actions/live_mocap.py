@@ -69,34 +69,125 @@ def _quadratic_of(maps: np.ndarray) -> np.ndarray:
     return np.matmul(_QUAT_PRODUCT_COEF.T, kron)
 
 _INT64 = np.dtype(np.int64)
-#: sample_ns of a frame that has none (the aligner's frame kernel: every sensor at the
-#: frame's receive time)
+#: sample_ns of a frame that has none (_frame_kernel: every sensor at the frame's
+#: receive time)
 _NO_SAMPLES = np.zeros(0, dtype=np.int64)
 
 
-# One signature, loaded when the action is built: a frame never compiles.
-@jit.njit("void(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, :, ::1],"
-          " float64[:, :, ::1], float64[::1], intp, float64[:, :], float64[::1])")
-def _frame_kernel(history: np.ndarray, out_pos: np.ndarray, out_q: np.ndarray,
-                  quadratic: np.ndarray, held_rot: np.ndarray, place: np.ndarray,
-                  location: int, gm: np.ndarray, loc: np.ndarray) -> None:
-    """The usual frame up to the solve in one call: every sensor fresh at the time of
-    its newest reading (``TimeAligner._align_uniform`` with every sensor valid, into the
-    aligner's ``out_pos``, ``out_q`` from its ``history``), their segment rotations
-    (``_segment_rotations``: I + the quadratic form of q (x) q, into ``held_rot``) and,
-    with ``location`` >= 0 (the location sensor's row, its position known and the
-    calibration's location offset), the Global Motion rotation and location
-    (``_place``: into ``gm`` and ``loc``; ``place``: the alignment's rotation rows and
-    translation, then the location offset).
+#: _frame_kernel's modes (bits): take the frame into the readings and the aligner; the
+#: frame up to the solve
+_ADD = 1
+_FRAME = 2
+#: _frame_kernel's answer: the frame up to the solve was made (with the add's code)
+_FRAME_DONE = 4
 
-    The numpy path's arithmetic in its order (the quaternion's squared norm summed left
-    to right as BLAS's dot does for four values; ``_place``'s Python sums), bit for bit,
+_ANY_F8_2D = "Array(float64, 2, 'A', readonly=True)"
+_ANY_I8_1D = "Array(int64, 1, 'A', readonly=True)"
+_ANY_B1_1D = "Array(boolean, 1, 'A', readonly=True)"
+
+
+# One signature, loaded when the action is built: a frame never compiles.
+@jit.njit(f"intp(intp, {_ANY_F8_2D}, {_ANY_F8_2D}, {_ANY_B1_1D}, {_ANY_I8_1D}, float64,"
+          " boolean, float64[:, ::1], boolean[::1], float64[:, :, ::1], float64[::1], float64,"
+          " float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1],"
+          " float64[::1], intp, float64[:, :], float64[::1])")
+def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
+                  valid: np.ndarray, sample_ns: np.ndarray, received_s: float,
+                  has_position: bool, readings: np.ndarray, valid_out: np.ndarray,
+                  history: np.ndarray, uniform: np.ndarray, bound_s: float,
+                  out_pos: np.ndarray, out_q: np.ndarray, quadratic: np.ndarray,
+                  held_rot: np.ndarray, place: np.ndarray, location: int, gm: np.ndarray,
+                  loc: np.ndarray) -> int:
+    """The usual frame in one call, up to the solve.
+
+    ``mode & _ADD``: a frame of the device whose sensors 0..S-1 are the placement's rows
+    (``position``, ``orientation``, ``valid``, ``sample_ns``; an empty ``sample_ns``:
+    every sensor at ``received_s``), every sensor valid and newer than its last reading:
+    its readings (NaN positions without ``has_position``) into ``readings`` (S, 7), True
+    into ``valid_out``, the aligner's ``history`` shifted and the readings added as
+    ``TimeAligner.add_readings`` / ``add_all_readings`` add them (the int64 times'
+    product, NaN passed on by the reductions). The add's code is 1 when the sample
+    times are one, newer than every sensor's last (``uniform``: that time and the oldest
+    reading before it, the aligner's ``_uniform_s``, ``_uniform_before_s``), 2 when
+    each is newer than its own sensor's last; 0 for any other frame, or arrays of too
+    few rows: then nothing is written (the numpy path takes the frame) and 0 returned.
+
+    ``mode & _FRAME`` (after an add of code 1 only if the time is at most ``bound_s``
+    after the oldest reading before it): every sensor fresh at its newest reading
+    (``TimeAligner._align_uniform`` with every sensor valid, into the aligner's
+    ``out_pos``, ``out_q``), the segment rotations (``_segment_rotations``: I + the
+    quadratic form of q (x) q, into ``held_rot``) and, with ``location`` >= 0 (the
+    location sensor's row, its position known, a location offset), the Global Motion
+    rotation and location (``_place``: into ``gm`` and ``loc``; ``place``: the
+    alignment's rotation rows and translation, then the location offset); the answer
+    then has ``_FRAME_DONE`` set.
+
+    The numpy path's arithmetic in its order, bit for bit (the quaternion's squared norm
+    summed left to right as BLAS's dot does for four values; ``_place``'s Python sums),
     but for the quadratic form's 16 products: summed left to right here, by BLAS's
     matrix-vector kernel in its own order on the numpy path, so the rotations equal the
     numpy path's to a few units of the last place (1e-15; the joint angles to 1e-12).
     """
     s_count = held_rot.shape[0]
     last = history.shape[1] - 1
+    code = 1
+    first = oldest = 0.0
+    if mode & _ADD:
+        timed = sample_ns.shape[0] > 0
+        if s_count == 0 or history.shape[0] != s_count or last < 1 or \
+                readings.shape[0] != s_count or valid_out.shape[0] != s_count or \
+                valid.shape[0] < s_count or orientation.shape[0] < s_count or \
+                orientation.shape[1] != 4 or (timed and sample_ns.shape[0] < s_count) or \
+                (has_position and (position.shape[0] < s_count or position.shape[1] != 3)):
+            return 0
+        for i in range(s_count):
+            if not valid[i]:
+                return 0
+        first = sample_ns[0] * 1e-9 if timed else received_s
+        newest = history[0, last, 0]          # np.maximum.reduce: NaN passed on
+        same = True
+        newer = True
+        for i in range(s_count):
+            before = history[i, last, 0]
+            if before > newest or before != before:
+                newest = before
+            t = sample_ns[i] * 1e-9 if timed else received_s
+            if t != first:
+                same = False
+            if not t > before:
+                newer = False
+        if same and first > newest:
+            code = 1
+        elif newer and timed:
+            code = 2
+        else:
+            return 0
+        for i in range(s_count):
+            for k in range(last):
+                for c in range(8):
+                    history[i, k, c] = history[i, k + 1, c]
+            history[i, last, 0] = first if code == 1 else sample_ns[i] * 1e-9
+            for c in range(3):
+                v = position[i, c] if has_position else np.nan
+                readings[i, c] = v
+                history[i, last, 1 + c] = v
+            for c in range(4):
+                v = orientation[i, c]
+                readings[i, 3 + c] = v
+                history[i, last, 4 + c] = v
+            valid_out[i] = True
+        if code == 1:
+            oldest = history[0, last - 1, 0]  # np.minimum.reduce: NaN passed on
+            for i in range(1, s_count):
+                t = history[i, last - 1, 0]
+                if t < oldest or t != t:
+                    oldest = t
+            uniform[0] = first
+            uniform[1] = oldest
+        if not mode & _FRAME or code != 1 or not first - oldest <= bound_s:
+            return code
+    elif not mode & _FRAME:
+        return 0
     qq = np.empty(16)
     for s in range(s_count):
         for c in range(3):
@@ -107,10 +198,10 @@ def _frame_kernel(history: np.ndarray, out_pos: np.ndarray, out_q: np.ndarray,
         q2 = history[s, last, 6]
         q3 = history[s, last, 7]
         norm = np.sqrt(((q0 * q0 + q1 * q1) + q2 * q2) + q3 * q3)
-        out_q[s, 0] = q0 = q0 / norm
-        out_q[s, 1] = q1 = q1 / norm
-        out_q[s, 2] = q2 = q2 / norm
-        out_q[s, 3] = q3 = q3 / norm
+        out_q[s, 0] = q0 / norm
+        out_q[s, 1] = q1 / norm
+        out_q[s, 2] = q2 / norm
+        out_q[s, 3] = q3 / norm
         for i in range(4):
             qi = out_q[s, i]
             for j in range(4):
@@ -120,23 +211,24 @@ def _frame_kernel(history: np.ndarray, out_pos: np.ndarray, out_q: np.ndarray,
             for c in range(16):
                 acc += quadratic[s, r, c] * qq[c]
             held_rot[s, r // 3, r % 3] = acc + (1.0 if r % 4 == 0 else 0.0)
-    if location < 0:
-        return
-    for r in range(3):
-        for c in range(3):
-            gm[r, c] = held_rot[location, r, c]
-    x = out_pos[location, 0]
-    y = out_pos[location, 1]
-    z = out_pos[location, 2]
-    x = 0.0 if x != x else x          # NaN: no position on that axis
-    y = 0.0 if y != y else y
-    z = 0.0 if z != z else z
-    for r in range(3):
-        world = ((place[3 * r] * x + place[3 * r + 1] * y) + place[3 * r + 2] * z) + \
-            place[9 + r]
-        rot = held_rot[location, r]
-        loc[r] = world + ((rot[0] * place[12] + rot[1] * place[13]) + rot[2] * place[14])
-        gm[r, 3] = loc[r]
+    if location >= 0:
+        for r in range(3):
+            for c in range(3):
+                gm[r, c] = held_rot[location, r, c]
+        x = out_pos[location, 0]
+        y = out_pos[location, 1]
+        z = out_pos[location, 2]
+        x = 0.0 if x != x else x          # NaN: no position on that axis
+        y = 0.0 if y != y else y
+        z = 0.0 if z != z else z
+        for r in range(3):
+            world = ((place[3 * r] * x + place[3 * r + 1] * y) + place[3 * r + 2] * z) + \
+                place[9 + r]
+            rot = held_rot[location, r]
+            loc[r] = world + ((rot[0] * place[12] + rot[1] * place[13]) + rot[2] * place[14])
+            gm[r, 3] = loc[r]
+    return code | _FRAME_DONE
+
 
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
 # that costs more than the work on a few dozen flags
@@ -309,26 +401,27 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                                    carry=p["carry"])
         self._aligned = self.aligner.align(self._valid)
         self._aligned_for: bytes | None = None
-        # The usual frame's compiled forms (mocapd.jit; None when JIT is off), loaded
-        # here so that no frame loads them: a whole device's frame into the readings and
-        # the aligner (the aligner's frame kernel), the frame up to the solve
-        # (_frame_kernel). Each is called once here on empty arrays of a frame's types
-        # (numba matches a kind of arguments to the signature on its first call).
+        # The usual frame's compiled form (mocapd.jit; None when JIT is off), loaded
+        # here so that no frame loads it, and called once on empty arrays of a frame's
+        # types (numba matches a kind of arguments to the signature on its first call).
+        # With it, feed() leaves a whole device's frame (``_pending``) to generate(),
+        # which takes it into the readings and the aligner and makes the frame up to the
+        # solve in that one call; anything that reads them before takes it (_flush).
         self._frame_kernel = _frame_kernel.compiled()
-        self._feed_kernel = self.aligner.frame_kernel() \
-            if self._frame_kernel is not None and self._whole_device is not None else None
+        self._pending: SensorFrame | None = None
+        #: the aligner's uniform time and the oldest reading before it (_frame_kernel)
+        self._uniform = np.zeros(2)
         #: _place's alignment rows, translation and location offset for _frame_kernel,
         #: and the alignment and offset they are of
         self._place_row = np.zeros(15)
         self._place_of: tuple[TrackerAlignment, np.ndarray] | None = None
         if self._frame_kernel is not None:
-            self._frame_kernel(np.zeros((0, 2, 8)), np.zeros((0, 3)), np.zeros((0, 4)),
-                               np.zeros((0, 9, 16)), np.zeros((0, 3, 3)), self._place_row,
-                               -1, np.eye(4), self._loc)
-        if self._feed_kernel is not None:
-            self._feed_kernel(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, dtype=bool),
-                              _NO_SAMPLES, 0.0, True, np.zeros((0, 7)),
-                              np.zeros(0, dtype=bool), np.zeros((0, 2, 8)), np.zeros(2))
+            self._frame_kernel(_ADD | _FRAME, np.zeros((0, 3)), np.zeros((0, 4)),
+                               np.zeros(0, dtype=bool), _NO_SAMPLES, 0.0, True,
+                               np.zeros((0, 7)), np.zeros(0, dtype=bool),
+                               np.zeros((0, 2, 8)), self._uniform, 0.0, np.zeros((0, 3)),
+                               np.zeros((0, 4)), np.zeros((0, 9, 16)), np.zeros((0, 3, 3)),
+                               self._place_row, -1, np.eye(4), self._loc)
         #: the sample time (frames' clock, ns) the last solved posture stands for: the
         #: aligned time, or the newest reading's with ``align = "off"``
         self.sample_time_ns: int | None = None
@@ -385,50 +478,75 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
 
     def feed(self, frame: SensorFrame) -> None:
         """A new frame from one of this action's devices (others are ignored)."""
+        if self._pending is not None:
+            self._flush()
         device = frame.device
-        kernel = self._feed_kernel
-        code = 0
-        if kernel is not None and device == self._whole_device:
-            # (the usual frame: every sensor valid and newer, in one compiled call)
-            aligner = self.aligner
-            sample = frame.sample_ns
-            try:
-                code = kernel(frame.position, frame.orientation, frame.valid,
-                              _NO_SAMPLES if sample is None else sample,
-                              frame.received_ns * 1e-9, frame.has_position,
-                              self._readings, self._valid, aligner._history,
-                              aligner.frame_uniform)
-            except TypeError:    # arrays of other types than a decoder's: numpy path
-                code = 0
-            if code:
-                has_position = frame.has_position
-                if has_position is not self._whole_has_position:
-                    self._has_position[:] = has_position
-                    self._whole_has_position = has_position
-                self._fed_all = True
-                if code == 1:
-                    aligner._uniform_s, aligner._uniform_before_s = \
-                        aligner.frame_uniform.tolist()
-                    aligner._uniform_rows = None
-                else:
-                    aligner._uniform_s = None
-                self._aligned_for = None
-        if not code:
-            gather = self._gather.get(device)
-            if gather is None:
-                return
-            rows, idx = gather
-            n = len(frame.valid)
-            s_count = len(self._valid)
-            if device == self._whole_device and n >= s_count:
-                self._feed_whole(frame, s_count, n == s_count)
-            else:
-                self._feed_rows(frame, rows, idx, n)
+        if device == self._whole_device and self._frame_kernel is not None and \
+                (self.calibrator is None or self.calibrator.result is not None):
+            self._pending = frame      # (the usual frame: generate() takes it)
+        elif not self._feed_now(frame):
+            return
         self._frames[frame.device] = frame
         self._last_frame = frame
         self._new_frame.add(frame.device)
         if self.calibrator is not None and self.calibrator.result is None:
             self._calibration_sample(frame)
+
+    def _feed_now(self, frame: SensorFrame) -> bool:
+        """feed()'s readings into the action and the aligner on the numpy path; False
+        for a frame of another device (ignored)."""
+        gather = self._gather.get(frame.device)
+        if gather is None:
+            return False
+        rows, idx = gather
+        n = len(frame.valid)
+        s_count = len(self._valid)
+        if frame.device == self._whole_device and n >= s_count:
+            self._feed_whole(frame, s_count, n == s_count)
+        else:
+            self._feed_rows(frame, rows, idx, n)
+        return True
+
+    def _flush(self) -> None:
+        """Take the frame feed() left to generate() (``_pending``) into the readings and
+        the aligner now: one ``_frame_kernel`` call, the numpy path for a frame it
+        declines."""
+        frame = self._pending
+        assert frame is not None
+        self._pending = None
+        if not self._take(frame, _ADD, -1, self._place_row[None]):
+            self._feed_now(frame)
+
+    def _take(self, frame: SensorFrame, mode: int, location: int, gm: np.ndarray) -> int:
+        """``_frame_kernel`` on the whole device's ``frame`` (``mode`` with _ADD; the
+        location row and GM matrix of _FRAME), then what _feed_whole and add_readings
+        set after the add; the kernel's answer (0: declined, nothing written; also for
+        arrays of other types than a decoder's)."""
+        aligner = self.aligner
+        out = aligner._out
+        sample = frame.sample_ns
+        try:
+            done = self._frame_kernel(
+                mode, frame.position, frame.orientation, frame.valid,
+                _NO_SAMPLES if sample is None else sample, frame.received_ns * 1e-9,
+                frame.has_position, self._readings, self._valid, aligner._history,
+                self._uniform, aligner.bound_s, out.position, out.orientation,
+                self._quadratic, self._held_rot, self._place_row, location, gm, self._loc)
+        except TypeError:
+            return 0
+        if done:
+            has_position = frame.has_position
+            if has_position is not self._whole_has_position:
+                self._has_position[:] = has_position
+                self._whole_has_position = has_position
+            self._fed_all = True
+            if done & 3 == 1:
+                aligner._uniform_s, aligner._uniform_before_s = self._uniform.tolist()
+                aligner._uniform_rows = None
+            else:
+                aligner._uniform_s = None
+            self._aligned_for = None
+        return done
 
     def _feed_whole(self, frame: SensorFrame, s_count: int, exact: bool) -> None:
         """feed() of the device whose sensors 0..S-1 are the placement's rows 0..S-1 in
@@ -506,6 +624,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         ``rest_location``: the world position of the pelvis node in the reference
         posture (NaN x / z: straight above its sensor); default its rest height.
         """
+        if self._pending is not None:
+            self._flush()
         if rest_location is None:
             rest_location = np.array([np.nan, float(self.skeleton.rest_gm[1, 3]), np.nan])
         self.calibrator = Calibrator(
@@ -605,6 +725,13 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             for device in self._new_frame:
                 self._frame_seen_at[device] = t
             self._new_frame.clear()
+        if self._pending is not None:
+            # a whole device's new frame: the kernel takes it and makes the frame (that
+            # device was seen just now: not stale), else it is taken first
+            if len(self._gather) == 1 and self._usual_frame(cal):
+                return
+            if self._pending is not None:
+                self._flush()
         stale_after = self.params["stale"]
         # (a copy only when this frame changes it or keeps it: _solved_valid)
         valid = self._valid
@@ -714,26 +841,33 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
     def _usual_frame(self, cal: Calibration) -> bool:
         """The rest of :meth:`generate` for the usual frame with JIT on: every sensor
         valid, fed by one whole device at one time (the aligner's uniform case), none
-        lost now or in the last frame, no smoothing, the calibration's maps made; the
+        lost now or in the last frame, no smoothing, the calibration's maps made. The
+        new frame left by feed() (if any: taken into the readings and the aligner), the
         alignment, segment rotations and placement in one ``_frame_kernel`` call, then
-        the solve, flags and stamps as generate() makes them. False (nothing done) for
-        any other frame: generate() goes on on the numpy path."""
+        the solve, flags and stamps as generate() makes them. False for any other frame
+        (the new frame then taken, nothing else done): generate() goes on on the numpy
+        path."""
         aligner = self.aligner
-        uniform = aligner._uniform_s
         out = aligner._out
-        if uniform is None or aligner._uniform_rows is not None or self._lost or \
-                self._solved_valid is not None or out.any_carried or \
-                not uniform - aligner._uniform_before_s <= aligner.bound_s or \
+        pending = self._pending
+        if self._lost or self._solved_valid is not None or out.any_carried or \
                 aligner.mode == "off" or self.params["smoothing"] or \
                 cal.offsets is not self._s2s_offsets or \
                 self.alignment is not self._s2s_alignment or \
                 self._s2s is not self._quadratic_of:
             return False
+        if pending is None:
+            uniform = aligner._uniform_s
+            if uniform is None or aligner._uniform_rows is not None or \
+                    not uniform - aligner._uniform_before_s <= aligner.bound_s:
+                return False
+            has_position = self._whole_has_position
+        else:
+            has_position = pending.has_position
         scope = self.scope
         location = -1
         gm = self._held_rot[0]             # (not written: no location)
-        if scope.drives_location and self._whole_has_position and \
-                cal.location_offset is not None:
+        if scope.drives_location and has_position and cal.location_offset is not None:
             offset = cal.location_offset
             place_of = self._place_of
             if place_of is None or place_of[0] is not self.alignment or \
@@ -745,12 +879,24 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 self._place_of = (self.alignment, offset)
             location = self.solver.location_index
             gm = scope.gm
-        try:
-            self._frame_kernel(aligner._history, out.position, out.orientation,
-                               self._quadratic, self._held_rot, self._place_row, location,
-                               gm, self._loc)
-        except TypeError:     # (a GM matrix of another type: the numpy path)
-            return False
+        if pending is not None:
+            self._pending = None
+            done = self._take(pending, _ADD | _FRAME, location, gm)
+            if not done & _FRAME_DONE:
+                if not done:
+                    self._feed_now(pending)
+                return False
+            uniform = aligner._uniform_s
+        else:
+            readings = self._readings
+            try:
+                self._frame_kernel(_FRAME, readings, readings, self._valid, _NO_SAMPLES,
+                                   0.0, False, readings, self._valid, aligner._history,
+                                   self._uniform, 0.0, out.position, out.orientation,
+                                   self._quadratic, self._held_rot, self._place_row,
+                                   location, gm, self._loc)
+            except TypeError:     # (a GM matrix of another type: the numpy path)
+                return False
         # (what align_all leaves in the aligner's output)
         out.target_s = uniform
         out.any_stale = False

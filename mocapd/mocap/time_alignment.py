@@ -33,20 +33,18 @@ sensor):
   it by more than a body accelerates (``CARRY_ACCELERATION``,
   ``CARRY_ANGULAR_ACCELERATION``: a wrong reading, a jump) is not carried.
 
-With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) a whole device's frame of
-every sensor valid and newer (the usual frame) is taken into a readings buffer and the
-history in one compiled call (``_add_frame_kernel``, :meth:`TimeAligner.frame_kernel`),
-bit for bit as :meth:`TimeAligner.add_readings` and :meth:`TimeAligner.add_all_readings`.
+With JIT on, the live-mocap action's compiled usual frame
+(``mocapd.actions.live_mocap._frame_kernel``) writes this aligner's history, its output
+and its uniform-time state itself, as :meth:`TimeAligner.add_readings` and
+``_align_uniform`` write them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from mocapd import jit
 from mocapd.numpy_direct import copyto
 
 #: Modes of :class:`TimeAligner` (``off``: the newest readings as they are).
@@ -64,90 +62,6 @@ CARRY_ANGULAR_ACCELERATION = 1000.0
 # that costs more than the work on a few dozen flags
 _any = np.logical_or.reduce
 _all = np.logical_and.reduce
-
-
-#: any float64 matrix, any int64 / bool vector (writable or not, any layout: read only)
-_ANY_F8_2D = "Array(float64, 2, 'A', readonly=True)"
-_ANY_I8_1D = "Array(int64, 1, 'A', readonly=True)"
-_ANY_B1_1D = "Array(boolean, 1, 'A', readonly=True)"
-
-
-# One signature, loaded when an aligner is built (frame_kernel): a frame never compiles.
-@jit.njit(f"intp({_ANY_F8_2D}, {_ANY_F8_2D}, {_ANY_B1_1D}, {_ANY_I8_1D}, float64, boolean,"
-          " float64[:, ::1], boolean[::1], float64[:, :, ::1], float64[::1])")
-def _add_frame_kernel(position: np.ndarray, orientation: np.ndarray, valid: np.ndarray,
-                      sample_ns: np.ndarray, received_s: float, has_position: bool,
-                      readings: np.ndarray, valid_out: np.ndarray, history: np.ndarray,
-                      uniform: np.ndarray) -> int:
-    """A device's frame whose sensors 0..S-1 are the aligner's rows, every one valid and
-    newer than its last reading, in one call: the readings (NaN positions without
-    ``has_position``) into ``readings`` (S, 7), True into ``valid_out`` (S,), and the
-    history shifted and the readings added as :meth:`TimeAligner.add_readings` (sample
-    times ``sample_ns`` * 1e-9; an empty ``sample_ns``: every sensor at ``received_s``,
-    :meth:`TimeAligner.add_all_readings`) adds them.
-
-    Returns 1 when every sample time is one, newer than every sensor's last (then
-    ``uniform`` holds that time and the oldest of the readings before it: the aligner's
-    ``_uniform_s``, ``_uniform_before_s``), 2 when each is newer than its own sensor's
-    last (no uniform time), 0 when the frame is none of these or its arrays have too
-    few rows (nothing written: the numpy path takes it). The same values as the numpy
-    path bit for bit (copies, the int64 times' conversion and product, NaN passed on by
-    the reductions).
-    """
-    s_count = readings.shape[0]
-    depth = history.shape[1]
-    timed = sample_ns.shape[0] > 0
-    if s_count == 0 or history.shape[0] != s_count or depth < 2 or \
-            valid_out.shape[0] != s_count or valid.shape[0] < s_count or \
-            orientation.shape[0] < s_count or orientation.shape[1] != 4 or \
-            (timed and sample_ns.shape[0] < s_count) or \
-            (has_position and (position.shape[0] < s_count or position.shape[1] != 3)):
-        return 0
-    for i in range(s_count):
-        if not valid[i]:
-            return 0
-    first = sample_ns[0] * 1e-9 if timed else received_s
-    newest = history[0, depth - 1, 0]        # np.maximum.reduce: NaN passed on
-    same = True
-    newer = True
-    for i in range(s_count):
-        last = history[i, depth - 1, 0]
-        if last > newest or last != last:
-            newest = last
-        t = sample_ns[i] * 1e-9 if timed else received_s
-        if t != first:
-            same = False
-        if not t > last:
-            newer = False
-    if same and first > newest:
-        code = 1
-    elif newer and timed:
-        code = 2
-    else:
-        return 0
-    for i in range(s_count):
-        for k in range(depth - 1):
-            for c in range(8):
-                history[i, k, c] = history[i, k + 1, c]
-        history[i, depth - 1, 0] = first if code == 1 else sample_ns[i] * 1e-9
-        for c in range(3):
-            v = position[i, c] if has_position else np.nan
-            readings[i, c] = v
-            history[i, depth - 1, 1 + c] = v
-        for c in range(4):
-            v = orientation[i, c]
-            readings[i, 3 + c] = v
-            history[i, depth - 1, 4 + c] = v
-        valid_out[i] = True
-    if code == 1:
-        before = history[0, depth - 2, 0]    # np.minimum.reduce: NaN passed on
-        for i in range(1, s_count):
-            t = history[i, depth - 2, 0]
-            if t < before or t != t:
-                before = t
-        uniform[0] = first
-        uniform[1] = before
-    return code
 
 
 @dataclass
@@ -235,17 +149,6 @@ class TimeAligner:
         self._uniform_rows: np.ndarray | None = None      # bool per sensor; None: all
         self._uniform_before_s = -np.inf
         self._out_all_fresh = False
-        #: the uniform time and the oldest reading before it (frame_kernel)
-        self.frame_uniform = np.zeros(2)
-
-    def frame_kernel(self) -> Callable[..., int] | None:
-        """The compiled ``_add_frame_kernel`` (None when JIT is off; loaded on the first
-        call in a process): for the caller that takes whole frames into this aligner,
-        asked where it sets up. The caller passes this aligner's ``_history`` and
-        ``frame_uniform``, and after a code of 1 sets ``_uniform_s``,
-        ``_uniform_before_s`` from ``frame_uniform`` and ``_uniform_rows`` to None (after
-        2, ``_uniform_s`` to None), as :meth:`add_readings` does."""
-        return _add_frame_kernel.compiled()
 
     @property
     def sensor_count(self) -> int:

@@ -1,9 +1,9 @@
 """The compiled kernels of the live-mocap frame give what the numpy path gives.
 
-With JIT on (``mocapd.jit``) a whole device's frame of every sensor valid goes into the
-readings and the aligner's history in one call (``time_alignment._add_frame_kernel``)
-and the usual frame's alignment, segment rotations and placement are one call
-(``live_mocap._frame_kernel``); with ``MOCAPD_JIT=0`` the numpy operations run. Here two
+With JIT on (``mocapd.jit``) the usual frame is one call of ``live_mocap._frame_kernel``:
+a whole device's frame of every sensor valid into the readings and the aligner's
+history, the alignment, segment rotations and placement; with ``MOCAPD_JIT=0`` the
+numpy operations run. Here two
 actions, one of each, run side by side over random and damaged streams (lost sensors,
 short gaps the aligner carries, stalls that make the device stale, staggered and
 repeated sample times, frames without sample times, orientation-only devices, more
@@ -27,7 +27,6 @@ from mocapd.actions import live_mocap
 from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
 from mocapd.evaluation.segment_poses import segment_poses
-from mocapd.mocap import time_alignment
 from mocapd.mocap.placement import load_profile
 from mocapd.mocap.time_alignment import TimeAligner
 from mocapd.rotations import _IDENTITY_FLAT, quat_multiply, quat_to_matrix
@@ -52,8 +51,8 @@ def _pair(skeleton, monkeypatch, **params):
         agent = Agent(f"perf-{switch}", skeleton)
         out.append((agent, agent.create_action("live-mocap", "live", **params)))
     monkeypatch.delenv(jit.ENV, raising=False)
-    assert out[0][1]._frame_kernel is not None and out[0][1]._feed_kernel is not None
-    assert out[1][1]._frame_kernel is None and out[1][1]._feed_kernel is None
+    assert out[0][1]._frame_kernel is not None
+    assert out[1][1]._frame_kernel is None
     return out
 
 
@@ -168,13 +167,13 @@ def test_kernel_and_numpy_actions_agree_on_damaged_streams(skeleton, monkeypatch
     assert sum(usual) > frames // 3                # the kernel ran for most frames
 
 
-def test_the_feed_kernel_adds_as_add_readings_bit_for_bit(monkeypatch):
-    """Random frames into two aligners: one through ``_add_frame_kernel``, one through
+def test_the_kernel_adds_as_add_readings_bit_for_bit(monkeypatch):
+    """Random frames into two aligners: one through ``_frame_kernel`` (``_ADD``), one through
     ``add_readings`` / ``add_all_readings`` (where the kernel declines, both through the
     numpy path): the same history, uniform times and readings, and nothing written by a
     declined call."""
     monkeypatch.delenv(jit.ENV, raising=False)
-    kernel = time_alignment._add_frame_kernel.compiled()
+    kernel = live_mocap._frame_kernel.compiled()
     rng = np.random.default_rng(3)
     for n, extra in ((12, 0), (4, 3), (1, 0)):
         new, old = TimeAligner(n, depth=4), TimeAligner(n, depth=4)
@@ -198,10 +197,11 @@ def test_the_feed_kernel_adds_as_add_readings_bit_for_bit(monkeypatch):
                 sample = np.full(m, t, dtype=np.int64)
             timed = kind != 4
             before = (new._history.copy(), readings_new.copy(), valid_out.copy())
-            code = kernel(pos if k % 5 else pos[:, :], quat, valid,
+            uniform = np.zeros(2)
+            code = kernel(live_mocap._ADD, pos if k % 5 else pos[::-1][::-1], quat, valid,
                           sample if timed else live_mocap._NO_SAMPLES, t * 1e-9,
-                          has_position, readings_new, valid_out, new._history,
-                          new.frame_uniform)
+                          has_position, readings_new, valid_out, new._history, uniform,
+                          0.0, *_frame_buffers(n))
             readings_old[:, :3] = pos[:n] if has_position else np.nan
             readings_old[:, 3:] = quat[:n]
             if valid[:n].all():
@@ -224,11 +224,17 @@ def test_the_feed_kernel_adds_as_add_readings_bit_for_bit(monkeypatch):
             np.testing.assert_array_equal(new._history, old._history)
             if code == 1:
                 assert old._uniform_s is not None and old._uniform_rows is None
-                assert new.frame_uniform.tolist() == [old._uniform_s, old._uniform_before_s]
+                assert uniform.tolist() == [old._uniform_s, old._uniform_before_s]
             else:
                 assert old._uniform_s is None
             valid_out[:] = False
         assert taken > 100 and declined > 50
+
+
+def _frame_buffers(n):
+    """_frame_kernel's arguments after the add's, for an add alone."""
+    return (np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 9, 16)), np.zeros((n, 3, 3)),
+            np.zeros(15), -1, np.eye(4), np.zeros(3))
 
 
 def test_the_frame_kernel_equals_the_numpy_pieces(monkeypatch):
@@ -256,7 +262,13 @@ def test_the_frame_kernel_equals_the_numpy_pieces(monkeypatch):
         place = rng.normal(size=15)
         location = int(rng.integers(-1, n))
         gm, loc = np.eye(4), np.zeros(3)
-        kernel(aligner._history, out_pos, out_q, quadratic, rot, place, location, gm, loc)
+        readings = np.zeros((n, 7))
+        valid = np.ones(n, dtype=bool)
+        done = kernel(live_mocap._FRAME, readings, readings, valid, live_mocap._NO_SAMPLES,
+                      0.0, False, readings, valid, aligner._history, np.zeros(2), 0.0,
+                      out_pos, out_q, quadratic, rot, place, location, gm, loc)
+        assert done & live_mocap._FRAME_DONE
+        np.testing.assert_array_equal(readings, 0.0)
         np.testing.assert_array_equal(out_pos, want_pos)
         np.testing.assert_array_equal(out_q, want_q)
         np.testing.assert_allclose(rot, want_rot, rtol=0.0, atol=1e-15 * (
@@ -281,14 +293,13 @@ import sys
 from mocapd.animation.agent import Agent
 from mocapd.models.humanoid import build_humanoid
 action = Agent("a", build_humanoid()).create_action("live-mocap", "live")
-print(action._frame_kernel is not None, action._feed_kernel is not None,
-      "numba" in sys.modules)
+print(action._frame_kernel is not None, "numba" in sys.modules)
 """
 
 
 def test_a_process_with_the_switch_off_runs_the_numpy_path_without_numba():
-    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False False"
+    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False"
 
 
 def test_a_process_with_the_switch_on_runs_the_kernels():
-    assert run_python(_PROBE) == "True True True"
+    assert run_python(_PROBE) == "True True"
