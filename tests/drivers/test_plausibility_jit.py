@@ -165,6 +165,13 @@ def _layout(rng: np.random.Generator, a: np.ndarray) -> np.ndarray:
     return a
 
 
+#: frames per stream: at 150 the twelve streams of every shape reach each line-to-line
+#: step of ``drivers/plausibility.py`` (the kernel's and the numpy path's) that 300 did
+#: (measured with a line tracer and the kernel's ``py_func``), both memory layouts, the
+#: sign-flip test on and off, some sensors lost and none
+FRAMES = 150
+
+
 @pytest.mark.parametrize("shape", sorted(SHAPES))
 def test_the_kernel_decides_and_holds_as_the_numpy_path(shape, monkeypatch):
     n, has_position, period_ns = SHAPES[shape]
@@ -179,9 +186,9 @@ def test_the_kernel_decides_and_holds_as_the_numpy_path(shape, monkeypatch):
         faults = (0.0, 0.5, 1.0, 3.0)[seed % 4]
         period = int(period_ns * rng.uniform(0.5, 2.0))
         if seed % 2 == 0:
-            frames = _steady_stream(rng, n, has_position, period, 300)
+            frames = _steady_stream(rng, n, has_position, period, FRAMES)
         else:
-            frames = stream(n, has_position, period, 300, seed, faults, limits)
+            frames = stream(n, has_position, period, FRAMES, seed, faults, limits)
         decided: list[bool] = []  # the numpy path's usual-frame tests
         steady = numpy_path._check_steady
 
@@ -192,7 +199,7 @@ def test_the_kernel_decides_and_holds_as_the_numpy_path(shape, monkeypatch):
 
         numpy_path._check_steady = recording
         for k, (p, q, valid, t_ns) in enumerate(frames):
-            if k == 150 and seed % 2:  # a new session mid-stream
+            if k == FRAMES // 2 and seed % 2:  # a new session mid-stream
                 compiled.reset()
                 numpy_path.reset()
             if faults:
