@@ -249,30 +249,25 @@ def read_png(data: bytes) -> np.ndarray:
         elif kind == b"IDAT":
             idat += body
     raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(height, 1 + width * channels)
-    out = np.zeros((height, width * channels), np.int32)
-    prev = np.zeros(width * channels, np.int32)
-    bpp = channels
-    for y in range(height):
-        kind, line = raw[y, 0], raw[y, 1:].astype(np.int32)
-        if kind == 0:
-            row = line
-        elif kind == 1:  # Sub: a running sum per channel
-            row = np.cumsum(line.reshape(width, bpp), axis=0).reshape(-1) % 256
-        elif kind == 2:
-            row = (line + prev) % 256
-        else:
-            row = np.zeros_like(line)
-            for x in range(width * bpp):
-                a = row[x - bpp] if x >= bpp else 0
-                b = prev[x]
-                if kind == 3:
-                    row[x] = (line[x] + (a + b) // 2) % 256
-                else:  # Paeth
-                    c = prev[x - bpp] if x >= bpp else 0
-                    p = a + b - c
-                    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
-                    pred = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
-                    row[x] = (line[x] + pred) % 256
-        out[y] = row
-        prev = row
-    return out.reshape(height, width, channels).astype(np.uint8)
+    # A filter predicts a pixel from its left (a), upper (b) and upper-left (c) neighbours,
+    # decoded before it: the pixels of one anti-diagonal (x + y constant) depend only on
+    # the diagonals before, so each diagonal is undone in one step. ``out`` holds the
+    # image with a zero row above and a zero column to the left (PNG's "outside is 0").
+    stride = width + 1
+    out = np.zeros(((height + 1) * stride, channels), np.int16)
+    lines = raw[:, 1:].reshape(height * width, channels).astype(np.int16)
+    kinds = raw[:, 0]
+    for d in range(height + width - 1):
+        ys = np.arange(max(0, d - width + 1), min(height, d + 1))
+        here = (ys + 1) * stride + (d - ys) + 1
+        a, b, c = out[here - 1], out[here - stride], out[here - stride - 1]
+        kind = kinds[ys][:, None]
+        p = a + b - c
+        pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
+        pred = np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))  # Paeth
+        pred = np.where(kind == 3, (a + b) >> 1, pred)
+        pred = np.where(kind == 2, b, pred)
+        pred = np.where(kind == 1, a, pred)
+        pred = np.where(kind == 0, 0, pred)
+        out[here] = (lines[ys * width + d - ys] + pred) & 255
+    return out.reshape(height + 1, stride, channels)[1:, 1:].astype(np.uint8)
