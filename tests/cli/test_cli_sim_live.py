@@ -162,15 +162,19 @@ def test_live_flock_byte_faults_damage_what_it_sends(serve):
     assert noisy.stop() == 0
 
 
-def test_live_flock_stall_swallows_what_it_would_have_sent(serve):
-    # The stall runs from when the simulator serves (after this process started it) for
-    # 10 s: long enough that the first POINT falls inside it on a loaded machine.
-    need("flock")
-    served = serve("flock", "--stall", "0:10", "--duration", "40")
+def _stalled_point(serve, stall: float) -> bool:
+    """Serve a flock stalled for ``stall`` s from the start and POINT it: True if the
+    first POINT was swallowed and one once the stall was over answered; False if the
+    first was answered, which the stall allows only once it has ended."""
+    served = serve("flock", "--stall", f"0:{stall:g}", "--duration", "40")
     path = served.path()
     with serial.Serial(path, 115200, timeout=0.3) as port:
         port.write(POINT)
-        assert port.read(RECORD) == b""  # stalled: the reply is lost, not delayed
+        first = port.read(RECORD)
+        if first:
+            assert time.monotonic() - served.started >= stall, first  # never before
+            assert served.stop() == 0
+            return False
         replies: list[bytes] = []
 
         def answered() -> bool:  # once the stall is over, a POINT gets its record
@@ -180,8 +184,19 @@ def test_live_flock_stall_swallows_what_it_would_have_sent(serve):
             return len(replies[-1]) == RECORD
 
         assert wait_until(answered, 60.0)
-        assert time.monotonic() - served.started >= 10.0  # the stall lasted what was asked
+        assert time.monotonic() - served.started >= stall  # the stall lasted what was asked
     assert served.stop() == 0
+    return True
+
+
+def test_live_flock_stall_swallows_what_it_would_have_sent(serve):
+    # The stall runs from when the simulator serves (after this process started it). A
+    # 2 s stall holds the first POINT on a quiet machine; where that POINT came after it
+    # (a loaded machine was slow to send it) the test cannot tell, and runs again with a
+    # 10 s stall: long enough that the first POINT falls inside it on a loaded machine.
+    need("flock")
+    assert _stalled_point(serve, 2.0) or _stalled_point(serve, 10.0), (
+        "no POINT fell inside even the 10 s stall")
 
 
 @pytest.mark.parametrize("model", ["flock", "fastrak", "xsens-can"])
