@@ -245,6 +245,17 @@ def matrix_to_quat_single(r: np.ndarray) -> np.ndarray:
     through ``matrix_to_quat`` itself.
     """
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = r.tolist()
+    q = quat_of_floats(m00, m01, m02, m10, m11, m12, m20, m21, m22)
+    if q is None:
+        return matrix_to_quat(r)
+    return np.array(q)
+
+
+def quat_of_floats(m00: float, m01: float, m02: float, m10: float, m11: float, m12: float,
+                   m20: float, m21: float, m22: float
+                   ) -> tuple[float, float, float, float] | None:
+    """:func:`matrix_to_quat_single` of a rotation matrix given as Python floats (row by
+    row), as a tuple; None for a non-finite or degenerate matrix (``matrix_to_quat``'s)."""
     diag = (1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
             1 - m00 - m11 + m22)
     best = max(range(4), key=diag.__getitem__)  # the first of equal maxima, as argmax
@@ -258,7 +269,7 @@ def matrix_to_quat_single(r: np.ndarray) -> np.ndarray:
         q = (m10 - m01, m02 + m20, m12 + m21, diag[3])
     norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if not (math.isfinite(norm) and norm > EPS):
-        return matrix_to_quat(r)
+        return None
     if q[0] < 0:
         norm = -norm
-    return np.array([q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm])
+    return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)

@@ -39,6 +39,7 @@ from mocapd.protocol.schema import (
     Stamps,
     _index_list,
 )
+from mocapd.rotations import quat_of_floats
 
 _DOUBLE = struct.Struct(">d")
 #: the packed ``"key"`` of every stamp field
@@ -151,6 +152,29 @@ class PostureLayout:
             self.timecode_tail = pack("timecode_rate") + pack(timecode_rate)
 
 
+class _LiveLayout:
+    """The constant parts of a layout without bones or timecode, as
+    :meth:`PostureEncoder.encode_live` joins them, and the struct of the Global Motion
+    position and quaternion with their heads."""
+
+    def __init__(self, layout: PostureLayout) -> None:
+        self.head = layout.head
+        self.after_seq = layout.after_seq
+        self.dof_head, self.position_head, self.quaternion_head = layout.floats_heads[:3]
+        self.joints_head = layout.floats_heads[3] if layout.n_nodes is not None else b""
+        self.gm = struct.Struct(f"<{len(self.position_head)}s3f{len(self.quaternion_head)}s4f")
+        self.before_actions = layout.before_actions
+        self.before_stamps = layout.before_stamps
+
+
+# errstate as a decorator, as _wire's
+@np.errstate(over="ignore")
+def _wire_of(array: np.ndarray) -> tuple[np.ndarray, bool]:
+    """:func:`_wire` of one array (a cast, no concatenation)."""
+    wire = array.astype(WIRE_FLOAT, casting="same_kind")
+    return wire, math.isfinite(wire @ wire)
+
+
 class _TemplateEncoder:
     """The frames of one topic: a template path (``_fast``: None at the first doubt)
     and :func:`codec.encode` for what it leaves; ``fast`` and ``general`` count the
@@ -193,6 +217,8 @@ class PostureEncoder(_TemplateEncoder):
         #: the last skeleton version seen and its packed form
         self._version: int = -1
         self._packed_version = b""
+        #: per (DOF count, node count or None), the constants of :meth:`encode_live`
+        self._live: dict[tuple[int, int | None], _LiveLayout] = {}
         #: the last bone indices seen, as (dtype, bytes), and their validated tuple
         self._indices_key: tuple[str, bytes] | None = None
         self._indices: tuple[int, ...] | None = None
@@ -277,6 +303,69 @@ class PostureEncoder(_TemplateEncoder):
         if rate is not None:
             parts += (layout.before_label, pack(label), layout.before_frame, pack_uint(frame),
                       layout.timecode_tail)
+        return b"".join(parts)
+
+    def encode_live(self, seq: int, version: int, dof: np.ndarray, gm: np.ndarray,
+                    joints: np.ndarray | None, actions: Any, stamps: Any) -> bytes | None:
+        """The frame of the posture of these parts, ``gm`` (4, 4) giving its Global Motion
+        position and quaternion (:func:`mocapd.rotations.matrix_to_quat_single` of its
+        rotation), no bones and no timecode: :meth:`encode`'s bytes for that message,
+        built without the message, its position and quaternion arrays or numpy calls on
+        them. None when unsure (the caller then builds the message and encodes it);
+        counted in ``fast`` when it gives a frame."""
+        if (type(seq) is not int or not 0 <= seq <= UINT64_MAX
+                or type(version) is not int or not 0 <= version <= UINT64_MAX
+                or type(dof) is not np.ndarray or dof.ndim != 1 or dof.dtype.kind != "f"
+                or type(gm) is not np.ndarray or gm.shape != (4, 4) or gm.dtype.kind != "f"):
+            return None
+        (m00, m01, m02, px), (m10, m11, m12, py), (m20, m21, m22, pz), _ = gm.tolist()
+        quaternion = quat_of_floats(m00, m01, m02, m10, m11, m12, m20, m21, m22)
+        if quaternion is None or not math.isfinite(px + py + pz):
+            return None
+        w, x, y, z = quaternion
+        if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
+            return None
+        n_dof = dof.shape[0]
+        if joints is None:
+            n_nodes = None
+            wire, finite = _wire_of(dof)
+        else:
+            if not (type(joints) is np.ndarray and joints.ndim == 2 and joints.shape[1] == 3
+                    and joints.dtype.kind == "f"):
+                return None
+            n_nodes = joints.shape[0]
+            wire, finite = _wire([dof, joints.reshape(-1)])
+        if not finite:
+            return None
+        actions = self._actions(actions)
+        stamps = _stamps(stamps)
+        if actions is None or stamps is None:
+            return None
+        key = (n_dof, n_nodes)
+        live = self._live.get(key)
+        if live is None:
+            if len(self._live) >= _LAYOUTS_MAX:
+                self._live.clear()
+            live = self._live[key] = _LiveLayout(PostureLayout(self.agent, n_dof, n_nodes,
+                                                               None, None))
+        try:  # the position and quaternion with their heads: float32 as numpy casts them
+            gm_part = live.gm.pack(live.position_head, px, py, pz, live.quaternion_head,
+                                   w, x, y, z)
+        except OverflowError:  # a coordinate beyond float32: the general path says so
+            return None
+        if version != self._version:
+            self._packed_version, self._version = pack_uint(version), version
+        if n_nodes is None:
+            parts = (self.prefix, live.head, pack_uint(seq), live.after_seq,
+                     self._packed_version, live.dof_head, wire, gm_part, live.before_actions,
+                     actions, live.before_stamps, stamps)
+        else:
+            floats = memoryview(wire)
+            parts = (self.prefix, live.head, pack_uint(seq), live.after_seq,
+                     self._packed_version, live.dof_head, floats[:n_dof], gm_part,
+                     live.joints_head, floats[n_dof:], live.before_actions, actions,
+                     live.before_stamps, stamps)
+        self.fast += 1
         return b"".join(parts)
 
     def _bone_indices(self, indices: Any, n_bones: int) -> tuple[int, ...] | bool | None:

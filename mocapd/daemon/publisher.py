@@ -210,23 +210,28 @@ class Publisher:
         topic = encoder.topic
         stamps.publish_ns = time.monotonic_ns()
         stamps.publish_wall_ns = time.time_ns()
-        message = PostureMessage(
-            agent=agent, seq=self._seq.get(topic, 0), skeleton_version=skeleton_version,
-            dof=dof, gm_position=gm[:3, 3], gm_quaternion=matrix_to_quat_single(gm[:3, :3]),
-            joints=joints, actions=actions, stamps=stamps,
-        )
-        if bones is not None:
-            (message.bones_root, message.bones, message.bone_indices,
-             message.bones_rig) = bones
-        if timecode is not None:
-            message.timecode, message.frame, message.timecode_rate = timecode
-        try:  # (no helper call in the way: every posture)
-            frame = encoder.encode(message)
-        except ProtocolError as exc:
-            self._refused(encoder, exc)
-            for rec in self.recordings.get(agent, ()):
-                rec.errors += 1
-            return False
+        seq = self._seq.get(topic, 0)
+        # The usual posture straight to its frame; the message only for the others.
+        frame = None if bones is not None or timecode is not None else encoder.encode_live(
+            seq, skeleton_version, dof, gm, joints, actions, stamps)
+        if frame is None:
+            message = PostureMessage(
+                agent=agent, seq=seq, skeleton_version=skeleton_version, dof=dof,
+                gm_position=gm[:3, 3], gm_quaternion=matrix_to_quat_single(gm[:3, :3]),
+                joints=joints, actions=actions, stamps=stamps,
+            )
+            if bones is not None:
+                (message.bones_root, message.bones, message.bone_indices,
+                 message.bones_rig) = bones
+            if timecode is not None:
+                message.timecode, message.frame, message.timecode_rate = timecode
+            try:  # (no helper call in the way)
+                frame = encoder.encode(message)
+            except ProtocolError as exc:
+                self._refused(encoder, exc)
+                for rec in self.recordings.get(agent, ()):
+                    rec.errors += 1
+                return False
         sent = self._send_frame(topics.POSTURE, topic, frame)
         recordings = self.recordings.get(agent)
         if recordings:
