@@ -140,24 +140,44 @@ def test_relay_refuses_off_loopback_without_keys_and_needs_upstream():
         Relay([], "tcp://127.0.0.1:0")
 
 
-def test_relay_cli_runs_and_stops(daemons, capsys):
+def _relay_cli(daemons, seconds: float) -> tuple[int, dict[str, list]]:
+    """``mocapd relay --seconds seconds`` on the two daemons in a thread, a subscriber on
+    its XPUB until it had a posture of each or the relay stopped: (exit code, what the
+    subscriber got)."""
     with zmq.Context() as context, context.socket(zmq.PUB) as probe:
         port = probe.bind_to_random_port("tcp://127.0.0.1")
     endpoint = f"tcp://127.0.0.1:{port}"
     result: dict[str, int] = {}
     thread = threading.Thread(target=lambda: result.setdefault("rc", main(
         ["relay", "--xsub", f"{daemons[0].endpoint},{daemons[1].endpoint}", "--xpub",
-         endpoint, "--seconds", "8"])))
+         endpoint, "--seconds", f"{seconds:g}"])))
     thread.start()
+    got: dict[str, list] = {}
     try:
         with Subscriber(endpoint) as sub:  # connects whenever the relay binds
-            got = _collect(sub, _has("posture.alice", "posture.bob"), timeout=8.0)
+            both = _has("posture.alice", "posture.bob")
+            deadline = time.monotonic() + seconds + 60.0  # for a loaded machine
+            while not both(got) and thread.is_alive():
+                assert time.monotonic() < deadline, {k: len(v) for k, v in got.items()}
+                message = sub.recv(timeout=0.1)
+                if message is not None:
+                    got.setdefault(message.topic, []).append(message)
     finally:
         thread.join(60.0)
-    assert result["rc"] == 0
+    return result["rc"], got
+
+
+def test_relay_cli_runs_and_stops(daemons, capsys):
+    # 2 s suffice on a quiet machine; where a loaded one had the relay stop before the
+    # subscriber saw both agents, again for 8 s
+    for seconds in (2.0, 8.0):
+        rc, got = _relay_cli(daemons, seconds)
+        assert rc == 0
+        err = capsys.readouterr().err
+        assert "mocapd relay: forwarded" in err
+        if got.get("posture.alice") and got.get("posture.bob"):
+            break
     assert got.get("posture.alice") and got.get("posture.bob")
-    err = capsys.readouterr().err
-    assert "mocapd relay: forwarded" in err
 
 
 def test_relay_cli_usage_errors(capsys):
