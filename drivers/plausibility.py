@@ -59,6 +59,8 @@ from mocapd.numpy_direct import einsum as _einsum
 
 #: what ``ndarray.all`` calls, without its Python layer
 _all_of = np.logical_and.reduce
+_BOOL = np.dtype(bool)
+_FLOAT64 = np.dtype(np.float64)
 
 #: Peak linear speed of a body segment, m/s: a fast hand (punch, throw) reaches about 10.
 HUMAN_PEAK_SPEED = 10.0
@@ -402,9 +404,17 @@ class PlausibilityFilter:
             t = self._t
             rt = self._rates_t = now
         self._last_ns = received_ns
-        valid = np.asarray(frame.valid, dtype=bool)
-        pos = np.asarray(frame.position, dtype=float)
-        quat = np.asarray(frame.orientation, dtype=float)
+        # (np.asarray only for arrays of another kind: for a decoder's frame, whose
+        # arrays it would return as they are, it is a call a frame each)
+        valid = frame.valid
+        if valid.__class__ is not np.ndarray or valid.dtype is not _BOOL:
+            valid = np.asarray(valid, dtype=bool)
+        pos = frame.position
+        if pos.__class__ is not np.ndarray or pos.dtype is not _FLOAT64:
+            pos = np.asarray(pos, dtype=float)
+        quat = frame.orientation
+        if quat.__class__ is not np.ndarray or quat.dtype is not _FLOAT64:
+            quat = np.asarray(quat, dtype=float)
         checked_pos = pos if frame.has_position and pos.shape == (n, 3) else None
         if self._steady:
             if t - self._steady_t <= lim.gap and valid.tobytes() == self._mask_bytes:
@@ -415,7 +425,7 @@ class PlausibilityFilter:
                 else:
                     # _check_steady in one compiled call (its times here)
                     since = t - self._steady_t
-                    held = HELD_FRAMES * self.period
+                    held = HELD_FRAMES * period
                     if held < since:
                         since = held
                     done = kernel(quat, quat if checked_pos is None else checked_pos,
