@@ -336,11 +336,17 @@ class HostedStream:
         rate = baudrate if isinstance(baudrate, int) and baudrate > 0 else 115200
         self._ahead = math.ceil(rate / 10 * WAKE_AHEAD_S)
         #: the link as the driver sees it in the host's thread
-        self._view = _HostedLink(link)
+        view = self._view = _HostedLink(link)
+        driver = device.driver
+        #: a driver with a stream reader of its own reads only what is there (timeout
+        #: 0): it reads the link the view wraps, and the stop is checked here, as the
+        #: view's read would check it
+        self._stop_checked = view._flagged and \
+            type(driver).stream_reader is not DeviceDriver.stream_reader
         #: ``read_frames(view, 0)`` as the driver offers it in one call, and the
         #: driver's ``bytes_to_frame`` (bound once: both run each read)
-        self._read = device.driver.stream_reader(self._view)
-        self._bytes_to_frame = device.driver.bytes_to_frame
+        self._read = driver.stream_reader(view._raw if self._stop_checked else view)
+        self._bytes_to_frame = driver.bytes_to_frame
 
     def on_readable(self) -> bool:
         """Read and deliver what the port has (host thread); False: hand it back."""
@@ -349,8 +355,35 @@ class HostedStream:
             return False
         self.reads += 1
         if self._vmin > _VMIN_WHOLE_READ:
-            self._lower_vmin()  # else a read returns 64 bytes (Linux)
+            # Else a read returns 64 bytes (Linux): the VMIN the frame will want once
+            # the bytes in are read, if they do not complete it and it is at most 64
+            # (what the driver needed less what is in), else 1.
+            n = 1
+            try:
+                fcntl.ioctl(self.fd, termios.FIONREAD, self._inq, True)
+            except (OSError, ValueError, TypeError):
+                pass
+            else:
+                left = self._needed - self._inq[0]
+                if left > 0:
+                    ahead = self._ahead
+                    wanted = left - ahead if left > 2 * ahead else left
+                    if wanted <= _VMIN_WHOLE_READ:
+                        n = wanted
+            raw = self._raw  # set: the VMIN above 64 is this stream's
+            if raw is None:
+                self._set_vmin(n)
+            else:
+                raw[self._raw_vmin] = n
+                try:
+                    fcntl.ioctl(self.fd, _TCSETS, raw)
+                except (OSError, ValueError, TypeError):
+                    self._vmin_unusable = True
+                else:
+                    self._vmin = n
         try:
+            if self._stop_checked and self._view._stop.asked:  # type: ignore[union-attr]
+                raise DeviceStopped("device stopping")
             frames = self._read()
         except Exception as exc:  # LinkLost, DeviceError...: the reader thread handles it
             self.error = exc
@@ -393,34 +426,6 @@ class HostedStream:
                         self._vmin_unusable = True
                     else:
                         self._vmin = wanted
-
-    def _lower_vmin(self) -> None:
-        """Before a read at a VMIN above 64: the VMIN the frame will want once the bytes
-        in are read, if they do not complete it and it is at most 64 (what the driver
-        needed less what is in), else 1."""
-        n = 1
-        try:
-            fcntl.ioctl(self.fd, termios.FIONREAD, self._inq, True)
-        except (OSError, ValueError, TypeError):
-            pass
-        else:
-            left = self._needed - self._inq[0]
-            if left > 0:
-                ahead = self._ahead
-                wanted = left - ahead if left > 2 * ahead else left
-                if wanted <= _VMIN_WHOLE_READ:
-                    n = wanted
-        raw = self._raw  # set: the VMIN above 64 is this stream's
-        if raw is None:
-            self._set_vmin(n)
-            return
-        raw[self._raw_vmin] = n
-        try:
-            fcntl.ioctl(self.fd, _TCSETS, raw)
-        except (OSError, ValueError, TypeError):
-            self._vmin_unusable = True
-        else:
-            self._vmin = n
 
     def _set_vmin(self, n: int) -> None:
         """Have the port report readable once ``n`` bytes are in (its VMIN)."""

@@ -123,7 +123,9 @@ class DeviceDriver(ABC):
     def stream_reader(self, link: Link) -> Callable[[], list[SensorFrame]]:
         """A callable that does what ``read_frames(link, 0)`` does (what the link has,
         decoded, through the plausibility stage), for a stream host that calls it each
-        time the port is readable. A driver may return one with fewer calls per read."""
+        time the port is readable. A driver may return one with fewer calls per read; it
+        must then only read what is there (timeout 0): the host gives it the link under
+        its own stop check (``HostedStream``)."""
         return functools.partial(self.read_frames, link, 0.0)
 
     def bytes_to_frame(self) -> int:
