@@ -386,7 +386,8 @@ class OrientationSolver:
             if key != self._held_key:
                 self._held_sensors[:-1] = held
                 parent = self._held_sensors[self._fit_parent_sensor]
-                self._held_rows = np.flatnonzero(parent & self._full)
+                self._held_mask = parent & self._full
+                self._held_rows = np.flatnonzero(self._held_mask)
                 self._held_key = key
             self._gimbal_rows = self._held_rows if self._held_rows.size else None
         if segment_rot.__class__ is not np.ndarray or segment_rot.dtype is not _FLOAT64:
@@ -524,74 +525,83 @@ class OrientationSolver:
         # Else, when no full joint is near its lock (nor a NaN sine), only the first
         # branch does not fit: straight to the branch choice.
         no_lock = False
-        if self._gimbal_rows is None:
+        kernel = self._angles_kernel
+        if kernel is not None:
+            # the check (or under held parents _lock_and_first), the clamped first
+            # branch and the branch choice in one call (_angles_kernel); -1: a lock
+            # near, no_lock stays False
+            under_held = self._gimbal_rows is not None
+            if not under_held and self._check_lam != self.lock_resolution:
+                self._set_check_reach()
+            k = self._buffer
+            previous = self._previous
+            published = self._published
+            free = self._free
+            # the rotation limit's step test (_limit_steps) in the same call
+            max_step = self.max_step
+            test = published is not None and bool(max_step) and max_step < np.pi
+            if test and max_step != self._cos_of:
+                self._cos_max_step = float(np.cos(max_step))
+                self._cos_of = max_step
+            path = kernel(self._gy, self._kernel_consts, self._check_reach,
+                          self._cf_weights, self._value_buffers[k],
+                          self._no_previous if previous is None else previous,
+                          previous is not None, self._branch_chosen, self._branch_alt,
+                          self._check_d, self._kernel_scratch, self._out_take, raw,
+                          test, published if test else raw,
+                          self._never_free if free is None else free, free is not None,
+                          self._cos_max_step, self._step, self._previous_alt, under_held,
+                          self._held_mask if under_held else self._no_alt,
+                          self.lock_resolution)
+            if path >= 0:
+                self._steps_over = path >= 4
+                path &= 3
+                first = self._chosen_views[k]
+                if path == 0:
+                    self._previous = first
+                    self._previous_alt = self._no_alt
+                elif path == 1:
+                    self._previous = first
+                    self._previous_alt = self._cf_alt
+                elif path == 2:
+                    self._previous = self._branch_chosen
+                    self._previous_alt = self._branch_alt
+                else:
+                    self._previous = self._branch_chosen
+                    self._previous_alt = self._no_alt
+                return None
+        elif self._gimbal_rows is None:
             if self._check_lam != self.lock_resolution:
                 self._set_check_reach()
             k = self._buffer
-            kernel = self._angles_kernel
-            if kernel is not None:
-                # the check, the clamped first branch and the branch choice in one call
-                # (_angles_kernel); -1: a lock near, no_lock stays False
-                previous = self._previous
-                published = self._published
-                free = self._free
-                # the rotation limit's step test (_limit_steps) in the same call
-                max_step = self.max_step
-                test = published is not None and bool(max_step) and max_step < np.pi
-                if test and max_step != self._cos_of:
-                    self._cos_max_step = float(np.cos(max_step))
-                    self._cos_of = max_step
-                path = kernel(self._gy, self._kernel_consts, self._check_reach,
-                              self._cf_weights, self._value_buffers[k],
-                              self._no_previous if previous is None else previous,
-                              previous is not None, self._branch_chosen, self._branch_alt,
-                              self._check_d, self._kernel_scratch, self._out_take, raw,
-                              test, published if test else raw,
-                              self._never_free if free is None else free, free is not None,
-                              self._cos_max_step, self._step)
-                if path >= 0:
-                    self._steps_over = path >= 4
-                    path &= 3
+            first = np.multiply(self._check, self._check_flip, out=self._check_rows[k])
+            d = np.subtract(first, self._check_mid, out=self._check_d)
+            np.abs(d, out=d)
+            if _all(np.less_equal(d, self._check_reach, out=self._check_ok), axis=None):
+                first = self._chosen_views[k]
+                self._previous = first
+                self._previous_alt = self._no_alt
+                return first
+            no_lock = bool(_all(self._check_ok_lock))
+            # No lock near: the first branch (signs applied) and its |a - mid| are in
+            # the fast check's buffers. A miss that only a clamp of the first branch
+            # mends (a straight elbow's rounding past its limit) needs no branch choice.
+            # (_clamped_first inline: one Python call less a frame)
+            if no_lock and self._cf_bound is not None:
+                np.subtract(self._check_d3, self._cf_h, out=self._cf_e)
+                np.maximum(self._cf_e, 0.0, out=self._cf_p)
+                np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
+                if _all(np.greater(self._cf_sums, self._cf_bound, out=self._cf_ok),
+                        axis=None):
                     first = self._chosen_views[k]
-                    if path == 0:
-                        self._previous = first
-                        self._previous_alt = self._no_alt
-                    elif path == 1:
-                        self._previous = first
-                        self._previous_alt = self._cf_alt
-                    else:
-                        self._previous = self._branch_chosen
-                        self._previous_alt = self._branch_alt
-                    return None
-            else:
-                first = np.multiply(self._check, self._check_flip, out=self._check_rows[k])
-                d = np.subtract(first, self._check_mid, out=self._check_d)
-                np.abs(d, out=d)
-                if _all(np.less_equal(d, self._check_reach, out=self._check_ok), axis=None):
-                    first = self._chosen_views[k]
+                    t = np.subtract(self._cf_centre, first, out=self._cf_t)
+                    np.mod(t, _TWO_PI, out=t)
+                    np.fmax(t, self._cf_low, out=t)
+                    np.fmin(t, self._cf_high, out=t)
+                    np.subtract(self._cf_centre, t, out=first)
                     self._previous = first
-                    self._previous_alt = self._no_alt
+                    self._previous_alt = self._cf_alt
                     return first
-                no_lock = bool(_all(self._check_ok_lock))
-                # No lock near: the first branch (signs applied) and its |a - mid| are in
-                # the fast check's buffers. A miss that only a clamp of the first branch
-                # mends (a straight elbow's rounding past its limit) needs no branch choice.
-                # (_clamped_first inline: one Python call less a frame)
-                if no_lock and self._cf_bound is not None:
-                    np.subtract(self._check_d3, self._cf_h, out=self._cf_e)
-                    np.maximum(self._cf_e, 0.0, out=self._cf_p)
-                    np.matmul(self._cf_terms, self._cf_weights, out=self._cf_sums)
-                    if _all(np.greater(self._cf_sums, self._cf_bound, out=self._cf_ok),
-                            axis=None):
-                        first = self._chosen_views[k]
-                        t = np.subtract(self._cf_centre, first, out=self._cf_t)
-                        np.mod(t, _TWO_PI, out=t)
-                        np.fmax(t, self._cf_low, out=t)
-                        np.fmin(t, self._cf_high, out=t)
-                        np.subtract(self._cf_centre, t, out=first)
-                        self._previous = first
-                        self._previous_alt = self._cf_alt
-                        return first
         both = self._both
         angles = both[:n]
         angles[...] = self._y_angles
@@ -1121,13 +1131,16 @@ class OrientationSolver:
             consts[:, column:column + 3] = both[:n]
             consts[:, column + 3:column + 6] = both[n:]
         consts[:, _K_PENALTY] = self._alt_penalty
+        consts[:, _K_FULL] = self._full
+        consts[:, _K_FIT_MID:_K_FIT_MID + 3] = self._fit_mid
+        consts[:, _K_FIT_REACH:_K_FIT_REACH + 3] = self._fit_reach
         self._kernel_consts = consts
         # the branch choice's angles and winners (``_previous`` and ``_previous_alt``
         # after a branch choice of the kernel), its work rows, and the last frame's
         # angles before the first
         self._branch_chosen = np.zeros((n, 3))
         self._branch_alt = np.zeros(n, dtype=bool)
-        self._kernel_scratch = np.empty((n, 8))
+        self._kernel_scratch = np.empty((n, 10))
         self._no_previous = np.zeros((n, 3))
         self._never_free = np.zeros(len(self.rest_values), dtype=bool)
         self._steps_over = False
@@ -1309,29 +1322,40 @@ def _split_trig_kernel(log_g: np.ndarray, s: np.ndarray, angle: np.ndarray,
 # Per fitted joint, the constants of _angles_kernel: column offsets into one (n, 45) row.
 _K_FLIP5, _K_MID5, _K_CF_H, _K_CF_BOUND, _K_FLIP = 0, 5, 10, 20, 23
 _K_CENTRE, _K_LOW, _K_HIGH, _K_PENALTY = 26, 32, 38, 44
-_K_WIDTH = 45
+_K_FULL, _K_FIT_MID, _K_FIT_REACH = 45, 46, 49
+_K_WIDTH = 52
 
 
 @jit.njit("intp(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1],"
           " float64[::1], Array(float64, 2, 'A', readonly=True), boolean,"
           " float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1], intp[::1],"
           " float64[::1], boolean, Array(float64, 1, 'A', readonly=True),"
-          " Array(boolean, 1, 'A', readonly=True), boolean, float64, float64[::1])")
+          " Array(boolean, 1, 'A', readonly=True), boolean, float64, float64[::1],"
+          " Array(boolean, 1, 'A', readonly=True), boolean,"
+          " Array(boolean, 1, 'A', readonly=True), float64)")
 def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                    weights: np.ndarray, values: np.ndarray, previous: np.ndarray,
                    has_previous: bool, chosen: np.ndarray, chosen_alt: np.ndarray,
                    check_d: np.ndarray, scratch: np.ndarray, take: np.ndarray,
                    raw: np.ndarray, test_steps: bool, published: np.ndarray,
                    free: np.ndarray, has_free: bool, cos_max_step: float,
-                   step: np.ndarray) -> int:
+                   step: np.ndarray, previous_alt: np.ndarray, under_held: bool,
+                   held: np.ndarray, lock_resolution: float) -> int:
     """:meth:`OrientationSolver._angles` after the arc tangents and sines (``gy``, (n, 9):
-    the entries, then a, b, c, b) with no held parent: the usual frame's check, then the
-    clamped first branch or the branch choice. Writes the fast check's rows (sin b, a,
-    b, c, b), signs applied, into ``values`` (the value buffer, its angles replaced by
-    the chosen ones) and their |offsets| into ``check_d``. Returns 0 (the usual frame),
-    1 (the clamped first branch), 2 (the branch choice: its angles also into
-    ``chosen``, whether the other branch won into ``chosen_alt``), -1 (a full joint
-    near its lock, or a NaN: the numpy path goes on from the check). Unless -1, also
+    the entries, then a, b, c, b).
+
+    With no held parent: the usual frame's check, then the clamped first branch or the
+    branch choice. Writes the fast check's rows (sin b, a, b, c, b), signs applied, into
+    ``values`` (the value buffer, its angles replaced by the chosen ones) and their
+    |offsets| into ``check_d``. ``under_held`` (``held``: the full joints under held
+    parents): ``_lock_and_first`` instead of the check (the gimbal-lock continuity of
+    those joints with the last frame's angles, ``previous`` and ``previous_alt``; then
+    the first branch when it fits) and ``_angles``'s clamped first branch after it.
+    Returns 0 (the usual frame), 1 (the clamped first branch), 2 (the branch choice: its
+    angles also into ``chosen``, whether the other branch won into ``chosen_alt``), 3
+    (under held parents, the first branch fits: also into ``chosen``), -1 (a full joint
+    near its lock, or a NaN sine with no held parent: the numpy path goes on, from the
+    check or from ``_lock_and_first``, before this wrote anything it reads). Unless -1, also
     the output gather (``take``) into ``raw`` and, with ``test_steps``, the rotation
     limit's step test (:meth:`OrientationSolver._limit_steps`): cos(raw - published)
     into ``step``, and 4 added to the answer when a slot not ``free`` (with
@@ -1339,20 +1363,84 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
     n = gy.shape[0]
     usual = True
     no_lock = True
+    # the angles (a, b, c) to choose from: scratch columns 7..9
     for i in range(n):
-        for j in range(5):
-            v = gy[i, 4 + j] * consts[i, _K_FLIP5 + j]
-            values[5 * i + j] = v
-            d = abs(v - consts[i, _K_MID5 + j])
-            check_d[i, j] = d
-            if not d <= reach[i, j]:
-                usual = False
-                if j == 0:
-                    no_lock = False
-    if not (usual or no_lock):
-        return -1
+        for j in range(3):
+            scratch[i, 7 + j] = gy[i, 5 + j]
+    first_fits = False
+    if under_held:
+        usual = False
+        if has_previous and lock_resolution > 0.0:
+            at = 1.0 - 50.0 * lock_resolution * lock_resolution
+            for i in range(n):
+                if consts[i, _K_FULL] != 0.0 and abs(gy[i, 4]) > at:
+                    return -1                   # (_lock_combination: numpy's atan2)
+        if has_previous:
+            # _continue_gimbal of the held rows, lambda^2 = _GIMBAL_LAMBDA2
+            for i in range(n):
+                if not held[i]:
+                    continue
+                p0 = previous[i, 0] * consts[i, _K_FLIP]
+                p2 = previous[i, 2] * consts[i, _K_FLIP + 2]
+                if previous_alt[i]:
+                    p0 = p0 * 1.0 + -np.pi
+                    p2 = p2 * 1.0 + -np.pi
+                sb = gy[i, 4]
+                if sb < -1.0:
+                    sb = -1.0
+                if sb > 1.0:
+                    sb = 1.0
+                sign = -1.0 if sb < 0.0 else 1.0
+                w = _GIMBAL_LAMBDA2 / (2.0 * (1.0 - abs(sb)) + _GIMBAL_LAMBDA2)
+                a = scratch[i, 7]
+                c = scratch[i, 9]
+                d0 = np.pi - (np.pi - (p0 - a)) % _TWO_PI
+                d2 = np.pi - (np.pi - (p2 - c)) % _TWO_PI
+                loose = np.pi - (np.pi - (d0 - sign * d2)) % _TWO_PI
+                e = 0.5 * w * loose
+                a = a + e
+                c = c - sign * e
+                scratch[i, 7] = np.pi - (np.pi - a) % _TWO_PI
+                scratch[i, 9] = np.pi - (np.pi - c) % _TWO_PI
+        # _first_branch_fits
+        first_fits = True
+        for i in range(n):
+            for j in range(3):
+                v = scratch[i, 7 + j] * consts[i, _K_FLIP + j]
+                scratch[i, j] = v
+                if not abs(v - consts[i, _K_FIT_MID + j]) <= consts[i, _K_FIT_REACH + j]:
+                    first_fits = False
+        if not first_fits:
+            # _angles: the first branch and its offsets for _clamped_first (the
+            # offsets' first column stays the last check's, as there)
+            for i in range(n):
+                for j in range(3):
+                    values[5 * i + 1 + j] = scratch[i, j]
+                values[5 * i + 4] = scratch[i, 1]
+                for j in range(1, 5):
+                    check_d[i, j] = abs(values[5 * i + j] - consts[i, _K_MID5 + j])
+    else:
+        for i in range(n):
+            for j in range(5):
+                v = gy[i, 4 + j] * consts[i, _K_FLIP5 + j]
+                values[5 * i + j] = v
+                d = abs(v - consts[i, _K_MID5 + j])
+                check_d[i, j] = d
+                if not d <= reach[i, j]:
+                    usual = False
+                    if j == 0:
+                        no_lock = False
+        if not (usual or no_lock):
+            return -1
     path = 0
-    if not usual:
+    if first_fits:
+        path = 3
+        for i in range(n):
+            for j in range(3):
+                v = scratch[i, j]
+                chosen[i, j] = v
+                values[5 * i + 1 + j] = v
+    elif not usual:
         path = 2
         # the clamped first branch (_clamped_first): terms (e, then max(e, 0)) of the two
         # rows against the weights, in the product's order
@@ -1389,7 +1477,7 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                 for b in range(2):
                     miss = 0.0
                     for j in range(3):
-                        a = gy[i, 5 + j]
+                        a = scratch[i, 7 + j]
                         if b == 1:
                             a = np.pi - (a * (1.0 if j == 1 else -1.0)) % _TWO_PI
                         a = a * consts[i, _K_FLIP + j]

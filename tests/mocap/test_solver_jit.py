@@ -1,9 +1,10 @@
 """The solver's compiled kernels give what its numpy path gives, bit for bit.
 
 With JIT on (``mocapd.jit``) ``OrientationSolver`` runs the multijoint split's
-trigonometric products in ``_split_trig_kernel`` and, with no held parent, the usual
-frame's check, the clamped first branch and the branch choice in one call of
-``_angles_kernel`` (a lock near: the numpy path goes on); with ``MOCAPD_JIT=0`` it runs
+trigonometric products in ``_split_trig_kernel`` and the usual frame's check (under
+held parents the gimbal-lock continuity instead), the clamped first branch and the
+branch choice in one call of ``_angles_kernel`` (a lock near: the numpy path goes on,
+as for the lock's arc tangent); with ``MOCAPD_JIT=0`` it runs
 the numpy operations. The kernels keep numpy's operations and their order, and leave
 numpy's arc tangents, arc sines and matrix products to numpy: two solvers, one of each,
 run side by side over many random poses (limits, past limits, gimbal lock, arbitrary
@@ -38,6 +39,8 @@ SEGMENTS = load_profile("default-12").segments
 SHARES = {"lumbar_lower": 1.0, "lumbar_upper": 1.0, "thoracic_lower": 1.0,
           "thoracic_upper": 0.0}
 SPINE = ["pelvis", "thorax", "head", "l_upper_arm"]
+#: what _counting counts
+ANSWERS = (0, 1, 2, 3, -1, "over", "free", "held", "held -1")
 
 
 def _solvers(monkeypatch: pytest.MonkeyPatch, *args, **kw
@@ -56,16 +59,20 @@ def _solvers(monkeypatch: pytest.MonkeyPatch, *args, **kw
 
 
 def _counting(solver: OrientationSolver) -> dict[int, int]:
-    """Count the angles kernel's answers (0 usual, 1 clamped, 2 branch choice, -1 on
-    to the numpy path; "over": a step beyond the limit, "free": slots free)."""
+    """Count the angles kernel's answers (0 usual, 1 clamped, 2 branch choice, 3 the
+    first branch under held parents, -1 on to the numpy path; "over": a step beyond the
+    limit, "free": slots free; "held": under held parents, "held -1": and on to the numpy
+    path)."""
     kernel = solver._angles_kernel
-    answers = {0: 0, 1: 0, 2: 0, -1: 0, "over": 0, "free": 0}
+    answers = dict.fromkeys(ANSWERS, 0)
 
     def counted(*args):
         done = kernel(*args)
         answers[done & 3 if done >= 0 else -1] += 1
         answers["over"] += done >= 4
         answers["free"] += done >= 4 and args[16]
+        answers["held"] += args[20]
+        answers["held -1"] += args[20] and done < 0
         return done
 
     solver._angles_kernel = counted
@@ -107,7 +114,7 @@ def _frames(skeleton, nodes, rng, n, rounding: bool):
 @pytest.mark.parametrize("location", ["pelvis", None])
 @pytest.mark.parametrize("max_step", [np.radians(45.0), np.radians(5.0), None])
 def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, max_step):
-    answers_total = {0: 0, 1: 0, 2: 0, -1: 0, "over": 0, "free": 0}
+    answers_total = dict.fromkeys(ANSWERS, 0)
     refused = 0
     for seed in range(3):
         rng = np.random.default_rng(100 * seed + 7)
@@ -143,6 +150,8 @@ def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, ma
             answers_total[key] += count
     # every answer of the kernel given often
     assert min(answers_total[path] for path in (0, 1, 2, -1)) > 50, answers_total
+    assert answers_total[3] > 10 and answers_total["held"] > 150, answers_total
+    assert answers_total["held -1"] > 5, answers_total
     if max_step is not None:
         assert refused > 20 and answers_total["over"] > 20, answers_total
         assert answers_total["free"] > 5, answers_total
@@ -167,7 +176,8 @@ def test_the_kernels_solve_a_spine_of_three_sharing_joints(skeleton, monkeypatch
 def test_the_kernels_follow_a_moving_performer(skeleton, monkeypatch):
     """Small steps through shoulder abductions past 90 degrees and back (the other
     branch wins, ties at the limits) and near the shoulders' lock, with the readings'
-    rounding: every path in turn."""
+    rounding, now and then with a sensor lost (its last orientation held, its joints
+    free): every path in turn."""
     rng = np.random.default_rng(11)
     compiled, numpy_path = _solvers(monkeypatch, skeleton, SEGMENTS,
                                     max_step=np.radians(45.0))
@@ -175,17 +185,30 @@ def test_the_kernels_follow_a_moving_performer(skeleton, monkeypatch):
     abduction = [skeleton.dof_index(f"{side}_shoulder_abduction") for side in "lr"]
     flexion = [skeleton.dof_index(f"{side}_elbow_flexion") for side in "lr"]
     lim = skeleton.dof_limits
-    for k in range(600):
+    lost_at = {100: "l_forearm", 300: "thorax", 500: "l_upper_arm"}
+    held = None
+    for k in range(700):
         dof = skeleton.rest_dof.copy()
         dof[abduction] = np.pi / 2 + 1.2 * np.sin(k / 40.0 + np.array([0.0, 1.0]))
         dof[flexion] = np.clip(lim[flexion, 1] * (0.5 + 0.6 * np.sin(k / 25.0)),
                                lim[flexion, 0], lim[flexion, 1])
         rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[compiled.nodes, :3, :3]
         rot = rot @ solver_poses.turns(rng, len(rot), (-5.0, -3.0), log=True)
-        got = compiled.solve(rot)
-        want = numpy_path.solve(rot)
+        if k % 100 == 0:
+            held = None
+            if k in lost_at:
+                held = np.zeros(len(rot), dtype=bool)
+                held[SEGMENTS.index(lost_at[k])] = True
+                kept = rot[held].copy()
+        free = None
+        if held is not None:
+            rot[held] = kept
+            free = compiled.touch[held][0]
+        got = compiled.solve(rot, None, free, held)
+        want = numpy_path.solve(rot, None, free, held)
         _same(compiled, numpy_path, got, want, f"frame {k}")
     assert min(answers[0], answers[1], answers[2]) > 20 and answers[-1] > 0, answers
+    assert answers["held"] >= 100, answers
 
 
 def test_a_solve_builds_no_kernel(skeleton, monkeypatch):
