@@ -7,8 +7,9 @@ and with the general ``codec.encode`` it replaced, alternated in the same run; t
 encoders alone, hot and with the caches evicted before each call (a 64 Hz daemon runs
 cold), for postures and 12-sensor frames; a Subscriber's decode of one posture with its
 per-agent template decoder (``mocapd.protocol.posture_decoder``) and with the general
-``codec.decode``, hot and cold (and of a 12-sensor frame). Each figure carries the
-1-minute load average.
+``codec.decode``, hot and cold (and of a 12-sensor frame); a Subscriber's wait for a
+64 Hz posture with its blocking receive and with a poll then a receive. Each figure
+carries the 1-minute load average.
 
 Run: ``.venv/bin/python benchmarks/bench_protocol.py [--out FILE] [--messages N]``.
 Prints a JSON object; with ``--out`` (default ``benchmarks/results/latest/protocol.json``)
@@ -213,6 +214,58 @@ def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
     return out
 
 
+def bench_subscriber_wait(blocks: int = 3, per_block: int = 120) -> dict[str, object]:
+    """A Subscriber waiting for postures at 64 Hz on loopback: the microseconds from the
+    send to ``recv_frame`` returning the frame, with its single-socket blocking receive
+    (a receive timeout) and with the poll then receive it replaced, ``blocks`` blocks of
+    ``per_block`` postures each, alternated (the medians of the blocks)."""
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.XPUB)
+    pub.linger = 0
+    endpoint = f"tcp://127.0.0.1:{pub.bind_to_random_port('tcp://127.0.0.1')}"
+    encoder = PostureEncoder("alice")
+    sub = Subscriber(endpoint, agents=["alice"], topics=["posture"], keep_all=True, context=ctx)
+    pub.poll(5000)
+    pub.recv()  # subscribed
+    runs: dict[str, list[float]] = {"blocking_recv": [], "poll_then_recv": []}
+    loads = []
+    try:
+        for _ in range(blocks):
+            loads.append(round(os.getloadavg()[0], 2))
+            for name in runs:
+                single = sub._sockets[0] if name == "blocking_recv" else None
+                sub._single = single  # None: the poller path, as before
+                got: list[int] = []
+
+                def receive(got: list[int] = got) -> None:
+                    while len(got) < per_block:
+                        if sub.recv_frame(1.0) is None:
+                            return
+                        got.append(time.monotonic_ns())
+
+                thread = threading.Thread(target=receive)
+                thread.start()
+                sent = []
+                for i in range(per_block):
+                    frame = encoder.encode(make_posture(i, False))
+                    time.sleep(1 / 64)
+                    sent.append(time.monotonic_ns())
+                    pub.send(frame)
+                thread.join(10)
+                lat = np.array(got[10:]) - np.array(sent[10:len(got)])
+                runs[name].append(float(np.median(lat)) / 1e3)
+    finally:
+        sub.close()
+        pub.close(linger=0)
+        ctx.term()
+    return {
+        "postures_per_block": per_block,
+        "load_1min_per_block": loads,
+        **{f"{name}_us_median_per_block": [round(x, 1) for x in v] for name, v in runs.items()},
+        **{f"{name}_us_median": round(float(np.median(v)), 1) for name, v in runs.items()},
+    }
+
+
 class _GeneralDecoder:
     """What ``Subscriber`` decoded with before the template decoder: ``codec.decode``."""
 
@@ -242,6 +295,11 @@ class _GeneralEncoder:
         self.prefix = self.topic.encode() + b"\0"
 
     encode = staticmethod(codec.encode)
+
+    @staticmethod
+    def encode_live(*parts: object) -> None:
+        """Never the template: ``Publisher.posture`` builds the message and encodes it."""
+        return None
 
 
 #: bytes written between two postures in the cold variant: more than the caches hold
@@ -345,6 +403,7 @@ def main() -> int:
         "sensors_12": bench_sensors_codec(),
         "encoders_cold": bench_encoders_cold(),
         "subscriber_decode": bench_subscriber_decode(),
+        "subscriber_wait": bench_subscriber_wait(),
         "publish_128dof": bench_publish(joints=False),
         "publish_128dof_with_joints": bench_publish(joints=True),
         "publish_128dof_cold": bench_publish(joints=False, postures=800, cold=True),
