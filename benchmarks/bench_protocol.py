@@ -150,6 +150,20 @@ def cold_us_per_call(fn, calls: int = 400) -> float:
     return float(np.median(spent)) / 1e3
 
 
+def idle_us_per_call(fn, calls: int = 200) -> float:
+    """Median thread-CPU microseconds of one call after sleeping 1/64 s before it, as a
+    64 Hz subscriber or daemon does between postures: on a shared machine other
+    processes take the caches (and the TLB) meanwhile, which evicting 8 MB from this
+    thread does not reproduce (several times the figure of ``cold_us_per_call``)."""
+    spent = []
+    for _ in range(calls):
+        time.sleep(1 / 64)
+        start = time.thread_time_ns()
+        fn()
+        spent.append(time.thread_time_ns() - start)
+    return float(np.median(spent)) / 1e3
+
+
 def bench_encoders_cold(calls: int = 400) -> dict[str, float]:
     """General encoder vs template, cold: a 128-DOF posture (with and without joints) and
     a 12-sensor Flock frame."""
@@ -186,8 +200,8 @@ def _daemon_frames(count: int, joints: bool) -> list[bytes]:
 def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
     """A Subscriber's decode of one posture frame (``_accept``: the frame to the Message it
     returns), and of one 12-sensor frame, with the per-topic template decoder it runs and
-    with the general ``codec.decode`` it replaced: hot (mean of a loop) and cold (caches
-    evicted before each call, as at 64 Hz)."""
+    with the general ``codec.decode`` it replaced: hot (mean of a loop), cold (caches
+    evicted before each call) and idle (1/64 s asleep before each call, as at 64 Hz)."""
     out: dict[str, float] = {"load_1min": round(os.getloadavg()[0], 2)}
     sensors = SensorsEncoder("flock")
     for name, frames in (
@@ -207,6 +221,8 @@ def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
                 cold = iter(frames * (1 + calls // len(frames)))
                 out[f"{name}_{variant}_cold_us"] = round(
                     cold_us_per_call(lambda s=sub, f=cold: s._accept(next(f)), calls), 2)
+                out[f"{name}_{variant}_idle_us"] = round(
+                    idle_us_per_call(lambda s=sub, f=cold: s._accept(next(f)), calls // 2), 2)
                 if variant == "template":
                     assert sub.decoder.general == 1, "every frame but the first: template"
             finally:
@@ -306,10 +322,12 @@ class _GeneralEncoder:
 _EVICT_BYTES = 8 << 20
 
 
-def _publish_cpu_us(pub: Publisher, joints: bool, postures: int, cold: bool = False) -> float:
+def _publish_cpu_us(pub: Publisher, joints: bool, postures: int, cold: bool = False,
+                    idle: bool = False) -> float:
     """Publishing-thread CPU microseconds per ``Publisher.posture`` call. ``cold``: the
     caches evicted before each call (the daemon publishes one posture per 64 Hz frame,
-    between them other work), only the calls themselves timed."""
+    between them other work), only the calls themselves timed; ``idle``: 1/64 s asleep
+    before each call instead (see ``idle_us_per_call``)."""
     rng = np.random.default_rng(1)
     dofs = rng.uniform(-1, 1, (64, N_DOF))
     joint_sets = rng.uniform(-1, 1, (64, N_NODES, 3)) if joints else None
@@ -317,12 +335,15 @@ def _publish_cpu_us(pub: Publisher, joints: bool, postures: int, cold: bool = Fa
     gm[:3, 3] = [0.1, 0.9, 0.2]
     actions = [ActionInfo("mocap", "live_mocap", "active", 1.0),
                ActionInfo("breathing", "breathing", "active", 0.3)]
-    evict = np.zeros(_EVICT_BYTES // 8) if cold else None
+    evict = np.zeros(_EVICT_BYTES // 8) if cold or idle else None
     spent = 0
     start = time.thread_time_ns()
     for i in range(postures):
         if evict is not None:
-            evict += 1.0
+            if idle:
+                time.sleep(1 / 64)
+            else:
+                evict += 1.0
             start = time.thread_time_ns()
         now = time.monotonic_ns()
         stamps = Stamps(sample_ns=now - 5000, receive_ns=now - 4000, decode_ns=now - 3000,
@@ -337,7 +358,7 @@ def _publish_cpu_us(pub: Publisher, joints: bool, postures: int, cold: bool = Fa
 
 
 def bench_publish(joints: bool, postures: int = 4000, pairs: int = 5,
-                  cold: bool = False) -> dict[str, object]:
+                  cold: bool = False, idle: bool = False) -> dict[str, object]:
     """``Publisher.posture`` CPU per posture, general encoder vs template, ``pairs``
     alternating runs of ``postures`` each into a draining loopback subscriber."""
     ctx = zmq.Context()
@@ -368,7 +389,7 @@ def bench_publish(joints: bool, postures: int = 4000, pairs: int = 5,
             for name in ("general", "template"):
                 pub._posture_encoders["alice"] = (
                     _GeneralEncoder("alice") if name == "general" else PostureEncoder("alice"))
-                runs[name].append(_publish_cpu_us(pub, joints, postures, cold))
+                runs[name].append(_publish_cpu_us(pub, joints, postures, cold, idle))
     finally:
         stop.set()
         thread.join(5)
@@ -378,7 +399,8 @@ def bench_publish(joints: bool, postures: int = 4000, pairs: int = 5,
     general, template = float(np.median(runs["general"])), float(np.median(runs["template"]))
     return {
         "postures_per_run": postures,
-        "caches": "evicted before each posture" if cold else "hot",
+        "caches": ("1/64 s asleep before each posture" if idle
+                   else "evicted before each posture" if cold else "hot"),
         "load_1min_per_pair": loads,
         "general_cpu_us_per_posture_runs": [round(x, 2) for x in runs["general"]],
         "template_cpu_us_per_posture_runs": [round(x, 2) for x in runs["template"]],
@@ -408,6 +430,7 @@ def main() -> int:
         "publish_128dof_with_joints": bench_publish(joints=True),
         "publish_128dof_cold": bench_publish(joints=False, postures=800, cold=True),
         "publish_128dof_with_joints_cold": bench_publish(joints=True, postures=800, cold=True),
+        "publish_128dof_idle": bench_publish(joints=False, postures=200, pairs=3, idle=True),
         "pubsub_128dof": bench_pubsub(args.messages, joints=False),
         "pubsub_128dof_with_joints": bench_pubsub(args.messages, joints=True),
     }
