@@ -124,6 +124,12 @@ class Publisher:
 
     def __init__(self, socket: zmq.Socket) -> None:
         self.socket = socket
+        # Postures and sensors frames through the socket's own send, without pyzmq's
+        # Python layer above it (routing ids and groups, unused here), unless the socket
+        # is of a class that has its own send.
+        self._frame_send = (super(zmq.Socket, socket).send
+                            if isinstance(socket, zmq.Socket)
+                            and type(socket).send is zmq.Socket.send else socket.send)
         #: a send was made since the loop last asked the socket for subscriptions: a send
         #: processes the socket's commands, which can take the wake-up of its descriptor
         #: (``zmq.FD``) that a subscription arriving then would have given
@@ -187,7 +193,7 @@ class Publisher:
     def _send_frame(self, kind: str, topic: str, frame: bytes) -> bool:
         try:
             self.sent = True
-            self.socket.send(frame, zmq.NOBLOCK, copy=len(frame) < 65536)
+            self._frame_send(frame, zmq.NOBLOCK, len(frame) < 65536)
         except zmq.Again:
             self.dropped += 1
             return False

@@ -198,3 +198,26 @@ def test_postures_give_the_frames_and_counters_of_the_frozen_copy(monkeypatch, t
         assert encoder.fast + encoder.general == former.fast + former.general
         assert abs(encoder.fast - former.fast) <= near_overflow
         assert encoder.fast > 1000 or agent == "bob"
+
+
+def test_frames_go_through_a_socket_class_own_send():
+    """A plain ZeroMQ socket is sent on below pyzmq's Python layer; a socket class with
+    its own ``send`` gets every frame through it."""
+    ctx = zmq.Context()
+    seen: list[bytes] = []
+
+    class Counting(zmq.Socket):
+        def send(self, data: Any, flags: int = 0, copy: bool = True, **kwargs: Any) -> Any:
+            seen.append(bytes(data))
+            return super().send(data, flags, copy=copy, **kwargs)
+
+    try:
+        for sock, own in ((ctx.socket(zmq.PUB), False), (Counting(ctx, zmq.PUB), True)):
+            sock.bind("tcp://127.0.0.1:*")
+            pub = Publisher(sock)
+            gm = np.eye(4)
+            assert pub.posture("alice", 1, np.zeros(3), gm, None, [], Stamps())
+            assert len(seen) == own and pub.published["posture"] == 1
+            pub.close()
+    finally:
+        ctx.term()
