@@ -13,7 +13,12 @@ Measures, on the default-12 placement:
   limit, the other branch certainly worse: no branch choice);
 - ``action_frame_cold``: ``action_frame`` at the daemon's pace, one frame every 1/64 s
   with the thread asleep between (caches and branch predictors cold, as in the daemon,
-  where the device's frames come apart: the NUMBER of calls a frame is what counts).
+  where the device's frames come apart: the NUMBER of calls a frame is what counts);
+- ``action_frame_less_solve`` and ``action_frame_cold_less_solve``: the CPU time of the
+  same frames less that of their solve (the solver's call timed inside the frame: the
+  action's own per-frame work), and ``feed`` / ``feed_cold``: the CPU time of the
+  frame's ``action.feed`` (with JIT on the action takes the frame's readings into its
+  history in its frame's compiled call: that work counts in ``action_frame`` then).
 
 Median and p99 in microseconds over many frames of a moving performer (wall time), and
 the median and best CPU time of this thread (``time.thread_time``: what other processes'
@@ -100,47 +105,94 @@ def _solve_path(solver) -> tuple[bool, bool]:
     return not clamped and any(solver._previous is v for v in solver._chosen_views), clamped
 
 
+class _TimedSolve:
+    """The thread CPU time (ns) spent in ``solver.solve`` since the last ``take``: the
+    instance's solve wrapped (``remove`` puts the class's back)."""
+
+    def __init__(self, solver: Any) -> None:
+        self.solver = solver
+        self.spent = 0
+        solve = solver.solve
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            c = time.thread_time_ns()
+            try:
+                return solve(*args, **kwargs)
+            finally:
+                self.spent += time.thread_time_ns() - c
+
+        solver.solve = timed
+
+    def take(self) -> int:
+        spent, self.spent = self.spent, 0
+        return spent
+
+    def remove(self) -> None:
+        del self.solver.solve
+
+
 def _action_frames(action, pos, quat, valid
-                   ) -> tuple[list[float], list[float], float, float]:
+                   ) -> tuple[list[float], list[float], float, float, list[float],
+                              list[float]]:
     """Wall and CPU microseconds of ``action.execute`` per frame (the feed is not
-    counted), and the shares of frames whose solve took the usual-frame path and the
-    clamped first branch."""
+    counted), the shares of frames whose solve took the usual-frame path and the
+    clamped first branch, and per frame the CPU microseconds less the solve's and of
+    the feed."""
     # The motion plays REPEAT times on one clock: every frame's time is newer than the
     # last (a frame not newer than a sensor's last reading would only replace it).
     n = len(pos)
     frames = [SensorFrame("tracker", k, pos[k % n], quat[k % n], valid, int(1e9 + k * 1e7))
               for k in range(REPEAT * n)]
-    out, cpu = [], []
+    out, cpu, less, feed = [], [], [], []
     fast = clamp = 0
+    timed = _TimedSolve(action.solver)
     for k, frame in enumerate(frames):
+        c = time.thread_time_ns()
         action.feed(frame)
+        feed.append((time.thread_time_ns() - c) / 1000)
+        timed.take()
         c = time.thread_time_ns()
         a = time.perf_counter_ns()
         action.execute(1.0 + k * 0.01)
         out.append((time.perf_counter_ns() - a) / 1000)
         cpu.append((time.thread_time_ns() - c) / 1000)
+        less.append(cpu[-1] - timed.take() / 1000)
         usual, clamped = _solve_path(action.solver)
         fast += usual
         clamp += clamped
-    return out, cpu, fast / len(frames), clamp / len(frames)
+    timed.remove()
+    return out, cpu, fast / len(frames), clamp / len(frames), less, feed
 
 
-def _cold_frames(action, pos, quat, valid) -> tuple[list[float], list[float]]:
+def _cold_frames(action, pos, quat, valid
+                 ) -> tuple[list[float], list[float], list[float], list[float]]:
     """Wall and CPU microseconds of ``action.execute`` per frame, one frame every
-    COLD_PERIOD_S with the thread asleep in between (the feed is not counted)."""
+    COLD_PERIOD_S with the thread asleep in between (the feed is not counted), and
+    per frame the CPU microseconds less the solve's and of the feed."""
     n = len(pos)
-    out, cpu = [], []
+    out, cpu, less, feed = [], [], [], []
+    timed = _TimedSolve(action.solver)
     for k in range(COLD_FRAMES):
         frame = SensorFrame("tracker", k, pos[k % n], quat[k % n], valid,
                             int(1e12 + k * 1e7))
         time.sleep(COLD_PERIOD_S)
+        c = time.thread_time_ns()
         action.feed(frame)
+        feed.append((time.thread_time_ns() - c) / 1000)
+        timed.take()
         c = time.thread_time_ns()
         a = time.perf_counter_ns()
         action.execute(1e3 + k * 0.01)
         out.append((time.perf_counter_ns() - a) / 1000)
         cpu.append((time.thread_time_ns() - c) / 1000)
-    return out, cpu
+        less.append(cpu[-1] - timed.take() / 1000)
+    timed.remove()
+    return out, cpu, less, feed
+
+
+def _cpu(samples: list[float]) -> dict[str, float]:
+    return {"cpu_median_us": round(statistics.median(samples), 2),
+            "cpu_best_us": round(min(samples), 2)}
 
 
 def _commit() -> str:
@@ -177,8 +229,8 @@ def measure() -> dict[str, Any]:
     smooth = _action_frames(_calibrated_action(skeleton, segments, smoothing=True),
                             pos, quat, all_valid)
     cold = _cold_frames(action, pos, quat, all_valid)
-    def frame_figures(figures: tuple[list[float], list[float], float, float]
-                      ) -> dict[str, float]:
+    def frame_figures(figures: tuple[list[float], list[float], float, float, list[float],
+                                     list[float]]) -> dict[str, float]:
         return _percentiles(figures[0], figures[1]) | {"fast_path": round(figures[2], 3),
                                                        "clamp_path": round(figures[3], 3)}
 
@@ -190,7 +242,11 @@ def measure() -> dict[str, Any]:
         "action_frame": frame_figures(whole),
         "action_frame_one_lost": frame_figures(lost) | {"lost": LOST_SEGMENT},
         "action_frame_smoothing": frame_figures(smooth),
-        "action_frame_cold": _percentiles(*cold) | {"period_s": round(COLD_PERIOD_S, 4)},
+        "action_frame_cold": _percentiles(*cold[:2]) | {"period_s": round(COLD_PERIOD_S, 4)},
+        "action_frame_less_solve": _cpu(whole[4]),
+        "action_frame_cold_less_solve": _cpu(cold[2]),
+        "feed": _cpu(whole[5]),
+        "feed_cold": _cpu(cold[3]),
         "load_average_1min": {"before": round(load_before[0], 2),
                               "after": round(os.getloadavg()[0], 2)},
     }

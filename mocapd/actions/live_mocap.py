@@ -15,6 +15,12 @@ more than ``align_bound`` (it is never combined with fresh ones). A sensor whose
 readings are missing for less than ``align_bound`` is instead carried on its recent
 motion (``carry``: extrapolated from its recent readings to the frame's time;
 docs/live-mocap.md#lost-sensors). The action cannot start before it is calibrated.
+
+With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) the usual frame (one
+whole device, every sensor valid at one time, no smoothing) is one compiled call up to
+the solve (``_frame_kernel``): the frame into the readings and the aligner's history,
+the alignment, the segment rotations and the placement, with the numpy path's results
+(the rotations to a few units of the last place: ``_frame_kernel``).
 """
 
 from __future__ import annotations
@@ -481,9 +487,12 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if self._pending is not None:
             self._flush()
         device = frame.device
-        if device == self._whole_device and self._frame_kernel is not None and \
+        # (the usual frame: generate() takes it; after a frame with a sensor lost, the
+        # numpy path at once: the kernel would decline this one too, most likely)
+        if device == self._whole_device and self._fed_all and \
+                self._frame_kernel is not None and \
                 (self.calibrator is None or self.calibrator.result is not None):
-            self._pending = frame      # (the usual frame: generate() takes it)
+            self._pending = frame
         elif not self._feed_now(frame):
             return
         self._frames[frame.device] = frame
