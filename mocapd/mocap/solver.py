@@ -415,7 +415,12 @@ class OrientationSolver:
             else:
                 self._split_multijoint(target)
         g = self._g
-        if self._tb_take is not None:
+        entries = self._entries_kernel
+        if entries is not None:
+            # (the take and product below, and _angles's clip of the sine, in one call)
+            entries(self._target_rows, self._entries_take, self._entries_sign, self._gy,
+                    self._sin_clip)
+        elif self._tb_take is not None:
             # Signed-permutation bases (every axis a +-x, y or z): the five entries of
             # basis^T target basis that the angles need are signed entries of target.
             self._target_rows.take(self._tb_take, out=g)
@@ -515,7 +520,8 @@ class OrientationSolver:
         and the step test's answer in ``_steps_over``."""
         n = self._n_fit
         np.arctan2(self._g_num, self._g_den, out=self._y_outer)
-        clip(self._g_sin, -1.0, 1.0, out=self._sin_clip)
+        if self._entries_kernel is None:           # (else clipped there)
+            clip(self._g_sin, -1.0, 1.0, out=self._sin_clip)
         np.arcsin(self._sin_clip_column, out=self._y_middle)
         # The usual frame in six calls: no held parent, no full joint near its lock
         # (|sin b| within the lock's threshold) and the first branch fits (below). Then
@@ -1114,6 +1120,11 @@ class OrientationSolver:
         self._split_kernel = None
         if self._split_plan is not None:
             self._split_kernel = _split_trig_kernel.compiled()
+        self._entries_kernel = None
+        if n and self._tb_take is not None:
+            self._entries_kernel = _entries_kernel.compiled()
+            self._entries_take = np.ascontiguousarray(self._tb_take)
+            self._entries_sign = np.ascontiguousarray(self._tb_sign)
         self._angles_kernel = None
         if not n or self._cf_bound is None:
             return
@@ -1317,6 +1328,26 @@ def _split_trig_kernel(log_g: np.ndarray, s: np.ndarray, angle: np.ndarray,
                 products[i, base] = uv * 1.0
                 products[i, base + 1] = uv * w1
                 products[i, base + 2] = uv * w2
+
+
+@jit.njit("void(float64[:, ::1], intp[:, ::1], float64[:, ::1], float64[:, ::1],"
+          " float64[::1])")
+def _entries_kernel(target_rows: np.ndarray, take: np.ndarray, sign: np.ndarray,
+                    gy: np.ndarray, sin_clip: np.ndarray) -> None:
+    """The Tait-Bryan entries of signed-permutation bases (:meth:`OrientationSolver.solve`:
+    into the first 5 columns of ``gy`` (n, 9) the entries ``take`` of the flat
+    ``target_rows`` times ``sign``) and the middle angle's sine clipped to [-1, 1] (a NaN
+    stays) into ``sin_clip``."""
+    flat = target_rows.reshape(-1)
+    for i in range(gy.shape[0]):
+        for c in range(5):
+            gy[i, c] = flat[take[i, c]] * sign[i, c]
+        s = gy[i, 4]
+        if s < -1.0:
+            s = -1.0
+        elif s > 1.0:
+            s = 1.0
+        sin_clip[i] = s
 
 
 # Per fitted joint, the constants of _angles_kernel: column offsets into one (n, 45) row.

@@ -1,19 +1,20 @@
 """The solver's compiled kernels give what its numpy path gives, bit for bit.
 
 With JIT on (``mocapd.jit``) ``OrientationSolver`` runs the multijoint split's
-trigonometric products in ``_split_trig_kernel`` and the usual frame's check (under
-held parents the gimbal-lock continuity instead), the clamped first branch and the
-branch choice in one call of ``_angles_kernel`` (a lock near: the numpy path goes on,
-as for the lock's arc tangent); with ``MOCAPD_JIT=0`` it runs
-the numpy operations. The kernels keep numpy's operations and their order, and leave
-numpy's arc tangents, arc sines and matrix products to numpy: two solvers, one of each,
-run side by side over many random poses (limits, past limits, gimbal lock, arbitrary
-orientations, the readings' rounding, held sensors, free DOF with and without held
-sensors, NaN readings, steps beyond ``max_step``, a reset, ``lock_resolution`` changed
-at run time) must give the same values, last-frame angles and branches, refusals and
-run state, and take the same path (the benchmark's probe); the kernels also write the
-output and test the rotation limit's steps. A process with ``MOCAPD_JIT=0`` runs the
-numpy path and never imports numba.
+trigonometric products in ``_split_trig_kernel``, the Tait-Bryan entries and the clip of
+the middle angle's sine in ``_entries_kernel``, and the usual frame's check (under held
+parents the gimbal-lock continuity instead), the clamped first branch, the branch
+choice, the output gather and the rotation limit's step test in one call of
+``_angles_kernel`` (a lock near: the numpy path goes on, as for the lock's arc
+tangent); with ``MOCAPD_JIT=0`` it runs the numpy operations. The kernels keep numpy's
+operations and their order, and leave numpy's arc tangents, arc sines and matrix
+products to numpy: two solvers, one of each, run side by side over many random poses
+(limits, past limits, gimbal lock, arbitrary orientations, the readings' rounding, held
+sensors, free DOF with and without held sensors, NaN readings, steps beyond
+``max_step``, a reset, ``lock_resolution`` changed at run time, a moving performer with
+sensors lost) must give the same values, last-frame angles and branches, refusals and
+run state, and take the same path (the benchmark's probe). A process with
+``MOCAPD_JIT=0`` runs the numpy path and never imports numba.
 """
 
 from __future__ import annotations
@@ -53,8 +54,10 @@ def _solvers(monkeypatch: pytest.MonkeyPatch, *args, **kw
     monkeypatch.delenv(jit.ENV)
     assert compiled._angles_kernel is not None
     assert compiled._split_kernel is not None
+    assert compiled._entries_kernel is not None
     assert numpy_path._angles_kernel is None
     assert numpy_path._split_kernel is None
+    assert numpy_path._entries_kernel is None
     return compiled, numpy_path
 
 
@@ -219,6 +222,7 @@ def test_a_solve_builds_no_kernel(skeleton, monkeypatch):
 
     monkeypatch.setattr(solver_module._angles_kernel, "compiled", refuse)
     monkeypatch.setattr(solver_module._split_trig_kernel, "compiled", refuse)
+    monkeypatch.setattr(solver_module._entries_kernel, "compiled", refuse)
     answers = _counting(compiled)
     rng = np.random.default_rng(3)
     for rot, gm_rot in _frames(skeleton, compiled.nodes, rng, 40, rounding=True):
@@ -237,14 +241,15 @@ skeleton = build_humanoid()
 solver = OrientationSolver(skeleton, load_profile("default-12").segments)
 rot = forward_kinematics(skeleton, skeleton.rest_dof, skeleton.rest_gm)[solver.nodes, :3, :3]
 values = solver.solve(rot)
-print(solver._angles_kernel is not None, solver._split_kernel is not None,
+kernels = (solver._angles_kernel, solver._split_kernel, solver._entries_kernel)
+print(*(kernel is not None for kernel in kernels),
       bool(np.allclose(values, solver.rest_values, atol=1e-9)), "numba" in sys.modules)
 """
 
 
 def test_a_process_with_the_switch_off_runs_the_numpy_path_without_numba():
-    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False True False"
+    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False False True False"
 
 
 def test_a_process_with_the_switch_on_runs_the_kernels():
-    assert run_python(_PROBE) == "True True True True"
+    assert run_python(_PROBE) == "True True True True True"
