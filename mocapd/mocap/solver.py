@@ -44,6 +44,13 @@ determined combination a + sign(b) c is taken from entries that stay well condit
 step with lambda = ``lock_resolution`` (the orientation kept to lambda / 2 times the
 split's change). The step compares the split as one wrapped angle: both branches of the
 decomposition meet at the lock, and are the same point on it.
+
+Compiled kernels (:mod:`mocapd.jit`; ``MOCAPD_JIT=0``: numpy throughout): the split's
+trigonometric products, the Tait-Bryan entries, and the angles from the check to the
+branch choice (with the held parents' continuity, the output gather and the rotation
+limit's step test) run as three numba kernels between numpy's matrix products, arc
+tangents and arc sines, which stay numpy's: the values are the numpy path's bit for bit
+(the kernels do numpy's operations in numpy's order). A lock near stays numpy's.
 """
 
 from __future__ import annotations
