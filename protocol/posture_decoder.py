@@ -141,6 +141,9 @@ class _Template:
         seq = frame[at]
         if seq < 0x80:  # a positive fixint, read inline (as skeleton_version's below)
             at += 1
+        elif seq == 0xce:  # and a uint32: the daemon's seq after 17 minutes at 64 Hz
+            seq = _U32.unpack_from(frame, at + 1)[0]
+            at += 5
         else:
             got = _read_uint(frame, at)
             if got is None:

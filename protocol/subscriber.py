@@ -290,7 +290,17 @@ class Subscriber:
         body = decoded.message
         topic = decoded.topic
         seq = body.seq
-        self._count(topic, seq)
+        # the counters (written out: every message)
+        self.received[topic] += 1
+        last = self._last_seq.get(topic)
+        if last is not None and seq != last + 1:
+            if seq > last:
+                self.gaps[topic] += seq - last - 1
+            else:
+                self.restarts[topic] += 1
+                log.info("%s: sequence went from %d back to %d (publisher restarted?)",
+                         topic, last, seq)
+        self._last_seq[topic] = seq
         stamps = getattr(body, "stamps", None)
         age_ns = wall_age_ns = None
         if stamps is not None:
@@ -321,18 +331,6 @@ class Subscriber:
         if stamps is not None:
             msg.stamps = stamps
         return msg
-
-    def _count(self, topic: str, seq: int) -> None:
-        self.received[topic] += 1
-        last = self._last_seq.get(topic)
-        if last is not None:
-            if seq > last + 1:
-                self.gaps[topic] += seq - last - 1
-            elif seq <= last:
-                self.restarts[topic] += 1
-                log.info("%s: sequence went from %d back to %d (publisher restarted?)",
-                         topic, last, seq)
-        self._last_seq[topic] = seq
 
     # ------------------------------------------------------------------ skeleton cache
 

@@ -1,6 +1,6 @@
 """Frozen copy of the Subscriber's receive path before the single-socket blocking receive
-and the one-construction Message (``recv_frame``, ``recv``, ``_accept`` as they were), as
-functions of the subscriber (the equivalence reference of
+and the one-construction Message (``recv_frame``, ``recv``, ``_accept``, ``_count`` as they
+were), as functions of the subscriber (the equivalence reference of
 ``mocapd.protocol.subscriber.Subscriber``). Do not edit."""
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def _accept(self: Any, frame: bytes) -> Message | None:
                         self.endpoint, self.errors[exc.field], exc.field, exc)
         return None
     body = decoded.message
-    self._count(decoded.topic, body.seq)
+    _count(self, decoded.topic, body.seq)
     msg = Message(
         topic=decoded.topic, kind=decoded.kind, name=decoded.name, seq=body.seq, body=body,
         raw=frame, received_ns=received_ns,
@@ -91,3 +91,16 @@ def _accept(self: Any, frame: bytes) -> Message | None:
                         msg.skeleton.n_dof)
             return None
     return msg
+
+
+def _count(self: Any, topic: str, seq: int) -> None:
+    self.received[topic] += 1
+    last = self._last_seq.get(topic)
+    if last is not None:
+        if seq > last + 1:
+            self.gaps[topic] += seq - last - 1
+        elif seq <= last:
+            self.restarts[topic] += 1
+            log.info("%s: sequence went from %d back to %d (publisher restarted?)",
+                     topic, last, seq)
+    self._last_seq[topic] = seq
