@@ -343,10 +343,10 @@ class FlockDecoder:
             buf += data
             n = len(buf)
             received_ns = int(received_ns)
-            self._chunks.append((n, received_ns))
             if was and n < length and data.isascii():
                 # The buffer holds one record's start (framing leaves nothing else) and
                 # no phasing byte came: nothing can complete or break before more bytes.
+                self._chunks.append((n, received_ns))
                 return []
             if self._fast and was < length and received_ns and not self._pending and \
                     not self._after_lone_start:
@@ -362,6 +362,7 @@ class FlockDecoder:
                                      self.quaternion_tolerance)
                 if taken >= 0:
                     if not taken:
+                        self._chunks.append((n, received_ns))
                         return []
                     consumed = taken * length
                     del buf[:consumed]
@@ -392,6 +393,7 @@ class FlockDecoder:
                             self._expected_last = -1
                             return frames
                         lo = 0
+            self._chunks.append((n, received_ns))
         else:
             n = len(buf)
             if not n:
