@@ -49,10 +49,28 @@ JIT_RTOL = 1e-12
 TURN_RATES = ("_ref_w", "_rates")
 
 
+def identical(want, got) -> bool:
+    """Whether ``want`` and ``got`` are arrays of one dtype and shape holding the same
+    bytes: then ``assert_array_equal`` and ``assert_allclose`` pass, so the comparisons
+    below take that answer without their cost (tens of microseconds each, thousands of
+    times a test); anything else gets the full comparison and its message."""
+    return (isinstance(want, np.ndarray) and isinstance(got, np.ndarray)
+            and want.dtype == got.dtype and want.shape == got.shape
+            and want.tobytes() == got.tobytes())
+
+
+def assert_same(want, got, err_msg: str = "") -> None:
+    """``np.testing.assert_array_equal(want, got)`` (see :func:`identical`)."""
+    if not identical(want, got):
+        np.testing.assert_array_equal(want, got, err_msg=err_msg)
+
+
 def same_held(want: np.ndarray, got: np.ndarray, key: str, compiled: bool,
               where: str) -> None:
     """``got`` (the stage under test's ``key``) is ``want``: bit for bit, the turn
     rates of a stage with the compiled kernel (``compiled``) to ``JIT_RTOL``."""
+    if identical(want, got):
+        return
     if compiled and key in TURN_RATES:
         np.testing.assert_allclose(got, want, rtol=JIT_RTOL, atol=0,
                                    err_msg=f"{where}: {key}")
@@ -144,7 +162,7 @@ def compare(a, b, where: str) -> None:
         held = getattr(b, key)
         if b._steady:  # the arrays are written when the fast path is left
             held = np.where(b._mask, getattr(b, scalar), held)
-        np.testing.assert_array_equal(getattr(a, key), held, err_msg=f"{where}: {key}")
+        assert_same(getattr(a, key), held, f"{where}: {key}")
     assert (a._t, a._rates_t, a.period, a.rejected) == (b._t, b._rates_t, b.period,
                                                         b.rejected), where
     assert a.faults["implausible"] == b.faults["implausible"], where
@@ -169,7 +187,7 @@ def run_side_by_side(shape: str, kind: str, seed: int, faults: float,
         before = a._cand_n.copy() if a._n == n else np.zeros(n, np.int64)
         ra, rb = a.apply([fa])[0], b.apply([fb])[0]
         where = f"{shape}/{kind}/seed {seed}, frame {k}"
-        np.testing.assert_array_equal(ra.valid, rb.valid, err_msg=where)
+        assert_same(ra.valid, rb.valid, where)
         compare(a, b, where)
         seen["fast"] += fast and b._steady
         seen["fast, some lost"] += fast and b._steady and not valid.all()

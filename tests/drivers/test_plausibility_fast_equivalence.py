@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import reference_plausibility_fast as ref
-from test_plausibility_equivalence import LIMITS, SHAPES, STATE, same_held, stream
+from test_plausibility_equivalence import LIMITS, SHAPES, STATE, assert_same, same_held, stream
 
 from mocapd.drivers import plausibility as new
 from mocapd.drivers.frame import SensorFrame
@@ -79,7 +79,7 @@ def test_the_stage_decides_and_holds_exactly_as_before(shape, kind, flip):
             was_fast = b._steady
             assert a.apply([fa]) == [fa] and b.apply([fb]) == [fb]
             where = f"{shape}/{kind}/flip {flip}/seed {seed}, frame {k}"
-            np.testing.assert_array_equal(fa.valid, fb.valid, err_msg=where)
+            assert_same(fa.valid, fb.valid, where)
             _compare(a, b, where)
             fast += was_fast and b._steady
         rejected += b.rejected

@@ -20,7 +20,15 @@ import importlib.util
 import numpy as np
 import pytest
 from support.python_process import run_python
-from test_plausibility_equivalence import JIT_RTOL, LIMITS, SHAPES, STATE, same_held, stream
+from test_plausibility_equivalence import (
+    JIT_RTOL,
+    LIMITS,
+    SHAPES,
+    STATE,
+    assert_same,
+    same_held,
+    stream,
+)
 from test_plausibility_fast_equivalence import _flip_some
 
 from mocapd import jit
@@ -116,7 +124,7 @@ def _compare(numpy_path, compiled, where: str) -> None:
         same_held(getattr(numpy_path, key), getattr(compiled, key), key, True, where)
     for key in SCALARS:
         assert getattr(numpy_path, key) == getattr(compiled, key), f"{where}: {key}"
-    np.testing.assert_array_equal(numpy_path._mask, compiled._mask, err_msg=where)
+    assert_same(numpy_path._mask, compiled._mask, where)
     assert numpy_path.faults.snapshot() == compiled.faults.snapshot(), where
 
 
@@ -198,6 +206,7 @@ def test_the_kernel_decides_and_holds_as_the_numpy_path(shape, monkeypatch):
             return done
 
         numpy_path._check_steady = recording
+        stream_name = f"{shape}/seed {seed}/{limits}"
         for k, (p, q, valid, t_ns) in enumerate(frames):
             if k == FRAMES // 2 and seed % 2:  # a new session mid-stream
                 compiled.reset()
@@ -211,7 +220,7 @@ def test_the_kernel_decides_and_holds_as_the_numpy_path(shape, monkeypatch):
             p, q = _layout(rng, p), _layout(rng, q)
             fa = SensorFrame("d", k, p, q, valid.copy(), t_ns, has_position=has_position)
             fb = SensorFrame("d", k, p, q, valid.copy(), t_ns, has_position=has_position)
-            where = f"{shape}/seed {seed}/{limits}, frame {k}"
+            where = f"{stream_name}, frame {k}"
             calls = answers[1] + answers[0]
             assert numpy_path.check(fa) == compiled.check(fb), where
             # the kernel ran where the numpy path's usual-frame test ran, and said the same
@@ -222,7 +231,7 @@ def test_the_kernel_decides_and_holds_as_the_numpy_path(shape, monkeypatch):
             else:
                 assert len(decided) == calls, where
             kernel_taken = answers[1]
-            np.testing.assert_array_equal(fa.valid, fb.valid, err_msg=where)
+            assert_same(fa.valid, fb.valid, where)
             _compare(numpy_path, compiled, where)
         rejected += compiled.rejected
         for key, count in answers.items():
