@@ -6,7 +6,9 @@ simulated serial device) live in ``tests/support``.
 
 from __future__ import annotations
 
+import os
 import signal
+import sys
 from collections.abc import Callable
 
 import pytest
@@ -24,6 +26,18 @@ def pytest_configure(config: pytest.Config) -> None:
     so restoring it here gives the children a deliverable SIGINT."""
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+    _cache_bytecode()
+
+
+def _cache_bytecode() -> None:
+    """An environment that forbids bytecode caches (``PYTHONDONTWRITEBYTECODE``, set in
+    many container images) has every test process compile the package's sources again
+    when it imports them (0.3 s of CPU a ``python -m mocapd``; the suite starts some
+    hundreds) and pytest rewrite every test module's asserts anew. The suite caches them
+    as Python does by default: ``__pycache__`` next to the sources (ignored by git,
+    where numba keeps its compiled kernels too), for this process and its children."""
+    sys.dont_write_bytecode = False
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
 
 
 @pytest.fixture(scope="session")
