@@ -25,7 +25,10 @@ the Flock), the stream is also read as the daemon's host thread reads the port
 ``HOSTED_WAKE_S`` of wake-up), and the decode time per frame is given warm (every read
 right after the last) and cold (``COLD_EVICT_BYTES`` of memory read between two reads, as
 the daemon's other work does in the 15.6 ms between two Flock frames): the per-frame cost
-the daemon sees, where the Python and numpy calls on cold caches dominate.
+the daemon sees, where the Python and numpy calls on cold caches dominate. For the Flock
+the same reads also go through the daemon's whole read path on a pty (``HostedStream``:
+VMIN, the read through the recordable serial link, decoding, plausibility, hand-over,
+rearm), its CPU time per frame warm and cold.
 
 ``python benchmarks/bench_decode.py [MODEL ...]`` (default: every registered model).
 """
@@ -284,6 +287,67 @@ def bench_hosted(driver_cls: Any, plan: Plan, reads: list[tuple[bytes, int]]) ->
     }
 
 
+def bench_hosted_path(driver_cls: Any, plan: Plan,
+                      reads: list[tuple[bytes, int]]) -> dict[str, Any]:
+    """CPU time per frame of the daemon's whole read path, warm and cold (best of
+    repeats): the hosted reads written to a pty, each read as the daemon's host thread
+    reads it once the port reports readable (``HostedStream.on_readable``: the VMIN
+    lowered, the read through the recordable serial link, the decoding, the plausibility
+    stage, the hand-over to ``on_frame``; then ``rearm``: the VMIN for the next read),
+    the thread's CPU time (system calls included) from the readable port to the rearmed
+    one."""
+    import os
+    import select
+    import tty
+
+    from mocapd.daemon.config import DeviceConfig
+    from mocapd.daemon.service import DeviceRecording
+    from mocapd.drivers.device import Device, HostedStream, _StoppableLink
+    from mocapd.drivers.transports.serial_link import SerialLink
+
+    evict = np.ones(COLD_EVICT_BYTES, dtype=np.uint8)
+    best = {"warm": float("inf"), "cold": float("inf")}
+    for _ in range(HOSTED_REPEATS):
+        for kind in best:
+            master, slave = os.openpty()
+            tty.setraw(slave)
+            port = os.ttyname(slave)
+            link = SerialLink(port)
+            os.close(slave)
+            frames: list[Any] = []
+            driver = driver_cls(driver_cls.model, plan.settings)
+            device = Device(driver, {"port": port}, frames.append)
+            recording = DeviceRecording(
+                DeviceConfig(name=driver_cls.model, model=driver_cls.model,
+                             link={"port": port}), "serial", plan.sensors)
+            stream = HostedStream(device, _StoppableLink(recording.wrap(link), device._stop,
+                                                         "serial"), link.fileno())
+            poller = select.poll()
+            poller.register(stream.fd, select.POLLIN)
+            stream.rearm()
+            total = 0
+            try:
+                for chunk, _ in reads:
+                    os.write(master, chunk)
+                    if not poller.poll(2000):
+                        raise RuntimeError("the pty did not report the read readable")
+                    if kind == "cold":
+                        evict.sum()
+                    t0 = time.thread_time_ns()
+                    stream.on_readable()
+                    stream.rearm()
+                    total += time.thread_time_ns() - t0
+            finally:
+                stream.finish()
+                link.close()
+                os.close(master)
+            best[kind] = min(best[kind], total / max(len(frames), 1) / 1000)
+    return {
+        "read_path_us_per_frame_warm": round(best["warm"], 2),
+        "read_path_us_per_frame_cold": round(best["cold"], 2),
+    }
+
+
 def bench_model(model: str, driver_cls: Any) -> dict[str, Any]:
     plan = PLANS.get(model, Plan(1))
     sim_cls = simulator_class(model)
@@ -298,7 +362,10 @@ def bench_model(model: str, driver_cls: Any) -> dict[str, Any]:
     probe = driver_cls.decoder_for(driver_cls.model, plan.settings)
     if kind == "serial" and hasattr(probe, "bytes_to_frame"):
         baudrate = float(getattr(probe, "baudrate", 0) or 115200.0)
-        row.update(bench_hosted(driver_cls, plan, hosted_reads(probe, items, baudrate)))
+        reads = hosted_reads(probe, items, baudrate)
+        row.update(bench_hosted(driver_cls, plan, reads))
+        if driver_cls.model == "flock":
+            row.update(bench_hosted_path(driver_cls, plan, reads))
     if kind == "can":
         # CPU share = messages a second x cost of one: the cost of one feed call.
         row["decode_us_per_message"] = round(
@@ -341,7 +408,10 @@ def main(argv: list[str] | None = None) -> int:
                   + (f"  hosted reads ({row['hosted_reads_per_frame']:.2f} a frame): "
                      f"{row['hosted_us_per_frame_warm']:.1f} us a frame warm, "
                      f"{row['hosted_us_per_frame_cold']:.1f} cold"
-                     if "hosted_us_per_frame_warm" in row else ""))
+                     if "hosted_us_per_frame_warm" in row else "")
+                  + (f"; the read path on a pty {row['read_path_us_per_frame_warm']:.1f} us "
+                     f"warm, {row['read_path_us_per_frame_cold']:.1f} cold"
+                     if "read_path_us_per_frame_warm" in row else ""))
     # A 12-sensor rig of FASTRAKs is three units of four stations, each its own device
     # with its own decoder: three times one unit's cost.
     rigs: dict[str, Any] = {}
