@@ -218,7 +218,7 @@ def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
                 assert sub._accept(next(feed)) is not None
                 out[f"{name}_{variant}_hot_us"] = round(
                     time_per_call(lambda s=sub, f=feed: s._accept(next(f)), 2000), 2)
-                cold = iter(frames * (1 + calls // len(frames)))
+                cold = iter(frames * (2 + 2 * calls // len(frames)))
                 out[f"{name}_{variant}_cold_us"] = round(
                     cold_us_per_call(lambda s=sub, f=cold: s._accept(next(f)), calls), 2)
                 out[f"{name}_{variant}_idle_us"] = round(
