@@ -45,12 +45,16 @@ step with lambda = ``lock_resolution`` (the orientation kept to lambda / 2 times
 split's change). The step compares the split as one wrapped angle: both branches of the
 decomposition meet at the lock, and are the same point on it.
 
-Compiled kernels (:mod:`mocapd.jit`; ``MOCAPD_JIT=0``: numpy throughout): the split's
-trigonometric products, the Tait-Bryan entries, and the angles from the check to the
-branch choice (with the held parents' continuity, the output gather and the rotation
-limit's step test) run as three numba kernels between numpy's matrix products, arc
-tangents and arc sines, which stay numpy's: the values are the numpy path's bit for bit
-(the kernels do numpy's operations in numpy's order). A lock near stays numpy's.
+Compiled solve (:mod:`mocapd.jit`; ``MOCAPD_JIT=0``: numpy throughout): the usual frame
+is one call of a numba kernel, from the sensors' orientations to the output and the
+rotation limit's step test (the targets' products, the split, the angles, the check,
+the clamped first branch or the branch choice, the held parents' continuity). Its sums
+run in its own order and its arc tangents are the C library's: the values are the
+numpy path's within 1e-12 rad, the decisions the same. A frame where that could tip a
+decision or lose the bound goes to the numpy path, before the kernel wrote anything it
+keeps: a lock near, a middle angle within 0.06 degrees of +-90 (a joint of two DOF, or
+``lock_resolution`` 0), a NaN sine with no held parent, an angle, a miss or a step
+within 1e-11 of its threshold.
 """
 
 from __future__ import annotations
@@ -257,6 +261,9 @@ class OrientationSolver:
         self._free: np.ndarray | None = None
         self._published: np.ndarray | None = None
         self._raw: np.ndarray | None = None
+        # whether _raw is the compiled solve's (JIT on: the frames it leaves to the
+        # numpy path, and the next after them, compare raw values of the two paths)
+        self._raw_compiled = False
         self._run = np.zeros(joints + 1, dtype=np.int64)   # the last: joints at rest
         #: (joints,) bool: the joints the last solve refused (names: ``step_joints``)
         self.refused_now = np.zeros(joints, dtype=bool)
@@ -286,12 +293,15 @@ class OrientationSolver:
         solver's that is neither ``_raw`` nor ``_published``: see solve)."""
         published, raw = self._published, self._raw
         self._raw = out
+        other_path = self._raw_compiled
+        self._raw_compiled = False
         if published is None or not self.max_step:
             self.refused_now[:] = False
             self._published = self._raw
             return out
         # (while nothing is held, the same input again gives the same decision anyway)
-        if not self._quiet and raw is not None and bool(_all(np.equal(out, raw))):
+        if not self._quiet and raw is not None and (
+                _same_values(out, raw) if other_path else bool(_all(np.equal(out, raw)))):
             # The same input again: the same decision as last time, not counted again.
             return self._published.copy()
         # |wrap(step)| > max_step as cos(step) < cos(max_step) (max_step < pi; none is
@@ -323,16 +333,19 @@ class OrientationSolver:
         return self._hold(out, published, raw, over)
 
     def _limit_steps_tested(self, out: np.ndarray) -> np.ndarray:
-        """:meth:`_limit_steps` after the kernel's step test (``_angles_kernel``: the
+        """:meth:`_limit_steps` after the kernel's step test (``_solve_kernel``: the
         cosines in ``_step``, whether a slot not free turned beyond the limit in
         ``_steps_over``)."""
         published, raw = self._published, self._raw
         self._raw = out
+        other_path = not self._raw_compiled
+        self._raw_compiled = True
         if published is None or not self.max_step:
             self.refused_now[:] = False
             self._published = self._raw
             return out
-        if not self._quiet and raw is not None and bool(_all(np.equal(out, raw))):
+        if not self._quiet and raw is not None and (
+                _same_values(out, raw) if other_path else bool(_all(np.equal(out, raw)))):
             return self._published.copy()
         if self.max_step >= np.pi or not self._steps_over:
             if self._quiet:
@@ -399,12 +412,69 @@ class OrientationSolver:
             self._gimbal_rows = self._held_rows if self._held_rows.size else None
         if segment_rot.__class__ is not np.ndarray or segment_rot.dtype is not _FLOAT64:
             segment_rot = np.asarray(segment_rot, dtype=float)
-        n = self._n_fit
-        if not n:
+        if not self._n_fit:
             if out is None:
                 return self.rest_values.copy()
             copyto(out, self.rest_values)
             return out
+        k = 1 if self._previous is self._chosen_views[0] else 0
+        self._buffer = k
+        # The output's buffer: one that neither _raw nor _published is.
+        raw_buffers = self._raw_buffers
+        raw = raw_buffers[0]
+        if raw is self._raw or raw is self._published:
+            raw = raw_buffers[1]
+            if raw is self._raw or raw is self._published:
+                raw = raw_buffers[2]
+        kernel = self._solve_kernel
+        if kernel is not None:
+            # the whole frame in one call (_solve_kernel); -1: the numpy path anew
+            under_held = self._gimbal_rows is not None
+            if not under_held and self._check_lam != self.lock_resolution:
+                self._set_check_reach()
+            previous = self._previous
+            published = self._published
+            # the rotation limit's step test (_limit_steps) in the same call
+            max_step = self.max_step
+            test = published is not None and bool(max_step) and max_step < np.pi
+            if test and max_step != self._cos_of:
+                self._cos_max_step = float(np.cos(max_step))
+                self._cos_of = max_step
+            path = kernel(segment_rot, _EYE if gm_rot is None else gm_rot,
+                          self._kernel_pairs, self._kernel_gm, self._target_rows,
+                          self._kernel_log_own, self._kernel_coef,
+                          self._kernel_neighbours, self._kernel_work,
+                          self._entries_take, self._entries_sign, self._gy,
+                          self._kernel_consts, self._check_reach, self._cf_weights,
+                          self._value_buffers[k],
+                          self._no_previous if previous is None else previous,
+                          previous is not None, self._branch_chosen, self._branch_alt,
+                          self._check_d, self._kernel_scratch, self._out_take, raw,
+                          test, published if test else raw,
+                          self._never_free if free is None else free, free is not None,
+                          self._cos_max_step, self._step, self._previous_alt, under_held,
+                          self._held_mask if under_held else self._no_alt,
+                          self.lock_resolution)
+            if path >= 0:
+                self._steps_over = path >= 4
+                path &= 3
+                if path == 0:
+                    self._previous = self._chosen_views[k]
+                    self._previous_alt = self._no_alt
+                elif path == 1:
+                    self._previous = self._chosen_views[k]
+                    self._previous_alt = self._cf_alt
+                elif path == 2:
+                    self._previous = self._branch_chosen
+                    self._previous_alt = self._branch_alt
+                else:
+                    self._previous = self._branch_chosen
+                    self._previous_alt = self._no_alt
+                result = self._limit_steps_tested(raw)
+                if out is None:
+                    return result.copy() if result is raw else result
+                copyto(out, result)
+                return out
         # Each fitted joint's target: its group's rotation relative to the group's parent.
         # (the gathers and products write into buffers and views made once:
         # _prepare_per_frame)
@@ -422,39 +492,21 @@ class OrientationSolver:
             else:
                 self._split_multijoint(target)
         g = self._g
-        entries = self._entries_kernel
-        if entries is not None:
-            # (the take and product below, and _angles's clip of the sine, in one call)
-            entries(self._target_rows, self._entries_take, self._entries_sign, self._gy,
-                    self._sin_clip)
-        elif self._tb_take is not None:
+        if self._tb_take is not None:
             # Signed-permutation bases (every axis a +-x, y or z): the five entries of
             # basis^T target basis that the angles need are signed entries of target.
             self._target_rows.take(self._tb_take, out=g)
             np.multiply(g, self._tb_sign, out=g)
         else:
             local = np.matmul(np.matmul(self._basis_t, target), self._basis)
-            np.multiply(local.reshape(n, 9)[:, _TB_GATHER], _TB_SIGN, out=g)
+            np.multiply(local.reshape(self._n_fit, 9)[:, _TB_GATHER], _TB_SIGN, out=g)
         self._cur_target = target
-        k = 1 if self._previous is self._chosen_views[0] else 0
-        self._buffer = k
-        # The output's buffer: one that neither _raw nor _published is.
-        raw_buffers = self._raw_buffers
-        raw = raw_buffers[0]
-        if raw is self._raw or raw is self._published:
-            raw = raw_buffers[1]
-            if raw is self._raw or raw is self._published:
-                raw = raw_buffers[2]
-        chosen = self._angles(g, raw)
-        if chosen is None:
-            # (the kernel wrote the output and tested the steps: _angles)
-            result = self._limit_steps_tested(raw)
-        else:
-            if chosen is not self._chosen_views[k]:      # (the fast path wrote them there)
-                self._chosen_views[k][...] = chosen
-            # The output: the fitted angles and the rest values in one gather.
-            self._value_buffers[k].take(self._out_take, out=raw)
-            result = self._limit_steps(raw)
+        chosen = self._angles(g)
+        if chosen is not self._chosen_views[k]:      # (the fast path wrote them there)
+            self._chosen_views[k][...] = chosen
+        # The output: the fitted angles and the rest values in one gather.
+        self._value_buffers[k].take(self._out_take, out=raw)
+        result = self._limit_steps(raw)
         if out is None:
             return result.copy() if result is raw else result
         copyto(out, result)
@@ -476,17 +528,14 @@ class OrientationSolver:
         np.sqrt(s, out=s)
         s = self._log_s
         angle = np.arctan2(s, self._log_trace, out=self._log_angle)
-        if self._split_kernel is not None:
-            self._split_kernel(self._log_g, s, angle, self._split_products)
-        else:
-            np.maximum(s, 1e-300, out=s)
-            np.divide(angle, s, out=angle)
-            own = np.multiply(self._log_unscaled, self._log_angle_column, out=self._own)
-            np.cos(own, out=self._trig_cos)
-            np.sin(own, out=self._trig_sin)
-            # the products u_i v_j w_k (_trig_products) and the pieces they make
-            np.multiply(self._trig_u, self._trig_v, out=self._trig_uv)
-            np.multiply(self._trig_uv, self._trig_w, out=self._trig_uvw)
+        np.maximum(s, 1e-300, out=s)
+        np.divide(angle, s, out=angle)
+        own = np.multiply(self._log_unscaled, self._log_angle_column, out=self._own)
+        np.cos(own, out=self._trig_cos)
+        np.sin(own, out=self._trig_sin)
+        # the products u_i v_j w_k (_trig_products) and the pieces they make
+        np.multiply(self._trig_u, self._trig_v, out=self._trig_uv)
+        np.multiply(self._trig_uv, self._trig_w, out=self._trig_uvw)
         np.matmul(self._trig_flat, self._split_coef, out=self._multi_out)
         # each taker's residual: before^T R_rel after^T, over its own row
         p = self._target.take(self._split_plan[2], axis=0, out=self._neighbours)
@@ -520,15 +569,12 @@ class OrientationSolver:
         pieces[self._takers] = residual
         target[self._multi_rows] = pieces[:-1]
 
-    def _angles(self, g: np.ndarray, raw: np.ndarray) -> np.ndarray | None:
+    def _angles(self, g: np.ndarray) -> np.ndarray:
         """(n, 3) DOF angles of every fitted joint from the entries -r12, -r01, r22,
-        r00, r02 of its local rotation r (``g``, (n, 5): the buffer ``_g``); None when
-        the kernel (``_angles_kernel``) took the frame: then the output is in ``raw``
-        and the step test's answer in ``_steps_over``."""
+        r00, r02 of its local rotation r (``g``, (n, 5): the buffer ``_g``)."""
         n = self._n_fit
         np.arctan2(self._g_num, self._g_den, out=self._y_outer)
-        if self._entries_kernel is None:           # (else clipped there)
-            clip(self._g_sin, -1.0, 1.0, out=self._sin_clip)
+        clip(self._g_sin, -1.0, 1.0, out=self._sin_clip)
         np.arcsin(self._sin_clip_column, out=self._y_middle)
         # The usual frame in six calls: no held parent, no full joint near its lock
         # (|sin b| within the lock's threshold) and the first branch fits (below). Then
@@ -538,52 +584,7 @@ class OrientationSolver:
         # Else, when no full joint is near its lock (nor a NaN sine), only the first
         # branch does not fit: straight to the branch choice.
         no_lock = False
-        kernel = self._angles_kernel
-        if kernel is not None:
-            # the check (or under held parents _lock_and_first), the clamped first
-            # branch and the branch choice in one call (_angles_kernel); -1: a lock
-            # near, no_lock stays False
-            under_held = self._gimbal_rows is not None
-            if not under_held and self._check_lam != self.lock_resolution:
-                self._set_check_reach()
-            k = self._buffer
-            previous = self._previous
-            published = self._published
-            free = self._free
-            # the rotation limit's step test (_limit_steps) in the same call
-            max_step = self.max_step
-            test = published is not None and bool(max_step) and max_step < np.pi
-            if test and max_step != self._cos_of:
-                self._cos_max_step = float(np.cos(max_step))
-                self._cos_of = max_step
-            path = kernel(self._gy, self._kernel_consts, self._check_reach,
-                          self._cf_weights, self._value_buffers[k],
-                          self._no_previous if previous is None else previous,
-                          previous is not None, self._branch_chosen, self._branch_alt,
-                          self._check_d, self._kernel_scratch, self._out_take, raw,
-                          test, published if test else raw,
-                          self._never_free if free is None else free, free is not None,
-                          self._cos_max_step, self._step, self._previous_alt, under_held,
-                          self._held_mask if under_held else self._no_alt,
-                          self.lock_resolution)
-            if path >= 0:
-                self._steps_over = path >= 4
-                path &= 3
-                first = self._chosen_views[k]
-                if path == 0:
-                    self._previous = first
-                    self._previous_alt = self._no_alt
-                elif path == 1:
-                    self._previous = first
-                    self._previous_alt = self._cf_alt
-                elif path == 2:
-                    self._previous = self._branch_chosen
-                    self._previous_alt = self._branch_alt
-                else:
-                    self._previous = self._branch_chosen
-                    self._previous_alt = self._no_alt
-                return None
-        elif self._gimbal_rows is None:
+        if self._gimbal_rows is None:
             if self._check_lam != self.lock_resolution:
                 self._set_check_reach()
             k = self._buffer
@@ -1120,24 +1121,36 @@ class OrientationSolver:
         self._prepare_kernels()
 
     def _prepare_kernels(self) -> None:
-        """The compiled kernels of the per-frame path (``mocapd.jit``) and their
-        arguments; None where the numpy operations run (JIT off, or a layout the
-        kernels do not take)."""
+        """The compiled kernel of the per-frame path (``mocapd.jit``: ``_solve_kernel``)
+        and its arguments; None where the numpy operations run (JIT off, or a layout
+        the kernel does not take: bases other than signed permutations, limits beyond
+        [-pi, pi], a multijoint split not in place)."""
         n = self._n_fit
-        self._split_kernel = None
-        if self._split_plan is not None:
-            self._split_kernel = _split_trig_kernel.compiled()
-        self._entries_kernel = None
-        if n and self._tb_take is not None:
-            self._entries_kernel = _entries_kernel.compiled()
-            self._entries_take = np.ascontiguousarray(self._tb_take)
-            self._entries_sign = np.ascontiguousarray(self._tb_sign)
-        self._angles_kernel = None
-        if not n or self._cf_bound is None:
+        self._solve_kernel = None
+        if not n or self._cf_bound is None or self._tb_take is None or (
+                self._multi.size and self._split_plan is None):
             return
-        kernel = _angles_kernel.compiled()
+        kernel = _solve_kernel.compiled()
         if kernel is None:
             return
+        if self.location_index >= 0:
+            self._kernel_pairs = np.ascontiguousarray(self._fit_pairs_loc, dtype=np.intp)
+            self._kernel_gm = -1                       # (the pairs never name the GM)
+        else:
+            self._kernel_pairs = np.ascontiguousarray(self._fit_pairs, dtype=np.intp)
+            self._kernel_gm = len(self.nodes)
+        if self._split_plan is not None:
+            self._kernel_log_own = self._log_own
+            self._kernel_coef = np.ascontiguousarray(self._split_coef)
+            self._kernel_neighbours = np.ascontiguousarray(self._split_plan[2],
+                                                           dtype=np.intp)
+        else:
+            self._kernel_log_own = np.zeros((0, 7, 10))
+            self._kernel_coef = np.zeros((0, 27, 9))
+            self._kernel_neighbours = np.zeros((2, 0), dtype=np.intp)
+        self._kernel_work = np.empty(_K_WORK + 9 * self._kernel_neighbours.shape[1])
+        self._entries_take = np.ascontiguousarray(self._tb_take)
+        self._entries_sign = np.ascontiguousarray(self._tb_sign)
         consts = np.zeros((n, _K_WIDTH))
         consts[:, _K_FLIP5:_K_FLIP5 + 5] = self._check_flip
         consts[:, _K_MID5:_K_MID5 + 5] = self._check_mid
@@ -1158,11 +1171,11 @@ class OrientationSolver:
         # angles before the first
         self._branch_chosen = np.zeros((n, 3))
         self._branch_alt = np.zeros(n, dtype=bool)
-        self._kernel_scratch = np.empty((n, 10))
+        self._kernel_scratch = np.empty((n, 11))
         self._no_previous = np.zeros((n, 3))
         self._never_free = np.zeros(len(self.rest_values), dtype=bool)
         self._steps_over = False
-        self._angles_kernel = kernel
+        self._solve_kernel = kernel
 
 
     def _prepare_split(self, m: int, t: int) -> None:
@@ -1194,7 +1207,6 @@ class OrientationSolver:
         self._trig_uv = np.empty((q, 3, 3, 1))
         self._trig_uvw = np.empty((q, 3, 3, 3))
         self._trig_flat = self._trig_uvw.reshape(q, 1, 27)
-        self._split_products = self._trig_uvw.reshape(q, 27)
         self._split_coef = self._shared_coef[:q]
         self._multi_out = self._target_rows[:q, :9].reshape(q, 1, 9)
         self._taker_rows = self._target[q:m]
@@ -1252,6 +1264,13 @@ def _xyz_coefficients() -> np.ndarray:
 _XYZ_COEF = _xyz_coefficients()
 
 
+def _same_values(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether raw values of the compiled solve and of the numpy path are those of the
+    same input (the rotation limit's "the same input again"): equal to
+    ``_KERNEL_ATOL`` (no NaN, as np.equal has it)."""
+    return bool(np.max(np.abs(a - b)) <= _KERNEL_ATOL)
+
+
 def _wrap_inplace(a: np.ndarray) -> None:
     """Wrap angles to (-pi, pi] in place: pi - mod(pi - a, 2 pi)."""
     np.subtract(np.pi, a, out=a)
@@ -1300,105 +1319,183 @@ def _log(r: np.ndarray) -> np.ndarray:
     return w * angle[:, None]
 
 
-# -- compiled kernels (mocapd.jit) ---------------------------------------------------------
+# -- compiled kernel (mocapd.jit) ----------------------------------------------------------
 #
-# Bit for bit the numpy operations they replace: IEEE sums and products in numpy's order
-# (its reductions over 3 entries add left to right), remainders as np.mod, sine and cosine
-# of the C library as numpy's float64 ones. What numpy computes otherwise (its arc
-# tangent and arc sine, the matrix products through BLAS) stays numpy's, between them.
+# The whole usual solve in one call: the numpy path's operations in its order, but the
+# matrix products as plain sums (numpy's go through BLAS or its own loops, summing in
+# another order, maybe fused) and the arc tangents and arc sines of the C library (numpy
+# has its own, vectorised ones): the values agree with the numpy path's to about 1e-14,
+# not bit for bit (tests/mocap/test_solver_jit.py).
 
-@jit.njit("void(float64[:, :, ::1], float64[::1], float64[::1], float64[:, ::1])")
-def _split_trig_kernel(log_g: np.ndarray, s: np.ndarray, angle: np.ndarray,
-                       products: np.ndarray) -> None:
-    """:meth:`OrientationSolver._split_in_place` from the rotation vectors' scale to the
-    trigonometric products: per sharing joint its own angles (the unscaled ones, rows
-    0..2 of ``log_g`` (q, 7, 1), times ``angle`` / max(``s``, 1e-300)) and the products
-    u_i v_j w_k of (1, cos, sin) of them into ``products`` (q, 27)."""
-    for i in range(s.shape[0]):
-        scale = s[i]
-        if not scale >= 1e-300:       # np.maximum: a NaN stays
-            scale = scale if scale != scale else 1e-300
-        s[i] = scale
-        a = angle[i] / scale
-        angle[i] = a
-        x = log_g[i, 0, 0] * a
-        y = log_g[i, 1, 0] * a
-        z = log_g[i, 2, 0] * a
-        u1, u2 = math.cos(x), math.sin(x)
-        v1, v2 = math.cos(y), math.sin(y)
-        w1, w2 = math.cos(z), math.sin(z)
-        for p in range(3):
-            up = 1.0 if p == 0 else u1 if p == 1 else u2
-            for r in range(3):
-                uv = up * (1.0 if r == 0 else v1 if r == 1 else v2)
-                base = 9 * p + 3 * r
-                products[i, base] = uv * 1.0
-                products[i, base + 1] = uv * w1
-                products[i, base + 2] = uv * w2
-
-
-@jit.njit("void(float64[:, ::1], intp[:, ::1], float64[:, ::1], float64[:, ::1],"
-          " float64[::1])")
-def _entries_kernel(target_rows: np.ndarray, take: np.ndarray, sign: np.ndarray,
-                    gy: np.ndarray, sin_clip: np.ndarray) -> None:
-    """The Tait-Bryan entries of signed-permutation bases (:meth:`OrientationSolver.solve`:
-    into the first 5 columns of ``gy`` (n, 9) the entries ``take`` of the flat
-    ``target_rows`` times ``sign``) and the middle angle's sine clipped to [-1, 1] (a NaN
-    stays) into ``sin_clip``."""
-    flat = target_rows.reshape(-1)
-    for i in range(gy.shape[0]):
-        for c in range(5):
-            gy[i, c] = flat[take[i, c]] * sign[i, c]
-        s = gy[i, 4]
-        if s < -1.0:
-            s = -1.0
-        elif s > 1.0:
-            s = 1.0
-        sin_clip[i] = s
-
-
-# Per fitted joint, the constants of _angles_kernel: column offsets into one (n, 45) row.
+# Per fitted joint, the constants of _solve_kernel: column offsets into one (n, 52) row.
 _K_FLIP5, _K_MID5, _K_CF_H, _K_CF_BOUND, _K_FLIP = 0, 5, 10, 20, 23
 _K_CENTRE, _K_LOW, _K_HIGH, _K_PENALTY = 26, 32, 38, 44
 _K_FULL, _K_FIT_MID, _K_FIT_REACH = 45, 46, 49
 _K_WIDTH = 52
+#: _solve_kernel's work vector: the products (27), the log map's row (7), a product's
+#: half (9), then the takers' neighbour products (18 per taker)
+_K_WORK = 43
+#: |sin b| beyond which _solve_kernel leaves the frame to the numpy path (cos b < 1e-3,
+#: b within 0.06 degrees of +-90): there the arc tangents of the first and third angles
+#: and the arc sine turn the products' last-bit differences (1e-16) into more than
+#: 1e-13, and at the lock itself into anything (a joint of 2 DOF, or a full joint with
+#: ``lock_resolution`` 0 or below 1e-4, is decomposed exactly there)
+_KERNEL_SIN_LIMIT = 1.0 - 5e-7
+#: a decision of _solve_kernel this near its threshold (an angle on a limit to 1e-11
+#: rad, a tie of the branches' misses, a step of max_step) is left to the numpy path:
+#: the kernel's values differ from numpy's by up to about 1e-13 (the products' sums,
+#: libm's arc tangents), which could tip it
+_KERNEL_TIE = 1e-11
+#: the compiled solve's values against the numpy path's: within this
+_KERNEL_ATOL = 1e-12
 
 
-@jit.njit("intp(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1],"
+@jit.njit("intp(Array(float64, 3, 'A', readonly=True), Array(float64, 2, 'A', readonly=True),"
+          " intp[::1], intp, float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1],"
+          " intp[:, ::1], float64[::1], intp[:, ::1], float64[:, ::1],"
+          " float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1],"
           " float64[::1], Array(float64, 2, 'A', readonly=True), boolean,"
           " float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1], intp[::1],"
           " float64[::1], boolean, Array(float64, 1, 'A', readonly=True),"
           " Array(boolean, 1, 'A', readonly=True), boolean, float64, float64[::1],"
           " Array(boolean, 1, 'A', readonly=True), boolean,"
           " Array(boolean, 1, 'A', readonly=True), float64)")
-def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
-                   weights: np.ndarray, values: np.ndarray, previous: np.ndarray,
-                   has_previous: bool, chosen: np.ndarray, chosen_alt: np.ndarray,
-                   check_d: np.ndarray, scratch: np.ndarray, take: np.ndarray,
-                   raw: np.ndarray, test_steps: bool, published: np.ndarray,
-                   free: np.ndarray, has_free: bool, cos_max_step: float,
-                   step: np.ndarray, previous_alt: np.ndarray, under_held: bool,
-                   held: np.ndarray, lock_resolution: float) -> int:
-    """:meth:`OrientationSolver._angles` after the arc tangents and sines (``gy``, (n, 9):
-    the entries, then a, b, c, b).
+def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, pairs: np.ndarray,
+                  gm_index: int, target_rows: np.ndarray, log_own: np.ndarray,
+                  split_coef: np.ndarray, neighbours: np.ndarray, work: np.ndarray,
+                  entries_take: np.ndarray, entries_sign: np.ndarray,
+                  gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
+                  weights: np.ndarray, values: np.ndarray, previous: np.ndarray,
+                  has_previous: bool, chosen: np.ndarray, chosen_alt: np.ndarray,
+                  check_d: np.ndarray, scratch: np.ndarray, take: np.ndarray,
+                  raw: np.ndarray, test_steps: bool, published: np.ndarray,
+                  free: np.ndarray, has_free: bool, cos_max_step: float,
+                  step: np.ndarray, previous_alt: np.ndarray, under_held: bool,
+                  held: np.ndarray, lock_resolution: float) -> int:
+    """:meth:`OrientationSolver.solve` of a frame from the sensors' orientations to the
+    output and the rotation limit's step test, in one call.
 
-    With no held parent: the usual frame's check, then the clamped first branch or the
-    branch choice. Writes the fast check's rows (sin b, a, b, c, b), signs applied, into
-    ``values`` (the value buffer, its angles replaced by the chosen ones) and their
-    |offsets| into ``check_d``. ``under_held`` (``held``: the full joints under held
-    parents): ``_lock_and_first`` instead of the check (the gimbal-lock continuity of
-    those joints with the last frame's angles, ``previous`` and ``previous_alt``; then
+    The targets (``pairs``: per fitted joint its parent's and its group's sensor, the
+    parent ``gm_index`` standing for ``gm_rot``) into ``target_rows``; the multijoint
+    split (``_split_in_place``: the first ``log_own.shape[0]`` rows share, the next
+    ``neighbours.shape[1] // 2`` take the residuals); the Tait-Bryan entries (``take``
+    and ``sign`` of signed-permutation bases) and angles (a, b, c, b) into ``gy`` (n, 9);
+    then ``_angles``: with no held parent the usual frame's check, then the clamped first
+    branch or the branch choice. Writes the fast check's rows (sin b, a, b, c, b), signs
+    applied, into ``values`` (the value buffer, its angles replaced by the chosen ones)
+    and their |offsets| into ``check_d``. ``under_held`` (``held``: the full joints under
+    held parents): ``_lock_and_first`` instead of the check (the gimbal-lock continuity
+    of those joints with the last frame's angles, ``previous`` and ``previous_alt``; then
     the first branch when it fits) and ``_angles``'s clamped first branch after it.
     Returns 0 (the usual frame), 1 (the clamped first branch), 2 (the branch choice: its
     angles also into ``chosen``, whether the other branch won into ``chosen_alt``), 3
     (under held parents, the first branch fits: also into ``chosen``), -1 (a full joint
-    near its lock, or a NaN sine with no held parent: the numpy path goes on, from the
-    check or from ``_lock_and_first``, before this wrote anything it reads). Unless -1, also
-    the output gather (``take``) into ``raw`` and, with ``test_steps``, the rotation
-    limit's step test (:meth:`OrientationSolver._limit_steps`): cos(raw - published)
-    into ``step``, and 4 added to the answer when a slot not ``free`` (with
+    near its lock, or a NaN sine with no held parent: the numpy path solves the frame
+    anew; this wrote only buffers the numpy path writes before it reads them). Unless
+    -1, also the output gather (``take``) into ``raw`` and, with ``test_steps``, the
+    rotation limit's step test (:meth:`OrientationSolver._limit_steps`): cos(raw -
+    published) into ``step``, and 4 added to the answer when a slot not ``free`` (with
     ``has_free``) turned beyond ``cos_max_step``."""
     n = gy.shape[0]
+    # each fitted joint's target: parent^T child
+    for i in range(n):
+        child = pairs[n + i]
+        parent = pairs[i]
+        for r in range(3):
+            for col in range(3):
+                if parent == gm_index:
+                    acc = (gm_rot[0, r] * segment_rot[child, 0, col]
+                           + gm_rot[1, r] * segment_rot[child, 1, col]
+                           + gm_rot[2, r] * segment_rot[child, 2, col])
+                else:
+                    acc = (segment_rot[parent, 0, r] * segment_rot[child, 0, col]
+                           + segment_rot[parent, 1, r] * segment_rot[child, 1, col]
+                           + segment_rot[parent, 2, r] * segment_rot[child, 2, col])
+                target_rows[i, 3 * r + col] = acc
+    # the multijoint split: each sharing joint's piece over its row (the log map's
+    # product with the row's constant 1, the rotation vector's scale angle / max(|w|,
+    # 1e-300), the products u_i v_j w_k of (1, cos, sin) of its own angles, their map)
+    q = log_own.shape[0]
+    for i in range(q):
+        for r in range(7):
+            acc = 0.0
+            for x in range(10):
+                acc += log_own[i, r, x] * target_rows[i, x]
+            work[27 + r] = acc
+        s = math.sqrt(work[30] * work[30] + work[31] * work[31] + work[32] * work[32])
+        angle = math.atan2(s, work[33])
+        scale = s
+        if not scale >= 1e-300:       # np.maximum: a NaN stays
+            scale = scale if scale != scale else 1e-300
+        a = angle / scale
+        x0 = work[27] * a
+        y0 = work[28] * a
+        z0 = work[29] * a
+        u1, u2 = math.cos(x0), math.sin(x0)
+        v1, v2 = math.cos(y0), math.sin(y0)
+        w1, w2 = math.cos(z0), math.sin(z0)
+        for p in range(3):
+            up = 1.0 if p == 0 else u1 if p == 1 else u2
+            for r in range(3):
+                uv = up * (1.0 if r == 0 else v1 if r == 1 else v2)
+                base = 9 * p + 3 * r
+                work[base] = uv
+                work[base + 1] = uv * w1
+                work[base + 2] = uv * w2
+        for entry in range(9):
+            acc = 0.0
+            for x in range(27):
+                acc += work[x] * split_coef[i, x, entry]
+            target_rows[i, entry] = acc
+    # each taker's residual before^T R_rel after^T over its row (its neighbours'
+    # products first: before, then after, each taker)
+    t2 = neighbours.shape[1]
+    for j in range(t2):
+        b0 = neighbours[0, j]
+        b1 = neighbours[1, j]
+        base = _K_WORK + 9 * j
+        for r in range(3):
+            for col in range(3):
+                work[base + 3 * r + col] = (
+                    target_rows[b0, 3 * r] * target_rows[b1, col]
+                    + target_rows[b0, 3 * r + 1] * target_rows[b1, 3 + col]
+                    + target_rows[b0, 3 * r + 2] * target_rows[b1, 6 + col])
+    takers = t2 // 2
+    for j in range(takers):
+        row = q + j
+        before = _K_WORK + 9 * j
+        after = _K_WORK + 9 * (takers + j)
+        for r in range(3):
+            for col in range(3):
+                work[34 + 3 * r + col] = (
+                    work[before + r] * target_rows[row, col]
+                    + work[before + 3 + r] * target_rows[row, 3 + col]
+                    + work[before + 6 + r] * target_rows[row, 6 + col])
+        for r in range(3):
+            for col in range(3):
+                target_rows[row, 3 * r + col] = (
+                    work[34 + 3 * r] * work[after + 3 * col]
+                    + work[34 + 3 * r + 1] * work[after + 3 * col + 1]
+                    + work[34 + 3 * r + 2] * work[after + 3 * col + 2])
+    # the Tait-Bryan entries -r12, -r01, r22, r00, r02 and the angles (a, b, c, b)
+    flat = target_rows.reshape(-1)
+    for i in range(n):
+        for col in range(5):
+            gy[i, col] = flat[entries_take[i, col]] * entries_sign[i, col]
+        gy[i, 5] = math.atan2(gy[i, 0], gy[i, 2])
+        gy[i, 7] = math.atan2(gy[i, 1], gy[i, 3])
+        s = gy[i, 4]
+        if s < -1.0:
+            s = -1.0
+        elif s > 1.0:
+            s = 1.0
+        middle = math.asin(s)
+        gy[i, 6] = middle
+        gy[i, 8] = middle
+    for i in range(n):
+        # (a NaN goes on: the check or the branch choice takes it as numpy's)
+        if abs(gy[i, 4]) > _KERNEL_SIN_LIMIT:
+            return -1                 # the angles' last bits would be the readings'
     usual = True
     no_lock = True
     # the angles (a, b, c) to choose from: scratch columns 7..9
@@ -1446,7 +1543,10 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
             for j in range(3):
                 v = scratch[i, 7 + j] * consts[i, _K_FLIP + j]
                 scratch[i, j] = v
-                if not abs(v - consts[i, _K_FIT_MID + j]) <= consts[i, _K_FIT_REACH + j]:
+                d = abs(v - consts[i, _K_FIT_MID + j])
+                if abs(d - consts[i, _K_FIT_REACH + j]) < _KERNEL_TIE:
+                    return -1
+                if not d <= consts[i, _K_FIT_REACH + j]:
                     first_fits = False
         if not first_fits:
             # _angles: the first branch and its offsets for _clamped_first (the
@@ -1464,6 +1564,8 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                 values[5 * i + j] = v
                 d = abs(v - consts[i, _K_MID5 + j])
                 check_d[i, j] = d
+                if abs(d - reach[i, j]) < _KERNEL_TIE:
+                    return -1
                 if not d <= reach[i, j]:
                     usual = False
                     if j == 0:
@@ -1475,9 +1577,7 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
         path = 3
         for i in range(n):
             for j in range(3):
-                v = scratch[i, j]
-                chosen[i, j] = v
-                values[5 * i + 1 + j] = v
+                values[5 * i + 1 + j] = scratch[i, j]
     elif not usual:
         path = 2
         # the clamped first branch (_clamped_first): terms (e, then max(e, 0)) of the two
@@ -1491,6 +1591,8 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                     if x >= 10 and e < 0.0:
                         e = 0.0
                     acc += e * weights[x, col]
+                if abs(acc - consts[i, _K_CF_BOUND + col]) < _KERNEL_TIE:
+                    return -1
                 if not acc > consts[i, _K_CF_BOUND + col]:
                     clamped_first = False
         if clamped_first:
@@ -1536,8 +1638,12 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                     else:
                         miss_alt = miss
                 miss_alt = miss_alt + consts[i, _K_PENALTY]
-                chosen_alt[i] = miss_alt + 1e-9 < miss_first
                 gap = abs(miss_alt - miss_first)
+                if abs(miss_alt + 1e-9 - miss_first) < _KERNEL_TIE or abs(
+                        gap - 1e-9) < _KERNEL_TIE:
+                    return -1
+                # (whether the other branch wins: column 10)
+                scratch[i, 10] = 1.0 if miss_alt + 1e-9 < miss_first else 0.0
                 scratch[i, 6] = gap
                 if gap <= 1e-9:
                     tie = True
@@ -1553,24 +1659,33 @@ def _angles_kernel(gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
                             d1 = abs(np.pi - (np.pi - d1) % _TWO_PI)
                             distance_first = d0 if j == 0 else distance_first + d0
                             distance_alt = d1 if j == 0 else distance_alt + d1
+                        if abs(distance_alt - distance_first) < _KERNEL_TIE:
+                            return -1
                         if distance_alt < distance_first:
-                            chosen_alt[i] = True
+                            scratch[i, 10] = 1.0
             for i in range(n):
-                b = 3 if chosen_alt[i] else 0
+                b = 3 if scratch[i, 10] != 0.0 else 0
                 for j in range(3):
-                    v = scratch[i, b + j]
-                    chosen[i, j] = v
-                    values[5 * i + 1 + j] = v
+                    values[5 * i + 1 + j] = scratch[i, b + j]
     for j in range(raw.shape[0]):
         raw[j] = values[take[j]]
+    over = False
     if test_steps:
-        over = False
         for j in range(raw.shape[0]):
             c = math.cos(raw[j] - published[j])
             step[j] = c
-            if c < cos_max_step and not (has_free and free[j]):
-                over = True
-        if over:
-            return path + 4
-    return path
+            if not (has_free and free[j]):
+                if abs(c - cos_max_step) < _KERNEL_TIE:
+                    return -1
+                if c < cos_max_step:
+                    over = True
+    # the last frame's angles (``previous`` may be ``chosen``, ``previous_alt``
+    # ``chosen_alt``): written last, once the frame is the kernel's
+    if path >= 2:
+        for i in range(n):
+            for j in range(3):
+                chosen[i, j] = values[5 * i + 1 + j]
+            if path == 2:
+                chosen_alt[i] = scratch[i, 10] != 0.0
+    return path + 4 if over else path
 

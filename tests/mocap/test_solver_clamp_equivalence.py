@@ -3,9 +3,12 @@
 what a clamp mends, the other branch certainly worse, takes the clamped first branch
 without the branch choice.
 
-The same DOF values BIT FOR BIT, the same last-frame angles (the continuity's
-reference), the same refusals, over poses with the readings' rounding (joints on a limit,
-a straight elbow or knee, a few thousandths of a degree past it), joints far past limits,
+The same DOF values BIT FOR BIT with ``MOCAPD_JIT=0`` (the numpy path; with JIT on,
+the compiled solve, within 1e-12 rad: its sums and libm's arc tangents are not numpy's,
+tests/mocap/test_solver_jit.py), the same last-frame angles (the continuity's reference,
+likewise), the same branches and refusals, over poses with the readings' rounding
+(joints on a limit, a straight elbow or knee, a few thousandths of a degree past it),
+joints far past limits,
 shoulders abducted past 90 degrees (the other branch wins), near-lock poses,
 arbitrary orientations, held sensors, NaN readings, the rotation limit on and off, with
 or without the location segment.
@@ -21,6 +24,16 @@ from mocapd.mocap.placement import load_profile
 from mocapd.mocap.solver import OrientationSolver
 
 SEGMENTS = load_profile("default-12").segments
+#: the compiled solve's tolerance against the numpy path's values
+JIT_ATOL = 1e-12
+
+
+def _equal(solver, got, want) -> None:
+    """Bit for bit when ``solver`` runs the numpy path, within JIT_ATOL when compiled."""
+    if solver._solve_kernel is None:
+        np.testing.assert_array_equal(got, want)
+    else:
+        np.testing.assert_allclose(got, want, rtol=0.0, atol=JIT_ATOL, equal_nan=True)
 
 
 def _frames(skeleton, nodes, rng, n):
@@ -61,14 +74,13 @@ def test_solver_equals_the_frozen_copy_bit_for_bit(skeleton, location, max_step)
         paths[_path(new)] += 1
         if held is not None:
             paths_held[_path(new)] += 1
-        np.testing.assert_array_equal(got, want)
-        np.testing.assert_array_equal(new._previous, old._previous)
+        _equal(new, got, want)
+        _equal(new, new._previous, old._previous)
         np.testing.assert_array_equal(new._previous_alt, old._previous_alt)
         np.testing.assert_array_equal(new.refused_now, old.refused_now)
         assert new.refused == old.refused
         # the same input again (the loop faster than the device)
-        np.testing.assert_array_equal(new.solve(rot, gm_rot, free, held),
-                                      old.solve(rot, gm_rot, free, held))
+        _equal(new, new.solve(rot, gm_rot, free, held), old.solve(rot, gm_rot, free, held))
     # every path taken often
     assert min(paths.values()) > 30, paths
     assert paths_held["clamped"] > 5, paths_held     # (after the lock handling)
@@ -89,8 +101,8 @@ def test_straight_limbs_take_the_clamped_first_branch(skeleton):
         dof[straight] = lim[straight, 0]
         rot = forward_kinematics(skeleton, dof, skeleton.rest_gm)[new.nodes, :3, :3]
         rot = rot @ solver_poses.turns(rng, len(new.nodes), 2.4e-4)
-        np.testing.assert_array_equal(new.solve(rot), old.solve(rot))
-        np.testing.assert_array_equal(new._previous, old._previous)
+        _equal(new, new.solve(rot), old.solve(rot))
+        _equal(new, new._previous, old._previous)
         clamped += _path(new) == "clamped"
     assert clamped > 100
 
@@ -144,9 +156,8 @@ def test_shoulder_sweeps_equal_the_frozen_copy(skeleton, max_step):
         if k % 7 in (0, 1):                   # a sensor held (from the first frame on)
             held = np.zeros(len(SEGMENTS), dtype=bool)
             held[rng.integers(len(SEGMENTS))] = True
-        np.testing.assert_array_equal(new.solve(rot, None, None, held),
-                                      old.solve(rot, None, None, held))
-        np.testing.assert_array_equal(new._previous, old._previous)
+        _equal(new, new.solve(rot, None, None, held), old.solve(rot, None, None, held))
+        _equal(new, new._previous, old._previous)
         np.testing.assert_array_equal(new._previous_alt, old._previous_alt)
         paths[_path(new)] += 1
         paths_held[_path(new)] += held is not None

@@ -1,19 +1,20 @@
-"""The solver's compiled kernels give what its numpy path gives, bit for bit.
+"""The solver's compiled solve gives what its numpy path gives: the same decisions, the
+values within 1e-12 rad.
 
-With JIT on (``mocapd.jit``) ``OrientationSolver`` runs the multijoint split's
-trigonometric products in ``_split_trig_kernel``, the Tait-Bryan entries and the clip of
-the middle angle's sine in ``_entries_kernel``, and the usual frame's check (under held
-parents the gimbal-lock continuity instead), the clamped first branch, the branch
-choice, the output gather and the rotation limit's step test in one call of
-``_angles_kernel`` (a lock near: the numpy path goes on, as for the lock's arc
-tangent); with ``MOCAPD_JIT=0`` it runs the numpy operations. The kernels keep numpy's
-operations and their order, and leave numpy's arc tangents, arc sines and matrix
-products to numpy: two solvers, one of each, run side by side over many random poses
-(limits, past limits, gimbal lock, arbitrary orientations, the readings' rounding, held
-sensors, free DOF with and without held sensors, NaN readings, steps beyond
-``max_step``, a reset, ``lock_resolution`` changed at run time, a moving performer with
-sensors lost) must give the same values, last-frame angles and branches, refusals and
-run state, and take the same path (the benchmark's probe). A process with
+With JIT on (``mocapd.jit``) ``OrientationSolver.solve`` runs a frame in one call of
+``_solve_kernel``: the targets' matrix products, the multijoint split, the Tait-Bryan
+entries and angles, the usual frame's check (under held parents the gimbal-lock
+continuity instead), the clamped first branch, the branch choice, the output gather and
+the rotation limit's step test (-1: a lock near, an angle within 0.06 degrees of a
+middle angle's +-90, a NaN sine with no held parent, a decision within 1e-11 of its
+threshold: the numpy path solves the frame); with ``MOCAPD_JIT=0`` it runs the numpy
+operations. The kernel sums the products in its own order and takes libm's arc tangents
+and sines: two solvers, one of each, run side by side over many random poses (limits,
+past limits, gimbal lock, arbitrary orientations, the readings' rounding, held sensors,
+free DOF with and without held sensors, NaN readings, steps beyond ``max_step``, a
+reset, ``lock_resolution`` changed at run time, a moving performer with sensors lost)
+must give the values and last-frame angles within 1e-12, the same branches, refusals
+and run state, and take the same path (the benchmark's probe). A process with
 ``MOCAPD_JIT=0`` runs the numpy path and never imports numba.
 """
 
@@ -42,6 +43,8 @@ SHARES = {"lumbar_lower": 1.0, "lumbar_upper": 1.0, "thoracic_lower": 1.0,
 SPINE = ["pelvis", "thorax", "head", "l_upper_arm"]
 #: what _counting counts
 ANSWERS = (0, 1, 2, 3, -1, "over", "free", "held", "held -1")
+#: the kernel's values against the numpy path's
+ATOL = 1e-12
 
 
 def _solvers(monkeypatch: pytest.MonkeyPatch, *args, **kw
@@ -52,33 +55,28 @@ def _solvers(monkeypatch: pytest.MonkeyPatch, *args, **kw
     monkeypatch.setenv(jit.ENV, "0")
     numpy_path = OrientationSolver(*args, **kw)
     monkeypatch.delenv(jit.ENV)
-    assert compiled._angles_kernel is not None
-    assert compiled._split_kernel is not None
-    assert compiled._entries_kernel is not None
-    assert numpy_path._angles_kernel is None
-    assert numpy_path._split_kernel is None
-    assert numpy_path._entries_kernel is None
+    assert compiled._solve_kernel is not None
+    assert numpy_path._solve_kernel is None
     return compiled, numpy_path
 
 
 def _counting(solver: OrientationSolver) -> dict[int, int]:
-    """Count the angles kernel's answers (0 usual, 1 clamped, 2 branch choice, 3 the
-    first branch under held parents, -1 on to the numpy path; "over": a step beyond the
-    limit, "free": slots free; "held": under held parents, "held -1": and on to the numpy
-    path)."""
-    kernel = solver._angles_kernel
+    """Count the kernel's answers (0 usual, 1 clamped, 2 branch choice, 3 the first
+    branch under held parents, -1 to the numpy path; "over": a step beyond the limit,
+    "free": slots free; "held": under held parents, "held -1": and to the numpy path)."""
+    kernel = solver._solve_kernel
     answers = dict.fromkeys(ANSWERS, 0)
 
     def counted(*args):
         done = kernel(*args)
         answers[done & 3 if done >= 0 else -1] += 1
         answers["over"] += done >= 4
-        answers["free"] += done >= 4 and args[16]
-        answers["held"] += args[20]
-        answers["held -1"] += args[20] and done < 0
+        answers["free"] += done >= 4 and args[27]
+        answers["held"] += args[31]
+        answers["held -1"] += args[31] and done < 0
         return done
 
-    solver._angles_kernel = counted
+    solver._solve_kernel = counted
     return answers
 
 
@@ -93,8 +91,10 @@ def _path(solver: OrientationSolver) -> str:
 
 def _same(compiled: OrientationSolver, numpy_path: OrientationSolver, got: np.ndarray,
           want: np.ndarray, where: str) -> None:
-    np.testing.assert_array_equal(got, want, err_msg=where)
-    np.testing.assert_array_equal(compiled._previous, numpy_path._previous, err_msg=where)
+    np.testing.assert_allclose(got, want, rtol=0.0, atol=ATOL, equal_nan=True,
+                               err_msg=where)
+    np.testing.assert_allclose(compiled._previous, numpy_path._previous, rtol=0.0,
+                               atol=ATOL, equal_nan=True, err_msg=where)
     np.testing.assert_array_equal(compiled._previous_alt, numpy_path._previous_alt,
                                   err_msg=where)
     np.testing.assert_array_equal(compiled.refused_now, numpy_path.refused_now,
@@ -220,9 +220,7 @@ def test_a_solve_builds_no_kernel(skeleton, monkeypatch):
     def refuse():
         raise AssertionError("a solve built a kernel")
 
-    monkeypatch.setattr(solver_module._angles_kernel, "compiled", refuse)
-    monkeypatch.setattr(solver_module._split_trig_kernel, "compiled", refuse)
-    monkeypatch.setattr(solver_module._entries_kernel, "compiled", refuse)
+    monkeypatch.setattr(solver_module._solve_kernel, "compiled", refuse)
     answers = _counting(compiled)
     rng = np.random.default_rng(3)
     for rot, gm_rot in _frames(skeleton, compiled.nodes, rng, 40, rounding=True):
@@ -241,15 +239,14 @@ skeleton = build_humanoid()
 solver = OrientationSolver(skeleton, load_profile("default-12").segments)
 rot = forward_kinematics(skeleton, skeleton.rest_dof, skeleton.rest_gm)[solver.nodes, :3, :3]
 values = solver.solve(rot)
-kernels = (solver._angles_kernel, solver._split_kernel, solver._entries_kernel)
-print(*(kernel is not None for kernel in kernels),
+print(solver._solve_kernel is not None,
       bool(np.allclose(values, solver.rest_values, atol=1e-9)), "numba" in sys.modules)
 """
 
 
 def test_a_process_with_the_switch_off_runs_the_numpy_path_without_numba():
-    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False False False True False"
+    assert run_python(_PROBE, **{jit.ENV: "0"}) == "False True False"
 
 
-def test_a_process_with_the_switch_on_runs_the_kernels():
-    assert run_python(_PROBE) == "True True True True True"
+def test_a_process_with_the_switch_on_runs_the_kernel():
+    assert run_python(_PROBE) == "True True True"
