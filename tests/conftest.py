@@ -32,8 +32,8 @@ def pytest_configure(config: pytest.Config) -> None:
 def _cache_bytecode() -> None:
     """An environment that forbids bytecode caches (``PYTHONDONTWRITEBYTECODE``, set in
     many container images) has every test process compile the package's sources again
-    when it imports them (0.3 s of CPU a ``python -m mocapd``; the suite starts some
-    hundreds) and pytest rewrite every test module's asserts anew. The suite caches them
+    when it imports them (0.3 s of CPU a ``python -m mocapd``; the suite starts over a
+    hundred) and pytest rewrite every test module's asserts anew. The suite caches them
     as Python does by default: ``__pycache__`` next to the sources (ignored by git,
     where numba keeps its compiled kernels too), for this process and its children."""
     sys.dont_write_bytecode = False
