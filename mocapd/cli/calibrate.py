@@ -90,6 +90,17 @@ def run(args: argparse.Namespace) -> int:
         origin = _numbers(args.tracker_origin, 3, "--tracker-origin")
     except ValueError as exc:
         return fail(str(exc), 2)
+    rig: Any = None
+    if not args.simulate:
+        # the device and its port first: a usage error is answered before the agent
+        # (and its compiled kinematics) is built
+        resolved = resolve_device(args)
+        if isinstance(resolved, int):
+            return resolved
+        cls, settings, link = resolved
+        problem = port_problem(cls.transport_kind, link)
+        if problem:
+            return fail(problem, 1)
     skeleton = build_humanoid()
     agent = Agent("performer", skeleton)
     name = args.name or args.device
@@ -101,19 +112,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         return fail(str(exc), 2)
 
-    rig: Any = None
     if args.simulate:
         rig, link, cls, settings = _simulated(args, skeleton, action)
         if isinstance(rig, int):
             return rig
-    else:
-        resolved = resolve_device(args)
-        if isinstance(resolved, int):
-            return resolved
-        cls, settings, link = resolved
-        problem = port_problem(cls.transport_kind, link)
-        if problem:
-            return fail(problem, 1)
     frames: queue.SimpleQueue[Any] = queue.SimpleQueue()
     device = Device(cls(name, settings), link, frames.put)
     device.start()
