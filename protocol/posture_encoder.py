@@ -167,6 +167,15 @@ class _LiveLayout:
         self.before_stamps = layout.before_stamps
 
 
+#: float64 arrays whose sum of squares is below this (so every value below 1e38, finite)
+#: cast to float32 without overflow: no ``errstate`` needed around the cast
+_SQUARES_MAX = 1e76
+_F64 = np.dtype(np.float64)
+#: ``vdot`` (flattens, no floating-point error check: an overflowed sum is only inf)
+_vdot = np.vdot
+_concatenate = np.concatenate
+
+
 # errstate as a decorator, as _wire's
 @np.errstate(over="ignore")
 def _wire_of(array: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -328,15 +337,24 @@ class PostureEncoder(_TemplateEncoder):
         n_dof = dof.shape[0]
         if joints is None:
             n_nodes = None
-            wire, finite = _wire_of(dof)
+            if dof.dtype is _F64 and _vdot(dof, dof) < _SQUARES_MAX:
+                wire = dof.astype(WIRE_FLOAT)
+            else:
+                wire, finite = _wire_of(dof)
+                if not finite:
+                    return None
         else:
             if not (type(joints) is np.ndarray and joints.ndim == 2 and joints.shape[1] == 3
                     and joints.dtype.kind == "f"):
                 return None
             n_nodes = joints.shape[0]
-            wire, finite = _wire([dof, joints.reshape(-1)])
-        if not finite:
-            return None
+            if (dof.dtype is _F64 and joints.dtype is _F64
+                    and _vdot(dof, dof) + _vdot(joints, joints) < _SQUARES_MAX):
+                wire = _concatenate((dof, joints), axis=None, dtype=WIRE_FLOAT)
+            else:
+                wire, finite = _wire([dof, joints.reshape(-1)])
+                if not finite:
+                    return None
         actions = self._actions(actions)
         stamps = _stamps(stamps)
         if actions is None or stamps is None:
