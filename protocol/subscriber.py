@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import struct
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -279,16 +280,31 @@ class Subscriber:
     def _accept(self, frame: bytes) -> Message | None:
         received_ns = time.monotonic_ns()
         received_wall = time.time_ns()
-        try:
-            decoded = self.decoder.decode(frame)
-        except ProtocolError as exc:
-            self.errors[exc.field] += 1
-            if self.errors[exc.field] in (1, 10, 100) or self.errors[exc.field] % 1000 == 0:
-                log.warning("bad frame from %s dropped (%d so far for %s): %s",
-                            self.endpoint, self.errors[exc.field], exc.field, exc)
-            return None
-        body = decoded.message
-        topic = decoded.topic
+        # A FrameDecoder's last template first, read here (decode's first step without its
+        # call and its Decoded); anything else through the decoder's decode.
+        decoder = self.decoder
+        body = template = None
+        if type(decoder) is FrameDecoder:
+            template = decoder._last
+        if (template is not None and type(frame) is bytes and len(frame) <= decoder.max_size
+                and frame.startswith(template.start)):
+            try:
+                body = template.read(frame)
+            except (IndexError, struct.error):  # cut short: the general decoder says so
+                body = None
+        if body is not None:
+            decoder.fast += 1
+            topic, kind, name = template.topic, template.kind, template.name
+        else:
+            try:
+                decoded = decoder.decode(frame)
+            except ProtocolError as exc:
+                self.errors[exc.field] += 1
+                if self.errors[exc.field] in (1, 10, 100) or self.errors[exc.field] % 1000 == 0:
+                    log.warning("bad frame from %s dropped (%d so far for %s): %s",
+                                self.endpoint, self.errors[exc.field], exc.field, exc)
+                return None
+            body, topic, kind, name = decoded.message, decoded.topic, decoded.kind, decoded.name
         seq = body.seq
         # the counters (written out: every message)
         self.received[topic] += 1
@@ -320,13 +336,13 @@ class Subscriber:
                 return None
             joints = body.joints
             # (one construction: no default list and Stamps made and replaced)
-            return Message(topic, decoded.kind, decoded.name, seq, body, frame, received_ns,
+            return Message(topic, kind, name, seq, body, frame, received_ns,
                            age_ns, wall_age_ns, dof.astype(self.dtype),
                            None if joints is None else joints.astype(self.dtype), body.actions,
                            Stamps() if stamps is None else stamps, skeleton)
         if isinstance(body, SkeletonMessage):
             self._store_skeleton(body)
-        msg = Message(topic, decoded.kind, decoded.name, seq, body, frame, received_ns, age_ns,
+        msg = Message(topic, kind, name, seq, body, frame, received_ns, age_ns,
                       wall_age_ns)
         if stamps is not None:
             msg.stamps = stamps
