@@ -356,8 +356,21 @@ class PostureEncoder(_TemplateEncoder):
                 if not finite:
                     return None
         actions = self._actions(actions)
-        stamps = _stamps(stamps)
-        if actions is None or stamps is None:
+        if actions is None or type(stamps) is not Stamps:
+            return None
+        # _stamps' usual case written out (every stamp an 8-byte uint), else _stamps
+        values = _STAMP_VALUES(stamps)
+        shape = _STAMP_SHAPES.get(tuple(map(type, values)))
+        if shape is not None and shape[0] is not None:
+            wide, present, keys = shape
+            ints = present(values)
+            if min(ints) > 0xFFFFFFFF and max(ints) <= UINT64_MAX:
+                stamps = wide.pack(*chain.from_iterable(zip(keys, ints, strict=True)))
+            else:
+                stamps = _stamps(stamps)
+        else:
+            stamps = _stamps(stamps)
+        if stamps is None:
             return None
         key = (n_dof, n_nodes)
         live = self._live.get(key)
@@ -373,13 +386,22 @@ class PostureEncoder(_TemplateEncoder):
             return None
         if version != self._version:
             self._packed_version, self._version = pack_uint(version), version
+        # pack_uint(seq) written out for the daemon's seq of up to 2**32
+        if seq < 0x80:
+            packed_seq = bytes((seq,))
+        elif seq < 0x100:
+            packed_seq = b"\xcc" + bytes((seq,))
+        elif seq < 0x10000:
+            packed_seq = b"\xcd" + seq.to_bytes(2, "big")
+        else:
+            packed_seq = pack_uint(seq)
         if n_nodes is None:
-            parts = (self.prefix, live.head, pack_uint(seq), live.after_seq,
+            parts = (self.prefix, live.head, packed_seq, live.after_seq,
                      self._packed_version, live.dof_head, wire, gm_part, live.before_actions,
                      actions, live.before_stamps, stamps)
         else:
             floats = memoryview(wire)
-            parts = (self.prefix, live.head, pack_uint(seq), live.after_seq,
+            parts = (self.prefix, live.head, packed_seq, live.after_seq,
                      self._packed_version, live.dof_head, floats[:n_dof], gm_part,
                      live.joints_head, floats[n_dof:], live.before_actions, actions,
                      live.before_stamps, stamps)

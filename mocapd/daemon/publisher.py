@@ -238,7 +238,17 @@ class Publisher:
                 for rec in self.recordings.get(agent, ()):
                     rec.errors += 1
                 return False
-        sent = self._send_frame(topics.POSTURE, topic, frame)
+        # _send_frame written out (every posture)
+        try:
+            self.sent = True
+            self._frame_send(frame, zmq.NOBLOCK, len(frame) < 65536)
+        except zmq.Again:
+            self.dropped += 1
+            sent = False
+        else:
+            self._seq[topic] = seq + 1
+            self.published[topics.POSTURE] += 1
+            sent = True
         recordings = self.recordings.get(agent)
         if recordings:
             payload = frame[len(encoder.prefix):]  # the payload exactly as sent
