@@ -470,7 +470,14 @@ class OrientationSolver:
                 else:
                     self._previous = self._branch_chosen
                     self._previous_alt = self._no_alt
-                result = self._limit_steps_tested(raw)
+                if test and self._quiet and not self._steps_over:
+                    # _limit_steps_tested's usual frame (nothing held, no step over
+                    # the limit) inline: one call fewer
+                    self._raw = raw
+                    self._raw_compiled = True
+                    self._published = result = raw
+                else:
+                    result = self._limit_steps_tested(raw)
                 if out is None:
                     return result.copy() if result is raw else result
                 copyto(out, result)
