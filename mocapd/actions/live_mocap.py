@@ -890,7 +890,29 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             gm = scope.gm
         if pending is not None:
             self._pending = None
-            done = self._take(pending, _ADD | _FRAME, location, gm)
+            # _take(pending, _ADD | _FRAME, location, gm) inline: one call fewer
+            sample = pending.sample_ns
+            try:
+                done = self._frame_kernel(
+                    _ADD | _FRAME, pending.position, pending.orientation, pending.valid,
+                    _NO_SAMPLES if sample is None else sample, pending.received_ns * 1e-9,
+                    has_position, self._readings, self._valid, aligner._history,
+                    self._uniform, aligner.bound_s, out.position, out.orientation,
+                    self._quadratic, self._held_rot, self._place_row, location, gm,
+                    self._loc)
+            except TypeError:
+                done = 0
+            if done:
+                if has_position is not self._whole_has_position:
+                    self._has_position[:] = has_position
+                    self._whole_has_position = has_position
+                self._fed_all = True
+                if done & 3 == 1:
+                    aligner._uniform_s, aligner._uniform_before_s = self._uniform.tolist()
+                    aligner._uniform_rows = None
+                else:
+                    aligner._uniform_s = None
+                self._aligned_for = None
             if not done & _FRAME_DONE:
                 if not done:
                     self._feed_now(pending)
@@ -935,8 +957,17 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if not solver._quiet and _any(solver.refused_now):   # (holding)
             self.flags["refused_joints"] = [solver.step_joints[j] for j in
                                             np.flatnonzero(solver.refused_now)]
-        self.sample_time_ns = round(uniform * 1e9)
-        self._stamp()
+        sample_ns = self.sample_time_ns = round(uniform * 1e9)
+        if len(self._frames) == 1:        # _stamp of one device's frame inline
+            newest = self._last_frame
+            self.stamps = {
+                "sample": sample_ns or newest.received_ns,
+                "received": newest.received_ns,
+                "decoded": newest.decoded_ns or None,
+                "solved": time.monotonic_ns(),
+            }
+        else:
+            self._stamp()
         return True
 
     def _carried_held(self, carried: np.ndarray) -> np.ndarray:
