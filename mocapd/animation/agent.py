@@ -493,36 +493,17 @@ class Agent:
 
     # -- the frame -----------------------------------------------------------------------
 
-    def _execute(self, t: float) -> tuple[list[Action], list[Action], list[Action]]:
-        """Run every running action; a failing one is counted, stopped and left out.
-
-        Returns the contributing actions in blended mode and those in added mode (each in
-        creation order), and those of them whose generator did not run (fading out on
-        their last good values; the others' output becomes their last good values if it
-        is finite).
-        """
-        blended = []
-        added = []
-        held = []
-        for action in self.actions.values():
-            try:
-                ran = action.advance(t)
-            except Exception as exc:  # a plugin's bug must not take the agent down
-                self.faults.count("action_failed", f"{action.name}: {exc!r}; action stopped")
-                log.debug("action %s failed", action.name, exc_info=True)
-                action.abort(t)
-                if action.running:  # it fades out on its last good values, from now
-                    (added if action.mode == ADDED else blended).append(action)
-                    held.append(action)
-                continue
-            if ran is not None:
-                if action.mode == ADDED:
-                    added.append(action)
-                else:
-                    blended.append(action)
-                if not ran:
-                    held.append(action)
-        return blended, added, held
+    def _failed(self, action: Action, t: float, exc: Exception, blended: list[Action],
+                added: list[Action], held: list[Action]) -> None:
+        """An action whose ``advance`` raised ``exc``: counted and stopped; while it fades
+        out (on its last good values, from now) it is one of ``held`` and of ``added`` or
+        ``blended``."""
+        self.faults.count("action_failed", f"{action.name}: {exc!r}; action stopped")
+        log.debug("action %s failed", action.name, exc_info=True)
+        action.abort(t)
+        if action.running:
+            (added if action.mode == ADDED else blended).append(action)
+            held.append(action)
 
     def _drop_non_finite(self, actions: list[Action]) -> list[Action]:
         """Actions whose output is not finite: their last finite DOF values stand in for
@@ -582,14 +563,35 @@ class Agent:
         ``fk``: the frame kernel may run the default state's forward kinematics too
         (``_fk_done`` says whether it did; the state then takes the posture).
         """
-        t = float(t)
+        if t.__class__ is not float:
+            t = float(t)
         last = self.time
         if math.isfinite(t) and (last is None or t >= last):  # :meth:`_clock`, inlined
             self.time = t
             self.frames += 1
         else:
             t = self._clock(t)
-        offsets, everything, gms = self._contributions(*self._execute(t))
+        # Run every running action (a failing one counted, stopped, left out: _failed):
+        # the contributors in blended and in added mode (each in creation order), and
+        # those of them whose generator did not run (fading out on their last good
+        # values; the others' output becomes their last good values if it is finite).
+        blended = []
+        added = []
+        held = []
+        for action in self.actions.values():
+            try:
+                ran = action.advance(t)
+            except Exception as exc:  # a plugin's bug must not take the agent down
+                self._failed(action, t, exc, blended, added, held)
+                continue
+            if ran is not None:
+                if action.mode == ADDED:
+                    added.append(action)
+                else:
+                    blended.append(action)
+                if not ran:
+                    held.append(action)
+        offsets, everything, gms = self._contributions(blended, added, held)
         base, base_gm, gm = self._blend(offsets, everything, gms, fk)
         if gm is not None:  # the compiled frame: added, clipped, the view written
             posture = Posture(base, gm)
