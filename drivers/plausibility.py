@@ -381,7 +381,9 @@ class PlausibilityFilter:
         # the rates of the last two readings (a frame period a frame unless the stream
         # paused longer than DELIVERY_ALLOWANCE: a late burst does not dilute them).
         # Inline, and max / min as comparisons: fewer calls a frame.
-        received_ns = int(frame.received_ns)
+        received_ns = frame.received_ns
+        if received_ns.__class__ is not int:
+            received_ns = int(received_ns)
         recent = self._recent
         recent.append(received_ns)
         first = recent[0]
