@@ -880,19 +880,7 @@ class FlockDecoder:
                             self._frame_ns, time.monotonic_ns(), None, self._has_position,
                             {"buttons": self._button} if self.buttons else {}, sample_ns)
         self._sequence += 1
-        # _new_frame, inline
-        row = self._row + n
-        if row + n > self._block_rows:
-            self._block_pos = self._no_position.copy()
-            self._block_quat = self._identity.copy()
-            self._block_valid = np.zeros(self._block_rows, dtype=bool)
-            row = 0
-        self._row = row
-        self._pos = self._block_pos[row:row + n]
-        self._quat = self._block_quat[row:row + n]
-        self._valid = self._block_valid[row:row + n]
-        self._filled = 0
-        self._placed = 0
+        self._new_frame()
         if self.buttons:
             self._button = np.zeros(n, dtype=np.int64)
         self._last_index = -1

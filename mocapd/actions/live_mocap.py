@@ -890,29 +890,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             gm = scope.gm
         if pending is not None:
             self._pending = None
-            # _take(pending, _ADD | _FRAME, location, gm) inline: one call fewer
-            sample = pending.sample_ns
-            try:
-                done = self._frame_kernel(
-                    _ADD | _FRAME, pending.position, pending.orientation, pending.valid,
-                    _NO_SAMPLES if sample is None else sample, pending.received_ns * 1e-9,
-                    has_position, self._readings, self._valid, aligner._history,
-                    self._uniform, aligner.bound_s, out.position, out.orientation,
-                    self._quadratic, self._held_rot, self._place_row, location, gm,
-                    self._loc)
-            except TypeError:
-                done = 0
-            if done:
-                if has_position is not self._whole_has_position:
-                    self._has_position[:] = has_position
-                    self._whole_has_position = has_position
-                self._fed_all = True
-                if done & 3 == 1:
-                    aligner._uniform_s, aligner._uniform_before_s = self._uniform.tolist()
-                    aligner._uniform_rows = None
-                else:
-                    aligner._uniform_s = None
-                self._aligned_for = None
+            done = self._take(pending, _ADD | _FRAME, location, gm)
             if not done & _FRAME_DONE:
                 if not done:
                     self._feed_now(pending)

@@ -18,7 +18,7 @@ from mocapd.cli._common import (
     positive_seconds,
 )
 from mocapd.cli.decode import add_device_selection, add_model_options
-from mocapd.cli.record import add_link_options, port_problem, resolve_device
+from mocapd.cli.record import add_link_options, resolve_reachable_device
 
 COMMAND = "calibrate"
 HELP = "take a live-mocap calibration (performer still in the reference posture) and save it"
@@ -94,13 +94,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.simulate:
         # the device and its port first: a usage error is answered before the agent
         # (and its compiled kinematics) is built
-        resolved = resolve_device(args)
+        resolved = resolve_reachable_device(args)
         if isinstance(resolved, int):
             return resolved
         cls, settings, link = resolved
-        problem = port_problem(cls.transport_kind, link)
-        if problem:
-            return fail(problem, 1)
     skeleton = build_humanoid()
     agent = Agent("performer", skeleton)
     name = args.name or args.device

@@ -184,13 +184,10 @@ def run(args: argparse.Namespace) -> int:
     if args.device is None or args.out is None:
         return fail("give --device and --out (a device capture), or --bvh and --agent "
                     "(published postures)", 2)
-    resolved = resolve_device(args)
+    resolved = resolve_reachable_device(args)
     if isinstance(resolved, int):
         return resolved
     cls, settings, link = resolved
-    problem = port_problem(cls.transport_kind, link)
-    if problem:
-        return fail(problem, 1)
     name = args.name or args.device
     try:
         driver = cls(name, settings)
@@ -266,6 +263,19 @@ def _wait(device: Device, frames: _Counter, args: argparse.Namespace,
             frames.wait(0.25)
     except KeyboardInterrupt:
         return "interrupted"
+
+
+def resolve_reachable_device(args: argparse.Namespace
+                             ) -> tuple[Any, dict[str, Any], dict[str, Any]] | int:
+    """:func:`resolve_device`, then its port checked (:func:`port_problem`): the
+    driver class, settings and link, or the exit status after the message."""
+    resolved = resolve_device(args)
+    if isinstance(resolved, int):
+        return resolved
+    problem = port_problem(resolved[0].transport_kind, resolved[2])
+    if problem:
+        return fail(problem, 1)
+    return resolved
 
 
 def port_problem(kind: str, link: dict[str, Any]) -> str | None:
