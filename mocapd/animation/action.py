@@ -34,7 +34,6 @@ from mocapd.animation.location import DEFAULT as DEFAULT_LOCATION
 from mocapd.animation.location import LOCATION_MODES, LocationAdjust
 from mocapd.animation.scope import Scope
 from mocapd.animation.weights import WeightTrajectory
-from mocapd.mocap.availability import AvailabilityTrajectory
 
 log = logging.getLogger(__name__)
 
@@ -412,13 +411,6 @@ class Action(ABC):
             if trajectory._pending is not None or trajectory._transitioning:
                 trajectory.value(t)
             moving = trajectory._transitioning  # value(t) has taken any pending retarget
-        elif type(trajectory) is AvailabilityTrajectory and trajectory._pending is None \
-                and not trajectory._transitioning and not trajectory._avail_moving and \
-                trajectory._out is trajectory._of_own and \
-                trajectory._p_out is trajectory._of_presence:
-            # a live action's availability at rest: all its value(t) would do
-            trajectory._avail_t = t
-            moving = False
         else:
             trajectory.value(t)
             if type(trajectory).in_transition is _IN_TRANSITION:
