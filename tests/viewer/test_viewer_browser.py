@@ -330,10 +330,30 @@ def test_several_agents_an_object_among_them_drawn_as_the_daemon_computes_them(b
                 fk = forward_kinematics(skeletons[agent], message.dof, message.gm)
                 expected = fk[nodes[agent], :3, 3]
                 assert np.abs(np.asarray(sample["p"]) - expected).max() < 1e-3, (agent, sample)
-        # The crate hangs from alice's wrist: drawn 0.1 m below it (in the wrist frame).
-        both = _hook(page, f"[{HOOK}.jointWorldPosition('alice', 'r_wrist'), "
-                           f"{HOOK}.jointWorldPosition('crate', 'global_motion')]")
-        assert np.linalg.norm(np.subtract(*both)) == pytest.approx(0.1, abs=0.02)
+        # The crate hangs from alice's wrist: drawn 0.1 m below it (in the wrist frame),
+        # read when the page draws the two postures of one evaluation (one blend stamp:
+        # the page takes them one message at a time, and alice's wrist moves about 2 cm
+        # a frame).
+        pair: dict = {}
+
+        def one_evaluation_drawn() -> bool:
+            drain()
+            got = _hook(page, f"({{a: {HOOK}.postureSeq('alice'), c: {HOOK}.postureSeq"
+                              f"('crate'), wrist: {HOOK}.jointWorldPosition('alice', "
+                              f"'r_wrist'), crate: {HOOK}.jointWorldPosition('crate', "
+                              f"'global_motion')}})")
+            if not got:
+                return False
+            alice, crate = postures.get(("alice", got["a"])), postures.get(("crate", got["c"]))
+            if alice is None or crate is None or \
+                    alice.stamps.blend_ns != crate.stamps.blend_ns:
+                return False
+            pair.update(got)
+            return True
+
+        assert wait_until(one_evaluation_drawn, 60.0), pair
+        assert np.linalg.norm(np.subtract(pair["wrist"], pair["crate"])) == pytest.approx(
+            0.1, abs=0.02)
         png = page.screenshot()
     drawn_share, _ = _blank_fraction(png)
     assert drawn_share > 0.02
