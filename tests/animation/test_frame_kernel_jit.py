@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from support.python_process import run_python
 from test_frame_equivalence import _agent, _command, _disturb, _run_commands, _same_bytes
+from test_kinematics_jit import _random_gm
 
 from mocapd import jit
 from mocapd.animation.agent import Agent, _frame_kernel, update_agents
@@ -30,7 +31,6 @@ from mocapd.animation.kinematics import KinematicState
 from mocapd.animation.skeleton import Posture
 from mocapd.models.humanoid import build_humanoid
 from mocapd.numpy_direct import clip
-from mocapd.rotations import quat_to_matrix
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
                                 reason="numba is not installed")
@@ -47,14 +47,6 @@ def kernel(monkeypatch: pytest.MonkeyPatch):
     compiled = _frame_kernel.compiled()
     assert compiled is not None
     return compiled
-
-
-def _random_gm(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    gm = np.eye(4)
-    gm[:3, :3] = quat_to_matrix(q / np.linalg.norm(q))
-    gm[:3, 3] = rng.normal(scale=2.0, size=3)
-    return gm
 
 
 def _numpy_frame(gathered, weights, cols, held, added, added_start, lower, upper, gm):

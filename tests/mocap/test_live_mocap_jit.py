@@ -21,15 +21,15 @@ import importlib.util
 import numpy as np
 import pytest
 from support.python_process import run_python
+from test_live_mocap_reference_equivalence import _tracker_frames
 
 from mocapd import jit
 from mocapd.actions import live_mocap
 from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
-from mocapd.evaluation.segment_poses import segment_poses
 from mocapd.mocap.placement import load_profile
 from mocapd.mocap.time_alignment import TimeAligner
-from mocapd.rotations import _IDENTITY_FLAT, quat_multiply, quat_to_matrix
+from mocapd.rotations import _IDENTITY_FLAT
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
                                 reason="numba is not installed")
@@ -54,24 +54,6 @@ def _pair(skeleton, monkeypatch, **params):
     assert out[0][1]._frame_kernel is not None
     assert out[1][1]._frame_kernel is None
     return out
-
-
-def _tracker_frames(skeleton, action, rng, n):
-    """Tracker-frame readings of a moving performer."""
-    lim = skeleton.dof_limits
-    t = np.arange(n) / 60.0
-    dof = np.tile(skeleton.rest_dof, (n, 1))
-    for d in range(len(lim)):
-        if rng.uniform() < 0.5:
-            mid, half = lim[d].mean(), 0.45 * (lim[d, 1] - lim[d, 0])
-            dof[:, d] = mid + half * np.sin(rng.uniform(0.5, 3.0) * t + rng.uniform(0, 6))
-    gm = np.tile(skeleton.rest_gm, (n, 1, 1))
-    gm[:, 2, 3] += 0.3 * t
-    pos, quat = segment_poses(skeleton, dof, gm, SEGMENTS)
-    align = action.alignment
-    r = quat_to_matrix(align.rotation)
-    return (pos - align.translation) @ r, quat_multiply(align.rotation * [1, -1, -1, -1],
-                                                          quat)
 
 
 def _same(new, old, where):
@@ -99,7 +81,7 @@ def test_kernel_and_numpy_actions_agree_on_damaged_streams(skeleton, monkeypatch
     rng = np.random.default_rng(seed)
     (agent_k, new), (agent_n, old) = _pair(skeleton, monkeypatch, **params)
     frames = 240
-    pos, quat = _tracker_frames(skeleton, new, rng, frames)
+    pos, quat = _tracker_frames(skeleton, new, rng, frames, shoulder_past_90=False)
     valid = np.ones(len(SEGMENTS), dtype=bool)
     for action in (new, old):
         cal = action.calibrate(window_s=0.05)

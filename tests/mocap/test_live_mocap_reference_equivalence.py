@@ -221,8 +221,9 @@ def _pair(skeleton, **params):
     return out
 
 
-def _tracker_frames(skeleton, action, rng, n):
-    """Tracker-frame readings of a moving performer (shoulders past 90 degrees)."""
+def _tracker_frames(skeleton, action, rng, n, shoulder_past_90=True):
+    """Tracker-frame readings of a moving performer (the left shoulder abducted past
+    90 degrees unless ``shoulder_past_90`` is false)."""
     lim = skeleton.dof_limits
     t = np.arange(n) / 60.0
     dof = np.tile(skeleton.rest_dof, (n, 1))
@@ -230,7 +231,8 @@ def _tracker_frames(skeleton, action, rng, n):
         if rng.uniform() < 0.5:
             mid, half = lim[d].mean(), 0.45 * (lim[d, 1] - lim[d, 0])
             dof[:, d] = mid + half * np.sin(rng.uniform(0.5, 3.0) * t + rng.uniform(0, 6))
-    dof[:, skeleton.dof_index("l_shoulder_abduction")] = np.radians(90.0 + 30 * np.sin(t))
+    if shoulder_past_90:
+        dof[:, skeleton.dof_index("l_shoulder_abduction")] = np.radians(90.0 + 30 * np.sin(t))
     gm = np.tile(skeleton.rest_gm, (n, 1, 1))
     gm[:, 2, 3] += 0.3 * t
     pos, quat = segment_poses(skeleton, dof, gm, SEGMENTS)

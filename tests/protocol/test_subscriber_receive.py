@@ -12,7 +12,6 @@ whatever timeouts follow one another.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 import types
 from typing import Any
@@ -22,6 +21,7 @@ import pytest
 import reference_subscriber_receive as reference
 import zmq
 from support import wait_until
+from test_posture_decoder import _describe
 
 from mocapd.protocol import Subscriber, codec
 from mocapd.protocol.control import ControlError, ErrorCode
@@ -35,24 +35,6 @@ from mocapd.protocol.schema import (
     StatusMessage,
 )
 from mocapd.protocol.skeleton_message import JointInfo, SkeletonMessage
-
-
-def _describe(value: Any) -> Any:
-    """Everything observable of a value, types included."""
-    if isinstance(value, np.ndarray):
-        return ("ndarray", value.dtype.str, value.shape, value.strides, value.flags.writeable,
-                value.flags.c_contiguous, value.flags.owndata, value.tobytes())
-    if dataclasses.is_dataclass(value):
-        return (type(value).__name__,
-                tuple((f.name, _describe(getattr(value, f.name)))
-                      for f in dataclasses.fields(value)))
-    if isinstance(value, list | tuple):
-        return (type(value).__name__, tuple(_describe(v) for v in value))
-    if isinstance(value, dict):
-        return ("dict", tuple((k, _describe(v)) for k, v in value.items()))
-    if isinstance(value, float) and math.isnan(value):
-        return ("float", "nan")
-    return (type(value).__name__, value)
 
 
 def _message(msg: Any) -> Any:
