@@ -935,17 +935,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if not solver._quiet and _any(solver.refused_now):   # (holding)
             self.flags["refused_joints"] = [solver.step_joints[j] for j in
                                             np.flatnonzero(solver.refused_now)]
-        sample_ns = self.sample_time_ns = round(uniform * 1e9)
-        if len(self._frames) == 1:        # _stamp of one device's frame inline
-            newest = self._last_frame
-            self.stamps = {
-                "sample": sample_ns or newest.received_ns,
-                "received": newest.received_ns,
-                "decoded": newest.decoded_ns or None,
-                "solved": time.monotonic_ns(),
-            }
-        else:
-            self._stamp()
+        self.sample_time_ns = round(uniform * 1e9)
+        self._stamp()
         return True
 
     def _carried_held(self, carried: np.ndarray) -> np.ndarray:
