@@ -103,6 +103,8 @@ STAGES = {
     "blend + FK (solve -> blend)": ("solve", "blend"),
     "encode prep (blend -> publish)": ("blend", "publish"),
     "transport + decode in subscriber (publish -> held)": ("publish", "held"),
+    "  of which transport (publish -> frame in the subscriber)": ("publish", "received"),
+    "  of which decode in the subscriber (frame in -> held)": ("received", "held"),
 }
 
 
@@ -281,7 +283,8 @@ def subscribe(endpoint: str, seconds: float) -> int:
                 continue
             held = time.monotonic_ns()
             s = msg.stamps
-            rows.append([s.receive_ns, s.decode_ns, s.solve_ns, s.blend_ns, s.publish_ns, held])
+            rows.append([s.receive_ns, s.decode_ns, s.solve_ns, s.blend_ns, s.publish_ns, held,
+                         msg.received_ns])
         gaps = int(sum(sub.gaps.values()))
     print(json.dumps({"rows": rows, "gaps": gaps}), flush=True)
     return 0
@@ -489,13 +492,13 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
     gaps = out["gaps"]
     end_to_end, daemon, publish, receive = [], [], [], []
     stages: dict[str, list[float]] = {k: [] for k in STAGES}
-    for receive_ns, decode_ns, solve_ns, blend_ns, publish_ns, held in out["rows"]:
+    for receive_ns, decode_ns, solve_ns, blend_ns, publish_ns, held, received in out["rows"]:
         written = tap.last_before(receive_ns)
         if written is not None:
             end_to_end.append((held - written) / 1e3)
         daemon.append((publish_ns - receive_ns) / 1e3)
         marks = {"written": written, "receive": receive_ns, "decode": decode_ns, "solve": solve_ns,
-                 "blend": blend_ns, "publish": publish_ns, "held": held}
+                 "blend": blend_ns, "publish": publish_ns, "received": received, "held": held}
         for name, (a, b) in STAGES.items():
             if marks[a] is not None and marks[b] is not None:
                 stages[name].append((marks[b] - marks[a]) / 1e3)
