@@ -338,6 +338,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._last_frame: SensorFrame | None = None
         self._frame_seen_at: dict[str, float] = {}
         self._new_frame: set[str] = set()
+        #: one device feeds the action (the usual case: generate()'s shortcut)
+        self._one_device = len(self._gather) == 1
         # The newest readings per placement row: position, then orientation (one
         # buffer: the aligner takes a whole device's in one copy).
         self._readings = np.zeros((s_count, 7))
@@ -484,7 +486,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
 
     def feed(self, frame: SensorFrame) -> None:
         """A new frame from one of this action's devices (others are ignored)."""
-        if self._pending is not None:
+        pending = self._pending
+        if pending is not None:
+            self._new_frame.add(pending.device)   # (not seen by generate() yet)
             self._flush()
         device = frame.device
         # (the usual frame: generate() takes it; after a frame with a sensor lost, the
@@ -493,6 +497,11 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 self._frame_kernel is not None and \
                 (self.calibrator is None or self.calibrator.result is not None):
             self._pending = frame
+            # (its device's seen time: generate() sets it from _pending, or it goes
+            # into _new_frame when flushed before: one set.add and clear a frame fewer)
+            self._frames[device] = frame
+            self._last_frame = frame
+            return
         elif not self._feed_now(frame):
             return
         self._frames[frame.device] = frame
@@ -633,7 +642,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         ``rest_location``: the world position of the pelvis node in the reference
         posture (NaN x / z: straight above its sensor); default its rest height.
         """
-        if self._pending is not None:
+        pending = self._pending
+        if pending is not None:
+            self._new_frame.add(pending.device)   # (not seen by generate() yet)
             self._flush()
         if rest_location is None:
             rest_location = np.array([np.nan, float(self.skeleton.rest_gm[1, 3]), np.nan])
@@ -675,9 +686,8 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             raise ActionStateError(f"action '{self.name}' is not calibrated: nothing to save")
         self.calibration.save(path)
 
-    @property
-    def solved_ns(self) -> int | None:
-        return self.stamps.get("solved")
+    #: ``stamps["solved"]`` (set with the stamps: the loop reads it every frame)
+    solved_ns: int | None = None
 
     def set_calibration(self, calibration: Calibration) -> None:
         """Use ``calibration`` (its segments must match the placement's)."""
@@ -734,10 +744,13 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             for device in self._new_frame:
                 self._frame_seen_at[device] = t
             self._new_frame.clear()
-        if self._pending is not None:
-            # a whole device's new frame: the kernel takes it and makes the frame (that
-            # device was seen just now: not stale), else it is taken first
-            if len(self._gather) == 1 and self._usual_frame(cal):
+        pending = self._pending
+        if pending is not None:
+            # a whole device's new frame (seen now: feed() left it out of _new_frame):
+            # the kernel takes it and makes the frame (that device not stale), else it
+            # is taken first
+            self._frame_seen_at[pending.device] = t
+            if self._one_device and self._usual_frame(cal):
                 return
             if self._pending is not None:
                 self._flush()
@@ -1088,8 +1101,9 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             "sample": self.sample_time_ns or newest.received_ns,
             "received": newest.received_ns,
             "decoded": newest.decoded_ns or None,
-            "solved": time.monotonic_ns(),
+            "solved": (solved := time.monotonic_ns()),
         }
+        self.solved_ns = solved
 
     def describe_state(self) -> dict[str, Any]:
         out = super().describe_state()

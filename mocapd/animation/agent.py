@@ -538,31 +538,31 @@ class Agent:
                                  for tr in layout.trajectories)
         return layout
 
-    def update(self, t: float) -> Posture:
+    def update(self, t: float, _batch: bool | None = None) -> Posture:
         """Compute the posture at time ``t`` (seconds, monotonic) and return it.
 
         The returned posture is also kept as ``self.posture`` and is what the actions see
         next frame; it must not be modified (``copy()`` it to keep one).
+
+        ``_batch`` (:meth:`_frame`'s, not for callers): leave the forward kinematics to
+        the caller (True: the frame kernel may run the default state's; ``_fk_done``).
+        The frame is written out here rather than called (one function a frame fewer:
+        each costs several microseconds on the daemon's cold caches).
         """
         kinematics = self.kinematics
-        if self._plain_frame:
-            posture = self._frame(t, kinematics is self._owned_kinematics)
-        else:  # a subclass's frame
-            posture = self._frame(t)
-        if self._fk_done:
-            kinematics._take_posture(posture.dof, posture.gm)
-        elif kinematics is self._owned_kinematics and not self.corrections:
-            kinematics.update(posture.dof, posture.gm, copy=False)
+        if _batch is None:
+            if not self._plain_frame:  # a subclass's frame
+                posture = self._frame(t)
+                if self._fk_done:
+                    kinematics._take_posture(posture.dof, posture.gm)
+                elif kinematics is self._owned_kinematics and not self.corrections:
+                    kinematics.update(posture.dof, posture.gm, copy=False)
+                else:
+                    kinematics.update(posture.dof, posture.gm)
+                return posture
+            fk = kinematics is self._owned_kinematics
         else:
-            kinematics.update(posture.dof, posture.gm)
-        return posture
-
-    def _frame(self, t: float, fk: bool = False) -> Posture:
-        """:meth:`update` but the forward kinematics (what :func:`update_agents` batches).
-
-        ``fk``: the frame kernel may run the default state's forward kinematics too
-        (``_fk_done`` says whether it did; the state then takes the posture).
-        """
+            fk = _batch
         if t.__class__ is not float:
             t = float(t)
         last = self.time
@@ -591,7 +591,45 @@ class Agent:
                     blended.append(action)
                 if not ran:
                     held.append(action)
-        offsets, everything, gms = self._contributions(blended, added, held)
+        # The contributors with finite output and their outputs. Everything the frame
+        # reads (the blended values, the held DOF, the locations, the added values) is
+        # gathered into one vector, tested for finiteness once (its sum: any NaN or
+        # infinity makes it non-finite; an overflow only sends the frame through the
+        # per-action search, which then finds nothing). The finite output of each
+        # action whose generator ran becomes its last good values (a view of that
+        # vector, which nobody writes). The per-action search runs only on a failure.
+        offsets = self._offsets  # _offsets_for, inlined
+        if offsets is None or offsets.blended != blended or offsets.added != added:
+            offsets = self._offsets = _Offsets(blended, added, self._n_dof)
+        pieces = [*map(_VALUES, blended), self._held_dof]  # _gather, inlined
+        movers = offsets.movers
+        for a in movers:
+            pieces.append(a.scope.gm.reshape(16))
+        if added:
+            pieces.extend(map(_VALUES, added))
+        everything = _concatenate(pieces)
+        if not math.isfinite(_sum(everything)):
+            offsets, everything, held = self._finite_contributions(blended, added, held)
+            movers = offsets.movers
+        if not held:
+            for action, start, end in offsets.spans:
+                action._last_good = everything[start:end]  # Action.keep_good, inlined
+        else:
+            for action, start, end in offsets.spans:
+                if action not in held:
+                    action.keep_good(everything[start:end])
+        # Each location through its action's location mode (paper 4.1), against where
+        # the agent was last frame; in the default mode the gathered copy as it is:
+        # (movers, 4, 4), None without a mover.
+        gms = None
+        if movers:
+            for a in movers:
+                if a.location.mode != DEFAULT_LOCATION:
+                    gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
+                                    for a in movers])
+                    break
+            else:
+                gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
         base, base_gm, gm = self._blend(offsets, everything, gms, fk)
         if gm is not None:  # the compiled frame: added, clipped, the view written
             posture = Posture(base, gm)
@@ -599,19 +637,33 @@ class Agent:
                 posture = self._correct(posture)
                 self._view_dof[:] = posture.dof
                 self._view_gm[:] = posture.gm
-            self.posture = posture
-            return posture
-        out = base.copy() if base is self._held_dof else base
-        if offsets.added:
-            self._add(out, offsets, everything)
-        _clip(out, self._lower, self._upper, out=out)
-        posture = Posture(out, base_gm.copy())
-        if self.corrections:
-            posture = self._correct(posture)
+        else:
+            out = base.copy() if base is self._held_dof else base
+            if offsets.added:
+                self._add(out, offsets, everything)
+            _clip(out, self._lower, self._upper, out=out)
+            posture = Posture(out, base_gm.copy())
+            if self.corrections:
+                posture = self._correct(posture)
+            self._view_dof[:] = posture.dof
+            self._view_gm[:] = posture.gm
         self.posture = posture
-        self._view_dof[:] = posture.dof
-        self._view_gm[:] = posture.gm
+        if _batch is None:
+            if self._fk_done:
+                kinematics._take_posture(posture.dof, posture.gm)
+            elif fk and not self.corrections:
+                kinematics.update(posture.dof, posture.gm, copy=False)
+            else:
+                kinematics.update(posture.dof, posture.gm)
         return posture
+
+    def _frame(self, t: float, fk: bool = False) -> Posture:
+        """:meth:`update` but the forward kinematics (what :func:`update_agents` batches).
+
+        ``fk``: the frame kernel may run the default state's forward kinematics too
+        (``_fk_done`` says whether it did; the state then takes the posture).
+        """
+        return Agent.update(self, t, fk)
 
     def _clock(self, t: float) -> float:
         """The frame time: ``t``, or the last time if ``t`` is NaN or goes back (counted)."""
@@ -625,58 +677,20 @@ class Agent:
         self.frames += 1
         return t
 
-    def _contributions(self, blended: list[Action], added: list[Action], held: list[Action]
-                       ) -> tuple[_Offsets, np.ndarray, np.ndarray | None]:
-        """This frame's blended and added actions with finite output and their outputs:
-        ``(offsets, everything, locations)``.
-
-        Everything the frame reads (the blended values, the held DOF, the locations,
-        the added values) is gathered into one vector, tested for finiteness once (its
-        sum: any NaN or infinity makes it non-finite; an overflow only sends the frame
-        through the per-action search, which then finds nothing). The finite output of
-        each action whose generator ran becomes its last good values (a view of that
-        vector, which nobody writes). The per-action search runs only on a failure.
-        ``held``: the contributors whose generator did not run. ``locations`` is
-        (movers, 4, 4), None without a mover.
-        """
-        offsets = self._offsets  # _offsets_for, inlined
-        if offsets is None or offsets.blended != blended or offsets.added != added:
-            offsets = self._offsets = _Offsets(blended, added, self._n_dof)
-        pieces = [*map(_VALUES, blended), self._held_dof]  # _gather, inlined
-        for a in offsets.movers:
-            pieces.append(a.scope.gm.reshape(16))
-        if added:
-            pieces.extend(map(_VALUES, added))
-        everything = _concatenate(pieces)
-        if not math.isfinite(_sum(everything)):
-            contributing = blended + added
-            for action in contributing:  # each finite output is still its last good
-                if action not in held:
-                    action._remember_good()
-            held = contributing  # nothing else is kept this frame
-            offsets = self._offsets_for(self._drop_non_finite(blended),
-                                        self._drop_non_finite(added))
-            everything = self._gather(offsets)
-        if not held:
-            for action, start, end in offsets.spans:
-                action._last_good = everything[start:end]  # Action.keep_good, inlined
-        else:
-            for action, start, end in offsets.spans:
-                if action not in held:
-                    action.keep_good(everything[start:end])
-        # Each location through its action's location mode (paper 4.1), against where
-        # the agent was last frame; in the default mode the gathered copy as it is.
-        movers = offsets.movers
-        gms = None
-        if movers:
-            for a in movers:
-                if a.location.mode != DEFAULT_LOCATION:
-                    gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
-                                    for a in movers])
-                    break
-            else:
-                gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
-        return offsets, everything, gms
+    def _finite_contributions(self, blended: list[Action], added: list[Action],
+                              held: list[Action]
+                              ) -> tuple[_Offsets, np.ndarray, list[Action]]:
+        """A frame whose gathered vector is not finite: each finite output is still its
+        action's last good values, the non-finite ones are held or left out
+        (:meth:`_drop_non_finite`); ``(offsets, everything, held)`` of what is left."""
+        contributing = blended + added
+        for action in contributing:  # each finite output is still its last good
+            if action not in held:
+                action._remember_good()
+        # nothing else is kept this frame
+        offsets = self._offsets_for(self._drop_non_finite(blended),
+                                    self._drop_non_finite(added))
+        return offsets, self._gather(offsets), contributing
 
     def _offsets_for(self, blended: list[Action], added: list[Action]) -> _Offsets:
         """The offsets of these contributors (kept while they stay the same)."""
