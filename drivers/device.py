@@ -343,6 +343,8 @@ class HostedStream:
         #: view's read would check it
         self._stop_checked = view._flagged and \
             type(driver).stream_reader is not DeviceDriver.stream_reader
+        #: the stop flag on_readable looks at itself (None: the view's read does)
+        self._read_stop: Any = view._stop if self._stop_checked else None
         #: ``read_frames(view, 0)`` as the driver offers it in one call, and the
         #: driver's ``bytes_to_frame`` (bound once: both run each read)
         self._read = driver.stream_reader(view._raw if self._stop_checked else view)
@@ -382,7 +384,8 @@ class HostedStream:
                 else:
                     self._vmin = n
         try:
-            if self._stop_checked and self._view._stop.asked:  # type: ignore[union-attr]
+            stop = self._read_stop
+            if stop is not None and stop.asked:
                 raise DeviceStopped("device stopping")
             frames = self._read()
         except Exception as exc:  # LinkLost, DeviceError...: the reader thread handles it
@@ -398,7 +401,27 @@ class HostedStream:
                     break
             self.delivered = True
             self.fresh = True
-            self.device._deliver(frames, now)
+            # Device._deliver inline (one call less a frame on a cold read)
+            device = self.device
+            with device._lock:
+                recent = device._recent
+                for frame in frames:
+                    frame.sequence = device._frames
+                    device._frames += 1
+                    if not frame.decoded_ns:
+                        frame.decoded_ns = now
+                    recent.append(now)
+                device._last_frame_ns = now
+                horizon = now - 1_000_000_000  # the one-second window (_trim, inline)
+                while recent and recent[0] <= horizon:
+                    recent.popleft()
+            on_frame = device._on_frame
+            for frame in frames:
+                try:
+                    on_frame(frame)
+                except Exception as exc:
+                    log.debug("%s: on_frame raised", self.name, exc_info=True)
+                    device.driver.faults.count("consumer_error", repr(exc))
         return True
 
     def rearm(self) -> None:
@@ -810,6 +833,7 @@ class Device:
         return stream
 
     def _deliver(self, frames: list[SensorFrame], now: int) -> None:
+        # HostedStream.on_readable has a copy of this (keep the two alike)
         with self._lock:
             recent = self._recent
             for frame in frames:

@@ -319,25 +319,45 @@ class FlockDriver(DeviceDriver):
 
     def stream_reader(self, link: ByteLink) -> Callable[[], list[SensorFrame]]:
         """:meth:`read_frames` with timeout 0 and its plausibility stage (the wrapper of
-        ``DeviceDriver``) in one function: two calls less per read of a stream host."""
+        ``DeviceDriver``) in one function: two calls less per read of a stream host.
+
+        The stage's ``check`` and where the link keeps its receive time are looked up
+        here, once per streaming phase, not per read (each costs a call on a cold
+        frame): a link that has ``received_ns`` as an instance attribute (a serial link,
+        the recordable proxy once it read) is read as an attribute."""
         if type(self).read_frames is not FlockDriver.read_frames:
             return super().stream_reader(link)  # a subclass reads its own way
         read = link.read
         feed = self.decoder.feed
+        stage = getattr(self, "plausibility", None)
+        check = None if stage is None else stage.check
+        monotonic_ns = time.monotonic_ns
 
-        def read_now() -> list[SensorFrame]:
+        if "received_ns" in getattr(link, "__dict__", ()):
+            def read_now() -> list[SensorFrame]:
+                data = read(4096, 0.0)
+                if not data:
+                    return []
+                frames = feed(data, link.received_ns or monotonic_ns())
+                if frames and check is not None:
+                    # _checked_read's stage, as at its outermost call (apply, inline)
+                    for frame in frames:
+                        check(frame)
+                return frames
+
+            return read_now
+
+        def read_any() -> list[SensorFrame]:
             data = read(4096, 0.0)
             if not data:
                 return []
-            frames = feed(data, getattr(link, "received_ns", 0) or time.monotonic_ns())
-            if frames:
-                # _checked_read's stage, as at its outermost call
-                stage = getattr(self, "plausibility", None)
-                if stage is not None:
-                    stage.apply(frames)
+            frames = feed(data, getattr(link, "received_ns", 0) or monotonic_ns())
+            if frames and check is not None:
+                for frame in frames:
+                    check(frame)
             return frames
 
-        return read_now
+        return read_any
 
     def bytes_to_frame(self) -> int:
         return self.decoder.bytes_to_frame()

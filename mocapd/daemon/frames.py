@@ -80,14 +80,18 @@ class FrameHandover:
         """Hand one frame over; drops (and counts) the oldest one of a full deque."""
         name = frame.device
         with self._lock:
-            q = self._queues.get(name)
-            if q is None:
+            try:  # dict.get without its call: the device's deque is there but once
+                q = self._queues[name]
+            except KeyError:
                 q = self._queues[name] = deque()
             if len(q) >= self.depth:
                 q.popleft()
                 self.dropped[name] = self.dropped.get(name, 0) + 1
             q.append(frame)
-            self.received[name] = self.received.get(name, 0) + 1
+            try:
+                self.received[name] += 1
+            except KeyError:
+                self.received[name] = 1
             if threading.get_ident() == self._host_thread:
                 return  # put by the loop itself (a hosted stream): taken this iteration
             if not self._signalled:
