@@ -225,6 +225,11 @@ def test_the_hosted_read_is_the_same_as_it_was(sides, tmp_path, seed):
     assert old.link.taken == new.link.taken == old.written
     _same_frames(old.frames, new.frames)
     assert len(new.frames) > 300
+    # the device's counters as its _deliver keeps them (the current read delivers itself)
+    for side in sides:
+        assert side.device.stats().frames == len(side.frames)
+        assert side.device._last_frame_ns is not None
+        assert all(f.decoded_ns for f in side.frames)
     assert old.driver.faults.snapshot() == new.driver.faults.snapshot()
     assert sum(new.driver.faults.snapshot().values()) > 0  # the damage was seen
     sent = b"".join(chunks)
@@ -261,3 +266,34 @@ def test_a_stop_ends_the_hosted_read_as_it_did(sides):
         assert side.read() is False
         assert isinstance(side.stream.error, DeviceStopped)
         assert side.link.taken == 0
+
+
+def test_a_consumer_error_counts_as_it_did(sides):
+    """A consumer that raises on some frames: both reads count it alike and go on."""
+    for side in sides:
+        def flaky(frame: Any, seen: list[Any] = side.frames) -> None:
+            seen.append(frame)
+            if frame.sequence % 3 == 1:
+                raise RuntimeError("consumer down")
+
+        side.device._on_frame = flaky
+    rng = np.random.default_rng(5)
+    chunks = _chunks(rng, _stream(rng, 40))
+    for chunk in chunks:
+        for side in sides:
+            os.write(side.master, chunk)
+            side.written += len(chunk)
+        for side in sides:
+            assert wait_until(side.settled, 10.0)
+        for _ in range(4):
+            readable = [side.readable() for side in sides]
+            assert readable[0] == readable[1]
+            if not readable[0]:
+                break
+            assert [side.read() for side in sides] == [True, True]
+    old, new = sides
+    _same_frames(old.frames, new.frames)
+    assert len(new.frames) > 20
+    assert old.driver.faults.snapshot() == new.driver.faults.snapshot()
+    assert new.driver.faults.snapshot()["consumer_error"] == (len(new.frames) + 1) // 3
+    assert old.device.stats().frames == new.device.stats().frames == len(new.frames)
