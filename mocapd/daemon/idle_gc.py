@@ -18,6 +18,7 @@ status interval).
 from __future__ import annotations
 
 import gc
+import sys
 import threading
 
 _lock = threading.Lock()
@@ -76,6 +77,14 @@ class IdleCollector:
                 self.collections[generation] += 1
                 return generation
         return -1
+
+    def limits(self) -> tuple[int, int, int] | None:
+        """The counts (as :func:`gc.get_count` gives them) past which :meth:`collect`
+        collects something, by generation (a generation never collected: ``sys.maxsize``),
+        for a caller that checks them before calling it; None if it never collects."""
+        if not _was_enabled:
+            return None
+        return tuple(t if t else sys.maxsize for t in self.thresholds)  # type: ignore[return-value]
 
     def __enter__(self) -> IdleCollector:
         self.start()

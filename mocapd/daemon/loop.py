@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import gc
 import heapq
 import logging
 import math
@@ -289,7 +290,14 @@ class DaemonLoop:
         stats, times = self.stats, self._iteration_times
         budget, rearm, publisher = self.control_budget_s, self._rearm, self.publisher
         control = self.control
-        poll, events_of, ready = poller.poll, zmq.EVENTS, zmq.POLLIN
+        # plain ints: pyzmq's enums would make ``getsockopt(EVENTS) & POLLIN`` two enum
+        # constructions and an enum operator, all in Python
+        poll, events_of, ready = poller.poll, int(zmq.EVENTS), int(zmq.POLLIN)
+        # the collector's thresholds checked here, so that an iteration with nothing to
+        # collect (nearly all of them) makes no call for it
+        get_count, limits = gc.get_count, self.collector.limits()
+        collecting = limits is not None
+        limit0, limit1, limit2 = limits if limits is not None else (0, 0, 0)
         # Sockets whose descriptor may not wake the loop for what they hold: the
         # publisher's subscriptions are asked for by then, the control socket when it was
         # served and still had requests.
@@ -332,9 +340,13 @@ class DaemonLoop:
                     rearm.clear()
                 stats.iterations += 1
                 times.append(began)
-                while times and times[0] < began - 1.0:
+                second_ago = began - 1.0  # (``began`` itself stays: times is never empty)
+                while times[0] < second_ago:
                     times.popleft()
-                collect()  # the posture is out: nobody waits
+                if collecting:  # the posture is out: nobody waits
+                    count0, count1, count2 = get_count()
+                    if count0 > limit0 or count1 > limit1 or count2 > limit2:
+                        collect()
         finally:
             self.collector.stop()
             # the device threads read their ports themselves again
@@ -466,6 +478,12 @@ class DaemonLoop:
                 if carrier is not None and carrier[0] in runs and name not in runs:
                     runs[name] = (agents[name], runs[carrier[0]][1], None)
             self._evaluate_all([runs[name] for name in self.scene.order() if name in runs])
+        elif len(runs) == 1:  # the usual one agent: _evaluate_all's one batch, without it
+            (rt, t, trigger), = runs.values()
+            at = rt.agent.time
+            if at is not None and t < at:
+                t = at
+            self._evaluate_batch([(rt, t, trigger)])
         elif runs:
             self._evaluate_all(list(runs.values()))
         if self._timers:
@@ -661,7 +679,7 @@ class DaemonLoop:
             timecode = (label, frame, self.timecode.rate.name)
         self.publisher.posture(agent.name, int(agent.skeleton.version), posture.dof,
                                posture.gm, joints, actions, stamps, bones, timecode)
-        if self.outputs.wants(agent.name):
+        if agent.name in self.outputs.by_agent:  # OutputHub.wants, without its call
             self.outputs.posture(agent.name, agent.kinematics.global_, t)
         action_states = tuple(states)
         if action_states != rt.action_states:

@@ -234,6 +234,20 @@ class _Recorder:
         return True
 
 
+class _Outputs:
+    """An output hub (``wants`` and ``by_agent`` agreeing) recording the postures handed."""
+
+    def __init__(self, alice: bool) -> None:
+        self.by_agent = {"alice": ["an output"]} if alice else {"bob": ["an output"]}
+        self.calls: list[tuple] = []
+
+    def wants(self, agent: str) -> bool:
+        return agent in self.by_agent
+
+    def posture(self, *args) -> None:
+        self.calls.append(args)
+
+
 def _weight(rng: random.Random) -> object:
     return rng.choice([rng.uniform(-0.5, 1.5), 0.0, 1.0, -0.0, 0, 1, 2, math.nan,
                        np.float64(rng.uniform(0.0, 1.0)), np.float64(1.2)])
@@ -262,7 +276,7 @@ def _fake_evaluation(rng: random.Random) -> tuple[SimpleNamespace, SimpleNamespa
                          action_states=(), calibrating=None)
     loop = SimpleNamespace(
         stats=LoopStats(), period=0.01, settings=SimpleNamespace(publish_joints=rng.random() < 0.5),
-        bones={}, timecode=None, outputs=SimpleNamespace(wants=lambda name: False),
+        bones={}, timecode=None, outputs=_Outputs(rng.random() < 0.3),
         publisher=_Recorder(), _status_dirty=False)
     return loop, rt
 
@@ -297,3 +311,4 @@ def test_what_follows_an_update_is_that_of_the_reference(
                                            old_rt.due, old_rt.frame_interval,
                                            old_rt.last_triggered)
             assert loop.stats == old_loop.stats
+            assert loop.outputs.calls == old_loop.outputs.calls

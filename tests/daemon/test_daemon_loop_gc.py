@@ -4,8 +4,10 @@ while a loop runs, cycles still collected at its idle points, everything back af
 from __future__ import annotations
 
 import gc
+import random
 import weakref
 
+import pytest
 from support import wait_until
 
 from mocapd.daemon.config import AgentConfig, Config, DaemonSettings
@@ -88,3 +90,27 @@ def test_a_running_daemon_collects_its_cycles_between_iterations_and_restores_gc
         service.stop()
     assert gc.isenabled()
     assert gc.get_freeze_count() == 0
+
+
+def test_the_limits_say_when_collect_would_collect(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop calls ``collect`` only when a count passes its limit (``limits``): over
+    random thresholds (0: never) and counts, exactly when ``collect`` collects."""
+    import mocapd.daemon.idle_gc as idle_gc
+
+    rng = random.Random(11)
+    collected: list[int] = []
+    monkeypatch.setattr(idle_gc, "_was_enabled", True)
+    monkeypatch.setattr(idle_gc.gc, "collect", collected.append)
+    for _ in range(3000):
+        collector = IdleCollector()
+        collector.thresholds = tuple(rng.choice([0, 1, 10, 700, rng.randint(0, 50)])
+                                     for _ in range(3))
+        counts = tuple(rng.choice([0, 1, 10, 11, 700, 701, rng.randint(0, 800)])
+                       for _ in range(3))
+        monkeypatch.setattr(idle_gc.gc, "get_count", lambda counts=counts: counts)
+        limits = collector.limits()
+        assert limits is not None
+        due = any(count > limit for count, limit in zip(counts, limits, strict=True))
+        assert (collector.collect() != -1) == due
+    monkeypatch.setattr(idle_gc, "_was_enabled", False)
+    assert IdleCollector().limits() is None
