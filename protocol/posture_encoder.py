@@ -165,15 +165,23 @@ class _LiveLayout:
         self.gm = struct.Struct(f"<{len(self.position_head)}s3f{len(self.quaternion_head)}s4f")
         self.before_actions = layout.before_actions
         self.before_stamps = layout.before_stamps
+        # The float32 wire vector of the DOF (and joints) that float64 arrays are cast
+        # into, and its two parts as the frame joins them (its bytes are copied there).
+        n_dof = layout.n_dof
+        wire = np.empty(n_dof + (0 if layout.n_nodes is None else 3 * layout.n_nodes),
+                        WIRE_FLOAT)
+        self.dof_wire, self.joints_wire = wire[:n_dof], wire[n_dof:].reshape(-1, 3)
+        view = memoryview(wire)
+        self.dof_bytes, self.joints_bytes = view[:n_dof], view[n_dof:]
 
 
 #: float64 arrays whose sum of squares is below this (so every value below 1e38, finite)
 #: cast to float32 without overflow: no ``errstate`` needed around the cast
 _SQUARES_MAX = 1e76
 _F64 = np.dtype(np.float64)
-#: ``vdot`` (flattens, no floating-point error check: an overflowed sum is only inf)
-_vdot = np.vdot
-_concatenate = np.concatenate
+#: ``vdot`` without its array-function dispatch (it flattens, and makes no floating-point
+#: error check: an overflowed sum is only inf, no warning as ``ndarray.dot`` gives)
+_vdot = getattr(np.vdot, "_implementation", np.vdot)
 
 
 # errstate as a decorator, as _wire's
@@ -337,24 +345,42 @@ class PostureEncoder(_TemplateEncoder):
         n_dof = dof.shape[0]
         if joints is None:
             n_nodes = None
+        elif (type(joints) is np.ndarray and joints.ndim == 2 and joints.shape[1] == 3
+                and joints.dtype.kind == "f"):
+            n_nodes = joints.shape[0]
+        else:
+            return None
+        key = (n_dof, n_nodes)
+        live = self._live.get(key)
+        if live is None:
+            if len(self._live) >= _LAYOUTS_MAX:
+                self._live.clear()
+            live = self._live[key] = _LiveLayout(PostureLayout(self.agent, n_dof, n_nodes,
+                                                               None, None))
+        # float64 arrays whose sum of squares says no value overflows float32 are cast
+        # into the layout's wire vector (item assignment: no numpy function call, no new
+        # array); the others as before
+        if n_nodes is None:
             if dof.dtype is _F64 and _vdot(dof, dof) < _SQUARES_MAX:
-                wire = dof.astype(WIRE_FLOAT)
+                live.dof_wire[...] = dof
+                dof_part = live.dof_bytes
             else:
-                wire, finite = _wire_of(dof)
+                dof_part, finite = _wire_of(dof)
                 if not finite:
                     return None
+            joints_part = None
         else:
-            if not (type(joints) is np.ndarray and joints.ndim == 2 and joints.shape[1] == 3
-                    and joints.dtype.kind == "f"):
-                return None
-            n_nodes = joints.shape[0]
             if (dof.dtype is _F64 and joints.dtype is _F64
                     and _vdot(dof, dof) + _vdot(joints, joints) < _SQUARES_MAX):
-                wire = _concatenate((dof, joints), axis=None, dtype=WIRE_FLOAT)
+                live.dof_wire[...] = dof
+                live.joints_wire[...] = joints
+                dof_part, joints_part = live.dof_bytes, live.joints_bytes
             else:
                 wire, finite = _wire([dof, joints.reshape(-1)])
                 if not finite:
                     return None
+                floats = memoryview(wire)
+                dof_part, joints_part = floats[:n_dof], floats[n_dof:]
         actions = self._actions(actions)
         if actions is None or type(stamps) is not Stamps:
             return None
@@ -372,13 +398,6 @@ class PostureEncoder(_TemplateEncoder):
             stamps = _stamps(stamps)
         if stamps is None:
             return None
-        key = (n_dof, n_nodes)
-        live = self._live.get(key)
-        if live is None:
-            if len(self._live) >= _LAYOUTS_MAX:
-                self._live.clear()
-            live = self._live[key] = _LiveLayout(PostureLayout(self.agent, n_dof, n_nodes,
-                                                               None, None))
         try:  # the position and quaternion with their heads: float32 as numpy casts them
             gm_part = live.gm.pack(live.position_head, px, py, pz, live.quaternion_head,
                                    w, x, y, z)
@@ -395,15 +414,14 @@ class PostureEncoder(_TemplateEncoder):
             packed_seq = b"\xcd" + seq.to_bytes(2, "big")
         else:
             packed_seq = pack_uint(seq)
-        if n_nodes is None:
+        if joints_part is None:
             parts = (self.prefix, live.head, packed_seq, live.after_seq,
-                     self._packed_version, live.dof_head, wire, gm_part, live.before_actions,
-                     actions, live.before_stamps, stamps)
+                     self._packed_version, live.dof_head, dof_part, gm_part,
+                     live.before_actions, actions, live.before_stamps, stamps)
         else:
-            floats = memoryview(wire)
             parts = (self.prefix, live.head, packed_seq, live.after_seq,
-                     self._packed_version, live.dof_head, floats[:n_dof], gm_part,
-                     live.joints_head, floats[n_dof:], live.before_actions, actions,
+                     self._packed_version, live.dof_head, dof_part, gm_part,
+                     live.joints_head, joints_part, live.before_actions, actions,
                      live.before_stamps, stamps)
         self.fast += 1
         return b"".join(parts)
