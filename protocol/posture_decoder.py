@@ -52,6 +52,8 @@ _U32_LE = struct.Struct("<I")
 _NATIVE_WIRE = np.dtype(np.float32) == WIRE_FLOAT
 #: bytes joined into a (writeable) bytearray
 _join = bytearray().join
+_ndarray = np.ndarray
+_F32 = np.dtype(np.float32)
 #: templates kept (one per posture topic; more topics than this: the oldest dropped)
 _TEMPLATES_MAX = 64
 #: the struct code and the type byte of a msgpack uint of each width, as ``pack_uint``
@@ -115,12 +117,18 @@ class _Template:
         self.signs = int.from_bytes(_U32_LE.pack(0x80000000) * n_floats, "little")
         #: where the quaternion's floats start in the wire bytes
         self.quaternion_at = 4 * (n_dof + 3)
+        #: the shapes of the posture's arrays and where the last three start in those bytes
+        self.dof_shape = (n_dof,)
+        self.joints_shape = None if n_nodes is None else (n_nodes, 3)
+        self.position_at = 4 * n_dof
+        self.joints_at = 4 * (n_dof + 7)
         items: list[tuple[bytes, str]] = []  # (constant bytes, the struct code after them)
         for head, size in zip(layout.floats_heads, layout.floats_sizes, strict=True):
             items.append((head, f"{4 * size}s"))
         actions = message.actions
         #: (name, kind, state) of each action, in order
         self.actions = tuple((a.name, a.kind, a.state) for a in actions)
+        self.n_actions = len(actions)
         tail = layout.before_actions + array_header(len(actions))
         for name, kind, state in self.actions:
             items.append((tail + b"\x84" + pack("name") + pack(name) + pack("kind") + pack(kind)
@@ -141,7 +149,10 @@ class _Template:
         seq = frame[at]
         if seq < 0x80:  # a positive fixint, read inline (as skeleton_version's below)
             at += 1
-        elif seq == 0xce:  # and a uint32: the daemon's seq after 17 minutes at 64 Hz
+        elif seq == 0xcd:  # a uint16 (the daemon's seq from 4 s to 17 minutes at 64 Hz)
+            seq = (frame[at + 1] << 8) | frame[at + 2]
+            at += 3
+        elif seq == 0xce:  # and a uint32: after 17 minutes
             seq = _U32.unpack_from(frame, at + 1)[0]
             at += 5
         else:
@@ -178,7 +189,7 @@ class _Template:
         w, x, y, z = _QUATERNION.unpack_from(data, self.quaternion_at)
         if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
             return None
-        n_actions = len(self.actions)
+        n_actions = self.n_actions
         infos = []
         for (name, kind, state), weight in zip(self.actions,
                                                parts[n_arrays:n_arrays + n_actions],
@@ -188,10 +199,20 @@ class _Template:
             infos.append(ActionInfo(name, kind, state, weight))
         stamp_values = parts[n_arrays + n_actions:]
         stamps = Stamps(*stamp_values) if self.all_stamps else _stamps_of(self, stamp_values)
-        # The floats as the general decoder's (a float32 copy of the wire's), in one numpy
-        # call: the joined bytes are already a native float32 copy on a little-endian host.
-        floats = (np.frombuffer(data, np.float32) if _NATIVE_WIRE
-                  else np.frombuffer(data, WIRE_FLOAT).astype(np.float32))
+        # The floats as the general decoder's (a float32 copy of the wire's): on a
+        # little-endian host the joined bytes are one already, so each array is made on
+        # them in one numpy call (not a view of the whole sliced: two calls fewer).
+        if _NATIVE_WIRE:
+            joints_shape = self.joints_shape
+            return PostureMessage(
+                self.name, seq, version, _ndarray(self.dof_shape, _F32, data),
+                _ndarray((3,), _F32, data, self.position_at),
+                _ndarray((4,), _F32, data, self.quaternion_at),
+                None if joints_shape is None else _ndarray(joints_shape, _F32, data,
+                                                           self.joints_at),
+                infos, stamps,
+            )
+        floats = np.frombuffer(data, WIRE_FLOAT).astype(np.float32)
         n_dof = self.n_dof
         return PostureMessage(
             self.name, seq, version, floats[:n_dof], floats[n_dof:n_dof + 3],

@@ -256,26 +256,30 @@ class Subscriber:
 
         ``timeout=None`` waits forever. Invalid frames are counted in ``errors`` and skipped.
         """
-        if timeout is None:
-            while True:
-                frame = self.recv_frame(None)
-                if frame is None:
-                    return None
-                msg = self._accept(frame)
-                if msg is not None:
-                    return msg
-        deadline = time.monotonic() + timeout
+        sock = self._single
+        deadline = None if timeout is None else time.monotonic() + timeout
         remaining = timeout
         while True:
-            frame = self.recv_frame(remaining)
-            if frame is None:
-                return None
+            if sock is not None:
+                # recv_frame's one-socket receive written out: a function less per message
+                timeout_ms = -1 if remaining is None else max(0, int(remaining * 1000))
+                if timeout_ms != self._rcvtimeo:
+                    sock.rcvtimeo = self._rcvtimeo = timeout_ms
+                try:
+                    frame = sock.recv(copy=True)
+                except zmq.Again:
+                    return None
+            else:  # several sockets (or closed: recv_frame raises)
+                frame = self.recv_frame(remaining)
+                if frame is None:
+                    return None
             msg = self._accept(frame)
             if msg is not None:
                 return msg
-            remaining = deadline - time.monotonic()
-            if remaining <= 0.0:
-                return None
+            if deadline is not None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0:
+                    return None
 
     def _accept(self, frame: bytes) -> Message | None:
         received_ns = time.monotonic_ns()

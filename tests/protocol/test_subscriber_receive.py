@@ -12,6 +12,7 @@ whatever timeouts follow one another.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
 import types
 from typing import Any
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 import reference_subscriber_receive as reference
+import reference_subscriber_recv
 import zmq
 from support import wait_until
 from test_posture_decoder import _describe
@@ -254,3 +256,72 @@ def test_sockets_give_what_the_frozen_receive_gave(ctx, conflate):
         pub.close(linger=0)
     with pytest.raises(RuntimeError):
         new.recv_frame(0)
+
+
+class _FakeSocket:
+    """A single socket's ``recv`` and ``rcvtimeo``: the frames in turn, ``zmq.Again`` for
+    each None among them (a receive timeout); the receive timeouts set, in order."""
+
+    def __init__(self, frames: list[bytes | None]) -> None:
+        self.frames = list(frames)
+        self.timeouts: list[int] = []
+
+    @property
+    def rcvtimeo(self) -> int:
+        return self.timeouts[-1] if self.timeouts else -1
+
+    @rcvtimeo.setter
+    def rcvtimeo(self, value: int) -> None:
+        self.timeouts.append(value)
+
+    def recv(self, copy: bool = True) -> bytes:
+        frame = self.frames.pop(0) if self.frames else None
+        if frame is None:
+            raise zmq.Again()
+        return frame
+
+
+def test_the_one_socket_receive_gives_what_the_frozen_recv_gave(monkeypatch):
+    """``recv`` with its one-socket receive written out against the frozen ``recv`` and
+    ``recv_frame``: the same messages, None on timeouts, the same receive timeouts set
+    (a clock that moves a step a reading: the same remaining times), the same counters."""
+    rng = np.random.default_rng(41)
+    frames: list[bytes | None] = []
+    for i, frame in enumerate(_frames(rng)):
+        frames.append(frame)
+        if i % 9 == 0:
+            frames.append(None)
+    clock = [0]
+
+    def monotonic() -> float:  # from 0 at each receive (each subscriber reads the same)
+        clock[0] += 1
+        return clock[0] * 0.0004
+
+    monkeypatch.setattr(time, "monotonic", monotonic)
+    new, old = _pair()
+    for name in ("recv_frame", "recv"):
+        setattr(old, name, types.MethodType(getattr(reference_subscriber_recv, name), old))
+    real = [new._single, old._single]
+    new._single, old._single = _FakeSocket(frames), _FakeSocket(frames)
+    try:
+        timeouts = itertools.cycle((None, 0.5, 0.001, 0, -1.0, 2.0, 0.0015))
+        got = 0
+        while new._single.frames or old._single.frames:
+            timeout = next(timeouts)
+            clock[0] = 0
+            mine = new.recv(timeout)
+            clock[0] = 0
+            theirs = old.recv(timeout)
+            assert _message(mine) == _message(theirs)
+            got += mine is not None
+        assert new._single.timeouts == old._single.timeouts
+        assert len(set(new._single.timeouts)) > 3
+        _same_counters(new, old)
+        assert got > 200 and new.decoder.fast > 150
+    finally:
+        new._single, old._single = real
+        new.close()
+        old.close()
+    for sub in (new, old):
+        with pytest.raises(RuntimeError):
+            sub.recv(0)
