@@ -478,12 +478,24 @@ class DaemonLoop:
                 if carrier is not None and carrier[0] in runs and name not in runs:
                     runs[name] = (agents[name], runs[carrier[0]][1], None)
             self._evaluate_all([runs[name] for name in self.scene.order() if name in runs])
-        elif len(runs) == 1:  # the usual one agent: _evaluate_all's one batch, without it
+        elif len(runs) == 1:
+            # The usual one agent: _evaluate_all's one batch of one, written out (one
+            # Python call per layer on every frame, and cold).
             (rt, t, trigger), = runs.values()
-            at = rt.agent.time
+            agent = rt.agent
+            at = agent.time
             if at is not None and t < at:
                 t = at
-            self._evaluate_batch([(rt, t, trigger)])
+            try:
+                sequencer = rt.sequencer
+                if sequencer is not None and sequencer.pending:
+                    sequencer.run_due(t)
+                    self._status_dirty = True
+                posture = agent.update(t)
+            except Exception as exc:  # a bug in an action or correction must not stop
+                self._agent_failed(rt, exc)  # the loop
+            else:
+                self._publish_evaluation(rt, t, trigger, posture, time.monotonic_ns())
         elif runs:
             self._evaluate_all(list(runs.values()))
         if self._timers:
@@ -629,7 +641,10 @@ class DaemonLoop:
                 rt.frame_interval = gap if not rt.frame_interval else (
                     0.9 * rt.frame_interval + 0.1 * gap)
             rt.last_triggered = now
-            rt.due = now + max(self.period, 1.5 * min(rt.frame_interval, 1.0))
+            # max(self.period, 1.5 * min(rt.frame_interval, 1.0)) as comparisons
+            interval = rt.frame_interval
+            after = 1.5 * (1.0 if interval > 1.0 else interval)
+            rt.due = now + (after if after > self.period else self.period)
         if agent.skeleton.version != rt.skeleton_version:
             self._publish_skeleton(rt, time.monotonic())
         if trigger is not None:

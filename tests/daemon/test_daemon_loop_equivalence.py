@@ -312,3 +312,76 @@ def test_what_follows_an_update_is_that_of_the_reference(
                                            old_rt.last_triggered)
             assert loop.stats == old_loop.stats
             assert loop.outputs.calls == old_loop.outputs.calls
+
+
+class _Sequencer:
+    def __init__(self, pending: bool, fails: bool, log: list) -> None:
+        self.pending, self.fails, self.log = pending, fails, log
+
+    def run_due(self, t: float) -> None:
+        self.log.append(("run_due", t))
+        if self.fails:
+            raise RuntimeError("sequencer")
+
+
+class _Agent:
+    def __init__(self, time: float | None, fails: bool, log: list) -> None:
+        self.time, self.fails, self.log = time, fails, log
+
+    def update(self, t: float) -> str:
+        self.log.append(("update", t))
+        if self.fails:
+            raise ValueError("update")
+        return f"posture at {t}"
+
+
+def _one_agent_loop(rng_state: tuple, through_iterate: bool) -> tuple[SimpleNamespace, list]:
+    """A loop with one agent due (rate-driven or by a frame), recording what it does."""
+    rng = random.Random()
+    rng.setstate(rng_state)
+    log: list = []
+    sequencer = None
+    if rng.random() < 0.6:
+        sequencer = _Sequencer(rng.random() < 0.7, rng.random() < 0.3, log)
+    agent = _Agent(rng.choice([None, 0.5, 1.0, 2.0, rng.uniform(0.0, 3.0)]),
+                   rng.random() < 0.2, log)
+    rt = SimpleNamespace(agent=agent, sequencer=sequencer, skeleton_pending=False,
+                         due=rng.choice([0.5, 1.0, 5.0]))
+    loop = SimpleNamespace(
+        _streams={}, _rearm=[], agents={"alice": rt}, control=SimpleNamespace(pending=0),
+        scene=SimpleNamespace(links={}), _control_key="control", _publisher_key="publisher",
+        _timers=[], _status_due=math.inf, _status_dirty=False, _last_status=0.0,
+        period=0.01, stats=LoopStats(), handover=SimpleNamespace(fd=-1))
+    loop._agent_failed = lambda rt, exc: log.append(("failed", repr(exc)))
+    loop._publish_evaluation = lambda rt, t, trigger, posture, blend_ns: log.append(
+        ("publish", t, trigger, posture, blend_ns))
+    loop._evaluate_batch = lambda batch: DaemonLoop._evaluate_batch(loop, batch)
+    if through_iterate:
+        loop._publish_status = lambda now: None  # (the dirtiness is compared, below)
+        DaemonLoop.iterate(loop, 1.0, {})
+    else:  # what iterate did with its one run
+        runs = []
+        if rt.due <= 1.0:
+            runs.append((rt, 1.0, None))
+            rt.due += loop.period
+            if rt.due <= 1.0:
+                rt.due = 1.0 + loop.period
+        if runs:
+            DaemonLoop._evaluate_all(loop, runs)
+    log.append(("dirty", loop._status_dirty, rt.due))  # (iterate publishes at once)
+    return loop, log
+
+
+def test_one_due_agent_is_evaluated_as_evaluate_all_did(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """iterate's written-out evaluation of its one agent does what ``_evaluate_all`` does
+    with one run (the sequencer, the agent's time, a failure of either, the publish)."""
+    monkeypatch.setattr("time.monotonic", lambda: 1.0)
+    monkeypatch.setattr("time.monotonic_ns", lambda: NOW_NS)
+    rng = random.Random(21)
+    for _ in range(CASES):
+        rng.random()
+        state = rng.getstate()
+        _, new = _one_agent_loop(state, True)
+        _, old = _one_agent_loop(state, False)
+        assert new == old
