@@ -107,6 +107,7 @@ STOP_SLICE_S = 0.05
 HOST_RELEASE_S = 2.0
 #: what ``ndarray.any`` calls, without its Python layer
 _any_of = np.logical_or.reduce
+_BOOL = np.dtype(bool)
 
 
 class DeviceStopped(Exception):
@@ -395,7 +396,13 @@ class HostedStream:
         if frames:
             now = time.monotonic_ns()
             for frame in frames:
-                if _any_of(frame.valid, None):
+                valid = frame.valid
+                if valid.__class__ is np.ndarray and valid.dtype is _BOOL:
+                    # a valid reading: a nonzero byte (tobytes costs a tenth of a reduce)
+                    hit = any(valid.tobytes())
+                else:
+                    hit = _any_of(valid, None)
+                if hit:
                     self.watchdog_due_ns = now + self._watchdog_ns
                     self.valid = True
                     break
