@@ -404,7 +404,8 @@ class DaemonLoop:
 
     def iterate(self, now: float, events: dict[Any, int]) -> None:
         """One iteration (see the module docstring); ``events`` from the poller."""
-        triggered: dict[str, SensorTrigger] = {}
+        #: the newest frame that triggers an agent's evaluation in this iteration, by name
+        triggered: dict[str, Any] = {}
         fresh = False
         if self._streams:
             # The hosted ports (inline: this runs about twice per frame).
@@ -453,11 +454,11 @@ class DaemonLoop:
         if self._publisher_key in events:
             self._subscriptions()
         agents = self.agents  # by name (each runtime's agent's name)
-        # (runtime, time, trigger) of each agent to evaluate, by name
-        runs: dict[str, tuple[AgentRuntime, float, SensorTrigger | None]] = {}
+        # (runtime, time, triggering frame or None) of each agent to evaluate, by name
+        runs: dict[str, tuple[AgentRuntime, float, Any]] = {}
         if triggered:
             for name, trigger in triggered.items():
-                runs[name] = (agents[name], trigger.frame.received_ns * 1e-9, trigger)
+                runs[name] = (agents[name], trigger.received_ns * 1e-9, trigger)
         clock = None  # one time for every rate-driven agent: they can share a batch
         for name, rt in agents.items():
             if rt.skeleton_pending:  # (published before any evaluation)
@@ -533,7 +534,7 @@ class DaemonLoop:
         stream.finish()
 
     def _frames(self, device: str, frames: list[Any],
-                triggered: dict[str, SensorTrigger]) -> None:
+                triggered: dict[str, Any]) -> None:
         if self.settings.publish_sensors:
             for frame in frames:
                 self.publisher.sensors(frame)
@@ -561,19 +562,19 @@ class DaemonLoop:
             else:
                 continue
             trigger = triggered.get(name)
-            if trigger is None or newest.received_ns > trigger.frame.received_ns:
-                triggered[name] = SensorTrigger(newest)
+            if trigger is None or newest.received_ns > trigger.received_ns:
+                triggered[name] = newest
             self.stats.coalesced += len(frames) - 1
 
     # -- agents --------------------------------------------------------------------------
 
-    def _evaluate_all(self, runs: list[tuple[AgentRuntime, float, SensorTrigger | None]]
+    def _evaluate_all(self, runs: list[tuple[AgentRuntime, float, Any]]
                       ) -> None:
         """Evaluate and publish the agents of ``runs`` (in that order) at their times.
         Consecutive agents at the same time are updated as one batch
         (:func:`mocapd.animation.agent.update_agents`: their forward kinematics in one
         step); their postures are those of one update each."""
-        batch: list[tuple[AgentRuntime, float, SensorTrigger | None]] = []
+        batch: list[tuple[AgentRuntime, float, Any]] = []
         for rt, t, trigger in runs:
             agent = rt.agent
             if agent.time is not None and t < agent.time:
@@ -585,7 +586,7 @@ class DaemonLoop:
         if batch:
             self._evaluate_batch(batch)
 
-    def _evaluate_batch(self, batch: list[tuple[AgentRuntime, float, SensorTrigger | None]]
+    def _evaluate_batch(self, batch: list[tuple[AgentRuntime, float, Any]]
                         ) -> None:
         """Update the agents of ``batch`` (one time ``t``) and publish their postures."""
         t = batch[0][1]
@@ -626,9 +627,11 @@ class DaemonLoop:
         rt.agent.faults.count("update_failed", repr(exc))
         log.debug("agent %s update failed", rt.name, exc_info=True)
 
-    def _publish_evaluation(self, rt: AgentRuntime, t: float, trigger: SensorTrigger | None,
+    def _publish_evaluation(self, rt: AgentRuntime, t: float, trigger: Any,
                             posture: Any, blend_ns: int) -> None:
-        """What follows an agent's update: its schedule, stamps, posture, outputs."""
+        """What follows an agent's update: its schedule, stamps, posture, outputs.
+        ``trigger``: the frame that triggered the evaluation (its device's newest in the
+        iteration), None for a rate-driven one."""
         agent = rt.agent
         self.stats.evaluations += 1
         if trigger is not None:
@@ -648,7 +651,7 @@ class DaemonLoop:
         if agent.skeleton.version != rt.skeleton_version:
             self._publish_skeleton(rt, time.monotonic())
         if trigger is not None:
-            frame = trigger.frame
+            frame = trigger
             # the sample time the posture stands for (the live-mocap action's aligned
             # time, on the device's clock mapped to the host's), else the receive time;
             # the newest of the running consumers' (max() as comparisons)
@@ -843,17 +846,6 @@ class DaemonLoop:
                               self.daemon_extras())
 
 
-@dataclass
-class SensorTrigger:
-    """The newest frame that triggers an agent's evaluation in this iteration."""
-
-    frame: Any
-
-    @property
-    def time_s(self) -> float:
-        return self.frame.received_ns * 1e-9
-
-
 def _last_endpoint(sock: zmq.Socket, fallback: str) -> str:
     """The endpoint really bound (resolves ``tcp://127.0.0.1:*``)."""
     try:
@@ -864,4 +856,4 @@ def _last_endpoint(sock: zmq.Socket, fallback: str) -> str:
     return text or fallback
 
 
-__all__ = ["DaemonLoop", "LoopStats", "SensorTrigger"]
+__all__ = ["DaemonLoop", "LoopStats"]

@@ -18,7 +18,7 @@ import pytest
 import reference_loop as ref
 
 from mocapd.animation.action import ActionState
-from mocapd.daemon.loop import DaemonLoop, LoopStats, SensorTrigger
+from mocapd.daemon.loop import DaemonLoop, LoopStats
 from mocapd.drivers.device import _ALWAYS_ASKED, HostedStream, _StopFlag
 
 CASES = 3000
@@ -234,6 +234,13 @@ class _Recorder:
         return True
 
 
+class _Trigger:
+    """What the frozen ``_publish_evaluation`` took for a frame that triggered it."""
+
+    def __init__(self, frame: object) -> None:
+        self.frame = frame
+
+
 class _Outputs:
     """An output hub (``wants`` and ``by_agent`` agreeing) recording the postures handed."""
 
@@ -296,11 +303,12 @@ def test_what_follows_an_update_is_that_of_the_reference(
                     a.state = old_a.state = rng.choice(list(ActionState))
             frame = SimpleNamespace(received_ns=rng.choice([0, rng.randint(1, 10**12)]),
                                     decoded_ns=rng.choice([0, None, rng.randint(1, 10**12)]))
-            trigger = rng.choice([None, SensorTrigger(frame)])
+            trigger = rng.choice([None, frame])  # the frozen copy took it in a wrapper
             t, blend_ns = rng.uniform(0.0, 2.0), rng.randint(1, 10**12)
             loop._status_dirty = old_loop._status_dirty = False
             DaemonLoop._publish_evaluation(loop, rt, t, trigger, posture, blend_ns)
-            ref._publish_evaluation(old_loop, old_rt, t, trigger, posture, blend_ns)
+            ref._publish_evaluation(old_loop, old_rt, t, trigger and _Trigger(trigger),
+                                    posture, blend_ns)
             new_call, old_call = loop.publisher.calls[-1], old_loop.publisher.calls[-1]
             assert new_call == old_call
             for new_info, old_info in zip(new_call[5], old_call[5], strict=True):
