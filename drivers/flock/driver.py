@@ -331,14 +331,13 @@ class FlockDriver(DeviceDriver):
         feed = self.decoder.feed
         stage = getattr(self, "plausibility", None)
         check = None if stage is None else stage.check
-        monotonic_ns = time.monotonic_ns
 
         if "received_ns" in getattr(link, "__dict__", ()):
             def read_now() -> list[SensorFrame]:
                 data = read(4096, 0.0)
                 if not data:
                     return []
-                frames = feed(data, link.received_ns or monotonic_ns())
+                frames = feed(data, link.received_ns or time.monotonic_ns())
                 if frames and check is not None:
                     # _checked_read's stage, as at its outermost call (apply, inline)
                     for frame in frames:
@@ -351,7 +350,7 @@ class FlockDriver(DeviceDriver):
             data = read(4096, 0.0)
             if not data:
                 return []
-            frames = feed(data, getattr(link, "received_ns", 0) or monotonic_ns())
+            frames = feed(data, getattr(link, "received_ns", 0) or time.monotonic_ns())
             if frames and check is not None:
                 for frame in frames:
                     check(frame)
