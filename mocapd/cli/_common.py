@@ -5,11 +5,15 @@ ports present."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import math
+import os
 import re
+import secrets
+import stat
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -113,13 +117,109 @@ def recording_missing(recording: Path) -> str | None:
 
 
 def new_output_problem(path: Path, overwrite: bool) -> str | None:
-    """Why ``path`` cannot be written as a command's output, or None: it exists and
-    ``--overwrite`` was not given, or its folder does not exist."""
+    """Why ``path`` cannot be written as a command's output, or None: it is a file and
+    ``--overwrite`` was not given (a device or a pipe is written to), it is a folder, or
+    its folder does not exist or may not be written in. Checked before a command's work
+    starts, so a user is not told after waiting for it."""
+    if path.is_dir():
+        return f"{path} is a folder"
+    if path.exists() and not path.is_file():
+        return None  # a device or a pipe (/dev/null, /dev/stdout): nothing is replaced
     if path.exists() and not overwrite:
         return f"{path} exists (use --overwrite)"
-    if not path.parent.is_dir():
-        return f"{path.parent} is not a folder"
+    return folder_problem(path)
+
+
+def folder_problem(path: Path) -> str | None:
+    """Why no file ``path`` can be made in its folder (none, or not writable), or None."""
+    folder = path.parent
+    if not folder.is_dir():
+        return (f"{folder} is not a folder" if folder.exists()
+                else f"no folder {str(folder)!r} to write {path.name} in")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"cannot write in {folder} (permission denied)"
     return None
+
+
+def _part_suffix(path: Path) -> str:
+    """The suffix a writer chooses the format by (``.png``, ``.mcr.gz``)."""
+    suffixes = path.suffixes
+    if len(suffixes) >= 2 and suffixes[-1].lower() == ".gz":
+        return "".join(suffixes[-2:])
+    return path.suffix
+
+
+class WholeFiles:
+    """A command's outputs written whole: :meth:`part` gives the new file beside an
+    output to write instead of it, :meth:`commit` moves every part over its output
+    (``os.replace``), :meth:`discard` (or leaving the ``with`` block without a commit)
+    removes the parts left. So an output is always the old file or the whole new one,
+    never a part (an error, a crash, a full disk, Ctrl-C).
+
+    A part has its output's suffix (writers choose formats by it) and the permissions a
+    file made there would have (an existing file's, else the umask's). An output through
+    a symlink writes the file linked to; one that is not a regular file (``/dev/null``,
+    a FIFO) is written to directly."""
+
+    def __init__(self) -> None:
+        self._parts: list[tuple[Path, Path]] = []
+
+    def part(self, path: Path) -> Path:
+        """The file to write for ``path``."""
+        target = Path(os.path.realpath(path))
+        if target.exists() and not target.is_file():
+            return path
+        while True:
+            part = target.with_name(f".{target.name}.{secrets.token_hex(4)}.part"
+                                    f"{_part_suffix(target)}")
+            try:
+                fd = os.open(part, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+                break
+            except FileExistsError:
+                continue
+        self._parts.append((part, target))
+        try:
+            if target.is_file():
+                os.chmod(fd, stat.S_IMODE(target.stat().st_mode))
+        finally:
+            os.close(fd)
+        return part
+
+    def commit(self) -> None:
+        """Move every part over its output."""
+        while self._parts:
+            part, target = self._parts[0]
+            os.replace(part, target)
+            self._parts.pop(0)
+
+    def discard(self) -> None:
+        """Remove the parts not committed."""
+        for part, _ in self._parts:
+            with contextlib.suppress(OSError):
+                part.unlink()
+        self._parts.clear()
+
+    def __enter__(self) -> WholeFiles:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.discard()
+
+
+@contextlib.contextmanager
+def replaced_whole(path: Path) -> Iterator[Path]:
+    """The file to write for ``path`` (:class:`WholeFiles`): when the block ends
+    normally it replaces ``path``, when it raises it is removed."""
+    with WholeFiles() as files:
+        part = files.part(path)
+        yield part
+        files.commit()
+
+
+def write_text_whole(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` whole or not at all (:func:`replaced_whole`)."""
+    with replaced_whole(path) as part:
+        part.write_text(text, encoding="utf-8")
 
 
 def figure_problem(option: str, path: Path) -> str | None:
@@ -389,8 +489,6 @@ def serial_port_problem(port: str, baudrate: int = 115200) -> str | None:
     """The one-line error for a serial ``port`` that is missing or busy (with the ports
     present), found by opening it as the driver will (exclusively) and closing it again;
     None for a port that opens or a pyserial URL (``socket://``...)."""
-    import os
-
     if "://" in port:
         return None
     if not os.path.exists(port):

@@ -12,10 +12,12 @@ from typing import Any
 from mocapd.cli._common import (
     fail,
     finite_float,
+    folder_problem,
     non_negative_float,
     open_failure,
     positive_float,
     positive_seconds,
+    replaced_whole,
 )
 from mocapd.cli.decode import add_device_selection, add_model_options
 from mocapd.cli.record import add_link_options, resolve_reachable_device
@@ -29,6 +31,9 @@ palms to the thighs), waits until every sensor is valid and still, averages a wi
 writes the sensor-to-segment rotations to --out. Prints progress while it waits (which
 sensor is missing or moving) and the residual of each sensor at the end.
 With --simulate, a simulated rig of the device family stands in for the performer.
+An existing calibration at --out is updated (replaced whole: a crash leaves the old one),
+as the daemon updates its agents' calibration files; another file there is kept unless
+--overwrite is given. Both are checked before the device is opened.
 
 exit codes: 0 calibrated and saved, 1 the device or the calibration failed (timeout,
 performer never still), 2 bad usage."""
@@ -41,7 +46,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--simulate", action="store_true",
                         help="calibrate against the family's simulated rig (no hardware)")
     parser.add_argument("--out", required=True, type=Path, metavar="FILE",
-                        help="calibration file to write (JSON)")
+                        help="calibration file to write (JSON); an existing calibration "
+                             "is updated")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out that is not a mocapd calibration")
     parser.add_argument("--placement", default="default-12",
                         help="placement profile: shipped name or TOML file (default-12)")
     parser.add_argument("--tracker-axes", default=None, metavar="AXES",
@@ -83,8 +91,9 @@ def run(args: argparse.Namespace) -> int:
     from mocapd.drivers.device import Device, DeviceState
     from mocapd.models.humanoid import build_humanoid
 
-    if args.out.exists() and not args.out.is_file():
-        return fail(f"{args.out} is not a file", 2)
+    problem = out_problem(args.out, args.overwrite)
+    if problem:
+        return fail(f"--out: {problem}", 2)
     _default_transmitter(args)
     try:
         origin = _numbers(args.tracker_origin, 3, "--tracker-origin")
@@ -160,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
             rig.stop()
     result = calibrator.result
     try:
-        result.save(args.out)
+        with replaced_whole(args.out) as part:
+            result.save(part)
     except OSError as exc:
         return fail(f"cannot write {args.out}: {exc.strerror or exc}")
     print(f"calibrated {len(result.segments)} sensors from {result.samples} samples "
@@ -172,6 +182,31 @@ def run(args: argparse.Namespace) -> int:
     if result.pelvis_height is not None:
         print(f"pelvis height: {result.pelvis_height:.3f} m")
     return 0
+
+
+def out_problem(out: Path, overwrite: bool) -> str | None:
+    """Why ``--out`` cannot be written, or None: a calibration file there is updated in
+    place (re-running a calibration is the usual way to refresh it), any other file is
+    kept unless ``overwrite``; no folder to write in."""
+    if out.exists() and not out.is_file():
+        return f"{out} is not a file"
+    if out.exists() and not overwrite and not _is_calibration(out):
+        return f"{out} exists and is not a mocapd calibration (use --overwrite)"
+    return folder_problem(out)
+
+
+def _is_calibration(path: Path) -> bool:
+    """Whether ``path`` holds a mocapd calibration (of any version)."""
+    import json
+
+    from mocapd.mocap.calibration import CALIBRATION_FORMAT
+
+    try:
+        with open(path, "rb") as f:
+            data = json.loads(f.read(16 << 20))
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get("format") == CALIBRATION_FORMAT
 
 
 def _default_transmitter(args: argparse.Namespace) -> None:

@@ -15,6 +15,7 @@ from mocapd.cli._common import (
     recording_missing,
     recording_path,
     target_rig,
+    write_text_whole,
 )
 
 COMMAND = "convert"
@@ -25,7 +26,7 @@ file in its recordings directory) and write it as a BVH file of the agent's skel
 as mocapd record-bvh would have written it live: postures lost on the way repeated to
 keep the time line (a restart of the publisher is counted, not filled), the frame rate
 from the postures' stamps unless --rate. The BVH appears whole or not at all; an
-existing one is replaced only with --overwrite. A summary goes to stderr.
+existing one (or --summary-json) is replaced only with --overwrite. A summary goes to stderr.
 
 --gltf OUT.glb (with or instead of --bvh) writes a skinned glTF 2.0 binary of the same
 postures, each at its sequence number times the frame time: lost postures are bridged
@@ -51,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the BVH on this rig (mixamo, unity, unreal, cmu or a rig "
                              "map .toml; docs/outputs.md), as record-bvh --target")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --bvh or --gltf")
+                        help="replace an existing --bvh, --gltf or --summary-json")
     parser.add_argument("--summary-json", type=Path, default=None, metavar="PATH",
                         help="also write the summary as a JSON object (the BVH's, else the glTF's)")
 
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.bvh is None and args.gltf is None:
         return fail("give --bvh OUT.bvh, --gltf OUT.glb or both", 2)
-    for out in (args.bvh, args.gltf):
+    for out in (args.bvh, args.gltf, args.summary_json):
         problem = None if out is None else new_output_problem(out, args.overwrite)
         if problem:
             return fail(problem, 2)
@@ -107,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     if args.summary_json:
         facts = {**summary.to_dict(), "damaged": recording.damaged, "cut": recording.cut,
                  "recording": str(args.recording)}
-        args.summary_json.write_text(json.dumps(facts, indent=2) + "\n")
+        write_text_whole(args.summary_json, json.dumps(facts, indent=2) + "\n")
     return 0
 
 
@@ -146,5 +147,5 @@ def _gltf(recording: Any, args: argparse.Namespace) -> int:
                  "bones": summary.bones, "duration": summary.duration, **counts,
                  "damaged": recording.damaged, "cut": recording.cut,
                  "recording": str(args.recording)}
-        args.summary_json.write_text(json.dumps(facts, indent=2) + "\n")
+        write_text_whole(args.summary_json, json.dumps(facts, indent=2) + "\n")
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -16,8 +17,11 @@ from mocapd.cli._common import (
     MocapdParser,
     fail,
     help_asked,
+    new_output_problem,
+    replaced_whole,
     serial_ports_present,
     typed_value,
+    write_text_whole,
 )
 from mocapd.drivers import registry
 from mocapd.drivers.decoder import Decoder
@@ -35,7 +39,9 @@ capture (.mcr / .mcr.gz, serial or HID), a CAN capture for CAN devices (candump 
 raw byte file as read from the port (--raw forces that reading). A summary of frames
 and counted faults goes to stderr (and --summary-json). Device options default to the
 settings in the capture header, then to the model's defaults; options typed here (those
-that differ from the model's defaults) override both.
+that differ from the model's defaults) override both. An existing --jsonl or
+--summary-json file is refused unless --overwrite is given; the JSON lines appear whole
+when the decoding ends (an error or Ctrl-C leaves the file as it was).
 
 exit codes: 0 frames decoded, 1 no frame decoded or the model is unavailable,
 2 bad usage or an unreadable input file."""
@@ -108,6 +114,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="output file of JSON lines ('-' for stdout)")
     parser.add_argument("--summary-json", metavar="PATH", type=Path,
                         help="also write the summary as a JSON object")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --jsonl or --summary-json file")
     parser.add_argument("--raw", action="store_true",
                         help="treat FILE as raw serial bytes even if it looks like a capture")
 
@@ -131,6 +139,16 @@ def run(args: argparse.Namespace) -> int:
         return resolved
     cls, settings = resolved
     path: Path = args.file
+    outputs = [("--summary-json", args.summary_json)]
+    if args.jsonl != "-":
+        outputs.insert(0, ("--jsonl", Path(args.jsonl)))
+    for option, output in outputs:
+        problem = None if output is None else new_output_problem(output, args.overwrite)
+        if problem is None and output is not None and path.is_file() \
+                and output.is_file() and output.samefile(path):
+            problem = f"{output} is the file to decode"
+        if problem:
+            return fail(f"{option}: {problem}", 2)
     if path.is_char_device():
         return fail(f"{path} is a device, not a file: decode reads recordings (record the "
                     f"port first: mocapd record --device {args.device} --port {path} "
@@ -151,21 +169,16 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, TypeError, KeyError) as exc:
         return fail(f"bad settings for {args.device}: {exc}", 2)
 
-    out, close_out = _open_output(args.jsonl)
     frames = 0
     t0 = time.perf_counter()
     try:
-        for frame in _decode(decoder, source):
-            frame.sequence = frames
-            frames += 1
-            out.write(json.dumps(_json_safe(frame.to_dict()), allow_nan=False) + "\n")
+        with _output(args.jsonl) as out:
+            for frame in _decode(decoder, source):
+                frame.sequence = frames
+                frames += 1
+                out.write(json.dumps(_json_safe(frame.to_dict()), allow_nan=False) + "\n")
     except _BadInput as exc:
         return fail(str(exc), 2)
-    finally:
-        if close_out:
-            out.close()
-        else:
-            out.flush()
     elapsed = time.perf_counter() - t0
     faults = decoder.faults.snapshot()
     summary = {
@@ -188,7 +201,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"mocapd decode: capture ends early: {summary['capture_problem']}",
               file=sys.stderr)
     if args.summary_json:
-        args.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
+        try:
+            write_text_whole(args.summary_json, json.dumps(summary, indent=2) + "\n")
+        except OSError as exc:
+            return fail(f"cannot write {args.summary_json}: {exc.strerror or exc}", 1)
     return 0 if frames else 1
 
 
@@ -282,10 +298,18 @@ def _decode(decoder: Decoder, source: _Source) -> Iterator[Any]:
         yield from decoder.feed(item, received_ns)
 
 
-def _open_output(target: str) -> tuple[IO[str], bool]:
+@contextlib.contextmanager
+def _output(target: str) -> Iterator[IO[str]]:
+    """stdout for ``-``, else a file that replaces ``target`` whole when the block ends
+    without an error (:func:`replaced_whole`)."""
     if target == "-":
-        return sys.stdout, False
-    return open(target, "w", encoding="utf-8"), True
+        try:
+            yield sys.stdout
+        finally:
+            sys.stdout.flush()
+        return
+    with replaced_whole(Path(target)) as part, open(part, "w", encoding="utf-8") as out:
+        yield out
 
 
 def _json_safe(value: Any) -> Any:

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.cli._common import fail, positive_seconds
+from mocapd.cli._common import fail, folder_problem, positive_seconds
 
 COMMAND = "demo"
 HELP = "live mocap end to end on a simulated 12-sensor tracker (no hardware needed)"
@@ -149,8 +149,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.save_capture is not None:
         if args.capture:
             return fail("--save-capture records the performer; it excludes --capture", 2)
+        # The daemon's device recording never replaces a file (a capture is not made
+        # again at will): an existing one is kept, whatever the options.
         if args.save_capture.exists():
-            return fail(f"{args.save_capture} exists", 2)
+            return fail(f"--save-capture: {args.save_capture} exists (the demo never replaces "
+                        "a capture: remove it or name another)", 2)
+        problem = folder_problem(args.save_capture)
+        if problem:
+            return fail(f"--save-capture: {problem}", 2)
     options = DemoOptions(device=args.device, keyframe=not args.no_keyframe, clip=args.clip,
                           control=args.control, publish=args.publish,
                           capture="" if args.performer or args.save_capture else args.capture,
@@ -160,7 +166,7 @@ def _run(args: argparse.Namespace) -> int:
         options.keyframe_for = None
     view_address = None
     if args.view is not None:
-        from mocapd.viewer.server import parse_http
+        from mocapd.cli.view import parse_http
 
         try:
             view_address = parse_http(args.view)

@@ -8,7 +8,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mocapd.cli._common import fail, figure_problem, non_negative_float, positive_seconds
+from mocapd.cli._common import (
+    fail,
+    figure_problem,
+    new_output_problem,
+    non_negative_float,
+    positive_seconds,
+    replaced_whole,
+    write_text_whole,
+)
 
 COMMAND = "eval-mocap"
 HELP = "compare live mocap with a known motion played through a simulated device"
@@ -21,7 +29,8 @@ Every joint is listed with its status (sensed, shared, unobservable, uncovered);
 motion that moves what the placement cannot observe gets a warning (also on stderr).
 With --plot, also draws each joint's error over time beside the RMS per joint (needs
 matplotlib: pip install 'mocapd[plot]'). Progress goes to stderr on a terminal (or with
---progress); stdout holds the table only.
+--progress); stdout holds the table only. An existing --json or --plot file is
+refused before the motion is played unless --overwrite is given; each appears whole.
 Exit 0; with --max-joint-rms / --max-position-mm, exit 1 when a figure is above it."""
 
 
@@ -42,10 +51,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-deg", type=non_negative_float, default=0.0,
                         help="orientation noise, standard deviation in degrees")
     parser.add_argument("--seed", type=int, default=1, help="noise and mounting seed")
-    parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    parser.add_argument("--json", type=Path, metavar="FILE",
+                        help="also write the figures as JSON")
     parser.add_argument("--plot", type=Path, metavar="FILE",
                         help="also draw the per-joint error over time and the RMS per joint "
                              "(.png, .svg or .pdf; needs matplotlib)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --json or --plot file")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                         help="show progress on stderr (default: only when stderr is a "
                              "terminal)")
@@ -107,6 +119,10 @@ def run(args: argparse.Namespace) -> int:
     from mocapd.io.bvh import BvhError, clip_to_posture_frames, read_bvh
     from mocapd.models.humanoid import build_humanoid
 
+    for option, path in (("--json", args.json), ("--plot", args.plot)):
+        problem = None if path is None else new_output_problem(path, args.overwrite)
+        if problem:
+            return fail(f"{option}: {problem}", 2)
     problem = None if args.plot is None else figure_problem("--plot", args.plot)
     if problem:
         return fail(problem, 2)
@@ -139,12 +155,15 @@ def run(args: argparse.Namespace) -> int:
     print(report.table())
     for warning in report.warnings:  # also in the table: stderr for scripts and logs
         print(f"eval-mocap: warning: {warning}", file=sys.stderr)
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as out:
-            json.dump(report.to_dict(), out, indent=2)
+    if args.json is not None:
+        try:
+            write_text_whole(args.json, json.dumps(report.to_dict(), indent=2))
+        except OSError as exc:
+            return fail(f"cannot write {args.json}: {exc.strerror or exc}", 1)
     if args.plot is not None:
         try:
-            write_plot(report, args.plot)
+            with replaced_whole(args.plot) as part:
+                write_plot(report, part)
         except OSError as exc:
             return fail(f"cannot write {args.plot}: {exc.strerror or exc}", 1)
     failed = []

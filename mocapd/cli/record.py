@@ -15,6 +15,7 @@ from mocapd.cli._common import (
     MocapdParser,
     endpoint,
     fail,
+    new_output_problem,
     open_failure,
     positive_float,
     positive_int,
@@ -184,6 +185,9 @@ def run(args: argparse.Namespace) -> int:
     if args.device is None or args.out is None:
         return fail("give --device and --out (a device capture), or --bvh and --agent "
                     "(published postures)", 2)
+    problem = new_output_problem(args.out, args.overwrite)
+    if problem:  # before the port is opened
+        return fail(problem, 2)
     resolved = resolve_reachable_device(args)
     if isinstance(resolved, int):
         return resolved

@@ -16,6 +16,7 @@ from mocapd.cli._common import (
     positive_float,
     positive_seconds,
     target_rig,
+    write_text_whole,
 )
 
 COMMAND = "record-bvh"
@@ -56,7 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames per second of the file (default: observed)")
     parser.add_argument("--max-fill", type=non_negative_int, default=240,
                         help="longest gap in frames filled by holding the last posture")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing file (and --summary-json)")
     parser.add_argument("--wait", type=positive_float, default=10.0,
                         help="give up if no skeleton arrived after this many seconds "
                              "(default 10)")
@@ -79,9 +81,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not is_valid_name(args.agent):
         return fail(f"--agent {args.agent!r} is not a valid agent name", 2)
-    problem = new_output_problem(args.out, args.overwrite)
-    if problem:
-        return fail(problem, 2)
+    for out in (args.out, args.summary_json):
+        problem = None if out is None else new_output_problem(out, args.overwrite)
+        if problem:
+            return fail(problem, 2)
     if args.rate is not None and not args.rate > 0:
         return fail("--rate must be positive", 2)
     target, problem = target_rig(args.target)
@@ -139,7 +142,10 @@ def run(args: argparse.Namespace) -> int:
           f"{summary.skipped_other_skeleton} of another skeleton version)"
           f"{' - interrupted' if interrupted else ''}", file=sys.stderr)
     if args.summary_json is not None:
-        args.summary_json.write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
+        try:
+            write_text_whole(args.summary_json, json.dumps(summary.to_dict(), indent=2) + "\n")
+        except OSError as exc:
+            return fail(f"cannot write {args.summary_json}: {exc.strerror or exc}", 2)
     if error is not None:
         return fail(error, 1)
     if not summary.frames:

@@ -36,13 +36,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CURVE key folder (mocapd keys) for a daemon off loopback")
 
 
+def parse_http(text: str) -> tuple[str, int]:
+    """``(host, port)`` of ``HOST:PORT``, ``[V6]:PORT``, ``:PORT`` or ``PORT`` (loopback);
+    ValueError with the accepted forms for anything else. The same reading as
+    ``mocapd.viewer.server.parse_http``, without importing the server (aiohttp): the
+    arguments are checked before it is loaded."""
+    value = text.strip()
+    host, sep, port = value.rpartition(":")
+    if not sep:
+        host, port = "", value
+    host = host.strip("[]") or "127.0.0.1"
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--http {text!r}: expected HOST:PORT (e.g. 127.0.0.1:8080) or a port")
+    return host, int(port)
+
+
 def run(args: argparse.Namespace) -> int:
-    import zmq
-
-    from mocapd.protocol.schema import ProtocolError
-    from mocapd.protocol.security import KeyFileError
-    from mocapd.viewer.server import ViewerServer, parse_http
-
     if "://" not in args.endpoint:
         return fail(f"--endpoint {args.endpoint!r}: expected tcp://HOST:PORT "
                     f"(did you mean tcp://{args.endpoint}?)", 2)
@@ -50,10 +59,21 @@ def run(args: argparse.Namespace) -> int:
         host, port = parse_http(args.http)
     except ValueError as exc:
         return fail(str(exc), 2)
-    try:
-        server = ViewerServer(args.endpoint, host, port, curve=args.curve)
-    except (KeyFileError, OSError, ProtocolError, ValueError) as exc:
-        return fail(f"--curve {args.curve}: {exc}", 2)
+    keys = None
+    if args.curve is not None:
+        from mocapd.protocol.schema import ProtocolError
+        from mocapd.protocol.security import KeyFileError, load_client_keys
+
+        try:
+            keys = load_client_keys(args.curve)
+        except (KeyFileError, OSError, ProtocolError, ValueError) as exc:
+            return fail(f"--curve {args.curve}: {exc}", 2)
+    # The arguments are good: only now the server (aiohttp, about 0.5 s to import).
+    import zmq
+
+    from mocapd.viewer.server import ViewerServer
+
+    server = ViewerServer(args.endpoint, host, port, curve=keys)
 
     def started(url: str) -> None:
         print(f"mocapd view: {url} (bridge to {args.endpoint}; Ctrl-C stops)", flush=True)
