@@ -437,6 +437,9 @@ class KinematicState:
         #: the affine path's result, node-minor (4, 4, n_nodes + 1); ``_global`` is
         #: made from it on first read
         self._global_rows: np.ndarray | None = None
+        # joint_positions' view of the rows array ``_joints_of`` (made once per array)
+        self._joints_of: np.ndarray | None = None
+        self._joints_view: np.ndarray | None = None
         self._local_inv: np.ndarray | None = None
         self._global_inv: np.ndarray | None = None
         # The affine path's preallocated arrays: the locals (only the DOF entries and
@@ -604,7 +607,11 @@ class KinematicState:
     def joint_positions(self) -> np.ndarray:
         """(n_nodes, 3) world positions of every node origin."""
         if self._global is None:  # straight from the rows (what the daemon publishes)
-            return self._global_rows[:3, 3, : self._plan.n_nodes].T.copy()
+            rows = self._global_rows
+            if rows is not self._joints_of:  # (the rows are one of a few arrays)
+                self._joints_view = rows[:3, 3, : self._plan.n_nodes].T
+                self._joints_of = rows
+            return self._joints_view.copy()
         return self._global[:, :3, 3]
 
 
