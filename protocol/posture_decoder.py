@@ -187,7 +187,8 @@ class _Template:
         if ((int.from_bytes(data, "little") & self.exponents) + self.exponent_ones) & self.signs:
             return None
         w, x, y, z = _QUATERNION.unpack_from(data, self.quaternion_at)
-        if not abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= QUATERNION_NORM_TOLERANCE:
+        off = math.sqrt(w * w + x * x + y * y + z * z) - 1.0
+        if not -QUATERNION_NORM_TOLERANCE <= off <= QUATERNION_NORM_TOLERANCE:  # NaN fails
             return None
         n_actions = self.n_actions
         infos = []

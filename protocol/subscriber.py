@@ -24,7 +24,7 @@ import zmq
 from mocapd.protocol import topics as topic_names
 from mocapd.protocol.codec import MAX_FRAME_SIZE, AnyMessage
 from mocapd.protocol.control import ControlError
-from mocapd.protocol.posture_decoder import FrameDecoder
+from mocapd.protocol.posture_decoder import FrameDecoder, _Template
 from mocapd.protocol.schema import ActionInfo, PostureMessage, ProtocolError, Stamps
 from mocapd.protocol.security import ClientKeys, configure_client, load_client_keys
 from mocapd.protocol.skeleton_message import SkeletonMessage
@@ -273,17 +273,63 @@ class Subscriber:
                 frame = self.recv_frame(remaining)
                 if frame is None:
                     return None
-            msg = self._accept(frame)
-            if msg is not None:
-                return msg
+            received_ns = time.monotonic_ns()
+            received_wall = time.time_ns()
+            # The usual message, a posture of the FrameDecoder's last template, read and
+            # made here: _accept's posture path written out (a function less per message,
+            # run cold at 64 Hz); anything else through _accept.
+            decoder = self.decoder
+            body = None
+            if type(decoder) is FrameDecoder:
+                template = decoder._last
+                if (type(template) is _Template and type(frame) is bytes
+                        and len(frame) <= decoder.max_size and frame.startswith(template.start)):
+                    try:
+                        body = template.read(frame)
+                    except (IndexError, struct.error):  # cut short: _accept says so
+                        body = None
+            if body is None:
+                msg = self._accept(frame, received_ns, received_wall)
+                if msg is not None:
+                    return msg
+            else:
+                decoder.fast += 1
+                topic = template.topic
+                seq = body.seq
+                self.received[topic] += 1
+                last = self._last_seq.get(topic)
+                if last is not None and seq != last + 1:
+                    self._sequence_jump(topic, last, seq)
+                self._last_seq[topic] = seq
+                dof = body.dof
+                skeleton = self.skeletons.get(body.agent)
+                if skeleton is None or skeleton.skeleton_version != body.skeleton_version:
+                    skeleton = None if self.control is None else self._skeleton_for(body)
+                if skeleton is None or skeleton.n_dof == dof.shape[0]:
+                    stamps = body.stamps
+                    publish_ns = stamps.publish_ns
+                    publish_wall_ns = stamps.publish_wall_ns
+                    joints = body.joints
+                    dtype = self.dtype
+                    return Message(
+                        topic, topic_names.POSTURE, template.name, seq, body, frame, received_ns,
+                        None if publish_ns is None else received_ns - publish_ns,
+                        None if publish_wall_ns is None else received_wall - publish_wall_ns,
+                        dof.astype(dtype), None if joints is None else joints.astype(dtype),
+                        body.actions, stamps, skeleton)
+                self._wrong_n_dof(body, skeleton)
             if deadline is not None:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0:
                     return None
 
-    def _accept(self, frame: bytes) -> Message | None:
-        received_ns = time.monotonic_ns()
-        received_wall = time.time_ns()
+    def _accept(self, frame: bytes, received_ns: int | None = None,
+                received_wall: int | None = None) -> Message | None:
+        """The Message of ``frame`` received at ``received_ns`` (monotonic) and
+        ``received_wall`` (both now if not given), or None if it is dropped."""
+        if received_ns is None or received_wall is None:
+            received_ns = time.monotonic_ns()
+            received_wall = time.time_ns()
         # A FrameDecoder's last template first, read here (decode's first step without its
         # call and its Decoded); anything else through the decoder's decode.
         decoder = self.decoder
@@ -314,12 +360,7 @@ class Subscriber:
         self.received[topic] += 1
         last = self._last_seq.get(topic)
         if last is not None and seq != last + 1:
-            if seq > last:
-                self.gaps[topic] += seq - last - 1
-            else:
-                self.restarts[topic] += 1
-                log.info("%s: sequence went from %d back to %d (publisher restarted?)",
-                         topic, last, seq)
+            self._sequence_jump(topic, last, seq)
         self._last_seq[topic] = seq
         stamps = getattr(body, "stamps", None)
         age_ns = wall_age_ns = None
@@ -334,9 +375,7 @@ class Subscriber:
             if skeleton is None or skeleton.skeleton_version != body.skeleton_version:
                 skeleton = None if self.control is None else self._skeleton_for(body)
             if skeleton is not None and skeleton.n_dof != dof.shape[0]:
-                self.errors["n_dof"] += 1
-                log.warning("posture of %s has %d DOF, its skeleton version %d has %d: dropped",
-                            body.agent, dof.shape[0], body.skeleton_version, skeleton.n_dof)
+                self._wrong_n_dof(body, skeleton)
                 return None
             joints = body.joints
             # (one construction: no default list and Stamps made and replaced)
@@ -351,6 +390,21 @@ class Subscriber:
         if stamps is not None:
             msg.stamps = stamps
         return msg
+
+    def _sequence_jump(self, topic: str, last: int, seq: int) -> None:
+        """Count a message ``seq`` of ``topic`` after ``last``, not ``last + 1``."""
+        if seq > last:
+            self.gaps[topic] += seq - last - 1
+        else:
+            self.restarts[topic] += 1
+            log.info("%s: sequence went from %d back to %d (publisher restarted?)",
+                     topic, last, seq)
+
+    def _wrong_n_dof(self, body: PostureMessage, skeleton: SkeletonMessage) -> None:
+        """Count and log a posture dropped: its DOF count is not its skeleton's."""
+        self.errors["n_dof"] += 1
+        log.warning("posture of %s has %d DOF, its skeleton version %d has %d: dropped",
+                    body.agent, body.dof.shape[0], body.skeleton_version, skeleton.n_dof)
 
     # ------------------------------------------------------------------ skeleton cache
 

@@ -281,10 +281,12 @@ class _FakeSocket:
         return frame
 
 
-def test_the_one_socket_receive_gives_what_the_frozen_recv_gave(monkeypatch):
-    """``recv`` with its one-socket receive written out against the frozen ``recv`` and
-    ``recv_frame``: the same messages, None on timeouts, the same receive timeouts set
-    (a clock that moves a step a reading: the same remaining times), the same counters."""
+@pytest.mark.parametrize("options", [{}, {"dtype": np.float32}, {"control": "client"}])
+def test_the_one_socket_receive_gives_what_the_frozen_recv_gave(monkeypatch, options):
+    """``recv`` with its one-socket receive and its usual posture written out against the
+    frozen ``recv``, ``recv_frame`` and ``_accept``: the same messages, None on timeouts,
+    the same receive timeouts set (a clock that moves a step a reading: the same remaining
+    times), the same counters and skeleton cache."""
     rng = np.random.default_rng(41)
     frames: list[bytes | None] = []
     for i, frame in enumerate(_frames(rng)):
@@ -298,7 +300,9 @@ def test_the_one_socket_receive_gives_what_the_frozen_recv_gave(monkeypatch):
         return clock[0] * 0.0004
 
     monkeypatch.setattr(time, "monotonic", monotonic)
-    new, old = _pair()
+    if "control" in options:
+        options = {"control": _Control()}
+    new, old = _pair(**options)
     for name in ("recv_frame", "recv"):
         setattr(old, name, types.MethodType(getattr(reference_subscriber_recv, name), old))
     real = [new._single, old._single]
@@ -317,7 +321,8 @@ def test_the_one_socket_receive_gives_what_the_frozen_recv_gave(monkeypatch):
         assert new._single.timeouts == old._single.timeouts
         assert len(set(new._single.timeouts)) > 3
         _same_counters(new, old)
-        assert got > 200 and new.decoder.fast > 150
+        assert got > 200 and new.decoder.fast > 150 and new.errors["n_dof"] > 0
+        assert new.gaps["posture.alice"] > 0 and new.restarts["posture.alice"] >= 1
     finally:
         new._single, old._single = real
         new.close()
