@@ -14,6 +14,7 @@ import numpy as np
 from mocapd.animation.agent import Agent
 from mocapd.animation.kinematics import forward_kinematics
 from mocapd.cli._common import (
+    WholeFiles,
     fail,
     figure_problem,
     non_negative_float,
@@ -41,7 +42,8 @@ DESCRIPTION = (
     "(--jsonl: per frame the time, DOF vector, GM matrix and each action's weights) "
     "and as a picture (--png: stick-figure frames above each action's weight curve; "
     "needs matplotlib, pip install 'mocapd[plot]'). An existing output file is kept "
-    "unless --overwrite is given. SCENARIO is a file or the name of a shipped scenario "
+    "unless --overwrite is given; the outputs appear whole once the render is done (a "
+    "render that fails leaves the old files). SCENARIO is a file or the name of a shipped scenario "
     "('demo'). The whole file and the timeline at the render rate are checked first: a "
     "bad scenario exits with code 2 and file:line: key: message lines, before anything "
     "is written."
@@ -239,74 +241,87 @@ def run(args: argparse.Namespace) -> int:
                   f"{len(scenario.timeline)} command(s), {duration:g} s)", file=sys.stderr)
         return 0
 
-    writer: PostureJsonlWriter | None = None
-    progress = None
-    if not args.quiet and frame_count(duration, rate) > _PROGRESS_FROM:
-        progress = _Progress(f"animate {spec.name}")
+    # Each output is written beside its file and moved over it once every one is done:
+    # a render that fails (or Ctrl-C) leaves the old files, never a part of one.
+    with WholeFiles() as files:
+        parts = {option: files.part(path) for option, path in
+                 (("--jsonl", args.jsonl), ("--bvh", args.bvh), ("--png", args.png))
+                 if path is not None}
+        writer: PostureJsonlWriter | None = None
+        progress = None
+        if not args.quiet and frame_count(duration, rate) > _PROGRESS_FROM:
+            progress = _Progress(f"animate {spec.name}")
 
-    strip = (StripRecorder(strip_frames(frame_count(duration, rate), args.png_frames))
-             if args.png is not None else None)
+        strip = (StripRecorder(strip_frames(frame_count(duration, rate), args.png_frames))
+                 if args.png is not None else None)
 
-    def write_frame(frame: int, t: float, agent: Agent) -> None:
-        nonlocal writer
+        def write_frame(frame: int, t: float, agent: Agent) -> None:
+            nonlocal writer
+            if strip is not None:
+                strip(frame, t, agent)
+            if args.jsonl is None:
+                return
+            if writer is None:  # opened at the first frame: nothing is written for a bad file
+                writer = PostureJsonlWriter(parts["--jsonl"], agent, rate, str(scenario.path))
+            writer.write_frame(frame, t, agent)
+
+        try:
+            result = render(scenario, rate, duration, spec.name,
+                            on_frame=write_frame if args.jsonl or strip else None,
+                            progress=progress,
+                            keep_frames=args.bvh is not None or args.gltf is not None)
+        except ScenarioError as exc:
+            print(exc, file=sys.stderr)
+            return fail(f"bad scenario ({len(exc.errors)} error(s))", 2)
+        except OSError as exc:
+            where = exc.filename if exc.filename not in (None, str(parts.get("--jsonl"))) \
+                else args.jsonl
+            return fail(f"cannot write {where}: {exc.strerror or exc}", 1)
+        finally:
+            if progress is not None:
+                progress.finish()
+            if writer is not None:
+                writer.close()
+        written = []
+        if args.jsonl is not None:
+            written.append(f"{args.jsonl} ({result.n_frames} lines + header)")
+        if args.bvh is not None:
+            try:
+                if target is not None:
+                    from mocapd.io.retarget import write_bvh_target
+
+                    write_bvh_target(parts["--bvh"], result.skeleton, result.dof, result.gm,
+                                     1.0 / rate, target)
+                else:
+                    write_bvh(parts["--bvh"], result.skeleton, result.dof, result.gm, 1.0 / rate)
+            except OSError as exc:
+                return fail(f"cannot write {args.bvh}: {exc.strerror or exc}", 1)
+            written.append(f"{args.bvh} ({result.n_frames} frames)")
+        if args.gltf is not None:
+            from mocapd.io.gltf import write_gltf
+
+            try:
+                gltf = write_gltf(args.gltf, result.skeleton, result.dof, result.gm,
+                                  result.times, name=result.agent,
+                                  overwrite=args.overwrite)
+            except OSError as exc:
+                return fail(f"cannot write {args.gltf}: {exc.strerror or exc}", 1)
+            except ValueError as exc:
+                return fail(f"--gltf: {exc}", 1)
+            written.append(f"{args.gltf} ({gltf.frames} frames, {gltf.bones} bones)")
         if strip is not None:
-            strip(frame, t, agent)
-        if args.jsonl is None:
-            return
-        if writer is None:  # opened at the first frame: nothing is written for a bad file
-            writer = PostureJsonlWriter(args.jsonl, agent, rate, str(scenario.path))
-        writer.write_frame(frame, t, agent)
-
-    try:
-        result = render(scenario, rate, duration, spec.name,
-                        on_frame=write_frame if args.jsonl or strip else None,
-                        progress=progress,
-                        keep_frames=args.bvh is not None or args.gltf is not None)
-    except ScenarioError as exc:
-        print(exc, file=sys.stderr)
-        return fail(f"bad scenario ({len(exc.errors)} error(s))", 2)
-    except OSError as exc:
-        return fail(f"cannot write {exc.filename or args.jsonl}: {exc.strerror or exc}", 1)
-    finally:
-        if progress is not None:
-            progress.finish()
-        if writer is not None:
-            writer.close()
-    written = []
-    if args.jsonl is not None:
-        written.append(f"{args.jsonl} ({result.n_frames} lines + header)")
-    if args.bvh is not None:
+            try:
+                strip.draw(parts["--png"], f"{Path(scenario.path).name}: agent "
+                                           f"{result.agent!r}, {result.n_frames} frames at "
+                                           f"{rate:g} Hz")
+            except OSError as exc:
+                return fail(f"cannot write {args.png}: {exc.strerror or exc}", 1)
+            written.append(f"{args.png} ({len(strip.frame_times)} stick figures, "
+                           f"{len(strip.curves())} weight curves)")
         try:
-            if target is not None:
-                from mocapd.io.retarget import write_bvh_target
-
-                write_bvh_target(args.bvh, result.skeleton, result.dof, result.gm, 1.0 / rate,
-                                 target)
-            else:
-                write_bvh(args.bvh, result.skeleton, result.dof, result.gm, 1.0 / rate)
+            files.commit()
         except OSError as exc:
-            return fail(f"cannot write {args.bvh}: {exc.strerror or exc}", 1)
-        written.append(f"{args.bvh} ({result.n_frames} frames)")
-    if args.gltf is not None:
-        from mocapd.io.gltf import write_gltf
-
-        try:
-            gltf = write_gltf(args.gltf, result.skeleton, result.dof, result.gm,
-                              result.times, name=result.agent,
-                              overwrite=args.overwrite)
-        except OSError as exc:
-            return fail(f"cannot write {args.gltf}: {exc.strerror or exc}", 1)
-        except ValueError as exc:
-            return fail(f"--gltf: {exc}", 1)
-        written.append(f"{args.gltf} ({gltf.frames} frames, {gltf.bones} bones)")
-    if strip is not None:
-        try:
-            strip.draw(args.png, f"{Path(scenario.path).name}: agent {result.agent!r}, "
-                                 f"{result.n_frames} frames at {rate:g} Hz")
-        except OSError as exc:
-            return fail(f"cannot write {args.png}: {exc.strerror or exc}", 1)
-        written.append(f"{args.png} ({len(strip.frame_times)} stick figures, "
-                       f"{len(strip.curves())} weight curves)")
+            return fail(f"cannot write {exc.filename}: {exc.strerror or exc}", 1)
     if not args.quiet:
         print(_summary(scenario, result, written), file=sys.stderr)
     return 0

@@ -307,3 +307,35 @@ def test_view_reads_http_as_the_server_does(text):
             return str(exc)
 
     assert outcome(parse_http) == outcome(server.parse_http)
+
+
+# -- animate -------------------------------------------------------------------------------
+
+
+def test_animate_failing_midway_leaves_the_old_files(tmp_path, capsys, monkeypatch):
+    from mocapd.io import jsonl
+
+    jsonl_out, bvh = tmp_path / "out.jsonl", tmp_path / "out.bvh"
+    for path in (jsonl_out, bvh):
+        path.write_text(MINE)
+    real = jsonl.PostureJsonlWriter.write_frame
+    written = []
+
+    def disk_full_at_50(self, frame, t, agent):
+        if len(written) == 50:
+            raise OSError(28, "No space left on device", str(self.path))
+        written.append(frame)
+        real(self, frame, t, agent)
+
+    monkeypatch.setattr(jsonl.PostureJsonlWriter, "write_frame", disk_full_at_50)
+    argv = ["animate", "demo", "--rate", "10", "--jsonl", str(jsonl_out), "--bvh", str(bvh),
+            "--overwrite"]
+    assert main(argv) == 1
+    err = one_error_line(capsys, code=1)
+    assert err == f"mocapd animate: error: cannot write {jsonl_out}: No space left on device"
+    assert jsonl_out.read_text() == MINE and bvh.read_text() == MINE
+    assert leftovers(tmp_path) == []
+    monkeypatch.undo()
+    assert main(argv) == 0
+    assert bvh.read_text().startswith("HIERARCHY") and len(jsonl_out.read_text()) > 1000
+    assert leftovers(tmp_path) == []
