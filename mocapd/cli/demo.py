@@ -166,7 +166,7 @@ def _run(args: argparse.Namespace) -> int:
         options.keyframe_for = None
     view_address = None
     if args.view is not None:
-        from mocapd.cli.view import parse_http
+        from mocapd.loopback import parse_http
 
         try:
             view_address = parse_http(args.view)

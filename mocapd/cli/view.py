@@ -7,6 +7,7 @@ import asyncio
 import sys
 
 from mocapd.cli._common import fail
+from mocapd.loopback import parse_http
 
 COMMAND = "view"
 HELP = "a web page showing the daemon's agents live in 3D (HTTP + WebSocket bridge)"
@@ -34,21 +35,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "loopback; port 0 takes a free one)")
     parser.add_argument("--curve", default=None, metavar="DIR",
                         help="CURVE key folder (mocapd keys) for a daemon off loopback")
-
-
-def parse_http(text: str) -> tuple[str, int]:
-    """``(host, port)`` of ``HOST:PORT``, ``[V6]:PORT``, ``:PORT`` or ``PORT`` (loopback);
-    ValueError with the accepted forms for anything else. The same reading as
-    ``mocapd.viewer.server.parse_http``, without importing the server (aiohttp): the
-    arguments are checked before it is loaded."""
-    value = text.strip()
-    host, sep, port = value.rpartition(":")
-    if not sep:
-        host, port = "", value
-    host = host.strip("[]") or "127.0.0.1"
-    if not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"--http {text!r}: expected HOST:PORT (e.g. 127.0.0.1:8080) or a port")
-    return host, int(port)
 
 
 def run(args: argparse.Namespace) -> int:

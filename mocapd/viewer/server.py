@@ -30,7 +30,7 @@ from urllib.parse import urlsplit
 from aiohttp import WSMsgType, web
 
 from mocapd import __version__
-from mocapd.loopback import is_loopback_host
+from mocapd.loopback import is_loopback_host, parse_http
 from mocapd.protocol.security import ClientKeys
 from mocapd.viewer.bridge import DEFAULT_ENDPOINT, Bridge
 from mocapd.viewer.outbox import Outbox
@@ -46,21 +46,6 @@ STATIC = Path(__file__).resolve().parent / "static"
 REPORT_INTERVAL_S = 1.0
 #: what a browser may send in one message (it has nothing to send; ping/pong aside)
 MAX_INCOMING = 4096
-
-
-def parse_http(text: str) -> tuple[str, int]:
-    """``(host, port)`` of ``HOST:PORT``, ``[V6]:PORT``, ``:PORT`` or ``PORT`` (loopback).
-
-    ValueError with the accepted forms for anything else.
-    """
-    value = text.strip()
-    host, sep, port = value.rpartition(":")
-    if not sep:
-        host, port = "", value
-    host = host.strip("[]") or "127.0.0.1"
-    if not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"--http {text!r}: expected HOST:PORT (e.g. 127.0.0.1:8080) or a port")
-    return host, int(port)
 
 
 def _url_host(host: str) -> str:

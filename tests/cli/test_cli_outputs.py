@@ -293,22 +293,6 @@ def test_view_refuses_bad_arguments_before_loading_the_server(argv):
     assert done.stderr.startswith("mocapd view: error: ")
 
 
-@pytest.mark.parametrize("text", ["8080", ":0", "0.0.0.0:80", "[::1]:8080", "host:1",
-                                  "nope", "1:2:x", "70000", " 127.0.0.1:8080 ", ""])
-def test_view_reads_http_as_the_server_does(text):
-    pytest.importorskip("aiohttp")
-    from mocapd.cli.view import parse_http
-    from mocapd.viewer import server
-
-    def outcome(parse):
-        try:
-            return parse(text)
-        except ValueError as exc:
-            return str(exc)
-
-    assert outcome(parse_http) == outcome(server.parse_http)
-
-
 # -- animate -------------------------------------------------------------------------------
 
 
