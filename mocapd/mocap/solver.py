@@ -440,11 +440,16 @@ class OrientationSolver:
             if test and max_step != self._cos_of:
                 self._cos_max_step = float(np.cos(max_step))
                 self._cos_of = max_step
-            # (the arguments made once, _prepare_kernels: _kernel_head, _kernel_mid)
             path = kernel(segment_rot, _EYE if gm_rot is None else gm_rot,
-                          *self._kernel_head[k],
+                          self._kernel_pairs, self._kernel_gm, self._target_rows,
+                          self._kernel_log_own, self._kernel_coef,
+                          self._kernel_neighbours, self._kernel_work,
+                          self._entries_take, self._entries_sign, self._gy,
+                          self._kernel_consts, self._check_reach, self._cf_weights,
+                          self._value_buffers[k],
                           self._no_previous if previous is None else previous,
-                          previous is not None, *self._kernel_mid, raw,
+                          previous is not None, self._branch_chosen, self._branch_alt,
+                          self._check_d, self._kernel_scratch, self._out_take, raw,
                           test, published if test else raw,
                           self._never_free if free is None else free, free is not None,
                           self._cos_max_step, self._step, self._previous_alt, under_held,
@@ -1177,15 +1182,6 @@ class OrientationSolver:
         self._no_previous = np.zeros((n, 3))
         self._never_free = np.zeros(len(self.rest_values), dtype=bool)
         self._steps_over = False
-        # The kernel's arguments that stay the same arrays, in its order: up to the
-        # value buffer of each of the two (``k``), and those after the previous angles.
-        head = (self._kernel_pairs, self._kernel_gm, self._target_rows, self._kernel_log_own,
-                self._kernel_coef, self._kernel_neighbours, self._kernel_work,
-                self._entries_take, self._entries_sign, self._gy, self._kernel_consts,
-                self._check_reach, self._cf_weights)
-        self._kernel_head = tuple((*head, buffer) for buffer in self._value_buffers)
-        self._kernel_mid = (self._branch_chosen, self._branch_alt, self._check_d,
-                            self._kernel_scratch, self._out_take)
         self._solve_kernel = kernel
 
 
