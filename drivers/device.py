@@ -408,27 +408,7 @@ class HostedStream:
                     break
             self.delivered = True
             self.fresh = True
-            # Device._deliver inline (one call less a frame on a cold read)
-            device = self.device
-            with device._lock:
-                recent = device._recent
-                for frame in frames:
-                    frame.sequence = device._frames
-                    device._frames += 1
-                    if not frame.decoded_ns:
-                        frame.decoded_ns = now
-                    recent.append(now)
-                device._last_frame_ns = now
-                horizon = now - 1_000_000_000  # the one-second window (_trim, inline)
-                while recent and recent[0] <= horizon:
-                    recent.popleft()
-            on_frame = device._on_frame
-            for frame in frames:
-                try:
-                    on_frame(frame)
-                except Exception as exc:
-                    log.debug("%s: on_frame raised", self.name, exc_info=True)
-                    device.driver.faults.count("consumer_error", repr(exc))
+            self.device._deliver(frames, now)
         return True
 
     def rearm(self) -> None:
@@ -840,7 +820,6 @@ class Device:
         return stream
 
     def _deliver(self, frames: list[SensorFrame], now: int) -> None:
-        # HostedStream.on_readable has a copy of this (keep the two alike)
         with self._lock:
             recent = self._recent
             for frame in frames:

@@ -339,11 +339,10 @@ class FlockDecoder:
         buf = self._buf
         length = self.record_length
         if data:
-            if received_ns.__class__ is not int:
-                received_ns = int(received_ns)
             was = len(buf)
             buf += data
             n = len(buf)
+            received_ns = int(received_ns)
             if was and n < length and data.isascii():
                 # The buffer holds one record's start (framing leaves nothing else) and
                 # no phasing byte came: nothing can complete or break before more bytes.
@@ -881,21 +880,12 @@ class FlockDecoder:
                             self._frame_ns, time.monotonic_ns(), None, self._has_position,
                             {"buttons": self._button} if self.buttons else {}, sample_ns)
         self._sequence += 1
-        row = self._row + n
-        if row + n > self._block_rows:
-            self._new_frame()  # the blocks are full: new ones
-        else:  # _new_frame's usual case inline (one call less a frame)
-            self._row = row
-            self._pos = self._block_pos[row:row + n]
-            self._quat = self._block_quat[row:row + n]
-            self._valid = self._block_valid[row:row + n]
-            self._filled = 0
-            self._placed = 0
-            self._last_index = -1
-            self._frame_ns = 0
-            self._first_ns = 0
+        self._new_frame()
         if self.buttons:
             self._button = np.zeros(n, dtype=np.int64)
+        self._last_index = -1
+        self._frame_ns = 0
+        self._first_ns = 0
         return frame
 
 
