@@ -330,31 +330,16 @@ class Subscriber:
         if received_ns is None or received_wall is None:
             received_ns = time.monotonic_ns()
             received_wall = time.time_ns()
-        # A FrameDecoder's last template first, read here (decode's first step without its
-        # call and its Decoded); anything else through the decoder's decode.
-        decoder = self.decoder
-        body = template = None
-        if type(decoder) is FrameDecoder:
-            template = decoder._last
-        if (template is not None and type(frame) is bytes and len(frame) <= decoder.max_size
-                and frame.startswith(template.start)):
-            try:
-                body = template.read(frame)
-            except (IndexError, struct.error):  # cut short: the general decoder says so
-                body = None
-        if body is not None:
-            decoder.fast += 1
-            topic, kind, name = template.topic, template.kind, template.name
-        else:
-            try:
-                decoded = decoder.decode(frame)
-            except ProtocolError as exc:
-                self.errors[exc.field] += 1
-                if self.errors[exc.field] in (1, 10, 100) or self.errors[exc.field] % 1000 == 0:
-                    log.warning("bad frame from %s dropped (%d so far for %s): %s",
-                                self.endpoint, self.errors[exc.field], exc.field, exc)
-                return None
-            body, topic, kind, name = decoded.message, decoded.topic, decoded.kind, decoded.name
+        # (recv has tried the last template; the decoder's decode tries the templates too)
+        try:
+            decoded = self.decoder.decode(frame)
+        except ProtocolError as exc:
+            self.errors[exc.field] += 1
+            if self.errors[exc.field] in (1, 10, 100) or self.errors[exc.field] % 1000 == 0:
+                log.warning("bad frame from %s dropped (%d so far for %s): %s",
+                            self.endpoint, self.errors[exc.field], exc.field, exc)
+            return None
+        body, topic, kind, name = decoded.message, decoded.topic, decoded.kind, decoded.name
         seq = body.seq
         # the counters (written out: every message)
         self.received[topic] += 1
