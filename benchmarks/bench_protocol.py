@@ -197,11 +197,24 @@ def _daemon_frames(count: int, joints: bool) -> list[bytes]:
     return frames
 
 
+class _Frames:
+    """A socket with every frame already in (``zmq.Socket``'s ``recv`` and ``rcvtimeo``, as
+    the Subscriber uses them): what its receive costs without the wait."""
+
+    def __init__(self, frames: list[bytes]) -> None:
+        self._next = iter(frames).__next__
+        self.rcvtimeo = -1
+
+    def recv(self, copy: bool = True) -> bytes:
+        return self._next()
+
+
 def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
-    """A Subscriber's decode of one posture frame (``_accept``: the frame to the Message it
-    returns), and of one 12-sensor frame, with the per-topic template decoder it runs and
-    with the general ``codec.decode`` it replaced: hot (mean of a loop), cold (caches
-    evicted before each call) and idle (1/64 s asleep before each call, as at 64 Hz)."""
+    """A Subscriber's decode of one posture frame (``recv`` on a socket that has the frame
+    at once: the frame to the Message it returns), and of one 12-sensor frame, with the
+    per-topic template decoder it runs and with the general ``codec.decode`` it replaced:
+    hot (mean of a loop), cold (caches evicted before each call) and idle (1/64 s asleep
+    before each call, as at 64 Hz)."""
     out: dict[str, float] = {"load_1min": round(os.getloadavg()[0], 2)}
     sensors = SensorsEncoder("flock")
     for name, frames in (
@@ -214,15 +227,14 @@ def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
             try:
                 if variant == "general":
                     sub.decoder = _GeneralDecoder(sub.max_frame_size)
-                feed = iter(frames * (1 + 5 * 2000 // len(frames)))
-                assert sub._accept(next(feed)) is not None
+                sub._single = _Frames(frames * (3 + 5 * 2000 // len(frames) + calls))
+                assert sub.recv(1.0) is not None
                 out[f"{name}_{variant}_hot_us"] = round(
-                    time_per_call(lambda s=sub, f=feed: s._accept(next(f)), 2000), 2)
-                cold = iter(frames * (2 + 2 * calls // len(frames)))
+                    time_per_call(lambda s=sub: s.recv(1.0), 2000), 2)
                 out[f"{name}_{variant}_cold_us"] = round(
-                    cold_us_per_call(lambda s=sub, f=cold: s._accept(next(f)), calls), 2)
+                    cold_us_per_call(lambda s=sub: s.recv(1.0), calls), 2)
                 out[f"{name}_{variant}_idle_us"] = round(
-                    idle_us_per_call(lambda s=sub, f=cold: s._accept(next(f)), calls // 2), 2)
+                    idle_us_per_call(lambda s=sub: s.recv(1.0), calls // 2), 2)
                 if variant == "template":
                     assert sub.decoder.general == 1, "every frame but the first: template"
             finally:
