@@ -16,6 +16,7 @@ moment (a lost CAN frame) is passed over, since the performer did not move for i
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections import deque
@@ -97,11 +98,18 @@ class Calibration:
         }
 
     def save(self, path: str | Path) -> None:
-        """Write the calibration as JSON (atomically: a crash leaves the old file)."""
+        """Write the calibration as JSON (atomically: a failed write or a crash leaves the
+        old file, and a failed write no ``.tmp`` beside it)."""
         path = Path(path)
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
-        tmp.replace(path)
+        text = json.dumps(self.to_dict(), indent=2) + "\n"
+        try:
+            tmp.write_text(text, encoding="utf-8")
+            tmp.replace(path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
 
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
