@@ -17,6 +17,7 @@ from mocapd.cli._common import (
     WholeFiles,
     fail,
     figure_problem,
+    new_output_problem,
     non_negative_float,
     positive_float,
     positive_int,
@@ -222,11 +223,9 @@ def run(args: argparse.Namespace) -> int:
     outputs = (("--bvh", args.bvh), ("--gltf", args.gltf), ("--jsonl", args.jsonl),
                ("--png", args.png))
     for option, path in outputs:
-        if path is not None and not path.resolve().parent.is_dir():
-            return fail(f"{option}: no directory {str(path.parent)!r} to write {path.name} in", 1)
-    for option, path in outputs:
-        if path is not None and path.exists() and not args.overwrite:
-            return fail(f"{option}: {path} exists (use --overwrite)", 2)
+        problem = None if path is None else new_output_problem(path, args.overwrite)
+        if problem:
+            return fail(f"{option}: {problem}", 2)
     problem = None if args.png is None else figure_problem("--png", args.png)
     if problem:
         return fail(problem, 2)

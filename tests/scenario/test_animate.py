@@ -158,7 +158,9 @@ def test_bad_scenario_exits_2_with_a_located_message(tmp_path):
     done = _animate("refused.toml", "--agent", "bob", cwd=tmp_path)
     assert done.returncode == 2 and "no agent 'bob' (agents: ann)" in done.stderr
     done = _animate("refused.toml", "--bvh", "no/such/dir/out.bvh", cwd=tmp_path)
-    assert done.returncode == 1 and "--bvh: no directory 'no/such/dir'" in done.stderr
+    assert done.returncode == 2 and done.stderr.strip() == (
+        "mocapd animate: error: --bvh: no folder 'no/such/dir' to write out.bvh in "
+        "(see mocapd animate --help)")
     done = _animate("missing.toml", cwd=tmp_path)
     assert done.returncode == 2 and "no such file or shipped scenario" in done.stderr
 
