@@ -17,6 +17,7 @@ start. See ``docs/capture-format.md``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -66,7 +67,8 @@ class CanCaptureWriter:
 
     Each frame is flushed to the OS as it is written, so a killed process loses at most
     the frame being written (python-can's own buffering would keep several kilobytes).
-    Thread-safe. Refuses to overwrite an existing log unless ``overwrite`` is set.
+    Thread-safe. Refuses to overwrite an existing log or sidecar unless ``overwrite`` is
+    set (both are checked before either is written).
     """
 
     def __init__(self, path: str | os.PathLike[str], header: CaptureHeader, *,
@@ -75,8 +77,10 @@ class CanCaptureWriter:
         self.format = _check_suffix(self.path)
         if header.transport != "can":
             raise ValueError(f"{path}: header transport is {header.transport!r}, not 'can'")
-        if self.path.exists() and not overwrite:
-            raise FileExistsError(f"{self.path} exists")
+        if not overwrite:
+            for taken in (self.path, sidecar_path(self.path)):
+                if taken.exists():
+                    raise FileExistsError(f"{taken} exists")
         self.header = header
         self.frames = 0
         self._lock = threading.Lock()
@@ -85,8 +89,14 @@ class CanCaptureWriter:
         sidecar.update(format=SIDECAR_FORMAT, version=SIDECAR_VERSION,
                        log_format="asc" if ".asc" in self.format else "candump")
         tmp = sidecar_path(self.path).with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(sidecar, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        os.replace(tmp, sidecar_path(self.path))
+        try:
+            tmp.write_text(json.dumps(sidecar, indent=2, sort_keys=True) + "\n",
+                           encoding="utf-8")
+            os.replace(tmp, sidecar_path(self.path))
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
         self._log = can.Logger(str(self.path))
         if hasattr(self._log, "log_event"):
             # ASC times are relative to the first line: make that line the capture start.

@@ -14,14 +14,16 @@ closed when the device has stopped.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
+from pathlib import Path
 from typing import Any
 
 import can
 
-from mocapd.drivers.capture.can_log import CanCaptureWriter
+from mocapd.drivers.capture.can_log import CanCaptureWriter, sidecar_path
 from mocapd.drivers.capture.format import (
     CaptureHeader,
     CaptureWriter,
@@ -167,6 +169,49 @@ _WRAPPERS: dict[str, type[_Recording]] = {
 }
 
 
+#: What a recording that replaces a capture is named until it ends: ``take.mcr.gz`` is
+#: recorded as ``take.partial.mcr.gz`` (the suffixes the writers choose formats by kept).
+PARTIAL = "partial"
+_FORMAT_SUFFIXES = (".mcr.gz", ".log.gz", ".asc.gz")
+
+
+def capture_files(path: str | os.PathLike[str], transport: str) -> list[Path]:
+    """The files a capture of ``transport`` traffic at ``path`` is made of: the capture,
+    and for CAN its JSON sidecar."""
+    path = Path(path)
+    return [path, sidecar_path(path)] if transport == "can" else [path]
+
+
+def _format_suffix(name: str) -> str:
+    """The end of a capture's name its writer reads the format from (``.mcr.gz``)."""
+    lower = name.lower()
+    for suffix in _FORMAT_SUFFIXES:
+        if lower.endswith(suffix) and len(name) > len(suffix):
+            return name[-len(suffix):]
+    suffixes = Path(name).suffixes
+    if len(suffixes) >= 2 and suffixes[-1].lower() == ".gz":
+        return "".join(suffixes[-2:])
+    return Path(name).suffix
+
+
+def partial_path(path: str | os.PathLike[str], transport: str) -> Path:
+    """A free name beside ``path`` to record into until the recording replaces it:
+    ``.partial`` before the format suffix (``take.mcr.gz`` -> ``take.partial.mcr.gz``,
+    ``bus.log`` -> ``bus.partial.log`` with ``bus.partial.log.json``), numbered
+    (``take.partial-2.mcr.gz``) while one of that name is there (an earlier recording's
+    that did not end, which is kept)."""
+    path = Path(path)
+    suffix = _format_suffix(path.name)
+    stem = path.name[:len(path.name) - len(suffix)]
+    number = 1
+    while True:
+        tag = PARTIAL if number == 1 else f"{PARTIAL}-{number}"
+        candidate = path.with_name(f"{stem}.{tag}{suffix}")
+        if not any(os.path.lexists(p) for p in capture_files(candidate, transport)):
+            return candidate
+        number += 1
+
+
 class Recorder:
     """A ``link_wrapper`` for ``Device``: records every link the device opens into one
     capture (``.mcr``/``.mcr.gz`` for serial and HID, ``.log``/``.asc`` for CAN).
@@ -174,17 +219,33 @@ class Recorder:
     Calling it with a link returns the recording link and records an ``open`` event.
     ``close()`` (or leaving the ``with`` block) flushes and closes the capture; call it
     after the device has stopped.
+
+    A capture that is there (the file, or a CAN capture's sidecar) is refused
+    (``FileExistsError``) unless ``overwrite``; with it the recording goes live to a
+    partial capture beside it (:func:`partial_path`; ``path`` names it, ``replaces`` the
+    capture it is for) and the old capture stays until :meth:`finish` moves the partial
+    over it. A process killed before that leaves the old capture and the partial one
+    with what was recorded.
     """
 
     def __init__(self, path: str | os.PathLike[str], header: CaptureHeader, *,
                  overwrite: bool = False) -> None:
         self.header = header
-        self.path = path
+        target = Path(path)
+        there = [p for p in capture_files(target, header.transport) if os.path.isfile(p)]
+        if there and not overwrite:
+            raise FileExistsError(f"{there[0]} exists")
+        #: the capture this recording replaces when it ends, or None (it writes ``path``)
+        self.replaces: Path | None = target if there else None
+        self.path: str | os.PathLike[str] | Path = path
+        if there:
+            self.path = partial_path(os.path.realpath(target), header.transport)
+            overwrite = False  # a free name: an exclusive create
         self.writer: CaptureWriter | CanCaptureWriter
         if header.transport == "can":
-            self.writer = CanCaptureWriter(path, header, overwrite=overwrite)
+            self.writer = CanCaptureWriter(self.path, header, overwrite=overwrite)
         else:
-            self.writer = CaptureWriter(path, header, overwrite=overwrite)
+            self.writer = CaptureWriter(self.path, header, overwrite=overwrite)
         self.links_opened = 0
 
     def __call__(self, link: Any) -> Any:
@@ -201,6 +262,25 @@ class Recorder:
     def close(self) -> None:
         """Flush and close the capture. Idempotent."""
         self.writer.close()
+
+    def finish(self, keep: bool) -> None:
+        """Close the capture and, when it records into a partial one (``replaces``),
+        move it over the capture it replaces (``keep``: something was recorded) or
+        remove it (the old capture stays). OSError when a move fails: the partial
+        capture is then left as it is."""
+        self.close()
+        if self.replaces is None:
+            return
+        transport = self.header.transport
+        parts = capture_files(self.path, transport)
+        if keep:
+            for part, target in zip(parts, capture_files(self.replaces, transport),
+                                    strict=True):
+                os.replace(part, os.path.realpath(target))
+        else:
+            for part in parts:
+                with contextlib.suppress(FileNotFoundError):
+                    part.unlink()
 
     def __enter__(self) -> Recorder:
         return self

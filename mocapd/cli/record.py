@@ -37,6 +37,12 @@ A progress line shows frames, rate, faults and state. Stops after --seconds, or 
 Ctrl-C or SIGTERM, always with the device put to rest (driver shutdown) and the file
 closed.
 
+An existing --out is refused unless --overwrite (for CAN, its .json sidecar too); with
+it the recording goes live to a partial capture beside it (take.mcr -> take.partial.mcr),
+moved over --out when the recording ends with frames recorded: a device that never
+streams, a crash or a kill leaves the old capture as it was (after a crash or kill the
+partial capture holds what was recorded and reads like any capture).
+
 With --bvh OUT.bvh --agent A it records instead the postures a running daemon publishes
 for agent A (the same as `mocapd record-bvh`; see there for the options' details).
 
@@ -63,7 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           help="the daemon's control endpoint, to fetch a missing skeleton")
     postures.add_argument("--rate", type=positive_float, default=None,
                           help="frame rate of the BVH (default: the observed posture rate)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out when the recording ends")
     parser.add_argument("--seconds", type=positive_seconds, default=None,
                         help="stop after this many seconds of recording (default: Ctrl-C)")
     parser.add_argument("--watchdog", type=positive_float, default=2.0,
@@ -188,10 +195,19 @@ def run(args: argparse.Namespace) -> int:
     problem = new_output_problem(args.out, args.overwrite)
     if problem:  # before the port is opened
         return fail(problem, 2)
-    resolved = resolve_reachable_device(args)
+    resolved = resolve_device(args)
     if isinstance(resolved, int):
         return resolved
     cls, settings, link = resolved
+    if cls.transport_kind == "can":  # a CAN capture is the log and its .json sidecar
+        from mocapd.drivers.capture.can_log import sidecar_path
+
+        problem = new_output_problem(sidecar_path(args.out), args.overwrite)
+        if problem:
+            return fail(problem, 2)
+    problem = port_problem(cls.transport_kind, link)
+    if problem:
+        return fail(problem, 1)
     name = args.name or args.device
     try:
         driver = cls(name, settings)
@@ -205,10 +221,15 @@ def run(args: argparse.Namespace) -> int:
                                link={k: v for k, v in link.items() if _plain(v)})
     try:
         recorder = recording_wrapper(args.out, header, overwrite=args.overwrite)
-    except FileExistsError:
-        return fail(f"{args.out} exists (use --overwrite)", 2)
+    except FileExistsError as exc:
+        return fail(f"{exc} (use --overwrite)", 2)
     except (ValueError, OSError) as exc:
         return fail(f"cannot write {args.out}: {exc}", 2)
+    if recorder.replaces is not None:
+        print(f"mocapd record: recording to {recorder.path}; it replaces {args.out} when the "
+              f"recording ends with frames in it (until then {args.out} stays as it was: a "
+              f"crash or kill leaves both, {recorder.path} holding what was recorded)",
+              file=sys.stderr)
 
     frames = _Counter()
     device = Device(driver, link, frames, watchdog_s=args.watchdog, link_wrapper=recorder)
@@ -224,17 +245,24 @@ def run(args: argparse.Namespace) -> int:
         recorder.close()
     stats = device.stats()
     progress.done()
+    try:
+        recorder.finish(keep=stats.frames > 0)
+    except OSError as exc:
+        return fail(f"cannot move {recorder.path} over {args.out}: {exc.strerror or exc} "
+                    f"(the recording is in {recorder.path})", 1)
+    kept = f" ({args.out} kept as it was)" if recorder.replaces is not None else ""
     if outcome == "open_failed":
-        return fail(open_failure(device) or stats.last_error, 1)
+        return fail(f"{open_failure(device) or stats.last_error}{kept}", 1)
     interrupted = outcome == "interrupted"
     fault_text = ", ".join(f"{k}={v}" for k, v in sorted(stats.faults.items())) or "none"
-    print(f"mocapd record: {stats.frames} frames to {args.out} ({stats.resets} resets; "
+    where = f"to {args.out}" if stats.frames or not kept else f"recorded{kept}"
+    print(f"mocapd record: {stats.frames} frames {where} ({stats.resets} resets; "
           f"faults: {fault_text}){' - interrupted' if interrupted else ''}",
           file=sys.stderr)
     if stats.faults.get("link_settings"):
         return fail(stats.last_error, 2)
     if not stats.frames:
-        return fail(f"{name} never streamed: {stats.last_error or stats.reason}", 1)
+        return fail(f"{name} never streamed: {stats.last_error or stats.reason}{kept}", 1)
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -195,3 +196,54 @@ def test_link_kind_must_match_the_capture(tmp_path):
                 recorder(serial_link)
         finally:
             serial_link.close()
+
+
+def test_a_can_capture_refuses_an_existing_sidecar(tmp_path):
+    from mocapd.drivers.capture.can_log import CanCaptureWriter
+
+    path = tmp_path / "bus.log"
+    (tmp_path / "bus.log.json").write_text("mine\n")
+    header = CaptureHeader.new("xsens-can", "can", {})
+    with pytest.raises(FileExistsError, match=r"bus\.log\.json exists"):
+        CanCaptureWriter(path, header)
+    with pytest.raises(FileExistsError, match=r"bus\.log\.json exists"):
+        recording_wrapper(path, header)
+    assert (tmp_path / "bus.log.json").read_text() == "mine\n" and not path.exists()
+
+
+@pytest.mark.parametrize(("name", "transport", "partial"), [
+    ("take.mcr.gz", "serial", ["take.partial.mcr.gz"]),
+    ("hydra.mcr", "hid", ["hydra.partial.mcr"]),
+    ("bus.asc", "can", ["bus.partial.asc", "bus.partial.asc.json"]),
+])
+def test_overwrite_records_beside_the_old_capture_until_finish(tmp_path, name, transport,
+                                                               partial):
+    from mocapd.drivers.capture.can_log import sidecar_path
+
+    path = tmp_path / name
+    old = [path] + ([sidecar_path(path)] if transport == "can" else [])
+    for file in old:
+        file.write_text("mine\n")
+    model = {"serial": "tiny", "hid": "hydra", "can": "xsens-can"}[transport]
+    for keep in (False, True):
+        recorder = recording_wrapper(path, CaptureHeader.new(model, transport, {}),
+                                     overwrite=True)
+        assert recorder.replaces == path and Path(recorder.path).name == partial[0]
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            [f.name for f in old] + partial)
+        recorder.finish(keep=keep)
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f.name for f in old)
+        mine = [f.read_bytes() == b"mine\n" for f in old]
+        assert all(mine) if not keep else not any(mine)
+    if transport == "can":
+        assert open_can_capture(path).header.device_model == model
+    else:
+        assert open_capture(path).header.device_model == model
+
+
+def test_a_new_capture_is_written_in_place(tmp_path):
+    path = tmp_path / "take.mcr"
+    recorder = recording_wrapper(path, CaptureHeader.new("tiny", "serial", {}))
+    assert recorder.replaces is None and Path(recorder.path) == path
+    recorder.finish(keep=False)  # nothing to keep the old one of: the file stays
+    assert open_capture(path).header.device_model == "tiny"
