@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -24,7 +26,10 @@ live mocap keeps the rest of the body, and regains the arms when the clip stops)
 
 With --capture (or when a capture of the family is bundled in mocapd/data/captures)
 the device is that capture replayed on a pty at its recorded pace instead of the
-performer, until its end; --save-capture FILE records a performer run for that.
+performer, until its end; --save-capture FILE records a performer run for that (an
+existing FILE is replaced only with --overwrite, when the demo ends with device frames
+recorded: until then the run is recorded to FILE's partial capture beside it,
+take.partial.mcr.gz, which a crash or kill leaves with what was recorded).
 
 Postures are published on the default endpoints (tcp://127.0.0.1:7701, control on
 tcp://127.0.0.1:7700), or on free loopback ports if those are taken (the first lines say
@@ -37,7 +42,8 @@ as a subscriber sees them (median/p99), sequence gaps, faults, action weights.
 Ctrl-C (or --seconds) stops it and prints a summary.
 
 exit codes: 0 postures were published and received, 1 the device never streamed or no
-posture arrived, 2 bad usage (also: no such capture or clip, --save-capture file exists)."""
+posture arrived, 2 bad usage (also: no such capture or clip, --save-capture file exists
+without --overwrite)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,6 +71,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--save-capture", type=Path, default=None, metavar="FILE",
                         help="record the simulated device's raw traffic (both directions) "
                              "to this capture (.mcr, .mcr.gz), to replay it with --capture")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --save-capture when the demo ends")
     parser.add_argument("--publish", default="tcp://127.0.0.1:7701", metavar="EP",
                         help="data endpoint to bind (default %(default)s; a free port if taken)")
     parser.add_argument("--control", default="tcp://127.0.0.1:7700", metavar="EP",
@@ -146,21 +154,28 @@ def _run(args: argparse.Namespace) -> int:
                       f"{endpoint}"
         if problem:
             return fail(f"{option}: {problem}", 2)
+    save_to = args.save_capture
     if args.save_capture is not None:
         if args.capture:
             return fail("--save-capture records the performer; it excludes --capture", 2)
-        # The daemon's device recording never replaces a file (a capture is not made
-        # again at will): an existing one is kept, whatever the options.
         if args.save_capture.exists():
-            return fail(f"--save-capture: {args.save_capture} exists (the demo never replaces "
-                        "a capture: remove it or name another)", 2)
+            if not args.overwrite:
+                return fail(f"--save-capture: {args.save_capture} exists (use --overwrite)", 2)
+            if not args.save_capture.is_file():
+                return fail(f"--save-capture: {args.save_capture} is not a file", 2)
+            # The daemon's device recording makes a new file: it records the run to a
+            # partial capture, moved over the old one when the demo has ended.
+            from mocapd.drivers.capture.recorder import partial_path
+
+            save_to = partial_path(os.path.realpath(args.save_capture), "serial")
         problem = folder_problem(args.save_capture)
         if problem:
             return fail(f"--save-capture: {problem}", 2)
+    replaces = args.save_capture if save_to != args.save_capture else None
     options = DemoOptions(device=args.device, keyframe=not args.no_keyframe, clip=args.clip,
                           control=args.control, publish=args.publish,
                           capture="" if args.performer or args.save_capture else args.capture,
-                          save_capture=args.save_capture)
+                          save_capture=save_to)
     if args.seconds is not None:  # one takeover, at the middle, until the end
         options.keyframe_at = args.seconds / 2.0
         options.keyframe_for = None
@@ -173,12 +188,18 @@ def _run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             return fail(str(exc).replace("--http", "--view"), 2)
     print("mocapd demo: starting the simulated tracker and the daemon...", flush=True)
+    if replaces is not None:
+        print(f"mocapd demo: recording to {save_to}; it replaces {replaces} when the demo "
+              f"ends with device frames recorded (until then {replaces} stays as it was: a "
+              f"crash or kill leaves both, {save_to} holding what was recorded)", flush=True)
     demo = Demo(options)
     try:
         demo.start()
     except (RuntimeError, ServiceError, ValueError, OSError, zmq.ZMQError) as exc:
+        _end_capture(save_to, replaces, keep=False)
         return fail(f"the demo could not start: {exc}", 1)
     except KeyboardInterrupt:
+        _end_capture(save_to, replaces, keep=False)
         return 130
     viewer = None
     if view_address is not None:
@@ -186,6 +207,7 @@ def _run(args: argparse.Namespace) -> int:
             viewer = _start_viewer(demo.endpoints["publish"], *view_address)
         except OSError as exc:
             demo.stop()
+            _end_capture(save_to, replaces, keep=False)
             return fail(f"the viewer could not start on {args.view}: {exc.strerror or exc}", 1)
     ages: list[float] = []
     stats = WatchStats()
@@ -255,6 +277,14 @@ def _run(args: argparse.Namespace) -> int:
     else:
         age_text = "no age measured"
     device_frames = sum(d.frames for d in device_stats)
+    try:
+        _end_capture(save_to, replaces, keep=device_frames > 0)
+    except OSError as exc:
+        return fail(f"cannot move {save_to} over {replaces}: {exc.strerror or exc} (the "
+                    f"recording is in {save_to})", 1)
+    if replaces is not None:
+        print(f"mocapd demo: {'capture saved to' if device_frames else 'nothing recorded, kept'}"
+              f" {replaces}", flush=True)
     faults: dict[str, int] = {}
     for d in device_stats:
         for kind, n in d.faults.items():
@@ -268,6 +298,18 @@ def _run(args: argparse.Namespace) -> int:
         # Long enough for a calibration: postures without live mocap are not the demo.
         return fail("live mocap never ran: the calibration did not complete", 1)
     return 0
+
+
+def _end_capture(partial: Path | None, replaces: Path | None, keep: bool) -> None:
+    """When the run was recorded to ``partial`` for ``replaces`` (``--overwrite``): move
+    it over ``replaces`` (``keep``: the devices gave frames) or remove it."""
+    if partial is None or replaces is None:
+        return
+    if keep:
+        os.replace(partial, os.path.realpath(replaces))
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            partial.unlink()
 
 
 def _start_viewer(endpoint: str, host: str, port: int) -> Any:

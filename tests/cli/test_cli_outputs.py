@@ -261,10 +261,54 @@ def test_demo_keeps_an_existing_capture_and_tells_a_missing_folder(tmp_path, cap
     capture.write_text(MINE)
     ports = ["--publish", "tcp://127.0.0.1:0", "--control", "tcp://127.0.0.1:0"]
     assert main(["demo", "--save-capture", str(capture), *ports]) == 2
-    assert f"--save-capture: {capture} exists" in one_error_line(capsys)
+    assert f"--save-capture: {capture} exists (use --overwrite)" in one_error_line(capsys)
     assert capture.read_text() == MINE
     assert main(["demo", "--save-capture", str(tmp_path / "no" / "t.mcr"), *ports]) == 2
     assert "--save-capture: no folder" in one_error_line(capsys)
+
+
+def test_demo_overwrite_replaces_the_capture_when_the_demo_ends(tmp_path, capsys):
+    from mocapd.drivers.capture import open_capture
+
+    capture = tmp_path / "take.mcr.gz"
+    capture.write_text(MINE)
+    ports = ["--publish", "tcp://127.0.0.1:0", "--control", "tcp://127.0.0.1:0"]
+    assert main(["demo", "--save-capture", str(capture), "--overwrite", "--seconds", "1",
+                 "--no-keyframe", *ports]) == 0
+    out = capsys.readouterr().out
+    partial = tmp_path / "take.partial.mcr.gz"
+    assert f"recording to {partial}; it replaces {capture}" in out
+    assert f"capture saved to {capture}" in out
+    header = open_capture(capture).header
+    assert (header.device_model, header.transport) == ("flock", "serial")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["take.mcr.gz"]
+
+
+def test_a_killed_demo_leaves_the_old_capture_and_the_partial_one(tmp_path):
+    from support import wait_until
+
+    from mocapd.drivers.capture import open_capture
+
+    capture = tmp_path / "take.mcr"
+    capture.write_text(MINE)
+    partial = tmp_path / "take.partial.mcr"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mocapd", "demo", "--save-capture", str(capture),
+         "--overwrite", "--no-keyframe", "--publish", "tcp://127.0.0.1:0", "--control",
+         "tcp://127.0.0.1:0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: proc.poll() is not None
+                   or (partial.exists() and partial.stat().st_size >= 20000), 60.0)
+        assert proc.poll() is None, proc.stdout.read()
+        proc.kill()
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert capture.read_text() == MINE
+    assert open_capture(partial).header.device_model == "flock"
+    assert len(open_capture(partial).records()) > 10
 
 
 # -- view ----------------------------------------------------------------------------------
