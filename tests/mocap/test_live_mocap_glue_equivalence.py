@@ -10,7 +10,7 @@ flags (stale sensors among them), sample times and stamps must be the reference'
 
 import numpy as np
 import reference_live_mocap
-from test_live_mocap_reference_equivalence import _tracker_frames
+from test_live_mocap_reference_equivalence import _calibrate_and_start, _tracker_frames
 
 from mocapd.animation.agent import Agent
 from mocapd.drivers.frame import SensorFrame
@@ -37,19 +37,11 @@ def test_frames_stalls_and_flushes_equal_the_reference(skeleton) -> None:
     assert new.solved_ns is None
     pos, quat = _tracker_frames(skeleton, new, rng, 300, shoulder_past_90=False)
     valid = np.ones(len(pos[0]), dtype=bool)
-    k = 0
     for action in (new, old):   # two frames fed before calibrate(): one may be pending
         action.feed(SensorFrame("tracker", 0, pos[0], quat[0], valid, 1))
         action.feed(SensorFrame("tracker", 1, pos[0], quat[0], valid, 2))
-    for action in (new, old):
-        cal = action.calibrate(window_s=0.05)
-        k = 2
-        while cal.result is None:
-            action.feed(SensorFrame("tracker", k, pos[0], quat[0], valid, int(k * 1e7)))
-            k += 1
-    for agent in (agent_n, agent_o):
-        agent.start("live", duration=0.0)
-        agent.update(0.0)
+    _calibrate_and_start(((agent_n, new), (agent_o, old)), pos[0], quat[0], valid,
+                         first_seq=2)
     _same_stamps(new, old)
     t_ns = int(1e9)
     stale_seen = False

@@ -221,6 +221,20 @@ def _pair(skeleton, **params):
     return out
 
 
+def _calibrate_and_start(pairs, pos, quat, valid, first_seq=0):
+    """Calibrate each (agent, action) pair's action on a still pose (frames from
+    ``first_seq`` on), then start it and update its agent once at t = 0."""
+    for _, action in pairs:
+        cal = action.calibrate(window_s=0.05)
+        k = first_seq
+        while cal.result is None:
+            action.feed(SensorFrame("tracker", k, pos, quat, valid, int(k * 1e7)))
+            k += 1
+    for agent, _ in pairs:
+        agent.start("live", duration=0.0)
+        agent.update(0.0)
+
+
 def _tracker_frames(skeleton, action, rng, n, shoulder_past_90=True):
     """Tracker-frame readings of a moving performer (the left shoulder abducted past
     90 degrees unless ``shoulder_past_90`` is false)."""
@@ -250,15 +264,7 @@ def test_action_frames_equal_the_reference(skeleton, params):
     (agent_n, new), (agent_o, old) = _pair(skeleton, **params)
     pos, quat = _tracker_frames(skeleton, new, rng, 400)
     valid = np.ones(len(SEGMENTS), dtype=bool)
-    for action in (new, old):
-        cal = action.calibrate(window_s=0.05)
-        k = 0
-        while cal.result is None:
-            action.feed(SensorFrame("tracker", k, pos[0], quat[0], valid, int(k * 1e7)))
-            k += 1
-    for agent in (agent_n, agent_o):
-        agent.start("live", duration=0.0)
-        agent.update(0.0)
+    _calibrate_and_start(((agent_n, new), (agent_o, old)), pos[0], quat[0], valid)
     t_ns = int(1e9)
     for i in range(len(pos)):
         kind = i % 40
