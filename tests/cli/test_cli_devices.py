@@ -12,7 +12,7 @@ from importlib.metadata import EntryPoint
 from pathlib import Path
 
 import pytest
-from support import REPO, wait_until
+from support import REPO, signal_when_grown, wait_until
 
 from mocapd.cli.main import main
 from mocapd.drivers import registry
@@ -428,16 +428,8 @@ def test_record_stops_cleanly_on_ctrl_c(tmp_path):
          "--can-option", "sleep_after_open=0", "--out", str(capture)],
         stderr=subprocess.PIPE, text=True)
     try:
-        # the recording grows (or the command ended early: reported below)
-        wait_until(lambda: proc.poll() is not None
-                   or (capture.exists() and capture.stat().st_size >= 4000), 60.0)
-        assert proc.poll() is None, proc.stderr.read()
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=60)
+        err = signal_when_grown(proc, capture, signal.SIGINT)  # the recording grows
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
         sim.stop()
     assert proc.returncode == 0, err
     assert "interrupted" in err

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from support import wait_until
+from support import signal_when_grown
 
 from mocapd.cli.main import main
 from mocapd.drivers import registry
@@ -92,17 +92,7 @@ def test_overwrite_keeps_the_old_capture_until_the_recording_ends(tmp_path):
         # A recording killed while it records: the old capture stays, the partial one
         # holds what was recorded (it is a capture like any, with its sidecar).
         proc = _record_xsens(sim.path, take)
-        try:
-            wait_until(lambda: proc.poll() is not None
-                       or (partial.exists() and partial.stat().st_size >= 4000), 60.0)
-            assert proc.poll() is None, proc.stderr.read()
-            assert take.read_text() == MINE and sidecar.read_text() == MINE
-            proc.send_signal(signal.SIGKILL)
-            _, err = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
+        err = signal_when_grown(proc, partial, signal.SIGKILL)
         assert f"recording to {partial}; it replaces {take}" in err
         assert take.read_text() == MINE and sidecar.read_text() == MINE
         assert _frames(partial, tmp_path, "xsens-can") > 5
@@ -110,17 +100,8 @@ def test_overwrite_keeps_the_old_capture_until_the_recording_ends(tmp_path):
         # One that ends (Ctrl-C) replaces the capture and its sidecar; the killed run's
         # partial capture is kept (this one records beside it under another name).
         proc = _record_xsens(sim.path, take)
-        try:
-            partial_2 = tmp_path / "take.partial-2.log"
-            wait_until(lambda: proc.poll() is not None
-                       or (partial_2.exists() and partial_2.stat().st_size >= 4000), 60.0)
-            assert proc.poll() is None, proc.stderr.read()
-            proc.send_signal(signal.SIGINT)
-            _, err = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
+        partial_2 = tmp_path / "take.partial-2.log"
+        err = signal_when_grown(proc, partial_2, signal.SIGINT)
     finally:
         sim.stop()
     assert proc.returncode == 0, err

@@ -1,6 +1,7 @@
 """Helpers that tests of several rooms share (the fixtures are in ``tests/conftest.py``)."""
 
 import socket
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -23,6 +24,24 @@ def wait_until(predicate: Callable[[], object], timeout: float = 10.0,
         if time.monotonic() >= deadline:
             return bool(predicate())
         time.sleep(interval)
+
+
+def signal_when_grown(proc: subprocess.Popen, path: Path, signum: int,
+                      size: int = 4000, timeout: float = 60.0) -> str:
+    """Once the recording at ``path`` has ``size`` bytes, send ``signum`` to ``proc`` (a
+    recording command with ``stderr=PIPE, text=True``) and return its stderr when it has
+    ended; it is killed if it is still running after that. Fails if it ended first."""
+    try:
+        wait_until(lambda: proc.poll() is not None
+                   or (path.exists() and path.stat().st_size >= size), timeout)
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else "ended early"
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    return err
 
 
 def free_port() -> int:
