@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -29,6 +31,12 @@ else the rate observed from the postures' time stamps over their sequence number
 Lost postures (sequence gaps) are counted and filled by holding the last posture (up to
 --max-fill frames) so the file keeps the stream's time line. The file is valid on disk
 after every flush (once a second); Ctrl-C, SIGTERM or --seconds finish it cleanly.
+
+An existing OUT.bvh is refused unless --overwrite; with it the recording goes live to a
+partial BVH beside it (take.bvh -> take.partial.bvh, valid after every flush too), moved
+over OUT.bvh when the recording ends with frames written: no daemon, no such agent, a
+crash or a kill leaves the old file as it was (after a crash or kill the partial BVH
+holds what was recorded).
 
   mocapd record-bvh --agent alice --seconds 10 take1.bvh
   mocapd record-bvh --agent alice --target mixamo take1-mixamo.bvh
@@ -58,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-fill", type=non_negative_int, default=240,
                         help="longest gap in frames filled by holding the last posture")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing file (and --summary-json)")
+                        help="replace an existing file when the recording ends with frames "
+                             "(recorded into OUT.partial.bvh until then), and --summary-json")
     parser.add_argument("--wait", type=positive_float, default=10.0,
                         help="give up if no skeleton arrived after this many seconds "
                              "(default 10)")
@@ -69,6 +78,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "rig map .toml; default: the skeleton's own hierarchy)")
     parser.add_argument("--curve", default=None, metavar="DIR",
                         help="CURVE key folder (mocapd keys) for a daemon off loopback")
+
+
+#: What a recording that replaces a BVH is named until it ends: ``take.bvh`` is recorded
+#: as ``take.partial.bvh``.
+PARTIAL = "partial"
+
+
+def partial_bvh_path(path: Path) -> Path:
+    """A free name beside ``path`` to record into until the recording replaces it:
+    ``.partial`` before the suffix (``take.bvh`` -> ``take.partial.bvh``), numbered
+    (``take.partial-2.bvh``) while one of that name is there (an earlier recording's that
+    did not end, which is kept)."""
+    suffix = path.suffix
+    stem = path.name[:len(path.name) - len(suffix)]
+    number = 1
+    while True:
+        tag = PARTIAL if number == 1 else f"{PARTIAL}-{number}"
+        candidate = path.with_name(f"{stem}.{tag}{suffix}")
+        if not os.path.lexists(candidate):
+            return candidate
+        number += 1
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,7 +120,18 @@ def run(args: argparse.Namespace) -> int:
     target, problem = target_rig(args.target)
     if problem:
         return fail(problem, 2)
-    recorder = PostureRecorder(args.out, args.agent, rate=args.rate, max_fill=args.max_fill,
+    # An existing file is replaced only by a recording that ends with frames: until then
+    # it goes to a partial BVH beside it (the file linked to, for a symlink).
+    replaces = args.out if args.overwrite and os.path.isfile(args.out) else None
+    path = args.out if replaces is None else partial_bvh_path(Path(os.path.realpath(args.out)))
+    kept = "" if replaces is None else f" ({args.out} kept as it was)"
+
+    def discard_partial() -> None:
+        if replaces is not None:
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+
+    recorder = PostureRecorder(path, args.agent, rate=args.rate, max_fill=args.max_fill,
                                target=target)
     control = None
     try:
@@ -102,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
         if control is not None:
             control.close()
         return fail(f"cannot subscribe to {args.endpoint}: {exc}", 2)
+    if replaces is not None:
+        print(f"mocapd record-bvh: recording to {path}; it replaces {args.out} when the "
+              f"recording ends with frames in it (until then {args.out} stays as it was: a "
+              f"crash or kill leaves both, {path} holding what was recorded)", file=sys.stderr)
     t0 = time.monotonic()
     first_posture: float | None = None
     interrupted = False
@@ -124,18 +169,31 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
     except ValueError as exc:  # SkeletonError, BvhError: the skeleton cannot be recorded
-        return fail(f"cannot record {args.agent} as BVH: {exc}", 1)
+        discard_partial()  # nothing was written to it
+        return fail(f"cannot record {args.agent} as BVH: {exc}{kept}", 1)
     except OSError as exc:
-        return fail(f"cannot write {args.out}: {exc}", 2)
+        return fail(f"cannot write {path}: {exc}{_left(replaces, path)}", 2)
     finally:
         if control is not None:
             control.close()
     try:
         summary = recorder.close()
     except OSError as exc:
-        return fail(f"cannot write {args.out}: {exc}", 2)
+        return fail(f"cannot write {path}: {exc}{_left(replaces, path)}", 2)
+    if replaces is not None:
+        summary.path = args.out
+        if summary.frames:
+            try:
+                os.replace(path, os.path.realpath(args.out))
+            except OSError as exc:
+                return fail(f"cannot move {path} over {args.out}: {exc.strerror or exc} "
+                            f"(the recording is in {path})", 1)
+            kept = ""
+        else:
+            discard_partial()
     frame_time = "-" if summary.frame_time is None else f"{summary.frame_time * 1000:.3f} ms"
-    print(f"mocapd record-bvh: {summary.frames} frames of {args.agent} to {args.out} "
+    where = f"recorded{kept}" if kept else f"to {args.out}"
+    print(f"mocapd record-bvh: {summary.frames} frames of {args.agent} {where} "
           f"(frame time {frame_time} from {summary.rate_source}; {summary.received} postures "
           f"received, {summary.gaps} lost, {summary.filled} filled, {summary.restarts} "
           f"restarts, {summary.skipped_before_skeleton} before the skeleton, "
@@ -147,7 +205,16 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             return fail(f"cannot write {args.summary_json}: {exc.strerror or exc}", 2)
     if error is not None:
-        return fail(error, 1)
+        return fail(f"{error}{kept}", 1)
     if not summary.frames:
-        return fail(f"no posture of {args.agent} was recorded", 1)
+        return fail(f"no posture of {args.agent} was recorded{kept}", 1)
     return 0
+
+
+def _left(replaces: Path | None, path: Path) -> str:
+    """What a failed write leaves, for its error: the old file, and the partial BVH with
+    what was flushed to it before."""
+    if replaces is None:
+        return ""
+    partial = f"; {path} holds what was recorded" if path.exists() else ""
+    return f" ({replaces} kept as it was{partial})"
