@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import zmq
-from support import wait_until
+from support import signal_when, wait_until, waving_alice_config
 
 from mocapd.cli.main import main
 from mocapd.io.bvh import BvhError, read_bvh
@@ -29,16 +29,9 @@ MINE = "what the user recorded before\n"
 def daemon():
     """A running daemon (the service in this process) publishing agent alice at 50 Hz:
     its data endpoint."""
-    from mocapd.daemon.config import ActionConfig, AgentConfig, Config, DaemonSettings
     from mocapd.daemon.service import Service
 
-    config = Config(
-        daemon=DaemonSettings(control="tcp://127.0.0.1:0", publish="tcp://127.0.0.1:0",
-                              rate=50.0),
-        agents=[AgentConfig(name="alice", actions=[
-            ActionConfig(kind="oscillate", name="wave", start=True, duration=0.0,
-                         params={"parts": ["L_U_ARM"], "amplitude": 0.4, "frequency": 1.0})])])
-    with Service(config) as service:
+    with Service(waving_alice_config()) as service:
         yield service.endpoints["publish"]
 
 
@@ -62,19 +55,12 @@ def _signal_when_recorded(proc: subprocess.Popen, partial: Path, old: Path,
                           signum: int, frames: int = 60, timeout: float = 60.0) -> str:
     """Once ``partial`` holds ``frames`` frames (the old file checked untouched meanwhile),
     send ``signum`` to ``proc`` and return its stderr when it has ended."""
-    try:
-        wait_until(lambda: proc.poll() is not None or old.read_text() != MINE
-                   or _frames(partial) >= frames, timeout)
+    def check() -> None:
         assert old.read_text() == MINE, "the old BVH was replaced while recording"
-        assert proc.poll() is None, proc.communicate()[1]
-        assert _frames(partial) >= frames
-        proc.send_signal(signum)
-        _, err = proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5)
-    return err
+        assert proc.poll() is not None or _frames(partial) >= frames
+
+    return signal_when(proc, lambda: old.read_text() != MINE or _frames(partial) >= frames,
+                       signum, timeout, check)
 
 
 def test_overwrite_keeps_the_old_bvh_until_the_recording_ends(daemon, tmp_path):

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 import zmq
-from support import wait_until
+from support import wait_until, waving_alice_config
 
 from mocapd.cli.main import main
 from mocapd.io.bvh import BvhError, clip_to_posture_frames, read_bvh
@@ -226,16 +226,10 @@ def test_ctrl_c_or_sigterm_finishes_the_file(publisher, tmp_path, stop_signal):
 
 
 def test_against_the_real_daemon_service(tmp_path):
-    from mocapd.daemon.config import ActionConfig, AgentConfig, Config, DaemonSettings
     from mocapd.daemon.service import Service
     from mocapd.protocol import Subscriber
 
-    config = Config(
-        daemon=DaemonSettings(control="tcp://127.0.0.1:0", publish="tcp://127.0.0.1:0",
-                              rate=50.0),
-        agents=[AgentConfig(name="alice", actions=[
-            ActionConfig(kind="oscillate", name="wave", start=True, duration=0.0,
-                         params={"parts": ["L_U_ARM"], "amplitude": 0.4, "frequency": 1.0})])])
+    config = waving_alice_config()
     out = tmp_path / "service.bvh"
     summary_path = tmp_path / "s.json"
     with Service(config) as service, \
