@@ -172,6 +172,15 @@ def _captured(path: Path) -> bytes:
                     if r.type is RecordType.SERIAL and r.direction is Direction.DEVICE_TO_HOST)
 
 
+def _write_and_settle(sides: list[Any], chunk: bytes) -> None:
+    """Write ``chunk`` to each side's port and wait until each has settled on it."""
+    for side in sides:
+        os.write(side.master, chunk)
+        side.written += len(chunk)
+    for side in sides:
+        assert wait_until(side.settled, 10.0)
+
+
 def _same_frames(a: list[Any], b: list[Any]) -> None:
     assert len(a) == len(b)
     for fa, fb in zip(a, b, strict=True):
@@ -203,11 +212,7 @@ def test_the_hosted_read_is_the_same_as_it_was(sides, tmp_path, seed):
                 else:
                     side.recording.stop()[1].close()
                 window.setdefault(side.driver.name, []).append(side.link.taken)
-        for side in sides:
-            os.write(side.master, chunk)
-            side.written += len(chunk)
-        for side in sides:
-            assert wait_until(side.settled, 10.0)
+        _write_and_settle(sides, chunk)
         for _ in range(4):
             readable = [side.readable() for side in sides]
             assert readable[0] == readable[1], f"chunk {i}"
@@ -280,11 +285,7 @@ def test_a_consumer_error_counts_as_it_did(sides):
     rng = np.random.default_rng(5)
     chunks = _chunks(rng, _stream(rng, 40))
     for chunk in chunks:
-        for side in sides:
-            os.write(side.master, chunk)
-            side.written += len(chunk)
-        for side in sides:
-            assert wait_until(side.settled, 10.0)
+        _write_and_settle(sides, chunk)
         for _ in range(4):
             readable = [side.readable() for side in sides]
             assert readable[0] == readable[1]
