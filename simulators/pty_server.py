@@ -363,9 +363,9 @@ class PtySerialServer:
             while self._running:
                 self.wakeups += 1
                 self._run_commands()
-                now = time.monotonic()
-                received = self._read_host(now)
-                self._run_device(now, received)
+                received_at = self._read_host()
+                now = time.monotonic() if received_at is None else received_at
+                self._run_device(now, received_at is not None)
                 self._emit(time.monotonic())
                 timeout = self._timeout(time.monotonic())
                 if registered != self._master:  # unplugged or replugged just now
@@ -396,10 +396,16 @@ class PtySerialServer:
             finally:
                 done.set()
 
-    def _read_host(self, now: float) -> bool:
+    def _read_host(self) -> float | None:
+        """Hand what the host wrote to the device; the time of the last read, or None.
+
+        Each chunk is stamped when it was read, never with a time taken before: a
+        thread preempted between the two would hand the device bytes "before" the host
+        wrote them, and a fault scheduled in between (a stall) would miss them.
+        """
         if self._master is None:
-            return False
-        got = False
+            return None
+        got: float | None = None
         while True:
             try:
                 data = os.read(self._master, _READ_CHUNK)
@@ -411,11 +417,11 @@ class PtySerialServer:
                 raise
             if not data:
                 break
-            got = True
+            got = time.monotonic()
             self.bytes_from_host += len(data)
             if self.tap is not None:
                 self.tap(Direction.HOST_TO_DEVICE, data, time.monotonic_ns())
-            self.device.receive(data, now)
+            self.device.receive(data, got)
         return got
 
     def _run_device(self, now: float, received: bool) -> None:

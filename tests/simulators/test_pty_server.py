@@ -20,12 +20,15 @@ def server():
     srv.stop()
 
 
-def test_commands_reach_device_and_replies_come_back(server):
+def test_commands_reach_device_and_replies_come_back(server, wait_until):
     with serial.serial_for_url(server.path, baudrate=115200, timeout=1.0) as port:
         port.write(b"?ab")
         assert read_exactly(port, 5) == b"OK\rAB"
     assert bytes(server.device.received) == b"?ab"
-    assert server.bytes_from_host == 3 and server.bytes_to_host == 5
+    assert server.bytes_from_host == 3
+    # Counted once the write that delivers the bytes returns, which can be just after
+    # the host has read them.
+    assert wait_until(lambda: server.bytes_to_host == 5, 10.0), server.bytes_to_host
 
 
 def test_no_echo_and_binary_transparent(server):
@@ -172,3 +175,25 @@ def test_host_not_reading_loses_bytes_but_server_survives(wait_until):
             got = bytearray()
             assert wait_until(lambda: (got.extend(port.read(4096)), got.endswith(b"OK\r"))[1])
         assert srv.running
+
+
+def test_the_device_hears_host_bytes_no_earlier_than_they_were_written(wait_until):
+    # A fault scheduled on the server clock (a stall from "now") must see a command the
+    # host wrote after it: the device is never handed bytes stamped before their write.
+    class StampingDevice(TinyDevice):
+        def __init__(self) -> None:
+            super().__init__()
+            self.heard_at: list[float] = []
+
+        def receive(self, data: bytes, now: float) -> None:
+            self.heard_at.append(now)
+            super().receive(data, now)
+
+    device = StampingDevice()
+    with PtySerialServer(device) as srv, \
+            serial.serial_for_url(srv.path, timeout=1.0) as port:
+        for i in range(20):
+            written = time.monotonic()
+            port.write(b"a")
+            assert wait_until(lambda: len(device.heard_at) > i, 10.0)  # noqa: B023
+            assert device.heard_at[-1] >= written
