@@ -31,6 +31,7 @@ from mocapd.drivers.capture.format import (
     HidKind,
     encode_feature_request,
 )
+from mocapd.partial_names import free_partial_name
 
 log = logging.getLogger(__name__)
 
@@ -169,9 +170,6 @@ _WRAPPERS: dict[str, type[_Recording]] = {
 }
 
 
-#: What a recording that replaces a capture is named until it ends: ``take.mcr.gz`` is
-#: recorded as ``take.partial.mcr.gz`` (the suffixes the writers choose formats by kept).
-PARTIAL = "partial"
 _FORMAT_SUFFIXES = (".mcr.gz", ".log.gz", ".asc.gz")
 
 
@@ -201,15 +199,8 @@ def partial_path(path: str | os.PathLike[str], transport: str) -> Path:
     (``take.partial-2.mcr.gz``) while one of that name is there (an earlier recording's
     that did not end, which is kept)."""
     path = Path(path)
-    suffix = _format_suffix(path.name)
-    stem = path.name[:len(path.name) - len(suffix)]
-    number = 1
-    while True:
-        tag = PARTIAL if number == 1 else f"{PARTIAL}-{number}"
-        candidate = path.with_name(f"{stem}.{tag}{suffix}")
-        if not any(os.path.lexists(p) for p in capture_files(candidate, transport)):
-            return candidate
-        number += 1
+    return free_partial_name(path, _format_suffix(path.name), lambda candidate: any(
+        os.path.lexists(p) for p in capture_files(candidate, transport)))
 
 
 class Recorder:

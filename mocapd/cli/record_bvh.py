@@ -20,6 +20,7 @@ from mocapd.cli._common import (
     target_rig,
     write_text_whole,
 )
+from mocapd.partial_names import free_partial_name
 
 COMMAND = "record-bvh"
 HELP = "record an agent's published postures to BVH (skeleton from the skeleton message)"
@@ -80,25 +81,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CURVE key folder (mocapd keys) for a daemon off loopback")
 
 
-#: What a recording that replaces a BVH is named until it ends: ``take.bvh`` is recorded
-#: as ``take.partial.bvh``.
-PARTIAL = "partial"
-
-
 def partial_bvh_path(path: Path) -> Path:
-    """A free name beside ``path`` to record into until the recording replaces it:
-    ``.partial`` before the suffix (``take.bvh`` -> ``take.partial.bvh``), numbered
-    (``take.partial-2.bvh``) while one of that name is there (an earlier recording's that
-    did not end, which is kept)."""
-    suffix = path.suffix
-    stem = path.name[:len(path.name) - len(suffix)]
-    number = 1
-    while True:
-        tag = PARTIAL if number == 1 else f"{PARTIAL}-{number}"
-        candidate = path.with_name(f"{stem}.{tag}{suffix}")
-        if not os.path.lexists(candidate):
-            return candidate
-        number += 1
+    """A free name beside ``path`` to record into until the recording replaces it
+    (``take.bvh`` -> ``take.partial.bvh``; :mod:`mocapd.partial_names`)."""
+    return free_partial_name(path, path.suffix, os.path.lexists)
 
 
 def run(args: argparse.Namespace) -> int:
