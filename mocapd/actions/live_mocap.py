@@ -93,18 +93,22 @@ _ANY_B1_1D = "Array(boolean, 1, 'A', readonly=True)"
 
 
 # One signature, loaded when the action is built: a frame never compiles.
-@jit.njit(f"intp(intp, {_ANY_F8_2D}, {_ANY_F8_2D}, {_ANY_B1_1D}, {_ANY_I8_1D}, float64,"
-          " boolean, float64[:, ::1], boolean[::1], float64[:, :, ::1], float64[::1], float64,"
-          " float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1],"
-          " float64[::1], intp, float64[:, :], float64[::1])")
+@jit.njit(f"Tuple((intp, float64, float64, int64))(intp, {_ANY_F8_2D}, {_ANY_F8_2D},"
+          f" {_ANY_B1_1D}, {_ANY_I8_1D}, float64, boolean, float64[:, ::1], boolean[::1],"
+          " float64[:, :, ::1], float64, float64[:, ::1], float64[:, ::1],"
+          " float64[:, :, ::1], float64[:, :, ::1], float64[::1], intp, float64[:, :])")
 def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
                   valid: np.ndarray, sample_ns: np.ndarray, received_s: float,
                   has_position: bool, readings: np.ndarray, valid_out: np.ndarray,
-                  history: np.ndarray, uniform: np.ndarray, bound_s: float,
-                  out_pos: np.ndarray, out_q: np.ndarray, quadratic: np.ndarray,
-                  held_rot: np.ndarray, place: np.ndarray, location: int, gm: np.ndarray,
-                  loc: np.ndarray) -> int:
+                  history: np.ndarray, bound_s: float, out_pos: np.ndarray,
+                  out_q: np.ndarray, quadratic: np.ndarray, held_rot: np.ndarray,
+                  place: np.ndarray, location: int, gm: np.ndarray
+                  ) -> tuple[int, float, float, int]:
     """The usual frame in one call, up to the solve.
+
+    Returns (the answer, the add's uniform time and the oldest reading before it, the
+    frame's sample time in ns): the times as Python floats and int, so that the caller
+    converts nothing (each numpy call costs several us on a cold frame).
 
     ``mode & _ADD``: a frame of the device whose sensors 0..S-1 are the placement's rows
     (``position``, ``orientation``, ``valid``, ``sample_ns``; an empty ``sample_ns``:
@@ -113,10 +117,11 @@ def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
     into ``valid_out``, the aligner's ``history`` shifted and the readings added as
     ``TimeAligner.add_readings`` / ``add_all_readings`` add them (the int64 times'
     product, NaN passed on by the reductions). The add's code is 1 when the sample
-    times are one, newer than every sensor's last (``uniform``: that time and the oldest
-    reading before it, the aligner's ``_uniform_s``, ``_uniform_before_s``), 2 when
-    each is newer than its own sensor's last; 0 for any other frame, or arrays of too
-    few rows: then nothing is written (the numpy path takes the frame) and 0 returned.
+    times are one, newer than every sensor's last (then also that time and the oldest
+    reading before it returned: the aligner's ``_uniform_s``, ``_uniform_before_s``), 2
+    when each is newer than its own sensor's last; 0 for any other frame, or arrays of
+    too few rows: then nothing is written (the numpy path takes the frame) and 0
+    returned.
 
     ``mode & _FRAME`` (after an add of code 1 only if the time is at most ``bound_s``
     after the oldest reading before it): every sensor fresh at its newest reading
@@ -124,9 +129,11 @@ def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
     ``out_pos``, ``out_q``), the segment rotations (``_segment_rotations``: I + the
     quadratic form of q (x) q, into ``held_rot``) and, with ``location`` >= 0 (the
     location sensor's row, its position known, a location offset), the Global Motion
-    rotation and location (``_place``: into ``gm`` and ``loc``; ``place``: the
-    alignment's rotation rows and translation, then the location offset); the answer
-    then has ``_FRAME_DONE`` set.
+    rotation and location (``_place``: into ``gm`` and ``place[15:18]``, the action's
+    ``_loc``; ``place``: the alignment's rotation rows and translation, then the
+    location offset); the answer then has ``_FRAME_DONE`` set, and the sample time in
+    ns (``round``: half to even, as Python's) is the add's uniform time's, or without
+    ``mode & _ADD`` ``received_s``'s (the aligner's uniform time then).
 
     The numpy path's arithmetic in its order, bit for bit (the quaternion's squared norm
     summed left to right as BLAS's dot does for four values; ``_place``'s Python sums),
@@ -145,10 +152,10 @@ def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
                 valid.shape[0] < s_count or orientation.shape[0] < s_count or \
                 orientation.shape[1] != 4 or (timed and sample_ns.shape[0] < s_count) or \
                 (has_position and (position.shape[0] < s_count or position.shape[1] != 3)):
-            return 0
+            return 0, first, oldest, 0
         for i in range(s_count):
             if not valid[i]:
-                return 0
+                return 0, first, oldest, 0
         first = sample_ns[0] * 1e-9 if timed else received_s
         newest = history[0, last, 0]          # np.maximum.reduce: NaN passed on
         same = True
@@ -167,7 +174,7 @@ def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
         elif newer and timed:
             code = 2
         else:
-            return 0
+            return 0, first, oldest, 0
         for i in range(s_count):
             for k in range(last):
                 for c in range(8):
@@ -188,12 +195,12 @@ def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
                 t = history[i, last - 1, 0]
                 if t < oldest or t != t:
                     oldest = t
-            uniform[0] = first
-            uniform[1] = oldest
         if not mode & _FRAME or code != 1 or not first - oldest <= bound_s:
-            return code
+            return code, first, oldest, 0
     elif not mode & _FRAME:
-        return 0
+        return 0, first, oldest, 0
+    else:
+        first = received_s
     qq = np.empty(16)
     for s in range(s_count):
         for c in range(3):
@@ -231,9 +238,10 @@ def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
             world = ((place[3 * r] * x + place[3 * r + 1] * y) + place[3 * r + 2] * z) + \
                 place[9 + r]
             rot = held_rot[location, r]
-            loc[r] = world + ((rot[0] * place[12] + rot[1] * place[13]) + rot[2] * place[14])
-            gm[r, 3] = loc[r]
-    return code | _FRAME_DONE
+            v = world + ((rot[0] * place[12] + rot[1] * place[13]) + rot[2] * place[14])
+            place[15 + r] = v
+            gm[r, 3] = v
+    return code | _FRAME_DONE, first, oldest, round(first * 1e9)
 
 
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
@@ -356,7 +364,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._whole_has_position: bool | None = None
         self._held_rot = np.broadcast_to(np.eye(3), (s_count, 3, 3)).copy()
         self._held_loc: np.ndarray | None = None
-        self._loc = np.zeros(3)
+        #: _place_row: _place's alignment rows, translation and location offset for
+        #: _frame_kernel (15), then the location it writes (``_loc``, 3)
+        self._place_row = np.zeros(18)
+        self._loc = self._place_row[15:]
         self._offset_of: np.ndarray | None = None   # the location offset of _offset
         self._offset: list[float] = []
         self._rows_of: TrackerAlignment | None = None
@@ -417,19 +428,15 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         # solve in that one call; anything that reads them before takes it (_flush).
         self._frame_kernel = _frame_kernel.compiled()
         self._pending: SensorFrame | None = None
-        #: the aligner's uniform time and the oldest reading before it (_frame_kernel)
-        self._uniform = np.zeros(2)
-        #: _place's alignment rows, translation and location offset for _frame_kernel,
-        #: and the alignment and offset they are of
-        self._place_row = np.zeros(15)
+        #: the alignment and location offset _place_row is of
         self._place_of: tuple[TrackerAlignment, np.ndarray] | None = None
         if self._frame_kernel is not None:
             self._frame_kernel(_ADD | _FRAME, np.zeros((0, 3)), np.zeros((0, 4)),
                                np.zeros(0, dtype=bool), _NO_SAMPLES, 0.0, True,
                                np.zeros((0, 7)), np.zeros(0, dtype=bool),
-                               np.zeros((0, 2, 8)), self._uniform, 0.0, np.zeros((0, 3)),
+                               np.zeros((0, 2, 8)), 0.0, np.zeros((0, 3)),
                                np.zeros((0, 4)), np.zeros((0, 9, 16)), np.zeros((0, 3, 3)),
-                               self._place_row, -1, np.eye(4), self._loc)
+                               self._place_row, -1, np.eye(4))
         #: the sample time (frames' clock, ns) the last solved posture stands for: the
         #: aligned time, or the newest reading's with ``align = "off"``
         self.sample_time_ns: int | None = None
@@ -532,39 +539,46 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         frame = self._pending
         assert frame is not None
         self._pending = None
-        if not self._take(frame, _ADD, -1, self._place_row[None]):
+        if not self._take(frame):
             self._feed_now(frame)
 
-    def _take(self, frame: SensorFrame, mode: int, location: int, gm: np.ndarray) -> int:
-        """``_frame_kernel`` on the whole device's ``frame`` (``mode`` with _ADD; the
-        location row and GM matrix of _FRAME), then what _feed_whole and add_readings
-        set after the add; the kernel's answer (0: declined, nothing written; also for
-        arrays of other types than a decoder's)."""
+    def _take(self, frame: SensorFrame) -> int:
+        """``_frame_kernel``'s add of the whole device's ``frame``, then :meth:`_added`;
+        the kernel's answer (0: declined, nothing written; also for arrays of other
+        types than a decoder's). (_usual_frame makes the same call with the frame.)"""
         aligner = self.aligner
         out = aligner._out
         sample = frame.sample_ns
         try:
-            done = self._frame_kernel(
-                mode, frame.position, frame.orientation, frame.valid,
+            done, uniform, before, _ = self._frame_kernel(
+                _ADD, frame.position, frame.orientation, frame.valid,
                 _NO_SAMPLES if sample is None else sample, frame.received_ns * 1e-9,
                 frame.has_position, self._readings, self._valid, aligner._history,
-                self._uniform, aligner.bound_s, out.position, out.orientation,
-                self._quadratic, self._held_rot, self._place_row, location, gm, self._loc)
+                aligner.bound_s, out.position, out.orientation, self._quadratic,
+                self._held_rot, self._place_row, -1, self._place_row[None])
         except TypeError:
             return 0
         if done:
-            has_position = frame.has_position
-            if has_position is not self._whole_has_position:
-                self._has_position[:] = has_position
-                self._whole_has_position = has_position
-            self._fed_all = True
-            if done & 3 == 1:
-                aligner._uniform_s, aligner._uniform_before_s = self._uniform.tolist()
-                aligner._uniform_rows = None
-            else:
-                aligner._uniform_s = None
-            self._aligned_for = None
+            self._added(frame, done, uniform, before)
         return done
+
+    def _added(self, frame: SensorFrame, done: int, uniform: float, before: float) -> None:
+        """What _feed_whole and add_readings set after ``_frame_kernel`` added
+        ``frame`` (its answer ``done``, not 0; the add's uniform time and the oldest
+        reading before it)."""
+        has_position = frame.has_position
+        if has_position is not self._whole_has_position:
+            self._has_position[:] = has_position
+            self._whole_has_position = has_position
+        self._fed_all = True
+        aligner = self.aligner
+        if done & 3 == 1:
+            aligner._uniform_s = uniform
+            aligner._uniform_before_s = before
+            aligner._uniform_rows = None
+        else:
+            aligner._uniform_s = None
+        self._aligned_for = None
 
     def _feed_whole(self, frame: SensorFrame, s_count: int, exact: bool) -> None:
         """feed() of the device whose sensors 0..S-1 are the placement's rows 0..S-1 in
@@ -897,26 +911,46 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 row = self._place_row
                 row[:9] = self.alignment.rotation_matrix.ravel()
                 row[9:12] = self.alignment.translation
-                row[12:] = offset
+                row[12:15] = offset
                 self._place_of = (self.alignment, offset)
             location = self.solver.location_index
             gm = scope.gm
         if pending is not None:
             self._pending = None
-            done = self._take(pending, _ADD | _FRAME, location, gm)
+            # (_take's call with the frame, inline: a Python call fewer a frame)
+            sample = pending.sample_ns
+            try:
+                done, uniform, before, sample_ns = self._frame_kernel(
+                    _ADD | _FRAME, pending.position, pending.orientation, pending.valid,
+                    _NO_SAMPLES if sample is None else sample,
+                    pending.received_ns * 1e-9, has_position, self._readings,
+                    self._valid, aligner._history, aligner.bound_s, out.position,
+                    out.orientation, self._quadratic, self._held_rot, self._place_row,
+                    location, gm)
+            except TypeError:
+                done = 0
             if not done & _FRAME_DONE:
-                if not done:
+                if done:
+                    self._added(pending, done, uniform, before)
+                else:
                     self._feed_now(pending)
                 return False
-            uniform = aligner._uniform_s
+            # (_added of an add of code 1, _aligned_for set below)
+            if has_position is not self._whole_has_position:
+                self._has_position[:] = has_position
+                self._whole_has_position = has_position
+            self._fed_all = True
+            aligner._uniform_s = uniform
+            aligner._uniform_before_s = before
+            aligner._uniform_rows = None
         else:
             readings = self._readings
             try:
-                self._frame_kernel(_FRAME, readings, readings, self._valid, _NO_SAMPLES,
-                                   0.0, False, readings, self._valid, aligner._history,
-                                   self._uniform, 0.0, out.position, out.orientation,
-                                   self._quadratic, self._held_rot, self._place_row,
-                                   location, gm, self._loc)
+                sample_ns = self._frame_kernel(
+                    _FRAME, readings, readings, self._valid, _NO_SAMPLES, uniform, False,
+                    readings, self._valid, aligner._history, 0.0, out.position,
+                    out.orientation, self._quadratic, self._held_rot, self._place_row,
+                    location, gm)[3]
             except TypeError:     # (a GM matrix of another type: the numpy path)
                 return False
         # (what align_all leaves in the aligner's output)
@@ -948,8 +982,19 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         if not solver._quiet and _any(solver.refused_now):   # (holding)
             self.flags["refused_joints"] = [solver.step_joints[j] for j in
                                             np.flatnonzero(solver.refused_now)]
-        self.sample_time_ns = round(uniform * 1e9)
-        self._stamp()
+        self.sample_time_ns = sample_ns        # (round(uniform * 1e9), the kernel's)
+        if len(self._frames) == 1:
+            # _stamp's one device, inline (a Python call fewer a frame)
+            newest = self._last_frame
+            self.stamps = {
+                "sample": sample_ns or newest.received_ns,
+                "received": newest.received_ns,
+                "decoded": newest.decoded_ns or None,
+                "solved": (solved := time.monotonic_ns()),
+            }
+            self.solved_ns = solved
+        else:
+            self._stamp()
         return True
 
     def _carried_held(self, carried: np.ndarray) -> np.ndarray:

@@ -440,17 +440,23 @@ class OrientationSolver:
             if test and max_step != self._cos_of:
                 self._cos_max_step = float(np.cos(max_step))
                 self._cos_of = max_step
+            # (the values also into ``out`` when it takes them: no copy after)
+            dest = raw
+            if out is not None:
+                if out is not self._kernel_dest_of and out.__class__ is np.ndarray and \
+                        out.dtype is _FLOAT64 and out.shape == raw.shape and \
+                        out.flags.writeable:
+                    self._kernel_dest_of = out
+                if out is self._kernel_dest_of:
+                    dest = out
             path = kernel(segment_rot, _EYE if gm_rot is None else gm_rot,
-                          self._kernel_pairs, self._kernel_gm, self._target_rows,
-                          self._kernel_log_own, self._kernel_coef,
-                          self._kernel_neighbours, self._kernel_work,
-                          self._entries_take, self._entries_sign, self._gy,
-                          self._kernel_consts, self._check_reach, self._cf_weights,
+                          self._kernel_ints, self._kernel_floats, self._target_rows,
+                          self._kernel_work, self._gy, self._check_reach,
                           self._value_buffers[k],
                           self._no_previous if previous is None else previous,
                           previous is not None, self._branch_chosen, self._branch_alt,
-                          self._check_d, self._kernel_scratch, self._out_take, raw,
-                          test, published if test else raw,
+                          self._check_d, raw, dest, test,
+                          published if test else raw,
                           self._never_free if free is None else free, free is not None,
                           self._cos_max_step, self._step, self._previous_alt, under_held,
                           self._held_mask if under_held else self._no_alt,
@@ -480,7 +486,8 @@ class OrientationSolver:
                     result = self._limit_steps_tested(raw)
                 if out is None:
                     return result.copy() if result is raw else result
-                copyto(out, result)
+                if result is not raw or dest is not out:
+                    copyto(out, result)
                 return out
         # Each fitted joint's target: its group's rotation relative to the group's parent.
         # (the gathers and products write into buffers and views made once:
@@ -1141,23 +1148,15 @@ class OrientationSolver:
         if kernel is None:
             return
         if self.location_index >= 0:
-            self._kernel_pairs = np.ascontiguousarray(self._fit_pairs_loc, dtype=np.intp)
-            self._kernel_gm = -1                       # (the pairs never name the GM)
+            pairs, gm_index = self._fit_pairs_loc, -1     # (the pairs never name the GM)
         else:
-            self._kernel_pairs = np.ascontiguousarray(self._fit_pairs, dtype=np.intp)
-            self._kernel_gm = len(self.nodes)
+            pairs, gm_index = self._fit_pairs, len(self.nodes)
         if self._split_plan is not None:
-            self._kernel_log_own = self._log_own
-            self._kernel_coef = np.ascontiguousarray(self._split_coef)
-            self._kernel_neighbours = np.ascontiguousarray(self._split_plan[2],
-                                                           dtype=np.intp)
+            log_own, split_coef = self._log_own, self._split_coef
+            neighbours = self._split_plan[2]
         else:
-            self._kernel_log_own = np.zeros((0, 7, 10))
-            self._kernel_coef = np.zeros((0, 27, 9))
-            self._kernel_neighbours = np.zeros((2, 0), dtype=np.intp)
-        self._kernel_work = np.empty(_K_WORK + 9 * self._kernel_neighbours.shape[1])
-        self._entries_take = np.ascontiguousarray(self._tb_take)
-        self._entries_sign = np.ascontiguousarray(self._tb_sign)
+            log_own, split_coef = np.zeros((0, 7, 10)), np.zeros((0, 27, 9))
+            neighbours = np.zeros((2, 0), dtype=np.intp)
         consts = np.zeros((n, _K_WIDTH))
         consts[:, _K_FLIP5:_K_FLIP5 + 5] = self._check_flip
         consts[:, _K_MID5:_K_MID5 + 5] = self._check_mid
@@ -1172,16 +1171,26 @@ class OrientationSolver:
         consts[:, _K_FULL] = self._full
         consts[:, _K_FIT_MID:_K_FIT_MID + 3] = self._fit_mid
         consts[:, _K_FIT_REACH:_K_FIT_REACH + 3] = self._fit_reach
-        self._kernel_consts = consts
+        # The set-up tables in two arguments (each argument of a kernel call costs
+        # about 1 us on a cold frame): _solve_kernel takes its views at the offsets
+        # the header's counts give (_kernel_tables).
+        self._kernel_ints, self._kernel_floats = _kernel_tables(
+            pairs, gm_index, neighbours, self._tb_take, self._out_take, log_own,
+            split_coef, self._tb_sign, consts, self._cf_weights)
+        # the work vector (_K_WORK + 9 per neighbour product), then the scratch rows
+        # (n, 11)
+        self._kernel_work = np.empty(_K_WORK + 9 * neighbours.shape[1] + 11 * n)
         # the branch choice's angles and winners (``_previous`` and ``_previous_alt``
         # after a branch choice of the kernel), its work rows, and the last frame's
         # angles before the first
         self._branch_chosen = np.zeros((n, 3))
         self._branch_alt = np.zeros(n, dtype=bool)
-        self._kernel_scratch = np.empty((n, 11))
         self._no_previous = np.zeros((n, 3))
         self._never_free = np.zeros(len(self.rest_values), dtype=bool)
         self._steps_over = False
+        #: the ``out`` array _solve_kernel may write the values into (float64, its
+        #: length), checked once per array
+        self._kernel_dest_of: np.ndarray | None = None
         self._solve_kernel = kernel
 
 
@@ -1334,6 +1343,30 @@ def _log(r: np.ndarray) -> np.ndarray:
 # has its own, vectorised ones): the values agree with the numpy path's to about 1e-14,
 # not bit for bit (tests/mocap/test_solver_jit.py).
 
+#: _solve_kernel's integer table: a header (its length, the sharing joints, the
+#: neighbour products, the output slots, the GM's index), then the pairs, neighbours,
+#: entries' indices and output gather
+_KT_HEADER = 5
+
+
+def _kernel_tables(pairs: np.ndarray, gm_index: int, neighbours: np.ndarray,
+                   entries_take: np.ndarray, take: np.ndarray, log_own: np.ndarray,
+                   split_coef: np.ndarray, entries_sign: np.ndarray, consts: np.ndarray,
+                   weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """_solve_kernel's set-up tables, made once per solver: the integer one (the header,
+    ``_KT_HEADER`` entries, then ``pairs`` (2n), ``neighbours`` (2, t2), ``entries_take``
+    (n, 5) and the output gather ``take``, flat) and the float one (``log_own`` (q, 7,
+    10), ``split_coef`` (q, 27, 9), ``entries_sign`` (n, 5), ``consts`` (n, _K_WIDTH),
+    ``weights`` (20, 3), flat)."""
+    header = [_KT_HEADER, len(log_own), neighbours.shape[1], len(take), gm_index]
+    ints = np.concatenate([np.array(header), pairs, neighbours.reshape(-1),
+                           entries_take.reshape(-1), take]).astype(np.intp)
+    floats = np.concatenate([log_own.reshape(-1), split_coef.reshape(-1),
+                             entries_sign.reshape(-1), consts.reshape(-1),
+                             weights.reshape(-1)]).astype(np.float64)
+    return ints, floats
+
+
 # Per fitted joint, the constants of _solve_kernel: column offsets into one (n, 52) row.
 _K_FLIP5, _K_MID5, _K_CF_H, _K_CF_BOUND, _K_FLIP = 0, 5, 10, 20, 23
 _K_CENTRE, _K_LOW, _K_HIGH, _K_PENALTY = 26, 32, 38, 44
@@ -1358,35 +1391,32 @@ _KERNEL_ATOL = 1e-12
 
 
 @jit.njit("intp(Array(float64, 3, 'A', readonly=True), Array(float64, 2, 'A', readonly=True),"
-          " intp[::1], intp, float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1],"
-          " intp[:, ::1], float64[::1], intp[:, ::1], float64[:, ::1],"
-          " float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1],"
-          " float64[::1], Array(float64, 2, 'A', readonly=True), boolean,"
-          " float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1], intp[::1],"
-          " float64[::1], boolean, Array(float64, 1, 'A', readonly=True),"
+          " intp[::1], float64[::1], float64[:, ::1], float64[::1], float64[:, ::1],"
+          " float64[:, ::1], float64[::1], Array(float64, 2, 'A', readonly=True), boolean,"
+          " float64[:, ::1], boolean[::1], float64[:, ::1], float64[::1],"
+          " Array(float64, 1, 'A'), boolean, Array(float64, 1, 'A', readonly=True),"
           " Array(boolean, 1, 'A', readonly=True), boolean, float64, float64[::1],"
           " Array(boolean, 1, 'A', readonly=True), boolean,"
           " Array(boolean, 1, 'A', readonly=True), float64)")
-def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, pairs: np.ndarray,
-                  gm_index: int, target_rows: np.ndarray, log_own: np.ndarray,
-                  split_coef: np.ndarray, neighbours: np.ndarray, work: np.ndarray,
-                  entries_take: np.ndarray, entries_sign: np.ndarray,
-                  gy: np.ndarray, consts: np.ndarray, reach: np.ndarray,
-                  weights: np.ndarray, values: np.ndarray, previous: np.ndarray,
-                  has_previous: bool, chosen: np.ndarray, chosen_alt: np.ndarray,
-                  check_d: np.ndarray, scratch: np.ndarray, take: np.ndarray,
-                  raw: np.ndarray, test_steps: bool, published: np.ndarray,
+def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, ints: np.ndarray,
+                  floats: np.ndarray, target_rows: np.ndarray, work: np.ndarray,
+                  gy: np.ndarray, reach: np.ndarray, values: np.ndarray,
+                  previous: np.ndarray, has_previous: bool, chosen: np.ndarray,
+                  chosen_alt: np.ndarray, check_d: np.ndarray, raw: np.ndarray,
+                  dest: np.ndarray, test_steps: bool, published: np.ndarray,
                   free: np.ndarray, has_free: bool, cos_max_step: float,
                   step: np.ndarray, previous_alt: np.ndarray, under_held: bool,
                   held: np.ndarray, lock_resolution: float) -> int:
     """:meth:`OrientationSolver.solve` of a frame from the sensors' orientations to the
     output and the rotation limit's step test, in one call.
 
-    The targets (``pairs``: per fitted joint its parent's and its group's sensor, the
-    parent ``gm_index`` standing for ``gm_rot``) into ``target_rows``; the multijoint
-    split (``_split_in_place``: the first ``log_own.shape[0]`` rows share, the next
-    ``neighbours.shape[1] // 2`` take the residuals); the Tait-Bryan entries (``take``
-    and ``sign`` of signed-permutation bases) and angles (a, b, c, b) into ``gy`` (n, 9);
+    The set-up tables are ``ints`` and ``floats`` (:func:`_kernel_tables`), the work
+    vector and scratch rows ``work``. The targets (``pairs``: per fitted joint its
+    parent's and its group's sensor, the parent ``gm_index`` standing for ``gm_rot``)
+    into ``target_rows``; the multijoint split (``_split_in_place``: the first
+    ``log_own.shape[0]`` rows share, the next ``neighbours.shape[1] // 2`` take the
+    residuals); the Tait-Bryan entries (``entries_take`` and ``entries_sign`` of
+    signed-permutation bases) and angles (a, b, c, b) into ``gy`` (n, 9);
     then ``_angles``: with no held parent the usual frame's check, then the clamped first
     branch or the branch choice. Writes the fast check's rows (sin b, a, b, c, b), signs
     applied, into ``values`` (the value buffer, its angles replaced by the chosen ones)
@@ -1399,11 +1429,37 @@ def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, pairs: np.ndarray
     (under held parents, the first branch fits: also into ``chosen``), -1 (a full joint
     near its lock, or a NaN sine with no held parent: the numpy path solves the frame
     anew; this wrote only buffers the numpy path writes before it reads them). Unless
-    -1, also the output gather (``take``) into ``raw`` and, with ``test_steps``, the
+    -1, also the output gather (``take``) into ``raw`` and ``dest`` (``raw`` again, or the
+    caller's output) and, with ``test_steps``, the
     rotation limit's step test (:meth:`OrientationSolver._limit_steps`): cos(raw -
     published) into ``step``, and 4 added to the answer when a slot not ``free`` (with
     ``has_free``) turned beyond ``cos_max_step``."""
     n = gy.shape[0]
+    # the set-up tables' views (_kernel_tables' layout)
+    q = ints[1]
+    t2 = ints[2]
+    slots = ints[3]
+    gm_index = ints[4]
+    off = _KT_HEADER
+    pairs = ints[off:off + 2 * n]
+    off += 2 * n
+    neighbours = ints[off:off + 2 * t2].reshape(2, t2)
+    off += 2 * t2
+    entries_take = ints[off:off + 5 * n].reshape(n, 5)
+    off += 5 * n
+    take = ints[off:off + slots]
+    off = 0
+    log_own = floats[off:off + 70 * q].reshape(q, 7, 10)
+    off += 70 * q
+    split_coef = floats[off:off + 243 * q].reshape(q, 27, 9)
+    off += 243 * q
+    entries_sign = floats[off:off + 5 * n].reshape(n, 5)
+    off += 5 * n
+    consts = floats[off:off + _K_WIDTH * n].reshape(n, _K_WIDTH)
+    off += _K_WIDTH * n
+    weights = floats[off:off + 60].reshape(20, 3)
+    off = _K_WORK + 9 * t2
+    scratch = work[off:off + 11 * n].reshape(n, 11)
     # each fitted joint's target: parent^T child
     for i in range(n):
         child = pairs[n + i]
@@ -1686,6 +1742,8 @@ def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, pairs: np.ndarray
                     return -1
                 if c < cos_max_step:
                     over = True
+    for j in range(raw.shape[0]):
+        dest[j] = raw[j]
     # the last frame's angles (``previous`` may be ``chosen``, ``previous_alt``
     # ``chosen_alt``): written last, once the frame is the kernel's
     if path >= 2:

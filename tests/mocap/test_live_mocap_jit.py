@@ -68,6 +68,11 @@ def _same(new, old, where):
                                   old.scope.trajectory._avail_target, err_msg=where)
     np.testing.assert_array_equal(new.aligner._history, old.aligner._history, err_msg=where)
     assert new.aligner._uniform_s == old.aligner._uniform_s, where
+    if new.aligner._uniform_s is not None:
+        assert new.aligner._uniform_before_s == old.aligner._uniform_before_s, where
+    assert {k: v for k, v in new.stamps.items() if k != "solved"} == \
+        {k: v for k, v in old.stamps.items() if k != "solved"}, where
+    assert (new.stamps["solved"] is None) == (old.stamps["solved"] is None), where
     np.testing.assert_array_equal(new._valid, old._valid, err_msg=where)
     np.testing.assert_array_equal(new.solver.refused_now, old.solver.refused_now)
     assert new.solver.refused == old.solver.refused, where
@@ -179,11 +184,10 @@ def test_the_kernel_adds_as_add_readings_bit_for_bit(monkeypatch):
                 sample = np.full(m, t, dtype=np.int64)
             timed = kind != 4
             before = (new._history.copy(), readings_new.copy(), valid_out.copy())
-            uniform = np.zeros(2)
-            code = kernel(live_mocap._ADD, pos if k % 5 else pos[::-1][::-1], quat, valid,
-                          sample if timed else live_mocap._NO_SAMPLES, t * 1e-9,
-                          has_position, readings_new, valid_out, new._history, uniform,
-                          0.0, *_frame_buffers(n))
+            code, uniform, oldest, _ = kernel(
+                live_mocap._ADD, pos if k % 5 else pos[::-1][::-1], quat, valid,
+                sample if timed else live_mocap._NO_SAMPLES, t * 1e-9, has_position,
+                readings_new, valid_out, new._history, 0.0, *_frame_buffers(n))
             readings_old[:, :3] = pos[:n] if has_position else np.nan
             readings_old[:, 3:] = quat[:n]
             if valid[:n].all():
@@ -206,7 +210,8 @@ def test_the_kernel_adds_as_add_readings_bit_for_bit(monkeypatch):
             np.testing.assert_array_equal(new._history, old._history)
             if code == 1:
                 assert old._uniform_s is not None and old._uniform_rows is None
-                assert uniform.tolist() == [old._uniform_s, old._uniform_before_s]
+                assert (uniform, oldest) == (old._uniform_s, old._uniform_before_s)
+                assert uniform.__class__ is float and oldest.__class__ is float
             else:
                 assert old._uniform_s is None
             valid_out[:] = False
@@ -216,7 +221,7 @@ def test_the_kernel_adds_as_add_readings_bit_for_bit(monkeypatch):
 def _frame_buffers(n):
     """_frame_kernel's arguments after the add's, for an add alone."""
     return (np.zeros((n, 3)), np.zeros((n, 4)), np.zeros((n, 9, 16)), np.zeros((n, 3, 3)),
-            np.zeros(15), -1, np.eye(4), np.zeros(3))
+            np.zeros(18), -1, np.eye(4))
 
 
 def test_the_frame_kernel_equals_the_numpy_pieces(monkeypatch):
@@ -241,15 +246,21 @@ def test_the_frame_kernel_equals_the_numpy_pieces(monkeypatch):
                     _IDENTITY_FLAT).reshape(n, 3, 3)
         out_pos, out_q = np.zeros((n, 3)), np.zeros((n, 4))
         rot = np.zeros((n, 3, 3))
-        place = rng.normal(size=15)
+        place = np.concatenate([rng.normal(size=15), np.zeros(3)])
+        loc = place[15:]
         location = int(rng.integers(-1, n))
-        gm, loc = np.eye(4), np.zeros(3)
+        gm = np.eye(4)
         readings = np.zeros((n, 7))
         valid = np.ones(n, dtype=bool)
-        done = kernel(live_mocap._FRAME, readings, readings, valid, live_mocap._NO_SAMPLES,
-                      0.0, False, readings, valid, aligner._history, np.zeros(2), 0.0,
-                      out_pos, out_q, quadratic, rot, place, location, gm, loc)
+        # the aligner's uniform time: its ns rounded half to even, as round() does
+        uniform = (rng.uniform(1e9, 2e9) * 1e9 if trial % 3 else
+                   float(rng.integers(10 ** 9, 10 ** 10)) + 0.5) * 1e-9
+        done, _, _, sample_ns = kernel(
+            live_mocap._FRAME, readings, readings, valid, live_mocap._NO_SAMPLES, uniform,
+            False, readings, valid, aligner._history, 0.0, out_pos, out_q, quadratic, rot,
+            place, location, gm)
         assert done & live_mocap._FRAME_DONE
+        assert sample_ns == round(uniform * 1e9) and sample_ns.__class__ is int
         np.testing.assert_array_equal(readings, 0.0)
         np.testing.assert_array_equal(out_pos, want_pos)
         np.testing.assert_array_equal(out_q, want_q)
@@ -263,7 +274,7 @@ def test_the_frame_kernel_equals_the_numpy_pieces(monkeypatch):
         (m0, m1, m2), (tx, ty, tz) = place[:9].reshape(3, 3).tolist(), place[9:12].tolist()
         p = (m0[0] * x + m0[1] * y + m0[2] * z + tx, m1[0] * x + m1[1] * y + m1[2] * z + ty,
              m2[0] * x + m2[1] * y + m2[2] * z + tz)
-        ox, oy, oz = place[12:].tolist()
+        ox, oy, oz = place[12:15].tolist()
         r = rot[location].tolist()
         expect = [p[i] + (r[i][0] * ox + r[i][1] * oy + r[i][2] * oz) for i in range(3)]
         assert loc.tolist() == expect

@@ -71,9 +71,9 @@ def _counting(solver: OrientationSolver) -> dict[int, int]:
         done = kernel(*args)
         answers[done & 3 if done >= 0 else -1] += 1
         answers["over"] += done >= 4
-        answers["free"] += done >= 4 and args[27]
-        answers["held"] += args[31]
-        answers["held -1"] += args[31] and done < 0
+        answers["free"] += done >= 4 and args[19]
+        answers["held"] += args[23]
+        answers["held -1"] += args[23] and done < 0
         return done
 
     solver._solve_kernel = counted
@@ -127,6 +127,8 @@ def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, ma
         frames = _frames(skeleton, compiled.nodes, rng, 500, rounding=seed != 1)
         scope = len(compiled.scope_dof)
         out = np.empty(scope)
+        strided = np.empty(2 * scope)[::2]
+        row = np.empty((1, scope))
         for k, rot, gm_rot, free, held in solver_poses.inputs(
                 frames, rng, scope, held_every=13, nan_every=37):
             if held is None and k % 7 == 2:    # slots free with no sensor held
@@ -138,8 +140,12 @@ def test_the_kernels_solve_as_the_numpy_path(skeleton, monkeypatch, location, ma
             if k == 300:                       # a new start
                 compiled.reset()
                 numpy_path.reset()
-            if k % 5 == 0:                     # into a caller's array
+            if k % 5 == 0:                     # into a caller's array (the kernel's)
                 got = compiled.solve(rot, gm_rot, free, held, out=out).copy()
+            elif k % 5 == 1:                   # a strided one (the kernel's too)
+                got = compiled.solve(rot, gm_rot, free, held, out=strided).copy()
+            elif k % 5 == 2:                   # one of another shape: copied into
+                got = compiled.solve(rot, gm_rot, free, held, out=row)[0].copy()
             else:
                 got = compiled.solve(rot, gm_rot, free, held)
             want = numpy_path.solve(rot, gm_rot, free, held)
