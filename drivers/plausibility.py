@@ -179,19 +179,24 @@ class PlausibilityLimits:
 
 #: any float64 matrix (writable or not, any layout: read only)
 _ANY_F8_2D = "Array(float64, 2, 'A', readonly=True)"
+#: any boolean vector (a frame's valid flags), read only
+_ANY_BOOL = "Array(boolean, 1, 'A', readonly=True)"
 
 
 # One signature, compiled (or loaded) when a stage is built: a frame never compiles.
 @jit.njit(f"intp({_ANY_F8_2D}, {_ANY_F8_2D}, intp, float64[:, ::1], float64[:, ::1],"
-          " float64[:, ::1], float64[:, ::1], float64[::1], boolean[::1], float64, float64)")
+          f" float64[:, ::1], float64[:, ::1], float64[::1], boolean[::1], {_ANY_BOOL},"
+          " float64, float64)")
 def _steady_kernel(quat: np.ndarray, pos: np.ndarray, rows: int, ref_q: np.ndarray,
                    ref_p: np.ndarray, rates: np.ndarray, caps: np.ndarray,
-                   limits: np.ndarray, mask: np.ndarray, since: float, dt: float) -> int:
+                   limits: np.ndarray, mask: np.ndarray, valid: np.ndarray, since: float,
+                   dt: float) -> int:
     """The usual frame's test and update (``PlausibilityFilter._check_steady``) in one
     call: 1 if every reading of a ``mask`` sensor is within its bound (then their rates
     and references are written, as the numpy path writes them), 0 if one is not (nothing
     written), -1 if ``quat`` is not (n, 4) or ``pos`` (``rows`` 2) not (n, 3) (nothing
-    written: the numpy path decides such a frame).
+    written: the numpy path decides such a frame), -2 if the frame's ``valid`` flags
+    (n of them) are not ``mask`` (nothing written: not a steady frame), tested first.
 
     ``rows``: 2 with positions, 1 without (``pos`` is then not read). ``limits``: the
     half accelerations, the slacks and the sign-flip thresholds (inf: the test off), each
@@ -208,6 +213,9 @@ def _steady_kernel(quat: np.ndarray, pos: np.ndarray, rows: int, ref_q: np.ndarr
     could differ only for a reading within a last bit of its bound.
     """
     n = ref_q.shape[0]
+    for i in range(n):
+        if valid[i] != mask[i]:
+            return -2
     if (quat.shape[0] != n or quat.shape[1] != 4
             or (rows == 2 and (pos.shape[0] != n or pos.shape[1] != 3))):
         return -1
@@ -275,6 +283,9 @@ class PlausibilityFilter:
         self.faults = faults
         self.name = name
         self.rejected = 0
+        #: frames checked (limits enabled) that kept a valid reading: a stream host
+        #: compares it before and after a read instead of testing the frames' flags
+        self.valid_frames = 0
         self._n = -1
         # the usual frame's compiled form (mocapd.jit; None when JIT is off): built once
         # here, so that no frame imports numba or loads the kernel
@@ -283,9 +294,9 @@ class PlausibilityFilter:
             # numba matches a call's argument types to the signature on their first
             # call in a process (17 ms for the first kind): here, for C-ordered arrays
             # (what decoders make), not on a stream's first usual frame
-            q, p = np.empty((0, 4)), np.empty((0, 3))
+            q, p, v = np.empty((0, 4)), np.empty((0, 3)), np.empty(0, dtype=bool)
             self._kernel(q, p, 2, q, p, np.empty((2, 0)), np.empty((2, 0)), np.empty(6),
-                         np.empty(0, dtype=bool), 0.0, 0.0)
+                         v, v, 0.0, 0.0)
         self.reset()
 
     def reset(self) -> None:
@@ -295,6 +306,10 @@ class PlausibilityFilter:
         self._rates_t = 0.0
         self._last_ns: int | None = None
         self._recent: deque[int] = deque(maxlen=PERIOD_WINDOW)
+        #: ``len(_recent)``, and how many more appends may find a decrease of its
+        #: stamps in it
+        self._window = 0
+        self._unsorted = 0
         #: the stream's frame period as measured, s
         self.period = ASSUMED_PERIOD
         # Every valid reading of the last frame was accepted (none rejected, so none
@@ -389,13 +404,31 @@ class PlausibilityFilter:
         first = recent[0]
         span = received_ns - first
         # The frames of the window's first read were sampled before it: the span covers
-        # the others.
-        later = len(recent) - recent.count(first)
+        # the others. ``len(recent) - recent.count(first)``, without its two calls where
+        # the window's stamps do not decrease (the usual stream) and its second differs
+        # from its first: then the first is there once.
+        last_ns = self._last_ns
+        if last_ns is None:
+            self._window = 1
+            later = 0
+        else:
+            window = self._window
+            if window < PERIOD_WINDOW:
+                window = self._window = window + 1
+            if received_ns < last_ns:
+                self._unsorted = PERIOD_WINDOW  # appends until the decrease has left
+            if self._unsorted:
+                self._unsorted -= 1
+                later = window - recent.count(first)
+            elif recent[1] == first:
+                later = window - recent.count(first)
+            else:
+                later = window - 1
         period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
         self.period = period
         now = received_ns / 1e9
-        if self._last_ns is not None:
-            step = (received_ns - self._last_ns) / 1e9
+        if last_ns is not None:
+            step = (received_ns - last_ns) / 1e9
             t = self._t = self._t + (period if period > step else step)
             rt = self._rates_t + period
             late = now - DELIVERY_ALLOWANCE
@@ -419,13 +452,16 @@ class PlausibilityFilter:
             quat = np.asarray(quat, dtype=float)
         checked_pos = pos if frame.has_position and pos.shape == (n, 3) else None
         if self._steady:
-            if t - self._steady_t <= lim.gap and valid.tobytes() == self._mask_bytes:
+            if t - self._steady_t <= lim.gap:
                 kernel = self._kernel
                 if kernel is None:
-                    if self._check_steady(checked_pos, quat, t, rt):
+                    if valid.tobytes() == self._mask_bytes and \
+                            self._check_steady(checked_pos, quat, t, rt):
+                        self.valid_frames += 1  # the steady mask has a valid reading
                         return 0
                 else:
-                    # _check_steady in one compiled call (its times here)
+                    # the mask compare and _check_steady in one compiled call (its times
+                    # here)
                     since = t - self._steady_t
                     held = HELD_FRAMES * period
                     if held < since:
@@ -433,12 +469,14 @@ class PlausibilityFilter:
                     done = kernel(quat, quat if checked_pos is None else checked_pos,
                                   1 if checked_pos is None else 2, self._ref_q, self._ref_p,
                                   self._rates, self._caps, self._kernel_limits,
-                                  self._mask_arr, since, rt - self._steady_rt)
+                                  self._mask_arr, valid, since, rt - self._steady_rt)
                     if done > 0:
                         self._steady_t = t
                         self._steady_rt = rt
+                        self.valid_frames += 1
                         return 0
-                    if done < 0 and self._check_steady(checked_pos, quat, t, rt):
+                    if done == -1 and self._check_steady(checked_pos, quat, t, rt):
+                        self.valid_frames += 1
                         return 0
             self._leave_steady()
         return self._check_any(frame, valid, checked_pos, quat, t, rt)
@@ -573,6 +611,8 @@ class PlausibilityFilter:
             self._mask_arr = self._every if every else accept
             self._mask_bytes = accept.tobytes()
         count = int(rejected.sum())
+        if (valid & ~rejected).any() if count else valid.any():
+            self.valid_frames += 1
         if count:
             frame.valid = valid & ~rejected
             self.rejected += count

@@ -244,6 +244,9 @@ class FlockDecoder:
         self.measurement_period_s = float(measurement_period_s)
         self.quaternion_tolerance = float(quaternion_tolerance)
         self.confirm_tail = (not self.group) if confirm_tail is None else bool(confirm_tail)
+        self._confirm = int(self.confirm_tail)
+        #: ``_span`` with no record of the frame placed
+        self._full_span = self.sensors * self.record_length + self._confirm
         self.faults = faults or FaultCounter(name)
         self.record_wire_ns = round(self.record_length * 10 * 1e9 / float(baudrate))
         self._index_of = np.full(256, -1, dtype=np.int64)
@@ -312,7 +315,16 @@ class FlockDecoder:
         self._expected_last = -1
         self._last_position = np.full((self.sensors, 3), np.nan)
         self._last_ns = np.zeros(self.sensors, dtype=np.int64)
+        #: the bytes of the records a frame still needs, plus the confirming byte: what
+        #: :attr:`to_frame` is once the buffer is taken off (kept with ``_expected_last``)
+        self._span = 0
+        #: ``len(_buf)`` as the last ``feed`` or ``reset`` left it
+        self._buffered = 0
+        #: what :meth:`bytes_to_frame` returns, kept up to date by every ``feed`` and
+        #: ``reset`` (a stream host reads it after each read without a call)
+        self.to_frame = 1
         self._new_frame()
+        self._keep_to_frame()
 
     # -- public -------------------------------------------------------------------------
 
@@ -328,6 +340,7 @@ class FlockDecoder:
         self._expected_last = -1
         self._last_position[:] = np.nan
         self._new_frame()
+        self._keep_to_frame()
 
     @property
     def buffered(self) -> int:
@@ -339,14 +352,17 @@ class FlockDecoder:
         buf = self._buf
         length = self.record_length
         if data:
-            was = len(buf)
+            was = self._buffered  # len(buf), kept by every exit (one call less)
             buf += data
-            n = len(buf)
+            n = was + len(data)
             received_ns = int(received_ns)
             if was and n < length and data.isascii():
                 # The buffer holds one record's start (framing leaves nothing else) and
                 # no phasing byte came: nothing can complete or break before more bytes.
                 self._chunks.append((n, received_ns))
+                self._buffered = n  # _keep_to_frame, inline (the hot exits)
+                need = self._span - n
+                self.to_frame = need if need > 1 else 1
                 return []
             if self._fast and was < length and received_ns and not self._pending and \
                     not self._after_lone_start:
@@ -363,9 +379,13 @@ class FlockDecoder:
                 if taken >= 0:
                     if not taken:
                         self._chunks.append((n, received_ns))
+                        self._buffered = n
+                        need = self._span - n
+                        self.to_frame = need if need > 1 else 1
                         return []
                     consumed = taken * length
                     del buf[:consumed]
+                    self._buffered = n - consumed
                     self._chunks = [(n - consumed, received_ns)] if n > consumed else []
                     self._in_bad_run = False
                     # _assemble_run's placing, the values in place already
@@ -380,17 +400,23 @@ class FlockDecoder:
                         self._frame_ns = received_ns
                         self._filled |= (1 << hi) - (1 << lo)
                         self._placed += hi - lo
-                        if hi < sensors:  # within the frame being assembled
+                        if hi < sensors:  # within the frame being assembled (group)
                             self._last_index = self._expected_last = hi - 1
                             if not frames:  # the numpy path's half-frame rule
                                 held = self._held + hi - lo
                                 self._held = held if 2 * held < sensors else 0
+                            span = self._span = (sensors - hi) * length + self._confirm
+                            need = span - n + consumed
+                            self.to_frame = need if need > 1 else 1
                             return frames
                         self._held = 0
                         frames.append(self._emit())
                         taken -= sensors - lo
                         if not taken:
                             self._expected_last = -1
+                            span = self._span = self._full_span
+                            need = span - n + consumed
+                            self.to_frame = need if need > 1 else 1
                             return frames
                         lo = 0
             self._chunks.append((n, received_ns))
@@ -410,6 +436,7 @@ class FlockDecoder:
             if taken * length == n and self.confirm_tail:
                 taken -= 1  # the last record waits for the next byte
             if not taken:
+                self._keep_to_frame()
                 return []
             expected = self._expected_last
             first = expected + 1
@@ -452,6 +479,7 @@ class FlockDecoder:
         # they are half of it or more (then the read that completes the frame, the one
         # its latency waits for, decodes only the rest).
         if not complete and 2 * (self._pending_n + self._held) < self.sensors:
+            self._keep_to_frame()
             return []
         # _decode_pending, inline
         pending = self._pending
@@ -463,6 +491,7 @@ class FlockDecoder:
         self._held = 0
         self._pending_run = True
         self._expected_last = self._last_index
+        self._keep_to_frame()
         return frames if complete else []
 
     def _feed_framed(self, snapshot: bytes) -> bool:
@@ -849,10 +878,16 @@ class FlockDecoder:
         """The fewest bytes still to come before the next ``feed`` can complete a frame
         (every configured bird's record, as the address order expects them; 1 at least).
         A port reader may wait for that many (``HostedStream``): fewer cannot complete
-        one, as long as no byte was lost."""
+        one, as long as no byte was lost. The same as :attr:`to_frame`."""
+        return self.to_frame
+
+    def _keep_to_frame(self) -> None:
+        """Set :attr:`to_frame` (and ``_span``) from the buffer and the bird due next."""
         records = self.sensors - 1 - self._expected_last if self.group else 1
-        wanted = records * self.record_length - len(self._buf) + int(self.confirm_tail)
-        return wanted if wanted > 1 else 1
+        span = self._span = records * self.record_length + self._confirm
+        n = self._buffered = len(self._buf)
+        wanted = span - n
+        self.to_frame = wanted if wanted > 1 else 1
 
     def _emit(self) -> SensorFrame:
         placed = self._placed

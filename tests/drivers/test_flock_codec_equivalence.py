@@ -180,9 +180,12 @@ def test_fast_path_decodes_as_the_frozen_decoder(seed, monkeypatch):
         assert decoder.faults.snapshot() == reference.faults.snapshot(), f"read {k}"
         assert log.lines == reference_log.lines, f"read {k}"
         assert decoder.buffered == reference.buffered
-        assert decoder.bytes_to_frame() == reference.bytes_to_frame()
+        # the kept count (to_frame, what bytes_to_frame returns) and buffer length
+        assert decoder.bytes_to_frame() == decoder.to_frame == reference.bytes_to_frame()
+        assert decoder._buffered == decoder.buffered
     decoder.reset()
     reference.reset()
+    assert decoder.to_frame == reference.bytes_to_frame()
     assert decoder.faults.snapshot() == reference.faults.snapshot()
     assert log.lines == reference_log.lines
     for frame, at_emission in handed:

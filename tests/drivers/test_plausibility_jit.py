@@ -106,9 +106,10 @@ def _steady_stream(rng: np.random.Generator, n: int, has_position: bool, period_
 
 
 def _counting(stage: plausibility.PlausibilityFilter) -> dict[int, int]:
-    """Count the kernel's answers of ``stage`` (1 taken, 0 not, -1 not its shapes)."""
+    """Count the kernel's answers of ``stage`` (1 taken, 0 not, -1 not its shapes, -2
+    not the steady mask: the old mask compare before the kernel)."""
     kernel = stage._kernel
-    answers = {1: 0, 0: 0, -1: 0}
+    answers = {1: 0, 0: 0, -1: 0, -2: 0}
 
     def counted(*args):
         done = kernel(*args)
@@ -183,7 +184,7 @@ FRAMES = 150
 @pytest.mark.parametrize("shape", sorted(SHAPES))
 def test_the_kernel_decides_and_holds_as_the_numpy_path(shape, monkeypatch):
     n, has_position, period_ns = SHAPES[shape]
-    answers_total = {1: 0, 0: 0, -1: 0}
+    answers_total = {1: 0, 0: 0, -1: 0, -2: 0}
     rejected = 0
     for seed in range(12):
         rng = np.random.default_rng(1000 * seed + n)
@@ -280,8 +281,15 @@ def test_the_kernel_writes_only_when_every_reading_passes(monkeypatch):
         elif outcome == 2:
             quat[bad, 0] = np.nan
         got_q, got_p, got_rates = ref_q.copy(), ref_p.copy(), rates.copy()
+        # a frame whose valid flags are not the mask: -2, nothing written
+        other = mask.copy()
+        other[int(rng.integers(n))] ^= True
+        assert kernel(quat, pos if rows == 2 else quat, rows, got_q, got_p, got_rates,
+                      caps, consts, mask, other, dt, dt) == -2, trial
+        np.testing.assert_array_equal(got_q, ref_q)
+        np.testing.assert_array_equal(got_rates, rates)
         done = kernel(quat, pos if rows == 2 else quat, rows, got_q, got_p, got_rates,
-                      caps, consts, mask, dt, dt)
+                      caps, consts, mask, mask.copy(), dt, dt)
         if outcome == 2 or (outcome == 1 and rows == 2):
             assert done == 0, trial
             np.testing.assert_array_equal(got_q, ref_q)
