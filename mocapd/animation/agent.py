@@ -85,6 +85,8 @@ _NO_ROWS = np.zeros((0, 0, 0))
 #: the frame kernel's arguments of a frame without its forward kinematics
 _NO_FK = (_NO_INDEX, 0, _NO_INDEX, _NO_ROWS, _NO_ROWS)
 _empty = np.empty
+#: frames of arrays allocated at once for the usual frame (_Offsets.fresh_rows)
+_FRESH_ROWS = 32
 
 
 # One signature, compiled (or loaded) when an agent is built (mocapd.jit): the agent's
@@ -186,6 +188,115 @@ def _frame_kernel(gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
     return True
 
 
+@jit.njit("intp(Array(float64, 1, 'A', readonly=True), float64[::1],"
+          " Array(float64, 2, 'A', readonly=True), float64[::1], float64[::1], intp[::1],"
+          " float64[:, ::1], float64[::1], float64[::1], float64[:, ::1], intp[::1], intp,"
+          " intp[::1], float64[:, :, ::1], float64[:, :, ::1])")
+def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
+                       gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
+                       limits: np.ndarray, out: np.ndarray, view: np.ndarray,
+                       gm_out: np.ndarray, fk_index: np.ndarray, gm_node: int,
+                       parents: np.ndarray, rows: np.ndarray, globals_: np.ndarray) -> int:
+    """:class:`Agent`'s usual frame (one blended action, the sole mover, nothing added,
+    no corrections) from where its inputs are: -1 (nothing written) if ``values``,
+    ``held`` or ``gm`` is not finite, -2 if ``gathered`` is not their length, else
+    :func:`_frame_kernel`'s answer (1: the forward kinematics ran, else 0).
+
+    First what the agent's Python frame does before :func:`_frame_kernel`: the gather
+    (``values``, ``held``, ``gm`` row by row, one after the other into ``gathered``) and
+    its finiteness test (every value, where that frame tests their sum: the same frames
+    pass, but for a sum that overflows, which the agent's search then finds finite).
+    Then the statements of :func:`_frame_kernel` on ``gathered`` with no added action,
+    the location ``gm`` (its copy in ``gathered`` has the same bits) and the view
+    written, so its results to the bit.
+    """
+    k = values.shape[0]
+    n = out.shape[0]
+    if gathered.shape[0] != k + n + 16 or held.shape[0] != n or cols.shape[0] != k + n:
+        return -2
+    for i in range(k):
+        x = values[i]
+        if x - x != 0.0:  # NaN or infinity (x - x is NaN)
+            return -1
+    for d in range(n):
+        x = held[d]
+        if x - x != 0.0:
+            return -1
+    for r in range(4):
+        for c in range(4):
+            x = gm[r, c]
+            if x - x != 0.0:
+                return -1
+    for i in range(k):
+        gathered[i] = values[i]
+    for d in range(n):
+        gathered[k + d] = held[d]
+    for r in range(4):
+        for c in range(4):
+            gathered[k + n + 4 * r + c] = gm[r, c]
+    # _frame_kernel(gathered, weights, cols, held, _NO_INDEX, _NO_WEIGHTS, k + n + 16,
+    # limits, out, view, True, gm, gm_out, fk_index, gm_node, parents, rows, globals_)
+    m = k + n
+    for d in range(n):
+        out[d] = 0.0
+    for i in range(m):
+        out[cols[i]] += weights[i] * gathered[i]
+    first_held = m - n
+    for d in range(n):
+        if weights[first_held + d] == 0.0:
+            held[d] = out[d]
+    for d in range(n):
+        x = out[d]
+        if x == x:  # numpy's clip: NaN stays, else max(x, lower) then min(., upper)
+            lo = limits[0, d]
+            x = x if x > lo else lo
+            if x == x:
+                hi = limits[1, d]
+                x = x if x < hi else hi
+        out[d] = x
+        view[d] = x
+    for r in range(4):
+        for c in range(4):
+            g = gm[r, c]
+            gm_out[r, c] = g
+            view[n + 4 * r + c] = g
+    if parents.shape[0] == 0 or not (gm_out[3, 0] == 0.0 and gm_out[3, 1] == 0.0
+                                     and gm_out[3, 2] == 0.0 and gm_out[3, 3] == 1.0):
+        return 0
+    # _affine_update_kernel(out, gm_out, fk_index, gm_node, parents, rows, globals_)
+    dof = out
+    index = fk_index
+    out = globals_
+    n_dof = dof.shape[0]
+    flat = rows.reshape(-1)
+    for j in range(n_dof):
+        c = np.cos(dof[j])
+        s = np.sin(dof[j])
+        flat[index[j]] = c
+        flat[index[n_dof + j]] = c
+        flat[index[2 * n_dof + j]] = s
+        flat[index[3 * n_dof + j]] = -s
+    for r in range(3):
+        for col in range(4):
+            rows[r, col, gm_node] = gm_out[r, col]
+    for i in range(parents.shape[0]):
+        p = parents[i]
+        if p < 0:
+            for r in range(3):
+                for col in range(4):
+                    out[r, col, i] = rows[r, col, i]
+            continue
+        for r in range(3):
+            g0 = out[r, 0, p]
+            g1 = out[r, 1, p]
+            g2 = out[r, 2, p]
+            g3 = out[r, 3, p]
+            for col in range(4):
+                out[r, col, i] = (g0 * rows[0, col, i] + g1 * rows[1, col, i]
+                                  + g2 * rows[2, col, i] + g3 * rows[3, col, i])
+    return 1
+
+
 def _identity_selection(weights: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray | None:
     """Where the weighted sum of Equation 1 only selects: for each of the ``n`` DOF, the
     one entry of weight 1 (the others weigh 0), else None.
@@ -274,7 +385,7 @@ class _Offsets:
     :meth:`Agent._gather`), for one list of blended and one of added actions."""
 
     __slots__ = ("added", "added_dof", "added_spans", "added_start", "blended", "generations",
-                 "gm_end", "gm_start", "movers", "spans", "value_size")
+                 "gm_end", "gm_start", "movers", "rows", "sole", "spans", "value_size")
 
     def __init__(self, blended: list[Action], added: list[Action], n: int) -> None:
         self.blended = blended
@@ -300,6 +411,28 @@ class _Offsets:
         #: per added action, the generation of the weights last written into its
         #: scope's effective weights (None: not written, or not counted)
         self.generations: list[int | None] = [None] * len(added)
+        #: the one blended action when it is also the sole mover and nothing is added
+        #: (the daemon's usual frame: :func:`_sole_frame_kernel`), else None
+        self.sole = blended[0] if len(blended) == 1 and self.movers and not added else None
+        #: that frame's fresh arrays, prepared by :meth:`fresh_rows` (see there)
+        self.rows: list[tuple[np.ndarray, ...]] = []
+
+    def fresh_rows(self, n: int) -> list[tuple[np.ndarray, ...]]:
+        """:attr:`rows` refilled: per frame to come, the arrays of :attr:`sole`'s frame
+        as (gathered vector, its values, its location (4, 4), DOF out, location out).
+
+        Each frame takes one row, never handed out again, so everything the frames keep
+        (the posture, the action's last good values, the held location: views of the
+        gathered vector, which nobody writes) stays as it was, as with arrays made per
+        frame; one allocation serves :data:`_FRESH_ROWS` frames.
+        """
+        k = self.value_size
+        width = k + n + 16
+        block = np.empty((_FRESH_ROWS, width + n + 16))
+        rows = self.rows = [(row[:width], row[:k], row[k + n:width].reshape(4, 4),
+                             row[width:width + n], row[width + n:].reshape(4, 4))
+                            for row in block]
+        return rows
 
 
 class Agent:
@@ -358,6 +491,11 @@ class Agent:
         # None: the numpy path), and that kinematics' arguments (the default state's
         # compiled affine path only; else it updates itself).
         self._finish = _frame_kernel.compiled()
+        #: the usual frame's kernel (:func:`_sole_frame_kernel`), with the frame kernel
+        self._sole_kernel = _sole_frame_kernel.compiled() if self._finish is not None else None
+        #: (frame, action, scope, its effective weight) of the last usual frame's sole
+        #: action (what :meth:`effective_weights` reports for it while the frame is the last)
+        self._sole_weight: tuple | None = None
         self._fk = _NO_FK
         state = self._owned_kinematics
         if self._finish is not None and state is not None and state._kernel is not None:
@@ -601,36 +739,47 @@ class Agent:
         offsets = self._offsets  # _offsets_for, inlined
         if offsets is None or offsets.blended != blended or offsets.added != added:
             offsets = self._offsets = _Offsets(blended, added, self._n_dof)
-        pieces = [*map(_VALUES, blended), self._held_dof]  # _gather, inlined
-        movers = offsets.movers
-        for a in movers:
-            pieces.append(a.scope.gm.reshape(16))
-        if added:
-            pieces.extend(map(_VALUES, added))
-        everything = _concatenate(pieces)
-        if not math.isfinite(_sum(everything)):
-            offsets, everything, held = self._finite_contributions(blended, added, held)
+        # The usual frame (one action, the sole mover at full weight in the default
+        # location mode, nothing added, no corrections, not a renormalising frame):
+        # the compiled kernel gathers, tests and blends from where the values are
+        # (_blend without a gathered vector; None when it does not apply, or on a NaN).
+        sole = offsets.sole
+        done = None
+        if sole is not None and not held and not self.corrections and (
+                self.frames % _RENORMALISE_EVERY) and sole.location.mode == DEFAULT_LOCATION:
+            done = self._blend(offsets, None, None, fk)
+        if done is None:
+            pieces = [*map(_VALUES, blended), self._held_dof]  # _gather, inlined
             movers = offsets.movers
-        if not held:
-            for action, start, end in offsets.spans:
-                action._last_good = everything[start:end]  # Action.keep_good, inlined
-        else:
-            for action, start, end in offsets.spans:
-                if action not in held:
-                    action.keep_good(everything[start:end])
-        # Each location through its action's location mode (paper 4.1), against where
-        # the agent was last frame; in the default mode the gathered copy as it is:
-        # (movers, 4, 4), None without a mover.
-        gms = None
-        if movers:
             for a in movers:
-                if a.location.mode != DEFAULT_LOCATION:
-                    gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
-                                    for a in movers])
-                    break
+                pieces.append(a.scope.gm.reshape(16))
+            if added:
+                pieces.extend(map(_VALUES, added))
+            everything = _concatenate(pieces)
+            if not math.isfinite(_sum(everything)):
+                offsets, everything, held = self._finite_contributions(blended, added, held)
+                movers = offsets.movers
+            if not held:
+                for action, start, end in offsets.spans:
+                    action._last_good = everything[start:end]  # Action.keep_good, inlined
             else:
-                gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
-        base, base_gm, gm = self._blend(offsets, everything, gms, fk)
+                for action, start, end in offsets.spans:
+                    if action not in held:
+                        action.keep_good(everything[start:end])
+            # Each location through its action's location mode (paper 4.1), against
+            # where the agent was last frame; in the default mode the gathered copy as
+            # it is: (movers, 4, 4), None without a mover.
+            gms = None
+            if movers:
+                for a in movers:
+                    if a.location.mode != DEFAULT_LOCATION:
+                        gms = np.array([a.location.apply(a.scope.gm, self._blend_gm)
+                                        for a in movers])
+                        break
+                else:
+                    gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
+            done = self._blend(offsets, everything, gms, fk)
+        base, base_gm, gm = done
         if gm is not None:  # the compiled frame: added, clipped, the view written
             posture = Posture(base, gm)
             if self.corrections:
@@ -708,9 +857,16 @@ class Agent:
             pieces.extend(map(_VALUES, offsets.added))
         return _concatenate(pieces)
 
-    def _blend(self, offsets: _Offsets, everything: np.ndarray, gms: np.ndarray | None,
-               fk: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def _blend(self, offsets: _Offsets, everything: np.ndarray | None,
+               gms: np.ndarray | None, fk: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
         """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights.
+
+        ``everything`` None (:meth:`update`'s usual frame, ``offsets.sole``): the whole
+        frame of that action by :func:`_sole_frame_kernel`, which gathers and tests the
+        values itself (then also the action's last good values); None where it does not
+        apply (no kernel, not at full weight, a non-finite value: nothing then written
+        but the effective weights, which the frame's other path writes alike).
 
         ``(DOF, location, None)``; with the frame kernel (one priority level) the
         frame's posture instead, ``(DOF, location, its copy)``: the added actions, the
@@ -750,16 +906,49 @@ class Agent:
                 # is the reference's free * held + sum, to the bit).
                 weights = _concatenate((flat[layout.value_pos], free[:n]))
                 location_weights = flat[layout.location_pos]
-                cached = layout.weights = (
-                    key, location_weights, all_driven, driven, weights, free[n],
-                    _identity_selection(weights, layout.held_cols, n),
-                    layout.sole_mover and bool(location_weights[0] == 1.0))
                 for scope, start, end, moves in layout.spans:
                     scope.effective[:] = flat[start:end]
                     scope.gm_effective = float(flat[end]) if moves else 0.0
+                sole_weight = None
+                if len(layout.spans) == 1:  # what effective_weights reports for it
+                    scope = layout.spans[0][0]
+                    effective = scope.effective
+                    sole_weight = float(_max(effective)) if effective.size else 0.0
+                    if scope.drives_location and scope.gm_effective > sole_weight:
+                        sole_weight = scope.gm_effective
+                cached = layout.weights = (
+                    key, location_weights, all_driven, driven, weights, free[n],
+                    _identity_selection(weights, layout.held_cols, n),
+                    layout.sole_mover and bool(location_weights[0] == 1.0), sole_weight)
             (_, location_weights, all_driven, driven, weights, free_location, selection,
-             sole_location) = cached
+             sole_location, sole_weight) = cached
             finish = self._finish
+            if everything is None:
+                kernel = self._sole_kernel
+                if finish is None or kernel is None or not sole_location:
+                    return None
+                rows = offsets.rows or offsets.fresh_rows(n)
+                row = rows.pop()
+                gathered, last_good, gathered_gm, base, gm = row
+                sole = offsets.sole
+                scope = sole.scope
+                try:
+                    done = kernel(scope.values, self._held_dof, scope.gm, gathered, weights,
+                                  layout.held_cols, self._limits, base, self._view, gm,
+                                  *(self._fk if fk else _NO_FK))
+                except TypeError:  # an action's arrays of other types: the other path
+                    done = -2
+                if done < 0:
+                    rows.append(row)  # not handed out
+                    return None
+                sole._last_good = last_good  # Action.keep_good, inlined
+                layout.tracks[0].rotvec = None  # as below, for a sole full location
+                self._fk_done = done > 0
+                if free_location == 0.0:
+                    self._held_gm = gathered_gm
+                self._blend_gm = gathered_gm
+                self._sole_weight = (self.frames, sole, scope, sole_weight)
+                return base, gathered_gm, gm
             if finish is not None:
                 base = None  # the kernel's, once the location is blended
             elif selection is not None:  # one action (or none) per DOF, at full weight
@@ -892,11 +1081,18 @@ class Agent:
         the others; ``part_weights`` gives the detail.
         """
         out = {}
+        # After the usual frame, its action's weight as that frame's weights made it
+        # (its effective weights are written only with those; no numpy call here).
+        memo = self._sole_weight
+        sole = memo[1] if memo is not None and memo[0] == self.frames else None
         for name, action in self.actions.items():
             if not action.running:
                 out[name] = 0.0
                 continue
             scope = action.scope
+            if action is sole and scope is memo[2]:
+                out[name] = memo[3]
+                continue
             effective = scope.effective
             w = float(_max(effective)) if effective.size else 0.0
             if scope.drives_location and scope.gm_effective > w:  # max(w, gm_effective)
