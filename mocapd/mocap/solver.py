@@ -449,18 +449,23 @@ class OrientationSolver:
                     self._kernel_dest_of = out
                 if out is self._kernel_dest_of:
                     dest = out
+            flags = 0 if previous is None else _KF_PREVIOUS
+            if test:
+                flags |= _KF_TEST
+            if free is not None:
+                flags |= _KF_FREE
+            if under_held:
+                flags |= _KF_HELD
             path = kernel(segment_rot, _EYE if gm_rot is None else gm_rot,
                           self._kernel_ints, self._kernel_floats, self._target_rows,
-                          self._kernel_work, self._gy, self._check_reach,
-                          self._value_buffers[k],
+                          self._kernel_work, self._gy, self._value_buffers[k],
                           self._no_previous if previous is None else previous,
-                          previous is not None, self._branch_chosen, self._branch_alt,
-                          self._check_d, raw, dest, test,
+                          self._branch_chosen, self._branch_alt, self._check_d, raw, dest,
                           published if test else raw,
-                          self._never_free if free is None else free, free is not None,
-                          self._cos_max_step, self._step, self._previous_alt, under_held,
+                          self._never_free if free is None else free,
+                          self._cos_max_step, self._step, self._previous_alt,
                           self._held_mask if under_held else self._no_alt,
-                          self.lock_resolution)
+                          self.lock_resolution, flags)
             if path >= 0:
                 self._steps_over = path >= 4
                 path &= 3
@@ -1176,7 +1181,11 @@ class OrientationSolver:
         # the header's counts give (_kernel_tables).
         self._kernel_ints, self._kernel_floats = _kernel_tables(
             pairs, gm_index, neighbours, self._tb_take, self._out_take, log_own,
-            split_coef, self._tb_sign, consts, self._cf_weights)
+            split_coef, self._tb_sign, consts, self._cf_weights, self._check_reach)
+        # (the fast check's reaches, set in place for each lock_resolution: a view of
+        # the kernel's table from now on)
+        self._check_reach = self._kernel_floats[-5 * n:].reshape(n, 5)
+        self._check_lam = None
         # the work vector (_K_WORK + 9 per neighbour product), then the scratch rows
         # (n, 11)
         self._kernel_work = np.empty(_K_WORK + 9 * neighbours.shape[1] + 11 * n)
@@ -1347,23 +1356,25 @@ def _log(r: np.ndarray) -> np.ndarray:
 #: neighbour products, the output slots, the GM's index), then the pairs, neighbours,
 #: entries' indices and output gather
 _KT_HEADER = 5
+#: _solve_kernel's flags
+_KF_PREVIOUS, _KF_TEST, _KF_FREE, _KF_HELD = 1, 2, 4, 8
 
 
 def _kernel_tables(pairs: np.ndarray, gm_index: int, neighbours: np.ndarray,
                    entries_take: np.ndarray, take: np.ndarray, log_own: np.ndarray,
                    split_coef: np.ndarray, entries_sign: np.ndarray, consts: np.ndarray,
-                   weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   weights: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """_solve_kernel's set-up tables, made once per solver: the integer one (the header,
     ``_KT_HEADER`` entries, then ``pairs`` (2n), ``neighbours`` (2, t2), ``entries_take``
     (n, 5) and the output gather ``take``, flat) and the float one (``log_own`` (q, 7,
     10), ``split_coef`` (q, 27, 9), ``entries_sign`` (n, 5), ``consts`` (n, _K_WIDTH),
-    ``weights`` (20, 3), flat)."""
+    ``weights`` (20, 3), ``reach`` (n, 5), flat)."""
     header = [_KT_HEADER, len(log_own), neighbours.shape[1], len(take), gm_index]
     ints = np.concatenate([np.array(header), pairs, neighbours.reshape(-1),
                            entries_take.reshape(-1), take]).astype(np.intp)
     floats = np.concatenate([log_own.reshape(-1), split_coef.reshape(-1),
                              entries_sign.reshape(-1), consts.reshape(-1),
-                             weights.reshape(-1)]).astype(np.float64)
+                             weights.reshape(-1), reach.reshape(-1)]).astype(np.float64)
     return ints, floats
 
 
@@ -1392,26 +1403,27 @@ _KERNEL_ATOL = 1e-12
 
 @jit.njit("intp(Array(float64, 3, 'A', readonly=True), Array(float64, 2, 'A', readonly=True),"
           " intp[::1], float64[::1], float64[:, ::1], float64[::1], float64[:, ::1],"
-          " float64[:, ::1], float64[::1], Array(float64, 2, 'A', readonly=True), boolean,"
-          " float64[:, ::1], boolean[::1], float64[:, ::1], float64[::1],"
-          " Array(float64, 1, 'A'), boolean, Array(float64, 1, 'A', readonly=True),"
-          " Array(boolean, 1, 'A', readonly=True), boolean, float64, float64[::1],"
-          " Array(boolean, 1, 'A', readonly=True), boolean,"
-          " Array(boolean, 1, 'A', readonly=True), float64)")
+          " float64[::1], Array(float64, 2, 'A', readonly=True), float64[:, ::1],"
+          " boolean[::1], float64[:, ::1], float64[::1], Array(float64, 1, 'A'),"
+          " Array(float64, 1, 'A', readonly=True), Array(boolean, 1, 'A', readonly=True),"
+          " float64, float64[::1], Array(boolean, 1, 'A', readonly=True),"
+          " Array(boolean, 1, 'A', readonly=True), float64, intp)")
 def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, ints: np.ndarray,
                   floats: np.ndarray, target_rows: np.ndarray, work: np.ndarray,
-                  gy: np.ndarray, reach: np.ndarray, values: np.ndarray,
-                  previous: np.ndarray, has_previous: bool, chosen: np.ndarray,
-                  chosen_alt: np.ndarray, check_d: np.ndarray, raw: np.ndarray,
-                  dest: np.ndarray, test_steps: bool, published: np.ndarray,
-                  free: np.ndarray, has_free: bool, cos_max_step: float,
-                  step: np.ndarray, previous_alt: np.ndarray, under_held: bool,
-                  held: np.ndarray, lock_resolution: float) -> int:
+                  gy: np.ndarray, values: np.ndarray, previous: np.ndarray,
+                  chosen: np.ndarray, chosen_alt: np.ndarray, check_d: np.ndarray,
+                  raw: np.ndarray, dest: np.ndarray, published: np.ndarray,
+                  free: np.ndarray, cos_max_step: float, step: np.ndarray,
+                  previous_alt: np.ndarray, held: np.ndarray, lock_resolution: float,
+                  flags: int) -> int:
     """:meth:`OrientationSolver.solve` of a frame from the sensors' orientations to the
     output and the rotation limit's step test, in one call.
 
-    The set-up tables are ``ints`` and ``floats`` (:func:`_kernel_tables`), the work
-    vector and scratch rows ``work``. The targets (``pairs``: per fitted joint its
+    The set-up tables are ``ints`` and ``floats`` (:func:`_kernel_tables`; the fast
+    check's ``reach`` the last rows of ``floats``), the work vector and scratch rows
+    ``work``; ``flags`` the bits ``_KF_PREVIOUS`` (``has_previous``: ``previous`` is the
+    last frame's angles), ``_KF_TEST`` (``test_steps``), ``_KF_FREE`` (``has_free``) and
+    ``_KF_HELD`` (``under_held``). The targets (``pairs``: per fitted joint its
     parent's and its group's sensor, the parent ``gm_index`` standing for ``gm_rot``)
     into ``target_rows``; the multijoint split (``_split_in_place``: the first
     ``log_own.shape[0]`` rows share, the next ``neighbours.shape[1] // 2`` take the
@@ -1458,8 +1470,14 @@ def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, ints: np.ndarray,
     consts = floats[off:off + _K_WIDTH * n].reshape(n, _K_WIDTH)
     off += _K_WIDTH * n
     weights = floats[off:off + 60].reshape(20, 3)
+    off += 60
+    reach = floats[off:off + 5 * n].reshape(n, 5)
     off = _K_WORK + 9 * t2
     scratch = work[off:off + 11 * n].reshape(n, 11)
+    has_previous = (flags & _KF_PREVIOUS) != 0
+    test_steps = (flags & _KF_TEST) != 0
+    has_free = (flags & _KF_FREE) != 0
+    under_held = (flags & _KF_HELD) != 0
     # each fitted joint's target: parent^T child
     for i in range(n):
         child = pairs[n + i]

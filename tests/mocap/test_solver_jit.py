@@ -71,9 +71,11 @@ def _counting(solver: OrientationSolver) -> dict[int, int]:
         done = kernel(*args)
         answers[done & 3 if done >= 0 else -1] += 1
         answers["over"] += done >= 4
-        answers["free"] += done >= 4 and args[19]
-        answers["held"] += args[23]
-        answers["held -1"] += args[23] and done < 0
+        flags = args[-1]
+        held = bool(flags & solver_module._KF_HELD)
+        answers["free"] += done >= 4 and bool(flags & solver_module._KF_FREE)
+        answers["held"] += held
+        answers["held -1"] += held and done < 0
         return done
 
     solver._solve_kernel = counted
