@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 EPS = 1e-12
+_INF = math.inf
 
 
 def quat_normalize(q: np.ndarray) -> np.ndarray:
@@ -256,20 +257,28 @@ def quat_of_floats(m00: float, m01: float, m02: float, m10: float, m11: float, m
                    ) -> tuple[float, float, float, float] | None:
     """:func:`matrix_to_quat_single` of a rotation matrix given as Python floats (row by
     row), as a tuple; None for a non-finite or degenerate matrix (``matrix_to_quat``'s)."""
-    diag = (1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
-            1 - m00 - m11 + m22)
-    best = max(range(4), key=diag.__getitem__)  # the first of equal maxima, as argmax
+    d0, d1 = 1 + m00 + m11 + m22, 1 + m00 - m11 - m22
+    d2, d3 = 1 - m00 + m11 - m22, 1 - m00 - m11 + m22
+    # the first of equal maxima, as argmax (a NaN never replaces the best so far), in
+    # comparisons: once per published posture, where a max() with a key costs more
+    best, top = 0, d0
+    if d1 > top:
+        best, top = 1, d1
+    if d2 > top:
+        best, top = 2, d2
+    if d3 > top:
+        best = 3
     if best == 0:
-        q = (diag[0], m21 - m12, m02 - m20, m10 - m01)
+        q0, q1, q2, q3 = d0, m21 - m12, m02 - m20, m10 - m01
     elif best == 1:
-        q = (m21 - m12, diag[1], m01 + m10, m02 + m20)
+        q0, q1, q2, q3 = m21 - m12, d1, m01 + m10, m02 + m20
     elif best == 2:
-        q = (m02 - m20, m01 + m10, diag[2], m12 + m21)
+        q0, q1, q2, q3 = m02 - m20, m01 + m10, d2, m12 + m21
     else:
-        q = (m10 - m01, m02 + m20, m12 + m21, diag[3])
-    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if not (math.isfinite(norm) and norm > EPS):
+        q0, q1, q2, q3 = m10 - m01, m02 + m20, m12 + m21, d3
+    norm = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    if not EPS < norm < _INF:  # finite and not degenerate (NaN fails both)
         return None
-    if q[0] < 0:
+    if q0 < 0:
         norm = -norm
-    return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
+    return (q0 / norm, q1 / norm, q2 / norm, q3 / norm)

@@ -192,6 +192,90 @@ def _wire_of(array: np.ndarray) -> tuple[np.ndarray, bool]:
     return wire, math.isfinite(wire @ wire)
 
 
+_ndarray = np.ndarray
+_GM_SHAPE = (4, 4)
+_INF = math.inf
+#: per msgpack width of an unsigned int: (first value, end value, marker, struct code)
+_UINT_FORMS = ((0, 0x80, b"", "B"), (0x80, 0x100, b"\xcc", "B"), (0x100, 0x10000, b"\xcd", "H"),
+               (0x10000, 0x100000000, b"\xce", "I"), (0x100000000, UINT64_MAX + 1, b"\xcf", "Q"))
+
+
+class _LiveTemplate:
+    """One shape of :meth:`PostureEncoder.encode_live` frames: the frame as one big-endian
+    struct of its constant parts and its values (``seq``, the actions' weights, the
+    stamps), its float32 part a kept buffer in it that the Global Motion, the DOF and
+    the joints are written into (``floats``, with numpy views of its DOF and joints).
+
+    ``args`` are the struct's arguments: a constant, a value, a constant... (``seq`` at 1,
+    ``floats`` at 3, then the weights, then the stamps, each value after a constant)."""
+
+    def __init__(self, encoder: PostureEncoder, seq: int, version: int, n_dof: int,
+                 n_nodes: int | None, action_keys: tuple[tuple[str, str, str], ...],
+                 present: tuple[int, ...]) -> None:
+        live = encoder._live[(n_dof, n_nodes)]
+        self.seq_from, self.seq_to, marker, seq_code = next(
+            form for form in _UINT_FORMS if seq < form[1])
+        self.version = version
+        self.dof_shape = (n_dof,)
+        self.joints_shape = None if n_nodes is None else (n_nodes, 3)
+        self.n_actions = len(action_keys)
+        self.action_keys = action_keys
+        self.present = present
+        self.n_absent = len(STAMP_FIELDS) - len(present)
+        # the float32 part: DOF, position and quaternion with their heads, joints
+        self.position_head, self.quaternion_head = live.position_head, live.quaternion_head
+        self.gm = struct.Struct(f"<{len(self.position_head)}s3f{len(self.quaternion_head)}s4f")
+        self.gm_at = 4 * n_dof
+        joints_at = self.gm_at + self.gm.size
+        joints_head = live.joints_head
+        self.floats = bytearray(joints_at + len(joints_head)
+                                + (0 if n_nodes is None else 12 * n_nodes))
+        self.floats[joints_at:joints_at + len(joints_head)] = joints_head
+        self.dof_wire = np.frombuffer(self.floats, WIRE_FLOAT, n_dof, 0)
+        self.joints_wire = None if n_nodes is None else np.frombuffer(
+            self.floats, WIRE_FLOAT, 3 * n_nodes, joints_at + len(joints_head)).reshape(-1, 3)
+        # constants and value codes, in frame order
+        pieces: list[bytes | str] = [
+            encoder.prefix + live.head + marker, seq_code,
+            live.after_seq + pack_uint(version) + live.dof_head, f"{len(self.floats)}s",
+            live.before_actions + array_header(len(action_keys))]
+        for name, kind, state in action_keys:
+            pieces += (b"\x84" + pack("name") + pack(name) + pack("kind") + pack(kind)
+                       + pack("state") + pack(state) + pack("weight") + b"\xcb", "d")
+        pieces.append(live.before_stamps + bytes((0x80 | len(present),)))
+        for i in present:
+            pieces += (_STAMP_KEYS[i][1] + b"\xcf", "Q")
+        # adjacent constants joined: then every value follows exactly one constant
+        merged: list[bytes | str] = []
+        for piece in pieces:
+            if type(piece) is bytes and merged and type(merged[-1]) is bytes:
+                merged[-1] += piece
+            else:
+                merged.append(piece)
+        self.frame = struct.Struct(">" + "".join(
+            f"{len(piece)}s" if type(piece) is bytes else piece for piece in merged))
+        self.args: list[Any] = [piece if type(piece) is bytes else None for piece in merged]
+        self.args[3] = self.floats
+
+    @classmethod
+    def of(cls, encoder: PostureEncoder, seq: int, version: int, dof: np.ndarray,
+           joints: np.ndarray | None, actions: list[ActionInfo],
+           stamps: Stamps) -> _LiveTemplate | None:
+        """The template of a posture :meth:`PostureEncoder._encode_live_parts` just
+        encoded, None if the fast path could not take that shape."""
+        if dof.dtype is not _F64 or (joints is not None and joints.dtype is not _F64):
+            return None
+        keys = tuple((a.name, a.kind, a.state) for a in actions)
+        if not all(type(s) is str for key in keys for s in key):
+            return None
+        values = _STAMP_VALUES(stamps)
+        present = tuple(i for i, value in enumerate(values) if value is not None)
+        if not all(type(values[i]) is int and values[i] > 0xFFFFFFFF for i in present):
+            return None
+        return cls(encoder, seq, version, dof.shape[0],
+                   None if joints is None else joints.shape[0], keys, present)
+
+
 class _TemplateEncoder:
     """The frames of one topic: a template path (``_fast``: None at the first doubt)
     and :func:`codec.encode` for what it leaves; ``fast`` and ``general`` count the
@@ -236,6 +320,8 @@ class PostureEncoder(_TemplateEncoder):
         self._packed_version = b""
         #: per (DOF count, node count or None), the constants of :meth:`encode_live`
         self._live: dict[tuple[int, int | None], _LiveLayout] = {}
+        #: the shape of the last frame of encode_live, if it can take the next
+        self._template: _LiveTemplate | None = None
         #: the last bone indices seen, as (dtype, bytes), and their validated tuple
         self._indices_key: tuple[str, bytes] | None = None
         self._indices: tuple[int, ...] | None = None
@@ -329,7 +415,94 @@ class PostureEncoder(_TemplateEncoder):
         rotation), no bones and no timecode: :meth:`encode`'s bytes for that message,
         built without the message, its position and quaternion arrays or numpy calls on
         them. None when unsure (the caller then builds the message and encodes it);
-        counted in ``fast`` when it gives a frame."""
+        counted in ``fast`` when it gives a frame.
+
+        A posture of the last frame's shape (the same DOF and node counts, float64
+        arrays, the same actions by name, kind and state, the same stamps present, all
+        8-byte, the same skeleton version and width of ``seq``) is packed from that
+        frame's template (:class:`_LiveTemplate`) in one struct call; any other goes
+        :meth:`_encode_live_parts`' way, and its frame, if any, makes the next template.
+        """
+        t = self._template
+        # Every check of _encode_live_parts that the template does not settle, in its
+        # order of side effects (none before the struct call), written out: each call
+        # and attribute lookup on this path costs several microseconds on a cold frame.
+        if (t is None or type(seq) is not int or not t.seq_from <= seq < t.seq_to
+                or type(version) is not int or version != t.version
+                or type(dof) is not _ndarray or dof.dtype is not _F64
+                or dof.shape != t.dof_shape
+                or type(gm) is not _ndarray or gm.dtype is not _F64
+                or gm.shape != _GM_SHAPE or type(stamps) is not Stamps
+                or type(actions) is not list or len(actions) != t.n_actions):
+            return self._encode_live_and_learn(seq, version, dof, gm, joints, actions, stamps)
+        (m00, m01, m02, px), (m10, m11, m12, py), (m20, m21, m22, pz), _ = gm.tolist()
+        quaternion = quat_of_floats(m00, m01, m02, m10, m11, m12, m20, m21, m22)
+        # (no norm check: quat_of_floats' normalised quaternion is a unit one to a few
+        # ulp, always inside QUATERNION_NORM_TOLERANCE; a non-finite sum fails both sides)
+        if quaternion is None or not -_INF < px + py + pz < _INF:
+            return self._encode_live_and_learn(seq, version, dof, gm, joints, actions, stamps)
+        joints_shape = t.joints_shape
+        if joints_shape is None:
+            if joints is not None or not _vdot(dof, dof) < _SQUARES_MAX:
+                return self._encode_live_and_learn(seq, version, dof, gm, joints, actions,
+                                                   stamps)
+        elif (type(joints) is not _ndarray or joints.dtype is not _F64
+                or joints.shape != joints_shape
+                or not _vdot(dof, dof) + _vdot(joints, joints) < _SQUARES_MAX):
+            return self._encode_live_and_learn(seq, version, dof, gm, joints, actions, stamps)
+        args = t.args
+        at = 5  # the first action's weight in ``args``; every value follows a constant
+        for a, key in zip(actions, t.action_keys):  # noqa: B905 - lengths checked above
+            if type(a) is not ActionInfo or (a.name, a.kind, a.state) != key:
+                return self._encode_live_and_learn(seq, version, dof, gm, joints, actions,
+                                                   stamps)
+            weight = a.weight
+            if type(weight) is not float or not 0.0 <= weight <= 1.0:
+                return self._encode_live_and_learn(seq, version, dof, gm, joints, actions,
+                                                   stamps)
+            args[at] = weight
+            at += 2
+        values = (stamps.sample_ns, stamps.receive_ns, stamps.decode_ns, stamps.solve_ns,
+                  stamps.blend_ns, stamps.publish_ns, stamps.publish_wall_ns)
+        if t.n_absent and values.count(None) != t.n_absent:
+            return self._encode_live_and_learn(seq, version, dof, gm, joints, actions, stamps)
+        for i in t.present:
+            value = values[i]
+            if type(value) is not int or value <= 0xFFFFFFFF:  # (beyond 2**64: struct.error)
+                return self._encode_live_and_learn(seq, version, dof, gm, joints, actions,
+                                                   stamps)
+            args[at] = value
+            at += 2
+        args[1] = seq
+        try:
+            # the position and quaternion, then the DOF and joints (cast as numpy casts:
+            # no overflow below the sum of squares' bound), into the template's floats
+            t.gm.pack_into(t.floats, t.gm_at, t.position_head, px, py, pz,
+                           t.quaternion_head, *quaternion)
+            t.dof_wire[...] = dof
+            if joints_shape is not None:
+                t.joints_wire[...] = joints
+            frame = t.frame.pack(*args)
+        except (OverflowError, struct.error):  # a coordinate beyond float32, a huge stamp
+            return self._encode_live_and_learn(seq, version, dof, gm, joints, actions, stamps)
+        self.fast += 1
+        return frame
+
+    def _encode_live_and_learn(self, seq: int, version: int, dof: Any, gm: Any, joints: Any,
+                               actions: Any, stamps: Any) -> bytes | None:
+        """:meth:`_encode_live_parts`; its frame, if any and of a shape the fast path can
+        take, makes the next template (a posture it refused keeps the last one)."""
+        frame = self._encode_live_parts(seq, version, dof, gm, joints, actions, stamps)
+        if frame is not None:
+            template = _LiveTemplate.of(self, seq, version, dof, joints, actions, stamps)
+            if template is not None:
+                self._template = template
+        return frame
+
+    def _encode_live_parts(self, seq: int, version: int, dof: np.ndarray, gm: np.ndarray,
+                           joints: np.ndarray | None, actions: Any,
+                           stamps: Any) -> bytes | None:
+        """:meth:`encode_live` without the template: its frame from the parts, or None."""
         if (type(seq) is not int or not 0 <= seq <= UINT64_MAX
                 or type(version) is not int or not 0 <= version <= UINT64_MAX
                 or type(dof) is not np.ndarray or dof.ndim != 1 or dof.dtype.kind != "f"
