@@ -983,9 +983,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             self.flags["refused_joints"] = [solver.step_joints[j] for j in
                                             np.flatnonzero(solver.refused_now)]
         self.sample_time_ns = sample_ns        # (round(uniform * 1e9), the kernel's)
-        if len(self._frames) == 1:
-            # _stamp's one device, inline (a Python call fewer a frame)
-            newest = self._last_frame
+        newest = self._last_frame
+        if self._one_device and newest is not None:
+            # _stamp's one device, inline (a Python call fewer a frame; its only frames
+            # are the last one's device's)
             self.stamps = {
                 "sample": sample_ns or newest.received_ns,
                 "received": newest.received_ns,
