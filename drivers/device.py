@@ -65,6 +65,7 @@ import numpy as np
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.frame import SensorFrame
+from mocapd.drivers.plausibility import PlausibilityFilter
 from mocapd.drivers.transports import (
     Link,
     LinkError,
@@ -350,6 +351,23 @@ class HostedStream:
         #: driver's ``bytes_to_frame`` (bound once: both run each read)
         self._read = driver.stream_reader(view._raw if self._stop_checked else view)
         self._bytes_to_frame = driver.bytes_to_frame
+        #: what keeps ``bytes_to_frame()`` as its ``to_frame`` attribute (the driver's
+        #: ``bytes_to_frame_source``, where it has one): rearm reads it without a call
+        self._to_frame: Any = getattr(driver, "bytes_to_frame_source", None)
+        #: the driver's enabled plausibility stage, which checks every frame a read
+        #: returns and counts those that kept a valid reading (``valid_frames``): the
+        #: watchdog compares the count instead of testing each frame's flags
+        stage = getattr(driver, "plausibility", None)
+        self._stage: PlausibilityFilter | None = stage if isinstance(
+            stage, PlausibilityFilter) and stage.limits.enabled else None
+        self._valid_frames = 0 if self._stage is None else self._stage.valid_frames
+        #: the consumer of the frames this thread reads: the host's own put for frames
+        #: of its thread (no lock, no wake-up) where the device hands its frames to the
+        #: host's put; None: the device's consumer
+        host = device._stream_host
+        put_hosted = getattr(host, "put_hosted", None)
+        self._on_frame: FrameCallback | None = put_hosted if put_hosted is not None and \
+            device._on_frame == getattr(host, "put", None) else None
 
     def on_readable(self) -> bool:
         """Read and deliver what the port has (host thread); False: hand it back."""
@@ -395,29 +413,41 @@ class HostedStream:
             return False
         if frames:
             now = time.monotonic_ns()
-            for frame in frames:
-                valid = frame.valid
-                if valid.__class__ is np.ndarray and valid.dtype is _BOOL:
-                    # a valid reading: a nonzero byte (tobytes costs a tenth of a reduce)
-                    hit = any(valid.tobytes())
-                else:
-                    hit = _any_of(valid, None)
-                if hit:
+            stage = self._stage
+            if stage is not None:
+                # a frame of the read kept a valid reading: the stage counted it
+                if stage.valid_frames != self._valid_frames:
+                    self._valid_frames = stage.valid_frames
                     self.watchdog_due_ns = now + self._watchdog_ns
                     self.valid = True
-                    break
+            else:
+                for frame in frames:
+                    valid = frame.valid
+                    if valid.__class__ is np.ndarray and valid.dtype is _BOOL:
+                        # a valid reading: a nonzero byte (tobytes: a tenth of a reduce)
+                        hit = any(valid.tobytes())
+                    else:
+                        hit = _any_of(valid, None)
+                    if hit:
+                        self.watchdog_due_ns = now + self._watchdog_ns
+                        self.valid = True
+                        break
             self.delivered = True
             self.fresh = True
-            self.device._deliver(frames, now)
+            self.device._deliver(frames, now, self._on_frame)
         return True
 
     def rearm(self) -> None:
         """After a read (and what the host did with its frames), before the next poll:
         the port's VMIN to what the driver's next frame needs (host thread)."""
         if not self._vmin_unusable and not self.ended:
-            needed = int(self._bytes_to_frame())
-            if needed < 1:
-                needed = 1
+            source = self._to_frame
+            if source is not None:
+                needed = source.to_frame  # an int >= 1, kept by the decoder
+            else:
+                needed = int(self._bytes_to_frame())
+                if needed < 1:
+                    needed = 1
             self._needed = needed
             ahead = self._ahead
             # a read shortly before the frame's end (framing)
@@ -819,7 +849,12 @@ class Device:
                     break
         return stream
 
-    def _deliver(self, frames: list[SensorFrame], now: int) -> None:
+    def _deliver(self, frames: list[SensorFrame], now: int,
+                 on_frame: FrameCallback | None = None) -> None:
+        """Count ``frames`` (delivered at ``now``) and hand each to ``on_frame`` (by
+        default the device's consumer; a hosted stream passes its host's own put)."""
+        if on_frame is None:
+            on_frame = self._on_frame
         with self._lock:
             recent = self._recent
             for frame in frames:
@@ -834,7 +869,7 @@ class Device:
                 recent.popleft()
         for frame in frames:
             try:
-                self._on_frame(frame)
+                on_frame(frame)
             except Exception as exc:
                 log.debug("%s: on_frame raised", self.name, exc_info=True)
                 self.driver.faults.count("consumer_error", repr(exc))

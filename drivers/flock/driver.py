@@ -16,9 +16,11 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any, ClassVar
 
 from mocapd.drivers.device_driver import DeviceDriver, DeviceError
@@ -35,6 +37,9 @@ BAUDRATES = (2400, 4800, 9600, 19200, 38400, 57600, 115200)
 #: silence that ends the answer
 RESUME_PROBE_S = 0.25
 RESUME_QUIET_S = 0.1
+
+#: the tap of a link that has none (``direct_read``'s second item None)
+_UNTAPPED = SimpleNamespace(tapped=False)
 
 #: Handshake waits for a simulated flock, which answers at once (``--short-waits``).
 SHORT_WAITS = {"reset_high_s": 0.05, "reset_low_s": 0.05, "point_wait_s": 0.05,
@@ -140,9 +145,13 @@ class FlockDriver(DeviceDriver):
         self.config = FlockSettings.from_mapping(settings)
         self._sleep = sleep
         self.decoder = self.decoder_for(name, settings, faults=self.faults)
+        #: what keeps :meth:`bytes_to_frame` as its ``to_frame`` attribute (a stream
+        #: host reads that after every read instead of calling), None: call it
+        self.bytes_to_frame_source: Any = None
         if type(self).bytes_to_frame is FlockDriver.bytes_to_frame:
             # the decoder's own (the stream host asks it after every read): one call
             self.bytes_to_frame = self.decoder.bytes_to_frame  # type: ignore[method-assign]
+            self.bytes_to_frame_source = self.decoder
         #: measurement rate read back from the flock (EXAMINE 2 and 6), Hz
         self.measurement_rate_hz: float | None = None
         #: flock status (EXAMINE 36, group mode) or bird status word (EXAMINE 0) as read
@@ -331,6 +340,45 @@ class FlockDriver(DeviceDriver):
         feed = self.decoder.feed
         stage = getattr(self, "plausibility", None)
         check = None if stage is None else stage.check
+        # The link's own direct read, looked up on its class (a wrapper's __getattr__
+        # must not hand out its inner link's): a descriptor to os.read and the tap that
+        # must see every byte while it records.
+        direct_read = getattr(type(link), "direct_read", None)
+        source = direct_read(link) if direct_read is not None else None
+
+        if source is not None:
+            port, tap = source
+            if tap is None:
+                tap = _UNTAPPED
+            os_read = os.read
+            monotonic_ns = time.monotonic_ns
+
+            def read_direct() -> list[SensorFrame]:
+                # One os.read of the port's non-blocking descriptor, without the link's
+                # layers, while no tap records and the port is open and not cancelled
+                # (direct_fd None); anything but data goes the link's way, which says
+                # what it is (nothing there, cancelled, lost).
+                fd = port.direct_fd
+                data = None
+                if fd is not None and not tap.tapped:
+                    try:
+                        data = os_read(fd, 4096)
+                    except OSError:
+                        data = None
+                if data:
+                    received_ns = port.received_ns = monotonic_ns()
+                else:
+                    data = read(4096, 0.0)
+                    if not data:
+                        return []
+                    received_ns = getattr(link, "received_ns", 0) or monotonic_ns()
+                frames = feed(data, received_ns)
+                if frames and check is not None:
+                    for frame in frames:
+                        check(frame)
+                return frames
+
+            return read_direct
 
         if "received_ns" in getattr(link, "__dict__", ()):
             def read_now() -> list[SensorFrame]:

@@ -69,6 +69,9 @@ class SerialLink(LinkBase):
             raise open_error(self.port, code, _reason(exc)) from exc
         #: pyserial's own POSIX port, whose descriptor it opened non-blocking
         self._direct = _PosixSerial is not None and type(self._serial) is _PosixSerial
+        #: that descriptor while the link is open and not cancelled (None: not such a
+        #: port, or closed or cancelled): what :meth:`direct_read` offers a reader
+        self.direct_fd: int | None = self._serial.fd if self._direct else None
         log.debug("opened %s at %s baud", self.port, baudrate)
 
     @property
@@ -132,6 +135,15 @@ class SerialLink(LinkBase):
             raise LinkClosed(f"{self.port}: link cancelled")
         return bytes(data)
 
+    def direct_read(self) -> tuple[SerialLink, None]:
+        """For a stream reader that reads what is there itself (the Flock driver's, in
+        the daemon loop): this link, whose :attr:`direct_fd` it may ``os.read`` (4096
+        bytes at most) while that is not None, stamping :attr:`received_ns` when it
+        gets data, and whose :meth:`read` it calls for anything else (an error, nothing
+        there, ``direct_fd`` None); no tap (the second item: something whose
+        ``tapped`` is true while the bytes must go through :meth:`read`)."""
+        return self, None
+
     def write(self, data: bytes) -> None:
         """Send all of ``data``; raises ``LinkLost`` if the port went away, ``LinkError``
         if the device did not take the bytes within the write timeout."""
@@ -170,6 +182,7 @@ class SerialLink(LinkBase):
     def cancel(self) -> None:
         """From another thread: abort a blocking read; later reads raise ``LinkClosed``."""
         self._cancelled = True
+        self.direct_fd = None
         cancel_read = getattr(self._serial, "cancel_read", None)
         if cancel_read is not None:
             with contextlib.suppress(serial.SerialException, OSError, NotImplementedError):
@@ -179,7 +192,13 @@ class SerialLink(LinkBase):
     def label(self) -> str:
         return self.port
 
+    def close(self) -> None:
+        """Close the port (idempotent); a direct reader stops at once."""
+        self.direct_fd = None
+        super().close()
+
     def _close_handle(self) -> None:
+        self.direct_fd = None
         self._serial.close()
 
 

@@ -98,6 +98,25 @@ class FrameHandover:
                 self._signalled = True
                 self._wake()
 
+    def put_hosted(self, frame: SensorFrame) -> None:
+        """:meth:`put` from the hosting thread itself (a hosted stream's frames, which
+        the loop takes in the same iteration: no wake-up). Without the lock where only
+        that thread touches what changes: the device's deque (the loop's own ``take``
+        empties it) and its existing counter; a new device or a full deque (a drop to
+        count, a key another thread may be summing) take :meth:`put`."""
+        name = frame.device
+        try:
+            q = self._queues[name]
+            received = self.received[name]
+        except KeyError:
+            self.put(frame)
+            return
+        if len(q) >= self.depth:
+            self.put(frame)
+            return
+        q.append(frame)
+        self.received[name] = received + 1
+
     def notify(self) -> None:
         """A device changed state: the loop republishes the status."""
         self._event(states=True)

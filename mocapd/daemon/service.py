@@ -63,6 +63,9 @@ class DeviceRecording:
         self.transport = transport
         self.sensor_count = sensor_count
         self._state: tuple[int, Any, Path | None] = (0, None, None)
+        #: a capture writer is set (a plain attribute: a direct reader of the link looks
+        #: at it every read, and goes through the proxy while it is true)
+        self.tapped = False
 
     @property
     def path(self) -> Path | None:
@@ -84,6 +87,7 @@ class DeviceRecording:
                                    sensor_count=self.sensor_count, link=link)
         writer_cls = CanCaptureWriter if self.transport == "can" else CaptureWriter
         writer = writer_cls(path, header, overwrite=overwrite)
+        self.tapped = True  # before the writer: a read in between takes the proxy
         self._state = (self._state[0] + 1, writer, Path(path))
         log.info("device %s: recording raw traffic to %s", self.config.name, path)
 
@@ -93,6 +97,7 @@ class DeviceRecording:
         if writer is None or path is None:
             raise RuntimeError(f"device {self.config.name} is not recording")
         self._state = (generation + 1, None, None)
+        self.tapped = False
         return path, writer
 
     def wrap(self, link: Any) -> Any:
@@ -134,6 +139,16 @@ class _RecordableSerialLink(_RecordableLink):
     def __init__(self, link: Any, recording: DeviceRecording) -> None:
         super().__init__(link, recording)
         self._stamped = "received_ns" in getattr(link, "__dict__", ())
+
+    def direct_read(self) -> tuple[Any, DeviceRecording] | None:
+        """The serial link's ``direct_read`` with this proxy's recording as its tap (a
+        direct reader reads through :meth:`read` while it records); None where the link
+        has no direct read of its own, or a tap already."""
+        inner = getattr(type(self._link), "direct_read", None)
+        source = inner(self._link) if inner is not None else None
+        if source is None or source[1] is not None:
+            return None
+        return source[0], self._recording
 
     def read(self, size: int, timeout: float) -> bytes:
         if self._recording._state[0] != self._generation:

@@ -44,21 +44,6 @@ import reference_hosted_stream as reference
 BIRDS = 12
 
 
-class _Counted:
-    """Counts the bytes its reads return."""
-
-    taken = 0
-
-    def read(self, size: int, timeout: float) -> bytes:
-        data = super().read(size, timeout)  # type: ignore[misc]
-        self.taken += len(data)
-        return data
-
-
-class CountedLink(_Counted, SerialLink):
-    pass
-
-
 class _Flag(threading.Event):
     """The cancel flag as the frozen read had it (an event), true once set."""
 
@@ -66,7 +51,7 @@ class _Flag(threading.Event):
         return self.is_set()
 
 
-class CountedReferenceLink(_Counted, reference.ReferenceSerialLink):
+class CancelledReferenceLink(reference.ReferenceSerialLink):
     def __init__(self, port: str) -> None:
         super().__init__(port)
         self._cancelled = _Flag()
@@ -83,15 +68,36 @@ class Side:
         self.master, slave = os.openpty()
         tty.setraw(slave)
         port = os.ttyname(slave)
-        self.link = (CountedReferenceLink if as_it_was else CountedLink)(port)
+        self.link = (CancelledReferenceLink if as_it_was else SerialLink)(port)
         os.close(slave)
         self.frames: list[Any] = []
         self.driver = FlockDriver(name, {"birds": BIRDS})
+        # the bytes read, as the decoder is fed them (the current read takes them from
+        # the descriptor itself, not through the link's read)
+        self.taken = 0
+        feed = self.driver.decoder.feed
+
+        def counted_feed(data: bytes, received_ns: int) -> list[Any]:
+            self.taken += len(data)
+            return feed(data, received_ns)
+
+        self.driver.decoder.feed = counted_feed
         self.device = Device(self.driver, {"port": port}, self.frames.append)
         config = DeviceConfig(name=name, model="flock", link={"port": port})
         self.recording = DeviceRecording(config, "serial", BIRDS)
         proxy = _RecordableLink(self.link, self.recording) if as_it_was \
             else self.recording.wrap(self.link)
+        #: reads through the recordable proxy (the current read: only while it records,
+        #: or when the direct read got nothing)
+        self.proxied = 0
+        if not as_it_was:
+            proxy_read = proxy.read
+
+            def counted_read(size: int, timeout: float) -> bytes:
+                self.proxied += 1
+                return proxy_read(size, timeout)
+
+            proxy.read = counted_read
         self.stoppable = _StoppableLink(proxy, self.device._stop, "serial")
         self.hosted_type = reference.HostedStream if as_it_was else HostedStream
         self.host()
@@ -113,7 +119,7 @@ class Side:
         return buf[0]
 
     def settled(self) -> bool:
-        return self.waiting() == self.written - self.link.taken
+        return self.waiting() == self.written - self.taken
 
     def readable(self) -> bool:
         return bool(self.poller.poll(0))
@@ -204,6 +210,7 @@ def test_the_hosted_read_is_the_same_as_it_was(sides, tmp_path, seed):
     chunks = _chunks(rng, _stream(rng, 400))
     start_rec, stop_rec = len(chunks) // 4, len(chunks) // 2
     window: dict[str, list[int]] = {}
+    proxied = {"outside": 0, "inside": 0}
     for i, chunk in enumerate(chunks):
         if i in (start_rec, stop_rec):
             for side in sides:
@@ -211,23 +218,35 @@ def test_the_hosted_read_is_the_same_as_it_was(sides, tmp_path, seed):
                     side.recording.start(tmp_path / f"{side.driver.name}{seed}.mcr")
                 else:
                     side.recording.stop()[1].close()
-                window.setdefault(side.driver.name, []).append(side.link.taken)
+                window.setdefault(side.driver.name, []).append(side.taken)
         _write_and_settle(sides, chunk)
         for _ in range(4):
             readable = [side.readable() for side in sides]
             assert readable[0] == readable[1], f"chunk {i}"
             if not readable[0]:
                 break
+            before = sides[1].proxied
+            old_fed, new_due = sides[0].stream._last_valid, sides[1].stream.watchdog_due_ns
             kept = [side.read() for side in sides]
+            # the watchdog fed by the same reads (a valid reading in their frames)
+            assert (sides[0].stream._last_valid != old_fed) == \
+                (sides[1].stream.watchdog_due_ns != new_due), f"chunk {i}"
+            assert sides[0].stream.valid == sides[1].stream.valid
+            proxied["inside" if start_rec <= i < stop_rec else "outside"] += \
+                sides[1].proxied - before
             assert kept == [True, True]
             assert [s.stream.fresh for s in sides] == [sides[0].stream.fresh] * 2
-            assert sides[0].link.taken == sides[1].link.taken
+            assert sides[0].taken == sides[1].taken
             assert sides[0].vmin() == sides[1].vmin(), f"chunk {i}"
         else:
             pytest.fail("a port stayed readable after four reads")
     old, new = sides
     assert old.stream.reads == new.stream.reads
-    assert old.link.taken == new.link.taken == old.written
+    # the current read goes through the link's layers while it records, else reads the
+    # descriptor itself
+    assert proxied["outside"] == 0, proxied
+    assert proxied["inside"] > 0, proxied
+    assert old.taken == new.taken == old.written
     _same_frames(old.frames, new.frames)
     assert len(new.frames) > 300
     # the device's counters as its _deliver keeps them (the current read delivers itself)
@@ -270,7 +289,7 @@ def test_a_stop_ends_the_hosted_read_as_it_did(sides):
         side.device._stop.set()
         assert side.read() is False
         assert isinstance(side.stream.error, DeviceStopped)
-        assert side.link.taken == 0
+        assert side.taken == 0
 
 
 def test_a_consumer_error_counts_as_it_did(sides):

@@ -56,6 +56,9 @@ def _valid_arrays(rng: np.random.Generator) -> list[Any]:
 
 def test_a_valid_reading_is_found_as_ndarray_any_finds_it(hosted):
     stream, got = hosted
+    # frames no plausibility stage counted (a driver without an enabled stage): the
+    # watchdog tests their flags itself
+    stream._stage = None
     rng = np.random.default_rng(11)
     for valid in _valid_arrays(rng):
         n = len(valid)
