@@ -84,7 +84,6 @@ _NO_WEIGHTS = np.zeros(0)
 _NO_ROWS = np.zeros((0, 0, 0))
 #: the frame kernel's arguments of a frame without its forward kinematics
 _NO_FK = (_NO_INDEX, 0, _NO_INDEX, _NO_ROWS, _NO_ROWS)
-_empty = np.empty
 #: frames of arrays allocated at once for the usual frame (_Offsets.fresh_rows)
 _FRESH_ROWS = 32
 
@@ -429,9 +428,11 @@ class _Offsets:
         k = self.value_size
         width = k + n + 16
         block = np.empty((_FRESH_ROWS, width + n + 16))
-        rows = self.rows = [(row[:width], row[:k], row[k + n:width].reshape(4, 4),
-                             row[width:width + n], row[width + n:].reshape(4, 4))
-                            for row in block]
+        # (rows, 4, 4) views of the locations: each row's (4, 4) without a reshape
+        gms = block[:, k + n:width].reshape(_FRESH_ROWS, 4, 4)
+        gms_out = block[:, width + n:].reshape(_FRESH_ROWS, 4, 4)
+        rows = self.rows = list(zip(block[:, :width], block[:, :k], gms,
+                                    block[:, width:width + n], gms_out, strict=True))
         return rows
 
 
@@ -496,6 +497,8 @@ class Agent:
         #: (frame, action, scope, its effective weight) of the last usual frame's sole
         #: action (what :meth:`effective_weights` reports for it while the frame is the last)
         self._sole_weight: tuple | None = None
+        #: the other compiled frames' fresh (DOF, location) arrays (:meth:`_fresh_outputs`)
+        self._outputs: list[tuple[np.ndarray, np.ndarray]] = []
         self._fk = _NO_FK
         state = self._owned_kinematics
         if self._finish is not None and state is not None and state._kernel is not None:
@@ -1007,8 +1010,8 @@ class Agent:
                 added_dof = offsets.added_dof
             else:
                 added_weights, added_dof = _NO_WEIGHTS, _NO_INDEX
-            base = _empty(n)
-            gm = _empty((4, 4))
+            outputs = self._outputs or self._fresh_outputs()
+            base, gm = outputs.pop()
             plain = not self.corrections
             self._fk_done = finish(everything, weights, layout.held_cols, self._held_dof,
                                    added_dof, added_weights, offsets.added_start,
@@ -1023,6 +1026,16 @@ class Agent:
             self._held_gm = base_gm
         self._blend_gm = base_gm
         return base, base_gm, gm
+
+    def _fresh_outputs(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """:attr:`_outputs` refilled: (DOF, location) arrays for :data:`_FRESH_ROWS`
+        frames of the frame kernel, each handed out once (as if made per frame)."""
+        n = self._n_dof
+        block = np.empty((_FRESH_ROWS, n + 16))
+        outputs = self._outputs = list(zip(block[:, :n],
+                                           block[:, n:].reshape(_FRESH_ROWS, 4, 4),
+                                           strict=True))
+        return outputs
 
     def _added_weights(self, offsets: _Offsets) -> np.ndarray:
         """The added actions' effective weights one after the other (written into their

@@ -185,17 +185,22 @@ def test_update_agents_gives_the_reference_batch(human, fk_path) -> None:
             _compare(fast[i], reference[i], got[i], want[i], frame)
 
 
-def test_what_the_frames_keep_is_never_written_again(human, fk_path) -> None:
-    """Postures and last good values of every frame (in arrays allocated for many
-    frames at once) keep their bytes while later frames run."""
-    (fast, _), _ = _daemon_agents(human, True, 2)
+@pytest.mark.parametrize("frames", ["usual", "general"])
+def test_what_the_frames_keep_is_never_written_again(human, frames, fk_path) -> None:
+    """Postures, last good values and held locations of every frame (in arrays
+    allocated for many frames at once) keep their bytes while later frames run: on the
+    usual frame and on the frame kernel's other frames (several actions, one added)."""
+    if frames == "usual":
+        (fast, _), _ = _daemon_agents(human, True, 2)
+    else:
+        fast = _agent(Agent, human)
+        for name, mode in (("arm", None), ("breath", "added"), ("spin", None)):
+            fast.start(name, duration=0.0, mode=mode)
     kept = []
     for frame in range(200):
         posture = fast.update(frame / 64.0)
-        body = fast.actions["body"]
         arrays = [posture.dof, posture.gm, fast._held_gm, fast._blend_gm]
-        if body._last_good is not None:
-            arrays.append(body._last_good)
+        arrays += [a._last_good for a in fast.actions.values() if a._last_good is not None]
         kept.append([(x, x.tobytes()) for x in arrays])
     for frame, arrays in enumerate(kept):
         for x, data in arrays:
