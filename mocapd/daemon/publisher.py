@@ -46,6 +46,10 @@ from mocapd.rotations import matrix_to_quat_single
 
 log = logging.getLogger(__name__)
 
+#: ``zmq.NOBLOCK`` as a plain int and the posture kind, bound once (every posture)
+_NOBLOCK = int(zmq.NOBLOCK)
+_POSTURE = topics.POSTURE
+
 
 class _PackedSkeleton:
     """One agent's skeleton payload, built, validated and packed once per skeleton version:
@@ -210,13 +214,18 @@ class Publisher:
         """Publish one posture; ``stamps.publish_ns`` is taken here, just before encoding.
         ``bones``: (root position, local quaternions, bone indices or None, rig name or
         None), if sent; ``timecode``: (label, frame number, rate name), if any."""
-        encoder = self._posture_encoders.get(agent)
-        if encoder is None:
+        # subscripts rather than dict.get calls (every posture; a miss only once)
+        try:
+            encoder = self._posture_encoders[agent]
+        except KeyError:
             encoder = self._posture_encoders[agent] = PostureEncoder(agent)
         topic = encoder.topic
         stamps.publish_ns = time.monotonic_ns()
         stamps.publish_wall_ns = time.time_ns()
-        seq = self._seq.get(topic, 0)
+        try:
+            seq = self._seq[topic]
+        except KeyError:
+            seq = 0
         # The usual posture straight to its frame; the message only for the others.
         frame = None if bones is not None or timecode is not None else encoder.encode_live(
             seq, skeleton_version, dof, gm, joints, actions, stamps)
@@ -241,15 +250,15 @@ class Publisher:
         # _send_frame written out (every posture)
         try:
             self.sent = True
-            self._frame_send(frame, zmq.NOBLOCK, len(frame) < 65536)
+            self._frame_send(frame, _NOBLOCK, len(frame) < 65536)
         except zmq.Again:
             self.dropped += 1
             sent = False
         else:
             self._seq[topic] = seq + 1
-            self.published[topics.POSTURE] += 1
+            self.published[_POSTURE] += 1
             sent = True
-        recordings = self.recordings.get(agent)
+        recordings = self.recordings.get(agent) if self.recordings else None
         if recordings:
             payload = frame[len(encoder.prefix):]  # the payload exactly as sent
             for rec in recordings:
