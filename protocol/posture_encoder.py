@@ -10,7 +10,9 @@ smallest form, as msgpack itself packs it, so the frame stays byte for byte what
 :func:`mocapd.protocol.codec.encode` gives. A message the fast path is unsure of
 (another agent, an unusual type, NaN, a quaternion off unit length...) goes to the
 general encoder, which encodes it or raises the ProtocolError naming the field.
-:class:`SensorsEncoder` does the same for a device's ``sensors`` frames.
+The daemon's usual posture (:meth:`PostureEncoder.encode_live`: no message, no bones or
+timecode) of the same shape as the last one is packed from that frame's template in one
+struct call. :class:`SensorsEncoder` does the same for a device's ``sensors`` frames.
 """
 
 from __future__ import annotations
