@@ -747,10 +747,7 @@ class FlockDecoder:
         n = self.sensors
         row = self._row + n
         if row + n > self._block_rows:
-            self._block_pos = self._no_position.copy()
-            self._block_quat = self._identity.copy()
-            self._block_valid = np.zeros(self._block_rows, dtype=bool)
-            row = 0
+            row = self._new_block()
         self._row = row
         self._pos = self._block_pos[row:row + n]
         self._quat = self._block_quat[row:row + n]
@@ -762,6 +759,13 @@ class FlockDecoder:
         self._last_index = -1
         self._frame_ns = 0
         self._first_ns = 0
+
+    def _new_block(self) -> int:
+        """Allocate the next block of frames' arrays; the row of its first frame."""
+        self._block_pos = self._no_position.copy()
+        self._block_quat = self._identity.copy()
+        self._block_valid = np.zeros(self._block_rows, dtype=bool)
+        return 0
 
     def _assemble_run(self, n_rec: int, plausible: np.ndarray | None,
                       position: np.ndarray | None, orientation: np.ndarray | None,
@@ -915,7 +919,17 @@ class FlockDecoder:
                             self._frame_ns, time.monotonic_ns(), None, self._has_position,
                             {"buttons": self._button} if self.buttons else {}, sample_ns)
         self._sequence += 1
-        self._new_frame()
+        # _new_frame, inline (a call less a frame)
+        row = self._row + n
+        if row + n > self._block_rows:
+            row = self._new_block()
+        self._row = row
+        end = row + n
+        self._pos = self._block_pos[row:end]
+        self._quat = self._block_quat[row:end]
+        self._valid = self._block_valid[row:end]
+        self._filled = 0
+        self._placed = 0
         if self.buttons:
             self._button = np.zeros(n, dtype=np.int64)
         self._last_index = -1
