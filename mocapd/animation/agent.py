@@ -743,15 +743,46 @@ class Agent:
         if offsets is None or offsets.blended != blended or offsets.added != added:
             offsets = self._offsets = _Offsets(blended, added, self._n_dof)
         # The usual frame (one action, the sole mover at full weight in the default
-        # location mode, nothing added, no corrections, not a renormalising frame):
-        # the compiled kernel gathers, tests and blends from where the values are
-        # (_blend without a gathered vector; None when it does not apply, or on a NaN).
+        # location mode, nothing added, no corrections, not a renormalising frame, its
+        # weights those of the last frame): _blend's one-level frame with the kernel,
+        # written out here, the kernel gathering and testing the values where they are
+        # (no numpy call and one function less a frame: each costs microseconds cold).
+        # Anything else, or a NaN (the kernel then writes nothing), takes the path after.
         sole = offsets.sole
-        done = None
-        if sole is not None and not held and not self.corrections and (
-                self.frames % _RENORMALISE_EVERY) and sole.location.mode == DEFAULT_LOCATION:
-            done = self._blend(offsets, None, None, fk)
-        if done is None:
+        layout = self._layout
+        kernel = self._sole_kernel
+        done = -3
+        if (sole is not None and kernel is not None and not held and not self.corrections
+                and self._finish is not None and self.frames % _RENORMALISE_EVERY
+                and layout is not None and layout.blended == blended and layout.counted
+                and sole.location.mode == DEFAULT_LOCATION
+                and layout.key == list(map(_LAYOUT_KEY, blended))):
+            # (generations, ..., weights 4, free location share 5, ..., sole full
+            # location 7, sole action's effective weight 8): _Layout.weights
+            cached = layout.weights
+            if cached is not None and cached[7] and cached[0] == list(
+                    map(_GENERATION, layout.trajectories)):
+                rows = offsets.rows or offsets.fresh_rows(self._n_dof)
+                row = rows.pop()
+                gathered, last_good, base_gm, base, gm = row
+                scope = sole.scope
+                try:
+                    done = kernel(scope.values, self._held_dof, scope.gm, gathered, cached[4],
+                                  layout.held_cols, self._limits, base, self._view, gm,
+                                  *(self._fk if fk else _NO_FK))
+                except TypeError:  # an action's arrays of other types: the path after
+                    done = -2
+                if done < 0:
+                    rows.append(row)  # not handed out
+                else:
+                    sole._last_good = last_good  # Action.keep_good, inlined
+                    layout.tracks[0].rotvec = None  # as _blend does for a sole location
+                    self._fk_done = done > 0
+                    if cached[5] == 0.0:
+                        self._held_gm = base_gm
+                    self._blend_gm = base_gm
+                    self._sole_weight = (self.frames, sole, scope, cached[8])
+        if done < 0:
             pieces = [*map(_VALUES, blended), self._held_dof]  # _gather, inlined
             movers = offsets.movers
             for a in movers:
@@ -781,8 +812,7 @@ class Agent:
                         break
                 else:
                     gms = everything[offsets.gm_start:offsets.gm_end].reshape(-1, 4, 4)
-            done = self._blend(offsets, everything, gms, fk)
-        base, base_gm, gm = done
+            base, base_gm, gm = self._blend(offsets, everything, gms, fk)
         if gm is not None:  # the compiled frame: added, clipped, the view written
             posture = Posture(base, gm)
             if self.corrections:
@@ -860,16 +890,9 @@ class Agent:
             pieces.extend(map(_VALUES, offsets.added))
         return _concatenate(pieces)
 
-    def _blend(self, offsets: _Offsets, everything: np.ndarray | None,
-               gms: np.ndarray | None, fk: bool = False
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    def _blend(self, offsets: _Offsets, everything: np.ndarray, gms: np.ndarray | None,
+               fk: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Equation 1 (blended mode) on the DOF and the GM blend; writes effective weights.
-
-        ``everything`` None (:meth:`update`'s usual frame, ``offsets.sole``): the whole
-        frame of that action by :func:`_sole_frame_kernel`, which gathers and tests the
-        values itself (then also the action's last good values); None where it does not
-        apply (no kernel, not at full weight, a non-finite value: nothing then written
-        but the effective weights, which the frame's other path writes alike).
 
         ``(DOF, location, None)``; with the frame kernel (one priority level) the
         frame's posture instead, ``(DOF, location, its copy)``: the added actions, the
@@ -924,34 +947,8 @@ class Agent:
                     _identity_selection(weights, layout.held_cols, n),
                     layout.sole_mover and bool(location_weights[0] == 1.0), sole_weight)
             (_, location_weights, all_driven, driven, weights, free_location, selection,
-             sole_location, sole_weight) = cached
+             sole_location, _) = cached
             finish = self._finish
-            if everything is None:
-                kernel = self._sole_kernel
-                if finish is None or kernel is None or not sole_location:
-                    return None
-                rows = offsets.rows or offsets.fresh_rows(n)
-                row = rows.pop()
-                gathered, last_good, gathered_gm, base, gm = row
-                sole = offsets.sole
-                scope = sole.scope
-                try:
-                    done = kernel(scope.values, self._held_dof, scope.gm, gathered, weights,
-                                  layout.held_cols, self._limits, base, self._view, gm,
-                                  *(self._fk if fk else _NO_FK))
-                except TypeError:  # an action's arrays of other types: the other path
-                    done = -2
-                if done < 0:
-                    rows.append(row)  # not handed out
-                    return None
-                sole._last_good = last_good  # Action.keep_good, inlined
-                layout.tracks[0].rotvec = None  # as below, for a sole full location
-                self._fk_done = done > 0
-                if free_location == 0.0:
-                    self._held_gm = gathered_gm
-                self._blend_gm = gathered_gm
-                self._sole_weight = (self.frames, sole, scope, sole_weight)
-                return base, gathered_gm, gm
             if finish is not None:
                 base = None  # the kernel's, once the location is blended
             elif selection is not None:  # one action (or none) per DOF, at full weight
