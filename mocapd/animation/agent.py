@@ -11,7 +11,10 @@ With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) a frame whose ble
 actions share one priority level ends in one compiled call (``_frame_kernel``: Equation 1
 as one weighted sum, the remainder, the added actions, the limits, the actions' view and,
 in :meth:`Agent.update` without corrections, the default state's forward kinematics),
-with the numpy path's results to the bit.
+with the numpy path's results to the bit. The usual frame of the daemon (one action,
+the sole mover at full weight, nothing added, no corrections) is one compiled call
+from where the action's values are (``_sole_frame_kernel``: their gather and
+finiteness test too), its arrays taken from blocks made for many frames at once.
 
 Commands (start, stop, modify) take effect at the next :meth:`Agent.update`: that frame
 is the first of the transition and, for a start, the action's time origin.
