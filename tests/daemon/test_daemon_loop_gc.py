@@ -26,6 +26,12 @@ def _cycle() -> weakref.ref:
     return weakref.ref(a)
 
 
+def _cycles() -> list[weakref.ref]:
+    """As many cycles as the youngest generation's threshold: its collection is due
+    (the loop's own frames allocate and free alike, so they need not add to the count)."""
+    return [_cycle() for _ in range(gc.get_threshold()[0])]
+
+
 def test_cycles_wait_for_the_idle_point_and_are_collected_there() -> None:
     assert gc.isenabled()
     collector = IdleCollector()
@@ -83,7 +89,7 @@ def test_a_running_daemon_collects_its_cycles_between_iterations_and_restores_gc
     service = Service(Config(daemon=daemon, agents=[AgentConfig(name="alice")])).start()
     try:
         assert service.call(gc.isenabled, 30.0) is False
-        refs = [service.call(_cycle, 30.0) for _ in range(3)]  # garbage made in the loop
+        refs = service.call(_cycles, 30.0)  # garbage made in the loop
         assert wait_until(lambda: all(ref() is None for ref in refs), 60.0)
         assert sum(service.loop.collector.collections) > 0
     finally:
