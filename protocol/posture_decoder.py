@@ -177,9 +177,10 @@ class _Template:
         if values[0::2] != self.constants:
             return None
         parts = values[1::2]
-        for i in self.small:
-            if parts[i] >= 0x80:
-                return None
+        if self.small:  # (the daemon's stamps are never positive fixints: no loop started)
+            for i in self.small:
+                if parts[i] >= 0x80:
+                    return None
         n_arrays = self.n_arrays
         data = _join(parts[:n_arrays])
         # Every float finite, without numpy: one whose exponent bits are all ones carries

@@ -262,7 +262,13 @@ class Subscriber:
         while True:
             if sock is not None:
                 # recv_frame's one-socket receive written out: a function less per message
-                timeout_ms = -1 if remaining is None else max(0, int(remaining * 1000))
+                # (and max(0, ...) as a comparison: a builtin call less, run cold at 64 Hz)
+                if remaining is None:
+                    timeout_ms = -1
+                else:
+                    timeout_ms = int(remaining * 1000)
+                    if timeout_ms < 0:
+                        timeout_ms = 0
                 if timeout_ms != self._rcvtimeo:
                     sock.rcvtimeo = self._rcvtimeo = timeout_ms
                 try:
