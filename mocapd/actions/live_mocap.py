@@ -991,11 +991,15 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         answer = None
         if self._usual_kernel is not None and solver_out is not None and \
                 solver.has_kernel:
+            solver.before_answer = None
             try:
                 solver.solve(self._held_rot, gm_rot, None, None, out=solver_out,
                              before=(self._usual_kernel, args))
-            except TypeError:   # (an array of another type: the two calls tell which)
-                pass
+            except TypeError:
+                # an array of another type (the two calls tell which); one raised after
+                # the kernel ran is the solve's own
+                if solver.before_answer is not None:
+                    raise
             else:
                 answer = solver.before_answer
         solved = answer is not None and answer[0] & _FRAME_DONE
@@ -1036,13 +1040,12 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             aligner._out_all_fresh = True
         self._aligned = out
         self._aligned_for = self._solved_pattern = self._all_valid_key
-        if solved:
-            pass
-        elif solver_out is not None:
-            solver.solve(self._held_rot, gm_rot, None, None, out=solver_out)
-        else:
-            scope_values[self._solver_dest] = solver.solve(self._held_rot, gm_rot, None,
-                                                           None)
+        if not solved:
+            if solver_out is not None:
+                solver.solve(self._held_rot, gm_rot, None, None, out=solver_out)
+            else:
+                scope_values[self._solver_dest] = solver.solve(self._held_rot, gm_rot,
+                                                               None, None)
         if location >= 0:
             self._held_loc = self._loc
         elif scope.drives_location:

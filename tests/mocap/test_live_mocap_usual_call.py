@@ -41,8 +41,10 @@ class _Counted:
     def __init__(self, kernel):
         self.kernel = kernel
         self.answers: list[int] = []
+        self.calls = 0
 
     def __call__(self, *args):
+        self.calls += 1
         answer = self.kernel(*args)
         self.answers.append(answer[1])
         return answer
@@ -233,3 +235,38 @@ def test_the_one_call_is_built_with_its_callees(monkeypatch):
     assert live_mocap._solve_kernel._compiled is not None
     monkeypatch.setenv(jit.ENV, "0")
     assert live_mocap._usual_kernel.compiled() is None
+
+
+def test_frames_of_other_array_types_take_the_numpy_path(skeleton, monkeypatch):
+    """float32 readings: the one call declines them (numba's TypeError), as the frame
+    kernel does, and the numpy path makes those frames as with the switch off."""
+    pairs = _actions(skeleton, monkeypatch)
+    (_, one), (_, two), (_, numpy_path) = pairs
+    counted = one._usual_kernel = _Counted(one._usual_kernel)
+    rng = np.random.default_rng(101)
+    pos, quat = _tracker_frames(skeleton, one, rng, 60, shoulder_past_90=False)
+    valid = np.ones(len(SEGMENTS), dtype=bool)
+    for _, action in pairs:
+        cal = action.calibrate(window_s=0.05)
+        k = 0
+        while cal.result is None:
+            action.feed(SensorFrame("tracker", k, pos[0], quat[0], valid, int(k * 1e7)))
+            k += 1
+    for agent, _ in pairs:
+        agent.start("live", duration=0.0)
+        agent.update(0.0)
+    t_ns = int(1e9)
+    for i in range(1, len(pos)):
+        t_ns += int(1e9 / 64)
+        single = i % 3 == 0
+        p = pos[i].astype(np.float32) if single else pos[i]
+        q = quat[i].astype(np.float32) if single else quat[i]
+        for _, action in pairs:
+            action.feed(SensorFrame("tracker", 100 + i, p, q, valid, t_ns,
+                                    sample_ns=np.full(len(SEGMENTS), t_ns, dtype=np.int64)))
+        for agent, _ in pairs:
+            agent.update(t_ns * 1e-9)
+        _bit_for_bit(one, two, f"frame {i}")
+        _same(one, numpy_path, f"frame {i}")
+    assert counted.answers                      # the other frames: the one call
+    assert counted.calls - len(counted.answers) >= 15   # (declined: numba's TypeError)
