@@ -152,8 +152,9 @@ class _Template:
         elif seq == 0xcd:  # a uint16 (the daemon's seq from 4 s to 17 minutes at 64 Hz)
             seq = (frame[at + 1] << 8) | frame[at + 2]
             at += 3
-        elif seq == 0xce:  # and a uint32: after 17 minutes
-            seq = _U32.unpack_from(frame, at + 1)[0]
+        elif seq == 0xce:  # and a uint32: after 17 minutes (inline too: a struct call less)
+            seq = ((frame[at + 1] << 24) | (frame[at + 2] << 16) | (frame[at + 3] << 8)
+                   | frame[at + 4])
             at += 5
         else:
             got = _read_uint(frame, at)
