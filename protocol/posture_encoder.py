@@ -411,7 +411,8 @@ class PostureEncoder(_TemplateEncoder):
         return b"".join(parts)
 
     def encode_live(self, seq: int, version: int, dof: np.ndarray, gm: np.ndarray,
-                    joints: np.ndarray | None, actions: Any, stamps: Any) -> bytes | None:
+                    joints: np.ndarray | None, actions: Any, stamps: Any,
+                    checked: bool = False) -> bytes | None:
         """The frame of the posture of these parts, ``gm`` (4, 4) giving its Global Motion
         position and quaternion (:func:`mocapd.rotations.matrix_to_quat_single` of its
         rotation), no bones and no timecode: :meth:`encode`'s bytes for that message,
@@ -424,6 +425,12 @@ class PostureEncoder(_TemplateEncoder):
         8-byte, the same skeleton version and width of ``seq``) is packed from that
         frame's template (:class:`_LiveTemplate`) in one struct call; any other goes
         :meth:`_encode_live_parts`' way, and its frame, if any, makes the next template.
+
+        ``checked``: the caller has made this path's test of the DOF and joints (their
+        sum of squares below the bound of the float32 cast, so finite) on these very
+        arrays, with a margin over any order of summation (the agent's usual frame
+        kernel, ``mocapd.animation.agent.SQUARES_BELOW``): the template then skips its
+        own. Without it, the template tests them itself.
         """
         t = self._template
         # Every check of _encode_live_parts that the template does not settle, in its
@@ -445,12 +452,12 @@ class PostureEncoder(_TemplateEncoder):
             return self._encode_live_and_learn(seq, version, dof, gm, joints, actions, stamps)
         joints_shape = t.joints_shape
         if joints_shape is None:
-            if joints is not None or not _vdot(dof, dof) < _SQUARES_MAX:
+            if joints is not None or not (checked or _vdot(dof, dof) < _SQUARES_MAX):
                 return self._encode_live_and_learn(seq, version, dof, gm, joints, actions,
                                                    stamps)
         elif (type(joints) is not _ndarray or joints.dtype is not _F64
                 or joints.shape != joints_shape
-                or not _vdot(dof, dof) + _vdot(joints, joints) < _SQUARES_MAX):
+                or not (checked or _vdot(dof, dof) + _vdot(joints, joints) < _SQUARES_MAX)):
             return self._encode_live_and_learn(seq, version, dof, gm, joints, actions, stamps)
         args = t.args
         at = 5  # the first action's weight in ``args``; every value follows a constant

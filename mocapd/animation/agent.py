@@ -89,6 +89,10 @@ _NO_ROWS = np.zeros((0, 0, 0))
 _NO_FK = (_NO_INDEX, 0, _NO_INDEX, _NO_ROWS, _NO_ROWS)
 #: frames of arrays allocated at once for the usual frame (_Offsets.fresh_rows)
 _FRESH_ROWS = 32
+#: :func:`_sole_frame_kernel`'s bound on a posture's sum of squares: the posture
+#: encoder's (``protocol.posture_encoder._SQUARES_MAX``, 1e76) less a margin far above
+#: the rounding of any order of summation, so a posture below it passes that test
+SQUARES_BELOW = 1e76 * (1.0 - 1e-6)
 
 
 # One signature, compiled (or loaded) when an agent is built (mocapd.jit): the agent's
@@ -193,16 +197,24 @@ def _frame_kernel(gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
 @jit.njit("intp(Array(float64, 1, 'A', readonly=True), float64[::1],"
           " Array(float64, 2, 'A', readonly=True), float64[::1], float64[::1], intp[::1],"
           " float64[:, ::1], float64[::1], float64[::1], float64[:, ::1], intp[::1], intp,"
-          " intp[::1], float64[:, :, ::1], float64[:, :, ::1])")
+          " intp[::1], float64[:, :, ::1], float64[:, :, ::1], float64[:, ::1])")
 def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
                        gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
                        limits: np.ndarray, out: np.ndarray, view: np.ndarray,
                        gm_out: np.ndarray, fk_index: np.ndarray, gm_node: int,
-                       parents: np.ndarray, rows: np.ndarray, globals_: np.ndarray) -> int:
+                       parents: np.ndarray, rows: np.ndarray, globals_: np.ndarray,
+                       joints: np.ndarray) -> int:
     """:class:`Agent`'s usual frame (one blended action, the sole mover, nothing added,
     no corrections) from where its inputs are: -1 (nothing written) if ``values``,
     ``held`` or ``gm`` is not finite, -2 if ``gathered`` is not their length, else
-    :func:`_frame_kernel`'s answer (1: the forward kinematics ran, else 0).
+    :func:`_frame_kernel`'s answer (1: the forward kinematics ran, else 0) plus 2 if
+    the posture passes the posture encoder's bound (:data:`SQUARES_BELOW`).
+
+    With the forward kinematics, the first ``joints.shape[0]`` nodes' positions (the
+    globals' translations, what :meth:`KinematicState.joint_positions` gives) are
+    copied into ``joints``. The bound: the sum of the squares of the DOF ``out`` and,
+    with the forward kinematics, of ``joints``, below :data:`SQUARES_BELOW` (so not
+    for a NaN or an infinity): then the encoder's own test on those arrays passes too.
 
     First what the agent's Python frame does before :func:`_frame_kernel`: the gather
     (``values``, ``held``, ``gm`` row by row, one after the other into ``gathered``) and
@@ -262,9 +274,13 @@ def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
             g = gm[r, c]
             gm_out[r, c] = g
             view[n + 4 * r + c] = g
+    squares = 0.0
+    for d in range(n):
+        x = out[d]
+        squares += x * x
     if parents.shape[0] == 0 or not (gm_out[3, 0] == 0.0 and gm_out[3, 1] == 0.0
                                      and gm_out[3, 2] == 0.0 and gm_out[3, 3] == 1.0):
-        return 0
+        return 2 if squares < SQUARES_BELOW else 0
     # _affine_update_kernel(out, gm_out, fk_index, gm_node, parents, rows, globals_)
     dof = out
     index = fk_index
@@ -296,7 +312,12 @@ def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
             for col in range(4):
                 out[r, col, i] = (g0 * rows[0, col, i] + g1 * rows[1, col, i]
                                   + g2 * rows[2, col, i] + g3 * rows[3, col, i])
-    return 1
+    for i in range(joints.shape[0]):
+        for r in range(3):
+            x = out[r, 3, i]
+            joints[i, r] = x
+            squares += x * x
+    return 3 if squares < SQUARES_BELOW else 1
 
 
 def _identity_selection(weights: np.ndarray, cols: np.ndarray, n: int) -> np.ndarray | None:
@@ -419,9 +440,10 @@ class _Offsets:
         #: that frame's fresh arrays, prepared by :meth:`fresh_rows` (see there)
         self.rows: list[tuple[np.ndarray, ...]] = []
 
-    def fresh_rows(self, n: int) -> list[tuple[np.ndarray, ...]]:
+    def fresh_rows(self, n: int, n_joints: int = 0) -> list[tuple[np.ndarray, ...]]:
         """:attr:`rows` refilled: per frame to come, the arrays of :attr:`sole`'s frame
-        as (gathered vector, its values, its location (4, 4), DOF out, location out).
+        as (gathered vector, its values, its location (4, 4), DOF out, location out,
+        joint positions out (``n_joints``, 3)).
 
         Each frame takes one row, never handed out again, so everything the frames keep
         (the posture, the action's last good values, the held location: views of the
@@ -430,12 +452,14 @@ class _Offsets:
         """
         k = self.value_size
         width = k + n + 16
-        block = np.empty((_FRESH_ROWS, width + n + 16))
+        end = width + n + 16
+        block = np.empty((_FRESH_ROWS, end + 3 * n_joints))
         # (rows, 4, 4) views of the locations: each row's (4, 4) without a reshape
         gms = block[:, k + n:width].reshape(_FRESH_ROWS, 4, 4)
-        gms_out = block[:, width + n:].reshape(_FRESH_ROWS, 4, 4)
+        gms_out = block[:, width + n:end].reshape(_FRESH_ROWS, 4, 4)
+        joints = block[:, end:].reshape(_FRESH_ROWS, n_joints, 3)
         rows = self.rows = list(zip(block[:, :width], block[:, :k], gms,
-                                    block[:, width:width + n], gms_out, strict=True))
+                                    block[:, width:width + n], gms_out, joints, strict=True))
         return rows
 
 
@@ -503,12 +527,23 @@ class Agent:
         #: the other compiled frames' fresh (DOF, location) arrays (:meth:`_fresh_outputs`)
         self._outputs: list[tuple[np.ndarray, np.ndarray]] = []
         self._fk = _NO_FK
+        #: the joint positions the usual frame's kernel copies with its forward
+        #: kinematics (the state's nodes, if its kinematics computes them all)
+        self._n_joints = 0
         state = self._owned_kinematics
         if self._finish is not None and state is not None and state._kernel is not None:
             self._fk = (state._plan.affine_index, state._gm_node, state._parents,
                         state._rows, state._work[0])
+            if state._parents.shape[0] >= state._plan.n_nodes:
+                self._n_joints = state._plan.n_nodes
         #: whether the last frame ran the forward kinematics too
         self._fk_done = False
+        #: that frame's joint positions, if its kernel copied them (for the state)
+        self._frame_joints: np.ndarray | None = None
+        #: (frame, DOF, joint positions or None) of the last usual frame whose posture
+        #: the kernel found below the encoder's bound (:data:`SQUARES_BELOW`): what the
+        #: daemon tells the encoder for those very arrays of that frame, else None
+        self.checked_posture: tuple[int, np.ndarray, np.ndarray | None] | None = None
         self._plain_frame = type(self)._frame is Agent._frame
 
     # -- actions -------------------------------------------------------------------------
@@ -697,6 +732,8 @@ class Agent:
         if _batch is None:
             if not self._plain_frame:  # a subclass's frame
                 posture = self._frame(t)
+                # (a subclass's frame may write the posture after the kernel's test)
+                self.checked_posture = None
                 if self._fk_done:
                     kinematics._take_posture(posture.dof, posture.gm)
                 elif kinematics is self._owned_kinematics and not self.corrections:
@@ -765,14 +802,14 @@ class Agent:
             cached = layout.weights
             if cached is not None and cached[7] and cached[0] == list(
                     map(_GENERATION, layout.trajectories)):
-                rows = offsets.rows or offsets.fresh_rows(self._n_dof)
+                rows = offsets.rows or offsets.fresh_rows(self._n_dof, self._n_joints)
                 row = rows.pop()
-                gathered, last_good, base_gm, base, gm = row
+                gathered, last_good, base_gm, base, gm, joints = row
                 scope = sole.scope
                 try:
                     done = kernel(scope.values, self._held_dof, scope.gm, gathered, cached[4],
                                   layout.held_cols, self._limits, base, self._view, gm,
-                                  *(self._fk if fk else _NO_FK))
+                                  *(self._fk if fk else _NO_FK), joints)
                 except TypeError:  # an action's arrays of other types: the path after
                     done = -2
                 if done < 0:
@@ -780,7 +817,11 @@ class Agent:
                 else:
                     sole._last_good = last_good  # Action.keep_good, inlined
                     layout.tracks[0].rotvec = None  # as _blend does for a sole location
-                    self._fk_done = done > 0
+                    # (1: the kinematics ran, with the joints copied; 2: within the bound)
+                    fk_done = self._fk_done = (done & 1) == 1
+                    joints = self._frame_joints = joints if fk_done and self._n_joints else None
+                    if done & 2:
+                        self.checked_posture = (self.frames, base, joints)
                     if cached[5] == 0.0:
                         self._held_gm = base_gm
                     self._blend_gm = base_gm
@@ -835,7 +876,7 @@ class Agent:
         self.posture = posture
         if _batch is None:
             if self._fk_done:
-                kinematics._take_posture(posture.dof, posture.gm)
+                kinematics._take_posture(posture.dof, posture.gm, self._frame_joints)
             elif fk and not self.corrections:
                 kinematics.update(posture.dof, posture.gm, copy=False)
             else:
@@ -905,6 +946,7 @@ class Agent:
         """
         n = self._n_dof
         self._fk_done = False
+        self._frame_joints = None
         finish = None
         blended = offsets.blended
         layout = self._layout  # _layout_for, inlined
@@ -1166,11 +1208,12 @@ def update_agents(agents: Sequence[Agent], t: float) -> list[Posture]:
             kinematics = agent.kinematics
             posture = agent._frame(t, kinematics is agent._owned_kinematics)
             if agent._fk_done:  # the frame kernel ran its FK: as Agent.update does
-                kinematics._take_posture(posture.dof, posture.gm)
+                kinematics._take_posture(posture.dof, posture.gm, agent._frame_joints)
                 postures.append(posture)
                 continue
         else:
             posture = agent._frame(t)
+            agent.checked_posture = None  # (as Agent.update: a subclass's frame)
         postures.append(posture)
         pending.append(len(postures) - 1)
     _batch_kinematics(agents, postures, pending)

@@ -440,6 +440,8 @@ class KinematicState:
         # joint_positions' view of the rows array ``_joints_of`` (made once per array)
         self._joints_of: np.ndarray | None = None
         self._joints_view: np.ndarray | None = None
+        # a fresh copy of the rows' node positions, made with them (_take_posture)
+        self._fresh_joints: np.ndarray | None = None
         self._local_inv: np.ndarray | None = None
         self._global_inv: np.ndarray | None = None
         # The affine path's preallocated arrays: the locals (only the DOF entries and
@@ -497,6 +499,7 @@ class KinematicState:
                 self._local_rows = None
                 self._global = _compose(plan, local)[:n]
                 self._global_rows = None
+                self._fresh_joints = None
                 self._local_inv = None
                 self._global_inv = None
                 self.dof = dof.copy()
@@ -528,6 +531,7 @@ class KinematicState:
         self._local = None   # made from the rows on first read
         self._global_rows = g
         self._global = None  # likewise
+        self._fresh_joints = None
         self._local_inv = None
         self._global_inv = None
         if copy:
@@ -537,10 +541,14 @@ class KinematicState:
             self.dof = dof
             self.gm = gm
 
-    def _take_posture(self, dof: np.ndarray, gm: np.ndarray) -> None:
+    def _take_posture(self, dof: np.ndarray, gm: np.ndarray,
+                      joints: np.ndarray | None = None) -> None:
         """Take ``(dof, gm)`` (kept, not copied) as the posture whose locals and globals
         were just written into the affine path's arrays by another compiled call (the
-        agent's frame kernel, with this state's ``_kernel`` statements)."""
+        agent's frame kernel, with this state's ``_kernel`` statements); ``joints``: a
+        fresh array of those globals' node positions that call wrote too, if any (the
+        next :meth:`joint_positions` hands it out instead of a copy)."""
+        self._fresh_joints = joints
         self._local_rows = self._rows
         self._local = None
         self._global_rows = self._work[0]
@@ -556,6 +564,7 @@ class KinematicState:
         self._local_rows = None
         self._global = global_
         self._global_rows = None
+        self._fresh_joints = None
         self._local_inv = None
         self._global_inv = None
         self.dof = dof
@@ -607,6 +616,10 @@ class KinematicState:
     def joint_positions(self) -> np.ndarray:
         """(n_nodes, 3) world positions of every node origin."""
         if self._global is None:  # straight from the rows (what the daemon publishes)
+            joints = self._fresh_joints
+            if joints is not None:  # a copy already made (by the agent's frame kernel)
+                self._fresh_joints = None  # handed out once, as a copy would be
+                return joints
             rows = self._global_rows
             if rows is not self._joints_of:  # (the rows are one of a few arrays)
                 self._joints_view = rows[:3, 3, : self._plan.n_nodes].T
@@ -650,6 +663,7 @@ def update_states(states: Sequence[KinematicState], dof: np.ndarray, gm: np.ndar
         for state, d, g, i in zip(states, dof, gm, range(len(states)), strict=True):
             # _set_batch_result, inlined (one Python call less per state)
             state._local = state._local_rows = state._global_rows = None
+            state._fresh_joints = None
             state._local_inv = state._global_inv = None
             state._global = rows[..., i]
             state.dof = d

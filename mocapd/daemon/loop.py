@@ -695,8 +695,15 @@ class DaemonLoop:
             # the time the posture stands for: its device sample's, else the agent's
             label, frame = self.timecode.stamp(agent.name, stamps.sample_ns or round(t * 1e9))
             timecode = (label, frame, self.timecode.rate.name)
+        # The agent's usual frame tested its DOF and joints for the encoder (their sum
+        # of squares, in its kernel): the encoder skips its own test (numpy calls) only
+        # for those very arrays of this frame (the DOF of the posture, the joints the
+        # kernel wrote, unless none are published).
+        checked = agent.checked_posture
+        checked = checked is not None and checked[1] is posture.dof and (
+            joints is None or joints is checked[2]) and checked[0] == agent.frames
         self.publisher.posture(agent.name, int(agent.skeleton.version), posture.dof,
-                               posture.gm, joints, actions, stamps, bones, timecode)
+                               posture.gm, joints, actions, stamps, bones, timecode, checked)
         if agent.name in self.outputs.by_agent:  # OutputHub.wants, without its call
             self.outputs.posture(agent.name, agent.kinematics.global_, t)
         action_states = tuple(states)

@@ -210,10 +210,12 @@ class Publisher:
     def posture(self, agent: str, skeleton_version: int, dof: np.ndarray, gm: np.ndarray,
                 joints: np.ndarray | None, actions: list[ActionInfo], stamps: Stamps,
                 bones: tuple[Any, ...] | None = None,
-                timecode: tuple[str, int, str] | None = None) -> bool:
+                timecode: tuple[str, int, str] | None = None, checked: bool = False) -> bool:
         """Publish one posture; ``stamps.publish_ns`` is taken here, just before encoding.
         ``bones``: (root position, local quaternions, bone indices or None, rig name or
-        None), if sent; ``timecode``: (label, frame number, rate name), if any."""
+        None), if sent; ``timecode``: (label, frame number, rate name), if any;
+        ``checked``: ``dof`` and ``joints`` passed the encoder's finiteness and magnitude
+        test where they were computed (:meth:`PostureEncoder.encode_live`'s)."""
         # subscripts rather than dict.get calls (every posture; a miss only once)
         try:
             encoder = self._posture_encoders[agent]
@@ -228,7 +230,7 @@ class Publisher:
             seq = 0
         # The usual posture straight to its frame; the message only for the others.
         frame = None if bones is not None or timecode is not None else encoder.encode_live(
-            seq, skeleton_version, dof, gm, joints, actions, stamps)
+            seq, skeleton_version, dof, gm, joints, actions, stamps, checked)
         if frame is None:
             message = PostureMessage(
                 agent=agent, seq=seq, skeleton_version=skeleton_version, dof=dof,

@@ -30,9 +30,11 @@ from test_frame_equivalence import (
 )
 
 from mocapd import jit
+from mocapd.animation import agent as agent_module
 from mocapd.animation.agent import Agent, _frame_kernel, _sole_frame_kernel, update_agents
 from mocapd.mocap.availability import AvailabilityTrajectory
 from mocapd.models.humanoid import build_humanoid
+from protocol import posture_encoder
 
 ReferenceAgent = reference_agent_frame.Agent
 
@@ -241,7 +243,7 @@ def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
     rng = np.random.default_rng(5)
     n = human.n_dof
     limits = agent._limits
-    for case in range(300):
+    for case in range(600):
         k = int(rng.integers(1, n + 1))
         value_cols = np.sort(rng.choice(n, size=k, replace=False)).astype(np.intp)
         cols = np.concatenate((value_cols, np.arange(n, dtype=np.intp)))
@@ -252,9 +254,14 @@ def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
         weights[k:] = free
         values = rng.normal(size=k) * 3.0
         values[rng.uniform(size=k) < 0.1] = -0.0
+        if case % 5 == 4:  # huge values (beyond float32, squares overflowing, near the bound)
+            values[int(rng.integers(k))] = float(rng.choice([1e39, 1e38, 9.99e37, 1e155,
+                                                             -1e200, 1e308]))
         held = rng.normal(size=n)
         gm = np.eye(4)
         gm[:3, 3] = rng.normal(size=3)
+        if case % 7 == 5:  # joints beyond the bound (or near it) from a far location
+            gm[:3, 3] = float(rng.choice([5e37, 1e38, 1e39]))
         if case % 4 == 1:
             gm = gm.T.copy().T  # another layout
         bad = case % 6
@@ -270,12 +277,17 @@ def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
         fk = fk_args if case % 2 else (np.zeros(0, dtype=np.intp), 0,
                                        np.zeros(0, dtype=np.intp), np.zeros((0, 0, 0)),
                                        np.zeros((0, 0, 0)))
+        n_joints = agent.kinematics._plan.n_nodes if case % 2 else 0
+        joints = np.full((n_joints, 3), 7.0)
+        if case % 4 == 1:  # the bound without joints (a state's kinematics of its own)
+            joints = np.full((0, 3), 7.0)
         done = sole(values, held, gm, gathered, weights, cols, limits, out, view, gm_out,
-                    *fk)
+                    *fk, joints)
         if bad in (1, 2, 3):
             assert done == -1
             assert (gathered == 7.0).all() and (out == 7.0).all() and (view == 7.0).all()
             assert (gm_out == 7.0).all() and held.tobytes() == held_in.tobytes()
+            assert (joints == 7.0).all()
             continue
         want_gathered = np.concatenate((values, held_in, gm.reshape(16)))
         _same_bytes(gathered, want_gathered, f"gathered {case}")
@@ -284,11 +296,23 @@ def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
         want_done = frame(want_gathered.copy(), weights, cols, want_held,
                           np.zeros(0, dtype=np.intp), np.zeros(0), k + n + 16, limits,
                           want_out, want_view, True, gm, want_gm, *fk)
-        assert done == int(want_done), case
+        assert done & 1 == int(want_done), case
+        if done & 1:  # the joints the kinematics state gives from those globals
+            _same_bytes(joints, fk[4][:3, 3, :joints.shape[0]].T.copy(), f"joints {case}")
+        else:
+            assert (joints == 7.0).all()
+        # within the bound: the encoder's own test passes on those arrays (and the DOF
+        # alone); huge values, overflows, NaN fail both
+        squares = np.vdot(want_out, want_out) + (np.vdot(joints, joints) if done & 1 else 0.0)
+        if done & 2:
+            assert squares < posture_encoder._SQUARES_MAX, case
+            assert np.isfinite(want_out).all() and np.isfinite(joints).all()
+        else:
+            assert not squares < agent_module.SQUARES_BELOW, case
         _same_bytes(out, want_out, f"out {case}")
         _same_bytes(gm_out, want_gm, f"gm {case}")
         _same_bytes(view, want_view, f"view {case}")
         _same_bytes(held, want_held, f"held {case}")
     assert sole(np.zeros(3), np.zeros(n), np.eye(4), np.zeros(3 + n + 15), np.zeros(3 + n),
                 np.zeros(3 + n, dtype=np.intp), limits, np.zeros(n), np.zeros(n + 16),
-                np.zeros((4, 4)), *fk_args) == -2
+                np.zeros((4, 4)), *fk_args, np.zeros((0, 3))) == -2

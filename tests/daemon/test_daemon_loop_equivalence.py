@@ -260,6 +260,10 @@ def _weight(rng: random.Random) -> object:
                        np.float64(rng.uniform(0.0, 1.0)), np.float64(1.2)])
 
 
+#: the fake posture's DOF and the fake kinematics' joints (told apart by identity)
+_DOF, _JOINTS = object(), object()
+
+
 def _fake_evaluation(rng: random.Random) -> tuple[SimpleNamespace, SimpleNamespace]:
     """A loop and an agent runtime as far as ``_publish_evaluation`` looks at them."""
     names = [f"act{i}" for i in range(rng.randint(0, 4))]
@@ -275,8 +279,11 @@ def _fake_evaluation(rng: random.Random) -> tuple[SimpleNamespace, SimpleNamespa
         consumers[f"c{i}"] = c
     agent = SimpleNamespace(
         name="alice", skeleton=SimpleNamespace(version=3), actions=actions,
-        effective_weights=lambda: weights,
-        kinematics=SimpleNamespace(joint_positions=lambda: "joints", global_=None))
+        effective_weights=lambda: weights, frames=7,
+        checked_posture=rng.choice([None, (7, _DOF, _JOINTS), (7, _DOF, None),
+                                    (6, _DOF, _JOINTS), (7, "other", _JOINTS),
+                                    (7, _DOF, "other")]),
+        kinematics=SimpleNamespace(joint_positions=lambda: _JOINTS, global_=None))
     rt = SimpleNamespace(agent=agent, consumers=consumers, skeleton_version=3,
                          last_triggered=rng.choice([None, 0.9, 0.2]),
                          frame_interval=rng.choice([0.0, 0.015]), due=0.0,
@@ -292,7 +299,7 @@ def test_what_follows_an_update_is_that_of_the_reference(
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr("time.monotonic", lambda: 1.0)
     rng = random.Random(64)
-    posture = SimpleNamespace(dof="dof", gm="gm")
+    posture = SimpleNamespace(dof=_DOF, gm="gm")
     for _ in range(CASES // 3):
         loop, rt = _fake_evaluation(rng)
         old_loop, old_rt = copy.deepcopy((loop, rt))
@@ -310,7 +317,13 @@ def test_what_follows_an_update_is_that_of_the_reference(
             ref._publish_evaluation(old_loop, old_rt, t, trigger and _Trigger(trigger),
                                     posture, blend_ns)
             new_call, old_call = loop.publisher.calls[-1], old_loop.publisher.calls[-1]
-            assert new_call == old_call
+            *new_call, checked = new_call
+            assert tuple(new_call) == old_call
+            # the agent's answer for this frame's very DOF and joints (or DOF alone)
+            held = rt.agent.checked_posture
+            joints = new_call[4]
+            assert checked is (held is not None and held[0] == 7 and held[1] is _DOF
+                               and (joints is None or held[2] is joints))
             for new_info, old_info in zip(new_call[5], old_call[5], strict=True):
                 assert type(new_info.weight) is type(old_info.weight)
                 assert type(new_info.state) is type(old_info.state)
