@@ -375,22 +375,21 @@ class HostedStream:
         if self.ended:
             return False
         self.reads += 1
-        if self._vmin > _VMIN_WHOLE_READ:
+        vmin = self._vmin
+        if vmin > _VMIN_WHOLE_READ:
             # Else a read returns 64 bytes (Linux): the VMIN the frame will want once
-            # the bytes in are read, if they do not complete it and it is at most 64
-            # (what the driver needed less what is in), else 1.
+            # the bytes in are read, as the usual wake-up has them (the VMIN's: what
+            # the driver needed less that), if they do not complete it and it is at
+            # most 64, else 1. No FIONREAD for the bytes in: a non-blocking read takes
+            # all there are under a VMIN of 64 or less, and rearm sets the VMIN the
+            # bytes read leave wanted before the next poll (where more had come).
             n = 1
-            try:
-                fcntl.ioctl(self.fd, termios.FIONREAD, self._inq, True)
-            except (OSError, ValueError, TypeError):
-                pass
-            else:
-                left = self._needed - self._inq[0]
-                if left > 0:
-                    ahead = self._ahead
-                    wanted = left - ahead if left > 2 * ahead else left
-                    if wanted <= _VMIN_WHOLE_READ:
-                        n = wanted
+            left = self._needed - vmin
+            if left > 0:
+                ahead = self._ahead
+                wanted = left - ahead if left > 2 * ahead else left
+                if wanted <= _VMIN_WHOLE_READ:
+                    n = wanted
             raw = self._raw  # set: the VMIN above 64 is this stream's
             if raw is None:
                 self._set_vmin(n)
