@@ -18,7 +18,6 @@ from __future__ import annotations
 import importlib.util
 import os
 import threading
-import types
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
@@ -63,17 +62,12 @@ def enabled() -> bool:
 class Kernel(Generic[F]):
     """A numba kernel built on first request: see :func:`njit`.
 
-    ``py_func`` is the plain Python function (what the kernel computes, slowly; a kernel
-    that calls others calls them by name, so its plain function calls their Kernels,
-    which are not callable: with JIT off its caller takes another path). ``calls``: the
-    kernels it calls.
+    ``py_func`` is the plain Python function (what the kernel computes, slowly).
     """
 
-    def __init__(self, function: F, signature: str | None = None,
-                 calls: tuple[Kernel[Any], ...] = ()) -> None:
+    def __init__(self, function: F, signature: str | None = None) -> None:
         self.py_func = function
         self.signature = signature
-        self.calls = calls
         self._compiled: F | None = None
         self.__doc__ = function.__doc__
         self.__name__ = function.__name__
@@ -85,15 +79,11 @@ class Kernel(Generic[F]):
         (or compiles it, the first time on a machine). With a signature that is all: the
         compiled function takes the arguments the signature accepts and compiles nothing
         more (a call of the kernel is never a compile); without, each new combination of
-        argument types is compiled (or loaded) on its first call. A kernel that calls
-        others builds them first.
+        argument types is compiled (or loaded) on its first call.
         """
         if not enabled():
             return None
         if self._compiled is None:
-            for callee in self.calls:       # (each takes the lock itself)
-                if callee.compiled() is None:
-                    return None
             numba = _import_numba()
             if numba is None:
                 return None
@@ -103,8 +93,6 @@ class Kernel(Generic[F]):
         return self._compiled
 
     def _build(self, numba: Any) -> F:
-        if self.calls:
-            return self._build_calling(numba)
         args = () if self.signature is None else (self.signature,)
         try:
             return numba.njit(*args, cache=True)(self.py_func)
@@ -115,50 +103,8 @@ class Kernel(Generic[F]):
                 raise
             return numba.njit(*args)(self.py_func)
 
-    def _build_calling(self, numba: Any) -> F:
-        """The kernel of a function that calls ``calls``: a copy of the function whose
-        globals name the callees' compiled functions, cached with a source stamp that
-        is its own and its callees' (else compiled in every process)."""
-        function = self.py_func
-        names = dict(function.__globals__)
-        for name in function.__code__.co_names:
-            value = names.get(name)
-            if isinstance(value, Kernel) and value in self.calls:
-                names[name] = value._compiled
-        copy = types.FunctionType(function.__code__, names, function.__name__,
-                                  function.__defaults__, function.__closure__)
-        copy.__qualname__ = function.__qualname__
-        copy.__doc__ = function.__doc__
-        try:
-            dispatcher = numba.njit(cache=True)(copy)
-        except RuntimeError as exc:
-            if "cannot cache" not in str(exc):
-                raise
-            dispatcher = None
-        stamps = [_source_stamp(dispatcher)]
-        stamps += [_source_stamp(callee._compiled) for callee in self.calls]
-        if dispatcher is None or None in stamps:
-            dispatcher = numba.njit(copy)
-        else:
-            # (numba's cache index keeps this stamp and drops its entries on another)
-            dispatcher._cache._cache_file._source_stamp = tuple(stamps)
-        if self.signature is not None:
-            # as numba.njit(signature) does: that signature only, nothing compiled later
-            dispatcher.compile(self.signature)
-            dispatcher.disable_compile()
-        return dispatcher
 
-
-def _source_stamp(dispatcher: Any) -> Any:
-    """The source stamp of a compiled function's cache (numba's cache index file keeps
-    it and drops its entries when the stamp it finds differs); None if it has no cache
-    or numba keeps it elsewhere."""
-    cache_file = getattr(getattr(dispatcher, "_cache", None), "_cache_file", None)
-    return getattr(cache_file, "_source_stamp", None)
-
-
-def njit(signature: str | None = None, *,
-         calls: tuple[Kernel[Any], ...] = ()) -> Callable[[F], Kernel[F]]:
+def njit(signature: str | None = None) -> Callable[[F], Kernel[F]]:
     """Decorator: the function a compiled kernel (numba ``njit``, ``cache=True``), built
     on the first :meth:`Kernel.compiled`.
 
@@ -166,12 +112,9 @@ def njit(signature: str | None = None, *,
     the kernel is built, so that the declaring module need not import numba), e.g.
     ``"void(float64[::1], intp)"``; ``Array(float64, 1, 'A', readonly=True)`` accepts
     every float64 vector, writable or not, of any layout.
-
-    ``calls``: the kernels the function calls (by their module-level names), built
-    before it; it then runs them inside its own compiled call.
     """
 
     def declare(function: F) -> Kernel[F]:
-        return Kernel(function, signature, calls)
+        return Kernel(function, signature)
 
     return declare

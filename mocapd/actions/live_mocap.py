@@ -20,8 +20,7 @@ With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) the usual frame (
 whole device, every sensor valid at one time, no smoothing) is one compiled call up to
 the solve (``_frame_kernel``): the frame into the readings and the aligner's history,
 the alignment, the segment rotations and the placement, with the numpy path's results
-(the rotations to a few units of the last place: ``_frame_kernel``); with the solver's
-kernel that call also solves (``_usual_kernel``: the two kernels in one call).
+(the rotations to a few units of the last place: ``_frame_kernel``).
 """
 
 from __future__ import annotations
@@ -57,10 +56,8 @@ from mocapd.mocap.placement import DEFAULT_PROFILE, PlacementProfile, load_profi
 from mocapd.mocap.solver import (
     DEFAULT_LOCK_RESOLUTION,
     DEFAULT_MAX_STEP_DEG,
-    SOLVE_KERNEL_ARGS,
     OrientationSolver,
     SolverError,
-    _solve_kernel,
 )
 from mocapd.mocap.time_alignment import DEFAULT_BOUND_S, MODES, TimeAligner
 from mocapd.numpy_direct import copyto
@@ -95,17 +92,11 @@ _ANY_I8_1D = "Array(int64, 1, 'A', readonly=True)"
 _ANY_B1_1D = "Array(boolean, 1, 'A', readonly=True)"
 
 
-#: _frame_kernel's argument types and answer (numba's names)
-_FRAME_KERNEL_ARGS = (
-    f"intp, {_ANY_F8_2D}, {_ANY_F8_2D}, {_ANY_B1_1D}, {_ANY_I8_1D}, float64, boolean,"
-    " float64[:, ::1], boolean[::1], float64[:, :, ::1], float64, float64[:, ::1],"
-    " float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1], float64[::1], intp,"
-    " float64[:, :]")
-_FRAME_KERNEL_ANSWER = "Tuple((intp, float64, float64, int64))"
-
-
 # One signature, loaded when the action is built: a frame never compiles.
-@jit.njit(f"{_FRAME_KERNEL_ANSWER}({_FRAME_KERNEL_ARGS})")
+@jit.njit(f"Tuple((intp, float64, float64, int64))(intp, {_ANY_F8_2D}, {_ANY_F8_2D},"
+          f" {_ANY_B1_1D}, {_ANY_I8_1D}, float64, boolean, float64[:, ::1], boolean[::1],"
+          " float64[:, :, ::1], float64, float64[:, ::1], float64[:, ::1],"
+          " float64[:, :, ::1], float64[:, :, ::1], float64[::1], intp, float64[:, :])")
 def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
                   valid: np.ndarray, sample_ns: np.ndarray, received_s: float,
                   has_position: bool, readings: np.ndarray, valid_out: np.ndarray,
@@ -251,39 +242,6 @@ def _frame_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
             place[15 + r] = v
             gm[r, 3] = v
     return code | _FRAME_DONE, first, oldest, round(first * 1e9)
-
-
-# The usual frame's one compiled call (OrientationSolver.solve's ``before``): a kernel
-# call costs about 25 us on a cold frame, and this one replaces two.
-@jit.njit(f"Tuple(({_FRAME_KERNEL_ANSWER}, intp))({_FRAME_KERNEL_ARGS}, {SOLVE_KERNEL_ARGS})",
-          calls=(_frame_kernel, _solve_kernel))
-def _usual_kernel(mode: int, position: np.ndarray, orientation: np.ndarray,
-                  valid: np.ndarray, sample_ns: np.ndarray, received_s: float,
-                  has_position: bool, readings: np.ndarray, valid_out: np.ndarray,
-                  history: np.ndarray, bound_s: float, out_pos: np.ndarray,
-                  out_q: np.ndarray, quadratic: np.ndarray, held_rot: np.ndarray,
-                  place: np.ndarray, location: int, gm: np.ndarray,
-                  segment_rot: np.ndarray, gm_rot: np.ndarray, ints: np.ndarray,
-                  floats: np.ndarray, target_rows: np.ndarray, work: np.ndarray,
-                  gy: np.ndarray, values: np.ndarray, previous: np.ndarray,
-                  chosen: np.ndarray, chosen_alt: np.ndarray, check_d: np.ndarray,
-                  raw: np.ndarray, dest: np.ndarray, published: np.ndarray,
-                  free: np.ndarray, cos_max_step: float, step: np.ndarray,
-                  previous_alt: np.ndarray, held: np.ndarray, lock_resolution: float,
-                  flags: int) -> tuple[tuple[int, float, float, int], int]:
-    """``_frame_kernel`` (its arguments first), then, when it made the frame
-    (``_FRAME_DONE``), the solver's ``_solve_kernel`` (its arguments after): (the frame
-    kernel's answer, the solve kernel's; -2 when the frame kernel did not make the
-    frame, nothing solved)."""
-    answer = _frame_kernel(mode, position, orientation, valid, sample_ns, received_s,
-                           has_position, readings, valid_out, history, bound_s, out_pos,
-                           out_q, quadratic, held_rot, place, location, gm)
-    if not answer[0] & _FRAME_DONE:
-        return answer, -2
-    return answer, _solve_kernel(segment_rot, gm_rot, ints, floats, target_rows, work, gy,
-                                 values, previous, chosen, chosen_alt, check_d, raw, dest,
-                                 published, free, cos_max_step, step, previous_alt, held,
-                                 lock_resolution, flags)
 
 
 # ufunc reductions called directly: ndarray.any / all go through a Python wrapper
@@ -469,10 +427,6 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         # which takes it into the readings and the aligner and makes the frame up to the
         # solve in that one call; anything that reads them before takes it (_flush).
         self._frame_kernel = _frame_kernel.compiled()
-        #: the frame kernel and the solver's in one call (_usual_frame, with a solver
-        #: that has its kernel)
-        self._usual_kernel = None if self._frame_kernel is None else \
-            _usual_kernel.compiled()
         self._pending: SensorFrame | None = None
         #: the alignment and location offset _place_row is of
         self._place_of: tuple[TrackerAlignment, np.ndarray] | None = None
@@ -926,9 +880,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         lost now or in the last frame, no smoothing, the calibration's maps made. The
         new frame left by feed() (if any: taken into the readings and the aligner), the
         alignment, segment rotations and placement in one ``_frame_kernel`` call, then
-        the solve, flags and stamps as generate() makes them; with the solver's kernel
-        the frame kernel and the solve are one compiled call (``_usual_kernel``, by
-        the solve's ``before``). False for any other frame
+        the solve, flags and stamps as generate() makes them. False for any other frame
         (the new frame then taken, nothing else done): generate() goes on on the numpy
         path."""
         aligner = self.aligner
@@ -963,56 +915,20 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 self._place_of = (self.alignment, offset)
             location = self.solver.location_index
             gm = scope.gm
-        # (the solve's arguments first: with the solver's kernel the frame kernel runs
-        # in the solve's compiled call, before it)
-        gm_rot = None if scope.drives_location else self.posture.gm[:3, :3]
-        scope_values = scope.values
-        if scope_values is not self._solver_out_of:
-            self._solver_out = scope_values[self._solver_dest] \
-                if isinstance(self._solver_dest, slice) else None
-            self._solver_out_of = scope_values
-        solver = self.solver
-        solver_out = self._solver_out
         if pending is not None:
             self._pending = None
             # (_take's call with the frame, inline: a Python call fewer a frame)
             sample = pending.sample_ns
-            args = (_ADD | _FRAME, pending.position, pending.orientation, pending.valid,
-                    _NO_SAMPLES if sample is None else sample, pending.received_ns * 1e-9,
-                    has_position, self._readings, self._valid, aligner._history,
-                    aligner.bound_s, out.position, out.orientation, self._quadratic,
-                    self._held_rot, self._place_row, location, gm)
-        else:
-            readings = self._readings
-            args = (_FRAME, readings, readings, self._valid, _NO_SAMPLES, uniform, False,
-                    readings, self._valid, aligner._history, 0.0, out.position,
+            try:
+                done, uniform, before, sample_ns = self._frame_kernel(
+                    _ADD | _FRAME, pending.position, pending.orientation, pending.valid,
+                    _NO_SAMPLES if sample is None else sample,
+                    pending.received_ns * 1e-9, has_position, self._readings,
+                    self._valid, aligner._history, aligner.bound_s, out.position,
                     out.orientation, self._quadratic, self._held_rot, self._place_row,
                     location, gm)
-        answer = None
-        if self._usual_kernel is not None and solver_out is not None and \
-                solver.has_kernel:
-            solver.before_answer = None
-            try:
-                solver.solve(self._held_rot, gm_rot, None, None, out=solver_out,
-                             before=(self._usual_kernel, args))
             except TypeError:
-                # an array of another type (the two calls tell which); one raised after
-                # the kernel ran is the solve's own
-                if solver.before_answer is not None:
-                    raise
-            else:
-                answer = solver.before_answer
-        solved = answer is not None and answer[0] & _FRAME_DONE
-        if answer is None:
-            try:
-                answer = self._frame_kernel(*args)
-            except TypeError:
-                answer = None
-        if pending is not None:
-            if answer is None:
                 done = 0
-            else:
-                done, uniform, before, sample_ns = answer
             if not done & _FRAME_DONE:
                 if done:
                     self._added(pending, done, uniform, before)
@@ -1027,10 +943,16 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             aligner._uniform_s = uniform
             aligner._uniform_before_s = before
             aligner._uniform_rows = None
-        elif answer is None:      # (a GM matrix of another type: the numpy path)
-            return False
         else:
-            sample_ns = answer[3]
+            readings = self._readings
+            try:
+                sample_ns = self._frame_kernel(
+                    _FRAME, readings, readings, self._valid, _NO_SAMPLES, uniform, False,
+                    readings, self._valid, aligner._history, 0.0, out.position,
+                    out.orientation, self._quadratic, self._held_rot, self._place_row,
+                    location, gm)[3]
+            except TypeError:     # (a GM matrix of another type: the numpy path)
+                return False
         # (what align_all leaves in the aligner's output)
         out.target_s = uniform
         out.any_stale = False
@@ -1040,12 +962,18 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
             aligner._out_all_fresh = True
         self._aligned = out
         self._aligned_for = self._solved_pattern = self._all_valid_key
-        if not solved:
-            if solver_out is not None:
-                solver.solve(self._held_rot, gm_rot, None, None, out=solver_out)
-            else:
-                scope_values[self._solver_dest] = solver.solve(self._held_rot, gm_rot,
-                                                               None, None)
+        gm_rot = None if scope.drives_location else self.posture.gm[:3, :3]
+        scope_values = scope.values
+        if scope_values is not self._solver_out_of:
+            self._solver_out = scope_values[self._solver_dest] \
+                if isinstance(self._solver_dest, slice) else None
+            self._solver_out_of = scope_values
+        solver = self.solver
+        if self._solver_out is not None:
+            solver.solve(self._held_rot, gm_rot, None, None, out=self._solver_out)
+        else:
+            scope_values[self._solver_dest] = solver.solve(self._held_rot, gm_rot, None,
+                                                           None)
         if location >= 0:
             self._held_loc = self._loc
         elif scope.drives_location:

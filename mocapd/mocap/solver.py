@@ -60,8 +60,7 @@ within 1e-11 of its threshold.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -385,9 +384,7 @@ class OrientationSolver:
     def solve(self, segment_rot: np.ndarray, gm_rot: np.ndarray | None = None,
               free: np.ndarray | None = None,
               held: np.ndarray | None = None, *,
-              out: np.ndarray | None = None,
-              before: tuple[Callable[..., Any], tuple[Any, ...]] | None = None
-              ) -> np.ndarray | None:
+              out: np.ndarray | None = None) -> np.ndarray:
         """DOF values for ``scope_dof`` from the sensed segments' world orientations.
 
         When the location segment is sensed its orientation is the GM rotation (and the
@@ -400,12 +397,6 @@ class OrientationSolver:
         with the last frame near their gimbal lock (module doc).
         ``out``: a float array (len(scope_dof),) to write the values into (returned);
         else they are returned in a new array.
-        ``before``: (kernel, its first arguments), only where the solver has its
-        compiled kernel (``has_kernel``): the compiled step that makes ``segment_rot``
-        runs in the same compiled call as the solve (one call a frame fewer):
-        ``kernel(*arguments, *_solve_kernel's arguments)`` answers (the step's answer,
-        _solve_kernel's answer; -2: the step declined and nothing was solved). The
-        step's answer goes into ``before_answer``; None is returned when it declined.
         """
         self._free = free
         if held is None:
@@ -465,24 +456,16 @@ class OrientationSolver:
                 flags |= _KF_FREE
             if under_held:
                 flags |= _KF_HELD
-            args = (segment_rot, _EYE if gm_rot is None else gm_rot, self._kernel_ints,
-                    self._kernel_floats, self._target_rows, self._kernel_work, self._gy,
-                    self._value_buffers[k],
-                    self._no_previous if previous is None else previous,
-                    self._branch_chosen, self._branch_alt, self._check_d, raw, dest,
-                    published if test else raw,
-                    self._never_free if free is None else free, self._cos_max_step,
-                    self._step, self._previous_alt,
-                    self._held_mask if under_held else self._no_alt,
-                    self.lock_resolution, flags)
-            if before is None:
-                path = kernel(*args)
-            else:
-                # (what this call set before the kernel, a declining step leaves for
-                # the next solve to set again: it reads none of it)
-                self.before_answer, path = before[0](*before[1], *args)
-                if path == -2:
-                    return None
+            path = kernel(segment_rot, _EYE if gm_rot is None else gm_rot,
+                          self._kernel_ints, self._kernel_floats, self._target_rows,
+                          self._kernel_work, self._gy, self._value_buffers[k],
+                          self._no_previous if previous is None else previous,
+                          self._branch_chosen, self._branch_alt, self._check_d, raw, dest,
+                          published if test else raw,
+                          self._never_free if free is None else free,
+                          self._cos_max_step, self._step, self._previous_alt,
+                          self._held_mask if under_held else self._no_alt,
+                          self.lock_resolution, flags)
             if path >= 0:
                 self._steps_over = path >= 4
                 path &= 3
@@ -1163,10 +1146,6 @@ class OrientationSolver:
         [-pi, pi], a multijoint split not in place)."""
         n = self._n_fit
         self._solve_kernel = None
-        #: whether the per-frame path is the compiled kernel (solve's ``before`` needs it)
-        self.has_kernel = False
-        #: the answer of solve's ``before`` step in the last solve that had one
-        self.before_answer: Any = None
         if not n or self._cf_bound is None or self._tb_take is None or (
                 self._multi.size and self._split_plan is None):
             return
@@ -1222,7 +1201,6 @@ class OrientationSolver:
         #: length), checked once per array
         self._kernel_dest_of: np.ndarray | None = None
         self._solve_kernel = kernel
-        self.has_kernel = True
 
 
     def _prepare_split(self, m: int, t: int) -> None:
@@ -1423,19 +1401,13 @@ _KERNEL_TIE = 1e-11
 _KERNEL_ATOL = 1e-12
 
 
-#: _solve_kernel's argument types (numba's names), also those of a kernel that runs a
-#: step and then it (:meth:`OrientationSolver.solve`'s ``before``)
-SOLVE_KERNEL_ARGS = (
-    "Array(float64, 3, 'A', readonly=True), Array(float64, 2, 'A', readonly=True),"
-    " intp[::1], float64[::1], float64[:, ::1], float64[::1], float64[:, ::1],"
-    " float64[::1], Array(float64, 2, 'A', readonly=True), float64[:, ::1],"
-    " boolean[::1], float64[:, ::1], float64[::1], Array(float64, 1, 'A'),"
-    " Array(float64, 1, 'A', readonly=True), Array(boolean, 1, 'A', readonly=True),"
-    " float64, float64[::1], Array(boolean, 1, 'A', readonly=True),"
-    " Array(boolean, 1, 'A', readonly=True), float64, intp")
-
-
-@jit.njit(f"intp({SOLVE_KERNEL_ARGS})")
+@jit.njit("intp(Array(float64, 3, 'A', readonly=True), Array(float64, 2, 'A', readonly=True),"
+          " intp[::1], float64[::1], float64[:, ::1], float64[::1], float64[:, ::1],"
+          " float64[::1], Array(float64, 2, 'A', readonly=True), float64[:, ::1],"
+          " boolean[::1], float64[:, ::1], float64[::1], Array(float64, 1, 'A'),"
+          " Array(float64, 1, 'A', readonly=True), Array(boolean, 1, 'A', readonly=True),"
+          " float64, float64[::1], Array(boolean, 1, 'A', readonly=True),"
+          " Array(boolean, 1, 'A', readonly=True), float64, intp)")
 def _solve_kernel(segment_rot: np.ndarray, gm_rot: np.ndarray, ints: np.ndarray,
                   floats: np.ndarray, target_rows: np.ndarray, work: np.ndarray,
                   gy: np.ndarray, values: np.ndarray, previous: np.ndarray,
