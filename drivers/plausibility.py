@@ -31,9 +31,7 @@ per sensor, with numpy over all sensors of a frame (docs/plausibility.md):
 With JIT on (:mod:`mocapd.jit`; ``MOCAPD_JIT=0`` turns it off) the usual frame's test
 (``_check_steady``) is one compiled call (``_steady_kernel``) instead of its numpy
 operations: the same decisions and state (the turn rates to the last bit of an arc
-cosine: ``_steady_kernel``). A decoder may run that test in its own compiled call on
-the frame a read completes (the Flock decoder's ``feed`` with a stage:
-:meth:`PlausibilityFilter.begin_fused`, then ``end_fused`` or ``undo_fused``).
+cosine: ``_steady_kernel``).
 
 ``dt`` is the time since the sensor's last accepted reading on the stream's own clock:
 each frame advances it by the time between the frames' receive stamps, but by at least
@@ -344,20 +342,14 @@ class PlausibilityFilter:
         self._n = n
         self.check_sensors(n)
         self._steady = False
-        # The steady test's arrays are views of one buffer (``steady_table``): a
-        # decoder's compiled call takes them as one argument (``FlockDecoder.feed``).
-        # Its layout: ``_ref_q`` (4n), ``_ref_p`` (3n), ``_rates`` (2n), ``_caps`` (2n),
-        # ``_kernel_limits`` (6).
-        table = self.steady_table = np.empty(11 * n + 6)
         # Row 0 orientation, row 1 position: both tests in one pass over (2, n) arrays.
-        self._caps = table[9 * n:11 * n].reshape(2, n)
+        self._caps = np.empty((2, n))
         self._caps[0] = lim.turn_rate
         self._caps[1] = lim.speed
         self._turn_rate = self._caps[0]
         self._speed = self._caps[1]
         # speed and turn rate over the last two accepted readings (inf: not known yet)
-        self._rates = table[7 * n:9 * n].reshape(2, n)
-        self._rates.fill(np.inf)
+        self._rates = np.full((2, n), np.inf)
         self._ref_w = self._rates[0]
         self._ref_v = self._rates[1]
         self._acc = np.array([[lim.angular_acceleration], [lim.acceleration]])
@@ -376,18 +368,15 @@ class PlausibilityFilter:
         # the kernel's (half accelerations, slacks, sign-flip thresholds), each
         # (orientation, position); a threshold of inf is the test off (minimum(b, inf)
         # is b, NaN included)
-        self._kernel_limits = table[11 * n:]
-        self._kernel_limits[...] = np.concatenate(
+        self._kernel_limits = np.concatenate(
             [(self._acc / 2)[:, 0], self._slack[:, 0],
              flip[:, 0] if lim.flip_check else np.full(2, np.inf)])
         self._every = np.ones(n, dtype=bool)
         self._have = np.zeros(n, dtype=bool)
         self._ref_t = np.zeros(n)
         self._ref_rt = np.zeros(n)
-        self._ref_p = table[4 * n:7 * n].reshape(n, 3)
-        self._ref_p.fill(0.0)
-        self._ref_q = table[:4 * n].reshape(n, 4)
-        self._ref_q.fill(0.0)
+        self._ref_p = np.zeros((n, 3))
+        self._ref_q = np.zeros((n, 4))
         self._seen_t = np.full(n, -np.inf)
         self._cand_n = np.zeros(n, dtype=np.int64)
         self._cand_t = np.zeros(n)
@@ -410,8 +399,46 @@ class PlausibilityFilter:
         received_ns = frame.received_ns
         if received_ns.__class__ is not int:
             received_ns = int(received_ns)
-        t, rt = self._step_clock(received_ns)
-        period = self.period
+        recent = self._recent
+        recent.append(received_ns)
+        first = recent[0]
+        span = received_ns - first
+        # The frames of the window's first read were sampled before it: the span covers
+        # the others. ``len(recent) - recent.count(first)``, without its two calls where
+        # the window's stamps do not decrease (the usual stream) and its second differs
+        # from its first: then the first is there once.
+        last_ns = self._last_ns
+        if last_ns is None:
+            self._window = 1
+            later = 0
+        else:
+            window = self._window
+            if window < PERIOD_WINDOW:
+                window = self._window = window + 1
+            if received_ns < last_ns:
+                self._unsorted = PERIOD_WINDOW  # appends until the decrease has left
+            if self._unsorted:
+                self._unsorted -= 1
+                later = window - recent.count(first)
+            elif recent[1] == first:
+                later = window - recent.count(first)
+            else:
+                later = window - 1
+        period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
+        self.period = period
+        now = received_ns / 1e9
+        if last_ns is not None:
+            step = (received_ns - last_ns) / 1e9
+            t = self._t = self._t + (period if period > step else step)
+            rt = self._rates_t + period
+            late = now - DELIVERY_ALLOWANCE
+            if late > rt:
+                rt = late
+            self._rates_t = rt
+        else:
+            t = self._t
+            rt = self._rates_t = now
+        self._last_ns = received_ns
         # (np.asarray only for arrays of another kind: for a decoder's frame, whose
         # arrays it would return as they are, it is a call a frame each)
         valid = frame.valid
@@ -453,118 +480,6 @@ class PlausibilityFilter:
                         return 0
             self._leave_steady()
         return self._check_any(frame, valid, checked_pos, quat, t, rt)
-
-    def _step_clock(self, received_ns: int) -> tuple[float, float]:
-        """Advance the stream's clock to a frame received at ``received_ns``: the
-        frame's times ``t`` and ``rt`` (``period`` set)."""
-        recent = self._recent
-        recent.append(received_ns)
-        first = recent[0]
-        span = received_ns - first
-        # The frames of the window's first read were sampled before it: the span covers
-        # the others. ``len(recent) - recent.count(first)``, without its two calls where
-        # the window's stamps do not decrease (the usual stream) and its second differs
-        # from its first: then the first is there once.
-        last_ns = self._last_ns
-        if last_ns is None:
-            self._window = 1
-            later = 0
-        else:
-            window = self._window
-            if window < PERIOD_WINDOW:
-                window = self._window = window + 1
-            if received_ns < last_ns:
-                self._unsorted = PERIOD_WINDOW  # appends until the decrease has left
-            if self._unsorted:
-                self._unsorted -= 1
-                later = window - recent.count(first)
-            elif recent[1] == first:
-                later = window - recent.count(first)
-            else:
-                later = window - 1
-        period = span / later / 1e9 if later > 0 and span > 0 else ASSUMED_PERIOD
-        self.period = period
-        now = received_ns / 1e9
-        if last_ns is not None:
-            step = (received_ns - last_ns) / 1e9
-            t = self._t = self._t + (period if period > step else step)
-            rt = self._rates_t + period
-            late = now - DELIVERY_ALLOWANCE
-            if late > rt:
-                rt = late
-            self._rates_t = rt
-        else:
-            t = self._t
-            rt = self._rates_t = now
-        self._last_ns = received_ns
-        return t, rt
-
-    def begin_fused(self, received_ns: int,
-                    n: int) -> tuple[np.ndarray, np.ndarray, float, float] | None:
-        """For a decoder that tests the frame it completes in its own compiled call
-        (``FlockDecoder.feed``): advance the clock to that frame of ``n`` sensors, due at
-        ``received_ns``, and return what the steady test takes (:attr:`steady_table`,
-        the steady mask, ``since`` and ``dt``: ``_steady_kernel``'s arguments), or None
-        where :meth:`check` must decide the frame (the clock left as it was). The
-        caller ends with :meth:`end_fused` with the kernel's answer on that frame, or
-        :meth:`undo_fused` if none completed."""
-        if self._kernel is None or not self._steady or n != self._n:
-            return None
-        self._undo = (self._t, self._rates_t, self._last_ns, self._window, self._unsorted,
-                      self.period,
-                      self._recent[0] if self._window == PERIOD_WINDOW else None,
-                      self._steady_t, self._steady_rt)
-        t, rt = self._step_clock(received_ns)
-        since = t - self._steady_t
-        if since > self.limits.gap:
-            self._restore_clock()
-            return None
-        held = HELD_FRAMES * self.period
-        if held < since:
-            since = held
-        self._fused_t = t
-        self._fused_rt = rt
-        dt = rt - self._steady_rt
-        # what an accepted frame leaves (the usual answer: then no end_fused call);
-        # end_fused and undo_fused put them back otherwise
-        self._steady_t = t
-        self._steady_rt = rt
-        self.valid_frames += 1
-        return self.steady_table, self._mask_arr, since, dt
-
-    def undo_fused(self) -> None:
-        """Put the stage back as :meth:`begin_fused` found it (no frame completed)."""
-        self._restore_clock()
-        self.valid_frames -= 1
-
-    def _restore_clock(self) -> None:
-        """The clock and steady times as :meth:`begin_fused` found them."""
-        self._t, self._rates_t, self._last_ns, self._window, self._unsorted, \
-            self.period, dropped, self._steady_t, self._steady_rt = self._undo
-        recent = self._recent
-        recent.pop()
-        if dropped is not None:
-            recent.appendleft(dropped)
-
-    def end_fused(self, frame: SensorFrame, done: int) -> int:
-        """:meth:`check` of the ``frame`` :meth:`begin_fused` was for, ``done`` what
-        ``_steady_kernel`` answered on it; returns how many readings were rejected
-        (nothing to do where the kernel accepted the frame: :meth:`begin_fused` left
-        the state so)."""
-        if done > 0:
-            return 0
-        t = self._fused_t
-        rt = self._fused_rt
-        self._steady_t, self._steady_rt = self._undo[7:]
-        self.valid_frames -= 1
-        valid = frame.valid
-        quat = frame.orientation
-        pos = frame.position if frame.has_position else None
-        if done == -1 and self._check_steady(pos, quat, t, rt):
-            self.valid_frames += 1
-            return 0
-        self._leave_steady()
-        return self._check_any(frame, valid, pos, quat, t, rt)
 
     def _check_steady(self, pos: np.ndarray | None, quat: np.ndarray, t: float,
                       rt: float) -> bool:

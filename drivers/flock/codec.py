@@ -48,7 +48,6 @@ from mocapd.drivers.flock.commands import (
 )
 from mocapd.drivers.flock.words import WORD_STEP, word_table
 from mocapd.drivers.frame import SensorFrame
-from mocapd.drivers.plausibility import PlausibilityFilter, _steady_kernel
 from mocapd.faults import FaultCounter
 from mocapd.rotations import (
     EPS,
@@ -186,72 +185,6 @@ def _read_kernel(data: bytes, count: int, first: int, base: int, cfg: np.ndarray
     return n_rec
 
 
-#: the word tables of ``_read_check_kernel`` (position table, unit table, then the
-#: quaternion tolerance), one per position scale and tolerance in use
-_CHECK_TABLES: dict[tuple[float, float], np.ndarray] = {}
-#: entries of a word table
-_WORD_COUNT = 65536
-#: the read kernel and the steady plausibility test ``_read_check_kernel`` calls: their
-#: plain Python functions, bound to the compiled ones before it is compiled
-_read_call = _read_kernel.py_func
-_steady_call = _steady_kernel.py_func
-#: ``_read_check_kernel``'s answer carries the steady test's in its bits from here on
-_VERDICT_SHIFT = 20
-
-
-@jit.njit("intp(Bytes(uint8, 1, 'C', readonly=True), intp, intp, int64[::1],"
-          " float64[::1], float64[:, ::1], float64[:, ::1], boolean[::1], float64[::1],"
-          " boolean[::1], float64, float64)")
-def _read_check_kernel(data: bytes, first: int, base: int, cfg: np.ndarray,
-                       words: np.ndarray, block_pos: np.ndarray, block_quat: np.ndarray,
-                       block_valid: np.ndarray, stage: np.ndarray, mask: np.ndarray,
-                       since: float, dt: float) -> int:
-    """:func:`_read_kernel`'s clean read of the buffer ``data`` (``count`` -1) and, when
-    ``since >= 0`` and the read completes the frame being assembled, the plausibility
-    stage's steady test of that frame (``_steady_kernel`` on its rows of the blocks):
-    one compiled call for the usual read of a frame and its check.
-
-    ``words``: the position table, the unit table and the quaternion tolerance, in a
-    row. ``stage``: the stage's ``steady_table`` (the references, rates, caps and limits
-    ``_steady_kernel`` takes, as ``PlausibilityFilter`` lays them out), ``mask``, ``since``
-    and ``dt`` its other arguments (``since < 0``: no test).
-
-    The read kernel's answer (-1, or the records taken) when no test ran; with a test,
-    the records taken plus ``(answer + 3) << _VERDICT_SHIFT`` (``answer``: the steady
-    kernel's, -2..1).
-    """
-    taken = _read_call(data, -1, first, base, cfg, words[:_WORD_COUNT],
-                       words[_WORD_COUNT:2 * _WORD_COUNT], block_pos, block_quat,
-                       block_valid, words[2 * _WORD_COUNT])
-    n = cfg[_CFG_SENSORS]
-    if taken <= 0 or since < 0.0 or first + taken < n:
-        return taken
-    row = base - first
-    quat = block_quat[row:row + n]
-    ref_q = stage[:4 * n].reshape((n, 4))
-    ref_p = stage[4 * n:7 * n].reshape((n, 3))
-    rates = stage[7 * n:9 * n].reshape((2, n))
-    caps = stage[9 * n:11 * n].reshape((2, n))
-    limits = stage[11 * n:]
-    if cfg[_CFG_POSITIONS]:
-        done = _steady_call(quat, block_pos[row:row + n], 2, ref_q, ref_p, rates, caps,
-                            limits, mask, block_valid[row:row + n], since, dt)
-    else:
-        done = _steady_call(quat, quat, 1, ref_q, ref_p, rates, caps, limits, mask,
-                            block_valid[row:row + n], since, dt)
-    return taken + ((done + 3) << _VERDICT_SHIFT)
-
-
-def _read_check_compiled() -> object | None:
-    """The compiled ``_read_check_kernel`` (None: JIT off), its callees compiled first."""
-    global _read_call, _steady_call
-    read, steady = _read_kernel.compiled(), _steady_kernel.compiled()
-    if read is None or steady is None:
-        return None
-    _read_call, _steady_call = read, steady  # what numba compiles the calls to
-    return _read_check_kernel.compiled()
-
-
 class FlockDecoder:
     """Streaming decoder of one Flock port: ``feed(data, received_ns) -> list[SensorFrame]``.
 
@@ -349,14 +282,6 @@ class FlockDecoder:
         # With the kernel, a feed whose buffer holds at most one record's start and whose
         # records need no other check (no button byte, no speed check) goes to it first:
         # its framing, decoding and placing in one call (_read_kernel).
-        # The same read and, for a frame it completes, the plausibility stage's steady
-        # test in one compiled call (``feed`` with a stage), and its word tables.
-        self._read_check = _read_check_compiled() if self._kernel is not None else None
-        key = (self.position_scale, self.quaternion_tolerance)
-        if self._read_check is not None and key not in _CHECK_TABLES:
-            _CHECK_TABLES[key] = np.concatenate(
-                [self._position_table, _UNIT, [self.quaternion_tolerance]])
-        self._check_words = _CHECK_TABLES.get(key)
         self._fast = self._kernel is not None and not self.buttons and not (
             self.max_speed is not None and self.format.position)
         self._has_position = self.format.position
@@ -422,11 +347,8 @@ class FlockDecoder:
         """Bytes kept for the next ``feed`` (an incomplete or unconfirmed record)."""
         return len(self._buf)
 
-    def feed(self, data: bytes, received_ns: int,
-             stage: PlausibilityFilter | None = None) -> list[SensorFrame]:
-        """Decode ``data`` (any split of the stream) received at host time ``received_ns``;
-        with a plausibility ``stage``, each frame returned has passed its ``check`` (the
-        usual read's frame tested in the compiled call that decodes it)."""
+    def feed(self, data: bytes, received_ns: int) -> list[SensorFrame]:
+        """Decode ``data`` (any split of the stream) received at host time ``received_ns``."""
         buf = self._buf
         length = self.record_length
         if data:
@@ -450,26 +372,10 @@ class FlockDecoder:
                 # their quaternions are within the tolerance, so no fault is counted
                 # whenever they are decoded); -1: the general path below takes the read.
                 lo = self._last_index + 1
-                steady = None
-                if stage is not None and n >= self._span and self._read_check is not None:
-                    # the read may complete the frame: its steady test in the same call
-                    # (the stage's clock advanced to it, put back if none completes)
-                    steady = stage.begin_fused(received_ns, self.sensors)
-                if steady is None:
-                    taken = self._kernel(bytes(buf), -1, lo, self._row + lo, self._cfg,
-                                         self._position_table, _UNIT, self._block_pos,
-                                         self._block_quat, self._block_valid,
-                                         self.quaternion_tolerance)
-                else:
-                    taken = self._read_check(bytes(buf), lo, self._row + lo, self._cfg,
-                                             self._check_words, self._block_pos,
-                                             self._block_quat, self._block_valid, *steady)
-                    if taken >= 1 << _VERDICT_SHIFT:
-                        steady = (taken >> _VERDICT_SHIFT) - 3
-                        taken &= (1 << _VERDICT_SHIFT) - 1
-                    else:  # no frame completed (or the general path takes the read)
-                        stage.undo_fused()
-                        steady = None
+                taken = self._kernel(bytes(buf), -1, lo, self._row + lo, self._cfg,
+                                     self._position_table, _UNIT, self._block_pos,
+                                     self._block_quat, self._block_valid,
+                                     self.quaternion_tolerance)
                 if taken >= 0:
                     if not taken:
                         self._chunks.append((n, received_ns))
@@ -484,8 +390,6 @@ class FlockDecoder:
                     self._in_bad_run = False
                     # _assemble_run's placing, the values in place already
                     sensors = self.sensors
-                    # the read completes one frame at most: the usual read's
-                    one = lo + taken < 2 * sensors
                     frames: list[SensorFrame] = []
                     while True:
                         hi = lo + taken
@@ -504,11 +408,6 @@ class FlockDecoder:
                             span = self._span = (sensors - hi) * length + self._confirm
                             need = span - n + consumed
                             self.to_frame = need if need > 1 else 1
-                            if stage is not None and frames:
-                                if steady is None or not one:
-                                    self._check(frames, stage, steady)
-                                elif steady <= 0:  # else begin_fused did all
-                                    stage.end_fused(frames[0], steady)
                             return frames
                         self._held = 0
                         frames.append(self._emit())
@@ -518,11 +417,6 @@ class FlockDecoder:
                             span = self._span = self._full_span
                             need = span - n + consumed
                             self.to_frame = need if need > 1 else 1
-                            if stage is not None:
-                                if steady is None or not one:
-                                    self._check(frames, stage, steady)
-                                elif steady <= 0:  # else begin_fused did all
-                                    stage.end_fused(frames[0], steady)
                             return frames
                         lo = 0
             self._chunks.append((n, received_ns))
@@ -598,23 +492,7 @@ class FlockDecoder:
         self._pending_run = True
         self._expected_last = self._last_index
         self._keep_to_frame()
-        if not complete:
-            return []
-        if stage is not None and frames:
-            self._check(frames, stage, None)
-        return frames
-
-    @staticmethod
-    def _check(frames: list[SensorFrame], stage: PlausibilityFilter,
-               steady: int | None) -> None:
-        """``stage``'s check of ``frames`` in order (``steady``: the compiled steady
-        test's answer on the first, whose check ``stage.begin_fused`` began)."""
-        for frame in frames:
-            if steady is None:
-                stage.check(frame)
-            else:
-                stage.end_fused(frame, steady)
-                steady = None
+        return frames if complete else []
 
     def _feed_framed(self, snapshot: bytes) -> bool:
         """Frame the buffer by its phasing bytes (any damage) and take its good records;

@@ -27,7 +27,6 @@ from mocapd.drivers.device_driver import DeviceDriver, DeviceError
 from mocapd.drivers.flock import commands as c
 from mocapd.drivers.flock.codec import QUATERNION_NORM_TOLERANCE, FlockDecoder
 from mocapd.drivers.frame import SensorFrame
-from mocapd.drivers.plausibility import PlausibilityFilter
 from mocapd.drivers.settings import DriverSettings, setting
 from mocapd.drivers.transports.protocols import ByteLink
 
@@ -353,10 +352,6 @@ class FlockDriver(DeviceDriver):
                 tap = _UNTAPPED
             os_read = os.read
             monotonic_ns = time.monotonic_ns
-            # the stage the decoder's feed checks the frames with itself (the usual
-            # read's frame tested in the call that decodes it); None: checked here
-            fused = stage if isinstance(stage, PlausibilityFilter) and \
-                isinstance(self.decoder, FlockDecoder) else None
 
             def read_direct() -> list[SensorFrame]:
                 # One os.read of the port's non-blocking descriptor, without the link's
@@ -377,8 +372,6 @@ class FlockDriver(DeviceDriver):
                     if not data:
                         return []
                     received_ns = getattr(link, "received_ns", 0) or monotonic_ns()
-                if fused is not None:
-                    return feed(data, received_ns, fused)
                 frames = feed(data, received_ns)
                 if frames and check is not None:
                     for frame in frames:

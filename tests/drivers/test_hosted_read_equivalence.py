@@ -77,9 +77,9 @@ class Side:
         self.taken = 0
         feed = self.driver.decoder.feed
 
-        def counted_feed(data: bytes, received_ns: int, *stage: Any) -> list[Any]:
+        def counted_feed(data: bytes, received_ns: int) -> list[Any]:
             self.taken += len(data)
-            return feed(data, received_ns, *stage)
+            return feed(data, received_ns)
 
         self.driver.decoder.feed = counted_feed
         self.device = Device(self.driver, {"port": port}, self.frames.append)
