@@ -47,7 +47,6 @@ States::
 
 from __future__ import annotations
 
-import array
 import contextlib
 import enum
 import logging
@@ -332,7 +331,6 @@ class HostedStream:
         self._raw_vmin = _KERNEL_CC_AT + (termios.VMIN if termios is not None else 0)
         #: what the driver said the frame still needed after the last read
         self._needed = 1
-        self._inq = array.array("i", [0])
         #: bytes the line carries in WAKE_AHEAD_S
         baudrate = getattr(link, "baudrate", None)
         rate = baudrate if isinstance(baudrate, int) and baudrate > 0 else 115200
