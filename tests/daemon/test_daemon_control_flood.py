@@ -252,14 +252,14 @@ def test_a_flood_of_every_op_gets_one_reply_per_request_while_postures_flow(daem
     total = 400
     with Subscriber(service.endpoints["publish"], agents=["alice"],
                     topics=("posture",)) as sub:
-        assert sub.recv(30.0) is not None
-        first = None
+        before = sub.recv(30.0)
+        assert before is not None
         dealer = _dealer(service.endpoints["control"])
         try:
             for i in range(total):  # pipelined: nothing read until all are sent
                 dealer.send_multipart(_request(op, i))
             replies: dict[int, dict] = {}
-            seqs = []
+            seqs = [before.seq]
             deadline = time.monotonic() + 120.0
             while len(replies) < total and time.monotonic() < deadline:
                 if dealer.poll(50):
@@ -267,17 +267,20 @@ def test_a_flood_of_every_op_gets_one_reply_per_request_while_postures_flow(daem
                         assert reply["id"] not in replies, "two replies to one request"
                         replies[reply["id"]] = reply
                 while (msg := sub.recv(0.0)) is not None:
-                    if first is None:
-                        first = msg.seq
                     seqs.append(msg.seq)
+            # A flood answered within one output period leaves the postures published
+            # meanwhile on their way (a loaded machine's I/O threads lag): the next one is
+            # awaited, so the sequence spans the whole flood.
+            while len(seqs) < 2 and (msg := sub.recv(30.0)) is not None:
+                seqs.append(msg.seq)
         finally:
             dealer.close()
         assert sorted(replies) == list(range(total))
         codes = {r["error"]["code"] for r in replies.values() if not r["ok"]}
         assert codes <= {"busy", "conflict", "not_found", "failed", "limit", "bad_argument"}, \
             codes
-        # postures went on while the flood was answered, none lost on the way
-        assert len(seqs) > 0 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+        # postures went on across the flood, none lost on the way
+        assert len(seqs) > 1 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     control = service.call(lambda: service.loop.control.counters())
     assert control["queue_peak"] <= MAX_QUEUED_PER_CLIENT
     assert control["errors"].get("internal", 0) == 0
