@@ -44,7 +44,8 @@ from mocapd.simulators.base import SimulatedSerialDevice
 
 log = logging.getLogger(__name__)
 
-#: ``tap(direction, data, monotonic_ns)``: sees every byte crossing the wire.
+#: ``tap(direction, data, monotonic_ns)``: sees every byte crossing the wire (towards the
+#: host: stamped when its write began; from the host: when it was read).
 Tap = Callable[[Direction, bytes, int], None]
 
 BITS_PER_BYTE = 10  # 8N1
@@ -495,6 +496,10 @@ class PtySerialServer:
 
     def _write_host(self, chunk: bytes) -> None:
         assert self._master is not None
+        # Stamped before the write: the host may read the bytes (and, woken by them, take
+        # this thread's CPU) before the write returns, so a stamp taken after it can come
+        # later than the read (by 2 ms beside CPU-burning processes)
+        sent_ns = time.monotonic_ns()
         try:
             written = os.write(self._master, chunk)
         except BlockingIOError:
@@ -511,7 +516,7 @@ class PtySerialServer:
         if written:
             self.bytes_to_host += written
             if self.tap is not None:
-                self.tap(Direction.DEVICE_TO_HOST, chunk[:written], time.monotonic_ns())
+                self.tap(Direction.DEVICE_TO_HOST, chunk[:written], sent_ns)
 
     def _timeout(self, now: float) -> float | None:
         wake: list[float] = []

@@ -197,3 +197,28 @@ def test_the_device_hears_host_bytes_no_earlier_than_they_were_written(wait_unti
             port.write(b"a")
             assert wait_until(lambda: len(device.heard_at) > i, 10.0)  # noqa: B023
             assert device.heard_at[-1] >= written
+
+
+def test_bytes_to_the_host_are_stamped_when_their_write_begins(monkeypatch):
+    # The host can read bytes (and, woken by them, take the server thread's CPU) before
+    # the write that delivers them returns: the tap's time is taken before the write, so
+    # a latency measured from it never starts after the host already had the bytes.
+    from mocapd.simulators import pty_server
+
+    stamps: list[int] = []
+    srv = PtySerialServer(TinyDevice(), tap=lambda d, b, t: stamps.append(t)
+                          if d is Direction.DEVICE_TO_HOST else None)
+    write, began = os.write, []
+
+    def timed_write(fd: int, data: bytes) -> int:
+        if fd == srv._master:
+            began.append(time.monotonic_ns())
+        return write(fd, data)
+
+    monkeypatch.setattr(pty_server.os, "write", timed_write)
+    with srv, serial.serial_for_url(srv.path, timeout=1.0) as port:
+        for _ in range(5):
+            port.write(b"?x")
+            assert read_exactly(port, 4) == b"OK\rX"
+    assert len(stamps) >= 5 and len(began) == len(stamps)
+    assert all(t <= start for t, start in zip(stamps, began, strict=True))
