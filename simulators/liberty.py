@@ -95,7 +95,10 @@ class LibertyDevice(SimulatedSerialDevice):
         self.commands_seen: list[bytes] = []
         self.errors_sent = 0
         self.frames_sent = 0
+        #: measurements not sent because the UART was busy, and those measured while the
+        #: server's thread was away for more than a second
         self.frames_skipped = 0
+        self.frames_missed = 0
         self._t0: float | None = None
         self._power_up(None)
 
@@ -151,7 +154,13 @@ class LibertyDevice(SimulatedSerialDevice):
             return out
         period = 1.0 / self.rate_hz
         if now - self._next_frame > 1.0:
-            self._next_frame = now
+            # The server was away (a stalled thread): no backlog is replayed, but the
+            # tracker measured on meanwhile, so its frame counter runs on with the
+            # timestamp, as over frames the UART had no room for
+            missed = int((now - self._next_frame) / period)
+            self._next_frame += missed * period
+            self._frame_number = (self._frame_number + missed) & 0xFFFFFFFF
+            self.frames_missed += missed
         busy = tx_backlog > 0 or bool(out)
         pieces = [out]
         while self._next_frame <= now:

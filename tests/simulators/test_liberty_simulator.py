@@ -97,6 +97,20 @@ def test_slow_uart_skips_frames_but_the_frame_count_runs_on():
     assert f3 - f1 == 2 and dev.frames_skipped == 1
 
 
+def test_after_a_stall_of_the_server_the_frame_count_still_follows_the_timestamp():
+    # A server thread away for seconds replays no backlog; the tracker measured on, so
+    # the next frame's count and timestamp agree as the frames before did (240 Hz, ms).
+    dev = device(stations=1, rate_hz=240.0)
+    dev.receive(b"F1\rO*,2,7,8,9,0\rQ0\rC\r", 0.0)
+    t = dev.next_deadline(0.0)
+    before = struct.unpack_from("<II", dev.transmit(t, 0), 8 + 28)
+    after_chunk = dev.transmit(t + 3.0, 0)
+    assert len(after_chunk) == 45  # one frame, not the three seconds' backlog
+    after = struct.unpack_from("<II", after_chunk, 8 + 28)
+    assert after[1] - before[1] == pytest.approx((after[0] - before[0]) * 240 / 1000, abs=1.3)
+    assert after[1] - before[1] >= 719 and dev.frames_missed >= 718 and dev.frames_skipped == 0
+
+
 def test_p_stops_continuous_output():
     dev = device()
     dev.receive(b"F1\rC\r", 0.0)
