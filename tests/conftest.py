@@ -9,7 +9,8 @@ from __future__ import annotations
 import os
 import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 
 import pytest
 from support import free_port as _free_port
@@ -17,6 +18,9 @@ from support import wait_until as _wait_until
 
 from mocapd.animation.skeleton import Skeleton
 from mocapd.models.humanoid import build_humanoid
+
+#: how long a device's reader thread may take to end after its test
+DEVICE_THREAD_GRACE_S = 10.0
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -63,3 +67,22 @@ def wait_until() -> Callable[..., bool]:
     """``wait_until(predicate, timeout=10.0)``: poll until true or the deadline; whether
     it became true. Synchronise on events with it, never with a fixed sleep."""
     return _wait_until
+
+
+def _device_threads() -> set[threading.Thread]:
+    return {t for t in threading.enumerate()
+            if t.name.startswith("mocapd-device-") and t.is_alive()}
+
+
+@pytest.fixture(autouse=True)
+def _no_device_outlives_its_test() -> Iterator[None]:
+    """A device a test started (not one of a wider-scoped fixture's) is stopped by its
+    end: a reader thread left running goes on reopening a port that is gone, logging
+    into later tests and the end of the run."""
+    before = _device_threads()
+    yield
+    left = _device_threads() - before
+    if left and not _wait_until(lambda: not any(t.is_alive() for t in left),
+                                DEVICE_THREAD_GRACE_S):
+        pytest.fail("device reader threads outlived the test (a Device not stopped): "
+                    + ", ".join(sorted(t.name for t in left if t.is_alive())))

@@ -134,11 +134,11 @@ def test_device_resumes_a_stalled_flock_on_a_pty_without_a_new_handshake():
     sim = FlockSimulator(birds=2, autoconfig_s=0.05, faults=faults, tap=tap).start()
     states: list[str] = []
     frames: list[object] = []
+    driver = FlockDriver("flock", {"birds": 2, **SHORT_WAITS})
+    device = Device(driver, {"port": sim.path}, frames.append, watchdog_s=0.5,
+                    backoff=[2.0],
+                    on_state=lambda d, old, new, reason: states.append(str(new)))
     try:
-        driver = FlockDriver("flock", {"birds": 2, **SHORT_WAITS})
-        device = Device(driver, {"port": sim.path}, frames.append, watchdog_s=0.5,
-                        backoff=[2.0],
-                        on_state=lambda d, old, new, reason: states.append(str(new)))
         device.start()
         assert wait_until(lambda: len(frames) >= 20, 60.0), device.stats()
         handshake = len(sent)
@@ -150,6 +150,7 @@ def test_device_resumes_a_stalled_flock_on_a_pty_without_a_new_handshake():
         assert device.stats().resets == 0  # the port was never closed
         assert set(bytes(sent[handshake:])) <= {0x42, 0x40}
     finally:
+        device.stop()  # (its reader thread would go on reopening the removed port)
         sim.stop()
 
 
@@ -168,16 +169,16 @@ def test_a_resume_that_brings_no_valid_reading_is_not_tried_twice():
     sim = FlockSimulator(birds=1, autoconfig_s=0.05, faults=faults).start()
     states: list[str] = []
     frames: list[object] = []
+    device = Device(Optimist("flock", dict(SHORT_WAITS)), {"port": sim.path},
+                    frames.append, watchdog_s=0.3, backoff=[0.05],
+                    on_state=lambda d, old, new, reason: states.append(str(new)))
     try:
-        device = Device(Optimist("flock", dict(SHORT_WAITS)), {"port": sim.path},
-                        frames.append, watchdog_s=0.3, backoff=[0.05],
-                        on_state=lambda d, old, new, reason: states.append(str(new)))
         device.start()
         assert wait_until(lambda: len(frames) >= 5, 60.0), device.stats()
         faults.stall(1.5, at=time.monotonic())
         assert wait_until(lambda: states.count("initialising") >= 2, 60.0), states
         assert Optimist.calls == 1 and device.resumes == 1
         assert device.stats().faults["watchdog"] >= 2
-        device.stop()
     finally:
+        device.stop()
         sim.stop()
