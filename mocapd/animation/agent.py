@@ -56,7 +56,12 @@ from mocapd.animation.blending import (
 )
 from mocapd.animation.correction import Correction
 from mocapd.animation.gm_blending import blend_gm
-from mocapd.animation.kinematics import LEVELS_MIN_BATCH, KinematicState, update_states
+from mocapd.animation.kinematics import (
+    LEVELS_MIN_BATCH,
+    KinematicState,
+    affine_fk,
+    update_states,
+)
 from mocapd.animation.location import DEFAULT as DEFAULT_LOCATION
 from mocapd.animation.motion_flow import MotionFlow
 from mocapd.animation.skeleton import Posture, Skeleton
@@ -128,6 +133,19 @@ def _frame_kernel(gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
     ``rows`` its locals, ``globals_`` its first work array): the statements of
     :func:`mocapd.animation.kinematics._affine_update_kernel`, so its results to the bit.
     """
+    return _finish(gathered, weights, cols, held, added_dof, added_weights, added_start,
+                   limits, out, view, write_view, gm, gm_out, fk_index, gm_node, parents,
+                   rows, globals_)
+
+
+# The helper of both frame kernels (no signature: compiled into each for its types).
+@jit.njit()
+def _finish(gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray, held: np.ndarray,
+            added_dof: np.ndarray, added_weights: np.ndarray, added_start: int,
+            limits: np.ndarray, out: np.ndarray, view: np.ndarray, write_view: bool,
+            gm: np.ndarray, gm_out: np.ndarray, fk_index: np.ndarray, gm_node: int,
+            parents: np.ndarray, rows: np.ndarray, globals_: np.ndarray) -> bool:
+    """:func:`_frame_kernel`'s statements (its arguments, its answer)."""
     n = out.shape[0]
     m = cols.shape[0]
     for d in range(n):
@@ -160,37 +178,7 @@ def _frame_kernel(gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
     if parents.shape[0] == 0 or not (gm_out[3, 0] == 0.0 and gm_out[3, 1] == 0.0
                                      and gm_out[3, 2] == 0.0 and gm_out[3, 3] == 1.0):
         return False
-    # _affine_update_kernel(out, gm_out, fk_index, gm_node, parents, rows, globals_)
-    dof = out
-    index = fk_index
-    out = globals_
-    n_dof = dof.shape[0]
-    flat = rows.reshape(-1)
-    for k in range(n_dof):
-        c = np.cos(dof[k])
-        s = np.sin(dof[k])
-        flat[index[k]] = c
-        flat[index[n_dof + k]] = c
-        flat[index[2 * n_dof + k]] = s
-        flat[index[3 * n_dof + k]] = -s
-    for r in range(3):
-        for col in range(4):
-            rows[r, col, gm_node] = gm_out[r, col]
-    for i in range(parents.shape[0]):
-        p = parents[i]
-        if p < 0:
-            for r in range(3):
-                for col in range(4):
-                    out[r, col, i] = rows[r, col, i]
-            continue
-        for r in range(3):
-            g0 = out[r, 0, p]
-            g1 = out[r, 1, p]
-            g2 = out[r, 2, p]
-            g3 = out[r, 3, p]
-            for col in range(4):
-                out[r, col, i] = (g0 * rows[0, col, i] + g1 * rows[1, col, i]
-                                  + g2 * rows[2, col, i] + g3 * rows[3, col, i])
+    affine_fk(out, gm_out, fk_index, gm_node, parents, rows, globals_)
     return True
 
 
@@ -248,73 +236,17 @@ def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
     for r in range(4):
         for c in range(4):
             gathered[k + n + 4 * r + c] = gm[r, c]
-    # _frame_kernel(gathered, weights, cols, held, _NO_INDEX, _NO_WEIGHTS, k + n + 16,
-    # limits, out, view, True, gm, gm_out, fk_index, gm_node, parents, rows, globals_)
-    m = k + n
-    for d in range(n):
-        out[d] = 0.0
-    for i in range(m):
-        out[cols[i]] += weights[i] * gathered[i]
-    first_held = m - n
-    for d in range(n):
-        if weights[first_held + d] == 0.0:
-            held[d] = out[d]
-    for d in range(n):
-        x = out[d]
-        if x == x:  # numpy's clip: NaN stays, else max(x, lower) then min(., upper)
-            lo = limits[0, d]
-            x = x if x > lo else lo
-            if x == x:
-                hi = limits[1, d]
-                x = x if x < hi else hi
-        out[d] = x
-        view[d] = x
-    for r in range(4):
-        for c in range(4):
-            g = gm[r, c]
-            gm_out[r, c] = g
-            view[n + 4 * r + c] = g
+    ran = _finish(gathered, weights, cols, held, cols[:0], weights[:0], k + n + 16, limits,
+                  out, view, True, gm, gm_out, fk_index, gm_node, parents, rows, globals_)
     squares = 0.0
     for d in range(n):
         x = out[d]
         squares += x * x
-    if parents.shape[0] == 0 or not (gm_out[3, 0] == 0.0 and gm_out[3, 1] == 0.0
-                                     and gm_out[3, 2] == 0.0 and gm_out[3, 3] == 1.0):
+    if not ran:
         return 2 if squares < SQUARES_BELOW else 0
-    # _affine_update_kernel(out, gm_out, fk_index, gm_node, parents, rows, globals_)
-    dof = out
-    index = fk_index
-    out = globals_
-    n_dof = dof.shape[0]
-    flat = rows.reshape(-1)
-    for j in range(n_dof):
-        c = np.cos(dof[j])
-        s = np.sin(dof[j])
-        flat[index[j]] = c
-        flat[index[n_dof + j]] = c
-        flat[index[2 * n_dof + j]] = s
-        flat[index[3 * n_dof + j]] = -s
-    for r in range(3):
-        for col in range(4):
-            rows[r, col, gm_node] = gm_out[r, col]
-    for i in range(parents.shape[0]):
-        p = parents[i]
-        if p < 0:
-            for r in range(3):
-                for col in range(4):
-                    out[r, col, i] = rows[r, col, i]
-            continue
-        for r in range(3):
-            g0 = out[r, 0, p]
-            g1 = out[r, 1, p]
-            g2 = out[r, 2, p]
-            g3 = out[r, 3, p]
-            for col in range(4):
-                out[r, col, i] = (g0 * rows[0, col, i] + g1 * rows[1, col, i]
-                                  + g2 * rows[2, col, i] + g3 * rows[3, col, i])
     for i in range(joints.shape[0]):
         for r in range(3):
-            x = out[r, 3, i]
+            x = globals_[r, 3, i]
             joints[i, r] = x
             squares += x * x
     return 3 if squares < SQUARES_BELOW else 1

@@ -283,6 +283,16 @@ def _affine_update_kernel(dof: np.ndarray, gm: np.ndarray, index: np.ndarray, gm
     path to rounding (1e-12), not bit for bit: the numpy path composes by pointer jumping
     (other products in another order) and takes numpy's sine and cosine.
     """
+    affine_fk(dof, gm, index, gm_node, parents, rows, out)
+
+
+# A helper (no signature): compiled for its caller's argument types into its caller, the
+# agent's frame kernels too (which run it on their posture without a call of their own).
+@jit.njit()
+def affine_fk(dof: np.ndarray, gm: np.ndarray, index: np.ndarray, gm_node: int,
+              parents: np.ndarray, rows: np.ndarray, out: np.ndarray) -> None:
+    """The statements of :func:`_affine_update_kernel` (its arguments, its results to
+    the bit): for the kernels that run the forward kinematics after other work."""
     n_dof = dof.shape[0]
     flat = rows.reshape(-1)
     for k in range(n_dof):

@@ -185,22 +185,19 @@ def test_numba_is_imported_by_the_first_kernel_not_by_import_mocapd() -> None:
     assert run_python(_PROBE) == "False True True True"
 
 
-def test_a_kernel_without_a_cache_place_is_compiled_uncached() -> None:
-    """numba refuses ``cache=True`` where it finds no writable cache place: the kernel is
-    built without the cache instead of failing."""
-    built = []
-
-    class _Numba:
-        @staticmethod
-        def njit(*args, cache=False):
-            if cache:
-                raise RuntimeError("cannot cache function 'f': no locator available")
-            built.append(args)
-            return lambda function: function
+def test_a_kernel_without_a_cache_place_is_compiled_uncached(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """numba refuses ``cache=True`` where it finds no writable cache place (here: no
+    locator of a cache place at all): the kernel is built without the cache instead of
+    failing."""
+    numba = pytest.importorskip("numba")
+    caching = importlib.import_module("numba.core.caching")
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
 
     def twice(x):
         return 2 * x
 
     kernel = jit.njit("float64(float64)")(twice)
-    assert kernel._build(_Numba())(2.0) == 4.0
-    assert built == [("float64(float64)",)]
+    built = kernel._build(numba)
+    assert built(2.0) == 4.0
+    assert isinstance(built._cache, caching.NullCache)
