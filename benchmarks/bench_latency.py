@@ -12,6 +12,12 @@ so the solver sees the frames of a calibrated performer; ``static`` is the rig o
 earlier figures: the simulator's static sensor poses and an identity calibration, whose
 solved knees, hips and elbows lie far outside their limits on nearly every frame.
 
+The agent's actions (``--actions``, recorded in the JSON): ``layered`` (the default) is
+live mocap with two more actions blended into its posture, breathing and an endless nod,
+both added (the full pipeline the latency targets name); ``live`` is live mocap alone,
+the agent of the figures before 2026-12-24 night (its one-action frame is the agent's
+shortest path).
+
 Measured per posture:
 
 - ``end_to_end``: from the simulator's write of the frame's last bytes to the pty (its
@@ -32,7 +38,7 @@ Measured per posture:
   report gives the pipeline's end-to-end figures over the floor's (``ratio_to_floor``).
 
 Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--rig performer|static]
-[--out FILE]``.
+[--actions layered|live] [--out FILE]``.
 Writes ``benchmarks/results/latest/latency.json``. Figures depend on the machine's load.
 """
 
@@ -94,6 +100,31 @@ RIGS = {
     "static": "the simulator's default static sensor poses, an identity calibration "
               "(the rig of the earlier figures: the solver's joint limits clamp on most "
               "frames)",
+}
+#: the agent's actions besides live mocap, as ``[[agents.actions]]`` TOML
+ACTIONS = {
+    "layered": textwrap.dedent("""
+        [[agents.actions]]
+        kind = "breathing"
+        name = "breath"
+        start = true
+        [[agents.actions]]
+        kind = "nod"
+        name = "nod"
+        start = true
+        mode = "added"
+        [agents.actions.params]
+        count = 0
+        """),
+    "live": "",
+}
+#: what each set of actions is (recorded in the JSON)
+ACTIONS_DESCRIPTION = {
+    "layered": "live mocap with two more actions blended into its posture: breathing "
+               "(added to the thorax and abdomen flexion) and an endless nod (added to "
+               "the head's flexion)",
+    "live": "live mocap alone (the rig of the figures before 2026-12-24 night: the "
+            "agent's one-action frame)",
 }
 #: where the time goes, between the daemon's stamps and this process holding the posture
 STAGES = {
@@ -192,10 +223,11 @@ _free_tcp_endpoint = free_tcp_endpoint
 
 
 def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "",
-         rig: str = "static") -> Path:
+         rig: str = "static", actions: str = "live") -> Path:
     """The daemon's config (and its calibration file, ``cal.json`` next to it) for rig
     ``rig`` of :data:`RIGS` (default ``static``, as for the scripts written before the
-    performer rig; ``measure`` passes its own)."""
+    performer rig; ``measure`` passes its own) and the agent's ``actions`` of
+    :data:`ACTIONS` (default ``live``, live mocap alone)."""
     if rig == "performer":
         performer_calibration().save(tmp / "cal.json")
         settings = "ert = true\n"
@@ -233,7 +265,8 @@ def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "",
         autoconfig_wait_s = 0.15
         status_wait_s = 0.05
         command_wait_s = 0.0
-        """) + settings + live_mocap_agent("alice", params) + extra, encoding="utf-8")
+        """) + settings + live_mocap_agent("alice", params) + ACTIONS[actions] + extra,
+        encoding="utf-8")
     return path
 
 
@@ -428,7 +461,7 @@ class Unplugger:
 
 
 def measure(seconds: float, handoff: str = "loop", resets: bool = False,
-            rig: str = "performer") -> dict:
+            rig: str = "performer", actions: str = "layered") -> dict:
     tap = WriteLog()
     moving = rig == "performer"
     sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap, ert=moving,
@@ -442,7 +475,8 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
     port = sim.path if handoff == "loop" else f"alt://{sim.path}?class=Serial"
     proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config",
                              str(_rig(tmp, port, control, publish,
-                                      _other_device(other.path) if other else "", rig))],
+                                      _other_device(other.path) if other else "", rig,
+                                      actions))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=die_with_parent)
     client = _child("--subscriber", publish, "--seconds", str(seconds))
@@ -515,6 +549,8 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
                   + (", extended range transmitter" if moving else ""),
         "rig": rig,
         "rig_description": RIGS[rig],
+        "actions": actions,
+        "actions_description": ACTIONS_DESCRIPTION[actions],
         "handoff": handoff,
         "other_device_unplug_cycles": unplugger.cycles if unplugger else None,
         "transport": "ZeroMQ over loopback TCP (127.0.0.1)",
@@ -547,7 +583,8 @@ def _summary(result: dict) -> str:
     p, f = result["end_to_end_sim_write_to_decoded_posture"], result["floor_pty_select_pub_sub"]
     r = result["ratio_to_floor"]
     cycles = result["other_device_unplug_cycles"]
-    lines = [f"rig {result['rig']}, hand-off {result['handoff']}, load average "
+    lines = [f"rig {result['rig']}, actions {result['actions']}, hand-off "
+             f"{result['handoff']}, load average "
              f"{result['load_average_1_5_15_min']}"
              + (f", another device unplugged {cycles} times meanwhile" if cycles else ""),
              f"{'':34}{'median us':>10}{'p99 us':>10}",
@@ -573,6 +610,9 @@ def main() -> int:
                         help="performer: a moving, calibrated performer (the default); "
                              "static: the static sensor poses and identity calibration "
                              "of the earlier figures")
+    parser.add_argument("--actions", choices=tuple(ACTIONS), default="layered",
+                        help="layered: live mocap with breathing and a nod added (the "
+                             "default); live: live mocap alone (the earlier figures' agent)")
     parser.add_argument("--resets", action="store_true",
                         help="a second Flock in the daemon is unplugged and replugged every "
                              "0.5 s while the first one's latency is measured")
@@ -587,7 +627,7 @@ def main() -> int:
         return floor_relay(*args.floor_relay)
     if args.floor_subscriber:
         return floor_subscribe(args.floor_subscriber, args.seconds)
-    result = measure(args.seconds, args.handoff, args.resets, args.rig)
+    result = measure(args.seconds, args.handoff, args.resets, args.rig, args.actions)
     text = json.dumps(result, indent=2)
     print(text)
     print(_summary(result), file=sys.stderr)

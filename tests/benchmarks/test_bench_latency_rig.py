@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from support import REPO
 
+from mocapd.daemon.config import load_config
 from mocapd.evaluation.ground_truth import TRANSMITTER_AXES, TRANSMITTER_ORIGIN
 from mocapd.mocap.calibration import Calibration
 from mocapd.rotations import quat_to_matrix
@@ -45,7 +46,7 @@ def test_performer_moves_after_its_still_start() -> None:
 @pytest.mark.parametrize("rig", sorted(bench_latency.RIGS))
 def test_rig_config(tmp_path: Path, rig: str) -> None:
     path = bench_latency._rig(tmp_path, "/dev/null", "tcp://127.0.0.1:1",
-                              "tcp://127.0.0.1:2", rig=rig)
+                              "tcp://127.0.0.1:2", rig=rig, actions="live")
     config = tomllib.loads(path.read_text())
     params = config["agents"][0]["actions"][0]["params"]
     Calibration.load(tmp_path / params["calibration"])
@@ -56,3 +57,21 @@ def test_rig_config(tmp_path: Path, rig: str) -> None:
         assert settings["ert"] is True
     else:
         assert "tracker_origin" not in params and "ert" not in settings
+
+
+@pytest.mark.parametrize("actions", sorted(bench_latency.ACTIONS))
+def test_the_agent_of_each_set_of_actions_is_built_as_the_daemon_builds_it(
+        tmp_path: Path, actions: str) -> None:
+    """The daemon's own config reader takes the rig, and the agent it makes runs live
+    mocap alone or with breathing and the nod added to it (all started)."""
+    path = bench_latency._rig(tmp_path, "/dev/null", "tcp://127.0.0.1:1",
+                              "tcp://127.0.0.1:2", rig="performer", actions=actions)
+    config = load_config(path)
+    (agent,) = config.agents
+    kinds = {a.kind: a for a in agent.actions}
+    assert all(a.start for a in agent.actions)
+    if actions == "live":
+        assert set(kinds) == {"live-mocap"}
+        return
+    assert set(kinds) == {"live-mocap", "breathing", "nod"}
+    assert kinds["nod"].mode == "added" and kinds["nod"].params["count"] == 0
