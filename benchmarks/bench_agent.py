@@ -5,11 +5,13 @@ shared machine the wall clock also counts other processes' turns) of ``Agent.upd
 (execute the actions, Equation-1 blending, GM blending, forward kinematics of the whole
 humanoid) for one agent, the same without forward kinematics (to separate the
 meta-controller's share), one agent playing one clip over the whole body and its
-location at full weight (the daemon's usual frame: one live-mocap action), and one frame
+location at full weight (the daemon's usual frame: one live-mocap action), the same clip
+with breathing and a nod added on top (the layered frame), and one frame
 of 100 agents (one ``Agent.update`` each, and ``update_agents``: the FK batched, when that
 exists). The machine is shared: the best
 median of ten blocks of frames is reported too, as the figure least moved by other
-processes. Cold figures: the same single agent and clip agent with one frame every
+processes. Cold figures: the single agent, the clip agent and the layered one with one
+frame every
 1/64 s (the daemon's rate, where caches are evicted between frames), CPU time per frame
 (``--cold-frames N``, 0 skips them). Writes ``benchmarks/results/latest/agent.json``
 and prints it.
@@ -73,6 +75,18 @@ def make_clip_agent(name: str, skeleton: Any) -> Agent:
     return agent
 
 
+def make_layered_clip_agent(name: str, skeleton: Any) -> Agent:
+    """:func:`make_clip_agent` with breathing and an endless nod added on top (the
+    daemon's layered frame: one mover and two added actions)."""
+    agent = make_clip_agent(name, skeleton)
+    agent.create_action("breathing", "breath")
+    agent.create_action("nod", "nod", count=0)
+    agent.start("breath", duration=0.0)
+    agent.start("nod", duration=0.0, mode="added")
+    agent.update(agent.time + DT)
+    return agent
+
+
 def time_frames(agents: list[Agent], frames: int, cpu: list[float] | None = None,
                 batched: bool = False) -> list[float]:
     """Wall time in microseconds of each frame (all ``agents`` updated once); the CPU
@@ -133,6 +147,10 @@ def main(argv: list[str] | None = None) -> int:
     time_frames([clip], 200)
     clip_cpu: list[float] = []
     clip_frames = time_frames([clip], 3000, clip_cpu)
+    layered = make_layered_clip_agent("layered", skeleton)
+    time_frames([layered], 200)
+    layered_cpu: list[float] = []
+    layered_frames = time_frames([layered], 3000, layered_cpu)
     crowd = [make_agent(f"a{i}", skeleton) for i in range(100)]
     time_frames(crowd, 5)
     hundred_cpu: list[float] = []
@@ -143,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         time_frames(crowd, 100, batched_cpu, batched=True)
     cold = cold_frames_cpu(one, args.cold_frames) if args.cold_frames > 0 else []
     cold_clip = cold_frames_cpu(clip, args.cold_frames) if args.cold_frames > 0 else []
+    cold_layered = (cold_frames_cpu(layered, args.cold_frames) if args.cold_frames > 0
+                    else [])
     result = {
         "actions": ["oscillate (L_U_ARM + L_L_ARM)", "breathing (added)", "nod", "spin (GM)"],
         "dof": skeleton.n_dof,
@@ -157,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
         "one_clip_frame_median_us": round(statistics.median(clip_frames), 1),
         "one_clip_frame_best_block_median_us": _best_block_median(clip_frames),
         "one_clip_frame_cpu_best_us": round(min(clip_cpu), 1),
+        # the same clip with breathing and a nod added on top
+        "layered_clip_frame_median_us": round(statistics.median(layered_frames), 1),
+        "layered_clip_frame_best_block_median_us": _best_block_median(layered_frames),
+        "layered_clip_frame_cpu_best_us": round(min(layered_cpu), 1),
         "agents_100_frame_median_us": round(statistics.median(hundred), 1),
         "agents_100_per_agent_median_us": round(statistics.median(hundred) / 100, 1),
         # CPU time of this thread (what other processes' turns do not inflate)
@@ -177,7 +201,12 @@ def main(argv: list[str] | None = None) -> int:
         "one_clip_frame_cold_cpu_median_us": round(statistics.median(cold_clip), 1)
         if cold_clip else None,
         "one_clip_frame_cold_cpu_best_us": round(min(cold_clip), 1) if cold_clip else None,
+        "layered_clip_frame_cold_cpu_median_us": round(statistics.median(cold_layered), 1)
+        if cold_layered else None,
+        "layered_clip_frame_cold_cpu_best_us": round(min(cold_layered), 1)
+        if cold_layered else None,
         "frames": {"single": len(single), "one_clip": len(clip_frames),
+                   "layered_clip": len(layered_frames),
                    "hundred": len(hundred), "cold": len(cold)},
         # the machine is shared: its load when the figures were taken
         "load_average_1min": round(os.getloadavg()[0], 2),

@@ -90,6 +90,15 @@ _EFFECTIVE = attrgetter("scope.effective")
 _NO_INDEX = np.zeros(0, dtype=np.intp)
 _NO_WEIGHTS = np.zeros(0)
 _NO_ROWS = np.zeros((0, 0, 0))
+
+
+class _NoScope:
+    """The usual frame's second added action when there is one: nothing."""
+
+    values = effective = _NO_WEIGHTS
+
+
+_NO_SCOPE = _NoScope()
 #: the frame kernel's arguments of a frame without its forward kinematics
 _NO_FK = (_NO_INDEX, 0, _NO_INDEX, _NO_ROWS, _NO_ROWS)
 #: frames of arrays allocated at once for the usual frame (_Offsets.fresh_rows)
@@ -182,21 +191,33 @@ def _finish(gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray, held: n
     return True
 
 
-@jit.njit("intp(Array(float64, 1, 'A', readonly=True), float64[::1],"
-          " Array(float64, 2, 'A', readonly=True), float64[::1], float64[::1], intp[::1],"
-          " float64[:, ::1], float64[::1], float64[::1], float64[:, ::1], intp[::1], intp,"
-          " intp[::1], float64[:, :, ::1], float64[:, :, ::1], float64[:, ::1])")
+_ANY_F8 = "Array(float64, 1, 'A', readonly=True)"
+
+
+@jit.njit(f"intp({_ANY_F8}, float64[::1], Array(float64, 2, 'A', readonly=True),"
+          f" {_ANY_F8}, {_ANY_F8}, {_ANY_F8}, {_ANY_F8}, intp[::1], float64[::1],"
+          " float64[::1], float64[::1], intp[::1], float64[:, ::1], float64[::1],"
+          " float64[::1], float64[:, ::1], intp[::1], intp, intp[::1], float64[:, :, ::1],"
+          " float64[:, :, ::1], float64[:, ::1])")
 def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
-                       gathered: np.ndarray, weights: np.ndarray, cols: np.ndarray,
-                       limits: np.ndarray, out: np.ndarray, view: np.ndarray,
-                       gm_out: np.ndarray, fk_index: np.ndarray, gm_node: int,
-                       parents: np.ndarray, rows: np.ndarray, globals_: np.ndarray,
-                       joints: np.ndarray) -> int:
-    """:class:`Agent`'s usual frame (one blended action, the sole mover, nothing added,
-    no corrections) from where its inputs are: -1 (nothing written) if ``values``,
-    ``held`` or ``gm`` is not finite, -2 if ``gathered`` is not their length, else
-    :func:`_frame_kernel`'s answer (1: the forward kinematics ran, else 0) plus 2 if
-    the posture passes the posture encoder's bound (:data:`SQUARES_BELOW`).
+                       added_a: np.ndarray, effective_a: np.ndarray, added_b: np.ndarray,
+                       effective_b: np.ndarray, added_dof: np.ndarray,
+                       added_weights: np.ndarray, gathered: np.ndarray,
+                       weights: np.ndarray, cols: np.ndarray, limits: np.ndarray,
+                       out: np.ndarray, view: np.ndarray, gm_out: np.ndarray,
+                       fk_index: np.ndarray, gm_node: int, parents: np.ndarray,
+                       rows: np.ndarray, globals_: np.ndarray, joints: np.ndarray) -> int:
+    """:class:`Agent`'s usual frame (one blended action, the sole mover, at most two
+    added actions, no corrections) from where its inputs are: -1 (nothing written) if
+    ``values``, ``held``, ``gm`` or an added action's values are not finite, -2 if the
+    lengths do not match, else :func:`_frame_kernel`'s answer (1: the forward kinematics
+    ran, else 0) plus 2 if the posture passes the posture encoder's bound
+    (:data:`SQUARES_BELOW`).
+
+    The added actions: ``added_a`` then ``added_b`` (empty when fewer), each with its
+    effective weights (``effective_a``, ``effective_b``, their lengths); ``added_dof``
+    their DOF one after the other, ``added_weights`` where their weights are copied in
+    that order (what the agent's ``_added_weights`` makes).
 
     With the forward kinematics, the first ``joints.shape[0]`` nodes' positions (the
     globals' translations, what :meth:`KinematicState.joint_positions` gives) are
@@ -205,16 +226,22 @@ def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
     for a NaN or an infinity): then the encoder's own test on those arrays passes too.
 
     First what the agent's Python frame does before :func:`_frame_kernel`: the gather
-    (``values``, ``held``, ``gm`` row by row, one after the other into ``gathered``) and
-    its finiteness test (every value, where that frame tests their sum: the same frames
-    pass, but for a sum that overflows, which the agent's search then finds finite).
-    Then the statements of :func:`_frame_kernel` on ``gathered`` with no added action,
-    the location ``gm`` (its copy in ``gathered`` has the same bits) and the view
-    written, so its results to the bit.
+    (``values``, ``held``, ``gm`` row by row, the added values, one after the other into
+    ``gathered``) and its finiteness test (every value, where that frame tests their
+    sum: the same frames pass, but for a sum that overflows, which the agent's search
+    then finds finite). Then the statements of :func:`_frame_kernel` on ``gathered``
+    with those added actions, the location ``gm`` (its copy in ``gathered`` has the same
+    bits) and the view written, so its results to the bit.
     """
     k = values.shape[0]
     n = out.shape[0]
-    if gathered.shape[0] != k + n + 16 or held.shape[0] != n or cols.shape[0] != k + n:
+    la = added_a.shape[0]
+    lb = added_b.shape[0]
+    start = k + n + 16
+    if (gathered.shape[0] != start + la + lb or held.shape[0] != n
+            or cols.shape[0] != k + n or effective_a.shape[0] != la
+            or effective_b.shape[0] != lb or added_dof.shape[0] != la + lb
+            or added_weights.shape[0] != la + lb):
         return -2
     for i in range(k):
         x = values[i]
@@ -229,6 +256,14 @@ def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
             x = gm[r, c]
             if x - x != 0.0:
                 return -1
+    for i in range(la):
+        x = added_a[i]
+        if x - x != 0.0:
+            return -1
+    for i in range(lb):
+        x = added_b[i]
+        if x - x != 0.0:
+            return -1
     for i in range(k):
         gathered[i] = values[i]
     for d in range(n):
@@ -236,7 +271,13 @@ def _sole_frame_kernel(values: np.ndarray, held: np.ndarray, gm: np.ndarray,
     for r in range(4):
         for c in range(4):
             gathered[k + n + 4 * r + c] = gm[r, c]
-    ran = _finish(gathered, weights, cols, held, cols[:0], weights[:0], k + n + 16, limits,
+    for i in range(la):
+        gathered[start + i] = added_a[i]
+        added_weights[i] = effective_a[i]
+    for i in range(lb):
+        gathered[start + la + i] = added_b[i]
+        added_weights[la + i] = effective_b[i]
+    ran = _finish(gathered, weights, cols, held, added_dof, added_weights, start, limits,
                   out, view, True, gm, gm_out, fk_index, gm_node, parents, rows, globals_)
     squares = 0.0
     for d in range(n):
@@ -339,8 +380,10 @@ class _Offsets:
     """Where each action's output lies in a frame's gathered vector (see
     :meth:`Agent._gather`), for one list of blended and one of added actions."""
 
-    __slots__ = ("added", "added_dof", "added_spans", "added_start", "blended", "generations",
-                 "gm_end", "gm_start", "movers", "rows", "sole", "spans", "value_size")
+    __slots__ = ("added", "added_dof", "added_index", "added_max", "added_scopes",
+                 "added_size", "added_spans", "added_start", "added_weights", "blended",
+                 "generations", "gm_end", "gm_start", "movers", "rows", "sole", "spans",
+                 "value_size")
 
     def __init__(self, blended: list[Action], added: list[Action], n: int) -> None:
         self.blended = blended
@@ -360,22 +403,31 @@ class _Offsets:
             self.spans.append((a, at, at + a.scope.size))
             at += a.scope.size
         self.added_spans = self.spans[len(blended):]
+        self.added_size = at - self.added_start
         #: the added actions' DOF one after the other (for the compiled frame)
         self.added_dof = (np.concatenate([a.scope.dof for a in added]).astype(np.intp)
                           if added else _NO_INDEX)
         #: per added action, the generation of the weights last written into its
         #: scope's effective weights (None: not written, or not counted)
         self.generations: list[int | None] = [None] * len(added)
-        #: the one blended action when it is also the sole mover and nothing is added
-        #: (the daemon's usual frame: :func:`_sole_frame_kernel`), else None
-        self.sole = blended[0] if len(blended) == 1 and self.movers and not added else None
+        #: per added action, the largest of those weights (None: not known), the scope
+        #: they were written into, and the action's place in :attr:`added`
+        self.added_max: list[float | None] = [None] * len(added)
+        self.added_scopes = [a.scope for a in added]
+        self.added_index = {a: i for i, a in enumerate(added)}
+        #: the usual frame's copy of the added actions' weights (its kernel writes it)
+        self.added_weights = np.empty(self.added_size)
+        #: the one blended action when it is also the sole mover and at most two are
+        #: added (the daemon's usual frame: :func:`_sole_frame_kernel`), else None
+        self.sole = (blended[0] if len(blended) == 1 and self.movers and len(added) <= 2
+                     else None)
         #: that frame's fresh arrays, prepared by :meth:`fresh_rows` (see there)
         self.rows: list[tuple[np.ndarray, ...]] = []
 
-    def fresh_rows(self, n: int, n_joints: int = 0) -> list[tuple[np.ndarray, ...]]:
+    def fresh_rows(self, n: int, n_joints: int = 0) -> list[tuple[Any, ...]]:
         """:attr:`rows` refilled: per frame to come, the arrays of :attr:`sole`'s frame
         as (gathered vector, its values, its location (4, 4), DOF out, location out,
-        joint positions out (``n_joints``, 3)).
+        joint positions out (``n_joints``, 3), the added actions' values (a tuple)).
 
         Each frame takes one row, never handed out again, so everything the frames keep
         (the posture, the action's last good values, the held location: views of the
@@ -383,15 +435,18 @@ class _Offsets:
         frame; one allocation serves :data:`_FRESH_ROWS` frames.
         """
         k = self.value_size
-        width = k + n + 16
+        width = k + n + 16 + self.added_size
         end = width + n + 16
         block = np.empty((_FRESH_ROWS, end + 3 * n_joints))
         # (rows, 4, 4) views of the locations: each row's (4, 4) without a reshape
-        gms = block[:, k + n:width].reshape(_FRESH_ROWS, 4, 4)
+        gms = block[:, k + n:k + n + 16].reshape(_FRESH_ROWS, 4, 4)
         gms_out = block[:, width + n:end].reshape(_FRESH_ROWS, 4, 4)
         joints = block[:, end:].reshape(_FRESH_ROWS, n_joints, 3)
+        added = [block[:, start:stop] for _, start, stop in self.added_spans]
+        added_rows = list(zip(*added, strict=True)) if added else [()] * _FRESH_ROWS
         rows = self.rows = list(zip(block[:, :width], block[:, :k], gms,
-                                    block[:, width:width + n], gms_out, joints, strict=True))
+                                    block[:, width:width + n], gms_out, joints, added_rows,
+                                    strict=True))
         return rows
 
 
@@ -715,8 +770,8 @@ class Agent:
         if offsets is None or offsets.blended != blended or offsets.added != added:
             offsets = self._offsets = _Offsets(blended, added, self._n_dof)
         # The usual frame (one action, the sole mover at full weight in the default
-        # location mode, nothing added, no corrections, not a renormalising frame, its
-        # weights those of the last frame): _blend's one-level frame with the kernel,
+        # location mode, at most two added, no corrections, not a renormalising frame,
+        # its weights those of the last frame): _blend's one-level frame with the kernel,
         # written out here, the kernel gathering and testing the values where they are
         # (no numpy call and one function less a frame: each costs microseconds cold).
         # Anything else, or a NaN (the kernel then writes nothing), takes the path after.
@@ -736,18 +791,31 @@ class Agent:
                     map(_GENERATION, layout.trajectories)):
                 rows = offsets.rows or offsets.fresh_rows(self._n_dof, self._n_joints)
                 row = rows.pop()
-                gathered, last_good, base_gm, base, gm, joints = row
+                gathered, last_good, base_gm, base, gm, joints, added_good = row
                 scope = sole.scope
+                if added:
+                    self._refresh_added(offsets)
+                    first = added[0].scope
+                    second = added[1].scope if len(added) == 2 else _NO_SCOPE
+                    a, a_weights = first.values, first.effective
+                    b, b_weights = second.values, second.effective
+                else:
+                    a = a_weights = b = b_weights = _NO_WEIGHTS
                 try:
-                    done = kernel(scope.values, self._held_dof, scope.gm, gathered, cached[4],
-                                  layout.held_cols, self._limits, base, self._view, gm,
-                                  *(self._fk if fk else _NO_FK), joints)
+                    done = kernel(scope.values, self._held_dof, scope.gm, a, a_weights, b,
+                                  b_weights, offsets.added_dof, offsets.added_weights,
+                                  gathered, cached[4], layout.held_cols, self._limits, base,
+                                  self._view, gm, *(self._fk if fk else _NO_FK), joints)
                 except TypeError:  # an action's arrays of other types: the path after
                     done = -2
                 if done < 0:
                     rows.append(row)  # not handed out
                 else:
                     sole._last_good = last_good  # Action.keep_good, inlined
+                    if added:
+                        added[0]._last_good = added_good[0]
+                        if len(added) == 2:
+                            added[1]._last_good = added_good[1]
                     layout.tracks[0].rotvec = None  # as _blend does for a sole location
                     # (1: the kinematics ran, with the joints copied; 2: within the bound)
                     fk_done = self._fk_done = (done & 1) == 1
@@ -757,7 +825,7 @@ class Agent:
                     if cached[5] == 0.0:
                         self._held_gm = base_gm
                     self._blend_gm = base_gm
-                    self._sole_weight = (self.frames, sole, scope, cached[8])
+                    self._sole_weight = (self.frames, sole, scope, cached[8], offsets)
         if done < 0:
             pieces = [*map(_VALUES, blended), self._held_dof]  # _gather, inlined
             movers = offsets.movers
@@ -1011,9 +1079,12 @@ class Agent:
                                            strict=True))
         return outputs
 
-    def _added_weights(self, offsets: _Offsets) -> np.ndarray:
-        """The added actions' effective weights one after the other (written into their
-        scopes as :meth:`_add` does: anew only when their trajectory's weights change)."""
+    @staticmethod
+    def _refresh_added(offsets: _Offsets) -> None:
+        """The added actions' effective weights written into their scopes (not mixed
+        with anything: own weight = effective weight), anew only when their trajectory's
+        weights change, and their largest (:attr:`_Offsets.added_max`, for
+        :meth:`effective_weights`) when it is known without a numpy call a frame."""
         generations = offsets.generations
         for i, (action, start, end) in enumerate(offsets.added_spans):
             scope = action.scope
@@ -1021,27 +1092,26 @@ class Agent:
             if type(trajectory) is not WeightTrajectory and not getattr(
                     type(trajectory), "counts_changes", False):
                 scope.effective[:] = trajectory.current[: end - start]
+                offsets.added_max[i] = None  # (written every frame: not kept)
             elif generations[i] != trajectory.generation:
-                scope.effective[:] = trajectory.current[: end - start]
+                effective = scope.effective
+                effective[:] = trajectory.current[: end - start]
                 generations[i] = trajectory.generation
+                offsets.added_max[i] = float(_max(effective)) if effective.size else 0.0
+                offsets.added_scopes[i] = scope
+
+    def _added_weights(self, offsets: _Offsets) -> np.ndarray:
+        """The added actions' effective weights one after the other (written into their
+        scopes: :meth:`_refresh_added`)."""
+        self._refresh_added(offsets)
         return _concatenate(list(map(_EFFECTIVE, offsets.added)))
 
     def _add(self, out: np.ndarray, offsets: _Offsets, everything: np.ndarray) -> None:
         """Equation 1's added mode on top of the blended ``out``, in place."""
-        generations = offsets.generations
-        for i, (action, start, end) in enumerate(offsets.added_spans):
-            # not mixed with anything: own weight = effective weight (written again
-            # only when the trajectory's weights change)
+        self._refresh_added(offsets)
+        for action, start, end in offsets.added_spans:
             scope = action.scope
-            effective = scope.effective
-            trajectory = scope.trajectory
-            if type(trajectory) is not WeightTrajectory and not getattr(
-                    type(trajectory), "counts_changes", False):
-                effective[:] = trajectory.current[: end - start]
-            elif generations[i] != trajectory.generation:
-                effective[:] = trajectory.current[: end - start]
-                generations[i] = trajectory.generation
-            out[scope.dof] += effective * everything[start:end]
+            out[scope.dof] += scope.effective * everything[start:end]
 
     def _correct(self, posture: Posture) -> Posture:
         """Run the corrections in order; a failing one is counted and skipped."""
@@ -1072,6 +1142,7 @@ class Agent:
         # (its effective weights are written only with those; no numpy call here).
         memo = self._sole_weight
         sole = memo[1] if memo is not None and memo[0] == self.frames else None
+        offsets = memo[4] if sole is not None else None  # and its added actions' weights
         for name, action in self.actions.items():
             if not action.running:
                 out[name] = 0.0
@@ -1080,6 +1151,12 @@ class Agent:
             if action is sole and scope is memo[2]:
                 out[name] = memo[3]
                 continue
+            if offsets is not None:
+                i = offsets.added_index.get(action)
+                if i is not None and offsets.added_max[i] is not None and \
+                        scope is offsets.added_scopes[i]:
+                    out[name] = offsets.added_max[i]
+                    continue
             effective = scope.effective
             w = float(_max(effective)) if effective.size else 0.0
             if scope.drives_location and scope.gm_effective > w:  # max(w, gm_effective)

@@ -30,6 +30,7 @@ from test_frame_equivalence import (
 )
 
 from mocapd import jit
+from mocapd.actions.nod import NodAction
 from mocapd.animation import agent as agent_module
 from mocapd.animation.agent import Agent, _frame_kernel, _sole_frame_kernel, update_agents
 from mocapd.mocap.availability import AvailabilityTrajectory
@@ -161,6 +162,75 @@ def test_the_usual_frame_gives_the_reference_frames(human, whole, seed, fk_path)
     assert usual > 20 if fk_path == "jit" else usual == 0  # the usual frame ran (JIT on)
 
 
+def _layered_agents(human, seed):
+    """:func:`_daemon_agents` with breathing and an endless nod added on top of the body
+    (the daemon's layered frame), the nod's values now and then NaN."""
+    (fast, reference), rng = _daemon_agents(human, True, seed)
+    bad_nod = set(rng.choice(400, size=10, replace=False).tolist())
+    for agent in (fast, reference):
+        agent.create_action("breathing", "breath")
+        nod = agent.add_action(_BadNod("nod", human, bad=bad_nod))
+        nod.set_params(count=0)
+        agent.start("breath", duration=0.0)
+        agent.start("nod", duration=0.0, mode="added")
+    return (fast, reference), rng
+
+
+class _BadNod(NodAction):
+    """A nod whose values are NaN at the calls listed."""
+
+    kind = "bad-nod-eq"
+
+    def __init__(self, name, skeleton, bad=()):
+        self.bad, self.calls = set(bad), 0
+        super().__init__(name, skeleton)
+
+    def generate(self, t):
+        self.calls += 1
+        super().generate(t)
+        if self.calls in self.bad:
+            self.scope.values[0] = np.nan
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_layered_usual_frame_gives_the_reference_frames(human, seed, fk_path) -> None:
+    """The usual frame with one or two added actions (their fades, stops, restarts and
+    NaN values among the body's own troubles) gives the reference frames, and the
+    effective weights it reports without a numpy call are the reference's."""
+    (fast, reference), rng = _layered_agents(human, seed)
+    layered = 0
+    for frame in range(420):
+        t = frame / 64.0
+        roll = rng.uniform()
+        if roll < 0.04:
+            _run_commands((fast, reference), [_daemon_command(rng)])
+        elif roll < 0.08:
+            name = str(rng.choice(["breath", "nod"]))
+            duration = float(rng.choice([0.0, 0.1]))
+            if fast.actions[name].running:
+                command = ("modify", name, {"weight": float(rng.choice([1.0, 0.4])),
+                                            "duration": duration})
+                if rng.uniform() < 0.4:
+                    command = ("stop", name, {"duration": duration})
+            else:
+                kwargs = {"duration": duration} | ({"mode": "added"} if name == "nod"
+                                                   else {})
+                command = ("start", name, kwargs)
+            _run_commands((fast, reference), [command])
+        if frame % 50 == 25:
+            _run_commands((fast, reference), [
+                ("stop", name, {"duration": 0.0}) for name in ("arm", "glitch")
+                if fast.actions[name].state.value in ("starting", "active")])
+        if frame % 50 == 35 and not fast.actions["body"].running:
+            _run_commands((fast, reference), [("start", "body", {"duration": 0.0})])
+        a, b = fast.update(t), reference.update(t)
+        memo = fast._sole_weight
+        if memo is not None and memo[0] == fast.frames:
+            layered += bool(memo[4].added)
+        _compare(fast, reference, a, b, frame)
+    assert layered > 20 if fk_path == "jit" else layered == 0
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_general_scripts_give_the_reference_frames(human, seed, fk_path) -> None:
     rng = np.random.default_rng(100 + seed)
@@ -231,9 +301,10 @@ def test_a_restarted_action_failing_at_once_holds_its_old_last_good(human, fk_pa
 
 
 def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
-    """On random inputs (-0s, values beyond the limits, any location layout): what
-    the gather then :func:`_frame_kernel` give, to the bit; nothing written but -1 for a
-    NaN or infinity anywhere, -2 for lengths that do not match."""
+    """On random inputs (-0s, values beyond the limits, any location layout, none, one
+    or two added actions): what the gather then :func:`_frame_kernel` give, to the bit;
+    nothing written but -1 for a NaN or infinity anywhere, -2 for lengths that do not
+    match."""
     monkeypatch.delenv(jit.ENV, raising=False)
     if not jit.enabled():
         pytest.skip("numba is not importable")
@@ -271,7 +342,20 @@ def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
             held[int(rng.integers(n))] = np.inf
         elif bad == 3:
             gm[int(rng.integers(4)), int(rng.integers(4))] = -np.inf
-        gathered = np.full(k + n + 16, 7.0)
+        added = []  # (values, effective weights, DOF) of each added action
+        for _ in range(case % 3):
+            size = int(rng.integers(1, 9))
+            added.append((rng.normal(size=size), rng.uniform(size=size),
+                          rng.choice(n, size=size, replace=False).astype(np.intp)))
+        if bad == 4 and added:
+            added[-1][0][int(rng.integers(added[-1][0].size))] = np.nan
+        (a, a_w, _), (b, b_w, _) = (added + [(np.zeros(0), np.zeros(0), None)] * 2)[:2]
+        if case % 8 == 3 and added:  # an added action's values of another layout
+            a = np.repeat(a, 2)[::2]
+        added_dof = np.concatenate([np.zeros(0, dtype=np.intp)] + [d for _, _, d in added])
+        added_weights = np.full(added_dof.size, 7.0)
+        width = k + n + 16 + added_dof.size
+        gathered = np.full(width, 7.0)
         out, gm_out, view = np.full(n, 7.0), np.full((4, 4), 7.0), np.full(n + 16, 7.0)
         held_in = held.copy()
         fk = fk_args if case % 2 else (np.zeros(0, dtype=np.intp), 0,
@@ -281,21 +365,23 @@ def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
         joints = np.full((n_joints, 3), 7.0)
         if case % 4 == 1:  # the bound without joints (a state's kinematics of its own)
             joints = np.full((0, 3), 7.0)
-        done = sole(values, held, gm, gathered, weights, cols, limits, out, view, gm_out,
-                    *fk, joints)
-        if bad in (1, 2, 3):
+        done = sole(values, held, gm, a, a_w, b, b_w, added_dof, added_weights, gathered,
+                    weights, cols, limits, out, view, gm_out, *fk, joints)
+        if bad in (1, 2, 3) or (bad == 4 and added):
             assert done == -1
             assert (gathered == 7.0).all() and (out == 7.0).all() and (view == 7.0).all()
             assert (gm_out == 7.0).all() and held.tobytes() == held_in.tobytes()
-            assert (joints == 7.0).all()
+            assert (joints == 7.0).all() and (added_weights == 7.0).all()
             continue
-        want_gathered = np.concatenate((values, held_in, gm.reshape(16)))
+        want_gathered = np.concatenate((values, held_in, gm.reshape(16), a, b))
         _same_bytes(gathered, want_gathered, f"gathered {case}")
         want_out, want_gm, want_view = np.empty(n), np.empty((4, 4)), np.full(n + 16, 7.0)
         want_held = held_in.copy()
-        want_done = frame(want_gathered.copy(), weights, cols, want_held,
-                          np.zeros(0, dtype=np.intp), np.zeros(0), k + n + 16, limits,
-                          want_out, want_view, True, gm, want_gm, *fk)
+        want_weights = np.concatenate((a_w, b_w))
+        _same_bytes(added_weights, want_weights, f"added weights {case}")
+        want_done = frame(want_gathered.copy(), weights, cols, want_held, added_dof,
+                          want_weights, k + n + 16, limits, want_out, want_view, True, gm,
+                          want_gm, *fk)
         assert done & 1 == int(want_done), case
         if done & 1:  # the joints the kinematics state gives from those globals
             _same_bytes(joints, fk[4][:3, 3, :joints.shape[0]].T.copy(), f"joints {case}")
@@ -313,6 +399,12 @@ def test_the_sole_kernel_is_the_frame_kernel(human, monkeypatch) -> None:
         _same_bytes(gm_out, want_gm, f"gm {case}")
         _same_bytes(view, want_view, f"view {case}")
         _same_bytes(held, want_held, f"held {case}")
-    assert sole(np.zeros(3), np.zeros(n), np.eye(4), np.zeros(3 + n + 15), np.zeros(3 + n),
-                np.zeros(3 + n, dtype=np.intp), limits, np.zeros(n), np.zeros(n + 16),
-                np.zeros((4, 4)), *fk_args, np.zeros((0, 3))) == -2
+    none = np.zeros(0)
+    for gathered_size, a_size, a_w_size, dof_size in ((3 + n + 15, 0, 0, 0),
+                                                      (3 + n + 18, 2, 1, 2),
+                                                      (3 + n + 18, 2, 2, 1)):
+        assert sole(np.zeros(3), np.zeros(n), np.eye(4), np.zeros(a_size), np.zeros(a_w_size),
+                    none, none, np.zeros(dof_size, dtype=np.intp), np.zeros(dof_size),
+                    np.zeros(gathered_size), np.zeros(3 + n), np.zeros(3 + n, dtype=np.intp),
+                    limits, np.zeros(n), np.zeros(n + 16), np.zeros((4, 4)), *fk_args,
+                    np.zeros((0, 3))) == -2
