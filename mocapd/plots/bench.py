@@ -5,6 +5,8 @@ Every number of the benchmark's JSON whose key (or an enclosing key) names a uni
 bar, grouped in one panel per unit on a log axis (a run's figures span decades); the
 committed reference figure of the same key, when there is one, is drawn beside it in a
 lighter shade. Other numbers (counts, versions, load averages) are left to the JSON.
+A reference of another setup (another :data:`SETUP_KEYS` value: the latency benchmark's
+rig or actions, say) is not drawn: the title names what differs.
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ from mocapd.plots.canvas import new_figure, save
 UNITS = {"_us": "microseconds", "_ms": "milliseconds", "_per_s": "per second",
          "_msg_s": "messages per second", "_hz": "Hz", "_bytes": "bytes", "_mm": "mm",
          "_deg": "degrees", "_s": "seconds"}
+
+#: top-level keys that say what a run measured: a reference differing in one is not drawn
+SETUP_KEYS = ("rig", "actions", "handoff", "device")
 
 #: Figure width in pixels; the height grows with the bars.
 WIDTH_PX = 1200
@@ -55,6 +60,15 @@ def size_px(n_bars: int, n_panels: int) -> tuple[int, int]:
     return WIDTH_PX, max(400, 90 + 70 * n_panels + 22 * n_bars)
 
 
+def setup_differences(result: Mapping[str, Any], reference: Mapping[str, Any]
+                      ) -> list[str]:
+    """The :data:`SETUP_KEYS` on which ``reference`` measured something else than
+    ``result`` (a key the run has and the reference lacks differs too), as
+    ``key: run's / reference's``."""
+    return [f"{key}: {result[key]} / {reference.get(key, 'not said')}"
+            for key in SETUP_KEYS if key in result and reference.get(key) != result[key]]
+
+
 def benchmark_figure(path: str | Path, name: str, result: Mapping[str, Any],
                      reference: Mapping[str, Any] | None = None) -> Path | None:
     """Write the figure of benchmark ``name`` to ``path``; None (nothing written) when its
@@ -62,7 +76,8 @@ def benchmark_figure(path: str | Path, name: str, result: Mapping[str, Any],
     latest = figures(result)
     if not latest:
         return None
-    ref = figures(reference) if reference else {}
+    differs = setup_differences(result, reference) if reference else []
+    ref = figures(reference) if reference and not differs else {}
     n_bars = sum(len(v) for v in latest.values())
     fig = new_figure(*size_px(n_bars, len(latest)))
     axes = fig.subplots(len(latest), 1, squeeze=False,
@@ -85,5 +100,6 @@ def benchmark_figure(path: str | Path, name: str, result: Mapping[str, Any],
         ax.set_xlabel(UNITS[unit] + " (log scale)")
         ax.grid(True, axis="x", alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"benchmark {name}")
+    fig.suptitle(f"benchmark {name}" + (f" (reference not drawn, another setup: "
+                                         f"{'; '.join(differs)})" if differs else ""))
     return save(fig, path)

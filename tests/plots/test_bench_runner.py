@@ -141,6 +141,17 @@ def test_a_unit_is_the_nearest_key_that_names_one():
         "_s": {"wait_s": 0.5}}
 
 
+def test_a_reference_of_another_setup_is_named_not_compared() -> None:
+    run = {"rig": "performer", "actions": "layered", "median_us": 900.0}
+    assert bench.setup_differences(run, {"rig": "performer", "actions": "layered"}) == []
+    assert bench.setup_differences(run, {"rig": "performer"}) == [
+        "actions: layered / not said"]
+    assert bench.setup_differences(run, {"rig": "static", "actions": "live"}) == [
+        "rig: performer / static", "actions: layered / live"]
+    # a key the run does not have says nothing about the reference
+    assert bench.setup_differences({"median_us": 1.0}, {"rig": "static"}) == []
+
+
 def test_an_unknown_benchmark_is_one_line_with_a_suggestion(tiny):
     done = _run("--benchmarks", str(tiny), "tiny_ax")
     assert done.returncode == 2
