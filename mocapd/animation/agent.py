@@ -93,7 +93,8 @@ _NO_ROWS = np.zeros((0, 0, 0))
 
 
 class _NoScope:
-    """The usual frame's second added action when there is one: nothing."""
+    """Stands in for the second added action of a usual frame that has only one: no
+    values, no weights."""
 
     values = effective = _NO_WEIGHTS
 
