@@ -1152,14 +1152,13 @@ class Agent:
             if action is sole and scope is memo[2]:
                 out[name] = memo[3]
                 continue
-            if offsets is not None:
-                i = offsets.added_index.get(action)
-                if i is not None and offsets.added_max[i] is not None and \
-                        scope is offsets.added_scopes[i]:
-                    out[name] = offsets.added_max[i]
-                    continue
-            effective = scope.effective
-            w = float(_max(effective)) if effective.size else 0.0
+            i = None if offsets is None else offsets.added_index.get(action)
+            if i is not None and offsets.added_max[i] is not None and \
+                    scope is offsets.added_scopes[i]:
+                w = offsets.added_max[i]  # (max(effective), kept as it was written)
+            else:
+                effective = scope.effective
+                w = float(_max(effective)) if effective.size else 0.0
             if scope.drives_location and scope.gm_effective > w:  # max(w, gm_effective)
                 w = scope.gm_effective
             out[name] = w

@@ -192,7 +192,8 @@ def test_a_kernel_without_a_cache_place_is_compiled_uncached(
     failing."""
     numba = pytest.importorskip("numba")
     caching = importlib.import_module("numba.core.caching")
-    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
+    impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl  # (renamed in 0.6x)
+    monkeypatch.setattr(impl, "_locator_classes", [])
 
     def twice(x):
         return 2 * x

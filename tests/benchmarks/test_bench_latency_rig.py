@@ -60,10 +60,10 @@ def test_rig_config(tmp_path: Path, rig: str) -> None:
 
 
 @pytest.mark.parametrize("actions", sorted(bench_latency.ACTIONS))
-def test_the_agent_of_each_set_of_actions_is_built_as_the_daemon_builds_it(
+def test_the_daemons_config_reader_takes_each_set_of_actions(
         tmp_path: Path, actions: str) -> None:
-    """The daemon's own config reader takes the rig, and the agent it makes runs live
-    mocap alone or with breathing and the nod added to it (all started)."""
+    """The daemon's own config reader takes the rig, and its agent is configured with
+    live mocap alone or with breathing and the nod added to it (all started)."""
     path = bench_latency._rig(tmp_path, "/dev/null", "tcp://127.0.0.1:1",
                               "tcp://127.0.0.1:2", rig="performer", actions=actions)
     config = load_config(path)
