@@ -15,10 +15,12 @@ $(STAMP): pyproject.toml setup.py
 	PYTHONWARNINGS="ignore:Editable installation" $(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-## make test: lint, then the whole test suite (well under 10 minutes on 2 cores)
+## make test: lint, then the whole test suite (well under 10 minutes on 2 cores), its
+## tests shared among TEST_WORKERS processes (pytest-xdist; 1: all in one process)
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS))
 
 ## make demo: the main job on the embedded default, no hardware needed; the 3D viewer's
 ## URL is printed first (open it in a browser)
