@@ -20,6 +20,11 @@ sleeps. Figures: per item and idle length the median of the samples (us). The it
 - ``Subscriber.recv``: a ``mocapd.protocol.Subscriber`` decoding one posture of the
   latency rig's shape (the client's own per-posture work, no socket).
 
+Then what a frame's idle costs when the item ran once shortly before (a warm-up, as
+``Subscriber(warm_up=True)`` does before a posture is due): each sample idles 15.6 ms in
+all, the item running once 0.5 ms or 2 ms before its end; and, for comparison, the core
+kept busy instead (a spin over the last 0.5 ms, the item not run before).
+
 JSON to ``benchmarks/results/latest/cold.json``.
 
     python benchmarks/bench_cold.py [--samples 60]
@@ -52,6 +57,10 @@ from mocapd.protocol import Subscriber  # noqa: E402
 IDLE_MS = (0.0, 0.2, 1.0, 4.0, 15.6)
 #: arguments of the many-argument kernel (the solver's kernel takes 35)
 MANY = 35
+#: what precedes a timed run in the warm-up figures: the ms before the end of the 15.6 ms
+#: idle at which the item runs once (0: none), and whether that last stretch spins
+WARM_UPS = {"run 0.5 ms before": (0.5, False), "run 2 ms before": (2.0, False),
+            "spin the last 0.5 ms": (0.5, True)}
 
 
 def _empty() -> None:
@@ -106,8 +115,9 @@ def _kernels() -> dict[str, Callable[[], object]]:
 
 def _subscriber(calls: int) -> Callable[[], object]:
     frames = bench_protocol._daemon_frames(256, False)
+    # (no warm-up of its own: the warm-up figures run it themselves)
     sub = Subscriber("tcp://127.0.0.1:1", agents=["alice"], topics=["posture"],
-                     keep_all=True)
+                     keep_all=True, warm_up=False)
     sub._single = bench_protocol._Frames(frames * (calls // len(frames) + 2))
     sub.recv(1.0)
     return lambda: sub.recv(1.0)
@@ -117,7 +127,8 @@ def measure(samples: int) -> dict:
     small, glue = _numpy_items()
     items: dict[str, Callable[[], object]] = {
         "python call": _empty, "one numpy call": small, "15 numpy calls": glue,
-        **_kernels(), "Subscriber.recv": _subscriber(samples * len(IDLE_MS))}
+        **_kernels(),
+        "Subscriber.recv": _subscriber(samples * (len(IDLE_MS) + 2 * len(WARM_UPS)))}
     wake_r, wake_w = os.pipe()
     clock = time.perf_counter_ns
     figures: dict[str, dict[str, float]] = {name: {} for name in items}
@@ -137,6 +148,7 @@ def measure(samples: int) -> dict:
                 f"{n} {statistics.median(v):.1f}" for n, v in taken.items()), flush=True)
             for name, values in taken.items():
                 figures[name][f"idle {idle_ms:g} ms"] = round(statistics.median(values), 1)
+        warmed = _warm_ups(items, samples, wake_r, clock)
     finally:
         os.close(wake_r)
         os.close(wake_w)
@@ -144,7 +156,38 @@ def measure(samples: int) -> dict:
             "jit": bool(_kernels()),
             "idle_ms": list(IDLE_MS),
             "median_us": figures,
+            "after_a_warm_up_median_us": warmed,
             "load_average_1_5_15_min": [round(x, 2) for x in load_before]}
+
+
+def _warm_ups(items: dict[str, Callable[[], object]], samples: int, wake: int,
+              clock: Callable[[], int]) -> dict[str, dict[str, float]]:
+    """Per item and :data:`WARM_UPS` entry, the median run (us) after a 15.6 ms idle
+    whose end is that entry's."""
+    idle_s = IDLE_MS[-1] / 1e3
+    taken = {name: {way: [] for way in WARM_UPS} for name in items}
+    for i in range(samples * len(items) * len(WARM_UPS)):
+        name = list(items)[i % len(items)]
+        way = list(WARM_UPS)[(i // len(items)) % len(WARM_UPS)]
+        before_ms, spin = WARM_UPS[way]
+        fn = items[name]
+        select.select([wake], [], [], idle_s - before_ms / 1e3)
+        if spin:
+            end = clock() + int(before_ms * 1e6)
+            while clock() < end:
+                pass
+        else:
+            fn()
+            select.select([wake], [], [], before_ms / 1e3)
+        t0 = clock()
+        fn()
+        taken[name][way].append((clock() - t0) / 1e3)
+    figures = {name: {way: round(statistics.median(v), 1) for way, v in row.items()}
+               for name, row in taken.items()}
+    print("after a 15.6 ms idle: " + "; ".join(
+        f"{name} " + ", ".join(f"{way} {v}" for way, v in row.items())
+        for name, row in figures.items()), flush=True)
+    return figures
 
 
 def main() -> int:
@@ -162,6 +205,10 @@ def main() -> int:
           + "".join(f"{i:>8g}" for i in IDLE_MS))
     for name, row in result["median_us"].items():
         print(f"{name:{width}} " + "".join(f"{row[f'idle {i:g} ms']:>8}" for i in IDLE_MS))
+    print(f"\n{'median us after 15.6 ms, ending:':{width}} "
+          + "".join(f"{way:>22}" for way in WARM_UPS))
+    for name, row in result["after_a_warm_up_median_us"].items():
+        print(f"{name:{width}} " + "".join(f"{row[way]:>22}" for way in WARM_UPS))
     print(f"figures: {args.out}")
     return 0
 

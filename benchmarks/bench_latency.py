@@ -18,6 +18,10 @@ both added (the full pipeline the latency targets name); ``live`` is live mocap 
 the agent of the figures before 2026-12-24 night (its one-action frame is the agent's
 shortest path).
 
+The client (``--client-warm-up``, recorded in the JSON): ``on`` (the default, as
+``Subscriber``'s) decodes the last posture again, unused, shortly before the next is due
+(``Subscriber(warm_up=True)``); ``off`` does not (as in every earlier figure).
+
 Measured per posture:
 
 - ``end_to_end``: from the simulator's write of the frame's last bytes to the pty (its
@@ -38,7 +42,7 @@ Measured per posture:
   report gives the pipeline's end-to-end figures over the floor's (``ratio_to_floor``).
 
 Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--rig performer|static]
-[--actions layered|live] [--out FILE]``.
+[--actions layered|live] [--client-warm-up on|off] [--out FILE]``.
 Writes ``benchmarks/results/latest/latency.json``. Figures depend on the machine's load.
 """
 
@@ -294,11 +298,12 @@ def _stats(values_us: list[float]) -> dict[str, float]:
             "max_us": round(float(a.max()), 1)}
 
 
-def subscribe(endpoint: str, seconds: float) -> int:
+def subscribe(endpoint: str, seconds: float, warm_up: bool = True) -> int:
     """The client process: a keep-all subscriber that prints, per frame-driven posture,
     its stamps and the time it held the decoded posture (one JSON object on stdout)."""
     rows = []
-    with Subscriber.recorder(endpoint, agents=["alice"], topics=("posture",)) as sub:
+    with Subscriber.recorder(endpoint, agents=["alice"], topics=("posture",),
+                             warm_up=warm_up) as sub:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:  # the stream has started
             msg = sub.recv(0.5)
@@ -461,7 +466,8 @@ class Unplugger:
 
 
 def measure(seconds: float, handoff: str = "loop", resets: bool = False,
-            rig: str = "performer", actions: str = "layered") -> dict:
+            rig: str = "performer", actions: str = "layered",
+            client_warm_up: bool = True) -> dict:
     tap = WriteLog()
     moving = rig == "performer"
     sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap, ert=moving,
@@ -479,7 +485,8 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
                                       actions))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=die_with_parent)
-    client = _child("--subscriber", publish, "--seconds", str(seconds))
+    client = _child("--subscriber", publish, "--seconds", str(seconds),
+                    *(() if client_warm_up else ("--no-warm-up",)))
     writer = FloorWriter(FLOOR_RATE_HZ).start()
     floor_endpoint = free_tcp_endpoint()
     relay = _child("--floor-relay", writer.path, floor_endpoint)
@@ -551,6 +558,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         "rig_description": RIGS[rig],
         "actions": actions,
         "actions_description": ACTIONS_DESCRIPTION[actions],
+        "client_warm_up": client_warm_up,
         "handoff": handoff,
         "other_device_unplug_cycles": unplugger.cycles if unplugger else None,
         "transport": "ZeroMQ over loopback TCP (127.0.0.1)",
@@ -583,7 +591,8 @@ def _summary(result: dict) -> str:
     p, f = result["end_to_end_sim_write_to_decoded_posture"], result["floor_pty_select_pub_sub"]
     r = result["ratio_to_floor"]
     cycles = result["other_device_unplug_cycles"]
-    lines = [f"rig {result['rig']}, actions {result['actions']}, hand-off "
+    lines = [f"rig {result['rig']}, actions {result['actions']}, client warm-up "
+             f"{'on' if result['client_warm_up'] else 'off'}, hand-off "
              f"{result['handoff']}, load average "
              f"{result['load_average_1_5_15_min']}"
              + (f", another device unplugged {cycles} times meanwhile" if cycles else ""),
@@ -613,6 +622,10 @@ def main() -> int:
     parser.add_argument("--actions", choices=tuple(ACTIONS), default="layered",
                         help="layered: live mocap with breathing and a nod added (the "
                              "default); live: live mocap alone (the earlier figures' agent)")
+    parser.add_argument("--client-warm-up", choices=("on", "off"), default="on",
+                        help="on: the client's Subscriber warms its decode up before each "
+                             "posture is due (its default); off: it does not (as in every "
+                             "earlier figure)")
     parser.add_argument("--resets", action="store_true",
                         help="a second Flock in the daemon is unplugged and replugged every "
                              "0.5 s while the first one's latency is measured")
@@ -620,14 +633,16 @@ def main() -> int:
     parser.add_argument("--floor-relay", nargs=2, metavar=("PTY", "ENDPOINT"),
                         help=argparse.SUPPRESS)
     parser.add_argument("--floor-subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
+    parser.add_argument("--no-warm-up", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.subscriber:
-        return subscribe(args.subscriber, args.seconds)
+        return subscribe(args.subscriber, args.seconds, not args.no_warm_up)
     if args.floor_relay:
         return floor_relay(*args.floor_relay)
     if args.floor_subscriber:
         return floor_subscribe(args.floor_subscriber, args.seconds)
-    result = measure(args.seconds, args.handoff, args.resets, args.rig, args.actions)
+    result = measure(args.seconds, args.handoff, args.resets, args.rig, args.actions,
+                     args.client_warm_up == "on")
     text = json.dumps(result, indent=2)
     print(text)
     print(_summary(result), file=sys.stderr)

@@ -222,8 +222,9 @@ def bench_subscriber_decode(calls: int = 400) -> dict[str, float]:
             ("posture_128dof_with_joints", _daemon_frames(256, True)),
             ("sensors_12", [sensors.encode(make_sensors(70_000 + i)) for i in range(256)])):
         for variant in ("general", "template"):
+            # (no warm-up: the decode itself is timed, cold and hot)
             sub = Subscriber("tcp://127.0.0.1:1", agents=["alice"],
-                             topics=["posture", "sensors"], keep_all=True)
+                             topics=["posture", "sensors"], keep_all=True, warm_up=False)
             try:
                 if variant == "general":
                     sub.decoder = _GeneralDecoder(sub.max_frame_size)

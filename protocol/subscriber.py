@@ -10,6 +10,7 @@ is never conflated away by the postures that follow it.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import struct
 import time
@@ -36,6 +37,13 @@ DEFAULT_PUB_ENDPOINT = "tcp://127.0.0.1:7701"
 RECORDER_RCVHWM = 1_000_000
 #: Minimum seconds between two ``get_skeleton`` requests for the same agent.
 SKELETON_RETRY_S = 1.0
+#: How long before a posture stream's next posture is due ``recv`` decodes the stream's
+#: last frame again, unused, when it is waiting anyway (``warm_up``): at a tracker's
+#: 60-120 Hz the decode's code and data are gone from the caches between two postures,
+#: and the real one then runs on warm ones (docs/performance.md). Seconds.
+WARM_UP_LEAD_S = 0.002
+#: Gaps between two postures of a topic longer than this are a pause, not its interval.
+WARM_UP_MAX_INTERVAL_S = 0.5
 
 
 @dataclass(slots=True)
@@ -89,6 +97,13 @@ class Subscriber:
     ``restarts`` (sequence went back: the publisher restarted); ``errors`` by field of the
     first defect (bad frames are logged, counted and skipped).
 
+    ``warm_up`` (one socket only, so not with ``conflate``): while ``recv`` waits, about
+    :data:`WARM_UP_LEAD_S` before a posture stream's next posture is due (its last one's
+    arrival plus its interval), it decodes the stream's last frame once more and drops
+    the result, so that the posture that comes next is decoded on warm caches (about
+    half the time of a decode after a frame's idle). It changes no message, counter or
+    cache; ``warmed`` counts those decodes.
+
     Not thread-safe (ZeroMQ sockets are not): use and close it from one thread.
     """
 
@@ -106,6 +121,7 @@ class Subscriber:
         control: Any = None,
         curve: ClientKeys | str | os.PathLike[str] | None = None,
         max_frame_size: int = MAX_FRAME_SIZE,
+        warm_up: bool = True,
     ) -> None:
         if conflate and keep_all:
             raise ValueError("conflate (latest-only) and keep_all (recorder) exclude each other")
@@ -135,6 +151,15 @@ class Subscriber:
         self._single: zmq.Socket | None = None
         self._rcvtimeo = -1
         self._closed = False
+        self.warm_up = warm_up
+        #: the decodes done to warm the caches (``warm_up``)
+        self.warmed = 0
+        #: posture topic -> (its last fast-path arrival, monotonic s; its interval or 0.0)
+        self._arrivals: dict[str, tuple[float, float]] = {}
+        #: when to warm up (monotonic s; inf: not now), and the frame and template then
+        self._warm_at = math.inf
+        self._warm_frame: bytes = b""
+        self._warm_template: _Template | None = None
         try:
             self._open(self._filters(agents, topics))
         except BaseException:
@@ -261,6 +286,8 @@ class Subscriber:
         remaining = timeout
         while True:
             if sock is not None:
+                if self._warm_at != math.inf and self.warm_up:
+                    remaining = self._warm_until_due(sock, deadline, remaining)
                 # recv_frame's one-socket receive written out: a function less per message
                 # (and max(0, ...) as a comparison: a builtin call less, run cold at 64 Hz)
                 if remaining is None:
@@ -301,6 +328,8 @@ class Subscriber:
             else:
                 decoder.fast += 1
                 topic = template.topic
+                if self.warm_up and sock is not None:
+                    self._arrived(topic, frame, template)
                 seq = body.seq
                 self.received[topic] += 1
                 last = self._last_seq.get(topic)
@@ -328,6 +357,55 @@ class Subscriber:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0:
                     return None
+
+    def _arrived(self, topic: str, frame: bytes, template: _Template) -> None:
+        """A posture ``frame`` of ``topic`` read by ``template`` has come: its stream's
+        interval, and when to warm up for the next one (on ``recv``'s clock)."""
+        now = time.monotonic()
+        last = self._arrivals.get(topic)
+        interval = 0.0
+        if last is not None:
+            gap = now - last[0]
+            if 0.0 < gap < WARM_UP_MAX_INTERVAL_S:
+                interval = gap if last[1] == 0.0 else 0.9 * last[1] + 0.1 * gap
+        self._arrivals[topic] = (now, interval)
+        # (a stream faster than twice the lead keeps its caches warm by itself)
+        if interval > 2.0 * WARM_UP_LEAD_S:
+            self._warm_at = now + interval - WARM_UP_LEAD_S
+            self._warm_frame = frame
+            self._warm_template = template
+        else:
+            self._warm_at = math.inf
+
+    def _warm_until_due(self, sock: zmq.Socket, deadline: float | None,
+                        remaining: float | None) -> float | None:
+        """Wait on ``sock`` until the warm-up time (not past the caller's ``deadline``);
+        if no frame came by then, warm up. What is left of the caller's timeout."""
+        now = time.monotonic()
+        wait = self._warm_at - now
+        if wait <= 0.0 or (remaining is not None and wait >= remaining):
+            return remaining  # late already (the caller was busy), or the caller's sooner
+        self._warm_at = math.inf  # (once per posture)
+        if not sock.poll(int(wait * 1000.0)):
+            self._warm()
+        return None if deadline is None else max(0.0, deadline - time.monotonic())
+
+    def _warm(self) -> None:
+        """Decode the last posture frame again as ``recv`` does, and drop it."""
+        template = self._warm_template
+        if template is None:
+            return
+        try:
+            body = template.read(self._warm_frame)
+        except (IndexError, struct.error):
+            return
+        if body is not None:
+            joints = body.joints
+            Message(template.topic, topic_names.POSTURE, template.name, body.seq, body,
+                    self._warm_frame, 0, None, None, body.dof.astype(self.dtype),
+                    None if joints is None else joints.astype(self.dtype), body.actions,
+                    body.stamps, None)
+            self.warmed += 1
 
     def _accept(self, frame: bytes, received_ns: int | None = None,
                 received_wall: int | None = None) -> Message | None:

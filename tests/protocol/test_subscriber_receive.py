@@ -259,7 +259,7 @@ def test_sockets_give_what_the_frozen_receive_gave(ctx, conflate):
 
 
 class _FakeSocket:
-    """A single socket's ``recv`` and ``rcvtimeo``: the frames in turn, ``zmq.Again`` for
+    """A single socket's ``recv``, ``poll`` and ``rcvtimeo``: the frames in turn, ``zmq.Again`` for
     each None among them (a receive timeout); the receive timeouts set, in order."""
 
     def __init__(self, frames: list[bytes | None]) -> None:
@@ -279,6 +279,10 @@ class _FakeSocket:
         if frame is None:
             raise zmq.Again()
         return frame
+
+    def poll(self, timeout: int | None = None, flags: int = zmq.POLLIN) -> int:
+        """``zmq.POLLIN`` if a frame is next (not a receive timeout), else 0."""
+        return zmq.POLLIN if self.frames and self.frames[0] is not None else 0
 
 
 @pytest.mark.parametrize("options", [{}, {"dtype": np.float32}, {"control": "client"}])
@@ -302,7 +306,8 @@ def test_the_one_socket_receive_gives_what_the_frozen_recv_gave(monkeypatch, opt
     monkeypatch.setattr(time, "monotonic", monotonic)
     if "control" in options:
         options = {"control": _Control()}
-    new, old = _pair(**options)
+    # (no warm-up: its clock readings would move this virtual clock; its own tests)
+    new, old = _pair(warm_up=False, **options)
     for name in ("recv_frame", "recv"):
         setattr(old, name, types.MethodType(getattr(reference_subscriber_recv, name), old))
     real = [new._single, old._single]

@@ -116,7 +116,8 @@ def test_recv_over_random_and_damaged_frames(monkeypatch, dtype):
     monkeypatch.setattr(time, "monotonic", monotonic)
     rng = np.random.default_rng(int(np.dtype(dtype).itemsize) * 101)
     frames = _frames(rng)
-    new = Subscriber("tcp://127.0.0.1:1", topics=("posture",), dtype=dtype)
+    # (no warm-up: its clock readings would move the virtual clock; its own tests)
+    new = Subscriber("tcp://127.0.0.1:1", topics=("posture",), dtype=dtype, warm_up=False)
     old = Subscriber("tcp://127.0.0.1:1", topics=("posture",), dtype=dtype)
     _frozen(old)
     real = [new._single, old._single]
