@@ -18,7 +18,10 @@ both added (the full pipeline the latency targets name); ``live`` is live mocap 
 the agent of the figures before 2026-12-24 night (its one-action frame is the agent's
 shortest path).
 
-The client (``--client-warm-up``, recorded in the JSON): ``on`` (the default, as
+The daemon (``--daemon-warm-up``, recorded in the JSON): ``on`` (the default, as
+``[daemon] warm_up``'s) runs the agent's frame and its posture's encoding again, dropped,
+shortly before the next device frame is due; ``off`` does not (as in every earlier
+figure). The client (``--client-warm-up``, recorded in the JSON): ``on`` (the default, as
 ``Subscriber``'s) decodes the last posture again, unused, shortly before the next is due
 (``Subscriber(warm_up=True)``); ``off`` does not (as in every earlier figure).
 
@@ -42,7 +45,8 @@ Measured per posture:
   report gives the pipeline's end-to-end figures over the floor's (``ratio_to_floor``).
 
 Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--rig performer|static]
-[--actions layered|live] [--client-warm-up on|off] [--out FILE]``.
+[--actions layered|live] [--daemon-warm-up on|off] [--client-warm-up on|off]
+[--out FILE]``.
 Writes ``benchmarks/results/latest/latency.json``. Figures depend on the machine's load.
 """
 
@@ -227,7 +231,7 @@ _free_tcp_endpoint = free_tcp_endpoint
 
 
 def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "",
-         rig: str = "static", actions: str = "live") -> Path:
+         rig: str = "static", actions: str = "live", warm_up: bool = True) -> Path:
     """The daemon's config (and its calibration file, ``cal.json`` next to it) for rig
     ``rig`` of :data:`RIGS` (default ``static``, as for the scripts written before the
     performer rig; ``measure`` passes its own) and the agent's ``actions`` of
@@ -258,6 +262,7 @@ def _rig(tmp: Path, port: str, control: str, publish: str, extra: str = "",
         control = "{control}"
         publish = "{publish}"
         publish_sensors = false
+        warm_up = {"true" if warm_up else "false"}
         [[devices]]
         name = "flock"
         model = "flock"
@@ -467,7 +472,7 @@ class Unplugger:
 
 def measure(seconds: float, handoff: str = "loop", resets: bool = False,
             rig: str = "performer", actions: str = "layered",
-            client_warm_up: bool = True) -> dict:
+            client_warm_up: bool = True, daemon_warm_up: bool = True) -> dict:
     tap = WriteLog()
     moving = rig == "performer"
     sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap, ert=moving,
@@ -482,7 +487,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
     proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config",
                              str(_rig(tmp, port, control, publish,
                                       _other_device(other.path) if other else "", rig,
-                                      actions))],
+                                      actions, daemon_warm_up))],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=die_with_parent)
     client = _child("--subscriber", publish, "--seconds", str(seconds),
@@ -559,6 +564,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         "actions": actions,
         "actions_description": ACTIONS_DESCRIPTION[actions],
         "client_warm_up": client_warm_up,
+        "daemon_warm_up": daemon_warm_up,
         "handoff": handoff,
         "other_device_unplug_cycles": unplugger.cycles if unplugger else None,
         "transport": "ZeroMQ over loopback TCP (127.0.0.1)",
@@ -591,7 +597,8 @@ def _summary(result: dict) -> str:
     p, f = result["end_to_end_sim_write_to_decoded_posture"], result["floor_pty_select_pub_sub"]
     r = result["ratio_to_floor"]
     cycles = result["other_device_unplug_cycles"]
-    lines = [f"rig {result['rig']}, actions {result['actions']}, client warm-up "
+    lines = [f"rig {result['rig']}, actions {result['actions']}, warm-up: daemon "
+             f"{'on' if result['daemon_warm_up'] else 'off'}, client "
              f"{'on' if result['client_warm_up'] else 'off'}, hand-off "
              f"{result['handoff']}, load average "
              f"{result['load_average_1_5_15_min']}"
@@ -626,6 +633,10 @@ def main() -> int:
                         help="on: the client's Subscriber warms its decode up before each "
                              "posture is due (its default); off: it does not (as in every "
                              "earlier figure)")
+    parser.add_argument("--daemon-warm-up", choices=("on", "off"), default="on",
+                        help="on: the daemon runs each frame again shortly before the next "
+                             "is due ([daemon] warm_up, its default); off: it does not (as "
+                             "in every earlier figure)")
     parser.add_argument("--resets", action="store_true",
                         help="a second Flock in the daemon is unplugged and replugged every "
                              "0.5 s while the first one's latency is measured")
@@ -642,7 +653,7 @@ def main() -> int:
     if args.floor_subscriber:
         return floor_subscribe(args.floor_subscriber, args.seconds)
     result = measure(args.seconds, args.handoff, args.resets, args.rig, args.actions,
-                     args.client_warm_up == "on")
+                     args.client_warm_up == "on", args.daemon_warm_up == "on")
     text = json.dumps(result, indent=2)
     print(text)
     print(_summary(result), file=sys.stderr)

@@ -23,6 +23,7 @@ class BreathingAction(SpecialisedAction):
     """
 
     kind: ClassVar[str] = "breathing"
+    rehearsable = True  # (a function of the time: tests/animation/test_rehearse.py)
     modes: ClassVar[tuple[str, ...]] = (ADDED,)
     default_mode: ClassVar[str] = ADDED
     PARAMS: ClassVar[tuple[Param, ...]] = (

@@ -92,6 +92,7 @@ class KeyframeAction(SpecialisedAction):
     """
 
     kind: ClassVar[str] = "keyframe"
+    rehearsable = True  # (a function of the time: tests/animation/test_rehearse.py)
     modes: ClassVar[tuple[str, ...]] = (BLENDED,)
     #: Parameters that name files: a scenario resolves them relative to itself.
     PATH_PARAMS: ClassVar[tuple[str, ...]] = ("clip", "joint_map")

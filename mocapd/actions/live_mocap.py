@@ -259,6 +259,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
     """
 
     kind: ClassVar[str] = "live-mocap"
+    rehearsable = True  # (a frame at the same time, nothing fed: generate keeps it)
     needs_calibration: ClassVar[bool] = True
     modes: ClassVar[tuple[str, ...]] = (BLENDED,)
     PARAMS: ClassVar[tuple[Param, ...]] = (
@@ -346,6 +347,10 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         self._last_frame: SensorFrame | None = None
         self._frame_seen_at: dict[str, float] = {}
         self._new_frame: set[str] = set()
+        #: frames fed so far, and (time, frames fed) of the last frame made: a frame at
+        #: that time again with nothing fed since is that one (see :meth:`generate`)
+        self._fed = 0
+        self._generated: tuple[float, int] | None = None
         #: one device feeds the action (the usual case: generate()'s shortcut)
         self._one_device = len(self._gather) == 1
         # The newest readings per placement row: position, then orientation (one
@@ -493,6 +498,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
 
     def feed(self, frame: SensorFrame) -> None:
         """A new frame from one of this action's devices (others are ignored)."""
+        self._fed += 1
         pending = self._pending
         if pending is not None:
             self._new_frame.add(pending.device)   # (not seen by generate() yet)
@@ -711,6 +717,7 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 f"{self.profile.name!r} has {self.profile.segments}")
         self.calibration = calibration
         self._held_rot[:] = np.eye(3)
+        self._generated = None
         log.info("action %s: calibrated (%d sensors, worst residual %.2f deg)", self.name,
                  len(calibration.segments),
                  float(np.max(calibration.angular_residual_deg, initial=0.0)))
@@ -724,10 +731,12 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
                 "standing still in the reference posture) or load a calibration file")
         self.solver.reset()  # a new start publishes its first frame as it is
         self._solved_valid = None
+        self._generated = None
         super().start(*args, **kwargs)
 
     def on_params_changed(self, names: tuple[str, ...]) -> None:
         p = self.params
+        self._generated = None
         if "fade" in names:
             self.scope.trajectory.fade_s = p["fade"]
         if {"min_cutoff", "beta"} & set(names):
@@ -754,6 +763,14 @@ class LiveMocapAction(SpecialisedAction, FrameConsumer):
         cal = self.calibration
         if cal is None:
             return
+        # The frame of the last call's time again with nothing fed, calibrated or set
+        # since (an agent's rehearsal, Agent.rehearse, or a re-evaluation at the same
+        # time): the values stand. (Solving the held readings again would align them
+        # without extrapolation: another frame for the same time.)
+        done = (t, self._fed)
+        if done == self._generated:
+            return
+        self._generated = done
         if self._new_frame:
             for device in self._new_frame:
                 self._frame_seen_at[device] = t

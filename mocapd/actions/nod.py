@@ -25,6 +25,7 @@ class NodAction(SpecialisedAction):
     """
 
     kind: ClassVar[str] = "nod"
+    rehearsable = True  # (a function of the time: tests/animation/test_rehearse.py)
     PARAMS: ClassVar[tuple[Param, ...]] = (
         Param("dof", "str", "head_flexion", "the DOF that nods", runtime=False),
         Param("amplitude", "float", 0.25, "how far the head goes down", 0.0, 1.0, unit="rad"),

@@ -41,6 +41,7 @@ class OscillateAction(SpecialisedAction):
     """
 
     kind: ClassVar[str] = "oscillate"
+    rehearsable = True  # (a function of the time: tests/animation/test_rehearse.py)
     PARAMS: ClassVar[tuple[Param, ...]] = (
         Param("dofs", "str_list", (), "DOF names to drive", runtime=False),
         Param("parts", "str_list", (), "body parts whose DOF to drive", runtime=False),

@@ -144,6 +144,11 @@ class Action(ABC):
     default_mode: ClassVar[str] = BLENDED
     #: the location mode a start without one uses (an action may set its own)
     default_location: str = DEFAULT_LOCATION
+    #: whether an agent may run this action's frame again at the same time, with nothing
+    #: fed or changed between, without changing anything a later frame gives
+    #: (:meth:`mocapd.animation.agent.Agent.rehearse`): only for actions whose frame is a
+    #: function of the time and of what was fed, shown so by the rehearsal tests
+    rehearsable: bool = False
 
     def __init__(
         self,

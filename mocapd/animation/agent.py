@@ -1130,6 +1130,42 @@ class Agent:
             posture = corrected
         return posture
 
+    def rehearse(self) -> bool:
+        """Run the last update again (the same time and frame number) and drop what it
+        gives; whether it ran.
+
+        What for: between two device frames the host runs other work, and the frame's
+        code and data leave the caches; running the frame once shortly before the next
+        is due brings them back (the daemon's ``warm_up``, docs/performance.md). Nothing
+        a later update gives changes, nor what the agent shows until then: the time and
+        frame number stay, and the frame is the usual one again on the same inputs (no
+        fault: the usual frame is one that met none), to the same values.
+        It runs only after an update that took the agent's usual frame (one compiled
+        call: one blended action at full weight, up to two added), for an agent of the
+        plain frame, without corrections, whose every action is
+        :attr:`~mocapd.animation.action.Action.rehearsable`, and only if nothing was fed
+        to it or changed in it since its last update (the caller's part: the daemon's
+        loop rehearses only when it did nothing else since).
+        """
+        t = self.time
+        sole = self._sole_weight
+        # (only after the usual frame, the one compiled call: its second run at the same
+        # frame number is that frame again; the general path's GM blend keeps a track's
+        # rotation from frame to frame, and a second run would move it by rounding)
+        if t is None or sole is None or sole[0] != self.frames or not self._plain_frame \
+                or self.corrections:
+            return False
+        for action in self.actions.values():
+            if not action.rehearsable:
+                return False
+        frames = self.frames
+        self.frames = frames - 1  # (update counts it again: the same frame number)
+        try:
+            self.update(t)
+        finally:
+            self.frames = frames
+        return True
+
     # -- reporting -----------------------------------------------------------------------
 
     def effective_weights(self) -> dict[str, float]:

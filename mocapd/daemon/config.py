@@ -91,6 +91,9 @@ class DaemonSettings:
     status_interval: float = 1.0
     publish_joints: bool = True
     publish_sensors: bool = True
+    #: run each frame-driven agent's frame again shortly before its next device frame is
+    #: due, dropping the result, so that the frame runs on warm caches
+    warm_up: bool = True
     #: every agent's postures carry bones (docs/protocol.md 4.1) unless its ``bones`` says
     publish_bones: bool = False
     #: CURVE key folder made by ``mocapd keys`` (None: plain ZeroMQ, loopback only)
@@ -351,6 +354,7 @@ class _Loader:
             status_interval=s.get("status_interval", float, 1.0, minimum=0.05, maximum=3600.0),
             publish_joints=s.get("publish_joints", bool, True),
             publish_sensors=s.get("publish_sensors", bool, True),
+            warm_up=s.get("warm_up", bool, True),
             publish_bones=s.get("publish_bones", bool, False),
             curve_keys=_resolve_path(s, "curve_keys"),
             send_hwm=s.get("send_hwm", int, 1000, minimum=1, maximum=10_000_000),

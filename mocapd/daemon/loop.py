@@ -75,6 +75,9 @@ from mocapd.protocol.schema import (
 )
 
 log = logging.getLogger(__name__)
+#: how long before a device's next frame is due the loop warms its agents' frames up
+#: (``[daemon] warm_up``, docs/performance.md); seconds
+WARM_UP_LEAD_S = 0.002
 
 #: seconds of control work (reading and answering requests) per iteration at most, and
 #: at most this fraction of the output period: a flood of requests cannot starve
@@ -111,6 +114,9 @@ class LoopStats:
     late: int = 0
     agent_errors: int = 0
     control_requests: int = 0
+    #: warm-ups run (``[daemon] warm_up``: an agent's frame and its posture's encoding
+    #: run again shortly before its device's next frame is due)
+    rehearsals: int = 0
 
 
 class DaemonLoop:
@@ -141,6 +147,7 @@ class DaemonLoop:
                     relative[:3, 3] = offset
                 self.scene.attach(carrier, node, rt.name, relative)
         self.period = 1.0 / self.settings.rate
+        self._warm_up = self.settings.warm_up
         self.control_budget_s = min(CONTROL_BUDGET_S, CONTROL_BUDGET_FRACTION * self.period)
         #: seconds of control work the loop may do now (a token bucket refilled at
         #: CONTROL_SHARE, holding at most one budget), and when it was last refilled
@@ -156,6 +163,10 @@ class DaemonLoop:
         self._iteration_times: deque[float] = deque()
         self._timers: list[tuple[float, int, Callable[[], None]]] = []
         self._timer_seq = 0
+        #: counts what the loop did that may change an agent or its inputs (frames taken,
+        #: calls and control requests run, schedules): a warm-up runs only if nothing did
+        #: since its agent's posture
+        self._activity = 0
         self._stop = False
         #: streaming ports the loop reads itself, by file descriptor (mocapd.daemon.frames)
         self._streams: dict[int, Any] = {}
@@ -244,8 +255,12 @@ class DaemonLoop:
 
     def call_later(self, delay: float, fn: Callable[[], None]) -> None:
         """Run ``fn`` on the loop thread after ``delay`` seconds."""
+        self.call_at(time.monotonic() + delay, fn)
+
+    def call_at(self, when: float, fn: Callable[[], None]) -> None:
+        """Run ``fn`` on the loop thread at ``when`` (``time.monotonic()``'s clock)."""
         self._timer_seq += 1
-        heapq.heappush(self._timers, (time.monotonic() + delay, self._timer_seq, fn))
+        heapq.heappush(self._timers, (when, self._timer_seq, fn))
 
     def _run_timers(self, now: float) -> None:
         while self._timers and self._timers[0][0] <= now:
@@ -432,6 +447,7 @@ class DaemonLoop:
                 for stream in gone:
                     self._unhost(stream)
         if fresh or self.handover.fd in events:
+            self._activity += 1
             batch = self.handover.take()
             for stream in batch.hosted:
                 self._host(stream)
@@ -448,6 +464,7 @@ class DaemonLoop:
                 self._stop = True
         control = self.control
         if (self._control_key in events or control.pending) and self._control_wait(now) == 0.0:
+            self._activity += 1
             began = time.monotonic()
             self.control.serve(min(self.control_budget_s, self._control_credit))
             self._control_credit -= time.monotonic() - began
@@ -492,6 +509,7 @@ class DaemonLoop:
                 if sequencer is not None and sequencer.pending:
                     sequencer.run_due(t)
                     self._status_dirty = True
+                    self._activity += 1
                 posture = agent.update(t)
             except Exception as exc:  # a bug in an action or correction must not stop
                 self._agent_failed(rt, exc)  # the loop
@@ -596,6 +614,7 @@ class DaemonLoop:
                 if rt.sequencer is not None and rt.sequencer.pending:
                     rt.sequencer.run_due(t)
                     self._status_dirty = True
+                    self._activity += 1
             except Exception as exc:
                 self._agent_failed(rt, exc)
                 continue
@@ -712,6 +731,26 @@ class DaemonLoop:
             self._status_dirty = True
         if rt.calibrating is not None:
             self._calibration_progress(rt)
+        elif trigger is not None and self._warm_up and rt.frame_interval > 2 * WARM_UP_LEAD_S:
+            # (a device faster than 250 Hz keeps its frame's caches warm by itself) The
+            # next frame is due an interval after this one came.
+            came = trigger.received_ns * 1e-9 if trigger.received_ns else rt.last_triggered
+            at = came + rt.frame_interval - WARM_UP_LEAD_S
+            if at > rt.last_triggered:
+                mark = (rt.last_triggered, agent.frames, self._activity)
+                self.call_at(at, lambda: self._rehearse(rt, mark))
+
+    def _rehearse(self, rt: AgentRuntime, mark: tuple[Any, ...]) -> None:
+        """The warm-up of ``rt`` marked at its last posture by ``mark``: if nothing
+        happened since (no frame, request, call or schedule; the agent not updated), its
+        frame (:meth:`Agent.rehearse`) and its posture's encoding run again, dropped."""
+        agent = rt.agent
+        if mark != (rt.last_triggered, agent.frames, self._activity) or self.scene.links:
+            return
+        if agent.rehearse():
+            agent.effective_weights()
+            self.publisher.rehearse(agent.name)
+            self.stats.rehearsals += 1
 
     def _calibration_progress(self, rt: AgentRuntime) -> None:
         action = rt.calibrating

@@ -152,6 +152,9 @@ class Publisher:
         self._skeletons: dict[str, _PackedSkeleton] = {}
         #: per agent, its posture frames' template encoder
         self._posture_encoders: dict[str, PostureEncoder] = {}
+        #: per agent, the arguments of its last posture's live encoding (None: it took
+        #: the message's way), for :meth:`rehearse`
+        self._last_live: dict[str, tuple[Any, ...] | None] = {}
         #: per device, its sensors frames' template encoder
         self._sensors_encoders: dict[str, SensorsEncoder] = {}
 
@@ -229,8 +232,11 @@ class Publisher:
         except KeyError:
             seq = 0
         # The usual posture straight to its frame; the message only for the others.
-        frame = None if bones is not None or timecode is not None else encoder.encode_live(
-            seq, skeleton_version, dof, gm, joints, actions, stamps, checked)
+        frame = None
+        if bones is None and timecode is None:
+            live = (seq, skeleton_version, dof, gm, joints, actions, stamps, checked)
+            frame = encoder.encode_live(*live)
+            self._last_live[agent] = live if frame is not None else None
         if frame is None:
             message = PostureMessage(
                 agent=agent, seq=seq, skeleton_version=skeleton_version, dof=dof,
@@ -266,6 +272,17 @@ class Publisher:
             for rec in recordings:
                 rec.write_packed(payload)
         return sent
+
+    def rehearse(self, agent: str) -> None:
+        """Encode ``agent``'s last posture again, if its encoding took the live path, and
+        drop the frame (the loop's warm-up: the encoding's code back in the caches);
+        nothing sent or counted."""
+        live = self._last_live.get(agent)
+        if live is not None:
+            encoder = self._posture_encoders[agent]
+            fast = encoder.fast
+            encoder.encode_live(*live)
+            encoder.fast = fast
 
     def sensors(self, frame: Any) -> bool:
         encoder = self._sensors_encoders.get(frame.device)

@@ -24,7 +24,7 @@ UNITS = {"_us": "microseconds", "_ms": "milliseconds", "_per_s": "per second",
          "_deg": "degrees", "_s": "seconds"}
 
 #: top-level keys that say what a run measured: a reference differing in one is not drawn
-SETUP_KEYS = ("rig", "actions", "client_warm_up", "handoff", "device")
+SETUP_KEYS = ("rig", "actions", "daemon_warm_up", "client_warm_up", "handoff", "device")
 
 #: Figure width in pixels; the height grows with the bars.
 WIDTH_PX = 1200

@@ -168,7 +168,7 @@ def _iteration_loop(streams: dict[int, _Stream]) -> SimpleNamespace:
         publisher=SimpleNamespace(socket="publisher"), scene=SimpleNamespace(links={}),
         _control_key="control", _publisher_key="publisher",
         _timers=[], _status_due=math.inf, _status_dirty=False, _last_status=0.0,
-        period=math.inf, stats=LoopStats())
+        period=math.inf, stats=LoopStats(), _activity=0)
 
     def take() -> SimpleNamespace:
         loop.taken += 1
@@ -291,7 +291,8 @@ def _fake_evaluation(rng: random.Random) -> tuple[SimpleNamespace, SimpleNamespa
     loop = SimpleNamespace(
         stats=LoopStats(), period=0.01, settings=SimpleNamespace(publish_joints=rng.random() < 0.5),
         bones={}, timecode=None, outputs=_Outputs(rng.random() < 0.3),
-        publisher=_Recorder(), _status_dirty=False)
+        publisher=_Recorder(), _status_dirty=False,
+        _warm_up=False)  # (the warm-up's scheduling: tests/daemon/test_daemon_warm_up.py)
     return loop, rt
 
 
