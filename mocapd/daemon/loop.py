@@ -167,6 +167,8 @@ class DaemonLoop:
         #: calls and control requests run, schedules): a warm-up runs only if nothing did
         #: since its agent's posture
         self._activity = 0
+        #: the loop iteration whose postures scheduled a warm-up (one an iteration)
+        self._warmed_iteration = -1
         self._stop = False
         #: streaming ports the loop reads itself, by file descriptor (mocapd.daemon.frames)
         self._streams: dict[int, Any] = {}
@@ -731,9 +733,13 @@ class DaemonLoop:
             self._status_dirty = True
         if rt.calibrating is not None:
             self._calibration_progress(rt)
-        elif trigger is not None and self._warm_up and rt.frame_interval > 2 * WARM_UP_LEAD_S:
-            # (a device faster than 250 Hz keeps its frame's caches warm by itself) The
-            # next frame is due an interval after this one came.
+        elif (trigger is not None and self._warm_up and rt.frame_interval > 2 * WARM_UP_LEAD_S
+                and self._warmed_iteration != self.stats.iterations):
+            # (a device faster than 250 Hz keeps its frame's caches warm by itself; the
+            # agents a frame drives run the same code: one warm-up warms it for them all,
+            # and a rig of many agents pays for one) The next frame is due an interval
+            # after this one came.
+            self._warmed_iteration = self.stats.iterations
             came = trigger.received_ns * 1e-9 if trigger.received_ns else rt.last_triggered
             at = came + rt.frame_interval - WARM_UP_LEAD_S
             if at > rt.last_triggered:

@@ -6,6 +6,7 @@ nothing happened since the agent's posture.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import pytest
@@ -71,6 +72,28 @@ def test_postures_are_those_of_a_daemon_without_warm_up(tmp_path, services):
             sub.close()
     assert warm.loop.stats.rehearsals > 0
     assert cold.loop.stats.rehearsals == 0 and not cold.loop._timers
+
+
+def test_the_agents_of_one_frame_get_one_warm_up_between_them(tmp_path, services):
+    """Three agents driven by one device run the same code: one warm-up a frame warms it
+    for them all (a rig of many agents pays for one)."""
+    config = _config(tmp_path, rate=5.0)
+    config.agents[0].actions[0].params.update(stale=60.0, fade=0.0)
+    for name in ("bob", "carol"):
+        config.agents.append(dataclasses.replace(config.agents[0], name=name))
+    service = Service(config).start()
+    services.append(service)
+    frames = 30
+    with Subscriber(service.endpoints["publish"], topics=("posture",)) as sub:
+        _postures_until(sub, lambda out: len(out) >= 3)  # connected
+        for i in range(frames):
+            frame = _frame(seq=i, angle=0.01 * i)
+            service.inject(frame)
+            # (every agent's posture of this frame: three postures with its receive time)
+            _postures_until(sub, lambda out, ns=frame.received_ns: sum(
+                m.stamps.receive_ns == ns for m in out) == 3)
+            time.sleep(PERIOD)  # (the stimulus's pace: a tracker's, not a synchronisation)
+    assert 0 < service.loop.stats.rehearsals <= frames
 
 
 def test_a_warm_up_runs_only_when_nothing_happened_since_the_posture(tmp_path, services):
