@@ -910,13 +910,15 @@ class AgentStatus:
 
 @dataclass(slots=True)
 class DaemonStatus:
-    """The daemon loop: uptime, loop rate, messages published by kind, dropped and late counts."""
+    """The daemon loop: uptime, loop rate, messages published by kind, dropped and late
+    counts, warm-ups run (``[daemon] warm_up``; 0 from a daemon that does not say)."""
 
     uptime_s: float
     loop_rate_hz: float
     published: dict[str, int] = field(default_factory=dict)
     dropped: int = 0
     late: int = 0
+    warm_ups: int = 0
 
     def to_payload(self) -> dict[str, Any]:
         return {
@@ -928,6 +930,7 @@ class DaemonStatus:
             },
             "dropped": _check_int(self.dropped, "daemon.dropped"),
             "late": _check_int(self.late, "daemon.late"),
+            "warm_ups": _check_int(self.warm_ups, "daemon.warm_ups"),
         }
 
     @classmethod
@@ -938,6 +941,7 @@ class DaemonStatus:
             published=f.count_map("published", optional=True),
             dropped=f.int("dropped"),
             late=f.int("late"),
+            warm_ups=f.int("warm_ups", optional=True) or 0,
         )
 
 

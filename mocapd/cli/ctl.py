@@ -389,7 +389,7 @@ def format_status(status: Any, payload: dict[str, Any] | None = None) -> str:
               if isinstance(a, dict)}
     d = status.daemon
     lines = [f"daemon: up {d.uptime_s:.1f} s, loop {d.loop_rate_hz:.1f}/s, dropped {d.dropped}, "
-             f"late {d.late}, published "
+             f"late {d.late}, warm-ups {d.warm_ups}, published "
              f"{', '.join(f'{k} {v}' for k, v in d.published.items()) or '-'}"]
     for dev in status.devices:
         faults = ", ".join(f"{k}={v}" for k, v in sorted(dev.faults.items())) or "none"

@@ -196,6 +196,7 @@ class WatchStats:
             out["daemon"] = {"uptime_s": daemon.uptime_s,
                              "loop_rate_hz": round(daemon.loop_rate_hz, 2),
                              "dropped": daemon.dropped, "late": daemon.late,
+                             "warm_ups": daemon.warm_ups,
                              "status_age_s": None if self._status_at is None
                              else round(now - self._status_at, 3)}
         self._window_start = now
@@ -236,7 +237,7 @@ def format_report(report: dict[str, Any]) -> str:
     if report["daemon"]:
         d = report["daemon"]
         lines.append(f"  daemon: loop {d['loop_rate_hz']:.1f}/s, dropped {d['dropped']}, "
-                     f"late {d['late']}, up {d['uptime_s']:.0f} s")
+                     f"late {d['late']}, warm-ups {d['warm_ups']}, up {d['uptime_s']:.0f} s")
     return "\n".join(lines)
 
 

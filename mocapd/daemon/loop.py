@@ -863,7 +863,8 @@ class DaemonLoop:
             seq=0, devices=self.device_statuses(), agents=self.agent_statuses(),
             daemon=DaemonStatus(uptime_s=time.monotonic() - self.started,
                                 loop_rate_hz=self.loop_rate_hz, published=published,
-                                dropped=dropped, late=self.stats.late),
+                                dropped=dropped, late=self.stats.late,
+                                warm_ups=self.stats.rehearsals),
         )
 
     def status_extras(self) -> dict[str, Any]:

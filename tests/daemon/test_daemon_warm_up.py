@@ -72,6 +72,9 @@ def test_postures_are_those_of_a_daemon_without_warm_up(tmp_path, services):
             sub.close()
     assert warm.loop.stats.rehearsals > 0
     assert cold.loop.stats.rehearsals == 0 and not cold.loop._timers
+    # (the count in status, for watch and ctl status)
+    status = warm.call(warm.loop.status_message, 30.0)
+    assert status.daemon.warm_ups == warm.call(lambda: warm.loop.stats.rehearsals, 30.0)
 
 
 def test_the_agents_of_one_frame_get_one_warm_up_between_them(tmp_path, services):

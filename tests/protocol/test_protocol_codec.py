@@ -92,7 +92,8 @@ def sample_status() -> StatusMessage:
         agents=[AgentStatus("alice", [ActionStatus("mocap", "live_mocap", "active", 1.0, 0,
                                                    "blended")])],
         daemon=DaemonStatus(uptime_s=12.0, loop_rate_hz=100.0,
-                            published={"posture": 1200, "status": 12}, dropped=1, late=3),
+                            published={"posture": 1200, "status": 12}, dropped=1, late=3,
+                            warm_ups=1190),
         stamps=Stamps(publish_ns=99, publish_wall_ns=100),
     )
 
@@ -269,6 +270,14 @@ def test_status_round_trip():
     assert frame.startswith(b"status\0")
     got = codec.decode(frame).message
     assert got == msg
+
+
+def test_a_status_without_warm_ups_reads_as_none_run():
+    """A daemon from before the warm-up does not send ``daemon.warm_ups``."""
+    frame = codec.encode(sample_status())
+    payload = payload_of(frame)
+    del payload["daemon"]["warm_ups"]
+    assert codec.decode(reframe(frame, payload)).message.daemon.warm_ups == 0
 
 
 # --------------------------------------------------------------------------- malformed
