@@ -103,14 +103,20 @@ def test_anything_else_is_a_raw_byte_dump(tmp_path):
     assert read_capture(tmp_path / "cap.mcr", raw=True).format == "raw"
 
 
-@pytest.mark.parametrize(("name", "content", "reason"), [
+#: (name, content, reason); gzip's mtime=0: the same bytes in every process that collects
+#: them (pytest-xdist's workers must collect the same tests)
+UNREADABLE = [
     ("missing.mcr", None, "no such file"),
     ("empty.bin", b"", "empty file"),
-    ("torn.mcr.gz", gzip.compress(b"MOCAPD-CAPTURE 1\n" + bytes(64))[:20], "gzip"),
-    ("junk.gz", gzip.compress(b"hello"), "neither a mocapd capture nor a CAN log"),
+    ("torn.mcr.gz", gzip.compress(b"MOCAPD-CAPTURE 1\n" + bytes(64), mtime=0)[:20], "gzip"),
+    ("junk.gz", gzip.compress(b"hello", mtime=0), "neither a mocapd capture nor a CAN log"),
     ("notes.log", b"these are my notes\n", "not a candump log"),
     ("new.mcr", b"MOCAPD-CAPTURE 99\n", "newer than this reader"),
-])
+]
+
+
+@pytest.mark.parametrize(("name", "content", "reason"), UNREADABLE,
+                         ids=[name for name, _, _ in UNREADABLE])
 def test_an_unreadable_file_is_one_line_naming_it(tmp_path, name, content, reason):
     path = tmp_path / name
     if content is not None:
