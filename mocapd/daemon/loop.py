@@ -164,8 +164,8 @@ class DaemonLoop:
         self._timers: list[tuple[float, int, Callable[[], None]]] = []
         self._timer_seq = 0
         #: counts what the loop did that may change an agent or its inputs (frames taken,
-        #: calls and control requests run, schedules): a warm-up runs only if nothing did
-        #: since its agent's posture
+        #: calls, timers and control requests run, schedules): a warm-up runs only if
+        #: nothing did since its agent's posture
         self._activity = 0
         #: the loop iteration whose postures scheduled a warm-up (one an iteration)
         self._warmed_iteration = -1
@@ -271,6 +271,7 @@ class DaemonLoop:
                 fn()
             except Exception:
                 log.exception("loop timer failed")
+            self._activity += 1  # (a timer may change an agent: no warm-up after it)
 
     def mark_status_dirty(self) -> None:
         self._status_dirty = True
@@ -737,8 +738,8 @@ class DaemonLoop:
                 and self._warmed_iteration != self.stats.iterations):
             # (a device faster than 250 Hz keeps its frame's caches warm by itself; the
             # agents a frame drives run the same code: one warm-up warms it for them all,
-            # and a rig of many agents pays for one) The next frame is due an interval
-            # after this one came.
+            # and a rig of many agents pays for one, scheduled by the first posture of
+            # the iteration) The next frame is due an interval after this one came.
             self._warmed_iteration = self.stats.iterations
             came = trigger.received_ns * 1e-9 if trigger.received_ns else rt.last_triggered
             at = came + rt.frame_interval - WARM_UP_LEAD_S

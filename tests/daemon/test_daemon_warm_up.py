@@ -22,6 +22,13 @@ from mocapd.tomlsource import TomlError
 PERIOD = 1 / 64
 
 
+def _pace(last: float) -> float:
+    """Wait until a tracker's frame interval after ``last`` (the stimulus's pace, not a
+    synchronisation); the time now."""
+    time.sleep(max(0.0, last + PERIOD - time.monotonic()))
+    return time.monotonic()
+
+
 @pytest.fixture
 def services():
     started: list[Service] = []
@@ -32,8 +39,9 @@ def services():
 
 def _service(tmp_path, started, warm_up: bool) -> Service:
     # (live mocap alone: another action's phase would start with each daemon; the
-    # layered frame's rehearsals: tests/actions/test_rehearse.py)
-    config = _config(tmp_path, rate=5.0)
+    # layered frame's rehearsals: tests/actions/test_rehearse.py. The lowest output
+    # rate: a posture of the rate would come only after a pause of 1 s.)
+    config = _config(tmp_path, rate=1.0)
     config.agents[0].actions[0].params.update(stale=60.0, fade=0.0)
     config.daemon.warm_up = warm_up
     service = Service(config).start()
@@ -43,7 +51,11 @@ def _service(tmp_path, started, warm_up: bool) -> Service:
 
 def test_postures_are_those_of_a_daemon_without_warm_up(tmp_path, services):
     """The same frames, paced as a tracker's, into a daemon with the warm-up and one
-    without: the same postures (bytes), frame by frame; the warm-up ran between them."""
+    without: the same postures (bytes), frame by frame; warm-ups ran between them, at
+    most one after each frame from the third on (the first gives no interval, the second
+    is not yet the agent's usual frame). (How many: a posture published later than its
+    next frame's warm-up time, as on a loaded machine, schedules none; the warm-up's
+    time and conditions: test_a_warm_up_runs_only_when_nothing_happened_since_the_posture.)"""
     warm = _service(tmp_path, services, True)
     cold = _service(tmp_path, services, False)
     subs = [Subscriber(s.endpoints["publish"], agents=["alice"], topics=("posture",),
@@ -52,6 +64,7 @@ def test_postures_are_those_of_a_daemon_without_warm_up(tmp_path, services):
         for sub in subs:
             _postures_until(sub, lambda out: len(out) >= 1)  # connected
         got: list[list] = [[], []]
+        last = time.monotonic()
         for i in range(40):
             frame = _frame(seq=i, angle=0.01 * i)
             for service in (warm, cold):
@@ -59,7 +72,7 @@ def test_postures_are_those_of_a_daemon_without_warm_up(tmp_path, services):
             for sub, out in zip(subs, got, strict=True):
                 out += [m for m in _postures_until(sub, _triggered_by(frame.received_ns))
                         if m.stamps.receive_ns is not None]
-            time.sleep(PERIOD)  # (the stimulus's pace: a tracker's, not a synchronisation)
+            last = _pace(last)
         mine, theirs = ({m.stamps.receive_ns: (m.dof.tobytes(), m.joints.tobytes(),
                                               m.body.gm_position.tobytes(),
                                               m.body.gm_quaternion.tobytes(),
@@ -70,7 +83,7 @@ def test_postures_are_those_of_a_daemon_without_warm_up(tmp_path, services):
     finally:
         for sub in subs:
             sub.close()
-    assert warm.loop.stats.rehearsals > 0
+    assert 0 < warm.loop.stats.rehearsals <= 40 - 2
     assert cold.loop.stats.rehearsals == 0 and not cold.loop._timers
     # (the count in status, for watch and ctl status)
     status = warm.call(warm.loop.status_message, 30.0)
@@ -80,23 +93,23 @@ def test_postures_are_those_of_a_daemon_without_warm_up(tmp_path, services):
 def test_the_agents_of_one_frame_get_one_warm_up_between_them(tmp_path, services):
     """Three agents driven by one device run the same code: one warm-up a frame warms it
     for them all (a rig of many agents pays for one)."""
-    config = _config(tmp_path, rate=5.0)
+    config = _config(tmp_path, rate=1.0)
     config.agents[0].actions[0].params.update(stale=60.0, fade=0.0)
     for name in ("bob", "carol"):
         config.agents.append(dataclasses.replace(config.agents[0], name=name))
     service = Service(config).start()
     services.append(service)
-    frames = 30
     with Subscriber(service.endpoints["publish"], topics=("posture",)) as sub:
         _postures_until(sub, lambda out: len(out) >= 3)  # connected
-        for i in range(frames):
+        last = time.monotonic()
+        for i in range(30):
             frame = _frame(seq=i, angle=0.01 * i)
             service.inject(frame)
             # (every agent's posture of this frame: three postures with its receive time)
             _postures_until(sub, lambda out, ns=frame.received_ns: sum(
                 m.stamps.receive_ns == ns for m in out) == 3)
-            time.sleep(PERIOD)  # (the stimulus's pace: a tracker's, not a synchronisation)
-    assert 0 < service.loop.stats.rehearsals <= frames
+            last = _pace(last)
+    assert 0 < service.loop.stats.rehearsals <= 30 - 2  # (at most one a frame)
 
 
 def test_a_warm_up_runs_only_when_nothing_happened_since_the_posture(tmp_path, services):
@@ -122,6 +135,9 @@ def test_a_warm_up_runs_only_when_nothing_happened_since_the_posture(tmp_path, s
         lambda rt: setattr(loop, "_activity", loop._activity + 1)), 30.0) == 0
     assert service.call(lambda: rehearsals_after(
         lambda rt: rt.agent.update(rt.agent.time + 0.01)), 30.0) == 0
+    assert service.call(lambda: rehearsals_after(  # (a timer may change an agent too)
+        lambda rt: (loop.call_at(0.0, lambda: None), loop._run_timers(time.monotonic()))),
+        30.0) == 0
     assert service.call(lambda: rehearsals_after(
         lambda rt: setattr(rt, "last_triggered", rt.last_triggered + 0.01)), 30.0) == 0
     # a frame's posture schedules the next warm-up: one timer, due before the next frame

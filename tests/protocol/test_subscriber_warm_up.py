@@ -194,7 +194,10 @@ def test_a_warm_up_leaves_the_next_message_its_own_arrays(monkeypatch):
 
 def test_over_zeromq_every_posture_comes_as_without_a_warm_up(wait_until):
     """Real sockets on loopback: a publisher paced as a tracker; a subscriber with the
-    warm-up and one without get the same messages, and the warm-up ran."""
+    warm-up and one without get the same messages; the one warmed up, at most once
+    before each posture from the fourth on (a receiver descheduled past a posture's
+    warm-up time, as on a loaded machine, skips it; the exact schedule: the tests above,
+    on a virtual clock)."""
     ctx = zmq.Context()
     pub = ctx.socket(zmq.PUB)
     pub.linger = 0
@@ -228,15 +231,18 @@ def test_over_zeromq_every_posture_comes_as_without_a_warm_up(wait_until):
         threads = [threading.Thread(target=receive, args=(i,)) for i in (0, 1)]
         for t in threads:
             t.start()
+        last = time.monotonic()
         for frame in frames:
+            # (the stimulus's pace: a tracker's, not a synchronisation)
+            time.sleep(max(0.0, last + PERIOD - time.monotonic()))
+            last = time.monotonic()
             pub.send(frame)
-            time.sleep(PERIOD)  # (the stimulus's pace: a tracker's, not a synchronisation)
         for t in threads:
             t.join(timeout=60)
         assert done.is_set()
         assert [_message(m) for m in received[0]] == [_message(m) for m in received[1]]
         assert [m.seq for m in received[0]] == list(range(len(frames)))
-        assert subs[0].warmed > 0 and subs[1].warmed == 0
+        assert 0 < subs[0].warmed <= len(frames) - FIRST and subs[1].warmed == 0
         assert subs[0].gaps == subs[1].gaps and not subs[0].errors
     finally:
         for sub in subs:
