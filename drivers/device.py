@@ -118,15 +118,19 @@ class DeviceStopped(Exception):
 class _StopFlag(threading.Event):
     """A device's stop: an event (its waits end when it is set) whose state is also the
     plain attribute ``asked``, which the stream host's per-frame checks read without a
-    call."""
+    call. ``wakes``: more events its :meth:`set` sets (a waiter that also waits for
+    something else: the reader thread while its port is hosted)."""
 
     def __init__(self) -> None:
         super().__init__()
         self.asked = False
+        self.wakes: list[threading.Event] = []
 
     def set(self) -> None:
         self.asked = True
         super().set()
+        for wake in list(self.wakes):
+            wake.set()
 
     def clear(self) -> None:
         super().clear()
@@ -305,6 +309,8 @@ class HostedStream:
         #: the error a read raised (re-raised in the reader thread)
         self.error: BaseException | None = None
         self.done = threading.Event()
+        #: set with ``done`` and by the device's stop: what the reader thread sleeps on
+        self.wake = threading.Event()
         self._watchdog_ns = int(device.watchdog_s * 1e9)
         #: when the watchdog fires (monotonic ns): one watchdog period after the last
         #: frame with a valid reading
@@ -524,6 +530,7 @@ class HostedStream:
         if not self.done.is_set():
             self._restore_vmin()
         self.done.set()
+        self.wake.set()
 FrameCallback = Callable[[SensorFrame], None]
 
 
@@ -835,15 +842,32 @@ class Device:
             return None
         with self._lock:
             self.hosted_streams += 1
-        released_at = None
-        while not stream.done.wait(STOP_SLICE_S):
-            if self._stop.is_set():
-                if released_at is None:
-                    host.release(stream)
-                    released_at = time.monotonic()
-                elif time.monotonic() - released_at > HOST_RELEASE_S:
-                    log.warning("%s: the stream host did not hand the port back", self.name)
-                    break
+        # The thread sleeps until the port comes back or the device is asked to stop
+        # (both set ``stream.wake``): no wake-ups of its own while the port streams.
+        stop = self._stop
+        wake = stream.wake
+        watched = isinstance(stop, _StopFlag)
+        if watched:
+            stop.wakes.append(wake)
+        try:
+            released_at = None
+            while not stream.done.is_set():
+                if stop.is_set():
+                    if released_at is None:
+                        host.release(stream)
+                        released_at = time.monotonic()
+                    elif time.monotonic() - released_at > HOST_RELEASE_S:
+                        log.warning("%s: the stream host did not hand the port back",
+                                    self.name)
+                        break
+                    timeout: float | None = STOP_SLICE_S
+                else:
+                    timeout = None if watched else STOP_SLICE_S
+                wake.wait(timeout)
+                wake.clear()  # (done and the stop stay set: the loop reads them again)
+        finally:
+            if watched:
+                stop.wakes.remove(wake)
         return stream
 
     def _deliver(self, frames: list[SensorFrame], now: int,

@@ -15,6 +15,7 @@ sockets belong to the loop thread: touch an agent through :meth:`call` (or befor
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import threading
@@ -36,11 +37,10 @@ from mocapd.daemon.config import (
 from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.loop import DaemonLoop
 from mocapd.daemon.runtime import AgentRuntime, PendingStart
+from mocapd.daemon.signal_wakeup import SignalWakeup
 
 log = logging.getLogger(__name__)
 
-#: how often ``run`` looks for a SIGINT / SIGTERM (the longest a stop waits to begin)
-_SIGNAL_POLL_S = 0.05
 
 
 class ServiceError(RuntimeError):
@@ -177,6 +177,8 @@ class Service:
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._stopped = threading.Event()
+        #: called once the loop ended (from its thread): wakes :meth:`run`'s wait
+        self._on_stopped: Callable[[], None] | None = None
         self._error: BaseException | None = None
         self._stop_lock = threading.Lock()
         self.loop: DaemonLoop | None = None
@@ -410,6 +412,9 @@ class Service:
         finally:
             self.loop.close()
             self._stopped.set()
+            on_stopped = self._on_stopped
+            if on_stopped is not None:
+                on_stopped()
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the devices (drivers' shutdown), the loop, close recordings and sockets.
@@ -469,21 +474,29 @@ class Service:
         the sockets are bound and the devices started."""
         stop = threading.Event()
         previous = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
-        try:
-            self.start()
-            if on_ready is not None:
-                on_ready(self)
-            # Short waits: a signal's handler runs only when the main thread runs Python
-            # again, and a lock wait is not woken by the signal itself.
-            while not stop.is_set() and not self._stopped.is_set():
-                stop.wait(_SIGNAL_POLL_S)
-        finally:
-            self.stop()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+        main = threading.current_thread() is threading.main_thread()
+        with contextlib.ExitStack() as scope:
+            if main:
+                # The thread sleeps on the signals' wake-up descriptor, woken by a signal
+                # (then its handler has run) or by the loop's end: no wake-ups of its own.
+                wakeup = scope.enter_context(SignalWakeup())
+                self._on_stopped = wakeup.wake
+                scope.callback(setattr, self, "_on_stopped", None)
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
+            try:
+                self.start()
+                if on_ready is not None:
+                    on_ready(self)
+                while not stop.is_set() and not self._stopped.is_set():
+                    if main:
+                        wakeup.wait()
+                    else:  # no signal handler here: the loop's end alone ends it
+                        self._stopped.wait()
+            finally:
+                self.stop()
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
         return 1 if self._error is not None else 0
 
     def __enter__(self) -> Service:

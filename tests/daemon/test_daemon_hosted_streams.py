@@ -89,6 +89,32 @@ def test_streaming_ports_are_read_by_the_loop(two_flocks):
     assert service.handover.total_dropped() == 0
 
 
+def _voluntary_switches(native_id: int) -> int:
+    with open(f"/proc/self/task/{native_id}/status") as status:
+        for line in status:
+            if line.startswith("voluntary_ctxt_switches:"):
+                return int(line.split()[1])
+    raise AssertionError("no voluntary_ctxt_switches")
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(),
+                    reason="counts context switches in Linux's /proc")
+def test_a_device_thread_sleeps_while_the_loop_reads_its_port(two_flocks):
+    # Woken by the port coming back or by the device's stop only (it woke 20 times a
+    # second before, to look at the stop): none while 60 frames stream through the loop.
+    service, _ = two_flocks
+    assert wait_until(lambda: all(service.devices[n].hosted_streams == 1 for n in "ab"), 30.0)
+    threads = {n: service.devices[n]._thread.native_id for n in "ab"}
+    before = {n: _voluntary_switches(t) for n, t in threads.items()}
+    first = _received(service, "a")
+    assert wait_until(lambda: _received(service, "a") > first + 60, 30.0)
+    for name, thread in threads.items():
+        if service.devices[name].hosted_streams == 1:  # (not handed back meanwhile)
+            assert _voluntary_switches(thread) - before[name] <= 2, name
+    service.stop()  # and the stop still wakes them at once
+    assert all(service.devices[n].state == DeviceState.STOPPED for n in "ab")
+
+
 def test_an_unplugged_port_goes_back_to_its_thread_and_the_other_streams_on(two_flocks):
     service, sims = two_flocks
     assert wait_until(lambda: all(service.devices[n].hosted_streams == 1
