@@ -73,7 +73,7 @@ from mocapd.numpy_direct import copyto as _copyto
 
 log = logging.getLogger(__name__)
 
-_sum = np.add.reduce  # ndarray.sum without its Python wrapper
+_dot = np.vdot  # the finiteness test's sum of squares (no Python wrapper, no FP warning)
 _max = np.maximum.reduce  # ndarray.max likewise
 
 # The GM rotation is a product of rotations: round-off drift away from orthonormal
@@ -762,9 +762,11 @@ class Agent:
                     held.append(action)
         # The contributors with finite output and their outputs. Everything the frame
         # reads (the blended values, the held DOF, the locations, the added values) is
-        # gathered into one vector, tested for finiteness once (its sum: any NaN or
-        # infinity makes it non-finite; an overflow only sends the frame through the
-        # per-action search, which then finds nothing). The finite output of each
+        # gathered into one vector, tested for finiteness once (its sum of squares,
+        # BLAS's dot: any NaN or infinity makes it non-finite, and +inf with -inf
+        # raises no floating-point warning as a reduction's sum does; an overflow, a
+        # value beyond 1e154, only sends the frame through the per-action search,
+        # which then finds nothing). The finite output of each
         # action whose generator ran becomes its last good values (a view of that
         # vector, which nobody writes). The per-action search runs only on a failure.
         offsets = self._offsets  # _offsets_for, inlined
@@ -835,7 +837,7 @@ class Agent:
             if added:
                 pieces.extend(map(_VALUES, added))
             everything = _concatenate(pieces)
-            if not math.isfinite(_sum(everything)):
+            if not math.isfinite(_dot(everything, everything)):
                 offsets, everything, held = self._finite_contributions(blended, added, held)
                 movers = offsets.movers
             if not held:

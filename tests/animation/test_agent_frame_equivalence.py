@@ -39,6 +39,15 @@ from protocol import posture_encoder
 
 ReferenceAgent = reference_agent_frame.Agent
 
+# The scripts' values hold +inf and -inf: the agent tests them without a floating-point
+# warning (a warning from it fails the test); the frozen copy's test, a reduction's sum,
+# warns as it always did.
+pytestmark = [
+    pytest.mark.filterwarnings("error::RuntimeWarning:mocapd.animation.agent"),
+    pytest.mark.filterwarnings(
+        "ignore:invalid value encountered in reduce:RuntimeWarning:reference_agent_frame"),
+]
+
 
 @pytest.fixture(scope="module")
 def human():
