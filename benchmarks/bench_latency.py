@@ -295,6 +295,44 @@ def _cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])  # utime + stime
 
 
+def _threads(pid: int) -> dict[str, tuple[int, int, int, int]]:
+    """Per thread of process ``pid`` (by its OS name, ``name#tid`` where two share one):
+    its user and system CPU ticks and its voluntary and involuntary context switches
+    (Linux's ``/proc``; empty elsewhere or once the process is gone)."""
+    out: dict[str, tuple[int, int, int, int]] = {}
+    for task in sorted(Path(f"/proc/{pid}/task").glob("*")):
+        try:
+            name = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            status = dict(line.split(":\t", 1) for line in
+                          (task / "status").read_text().splitlines() if ":\t" in line)
+            row = (int(fields[11]), int(fields[12]), int(status["voluntary_ctxt_switches"]),
+                   int(status["nonvoluntary_ctxt_switches"]))
+        except (OSError, KeyError, ValueError, IndexError):
+            continue
+        out[name if name not in out else f"{name}#{task.name}"] = row
+    return out
+
+
+def _thread_figures(before: dict[str, tuple[int, int, int, int]],
+                    after: dict[str, tuple[int, int, int, int]], seconds: float,
+                    hz: int) -> dict[str, dict[str, float]]:
+    """Each thread's CPU (percent of a core, user and system) and context switches per
+    second between two :func:`_threads` snapshots ``seconds`` apart."""
+    figures = {}
+    for name, end in after.items():
+        start = before.get(name)
+        if start is None:
+            continue
+        user, system, voluntary, involuntary = (b - a for a, b in zip(start, end,
+                                                                       strict=True))
+        figures[name] = {"user_percent": round(100.0 * user / hz / seconds, 2),
+                         "system_percent": round(100.0 * system / hz / seconds, 2),
+                         "voluntary_switches_per_s": round(voluntary / seconds, 1),
+                         "involuntary_switches_per_s": round(involuntary / seconds, 1)}
+    return figures
+
+
 def _stats(values_us: list[float]) -> dict[str, float]:
     a = np.asarray(values_us)
     return {"samples": int(a.size), "median_us": round(float(np.median(a)), 1),
@@ -505,6 +543,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         load_before = os.getloadavg()
         hz = os.sysconf("SC_CLK_TCK")
         cpu0, t0 = _cpu_ticks(proc.pid), time.monotonic()
+        threads0 = _threads(proc.pid)
         if other is not None:
             unplugger = Unplugger(other).start()
         for child in (client, floor_client):  # both measure the same seconds
@@ -512,7 +551,9 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
             child.stdin.write("go\n")
             child.stdin.flush()
         out = json.loads(_line(client))
-        cpu = (_cpu_ticks(proc.pid) - cpu0) / hz / (time.monotonic() - t0)
+        elapsed = time.monotonic() - t0
+        cpu = (_cpu_ticks(proc.pid) - cpu0) / hz / elapsed
+        threads = _thread_figures(threads0, _threads(proc.pid), elapsed, hz)
         floor_out = json.loads(_line(floor_client))
         client.wait(10)
         floor_client.wait(10)
@@ -589,6 +630,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
                                 "std": round(float(rcv_iv.std()), 1)},
         "publish_jitter_us": round(float(np.std(pub_iv - rcv_iv)), 1),
         "daemon_cpu_share_of_one_core": round(cpu, 3),
+        "daemon_threads": threads,
     }
 
 
@@ -611,6 +653,13 @@ def _summary(result: dict) -> str:
              f"{result['postures']} postures, {result['sequence_gaps']} sequence gaps",
              "stage medians (us):"]
     lines += [f"  {name:60}{v:>8}" for name, v in result["stages_median_us"].items()]
+    threads = result.get("daemon_threads") or {}
+    if threads:
+        lines.append(f"daemon threads:{'user %':>24}{'system %':>10}{'wake-ups/s':>12}"
+                     f"{'preempted/s':>13}")
+        lines += [f"  {name:28}{t['user_percent']:>9}{t['system_percent']:>10}"
+                  f"{t['voluntary_switches_per_s']:>12}{t['involuntary_switches_per_s']:>13}"
+                  for name, t in threads.items()]
     return "\n".join(lines)
 
 

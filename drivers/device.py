@@ -72,6 +72,7 @@ from mocapd.drivers.transports import (
     LinkSettingsError,
     open_link,
 )
+from mocapd.os_thread_name import name_os_thread
 
 try:
     import fcntl
@@ -690,6 +691,7 @@ class Device:
     # -- reader thread ------------------------------------------------------------------
 
     def _run(self) -> None:
+        name_os_thread(f"dev:{self.name}")  # (top -H and ps -L show it by that name)
         failures = 0
         try:
             while not self._stop.is_set():

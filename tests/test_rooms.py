@@ -25,7 +25,8 @@ FOLDERS = {"mocapd": "mocapd", "drivers": "mocapd.drivers", "protocol": "mocapd.
 #: the leaf modules every room may use; they import nothing of mocapd themselves
 LEAVES = ("mocapd.rotations", "mocapd.faults", "mocapd.tomlsource", "mocapd.timecode",
           "mocapd.entry_groups", "mocapd.loopback", "mocapd.shipped_toml",
-          "mocapd.numpy_direct", "mocapd.jit", "mocapd.partial_names", "mocapd.__version__")
+          "mocapd.numpy_direct", "mocapd.jit", "mocapd.partial_names", "mocapd.os_thread_name",
+          "mocapd.__version__")
 CORE = ("mocapd.animation", "mocapd.models")
 LIVE = (*CORE, "mocapd.mocap")
 FILES = (*LIVE, "mocapd.io", "mocapd.actions", "mocapd.scenario")
@@ -43,6 +44,7 @@ RULES: dict[str, tuple[frozenset[str] | None, tuple[str, ...]]] = {
     "mocapd.partial_names": (frozenset(), ()),
     "mocapd.shipped_toml": (frozenset(), ()),
     "mocapd.numpy_direct": (frozenset({"numpy"}), ()),
+    "mocapd.os_thread_name": (frozenset(), ()),
     # the one importer of numba (compiled per-frame kernels, imported on first use)
     "mocapd.jit": (frozenset({"numba"}), ()),
     "mocapd.protocol": (frozenset({"numpy", "msgpack", "zmq"}),

@@ -38,6 +38,7 @@ from mocapd.daemon.frames import FrameHandover
 from mocapd.daemon.loop import DaemonLoop
 from mocapd.daemon.runtime import AgentRuntime, PendingStart
 from mocapd.daemon.signal_wakeup import SignalWakeup
+from mocapd.os_thread_name import name_os_thread
 
 log = logging.getLogger(__name__)
 
@@ -397,6 +398,7 @@ class Service:
 
     def _run_loop(self) -> None:
         assert self.loop is not None and self._context is not None
+        name_os_thread("mocapd-loop")  # (top -H and ps -L show it by that name)
         try:
             self.loop.bind(self._context)
         except zmq.ZMQError as exc:

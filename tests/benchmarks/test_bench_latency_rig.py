@@ -75,3 +75,42 @@ def test_the_daemons_config_reader_takes_each_set_of_actions(
         return
     assert set(kinds) == {"live-mocap", "breathing", "nod"}
     assert kinds["nod"].mode == "added" and kinds["nod"].params["count"] == 0
+
+
+def test_thread_figures_are_per_second_and_per_core() -> None:
+    before = {"mocapd-loop": (100, 20, 1000, 5), "ZMQbg/IO/0": (0, 10, 300, 1)}
+    after = {"mocapd-loop": (140, 30, 1800, 7), "ZMQbg/IO/0": (0, 14, 428, 1),
+             "dev:flock": (5, 5, 5, 5)}  # (new: no figures)
+    figures = bench_latency._thread_figures(before, after, 2.0, 100)
+    assert figures == {
+        "mocapd-loop": {"user_percent": 20.0, "system_percent": 5.0,
+                        "voluntary_switches_per_s": 400.0, "involuntary_switches_per_s": 1.0},
+        "ZMQbg/IO/0": {"user_percent": 0.0, "system_percent": 2.0,
+                       "voluntary_switches_per_s": 64.0, "involuntary_switches_per_s": 0.0}}
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="Linux's /proc")
+def test_threads_are_read_by_their_system_names() -> None:
+    import os
+    import threading
+
+    from mocapd.os_thread_name import name_os_thread
+
+    named, done = threading.Event(), threading.Event()
+
+    def run() -> None:
+        name_os_thread("bench-probe")
+        named.set()
+        done.wait(30.0)
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    try:
+        assert named.wait(30.0)
+        threads = bench_latency._threads(os.getpid())
+        assert "bench-probe" in threads
+        user, system, voluntary, involuntary = threads["bench-probe"]
+        assert min(user, system, voluntary, involuntary) >= 0
+    finally:
+        done.set()
+        thread.join(30.0)

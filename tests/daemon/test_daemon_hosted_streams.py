@@ -115,6 +115,20 @@ def test_a_device_thread_sleeps_while_the_loop_reads_its_port(two_flocks):
     assert all(service.devices[n].state == DeviceState.STOPPED for n in "ab")
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux's thread names")
+def test_the_daemon_threads_carry_their_names_for_the_system(two_flocks):
+    # top -H and ps -L tell the loop and each device's reader thread apart
+    service, _ = two_flocks
+    assert wait_until(lambda: all(service.devices[n].hosted_streams == 1 for n in "ab"), 30.0)
+
+    def comm(thread) -> str:
+        return Path(f"/proc/self/task/{thread.native_id}/comm").read_text().strip()
+
+    assert comm(service._thread) == "mocapd-loop"
+    assert comm(service.devices["a"]._thread) == "dev:a"
+    assert comm(service.devices["b"]._thread) == "dev:b"
+
+
 def test_an_unplugged_port_goes_back_to_its_thread_and_the_other_streams_on(two_flocks):
     service, sims = two_flocks
     assert wait_until(lambda: all(service.devices[n].hosted_streams == 1
