@@ -9,7 +9,6 @@ without a C library to call, nothing happens.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 
 #: prctl's option that names the calling thread
@@ -20,7 +19,9 @@ MAX_BYTES = 15
 _prctl = None
 if sys.platform.startswith("linux"):
     try:
-        _prctl = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).prctl
+        # the process's own symbols, the C library's among them (ctypes.util.find_library
+        # would run ldconfig in a child process at every import)
+        _prctl = ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
         _prctl = None
 
