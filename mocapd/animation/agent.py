@@ -70,10 +70,10 @@ from mocapd.faults import FaultCounter
 from mocapd.numpy_direct import clip as _clip
 from mocapd.numpy_direct import concatenate as _concatenate
 from mocapd.numpy_direct import copyto as _copyto
+from mocapd.numpy_direct import vdot as _vdot  # (the finiteness test: no FP warning)
 
 log = logging.getLogger(__name__)
 
-_dot = np.vdot  # the finiteness test's sum of squares (no Python wrapper, no FP warning)
 _max = np.maximum.reduce  # ndarray.max likewise
 
 # The GM rotation is a product of rotations: round-off drift away from orthonormal
@@ -837,7 +837,7 @@ class Agent:
             if added:
                 pieces.extend(map(_VALUES, added))
             everything = _concatenate(pieces)
-            if not math.isfinite(_dot(everything, everything)):
+            if not math.isfinite(_vdot(everything, everything)):
                 offsets, everything, held = self._finite_contributions(blended, added, held)
                 movers = offsets.movers
             if not held:

@@ -1,6 +1,6 @@
 """The direct numpy entry points give what the public functions give, bit for bit, for
 the calls the per-frame paths make (einsum subscripts with ``out``, clip into ``out``,
-concatenate and copyto with ``where``)."""
+concatenate and copyto with ``where``, vdot of a vector with itself)."""
 
 from __future__ import annotations
 
@@ -38,3 +38,16 @@ def test_concatenate_and_copyto_match_numpys():
     where = np.array([True, False, True, False])
     nd.copyto(dst, src, where=where)
     np.testing.assert_array_equal(dst, [0.0, 0.0, 2.0, 0.0])
+
+
+def test_vdot_matches_numpys_and_warns_of_nothing():
+    import warnings
+
+    rng = np.random.default_rng(5)
+    for x in (rng.normal(size=300), np.array([1.0, np.inf, -np.inf]), np.array([np.nan, 1.0]),
+              np.array([1e200, 1.0]), np.empty(0)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            got = nd.vdot(x, x)
+        want = np.vdot(x, x)
+        assert got == want or (np.isnan(got) and np.isnan(want))
