@@ -43,7 +43,6 @@ from mocapd.os_thread_name import name_os_thread
 log = logging.getLogger(__name__)
 
 
-
 class ServiceError(RuntimeError):
     """The service could not start (a socket would not bind, a recording would not open)."""
 
