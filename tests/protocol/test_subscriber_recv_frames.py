@@ -105,7 +105,12 @@ def _frames(rng: np.random.Generator) -> list[bytes | None]:
     return frames
 
 
-@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.float16])
+# (float16 holds no value beyond 65504: numpy's cast warns of the random frames' larger
+# ones, in both receivers alike; the test compares what they make of them)
+@pytest.mark.parametrize("dtype", [
+    np.float64, np.float32,
+    pytest.param(np.float16, marks=pytest.mark.filterwarnings(
+        "ignore:overflow encountered in cast:RuntimeWarning"))])
 def test_recv_over_random_and_damaged_frames(monkeypatch, dtype):
     clock = [0]
 
