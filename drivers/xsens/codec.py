@@ -11,11 +11,11 @@ Per sensor, the messages of one sample arrive in ascending data-identifier order
 when its Quaternion arrives after a time message (SampleTime or GroupCounter) and holds
 every regular message the sensor sent in its first complete sample. A message that does
 not come later in that order than the open sample's last one, or that arrives more than
-half an output period after the open sample's first one with other sensors' traffic in
-between (at least one message per other sensor), starts the next sample (the open one
-lost its Quaternion). A host that reads the adapter late stamps a burst of messages with
-one read time: a sample whose messages straddle two reads has no traffic between them
-and stays whole. Complete samples of the sensors are grouped into one bus
+three quarters of an output period (``SAMPLE_SPAN``) after the open sample's first one
+with other sensors' traffic in between (at least one message), starts the next sample
+(the open one lost its Quaternion). A host that reads the adapter late stamps a burst of
+messages with one read time: a sample whose messages straddle two reads has no traffic
+between them and stays whole. Complete samples of the sensors are grouped into one bus
 frame; the group closes when every sensor contributed, when a sensor contributes a second
 sample, or when ``group_window_s`` has passed since the group's first sample (on a
 message, only with other traffic since the group's last sample: a burst read late
@@ -33,6 +33,7 @@ Sensors without SampleTime take their sample's first receive time.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Mapping
@@ -209,6 +210,15 @@ _ROW = len(_ABSENT)
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 
+@functools.lru_cache(maxsize=8)
+def _load_dbc(path: str, mtime_ns: int, size: int) -> tuple[Any, dict[str, MessagePlan]]:
+    """The DBC file at ``path`` and its messages' decoding plans, read once per version
+    of the file (``mtime_ns``, ``size``): cantools' parser takes milliseconds, and every
+    decoder (one per device start) reads it. Both are only read from then on."""
+    database = cantools.database.load_file(path)
+    return database, compile_plans(database.messages)
+
+
 class XsensCanDecoder:
     """Streaming decoder of a bus of Xsens MTi sensors: ``feed(msg, received_ns)``.
 
@@ -251,10 +261,11 @@ class XsensCanDecoder:
         self.sample_span_ns = int(SAMPLE_SPAN / self.rate_hz * 1e9)
         self.require_filter_valid = require_filter_valid
         self.max_angular_speed = float(max_angular_speed)
-        self._db = cantools.database.load_file(str(dbc_path))
+        stat = Path(dbc_path).stat()
+        self._db, dbc_plans = _load_dbc(str(dbc_path), stat.st_mtime_ns, stat.st_size)
         self._messages = {m.name: m for m in self._db.messages}
         #: each message's decoding plan, compiled from the DBC (dbc_plan.py).
-        self.plans = dict(plans) if plans is not None else compile_plans(self._db.messages)
+        self.plans = dict(plans if plans is not None else dbc_plans)
         if quat_scale == "dbc":
             scale = self._messages["Quaternion"].get_signal_by_name("Q1").scale
         else:
@@ -270,8 +281,13 @@ class XsensCanDecoder:
             for can_id, (sensor, name) in self._table.items()}
         self._extended = layout.is_extended
         n = layout.sensors
-        #: messages of the other sensors that show a gap was not a late read of a burst.
+        #: messages of the other sensors that close a group without a sample of its own
         self._others = n - 1
+        #: messages of the other sensors that show a sample's gap was not a late read of
+        #: a burst: one (a drop burst that leaves a single message of the others between
+        #: one sample's time and the next sample's rest would otherwise pair them); none
+        #: on a bus of one sensor, where there are no others
+        self._stale_traffic = min(1, n - 1)
         self._open = [list(_FRESH) for _ in range(n)]
         self._new_group()
         self._sequence = 0
@@ -331,7 +347,8 @@ class XsensCanDecoder:
         seen = sample[_SEEN]
         if seen:
             if (received_ns - sample[_FIRST_NS] > self.sample_span_ns
-                    and self._messages_seen - 1 - sample[_LAST_MESSAGE] >= others):
+                    and self._messages_seen - 1 - sample[_LAST_MESSAGE]
+                    >= self._stale_traffic):
                 # An MTi sends a sample's messages back to back: the rest of this one is
                 # lost.
                 self.faults.count("incomplete_sample", f"sensor {sensor}: stale sample")

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import can
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from mocapd.drivers.xsens.codec import XsensCanDecoder, XsensCanLayout, quaternion_norm_bound
@@ -177,6 +177,11 @@ def test_faults_never_give_a_wrong_sample_and_resync(ops):
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sets(st.integers(FIRST_FAULTABLE, len(STREAM) - 1), max_size=8))
+# sensor 0's sample 2 keeps only its SampleTime, sample 3 loses its SampleTime, and a
+# single message of the others (sensor 2's StatusWord) is left between them: the rest of
+# sample 3 must not complete sample 2 (its orientation a period late)
+@example(drops={19, 20, 21, 22, 23, 24, 26, 27})
+@example(drops={83, 84, 85, 86, 87, 88, 89})  # the last sample's Quaternion and the others
 def test_dropped_messages_are_counted_as_lost_samples_exactly(drops):
     """With drops only, every sample lost between two delivered samples of a sensor is
     counted in ``sample_gap`` (from the SampleTime steps), exactly."""
@@ -206,4 +211,6 @@ def test_dropped_messages_are_counted_as_lost_samples_exactly(drops):
         last = max(delivered[i])
         expected_gaps += sum(1 for k in range(last) if k not in delivered[i])
     assert decoder.faults["sample_gap"] == expected_gaps
-    assert decoder.faults.total() > 0 or not drops
+    # (a drop in the capture's last sample has nothing after it to show it)
+    if any(STREAM[j][1] < SAMPLES - 1 for j in drops):
+        assert decoder.faults.total() > 0
