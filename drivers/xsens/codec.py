@@ -12,10 +12,11 @@ when its Quaternion arrives after a time message (SampleTime or GroupCounter) an
 every regular message the sensor sent in its first complete sample. A message that does
 not come later in that order than the open sample's last one, or that arrives more than
 three quarters of an output period (``SAMPLE_SPAN``) after the open sample's first one
-with other sensors' traffic in between (at least one message), starts the next sample
-(the open one lost its Quaternion). A host that reads the adapter late stamps a burst of
-messages with one read time: a sample whose messages straddle two reads has no traffic
-between them and stays whole. Complete samples of the sensors are grouped into one bus
+with other sensors' traffic in between (a message of each, or one received within that
+span), starts the next sample (the open one lost its Quaternion). A host that reads the
+adapter late stamps a burst of messages with one read time, after the gap: a sample
+whose messages straddle two reads has no traffic of that kind between them and stays
+whole. Complete samples of the sensors are grouped into one bus
 frame; the group closes when every sensor contributed, when a sensor contributes a second
 sample, or when ``group_window_s`` has passed since the group's first sample (on a
 message, only with other traffic since the group's last sample: a burst read late
@@ -281,13 +282,13 @@ class XsensCanDecoder:
             for can_id, (sensor, name) in self._table.items()}
         self._extended = layout.is_extended
         n = layout.sensors
-        #: messages of the other sensors that close a group without a sample of its own
+        #: messages of the other sensors that close a group without a sample of its own,
+        #: and that show a sample's gap was bus time, not a late read of a burst
         self._others = n - 1
-        #: messages of the other sensors that show a sample's gap was not a late read of
-        #: a burst: one (a drop burst that leaves a single message of the others between
-        #: one sample's time and the next sample's rest would otherwise pair them); none
-        #: on a bus of one sensor, where there are no others
-        self._stale_traffic = min(1, n - 1)
+        #: the receive times of the last sample messages, by their count modulo its
+        #: length (_stale): whether the first message after a sample's last one came
+        #: before the gap
+        self._recent_ns = [0] * max(64, n)
         self._open = [list(_FRESH) for _ in range(n)]
         self._new_group()
         self._sequence = 0
@@ -344,11 +345,12 @@ class XsensCanDecoder:
             values = unpack(bytes(data))
         sample = self._open[sensor]
         self._messages_seen += 1
+        recent = self._recent_ns
+        recent[self._messages_seen % len(recent)] = received_ns
         seen = sample[_SEEN]
         if seen:
             if (received_ns - sample[_FIRST_NS] > self.sample_span_ns
-                    and self._messages_seen - 1 - sample[_LAST_MESSAGE]
-                    >= self._stale_traffic):
+                    and self._stale(sample)):
                 # An MTi sends a sample's messages back to back: the rest of this one is
                 # lost.
                 self.faults.count("incomplete_sample", f"sensor {sensor}: stale sample")
@@ -386,6 +388,23 @@ class XsensCanDecoder:
         else:  # Warning
             self.faults.count("device_warning", f"sensor {sensor}: code {values[0]:#04x}")
         return frames
+
+    def _stale(self, sample: list[Any]) -> bool:
+        """Whether the bus went on since the open ``sample``'s last message, the current
+        one arriving more than ``SAMPLE_SPAN`` after its first: a message of each other
+        sensor came between (a period's traffic), or one came before the gap opened
+        (received within the span: a drop burst took the rest). A host that reads the
+        adapter late stamps the messages of its late read alike, after the gap: with
+        fewer than one per other sensor between, all of them after the gap, the sample
+        stays whole."""
+        between = self._messages_seen - 1 - sample[_LAST_MESSAGE]
+        if between >= self._others:
+            return True
+        if between < 1:
+            return False
+        recent = self._recent_ns
+        first_after = recent[(sample[_LAST_MESSAGE] + 1) % len(recent)]
+        return first_after - sample[_FIRST_NS] <= self.sample_span_ns
 
     def _matches_profile(self, sensor: int, seen: int) -> bool:
         """Whether a sample holds every regular message the sensor sent in the sample that

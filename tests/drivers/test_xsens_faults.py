@@ -214,3 +214,50 @@ def test_dropped_messages_are_counted_as_lost_samples_exactly(drops):
     # (a drop in the capture's last sample has nothing after it to show it)
     if any(STREAM[j][1] < SAMPLES - 1 for j in drops):
         assert decoder.faults.total() > 0
+
+
+def _decode(order: list[int], stamps: dict[int, int]) -> tuple[list, XsensCanDecoder]:
+    decoder = XsensCanDecoder("bus", LAYOUT)
+    frames = []
+    for n in order:
+        f = STREAM[n][3]
+        msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+        frames += decoder.feed(msg, stamps.get(n, stamp(n)))
+    return frames + decoder.flush(), decoder
+
+
+def _delivered(frames: list) -> dict[tuple[int, int], np.ndarray]:
+    out = {}
+    for frame in frames:
+        for i in np.flatnonzero(frame.valid):
+            k = round((int(frame.extras["sample_time_us"][i]) - OFFSETS_US[i]) / 1e4)
+            out[(int(i), k)] = frame.orientation[i]
+    return out
+
+
+def test_a_late_read_that_splits_a_sample_keeps_it_whole():
+    # Sensor 0's SampleTime of sample 2 is read on time; the host then reads 10 ms late,
+    # and its read holds sensor 1's SampleTime (the bus interleaved it), the rest of
+    # sensor 0's sample and the others', all stamped alike: no bus time passed within
+    # the sample.
+    k, first = 2, 18
+    assert STREAM[first][:3] == (0, k, "SampleTime")
+    order = list(range(len(STREAM)))
+    order[first + 1], order[first + 2], order[first + 3] = first + 3, first + 1, first + 2
+    late = stamp(first) + int(1.0 * PERIOD * 1e9)  # (sample 3 comes after it)
+    stamps = {n: late for n in range(first + 1, first + 9)}
+    frames, decoder = _decode(order, stamps)
+    got = _delivered(frames)
+    assert (0, k) in got and decoder.faults["sample_gap"] == 0
+    np.testing.assert_allclose(got[(0, k)], TRUTH[k, 0], atol=2 * LSB)
+
+
+def test_a_drop_burst_that_leaves_one_message_between_two_samples_splits_them():
+    # The hypothesis example, on its own: sensor 0's sample 2 keeps only its SampleTime,
+    # sensor 2's StatusWord (received on time) is all that is left between it and the
+    # rest of sensor 0's sample 3: sample 2 is lost, not given sample 3's Quaternion.
+    drops = {19, 20, 21, 22, 23, 24, 26, 27}
+    frames, decoder = _decode([n for n in range(len(STREAM)) if n not in drops], {})
+    got = _delivered(frames)
+    assert (0, 2) not in got and (0, 3) not in got
+    assert decoder.faults["incomplete_sample"] >= 1
