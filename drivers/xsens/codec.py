@@ -289,6 +289,7 @@ class XsensCanDecoder:
         #: length (_stale): whether the first message after a sample's last one came
         #: before the gap
         self._recent_ns = [0] * max(64, n)
+        self._recent_size = len(self._recent_ns)
         self._open = [list(_FRESH) for _ in range(n)]
         self._new_group()
         self._sequence = 0
@@ -346,7 +347,7 @@ class XsensCanDecoder:
         sample = self._open[sensor]
         self._messages_seen += 1
         recent = self._recent_ns
-        recent[self._messages_seen % len(recent)] = received_ns
+        recent[self._messages_seen % self._recent_size] = received_ns
         seen = sample[_SEEN]
         if seen:
             if (received_ns - sample[_FIRST_NS] > self.sample_span_ns
@@ -403,7 +404,7 @@ class XsensCanDecoder:
         if between < 1:
             return False
         recent = self._recent_ns
-        first_after = recent[(sample[_LAST_MESSAGE] + 1) % len(recent)]
+        first_after = recent[(sample[_LAST_MESSAGE] + 1) % self._recent_size]
         return first_after - sample[_FIRST_NS] <= self.sample_span_ns
 
     def _matches_profile(self, sensor: int, seen: int) -> bool:

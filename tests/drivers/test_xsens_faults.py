@@ -175,6 +175,25 @@ def test_faults_never_give_a_wrong_sample_and_resync(ops):
         assert decoder.faults.total() > 0
 
 
+def _decode(order: list[int], stamps: dict[int, int]) -> tuple[list, XsensCanDecoder]:
+    decoder = XsensCanDecoder("bus", LAYOUT)
+    frames = []
+    for n in order:
+        f = STREAM[n][3]
+        msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+        frames += decoder.feed(msg, stamps.get(n, stamp(n)))
+    return frames + decoder.flush(), decoder
+
+
+def _delivered(frames: list) -> dict[tuple[int, int], np.ndarray]:
+    out = {}
+    for frame in frames:
+        for i in np.flatnonzero(frame.valid):
+            k = round((int(frame.extras["sample_time_us"][i]) - OFFSETS_US[i]) / 1e4)
+            out[(int(i), k)] = frame.orientation[i]
+    return out
+
+
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sets(st.integers(FIRST_FAULTABLE, len(STREAM) - 1), max_size=8))
 # sensor 0's sample 2 keeps only its SampleTime, sample 3 loses its SampleTime, and a
@@ -185,14 +204,7 @@ def test_faults_never_give_a_wrong_sample_and_resync(ops):
 def test_dropped_messages_are_counted_as_lost_samples_exactly(drops):
     """With drops only, every sample lost between two delivered samples of a sensor is
     counted in ``sample_gap`` (from the SampleTime steps), exactly."""
-    decoder = XsensCanDecoder("bus", LAYOUT)
-    frames = []
-    for n, (_s, _k, _kind, f) in enumerate(STREAM):
-        if n not in drops:
-            msg = can.Message(arbitration_id=f.arbitration_id, data=f.data,
-                              is_extended_id=False)
-            frames += decoder.feed(msg, stamp(n))
-    frames += decoder.flush()
+    frames, decoder = _decode([n for n in range(len(STREAM)) if n not in drops], {})
     delivered = {i: set() for i in range(SENSORS)}
     for frame in frames:
         assert frame.valid[frame.extras["sample_time_us"] >= 0].all()
@@ -216,25 +228,6 @@ def test_dropped_messages_are_counted_as_lost_samples_exactly(drops):
         assert decoder.faults.total() > 0
 
 
-def _decode(order: list[int], stamps: dict[int, int]) -> tuple[list, XsensCanDecoder]:
-    decoder = XsensCanDecoder("bus", LAYOUT)
-    frames = []
-    for n in order:
-        f = STREAM[n][3]
-        msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
-        frames += decoder.feed(msg, stamps.get(n, stamp(n)))
-    return frames + decoder.flush(), decoder
-
-
-def _delivered(frames: list) -> dict[tuple[int, int], np.ndarray]:
-    out = {}
-    for frame in frames:
-        for i in np.flatnonzero(frame.valid):
-            k = round((int(frame.extras["sample_time_us"][i]) - OFFSETS_US[i]) / 1e4)
-            out[(int(i), k)] = frame.orientation[i]
-    return out
-
-
 def test_a_late_read_that_splits_a_sample_keeps_it_whole():
     # Sensor 0's SampleTime of sample 2 is read on time; the host then reads 10 ms late,
     # and its read holds sensor 1's SampleTime (the bus interleaved it), the rest of
@@ -250,6 +243,11 @@ def test_a_late_read_that_splits_a_sample_keeps_it_whole():
     got = _delivered(frames)
     assert (0, k) in got and decoder.faults["sample_gap"] == 0
     np.testing.assert_allclose(got[(0, k)], TRUTH[k, 0], atol=2 * LSB)
+    # and nothing else lost or moved: every sample of every sensor, each its own
+    assert set(got) == {(i, j) for i in range(SENSORS) for j in range(SAMPLES)}
+    for (i, j), orientation in got.items():
+        np.testing.assert_allclose(orientation, TRUTH[j, i], atol=2 * LSB)
+    assert decoder.faults["incomplete_sample"] == 0
 
 
 def test_a_drop_burst_that_leaves_one_message_between_two_samples_splits_them():
