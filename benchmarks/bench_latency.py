@@ -44,9 +44,19 @@ Measured per posture:
   device's frames, not in step with them), so both see the same machine and load. The
   report gives the pipeline's end-to-end figures over the floor's (``ratio_to_floor``).
 
+``--kernel-times`` (recorded in the JSON as ``kernel_calls``) runs the daemon through
+``_kernel_times.py``, which times each compiled kernel's call alone: per kernel its calls
+per posture and the percentiles of one call, the sum of the medians of those that run in
+every frame (each once between the frame's receive and its publish: the driver's early
+read comes before the receive stamp), the daemon's Python between them (its receive ->
+publish median less that sum), and what end to end would be without that Python, with
+its ratio to the floor: the best a daemon of these compiled stages could do. With the
+daemon's warm-up on, the agent's kernel also runs in the rehearsals (warmer calls):
+``--daemon-warm-up off`` gives a frame's calls alone. The timers cost a little themselves.
+
 Run: ``.venv/bin/python benchmarks/bench_latency.py [--seconds S] [--rig performer|static]
 [--actions layered|live] [--daemon-warm-up on|off] [--client-warm-up on|off]
-[--out FILE]``.
+[--kernel-times] [--out FILE]``.
 Writes ``benchmarks/results/latest/latency.json``. Figures depend on the machine's load.
 """
 
@@ -153,6 +163,8 @@ FLOOR_FRAME_BYTES = BIRDS * 15
 FLOOR_RATE_HZ = 64.0
 #: a floor frame starts with its number and the monotonic time of its write
 _FLOOR_HEAD = struct.Struct("<qq")
+#: a kernel that runs at least this often per posture counts as one of every frame's
+KERNEL_EVERY_FRAME = 0.5
 
 
 class WriteLog:
@@ -333,6 +345,32 @@ def _thread_figures(before: dict[str, tuple[int, int, int, int]],
     return figures
 
 
+def _kernel_figures(times_ns: dict[str, list[int]], postures: int, end_to_end_us: float,
+                    daemon_us: float, floor_us: float) -> dict:
+    """``kernel_calls`` of the result (see the module's doc) from each kernel's call
+    durations and the run's medians."""
+    kernels = {}
+    every_frame = 0.0
+    for name, calls in times_ns.items():
+        if not calls:
+            continue
+        us = np.asarray(calls, dtype=float) / 1e3
+        per_posture = len(calls) / postures
+        figures = {"calls_per_posture": round(per_posture, 2),
+                   **{f"p{q}_us": round(float(np.percentile(us, q)), 1)
+                      for q in (10, 25, 50, 75, 90)}}
+        kernels[name] = figures
+        if per_posture >= KERNEL_EVERY_FRAME:
+            every_frame += figures["p50_us"]
+    between = daemon_us - every_frame
+    without = end_to_end_us - between
+    return {"kernels": kernels,
+            "every_frame_sum_of_medians_us": round(every_frame, 1),
+            "daemon_python_between_us": round(between, 1),
+            "end_to_end_without_it_us": round(without, 1),
+            "its_ratio_to_floor": round(without / floor_us, 2)}
+
+
 def _stats(values_us: list[float]) -> dict[str, float]:
     a = np.asarray(values_us)
     return {"samples": int(a.size), "median_us": round(float(np.median(a)), 1),
@@ -510,7 +548,8 @@ class Unplugger:
 
 def measure(seconds: float, handoff: str = "loop", resets: bool = False,
             rig: str = "performer", actions: str = "layered",
-            client_warm_up: bool = True, daemon_warm_up: bool = True) -> dict:
+            client_warm_up: bool = True, daemon_warm_up: bool = True,
+            kernel_times: bool = False) -> dict:
     tap = WriteLog()
     moving = rig == "performer"
     sim = FlockSimulator(birds=BIRDS, autoconfig_s=0.05, tap=tap, ert=moving,
@@ -522,7 +561,10 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
     # "thread": the same pty through pyserial's alt:// URL (the same Serial class), which
     # the loop does not host, so the device thread reads it and hands frames over
     port = sim.path if handoff == "loop" else f"alt://{sim.path}?class=Serial"
-    proc = subprocess.Popen([sys.executable, "-m", "mocapd", "run", "--config",
+    kernels_path = tmp / "kernels.json"
+    launcher = [str(HERE / "_kernel_times.py"), str(kernels_path)] if kernel_times \
+        else ["-m", "mocapd"]
+    proc = subprocess.Popen([sys.executable, *launcher, "run", "--config",
                              str(_rig(tmp, port, control, publish,
                                       _other_device(other.path) if other else "", rig,
                                       actions, daemon_warm_up))],
@@ -572,6 +614,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         proc.terminate()
         proc.wait(10)
         sim.stop()
+        kernel_ns = json.loads(kernels_path.read_text()) if kernels_path.is_file() else None
         shutil.rmtree(tmp, ignore_errors=True)
     if not out["rows"] or not floor_out["latencies_us"]:
         raise RuntimeError(f"nothing measured: {len(out['rows'])} postures, "
@@ -592,6 +635,8 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         publish.append(publish_ns)
         receive.append(receive_ns)
     pipeline, floor = _stats(end_to_end), _stats(floor_out["latencies_us"])
+    if kernel_times and kernel_ns is None:
+        raise RuntimeError("the daemon wrote no kernel times")
     pub_iv = np.diff(np.asarray(publish)) / 1e3
     rcv_iv = np.diff(np.asarray(receive)) / 1e3
     return {
@@ -631,6 +676,9 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         "publish_jitter_us": round(float(np.std(pub_iv - rcv_iv)), 1),
         "daemon_cpu_share_of_one_core": round(cpu, 3),
         "daemon_threads": threads,
+        **({"kernel_calls": _kernel_figures(kernel_ns, len(publish), pipeline["median_us"],
+                                            _stats(daemon)["median_us"], floor["median_us"])}
+           if kernel_times else {}),
     }
 
 
@@ -660,6 +708,17 @@ def _summary(result: dict) -> str:
         lines += [f"  {name:28}{t['user_percent']:>9}{t['system_percent']:>10}"
                   f"{t['voluntary_switches_per_s']:>12}{t['involuntary_switches_per_s']:>13}"
                   for name, t in threads.items()]
+    kernels = result.get("kernel_calls")
+    if kernels:
+        lines.append(f"compiled calls (us):{'a posture':>23}{'p10':>8}{'median':>8}"
+                     f"{'p90':>8}")
+        lines += [f"  {'.'.join(name.split('.')[-2:]):36}{k['calls_per_posture']:>5}"
+                  f"{k['p10_us']:>8}{k['p50_us']:>8}{k['p90_us']:>8}"
+                  for name, k in kernels["kernels"].items()]
+        lines.append(f"  every frame's, the medians' sum {kernels['every_frame_sum_of_medians_us']}"
+                     f"; the daemon's Python between them {kernels['daemon_python_between_us']}"
+                     f"; end to end without it {kernels['end_to_end_without_it_us']} "
+                     f"({kernels['its_ratio_to_floor']}x the floor)")
     return "\n".join(lines)
 
 
@@ -689,6 +748,9 @@ def main() -> int:
     parser.add_argument("--resets", action="store_true",
                         help="a second Flock in the daemon is unplugged and replugged every "
                              "0.5 s while the first one's latency is measured")
+    parser.add_argument("--kernel-times", action="store_true",
+                        help="time each compiled kernel's call in the daemon and report "
+                             "what end to end would be without the Python between them")
     parser.add_argument("--subscriber", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--floor-relay", nargs=2, metavar=("PTY", "ENDPOINT"),
                         help=argparse.SUPPRESS)
@@ -702,7 +764,8 @@ def main() -> int:
     if args.floor_subscriber:
         return floor_subscribe(args.floor_subscriber, args.seconds)
     result = measure(args.seconds, args.handoff, args.resets, args.rig, args.actions,
-                     args.client_warm_up == "on", args.daemon_warm_up == "on")
+                     args.client_warm_up == "on", args.daemon_warm_up == "on",
+                     args.kernel_times)
     text = json.dumps(result, indent=2)
     print(text)
     print(_summary(result), file=sys.stderr)
