@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from support import REPO
+from support.kernel_package import write_kernel_package
 from support.python_process import run_python
 
 sys.path.insert(0, str(REPO / "benchmarks"))
@@ -24,25 +25,6 @@ import bench_latency
 
 needs_numba = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
                                  reason="numba is not installed")
-
-HELPER = """\
-from mocapd import jit
-
-
-@jit.njit()
-def scaled(x):
-    return x * 3.0
-"""
-
-CALLER = """\
-from mocapd import jit
-from kernels_under_test.helper import scaled
-
-
-@jit.njit("float64(float64)")
-def twice_scaled(x):
-    return 2.0 * scaled(x)
-"""
 
 #: installs the timers, builds the caller (cold cache), calls it three times; prints the
 #: results, then the kernels timed and how many calls each
@@ -63,11 +45,7 @@ print(json.dumps([[kernel(1.5) for _ in range(3)],
 @needs_numba
 def test_a_kernel_with_a_helper_builds_cold_and_only_its_own_calls_are_timed(
         tmp_path: Path) -> None:
-    package = tmp_path / "kernels_under_test"
-    package.mkdir()
-    (package / "__init__.py").write_text("")
-    (package / "helper.py").write_text(HELPER)
-    (package / "caller.py").write_text(CALLER)
+    write_kernel_package(tmp_path, factor=3)
     code = textwrap.dedent(PROBE.format(benchmarks=str(REPO / "benchmarks"),
                                         root=str(tmp_path)))
     results, counts, positive = json.loads(run_python(code, PYTHONDONTWRITEBYTECODE="1"))

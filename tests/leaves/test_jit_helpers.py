@@ -14,29 +14,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from support.kernel_package import HELPER, write_kernel_package
 from support.python_process import run_python
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("numba") is None,
                                 reason="numba is not installed")
-
-HELPER = """\
-from mocapd import jit
-
-
-@jit.njit()
-def scaled(x):
-    return x * {factor}
-"""
-
-CALLER = """\
-from mocapd import jit
-from kernels_under_test.helper import scaled
-
-
-@jit.njit("float64(float64)")
-def twice_scaled(x):
-    return 2.0 * scaled(x)
-"""
 
 #: builds the caller in a fresh process: its value at 1.5, then whether it was loaded
 #: from numba's cache (a hit) rather than compiled
@@ -50,14 +32,6 @@ print(compiled(1.5), twice_scaled(1.5), "hit" if hits else "compiled")
 """
 
 
-def _package(root: Path, factor: int) -> None:
-    package = root / "kernels_under_test"
-    package.mkdir(exist_ok=True)
-    (package / "__init__.py").write_text("")
-    (package / "helper.py").write_text(HELPER.format(factor=factor))
-    (package / "caller.py").write_text(CALLER)
-
-
 def _probe(root: Path) -> tuple[float, float, str]:
     # no .pyc: an edit within the second of the last import, of the same size, would be
     # missed by Python's own check of its bytecode cache (not numba's, under test here)
@@ -68,7 +42,7 @@ def _probe(root: Path) -> tuple[float, float, str]:
 
 def test_a_kernel_runs_its_helper_of_another_module_compiled_and_in_python(
         tmp_path: Path) -> None:
-    _package(tmp_path, factor=3)
+    write_kernel_package(tmp_path, factor=3)
     assert _probe(tmp_path) == (9.0, 9.0, "compiled")
     # the next process loads the caller (its helper inside) from the cache
     assert _probe(tmp_path) == (9.0, 9.0, "hit")
@@ -76,7 +50,7 @@ def test_a_kernel_runs_its_helper_of_another_module_compiled_and_in_python(
 
 def test_an_edited_helper_of_another_file_is_never_run_stale_from_the_cache(
         tmp_path: Path) -> None:
-    _package(tmp_path, factor=3)
+    write_kernel_package(tmp_path, factor=3)
     assert _probe(tmp_path)[:2] == (9.0, 9.0)
     # the caller's file untouched (numba's own stamp of the entry still matches)
     (tmp_path / "kernels_under_test" / "helper.py").write_text(HELPER.format(factor=5))
@@ -86,7 +60,7 @@ def test_an_edited_helper_of_another_file_is_never_run_stale_from_the_cache(
 
 def test_a_helper_reaches_the_caller_through_helpers_of_its_own(tmp_path: Path) -> None:
     """The stamp covers every file a caller reaches, not only its direct helpers'."""
-    _package(tmp_path, factor=3)
+    write_kernel_package(tmp_path, factor=3)
     package = tmp_path / "kernels_under_test"
     (package / "inner.py").write_text("from mocapd import jit\n\n\n@jit.njit()\n"
                                       "def offset(x):\n    return x + 1.0\n")
