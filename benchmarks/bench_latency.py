@@ -635,6 +635,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         publish.append(publish_ns)
         receive.append(receive_ns)
     pipeline, floor = _stats(end_to_end), _stats(floor_out["latencies_us"])
+    daemon_stats = _stats(daemon)
     if kernel_times and kernel_ns is None:
         raise RuntimeError("the daemon wrote no kernel times")
     pub_iv = np.diff(np.asarray(publish)) / 1e3
@@ -666,7 +667,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
                            "p99": round(pipeline["p99_us"] / floor["p99_us"], 2),
                            "p99_minus_floor_p99_us": round(pipeline["p99_us"]
                                                            - floor["p99_us"], 1)},
-        "daemon_receive_to_publish": _stats(daemon),
+        "daemon_receive_to_publish": daemon_stats,
         "stages_median_us": {k: round(float(np.median(v)), 1) for k, v in stages.items()
                              if v},
         "publish_interval_us": {"mean": round(float(pub_iv.mean()), 1),
@@ -677,7 +678,7 @@ def measure(seconds: float, handoff: str = "loop", resets: bool = False,
         "daemon_cpu_share_of_one_core": round(cpu, 3),
         "daemon_threads": threads,
         **({"kernel_calls": _kernel_figures(kernel_ns, len(publish), pipeline["median_us"],
-                                            _stats(daemon)["median_us"], floor["median_us"])}
+                                            daemon_stats["median_us"], floor["median_us"])}
            if kernel_times else {}),
     }
 

@@ -50,18 +50,17 @@ def test_a_kernel_runs_its_helper_of_another_module_compiled_and_in_python(
 
 def test_an_edited_helper_of_another_file_is_never_run_stale_from_the_cache(
         tmp_path: Path) -> None:
-    write_kernel_package(tmp_path, factor=3)
+    package = write_kernel_package(tmp_path, factor=3)
     assert _probe(tmp_path)[:2] == (9.0, 9.0)
     # the caller's file untouched (numba's own stamp of the entry still matches)
-    (tmp_path / "kernels_under_test" / "helper.py").write_text(HELPER.format(factor=5))
+    (package / "helper.py").write_text(HELPER.format(factor=5))
     assert _probe(tmp_path) == (15.0, 15.0, "compiled")
     assert _probe(tmp_path) == (15.0, 15.0, "hit")
 
 
 def test_a_helper_reaches_the_caller_through_helpers_of_its_own(tmp_path: Path) -> None:
     """The stamp covers every file a caller reaches, not only its direct helpers'."""
-    write_kernel_package(tmp_path, factor=3)
-    package = tmp_path / "kernels_under_test"
+    package = write_kernel_package(tmp_path, factor=3)
     (package / "inner.py").write_text("from mocapd import jit\n\n\n@jit.njit()\n"
                                       "def offset(x):\n    return x + 1.0\n")
     (package / "helper.py").write_text(
